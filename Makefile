@@ -1,0 +1,77 @@
+# raytree: build everything into build/ (see README.md).
+#
+#   make            the engine library, tests and benchmark programs
+#   make run        build, then classify a default batch on the device
+#   make test       install missing packages, build, run every test
+#   make bench      the engine benchmark; tables in docs/bench/
+#   make asan       the tests under AddressSanitizer and UBSan
+
+BUILD   ?= build
+CC      ?= cc
+WARN    := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes
+OPT     ?= -O2
+DEBUG   ?= -g
+# Exactness: no FMA contraction on the host either (docs/ALGORITHM.md).
+EXACT   := -ffp-contract=off -fno-fast-math
+CFLAGS_ALL = -std=c11 -D_GNU_SOURCE $(WARN) $(OPT) $(DEBUG) $(EXACT) \
+	-DRT_KERNEL_DIR='"$(abspath kernels)"' -Iserver -Itests -MMD -MP $(CFLAGS)
+LDLIBS  := -lOpenCL -lm -lpthread
+
+export POCL_CACHE_DIR ?= $(abspath $(BUILD))/pocl-cache
+
+ENGINE_SRC := server/rt_error.c server/contract.c server/reference.c \
+	server/device.c server/build.c
+ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o)
+TEST_LIB_OBJ := $(BUILD)/tests/rays.o
+TESTS := test_contract test_reference test_engine test_sort
+TEST_BIN := $(TESTS:%=$(BUILD)/%)
+TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine
+
+.PHONY: all deps run test check asan bench clean
+all: $(BUILD)/libraytree_engine.a $(TEST_BIN) $(TOOLS)
+
+deps:
+	@sh scripts/install-deps.sh
+
+$(BUILD)/%.o: %.c
+	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS_ALL) -c $< -o $@
+
+$(BUILD)/libraytree_engine.a: $(ENGINE_OBJ)
+	$(AR) rcs $@ $^
+
+$(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lcmocka $(LDLIBS)
+
+$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
+
+$(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
+
+# The main job until the daemon lands: one default batch through the engine.
+run: deps all
+	$(BUILD)/raytree-classify --rays 1048576 --distribution uniform
+
+check: test
+test: deps
+	@$(MAKE) --no-print-directory all
+	@sh tests/run_tests.sh $(TEST_BIN)
+
+asan:
+	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
+		CFLAGS="-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all" \
+		build/asan/test_contract build/asan/test_reference build/asan/test_engine build/asan/test_sort
+	@ASAN_OPTIONS=detect_leaks=0 sh tests/run_tests.sh build/asan/test_contract \
+		build/asan/test_reference build/asan/test_engine build/asan/test_sort
+
+bench: deps all
+	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
+	@mkdir -p docs/bench
+	$(BUILD)/bench_engine --out docs/bench
+	python3 tests/bench_plot.py docs/bench/error.json docs/bench/error.png
+
+clean:
+	rm -rf $(BUILD)
+
+-include $(shell find $(BUILD) -name '*.d' 2>/dev/null)

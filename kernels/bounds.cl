@@ -1,0 +1,40 @@
+/* Stage 2: per-root bounds (SPEC section 3). One work-item folds the
+ * partials of stage 1, in work-item order so the first invalid ray is the
+ * lowest index. Output: bounds[face][lo, hi][dim] and the 9 counters. */
+kernel void rt_reduce_bounds(global const float *restrict partial,
+                             global const uint *restrict counters, uint n_wi,
+                             uint uv_full, global float *restrict bounds,
+                             global uint *restrict totals) {
+  if (get_global_id(0) != 0)
+    return;
+  const int n_pairs = RT_ROOTS * RT_DIMS;
+  for (int i = 0; i < n_pairs; i++) {
+    float lo = INFINITY, hi = -INFINITY;
+    for (uint w = 0; w < n_wi; w++) {
+      lo = fmin(lo, partial[(size_t)w * RT_PARTIAL_FLOATS + i]);
+      hi = fmax(hi, partial[(size_t)w * RT_PARTIAL_FLOATS + n_pairs + i]);
+    }
+    int f = i / RT_DIMS, k = i % RT_DIMS;
+    if (lo > hi) /* empty root */
+      lo = hi = 0.0f;
+    else if (uv_full && k >= 3) {
+      lo = -1.0f;
+      hi = 1.0f;
+    }
+    bounds[(f * 2) * RT_DIMS + k] = lo;
+    bounds[(f * 2 + 1) * RT_DIMS + k] = hi;
+  }
+  uint cnt[RT_COUNTERS] = {0};
+  for (uint w = 0; w < n_wi; w++) {
+    global const uint *c = counters + (size_t)w * RT_COUNTERS;
+    for (int f = 0; f < RT_ROOTS; f++)
+      cnt[f] += c[f];
+    if (c[6] > 0 && cnt[6] == 0) {
+      cnt[7] = c[7];
+      cnt[8] = c[8];
+    }
+    cnt[6] += c[6];
+  }
+  for (int i = 0; i < RT_COUNTERS; i++)
+    totals[i] = cnt[i];
+}

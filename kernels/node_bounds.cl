@@ -1,0 +1,74 @@
+/* Stage 6, only when node bounds are asked for (SPEC section 7). Leaves
+ * take the minimum and maximum of their rays' points; internal nodes, one
+ * level at a time from the bottom, fold their children's boxes; last, u and
+ * v are widened by one binary32 step and clamped to [-1, 1]. Boxes are
+ * [node][lo, hi][dim]; an empty root stays all zeros. */
+kernel void rt_leaf_bounds(global const float *restrict pts, uint stride,
+                           global const uint *restrict perm,
+                           global const uint *restrict node_first,
+                           global const uint *restrict node_count,
+                           global const uint *restrict leaf_ids, uint n_leaves,
+                           global float *restrict box) {
+  uint l = get_global_id(0);
+  if (l >= n_leaves)
+    return;
+  uint node = leaf_ids[l];
+  uint b = node_first[node], e = b + node_count[node];
+  float lo[RT_DIMS], hi[RT_DIMS];
+  for (int k = 0; k < RT_DIMS; k++) {
+    lo[k] = INFINITY;
+    hi[k] = -INFINITY;
+  }
+  for (uint r = b; r < e; r++) {
+    uint i = perm[r];
+    for (int k = 0; k < RT_DIMS; k++) {
+      float x = pts[(size_t)k * stride + i];
+      lo[k] = fmin(lo[k], x);
+      hi[k] = fmax(hi[k], x);
+    }
+  }
+  global float *out = box + (size_t)node * 2 * RT_DIMS;
+  for (int k = 0; k < RT_DIMS; k++) {
+    out[k] = e > b ? lo[k] : 0.0f;
+    out[RT_DIMS + k] = e > b ? hi[k] : 0.0f;
+  }
+}
+
+kernel void rt_combine_bounds(global const uint *restrict child_first,
+                              global const uchar *restrict child_count,
+                              uint node_begin, uint node_end,
+                              global float *restrict box) {
+  uint node = node_begin + get_global_id(0);
+  if (node >= node_end || child_count[node] == 0)
+    return;
+  float lo[RT_DIMS], hi[RT_DIMS];
+  for (int k = 0; k < RT_DIMS; k++) {
+    lo[k] = INFINITY;
+    hi[k] = -INFINITY;
+  }
+  uint c0 = child_first[node], nc = child_count[node];
+  for (uint c = c0; c < c0 + nc; c++) {
+    global const float *cb = box + (size_t)c * 2 * RT_DIMS;
+    for (int k = 0; k < RT_DIMS; k++) {
+      lo[k] = fmin(lo[k], cb[k]);
+      hi[k] = fmax(hi[k], cb[RT_DIMS + k]);
+    }
+  }
+  global float *out = box + (size_t)node * 2 * RT_DIMS;
+  for (int k = 0; k < RT_DIMS; k++) {
+    out[k] = lo[k];
+    out[RT_DIMS + k] = hi[k];
+  }
+}
+
+kernel void rt_widen_bounds(global const uint *restrict node_count,
+                            uint n_nodes, global float *restrict box) {
+  uint node = get_global_id(0);
+  if (node >= n_nodes || node_count[node] == 0)
+    return;
+  global float *b = box + (size_t)node * 2 * RT_DIMS;
+  for (int k = 3; k < RT_DIMS; k++) {
+    b[k] = fmax(-1.0f, nextafter(b[k], -INFINITY));
+    b[RT_DIMS + k] = fmin(1.0f, nextafter(b[RT_DIMS + k], INFINITY));
+  }
+}

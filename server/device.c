@@ -1,0 +1,280 @@
+#include "device.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef RT_KERNEL_DIR
+#define RT_KERNEL_DIR "kernels"
+#endif
+
+/* The program's files, concatenated in this order (common.cl first). */
+static const char *const kernel_files[] = {
+    "common.cl", "classify.cl", "bounds.cl",      "keys.cl",
+    "sort.cl",   "tree.cl",     "node_bounds.cl",
+};
+
+const char *rt_cl_error_name(cl_int status) {
+  switch (status) {
+#define CASE(c)                                                                \
+  case c:                                                                      \
+    return #c;
+    CASE(CL_SUCCESS) CASE(CL_DEVICE_NOT_FOUND) CASE(CL_DEVICE_NOT_AVAILABLE)
+    CASE(CL_COMPILER_NOT_AVAILABLE) CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE)
+    CASE(CL_OUT_OF_RESOURCES) CASE(CL_OUT_OF_HOST_MEMORY)
+    CASE(CL_BUILD_PROGRAM_FAILURE) CASE(CL_INVALID_VALUE)
+    CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT)
+    CASE(CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
+    CASE(CL_INVALID_BUFFER_SIZE) CASE(CL_INVALID_PROGRAM)
+    CASE(CL_INVALID_PROGRAM_EXECUTABLE) CASE(CL_INVALID_KERNEL_NAME)
+    CASE(CL_INVALID_KERNEL) CASE(CL_INVALID_ARG_INDEX)
+    CASE(CL_INVALID_ARG_VALUE) CASE(CL_INVALID_ARG_SIZE)
+    CASE(CL_INVALID_KERNEL_ARGS) CASE(CL_INVALID_WORK_DIMENSION)
+    CASE(CL_INVALID_WORK_GROUP_SIZE) CASE(CL_INVALID_WORK_ITEM_SIZE)
+    CASE(CL_INVALID_GLOBAL_OFFSET) CASE(CL_INVALID_EVENT_WAIT_LIST)
+    CASE(CL_INVALID_OPERATION) CASE(CL_INVALID_BUILD_OPTIONS)
+    CASE(CL_INVALID_GLOBAL_WORK_SIZE)
+#undef CASE
+  default:
+    return "CL_UNKNOWN_ERROR";
+  }
+}
+
+rt_code_t rt_cl_fail(rt_error_t *err, const char *call, cl_int status) {
+  return rt_set_error(err, RT_EDEVICE_ERROR, "%s failed: %s (%d)", call,
+                      rt_cl_error_name(status), (int)status);
+}
+
+/* Reads one kernel file and appends it to *src (of *len bytes). */
+static rt_code_t append_file(const char *dir, const char *name, char **src,
+                             size_t *len, rt_error_t *err) {
+  char path[4096];
+  snprintf(path, sizeof(path), "%s/%s", dir, name);
+  FILE *f = fopen(path, "rb");
+  if (f == NULL)
+    return rt_set_error(err, RT_EIO,
+                        "cannot read kernel file %s; point --kernels or "
+                        "$RAYTREE_KERNELS at the folder holding kernels/*.cl",
+                        path);
+  fseek(f, 0, SEEK_END);
+  long size = ftell(f);
+  fseek(f, 0, SEEK_SET);
+  char *grown = realloc(*src, *len + (size_t)size + 2);
+  if (grown == NULL || size < 0) {
+    fclose(f);
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "cannot load %s", path);
+  }
+  *src = grown;
+  size_t got = fread(*src + *len, 1, (size_t)size, f);
+  fclose(f);
+  *len += got;
+  (*src)[(*len)++] = '\n';
+  (*src)[*len] = '\0';
+  return RT_EOK;
+}
+
+/* Picks the device named by spec: "" (first GPU, else first device), "cpu",
+ * "gpu", or "P:D". */
+static rt_code_t pick_device(rt_device_t *dev, const char *spec,
+                             rt_error_t *err) {
+  cl_platform_id plats[16];
+  cl_uint n_plat = 0;
+  cl_int st = clGetPlatformIDs(16, plats, &n_plat);
+  if (st != CL_SUCCESS || n_plat == 0)
+    return rt_set_error(err, RT_ENO_DEVICE,
+                        "no OpenCL platform found (%s); install an OpenCL "
+                        "driver, e.g. apt-get install pocl-opencl-icd",
+                        rt_cl_error_name(st));
+  if (spec == NULL)
+    spec = "";
+  unsigned want_p = 0, want_d = 0;
+  int by_index = sscanf(spec, "%u:%u", &want_p, &want_d) == 2;
+  if (!by_index && *spec && strcmp(spec, "cpu") && strcmp(spec, "gpu"))
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "device must be cpu, gpu or PLATFORM:DEVICE (e.g. "
+                        "0:0), got '%s'",
+                        spec);
+  for (int pass = 0; pass < 2; pass++) {
+    for (cl_uint p = 0; p < n_plat; p++) {
+      cl_device_id devs[16];
+      cl_uint n_dev = 0;
+      if (clGetDeviceIDs(plats[p], CL_DEVICE_TYPE_ALL, 16, devs, &n_dev) !=
+          CL_SUCCESS)
+        continue;
+      for (cl_uint d = 0; d < n_dev; d++) {
+        cl_device_type type;
+        clGetDeviceInfo(devs[d], CL_DEVICE_TYPE, sizeof(type), &type, NULL);
+        int gpu = (type & CL_DEVICE_TYPE_GPU) != 0;
+        int ok;
+        if (by_index)
+          ok = p == want_p && d == want_d;
+        else if (!strcmp(spec, "cpu"))
+          ok = (type & CL_DEVICE_TYPE_CPU) != 0;
+        else if (!strcmp(spec, "gpu"))
+          ok = gpu;
+        else
+          ok = pass == 1 || gpu; /* default: a GPU first, then anything */
+        if (ok) {
+          dev->platform = plats[p];
+          dev->device = devs[d];
+          dev->is_gpu = gpu;
+          return RT_EOK;
+        }
+      }
+    }
+    if (*spec)
+      break;
+  }
+  return rt_set_error(err, RT_ENO_DEVICE,
+                      "no OpenCL device matches '%s'; clinfo lists them",
+                      spec);
+}
+
+rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
+                         rt_error_t *err) {
+  memset(dev, 0, sizeof(*dev));
+  char *src = NULL;
+  size_t len = 0;
+  cl_int st;
+  rt_code_t rc = pick_device(dev, cfg ? cfg->device : NULL, err);
+  if (rc != RT_EOK)
+    return rc;
+
+  char dname[128] = "", pname[96] = "", ext[8192] = "", ver[128] = "";
+  clGetDeviceInfo(dev->device, CL_DEVICE_NAME, sizeof(dname), dname, NULL);
+  clGetPlatformInfo(dev->platform, CL_PLATFORM_NAME, sizeof(pname), pname,
+                    NULL);
+  clGetDeviceInfo(dev->device, CL_DEVICE_EXTENSIONS, sizeof(ext), ext, NULL);
+  clGetDeviceInfo(dev->device, CL_DEVICE_VERSION, sizeof(ver), ver, NULL);
+  clGetDeviceInfo(dev->device, CL_DEVICE_MAX_COMPUTE_UNITS,
+                  sizeof(dev->compute_units), &dev->compute_units, NULL);
+  clGetDeviceInfo(dev->device, CL_DEVICE_MAX_MEM_ALLOC_SIZE,
+                  sizeof(dev->max_alloc), &dev->max_alloc, NULL);
+  clGetDeviceInfo(dev->device, CL_DEVICE_GLOBAL_MEM_SIZE,
+                  sizeof(dev->global_mem), &dev->global_mem, NULL);
+  snprintf(dev->name, sizeof(dev->name), "%s (%s, %s)", dname,
+           dev->is_gpu ? "GPU" : "CPU", pname);
+  unsigned major = 0, minor = 0;
+  if (sscanf(ver, "OpenCL %u.%u", &major, &minor) != 2 ||
+      major * 10 + minor < 12)
+    return rt_set_error(err, RT_ENO_DEVICE,
+                        "device %s reports '%s'; raytree needs OpenCL 1.2 "
+                        "or later",
+                        dev->name, ver);
+  if (strstr(ext, "cl_khr_fp64") == NULL)
+    return rt_set_error(err, RT_ENO_DEVICE,
+                        "device %s lacks cl_khr_fp64, which the exact u, v "
+                        "quotients and cell estimates need; choose another "
+                        "device with --device",
+                        dev->name);
+  /* PoCL runs a work-group on one thread: one work-item per group, each on
+   * a contiguous chunk, is its fastest shape (POCL_NOTES pitfall 4). */
+  dev->local_size = dev->is_gpu ? 64 : 1;
+
+  dev->context = clCreateContext(NULL, 1, &dev->device, NULL, NULL, &st);
+  if (st != CL_SUCCESS) {
+    rc = rt_cl_fail(err, "clCreateContext", st);
+    goto error;
+  }
+  dev->queue = clCreateCommandQueue(dev->context, dev->device, 0, &st);
+  if (st != CL_SUCCESS) {
+    rc = rt_cl_fail(err, "clCreateCommandQueue", st);
+    goto error;
+  }
+
+  const char *dir = cfg && cfg->kernel_dir ? cfg->kernel_dir : NULL;
+  if (dir == NULL)
+    dir = getenv("RAYTREE_KERNELS");
+  if (dir == NULL || !*dir)
+    dir = RT_KERNEL_DIR;
+  for (size_t i = 0; i < sizeof(kernel_files) / sizeof(*kernel_files); i++)
+    if ((rc = append_file(dir, kernel_files[i], &src, &len, err)) != RT_EOK)
+      goto error;
+  const char *csrc = src;
+  dev->program = clCreateProgramWithSource(dev->context, 1, &csrc, &len, &st);
+  if (st != CL_SUCCESS) {
+    rc = rt_cl_fail(err, "clCreateProgramWithSource", st);
+    goto error;
+  }
+  st = clBuildProgram(dev->program, 1, &dev->device, "-cl-std=CL1.2", NULL,
+                      NULL);
+  if (st != CL_SUCCESS) {
+    char log[4096] = "";
+    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
+                          sizeof(log) - 1, log, NULL);
+    rc = rt_set_error(err, RT_EDEVICE_ERROR,
+                      "building kernels from %s failed (%s):\n%s", dir,
+                      rt_cl_error_name(st), log);
+    goto error;
+  }
+  static const char *const names[] = {
+#define XX(name) #name,
+      RT_KERNEL_MAP(XX)
+#undef XX
+  };
+  for (int k = 0; k < RT_K_COUNT; k++) {
+    dev->kernel[k] = clCreateKernel(dev->program, names[k], &st);
+    if (st != CL_SUCCESS) {
+      rc = rt_cl_fail(err, names[k], st);
+      goto error;
+    }
+  }
+  if (cfg && cfg->verbose)
+    fprintf(stderr, "raytree: device %s, %u compute units, kernels from %s\n",
+            dev->name, dev->compute_units, dir);
+  free(src);
+  return RT_EOK;
+
+error:
+  free(src);
+  rt_device_close(dev);
+  return rc;
+}
+
+void rt_device_close(rt_device_t *dev) {
+  for (int b = 0; b < RT_BUF_COUNT; b++)
+    if (dev->buf[b])
+      clReleaseMemObject(dev->buf[b]);
+  for (int k = 0; k < RT_K_COUNT; k++)
+    if (dev->kernel[k])
+      clReleaseKernel(dev->kernel[k]);
+  if (dev->program)
+    clReleaseProgram(dev->program);
+  if (dev->queue)
+    clReleaseCommandQueue(dev->queue);
+  if (dev->context)
+    clReleaseContext(dev->context);
+  memset(dev, 0, sizeof(*dev));
+}
+
+rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
+                            rt_error_t *err) {
+  if (bytes == 0)
+    bytes = 64;
+  if (dev->buf[id] && dev->buf_size[id] >= bytes)
+    return RT_EOK;
+  if (bytes > dev->max_alloc)
+    return rt_set_error(err, RT_ETOO_LARGE,
+                        "the batch needs a %zu-byte device buffer; device %s "
+                        "allows at most %llu: send smaller batches",
+                        bytes, dev->name, (unsigned long long)dev->max_alloc);
+  if (dev->buf[id]) {
+    clReleaseMemObject(dev->buf[id]);
+    dev->buf[id] = NULL;
+    dev->buf_size[id] = 0;
+  }
+  /* Grow by a quarter more than asked, so a slowly growing stream of
+   * batches does not reallocate every time. */
+  size_t want = bytes + bytes / 4;
+  if (want > dev->max_alloc)
+    want = bytes;
+  cl_int st;
+  dev->buf[id] = clCreateBuffer(dev->context, CL_MEM_READ_WRITE, want, NULL,
+                                &st);
+  if (st != CL_SUCCESS) {
+    dev->buf[id] = NULL;
+    return rt_cl_fail(err, "clCreateBuffer", st);
+  }
+  dev->buf_size[id] = want;
+  return RT_EOK;
+}

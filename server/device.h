@@ -1,0 +1,113 @@
+/* The OpenCL side of the engine: one device, its queue, the program built
+ * once from the kernel .cl files, and buffers that live across builds and only
+ * grow. Every cl_int is turned into an rt_error_t here, with the CL error's
+ * name and the call that failed. */
+#ifndef RT_DEVICE_H
+#define RT_DEVICE_H
+
+#define CL_TARGET_OPENCL_VERSION 120
+#include <CL/cl.h>
+
+#include "engine.h"
+
+/* The kernels of the program, by name. */
+#define RT_KERNEL_MAP(XX)                                                      \
+  XX(rt_classify)                                                              \
+  XX(rt_reduce_bounds)                                                         \
+  XX(rt_keys)                                                                  \
+  XX(rt_sort_histogram)                                                        \
+  XX(rt_sort_scan)                                                             \
+  XX(rt_sort_scatter)                                                          \
+  XX(rt_sort_copy)                                                             \
+  XX(rt_sort_small)                                                            \
+  XX(rt_tree_children)                                                         \
+  XX(rt_leaf_bounds)                                                           \
+  XX(rt_combine_bounds)                                                        \
+  XX(rt_widen_bounds)
+
+/* The resident buffers, by name. */
+#define RT_BUFFER_MAP(XX)                                                      \
+  XX(origins)     /* n x 3 floats in */                                        \
+  XX(directions)  /* n x 3 floats in */                                        \
+  XX(pts)         /* 5 x n floats: the 5D points, structure of arrays */       \
+  XX(face)        /* n bytes */                                                \
+  XX(partial)     /* per work-item bounds of classify */                       \
+  XX(counters)    /* per work-item counters of classify */                     \
+  XX(bounds)      /* 6 x 2 x 5 floats of root bounds */                        \
+  XX(totals)      /* the 9 reduced counters */                                 \
+  XX(bnd)         /* boundary table, 6 x 5 x 2^depth floats */                 \
+  XX(est_lo)      /* 30 doubles */                                             \
+  XX(est_scale)   /* 30 doubles */                                             \
+  XX(keys)        /* n keys, the sorted ones */                                \
+  XX(vals)        /* n ray indices, sorted with keys */                        \
+  XX(keys_alt)    /* ping-pong partners of keys and vals */                    \
+  XX(vals_alt)                                                                 \
+  XX(block_begin) /* radix sort blocks */                                      \
+  XX(block_end)                                                                \
+  XX(hist)        /* per block digit counts, then offsets */                   \
+  XX(seg_begin)   /* radix sort segments, or parents of a tree level */        \
+  XX(seg_count)                                                                \
+  XX(seg_block_first)                                                          \
+  XX(seg_block_count)                                                          \
+  XX(slot_first)  /* 32 child slots per parent */                              \
+  XX(slot_count)                                                               \
+  XX(node_first)  /* node arrays, for node bounds */                           \
+  XX(node_count)                                                               \
+  XX(node_child_first)                                                         \
+  XX(node_child_count)                                                         \
+  XX(leaf_ids)                                                                 \
+  XX(box)         /* n_nodes x 2 x 5 floats of node bounds */
+
+typedef enum {
+#define XX(name) RT_BUF_##name,
+  RT_BUFFER_MAP(XX)
+#undef XX
+  RT_BUF_COUNT
+} rt_buffer_id_t;
+
+typedef enum {
+#define XX(name) RT_K_##name,
+  RT_KERNEL_MAP(XX)
+#undef XX
+  RT_K_COUNT
+} rt_kernel_id_t;
+
+typedef struct {
+  cl_platform_id platform;
+  cl_device_id device;
+  cl_context context;
+  cl_command_queue queue;
+  cl_program program;
+  cl_kernel kernel[RT_K_COUNT];  /* created once at open */
+  cl_mem buf[RT_BUF_COUNT];      /* NULL until first needed */
+  size_t buf_size[RT_BUF_COUNT]; /* bytes allocated for each */
+  char name[256];                /* "NAME (CPU, PLATFORM)" */
+  int is_gpu;                    /* CL_DEVICE_TYPE_GPU */
+  cl_uint compute_units;         /* CL_DEVICE_MAX_COMPUTE_UNITS */
+  cl_ulong max_alloc;            /* CL_DEVICE_MAX_MEM_ALLOC_SIZE */
+  cl_ulong global_mem;           /* CL_DEVICE_GLOBAL_MEM_SIZE */
+  size_t local_size;             /* fixed work-group size of every launch */
+} rt_device_t;
+
+/* The name of a CL error code ("CL_OUT_OF_RESOURCES"); a static string. */
+const char *rt_cl_error_name(cl_int status);
+
+/* Opens the device cfg->device names, builds the program and its kernels.
+ * Returns RT_EOK or an error (RT_ENO_DEVICE, RT_EIO, RT_EDEVICE_ERROR with
+ * the build log) with *dev released. */
+rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
+                         rt_error_t *err);
+
+/* Releases everything rt_device_open and rt_device_reserve made. */
+void rt_device_close(rt_device_t *dev);
+
+/* Makes buffer `id` at least `bytes` long (contents are lost when it
+ * grows). Returns RT_EOK, or RT_ETOO_LARGE / RT_EDEVICE_ERROR. */
+rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
+                            rt_error_t *err);
+
+/* Fills err with the failed call and the CL error's name and returns
+ * RT_EDEVICE_ERROR. */
+rt_code_t rt_cl_fail(rt_error_t *err, const char *call, cl_int status);
+
+#endif

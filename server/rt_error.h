@@ -1,0 +1,46 @@
+/* raytree error codes: one X-macro table for the enum, the wire names and the
+ * default messages (the pattern of libuv's UV_ERRNO_MAP). */
+#ifndef RT_ERROR_H
+#define RT_ERROR_H
+
+#include <stddef.h>
+
+/* XX(enum suffix, wire name, default message) */
+#define RT_ERROR_MAP(XX)                                                       \
+  XX(OK, "OK", "success")                                                      \
+  XX(INVALID_RAY, "INVALID_RAY", "the batch holds invalid rays")               \
+  XX(INVALID_ARGUMENT, "INVALID_ARGUMENT", "an option is out of range")        \
+  XX(TOO_LARGE, "TOO_LARGE", "the batch is larger than a limit")               \
+  XX(BUSY, "BUSY", "the device queue is full")                                 \
+  XX(DEVICE_ERROR, "DEVICE_ERROR", "the OpenCL device failed")                 \
+  XX(NO_DEVICE, "NO_DEVICE", "no usable OpenCL device")                        \
+  XX(OUT_OF_MEMORY, "OUT_OF_MEMORY", "host memory is exhausted")               \
+  XX(SHUTTING_DOWN, "SHUTTING_DOWN", "the daemon is shutting down")            \
+  XX(IO, "IO", "a file could not be read")
+
+typedef enum {
+#define XX(name, wire, msg) RT_E##name,
+  RT_ERROR_MAP(XX)
+#undef XX
+  RT_E_COUNT
+} rt_code_t;
+
+/* An error a person will read: the code and a message that says what to
+ * change ("leaf_size must be >= 1, got 0"). */
+typedef struct {
+  rt_code_t code; /* RT_EOK when nothing failed */
+  char msg[512];  /* NUL-terminated, empty when code is RT_EOK */
+} rt_error_t;
+
+/* The wire name of a code ("INVALID_RAY"); a static string. */
+const char *rt_code_name(rt_code_t code);
+
+/* Fills err (which may be NULL) with code and a printf-style message and
+ * returns code, so callers can write `return rt_set_error(err, ...)`. */
+rt_code_t rt_set_error(rt_error_t *err, rt_code_t code, const char *fmt, ...)
+    __attribute__((format(printf, 3, 4)));
+
+/* Resets err to RT_EOK. */
+void rt_clear_error(rt_error_t *err);
+
+#endif
