@@ -1,0 +1,24 @@
+#!/bin/sh
+# Runs each cmocka test program given, prints its output, and ends with one
+# summary line, "N passed, N failed", over all of them. Exits non-zero if
+# any test failed or any program did not finish.
+passed=0
+failed=0
+broken=""
+for t in "$@"; do
+  echo "== $t"
+  out=$("$t" 2>&1)
+  rc=$?
+  printf '%s\n' "$out" | grep -vE '^\[ +(RUN|OK) +\]'
+  p=$(printf '%s\n' "$out" | sed -n 's/^\[  PASSED  \] \([0-9]*\) test.*/\1/p')
+  f=$(printf '%s\n' "$out" | sed -n 's/^\[  FAILED  \] \([0-9]*\) test.*/\1/p')
+  passed=$((passed + ${p:-0}))
+  failed=$((failed + ${f:-0}))
+  if [ "$rc" -ne 0 ] && [ -z "$f" ]; then
+    broken="$broken $t"
+    failed=$((failed + 1))
+  fi
+done
+[ -n "$broken" ] && echo "did not finish:$broken"
+echo "$passed passed, $failed failed"
+[ "$failed" -eq 0 ]

@@ -1,0 +1,360 @@
+/* The device path against the reference builder, byte for byte, on the
+ * hard cases of issue #2 and on random batches of every distribution. */
+#include <float.h>
+#include <math.h>
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <cmocka.h>
+
+#include "contract.h"
+#include "rays.h"
+
+static rt_engine_t *engine;
+
+static int open_engine(void **state) {
+  (void)state;
+  rt_error_t err;
+  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
+  engine = rt_engine_open(&cfg, &err);
+  if (engine == NULL) {
+    fprintf(stderr, "cannot open the engine: %s\n", err.msg);
+    return -1;
+  }
+  return 0;
+}
+
+static int close_engine(void **state) {
+  (void)state;
+  rt_engine_close(engine);
+  return 0;
+}
+
+/* Builds with both builders and requires the same result: the same tree
+ * byte for byte, or the same error code and message. */
+static void expect_same_opt(const rt_rays_t *r, const rt_options_t *opt,
+                            const char *what) {
+  rt_batch_t b = rt_rays_batch(r);
+  rt_tree_t dev, ref;
+  rt_error_t e1 = {0}, e2 = {0};
+  rt_code_t c1 = rt_engine_build(engine, &b, opt, &dev, &e1);
+  rt_code_t c2 = rt_reference_build(&b, opt, &ref, &e2);
+  if (c1 != c2 || strcmp(e1.msg, e2.msg))
+    fail_msg("%s: device %s '%s', reference %s '%s'", what, rt_code_name(c1),
+             e1.msg, rt_code_name(c2), e2.msg);
+  if (c1 == RT_EOK) {
+    char msg[256];
+    if (rt_tree_diff(&dev, &ref, msg, sizeof(msg)))
+      fail_msg("%s (n=%zu leaf %u depth %u uv %d want %u): %s", what, r->n,
+               opt->leaf_size, opt->max_depth, (int)opt->uv_bounds, opt->want,
+               msg);
+    rt_tree_free(&dev);
+    rt_tree_free(&ref);
+  }
+}
+
+/* The same under several option sets: defaults, node bounds, full uv,
+ * small leaves and shallow depth. */
+static void expect_same(const rt_rays_t *r, const char *what) {
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  expect_same_opt(r, &opt, what);
+  opt.uv_bounds = RT_UV_FULL;
+  opt.leaf_size = 3;
+  expect_same_opt(r, &opt, what);
+  opt.uv_bounds = RT_UV_TIGHT;
+  opt.leaf_size = 1;
+  opt.max_depth = 4;
+  expect_same_opt(r, &opt, what);
+}
+
+static void set_ray(rt_rays_t *r, size_t i, float ox, float oy, float oz,
+                    float dx, float dy, float dz) {
+  float *o = r->origins + 3 * i, *d = r->directions + 3 * i;
+  o[0] = ox, o[1] = oy, o[2] = oz, d[0] = dx, d[1] = dy, d[2] = dz;
+}
+
+/* Origins exactly on the exact cell boundaries of depth 11, and one ulp
+ * either side, between rays that pin the bounds. */
+static void test_points_on_boundaries(void **state) {
+  (void)state;
+  const float bounds[][2] = {{0, 1}, {-3, 7}, {-FLT_MAX, FLT_MAX},
+                             {1e30f, 1.0000001e30f}, {-1e-40f, 3e-41f}};
+  for (size_t c = 0; c < sizeof(bounds) / sizeof(*bounds); c++) {
+    float lo = bounds[c][0], hi = bounds[c][1];
+    rt_rays_t r;
+    assert_int_equal(rt_rays_alloc(&r, 2 + 3 * 600), 0);
+    set_ray(&r, 0, lo, lo, lo, 1, 0.1f, 0.2f);
+    set_ray(&r, 1, hi, hi, hi, 1, -0.1f, -0.2f);
+    uint64_t s = c + 1;
+    for (size_t i = 0; i < 600; i++) {
+      uint32_t j = 1 + (uint32_t)(rt_rng_next(&s) % 2047);
+      float b = rt_boundary(lo, hi, 11, j);
+      float xs[3] = {b, nextafterf(b, -INFINITY), nextafterf(b, INFINITY)};
+      for (int k = 0; k < 3; k++) {
+        float x = fminf(hi, fmaxf(lo, xs[k]));
+        set_ray(&r, 2 + 3 * i + k, x, xs[(k + 1) % 3] < lo ? lo : x, x, 1,
+                0.05f, 0.0f);
+      }
+    }
+    expect_same(&r, "points on boundaries");
+    rt_rays_free(&r);
+  }
+}
+
+/* u, v on boundaries: directions whose quotients land on boundaries of
+ * the full [-1, 1] range (multiples of 2^-10) and their neighbours. */
+static void test_uv_on_boundaries(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 3 * 2048), 0);
+  for (int j = 0; j < 2048; j++) {
+    float u = -1.0f + j * (1.0f / 1024.0f);
+    float us[3] = {u, nextafterf(u, -2), nextafterf(u, 2)};
+    for (int k = 0; k < 3; k++)
+      set_ray(&r, 3 * j + k, 0, 0, 0, 1, fmaxf(-1, fminf(1, us[k])),
+              -fmaxf(-1, fminf(1, us[(k + 1) % 3])));
+  }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.uv_bounds = RT_UV_FULL;
+  opt.leaf_size = 1;
+  expect_same_opt(&r, &opt, "uv on full-range boundaries");
+  expect_same(&r, "uv on boundaries");
+  rt_rays_free(&r);
+}
+
+/* Extreme magnitudes: bounds near +-FLT_MAX, huge offsets with tiny
+ * extents, denormal and huge directions. */
+static void test_extreme_values(void **state) {
+  (void)state;
+  rt_rays_t r;
+  const size_t n = 4000;
+  assert_int_equal(rt_rays_alloc(&r, n), 0);
+  uint64_t s = 11;
+  for (size_t i = 0; i < n; i++) {
+    float t = rt_rng_float(&s) * 2 - 1, w = rt_rng_float(&s) * 2 - 1;
+    switch (i % 4) {
+    case 0: /* near +-FLT_MAX */
+      set_ray(&r, i, t * FLT_MAX, w * FLT_MAX, i & 8 ? FLT_MAX : -FLT_MAX,
+              FLT_MAX, t * FLT_MAX, -w * FLT_MAX);
+      break;
+    case 1: /* a huge offset, a few ulps of extent */
+      set_ray(&r, i, 3e37f + (float)(i % 7) * 4e30f, -1e20f, 1e-30f, t,
+              1.0f, w);
+      break;
+    case 2: /* denormal directions */
+      set_ray(&r, i, t, w, 0, 1e-45f * (float)(1 + i % 5), t * 1e-44f,
+              -0x1p-149f * (float)(i % 3));
+      break;
+    default: /* huge and tiny components together */
+      set_ray(&r, i, 1e-44f * t, 1e-40f, w, t * 1e38f, 1e-45f, w * 3e38f);
+    }
+  }
+  expect_same(&r, "extreme values");
+  rt_rays_free(&r);
+}
+
+/* Directions on cube edges and corners (ties of the major axis), and
+ * signed zeros everywhere. */
+static void test_ties_and_signed_zeros(void **state) {
+  (void)state;
+  rt_rays_t r;
+  const size_t n = 27 * 8 * 4;
+  assert_int_equal(rt_rays_alloc(&r, n), 0);
+  size_t i = 0;
+  const float vals[3] = {-1.0f, 0.0f, 1.0f};
+  for (int a = 0; a < 3; a++)
+    for (int b = 0; b < 3; b++)
+      for (int c = 0; c < 3; c++)
+        for (int zs = 0; zs < 8; zs++)
+          for (int m = 0; m < 4; m++) {
+            float d[3] = {vals[a], vals[b], vals[c]};
+            for (int k = 0; k < 3; k++)
+              if (d[k] == 0 && (zs >> k & 1))
+                d[k] = -0.0f;
+            float o0 = zs & 1 ? -0.0f : 0.0f, o1 = m & 1 ? -0.0f : 0.5f;
+            set_ray(&r, i++, o0, o1, (float)m, d[0] * (m + 1), d[1] * (m + 1),
+                    d[2] * (m + 1));
+          }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.invalid = RT_INVALID_SEPARATE; /* (0, 0, 0) directions are in there */
+  opt.leaf_size = 2;
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  expect_same_opt(&r, &opt, "ties and signed zeros");
+  opt.invalid = RT_INVALID_REJECT;
+  expect_same_opt(&r, &opt, "ties and signed zeros, reject");
+  rt_rays_free(&r);
+}
+
+/* Degenerate batches: identical rays, one origin, one direction, 0 and 1
+ * rays. */
+static void test_degenerate_batches(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
+  for (size_t i = 0; i < r.n; i++)
+    set_ray(&r, i, 1, 2, 3, -0.3f, 0.2f, 0.9f);
+  expect_same(&r, "identical rays");
+  rt_rays_generate(&r, RT_DIST_CAMERA, 5);
+  expect_same(&r, "pinhole camera");
+  rt_rays_generate(&r, RT_DIST_DIRECTIONAL, 5);
+  expect_same(&r, "directional light");
+  r.n = 1;
+  expect_same(&r, "one ray");
+  r.n = 0;
+  expect_same(&r, "no rays");
+  r.n = 5000;
+  rt_rays_free(&r);
+}
+
+/* leaf_size and max_depth at their edges. */
+static void test_option_edges(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 20000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 9);
+  const uint32_t leaves[] = {1, 2, 64, 1000, RT_MAX_LEAF_SIZE};
+  const uint32_t depths[] = {0, 1, 2, 11};
+  for (size_t a = 0; a < sizeof(leaves) / sizeof(*leaves); a++)
+    for (size_t b = 0; b < sizeof(depths) / sizeof(*depths); b++) {
+      rt_options_t opt;
+      rt_options_default(&opt);
+      opt.leaf_size = leaves[a];
+      opt.max_depth = depths[b];
+      expect_same_opt(&r, &opt, "option edges");
+    }
+  rt_options_t bad;
+  rt_options_default(&bad);
+  bad.max_depth = 12;
+  expect_same_opt(&r, &bad, "max_depth 12");
+  for (unsigned w = 0; w < 8; w++) {
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.want = w;
+    expect_same_opt(&r, &opt, "want combinations");
+  }
+  rt_rays_free(&r);
+}
+
+/* Invalid rays under both policies: the same count, first index and
+ * reason in the error; the same invalid list. */
+static void test_invalid_rays(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 30000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 2);
+  r.directions[3 * 20001 + 1] = INFINITY;
+  r.origins[3 * 777] = NAN;
+  r.directions[3 * 29999] = r.directions[3 * 29999 + 1] =
+      r.directions[3 * 29999 + 2] = -0.0f;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  expect_same_opt(&r, &opt, "invalid, reject");
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_tree_t t;
+  rt_error_t err;
+  assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err),
+                   RT_EINVALID_RAY);
+  assert_non_null(strstr(err.msg, "3 rays are invalid; the first is ray 777"));
+  opt.invalid = RT_INVALID_SEPARATE;
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  expect_same_opt(&r, &opt, "invalid, separate");
+  assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
+  assert_int_equal(t.n_invalid, 3);
+  assert_int_equal(t.invalid[0], 777);
+  assert_int_equal(t.invalid[2], 29999);
+  rt_tree_free(&t);
+  /* Every ray invalid. */
+  for (size_t i = 0; i < r.n; i++)
+    r.origins[3 * i] = -INFINITY;
+  expect_same_opt(&r, &opt, "all invalid, separate");
+  rt_rays_free(&r);
+}
+
+/* Random batches of several sizes and every distribution; sizes go up and
+ * down so resident buffers are reused and grown. */
+static void test_random_batches(void **state) {
+  (void)state;
+  const size_t sizes[] = {1000, 65543, 7, 250000, 4096};
+  for (size_t s = 0; s < sizeof(sizes) / sizeof(*sizes); s++)
+    for (int d = 0; d < RT_DIST_COUNT; d++) {
+      rt_rays_t r;
+      assert_int_equal(rt_rays_alloc(&r, sizes[s]), 0);
+      rt_rays_generate(&r, (rt_dist_t)d, 100 + s);
+      char what[64];
+      snprintf(what, sizeof(what), "%s n=%zu", rt_dist_name(d), sizes[s]);
+      rt_options_t opt;
+      rt_options_default(&opt);
+      if (sizes[s] > 100000)
+        expect_same_opt(&r, &opt, what);
+      else
+        expect_same(&r, what);
+      rt_rays_free(&r);
+    }
+}
+
+/* The tree's own invariants, checked on a device build: perm is a
+ * permutation, children tile their parent in order, leaves tile perm. */
+static void test_tree_invariants(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 100000), 0);
+  rt_rays_generate(&r, RT_DIST_HEMISPHERE, 4);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  rt_error_t err;
+  assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
+  uint8_t *seen = calloc(r.n, 1);
+  for (uint32_t i = 0; i < t.n_valid; i++) {
+    assert_true(t.perm[i] < r.n && !seen[t.perm[i]]);
+    seen[t.perm[i]] = 1;
+  }
+  for (uint32_t i = 0; i < t.n_nodes; i++) {
+    if (t.child_count[i] == 0)
+      continue;
+    assert_true(t.count[i] > opt.leaf_size);
+    uint32_t at = t.first[i];
+    for (uint32_t c = t.child_first[i]; c < t.child_first[i] + t.child_count[i];
+         c++) {
+      assert_int_equal(t.first[c], at);
+      assert_int_equal(t.level[c], t.level[i] + 1);
+      assert_int_equal(t.cell[c] >> 5, t.cell[i]);
+      at += t.count[c];
+    }
+    assert_int_equal(at, t.first[i] + t.count[i]);
+  }
+  uint32_t at = 0;
+  for (uint32_t l = 0; l < t.n_leaves; l++) {
+    assert_int_equal(t.first[t.leaves[l]], at);
+    at += t.count[t.leaves[l]];
+  }
+  assert_int_equal(at, t.n_valid);
+  free(seen);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+}
+
+int main(void) {
+  const struct CMUnitTest tests[] = {
+      cmocka_unit_test(test_points_on_boundaries),
+      cmocka_unit_test(test_uv_on_boundaries),
+      cmocka_unit_test(test_extreme_values),
+      cmocka_unit_test(test_ties_and_signed_zeros),
+      cmocka_unit_test(test_degenerate_batches),
+      cmocka_unit_test(test_option_edges),
+      cmocka_unit_test(test_invalid_rays),
+      cmocka_unit_test(test_random_batches),
+      cmocka_unit_test(test_tree_invariants),
+  };
+  return cmocka_run_group_tests(tests, open_engine, close_engine);
+}

@@ -1,0 +1,123 @@
+/* The device radix sort against a simple stable sort: random keys, many
+ * equal keys, partial bit ranges (stable in the bits left out), edges. */
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <cmocka.h>
+
+#include "rays.h"
+
+static rt_engine_t *engine;
+
+static int open_engine(void **state) {
+  (void)state;
+  rt_error_t err;
+  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
+  engine = rt_engine_open(&cfg, &err);
+  if (engine == NULL) {
+    fprintf(stderr, "cannot open the engine: %s\n", err.msg);
+    return -1;
+  }
+  return 0;
+}
+
+static int close_engine(void **state) {
+  (void)state;
+  rt_engine_close(engine);
+  return 0;
+}
+
+/* A stable insertion-merge sort by the bits [lo, hi) of the key: the
+ * obvious oracle. */
+static void oracle_sort(uint64_t *k, uint32_t *v, size_t n, unsigned lo,
+                        unsigned hi) {
+  uint64_t mask = hi - lo >= 64 ? ~0ull : ((1ull << (hi - lo)) - 1) << lo;
+  uint64_t *tk = malloc(8 * (n ? n : 1));
+  uint32_t *tv = malloc(4 * (n ? n : 1));
+  for (size_t w = 1; w < n; w *= 2)
+    for (size_t a = 0; a < n; a += 2 * w) {
+      size_t m = a + w < n ? a + w : n, e = a + 2 * w < n ? a + 2 * w : n;
+      size_t i = a, j = m, o = a;
+      while (i < m || j < e)
+        if (j >= e || (i < m && (k[i] & mask) <= (k[j] & mask)))
+          tk[o] = k[i], tv[o++] = v[i++];
+        else
+          tk[o] = k[j], tv[o++] = v[j++];
+      memcpy(k + a, tk + a, 8 * (e - a));
+      memcpy(v + a, tv + a, 4 * (e - a));
+    }
+  free(tk);
+  free(tv);
+}
+
+static void check_sort(size_t n, unsigned distinct_bits, unsigned lo,
+                       unsigned hi, uint64_t seed) {
+  uint64_t *k = malloc(8 * (n ? n : 1)), *k2 = malloc(8 * (n ? n : 1));
+  uint32_t *v = malloc(4 * (n ? n : 1)), *v2 = malloc(4 * (n ? n : 1));
+  uint64_t s = seed;
+  for (size_t i = 0; i < n; i++) {
+    uint64_t x = rt_rng_next(&s);
+    k[i] = distinct_bits >= 64 ? x : x & ((1ull << distinct_bits) - 1);
+    v[i] = (uint32_t)i;
+  }
+  memcpy(k2, k, 8 * n);
+  memcpy(v2, v, 4 * n);
+  rt_error_t err;
+  assert_int_equal(rt_engine_sort_pairs(engine, k, v, n, lo, hi, &err), RT_EOK);
+  oracle_sort(k2, v2, n, lo, hi);
+  for (size_t i = 0; i < n; i++)
+    if (k[i] != k2[i] || v[i] != v2[i])
+      fail_msg("n=%zu bits [%u,%u): pair %zu is (%llx, %u), want (%llx, %u)",
+               n, lo, hi, i, (unsigned long long)k[i], v[i],
+               (unsigned long long)k2[i], v2[i]);
+  free(k), free(k2), free(v), free(v2);
+}
+
+static void test_random_keys(void **state) {
+  (void)state;
+  check_sort(100000, 64, 0, 64, 1);
+  check_sort(300001, 58, 0, 58, 2);
+  check_sort(4097, 64, 0, 64, 3);
+}
+
+static void test_many_equal_keys(void **state) {
+  (void)state;
+  check_sort(200000, 2, 0, 64, 4); /* four distinct keys */
+  check_sort(50000, 0, 0, 64, 5);  /* all keys equal */
+  check_sort(100000, 12, 0, 12, 6);
+}
+
+static void test_partial_bit_ranges(void **state) {
+  (void)state;
+  check_sort(100000, 64, 40, 58, 7); /* the top levels only */
+  check_sort(100000, 64, 13, 14, 8); /* one bit */
+  check_sort(70000, 64, 5, 29, 9);
+  check_sort(1000, 64, 20, 20, 10); /* no bits: unchanged */
+}
+
+static void test_edges(void **state) {
+  (void)state;
+  check_sort(0, 64, 0, 64, 11);
+  check_sort(1, 64, 0, 64, 12);
+  check_sort(2, 64, 0, 64, 13);
+  rt_error_t err;
+  uint64_t k = 0;
+  uint32_t v = 0;
+  assert_int_equal(rt_engine_sort_pairs(engine, &k, &v, 1, 10, 65, &err),
+                   RT_EINVALID_ARGUMENT);
+}
+
+int main(void) {
+  const struct CMUnitTest tests[] = {
+      cmocka_unit_test(test_random_keys),
+      cmocka_unit_test(test_many_equal_keys),
+      cmocka_unit_test(test_partial_bit_ranges),
+      cmocka_unit_test(test_edges),
+  };
+  return cmocka_run_group_tests(tests, open_engine, close_engine);
+}
