@@ -1,9 +1,62 @@
 /* Stage 1: classification (SPEC section 2). Each work-item takes a
- * contiguous chunk of rays, writes their 5D points (structure of arrays,
- * `stride` floats apart) and face bytes, and keeps private per-root minima,
- * maxima and counts that stage 2 reduces. */
+ * contiguous chunk of rays (a multiple of 8), eight at a time in explicit
+ * vectors, since PoCL does not vectorize this loop itself (POCL_NOTES,
+ * pitfall 1). It writes the 5D points (structure of arrays, `stride` floats
+ * apart) and face bytes, and keeps per-root minima, maxima and counts in
+ * registers, selected by face, for stage 2 to reduce. */
 
-inline float positive_zero(float x) { return x == 0.0f ? 0.0f : x; }
+/* Face, or RT_FACE_INVALID | reason, and the 5D point of eight rays. */
+inline int8 classify8(float8 ox, float8 oy, float8 oz, float8 dx, float8 dy,
+                      float8 dz, float8 *p) {
+  int8 ofin = isfinite(ox) & isfinite(oy) & isfinite(oz);
+  int8 dfin = isfinite(dx) & isfinite(dy) & isfinite(dz);
+  float8 ax = fabs(dx), ay = fabs(dy), az = fabs(dz);
+  int8 zero = (ax == 0.0f) & (ay == 0.0f) & (az == 0.0f);
+  int8 status = select(select(select((int8)0, (int8)3, zero), (int8)2, ~dfin),
+                       (int8)1, ~ofin);
+  /* Major axis, ties to the lowest index: only a strictly larger value
+   * moves it. b, c are the next axes in cyclic order. */
+  int8 ygt = ay > ax;
+  float8 am = select(ax, ay, ygt);
+  int8 zgt = az > am;
+  am = select(am, az, zgt);
+  int8 axis = select(select((int8)0, (int8)1, ygt), (int8)2, zgt);
+  float8 da = select(select(dx, dy, ygt), dz, zgt);
+  float8 db = select(select(dy, dz, ygt), dx, zgt);
+  float8 dc = select(select(dz, dx, ygt), dy, zgt);
+  /* A binary64 quotient rounded once more to binary32 is the correctly
+   * rounded binary32 quotient (docs/ALGORITHM.md, Exactness). */
+  double8 amd = convert_double8(am);
+  float8 u = convert_float8(convert_double8(db) / amd);
+  float8 v = convert_float8(convert_double8(dc) / amd);
+  p[0] = select(ox, (float8)0.0f, ox == 0.0f); /* -0.0 becomes +0.0 */
+  p[1] = select(oy, (float8)0.0f, oy == 0.0f);
+  p[2] = select(oz, (float8)0.0f, oz == 0.0f);
+  p[3] = select(u, (float8)0.0f, u == 0.0f);
+  p[4] = select(v, (float8)0.0f, v == 0.0f);
+  int8 face = 2 * axis - (da > 0.0f);
+  return select(face, RT_FACE_INVALID | status, status != 0);
+}
+
+/* Loads rays [i, i + 8) from an array of xyz triples; lanes at or past
+ * `end` repeat ray end - 1, which leaves minima and maxima unchanged. */
+inline void load8(global const float *restrict a, uint i, uint end,
+                  float8 *x, float8 *y, float8 *z) {
+  if (i + 8 <= end) {
+    global const float *s = a + 3 * (size_t)i;
+    float8 r0 = vload8(0, s), r1 = vload8(1, s), r2 = vload8(2, s);
+    *x = (float8)(r0.s0, r0.s3, r0.s6, r1.s1, r1.s4, r1.s7, r2.s2, r2.s5);
+    *y = (float8)(r0.s1, r0.s4, r0.s7, r1.s2, r1.s5, r2.s0, r2.s3, r2.s6);
+    *z = (float8)(r0.s2, r0.s5, r1.s0, r1.s3, r1.s6, r2.s1, r2.s4, r2.s7);
+    return;
+  }
+  float tx[8], ty[8], tz[8];
+  for (uint l = 0; l < 8; l++) {
+    size_t r = 3 * (size_t)(i + l < end ? i + l : end - 1);
+    tx[l] = a[r], ty[l] = a[r + 1], tz[l] = a[r + 2];
+  }
+  *x = vload8(0, tx), *y = vload8(0, ty), *z = vload8(0, tz);
+}
 
 kernel void rt_classify(global const float *restrict origins,
                         global const float *restrict directions, uint n,
@@ -13,77 +66,76 @@ kernel void rt_classify(global const float *restrict origins,
                         global uint *restrict counters) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
-  float lo[RT_ROOTS * RT_DIMS], hi[RT_ROOTS * RT_DIMS];
-  uint cnt[RT_ROOTS];
+  float8 lo[RT_ROOTS * RT_DIMS], hi[RT_ROOTS * RT_DIMS];
+  int8 cnt[RT_ROOTS];
+#pragma unroll
   for (int i = 0; i < RT_ROOTS * RT_DIMS; i++) {
-    lo[i] = INFINITY;
-    hi[i] = -INFINITY;
+    lo[i] = (float8)INFINITY;
+    hi[i] = (float8)-INFINITY;
   }
+#pragma unroll
   for (int f = 0; f < RT_ROOTS; f++)
-    cnt[f] = 0;
+    cnt[f] = (int8)0;
   uint n_invalid = 0, first_invalid = 0, why = 0;
+  const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
 
-  for (uint i = begin; i < end; i++) {
-    float ox = origins[3 * (size_t)i], oy = origins[3 * (size_t)i + 1],
-          oz = origins[3 * (size_t)i + 2];
-    float dx = directions[3 * (size_t)i], dy = directions[3 * (size_t)i + 1],
-          dz = directions[3 * (size_t)i + 2];
-    float ax = fabs(dx), ay = fabs(dy), az = fabs(dz);
-    uint status = 0;
-    if (!(isfinite(ox) && isfinite(oy) && isfinite(oz)))
-      status = 1;
-    else if (!(isfinite(dx) && isfinite(dy) && isfinite(dz)))
-      status = 2;
-    else if (ax == 0.0f && ay == 0.0f && az == 0.0f)
-      status = 3;
-    if (status != 0) {
-      if (n_invalid == 0) {
-        first_invalid = i;
-        why = status;
+  for (uint i = begin; i < end; i += 8) {
+    float8 ox, oy, oz, dx, dy, dz, p[RT_DIMS];
+    load8(origins, i, end, &ox, &oy, &oz);
+    load8(directions, i, end, &dx, &dy, &dz);
+    int8 f = classify8(ox, oy, oz, dx, dy, dz, p);
+    int8 live = lane < (int8)(int)(end - i);
+#pragma unroll
+    for (int r = 0; r < RT_ROOTS; r++) {
+      int8 m = f == r;
+      cnt[r] -= m & live;
+#pragma unroll
+      for (int k = 0; k < RT_DIMS; k++) {
+        lo[r * RT_DIMS + k] =
+            select(lo[r * RT_DIMS + k], p[k], m & (p[k] < lo[r * RT_DIMS + k]));
+        hi[r * RT_DIMS + k] =
+            select(hi[r * RT_DIMS + k], p[k], m & (p[k] > hi[r * RT_DIMS + k]));
       }
-      n_invalid++;
-      face[i] = (uchar)(RT_FACE_INVALID | status);
-      continue;
     }
-    /* Major axis, ties to the lowest index; then u, v over the others. */
-    uint a = 0;
-    float am = ax, db = dy, dc = dz, da = dx;
-    if (ay > am) {
-      a = 1;
-      am = ay;
-      da = dy;
-      db = dz;
-      dc = dx;
+    int8 bad = (f >= RT_ROOTS) & live;
+    if (any(bad)) {
+      for (uint l = 0; l < 8; l++)
+        if (bad[l]) {
+          if (n_invalid == 0) {
+            first_invalid = i + l;
+            why = (uint)f[l] & 3u;
+          }
+          n_invalid++;
+        }
     }
-    if (az > am) {
-      a = 2;
-      am = az;
-      da = dz;
-      db = dx;
-      dc = dy;
+    if (i + 8 <= end) {
+#pragma unroll
+      for (int k = 0; k < RT_DIMS; k++)
+        vstore8(p[k], 0, pts + (size_t)k * stride + i);
+      vstore8(convert_uchar8(f), 0, face + i);
+    } else {
+      for (uint l = 0; i + l < end; l++) {
+        for (int k = 0; k < RT_DIMS; k++)
+          pts[(size_t)k * stride + i + l] = p[k][l];
+        face[i + l] = (uchar)f[l];
+      }
     }
-    float u = positive_zero((float)((double)db / (double)am));
-    float v = positive_zero((float)((double)dc / (double)am));
-    uint f = 2 * a + (da > 0.0f ? 1 : 0);
-    float p[RT_DIMS] = {positive_zero(ox), positive_zero(oy), positive_zero(oz),
-                        u, v};
-    for (int k = 0; k < RT_DIMS; k++) {
-      pts[(size_t)k * stride + i] = p[k];
-      lo[f * RT_DIMS + k] = fmin(lo[f * RT_DIMS + k], p[k]);
-      hi[f * RT_DIMS + k] = fmax(hi[f * RT_DIMS + k], p[k]);
-    }
-    face[i] = (uchar)f;
-    cnt[f]++;
   }
 
   global float *out = partial + (size_t)gid * RT_PARTIAL_FLOATS;
   for (int i = 0; i < RT_ROOTS * RT_DIMS; i++) {
-    out[i] = lo[i];
-    out[RT_ROOTS * RT_DIMS + i] = hi[i];
+    float8 a = lo[i], b = hi[i];
+    float4 a4 = fmin(a.lo, a.hi), b4 = fmax(b.lo, b.hi);
+    float2 a2 = fmin(a4.lo, a4.hi), b2 = fmax(b4.lo, b4.hi);
+    out[i] = fmin(a2.x, a2.y);
+    out[RT_ROOTS * RT_DIMS + i] = fmax(b2.x, b2.y);
   }
   global uint *c = counters + (size_t)gid * RT_COUNTERS;
-  for (int f = 0; f < RT_ROOTS; f++)
-    c[f] = cnt[f];
+  for (int r = 0; r < RT_ROOTS; r++) {
+    int8 v = cnt[r];
+    int4 v4 = v.lo + v.hi;
+    c[r] = (uint)(v4.x + v4.y + v4.z + v4.w);
+  }
   c[6] = n_invalid;
   c[7] = first_invalid;
   c[8] = why;

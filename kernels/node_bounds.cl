@@ -3,17 +3,11 @@
  * level at a time from the bottom, fold their children's boxes; last, u and
  * v are widened by one binary32 step and clamped to [-1, 1]. Boxes are
  * [node][lo, hi][dim]; an empty root stays all zeros. */
-kernel void rt_leaf_bounds(global const float *restrict pts, uint stride,
-                           global const uint *restrict perm,
-                           global const uint *restrict node_first,
-                           global const uint *restrict node_count,
-                           global const uint *restrict leaf_ids, uint n_leaves,
-                           global float *restrict box) {
-  uint l = get_global_id(0);
-  if (l >= n_leaves)
-    return;
-  uint node = leaf_ids[l];
-  uint b = node_first[node], e = b + node_count[node];
+/* The box of one leaf's rays perm[b .. e). */
+inline void leaf_box(global const float *restrict pts, uint stride,
+                     global const uint *restrict perm, uint b, uint count,
+                     global float *restrict out) {
+  uint e = b + count;
   float lo[RT_DIMS], hi[RT_DIMS];
   for (int k = 0; k < RT_DIMS; k++) {
     lo[k] = INFINITY;
@@ -27,11 +21,22 @@ kernel void rt_leaf_bounds(global const float *restrict pts, uint stride,
       hi[k] = fmax(hi[k], x);
     }
   }
-  global float *out = box + (size_t)node * 2 * RT_DIMS;
   for (int k = 0; k < RT_DIMS; k++) {
     out[k] = e > b ? lo[k] : 0.0f;
     out[RT_DIMS + k] = e > b ? hi[k] : 0.0f;
   }
+}
+
+kernel void rt_leaf_bounds(global const float *restrict pts, uint stride,
+                           global const uint *restrict perm,
+                           global const uint *restrict node_first,
+                           global const uint *restrict node_count,
+                           global const uint *restrict leaf_ids, uint n_leaves,
+                           uint chunk, global float *restrict box) {
+  uint gid = get_global_id(0), l_end = chunk_end(gid, chunk, n_leaves);
+  for (uint l = chunk_begin(gid, chunk, n_leaves); l < l_end; l++)
+    leaf_box(pts, stride, perm, node_first[leaf_ids[l]],
+             node_count[leaf_ids[l]], box + (size_t)leaf_ids[l] * 2 * RT_DIMS);
 }
 
 kernel void rt_combine_bounds(global const uint *restrict child_first,

@@ -89,13 +89,9 @@ kernel void rt_sort_copy(global const ulong *restrict keys_in,
   }
 }
 
-kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict vals,
-                          global const uint *restrict seg_begin,
-                          global const uint *restrict seg_count, uint n_segs) {
-  uint s = get_global_id(0);
-  if (s >= n_segs)
-    return;
-  uint b = seg_begin[s], e = b + seg_count[s];
+/* Sorts pairs [b, e) by (key, index); short ranges only. */
+inline void insertion_sort(global ulong *restrict keys,
+                           global uint *restrict vals, uint b, uint e) {
   for (uint i = b + 1; i < e; i++) {
     ulong k = keys[i];
     uint v = vals[i];
@@ -108,4 +104,15 @@ kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict val
     keys[j] = k;
     vals[j] = v;
   }
+}
+
+kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict vals,
+                          global const uint *restrict seg_begin,
+                          global const uint *restrict seg_count, uint n_segs,
+                          uint chunk) {
+  uint gid = get_global_id(0);
+  for (uint s = chunk_begin(gid, chunk, n_segs),
+            s_end = chunk_end(gid, chunk, n_segs);
+       s < s_end; s++)
+    insertion_sort(keys, vals, seg_begin[s], seg_begin[s] + seg_count[s]);
 }

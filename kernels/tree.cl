@@ -5,20 +5,13 @@
  * O(children * log(rays)) rather than a scan of its rays. Children land in
  * the parent's 32 slots by digit; empty slots get count 0. The host numbers
  * them breadth-first. */
-kernel void rt_tree_children(global const ulong *restrict keys,
-                             global const uint *restrict par_first,
-                             global const uint *restrict par_count,
-                             uint n_par, uint shift,
-                             global uint *restrict slot_first,
-                             global uint *restrict slot_count) {
-  uint p = get_global_id(0);
-  if (p >= n_par)
-    return;
-  global uint *sf = slot_first + (size_t)p * 32;
-  global uint *sc = slot_count + (size_t)p * 32;
+
+/* Fills the 32 slots of one parent whose pairs are [pos, end). */
+inline void find_children(global const ulong *restrict keys, uint pos,
+                          uint end, uint shift, global uint *restrict sf,
+                          global uint *restrict sc) {
   for (int d = 0; d < 32; d++)
     sc[d] = 0;
-  uint pos = par_first[p], end = pos + par_count[p];
   while (pos < end) {
     ulong cell = keys[pos] >> shift;
     /* Find the first index in (pos, end] whose prefix differs. */
@@ -45,4 +38,17 @@ kernel void rt_tree_children(global const ulong *restrict keys,
     sc[d] = hi - pos;
     pos = hi;
   }
+}
+
+kernel void rt_tree_children(global const ulong *restrict keys,
+                             global const uint *restrict par_first,
+                             global const uint *restrict par_count,
+                             uint n_par, uint chunk, uint shift,
+                             global uint *restrict slot_first,
+                             global uint *restrict slot_count) {
+  uint gid = get_global_id(0);
+  uint p_end = chunk_end(gid, chunk, n_par);
+  for (uint p = chunk_begin(gid, chunk, n_par); p < p_end; p++)
+    find_children(keys, par_first[p], par_first[p] + par_count[p], shift,
+                  slot_first + (size_t)p * 32, slot_count + (size_t)p * 32);
 }

@@ -4,6 +4,7 @@
  * bits only the nodes that must split further), a final sort inside each
  * leaf, and node bounds when asked for. */
 #include <math.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -23,6 +24,11 @@ struct rt_engine {
   size_t bnd_cap;        /* floats */
   uint32_t *scratch;     /* block and segment descriptors, slots */
   size_t scratch_cap;    /* uint32s */
+  int profile;           /* $RAYTREE_PROFILE: time every kernel apart */
+  double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
+                                  its first call (which compiles it) */
+  double first_s[RT_K_COUNT];  /* the first call's seconds */
+  uint32_t kernel_calls[RT_K_COUNT];
 };
 
 /* Growable node arrays, the host's half of the tree. */
@@ -66,10 +72,18 @@ static rt_code_t launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
     return RT_EOK;
   size_t local = e->dev.local_size;
   size_t global = (items + local - 1) / local * local;
+  double t0 = e->profile ? (clFinish(e->dev.queue), now_s()) : 0;
   cl_int st = clEnqueueNDRangeKernel(e->dev.queue, e->dev.kernel[k], 1, NULL,
                                      &global, &local, 0, NULL, NULL);
   if (st != CL_SUCCESS)
     return rt_cl_fail(err, "clEnqueueNDRangeKernel", st);
+  if (e->profile) {
+    clFinish(e->dev.queue);
+    if (e->kernel_calls[k]++ == 0)
+      e->first_s[k] = now_s() - t0;
+    else
+      e->kernel_s[k] += now_s() - t0;
+  }
   return RT_EOK;
 }
 
@@ -118,6 +132,20 @@ static uint32_t ray_items(const rt_engine_t *e, uint32_t n) {
   if (items > most)
     items = most;
   return items ? items : 1;
+}
+
+/* Spreads n independent small tasks (segments, parents, leaves) over the
+ * device: on a CPU a few work-items, each a contiguous chunk of tasks, since
+ * every work-group costs PoCL a dispatch; on a GPU one task a work-item.
+ * Returns the work-items and sets *chunk. */
+static uint32_t task_items(const rt_engine_t *e, uint32_t n, cl_uint *chunk) {
+  uint32_t items = e->dev.is_gpu ? n : 16 * e->dev.compute_units;
+  if (items > n)
+    items = n;
+  if (items == 0)
+    items = 1;
+  *chunk = (n + items - 1) / items;
+  return items;
 }
 
 /* Sorts each segment [begin[s], begin[s] + count[s]) of the device's
@@ -368,18 +396,20 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
         (rc = rt_device_reserve(&e->dev, RT_BUF_slot_count,
                                 4 * 32 * (size_t)n_par, err)))
       return rc;
-    cl_uint np = n_par, shift = 5 * (depth - m - 1);
+    cl_uint np = n_par, shift = 5 * (depth - m - 1), chunk;
+    uint32_t items = task_items(e, n_par, &chunk);
     ARG(RT_K_rt_tree_children, 0, BUF(keys));
     ARG(RT_K_rt_tree_children, 1, BUF(seg_begin));
     ARG(RT_K_rt_tree_children, 2, BUF(seg_count));
     ARG(RT_K_rt_tree_children, 3, np);
-    ARG(RT_K_rt_tree_children, 4, shift);
-    ARG(RT_K_rt_tree_children, 5, BUF(slot_first));
-    ARG(RT_K_rt_tree_children, 6, BUF(slot_count));
+    ARG(RT_K_rt_tree_children, 4, chunk);
+    ARG(RT_K_rt_tree_children, 5, shift);
+    ARG(RT_K_rt_tree_children, 6, BUF(slot_first));
+    ARG(RT_K_rt_tree_children, 7, BUF(slot_count));
     if (st != CL_SUCCESS)
       return rt_cl_fail(err, "clSetKernelArg (tree)", st);
     uint32_t *sf = sc, *scnt = sc + 32 * (size_t)n_par;
-    if ((rc = launch(e, RT_K_rt_tree_children, n_par, err)) ||
+    if ((rc = launch(e, RT_K_rt_tree_children, items, err)) ||
         (rc = download(e, RT_BUF_slot_first, 0, sf, 4 * 32 * (size_t)n_par,
                        err)) ||
         (rc = download(e, RT_BUF_slot_count, 0, scnt, 4 * 32 * (size_t)n_par,
@@ -459,7 +489,8 @@ static rt_code_t sort_leaves(rt_engine_t *e, const rt_options_t *opt,
   if (n_big > 0)
     TRY(sort_segments(e, bb, bc, n_big, 0, 5 * (depth - big_from), 0, err));
   if (n_small > 0) {
-    cl_uint ns = n_small;
+    cl_uint ns = n_small, chunk;
+    uint32_t items = task_items(e, n_small, &chunk);
     TRY(upload(e, RT_BUF_seg_begin, sb, 4 * (size_t)n_small, err));
     TRY(upload(e, RT_BUF_seg_count, scount, 4 * (size_t)n_small, err));
     ARG(RT_K_rt_sort_small, 0, BUF(keys));
@@ -467,8 +498,9 @@ static rt_code_t sort_leaves(rt_engine_t *e, const rt_options_t *opt,
     ARG(RT_K_rt_sort_small, 2, BUF(seg_begin));
     ARG(RT_K_rt_sort_small, 3, BUF(seg_count));
     ARG(RT_K_rt_sort_small, 4, ns);
+    ARG(RT_K_rt_sort_small, 5, chunk);
     CHECK("clSetKernelArg (sort small)");
-    TRY(launch(e, RT_K_rt_sort_small, n_small, err));
+    TRY(launch(e, RT_K_rt_sort_small, items, err));
   }
 error:
   free(sb);
@@ -489,7 +521,8 @@ static rt_code_t node_bounds(rt_engine_t *e, const nodes_t *nodes,
   for (uint32_t i = 0; i < nn; i++)
     if (nodes->child_count[i] == 0)
       leaf[n_leaf++] = i;
-  cl_uint nl = n_leaf, nnodes = (cl_uint)nn;
+  cl_uint nl = n_leaf, nnodes = (cl_uint)nn, chunk;
+  uint32_t items = task_items(e, n_leaf, &chunk);
   TRY(upload(e, RT_BUF_node_first, nodes->first, 4 * nn, err));
   TRY(upload(e, RT_BUF_node_count, nodes->count, 4 * nn, err));
   TRY(upload(e, RT_BUF_node_child_first, nodes->child_first, 4 * nn, err));
@@ -503,7 +536,8 @@ static rt_code_t node_bounds(rt_engine_t *e, const nodes_t *nodes,
   ARG(RT_K_rt_leaf_bounds, 4, BUF(node_count));
   ARG(RT_K_rt_leaf_bounds, 5, BUF(leaf_ids));
   ARG(RT_K_rt_leaf_bounds, 6, nl);
-  ARG(RT_K_rt_leaf_bounds, 7, BUF(box));
+  ARG(RT_K_rt_leaf_bounds, 7, chunk);
+  ARG(RT_K_rt_leaf_bounds, 8, BUF(box));
   ARG(RT_K_rt_combine_bounds, 0, BUF(node_child_first));
   ARG(RT_K_rt_combine_bounds, 1, BUF(node_child_count));
   ARG(RT_K_rt_combine_bounds, 4, BUF(box));
@@ -511,7 +545,7 @@ static rt_code_t node_bounds(rt_engine_t *e, const nodes_t *nodes,
   ARG(RT_K_rt_widen_bounds, 1, nnodes);
   ARG(RT_K_rt_widen_bounds, 2, BUF(box));
   CHECK("clSetKernelArg (node bounds)");
-  TRY(launch(e, RT_K_rt_leaf_bounds, n_leaf, err));
+  TRY(launch(e, RT_K_rt_leaf_bounds, items, err));
   for (unsigned l = depth + 1; l-- > 0;) {
     cl_uint b = level_start[l], en = level_start[l + 1];
     if (en <= b)
@@ -548,7 +582,8 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
 
   /* 1. Classify: rays in, 5D points, faces and per-item partials out. */
   uint32_t items = ray_items(e, n);
-  cl_uint chunk = (n + items - 1) / items, ci = items;
+  /* Chunks are whole groups of 8 rays (the kernels' vector width). */
+  cl_uint chunk = ((n + items - 1) / items + 7) / 8 * 8, ci = items;
   TRY(upload(e, RT_BUF_origins, batch->origins, 12 * (size_t)n, err));
   TRY(upload(e, RT_BUF_directions, batch->directions, 12 * (size_t)n, err));
   TRY(rt_device_reserve(&e->dev, RT_BUF_pts, 4 * RT_DIMS * (size_t)stride,
@@ -599,7 +634,9 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   out->timings.bounds = t2 - t;
 
   /* 3. Exact keys against the boundary table of every level. */
-  size_t table = (size_t)RT_ROOTS * RT_DIMS * cells;
+  /* Rows of 2^depth + 1 boundaries with sentinels (kernels/keys.cl). */
+  const size_t row = (size_t)cells + 1;
+  size_t table = (size_t)RT_ROOTS * RT_DIMS * row;
   if (table > e->bnd_cap) {
     float *p = realloc(e->bnd, sizeof(float) * table);
     if (p == NULL) {
@@ -616,9 +653,11 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
       est_lo[f * RT_DIMS + k] = lo;
       est_scale[f * RT_DIMS + k] =
           hi > lo ? ldexp(1.0, (int)depth) / ((double)hi - (double)lo) : 0.0;
+      float *b = e->bnd + ((size_t)f * RT_DIMS + k) * row;
+      b[0] = -INFINITY;
+      b[cells] = INFINITY;
       if (totals[f] > 0 && depth > 0)
-        rt_fill_boundaries(lo, hi, depth, depth,
-                           e->bnd + ((size_t)f * RT_DIMS + k) * cells);
+        rt_fill_boundaries(lo, hi, depth, depth, b);
     }
   cl_uint cdepth = depth;
   TRY(upload(e, RT_BUF_bnd, e->bnd, sizeof(float) * table, err));
@@ -743,12 +782,27 @@ rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err) {
     free(e);
     return NULL;
   }
+  const char *prof = getenv("RAYTREE_PROFILE");
+  e->profile = prof != NULL && *prof && strcmp(prof, "0");
   return e;
 }
 
 void rt_engine_close(rt_engine_t *e) {
   if (e == NULL)
     return;
+  if (e->profile) {
+    static const char *const names[] = {
+#define XX(name) #name,
+        RT_KERNEL_MAP(XX)
+#undef XX
+    };
+    fprintf(stderr, "raytree profile: kernel, calls, first call ms, "
+                    "later calls ms\n");
+    for (int k = 0; k < RT_K_COUNT; k++)
+      if (e->kernel_calls[k])
+        fprintf(stderr, "  %-20s %6u %9.2f %9.2f\n", names[k],
+                e->kernel_calls[k], e->first_s[k] * 1e3, e->kernel_s[k] * 1e3);
+  }
   rt_device_close(&e->dev);
   free(e->bnd);
   free(e->scratch);

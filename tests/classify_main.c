@@ -10,12 +10,13 @@
 static void usage(void) {
   fprintf(stderr,
           "usage: raytree-classify [--rays N] [--distribution NAME] "
-          "[--leaf-size N] [--max-depth D] [--device SPEC] [--no-check]\n");
+          "[--leaf-size N] [--max-depth D] [--device SPEC] [--repeat N] "
+          "[--no-check]\n");
 }
 
 int main(int argc, char **argv) {
   size_t n = 1u << 20;
-  int dist = RT_DIST_UNIFORM, check = 1;
+  int dist = RT_DIST_UNIFORM, check = 1, repeat = 1;
   const char *device = NULL;
   rt_options_t opt;
   rt_options_default(&opt);
@@ -35,6 +36,8 @@ int main(int argc, char **argv) {
       opt.max_depth = (uint32_t)strtoul(v, NULL, 10), i++;
     else if (!strcmp(a, "--device") && v)
       device = v, i++;
+    else if (!strcmp(a, "--repeat") && v)
+      repeat = atoi(v), i++;
     else if (!strcmp(a, "--no-check"))
       check = 0;
     else {
@@ -62,18 +65,33 @@ int main(int argc, char **argv) {
    * second. */
   if (rt_engine_build(e, &batch, &opt, &t, &err) == RT_EOK)
     rt_tree_free(&t);
-  if (rt_engine_build(e, &batch, &opt, &t, &err) != RT_EOK) {
-    fprintf(stderr, "raytree-classify: %s: %s\n", rt_code_name(err.code),
-            err.msg);
-    return 1;
+  /* With --repeat N, report the build whose total is the median. */
+  rt_timings_t *runs = calloc(repeat > 0 ? (size_t)repeat : 1, sizeof(*runs));
+  for (int r = 0; r < (repeat > 0 ? repeat : 1); r++) {
+    if (r > 0)
+      rt_tree_free(&t);
+    if (rt_engine_build(e, &batch, &opt, &t, &err) != RT_EOK) {
+      fprintf(stderr, "raytree-classify: %s: %s\n", rt_code_name(err.code),
+              err.msg);
+      return 1;
+    }
+    runs[r] = t.timings;
   }
+  for (int a = 1; a < repeat; a++) /* insertion sort by total */
+    for (int b = a; b > 0 && runs[b].total < runs[b - 1].total; b--) {
+      rt_timings_t x = runs[b];
+      runs[b] = runs[b - 1];
+      runs[b - 1] = x;
+    }
+  t.timings = runs[(repeat > 0 ? repeat : 1) / 2];
+  free(runs);
   printf("device      %s\n", rt_engine_device_name(e));
   printf("rays        %u (%s), %u valid\n", t.n_rays, rt_dist_name(dist),
          t.n_valid);
   printf("tree        %u nodes, %u leaves, depth %u (leaf_size %u, "
          "max_depth %u)\n",
          t.n_nodes, t.n_leaves, t.depth, opt.leaf_size, opt.max_depth);
-  printf("timings ms ");
+  printf("timings ms%s", repeat > 1 ? " (median run)" : "");
 #define XX(name) printf(" " #name " %.2f", t.timings.name * 1e3);
   RT_PHASE_MAP(XX)
 #undef XX
