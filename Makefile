@@ -14,14 +14,17 @@ DEBUG   ?= -g
 # Exactness: no FMA contraction on the host either (docs/ALGORITHM.md).
 EXACT   := -ffp-contract=off -fno-fast-math
 CFLAGS_ALL = -std=c11 -D_GNU_SOURCE $(WARN) $(OPT) $(DEBUG) $(EXACT) \
-	-DRT_KERNEL_DIR='"$(abspath kernels)"' -Iserver -Itests -MMD -MP $(CFLAGS)
+	-Iserver -Itests -MMD -MP $(CFLAGS)
 LDLIBS  := -lOpenCL -lm -lpthread
 
 export POCL_CACHE_DIR ?= $(abspath $(BUILD))/pocl-cache
 
 ENGINE_SRC := server/rt_error.c server/contract.c server/reference.c \
 	server/device.c server/build.c
-ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o)
+# The program's kernels, in the order they are concatenated (common first).
+KERNELS := kernels/common.cl kernels/classify.cl kernels/bounds.cl \
+	kernels/keys.cl kernels/sort.cl kernels/tree.cl kernels/node_bounds.cl
+ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
 TEST_LIB_OBJ := $(BUILD)/tests/rays.o
 TESTS := test_contract test_reference test_engine test_sort
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
@@ -35,6 +38,13 @@ deps:
 
 $(BUILD)/%.o: %.c
 	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS_ALL) -c $< -o $@
+
+$(BUILD)/kernels_embedded.c: $(KERNELS) scripts/embed_kernels.sh
+	@mkdir -p $(dir $@)
+	sh scripts/embed_kernels.sh $@ $(KERNELS)
+
+$(BUILD)/kernels_embedded.o: $(BUILD)/kernels_embedded.c
 	$(CC) $(CFLAGS_ALL) -c $< -o $@
 
 $(BUILD)/libraytree_engine.a: $(ENGINE_OBJ)

@@ -19,6 +19,8 @@
  * its reason */
 #define RT_COUNTERS 9
 #define RT_MAX_RADIX_BITS 10
+/* runs up to this long get an insertion sort (kernels/sort.cl) */
+#define RT_SMALL_RUN 48
 
 /* [begin, end) of the rays of work-item `gid` when each takes `chunk`. */
 inline uint chunk_begin(uint gid, uint chunk, uint n) {

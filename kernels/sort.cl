@@ -116,3 +116,82 @@ kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict val
        s < s_end; s++)
     insertion_sort(keys, vals, seg_begin[s], seg_begin[s] + seg_count[s]);
 }
+
+/* One stable counting-sort pass of pairs [b, e) by the `bits` key bits at
+ * `shift`, from (sk, sv) into (dk, dv) at the same offsets. */
+__attribute__((always_inline)) inline void
+radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
+           global uint *dv, uint b, uint e, uint shift, uint bits) {
+  uint cnt[256];
+  const uint radix = 1u << bits;
+  const ulong mask = radix - 1;
+  for (uint d = 0; d < radix; d++)
+    cnt[d] = 0;
+  for (uint i = b; i < e; i++)
+    cnt[(uint)((sk[i] >> shift) & mask)]++;
+  uint run = b;
+  for (uint d = 0; d < radix; d++) {
+    uint c = cnt[d];
+    cnt[d] = run;
+    run += c;
+  }
+  for (uint i = b; i < e; i++) {
+    ulong k = sk[i];
+    uint pos = cnt[(uint)((k >> shift) & mask)]++;
+    dk[pos] = k;
+    dv[pos] = sv[i];
+  }
+}
+
+/* A stable LSD radix sort of pairs [b, e) by key bits [lo, hi), digits of
+ * at most 8 bits, through the scratch pairs at the same offsets; the
+ * result ends in (keys, vals). */
+__attribute__((always_inline)) inline void
+radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
+            global uint *tvals, uint b, uint e, uint lo, uint hi) {
+  if (hi <= lo || e - b < 2)
+    return;
+  uint passes = (hi - lo + 7) / 8, per = (hi - lo + passes - 1) / passes;
+  uint pass = 0;
+  for (uint shift = lo; shift < hi; shift += per, pass++) {
+    uint bits = hi - shift < per ? hi - shift : per;
+    if (pass % 2 == 0)
+      radix_pass(keys, vals, tkeys, tvals, b, e, shift, bits);
+    else
+      radix_pass(tkeys, tvals, keys, vals, b, e, shift, bits);
+  }
+  if (pass % 2 == 1)
+    for (uint i = b; i < e; i++) {
+      keys[i] = tkeys[i];
+      vals[i] = tvals[i];
+    }
+}
+
+/* Sorts whole segments, each by one work-item while it sits in cache, into
+ * full (key, index) order: first by key bits [lo, hi) (the levels the tree
+ * is expected to need below the segment), then each run of equal bits
+ * above `lo` by the bits below it, with an insertion sort when the run is
+ * short. Within each segment the pairs come in index order for equal keys
+ * above `hi`, so the result is the order of SPEC section 5. */
+kernel void rt_sort_local(global ulong *keys, global uint *vals,
+                          global ulong *tkeys, global uint *tvals,
+                          global const uint *restrict seg_begin,
+                          global const uint *restrict seg_count, uint n_segs,
+                          uint chunk, uint lo, uint hi) {
+  uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
+  for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
+    uint b = seg_begin[s], e = b + seg_count[s];
+    radix_range(keys, vals, tkeys, tvals, b, e, lo, hi);
+    for (uint r = b; r < e;) {
+      ulong prefix = keys[r] >> lo;
+      uint re = r + 1;
+      while (re < e && keys[re] >> lo == prefix)
+        re++;
+      if (re - r <= RT_SMALL_RUN)
+        insertion_sort(keys, vals, r, re);
+      else
+        radix_range(keys, vals, tkeys, tvals, r, re, 0, lo);
+      r = re;
+    }
+  }
+}

@@ -15,8 +15,12 @@
 /* Widest radix digit of one sort pass; more bits mean fewer passes but a
  * histogram that spills out of L1 on a CPU. */
 #define RT_SORT_PASS_BITS 8
-/* Leaves up to this many rays get their final order by insertion sort. */
-#define RT_SMALL_SEGMENT 64
+/* Segments up to this many pairs are sorted whole by one work-item while
+ * they sit in cache (rt_sort_local); longer ones by blocked radix passes
+ * over the device. The first, global sort goes deep enough to bring the
+ * segments of an even batch below RT_LOCAL_TARGET. */
+#define RT_LOCAL_MAX 65536
+#define RT_LOCAL_TARGET 32768
 
 struct rt_engine {
   rt_device_t dev;
@@ -95,6 +99,29 @@ static rt_code_t upload(rt_engine_t *e, rt_buffer_id_t id, const void *src,
   cl_int st = clEnqueueWriteBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE, 0,
                                    bytes, src, 0, NULL, NULL);
   return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clEnqueueWriteBuffer", st);
+}
+
+/* Puts n rays' worth of one input array where the kernels read it. A CPU
+ * device reads the caller's memory in place (CL_MEM_USE_HOST_PTR), which
+ * saves copying 24 bytes a ray; a GPU gets a copy in its resident buffer.
+ * The kernels only read the input, and the build finishes before it
+ * returns, so the borrowed memory is never written or kept. */
+static rt_code_t stage_input(rt_engine_t *e, rt_buffer_id_t id,
+                             const float *src, uint32_t n, rt_error_t *err) {
+  if (e->dev.is_gpu || n == 0)
+    return upload(e, id, src, 12 * (size_t)n, err);
+  if (e->dev.buf[id])
+    clReleaseMemObject(e->dev.buf[id]);
+  cl_int st;
+  e->dev.buf[id] = clCreateBuffer(e->dev.context,
+                                  CL_MEM_READ_ONLY | CL_MEM_USE_HOST_PTR,
+                                  12 * (size_t)n, (void *)src, &st);
+  e->dev.buf_size[id] = 0; /* never reused: the next build wraps anew */
+  if (st != CL_SUCCESS) {
+    e->dev.buf[id] = NULL;
+    return rt_cl_fail(err, "clCreateBuffer (input)", st);
+  }
+  return RT_EOK;
 }
 
 static rt_code_t download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
@@ -330,6 +357,34 @@ static unsigned levels_needed(uint64_t count, uint32_t leaf_size,
   return l;
 }
 
+/* Sorts segments [begin[s], begin[s] + count[s]) of at most RT_LOCAL_MAX
+ * pairs into full (key, index) order, first by key bits [lo, hi)
+ * (kernels/sort.cl, rt_sort_local). */
+static rt_code_t sort_local(rt_engine_t *e, const uint32_t *begin,
+                            const uint32_t *count, uint32_t n_segs,
+                            cl_uint lo, cl_uint hi, rt_error_t *err) {
+  rt_code_t rc = RT_EOK;
+  cl_int st = CL_SUCCESS;
+  cl_uint ns = n_segs, chunk;
+  uint32_t items = task_items(e, n_segs, &chunk);
+  TRY(upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err));
+  TRY(upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err));
+  ARG(RT_K_rt_sort_local, 0, BUF(keys));
+  ARG(RT_K_rt_sort_local, 1, BUF(vals));
+  ARG(RT_K_rt_sort_local, 2, BUF(keys_alt));
+  ARG(RT_K_rt_sort_local, 3, BUF(vals_alt));
+  ARG(RT_K_rt_sort_local, 4, BUF(seg_begin));
+  ARG(RT_K_rt_sort_local, 5, BUF(seg_count));
+  ARG(RT_K_rt_sort_local, 6, ns);
+  ARG(RT_K_rt_sort_local, 7, chunk);
+  ARG(RT_K_rt_sort_local, 8, lo);
+  ARG(RT_K_rt_sort_local, 9, hi);
+  CHECK("clSetKernelArg (sort local)");
+  TRY(launch(e, RT_K_rt_sort_local, items, err));
+error:
+  return rc;
+}
+
 /* Builds the tree below the roots level by level (SPEC section 6), and
  * leaves every node's pairs sorted by its full key. */
 static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
@@ -360,19 +415,31 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
     if (sc == NULL)
       return RT_EOUT_OF_MEMORY;
     if (n_need > 0) {
+      /* Short segments are sorted whole in cache; long ones by the levels
+       * they need at least, over the whole device. */
       unsigned k = levels_needed(need_max, opt->leaf_size, depth - m);
-      uint32_t *nb = malloc(8 * (size_t)n_need), *nc = nb + n_need, j = 0;
+      uint32_t *nb = malloc(16 * (size_t)n_need), *nc = nb + n_need;
+      uint32_t *lb = nc + n_need, *lc = lb + n_need, j = 0, jl = 0;
       if (nb == NULL)
         return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
       for (uint32_t i = ls; i < le; i++)
         if (nodes->count[i] > opt->leaf_size && nodes->sorted_to[i] == m) {
-          nb[j] = nodes->first[i];
-          nc[j++] = nodes->count[i];
-          nodes->sorted_to[i] = (uint8_t)(m + k);
+          if (nodes->count[i] <= RT_LOCAL_MAX) {
+            lb[jl] = nodes->first[i];
+            lc[jl++] = nodes->count[i];
+            nodes->sorted_to[i] = (uint8_t)depth;
+          } else {
+            nb[j] = nodes->first[i];
+            nc[j++] = nodes->count[i];
+            nodes->sorted_to[i] = (uint8_t)(m + k);
+          }
         }
       double t0 = now_s();
-      rc = sort_segments(e, nb, nc, n_need, 5 * (depth - m - k),
-                         5 * (depth - m), 0, err);
+      rc = sort_segments(e, nb, nc, j, 5 * (depth - m - k), 5 * (depth - m), 0,
+                         err);
+      if (rc == RT_EOK && jl > 0)
+        rc = sort_local(e, lb, lc, jl, 5 * (depth - m - k), 5 * (depth - m),
+                        err);
       free(nb);
       if (rc != RT_EOK)
         return rc;
@@ -446,64 +513,56 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
 }
 
 /* Puts the rays of every leaf in full key order (SPEC section 5): leaves
- * not yet sorted down to max_depth get an insertion sort when short, a
- * radix sort of their remaining key bits when long. */
+ * not yet sorted down to max_depth are sorted whole, in cache when short
+ * enough, else by radix passes over the device. */
 static rt_code_t sort_leaves(rt_engine_t *e, const rt_options_t *opt,
                              const nodes_t *nodes, rt_error_t *err) {
   rt_code_t rc = RT_EOK;
-  cl_int st = CL_SUCCESS;
   const unsigned depth = opt->max_depth;
-  uint32_t n_small = 0, n_big = 0;
-  unsigned big_from = depth;
+  uint32_t n_local = 0, n_big = 0;
+  unsigned local_from = depth, big_from = depth;
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (nodes->child_count[i] || nodes->count[i] < 2 ||
         nodes->sorted_to[i] >= depth)
       continue;
-    if (nodes->count[i] <= RT_SMALL_SEGMENT)
-      n_small++;
-    else {
+    if (nodes->count[i] <= RT_LOCAL_MAX) {
+      n_local++;
+      if (nodes->sorted_to[i] < local_from)
+        local_from = nodes->sorted_to[i];
+    } else {
       n_big++;
       if (nodes->sorted_to[i] < big_from)
         big_from = nodes->sorted_to[i];
     }
   }
-  if (n_small + n_big == 0)
+  if (n_local + n_big == 0)
     return RT_EOK;
-  uint32_t *sb = malloc(8 * (size_t)(n_small + n_big));
-  if (sb == NULL)
+  uint32_t *lb = malloc(8 * (size_t)(n_local + n_big));
+  if (lb == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
-  uint32_t *scount = sb + n_small, *bb = sb + 2 * n_small,
-           *bc = bb + n_big, js = 0, jb = 0;
+  uint32_t *lc = lb + n_local, *bb = lc + n_local, *bc = bb + n_big;
+  uint32_t jl = 0, jb = 0;
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (nodes->child_count[i] || nodes->count[i] < 2 ||
         nodes->sorted_to[i] >= depth)
       continue;
-    if (nodes->count[i] <= RT_SMALL_SEGMENT) {
-      sb[js] = nodes->first[i];
-      scount[js++] = nodes->count[i];
+    if (nodes->count[i] <= RT_LOCAL_MAX) {
+      lb[jl] = nodes->first[i];
+      lc[jl++] = nodes->count[i];
     } else {
       bb[jb] = nodes->first[i];
       bc[jb++] = nodes->count[i];
     }
   }
+  /* A leaf's pairs share their key above bit 5 * (depth - sorted_to), so
+   * sorting from the lowest such bit of all leaves is a full sort of each. */
   if (n_big > 0)
     TRY(sort_segments(e, bb, bc, n_big, 0, 5 * (depth - big_from), 0, err));
-  if (n_small > 0) {
-    cl_uint ns = n_small, chunk;
-    uint32_t items = task_items(e, n_small, &chunk);
-    TRY(upload(e, RT_BUF_seg_begin, sb, 4 * (size_t)n_small, err));
-    TRY(upload(e, RT_BUF_seg_count, scount, 4 * (size_t)n_small, err));
-    ARG(RT_K_rt_sort_small, 0, BUF(keys));
-    ARG(RT_K_rt_sort_small, 1, BUF(vals));
-    ARG(RT_K_rt_sort_small, 2, BUF(seg_begin));
-    ARG(RT_K_rt_sort_small, 3, BUF(seg_count));
-    ARG(RT_K_rt_sort_small, 4, ns);
-    ARG(RT_K_rt_sort_small, 5, chunk);
-    CHECK("clSetKernelArg (sort small)");
-    TRY(launch(e, RT_K_rt_sort_small, items, err));
-  }
+  if (n_local > 0)
+    TRY(sort_local(e, lb, lc, n_local, 5 * (depth - local_from),
+                   5 * (depth - local_from), err));
 error:
-  free(sb);
+  free(lb);
   return rc;
 }
 
@@ -584,8 +643,8 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   uint32_t items = ray_items(e, n);
   /* Chunks are whole groups of 8 rays (the kernels' vector width). */
   cl_uint chunk = ((n + items - 1) / items + 7) / 8 * 8, ci = items;
-  TRY(upload(e, RT_BUF_origins, batch->origins, 12 * (size_t)n, err));
-  TRY(upload(e, RT_BUF_directions, batch->directions, 12 * (size_t)n, err));
+  TRY(stage_input(e, RT_BUF_origins, batch->origins, n, err));
+  TRY(stage_input(e, RT_BUF_directions, batch->directions, n, err));
   TRY(rt_device_reserve(&e->dev, RT_BUF_pts, 4 * RT_DIMS * (size_t)stride,
                         err));
   TRY(rt_device_reserve(&e->dev, RT_BUF_face, n, err));
@@ -680,10 +739,15 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   t = now_s();
   out->timings.keys = t - t2;
 
-  /* 4. Sort by face and the levels every root needs at least. */
+  /* 4. Sort by face and the levels every root needs at least, but only
+   * as deep as it takes to cut an even batch into segments that the local
+   * sort takes in cache. */
   unsigned l0 = 0;
   for (int f = 0; f < RT_ROOTS; f++) {
     unsigned l = levels_needed(totals[f], opt->leaf_size, depth);
+    unsigned local = levels_needed(totals[f], RT_LOCAL_TARGET, depth);
+    if (l > local)
+      l = local;
     if (l > l0)
       l0 = l;
   }

@@ -113,13 +113,14 @@ static void two_sum(double a, double b, double *s, double *e) {
 
 /* The exact sign of 2^depth * c - (2^depth - j) * lo - j * hi, that is of
  * c - B_j scaled by 2^depth / (hi - lo) > 0. Each product is exact in
- * binary64 (at most 11 + 24 bits); the sum is a Shewchuk expansion whose
- * most significant non-zero component carries the sign. */
-static int side_of_boundary(float c, float lo, float hi, unsigned depth,
-                            uint32_t j) {
-  double t0 = ldexp((double)c, (int)depth);
-  double t1 = -(double)((1u << depth) - j) * (double)lo;
-  double t2 = -(double)j * (double)hi;
+ * binary64 (at most 11 + 24 bits, and a power of two); the sum is a
+ * Shewchuk expansion whose most significant non-zero component carries
+ * the sign. `cells` is 2^depth as a double. */
+static int side_of_boundary(float c, double lo, double hi, double cells,
+                            double j) {
+  double t0 = (double)c * cells;
+  double t1 = -(cells - j) * lo;
+  double t2 = -j * hi;
   double s, e, q, h0, h1;
   two_sum(t0, t1, &s, &e);
   two_sum(t2, e, &q, &h0);
@@ -133,36 +134,68 @@ static int side_of_boundary(float c, float lo, float hi, unsigned depth,
   return 0;
 }
 
-float rt_boundary(float lo, float hi, unsigned depth, uint32_t j) {
+/* The binary32 neighbours of a finite x, by its bits (+-0 step to the
+ * smallest denormal of the other sign, as nextafterf does). */
+static float float_up(float x) {
+  uint32_t b;
+  memcpy(&b, &x, 4);
+  if ((b & 0x7fffffffu) == 0)
+    b = 1;
+  else
+    b += (b >> 31) ? -1u : 1u;
+  memcpy(&x, &b, 4);
+  return x;
+}
+
+static float float_down(float x) {
+  uint32_t b;
+  memcpy(&b, &x, 4);
+  if ((b & 0x7fffffffu) == 0)
+    b = 0x80000001u;
+  else
+    b += (b >> 31) ? 1u : -1u;
+  memcpy(&x, &b, 4);
+  return x;
+}
+
+/* b_j for lo < hi, given 2^depth as cells and 2^-depth as step. */
+static float boundary(float lo, float hi, double cells, double step,
+                      uint32_t j) {
   /* A binary64 estimate, clamped into [lo, hi] so it converts to a finite
    * float, then stepped one float at a time to the exact answer. */
-  double est = (double)lo + ((double)hi - (double)lo) * ldexp((double)j,
-                                                              -(int)depth);
-  if (est < (double)lo)
-    est = lo;
-  if (est > (double)hi)
-    est = hi;
+  double dlo = lo, dhi = hi, dj = j;
+  double est = dlo + (dhi - dlo) * (dj * step);
+  if (est < dlo)
+    est = dlo;
+  if (est > dhi)
+    est = dhi;
   float c = (float)est;
-  if (side_of_boundary(c, lo, hi, depth, j) >= 0) {
+  if (side_of_boundary(c, dlo, dhi, cells, dj) >= 0) {
     for (;;) {
-      float below = nextafterf(c, -INFINITY);
-      if (below < lo || side_of_boundary(below, lo, hi, depth, j) < 0)
+      float below = float_down(c);
+      if (below < lo || side_of_boundary(below, dlo, dhi, cells, dj) < 0)
         break;
       c = below;
     }
   } else {
     do
-      c = nextafterf(c, INFINITY);
-    while (side_of_boundary(c, lo, hi, depth, j) < 0);
+      c = float_up(c);
+    while (side_of_boundary(c, dlo, dhi, cells, dj) < 0);
   }
   return positive_zero(c);
+}
+
+float rt_boundary(float lo, float hi, unsigned depth, uint32_t j) {
+  double cells = (double)(1u << depth);
+  return boundary(lo, hi, cells, 1.0 / cells, j);
 }
 
 void rt_fill_boundaries(float lo, float hi, unsigned depth, unsigned level,
                         float *b) {
   uint32_t cells = 1u << depth, step = 1u << (depth - level);
+  double dcells = (double)cells;
   for (uint32_t j = step; j < cells; j += step)
-    b[j] = hi == lo ? INFINITY : rt_boundary(lo, hi, depth, j);
+    b[j] = hi == lo ? INFINITY : boundary(lo, hi, dcells, 1.0 / dcells, j);
 }
 
 uint32_t rt_cell_index(float x, const float *b, unsigned depth) {

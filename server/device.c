@@ -4,11 +4,11 @@
 #include <stdlib.h>
 #include <string.h>
 
-#ifndef RT_KERNEL_DIR
-#define RT_KERNEL_DIR "kernels"
-#endif
+/* The kernels as built into the library (build/kernels_embedded.c). */
+extern const char rt_embedded_kernels[];
 
-/* The program's files, concatenated in this order (common.cl first). */
+/* The program's files, concatenated in this order (common.cl first); the
+ * Makefile's KERNELS lists the same for the embedded copy. */
 static const char *const kernel_files[] = {
     "common.cl", "classify.cl", "bounds.cl",      "keys.cl",
     "sort.cl",   "tree.cl",     "node_bounds.cl",
@@ -182,15 +182,21 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
     goto error;
   }
 
+  /* The embedded kernels, unless a folder of .cl files is named (for
+   * working on the kernels without relinking). */
   const char *dir = cfg && cfg->kernel_dir ? cfg->kernel_dir : NULL;
   if (dir == NULL)
     dir = getenv("RAYTREE_KERNELS");
-  if (dir == NULL || !*dir)
-    dir = RT_KERNEL_DIR;
-  for (size_t i = 0; i < sizeof(kernel_files) / sizeof(*kernel_files); i++)
-    if ((rc = append_file(dir, kernel_files[i], &src, &len, err)) != RT_EOK)
-      goto error;
-  const char *csrc = src;
+  const char *csrc = rt_embedded_kernels;
+  len = strlen(rt_embedded_kernels);
+  if (dir != NULL && *dir) {
+    len = 0;
+    for (size_t i = 0; i < sizeof(kernel_files) / sizeof(*kernel_files); i++)
+      if ((rc = append_file(dir, kernel_files[i], &src, &len, err)) != RT_EOK)
+        goto error;
+    csrc = src;
+  } else
+    dir = "(built in)";
   dev->program = clCreateProgramWithSource(dev->context, 1, &csrc, &len, &st);
   if (st != CL_SUCCESS) {
     rc = rt_cl_fail(err, "clCreateProgramWithSource", st);

@@ -103,8 +103,9 @@ typedef struct rt_engine rt_engine_t;
 typedef struct {
   const char *device;     /* "" or NULL: first GPU, else first device;
                              "cpu", "gpu", or "P:D" (platform, device index) */
-  const char *kernel_dir; /* folder of the kernel .cl files; NULL: $RAYTREE_KERNELS,
-                             else the one compiled in */
+  const char *kernel_dir; /* NULL: $RAYTREE_KERNELS if set, else the kernels
+                             built into the library; or a folder of .cl
+                             files, for kernel work without relinking */
   int verbose;            /* print device and build details to stderr */
 } rt_engine_config_t;
 
