@@ -117,25 +117,25 @@ kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict val
     insertion_sort(keys, vals, seg_begin[s], seg_begin[s] + seg_count[s]);
 }
 
-/* One stable counting-sort pass of pairs [b, e) by the `bits` key bits at
- * `shift`, from (sk, sv) into (dk, dv) at the same offsets. */
+/* One stable counting-sort pass of n pairs by the `bits` key bits at
+ * `shift`, from (sk, sv) into (dk, dv). */
 __attribute__((always_inline)) inline void
 radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
-           global uint *dv, uint b, uint e, uint shift, uint bits) {
-  uint cnt[256];
+           global uint *dv, uint n, uint shift, uint bits) {
+  uint cnt[1 << RT_MAX_RADIX_BITS];
   const uint radix = 1u << bits;
   const ulong mask = radix - 1;
   for (uint d = 0; d < radix; d++)
     cnt[d] = 0;
-  for (uint i = b; i < e; i++)
+  for (uint i = 0; i < n; i++)
     cnt[(uint)((sk[i] >> shift) & mask)]++;
-  uint run = b;
+  uint run = 0;
   for (uint d = 0; d < radix; d++) {
     uint c = cnt[d];
     cnt[d] = run;
     run += c;
   }
-  for (uint i = b; i < e; i++) {
+  for (uint i = 0; i < n; i++) {
     ulong k = sk[i];
     uint pos = cnt[(uint)((k >> shift) & mask)]++;
     dk[pos] = k;
@@ -143,25 +143,26 @@ radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
   }
 }
 
-/* A stable LSD radix sort of pairs [b, e) by key bits [lo, hi), digits of
- * at most 8 bits, through the scratch pairs at the same offsets; the
- * result ends in (keys, vals). */
+/* A stable LSD radix sort of n pairs (keys, vals) by key bits [lo, hi),
+ * through n scratch pairs (tkeys, tvals); the result ends in (keys, vals).
+ * Digits are as wide as RT_MAX_RADIX_BITS: the ranges sorted here are
+ * short, so a wide histogram costs little and saves passes. */
 __attribute__((always_inline)) inline void
 radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
-            global uint *tvals, uint b, uint e, uint lo, uint hi) {
-  if (hi <= lo || e - b < 2)
+            global uint *tvals, uint n, uint lo, uint hi) {
+  if (hi <= lo || n < 2)
     return;
-  uint passes = (hi - lo + 7) / 8, per = (hi - lo + passes - 1) / passes;
-  uint pass = 0;
+  uint passes = (hi - lo + RT_MAX_RADIX_BITS - 1) / RT_MAX_RADIX_BITS;
+  uint per = (hi - lo + passes - 1) / passes, pass = 0;
   for (uint shift = lo; shift < hi; shift += per, pass++) {
     uint bits = hi - shift < per ? hi - shift : per;
     if (pass % 2 == 0)
-      radix_pass(keys, vals, tkeys, tvals, b, e, shift, bits);
+      radix_pass(keys, vals, tkeys, tvals, n, shift, bits);
     else
-      radix_pass(tkeys, tvals, keys, vals, b, e, shift, bits);
+      radix_pass(tkeys, tvals, keys, vals, n, shift, bits);
   }
   if (pass % 2 == 1)
-    for (uint i = b; i < e; i++) {
+    for (uint i = 0; i < n; i++) {
       keys[i] = tkeys[i];
       vals[i] = tvals[i];
     }
@@ -177,11 +178,14 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
                           global ulong *tkeys, global uint *tvals,
                           global const uint *restrict seg_begin,
                           global const uint *restrict seg_count, uint n_segs,
-                          uint chunk, uint lo, uint hi) {
+                          uint chunk, uint lo, uint hi, uint scratch_stride) {
   uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
   for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
     uint b = seg_begin[s], e = b + seg_count[s];
-    radix_range(keys, vals, tkeys, tvals, b, e, lo, hi);
+    /* Scratch: on a CPU each work-item's own region, reused segment after
+     * segment so it stays in cache; elsewhere the segment's own offsets. */
+    size_t t = scratch_stride ? (size_t)gid * scratch_stride : b;
+    radix_range(keys + b, vals + b, tkeys + t, tvals + t, e - b, lo, hi);
     for (uint r = b; r < e;) {
       ulong prefix = keys[r] >> lo;
       uint re = r + 1;
@@ -190,7 +194,7 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
       if (re - r <= RT_SMALL_RUN)
         insertion_sort(keys, vals, r, re);
       else
-        radix_range(keys, vals, tkeys, tvals, r, re, 0, lo);
+        radix_range(keys + r, vals + r, tkeys + t, tvals + t, re - r, 0, lo);
       r = re;
     }
   }

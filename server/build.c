@@ -365,8 +365,13 @@ static rt_code_t sort_local(rt_engine_t *e, const uint32_t *begin,
                             cl_uint lo, cl_uint hi, rt_error_t *err) {
   rt_code_t rc = RT_EOK;
   cl_int st = CL_SUCCESS;
-  cl_uint ns = n_segs, chunk;
+  cl_uint ns = n_segs, chunk, stride = e->dev.is_gpu ? 0 : RT_LOCAL_MAX;
   uint32_t items = task_items(e, n_segs, &chunk);
+  if (stride) { /* per-item scratch regions in the spare pair buffers */
+    size_t pairs = (size_t)items * stride;
+    TRY(rt_device_reserve(&e->dev, RT_BUF_keys_alt, 8 * pairs, err));
+    TRY(rt_device_reserve(&e->dev, RT_BUF_vals_alt, 4 * pairs, err));
+  }
   TRY(upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err));
   TRY(upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err));
   ARG(RT_K_rt_sort_local, 0, BUF(keys));
@@ -379,6 +384,7 @@ static rt_code_t sort_local(rt_engine_t *e, const uint32_t *begin,
   ARG(RT_K_rt_sort_local, 7, chunk);
   ARG(RT_K_rt_sort_local, 8, lo);
   ARG(RT_K_rt_sort_local, 9, hi);
+  ARG(RT_K_rt_sort_local, 10, stride);
   CHECK("clSetKernelArg (sort local)");
   TRY(launch(e, RT_K_rt_sort_local, items, err));
 error:
