@@ -40,7 +40,10 @@ int main(int argc, char **argv) {
       repeat = atoi(v), i++;
     else if (!strcmp(a, "--no-check"))
       check = 0;
-    else {
+    else if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage();
+      return 0;
+    } else {
       usage();
       return 2;
     }
