@@ -30,7 +30,7 @@ TESTS := test_contract test_reference test_engine test_sort
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine
 
-.PHONY: all deps run test check asan bench clean
+.PHONY: all deps run test check asan asan-build bench clean
 all: $(BUILD)/libraytree_engine.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -63,17 +63,24 @@ $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(BUILD)/li
 run: deps all
 	$(BUILD)/raytree-classify --rays 1048576 --distribution uniform
 
+# The same tests built with AddressSanitizer and UBSan. Leak checks are off:
+# the OpenCL runtime keeps allocations to process exit.
+ASAN_BIN := $(TESTS:%=build/asan/%)
+SAN_FLAGS := -fsanitize=address,undefined -fno-omit-frame-pointer \
+	-fno-sanitize-recover=all
+export ASAN_OPTIONS ?= detect_leaks=0
+
+asan-build:
+	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
+		CFLAGS="$(SAN_FLAGS)" $(ASAN_BIN)
+
 check: test
 test: deps
-	@$(MAKE) --no-print-directory all
-	@sh tests/run_tests.sh $(TEST_BIN)
+	@$(MAKE) --no-print-directory all asan-build
+	@sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
 
-asan:
-	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
-		CFLAGS="-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all" \
-		build/asan/test_contract build/asan/test_reference build/asan/test_engine build/asan/test_sort
-	@ASAN_OPTIONS=detect_leaks=0 sh tests/run_tests.sh build/asan/test_contract \
-		build/asan/test_reference build/asan/test_engine build/asan/test_sort
+asan: deps asan-build
+	@sh tests/run_tests.sh $(ASAN_BIN)
 
 bench: deps all
 	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
