@@ -68,27 +68,34 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
     sc_f[j] = est_scale[j];
   }
   const uint8 lane = (uint8)(0, 1, 2, 3, 4, 5, 6, 7);
+  const long ltop = (long)top;
   uint i = begin;
   for (; i + 8 <= end; i += 8) {
     long8 f = convert_long8(vload8(0, face + i));
     long8 valid = f < RT_ROOTS;
     long8 near = (long8)0;
     ulong8 bits = (ulong8)0;
+    long8 is_face[RT_ROOTS];
+#pragma unroll
+    for (int r = 1; r < RT_ROOTS; r++)
+      is_face[r] = f == r;
 #pragma unroll
     for (int k = 0; k < RT_DIMS; k++) {
       double8 x = convert_double8(vload8(0, pts + k * (size_t)stride + i));
       double8 lo = (double8)lo_f[k], sc = (double8)sc_f[k];
 #pragma unroll
       for (int r = 1; r < RT_ROOTS; r++) {
-        long8 m = f == r;
-        lo = select(lo, (double8)lo_f[r * RT_DIMS + k], m);
-        sc = select(sc, (double8)sc_f[r * RT_DIMS + k], m);
+        lo = select(lo, (double8)lo_f[r * RT_DIMS + k], is_face[r]);
+        sc = select(sc, (double8)sc_f[r * RT_DIMS + k], is_face[r]);
       }
-      double8 e = (x - lo) * sc;
-      double8 a = fmin(fmax(floor(e - RT_NEAR_INTEGER), 0.0), top);
-      double8 b = fmin(fmax(floor(e + RT_NEAR_INTEGER), 0.0), top);
-      near |= a != b;
-      bits |= spread5_8(convert_ulong8(a)) << (ulong)(4 - k);
+      /* e >= 0 up to rounding: clamp, truncate (that is floor), and flag
+       * lanes within RT_NEAR_INTEGER of an interior boundary 1 .. top. */
+      double8 e = fmax((x - lo) * sc, 0.0);
+      long8 t = convert_long8(e);
+      double8 frac = e - convert_double8(t);
+      near |= (frac < RT_NEAR_INTEGER & t >= 1 & t <= ltop) |
+              (frac > 1.0 - RT_NEAR_INTEGER & t < ltop);
+      bits |= spread5_8(as_ulong8(min(t, ltop))) << (ulong)(4 - k);
     }
     ulong8 key = (convert_ulong8(f) << (ulong)(5 * depth)) | bits;
     key = select(key, (ulong8)RT_KEY_INVALID, valid == 0);

@@ -21,6 +21,11 @@
  * segments of an even batch below RT_LOCAL_TARGET. */
 #define RT_LOCAL_MAX 65536
 #define RT_LOCAL_TARGET 32768
+/* The local sort radix-sorts this many levels past those the tree needs:
+ * the perm orders rays inside leaves by full key anyway, and a radix pass
+ * in cache is cheaper than insertion-sorting the runs it leaves (1M
+ * uniform rays: local sort 10 -> 5.5 ms). */
+#define RT_LOCAL_EXTRA_LEVELS 2
 
 struct rt_engine {
   rt_device_t dev;
@@ -443,9 +448,13 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
       double t0 = now_s();
       rc = sort_segments(e, nb, nc, j, 5 * (depth - m - k), 5 * (depth - m), 0,
                          err);
-      if (rc == RT_EOK && jl > 0)
-        rc = sort_local(e, lb, lc, jl, 5 * (depth - m - k), 5 * (depth - m),
-                        err);
+      if (rc == RT_EOK && jl > 0) {
+        unsigned extra = RT_LOCAL_EXTRA_LEVELS;
+        if (m + k + extra > depth)
+          extra = depth - m - k;
+        rc = sort_local(e, lb, lc, jl, 5 * (depth - m - k - extra),
+                        5 * (depth - m), err);
+      }
       free(nb);
       if (rc != RT_EOK)
         return rc;
