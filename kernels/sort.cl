@@ -7,8 +7,8 @@
  * counts of each segment into scatter offsets (digit-major, then block
  * order: that is what keeps the sort stable), rt_sort_scatter moves each
  * block's pairs in order. rt_sort_copy copies sorted segments back when only
- * part of the array was sorted; rt_sort_small sorts short segments by
- * (key, index) with an insertion sort in one work-item. */
+ * part of the array was sorted. rt_sort_local sorts short segments whole,
+ * one work-item each. */
 
 kernel void rt_sort_histogram(global const ulong *restrict keys,
                               global const uint *restrict block_begin,
@@ -106,16 +106,6 @@ inline void insertion_sort(global ulong *restrict keys,
   }
 }
 
-kernel void rt_sort_small(global ulong *restrict keys, global uint *restrict vals,
-                          global const uint *restrict seg_begin,
-                          global const uint *restrict seg_count, uint n_segs,
-                          uint chunk) {
-  uint gid = get_global_id(0);
-  for (uint s = chunk_begin(gid, chunk, n_segs),
-            s_end = chunk_end(gid, chunk, n_segs);
-       s < s_end; s++)
-    insertion_sort(keys, vals, seg_begin[s], seg_begin[s] + seg_count[s]);
-}
 
 /* One stable counting-sort pass of n pairs by the `bits` key bits at
  * `shift`, from (sk, sv) into (dk, dv). */

@@ -163,7 +163,12 @@ static uint32_t ray_items(const rt_engine_t *e, uint32_t n) {
   uint32_t items = (n + per - 1) / per;
   if (items > most)
     items = most;
-  return items ? items : 1;
+  if (items == 0)
+    items = 1;
+  /* Whole work-groups: every launched item owns a slot of the per-item
+   * partials, and the surplus ones get an empty chunk. */
+  uint32_t local = (uint32_t)e->dev.local_size;
+  return (items + local - 1) / local * local;
 }
 
 /* Spreads n independent small tasks (segments, parents, leaves) over the

@@ -53,8 +53,9 @@ static rt_code_t append_file(const char *dir, const char *name, char **src,
   FILE *f = fopen(path, "rb");
   if (f == NULL)
     return rt_set_error(err, RT_EIO,
-                        "cannot read kernel file %s; point --kernels or "
-                        "$RAYTREE_KERNELS at the folder holding kernels/*.cl",
+                        "cannot read kernel file %s; point RAYTREE_KERNELS "
+                        "at a folder holding the kernel .cl files, or unset "
+                        "it to use the kernels built into the library",
                         path);
   fseek(f, 0, SEEK_END);
   long size = ftell(f);

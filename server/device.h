@@ -19,7 +19,6 @@
   XX(rt_sort_scan)                                                             \
   XX(rt_sort_scatter)                                                          \
   XX(rt_sort_copy)                                                             \
-  XX(rt_sort_small)                                                            \
   XX(rt_sort_local)                                                            \
   XX(rt_tree_children)                                                         \
   XX(rt_leaf_bounds)                                                           \

@@ -344,6 +344,26 @@ static void test_tree_invariants(void **state) {
   rt_rays_free(&r);
 }
 
+/* A device spec that names nothing, or is malformed, fails at open with a
+ * message that says what to give. */
+static void test_bad_device_spec(void **state) {
+  (void)state;
+  rt_error_t err;
+  rt_engine_config_t cfg = {"9:9", NULL, 0};
+  assert_null(rt_engine_open(&cfg, &err));
+  assert_int_equal(err.code, RT_ENO_DEVICE);
+  assert_non_null(strstr(err.msg, "no OpenCL device matches '9:9'"));
+  cfg.device = "fastest";
+  assert_null(rt_engine_open(&cfg, &err));
+  assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
+  assert_non_null(strstr(err.msg, "cpu, gpu or PLATFORM:DEVICE"));
+  cfg.device = NULL;
+  cfg.kernel_dir = "/nonexistent";
+  assert_null(rt_engine_open(&cfg, &err));
+  assert_int_equal(err.code, RT_EIO);
+  assert_non_null(strstr(err.msg, "/nonexistent/common.cl"));
+}
+
 int main(void) {
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_points_on_boundaries),
@@ -355,6 +375,7 @@ int main(void) {
       cmocka_unit_test(test_invalid_rays),
       cmocka_unit_test(test_random_batches),
       cmocka_unit_test(test_tree_invariants),
+      cmocka_unit_test(test_bad_device_spec),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);
 }
