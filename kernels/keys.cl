@@ -14,19 +14,21 @@
 
 #define RT_NEAR_INTEGER 0x1p-30
 
-/* Moves bit b of an 11-bit q to bit 5b (4 shift-or-mask steps). */
+/* Moves bit b of an 11-bit q to bit 5b (4 shift-or-mask steps), for a
+ * ulong or a ulong8. */
+#define SPREAD5(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 32)) & 0x700000000ffUL;                                     \
+    x = (x | (x << 16)) & 0x70000f0000fUL;                                     \
+    x = (x | (x << 8)) & 0x40300c0300c03UL;                                    \
+    x = (x | (x << 4)) & 0x4210842108421UL;                                    \
+  } while (0)
 inline ulong spread5(ulong x) {
-  x = (x | (x << 32)) & 0x700000000ffUL;
-  x = (x | (x << 16)) & 0x70000f0000fUL;
-  x = (x | (x << 8)) & 0x40300c0300c03UL;
-  x = (x | (x << 4)) & 0x4210842108421UL;
+  SPREAD5(x);
   return x;
 }
 inline ulong8 spread5_8(ulong8 x) {
-  x = (x | (x << 32)) & 0x700000000ffUL;
-  x = (x | (x << 16)) & 0x70000f0000fUL;
-  x = (x | (x << 8)) & 0x40300c0300c03UL;
-  x = (x | (x << 4)) & 0x4210842108421UL;
+  SPREAD5(x);
   return x;
 }
 

@@ -29,11 +29,11 @@
 
 struct rt_engine {
   rt_device_t dev;
-  float *bnd;            /* host copy of the boundary table */
-  size_t bnd_cap;        /* floats */
-  uint32_t *scratch;     /* block and segment descriptors, slots */
-  size_t scratch_cap;    /* uint32s */
-  int profile;           /* $RAYTREE_PROFILE: time every kernel apart */
+  float *bnd;                  /* host copy of the boundary table */
+  size_t bnd_cap;              /* floats */
+  uint32_t *scratch;           /* block and segment descriptors, slots */
+  size_t scratch_cap;          /* uint32s */
+  int profile;                 /* $RAYTREE_PROFILE: time every kernel apart */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */
@@ -103,7 +103,8 @@ static rt_code_t upload(rt_engine_t *e, rt_buffer_id_t id, const void *src,
     return rc;
   cl_int st = clEnqueueWriteBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE, 0,
                                    bytes, src, 0, NULL, NULL);
-  return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clEnqueueWriteBuffer", st);
+  return st == CL_SUCCESS ? RT_EOK
+                          : rt_cl_fail(err, "clEnqueueWriteBuffer", st);
 }
 
 /* Puts n rays' worth of one input array where the kernels read it. A CPU
@@ -118,9 +119,9 @@ static rt_code_t stage_input(rt_engine_t *e, rt_buffer_id_t id,
   if (e->dev.buf[id])
     clReleaseMemObject(e->dev.buf[id]);
   cl_int st;
-  e->dev.buf[id] = clCreateBuffer(e->dev.context,
-                                  CL_MEM_READ_ONLY | CL_MEM_USE_HOST_PTR,
-                                  12 * (size_t)n, (void *)src, &st);
+  e->dev.buf[id] =
+      clCreateBuffer(e->dev.context, CL_MEM_READ_ONLY | CL_MEM_USE_HOST_PTR,
+                     12 * (size_t)n, (void *)src, &st);
   e->dev.buf_size[id] = 0; /* never reused: the next build wraps anew */
   if (st != CL_SUCCESS) {
     e->dev.buf[id] = NULL;
@@ -133,8 +134,8 @@ static rt_code_t download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
                           void *dst, size_t bytes, rt_error_t *err) {
   if (bytes == 0)
     return RT_EOK;
-  cl_int st = clEnqueueReadBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE,
-                                  offset, bytes, dst, 0, NULL, NULL);
+  cl_int st = clEnqueueReadBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE, offset,
+                                  bytes, dst, 0, NULL, NULL);
   return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clEnqueueReadBuffer", st);
 }
 
@@ -230,11 +231,11 @@ static rt_code_t sort_segments(rt_engine_t *e, const uint32_t *begin,
   unsigned bits_total = hi_bit - lo_bit;
   unsigned passes = (bits_total + RT_SORT_PASS_BITS - 1) / RT_SORT_PASS_BITS;
   unsigned per_pass = (bits_total + passes - 1) / passes;
-  TRY(rt_device_reserve(&e->dev, RT_BUF_hist,
-                        4 * (size_t)n_blocks << per_pass, err));
+  TRY(rt_device_reserve(&e->dev, RT_BUF_hist, 4 * (size_t)n_blocks << per_pass,
+                        err));
   for (unsigned shift = lo_bit; shift < hi_bit; shift += per_pass) {
-    cl_uint sh = shift, bits = hi_bit - shift < per_pass ? hi_bit - shift
-                                                          : per_pass;
+    cl_uint sh = shift,
+            bits = hi_bit - shift < per_pass ? hi_bit - shift : per_pass;
     cl_uint nbk = n_blocks, ns = n_segs;
     ARG(RT_K_rt_sort_histogram, 0, BUF(keys));
     ARG(RT_K_rt_sort_histogram, 1, BUF(block_begin));
@@ -321,8 +322,8 @@ rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,
   return RT_EOK;
 }
 
-static int nodes_push(nodes_t *l, uint32_t first, uint32_t count,
-                      uint8_t level, uint64_t cell, uint8_t sorted_to) {
+static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
+                      uint64_t cell, uint8_t sorted_to) {
   if (l->n == l->cap) {
     uint32_t cap = l->cap ? 2 * l->cap : 1024;
     void *p;
@@ -330,10 +331,11 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count,
   if ((p = realloc(l->field, sizeof(*l->field) * cap)) == NULL)                \
     return -1;                                                                 \
   l->field = p;
-    GROW(first) GROW(count) GROW(child_first) GROW(child_count) GROW(level)
-    GROW(sorted_to) GROW(cell)
+    GROW(first)
+    GROW(count) GROW(child_first) GROW(child_count) GROW(level) GROW(sorted_to)
+        GROW(cell)
 #undef GROW
-    l->cap = cap;
+            l->cap = cap;
   }
   uint32_t i = l->n++;
   l->first[i] = first;
@@ -371,8 +373,8 @@ static unsigned levels_needed(uint64_t count, uint32_t leaf_size,
  * pairs into full (key, index) order, first by key bits [lo, hi)
  * (kernels/sort.cl, rt_sort_local). */
 static rt_code_t sort_local(rt_engine_t *e, const uint32_t *begin,
-                            const uint32_t *count, uint32_t n_segs,
-                            cl_uint lo, cl_uint hi, rt_error_t *err) {
+                            const uint32_t *count, uint32_t n_segs, cl_uint lo,
+                            cl_uint hi, rt_error_t *err) {
   rt_code_t rc = RT_EOK;
   cl_int st = CL_SUCCESS;
   cl_uint ns = n_segs, chunk, stride = e->dev.is_gpu ? 0 : RT_LOCAL_MAX;
@@ -705,8 +707,8 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   TRY(download(e, RT_BUF_totals, 0, totals, sizeof(totals), err));
   uint32_t n_invalid = totals[6], n_valid = n - n_invalid;
   if (n_invalid > 0 && opt->invalid == RT_INVALID_REJECT) {
-    rc = rt_invalid_error(err, n_invalid, totals[7],
-                          (rt_ray_status_t)totals[8]);
+    rc =
+        rt_invalid_error(err, n_invalid, totals[7], (rt_ray_status_t)totals[8]);
     goto error;
   }
   t2 = now_s();
@@ -893,6 +895,10 @@ void rt_engine_close(rt_engine_t *e) {
   free(e);
 }
 
-const char *rt_engine_device_name(const rt_engine_t *e) { return e->dev.name; }
+const char *rt_engine_device_name(const rt_engine_t *e) {
+  return e->dev.name;
+}
 
-int rt_engine_device_is_gpu(const rt_engine_t *e) { return e->dev.is_gpu; }
+int rt_engine_device_is_gpu(const rt_engine_t *e) {
+  return e->dev.is_gpu;
+}

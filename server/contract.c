@@ -66,7 +66,9 @@ const char *rt_ray_status_text(rt_ray_status_t s) {
 }
 
 /* Turns -0.0 into +0.0 and leaves every other value alone. */
-static float positive_zero(float x) { return x == 0.0f ? 0.0f : x; }
+static float positive_zero(float x) {
+  return x == 0.0f ? 0.0f : x;
+}
 
 rt_ray_status_t rt_classify_ray(const float o[3], const float d[3],
                                 float p[RT_DIMS], unsigned *face) {

@@ -19,24 +19,29 @@ const char *rt_cl_error_name(cl_int status) {
 #define CASE(c)                                                                \
   case c:                                                                      \
     return #c;
-    CASE(CL_SUCCESS) CASE(CL_DEVICE_NOT_FOUND) CASE(CL_DEVICE_NOT_AVAILABLE)
-    CASE(CL_COMPILER_NOT_AVAILABLE) CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE)
-    CASE(CL_OUT_OF_RESOURCES) CASE(CL_OUT_OF_HOST_MEMORY)
-    CASE(CL_BUILD_PROGRAM_FAILURE) CASE(CL_INVALID_VALUE)
-    CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT)
-    CASE(CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
-    CASE(CL_INVALID_BUFFER_SIZE) CASE(CL_INVALID_PROGRAM)
-    CASE(CL_INVALID_PROGRAM_EXECUTABLE) CASE(CL_INVALID_KERNEL_NAME)
-    CASE(CL_INVALID_KERNEL) CASE(CL_INVALID_ARG_INDEX)
-    CASE(CL_INVALID_ARG_VALUE) CASE(CL_INVALID_ARG_SIZE)
-    CASE(CL_INVALID_KERNEL_ARGS) CASE(CL_INVALID_WORK_DIMENSION)
-    CASE(CL_INVALID_WORK_GROUP_SIZE) CASE(CL_INVALID_WORK_ITEM_SIZE)
-    CASE(CL_INVALID_GLOBAL_OFFSET) CASE(CL_INVALID_EVENT_WAIT_LIST)
-    CASE(CL_INVALID_OPERATION) CASE(CL_INVALID_BUILD_OPTIONS)
-    CASE(CL_INVALID_GLOBAL_WORK_SIZE)
+    CASE(CL_SUCCESS)
+    CASE(CL_DEVICE_NOT_FOUND) CASE(CL_DEVICE_NOT_AVAILABLE) CASE(
+        CL_COMPILER_NOT_AVAILABLE) CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE)
+        CASE(CL_OUT_OF_RESOURCES) CASE(CL_OUT_OF_HOST_MEMORY) CASE(
+            CL_BUILD_PROGRAM_FAILURE) CASE(CL_INVALID_VALUE)
+            CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT) CASE(
+                CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
+                CASE(CL_INVALID_BUFFER_SIZE) CASE(CL_INVALID_PROGRAM) CASE(
+                    CL_INVALID_PROGRAM_EXECUTABLE) CASE(CL_INVALID_KERNEL_NAME)
+                    CASE(CL_INVALID_KERNEL) CASE(CL_INVALID_ARG_INDEX)
+                        CASE(CL_INVALID_ARG_VALUE) CASE(CL_INVALID_ARG_SIZE)
+                            CASE(CL_INVALID_KERNEL_ARGS)
+                                CASE(CL_INVALID_WORK_DIMENSION) CASE(
+                                    CL_INVALID_WORK_GROUP_SIZE)
+                                    CASE(CL_INVALID_WORK_ITEM_SIZE) CASE(
+                                        CL_INVALID_GLOBAL_OFFSET)
+                                        CASE(CL_INVALID_EVENT_WAIT_LIST) CASE(
+                                            CL_INVALID_OPERATION)
+                                            CASE(CL_INVALID_BUILD_OPTIONS) CASE(
+                                                CL_INVALID_GLOBAL_WORK_SIZE)
 #undef CASE
-  default:
-    return "CL_UNKNOWN_ERROR";
+                                                default
+        : return "CL_UNKNOWN_ERROR";
   }
 }
 
@@ -127,8 +132,7 @@ static rt_code_t pick_device(rt_device_t *dev, const char *spec,
       break;
   }
   return rt_set_error(err, RT_ENO_DEVICE,
-                      "no OpenCL device matches '%s'; clinfo lists them",
-                      spec);
+                      "no OpenCL device matches '%s'; clinfo lists them", spec);
 }
 
 rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
@@ -276,8 +280,8 @@ rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
   if (want > dev->max_alloc)
     want = bytes;
   cl_int st;
-  dev->buf[id] = clCreateBuffer(dev->context, CL_MEM_READ_WRITE, want, NULL,
-                                &st);
+  dev->buf[id] =
+      clCreateBuffer(dev->context, CL_MEM_READ_WRITE, want, NULL, &st);
   if (st != CL_SUCCESS) {
     dev->buf[id] = NULL;
     return rt_cl_fail(err, "clCreateBuffer", st);

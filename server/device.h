@@ -27,49 +27,49 @@
 
 /* The resident buffers, by name. */
 #define RT_BUFFER_MAP(XX)                                                      \
-  XX(origins)     /* n x 3 floats in */                                        \
-  XX(directions)  /* n x 3 floats in */                                        \
-  XX(pts)         /* 5 x n floats: the 5D points, structure of arrays */       \
-  XX(face)        /* n bytes */                                                \
-  XX(partial)     /* per work-item bounds of classify */                       \
-  XX(counters)    /* per work-item counters of classify */                     \
-  XX(bounds)      /* 6 x 2 x 5 floats of root bounds */                        \
-  XX(totals)      /* the 9 reduced counters */                                 \
-  XX(bnd)         /* boundary table, 6 x 5 x 2^depth floats */                 \
-  XX(est_lo)      /* 30 doubles */                                             \
-  XX(est_scale)   /* 30 doubles */                                             \
-  XX(keys)        /* n keys, the sorted ones */                                \
-  XX(vals)        /* n ray indices, sorted with keys */                        \
-  XX(keys_alt)    /* ping-pong partners of keys and vals */                    \
+  XX(origins)    /* n x 3 floats in */                                         \
+  XX(directions) /* n x 3 floats in */                                         \
+  XX(pts)        /* 5 x n floats: the 5D points, structure of arrays */        \
+  XX(face)       /* n bytes */                                                 \
+  XX(partial)    /* per work-item bounds of classify */                        \
+  XX(counters)   /* per work-item counters of classify */                      \
+  XX(bounds)     /* 6 x 2 x 5 floats of root bounds */                         \
+  XX(totals)     /* the 9 reduced counters */                                  \
+  XX(bnd)        /* boundary table, 6 x 5 x 2^depth floats */                  \
+  XX(est_lo)     /* 30 doubles */                                              \
+  XX(est_scale)  /* 30 doubles */                                              \
+  XX(keys)       /* n keys, the sorted ones */                                 \
+  XX(vals)       /* n ray indices, sorted with keys */                         \
+  XX(keys_alt)   /* ping-pong partners of keys and vals */                     \
   XX(vals_alt)                                                                 \
   XX(block_begin) /* radix sort blocks */                                      \
   XX(block_end)                                                                \
-  XX(hist)        /* per block digit counts, then offsets */                   \
-  XX(seg_begin)   /* radix sort segments, or parents of a tree level */        \
+  XX(hist)      /* per block digit counts, then offsets */                     \
+  XX(seg_begin) /* radix sort segments, or parents of a tree level */          \
   XX(seg_count)                                                                \
   XX(seg_block_first)                                                          \
   XX(seg_block_count)                                                          \
-  XX(slot_first)  /* 32 child slots per parent */                              \
+  XX(slot_first) /* 32 child slots per parent */                               \
   XX(slot_count)                                                               \
-  XX(node_first)  /* node arrays, for node bounds */                           \
+  XX(node_first) /* node arrays, for node bounds */                            \
   XX(node_count)                                                               \
   XX(node_child_first)                                                         \
   XX(node_child_count)                                                         \
   XX(leaf_ids)                                                                 \
-  XX(box)         /* n_nodes x 2 x 5 floats of node bounds */
+  XX(box) /* n_nodes x 2 x 5 floats of node bounds */
 
 typedef enum {
 #define XX(name) RT_BUF_##name,
   RT_BUFFER_MAP(XX)
 #undef XX
-  RT_BUF_COUNT
+      RT_BUF_COUNT
 } rt_buffer_id_t;
 
 typedef enum {
 #define XX(name) RT_K_##name,
   RT_KERNEL_MAP(XX)
 #undef XX
-  RT_K_COUNT
+      RT_K_COUNT
 } rt_kernel_id_t;
 
 typedef struct {

@@ -10,9 +10,9 @@
 
 #include "rt_error.h"
 
-#define RT_ROOTS 6          /* faces -X, +X, -Y, +Y, -Z, +Z */
-#define RT_DIMS 5           /* ox, oy, oz, u, v */
-#define RT_MAX_DEPTH 11     /* 3 + 5 * 11 = 58 key bits */
+#define RT_ROOTS 6      /* faces -X, +X, -Y, +Y, -Z, +Z */
+#define RT_DIMS 5       /* ox, oy, oz, u, v */
+#define RT_MAX_DEPTH 11 /* 3 + 5 * 11 = 58 key bits */
 #define RT_MAX_LEAF_SIZE (1u << 31)
 #define RT_ENGINE_MAX_RAYS 0x7fffffffu /* indices stay below 2^31 */
 
@@ -60,12 +60,12 @@ typedef struct {
  * builder and owned by the tree: release all of them with rt_tree_free.
  * Arrays not asked for are NULL with their counts 0. */
 typedef struct {
-  uint32_t n_rays;   /* rays in the batch, valid or not */
-  uint32_t n_valid;  /* length of perm */
-  uint32_t *perm;    /* valid ray indices sorted by (key, index) */
-  uint32_t n_nodes;  /* nodes, breadth-first; 0 unless nodes were wanted */
-  uint32_t *first;   /* offset of the node's first ray in perm */
-  uint32_t *count;   /* rays in the node */
+  uint32_t n_rays;       /* rays in the batch, valid or not */
+  uint32_t n_valid;      /* length of perm */
+  uint32_t *perm;        /* valid ray indices sorted by (key, index) */
+  uint32_t n_nodes;      /* nodes, breadth-first; 0 unless nodes were wanted */
+  uint32_t *first;       /* offset of the node's first ray in perm */
+  uint32_t *count;       /* rays in the node */
   uint32_t *child_first; /* index of the first child, 0 for a leaf */
   uint8_t *child_count;  /* 0 .. 32 */
   uint8_t *level;        /* 0 .. max_depth */

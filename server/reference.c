@@ -43,10 +43,10 @@ static int node_push(node_list_t *l, uint32_t first, uint32_t count,
   if ((p = realloc(l->field, sizeof(*l->field) * cap)) == NULL)                \
     return -1;                                                                 \
   l->field = p;
-    GROW(first) GROW(count) GROW(child_first) GROW(child_count) GROW(level)
-    GROW(cell)
+    GROW(first)
+    GROW(count) GROW(child_first) GROW(child_count) GROW(level) GROW(cell)
 #undef GROW
-    l->cap = cap;
+        l->cap = cap;
   }
   l->first[l->n] = first;
   l->count[l->n] = count;
@@ -88,8 +88,8 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
   uint32_t *invalid = malloc(sizeof(uint32_t) * (n ? n : 1));
   node_list_t nodes = {0};
   if (!p || !face || !keyed || !bnd || !invalid) {
-    rc = rt_set_error(err, RT_EOUT_OF_MEMORY,
-                      "out of host memory for %u rays", n);
+    rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for %u rays",
+                      n);
     goto error;
   }
 
@@ -158,9 +158,8 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
       continue;
     uint32_t q[RT_DIMS];
     for (int k = 0; k < RT_DIMS; k++)
-      q[k] = rt_cell_index(p[i][k],
-                           bnd + ((size_t)face[i] * RT_DIMS + k) * cells,
-                           depth);
+      q[k] = rt_cell_index(
+          p[i][k], bnd + ((size_t)face[i] * RT_DIMS + k) * cells, depth);
     keyed[n_valid].key = rt_make_key(face[i], q, depth);
     keyed[n_valid].index = i;
     n_valid++;
@@ -229,11 +228,13 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
 
   /* 6. Node bounds (SPEC section 7), only when asked for. */
   if (opt->want & RT_WANT_NODE_BOUNDS) {
-    out->node_bounds = calloc((size_t)out->n_nodes * 2 * RT_DIMS, sizeof(float));
+    out->node_bounds =
+        calloc((size_t)out->n_nodes * 2 * RT_DIMS, sizeof(float));
     if (out->node_bounds == NULL)
       goto oom;
     for (uint32_t i = 0; i < out->n_nodes; i++) {
-      float *lo = out->node_bounds + (size_t)i * 2 * RT_DIMS, *hi = lo + RT_DIMS;
+      float *lo = out->node_bounds + (size_t)i * 2 * RT_DIMS,
+            *hi = lo + RT_DIMS;
       if (out->count[i] == 0)
         continue;
       for (int k = 0; k < RT_DIMS; k++)

@@ -22,7 +22,7 @@ typedef enum {
 #define XX(name, wire, msg) RT_E##name,
   RT_ERROR_MAP(XX)
 #undef XX
-  RT_E_COUNT
+      RT_E_COUNT
 } rt_code_t;
 
 /* An error a person will read: the code and a message that says what to

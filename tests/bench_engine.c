@@ -48,7 +48,7 @@
 
 #define MAX_SIZES 16
 #define MAX_REPS 101
-#define REF_FULL_REPS 3  /* reference reps below 4M rays */
+#define REF_FULL_REPS 3    /* reference reps below 4M rays */
 #define REF_BIG_N 4194304u /* from here on, one reference rep */
 #define ERR_REPS 5
 #define ERR_QUICK_REPS 2
@@ -82,7 +82,7 @@ typedef struct {
   double phase_ms[PH_COUNT]; /* medians, total last */
   double wall_ms;            /* median host wall time around rt_engine_build */
   double ns_per_ray;
-  int ref_reps;              /* 0: the reference was skipped */
+  int ref_reps; /* 0: the reference was skipped */
   double ref_ms;
   double speedup;
   const char *check; /* "reference", "determinism" */
@@ -312,8 +312,8 @@ static void coherence(const rt_tree_t *t, const rt_rays_t *rays,
     for (uint32_t j = 0; j < count; j++) {
       const float *d = rays->directions + 3 * (size_t)idx[j];
       const float *o = rays->origins + 3 * (size_t)idx[j];
-      double len = sqrt((double)d[0] * d[0] + (double)d[1] * d[1] +
-                        (double)d[2] * d[2]);
+      double len =
+          sqrt((double)d[0] * d[0] + (double)d[1] * d[1] + (double)d[2] * d[2]);
       for (int k = 0; k < 3; k++) {
         m[k] += d[k] / len;
         if (o[k] < omin[k])
@@ -367,8 +367,8 @@ static void coherence(const rt_tree_t *t, const rt_rays_t *rays,
 }
 
 static void error_run(rt_engine_t *e, const rt_rays_t *rays, int dist,
-                      uint32_t max_depth, uint32_t leaf_size,
-                      rt_uv_bounds_t uv, int reps, error_row_t *row) {
+                      uint32_t max_depth, uint32_t leaf_size, rt_uv_bounds_t uv,
+                      int reps, error_row_t *row) {
   memset(row, 0, sizeof(*row));
   row->n = rays->n;
   row->dist = dist;
@@ -523,8 +523,8 @@ static const char *const error_note =
     "over x, y, z of the leaf's origin extent over its root's (axes where "
     "the root's extent is 0 skipped).";
 
-static void write_md(FILE *f, const char *header, const speed_row_t *sp,
-                     int ns, const error_row_t *er, int ne, double ratio,
+static void write_md(FILE *f, const char *header, const speed_row_t *sp, int ns,
+                     const error_row_t *er, int ne, double ratio,
                      double min_speedup) {
   fprintf(f, "# Engine benchmark\n\n%s\n\n## Speed\n\n", header);
   fprintf(f, "Default options (leaf_size 64, max_depth 11, tight, reject, "
@@ -583,8 +583,8 @@ int main(int argc, char **argv) {
       out = v, i++;
     else if (!strcmp(a, "--sizes") && v) {
       if ((n_sizes = parse_sizes(v, sizes)) <= 0)
-        die("bad --sizes '%s': give up to %d sizes 1..%u, comma-separated",
-            v, MAX_SIZES, RT_ENGINE_MAX_RAYS);
+        die("bad --sizes '%s': give up to %d sizes 1..%u, comma-separated", v,
+            MAX_SIZES, RT_ENGINE_MAX_RAYS);
       i++;
     } else if (!strcmp(a, "--dists") && v) {
       if ((n_dists = parse_dists(v, dists)) <= 0)
@@ -688,8 +688,7 @@ int main(int argc, char **argv) {
         uni_1m = sp[k].ns_per_ray;
       if (sp[k].dist == RT_DIST_UNIFORM && sp[k].n == 4194304)
         uni_4m = sp[k].ns_per_ray;
-      if (sp[k].ref_reps &&
-          (isnan(min_speedup) || sp[k].speedup < min_speedup))
+      if (sp[k].ref_reps && (isnan(min_speedup) || sp[k].speedup < min_speedup))
         min_speedup = sp[k].speedup;
       fprintf(stderr, "bench_engine: speed %zu %s: device %.2f ms", sp[k].n,
               rt_dist_name(sp[k].dist), sp[k].phase_ms[PH_total]);

@@ -146,15 +146,17 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
              (unsigned)b->field);                                              \
     return 1;                                                                  \
   }
-  DIFF_COUNT(n_rays) DIFF_COUNT(n_valid) DIFF_COUNT(n_nodes)
-  DIFF_COUNT(n_leaves) DIFF_COUNT(n_invalid) DIFF_COUNT(depth)
+  DIFF_COUNT(n_rays)
+  DIFF_COUNT(n_valid)
+  DIFF_COUNT(n_nodes) DIFF_COUNT(n_leaves) DIFF_COUNT(n_invalid)
+      DIFF_COUNT(depth)
 #undef DIFF_COUNT
-  if (memcmp(a->root_bounds, b->root_bounds, sizeof(a->root_bounds))) {
+          if (memcmp(a->root_bounds, b->root_bounds, sizeof(a->root_bounds))) {
     const float *x = &a->root_bounds[0][0][0], *y = &b->root_bounds[0][0][0];
     for (int i = 0; i < RT_ROOTS * 2 * RT_DIMS; i++)
       if (memcmp(&x[i], &y[i], sizeof(float))) {
-        snprintf(msg, len, "root_bounds[%d][%d][%d] differs: %a vs %a",
-                 i / 10, i / 5 % 2, i % 5, x[i], y[i]);
+        snprintf(msg, len, "root_bounds[%d][%d][%d] differs: %a vs %a", i / 10,
+                 i / 5 % 2, i % 5, x[i], y[i]);
         return 1;
       }
   }
@@ -170,4 +172,14 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
   DIFF_ARRAY(invalid, a->n_invalid);
   msg[0] = '\0';
   return 0;
+}
+
+rt_engine_t *rt_test_engine_open(void) {
+  rt_error_t err;
+  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
+  rt_engine_t *e = rt_engine_open(&cfg, &err);
+  if (e == NULL)
+    fprintf(stderr, "cannot open the engine: %s: %s\n", rt_code_name(err.code),
+            err.msg);
+  return e;
 }

@@ -47,7 +47,10 @@ float rt_rng_float(uint64_t *state);
 
 /* 0 when a and b are the same tree byte for byte (timings aside); else
  * non-zero with a description of the first difference in msg. */
-int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
-                 size_t len);
+int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg, size_t len);
+
+/* Opens the engine on $RAYTREE_DEVICE (default: first GPU, else first
+ * device) for a test, or prints why not and returns NULL. */
+rt_engine_t *rt_test_engine_open(void);
 
 #endif

@@ -26,7 +26,7 @@ static big_t big_from_float(float x) {
   if (x == 0)
     return b;
   int e;
-  float m = frexpf(fabsf(x), &e); /* |x| = m * 2^e, m in [0.5, 1) */
+  float m = frexpf(fabsf(x), &e);          /* |x| = m * 2^e, m in [0.5, 1) */
   uint64_t mant = (uint64_t)ldexpf(m, 24); /* 24-bit integer */
   int shift = e - 24 + 149;                /* |x| * 2^149 = mant << shift */
   while (shift < 0) {                      /* only for denormals: exact */
@@ -92,8 +92,8 @@ static int exact_at_least(float x, float lo, float hi, unsigned depth,
                           uint32_t j) {
   big_t left = big_mul(big_add(big_from_float(x), big_neg(big_from_float(lo))),
                        1u << depth);
-  big_t right = big_mul(big_add(big_from_float(hi), big_neg(big_from_float(lo))),
-                        j);
+  big_t right =
+      big_mul(big_add(big_from_float(hi), big_neg(big_from_float(lo))), j);
   return big_sign(big_add(left, big_neg(right))) >= 0;
 }
 
@@ -114,8 +114,8 @@ static void check_boundaries(float lo, float hi, unsigned depth) {
     /* b_j is the smallest float meeting the predicate. */
     if (!exact_at_least(b[j], lo, hi, depth, j) ||
         exact_at_least(nextafterf(b[j], -INFINITY), lo, hi, depth, j))
-      fail_msg("boundary %u of [%a, %a] at depth %u is %a, not RU(B_j)", j,
-               lo, hi, depth, b[j]);
+      fail_msg("boundary %u of [%a, %a] at depth %u is %a, not RU(B_j)", j, lo,
+               hi, depth, b[j]);
   }
   /* q by binary search equals the exact q at every boundary, one ulp
    * either side, and the ends. */
@@ -200,13 +200,13 @@ static void test_classify_faces_and_ties(void **state) {
     unsigned face;
     float u, v;
   } cases[] = {
-      {{1, 0, 0}, 1, 0, 0},       {{-1, 0, 0}, 0, 0, 0},
-      {{0, 2, 0}, 3, 0, 0},       {{0, -2, 1}, 2, 0.5f, 0},
-      {{0, 0, 3}, 5, 0, 0},       {{1, 2, -4}, 4, 0.25f, 0.5f},
-      {{1, 1, 0}, 1, 1, 0},       /* x-y edge: x wins */
-      {{0, -1, 1}, 2, 1, 0},      /* y-z edge: y wins */
-      {{-1, 1, -1}, 0, 1, -1},    /* corner: x wins */
-      {{-0.0f, 0, 5}, 5, 0, 0},   /* signed zero becomes +0 */
+      {{1, 0, 0}, 1, 0, 0},     {{-1, 0, 0}, 0, 0, 0},
+      {{0, 2, 0}, 3, 0, 0},     {{0, -2, 1}, 2, 0.5f, 0},
+      {{0, 0, 3}, 5, 0, 0},     {{1, 2, -4}, 4, 0.25f, 0.5f},
+      {{1, 1, 0}, 1, 1, 0},     /* x-y edge: x wins */
+      {{0, -1, 1}, 2, 1, 0},    /* y-z edge: y wins */
+      {{-1, 1, -1}, 0, 1, -1},  /* corner: x wins */
+      {{-0.0f, 0, 5}, 5, 0, 0}, /* signed zero becomes +0 */
   };
   for (size_t i = 0; i < sizeof(cases) / sizeof(*cases); i++) {
     assert_int_equal(rt_classify_ray(o, cases[i].d, p, &f), RT_RAY_VALID);

@@ -19,14 +19,7 @@ static rt_engine_t *engine;
 
 static int open_engine(void **state) {
   (void)state;
-  rt_error_t err;
-  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
-  engine = rt_engine_open(&cfg, &err);
-  if (engine == NULL) {
-    fprintf(stderr, "cannot open the engine: %s\n", err.msg);
-    return -1;
-  }
-  return 0;
+  return (engine = rt_test_engine_open()) != NULL ? 0 : -1;
 }
 
 static int close_engine(void **state) {
@@ -84,8 +77,11 @@ static void set_ray(rt_rays_t *r, size_t i, float ox, float oy, float oz,
  * either side, between rays that pin the bounds. */
 static void test_points_on_boundaries(void **state) {
   (void)state;
-  const float bounds[][2] = {{0, 1}, {-3, 7}, {-FLT_MAX, FLT_MAX},
-                             {1e30f, 1.0000001e30f}, {-1e-40f, 3e-41f}};
+  const float bounds[][2] = {{0, 1},
+                             {-3, 7},
+                             {-FLT_MAX, FLT_MAX},
+                             {1e30f, 1.0000001e30f},
+                             {-1e-40f, 3e-41f}};
   for (size_t c = 0; c < sizeof(bounds) / sizeof(*bounds); c++) {
     float lo = bounds[c][0], hi = bounds[c][1];
     rt_rays_t r;
@@ -146,8 +142,8 @@ static void test_extreme_values(void **state) {
               FLT_MAX, t * FLT_MAX, -w * FLT_MAX);
       break;
     case 1: /* a huge offset, a few ulps of extent */
-      set_ray(&r, i, 3e37f + (float)(i % 7) * 4e30f, -1e20f, 1e-30f, t,
-              1.0f, w);
+      set_ray(&r, i, 3e37f + (float)(i % 7) * 4e30f, -1e20f, 1e-30f, t, 1.0f,
+              w);
       break;
     case 2: /* denormal directions */
       set_ray(&r, i, t, w, 0, 1e-45f * (float)(1 + i % 5), t * 1e-44f,

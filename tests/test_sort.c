@@ -16,14 +16,7 @@ static rt_engine_t *engine;
 
 static int open_engine(void **state) {
   (void)state;
-  rt_error_t err;
-  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
-  engine = rt_engine_open(&cfg, &err);
-  if (engine == NULL) {
-    fprintf(stderr, "cannot open the engine: %s\n", err.msg);
-    return -1;
-  }
-  return 0;
+  return (engine = rt_test_engine_open()) != NULL ? 0 : -1;
 }
 
 static int close_engine(void **state) {
@@ -72,8 +65,8 @@ static void check_sort(size_t n, unsigned distinct_bits, unsigned lo,
   oracle_sort(k2, v2, n, lo, hi);
   for (size_t i = 0; i < n; i++)
     if (k[i] != k2[i] || v[i] != v2[i])
-      fail_msg("n=%zu bits [%u,%u): pair %zu is (%llx, %u), want (%llx, %u)",
-               n, lo, hi, i, (unsigned long long)k[i], v[i],
+      fail_msg("n=%zu bits [%u,%u): pair %zu is (%llx, %u), want (%llx, %u)", n,
+               lo, hi, i, (unsigned long long)k[i], v[i],
                (unsigned long long)k2[i], v2[i]);
   free(k), free(k2), free(v), free(v2);
 }
