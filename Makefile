@@ -14,7 +14,7 @@ DEBUG   ?= -g
 # Exactness: no FMA contraction on the host either (docs/ALGORITHM.md).
 EXACT   := -ffp-contract=off -fno-fast-math
 CFLAGS_ALL = -std=c11 -D_GNU_SOURCE $(WARN) $(OPT) $(DEBUG) $(EXACT) \
-	-Iserver -Itests -MMD -MP $(CFLAGS)
+	-Iserver -Itests -Iclient -I$(BUILD)/proto -MMD -MP $(CFLAGS)
 LDLIBS  := -lOpenCL -lm -lpthread
 
 export POCL_CACHE_DIR ?= $(abspath $(BUILD))/pocl-cache
@@ -25,13 +25,16 @@ ENGINE_SRC := server/rt_error.c server/contract.c server/reference.c \
 KERNELS := kernels/common.cl kernels/classify.cl kernels/bounds.cl \
 	kernels/keys.cl kernels/sort.cl kernels/tree.cl kernels/node_bounds.cl
 ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
+SERVER_SRC := server/frame.c server/proto_io.c server/stats.c server/queue.c \
+	server/conn.c server/loop.c
+SERVER_OBJ := $(SERVER_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
 TEST_LIB_OBJ := $(BUILD)/tests/rays.o
-TESTS := test_contract test_reference test_engine test_sort
+TESTS := test_contract test_reference test_engine test_sort test_daemon
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
-TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine
+TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/raytreed
 
 .PHONY: all deps run test check asan asan-build bench clean
-all: $(BUILD)/libraytree_engine.a $(TEST_BIN) $(TOOLS)
+all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
 	@sh scripts/install-deps.sh
@@ -39,6 +42,32 @@ deps:
 $(BUILD)/%.o: %.c
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS_ALL) -c $< -o $@
+
+# Generated protobuf-c sources are build outputs, never edited.
+$(BUILD)/proto/%.pb-c.c $(BUILD)/proto/%.pb-c.h: proto/%.proto
+	@mkdir -p $(BUILD)/proto
+	protoc-c --proto_path=proto --c_out=$(BUILD)/proto $<
+
+$(BUILD)/proto/raytree.pb-c.o: $(BUILD)/proto/raytree.pb-c.c
+	$(CC) $(CFLAGS_ALL) -Wno-unused-parameter -c $< -o $@
+
+# Everything that includes the generated header waits for it.
+$(SERVER_OBJ) $(BUILD)/server/main.o: | $(BUILD)/proto/raytree.pb-c.h
+
+# The C client: no OpenCL, no libuv; renderers link it with -lprotobuf-c.
+CLIENT_OBJ := $(BUILD)/client/raytree_client.o $(BUILD)/server/frame.o \
+	$(BUILD)/server/rt_error.o $(BUILD)/server/contract.o \
+	$(BUILD)/proto/raytree.pb-c.o
+$(BUILD)/client/raytree_client.o: | $(BUILD)/proto/raytree.pb-c.h
+
+$(BUILD)/libraytree_client.a: $(CLIENT_OBJ)
+	$(AR) rcs $@ $^
+
+$(BUILD)/libraytree_server.a: $(SERVER_OBJ)
+	$(AR) rcs $@ $^
+
+$(BUILD)/raytreed: $(BUILD)/server/main.o $(BUILD)/libraytree_server.a $(BUILD)/libraytree_engine.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -luv -lprotobuf-c $(LDLIBS)
 
 $(BUILD)/kernels_embedded.c: $(KERNELS) scripts/embed_kernels.sh
 	@mkdir -p $(dir $@)
@@ -52,6 +81,14 @@ $(BUILD)/libraytree_engine.a: $(ENGINE_OBJ)
 
 $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ -lcmocka $(LDLIBS)
+
+# The integration test drives the daemon beside it with the C client.
+$(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/test_daemon: $(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o \
+		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
+		| $(BUILD)/raytreed
+	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed,$^) -o $@ -lcmocka \
+		-lprotobuf-c $(LDLIBS)
 
 $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)

@@ -332,10 +332,10 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
     return -1;                                                                 \
   l->field = p;
     GROW(first)
-    GROW(count) GROW(child_first) GROW(child_count) GROW(level) GROW(sorted_to)
-        GROW(cell)
+    GROW(count)
+    GROW(child_first) GROW(child_count) GROW(level) GROW(sorted_to) GROW(cell)
 #undef GROW
-            l->cap = cap;
+        l->cap = cap;
   }
   uint32_t i = l->n++;
   l->first[i] = first;

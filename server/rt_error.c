@@ -2,6 +2,7 @@
 
 #include <stdarg.h>
 #include <stdio.h>
+#include <string.h>
 
 const char *rt_code_name(rt_code_t code) {
   switch (code) {
@@ -13,6 +14,15 @@ const char *rt_code_name(rt_code_t code) {
   default:
     return "UNKNOWN";
   }
+}
+
+rt_code_t rt_code_from_name(const char *name) {
+#define XX(code, wire, msg)                                                    \
+  if (!strcmp(name, wire))                                                     \
+    return RT_E##code;
+  RT_ERROR_MAP(XX)
+#undef XX
+  return RT_E_COUNT;
 }
 
 rt_code_t rt_set_error(rt_error_t *err, rt_code_t code, const char *fmt, ...) {

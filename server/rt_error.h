@@ -16,7 +16,8 @@
   XX(NO_DEVICE, "NO_DEVICE", "no usable OpenCL device")                        \
   XX(OUT_OF_MEMORY, "OUT_OF_MEMORY", "host memory is exhausted")               \
   XX(SHUTTING_DOWN, "SHUTTING_DOWN", "the daemon is shutting down")            \
-  XX(IO, "IO", "a file could not be read")
+  XX(IO, "IO", "a file could not be read")                                     \
+  XX(PROTOCOL, "PROTOCOL", "the frame or message is malformed")
 
 typedef enum {
 #define XX(name, wire, msg) RT_E##name,
@@ -34,6 +35,9 @@ typedef struct {
 
 /* The wire name of a code ("INVALID_RAY"); a static string. */
 const char *rt_code_name(rt_code_t code);
+
+/* The code of a wire name ("BUSY"), or RT_E_COUNT when unknown. */
+rt_code_t rt_code_from_name(const char *name);
 
 /* Fills err (which may be NULL) with code and a printf-style message and
  * returns code, so callers can write `return rt_set_error(err, ...)`. */

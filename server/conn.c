@@ -1,0 +1,548 @@
+/* Connections: reading frames straight into their final buffers, answering
+ * in request order, backpressure and timeouts (docs/PROTOCOL.md). Handlers
+ * never free a connection: they close it, and memory goes when the close
+ * callback has run and no answer slot refers to it any more. */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "server.h"
+
+/* Largest meta message accepted; the data section has its own limit. */
+#define RT_MAX_META_BYTES (1u << 20)
+#define RT_CONN_CLOSED 8u /* the close callback ran */
+
+static void conn_close(rt_conn_t *c);
+static void conn_flush(rt_conn_t *c);
+
+static void count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
+  s->stats.counter[id] += n;
+}
+
+static void conn_free_if_done(rt_conn_t *c) {
+  if ((c->flags & RT_CONN_CLOSED) && c->refs == 0) {
+    rt_server_t *s = c->server;
+    free(c->frame);
+    free(c);
+    s->live_conns--;
+    rt_server_maybe_finish(s);
+  }
+}
+
+/* Releases an answer slot that is no longer in the connection's queue. */
+static void slot_free(rt_pending_t *p) {
+  rt_conn_t *c = p->conn;
+  rt_encoded_free(&p->enc);
+  rt_tree_free(&p->job.tree);
+  free(p->frame);
+  free(p);
+  c->refs--;
+  conn_free_if_done(c);
+}
+
+static void slot_unlink(rt_conn_t *c, rt_pending_t *p) {
+  rt_pending_t **at = &c->head, *prev = NULL;
+  while (*at && *at != p) {
+    prev = *at;
+    at = &(*at)->next;
+  }
+  if (*at == NULL)
+    return;
+  *at = p->next;
+  if (c->tail == p)
+    c->tail = prev;
+  c->n_pending--;
+}
+
+static rt_pending_t *slot_new(rt_conn_t *c, uint32_t request_id) {
+  rt_pending_t *p = calloc(1, sizeof(*p));
+  if (p == NULL)
+    return NULL;
+  p->conn = c;
+  p->request_id = request_id;
+  p->received_ns = uv_hrtime();
+  p->job.owner = p;
+  c->refs++;
+  if (c->tail)
+    c->tail->next = p;
+  else
+    c->head = p;
+  c->tail = p;
+  c->n_pending++;
+  return p;
+}
+
+/* Makes p an Error answer and counts it under its code. */
+static void slot_error(rt_pending_t *p, rt_code_t code, const char *msg) {
+  rt_server_t *s = p->conn->server;
+  count(s, RT_STAT_errors, 1);
+  switch (code) {
+  case RT_EINVALID_RAY:
+    count(s, RT_STAT_error_invalid_ray, 1);
+    break;
+  case RT_EINVALID_ARGUMENT:
+    count(s, RT_STAT_error_invalid_argument, 1);
+    break;
+  case RT_ETOO_LARGE:
+    count(s, RT_STAT_error_too_large, 1);
+    break;
+  case RT_EBUSY:
+    count(s, RT_STAT_error_busy, 1);
+    break;
+  case RT_EDEVICE_ERROR:
+  case RT_ENO_DEVICE:
+  case RT_EOUT_OF_MEMORY:
+    count(s, RT_STAT_error_device, 1);
+    break;
+  case RT_EPROTOCOL:
+    count(s, RT_STAT_error_protocol, 1);
+    break;
+  case RT_ESHUTTING_DOWN:
+    count(s, RT_STAT_error_shutting_down, 1);
+    break;
+  default:
+    break;
+  }
+  rt_encoded_free(&p->enc);
+  if (rt_proto_encode_error(code, msg, p->request_id, &p->enc) != RT_EOK)
+    p->enc.head = NULL;
+  p->ready = 1;
+}
+
+/* Answers with an error and closes after it: the framing is lost. */
+static void conn_refuse(rt_conn_t *c, rt_code_t code, const char *msg,
+                        rt_stat_id_t why) {
+  count(c->server, why, 1);
+  rt_pending_t *p = slot_new(c, c->fh.request_id);
+  if (p != NULL)
+    slot_error(p, code, msg);
+  c->flags |= RT_CONN_FAREWELL;
+  uv_read_stop(&c->h.stream);
+  conn_flush(c);
+}
+
+static int over_marks(const rt_conn_t *c) {
+  const rt_config_t *cfg = &c->server->cfg;
+  return c->n_pending >= cfg->max_inflight ||
+         c->h.stream.write_queue_size >= cfg->max_queued_out;
+}
+
+static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
+static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf);
+
+static void conn_resume_if_below(rt_conn_t *c) {
+  if (!(c->flags & RT_CONN_PAUSED) || (c->flags & RT_CONN_CLOSING) ||
+      (c->flags & RT_CONN_FAREWELL) || c->server->stopping || over_marks(c))
+    return;
+  c->flags &= ~RT_CONN_PAUSED;
+  uv_read_start(&c->h.stream, on_alloc, on_read);
+}
+
+/* Closes a connection whose goodbye is complete: no answers left to send. */
+static void conn_close_if_farewell_done(rt_conn_t *c) {
+  if ((c->flags & RT_CONN_FAREWELL) && c->head == NULL &&
+      c->h.stream.write_queue_size == 0 && c->refs == 0)
+    conn_close(c);
+}
+
+static void on_write(uv_write_t *req, int status) {
+  rt_pending_t *p = req->data;
+  rt_conn_t *c = p->conn;
+  c->last_activity_ns = uv_hrtime();
+  c->stalled_since_ns = c->h.stream.write_queue_size ? c->last_activity_ns : 0;
+  /* slot_free frees c too when c is closed and this was its last slot. */
+  int closed = (c->flags & RT_CONN_CLOSED) != 0;
+  slot_free(p);
+  if (closed)
+    return;
+  if (status < 0 && status != UV_ECANCELED) {
+    conn_close(c);
+    return;
+  }
+  conn_resume_if_below(c);
+  conn_close_if_farewell_done(c);
+}
+
+/* Writes every ready answer at the head of the queue, in order. */
+static void conn_flush(rt_conn_t *c) {
+  rt_server_t *s = c->server;
+  while (c->head && c->head->ready && !(c->flags & RT_CONN_CLOSING)) {
+    rt_pending_t *p = c->head;
+    c->head = p->next;
+    if (c->head == NULL)
+      c->tail = NULL;
+    c->n_pending--;
+    if (p->enc.head == NULL) { /* could not even encode an error */
+      slot_free(p);
+      conn_close(c);
+      return;
+    }
+    uv_buf_t bufs[RT_MAX_PARTS + 1];
+    bufs[0] = uv_buf_init((char *)p->enc.head, (unsigned)p->enc.head_len);
+    uint64_t bytes = p->enc.head_len;
+    for (int i = 0; i < p->enc.n_parts; i++) {
+      bufs[i + 1] = uv_buf_init((char *)p->enc.part[i].base,
+                                (unsigned)p->enc.part[i].len);
+      bytes += p->enc.part[i].len;
+    }
+    p->write.data = p;
+    if (c->h.stream.write_queue_size == 0)
+      c->stalled_since_ns = uv_hrtime();
+    int r = uv_write(&p->write, &c->h.stream, bufs,
+                     (unsigned)p->enc.n_parts + 1, on_write);
+    if (r < 0) {
+      slot_free(p);
+      conn_close(c);
+      return;
+    }
+    count(s, RT_STAT_bytes_out, bytes);
+    rt_stats_latency(&s->stats, (double)(uv_hrtime() - p->received_ns) / 1e6);
+  }
+  conn_close_if_farewell_done(c);
+}
+
+/* A whole frame is in c->frame: turn it into an answer slot. */
+static void frame_complete(rt_conn_t *c) {
+  rt_server_t *s = c->server;
+  rt_frame_header_t *h = &c->fh;
+  count(s, RT_STAT_requests, 1);
+  rt_pending_t *p = slot_new(c, h->request_id);
+  uint8_t *frame = c->frame;
+  c->frame = NULL;
+  c->hdr_got = 0;
+  c->stalled_since_ns = 0;
+  if (p == NULL) {
+    free(frame);
+    conn_close(c);
+    return;
+  }
+  p->frame = frame;
+  rt_error_t err = {0};
+  switch (h->type) {
+  case RT_MSG_BUILD_REQUEST: {
+    rt_proto_limits_t limits = {s->cfg.max_rays};
+    uint32_t n = 0;
+    rt_code_t rc = rt_proto_decode_build(frame, h->meta_len, h->data_len,
+                                         &limits, &p->job.opt, &n, &err);
+    if (rc == RT_ETOO_LARGE)
+      count(s, RT_STAT_limit_rays, 1);
+    if (rc == RT_EOK && s->stopping)
+      rc = rt_set_error(&err, RT_ESHUTTING_DOWN,
+                        "the daemon is shutting down: send the request to "
+                        "another daemon or retry when it is back");
+    if (rc != RT_EOK) {
+      slot_error(p, rc, err.msg);
+      break;
+    }
+    const float *rays = (const float *)(frame + c->data_off);
+    p->job.batch.origins = rays;
+    p->job.batch.directions = rays + 3 * (size_t)n;
+    p->job.batch.n = n;
+    if (rt_queue_push(&s->queue, &p->job) < 0) {
+      count(s, RT_STAT_limit_queue, 1);
+      char msg[160];
+      snprintf(msg, sizeof(msg),
+               "the device queue is full (%u builds waiting, --queue-depth): "
+               "retry later or send to another daemon",
+               s->cfg.queue_depth);
+      slot_error(p, RT_EBUSY, msg);
+    }
+    break;
+  }
+  case RT_MSG_PING:
+    if (rt_proto_encode_pong(frame, h->meta_len, h->request_id, &p->enc) !=
+        RT_EOK)
+      p->enc.head = NULL;
+    p->ready = 1;
+    break;
+  case RT_MSG_INFO_REQUEST: {
+    rt_proto_info_t info = {rt_engine_device_name(s->engine),
+                            rt_engine_device_is_gpu(s->engine),
+                            s->cfg.max_rays,
+                            s->cfg.max_frame_bytes,
+                            s->cfg.max_connections,
+                            s->cfg.queue_depth,
+                            s->cfg.idle_timeout_s,
+                            s->cfg.slow_timeout_s};
+    if (rt_proto_encode_info(&info, h->request_id, &p->enc) != RT_EOK)
+      p->enc.head = NULL;
+    p->ready = 1;
+    break;
+  }
+  case RT_MSG_STATS_REQUEST: {
+    double up = (double)uv_hrtime() / 1e9 - s->stats.started;
+    if (rt_proto_encode_stats(&s->stats, rt_queue_depth(&s->queue), s->n_conns,
+                              up, h->request_id, &p->enc) != RT_EOK)
+      p->enc.head = NULL;
+    p->ready = 1;
+    break;
+  }
+  default: {
+    char msg[160];
+    snprintf(msg, sizeof(msg),
+             "frame type %u (%s) is not a request: send BUILD_REQUEST (1), "
+             "INFO_REQUEST (4), STATS_REQUEST (6) or PING (8)",
+             h->type, rt_msg_type_name(h->type));
+    slot_error(p, RT_EPROTOCOL, msg);
+  }
+  }
+  if (p->ready) { /* nothing refers to the request bytes any more */
+    free(p->frame);
+    p->frame = NULL;
+  }
+  if (over_marks(c) && !(c->flags & RT_CONN_PAUSED)) {
+    c->flags |= RT_CONN_PAUSED;
+    count(s, RT_STAT_read_paused, 1);
+    uv_read_stop(&c->h.stream);
+  }
+  conn_flush(c);
+}
+
+/* The header is whole: check it before allocating anything for the body. */
+static void header_complete(rt_conn_t *c) {
+  rt_server_t *s = c->server;
+  rt_error_t err = {0};
+  c->fh.request_id = 0; /* an unreadable header has no request id */
+  if (rt_frame_header_read(c->hdr, &c->fh, &err) != RT_EOK) {
+    conn_refuse(c, RT_EPROTOCOL, err.msg, RT_STAT_closed_protocol);
+    return;
+  }
+  uint64_t body = (uint64_t)c->fh.meta_len + c->fh.data_len;
+  if (c->fh.data_len > UINT64_MAX - c->fh.meta_len ||
+      body > s->cfg.max_frame_bytes) {
+    char msg[200];
+    snprintf(msg, sizeof(msg),
+             "a frame of %llu bytes is over this daemon's limit of %llu "
+             "(--max-frame-bytes): send fewer rays per request",
+             (unsigned long long)(body < c->fh.data_len ? UINT64_MAX : body),
+             (unsigned long long)s->cfg.max_frame_bytes);
+    conn_refuse(c, RT_ETOO_LARGE, msg, RT_STAT_limit_frame_bytes);
+    return;
+  }
+  if (c->fh.meta_len > RT_MAX_META_BYTES) {
+    char msg[160];
+    snprintf(msg, sizeof(msg),
+             "a meta message of %u bytes is over the limit of %u: bulk "
+             "arrays go in the data section",
+             c->fh.meta_len, RT_MAX_META_BYTES);
+    conn_refuse(c, RT_EPROTOCOL, msg, RT_STAT_closed_protocol);
+    return;
+  }
+  /* The data starts 64-byte aligned, for the device to read in place. */
+  c->data_off = (c->fh.meta_len + 63u) & ~(size_t)63u;
+  c->body_len = body;
+  c->body_got = 0;
+  c->frame = malloc(c->data_off + c->fh.data_len + 1);
+  if (c->frame == NULL) {
+    conn_refuse(c, RT_EOUT_OF_MEMORY, "out of memory for the frame",
+                RT_STAT_closed_protocol);
+    return;
+  }
+  if (body == 0)
+    frame_complete(c);
+}
+
+static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf) {
+  (void)suggested;
+  rt_conn_t *c = h->data;
+  if (c->hdr_got < RT_FRAME_HEADER_SIZE || c->frame == NULL) {
+    *buf = uv_buf_init((char *)c->hdr + c->hdr_got,
+                       (unsigned)(RT_FRAME_HEADER_SIZE - c->hdr_got));
+    return;
+  }
+  /* Read the body straight into place: meta first, then the data. */
+  uint64_t at = c->body_got, left;
+  char *dst;
+  if (at < c->fh.meta_len) {
+    dst = (char *)c->frame + at;
+    left = c->fh.meta_len - at;
+  } else {
+    dst = (char *)c->frame + c->data_off + (at - c->fh.meta_len);
+    left = c->body_len - at;
+  }
+  if (left > (1u << 30))
+    left = 1u << 30;
+  *buf = uv_buf_init(dst, (unsigned)left);
+}
+
+static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
+  (void)buf;
+  rt_conn_t *c = st->data;
+  if (nread == 0)
+    return;
+  if (nread < 0) {
+    /* The client is done sending. Answer what it asked, then close. */
+    uv_read_stop(st);
+    free(c->frame);
+    c->frame = NULL;
+    c->hdr_got = 0;
+    c->flags |= RT_CONN_FAREWELL;
+    if (c->head == NULL && c->refs == 0)
+      conn_close(c);
+    return;
+  }
+  uint64_t now = uv_hrtime();
+  count(c->server, RT_STAT_bytes_in, (uint64_t)nread);
+  c->last_activity_ns = now;
+  c->stalled_since_ns = now;
+  if (c->hdr_got < RT_FRAME_HEADER_SIZE) {
+    c->hdr_got += (size_t)nread;
+    if (c->hdr_got == RT_FRAME_HEADER_SIZE)
+      header_complete(c);
+    return;
+  }
+  c->body_got += (uint64_t)nread;
+  if (c->body_got == c->body_len)
+    frame_complete(c);
+}
+
+static void on_close(uv_handle_t *h) {
+  rt_conn_t *c = h->data;
+  rt_server_t *s = c->server;
+  c->flags |= RT_CONN_CLOSED;
+  if (c->prev)
+    c->prev->next = c->next;
+  else
+    s->conns = c->next;
+  if (c->next)
+    c->next->prev = c->prev;
+  s->n_conns--;
+  count(s, RT_STAT_connections_closed, 1);
+  /* Answers still queued go with the connection; builds on the device
+   * finish and are dropped in rt_conn_job_done. */
+  rt_pending_t *p = c->head, *keep = NULL, *keep_tail = NULL;
+  c->head = c->tail = NULL;
+  c->refs++; /* hold c while freeing slots */
+  while (p) {
+    rt_pending_t *next = p->next;
+    p->next = NULL;
+    if (p->ready) {
+      c->n_pending--;
+      slot_free(p);
+    } else {
+      if (keep_tail)
+        keep_tail->next = p;
+      else
+        keep = p;
+      keep_tail = p;
+    }
+    p = next;
+  }
+  c->head = keep;
+  c->tail = keep_tail;
+  c->refs--;
+  conn_free_if_done(c);
+}
+
+static void conn_close(rt_conn_t *c) {
+  if (c->flags & RT_CONN_CLOSING)
+    return;
+  c->flags |= RT_CONN_CLOSING;
+  uv_read_stop(&c->h.stream);
+  uv_close(&c->h.handle, on_close);
+}
+
+void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
+  rt_conn_t *c = calloc(1, sizeof(*c));
+  if (c == NULL)
+    return;
+  c->server = s;
+  int r = listener == (uv_stream_t *)&s->unix_listener
+              ? uv_pipe_init(s->loop, &c->h.pipe, 0)
+              : uv_tcp_init(s->loop, &c->h.tcp);
+  if (r < 0) {
+    free(c);
+    return;
+  }
+  c->h.handle.data = c;
+  c->next = s->conns;
+  if (s->conns)
+    s->conns->prev = c;
+  s->conns = c;
+  s->n_conns++;
+  s->live_conns++;
+  c->last_activity_ns = uv_hrtime();
+  if (uv_accept(listener, &c->h.stream) < 0) {
+    conn_close(c);
+    return;
+  }
+  count(s, RT_STAT_connections_accepted, 1);
+  if (listener != (uv_stream_t *)&s->unix_listener)
+    uv_tcp_nodelay(&c->h.tcp, 1);
+  if (s->n_conns > s->cfg.max_connections) {
+    char msg[160];
+    snprintf(msg, sizeof(msg),
+             "too many connections (%u, --max-connections): close idle ones "
+             "or retry later",
+             s->cfg.max_connections);
+    conn_refuse(c, RT_EBUSY, msg, RT_STAT_limit_connections);
+    return;
+  }
+  uv_read_start(&c->h.stream, on_alloc, on_read);
+}
+
+void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
+  (void)q;
+  rt_pending_t *p = job->owner;
+  rt_conn_t *c = p->conn;
+  rt_server_t *s = c->server;
+  free(p->frame); /* the rays are no longer needed */
+  p->frame = NULL;
+  if (c->flags & RT_CONN_CLOSING) {
+    count(s, RT_STAT_clients_gone, 1);
+    slot_unlink(c, p);
+    slot_free(p);
+    return;
+  }
+  if (job->rc == RT_EOK) {
+    double server_s = (double)(uv_hrtime() - p->received_ns) / 1e9;
+    rt_error_t err;
+    if (rt_proto_encode_tree(&job->tree, p->request_id, server_s, &p->enc,
+                             &err) != RT_EOK)
+      slot_error(p, RT_EOUT_OF_MEMORY, err.msg);
+    else {
+      p->ready = 1;
+      count(s, RT_STAT_builds, 1);
+      count(s, RT_STAT_rays, job->tree.n_rays);
+    }
+  } else
+    slot_error(p, job->rc, job->err.msg);
+  conn_flush(c);
+  conn_resume_if_below(c);
+  rt_server_maybe_finish(s);
+}
+
+void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
+  const uint64_t idle = (uint64_t)(s->cfg.idle_timeout_s * 1e9);
+  const uint64_t slow = (uint64_t)(s->cfg.slow_timeout_s * 1e9);
+  for (rt_conn_t *c = s->conns, *next; c; c = next) {
+    next = c->next;
+    if (c->flags & RT_CONN_CLOSING)
+      continue;
+    int mid_frame = c->hdr_got > 0;
+    int unread = c->h.stream.write_queue_size > 0;
+    if ((mid_frame || unread) && c->stalled_since_ns &&
+        now - c->stalled_since_ns > slow) {
+      count(s, RT_STAT_closed_slow, 1);
+      conn_close(c);
+    } else if (!mid_frame && !unread && c->n_pending == 0 && c->refs == 0 &&
+               now - c->last_activity_ns > idle) {
+      count(s, RT_STAT_closed_idle, 1);
+      conn_close(c);
+    }
+  }
+}
+
+void rt_conn_begin_shutdown(rt_server_t *s) {
+  for (rt_conn_t *c = s->conns, *next; c; c = next) {
+    next = c->next;
+    if (c->flags & RT_CONN_CLOSING)
+      continue;
+    uv_read_stop(&c->h.stream);
+    free(c->frame); /* a frame not yet whole was never accepted */
+    c->frame = NULL;
+    c->hdr_got = 0;
+    c->flags |= RT_CONN_FAREWELL;
+    conn_close_if_farewell_done(c);
+  }
+}

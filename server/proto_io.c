@@ -1,0 +1,255 @@
+#include "proto_io.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "raytree.pb-c.h"
+
+/* Zeros to pad each array of a data section to RT_FRAME_ALIGN. */
+static const uint8_t zero_pad[RT_FRAME_ALIGN];
+
+rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
+                                uint64_t data_len,
+                                const rt_proto_limits_t *limits,
+                                rt_options_t *opt, uint32_t *n_rays,
+                                rt_error_t *err) {
+  Raytree__BuildRequest *req =
+      raytree__build_request__unpack(NULL, meta_len, meta);
+  if (req == NULL)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "cannot decode the BuildRequest message (%zu bytes): "
+                        "send a raytree.BuildRequest of proto/raytree.proto",
+                        meta_len);
+  rt_code_t rc = RT_EOK;
+  rt_options_default(opt);
+  const Raytree__Options *o = req->options;
+  if (o != NULL) {
+    opt->leaf_size = o->leaf_size;
+    opt->max_depth = o->max_depth;
+    opt->uv_bounds =
+        o->uv_bounds == RAYTREE__UV_BOUNDS__UV_FULL ? RT_UV_FULL : RT_UV_TIGHT;
+    opt->invalid = o->invalid == RAYTREE__INVALID_POLICY__INVALID_SEPARATE
+                       ? RT_INVALID_SEPARATE
+                       : RT_INVALID_REJECT;
+    opt->want = (o->want_nodes ? RT_WANT_NODES : 0) |
+                (o->want_leaves ? RT_WANT_LEAVES : 0) |
+                (o->want_node_bounds ? RT_WANT_NODE_BOUNDS : 0);
+  }
+  *n_rays = req->n_rays;
+  if (req->n_rays > limits->max_rays)
+    rc = rt_set_error(err, RT_ETOO_LARGE,
+                      "%u rays in one request; this daemon takes at most %u "
+                      "(--max-rays): split the batch",
+                      req->n_rays, limits->max_rays);
+  else if (data_len != 24 * (uint64_t)req->n_rays)
+    rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
+                      "n_rays is %u, so the data section must hold 24 * %u = "
+                      "%llu bytes (origins, then directions, as float32 "
+                      "triples); it holds %llu",
+                      req->n_rays, req->n_rays,
+                      (unsigned long long)(24 * (uint64_t)req->n_rays),
+                      (unsigned long long)data_len);
+  else
+    rc = rt_options_check(opt, err);
+  raytree__build_request__free_unpacked(req, NULL);
+  return rc;
+}
+
+/* Packs msg behind a header into a fresh out->head. */
+static rt_code_t encode_meta(const ProtobufCMessage *msg, unsigned type,
+                             uint32_t request_id, uint64_t data_len,
+                             rt_encoded_t *out) {
+  size_t meta_len = protobuf_c_message_get_packed_size(msg);
+  out->head = malloc(RT_FRAME_HEADER_SIZE + meta_len);
+  if (out->head == NULL)
+    return RT_EOUT_OF_MEMORY;
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, request_id,
+                         (uint32_t)meta_len, data_len};
+  rt_frame_header_write(out->head, &h);
+  protobuf_c_message_pack(msg, out->head + RT_FRAME_HEADER_SIZE);
+  out->head_len = RT_FRAME_HEADER_SIZE + meta_len;
+  out->data_len = data_len;
+  return RT_EOK;
+}
+
+rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
+                               double server_s, rt_encoded_t *out,
+                               rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
+  struct {
+    const char *name, *dtype;
+    const void *base;
+    uint64_t count;
+    unsigned size;
+  } arrays[] = {
+      {"perm", "<u4", t->perm, t->n_valid, 4},
+      {"first", "<u4", t->first, t->n_nodes, 4},
+      {"count", "<u4", t->count, t->n_nodes, 4},
+      {"child_first", "<u4", t->child_first, t->n_nodes, 4},
+      {"child_count", "<u1", t->child_count, t->n_nodes, 1},
+      {"level", "<u1", t->level, t->n_nodes, 1},
+      {"cell", "<u8", t->cell, t->n_nodes, 8},
+      {"leaves", "<u4", t->leaves, t->n_leaves, 4},
+      {"invalid", "<u4", t->invalid, t->n_invalid, 4},
+      {"node_bounds", "<f4", t->node_bounds, 2 * RT_DIMS * (uint64_t)t->n_nodes,
+       4},
+  };
+  enum { N_ARRAYS = sizeof(arrays) / sizeof(*arrays) };
+  Raytree__Array msg_arrays[N_ARRAYS], *arr_ptrs[N_ARRAYS];
+  size_t n_arr = 0;
+  uint64_t offset = 0;
+  for (size_t i = 0; i < N_ARRAYS; i++) {
+    if (arrays[i].base == NULL)
+      continue; /* not asked for */
+    uint64_t bytes = arrays[i].count * arrays[i].size;
+    raytree__array__init(&msg_arrays[n_arr]);
+    msg_arrays[n_arr].name = (char *)arrays[i].name;
+    msg_arrays[n_arr].dtype = (char *)arrays[i].dtype;
+    msg_arrays[n_arr].offset = offset;
+    msg_arrays[n_arr].count = arrays[i].count;
+    arr_ptrs[n_arr] = &msg_arrays[n_arr];
+    n_arr++;
+    if (bytes > 0) {
+      out->part[out->n_parts].base = arrays[i].base;
+      out->part[out->n_parts++].len = (size_t)bytes;
+    }
+    uint64_t padded = rt_frame_align(bytes);
+    if (padded > bytes) {
+      out->part[out->n_parts].base = zero_pad;
+      out->part[out->n_parts++].len = (size_t)(padded - bytes);
+    }
+    offset += padded;
+  }
+  const char *phase_names[] = {
+#define XX(name) #name,
+      RT_PHASE_MAP(XX)
+#undef XX
+  };
+  double phase_s[] = {
+#define XX(name) t->timings.name,
+      RT_PHASE_MAP(XX)
+#undef XX
+  };
+  enum { N_PHASES = sizeof(phase_s) / sizeof(*phase_s) };
+  Raytree__Timing timings[N_PHASES + 1], *tim_ptrs[N_PHASES + 1];
+  for (size_t i = 0; i <= N_PHASES; i++) {
+    raytree__timing__init(&timings[i]);
+    timings[i].phase = (char *)(i < N_PHASES ? phase_names[i] : "server");
+    timings[i].seconds = i < N_PHASES ? phase_s[i] : server_s;
+    tim_ptrs[i] = &timings[i];
+  }
+  Raytree__BuildResponse resp = RAYTREE__BUILD_RESPONSE__INIT;
+  resp.n_rays = t->n_rays;
+  resp.n_valid = t->n_valid;
+  resp.n_nodes = t->n_nodes;
+  resp.n_leaves = t->n_leaves;
+  resp.n_invalid = t->n_invalid;
+  resp.depth = t->depth;
+  resp.n_root_bounds = RT_ROOTS * 2 * RT_DIMS;
+  resp.root_bounds = (float *)&t->root_bounds[0][0][0];
+  resp.n_arrays = n_arr;
+  resp.arrays = arr_ptrs;
+  resp.n_timings = N_PHASES + 1;
+  resp.timings = tim_ptrs;
+  if (encode_meta(&resp.base, RT_MSG_BUILD_RESPONSE, request_id, offset, out))
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for an answer");
+  return RT_EOK;
+}
+
+rt_code_t rt_proto_encode_error(rt_code_t code, const char *message,
+                                uint32_t request_id, rt_encoded_t *out) {
+  memset(out, 0, sizeof(*out));
+  Raytree__Error e = RAYTREE__ERROR__INIT;
+  e.code = (char *)rt_code_name(code);
+  e.message = (char *)message;
+  return encode_meta(&e.base, RT_MSG_ERROR, request_id, 0, out);
+}
+
+rt_code_t rt_proto_encode_pong(const uint8_t *meta, size_t meta_len,
+                               uint32_t request_id, rt_encoded_t *out) {
+  memset(out, 0, sizeof(*out));
+  out->head = malloc(RT_FRAME_HEADER_SIZE + meta_len);
+  if (out->head == NULL)
+    return RT_EOUT_OF_MEMORY;
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_PONG, request_id,
+                         (uint32_t)meta_len, 0};
+  rt_frame_header_write(out->head, &h);
+  if (meta_len > 0)
+    memcpy(out->head + RT_FRAME_HEADER_SIZE, meta, meta_len);
+  out->head_len = RT_FRAME_HEADER_SIZE + meta_len;
+  return RT_EOK;
+}
+
+rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
+                               rt_encoded_t *out) {
+  memset(out, 0, sizeof(*out));
+  struct {
+    const char *name;
+    uint64_t value;
+  } limits[] = {
+      {"max_rays", info->max_rays},
+      {"max_frame_bytes", info->max_frame_bytes},
+      {"max_connections", info->max_connections},
+      {"queue_depth", info->queue_depth},
+      {"idle_timeout_ms", (uint64_t)(info->idle_timeout_s * 1e3)},
+      {"slow_timeout_ms", (uint64_t)(info->slow_timeout_s * 1e3)},
+      {"max_leaf_size", RT_MAX_LEAF_SIZE},
+      {"max_depth", RT_MAX_DEPTH},
+  };
+  enum { N = sizeof(limits) / sizeof(*limits) };
+  Raytree__Limit lim[N], *lim_ptrs[N];
+  for (size_t i = 0; i < N; i++) {
+    raytree__limit__init(&lim[i]);
+    lim[i].name = (char *)limits[i].name;
+    lim[i].value = limits[i].value;
+    lim_ptrs[i] = &lim[i];
+  }
+  static char *options[] = {"leaf_size",       "max_depth",  "uv_bounds",
+                            "invalid",         "want_nodes", "want_leaves",
+                            "want_node_bounds"};
+  Raytree__Info msg = RAYTREE__INFO__INIT;
+  msg.version = RT_VERSION;
+  msg.protocol_version = RT_PROTOCOL_VERSION;
+  msg.device_name = (char *)info->device_name;
+  msg.device_type = info->device_is_gpu ? "GPU" : "CPU";
+  msg.n_limits = N;
+  msg.limits = lim_ptrs;
+  msg.n_options = sizeof(options) / sizeof(*options);
+  msg.options = options;
+  return encode_meta(&msg.base, RT_MSG_INFO, request_id, 0, out);
+}
+
+rt_code_t rt_proto_encode_stats(const rt_stats_t *s, uint32_t queue_depth,
+                                uint32_t connections, double uptime_s,
+                                uint32_t request_id, rt_encoded_t *out) {
+  memset(out, 0, sizeof(*out));
+  Raytree__Counter cnt[RT_STAT_COUNT], *cnt_ptrs[RT_STAT_COUNT];
+  for (int i = 0; i < RT_STAT_COUNT; i++) {
+    raytree__counter__init(&cnt[i]);
+    cnt[i].name = (char *)rt_stat_name((rt_stat_id_t)i);
+    cnt[i].value = s->counter[i];
+    cnt_ptrs[i] = &cnt[i];
+  }
+  double bounds[RT_LATENCY_BUCKETS];
+  uint64_t counts[RT_LATENCY_BUCKETS + 1];
+  for (int i = 0; i < RT_LATENCY_BUCKETS; i++)
+    bounds[i] = rt_latency_bound_ms(i);
+  memcpy(counts, s->latency, sizeof(counts));
+  Raytree__Stats msg = RAYTREE__STATS__INIT;
+  msg.n_counters = RT_STAT_COUNT;
+  msg.counters = cnt_ptrs;
+  msg.queue_depth = queue_depth;
+  msg.connections = connections;
+  msg.n_latency_bounds_ms = RT_LATENCY_BUCKETS;
+  msg.latency_bounds_ms = bounds;
+  msg.n_latency_counts = RT_LATENCY_BUCKETS + 1;
+  msg.latency_counts = counts;
+  msg.uptime_s = uptime_s;
+  return encode_meta(&msg.base, RT_MSG_STATS, request_id, 0, out);
+}
+
+void rt_encoded_free(rt_encoded_t *out) {
+  free(out->head);
+  out->head = NULL;
+}

@@ -1,0 +1,80 @@
+/* Decoding, validating and encoding the protocol's messages
+ * (docs/PROTOCOL.md) with protobuf-c. No sockets: the daemon, the C client
+ * and the fuzzer call these on bytes. */
+#ifndef RT_PROTO_IO_H
+#define RT_PROTO_IO_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "engine.h"
+#include "frame.h"
+#include "stats.h"
+
+/* An answer ready to write: `head` (header and meta, malloc'ed) and the
+ * data section as borrowed parts, in order (tree arrays and padding). */
+#define RT_MAX_PARTS 24
+typedef struct {
+  uint8_t *head;
+  size_t head_len;
+  struct {
+    const void *base;
+    size_t len;
+  } part[RT_MAX_PARTS];
+  int n_parts;
+  uint64_t data_len;
+} rt_encoded_t;
+
+/* Limits the daemon enforces on a build request. */
+typedef struct {
+  uint32_t max_rays; /* --max-rays */
+} rt_proto_limits_t;
+
+/* Decodes and checks a BuildRequest meta whose frame has data_len bytes of
+ * data: fills *opt and *n_rays. Returns RT_EOK, RT_EPROTOCOL (cannot
+ * decode), RT_EINVALID_ARGUMENT (an option out of range, a data section of
+ * the wrong size) or RT_ETOO_LARGE (more rays than max_rays), each with a
+ * message that says what to change. */
+rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
+                                uint64_t data_len,
+                                const rt_proto_limits_t *limits,
+                                rt_options_t *opt, uint32_t *n_rays,
+                                rt_error_t *err);
+
+/* Encodes the answer to a build: the arrays of t (which must outlive the
+ * write), its root bounds and timings, plus `server_s` as the "server"
+ * timing. Returns RT_EOK or RT_EOUT_OF_MEMORY. */
+rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
+                               double server_s, rt_encoded_t *out,
+                               rt_error_t *err);
+
+/* Encodes an Error frame with the code's wire name and message. */
+rt_code_t rt_proto_encode_error(rt_code_t code, const char *message,
+                                uint32_t request_id, rt_encoded_t *out);
+
+/* Encodes a Pong that echoes a Ping's meta bytes. */
+rt_code_t rt_proto_encode_pong(const uint8_t *meta, size_t meta_len,
+                               uint32_t request_id, rt_encoded_t *out);
+
+/* What an Info frame says. */
+typedef struct {
+  const char *device_name;
+  int device_is_gpu;
+  uint64_t max_rays, max_frame_bytes, max_connections, queue_depth;
+  double idle_timeout_s, slow_timeout_s;
+} rt_proto_info_t;
+
+rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
+                               rt_encoded_t *out);
+
+/* Encodes a Stats frame. */
+rt_code_t rt_proto_encode_stats(const rt_stats_t *s, uint32_t queue_depth,
+                                uint32_t connections, double uptime_s,
+                                uint32_t request_id, rt_encoded_t *out);
+
+/* Frees out->head; the parts are borrowed. */
+void rt_encoded_free(rt_encoded_t *out);
+
+#define RT_VERSION "0.1.0"
+
+#endif

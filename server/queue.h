@@ -1,0 +1,60 @@
+/* One queue per device: the loop thread pushes build jobs, one device
+ * thread runs them through the engine in order, and finished jobs come
+ * back to the loop thread through a uv_async_t. The loop never blocks on
+ * the device. */
+#ifndef RT_QUEUE_H
+#define RT_QUEUE_H
+
+#include <uv.h>
+
+#include "engine.h"
+
+typedef struct rt_job rt_job_t;
+
+struct rt_job {
+  rt_job_t *next;   /* queue link, owned by the queue while queued */
+  rt_batch_t batch; /* borrowed rays: must live until on_done */
+  rt_options_t opt; /* the build's options */
+  rt_code_t rc;     /* result: RT_EOK and tree, or an error in err */
+  rt_error_t err;   /* the error when rc != RT_EOK */
+  rt_tree_t tree;   /* the tree when rc == RT_EOK; the job's owner frees */
+  void *owner;      /* for on_done: the connection's answer slot */
+};
+
+typedef struct rt_queue rt_queue_t;
+
+/* Called on the loop thread for each finished job, in completion order. */
+typedef void (*rt_job_done_cb)(rt_queue_t *q, rt_job_t *job);
+
+struct rt_queue {
+  rt_engine_t *engine;        /* used by the device thread only */
+  uv_thread_t thread;         /* the device thread */
+  uv_mutex_t lock;            /* guards everything below */
+  uv_cond_t wake;             /* signals the device thread */
+  rt_job_t *head, *tail;      /* jobs waiting for the device */
+  rt_job_t *done, *done_tail; /* finished jobs waiting for the loop */
+  unsigned waiting;           /* jobs in head..tail */
+  unsigned running;           /* 1 while the device works on a job */
+  unsigned capacity;          /* --queue-depth: most jobs waiting */
+  int stopping;               /* set by rt_queue_stop */
+  uv_async_t async;           /* wakes the loop thread for finished jobs */
+  rt_job_done_cb on_done;     /* the loop thread's handler */
+  void *data;                 /* for the handler */
+};
+
+/* Starts the device thread. Returns 0 or a libuv error code. */
+int rt_queue_start(rt_queue_t *q, uv_loop_t *loop, rt_engine_t *engine,
+                   unsigned capacity, rt_job_done_cb on_done);
+
+/* Queues a job. Returns 0, or -1 when capacity jobs are already waiting
+ * (the caller answers BUSY). Loop thread only. */
+int rt_queue_push(rt_queue_t *q, rt_job_t *job);
+
+/* Jobs waiting or running now. */
+unsigned rt_queue_depth(rt_queue_t *q);
+
+/* Lets the device thread finish every queued job, joins it and closes the
+ * async handle (its close completes on the loop). */
+void rt_queue_stop(rt_queue_t *q);
+
+#endif

@@ -1,0 +1,136 @@
+/* raytreed: the daemon around the engine. server/loop.c owns the libuv
+ * loop, listeners, signals and shutdown; server/conn.c owns connections:
+ * framing, answers in request order, backpressure and timeouts. Neither
+ * knows about kernels: builds go through the device queue. */
+#ifndef RT_SERVER_H
+#define RT_SERVER_H
+
+#include <stdint.h>
+#include <uv.h>
+
+#include "engine.h"
+#include "frame.h"
+#include "proto_io.h"
+#include "queue.h"
+#include "stats.h"
+
+typedef struct rt_conn rt_conn_t;
+typedef struct rt_server rt_server_t;
+
+/* Limits and flags of one daemon, with their defaults in rt_config_default. */
+typedef struct {
+  const char *socket_path; /* --socket PATH */
+  unsigned socket_mode;    /* --socket-mode, default 0600 */
+  const char *tcp;         /* --tcp [HOST:]PORT, NULL for none */
+  const char *device;      /* --device SPEC */
+  uint32_t max_rays;       /* --max-rays, default 2^24 */
+  uint64_t
+      max_frame_bytes; /* --max-frame-bytes, default 24 * max_rays + 1 MiB */
+  uint32_t max_connections; /* --max-connections, default 256 */
+  uint32_t queue_depth;     /* --queue-depth: jobs waiting for the device */
+  uint32_t max_inflight;    /* --max-inflight: answers pending per connection
+                               before reading stops */
+  uint64_t max_queued_out;  /* --max-queued-output: bytes not yet written
+                               per connection before reading stops */
+  double idle_timeout_s;    /* --idle-timeout: close a silent connection */
+  double slow_timeout_s;    /* --slow-timeout: close one stuck mid-frame or
+                               not reading its answers */
+} rt_config_t;
+
+void rt_config_default(rt_config_t *c);
+
+/* One answer slot, in request order per connection. */
+typedef struct rt_pending rt_pending_t;
+struct rt_pending {
+  rt_pending_t *next;   /* next answer of the same connection */
+  rt_conn_t *conn;      /* owner; its refs count this slot */
+  int ready;            /* enc holds the answer */
+  rt_encoded_t enc;     /* header + meta, and the data parts */
+  uint8_t *frame;       /* the request's meta + data (its rays) */
+  rt_job_t job;         /* the build, when it is one */
+  uint32_t request_id;  /* from the request header */
+  uint64_t received_ns; /* uv_hrtime when the frame was whole */
+  uv_write_t write;     /* the write of enc */
+};
+
+/* Connection flags. */
+#define RT_CONN_CLOSING 1u  /* uv_close called; freed when refs drop to 0 */
+#define RT_CONN_PAUSED 2u   /* reading stopped by backpressure */
+#define RT_CONN_FAREWELL 4u /* close once the queued answers are written */
+
+struct rt_conn {
+  union {
+    uv_tcp_t tcp;
+    uv_pipe_t pipe;
+    uv_stream_t stream;
+    uv_handle_t handle;
+  } h;                    /* the libuv stream; h.handle.data = this */
+  rt_server_t *server;    /* back pointer */
+  rt_conn_t *prev, *next; /* the server's list of connections */
+  unsigned flags;         /* RT_CONN_* */
+  unsigned refs;          /* answer slots alive (queued, on the device or
+                             being written) */
+  uint8_t hdr[RT_FRAME_HEADER_SIZE]; /* the header being read */
+  size_t hdr_got;                    /* bytes of hdr read */
+  rt_frame_header_t fh;        /* the parsed header, once hdr_got is full */
+  uint8_t *frame;              /* meta, then data at data_off */
+  size_t data_off;             /* where the data starts in frame (aligned) */
+  uint64_t body_len, body_got; /* meta_len + data_len, and bytes read */
+  rt_pending_t *head, *tail;   /* answers not yet written, in request order */
+  unsigned n_pending;          /* slots in head..tail */
+  uint64_t last_activity_ns;   /* the last byte read or written */
+  uint64_t stalled_since_ns;   /* a partial frame or unwritten answer started
+                                  waiting at this time; 0 when none */
+};
+
+struct rt_server {
+  uv_loop_t *loop;
+  rt_config_t cfg;
+  rt_engine_t *engine;
+  rt_queue_t queue;        /* the device's queue */
+  uv_pipe_t unix_listener; /* --socket */
+  uv_tcp_t tcp_listener;   /* --tcp, when asked */
+  int have_tcp;
+  uv_signal_t sigterm, sigint;
+  uv_timer_t tick;     /* timeouts */
+  rt_conn_t *conns;    /* open connections */
+  unsigned n_conns;    /* open connections */
+  unsigned live_conns; /* connection structs not yet freed (a closed
+                          one lives while a build refers to it) */
+  int finished;        /* shutdown complete: handles closing */
+  int stopping;        /* SIGTERM or SIGINT seen */
+  rt_stats_t stats;
+  char tcp_name[128]; /* the bound TCP address, for the ready line */
+};
+
+/* Blocks (1) or unblocks (0) SIGTERM and SIGINT in the calling thread.
+ * main() blocks them before any thread starts, so threads inherit the
+ * block; rt_server_start unblocks them in the loop thread alone. */
+void rt_block_signals(int block);
+
+/* Sets up listeners, the device queue, signals and timers on loop.
+ * Returns 0, or -1 with a message on stderr. */
+int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
+                    const rt_config_t *cfg);
+
+/* Runs the loop until shutdown has answered every accepted request; then
+ * removes the socket file. Returns the process exit status. */
+int rt_server_run(rt_server_t *s);
+
+/* conn.c: accepts one connection from a listener. */
+void rt_conn_accept(rt_server_t *s, uv_stream_t *listener);
+
+/* conn.c: the device finished a job. */
+void rt_conn_job_done(rt_queue_t *q, rt_job_t *job);
+
+/* conn.c: closes idle and stuck connections; called by the tick. */
+void rt_conn_check_timeouts(rt_server_t *s, uint64_t now_ns);
+
+/* conn.c: shutdown started: stop reading; close connections that owe no
+ * answers. */
+void rt_conn_begin_shutdown(rt_server_t *s);
+
+/* loop.c: a connection or job went away; finish shutdown if it is time. */
+void rt_server_maybe_finish(rt_server_t *s);
+
+#endif

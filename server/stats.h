@@ -1,0 +1,60 @@
+/* The daemon's counters and latency histogram (the stats message). Only
+ * the loop thread touches them. */
+#ifndef RT_STATS_H
+#define RT_STATS_H
+
+#include <stdint.h>
+
+/* XX(name): one counter each, reported under that name. */
+#define RT_COUNTER_MAP(XX)                                                     \
+  XX(connections_accepted)                                                     \
+  XX(connections_closed)                                                       \
+  XX(requests) /* frames read whole */                                         \
+  XX(builds)   /* build requests answered with a tree */                       \
+  XX(rays)     /* rays in those builds */                                      \
+  XX(errors)   /* error answers, all codes */                                  \
+  XX(error_invalid_ray)                                                        \
+  XX(error_invalid_argument)                                                   \
+  XX(error_too_large)                                                          \
+  XX(error_busy)                                                               \
+  XX(error_device)                                                             \
+  XX(error_protocol)                                                           \
+  XX(error_shutting_down)                                                      \
+  XX(limit_frame_bytes) /* frames refused by --max-frame-bytes */              \
+  XX(limit_rays)        /* builds refused by --max-rays */                     \
+  XX(limit_connections) /* connections refused by --max-connections */         \
+  XX(limit_queue)       /* builds refused BUSY by --queue-depth */             \
+  XX(closed_idle)       /* connections closed by --idle-timeout */             \
+  XX(closed_slow)       /* connections closed by --slow-timeout */             \
+  XX(closed_protocol)   /* connections closed because framing was lost */      \
+  XX(clients_gone)      /* answers dropped: the client left first */           \
+  XX(read_paused)       /* times a connection hit a backpressure mark */       \
+  XX(bytes_in)                                                                 \
+  XX(bytes_out)
+
+typedef enum {
+#define XX(name) RT_STAT_##name,
+  RT_COUNTER_MAP(XX)
+#undef XX
+      RT_STAT_COUNT
+} rt_stat_id_t;
+
+/* Latency buckets: upper bounds 0.25 ms * 2^i, and one overflow bucket. */
+#define RT_LATENCY_BUCKETS 16
+
+typedef struct {
+  uint64_t counter[RT_STAT_COUNT];
+  uint64_t latency[RT_LATENCY_BUCKETS + 1];
+  double started; /* uv_hrtime at start, seconds */
+} rt_stats_t;
+
+/* The counter's name ("builds"); a static string. */
+const char *rt_stat_name(rt_stat_id_t id);
+
+/* The upper bound of latency bucket i, in milliseconds. */
+double rt_latency_bound_ms(int i);
+
+/* Counts one answered request of `ms` milliseconds. */
+void rt_stats_latency(rt_stats_t *s, double ms);
+
+#endif

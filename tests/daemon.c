@@ -1,0 +1,197 @@
+#include "daemon.h"
+
+#include <errno.h>
+#include <fcntl.h>
+#include <libgen.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "frame.h"
+#include "raytree.pb-c.h"
+
+static char daemon_path[4096] = "build/raytreed";
+
+void rt_daemon_locate(const char *argv0) {
+  char tmp[4096];
+  snprintf(tmp, sizeof(tmp), "%s", argv0);
+  snprintf(daemon_path, sizeof(daemon_path), "%s/raytreed", dirname(tmp));
+}
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
+  memset(d, 0, sizeof(*d));
+  snprintf(d->dir, sizeof(d->dir), "/tmp/raytree-test-XXXXXX");
+  if (mkdtemp(d->dir) == NULL)
+    return -1;
+  snprintf(d->socket, sizeof(d->socket), "%s/rt.sock", d->dir);
+  snprintf(d->log, sizeof(d->log), "%s/stderr", d->dir);
+  const char *argv[64] = {daemon_path, "--socket", d->socket};
+  int argc = 3;
+  for (int i = 0; extra && extra[i] && argc < 62; i++)
+    argv[argc++] = extra[i];
+  argv[argc] = NULL;
+  d->pid = fork();
+  if (d->pid == 0) {
+    int fd = open(d->log, O_WRONLY | O_CREAT | O_TRUNC, 0600);
+    dup2(fd, 2);
+    execv(daemon_path, (char *const *)argv);
+    _exit(127);
+  }
+  double t0 = now_s();
+  while (now_s() - t0 < 120) {
+    char buf[4096] = "";
+    FILE *f = fopen(d->log, "r");
+    if (f) {
+      size_t n = fread(buf, 1, sizeof(buf) - 1, f);
+      buf[n] = '\0';
+      fclose(f);
+    }
+    char *ready = strstr(buf, "raytreed: ready");
+    if (ready) {
+      char *tcp = strstr(ready, " tcp=");
+      if (tcp) {
+        char *colon = strchr(tcp + 5, ' ');
+        while (colon > tcp && *colon != ':')
+          colon--;
+        d->tcp_port = atoi(colon + 1);
+      }
+      return 0;
+    }
+    int status;
+    if (waitpid(d->pid, &status, WNOHANG) == d->pid) {
+      fprintf(stderr, "raytreed exited before ready:\n%s\n", buf);
+      return -1;
+    }
+    usleep(10000);
+  }
+  fprintf(stderr, "raytreed did not print its ready line in 120 s\n");
+  return -1;
+}
+
+int rt_daemon_stop(rt_daemon_t *d, int signum) {
+  kill(d->pid, signum);
+  double t0 = now_s();
+  int status = -1, rc = -1;
+  while (now_s() - t0 < 60) {
+    if (waitpid(d->pid, &status, WNOHANG) == d->pid) {
+      rc = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+      break;
+    }
+    usleep(5000);
+  }
+  if (rc < 0) {
+    kill(d->pid, SIGKILL);
+    waitpid(d->pid, &status, 0);
+  }
+  if (rc != 0) {
+    char buf[8192] = "";
+    FILE *f = fopen(d->log, "r");
+    if (f) {
+      buf[fread(buf, 1, sizeof(buf) - 1, f)] = '\0';
+      fclose(f);
+    }
+    fprintf(stderr, "raytreed exit status %d; its stderr:\n%s\n", rc, buf);
+  }
+  char cmd[400];
+  snprintf(cmd, sizeof(cmd), "rm -rf '%s'", d->dir);
+  if (system(cmd) != 0)
+    fprintf(stderr, "cannot remove %s\n", d->dir);
+  return rc;
+}
+
+int rt_daemon_raw_connect(const rt_daemon_t *d) {
+  int fd = socket(AF_UNIX, SOCK_STREAM, 0);
+  struct sockaddr_un sa = {0};
+  sa.sun_family = AF_UNIX;
+  if (strlen(d->socket) >= sizeof(sa.sun_path)) {
+    close(fd);
+    return -1;
+  }
+  memcpy(sa.sun_path, d->socket, strlen(d->socket) + 1);
+  if (connect(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0) {
+    close(fd);
+    return -1;
+  }
+  return fd;
+}
+
+int rt_raw_write(int fd, const void *buf, size_t len) {
+  const char *p = buf;
+  while (len > 0) {
+    ssize_t w = send(fd, p, len, MSG_NOSIGNAL);
+    if (w < 0 && errno == EINTR)
+      continue;
+    if (w <= 0)
+      return -1;
+    p += w;
+    len -= (size_t)w;
+  }
+  return 0;
+}
+
+static int read_exact(int fd, void *buf, size_t len) {
+  char *p = buf;
+  while (len > 0) {
+    ssize_t r = read(fd, p, len);
+    if (r < 0 && errno == EINTR)
+      continue;
+    if (r <= 0)
+      return -1;
+    p += r;
+    len -= (size_t)r;
+  }
+  return 0;
+}
+
+int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len) {
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h;
+  if (read_exact(fd, hdr, sizeof(hdr)) < 0 ||
+      rt_frame_header_read(hdr, &h, NULL) != RT_EOK)
+    return -1;
+  uint8_t *body = malloc(h.meta_len + h.data_len + 1);
+  if (body == NULL || read_exact(fd, body, h.meta_len + h.data_len) < 0) {
+    free(body);
+    return -1;
+  }
+  *type = h.type;
+  if (code && code_len)
+    code[0] = '\0';
+  if (h.type == RT_MSG_ERROR && code) {
+    Raytree__Error *e = raytree__error__unpack(NULL, h.meta_len, body);
+    if (e) {
+      snprintf(code, code_len, "%s", e->code);
+      raytree__error__free_unpacked(e, NULL);
+    }
+  }
+  free(body);
+  return 0;
+}
+
+int rt_raw_closed(int fd, int timeout_ms) {
+  struct pollfd p = {fd, POLLIN, 0};
+  double t0 = now_s();
+  while ((now_s() - t0) * 1e3 < timeout_ms) {
+    int r = poll(&p, 1, 50);
+    if (r > 0) {
+      char buf[4096];
+      ssize_t n = read(fd, buf, sizeof(buf));
+      if (n == 0 || (n < 0 && errno != EINTR && errno != EAGAIN))
+        return 1;
+    }
+  }
+  return 0;
+}

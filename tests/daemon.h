@@ -1,0 +1,41 @@
+/* Integration-test helpers: start the real raytreed on a socket in a fresh
+ * temporary directory, wait for its ready line, stop it with SIGTERM. */
+#ifndef RT_TEST_DAEMON_H
+#define RT_TEST_DAEMON_H
+
+#include <stddef.h>
+#include <sys/types.h>
+
+typedef struct {
+  pid_t pid;        /* the daemon */
+  char dir[256];    /* its temporary directory */
+  char socket[300]; /* dir/rt.sock */
+  char log[300];    /* dir/stderr: everything it printed */
+  int tcp_port;     /* the bound TCP port, when --tcp was given */
+} rt_daemon_t;
+
+/* The raytreed beside this test program (argv0's folder). */
+void rt_daemon_locate(const char *argv0);
+
+/* Starts raytreed --socket dir/rt.sock plus the NULL-terminated extra
+ * arguments; waits up to 120 s for "raytreed: ready". 0 or -1. */
+int rt_daemon_start(rt_daemon_t *d, const char *const *extra);
+
+/* Sends signum and waits up to 60 s; returns the exit status, or -1 when
+ * it did not exit (it is then killed). Removes the directory. */
+int rt_daemon_stop(rt_daemon_t *d, int signum);
+
+/* A raw connection to d's socket, or -1. */
+int rt_daemon_raw_connect(const rt_daemon_t *d);
+
+/* Writes all of buf; 0 or -1. */
+int rt_raw_write(int fd, const void *buf, size_t len);
+
+/* Reads one frame; fills *type and the Error code (when an Error) into
+ * code; returns 0, or -1 if the connection closed first. */
+int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len);
+
+/* 1 when the peer closed fd within timeout_ms (reads hit EOF), else 0. */
+int rt_raw_closed(int fd, int timeout_ms);
+
+#endif

@@ -1,0 +1,491 @@
+/* Integration tests of raytreed: the real daemon on a socket in a fresh
+ * temporary directory, driven by the real C client and by raw bytes. Every
+ * answer is checked against the reference builder. */
+#include <setjmp.h>
+#include <signal.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+
+#include <cmocka.h>
+
+#include "daemon.h"
+#include "frame.h"
+#include "rays.h"
+#include "raytree.pb-c.h"
+#include "raytree_client.h"
+
+/* One daemon with default limits for most tests. */
+static rt_daemon_t daemon_main;
+
+static int start_main(void **state) {
+  (void)state;
+  /* 32 connections x 4 pipelined builds wait at once: a queue that holds
+   * them (the default 64 would answer some BUSY, as test_limits checks). */
+  const char *extra[] = {"--tcp", "127.0.0.1:0", "--queue-depth", "256", NULL};
+  return rt_daemon_start(&daemon_main, extra);
+}
+
+static int stop_main(void **state) {
+  (void)state;
+  return rt_daemon_stop(&daemon_main, SIGTERM) == 0 ? 0 : -1;
+}
+
+static rt_client_t *connect_main(void) {
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(daemon_main.socket, &err);
+  if (c == NULL)
+    fail_msg("connect: %s", err.msg);
+  return c;
+}
+
+/* The client's tree equals the reference's, byte for byte. */
+static void expect_reference(const rt_tree_t *got, const rt_rays_t *r,
+                             const rt_options_t *opt) {
+  rt_batch_t b = rt_rays_batch(r);
+  rt_tree_t ref;
+  rt_error_t err;
+  assert_int_equal(rt_reference_build(&b, opt, &ref, &err), RT_EOK);
+  char msg[256];
+  if (rt_tree_diff(got, &ref, msg, sizeof(msg)))
+    fail_msg("daemon answer differs from the reference: %s", msg);
+  rt_tree_free(&ref);
+}
+
+static uint64_t stat_of(const char *name) {
+  rt_client_t *c = connect_main();
+  uint64_t v = 0;
+  rt_error_t err;
+  assert_int_equal(rt_client_stat(c, name, &v, &err), RT_EOK);
+  rt_client_close(c);
+  return v;
+}
+
+/* A correct request on a new connection still works. */
+static void expect_alive(void) {
+  rt_client_t *c = connect_main();
+  rt_error_t err;
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 3000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 77);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  expect_reference(&t, &r, &opt);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+  rt_client_close(c);
+}
+
+static void test_builds_match_reference(void **state) {
+  (void)state;
+  rt_client_t *c = connect_main();
+  for (int d = 0; d < RT_DIST_COUNT; d++) {
+    rt_rays_t r;
+    assert_int_equal(rt_rays_alloc(&r, 20000 + 3 * (size_t)d), 0);
+    rt_rays_generate(&r, (rt_dist_t)d, 5);
+    rt_batch_t b = rt_rays_batch(&r);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.want = (unsigned)(d % 8) | RT_WANT_LEAVES;
+    if (d == 2)
+      opt.want |= RT_WANT_NODE_BOUNDS;
+    opt.leaf_size = 16u << d;
+    rt_tree_t t;
+    rt_error_t err;
+    assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+    expect_reference(&t, &r, &opt);
+    assert_true(t.timings.total > 0);
+    rt_tree_free(&t);
+    rt_rays_free(&r);
+  }
+  /* Zero rays and invalid rays listed apart. */
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 100), 0);
+  rt_rays_generate(&r, RT_DIST_HEMISPHERE, 1);
+  r.origins[3 * 40] = 1.0f / 0.0f;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.invalid = RT_INVALID_SEPARATE;
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_tree_t t;
+  rt_error_t err;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  expect_reference(&t, &r, &opt);
+  assert_int_equal(t.n_invalid, 1);
+  rt_tree_free(&t);
+  b.n = 0;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  assert_int_equal(t.n_nodes, 6);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+  char dev[256];
+  assert_int_equal(rt_client_device(c, dev, sizeof(dev), &err), RT_EOK);
+  assert_non_null(strstr(dev, "CPU"));
+  rt_client_close(c);
+}
+
+static void test_tcp(void **state) {
+  (void)state;
+  rt_error_t err;
+  assert_true(daemon_main.tcp_port > 0);
+  rt_client_t *c =
+      rt_client_connect_tcp("127.0.0.1", daemon_main.tcp_port, &err);
+  assert_non_null(c);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
+  rt_rays_generate(&r, RT_DIST_CAMERA, 2);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  expect_reference(&t, &r, &opt);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+  rt_client_close(c);
+}
+
+/* Refusals the client sees as codes, on a connection that stays usable. */
+static void test_refused_requests(void **state) {
+  (void)state;
+  rt_client_t *c = connect_main();
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 1000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  rt_error_t err;
+  opt.max_depth = 12;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err),
+                   RT_EINVALID_ARGUMENT);
+  assert_non_null(strstr(err.msg, "max_depth must be in 0 .. 11, got 12"));
+  rt_options_default(&opt);
+  opt.leaf_size = 0;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err),
+                   RT_EINVALID_ARGUMENT);
+  rt_options_default(&opt);
+  r.directions[3 * 500] = r.directions[3 * 500 + 1] =
+      r.directions[3 * 500 + 2] = 0;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EINVALID_RAY);
+  assert_non_null(strstr(err.msg, "the first is ray 500"));
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_rays_free(&r);
+  rt_client_close(c);
+}
+
+static void write_header(int fd, const char *magic, unsigned version,
+                         unsigned type, uint32_t meta_len, uint64_t data_len) {
+  uint8_t h[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t fh = {(uint16_t)version, (uint16_t)type, 9, meta_len,
+                          data_len};
+  rt_frame_header_write(h, &fh);
+  memcpy(h, magic, 4);
+  assert_int_equal(rt_raw_write(fd, h, sizeof(h)), 0);
+}
+
+/* Each bad input gets a clear error, or a closed connection where the
+ * framing is lost; the daemon serves the next client. */
+static void test_bad_frames(void **state) {
+  (void)state;
+  char code[64];
+  unsigned type;
+  int fd;
+
+  /* Wrong magic: PROTOCOL, then closed. */
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "XXXX", 1, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_int_equal(type, RT_MSG_ERROR);
+  assert_string_equal(code, "PROTOCOL");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  expect_alive();
+
+  /* Wrong version. */
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "RTRE", 7, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "PROTOCOL");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  expect_alive();
+
+  /* A length beyond the limit: refused from the header alone. */
+  uint64_t before = stat_of("limit_frame_bytes");
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 10, 1ull << 62);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "TOO_LARGE");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  assert_int_equal(stat_of("limit_frame_bytes"), before + 1);
+  /* Lengths that overflow when added. */
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 0xffffffffu, UINT64_MAX);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "TOO_LARGE");
+  close(fd);
+  expect_alive();
+
+  /* A truncated frame, then the client leaves. */
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 4, 2400);
+  assert_int_equal(rt_raw_write(fd, "\x08\x64", 2), 0);
+  close(fd);
+  expect_alive();
+
+  /* A malformed protobuf: an error, and the framing holds. */
+  fd = rt_daemon_raw_connect(&daemon_main);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 3, 0);
+  assert_int_equal(rt_raw_write(fd, "\xff\xff\xff", 3), 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "PROTOCOL");
+  write_header(fd, "RTRE", 1, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_int_equal(type, RT_MSG_PONG);
+  /* A data section that does not match n_rays. */
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = 10;
+  uint8_t meta[32];
+  size_t ml = raytree__build_request__pack(&req, meta);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml, 24 * 9);
+  assert_int_equal(rt_raw_write(fd, meta, ml), 0);
+  static const uint8_t zeros[24 * 9];
+  assert_int_equal(rt_raw_write(fd, zeros, sizeof(zeros)), 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "INVALID_ARGUMENT");
+  /* A frame type that is not a request. */
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_RESPONSE, 0, 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "PROTOCOL");
+  write_header(fd, "RTRE", 1, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_int_equal(type, RT_MSG_PONG);
+  close(fd);
+  expect_alive();
+
+  /* A client that leaves before reading its answer. */
+  before = stat_of("clients_gone");
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 300000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 8);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_error_t err;
+  rt_client_t *c = connect_main();
+  for (int i = 0; i < 3; i++)
+    assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
+  rt_client_close(c);
+  rt_rays_free(&r);
+  for (int i = 0; i < 200 && stat_of("clients_gone") == before; i++)
+    usleep(20000);
+  assert_true(stat_of("clients_gone") > before);
+  expect_alive();
+}
+
+/* 32 connections, 4 requests pipelined on each, every answer checked. */
+#define N_CONNS 32
+#define N_PIPE 4
+static void test_concurrent_pipelined(void **state) {
+  (void)state;
+  rt_client_t *c[N_CONNS];
+  rt_rays_t r[N_CONNS][N_PIPE];
+  rt_options_t opt[N_CONNS][N_PIPE];
+  rt_error_t err;
+  for (int i = 0; i < N_CONNS; i++) {
+    c[i] = connect_main();
+    for (int j = 0; j < N_PIPE; j++) {
+      assert_int_equal(rt_rays_alloc(&r[i][j], 1500 + 37 * (size_t)(i + j)), 0);
+      rt_rays_generate(&r[i][j], (rt_dist_t)((i + j) % RT_DIST_COUNT),
+                       (uint64_t)(i * N_PIPE + j));
+      rt_options_default(&opt[i][j]);
+      opt[i][j].leaf_size = 1u + (unsigned)j * 20;
+      rt_batch_t b = rt_rays_batch(&r[i][j]);
+      assert_int_equal(rt_client_send_build(c[i], &b, &opt[i][j], NULL, &err),
+                       RT_EOK);
+    }
+  }
+  for (int i = 0; i < N_CONNS; i++) {
+    for (int j = 0; j < N_PIPE; j++) {
+      rt_tree_t t;
+      uint32_t id;
+      assert_int_equal(rt_client_recv_build(c[i], &id, &t, &err), RT_EOK);
+      assert_int_equal(id, (uint32_t)j + 1); /* answers in request order */
+      expect_reference(&t, &r[i][j], &opt[i][j]);
+      rt_tree_free(&t);
+      rt_rays_free(&r[i][j]);
+    }
+    rt_client_close(c[i]);
+  }
+}
+
+/* Limits, each with its counter: a daemon started with small ones. */
+static void test_limits(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-rays",
+                         "5000",
+                         "--max-connections",
+                         "3",
+                         "--queue-depth",
+                         "1",
+                         "--max-inflight",
+                         "2",
+                         "--idle-timeout",
+                         "0.4",
+                         "--slow-timeout",
+                         "0.4",
+                         NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  rt_error_t err;
+  rt_tree_t t;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5001), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 4);
+  rt_batch_t b = rt_rays_batch(&r);
+
+  /* --max-rays */
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_ETOO_LARGE);
+  assert_non_null(strstr(err.msg, "at most 5000 (--max-rays)"));
+  b.n = 5000;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  rt_tree_free(&t);
+
+  /* --queue-depth: many builds at once from several connections; some
+   * wait, the rest are refused BUSY, none is lost. --max-inflight pauses
+   * reading on each connection meanwhile. */
+  rt_client_t *more[2];
+  for (int k = 0; k < 2; k++)
+    assert_non_null(more[k] = rt_client_connect(d.socket, &err));
+  int ok = 0, busy = 0;
+  for (int k = 0; k < 2; k++)
+    for (int i = 0; i < 6; i++)
+      assert_int_equal(rt_client_send_build(more[k], &b, &opt, NULL, &err),
+                       RT_EOK);
+  for (int k = 0; k < 2; k++)
+    for (int i = 0; i < 6; i++) {
+      rt_code_t rc = rt_client_recv_build(more[k], NULL, &t, &err);
+      if (rc == RT_EOK) {
+        ok++;
+        rt_tree_free(&t);
+      } else {
+        assert_int_equal(rc, RT_EBUSY);
+        assert_non_null(strstr(err.msg, "--queue-depth"));
+        busy++;
+      }
+    }
+  assert_int_equal(ok + busy, 12);
+  assert_true(ok >= 1);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "limit_queue", &v, &err), RT_EOK);
+  assert_int_equal(v, (uint64_t)busy);
+  assert_int_equal(rt_client_stat(c, "read_paused", &v, &err), RT_EOK);
+  assert_true(v >= 1);
+
+  /* --max-connections: a fourth connection is refused BUSY and closed. */
+  int fd = rt_daemon_raw_connect(&d);
+  unsigned type;
+  char code[64];
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  assert_int_equal(rt_client_stat(c, "limit_connections", &v, &err), RT_EOK);
+  assert_int_equal(v, 1);
+  for (int k = 0; k < 2; k++)
+    rt_client_close(more[k]);
+
+  /* --idle-timeout: a silent connection is closed. */
+  usleep(100000);
+  fd = rt_daemon_raw_connect(&d);
+  assert_true(rt_raw_closed(fd, 3000));
+  close(fd);
+  /* --slow-timeout: one stuck mid-frame is closed too. */
+  fd = rt_daemon_raw_connect(&d);
+  assert_int_equal(rt_raw_write(fd, "RTRE\x01", 5), 0);
+  assert_true(rt_raw_closed(fd, 3000));
+  close(fd);
+  rt_client_close(c); /* c was idle past the timeout: reconnect */
+  assert_non_null(c = rt_client_connect(d.socket, &err));
+  assert_int_equal(rt_client_stat(c, "closed_idle", &v, &err), RT_EOK);
+  assert_true(v >= 1);
+  assert_int_equal(rt_client_stat(c, "closed_slow", &v, &err), RT_EOK);
+  assert_true(v >= 1);
+  rt_client_close(c);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* SIGTERM while requests are in flight: every accepted one is answered,
+ * the socket file goes, the exit status is 0. */
+static void test_sigterm_answers_in_flight(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_error_t err;
+  rt_client_t *c[2];
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 6);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  for (int k = 0; k < 2; k++) {
+    assert_non_null(c[k] = rt_client_connect(d.socket, &err));
+    for (int i = 0; i < 4; i++)
+      assert_int_equal(rt_client_send_build(c[k], &b, &opt, NULL, &err),
+                       RT_EOK);
+  }
+  usleep(50000); /* let the daemon read the frames whole */
+  kill(d.pid, SIGTERM);
+  int answered = 0;
+  for (int k = 0; k < 2; k++)
+    for (int i = 0; i < 4; i++) {
+      rt_tree_t t;
+      rt_code_t rc = rt_client_recv_build(c[k], NULL, &t, &err);
+      if (rc != RT_EOK)
+        fail_msg("request %d of connection %d: %s", i, k, err.msg);
+      if (i == 0)
+        expect_reference(&t, &r, &opt);
+      rt_tree_free(&t);
+      answered++;
+    }
+  assert_int_equal(answered, 8);
+  for (int k = 0; k < 2; k++)
+    rt_client_close(c[k]);
+  rt_rays_free(&r);
+  char sock[300];
+  snprintf(sock, sizeof(sock), "%s", d.socket);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+  assert_int_equal(access(sock, F_OK), -1);
+}
+
+int main(int argc, char **argv) {
+  (void)argc;
+  rt_daemon_locate(argv[0]);
+  const struct CMUnitTest tests[] = {
+      cmocka_unit_test(test_builds_match_reference),
+      cmocka_unit_test(test_tcp),
+      cmocka_unit_test(test_refused_requests),
+      cmocka_unit_test(test_bad_frames),
+      cmocka_unit_test(test_concurrent_pipelined),
+      cmocka_unit_test(test_limits),
+      cmocka_unit_test(test_sigterm_answers_in_flight),
+  };
+  return cmocka_run_group_tests(tests, start_main, stop_main);
+}
