@@ -31,7 +31,9 @@ SERVER_OBJ := $(SERVER_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
 TEST_LIB_OBJ := $(BUILD)/tests/rays.o
 TESTS := test_contract test_reference test_engine test_sort test_daemon
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
-TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/raytreed
+TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
+	$(BUILD)/raytreed \
+	$(BUILD)/raytree-example
 
 .PHONY: all deps run test check asan asan-build bench clean
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
@@ -62,6 +64,10 @@ $(BUILD)/client/raytree_client.o: | $(BUILD)/proto/raytree.pb-c.h
 
 $(BUILD)/libraytree_client.a: $(CLIENT_OBJ)
 	$(AR) rcs $@ $^
+
+$(BUILD)/client/example.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/raytree-example: $(BUILD)/client/example.o $(BUILD)/libraytree_client.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
 
 $(BUILD)/libraytree_server.a: $(SERVER_OBJ)
 	$(AR) rcs $@ $^
@@ -96,9 +102,16 @@ $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) $(BUIL
 $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
 
-# The main job until the daemon lands: one default batch through the engine.
+$(BUILD)/tests/bench_daemon.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
+		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
+		| $(BUILD)/raytreed
+	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed,$^) -o $@ \
+		-lprotobuf-c $(LDLIBS)
+
+# The main job: the daemon, and the example client on a default batch.
 run: deps all
-	$(BUILD)/raytree-classify --rays 1048576 --distribution uniform
+	@BUILD=$(BUILD) sh scripts/run-demo.sh
 
 # The same tests built with AddressSanitizer and UBSan. Leak checks are off:
 # the OpenCL runtime keeps allocations to process exit.
@@ -124,6 +137,7 @@ bench: deps all
 	@mkdir -p docs/bench
 	$(BUILD)/bench_engine --out docs/bench
 	python3 tests/bench_plot.py docs/bench/error.json docs/bench/error.png
+	$(BUILD)/bench_daemon --out docs/bench
 
 clean:
 	rm -rf $(BUILD)

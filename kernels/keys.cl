@@ -1,16 +1,16 @@
 /* Stage 3: exact cell indices and keys (SPEC section 4).
  *
  * The binary64 estimate e = (x - lo) * (2^depth / (hi - lo)) is within
- * 2^-39 of the exact quotient (docs/ALGORITHM.md, "Exactness"). Where e is
+ * 2^-40 of the exact quotient (docs/ALGORITHM.md, "Exactness"). Where e is
  * farther than 2^-30 from every interior integer, floor(e) clamped to the
  * cells is the exact q(x); eight rays at a time take that path in explicit
  * vectors. A group with a lane closer than that (a point on or next to a
  * boundary), and the tail of a chunk, take the scalar path: floor(e) is
- * then the exact q(x) or one off, and one comparison each way against the
- * host's table of boundaries rounded up to binary32, b[j] = RU(B_j),
- * settles it (x >= b[j] exactly when the exact q(x) >= j). The table is
- * [face][dim][2^depth + 1] with sentinels b[0] = -inf, b[2^depth] = +inf.
- * hi == lo has scale 0 and every boundary +inf: q = 0. */
+ * then the exact q(x) or one off, and the exact predicate "q(x) >= j",
+ * that is 2^depth * x >= (2^depth - j) * lo + j * hi, evaluated without
+ * rounding error as a Shewchuk expansion in binary64, settles it. The
+ * bounds come straight from stage 2 (bounds[face][lo, hi][dim]); hi == lo
+ * gives scale 0 and q = 0. */
 
 #define RT_NEAR_INTEGER 0x1p-30
 
@@ -32,23 +32,46 @@ inline ulong8 spread5_8(ulong8 x) {
   return x;
 }
 
-/* The exact key of ray i, one ray at a time, with the table. */
-inline ulong exact_key(global const float *restrict pts, uint stride,
-                       uint f, size_t i, global const float *restrict bnd,
-                       global const double *restrict est_lo,
-                       global const double *restrict est_scale, uint depth) {
+inline void two_sum(double a, double b, double *s, double *e) {
+  double x = a + b, bv = x - a, av = x - bv;
+  *s = x;
+  *e = (a - av) + (b - bv);
+}
+
+/* Exactly whether q(x) >= j for 1 <= j < 2^depth: the sign of
+ * 2^depth * x - (2^depth - j) * lo - j * hi, whose three products are exact
+ * in binary64 (the host's side_of_boundary, server/contract.c). */
+inline int at_least(double x, double lo, double hi, double cells, double j) {
+  double s, e, q, h0, h1;
+  two_sum(x * cells, -(cells - j) * lo, &s, &e);
+  two_sum(-j * hi, e, &q, &h0);
+  two_sum(q, s, &q, &h1);
+  double top = q != 0 ? q : (h1 != 0 ? h1 : h0);
+  return top >= 0;
+}
+
+/* The exact key of ray i, one ray at a time. */
+inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
+                       size_t i, global const float *restrict bounds,
+                       const double *lo_f, const double *sc_f, uint depth) {
   if (f >= RT_ROOTS)
     return RT_KEY_INVALID;
-  const uint cells = 1u << depth, row = cells + 1;
-  const double top = (double)(cells - 1);
+  const uint cells = 1u << depth;
+  const double top = (double)(cells - 1), dcells = (double)cells;
   ulong bits = 0;
   for (int k = 0; k < RT_DIMS; k++) {
     float x = pts[k * (size_t)stride + i];
     uint fk = f * RT_DIMS + k;
-    double e = ((double)x - est_lo[fk]) * est_scale[fk];
+    double e = ((double)x - lo_f[fk]) * sc_f[fk];
     uint q = (uint)(e > 0.0 ? (e < top ? e : top) : 0.0);
-    global const float *b = bnd + (size_t)fk * row;
-    q = q - (x < b[q] ? 1u : 0u) + (x >= b[q + 1] ? 1u : 0u);
+    if (sc_f[fk] != 0.0) {
+      double lo = bounds[(f * 2) * RT_DIMS + k];
+      double hi = bounds[(f * 2 + 1) * RT_DIMS + k];
+      if (q > 0 && !at_least(x, lo, hi, dcells, (double)q))
+        q--;
+      else if (q < cells - 1 && at_least(x, lo, hi, dcells, (double)(q + 1)))
+        q++;
+    }
     bits |= spread5(q) << (4 - k);
   }
   return ((ulong)f << (5 * depth)) | bits;
@@ -56,18 +79,19 @@ inline ulong exact_key(global const float *restrict pts, uint stride,
 
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
-                    global const float *restrict bnd,
-                    global const double *restrict est_lo,
-                    global const double *restrict est_scale, uint depth,
+                    global const float *restrict bounds, uint depth,
                     global ulong *restrict keys, global uint *restrict idx) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   const double top = (double)((1u << depth) - 1);
-  /* The estimate's parameters of each face, for a select by face. */
+  /* The estimate's parameters of each face and dimension. */
   double lo_f[RT_ROOTS * RT_DIMS], sc_f[RT_ROOTS * RT_DIMS];
   for (int j = 0; j < RT_ROOTS * RT_DIMS; j++) {
-    lo_f[j] = est_lo[j];
-    sc_f[j] = est_scale[j];
+    int f = j / RT_DIMS, k = j % RT_DIMS;
+    double lo = bounds[(f * 2) * RT_DIMS + k];
+    double hi = bounds[(f * 2 + 1) * RT_DIMS + k];
+    lo_f[j] = lo;
+    sc_f[j] = hi > lo ? (double)(1u << depth) / (hi - lo) : 0.0;
   }
   const uint8 lane = (uint8)(0, 1, 2, 3, 4, 5, 6, 7);
   const long ltop = (long)top;
@@ -103,13 +127,13 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
     key = select(key, (ulong8)RT_KEY_INVALID, valid == 0);
     if (any(near & valid))
       for (int l = 0; l < 8; l++)
-        key[l] = exact_key(pts, stride, (uint)f[l], i + l, bnd, est_lo,
-                           est_scale, depth);
+        key[l] = exact_key(pts, stride, (uint)f[l], i + l, bounds, lo_f, sc_f,
+                           depth);
     vstore8(key, 0, keys + i);
     vstore8(lane + i, 0, idx + i);
   }
   for (; i < end; i++) {
-    keys[i] = exact_key(pts, stride, face[i], i, bnd, est_lo, est_scale, depth);
+    keys[i] = exact_key(pts, stride, face[i], i, bounds, lo_f, sc_f, depth);
     idx[i] = i;
   }
 }

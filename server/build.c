@@ -333,7 +333,8 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
   l->field = p;
     GROW(first)
     GROW(count)
-    GROW(child_first) GROW(child_count) GROW(level) GROW(sorted_to) GROW(cell)
+    GROW(child_first)
+    GROW(child_count) GROW(level) GROW(sorted_to) GROW(cell)
 #undef GROW
         l->cap = cap;
   }
@@ -658,7 +659,6 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                         "a batch holds at most %u rays, got %zu",
                         RT_ENGINE_MAX_RAYS, batch->n);
   const uint32_t n = (uint32_t)batch->n, depth = opt->max_depth;
-  const uint32_t cells = 1u << depth;
   const cl_uint cn = n, stride = n ? n : 1;
 
   /* 1. Classify: rays in, 5D points, faces and per-item partials out. */
@@ -714,47 +714,17 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   t2 = now_s();
   out->timings.bounds = t2 - t;
 
-  /* 3. Exact keys against the boundary table of every level. */
-  /* Rows of 2^depth + 1 boundaries with sentinels (kernels/keys.cl). */
-  const size_t row = (size_t)cells + 1;
-  size_t table = (size_t)RT_ROOTS * RT_DIMS * row;
-  if (table > e->bnd_cap) {
-    float *p = realloc(e->bnd, sizeof(float) * table);
-    if (p == NULL) {
-      rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
-      goto error;
-    }
-    e->bnd = p;
-    e->bnd_cap = table;
-  }
-  double est_lo[RT_ROOTS * RT_DIMS], est_scale[RT_ROOTS * RT_DIMS];
-  for (int f = 0; f < RT_ROOTS; f++)
-    for (int k = 0; k < RT_DIMS; k++) {
-      float lo = out->root_bounds[f][0][k], hi = out->root_bounds[f][1][k];
-      est_lo[f * RT_DIMS + k] = lo;
-      est_scale[f * RT_DIMS + k] =
-          hi > lo ? ldexp(1.0, (int)depth) / ((double)hi - (double)lo) : 0.0;
-      float *b = e->bnd + ((size_t)f * RT_DIMS + k) * row;
-      b[0] = -INFINITY;
-      b[cells] = INFINITY;
-      if (totals[f] > 0 && depth > 0)
-        rt_fill_boundaries(lo, hi, depth, depth, b);
-    }
+  /* 3. Exact keys, from the root bounds still on the device. */
   cl_uint cdepth = depth;
-  TRY(upload(e, RT_BUF_bnd, e->bnd, sizeof(float) * table, err));
-  TRY(upload(e, RT_BUF_est_lo, est_lo, sizeof(est_lo), err));
-  TRY(upload(e, RT_BUF_est_scale, est_scale, sizeof(est_scale), err));
   ARG(RT_K_rt_keys, 0, BUF(pts));
   ARG(RT_K_rt_keys, 1, stride);
   ARG(RT_K_rt_keys, 2, BUF(face));
   ARG(RT_K_rt_keys, 3, cn);
   ARG(RT_K_rt_keys, 4, chunk);
-  ARG(RT_K_rt_keys, 5, BUF(bnd));
-  ARG(RT_K_rt_keys, 6, BUF(est_lo));
-  ARG(RT_K_rt_keys, 7, BUF(est_scale));
-  ARG(RT_K_rt_keys, 8, cdepth);
-  ARG(RT_K_rt_keys, 9, BUF(keys));
-  ARG(RT_K_rt_keys, 10, BUF(vals));
+  ARG(RT_K_rt_keys, 5, BUF(bounds));
+  ARG(RT_K_rt_keys, 6, cdepth);
+  ARG(RT_K_rt_keys, 7, BUF(keys));
+  ARG(RT_K_rt_keys, 8, BUF(vals));
   CHECK("clSetKernelArg (keys)");
   TRY(launch(e, RT_K_rt_keys, items, err));
   TRY(finish(e, err));
@@ -890,7 +860,6 @@ void rt_engine_close(rt_engine_t *e) {
                 e->kernel_calls[k], e->first_s[k] * 1e3, e->kernel_s[k] * 1e3);
   }
   rt_device_close(&e->dev);
-  free(e->bnd);
   free(e->scratch);
   free(e);
 }

@@ -35,9 +35,6 @@
   XX(counters)   /* per work-item counters of classify */                      \
   XX(bounds)     /* 6 x 2 x 5 floats of root bounds */                         \
   XX(totals)     /* the 9 reduced counters */                                  \
-  XX(bnd)        /* boundary table, 6 x 5 x 2^depth floats */                  \
-  XX(est_lo)     /* 30 doubles */                                              \
-  XX(est_scale)  /* 30 doubles */                                              \
   XX(keys)       /* n keys, the sorted ones */                                 \
   XX(vals)       /* n ray indices, sorted with keys */                         \
   XX(keys_alt)   /* ping-pong partners of keys and vals */                     \

@@ -110,6 +110,28 @@ int main(int argc, char **argv) {
     fprintf(stderr, "raytreed: %s: %s\n", rt_code_name(err.code), err.msg);
     return 1;
   }
+  /* Warm up: PoCL compiles each kernel at its first launch (POCL_NOTES,
+   * pitfall 7); pay that before the ready line, not on the first request. */
+  float warm_o[3 * 64], warm_d[3 * 64];
+  for (int i = 0; i < 3 * 64; i++) {
+    warm_o[i] = (float)(i % 7);
+    warm_d[i] = (float)((i * 5) % 11) - 5.0f;
+  }
+  rt_batch_t warm = {warm_o, warm_d, 64};
+  rt_options_t wopt;
+  rt_options_default(&wopt);
+  wopt.leaf_size = 1;
+  wopt.invalid = RT_INVALID_SEPARATE;
+  wopt.want |= RT_WANT_NODE_BOUNDS;
+  rt_tree_t wt;
+  if (rt_engine_build(engine, &warm, &wopt, &wt, &err) != RT_EOK) {
+    fprintf(stderr, "raytreed: the device failed its first build: %s: %s\n",
+            rt_code_name(err.code), err.msg);
+    rt_engine_close(engine);
+    return 1;
+  }
+  rt_tree_free(&wt);
+
   uv_loop_t loop;
   uv_loop_init(&loop);
   rt_server_t server;

@@ -1,0 +1,131 @@
+/* raytree-example: what a renderer does with raytreed, in one file to copy.
+ *
+ * It makes a batch of ambient-occlusion rays (points on surfaces, cosine-
+ * weighted directions about the normals), sends it to the daemon, and then
+ * walks the leaves: each leaf is a group of coherent rays, perm[first ..
+ * first + count) in ray indices, to trace together (with packets, or one
+ * after the other for the cache's sake). Here "tracing" measures how
+ * coherent each group is: the angle between its rays and their mean. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "raytree_client.h"
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* A small seeded generator, so runs repeat. */
+static float rnd(uint64_t *s) {
+  *s = *s * 6364136223846793005ull + 1442695040888963407ull;
+  return (float)(*s >> 40) / 16777216.0f;
+}
+
+/* AO rays from points on the six faces of a box, about each face's
+ * normal. */
+static void make_rays(float *o, float *d, size_t n) {
+  uint64_t s = 42;
+  for (size_t i = 0; i < n; i++) {
+    int face = (int)(rnd(&s) * 6) % 6, axis = face / 2;
+    float sign = face & 1 ? 1.0f : -1.0f;
+    for (int k = 0; k < 3; k++)
+      o[3 * i + k] = 2 * rnd(&s) - 1;
+    o[3 * i + axis] = sign;
+    float r1 = rnd(&s), r2 = rnd(&s), r = sqrtf(r1), phi = 6.2831853f * r2;
+    d[3 * i + axis] = sign * sqrtf(1 - r1);
+    d[3 * i + (axis + 1) % 3] = r * cosf(phi);
+    d[3 * i + (axis + 2) % 3] = r * sinf(phi);
+  }
+}
+
+/* The "trace" of one coherent group: the widest angle (degrees) between a
+ * ray and the group's mean direction. */
+static double trace_group(const float *d, const uint32_t *rays, uint32_t n) {
+  double m[3] = {0, 0, 0};
+  for (uint32_t i = 0; i < n; i++)
+    for (int k = 0; k < 3; k++)
+      m[k] += d[3 * (size_t)rays[i] + k];
+  double len = sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+  double widest = 0;
+  for (uint32_t i = 0; i < n; i++) {
+    const float *v = d + 3 * (size_t)rays[i];
+    double dot = (v[0] * m[0] + v[1] * m[1] + v[2] * m[2]) / len;
+    double a = acos(dot > 1 ? 1 : dot < -1 ? -1 : dot) * 180 / M_PI;
+    if (a > widest)
+      widest = a;
+  }
+  return widest;
+}
+
+int main(int argc, char **argv) {
+  const char *socket_path = NULL;
+  size_t n = 1u << 20;
+  rt_options_t opt;
+  rt_options_default(&opt); /* leaf_size 64, max_depth 11, tight bounds */
+  for (int i = 1; i + 1 < argc; i += 2) {
+    if (!strcmp(argv[i], "--socket"))
+      socket_path = argv[i + 1];
+    else if (!strcmp(argv[i], "--rays"))
+      n = strtoull(argv[i + 1], NULL, 10);
+    else if (!strcmp(argv[i], "--leaf-size"))
+      opt.leaf_size = (uint32_t)strtoul(argv[i + 1], NULL, 10);
+  }
+  if (socket_path == NULL) {
+    fprintf(stderr, "usage: raytree-example --socket PATH [--rays N] "
+                    "[--leaf-size N]\n");
+    return 2;
+  }
+  float *o = malloc(12 * n + 12), *d = malloc(12 * n + 12);
+  if (!o || !d)
+    return 1;
+  make_rays(o, d, n);
+
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(socket_path, &err);
+  if (c == NULL) {
+    fprintf(stderr, "raytree-example: %s\n", err.msg);
+    return 1;
+  }
+  rt_batch_t batch = {o, d, n};
+  rt_tree_t t;
+  double t0 = now_s();
+  if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK) {
+    fprintf(stderr, "raytree-example: %s: %s\n", rt_code_name(err.code),
+            err.msg);
+    return 1;
+  }
+  double round_trip = now_s() - t0;
+
+  /* Walk the leaves: they tile perm, in order. */
+  double widest_sum = 0, widest_max = 0;
+  uint32_t groups = 0;
+  for (uint32_t l = 0; l < t.n_leaves; l++) {
+    uint32_t node = t.leaves[l];
+    const uint32_t *rays = t.perm + t.first[node];
+    if (t.count[node] < 2)
+      continue;
+    double w = trace_group(d, rays, t.count[node]);
+    widest_sum += w;
+    widest_max = w > widest_max ? w : widest_max;
+    groups++;
+  }
+  printf("rays            %u (AO rays on a box)\n", t.n_rays);
+  printf("tree            %u nodes, %u leaves, depth %u, %.1f rays a leaf\n",
+         t.n_nodes, t.n_leaves, t.depth,
+         t.n_leaves ? (double)t.n_valid / t.n_leaves : 0.0);
+  printf("round trip      %.2f ms (engine %.2f ms on the daemon's device)\n",
+         round_trip * 1e3, t.timings.total * 1e3);
+  printf("coherence       widest ray-to-mean angle in a leaf: mean %.2f deg, "
+         "max %.2f deg over %u groups\n",
+         groups ? widest_sum / groups : 0.0, widest_max, groups);
+  rt_tree_free(&t);
+  rt_client_close(c);
+  free(o);
+  free(d);
+  return 0;
+}

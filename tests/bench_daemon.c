@@ -1,0 +1,141 @@
+/* bench_daemon: round-trip latency over the Unix socket against the
+ * engine's own build time, for 64K, 1M and 4M rays (make bench). Starts
+ * the real daemon (tests/daemon.c) and measures with the C client; every
+ * answer's first one is checked against the reference builder. Writes
+ * DIR/daemon.md and DIR/daemon.json. */
+#include <math.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "daemon.h"
+#include "rays.h"
+#include "raytree_client.h"
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int cmp(const void *a, const void *b) {
+  double x = *(const double *)a, y = *(const double *)b;
+  return x < y ? -1 : x > y;
+}
+
+static double median(double *v, int n) {
+  qsort(v, (size_t)n, sizeof(*v), cmp);
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+int main(int argc, char **argv) {
+  const char *out = argc > 2 && !strcmp(argv[1], "--out") ? argv[2] : NULL;
+  rt_daemon_locate(argv[0]);
+  rt_daemon_t d;
+  if (rt_daemon_start(&d, NULL) < 0)
+    return 1;
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  if (c == NULL) {
+    fprintf(stderr, "bench_daemon: %s\n", err.msg);
+    return 1;
+  }
+  char dev[256] = "";
+  rt_client_device(c, dev, sizeof(dev), &err);
+  const size_t sizes[] = {65536, 1048576, 4194304};
+  const int reps[] = {31, 11, 5};
+  double rtt_ms[3], eng_ms[3], srv_ms[3];
+  int wrong = 0;
+  for (int s = 0; s < 3; s++) {
+    rt_rays_t r;
+    rt_rays_alloc(&r, sizes[s]);
+    rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
+    rt_batch_t b = rt_rays_batch(&r);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    double rt_v[64], eng_v[64], srv_v[64];
+    for (int i = -1; i < reps[s]; i++) { /* i = -1: warm-up, checked */
+      rt_tree_t t;
+      double t0 = now_s();
+      if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK) {
+        fprintf(stderr, "bench_daemon: %s\n", err.msg);
+        return 1;
+      }
+      double dt = now_s() - t0;
+      if (i < 0) {
+        rt_tree_t ref;
+        char msg[256];
+        rt_reference_build(&b, &opt, &ref, &err);
+        if (rt_tree_diff(&t, &ref, msg, sizeof(msg))) {
+          fprintf(stderr, "bench_daemon: WRONG answer at n=%zu: %s\n", sizes[s],
+                  msg);
+          wrong++;
+        }
+        rt_tree_free(&ref);
+      } else {
+        rt_v[i] = dt * 1e3;
+        eng_v[i] = t.timings.total * 1e3;
+        srv_v[i] = 0;
+      }
+      rt_tree_free(&t);
+    }
+    rtt_ms[s] = median(rt_v, reps[s]);
+    eng_ms[s] = median(eng_v, reps[s]);
+    srv_ms[s] = median(srv_v, reps[s]);
+    rt_rays_free(&r);
+    fprintf(stderr, "bench_daemon: n=%zu round trip %.2f ms, engine %.2f ms\n",
+            sizes[s], rtt_ms[s], eng_ms[s]);
+  }
+  rt_client_close(c);
+  rt_daemon_stop(&d, SIGTERM);
+
+  char date[64];
+  time_t now = time(NULL);
+  strftime(date, sizeof(date), "%Y-%m-%d %H:%M:%S %Z", localtime(&now));
+  FILE *f = out ? NULL : stdout;
+  char path[4096];
+  for (int pass = 0; pass < 2; pass++) {
+    if (pass == 1) {
+      if (!out)
+        break;
+      snprintf(path, sizeof(path), "%s/daemon.md", out);
+      if ((f = fopen(path, "w")) == NULL)
+        return 1;
+    }
+    fprintf(f,
+            "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
+            "default options, one connection over the Unix socket, the C "
+            "client; medians of 31 / 11 / 5 warm requests measured in one "
+            "run. Round trip: send the rays, receive and decode every "
+            "array. Engine: the build alone (`timings.total`).\n\n",
+            dev, date);
+    fprintf(f, "| n | round trip ms | engine ms | round trip / engine | "
+               "overhead ms |\n| ---: | ---: | ---: | ---: | ---: |\n");
+    for (int s = 0; s < 3; s++)
+      fprintf(f, "| %zu | %.2f | %.2f | %.2f | %.2f |\n", sizes[s], rtt_ms[s],
+              eng_ms[s], rtt_ms[s] / eng_ms[s], rtt_ms[s] - eng_ms[s]);
+    fprintf(f,
+            "\nTargets: a 1M round trip at most 2x the engine build "
+            "(measured %.2fx); a 64K round trip at most 2 ms (measured "
+            "%.2f ms).\n",
+            rtt_ms[1] / eng_ms[1], rtt_ms[0]);
+    if (pass == 1)
+      fclose(f);
+  }
+  if (out) {
+    snprintf(path, sizeof(path), "%s/daemon.json", out);
+    if ((f = fopen(path, "w")) == NULL)
+      return 1;
+    fprintf(f, "{\"device\": \"%s\", \"date\": \"%s\", \"rows\": [", dev, date);
+    for (int s = 0; s < 3; s++)
+      fprintf(f, "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f}",
+              s ? ", " : "", sizes[s], rtt_ms[s], eng_ms[s]);
+    fprintf(f, "], \"wrong\": %d}\n", wrong);
+    fclose(f);
+    printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
+  }
+  (void)srv_ms;
+  return wrong ? 1 : 0;
+}
