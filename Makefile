@@ -35,7 +35,7 @@ TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
 	$(BUILD)/raytree-example
 
-.PHONY: all deps run test check asan asan-build bench clean
+.PHONY: all deps run test check asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -126,7 +126,10 @@ asan-build:
 
 check: test
 test: deps
-	@$(MAKE) --no-print-directory all asan-build
+	@$(MAKE) --no-print-directory all asan-build fuzz-build
+	@$(MAKE) --no-print-directory fuzz FUZZ_TIME=5 >$(BUILD)/fuzz.log 2>&1 || \
+		{ tail -40 $(BUILD)/fuzz.log; echo "fuzz: the decoder fuzzer failed"; exit 1; }
+	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
 	@sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
 
 asan: deps asan-build
@@ -138,6 +141,29 @@ bench: deps all
 	$(BUILD)/bench_engine --out docs/bench
 	python3 tests/bench_plot.py docs/bench/error.json docs/bench/error.png
 	$(BUILD)/bench_daemon --out docs/bench
+
+# libFuzzer on the frame and message decoder (tests/fuzz_decode.c). `make
+# fuzz` runs FUZZ_TIME seconds; `make test` builds it and replays a short
+# run, so it keeps building in CI.
+FUZZ_CC ?= clang
+FUZZ_TIME ?= 30
+FUZZ_FLAGS := -g -O1 -fsanitize=fuzzer,address,undefined \
+	-fno-sanitize-recover=undefined -fno-omit-frame-pointer
+FUZZ_SRC := tests/fuzz_decode.c server/frame.c server/proto_io.c \
+	server/rt_error.c server/contract.c server/stats.c
+
+$(BUILD)/fuzz_decode: $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
+		$(wildcard server/*.h) | $(BUILD)/proto/raytree.pb-c.h
+	$(FUZZ_CC) $(FUZZ_FLAGS) -Iserver -I$(BUILD)/proto $(FUZZ_SRC) \
+		$(BUILD)/proto/raytree.pb-c.c -lprotobuf-c -lm -o $@
+
+fuzz-build: $(BUILD)/fuzz_decode
+
+fuzz: $(BUILD)/fuzz_decode
+	@mkdir -p $(BUILD)/fuzz-corpus
+	ASAN_OPTIONS=detect_leaks=1 $(BUILD)/fuzz_decode -max_total_time=$(FUZZ_TIME) \
+		-max_len=4096 -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 \
+		-artifact_prefix=$(BUILD)/ $(BUILD)/fuzz-corpus
 
 clean:
 	rm -rf $(BUILD)

@@ -1,6 +1,7 @@
 #include "raytree_client.h"
 
 #include <errno.h>
+#include <limits.h>
 #include <netdb.h>
 #include <netinet/in.h>
 #include <netinet/tcp.h>
@@ -105,7 +106,12 @@ void rt_client_close(rt_client_t *c) {
 static rt_code_t write_all(rt_client_t *c, struct iovec *iov, int n,
                            rt_error_t *err) {
   while (n > 0) {
-    ssize_t w = writev(c->fd, iov, n > IOV_MAX ? IOV_MAX : n);
+    /* sendmsg with MSG_NOSIGNAL: a daemon that hung up is an error code
+     * for the caller, never a SIGPIPE that kills the renderer. */
+    struct msghdr m = {0};
+    m.msg_iov = iov;
+    m.msg_iovlen = (size_t)(n > IOV_MAX ? IOV_MAX : n);
+    ssize_t w = sendmsg(c->fd, &m, MSG_NOSIGNAL);
     if (w < 0) {
       if (errno == EINTR)
         continue;
@@ -269,7 +275,7 @@ static int by_offset(const void *a, const void *b) {
 rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
                                rt_tree_t *out, rt_error_t *err) {
   memset(out, 0, sizeof(*out));
-  rt_frame_header_t h;
+  rt_frame_header_t h = {0};
   uint8_t *meta = NULL;
   rt_code_t rc = recv_head(c, &h, &meta, err);
   if (request_id)
@@ -283,6 +289,7 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
     free(meta);
     if (r)
       raytree__build_response__free_unpacked(r, NULL);
+    skip(c, h.data_len, err); /* keep the framing for the next answer */
     return rt_set_error(err, RT_EPROTOCOL,
                         "expected a BuildResponse, got frame type %u (%s)",
                         h.type, rt_msg_type_name(h.type));
@@ -310,8 +317,28 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
     Raytree__Array *a = r->arrays[i];
     unsigned elem = 1;
     void **slot = tree_slot(out, a->name, &elem);
+    /* Never trust the sizes: each array must fit the data section and
+     * hold exactly what the counts say, or the caller would read past it. */
+    uint64_t expect = UINT64_MAX;
+    if (slot == (void **)&out->perm)
+      expect = out->n_valid;
+    else if (slot == (void **)&out->leaves)
+      expect = out->n_leaves;
+    else if (slot == (void **)&out->invalid)
+      expect = out->n_invalid;
+    else if (slot == (void **)&out->node_bounds)
+      expect = 2 * RT_DIMS * (uint64_t)out->n_nodes;
+    else if (slot != NULL)
+      expect = out->n_nodes;
+    if (slot != NULL && a->count != expect) {
+      rc = rt_set_error(
+          err, RT_EPROTOCOL, "array %s holds %llu elements, expected %llu",
+          a->name, (unsigned long long)a->count, (unsigned long long)expect);
+      break;
+    }
     uint64_t bytes = a->count * elem;
-    if (a->offset < at || a->offset + bytes > h.data_len) {
+    if (a->count > h.data_len || a->offset < at || a->offset > h.data_len ||
+        bytes > h.data_len - a->offset) {
       rc = rt_set_error(err, RT_EPROTOCOL, "array %s lies outside the data",
                         a->name);
       break;

@@ -3,7 +3,8 @@
 # `make` and `make test` work on a fresh Debian 12 machine.
 set -e
 PKGS="build-essential pocl-opencl-icd ocl-icd-opencl-dev opencl-headers clinfo
-libcmocka-dev libuv1-dev libprotobuf-c-dev protobuf-c-compiler"
+libcmocka-dev libuv1-dev libprotobuf-c-dev protobuf-c-compiler clang
+libclang-rt-dev"
 [ -n "$RT_EXTRA_PKGS" ] && PKGS="$PKGS $RT_EXTRA_PKGS"
 missing=""
 for p in $PKGS; do

@@ -334,7 +334,8 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
     GROW(first)
     GROW(count)
     GROW(child_first)
-    GROW(child_count) GROW(level) GROW(sorted_to) GROW(cell)
+    GROW(child_count)
+    GROW(level) GROW(sorted_to) GROW(cell)
 #undef GROW
         l->cap = cap;
   }
@@ -378,7 +379,12 @@ static rt_code_t sort_local(rt_engine_t *e, const uint32_t *begin,
                             cl_uint hi, rt_error_t *err) {
   rt_code_t rc = RT_EOK;
   cl_int st = CL_SUCCESS;
-  cl_uint ns = n_segs, chunk, stride = e->dev.is_gpu ? 0 : RT_LOCAL_MAX;
+  /* On a CPU each work-item reuses one scratch region as long as the
+   * longest segment; elsewhere segments use their own offsets. */
+  cl_uint ns = n_segs, chunk, stride = 0;
+  for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
+    if (count[i] > stride)
+      stride = count[i];
   uint32_t items = task_items(e, n_segs, &chunk);
   if (stride) { /* per-item scratch regions in the spare pair buffers */
     size_t pairs = (size_t)items * stride;

@@ -8,9 +8,9 @@
 
 #include "server.h"
 
-/* Largest meta message accepted; the data section has its own limit. */
-#define RT_MAX_META_BYTES (1u << 20)
-#define RT_CONN_CLOSED 8u /* the close callback ran */
+/* How long a goodbye waits for the client's EOF while draining its input,
+ * at most (and never longer than --slow-timeout). */
+#define RT_DRAIN_MAX_S 1.0
 
 static void conn_close(rt_conn_t *c);
 static void conn_flush(rt_conn_t *c);
@@ -138,19 +138,49 @@ static void conn_resume_if_below(rt_conn_t *c) {
   uv_read_start(&c->h.stream, on_alloc, on_read);
 }
 
-/* Closes a connection whose goodbye is complete: no answers left to send. */
+static void on_drain_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf) {
+  (void)h, (void)suggested;
+  static char discard[65536]; /* loop thread only */
+  buf->base = discard;
+  buf->len = sizeof(discard);
+}
+
+static void on_drain_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *b) {
+  (void)b;
+  if (nread < 0)
+    conn_close(st->data);
+}
+
+/* Our side is shut: read and drop what the client still sends until its
+ * EOF, so closing does not reset the connection (and lose our answers in
+ * flight to it); rt_conn_check_timeouts bounds the wait. */
+static void on_shutdown(uv_shutdown_t *req, int status) {
+  rt_conn_t *c = req->data;
+  if (status < 0 || (c->flags & RT_CONN_EOF) || (c->flags & RT_CONN_CLOSING)) {
+    conn_close(c);
+    return;
+  }
+  c->flags |= RT_CONN_DRAIN;
+  c->drain_since_ns = uv_hrtime();
+  uv_read_start(&c->h.stream, on_drain_alloc, on_drain_read);
+}
+
+/* Says goodbye to a connection owing no answers: shuts our side, drains. */
 static void conn_close_if_farewell_done(rt_conn_t *c) {
-  if ((c->flags & RT_CONN_FAREWELL) && c->head == NULL &&
-      c->h.stream.write_queue_size == 0 && c->refs == 0)
+  if (!(c->flags & RT_CONN_FAREWELL) || c->head != NULL ||
+      c->h.stream.write_queue_size != 0 || c->refs != 0 ||
+      (c->flags & (RT_CONN_CLOSING | RT_CONN_DRAIN)) ||
+      c->shutdown.data != NULL)
+    return;
+  c->shutdown.data = c;
+  if (uv_shutdown(&c->shutdown, &c->h.stream, on_shutdown) < 0)
     conn_close(c);
 }
 
 static void on_write(uv_write_t *req, int status) {
   rt_pending_t *p = req->data;
   rt_conn_t *c = p->conn;
-  c->last_activity_ns = uv_hrtime();
-  c->stalled_since_ns = c->h.stream.write_queue_size ? c->last_activity_ns : 0;
-  /* slot_free frees c too when c is closed and this was its last slot. */
+  c->last_activity_ns = c->write_progress_ns = uv_hrtime();
   int closed = (c->flags & RT_CONN_CLOSED) != 0;
   slot_free(p);
   if (closed)
@@ -177,17 +207,20 @@ static void conn_flush(rt_conn_t *c) {
       conn_close(c);
       return;
     }
+    /* uv_buf_t holds a size_t on Unix: set it directly, since
+     * uv_buf_init would cut an array over 4 GiB to 32 bits. */
     uv_buf_t bufs[RT_MAX_PARTS + 1];
-    bufs[0] = uv_buf_init((char *)p->enc.head, (unsigned)p->enc.head_len);
+    bufs[0].base = (char *)p->enc.head;
+    bufs[0].len = p->enc.head_len;
     uint64_t bytes = p->enc.head_len;
     for (int i = 0; i < p->enc.n_parts; i++) {
-      bufs[i + 1] = uv_buf_init((char *)p->enc.part[i].base,
-                                (unsigned)p->enc.part[i].len);
+      bufs[i + 1].base = (char *)p->enc.part[i].base;
+      bufs[i + 1].len = p->enc.part[i].len;
       bytes += p->enc.part[i].len;
     }
     p->write.data = p;
     if (c->h.stream.write_queue_size == 0)
-      c->stalled_since_ns = uv_hrtime();
+      c->write_progress_ns = uv_hrtime();
     int r = uv_write(&p->write, &c->h.stream, bufs,
                      (unsigned)p->enc.n_parts + 1, on_write);
     if (r < 0) {
@@ -210,7 +243,7 @@ static void frame_complete(rt_conn_t *c) {
   uint8_t *frame = c->frame;
   c->frame = NULL;
   c->hdr_got = 0;
-  c->stalled_since_ns = 0;
+  c->read_progress_ns = 0;
   if (p == NULL) {
     free(frame);
     conn_close(c);
@@ -263,7 +296,9 @@ static void frame_complete(rt_conn_t *c) {
                             s->cfg.max_connections,
                             s->cfg.queue_depth,
                             s->cfg.idle_timeout_s,
-                            s->cfg.slow_timeout_s};
+                            s->cfg.slow_timeout_s,
+                            s->cfg.max_inflight,
+                            s->cfg.max_queued_out};
     if (rt_proto_encode_info(&info, h->request_id, &p->enc) != RT_EOK)
       p->enc.head = NULL;
     p->ready = 1;
@@ -302,8 +337,8 @@ static void frame_complete(rt_conn_t *c) {
 static void header_complete(rt_conn_t *c) {
   rt_server_t *s = c->server;
   rt_error_t err = {0};
-  c->fh.request_id = 0; /* an unreadable header has no request id */
   if (rt_frame_header_read(c->hdr, &c->fh, &err) != RT_EOK) {
+    c->fh.request_id = 0; /* an unreadable header has no request id */
     conn_refuse(c, RT_EPROTOCOL, err.msg, RT_STAT_closed_protocol);
     return;
   }
@@ -376,15 +411,18 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
     free(c->frame);
     c->frame = NULL;
     c->hdr_got = 0;
-    c->flags |= RT_CONN_FAREWELL;
-    if (c->head == NULL && c->refs == 0)
-      conn_close(c);
+    c->read_progress_ns = 0;
+    c->flags |= RT_CONN_FAREWELL | RT_CONN_EOF;
+    if (nread != UV_EOF)
+      conn_close(c); /* a reset: nobody is left to read answers */
+    else
+      conn_close_if_farewell_done(c);
     return;
   }
   uint64_t now = uv_hrtime();
   count(c->server, RT_STAT_bytes_in, (uint64_t)nread);
   c->last_activity_ns = now;
-  c->stalled_since_ns = now;
+  c->read_progress_ns = now;
   if (c->hdr_got < RT_FRAME_HEADER_SIZE) {
     c->hdr_got += (size_t)nread;
     if (c->hdr_got == RT_FRAME_HEADER_SIZE)
@@ -515,17 +553,32 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
 void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
   const uint64_t idle = (uint64_t)(s->cfg.idle_timeout_s * 1e9);
   const uint64_t slow = (uint64_t)(s->cfg.slow_timeout_s * 1e9);
+  const double drain_s = s->cfg.slow_timeout_s < RT_DRAIN_MAX_S
+                             ? s->cfg.slow_timeout_s
+                             : RT_DRAIN_MAX_S;
+  const uint64_t drain = (uint64_t)(drain_s * 1e9);
   for (rt_conn_t *c = s->conns, *next; c; c = next) {
     next = c->next;
     if (c->flags & RT_CONN_CLOSING)
       continue;
-    int mid_frame = c->hdr_got > 0;
-    int unread = c->h.stream.write_queue_size > 0;
-    if ((mid_frame || unread) && c->stalled_since_ns &&
-        now - c->stalled_since_ns > slow) {
+    if (c->flags & RT_CONN_DRAIN) {
+      if (now - c->drain_since_ns > drain)
+        conn_close(c);
+      continue;
+    }
+    /* The client reads its answers as long as the unwritten bytes shrink
+     * or whole answers complete (on_write). */
+    size_t queued = c->h.stream.write_queue_size;
+    if (queued < c->last_queue_size || (queued && !c->last_queue_size))
+      c->write_progress_ns = now;
+    c->last_queue_size = queued;
+    int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
+    int stuck_reading = mid_frame && now - c->read_progress_ns > slow;
+    int stuck_writing = queued > 0 && now - c->write_progress_ns > slow;
+    if (stuck_reading || stuck_writing) {
       count(s, RT_STAT_closed_slow, 1);
       conn_close(c);
-    } else if (!mid_frame && !unread && c->n_pending == 0 && c->refs == 0 &&
+    } else if (!mid_frame && !queued && c->n_pending == 0 && c->refs == 0 &&
                now - c->last_activity_ns > idle) {
       count(s, RT_STAT_closed_idle, 1);
       conn_close(c);

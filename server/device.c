@@ -22,11 +22,11 @@ const char *rt_cl_error_name(cl_int status) {
     CASE(CL_SUCCESS)
     CASE(CL_DEVICE_NOT_FOUND)
     CASE(CL_DEVICE_NOT_AVAILABLE)
-    CASE(CL_COMPILER_NOT_AVAILABLE) CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE)
-        CASE(CL_OUT_OF_RESOURCES) CASE(CL_OUT_OF_HOST_MEMORY) CASE(
-            CL_BUILD_PROGRAM_FAILURE) CASE(CL_INVALID_VALUE)
-            CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT) CASE(
-                CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
+    CASE(CL_COMPILER_NOT_AVAILABLE)
+    CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE) CASE(CL_OUT_OF_RESOURCES)
+        CASE(CL_OUT_OF_HOST_MEMORY) CASE(CL_BUILD_PROGRAM_FAILURE) CASE(
+            CL_INVALID_VALUE) CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT)
+            CASE(CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
                 CASE(CL_INVALID_BUFFER_SIZE) CASE(CL_INVALID_PROGRAM) CASE(
                     CL_INVALID_PROGRAM_EXECUTABLE) CASE(CL_INVALID_KERNEL_NAME)
                     CASE(CL_INVALID_KERNEL) CASE(CL_INVALID_ARG_INDEX)
@@ -158,6 +158,12 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
                   sizeof(dev->max_alloc), &dev->max_alloc, NULL);
   clGetDeviceInfo(dev->device, CL_DEVICE_GLOBAL_MEM_SIZE,
                   sizeof(dev->global_mem), &dev->global_mem, NULL);
+  /* A smaller allocation limit, to test what a batch too big for the
+   * device does without a device that small. */
+  const char *cap = getenv("RAYTREE_MAX_ALLOC");
+  if (cap != NULL && strtoull(cap, NULL, 10) > 0 &&
+      strtoull(cap, NULL, 10) < dev->max_alloc)
+    dev->max_alloc = strtoull(cap, NULL, 10);
   snprintf(dev->name, sizeof(dev->name), "%s (%s, %s)", dname,
            dev->is_gpu ? "GPU" : "CPU", pname);
   unsigned major = 0, minor = 0;
@@ -266,7 +272,7 @@ rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
   if (dev->buf[id] && dev->buf_size[id] >= bytes)
     return RT_EOK;
   if (bytes > dev->max_alloc)
-    return rt_set_error(err, RT_ETOO_LARGE,
+    return rt_set_error(err, RT_EDEVICE_ERROR,
                         "the batch needs a %zu-byte device buffer; device %s "
                         "allows at most %llu: send smaller batches",
                         bytes, dev->name, (unsigned long long)dev->max_alloc);

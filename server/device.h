@@ -99,7 +99,9 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
 void rt_device_close(rt_device_t *dev);
 
 /* Makes buffer `id` at least `bytes` long (contents are lost when it
- * grows). Returns RT_EOK, or RT_ETOO_LARGE / RT_EDEVICE_ERROR. */
+ * grows). Returns RT_EOK, or RT_EDEVICE_ERROR when the device cannot hold
+ * it (over CL_DEVICE_MAX_MEM_ALLOC_SIZE, or $RAYTREE_MAX_ALLOC) or the
+ * allocation fails. */
 rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
                             rt_error_t *err);
 

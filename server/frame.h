@@ -40,7 +40,8 @@ typedef struct {
 void rt_frame_header_write(uint8_t *buf, const rt_frame_header_t *h);
 
 /* Reads a header from RT_FRAME_HEADER_SIZE bytes. Returns RT_EOK, or
- * RT_EPROTOCOL with err saying what is wrong (magic, version, type). */
+ * RT_EPROTOCOL with err saying what is wrong (magic or version; the type
+ * is the caller's to judge). */
 rt_code_t rt_frame_header_read(const uint8_t *buf, rt_frame_header_t *h,
                                rt_error_t *err);
 

@@ -118,11 +118,16 @@ static int bind_unix(rt_server_t *s) {
     unlink(path);
   }
   int r;
+  /* The socket is born with --socket-mode's permissions or fewer: no window
+   * in which the umask's wider ones let others connect. */
+  mode_t old_umask = umask(0777 & ~s->cfg.socket_mode);
   if ((r = uv_pipe_init(s->loop, &s->unix_listener, 0)) < 0 ||
       (r = uv_pipe_bind(&s->unix_listener, path)) < 0) {
+    umask(old_umask);
     fprintf(stderr, "raytreed: cannot bind %s: %s\n", path, uv_strerror(r));
     return -1;
   }
+  umask(old_umask);
   s->unix_listener.data = s;
   if (chmod(path, s->cfg.socket_mode) < 0 ||
       (r = uv_listen((uv_stream_t *)&s->unix_listener, 128, on_connection)) <

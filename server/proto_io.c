@@ -24,6 +24,20 @@ rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
   rt_code_t rc = RT_EOK;
   rt_options_default(opt);
   const Raytree__Options *o = req->options;
+  if (o != NULL && (unsigned)o->uv_bounds > RAYTREE__UV_BOUNDS__UV_FULL) {
+    raytree__build_request__free_unpacked(req, NULL);
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "uv_bounds must be UV_TIGHT (0) or UV_FULL (1), got %d",
+                        (int)o->uv_bounds);
+  }
+  if (o != NULL &&
+      (unsigned)o->invalid > RAYTREE__INVALID_POLICY__INVALID_SEPARATE) {
+    raytree__build_request__free_unpacked(req, NULL);
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "invalid must be INVALID_REJECT (0) or "
+                        "INVALID_SEPARATE (1), got %d",
+                        (int)o->invalid);
+  }
   if (o != NULL) {
     opt->leaf_size = o->leaf_size;
     opt->max_depth = o->max_depth;
@@ -194,6 +208,9 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
       {"queue_depth", info->queue_depth},
       {"idle_timeout_ms", (uint64_t)(info->idle_timeout_s * 1e3)},
       {"slow_timeout_ms", (uint64_t)(info->slow_timeout_s * 1e3)},
+      {"max_inflight", info->max_inflight},
+      {"max_queued_output", info->max_queued_output},
+      {"max_meta_bytes", RT_MAX_META_BYTES},
       {"max_leaf_size", RT_MAX_LEAF_SIZE},
       {"max_depth", RT_MAX_DEPTH},
   };

@@ -62,6 +62,7 @@ typedef struct {
   int device_is_gpu;
   uint64_t max_rays, max_frame_bytes, max_connections, queue_depth;
   double idle_timeout_s, slow_timeout_s;
+  uint64_t max_inflight, max_queued_output;
 } rt_proto_info_t;
 
 rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
@@ -76,5 +77,8 @@ rt_code_t rt_proto_encode_stats(const rt_stats_t *s, uint32_t queue_depth,
 void rt_encoded_free(rt_encoded_t *out);
 
 #define RT_VERSION "0.1.0"
+
+/* Largest meta message accepted; the data section has its own limit. */
+#define RT_MAX_META_BYTES (1u << 20)
 
 #endif

@@ -57,6 +57,9 @@ struct rt_pending {
 #define RT_CONN_CLOSING 1u  /* uv_close called; freed when refs drop to 0 */
 #define RT_CONN_PAUSED 2u   /* reading stopped by backpressure */
 #define RT_CONN_FAREWELL 4u /* close once the queued answers are written */
+#define RT_CONN_CLOSED 8u   /* the close callback ran */
+#define RT_CONN_EOF 16u     /* the client finished sending */
+#define RT_CONN_DRAIN 32u   /* goodbye sent: discard input until EOF */
 
 struct rt_conn {
   union {
@@ -79,8 +82,12 @@ struct rt_conn {
   rt_pending_t *head, *tail;   /* answers not yet written, in request order */
   unsigned n_pending;          /* slots in head..tail */
   uint64_t last_activity_ns;   /* the last byte read or written */
-  uint64_t stalled_since_ns;   /* a partial frame or unwritten answer started
-                                  waiting at this time; 0 when none */
+  uint64_t read_progress_ns;   /* the last byte of a partial frame */
+  uint64_t write_progress_ns;  /* the last sign of the client reading: a
+                                  write done, or the queue shrinking */
+  size_t last_queue_size;      /* write_queue_size at the last tick */
+  uint64_t drain_since_ns;     /* when the goodbye's drain started */
+  uv_shutdown_t shutdown;      /* the goodbye: our write side closed first */
 };
 
 struct rt_server {

@@ -8,6 +8,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/prctl.h>
 #include <sys/socket.h>
 #include <sys/un.h>
 #include <sys/wait.h>
@@ -45,7 +46,9 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
   argv[argc] = NULL;
   d->pid = fork();
   if (d->pid == 0) {
+    prctl(PR_SET_PDEATHSIG, SIGKILL); /* never outlive a failed test */
     int fd = open(d->log, O_WRONLY | O_CREAT | O_TRUNC, 0600);
+    dup2(fd, 1);
     dup2(fd, 2);
     execv(daemon_path, (char *const *)argv);
     _exit(127);

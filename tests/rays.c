@@ -149,7 +149,9 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
   DIFF_COUNT(n_rays)
   DIFF_COUNT(n_valid)
   DIFF_COUNT(n_nodes)
-  DIFF_COUNT(n_leaves) DIFF_COUNT(n_invalid) DIFF_COUNT(depth)
+  DIFF_COUNT(n_leaves)
+  DIFF_COUNT(n_invalid)
+  DIFF_COUNT(depth)
 #undef DIFF_COUNT
       if (memcmp(a->root_bounds, b->root_bounds, sizeof(a->root_bounds))) {
     const float *x = &a->root_bounds[0][0][0], *y = &b->root_bounds[0][0][0];

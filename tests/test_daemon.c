@@ -56,13 +56,21 @@ static void expect_reference(const rt_tree_t *got, const rt_rays_t *r,
   rt_tree_free(&ref);
 }
 
-static uint64_t stat_of(const char *name) {
-  rt_client_t *c = connect_main();
-  uint64_t v = 0;
+/* A counter of d's stats, over a fresh connection (an old one may have
+ * met the idle timeout). */
+static uint64_t stat_at(const rt_daemon_t *d, const char *name) {
   rt_error_t err;
+  rt_client_t *c = rt_client_connect(d->socket, &err);
+  if (c == NULL)
+    fail_msg("connect: %s", err.msg);
+  uint64_t v = 0;
   assert_int_equal(rt_client_stat(c, name, &v, &err), RT_EOK);
   rt_client_close(c);
   return v;
+}
+
+static uint64_t stat_of(const char *name) {
+  return stat_at(&daemon_main, name);
 }
 
 /* A correct request on a new connection still works. */
@@ -420,12 +428,63 @@ static void test_limits(void **state) {
   assert_int_equal(rt_raw_write(fd, "RTRE\x01", 5), 0);
   assert_true(rt_raw_closed(fd, 3000));
   close(fd);
-  rt_client_close(c); /* c was idle past the timeout: reconnect */
-  assert_non_null(c = rt_client_connect(d.socket, &err));
-  assert_int_equal(rt_client_stat(c, "closed_idle", &v, &err), RT_EOK);
-  assert_true(v >= 1);
-  assert_int_equal(rt_client_stat(c, "closed_slow", &v, &err), RT_EOK);
-  assert_true(v >= 1);
+  /* --slow-timeout: a client that never reads its answers is closed once
+   * the unwritten bytes stop moving (two answers with node bounds fill the
+   * socket buffer; --max-inflight stops reading more requests). The
+   * stats connections keep within --max-connections 3. */
+  {
+    rt_client_t *writer = rt_client_connect(d.socket, &err);
+    rt_options_t big;
+    rt_options_default(&big);
+    big.leaf_size = 1;
+    big.want |= RT_WANT_NODE_BOUNDS;
+    /* Sends may fail once the daemon has closed the connection: that is
+     * the point, and an error code rather than a SIGPIPE. */
+    for (int i = 0; i < 4; i++)
+      if (rt_client_send_build(writer, &b, &big, NULL, &err) != RT_EOK)
+        assert_int_equal(err.code, RT_EIO);
+    uint64_t slow_before = stat_at(&d, "closed_slow");
+    for (int i = 0; i < 100 && (v = stat_at(&d, "closed_slow")) == slow_before;
+         i++)
+      usleep(50000);
+    assert_true(v > slow_before);
+    rt_client_close(writer);
+  }
+  rt_client_close(c); /* c was idle past the timeout */
+  assert_true(stat_at(&d, "closed_idle") >= 1);
+  assert_true(stat_at(&d, "closed_slow") >= 2);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* A device failure (here: a batch over the device's allocation limit)
+ * fails that request with DEVICE_ERROR; the daemon serves the next. */
+static void test_device_error(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  setenv("RAYTREE_MAX_ALLOC", "1000000", 1);
+  int started = rt_daemon_start(&d, NULL);
+  unsetenv("RAYTREE_MAX_ALLOC");
+  assert_int_equal(started, 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 100000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EDEVICE_ERROR);
+  assert_non_null(strstr(err.msg, "send smaller batches"));
+  r.n = b.n = 1000;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  expect_reference(&t, &r, &opt);
+  r.n = 100000;
+  rt_tree_free(&t);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "error_device", &v, &err), RT_EOK);
+  assert_int_equal(v, 1);
   rt_client_close(c);
   rt_rays_free(&r);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
@@ -485,6 +544,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_bad_frames),
       cmocka_unit_test(test_concurrent_pipelined),
       cmocka_unit_test(test_limits),
+      cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);
