@@ -1,10 +1,12 @@
 # raytree: build everything into build/ (see README.md).
 #
 #   make            the engine library, tests and benchmark programs
-#   make run        build, then classify a default batch on the device
+#   make run        build, start raytreed, classify a default batch with the
+#                   example client
 #   make test       install missing packages, build, run every test
 #   make bench      the engine benchmark; tables in docs/bench/
-#   make asan       the tests under AddressSanitizer and UBSan
+#   make asan       the tests under AddressSanitizer and UBSan (also test-asan)
+#   make fuzz       the decoder fuzzer for FUZZ_TIME seconds
 
 BUILD   ?= build
 CC      ?= cc
@@ -35,7 +37,7 @@ TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
 	$(BUILD)/raytree-example
 
-.PHONY: all deps run test check asan asan-build bench clean fuzz fuzz-build
+.PHONY: all deps run test check asan test-asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -132,7 +134,7 @@ test: deps
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
 	@sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
 
-asan: deps asan-build
+asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
 
 bench: deps all
