@@ -30,12 +30,12 @@ ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
 SERVER_SRC := server/frame.c server/proto_io.c server/stats.c server/queue.c \
 	server/conn.c server/loop.c
 SERVER_OBJ := $(SERVER_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
-TEST_LIB_OBJ := $(BUILD)/tests/rays.o
+TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
 TESTS := test_contract test_reference test_engine test_sort test_daemon
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
-	$(BUILD)/raytree-example
+	$(BUILD)/raytree-example $(BUILD)/raytree-load
 
 .PHONY: all deps run test check asan test-asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
@@ -71,6 +71,12 @@ $(BUILD)/client/example.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/raytree-example: $(BUILD)/client/example.o $(BUILD)/libraytree_client.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
 
+# The load harness of SPEC section 11, on the C client.
+$(BUILD)/client/load.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/raytree-load: $(BUILD)/client/load.o $(BUILD)/client/check.o \
+		$(BUILD)/tests/rays.o $(BUILD)/libraytree_client.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lpthread -lm
+
 $(BUILD)/libraytree_server.a: $(SERVER_OBJ)
 	$(AR) rcs $@ $^
 
@@ -93,10 +99,11 @@ $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_eng
 # The integration test drives the daemon beside it with the C client.
 $(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/test_daemon: $(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o \
+		$(BUILD)/client/check.o \
 		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
-		| $(BUILD)/raytreed
-	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed,$^) -o $@ -lcmocka \
-		-lprotobuf-c $(LDLIBS)
+		| $(BUILD)/raytreed $(BUILD)/raytree-load
+	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed $(BUILD)/raytree-load,$^) \
+		-o $@ -lcmocka -lprotobuf-c $(LDLIBS)
 
 $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
@@ -107,9 +114,9 @@ $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(BUILD)/li
 $(BUILD)/tests/bench_daemon.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
 		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
-		| $(BUILD)/raytreed
-	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed,$^) -o $@ \
-		-lprotobuf-c $(LDLIBS)
+		| $(BUILD)/raytreed $(BUILD)/raytree-load
+	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed $(BUILD)/raytree-load,$^) \
+		-o $@ -lprotobuf-c $(LDLIBS)
 
 # The main job: the daemon, and the example client on a default batch.
 run: deps all

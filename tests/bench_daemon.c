@@ -8,6 +8,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <time.h>
 
 #include "daemon.h"
@@ -33,6 +34,13 @@ static double median(double *v, int n) {
 int main(int argc, char **argv) {
   const char *out = argc > 2 && !strcmp(argv[1], "--out") ? argv[2] : NULL;
   rt_daemon_locate(argv[0]);
+  if (out)
+    mkdir(out, 0777);
+  char load_path[4200], dir[4000];
+  snprintf(dir, sizeof(dir), "%s", argv[0]);
+  char *slash = strrchr(dir, '/');
+  snprintf(load_path, sizeof(load_path), "%s/raytree-load",
+           slash ? (*slash = '\0', dir) : ".");
   rt_daemon_t d;
   if (rt_daemon_start(&d, NULL) < 0)
     return 1;
@@ -88,13 +96,53 @@ int main(int argc, char **argv) {
     fprintf(stderr, "bench_daemon: n=%zu round trip %.2f ms, engine %.2f ms\n",
             sizes[s], rtt_ms[s], eng_ms[s]);
   }
+  /* Under load (SPEC section 11's harness): 8 connections x 4 in flight,
+   * 256K-ray batches, against the engine's single-batch rate at 256K
+   * measured just before on the same daemon. */
+  double single_rate = 0, load_rate = 0, load_p99 = 0;
+  {
+    rt_rays_t r;
+    rt_rays_alloc(&r, 262144);
+    rt_rays_generate(&r, RT_DIST_UNIFORM, 1000);
+    rt_batch_t b = rt_rays_batch(&r);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    double eng[11];
+    for (int i = -1; i < 11; i++) {
+      rt_tree_t t;
+      if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK)
+        return 1;
+      if (i >= 0)
+        eng[i] = t.timings.total;
+      rt_tree_free(&t);
+    }
+    single_rate = 262144 / median(eng, 11);
+    rt_rays_free(&r);
+    char cmd[8600], line[4096] = "";
+    snprintf(cmd, sizeof(cmd),
+             "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
+             "--duration 10 --json 2>/dev/null",
+             load_path, d.socket);
+    FILE *p = popen(cmd, "r");
+    if (p == NULL || fgets(line, sizeof(line), p) == NULL) {
+      fprintf(stderr, "bench_daemon: raytree-load gave no report\n");
+      return 1;
+    }
+    if (pclose(p) != 0)
+      wrong++;
+    const char *rs = strstr(line, "\"rays_per_s\": ");
+    const char *p99 = strstr(line, "\"p99\": ");
+    load_rate = rs ? atof(rs + 14) : 0;
+    load_p99 = p99 ? atof(p99 + 7) : 0;
+    fprintf(stderr, "bench_daemon: load %s", line);
+  }
   rt_client_close(c);
   rt_daemon_stop(&d, SIGTERM);
 
   char date[64];
   time_t now = time(NULL);
   strftime(date, sizeof(date), "%Y-%m-%d %H:%M:%S %Z", localtime(&now));
-  FILE *f = out ? NULL : stdout;
+  FILE *f = stdout; /* pass 0: stdout; pass 1: DIR/daemon.md */
   char path[4096];
   for (int pass = 0; pass < 2; pass++) {
     if (pass == 1) {
@@ -121,6 +169,13 @@ int main(int argc, char **argv) {
             "(measured %.2fx); a 64K round trip at most 2 ms (measured "
             "%.2f ms).\n",
             rtt_ms[1] / eng_ms[1], rtt_ms[0]);
+    fprintf(f,
+            "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
+            "--rays 262144 --duration 10`: sustained %.3g rays/s, p99 latency "
+            "%.1f ms, against the engine's single-batch rate of %.3g rays/s "
+            "at 256K (median of 11 builds, same daemon, just before): %.0f%% "
+            "(target: at least 70%%).\n",
+            load_rate, load_p99, single_rate, 100 * load_rate / single_rate);
     if (pass == 1)
       fclose(f);
   }
@@ -132,7 +187,10 @@ int main(int argc, char **argv) {
     for (int s = 0; s < 3; s++)
       fprintf(f, "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f}",
               s ? ", " : "", sizes[s], rtt_ms[s], eng_ms[s]);
-    fprintf(f, "], \"wrong\": %d}\n", wrong);
+    fprintf(f,
+            "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
+            "\"single_batch_rays_per_s\": %.1f}, \"wrong\": %d}\n",
+            load_rate, load_p99, single_rate, wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }

@@ -153,7 +153,7 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
   DIFF_COUNT(n_invalid)
   DIFF_COUNT(depth)
 #undef DIFF_COUNT
-      if (memcmp(a->root_bounds, b->root_bounds, sizeof(a->root_bounds))) {
+  if (memcmp(a->root_bounds, b->root_bounds, sizeof(a->root_bounds))) {
     const float *x = &a->root_bounds[0][0][0], *y = &b->root_bounds[0][0][0];
     for (int i = 0; i < RT_ROOTS * 2 * RT_DIMS; i++)
       if (memcmp(&x[i], &y[i], sizeof(float))) {
@@ -174,14 +174,4 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
   DIFF_ARRAY(invalid, a->n_invalid);
   msg[0] = '\0';
   return 0;
-}
-
-rt_engine_t *rt_test_engine_open(void) {
-  rt_error_t err;
-  rt_engine_config_t cfg = {getenv("RAYTREE_DEVICE"), NULL, 0};
-  rt_engine_t *e = rt_engine_open(&cfg, &err);
-  if (e == NULL)
-    fprintf(stderr, "cannot open the engine: %s: %s\n", rt_code_name(err.code),
-            err.msg);
-  return e;
 }

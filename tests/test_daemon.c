@@ -13,6 +13,7 @@
 
 #include <cmocka.h>
 
+#include "check.h"
 #include "daemon.h"
 #include "frame.h"
 #include "rays.h"
@@ -534,15 +535,78 @@ static void test_sigterm_answers_in_flight(void **state) {
   assert_int_equal(access(sock, F_OK), -1);
 }
 
+/* The harness's check passes a right tree and catches wrong ones. */
+static void test_load_check(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 12);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  rt_error_t err;
+  char msg[256];
+  assert_int_equal(rt_reference_build(&b, &opt, &t, &err), RT_EOK);
+  assert_int_equal(rt_check_answer(&t, r.n, msg, sizeof(msg)), 0);
+  uint32_t keep = t.perm[7];
+  t.perm[7] = t.perm[8]; /* a repeated index */
+  assert_int_equal(rt_check_answer(&t, r.n, msg, sizeof(msg)), 1);
+  assert_non_null(strstr(msg, "perm[8]"));
+  t.perm[7] = keep;
+  t.count[t.leaves[3]]++; /* leaves no longer tile perm */
+  assert_int_equal(rt_check_answer(&t, r.n, msg, sizeof(msg)), 1);
+  t.count[t.leaves[3]]--;
+  assert_int_equal(rt_check_answer(&t, r.n + 1, msg, sizeof(msg)), 1);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+}
+
+static char load_path[4200];
+
+/* A short, bounded run of the load harness: every answer valid, no
+ * errors, and its JSON report holds the fields of SPEC section 11. */
+static void test_load_harness(void **state) {
+  (void)state;
+  char cmd[8192], out[4096] = "";
+  snprintf(cmd, sizeof(cmd),
+           "%s --socket %s --connections 4 --inflight 3 --rays 4000 "
+           "--distribution hemisphere --requests 60 --json 2>/dev/null",
+           load_path, daemon_main.socket);
+  FILE *p = popen(cmd, "r");
+  assert_non_null(p);
+  size_t n = fread(out, 1, sizeof(out) - 1, p);
+  out[n] = '\0';
+  int status = pclose(p);
+  if (status != 0)
+    fail_msg("raytree-load exited with %d: %s", status, out);
+  const char *fields[] = {"\"requests\": 60,", "\"rays\": 240000,",
+                          "\"seconds\":",      "\"requests_per_s\":",
+                          "\"rays_per_s\":",   "\"p50\":",
+                          "\"p90\":",          "\"p99\":",
+                          "\"p999\":",         "\"max\":",
+                          "\"errors\": {}",    "\"wrong\": 0}"};
+  for (size_t i = 0; i < sizeof(fields) / sizeof(*fields); i++)
+    if (strstr(out, fields[i]) == NULL)
+      fail_msg("raytree-load's report lacks %s: %s", fields[i], out);
+}
+
 int main(int argc, char **argv) {
   (void)argc;
   rt_daemon_locate(argv[0]);
+  char dir[4000];
+  snprintf(dir, sizeof(dir), "%s", argv[0]);
+  char *slash = strrchr(dir, '/');
+  snprintf(load_path, sizeof(load_path), "%s/raytree-load",
+           slash ? (*slash = '\0', dir) : ".");
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_builds_match_reference),
       cmocka_unit_test(test_tcp),
       cmocka_unit_test(test_refused_requests),
       cmocka_unit_test(test_bad_frames),
       cmocka_unit_test(test_concurrent_pipelined),
+      cmocka_unit_test(test_load_check),
+      cmocka_unit_test(test_load_harness),
       cmocka_unit_test(test_limits),
       cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_sigterm_answers_in_flight),

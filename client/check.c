@@ -1,0 +1,49 @@
+#include "check.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+
+/* SPEC section 11's check: perm is a permutation of the valid rays and the
+ * leaves tile it in order. Returns 0, or 1 with why in msg. */
+int rt_check_answer(const rt_tree_t *t, size_t n, char *msg, size_t len) {
+  if (t->n_rays != n || t->n_valid != n) {
+    snprintf(msg, len, "n_rays %u, n_valid %u for %zu valid rays", t->n_rays,
+             t->n_valid, n);
+    return 1;
+  }
+  uint8_t *seen = calloc(n ? n : 1, 1);
+  int bad = 0;
+  for (uint32_t i = 0; i < t->n_valid && !bad; i++) {
+    if (t->perm[i] >= n || seen[t->perm[i]]) {
+      snprintf(msg, len, "perm[%u] = %u is out of range or repeated", i,
+               t->perm[i]);
+      bad = 1;
+    } else
+      seen[t->perm[i]] = 1;
+  }
+  free(seen);
+  if (bad)
+    return 1;
+  if (t->first == NULL || t->leaves == NULL) {
+    snprintf(msg, len, "the answer has no nodes or leaves");
+    return 1;
+  }
+  uint64_t at = 0;
+  for (uint32_t l = 0; l < t->n_leaves; l++) {
+    uint32_t node = t->leaves[l];
+    if (node >= t->n_nodes || t->first[node] != at || t->count[node] == 0 ||
+        t->child_count[node] != 0) {
+      snprintf(msg, len,
+               "leaf %u (node %u) does not continue the tiling at %llu", l,
+               node, (unsigned long long)at);
+      return 1;
+    }
+    at += t->count[node];
+  }
+  if (at != t->n_valid) {
+    snprintf(msg, len, "the leaves cover %llu of %u rays",
+             (unsigned long long)at, t->n_valid);
+    return 1;
+  }
+  return 0;
+}

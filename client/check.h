@@ -1,0 +1,14 @@
+/* The load harness's check of an answer (SPEC section 11), apart so the
+ * tests can show it catches wrong trees. */
+#ifndef RT_CHECK_H
+#define RT_CHECK_H
+
+#include <stddef.h>
+
+#include "engine.h"
+
+/* 0 when t answers a build of n valid rays with a valid permutation and a
+ * leaf list that tiles it in order; else 1 with the reason in msg. */
+int rt_check_answer(const rt_tree_t *t, size_t n, char *msg, size_t len);
+
+#endif

@@ -1,0 +1,356 @@
+/* raytree-load: the load harness of SPEC section 11. Opens --connections
+ * connections, keeps --inflight builds in flight on each (one thread a
+ * connection, the blocking C client), checks every answer for a valid
+ * permutation with a tiling leaf list, and reports requests/s, rays/s,
+ * latency percentiles and errors by code, as text or one JSON object. Exits
+ * 1 if any answer was wrong, 2 on bad flags. */
+#include <math.h>
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "check.h"
+#include "rays.h"
+#include "raytree_client.h"
+
+typedef struct {
+  const char *socket_path, *tcp_host;
+  int tcp_port, connections, inflight, json;
+  size_t rays;
+  int dist;
+  rt_options_t opt;
+  double duration; /* seconds, when > 0 */
+  long requests;   /* total, when > 0 */
+} load_cfg_t;
+
+/* What one connection's thread measured. */
+typedef struct {
+  const load_cfg_t *cfg;
+  int index;
+  pthread_t thread;
+  double *lat_ms; /* one per answered request */
+  size_t n_lat, cap_lat;
+  uint64_t rays; /* rays in answered builds */
+  uint64_t errors[RT_E_COUNT + 1];
+  uint64_t wrong;
+  char first_wrong[256];
+} worker_t;
+
+static atomic_long requests_left; /* with --requests: builds not yet sent */
+static atomic_long answered;      /* for the progress line */
+static atomic_int stop_sending;
+static double t_start;
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* May this thread send one more build? */
+static int take_request(const load_cfg_t *cfg) {
+  if (atomic_load(&stop_sending))
+    return 0;
+  if (cfg->duration > 0 && now_s() - t_start >= cfg->duration)
+    return 0;
+  if (cfg->requests > 0 && atomic_fetch_sub(&requests_left, 1) <= 0)
+    return 0;
+  return 1;
+}
+
+static void record_latency(worker_t *w, double ms) {
+  if (w->n_lat == w->cap_lat) {
+    size_t cap = w->cap_lat ? 2 * w->cap_lat : 1024;
+    double *p = realloc(w->lat_ms, cap * sizeof(double));
+    if (p == NULL)
+      return;
+    w->lat_ms = p;
+    w->cap_lat = cap;
+  }
+  w->lat_ms[w->n_lat++] = ms;
+}
+
+static void *worker_main(void *arg) {
+  worker_t *w = arg;
+  const load_cfg_t *cfg = w->cfg;
+  rt_error_t err;
+  rt_client_t *c =
+      cfg->socket_path
+          ? rt_client_connect(cfg->socket_path, &err)
+          : rt_client_connect_tcp(cfg->tcp_host, cfg->tcp_port, &err);
+  if (c == NULL) {
+    w->errors[RT_EIO]++;
+    fprintf(stderr, "raytree-load: connection %d: %s\n", w->index, err.msg);
+    return NULL;
+  }
+  rt_rays_t rays;
+  if (rt_rays_alloc(&rays, cfg->rays) < 0) {
+    rt_client_close(c);
+    return NULL;
+  }
+  rt_rays_generate(&rays, (rt_dist_t)cfg->dist, 1000 + (uint64_t)w->index);
+  rt_batch_t b = rt_rays_batch(&rays);
+  /* Send times of the builds in flight, oldest first: answers come in
+   * request order. */
+  double *sent = calloc((size_t)cfg->inflight, sizeof(double));
+  int head = 0, in_flight = 0, broken = 0;
+  for (;;) {
+    while (!broken && in_flight < cfg->inflight && take_request(cfg)) {
+      if (rt_client_send_build(c, &b, &cfg->opt, NULL, &err) != RT_EOK) {
+        w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
+        broken = 1;
+        break;
+      }
+      sent[(head + in_flight++) % cfg->inflight] = now_s();
+    }
+    if (in_flight == 0)
+      break;
+    rt_tree_t t;
+    rt_code_t rc = rt_client_recv_build(c, NULL, &t, &err);
+    double ms = (now_s() - sent[head]) * 1e3;
+    head = (head + 1) % cfg->inflight;
+    in_flight--;
+    atomic_fetch_add(&answered, 1);
+    if (rc == RT_EOK) {
+      char msg[256];
+      record_latency(w, ms);
+      w->rays += t.n_rays;
+      if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg))) {
+        if (w->wrong++ == 0)
+          snprintf(w->first_wrong, sizeof(w->first_wrong), "%s", msg);
+      }
+      rt_tree_free(&t);
+    } else {
+      w->errors[rc < RT_E_COUNT ? rc : RT_E_COUNT]++;
+      if (rc == RT_EIO || rc == RT_EPROTOCOL) { /* the connection is gone */
+        w->errors[rc] += (uint64_t)in_flight;
+        break;
+      }
+    }
+  }
+  free(sent);
+  rt_rays_free(&rays);
+  rt_client_close(c);
+  return NULL;
+}
+
+static int cmp_double(const void *a, const void *b) {
+  double x = *(const double *)a, y = *(const double *)b;
+  return x < y ? -1 : x > y;
+}
+
+/* The p-th percentile (0..100) of sorted v by nearest rank. */
+static double percentile(const double *v, size_t n, double p) {
+  if (n == 0)
+    return 0;
+  size_t k = (size_t)ceil(p / 100.0 * (double)n);
+  return v[k == 0 ? 0 : k - 1];
+}
+
+static void usage(FILE *f) {
+  fprintf(f,
+          "usage: raytree-load --socket PATH | --tcp HOST:PORT\n"
+          "                    [--connections N] [--inflight M] [--rays N]\n"
+          "                    [--distribution uniform|camera|hemisphere|"
+          "directional|clustered]\n"
+          "                    [--leaf-size N] [--max-depth D]\n"
+          "                    [--duration SECONDS | --requests N] [--json]\n");
+}
+
+static long positive(const char *flag, const char *v, long most) {
+  char *end;
+  long x = v ? strtol(v, &end, 10) : 0;
+  if (!v || *end || x < 1 || x > most) {
+    fprintf(stderr, "raytree-load: %s takes a number in 1 .. %ld, got '%s'\n",
+            flag, most, v ? v : "");
+    exit(2);
+  }
+  return x;
+}
+
+int main(int argc, char **argv) {
+  load_cfg_t cfg = {0};
+  cfg.connections = 8;
+  cfg.inflight = 4;
+  cfg.rays = 262144;
+  cfg.dist = RT_DIST_UNIFORM;
+  rt_options_default(&cfg.opt);
+  static char host[256];
+  for (int i = 1; i < argc; i++) {
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage(stdout);
+      return 0;
+    } else if (!strcmp(a, "--json")) {
+      cfg.json = 1;
+      continue;
+    }
+    i++;
+    if (!strcmp(a, "--socket") && v)
+      cfg.socket_path = v;
+    else if (!strcmp(a, "--tcp") && v) {
+      const char *colon = strrchr(v, ':');
+      if (!colon || colon == v || (size_t)(colon - v) >= sizeof(host)) {
+        fprintf(stderr, "raytree-load: --tcp takes HOST:PORT, got '%s'\n", v);
+        return 2;
+      }
+      memcpy(host, v, (size_t)(colon - v));
+      cfg.tcp_host = host;
+      cfg.tcp_port = (int)positive("--tcp port", colon + 1, 65535);
+    } else if (!strcmp(a, "--connections"))
+      cfg.connections = (int)positive(a, v, 4096);
+    else if (!strcmp(a, "--inflight"))
+      cfg.inflight = (int)positive(a, v, 1024);
+    else if (!strcmp(a, "--rays"))
+      cfg.rays = (size_t)positive(a, v, 1L << 30);
+    else if (!strcmp(a, "--distribution")) {
+      if (!v || (cfg.dist = rt_dist_parse(v)) < 0) {
+        fprintf(stderr, "raytree-load: unknown distribution '%s'\n",
+                v ? v : "");
+        return 2;
+      }
+    } else if (!strcmp(a, "--leaf-size"))
+      cfg.opt.leaf_size = (uint32_t)positive(a, v, 1L << 31);
+    else if (!strcmp(a, "--max-depth")) {
+      char *end;
+      long d = v ? strtol(v, &end, 10) : -1;
+      if (!v || *end || d < 0 || d > RT_MAX_DEPTH) {
+        fprintf(stderr, "raytree-load: --max-depth takes 0 .. %d\n",
+                RT_MAX_DEPTH);
+        return 2;
+      }
+      cfg.opt.max_depth = (uint32_t)d;
+    } else if (!strcmp(a, "--duration")) {
+      cfg.duration = v ? atof(v) : 0;
+      if (!(cfg.duration > 0)) {
+        fprintf(stderr, "raytree-load: --duration takes seconds > 0\n");
+        return 2;
+      }
+    } else if (!strcmp(a, "--requests"))
+      cfg.requests = positive(a, v, 1L << 40);
+    else {
+      fprintf(stderr, "raytree-load: unknown option %s\n", a);
+      usage(stderr);
+      return 2;
+    }
+  }
+  if (!cfg.socket_path == !cfg.tcp_host) {
+    fprintf(stderr, "raytree-load: give one of --socket PATH, --tcp "
+                    "HOST:PORT\n");
+    return 2;
+  }
+  if (cfg.duration > 0 && cfg.requests > 0) {
+    fprintf(stderr, "raytree-load: give --duration or --requests, not both\n");
+    return 2;
+  }
+  if (cfg.duration <= 0 && cfg.requests <= 0)
+    cfg.duration = 10;
+  atomic_store(&requests_left, cfg.requests);
+
+  worker_t *w = calloc((size_t)cfg.connections, sizeof(*w));
+  t_start = now_s();
+  for (int i = 0; i < cfg.connections; i++) {
+    w[i].cfg = &cfg;
+    w[i].index = i;
+    pthread_create(&w[i].thread, NULL, worker_main, &w[i]);
+  }
+  /* The progress line, once a second, while the workers run. */
+  double last = t_start;
+  for (;;) {
+    usleep(100000);
+    int done = 1;
+    for (int i = 0; i < cfg.connections; i++) {
+      if (w[i].thread == 0)
+        continue; /* joined already */
+      if (pthread_tryjoin_np(w[i].thread, NULL) == 0)
+        w[i].thread = 0;
+      else
+        done = 0;
+    }
+    double t = now_s();
+    if (t - last >= 1.0 || done) {
+      fprintf(stderr, "\rraytree-load: %.0f s, %ld answers, %.1f answers/s ",
+              t - t_start, atomic_load(&answered),
+              (double)atomic_load(&answered) / (t - t_start));
+      last = t;
+    }
+    if (done)
+      break;
+  }
+  for (int i = 0; i < cfg.connections; i++)
+    if (w[i].thread)
+      pthread_join(w[i].thread, NULL);
+  double seconds = now_s() - t_start;
+  fprintf(stderr, "\n");
+
+  size_t n_lat = 0;
+  uint64_t rays = 0, wrong = 0, errors[RT_E_COUNT + 1] = {0};
+  for (int i = 0; i < cfg.connections; i++) {
+    n_lat += w[i].n_lat;
+    rays += w[i].rays;
+    wrong += w[i].wrong;
+    for (int e = 0; e <= RT_E_COUNT; e++)
+      errors[e] += w[i].errors[e];
+    if (w[i].wrong)
+      fprintf(stderr,
+              "raytree-load: connection %d: %llu wrong answers, the "
+              "first: %s\n",
+              i, (unsigned long long)w[i].wrong, w[i].first_wrong);
+  }
+  double *lat = malloc((n_lat ? n_lat : 1) * sizeof(double));
+  size_t k = 0;
+  for (int i = 0; i < cfg.connections; i++) {
+    memcpy(lat + k, w[i].lat_ms, w[i].n_lat * sizeof(double));
+    k += w[i].n_lat;
+    free(w[i].lat_ms);
+  }
+  qsort(lat, n_lat, sizeof(double), cmp_double);
+  double p50 = percentile(lat, n_lat, 50), p90 = percentile(lat, n_lat, 90),
+         p99 = percentile(lat, n_lat, 99), p999 = percentile(lat, n_lat, 99.9),
+         mx = n_lat ? lat[n_lat - 1] : 0;
+  if (cfg.json) {
+    printf("{\"requests\": %zu, \"rays\": %llu, \"seconds\": %.6f, "
+           "\"requests_per_s\": %.3f, \"rays_per_s\": %.1f, "
+           "\"connections\": %d, \"inflight\": %d, \"rays_per_request\": %zu, "
+           "\"latency_ms\": {\"p50\": %.4f, \"p90\": %.4f, \"p99\": %.4f, "
+           "\"p999\": %.4f, \"max\": %.4f}, \"errors\": {",
+           n_lat, (unsigned long long)rays, seconds, (double)n_lat / seconds,
+           (double)rays / seconds, cfg.connections, cfg.inflight, cfg.rays, p50,
+           p90, p99, p999, mx);
+    int first = 1;
+    for (int e = 1; e <= RT_E_COUNT; e++)
+      if (errors[e]) {
+        printf("%s\"%s\": %llu", first ? "" : ", ",
+               e < RT_E_COUNT ? rt_code_name((rt_code_t)e) : "UNKNOWN",
+               (unsigned long long)errors[e]);
+        first = 0;
+      }
+    printf("}, \"wrong\": %llu}\n", (unsigned long long)wrong);
+  } else {
+    printf("requests      %zu answered in %.2f s (%d connections x %d in "
+           "flight, %zu rays each)\n",
+           n_lat, seconds, cfg.connections, cfg.inflight, cfg.rays);
+    printf("throughput    %.1f requests/s, %.3g rays/s\n",
+           (double)n_lat / seconds, (double)rays / seconds);
+    printf("latency ms    p50 %.2f  p90 %.2f  p99 %.2f  p99.9 %.2f  max %.2f\n",
+           p50, p90, p99, p999, mx);
+    printf("errors       ");
+    int any = 0;
+    for (int e = 1; e <= RT_E_COUNT; e++)
+      if (errors[e]) {
+        printf(" %s %llu",
+               e < RT_E_COUNT ? rt_code_name((rt_code_t)e) : "UNKNOWN",
+               (unsigned long long)errors[e]);
+        any = 1;
+      }
+    printf("%s\nwrong         %llu\n", any ? "" : " none",
+           (unsigned long long)wrong);
+  }
+  free(lat);
+  free(w);
+  return wrong ? 1 : 0;
+}
