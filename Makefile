@@ -35,9 +35,9 @@ TESTS := test_contract test_reference test_engine test_sort test_daemon
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
-	$(BUILD)/raytree-example $(BUILD)/raytree-load
+	$(BUILD)/raytree-example $(BUILD)/raytree-load $(BUILD)/raytree-reference
 
-.PHONY: all deps run test check asan test-asan asan-build bench clean fuzz fuzz-build
+.PHONY: all deps run test pytest check asan test-asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -76,6 +76,12 @@ $(BUILD)/client/load.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/raytree-load: $(BUILD)/client/load.o $(BUILD)/client/check.o \
 		$(BUILD)/tests/rays.o $(BUILD)/libraytree_client.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lpthread -lm
+
+# The reference builder behind a file, for tests in other languages.
+$(BUILD)/tests/reference_main.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
+		$(BUILD)/libraytree_server.a $(BUILD)/libraytree_engine.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c $(LDLIBS)
 
 $(BUILD)/libraytree_server.a: $(SERVER_OBJ)
 	$(AR) rcs $@ $^
@@ -133,13 +139,31 @@ asan-build:
 	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
 		CFLAGS="$(SAN_FLAGS)" $(ASAN_BIN)
 
+# The Python client in a virtualenv of its own, with pytest and matplotlib
+# (for the --plot test); reinstalled when its sources change.
+PY ?= python3
+VENV := $(BUILD)/venv
+PY_SRC := client/python/pyproject.toml client/python/setup.py \
+	$(wildcard client/python/raytree/*.py) proto/raytree.proto
+$(VENV)/.installed: $(PY_SRC)
+	@test -x $(VENV)/bin/pip || $(PY) -m venv $(VENV)
+	@$(VENV)/bin/pip install -q --disable-pip-version-check \
+		"./client/python[plot]" pytest
+	@touch $@
+
+pytest: deps all $(VENV)/.installed
+	RAYTREE_BUILD=$(abspath $(BUILD)) $(VENV)/bin/python -m pytest -q \
+		-p no:cacheprovider client/python/tests
+
 check: test
 test: deps
-	@$(MAKE) --no-print-directory all asan-build fuzz-build
+	@$(MAKE) --no-print-directory all asan-build fuzz-build $(VENV)/.installed
 	@$(MAKE) --no-print-directory fuzz FUZZ_TIME=5 >$(BUILD)/fuzz.log 2>&1 || \
 		{ tail -40 $(BUILD)/fuzz.log; echo "fuzz: the decoder fuzzer failed"; exit 1; }
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
-	@sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
+	@RAYTREE_BUILD=$(abspath $(BUILD)) \
+		PYTEST="$(VENV)/bin/python -m pytest -q -p no:cacheprovider client/python/tests" \
+		sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)

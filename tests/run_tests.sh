@@ -19,6 +19,23 @@ for t in "$@"; do
     failed=$((failed + 1))
   fi
 done
+# $PYTEST, when set, is a pytest command line: its counts join the total.
+if [ -n "$PYTEST" ]; then
+  echo "== $PYTEST"
+  out=$($PYTEST 2>&1)
+  rc=$?
+  printf '%s\n' "$out" | tail -30
+  last=$(printf '%s\n' "$out" | grep -E '(passed|failed|error)' | tail -1)
+  p=$(printf '%s' "$last" | grep -oE '[0-9]+ passed' | cut -d' ' -f1)
+  f=$(printf '%s' "$last" | grep -oE '[0-9]+ failed' | cut -d' ' -f1)
+  e=$(printf '%s' "$last" | grep -oE '[0-9]+ errors?' | cut -d' ' -f1)
+  passed=$((passed + ${p:-0}))
+  failed=$((failed + ${f:-0} + ${e:-0}))
+  if [ "$rc" -ne 0 ] && [ -z "$f$e" ]; then
+    broken="$broken pytest"
+    failed=$((failed + 1))
+  fi
+fi
 [ -n "$broken" ] && echo "did not finish:$broken"
 echo "$passed passed, $failed failed"
 [ "$failed" -eq 0 ]

@@ -1,0 +1,196 @@
+"""The Python client against the real daemon: every answer equals the
+reference builder's, byte for byte; refusals carry the right codes; the
+console script's commands work."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import raytree
+from raytree.cli import DISTRIBUTIONS, generate
+
+from conftest import BUILD, reference
+
+FIELDS = ("perm", "first", "count", "child_first", "child_count", "level",
+          "cell", "leaves", "invalid")
+
+
+def assert_same_tree(got, ref):
+    for name in FIELDS:
+        a, b = getattr(got, name), getattr(ref, name)
+        assert (a is None) == (b is None), name
+        if a is not None:
+            assert a.dtype == b.dtype and np.array_equal(a, b), name
+    # floats bit for bit: signed zeros and every ulp count
+    assert got.root_bounds.tobytes() == ref.root_bounds.tobytes()
+    if ref.node_bounds is None:
+        assert got.node_bounds is None
+    else:
+        assert got.node_bounds.tobytes() == ref.node_bounds.tobytes()
+    assert (got.n_rays, got.n_nodes, got.depth) == (ref.n_rays, ref.n_nodes,
+                                                    ref.depth)
+
+
+@pytest.mark.parametrize("dist", DISTRIBUTIONS)
+def test_build_equals_reference(client, dist):
+    o, d = generate(dist, 30000, seed=3)
+    opts = dict(leaf_size=32, want=("nodes", "leaves", "node_bounds"))
+    t = client.build(o, d, **opts)
+    assert_same_tree(t, reference(o, d, **opts))
+    assert t.perm.dtype == np.uint32 and t.cell.dtype == np.uint64
+    assert t.root_bounds.shape == (6, 2, 5)
+    assert t.node_bounds.shape == (t.n_nodes, 2, 5)
+    assert t.timings["total"] > 0 and "server" in t.timings
+
+
+@pytest.mark.parametrize("opts", [
+    dict(),
+    dict(uv_bounds="full", leaf_size=1, max_depth=3),
+    dict(want=()),
+    dict(want=("leaves",)),
+    dict(max_depth=0),
+])
+def test_options_equal_reference(client, opts):
+    o, d = generate("clustered", 5000, seed=9)
+    assert_same_tree(client.build(o, d, **opts), reference(o, d, **opts))
+
+
+def test_invalid_rays(client):
+    o, d = generate("uniform", 2000, seed=4)
+    o[17, 1] = np.nan
+    d[1500] = 0
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o, d)
+    assert e.value.code == "INVALID_RAY"
+    assert "2 rays are invalid; the first is ray 17" in e.value.message
+    t = client.build(o, d, invalid="separate")
+    assert list(t.invalid) == [17, 1500]
+    assert_same_tree(t, reference(o, d, invalid="separate"))
+
+
+def test_refusals_carry_codes(client, daemon):
+    o, d = generate("uniform", 100)
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o, d, max_depth=12)
+    assert e.value.code == "INVALID_ARGUMENT"
+    assert "max_depth must be in 0 .. 11, got 12" in e.value.message
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o, d, leaf_size=0)
+    assert e.value.code == "INVALID_ARGUMENT"
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o[:, :2], d)
+    assert e.value.code == "INVALID_ARGUMENT" and "(n, 3)" in e.value.message
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o, d, uv_bounds="loose")
+    assert e.value.code == "INVALID_ARGUMENT"
+    with pytest.raises(raytree.RaytreeError) as e:
+        client.build(o, d, want=("nodes", "colours"))
+    assert e.value.code == "INVALID_ARGUMENT"
+    with pytest.raises(raytree.RaytreeError) as e:
+        raytree.Client(socket=daemon.socket + ".missing")
+    assert e.value.code == "IO"
+    assert client.ping(b"still here") == b"still here"
+
+
+def test_arrays_view_the_wire_bytes(client):
+    o, d = generate("hemisphere", 4000)
+    t = client.build(o, d)
+    for a in (t.perm, t.first, t.cell, t.leaves):
+        assert not a.flags.owndata  # views of the received data section
+
+
+def test_inputs_any_array_like(client):
+    o, d = generate("camera", 500)
+    ref = reference(o, d)
+    assert_same_tree(client.build(o.astype(np.float64), d.tolist()), ref)
+    assert_same_tree(client.build(np.asfortranarray(o), d), ref)
+
+
+def test_pipelined_answers_in_order(client):
+    batches = [generate(dist, 2000 + 100 * i, seed=i)
+               for i, dist in enumerate(DISTRIBUTIONS)]
+    ids = [client.send_build(o, d) for o, d in batches]
+    assert ids == sorted(ids)
+    for o, d in batches:
+        assert_same_tree(client.recv_tree(), reference(o, d))
+
+
+def test_tcp_info_stats(daemon):
+    with raytree.Client(host="127.0.0.1", port=daemon.port) as c:
+        o, d = generate("directional", 3000)
+        assert_same_tree(c.build(o, d), reference(o, d))
+        info = c.info()
+        assert info["device_type"] in ("CPU", "GPU")
+        assert info["limits"]["max_rays"] == 1 << 24
+        assert "want_node_bounds" in info["options"]
+        stats = c.stats()
+        assert stats["counters"]["builds"] >= 1
+        assert len(stats["latency_counts"]) == len(stats["latency_bounds_ms"]) + 1
+
+
+def test_leaf_rays_tile_perm(client):
+    o, d = generate("uniform", 10000)
+    t = client.build(o, d)
+    rays = np.concatenate([t.leaf_rays(i) for i in range(len(t.leaves))])
+    assert np.array_equal(rays, t.perm)
+
+
+def script(*args, check=True):
+    return subprocess.run([sys.executable, "-m", "raytree.cli", *args],
+                          capture_output=True, text=True, check=check)
+
+
+def test_script_classify(daemon, tmp_path):
+    out = script("--socket", daemon.socket, "--rays", "20000",
+                 "--distribution", "hemisphere", "--json").stdout
+    s = json.loads(out)
+    assert s["rays"] == 20000 and s["valid"] == 20000
+    assert s["nodes"] > 6 and s["leaves"] > 1 and s["depth"] >= 1
+    assert 0 < s["cone_mean_deg"] <= s["cone_max_deg"] < 180
+    text = script("--socket", daemon.socket, "--rays", "5000").stdout
+    assert "tree " in text and "coherence" in text and "timings ms" in text
+
+
+def test_script_reads_npy_and_npz(daemon, tmp_path):
+    o, d = generate("clustered", 3000)
+    np.save(tmp_path / "rays.npy", np.hstack([o, d]))
+    np.savez(tmp_path / "rays.npz", origins=o, directions=d)
+    ref = reference(o, d)
+    for name in ("rays.npy", "rays.npz"):
+        s = json.loads(script("--socket", daemon.socket,
+                              str(tmp_path / name), "--json").stdout)
+        assert s["nodes"] == ref.n_nodes and s["leaves"] == len(ref.leaves)
+    np.save(tmp_path / "bad.npy", o)
+    r = script("--socket", daemon.socket, str(tmp_path / "bad.npy"),
+               check=False)
+    assert r.returncode == 2 and "give (n, 6)" in r.stderr
+
+
+def test_script_info_stats_and_errors(daemon):
+    assert "device" in script("info", "--socket", daemon.socket).stdout
+    assert "builds" in script("stats", "--socket", daemon.socket).stdout
+    r = script("--socket", daemon.socket, "--rays", "100", "--max-depth",
+               "12", check=False)
+    assert r.returncode == 1 and "INVALID_ARGUMENT" in r.stderr
+    r = script("--socket", daemon.socket + ".nope", check=False)
+    assert r.returncode == 1 and "IO" in r.stderr
+
+
+def test_script_plot(daemon, tmp_path):
+    pytest.importorskip("matplotlib")
+    png = tmp_path / "leaves.png"
+    script("--socket", daemon.socket, "--rays", "20000", "--distribution",
+           "hemisphere", "--plot", str(png))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_c_example_against_daemon(daemon):
+    out = subprocess.run([os.path.join(BUILD, "raytree-example"), "--socket",
+                          daemon.socket, "--rays", "50000"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "rays            50000" in out
+    assert "leaves" in out and "coherence" in out
