@@ -28,16 +28,17 @@ KERNELS := kernels/common.cl kernels/classify.cl kernels/bounds.cl \
 	kernels/keys.cl kernels/sort.cl kernels/tree.cl kernels/node_bounds.cl
 ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
 SERVER_SRC := server/frame.c server/proto_io.c server/stats.c server/queue.c \
-	server/conn.c server/loop.c
+	server/conn.c server/loop.c server/log.c
 SERVER_OBJ := $(SERVER_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
 TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
 TESTS := test_contract test_reference test_engine test_sort test_daemon
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
-	$(BUILD)/raytree-example $(BUILD)/raytree-load $(BUILD)/raytree-reference
+	$(BUILD)/raytree-example $(BUILD)/raytree-load $(BUILD)/raytree-reference \
+	$(BUILD)/raytree-ping
 
-.PHONY: all deps run test pytest check asan test-asan asan-build bench clean fuzz fuzz-build
+.PHONY: all deps run test pytest check install warm-cache asan test-asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -82,6 +83,10 @@ $(BUILD)/tests/reference_main.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
 		$(BUILD)/libraytree_server.a $(BUILD)/libraytree_engine.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c $(LDLIBS)
+
+$(BUILD)/client/ping.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/raytree-ping: $(BUILD)/client/ping.o $(BUILD)/libraytree_client.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
 
 $(BUILD)/libraytree_server.a: $(SERVER_OBJ)
 	$(AR) rcs $@ $^
@@ -163,7 +168,8 @@ test: deps
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -m pytest -q -p no:cacheprovider client/python/tests" \
-		sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN)
+		BUILD=$(BUILD) sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN) \
+		tests/test_install.sh tests/test_haproxy.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -174,6 +180,38 @@ bench: deps all
 	$(BUILD)/bench_engine --out docs/bench
 	python3 tests/bench_plot.py docs/bench/error.json docs/bench/error.png
 	$(BUILD)/bench_daemon --out docs/bench
+
+# make install [PREFIX=/usr/local] [DESTDIR=]: the daemon and tools, the C
+# client's headers, library and pkg-config file, the kernels (the daemon
+# runs the copy built into it; these are for reading and for
+# RAYTREE_KERNELS), the systemd unit and the docs.
+PREFIX ?= /usr/local
+ROOT_DIR := $(DESTDIR)$(PREFIX)
+INSTALL_BIN := $(BUILD)/raytreed $(BUILD)/raytree-load $(BUILD)/raytree-ping \
+	$(BUILD)/raytree-example
+CLIENT_HEADERS := client/raytree_client.h server/engine.h server/rt_error.h
+
+install: all
+	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
+		$(ROOT_DIR)/include/raytree $(ROOT_DIR)/share/raytree/kernels \
+		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system
+	install -m 0755 $(INSTALL_BIN) $(ROOT_DIR)/bin/
+	install -m 0644 $(CLIENT_HEADERS) $(ROOT_DIR)/include/raytree/
+	install -m 0644 $(BUILD)/libraytree_client.a $(ROOT_DIR)/lib/
+	install -m 0644 $(KERNELS) $(ROOT_DIR)/share/raytree/kernels/
+	install -m 0644 docs/PROTOCOL.md docs/ALGORITHM.md docs/SCALING.md \
+		$(ROOT_DIR)/share/doc/raytree/
+	sed 's|@PREFIX@|$(PREFIX)|' client/raytree.pc.in \
+		> $(ROOT_DIR)/lib/pkgconfig/raytree.pc
+	sed 's|@BINDIR@|$(PREFIX)/bin|' deploy/raytreed.service \
+		> $(ROOT_DIR)/lib/systemd/system/raytreed.service
+
+# Compiles every kernel into CACHE with the installed daemon (the image
+# does this at build time, so containers start warm).
+CACHE ?= $(DESTDIR)/var/cache/raytree
+warm-cache:
+	install -d $(CACHE)
+	POCL_CACHE_DIR=$(CACHE) $(ROOT_DIR)/bin/raytreed --warm-cache
 
 # libFuzzer on the frame and message decoder (tests/fuzz_decode.c). `make
 # fuzz` runs FUZZ_TIME seconds; `make test` builds it and replays a short

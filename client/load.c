@@ -74,6 +74,12 @@ static void record_latency(worker_t *w, double ms) {
   w->lat_ms[w->n_lat++] = ms;
 }
 
+static rt_client_t *connect_cfg(const load_cfg_t *cfg, rt_error_t *err) {
+  return cfg->socket_path
+             ? rt_client_connect(cfg->socket_path, err)
+             : rt_client_connect_tcp(cfg->tcp_host, cfg->tcp_port, err);
+}
+
 static void *worker_main(void *arg) {
   worker_t *w = arg;
   const load_cfg_t *cfg = w->cfg;
@@ -126,9 +132,24 @@ static void *worker_main(void *arg) {
       rt_tree_free(&t);
     } else {
       w->errors[rc < RT_E_COUNT ? rc : RT_E_COUNT]++;
-      if (rc == RT_EIO || rc == RT_EPROTOCOL) { /* the connection is gone */
+      if (rc == RT_EIO || rc == RT_EPROTOCOL) {
+        /* The connection is gone, and the builds in flight on it with it.
+         * Builds are idempotent: reconnect (behind a load balancer, to a
+         * live daemon) and go on while there is work left. */
         w->errors[rc] += (uint64_t)in_flight;
-        break;
+        atomic_fetch_add(&answered, in_flight);
+        in_flight = 0;
+        head = 0;
+        broken = 0;
+        rt_client_close(c);
+        c = NULL;
+        for (int tries = 0;
+             tries < 50 && c == NULL && !atomic_load(&stop_sending); tries++)
+          if ((c = connect_cfg(cfg, &err)) == NULL)
+            usleep(100000);
+        if (c == NULL)
+          break;
+        continue;
       }
     }
   }

@@ -6,6 +6,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "log.h"
 #include "server.h"
 
 /* How long a goodbye waits for the client's EOF while draining its input,
@@ -113,6 +114,7 @@ static void slot_error(rt_pending_t *p, rt_code_t code, const char *msg) {
 static void conn_refuse(rt_conn_t *c, rt_code_t code, const char *msg,
                         rt_stat_id_t why) {
   count(c->server, why, 1);
+  rt_log(RT_LOG_WARN, "closing a connection: %s: %s", rt_code_name(code), msg);
   rt_pending_t *p = slot_new(c, c->fh.request_id);
   if (p != NULL)
     slot_error(p, code, msg);
@@ -505,6 +507,7 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
     return;
   }
   count(s, RT_STAT_connections_accepted, 1);
+  rt_log(RT_LOG_DEBUG, "connection accepted (%u open)", s->n_conns);
   if (listener != (uv_stream_t *)&s->unix_listener)
     uv_tcp_nodelay(&c->h.tcp, 1);
   if (s->n_conns > s->cfg.max_connections) {
@@ -543,8 +546,11 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
       count(s, RT_STAT_builds, 1);
       count(s, RT_STAT_rays, job->tree.n_rays);
     }
-  } else
+  } else {
+    rt_log(job->rc == RT_EDEVICE_ERROR ? RT_LOG_ERROR : RT_LOG_DEBUG,
+           "build refused: %s: %s", rt_code_name(job->rc), job->err.msg);
     slot_error(p, job->rc, job->err.msg);
+  }
   conn_flush(c);
   conn_resume_if_below(c);
   rt_server_maybe_finish(s);
@@ -577,6 +583,11 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
     int stuck_writing = queued > 0 && now - c->write_progress_ns > slow;
     if (stuck_reading || stuck_writing) {
       count(s, RT_STAT_closed_slow, 1);
+      rt_log(RT_LOG_WARN,
+             "closing a connection stuck %s for %.1f s "
+             "(--slow-timeout)",
+             stuck_reading ? "mid-frame" : "not reading its answers",
+             s->cfg.slow_timeout_s);
       conn_close(c);
     } else if (!mid_frame && !queued && c->n_pending == 0 && c->refs == 0 &&
                now - c->last_activity_ns > idle) {

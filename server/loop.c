@@ -11,6 +11,7 @@
 #include <sys/un.h>
 #include <unistd.h>
 
+#include "log.h"
 #include "server.h"
 
 void rt_block_signals(int block) {
@@ -53,10 +54,8 @@ static void on_signal(uv_signal_t *sig, int signum) {
   unsigned owed = 0;
   for (rt_conn_t *c = s->conns; c; c = c->next)
     owed += c->refs;
-  fprintf(stderr,
-          "raytreed: %s: answering %u accepted requests, then "
-          "exiting\n",
-          signum == SIGTERM ? "SIGTERM" : "SIGINT", owed);
+  rt_log(RT_LOG_INFO, "%s: answering %u accepted requests, then exiting",
+         signum == SIGTERM ? "SIGTERM" : "SIGINT", owed);
   s->stopping = 1;
   uv_close((uv_handle_t *)&s->unix_listener, NULL);
   if (s->have_tcp)
@@ -247,7 +246,7 @@ int rt_server_run(rt_server_t *s) {
     fprintf(stderr, "raytreed: handles left open at exit\n");
     return 1;
   }
-  fprintf(stderr, "raytreed: stopped after %llu builds\n",
-          (unsigned long long)s->stats.counter[RT_STAT_builds]);
+  rt_log(RT_LOG_INFO, "stopped after %llu builds",
+         (unsigned long long)s->stats.counter[RT_STAT_builds]);
   return 0;
 }

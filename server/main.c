@@ -5,6 +5,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "log.h"
 #include "server.h"
 
 static void usage(FILE *f) {
@@ -14,7 +15,10 @@ static void usage(FILE *f) {
           "                [--max-connections N] [--queue-depth N]\n"
           "                [--max-inflight N] [--max-queued-output BYTES]\n"
           "                [--idle-timeout S] [--slow-timeout S]\n"
-          "                [--socket-mode OCTAL]\n"
+          "                [--socket-mode OCTAL] [--log-level LEVEL]\n"
+          "       raytreed --warm-cache [--device SPEC]\n"
+          "  --log-level  error, warn, info (default) or debug, on stderr\n"
+          "  --warm-cache compile the kernels into $POCL_CACHE_DIR and exit\n"
           "  --device    cpu, gpu or PLATFORM:DEVICE (default: first GPU, "
           "else first device)\n"
           "  --tcp       binds loopback unless a host is named\n");
@@ -48,12 +52,16 @@ static double seconds(const char *flag, const char *v) {
 int main(int argc, char **argv) {
   rt_config_t cfg;
   rt_config_default(&cfg);
-  int frame_set = 0;
+  int frame_set = 0, warm_only = 0;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
       usage(stdout);
       return 0;
+    }
+    if (!strcmp(a, "--warm-cache")) {
+      warm_only = 1;
+      continue;
     }
     if (v == NULL) {
       fprintf(stderr, "raytreed: %s needs a value\n", a);
@@ -85,13 +93,22 @@ int main(int argc, char **argv) {
       cfg.slow_timeout_s = seconds(a, v);
     else if (!strcmp(a, "--socket-mode"))
       cfg.socket_mode = (unsigned)number(a, v, 0, 0777, 8);
-    else {
+    else if (!strcmp(a, "--log-level")) {
+      if (rt_log_parse(v) < 0) {
+        fprintf(stderr,
+                "raytreed: --log-level takes error, warn, info or "
+                "debug, got '%s'\n",
+                v);
+        return 2;
+      }
+      rt_log_level = rt_log_parse(v);
+    } else {
       fprintf(stderr, "raytreed: unknown option %s\n", a);
       usage(stderr);
       return 2;
     }
   }
-  if (cfg.socket_path == NULL) {
+  if (cfg.socket_path == NULL && !warm_only) {
     fprintf(stderr, "raytreed: --socket PATH is required\n");
     usage(stderr);
     return 2;
@@ -131,6 +148,15 @@ int main(int argc, char **argv) {
     return 1;
   }
   rt_tree_free(&wt);
+  if (warm_only) {
+    /* Builds of a few sizes compile every kernel PoCL specializes. */
+    rt_log(RT_LOG_INFO, "warming the kernel cache in %s",
+           getenv("POCL_CACHE_DIR") ? getenv("POCL_CACHE_DIR") : "(default)");
+    rt_engine_close(engine);
+    printf("raytreed: kernels compiled for %s\n",
+           ecfg.device ? ecfg.device : "the device");
+    return 0;
+  }
 
   uv_loop_t loop;
   uv_loop_init(&loop);

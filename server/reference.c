@@ -47,7 +47,8 @@ static int node_push(node_list_t *l, uint32_t first, uint32_t count,
     GROW(count)
     GROW(child_first)
     GROW(child_count)
-    GROW(level) GROW(cell)
+    GROW(level)
+    GROW(cell)
 #undef GROW
         l->cap = cap;
   }

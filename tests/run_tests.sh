@@ -7,11 +7,21 @@ failed=0
 broken=""
 for t in "$@"; do
   echo "== $t"
-  out=$("$t" 2>&1)
+  case "$t" in
+  *.sh) out=$(sh "$t" 2>&1) ;; # scripts end with "N passed, N failed"
+  *) out=$("$t" 2>&1) ;;
+  esac
   rc=$?
   printf '%s\n' "$out" | grep -vE '^\[ +(RUN|OK) +\]'
   p=$(printf '%s\n' "$out" | sed -n 's/^\[  PASSED  \] \([0-9]*\) test.*/\1/p')
   f=$(printf '%s\n' "$out" | sed -n 's/^\[  FAILED  \] \([0-9]*\) test.*/\1/p')
+  case "$t" in
+  *.sh)
+    p=$(printf '%s\n' "$out" | sed -n 's/^\([0-9][0-9]*\) passed, [0-9]* failed$/\1/p' | tail -1)
+    f=$(printf '%s\n' "$out" | sed -n 's/^[0-9]* passed, \([0-9][0-9]*\) failed$/\1/p' | tail -1)
+    [ "$f" = 0 ] && [ "$rc" -ne 0 ] && f=""
+    ;;
+  esac
   passed=$((passed + ${p:-0}))
   failed=$((failed + ${f:-0}))
   if [ "$rc" -ne 0 ] && [ -z "$f" ]; then

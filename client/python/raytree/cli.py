@@ -213,9 +213,38 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def prometheus(s: Dict, info: Dict) -> str:
+    """The stats in the Prometheus text format (node exporter's textfile
+    collector reads it): counters, gauges and the latency histogram."""
+    lines = []
+    for name, value in s["counters"].items():
+        metric = f"raytree_{name}_total"
+        lines += [f"# TYPE {metric} counter", f"{metric} {value}"]
+    for name, value in (("queue_depth", s["queue_depth"]),
+                        ("connections", s["connections"]),
+                        ("uptime_seconds", s["uptime_s"])):
+        lines += [f"# TYPE raytree_{name} gauge", f"raytree_{name} {value}"]
+    lines.append("# TYPE raytree_latency_seconds histogram")
+    total = 0
+    for bound, n in zip(s["latency_bounds_ms"] + [float("inf")],
+                        s["latency_counts"]):
+        total += n
+        le = "+Inf" if bound == float("inf") else repr(bound / 1e3)
+        lines.append(f'raytree_latency_seconds_bucket{{le="{le}"}} {total}')
+    lines.append(f"raytree_latency_seconds_count {total}")
+    device = info["device_name"].replace("\\", "\\\\").replace('"', '\\"')
+    lines += ["# TYPE raytree_info gauge",
+              f'raytree_info{{version="{info["version"]}",device="{device}",'
+              f'device_type="{info["device_type"]}"}} 1']
+    return "\n".join(lines) + "\n"
+
+
 def cmd_stats(args: argparse.Namespace) -> int:
     with _client(args) as c:
         s = c.stats()
+        if args.prometheus:
+            sys.stdout.write(prometheus(s, c.info()))
+            return 0
     print(f"uptime       {s['uptime_s']:.1f} s, {s['connections']} "
           f"connections, {s['queue_depth']} builds queued")
     for name, value in s["counters"].items():
@@ -234,6 +263,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         command, argv = argv[0], argv[1:]
     p = argparse.ArgumentParser(prog=f"raytree {command}".strip())
     _connection_flags(p)
+    if command == "stats":
+        p.add_argument("--prometheus", action="store_true",
+                       help="the Prometheus text format")
     if command == "classify":
         p.add_argument("input", nargs="?", help="rays in .npy (n, 6) or .npz")
         p.add_argument("--rays", type=int, default=1 << 20)

@@ -194,3 +194,19 @@ def test_c_example_against_daemon(daemon):
                          capture_output=True, text=True, check=True).stdout
     assert "rays            50000" in out
     assert "leaves" in out and "coherence" in out
+
+
+def test_stats_prometheus(daemon):
+    out = script("stats", "--socket", daemon.socket, "--prometheus").stdout
+    lines = out.splitlines()
+    assert "# TYPE raytree_builds_total counter" in lines
+    assert any(l.startswith("raytree_builds_total ") and int(l.split()[1]) >= 1
+               for l in lines)
+    buckets = [l for l in lines if l.startswith("raytree_latency_seconds_bucket")]
+    counts = [int(l.split()[1]) for l in buckets]
+    assert counts == sorted(counts) and 'le="+Inf"' in buckets[-1]
+    # every sample line is NAME[{labels}] VALUE
+    import re
+    for l in lines:
+        if not l.startswith("#"):
+            assert re.fullmatch(r'[a-z_]+(\{[^}]*\})? [0-9.e+-]+', l), l
