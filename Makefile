@@ -36,9 +36,9 @@ TEST_BIN := $(TESTS:%=$(BUILD)/%)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed \
 	$(BUILD)/raytree-example $(BUILD)/raytree-load $(BUILD)/raytree-reference \
-	$(BUILD)/raytree-ping
+	$(BUILD)/raytree-ping $(BUILD)/raytree-ao
 
-.PHONY: all deps run test pytest check install warm-cache asan test-asan asan-build bench clean fuzz fuzz-build
+.PHONY: all deps run test pytest check install warm-cache bench-ao asan test-asan asan-build bench clean fuzz fuzz-build
 all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -87,6 +87,11 @@ $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
 $(BUILD)/client/ping.o: | $(BUILD)/proto/raytree.pb-c.h
 $(BUILD)/raytree-ping: $(BUILD)/client/ping.o $(BUILD)/libraytree_client.a
 	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
+
+# The ambient-occlusion demo through Embree 3 (client/examples/ao).
+$(BUILD)/client/examples/ao/ao.o: | $(BUILD)/proto/raytree.pb-c.h
+$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(BUILD)/libraytree_client.a
+	$(CC) $(CFLAGS_ALL) $^ -o $@ -lembree3 -lz -lprotobuf-c -lm
 
 $(BUILD)/libraytree_server.a: $(SERVER_OBJ)
 	$(AR) rcs $@ $^
@@ -235,6 +240,11 @@ fuzz: $(BUILD)/fuzz_decode
 	ASAN_OPTIONS=detect_leaks=1 $(BUILD)/fuzz_decode -max_total_time=$(FUZZ_TIME) \
 		-max_len=4096 -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 \
 		-artifact_prefix=$(BUILD)/ $(BUILD)/fuzz-corpus
+
+# Ambient occlusion through Embree in four orders (docs/bench/ao.md).
+bench-ao: deps all
+	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
+	RAYTREE_BUILD=$(BUILD) python3 tests/bench_ao.py docs/bench
 
 clean:
 	rm -rf $(BUILD)

@@ -210,3 +210,35 @@ def test_stats_prometheus(daemon):
     for l in lines:
         if not l.startswith("#"):
             assert re.fullmatch(r'[a-z_]+(\{[^}]*\})? [0-9.e+-]+', l), l
+
+
+def test_ao_orders_agree(daemon, tmp_path):
+    """The AO demo: all four trace orders (and the shuffled one) give the
+    same occlusion for every ray; a small, bounded run."""
+    png = tmp_path / "ao.png"
+    out = subprocess.run(
+        [os.path.join(BUILD, "raytree-ao"), "--socket", daemon.socket,
+         "--size", "60", "--width", "96", "--height", "72", "--spp", "4",
+         "--reps", "1", "--png", str(png), "--json"],
+        capture_output=True, text=True, check=True).stdout
+    r = json.loads(out)
+    assert r["rays"] > 1000 and r["hits"] > 0
+    assert 0 < r["occluded"] < r["rays"]
+    assert r["differ"] == 0
+    assert set(r["trace_s"]) == {"original", "perm", "leaf_packets", "morton",
+                                 "shuffled"}
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_ao_reads_obj(daemon):
+    bunny = os.path.join(os.path.dirname(BUILD), "..", "shared", "data",
+                         "bunny.obj")
+    if not os.path.exists(bunny):
+        pytest.skip("../shared/data/bunny.obj is not here")
+    out = subprocess.run(
+        [os.path.join(BUILD, "raytree-ao"), "--socket", daemon.socket,
+         "--obj", bunny, "--width", "64", "--height", "64", "--spp", "2",
+         "--reps", "1", "--json"],
+        capture_output=True, text=True, check=True).stdout
+    r = json.loads(out)
+    assert r["triangles"] == 27864 and r["differ"] == 0

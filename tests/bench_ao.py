@@ -1,0 +1,129 @@
+#!/usr/bin/env python3
+"""make bench-ao: ambient occlusion through Embree in four orders (and
+shuffled), for several scene sizes and ray counts, against one raytreed.
+
+Writes docs/bench/ao.md (the table), ao.json, ao.png (trace time per order;
+net speedup against scene size) and ao-image.png (one rendered frame)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+BUILD = os.environ.get("RAYTREE_BUILD", "build")
+OUT = sys.argv[1] if len(sys.argv) > 1 else "docs/bench"
+# (terrain size G: 2 G^2 triangles plus boxes, image side, AO rays a hit)
+SCENES = [50, 200, 600]
+RAYS = [("1M", 640, 4), ("4M", 1280, 4)]
+
+
+def main():
+    os.makedirs(OUT, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix="raytree-ao-")
+    sock = os.path.join(tmp, "rt.sock")
+    log = open(os.path.join(tmp, "log"), "w+")
+    d = subprocess.Popen([os.path.join(BUILD, "raytreed"), "--socket", sock,
+                          "--log-level", "warn"], stderr=log)
+    while "raytreed: ready" not in open(log.name).read():
+        if d.poll() is not None:
+            sys.exit("raytreed did not start")
+        time.sleep(0.05)
+    rows = []
+    try:
+        for g in SCENES:
+            for label, side, spp in RAYS:
+                args = [os.path.join(BUILD, "raytree-ao"), "--socket", sock,
+                        "--size", str(g), "--width", str(side), "--height",
+                        str(side), "--spp", str(spp), "--reps", "3", "--json"]
+                if g == SCENES[-1] and label == "1M":
+                    args += ["--png", os.path.join(OUT, "ao-image.png")]
+                r = json.loads(subprocess.run(args, capture_output=True,
+                                              text=True, check=True).stdout)
+                r.update(size=g, label=label)
+                rows.append(r)
+                print(f"bench_ao: {r['triangles']} triangles, {r['rays']} rays: "
+                      f"net (c) {r['net_speedup']['leaf_packets']:.2f}x over "
+                      f"pixel order, {r['net_speedup_vs_shuffled']['leaf_packets']:.2f}x "
+                      "over shuffled", file=sys.stderr)
+    finally:
+        d.send_signal(signal.SIGTERM)
+        d.wait()
+    device = open(log.name).read().split('device="')[1].split('"')[0]
+    with open(os.path.join(OUT, "ao.json"), "w") as f:
+        json.dump({"device": device, "rows": rows}, f, indent=1)
+    ms = lambda s: f"{1e3 * s:.1f}"
+    lines = [
+        "# Ambient occlusion through Embree, with and without the ray tree",
+        "",
+        f"Daemon device: {device}. Embree 3 on one CPU thread "
+        "(`rtcNewDevice(\"threads=1\")`), the same rays traced in every order; "
+        "medians of 3 runs of `build/raytree-ao` measured in one run of "
+        "`make bench-ao` (`tests/bench_ao.py`). Orders: (a) pixel order, as "
+        "generated; (b) raytreed's perm, one ray at a time; (c) leaf by leaf, "
+        "`rtcOccluded16` packets; (d) a 64-bit Morton origin-direction key, "
+        "radix sorted; (s) shuffled. Net speedup = trace time of the base "
+        "order / (trace time + classification: the daemon round trip for "
+        "(b), (c), the sort for (d)). Every order gave the same occlusion "
+        "for every ray in every row.",
+        "",
+        "| triangles | rays | classify ms | Morton sort ms | (a) ms | (b) ms | "
+        "(c) ms | (d) ms | (s) ms | net (c) vs (a) | net (b) / (c) / (d) vs (s) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for r in rows:
+        t, n, ns = r["trace_s"], r["net_speedup"], r["net_speedup_vs_shuffled"]
+        lines.append(
+            f"| {r['triangles']} | {r['rays']} | {ms(r['classify_s'])} | "
+            f"{ms(r['morton_sort_s'])} | {ms(t['original'])} | {ms(t['perm'])} | "
+            f"{ms(t['leaf_packets'])} | {ms(t['morton'])} | {ms(t['shuffled'])} | "
+            f"{n['leaf_packets']:.2f}x | {ns['perm']:.2f}x / "
+            f"{ns['leaf_packets']:.2f}x / {ns['morton']:.2f}x |")
+        assert r["differ"] == 0
+    with open(os.path.join(OUT, "ao.md"), "w") as f:
+        f.write("\n".join(lines) + "\n\n![AO frame](ao-image.png)\n\n"
+                "![trace time per order](ao.png)\n")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("bench_ao: pip install matplotlib for ao.png", file=sys.stderr)
+        return
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    names = [("original", "(a) pixel order"), ("perm", "(b) perm"),
+             ("leaf_packets", "(c) leaf packets"), ("morton", "(d) Morton"),
+             ("shuffled", "(s) shuffled")]
+    labels = [f"{r['triangles'] // 1000}K tris\n{r['rays'] / 1e6:.1f}M rays"
+              for r in rows]
+    width = 0.16
+    for k, (key, name) in enumerate(names):
+        ax[0].bar([i + k * width for i in range(len(rows))],
+                  [1e3 * r["trace_s"][key] for r in rows], width, label=name)
+    ax[0].set_xticks([i + 2 * width for i in range(len(rows))], labels,
+                     fontsize=7)
+    ax[0].set(ylabel="trace time (ms)", title="trace time per order")
+    ax[0].legend(fontsize=7)
+    for label, _, _ in RAYS:
+        sub = [r for r in rows if r["label"] == label]
+        tris = [r["triangles"] for r in sub]
+        for key, name, style in (("leaf_packets", "(c)", "o-"),
+                                 ("morton", "(d)", "s--")):
+            ax[1].plot(tris, [r["net_speedup_vs_shuffled"][key] for r in sub],
+                       style, label=f"{name} vs shuffled, {label} rays")
+        ax[1].plot(tris, [r["net_speedup"]["leaf_packets"] for r in sub], "^:",
+                   label=f"(c) vs pixel order, {label} rays")
+    ax[1].axhline(1.0, color="grey", lw=0.8)
+    ax[1].axhline(1.3, color="green", lw=0.8, ls="--")
+    ax[1].set(xscale="log", xlabel="triangles", ylabel="net speedup",
+              title="net speedup, classification counted")
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(OUT, "ao.png"), dpi=110)
+    print(f"bench_ao: wrote {OUT}/ao.md, ao.json, ao.png, ao-image.png")
+
+
+if __name__ == "__main__":
+    main()
