@@ -388,18 +388,33 @@ rt_code_t rt_client_ping(rt_client_t *c, rt_error_t *err) {
   return rc;
 }
 
-rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
-                         rt_error_t *err) {
-  rt_code_t rc =
-      send_frame(c, RT_MSG_STATS_REQUEST, NULL, 0, NULL, 0, 0, NULL, err);
-  rt_frame_header_t h;
+/* Sends an empty request of `type` and unpacks the answer's meta with
+ * `desc` (a message of proto/raytree.proto): *msg is the caller's to free
+ * with protobuf_c_message_free_unpacked. */
+static rt_code_t ask(rt_client_t *c, unsigned type,
+                     const ProtobufCMessageDescriptor *desc,
+                     ProtobufCMessage **msg, rt_error_t *err) {
+  rt_frame_header_t h = {0};
   uint8_t *meta = NULL;
+  rt_code_t rc = send_frame(c, type, NULL, 0, NULL, 0, 0, NULL, err);
   if (rc != RT_EOK || (rc = recv_head(c, &h, &meta, err)) != RT_EOK)
     return rc;
-  Raytree__Stats *s = raytree__stats__unpack(NULL, h.meta_len, meta);
+  skip(c, h.data_len, err);
+  *msg = protobuf_c_message_unpack(desc, NULL, h.meta_len, meta);
   free(meta);
-  if (s == NULL)
-    return rt_set_error(err, RT_EPROTOCOL, "cannot decode Stats");
+  if (*msg == NULL)
+    return rt_set_error(err, RT_EPROTOCOL, "cannot decode %s", desc->name);
+  return RT_EOK;
+}
+
+rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
+                         rt_error_t *err) {
+  ProtobufCMessage *msg;
+  rt_code_t rc =
+      ask(c, RT_MSG_STATS_REQUEST, &raytree__stats__descriptor, &msg, err);
+  if (rc != RT_EOK)
+    return rc;
+  Raytree__Stats *s = (Raytree__Stats *)msg;
   rc = rt_set_error(err, RT_EINVALID_ARGUMENT, "no counter named %s", name);
   for (size_t i = 0; i < s->n_counters; i++)
     if (!strcmp(s->counters[i]->name, name)) {
@@ -407,23 +422,18 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
       rc = RT_EOK;
       rt_clear_error(err);
     }
-  raytree__stats__free_unpacked(s, NULL);
+  protobuf_c_message_free_unpacked(msg, NULL);
   return rc;
 }
 
 rt_code_t rt_client_device(rt_client_t *c, char *buf, size_t len,
                            rt_error_t *err) {
+  ProtobufCMessage *msg;
   rt_code_t rc =
-      send_frame(c, RT_MSG_INFO_REQUEST, NULL, 0, NULL, 0, 0, NULL, err);
-  rt_frame_header_t h;
-  uint8_t *meta = NULL;
-  if (rc != RT_EOK || (rc = recv_head(c, &h, &meta, err)) != RT_EOK)
+      ask(c, RT_MSG_INFO_REQUEST, &raytree__info__descriptor, &msg, err);
+  if (rc != RT_EOK)
     return rc;
-  Raytree__Info *info = raytree__info__unpack(NULL, h.meta_len, meta);
-  free(meta);
-  if (info == NULL)
-    return rt_set_error(err, RT_EPROTOCOL, "cannot decode Info");
-  snprintf(buf, len, "%s", info->device_name);
-  raytree__info__free_unpacked(info, NULL);
+  snprintf(buf, len, "%s", ((Raytree__Info *)msg)->device_name);
+  protobuf_c_message_free_unpacked(msg, NULL);
   return RT_EOK;
 }

@@ -36,11 +36,8 @@ int main(int argc, char **argv) {
   rt_daemon_locate(argv[0]);
   if (out)
     mkdir(out, 0777);
-  char load_path[4200], dir[4000];
-  snprintf(dir, sizeof(dir), "%s", argv[0]);
-  char *slash = strrchr(dir, '/');
-  snprintf(load_path, sizeof(load_path), "%s/raytree-load",
-           slash ? (*slash = '\0', dir) : ".");
+  char load_path[4200];
+  rt_sibling_path(argv[0], "raytree-load", load_path, sizeof(load_path));
   rt_daemon_t d;
   if (rt_daemon_start(&d, NULL) < 0)
     return 1;

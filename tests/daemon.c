@@ -20,10 +20,20 @@
 
 static char daemon_path[4096] = "build/raytreed";
 
-void rt_daemon_locate(const char *argv0) {
+void rt_sibling_path(const char *argv0, const char *name, char *buf,
+                     size_t len) {
   char tmp[4096];
   snprintf(tmp, sizeof(tmp), "%s", argv0);
-  snprintf(daemon_path, sizeof(daemon_path), "%s/raytreed", dirname(tmp));
+  const char *dir = dirname(tmp);
+  if (strlen(dir) + strlen(name) + 2 > len) {
+    snprintf(buf, len, "%s", name);
+    return;
+  }
+  sprintf(buf, "%s/%s", dir, name);
+}
+
+void rt_daemon_locate(const char *argv0) {
+  rt_sibling_path(argv0, "raytreed", daemon_path, sizeof(daemon_path));
 }
 
 static double now_s(void) {

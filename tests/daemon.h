@@ -17,6 +17,10 @@ typedef struct {
 /* The raytreed beside this test program (argv0's folder). */
 void rt_daemon_locate(const char *argv0);
 
+/* The path of program `name` beside argv0 (the build folder), in buf. */
+void rt_sibling_path(const char *argv0, const char *name, char *buf,
+                     size_t len);
+
 /* Starts raytreed --socket dir/rt.sock plus the NULL-terminated extra
  * arguments; waits up to 120 s for "raytreed: ready". 0 or -1. */
 int rt_daemon_start(rt_daemon_t *d, const char *const *extra);

@@ -594,11 +594,7 @@ static void test_load_harness(void **state) {
 int main(int argc, char **argv) {
   (void)argc;
   rt_daemon_locate(argv[0]);
-  char dir[4000];
-  snprintf(dir, sizeof(dir), "%s", argv[0]);
-  char *slash = strrchr(dir, '/');
-  snprintf(load_path, sizeof(load_path), "%s/raytree-load",
-           slash ? (*slash = '\0', dir) : ".");
+  rt_sibling_path(argv[0], "raytree-load", load_path, sizeof(load_path));
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_builds_match_reference),
       cmocka_unit_test(test_tcp),
