@@ -28,6 +28,19 @@ static rt_code_t io_error(rt_error_t *err, const char *what) {
                               "connection");
 }
 
+/* The client of a connected socket fd (closed when this fails). */
+static rt_client_t *client_new(int fd, rt_error_t *err) {
+  rt_client_t *c = calloc(1, sizeof(*c));
+  if (c == NULL) {
+    close(fd);
+    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    return NULL;
+  }
+  c->fd = fd;
+  c->next_id = 1;
+  return c;
+}
+
 rt_client_t *rt_client_connect(const char *path, rt_error_t *err) {
   struct sockaddr_un sa;
   if (strlen(path) >= sizeof(sa.sun_path)) {
@@ -46,15 +59,7 @@ rt_client_t *rt_client_connect(const char *path, rt_error_t *err) {
       close(fd);
     return NULL;
   }
-  rt_client_t *c = calloc(1, sizeof(*c));
-  if (c == NULL) {
-    close(fd);
-    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
-    return NULL;
-  }
-  c->fd = fd;
-  c->next_id = 1;
-  return c;
+  return client_new(fd, err);
 }
 
 rt_client_t *rt_client_connect_tcp(const char *host, int port,
@@ -85,15 +90,7 @@ rt_client_t *rt_client_connect_tcp(const char *host, int port,
   }
   int one = 1;
   setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof(one));
-  rt_client_t *c = calloc(1, sizeof(*c));
-  if (c == NULL) {
-    close(fd);
-    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
-    return NULL;
-  }
-  c->fd = fd;
-  c->next_id = 1;
-  return c;
+  return client_new(fd, err);
 }
 
 void rt_client_close(rt_client_t *c) {
