@@ -1,6 +1,7 @@
 /* raytreed: serves 5D ray trees over a Unix socket (and TCP when asked)
  * until SIGTERM or SIGINT (docs/PROTOCOL.md, ../shared/SPEC.md section 10). */
 #include <errno.h>
+#include <malloc.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -119,6 +120,11 @@ int main(int argc, char **argv) {
     fprintf(stderr, "raytreed: POCL_CACHE_DIR is not set; PoCL caches "
                     "kernels in its default folder\n");
 
+  /* Every build allocates its result arrays anew (megabytes): keep freed
+   * blocks in the heap instead of returning them to the system, so the
+   * next build does not pay page faults and zeroing for them again. */
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);
+  mallopt(M_TRIM_THRESHOLD, 512 << 20);
   rt_block_signals(1); /* before the OpenCL runtime starts its threads */
   rt_error_t err = {0};
   rt_engine_config_t ecfg = {cfg.device, NULL, 0};
