@@ -45,8 +45,9 @@ def main():
                 r.update(size=g, label=label)
                 rows.append(r)
                 print(f"bench_ao: {r['triangles']} triangles, {r['rays']} rays: "
-                      f"net (c) {r['net_speedup']['leaf_packets']:.2f}x over "
-                      f"pixel order, {r['net_speedup_vs_shuffled']['leaf_packets']:.2f}x "
+                      f"net (c') {r['net_speedup']['leaf_packets_spatial']:.2f}x "
+                      "over pixel order, "
+                      f"{r['net_speedup_vs_shuffled']['leaf_packets_spatial']:.2f}x "
                       "over shuffled", file=sys.stderr)
     finally:
         d.send_signal(signal.SIGTERM)
@@ -63,24 +64,30 @@ def main():
         "medians of 3 runs of `build/raytree-ao` measured in one run of "
         "`make bench-ao` (`tests/bench_ao.py`). Orders: (a) pixel order, as "
         "generated; (b) raytreed's perm, one ray at a time; (c) leaf by leaf, "
-        "`rtcOccluded16` packets; (d) a 64-bit Morton origin-direction key, "
-        "radix sorted; (s) shuffled. Net speedup = trace time of the base "
-        "order / (trace time + classification: the daemon round trip for "
-        "(b), (c), the sort for (d)). Every order gave the same occlusion "
-        "for every ray in every row.",
+        "`rtcOccluded16` packets; (c') the same, with the leaves ordered by a "
+        "Morton code of their first ray's origin; (d) a 64-bit Morton "
+        "origin-direction key, radix sorted; (s) shuffled. Net speedup = "
+        "trace time of the base order / (trace time + classification: the "
+        "daemon round trip for (b), (c), plus the leaf sort for (c'), the "
+        "sort for (d)). Every order gave the same occlusion for every ray in "
+        "every row.",
         "",
         "| triangles | rays | classify ms | Morton sort ms | (a) ms | (b) ms | "
-        "(c) ms | (d) ms | (s) ms | net (c) vs (a) | net (b) / (c) / (d) vs (s) |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "(c) ms | (c') ms | (d) ms | (s) ms | net (c) / (c') / (d) vs (a) | "
+        "net (b) / (c) / (c') / (d) vs (s) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |",
     ]
     for r in rows:
         t, n, ns = r["trace_s"], r["net_speedup"], r["net_speedup_vs_shuffled"]
         lines.append(
             f"| {r['triangles']} | {r['rays']} | {ms(r['classify_s'])} | "
             f"{ms(r['morton_sort_s'])} | {ms(t['original'])} | {ms(t['perm'])} | "
-            f"{ms(t['leaf_packets'])} | {ms(t['morton'])} | {ms(t['shuffled'])} | "
-            f"{n['leaf_packets']:.2f}x | {ns['perm']:.2f}x / "
-            f"{ns['leaf_packets']:.2f}x / {ns['morton']:.2f}x |")
+            f"{ms(t['leaf_packets'])} | {ms(t['leaf_packets_spatial'])} | "
+            f"{ms(t['morton'])} | {ms(t['shuffled'])} | "
+            f"{n['leaf_packets']:.2f}x / {n['leaf_packets_spatial']:.2f}x / "
+            f"{n['morton']:.2f}x | {ns['perm']:.2f}x / "
+            f"{ns['leaf_packets']:.2f}x / {ns['leaf_packets_spatial']:.2f}x / "
+            f"{ns['morton']:.2f}x |")
         assert r["differ"] == 0
     with open(os.path.join(OUT, "ao.md"), "w") as f:
         f.write("\n".join(lines) + "\n\n![AO frame](ao-image.png)\n\n"
@@ -94,11 +101,12 @@ def main():
         return
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     names = [("original", "(a) pixel order"), ("perm", "(b) perm"),
-             ("leaf_packets", "(c) leaf packets"), ("morton", "(d) Morton"),
-             ("shuffled", "(s) shuffled")]
+             ("leaf_packets", "(c) leaf packets"),
+             ("leaf_packets_spatial", "(c') leaves by origin"),
+             ("morton", "(d) Morton"), ("shuffled", "(s) shuffled")]
     labels = [f"{r['triangles'] // 1000}K tris\n{r['rays'] / 1e6:.1f}M rays"
               for r in rows]
-    width = 0.16
+    width = 0.14
     for k, (key, name) in enumerate(names):
         ax[0].bar([i + k * width for i in range(len(rows))],
                   [1e3 * r["trace_s"][key] for r in rows], width, label=name)
@@ -110,11 +118,12 @@ def main():
         sub = [r for r in rows if r["label"] == label]
         tris = [r["triangles"] for r in sub]
         for key, name, style in (("leaf_packets", "(c)", "o-"),
+                                 ("leaf_packets_spatial", "(c')", "D-"),
                                  ("morton", "(d)", "s--")):
             ax[1].plot(tris, [r["net_speedup_vs_shuffled"][key] for r in sub],
                        style, label=f"{name} vs shuffled, {label} rays")
-        ax[1].plot(tris, [r["net_speedup"]["leaf_packets"] for r in sub], "^:",
-                   label=f"(c) vs pixel order, {label} rays")
+        ax[1].plot(tris, [r["net_speedup"]["leaf_packets_spatial"] for r in sub],
+                   "^:", label=f"(c') vs pixel order, {label} rays")
     ax[1].axhline(1.0, color="grey", lw=0.8)
     ax[1].axhline(1.3, color="green", lw=0.8, ls="--")
     ax[1].set(xscale="log", xlabel="triangles", ylabel="net speedup",

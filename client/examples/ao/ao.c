@@ -365,6 +365,47 @@ static double morton_order(const rays_t *r, const mesh_t *m, uint32_t *order) {
   return now_s() - t0;
 }
 
+/* Orders the leaves by the Morton code of their first ray's origin
+ * (10 bits an axis), so consecutive leaves are neighbours in space too;
+ * fills starts/counts in that order. Returns the seconds it took. */
+static double order_leaves(const rays_t *r, const mesh_t *m,
+                           const rt_tree_t *t, uint32_t *starts,
+                           uint32_t *counts) {
+  double t0 = now_s();
+  uint32_t n = t->n_leaves;
+  uint64_t *key = malloc(8 * (size_t)n + 8), *k2 = malloc(8 * (size_t)n + 8);
+  for (uint32_t l = 0; l < n; l++) {
+    uint32_t i = t->perm[t->first[t->leaves[l]]];
+    uint64_t q[3];
+    for (int k = 0; k < 3; k++) {
+      float u = (r->o[3 * i + k] - m->lo[k]) / (m->hi[k] - m->lo[k] + 1e-30f);
+      q[k] = (uint64_t)fminf(1023.0f, fmaxf(0.0f, u * 1024.0f));
+    }
+    /* key: Morton code above, leaf number below */
+    key[l] = (part1by2(q[0]) | part1by2(q[1]) << 1 | part1by2(q[2]) << 2)
+                 << 32 |
+             l;
+  }
+  for (int shift = 0; shift < 64; shift += 16) {
+    static uint32_t cnt[65537];
+    memset(cnt, 0, sizeof(cnt));
+    for (uint32_t l = 0; l < n; l++)
+      cnt[((key[l] >> shift) & 0xffff) + 1]++;
+    for (int b = 0; b < 65536; b++)
+      cnt[b + 1] += cnt[b];
+    for (uint32_t l = 0; l < n; l++)
+      k2[cnt[(key[l] >> shift) & 0xffff]++] = key[l];
+    memcpy(key, k2, 8 * (size_t)n);
+  }
+  for (uint32_t l = 0; l < n; l++) {
+    uint32_t leaf = t->leaves[(uint32_t)key[l]];
+    starts[l] = t->first[leaf];
+    counts[l] = t->count[leaf];
+  }
+  free(key), free(k2);
+  return now_s() - t0;
+}
+
 /* ---- output -------------------------------------------------------- */
 
 static void put32(uint8_t *p, uint32_t v) {
@@ -514,10 +555,12 @@ int main(int argc, char **argv) {
     shuffled[i - 1] = shuffled[j];
     shuffled[j] = x;
   }
-  uint8_t *hit[5];
-  for (int o = 0; o < 5; o++)
+  uint8_t *hit[6];
+  for (int o = 0; o < 6; o++)
     hit[o] = calloc(r.n + 1, 1);
-  double shuffled_s[31];
+  double shuffled_s[31], spatial_s[31], leaf_sort_s[31];
+  uint32_t *sstart = malloc(4 * (t.n_leaves + 1)),
+           *scount = malloc(4 * (t.n_leaves + 1));
   for (int k = 0; k < reps; k++) {
     trace[0][k] = trace_single(scene, &r, NULL, hit[0]);
     trace[1][k] = trace_single(scene, &r, t.perm, hit[1]);
@@ -526,12 +569,15 @@ int main(int argc, char **argv) {
     morton_sort[k] = morton_order(&r, &m, morton);
     trace[3][k] = trace_single(scene, &r, morton, hit[3]);
     shuffled_s[k] = trace_single(scene, &r, shuffled, hit[4]);
+    leaf_sort_s[k] = order_leaves(&r, &m, &t, sstart, scount);
+    spatial_s[k] = trace_packets(scene, &r, t.perm, sstart, scount,
+                                 t.n_leaves, hit[5]);
   }
   /* Every order must agree on every ray. */
   size_t differ = 0, occluded = 0;
   for (size_t i = 0; i < r.n; i++) {
     occluded += hit[0][i];
-    for (int o = 1; o < 5; o++)
+    for (int o = 1; o < 6; o++)
       differ += hit[o][i] != hit[0][i];
   }
   if (png) {
@@ -549,20 +595,25 @@ int main(int argc, char **argv) {
   double cl = median(classify, reps), ms = median(morton_sort, reps);
   double ta = median(trace[0], reps), tb = median(trace[1], reps),
          tc = median(trace[2], reps), td = median(trace[3], reps),
-         tsh = median(shuffled_s, reps);
+         tsh = median(shuffled_s, reps), tsp = median(spatial_s, reps),
+         lsort = median(leaf_sort_s, reps);
   if (json)
     printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
            "%zu, \"differ\": %zu, \"leaves\": %u, \"classify_s\": %.6f, "
            "\"engine_s\": %.6f, \"morton_sort_s\": %.6f, \"trace_s\": "
            "{\"original\": %.6f, \"perm\": %.6f, \"leaf_packets\": %.6f, "
-           "\"morton\": %.6f, \"shuffled\": %.6f}, \"net_speedup\": "
-           "{\"perm\": %.4f, \"leaf_packets\": %.4f, \"morton\": %.4f}, "
+           "\"morton\": %.6f, \"shuffled\": %.6f, "
+           "\"leaf_packets_spatial\": %.6f}, \"leaf_sort_s\": %.6f, "
+           "\"net_speedup\": {\"perm\": %.4f, \"leaf_packets\": %.4f, "
+           "\"morton\": %.4f, \"leaf_packets_spatial\": %.4f}, "
            "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
-           "\"leaf_packets\": %.4f, \"morton\": %.4f}}\n",
+           "\"leaf_packets\": %.4f, \"morton\": %.4f, "
+           "\"leaf_packets_spatial\": %.4f}}\n",
            m.nt, r.n, hits, occluded, differ, t.n_leaves, cl,
-           t.timings.total, ms, ta, tb, tc, td, tsh, ta / (tb + cl),
-           ta / (tc + cl), ta / (td + ms), tsh / (tb + cl), tsh / (tc + cl),
-           tsh / (td + ms));
+           t.timings.total, ms, ta, tb, tc, td, tsh, tsp, lsort,
+           ta / (tb + cl), ta / (tc + cl), ta / (td + ms),
+           ta / (tsp + cl + lsort), tsh / (tb + cl), tsh / (tc + cl),
+           tsh / (td + ms), tsh / (tsp + cl + lsort));
   else {
     printf("scene         %zu triangles%s%s\n", m.nt, obj ? " from " : "",
            obj ? obj : " (terrain and boxes)");
@@ -575,7 +626,11 @@ int main(int argc, char **argv) {
     printf("trace ms      (a) original %.2f  (b) perm %.2f  (c) leaf packets "
            "%.2f  (d) Morton %.2f\n",
            ta * 1e3, tb * 1e3, tc * 1e3, td * 1e3);
-    printf("              (s) shuffled %.2f\n", tsh * 1e3);
+    printf("              (s) shuffled %.2f  (c') leaves by origin %.2f "
+           "(+%.2f ms leaf sort)\n",
+           tsh * 1e3, tsp * 1e3, lsort * 1e3);
+    printf("net speedup   (c') %.2fx over (a), %.2fx over (s)\n",
+           ta / (tsp + cl + lsort), tsh / (tsp + cl + lsort));
     printf("net speedup   (b) %.2fx  (c) %.2fx  (d) %.2fx over (a), "
            "classification counted\n",
            ta / (tb + cl), ta / (tc + cl), ta / (td + ms));

@@ -226,7 +226,7 @@ def test_ao_orders_agree(daemon, tmp_path):
     assert 0 < r["occluded"] < r["rays"]
     assert r["differ"] == 0
     assert set(r["trace_s"]) == {"original", "perm", "leaf_packets", "morton",
-                                 "shuffled"}
+                                 "shuffled", "leaf_packets_spatial"}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
