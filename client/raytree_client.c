@@ -186,7 +186,12 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
     return rc;
   if ((rc = rt_frame_header_read(hdr, h, err)) != RT_EOK)
     return rc;
-  *meta = malloc(h->meta_len + 1);
+  if (h->meta_len > (1u << 20)) /* the daemon's own limit: never more */
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "an answer's meta of %u bytes is over 1 MiB: this is "
+                        "not a raytreed answer",
+                        h->meta_len);
+  *meta = malloc((size_t)h->meta_len + 1);
   if (*meta == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
   if ((rc = read_all(c, *meta, h->meta_len, err)) != RT_EOK) {
@@ -378,6 +383,7 @@ rt_code_t rt_client_ping(rt_client_t *c, rt_error_t *err) {
   uint8_t *meta = NULL;
   if (rc == RT_EOK && (rc = recv_head(c, &h, &meta, err)) == RT_EOK) {
     free(meta);
+    skip(c, h.data_len, err); /* keep the framing if a Pong carries data */
     if (h.type != RT_MSG_PONG)
       rc = rt_set_error(err, RT_EPROTOCOL, "expected PONG, got %s",
                         rt_msg_type_name(h.type));

@@ -336,7 +336,8 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
     GROW(child_first)
     GROW(child_count)
     GROW(level)
-    GROW(sorted_to) GROW(cell)
+    GROW(sorted_to)
+    GROW(cell)
 #undef GROW
         l->cap = cap;
   }

@@ -367,9 +367,19 @@ static void header_complete(rt_conn_t *c) {
   }
   /* The data starts 64-byte aligned, for the device to read in place. */
   c->data_off = (c->fh.meta_len + 63u) & ~(size_t)63u;
+  if (c->fh.data_len > SIZE_MAX - c->data_off - 64) {
+    conn_refuse(c, RT_ETOO_LARGE,
+                "a frame this large cannot be held in memory: send fewer "
+                "rays per request",
+                RT_STAT_limit_frame_bytes);
+    return;
+  }
   c->body_len = body;
   c->body_got = 0;
-  c->frame = malloc(c->data_off + c->fh.data_len + 1);
+  void *mem = NULL;
+  if (posix_memalign(&mem, 64, c->data_off + c->fh.data_len + 1) != 0)
+    mem = NULL;
+  c->frame = mem;
   if (c->frame == NULL) {
     conn_refuse(c, RT_EOUT_OF_MEMORY, "out of memory for the frame",
                 RT_STAT_closed_protocol);
@@ -482,16 +492,48 @@ static void conn_close(rt_conn_t *c) {
   uv_close(&c->h.handle, on_close);
 }
 
+/* Where a connection goes that cannot get an rt_conn_t: libuv stops
+ * watching a listener until its pending connection is accepted, so even
+ * then it must be accepted, and is closed at once. One at a time. */
+static union {
+  uv_pipe_t pipe;
+  uv_tcp_t tcp;
+  uv_handle_t handle;
+} spare;
+static int spare_busy;
+
+static void on_spare_close(uv_handle_t *h) {
+  (void)h;
+  spare_busy = 0;
+}
+
+static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener) {
+  if (spare_busy)
+    return;
+  int r = listener == (uv_stream_t *)&s->unix_listener
+              ? uv_pipe_init(s->loop, &spare.pipe, 0)
+              : uv_tcp_init(s->loop, &spare.tcp);
+  if (r < 0)
+    return;
+  spare_busy = 1;
+  uv_accept(listener, (uv_stream_t *)&spare.handle);
+  uv_close(&spare.handle, on_spare_close);
+  rt_log(RT_LOG_ERROR, "out of memory for a connection: closed it");
+}
+
 void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
   rt_conn_t *c = calloc(1, sizeof(*c));
-  if (c == NULL)
+  if (c == NULL) {
+    refuse_without_memory(s, listener);
     return;
+  }
   c->server = s;
   int r = listener == (uv_stream_t *)&s->unix_listener
               ? uv_pipe_init(s->loop, &c->h.pipe, 0)
               : uv_tcp_init(s->loop, &c->h.tcp);
   if (r < 0) {
     free(c);
+    refuse_without_memory(s, listener);
     return;
   }
   c->h.handle.data = c;

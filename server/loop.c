@@ -213,13 +213,15 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   }
   s->queue.data = s;
   /* Every other thread (the device thread, the OpenCL runtime's) was made
-   * with SIGTERM and SIGINT blocked: only this thread takes them. */
-  rt_block_signals(0);
+   * with SIGTERM and SIGINT blocked: only this thread takes them. The
+   * handlers go in first, so a signal that came during start-up (still
+   * pending) is handled, not fatal, once unblocked. */
   uv_signal_init(loop, &s->sigterm);
   uv_signal_init(loop, &s->sigint);
   s->sigterm.data = s->sigint.data = s;
   uv_signal_start(&s->sigterm, on_signal, SIGTERM);
   uv_signal_start(&s->sigint, on_signal, SIGINT);
+  rt_block_signals(0);
   double shortest = cfg->idle_timeout_s < cfg->slow_timeout_s
                         ? cfg->idle_timeout_s
                         : cfg->slow_timeout_s;

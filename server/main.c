@@ -79,7 +79,9 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--max-rays"))
       cfg.max_rays = (uint32_t)number(a, v, 1, RT_ENGINE_MAX_RAYS, 10);
     else if (!strcmp(a, "--max-frame-bytes"))
-      cfg.max_frame_bytes = number(a, v, 64, UINT64_MAX, 10), frame_set = 1;
+      cfg.max_frame_bytes =
+          number(a, v, 64, 24ull * RT_ENGINE_MAX_RAYS + RT_MAX_META_BYTES, 10),
+      frame_set = 1;
     else if (!strcmp(a, "--max-connections"))
       cfg.max_connections = (uint32_t)number(a, v, 1, 1u << 20, 10);
     else if (!strcmp(a, "--queue-depth"))

@@ -50,7 +50,7 @@ static int node_push(node_list_t *l, uint32_t first, uint32_t count,
     GROW(level)
     GROW(cell)
 #undef GROW
-        l->cap = cap;
+    l->cap = cap;
   }
   l->first[l->n] = first;
   l->count[l->n] = count;

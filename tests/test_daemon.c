@@ -1,6 +1,7 @@
 /* Integration tests of raytreed: the real daemon on a socket in a fresh
  * temporary directory, driven by the real C client and by raw bytes. Every
  * answer is checked against the reference builder. */
+#include <pthread.h>
 #include <setjmp.h>
 #include <signal.h>
 #include <stdarg.h>
@@ -9,6 +10,8 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/socket.h>
+#include <sys/un.h>
 #include <unistd.h>
 
 #include <cmocka.h>
@@ -491,6 +494,48 @@ static void test_device_error(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* A fake daemon that answers a Ping with a header claiming a 4 GiB meta. */
+static void *hostile_server(void *arg) {
+  int lfd = *(int *)arg, fd = accept(lfd, NULL, NULL);
+  uint8_t buf[RT_FRAME_HEADER_SIZE];
+  if (fd >= 0 && read(fd, buf, sizeof(buf)) == (ssize_t)sizeof(buf)) {
+    rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_PONG, 1, 0xffffffffu, 0};
+    rt_frame_header_write(buf, &h);
+    rt_raw_write(fd, buf, sizeof(buf));
+    usleep(100000);
+  }
+  if (fd >= 0)
+    close(fd);
+  return NULL;
+}
+
+/* The client never trusts a length: a hostile answer is an error, not an
+ * overflow or a 4 GiB allocation. */
+static void test_client_refuses_hostile_lengths(void **state) {
+  (void)state;
+  char path[] = "/tmp/raytree-hostile-XXXXXX";
+  int tmp = mkstemp(path);
+  close(tmp);
+  unlink(path);
+  int lfd = socket(AF_UNIX, SOCK_STREAM, 0);
+  struct sockaddr_un sa = {0};
+  sa.sun_family = AF_UNIX;
+  memcpy(sa.sun_path, path, strlen(path) + 1);
+  assert_int_equal(bind(lfd, (struct sockaddr *)&sa, sizeof(sa)), 0);
+  assert_int_equal(listen(lfd, 1), 0);
+  pthread_t th;
+  pthread_create(&th, NULL, hostile_server, &lfd);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(path, &err);
+  assert_non_null(c);
+  assert_int_equal(rt_client_ping(c, &err), RT_EPROTOCOL);
+  assert_non_null(strstr(err.msg, "over 1 MiB"));
+  rt_client_close(c);
+  pthread_join(th, NULL);
+  close(lfd);
+  unlink(path);
+}
+
 /* SIGTERM while requests are in flight: every accepted one is answered,
  * the socket file goes, the exit status is 0. */
 static void test_sigterm_answers_in_flight(void **state) {
@@ -605,6 +650,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_load_harness),
       cmocka_unit_test(test_limits),
       cmocka_unit_test(test_device_error),
+      cmocka_unit_test(test_client_refuses_hostile_lengths),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);
