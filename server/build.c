@@ -339,7 +339,7 @@ static int nodes_push(nodes_t *l, uint32_t first, uint32_t count, uint8_t level,
     GROW(sorted_to)
     GROW(cell)
 #undef GROW
-        l->cap = cap;
+    l->cap = cap;
   }
   uint32_t i = l->n++;
   l->first[i] = first;

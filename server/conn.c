@@ -20,10 +20,27 @@ static void count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
   s->stats.counter[id] += n;
 }
 
+/* Frees the frame a connection is reading and returns its bytes to the
+ * server's --max-buffered-bytes budget. */
+static void conn_frame_release(rt_conn_t *c) {
+  free(c->frame);
+  c->frame = NULL;
+  c->server->buffered -= c->frame_bytes;
+  c->frame_bytes = 0;
+}
+
+/* The same for the request bytes an answer slot still holds. */
+static void slot_frame_release(rt_pending_t *p) {
+  free(p->frame);
+  p->frame = NULL;
+  p->conn->server->buffered -= p->frame_bytes;
+  p->frame_bytes = 0;
+}
+
 static void conn_free_if_done(rt_conn_t *c) {
   if ((c->flags & RT_CONN_CLOSED) && c->refs == 0) {
     rt_server_t *s = c->server;
-    free(c->frame);
+    conn_frame_release(c);
     free(c);
     s->live_conns--;
     rt_server_maybe_finish(s);
@@ -35,7 +52,7 @@ static void slot_free(rt_pending_t *p) {
   rt_conn_t *c = p->conn;
   rt_encoded_free(&p->enc);
   rt_tree_free(&p->job.tree);
-  free(p->frame);
+  slot_frame_release(p);
   free(p);
   c->refs--;
   conn_free_if_done(c);
@@ -242,16 +259,18 @@ static void frame_complete(rt_conn_t *c) {
   rt_frame_header_t *h = &c->fh;
   count(s, RT_STAT_requests, 1);
   rt_pending_t *p = slot_new(c, h->request_id);
-  uint8_t *frame = c->frame;
-  c->frame = NULL;
   c->hdr_got = 0;
   c->read_progress_ns = 0;
   if (p == NULL) {
-    free(frame);
+    conn_frame_release(c);
     conn_close(c);
     return;
   }
-  p->frame = frame;
+  /* The request's bytes pass to its answer slot. */
+  uint8_t *frame = p->frame = c->frame;
+  p->frame_bytes = c->frame_bytes;
+  c->frame = NULL;
+  c->frame_bytes = 0;
   rt_error_t err = {0};
   switch (h->type) {
   case RT_MSG_BUILD_REQUEST: {
@@ -300,7 +319,8 @@ static void frame_complete(rt_conn_t *c) {
                             s->cfg.idle_timeout_s,
                             s->cfg.slow_timeout_s,
                             s->cfg.max_inflight,
-                            s->cfg.max_queued_out};
+                            s->cfg.max_queued_out,
+                            s->cfg.max_buffered_bytes};
     if (rt_proto_encode_info(&info, h->request_id, &p->enc) != RT_EOK)
       p->enc.head = NULL;
     p->ready = 1;
@@ -323,10 +343,8 @@ static void frame_complete(rt_conn_t *c) {
     slot_error(p, RT_EPROTOCOL, msg);
   }
   }
-  if (p->ready) { /* nothing refers to the request bytes any more */
-    free(p->frame);
-    p->frame = NULL;
-  }
+  if (p->ready) /* nothing refers to the request bytes any more */
+    slot_frame_release(p);
   if (over_marks(c) && !(c->flags & RT_CONN_PAUSED)) {
     c->flags |= RT_CONN_PAUSED;
     count(s, RT_STAT_read_paused, 1);
@@ -374,12 +392,27 @@ static void header_complete(rt_conn_t *c) {
                 RT_STAT_limit_frame_bytes);
     return;
   }
+  size_t bytes = c->data_off + c->fh.data_len + 1;
+  if (bytes > s->cfg.max_buffered_bytes - s->buffered) {
+    char msg[240];
+    snprintf(msg, sizeof(msg),
+             "the daemon already holds %llu bytes of requests (of %llu, "
+             "--max-buffered-bytes): retry later or send to another daemon",
+             (unsigned long long)s->buffered,
+             (unsigned long long)s->cfg.max_buffered_bytes);
+    conn_refuse(c, RT_EBUSY, msg, RT_STAT_limit_buffered);
+    return;
+  }
   c->body_len = body;
   c->body_got = 0;
   void *mem = NULL;
-  if (posix_memalign(&mem, 64, c->data_off + c->fh.data_len + 1) != 0)
+  if (posix_memalign(&mem, 64, bytes) != 0)
     mem = NULL;
   c->frame = mem;
+  if (mem != NULL) {
+    c->frame_bytes = bytes;
+    s->buffered += bytes;
+  }
   if (c->frame == NULL) {
     conn_refuse(c, RT_EOUT_OF_MEMORY, "out of memory for the frame",
                 RT_STAT_closed_protocol);
@@ -420,8 +453,7 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
   if (nread < 0) {
     /* The client is done sending. Answer what it asked, then close. */
     uv_read_stop(st);
-    free(c->frame);
-    c->frame = NULL;
+    conn_frame_release(c);
     c->hdr_got = 0;
     c->read_progress_ns = 0;
     c->flags |= RT_CONN_FAREWELL | RT_CONN_EOF;
@@ -569,8 +601,7 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
   rt_pending_t *p = job->owner;
   rt_conn_t *c = p->conn;
   rt_server_t *s = c->server;
-  free(p->frame); /* the rays are no longer needed */
-  p->frame = NULL;
+  slot_frame_release(p); /* the rays are no longer needed */
   if (c->flags & RT_CONN_CLOSING) {
     count(s, RT_STAT_clients_gone, 1);
     slot_unlink(c, p);
@@ -645,8 +676,7 @@ void rt_conn_begin_shutdown(rt_server_t *s) {
     if (c->flags & RT_CONN_CLOSING)
       continue;
     uv_read_stop(&c->h.stream);
-    free(c->frame); /* a frame not yet whole was never accepted */
-    c->frame = NULL;
+    conn_frame_release(c); /* a frame not yet whole was never accepted */
     c->hdr_got = 0;
     c->flags |= RT_CONN_FAREWELL;
     conn_close_if_farewell_done(c);

@@ -33,6 +33,7 @@ void rt_config_default(rt_config_t *c) {
   c->max_queued_out = 256ull << 20;
   c->idle_timeout_s = 300;
   c->slow_timeout_s = 30;
+  c->max_buffered_bytes = 4ull << 30;
 }
 
 static void on_connection(uv_stream_t *listener, int status) {

@@ -15,6 +15,7 @@ static void usage(FILE *f) {
           "                [--max-rays N] [--max-frame-bytes N]\n"
           "                [--max-connections N] [--queue-depth N]\n"
           "                [--max-inflight N] [--max-queued-output BYTES]\n"
+          "                [--max-buffered-bytes BYTES]\n"
           "                [--idle-timeout S] [--slow-timeout S]\n"
           "                [--socket-mode OCTAL] [--log-level LEVEL]\n"
           "       raytreed --warm-cache [--device SPEC]\n"
@@ -94,6 +95,8 @@ int main(int argc, char **argv) {
       cfg.idle_timeout_s = seconds(a, v);
     else if (!strcmp(a, "--slow-timeout"))
       cfg.slow_timeout_s = seconds(a, v);
+    else if (!strcmp(a, "--max-buffered-bytes"))
+      cfg.max_buffered_bytes = number(a, v, 1, UINT64_MAX, 10);
     else if (!strcmp(a, "--socket-mode"))
       cfg.socket_mode = (unsigned)number(a, v, 0, 0777, 8);
     else if (!strcmp(a, "--log-level")) {
@@ -118,6 +121,9 @@ int main(int argc, char **argv) {
   }
   if (!frame_set)
     cfg.max_frame_bytes = 24ull * cfg.max_rays + (1u << 20);
+  /* One largest request must always fit the budget. */
+  if (cfg.max_buffered_bytes < cfg.max_frame_bytes + 128)
+    cfg.max_buffered_bytes = cfg.max_frame_bytes + 128;
   if (getenv("POCL_CACHE_DIR") == NULL)
     fprintf(stderr, "raytreed: POCL_CACHE_DIR is not set; PoCL caches "
                     "kernels in its default folder\n");

@@ -62,7 +62,7 @@ typedef struct {
   int device_is_gpu;
   uint64_t max_rays, max_frame_bytes, max_connections, queue_depth;
   double idle_timeout_s, slow_timeout_s;
-  uint64_t max_inflight, max_queued_output;
+  uint64_t max_inflight, max_queued_output, max_buffered_bytes;
 } rt_proto_info_t;
 
 rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,

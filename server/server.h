@@ -26,15 +26,17 @@ typedef struct {
   uint32_t max_rays;       /* --max-rays, default 2^24 */
   uint64_t
       max_frame_bytes; /* --max-frame-bytes, default 24 * max_rays + 1 MiB */
-  uint32_t max_connections; /* --max-connections, default 256 */
-  uint32_t queue_depth;     /* --queue-depth: jobs waiting for the device */
-  uint32_t max_inflight;    /* --max-inflight: answers pending per connection
-                               before reading stops */
-  uint64_t max_queued_out;  /* --max-queued-output: bytes not yet written
-                               per connection before reading stops */
-  double idle_timeout_s;    /* --idle-timeout: close a silent connection */
-  double slow_timeout_s;    /* --slow-timeout: close one stuck mid-frame or
-                               not reading its answers */
+  uint32_t max_connections;    /* --max-connections, default 256 */
+  uint32_t queue_depth;        /* --queue-depth: jobs waiting for the device */
+  uint32_t max_inflight;       /* --max-inflight: answers pending per connection
+                                  before reading stops */
+  uint64_t max_queued_out;     /* --max-queued-output: bytes not yet written
+                                  per connection before reading stops */
+  double idle_timeout_s;       /* --idle-timeout: close a silent connection */
+  double slow_timeout_s;       /* --slow-timeout: close one stuck mid-frame or
+                                  not reading its answers */
+  uint64_t max_buffered_bytes; /* --max-buffered-bytes: request bytes held
+                                  over all connections at once */
 } rt_config_t;
 
 void rt_config_default(rt_config_t *c);
@@ -47,6 +49,7 @@ struct rt_pending {
   int ready;            /* enc holds the answer */
   rt_encoded_t enc;     /* header + meta, and the data parts */
   uint8_t *frame;       /* the request's meta + data (its rays) */
+  size_t frame_bytes;   /* its size, counted in the server's buffered */
   rt_job_t job;         /* the build, when it is one */
   uint32_t request_id;  /* from the request header */
   uint64_t received_ns; /* uv_hrtime when the frame was whole */
@@ -78,6 +81,7 @@ struct rt_conn {
   rt_frame_header_t fh;        /* the parsed header, once hdr_got is full */
   uint8_t *frame;              /* meta, then data at data_off */
   size_t data_off;             /* where the data starts in frame (aligned) */
+  size_t frame_bytes;          /* frame's size, counted in server->buffered */
   uint64_t body_len, body_got; /* meta_len + data_len, and bytes read */
   rt_pending_t *head, *tail;   /* answers not yet written, in request order */
   unsigned n_pending;          /* slots in head..tail */
@@ -107,6 +111,8 @@ struct rt_server {
   int finished;        /* shutdown complete: handles closing */
   int stopping;        /* SIGTERM or SIGINT seen */
   rt_stats_t stats;
+  uint64_t buffered;  /* request bytes held now: frames being read or
+                         waiting for the device */
   char tcp_name[128]; /* the bound TCP address, for the ready line */
 };
 

@@ -24,6 +24,7 @@
   XX(limit_rays)        /* builds refused by --max-rays */                     \
   XX(limit_connections) /* connections refused by --max-connections */         \
   XX(limit_queue)       /* builds refused BUSY by --queue-depth */             \
+  XX(limit_buffered)    /* frames refused BUSY by --max-buffered-bytes */      \
   XX(closed_idle)       /* connections closed by --idle-timeout */             \
   XX(closed_slow)       /* connections closed by --slow-timeout */             \
   XX(closed_protocol)   /* connections closed because framing was lost */      \

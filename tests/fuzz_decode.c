@@ -257,7 +257,7 @@ static void fuzz_encode_info(src_t *s) {
   CHECK(m->protocol_version == RT_PROTOCOL_VERSION);
   CHECK(!strcmp(m->device_name, name));
   CHECK(!strcmp(m->device_type, info.device_is_gpu ? "GPU" : "CPU"));
-  CHECK(m->n_limits == 11);
+  CHECK(m->n_limits == 12);
   CHECK(!strcmp(m->limits[0]->name, "max_rays") &&
         m->limits[0]->value == info.max_rays);
   CHECK(!strcmp(m->limits[1]->name, "max_frame_bytes") &&

@@ -494,6 +494,58 @@ static void test_device_error(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* --max-buffered-bytes: request bytes held over all connections are
+ * bounded; a header that would pass the budget is refused BUSY at once,
+ * before anything is allocated, and the budget comes back when frames go. */
+static void test_buffered_budget(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-frame-bytes", "1100000", "--max-buffered-bytes",
+                         "2300000", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = 40000; /* 960000 bytes of rays */
+  uint8_t meta[32];
+  size_t ml = raytree__build_request__pack(&req, meta);
+  int held[2];
+  static const uint8_t some[4096];
+  for (int k = 0; k < 2; k++) { /* two partial frames hold ~1.9 MB */
+    held[k] = rt_daemon_raw_connect(&d);
+    write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml,
+                 24 * 40000);
+    assert_int_equal(rt_raw_write(held[k], meta, ml), 0);
+    assert_int_equal(rt_raw_write(held[k], some, sizeof(some)), 0);
+  }
+  usleep(100000);
+  int fd = rt_daemon_raw_connect(&d);
+  write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml, 24 * 40000);
+  unsigned type;
+  char code[64];
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  assert_int_equal(stat_at(&d, "limit_buffered"), 1);
+  for (int k = 0; k < 2; k++)
+    close(held[k]);
+  usleep(100000);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 40000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 5);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  expect_reference(&t, &r, &opt);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 /* A fake daemon that answers a Ping with a header claiming a 4 GiB meta. */
 static void *hostile_server(void *arg) {
   int lfd = *(int *)arg, fd = accept(lfd, NULL, NULL);
@@ -651,6 +703,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_limits),
       cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_client_refuses_hostile_lengths),
+      cmocka_unit_test(test_buffered_budget),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);
