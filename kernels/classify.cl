@@ -3,7 +3,9 @@
  * vectors, since PoCL does not vectorize this loop itself (POCL_NOTES,
  * pitfall 1). It writes the 5D points (structure of arrays, `stride` floats
  * apart) and face bytes, and keeps per-root minima, maxima and counts in
- * registers, selected by face, for stage 2 to reduce. */
+ * registers, selected by face, for stage 2 to reduce. When node bounds are
+ * asked for it also writes each point as one 32-byte record: stage 6 reads
+ * the points in tree order, one cache line a ray instead of five. */
 
 /* Face, or RT_FACE_INVALID | reason, and the 5D point of eight rays. */
 inline int8 classify8(float8 ox, float8 oy, float8 oz, float8 dx, float8 dy,
@@ -63,7 +65,8 @@ kernel void rt_classify(global const float *restrict origins,
                         uint chunk, global float *restrict pts, uint stride,
                         global uchar *restrict face,
                         global float *restrict partial,
-                        global uint *restrict counters) {
+                        global uint *restrict counters,
+                        global float8 *restrict records, uint want_records) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   float8 lo[RT_ROOTS * RT_DIMS], hi[RT_ROOTS * RT_DIMS];
@@ -108,6 +111,10 @@ kernel void rt_classify(global const float *restrict origins,
           n_invalid++;
         }
     }
+    if (want_records) /* one 32-byte record a ray, for node bounds */
+      for (uint l = 0; l < 8 && i + l < end; l++)
+        records[i + l] =
+            (float8)(p[0][l], p[1][l], p[2][l], p[3][l], p[4][l], 0, 0, 0);
     if (i + 8 <= end) {
 #pragma unroll
       for (int k = 0; k < RT_DIMS; k++)

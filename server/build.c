@@ -601,7 +601,7 @@ error:
  * internal nodes from their children, bottom up; then u, v widened. */
 static rt_code_t node_bounds(rt_engine_t *e, const nodes_t *nodes,
                              const uint32_t *level_start, unsigned depth,
-                             cl_uint stride, float *out, rt_error_t *err) {
+                             float *out, rt_error_t *err) {
   rt_code_t rc = RT_EOK;
   cl_int st = CL_SUCCESS;
   size_t nn = nodes->n;
@@ -619,33 +619,38 @@ static rt_code_t node_bounds(rt_engine_t *e, const nodes_t *nodes,
   TRY(upload(e, RT_BUF_node_child_count, nodes->child_count, nn, err));
   TRY(upload(e, RT_BUF_leaf_ids, leaf, 4 * (size_t)n_leaf, err));
   TRY(rt_device_reserve(&e->dev, RT_BUF_box, 4 * 2 * RT_DIMS * nn, err));
-  ARG(RT_K_rt_leaf_bounds, 0, BUF(pts));
-  ARG(RT_K_rt_leaf_bounds, 1, stride);
-  ARG(RT_K_rt_leaf_bounds, 2, BUF(vals));
-  ARG(RT_K_rt_leaf_bounds, 3, BUF(node_first));
-  ARG(RT_K_rt_leaf_bounds, 4, BUF(node_count));
-  ARG(RT_K_rt_leaf_bounds, 5, BUF(leaf_ids));
-  ARG(RT_K_rt_leaf_bounds, 6, nl);
-  ARG(RT_K_rt_leaf_bounds, 7, chunk);
-  ARG(RT_K_rt_leaf_bounds, 8, BUF(box));
+  ARG(RT_K_rt_leaf_bounds, 0, BUF(records));
+  ARG(RT_K_rt_leaf_bounds, 1, BUF(vals));
+  ARG(RT_K_rt_leaf_bounds, 2, BUF(node_first));
+  ARG(RT_K_rt_leaf_bounds, 3, BUF(node_count));
+  ARG(RT_K_rt_leaf_bounds, 4, BUF(leaf_ids));
+  ARG(RT_K_rt_leaf_bounds, 5, nl);
+  ARG(RT_K_rt_leaf_bounds, 6, chunk);
+  ARG(RT_K_rt_leaf_bounds, 7, BUF(box));
   ARG(RT_K_rt_combine_bounds, 0, BUF(node_child_first));
   ARG(RT_K_rt_combine_bounds, 1, BUF(node_child_count));
-  ARG(RT_K_rt_combine_bounds, 4, BUF(box));
+  ARG(RT_K_rt_combine_bounds, 5, BUF(box));
+  cl_uint wchunk;
+  uint32_t witems = task_items(e, (uint32_t)nn, &wchunk);
   ARG(RT_K_rt_widen_bounds, 0, BUF(node_count));
   ARG(RT_K_rt_widen_bounds, 1, nnodes);
-  ARG(RT_K_rt_widen_bounds, 2, BUF(box));
+  ARG(RT_K_rt_widen_bounds, 2, wchunk);
+  ARG(RT_K_rt_widen_bounds, 3, BUF(box));
   CHECK("clSetKernelArg (node bounds)");
   TRY(launch(e, RT_K_rt_leaf_bounds, items, err));
   for (unsigned l = depth + 1; l-- > 0;) {
     cl_uint b = level_start[l], en = level_start[l + 1];
     if (en <= b)
       continue;
+    cl_uint cchunk;
+    uint32_t citems = task_items(e, en - b, &cchunk);
     ARG(RT_K_rt_combine_bounds, 2, b);
     ARG(RT_K_rt_combine_bounds, 3, en);
+    ARG(RT_K_rt_combine_bounds, 4, cchunk);
     CHECK("clSetKernelArg (combine bounds)");
-    TRY(launch(e, RT_K_rt_combine_bounds, en - b, err));
+    TRY(launch(e, RT_K_rt_combine_bounds, citems, err));
   }
-  TRY(launch(e, RT_K_rt_widen_bounds, nn, err));
+  TRY(launch(e, RT_K_rt_widen_bounds, witems, err));
   TRY(download(e, RT_BUF_box, 0, out, 4 * 2 * RT_DIMS * nn, err));
 error:
   free(leaf);
@@ -693,6 +698,12 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   ARG(RT_K_rt_classify, 6, BUF(face));
   ARG(RT_K_rt_classify, 7, BUF(partial));
   ARG(RT_K_rt_classify, 8, BUF(counters));
+  /* Point records only when node bounds will read them. */
+  cl_uint want_records = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  TRY(rt_device_reserve(&e->dev, RT_BUF_records,
+                        want_records ? 32 * (size_t)stride : 32, err));
+  ARG(RT_K_rt_classify, 9, BUF(records));
+  ARG(RT_K_rt_classify, 10, want_records);
   CHECK("clSetKernelArg (classify)");
   TRY(launch(e, RT_K_rt_classify, items, err));
   TRY(finish(e, err));
@@ -778,8 +789,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
     out->node_bounds = malloc(4 * 2 * RT_DIMS * (size_t)nodes.n);
     if (out->node_bounds == NULL)
       goto oom;
-    TRY(node_bounds(e, &nodes, level_start, depth, stride, out->node_bounds,
-                    err));
+    TRY(node_bounds(e, &nodes, level_start, depth, out->node_bounds, err));
   }
   t2 = now_s();
   out->timings.node_bounds = t2 - t;

@@ -28,23 +28,22 @@ const char *rt_cl_error_name(cl_int status) {
     CASE(CL_OUT_OF_HOST_MEMORY)
     CASE(CL_BUILD_PROGRAM_FAILURE)
     CASE(CL_INVALID_VALUE)
-    CASE(CL_INVALID_DEVICE) CASE(CL_INVALID_CONTEXT)
-        CASE(CL_INVALID_COMMAND_QUEUE) CASE(CL_INVALID_MEM_OBJECT)
-            CASE(CL_INVALID_BUFFER_SIZE) CASE(CL_INVALID_PROGRAM) CASE(
-                CL_INVALID_PROGRAM_EXECUTABLE) CASE(CL_INVALID_KERNEL_NAME)
-                CASE(CL_INVALID_KERNEL) CASE(CL_INVALID_ARG_INDEX)
-                    CASE(CL_INVALID_ARG_VALUE) CASE(CL_INVALID_ARG_SIZE) CASE(
-                        CL_INVALID_KERNEL_ARGS) CASE(CL_INVALID_WORK_DIMENSION)
-                        CASE(CL_INVALID_WORK_GROUP_SIZE)
-                            CASE(CL_INVALID_WORK_ITEM_SIZE)
-                                CASE(CL_INVALID_GLOBAL_OFFSET)
-                                    CASE(CL_INVALID_EVENT_WAIT_LIST)
-                                        CASE(CL_INVALID_OPERATION)
-                                            CASE(CL_INVALID_BUILD_OPTIONS) CASE(
-                                                CL_INVALID_GLOBAL_WORK_SIZE)
+    CASE(CL_INVALID_DEVICE)
+    CASE(CL_INVALID_CONTEXT) CASE(CL_INVALID_COMMAND_QUEUE)
+        CASE(CL_INVALID_MEM_OBJECT) CASE(CL_INVALID_BUFFER_SIZE) CASE(
+            CL_INVALID_PROGRAM) CASE(CL_INVALID_PROGRAM_EXECUTABLE)
+            CASE(CL_INVALID_KERNEL_NAME) CASE(CL_INVALID_KERNEL) CASE(
+                CL_INVALID_ARG_INDEX) CASE(CL_INVALID_ARG_VALUE)
+                CASE(CL_INVALID_ARG_SIZE) CASE(CL_INVALID_KERNEL_ARGS) CASE(
+                    CL_INVALID_WORK_DIMENSION) CASE(CL_INVALID_WORK_GROUP_SIZE)
+                    CASE(CL_INVALID_WORK_ITEM_SIZE)
+                        CASE(CL_INVALID_GLOBAL_OFFSET)
+                            CASE(CL_INVALID_EVENT_WAIT_LIST)
+                                CASE(CL_INVALID_OPERATION)
+                                    CASE(CL_INVALID_BUILD_OPTIONS)
+                                        CASE(CL_INVALID_GLOBAL_WORK_SIZE)
 #undef CASE
-                                                default
-        : return "CL_UNKNOWN_ERROR";
+                                            default : return "CL_UNKNOWN_ERROR";
   }
 }
 

@@ -31,6 +31,7 @@
   XX(directions) /* n x 3 floats in */                                         \
   XX(pts)        /* 5 x n floats: the 5D points, structure of arrays */        \
   XX(face)       /* n bytes */                                                 \
+  XX(records)    /* n x 8 floats: the points as records, for node bounds */    \
   XX(partial)    /* per work-item bounds of classify */                        \
   XX(counters)   /* per work-item counters of classify */                      \
   XX(bounds)     /* 6 x 2 x 5 floats of root bounds */                         \
