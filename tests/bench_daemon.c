@@ -51,7 +51,7 @@ int main(int argc, char **argv) {
   rt_client_device(c, dev, sizeof(dev), &err);
   const size_t sizes[] = {65536, 1048576, 4194304};
   const int reps[] = {31, 11, 5};
-  double rtt_ms[3], eng_ms[3], srv_ms[3];
+  double rtt_ms[3], eng_ms[3];
   int wrong = 0;
   for (int s = 0; s < 3; s++) {
     rt_rays_t r;
@@ -60,7 +60,7 @@ int main(int argc, char **argv) {
     rt_batch_t b = rt_rays_batch(&r);
     rt_options_t opt;
     rt_options_default(&opt);
-    double rt_v[64], eng_v[64], srv_v[64];
+    double rt_v[64], eng_v[64];
     for (int i = -1; i < reps[s]; i++) { /* i = -1: warm-up, checked */
       rt_tree_t t;
       double t0 = now_s();
@@ -82,13 +82,11 @@ int main(int argc, char **argv) {
       } else {
         rt_v[i] = dt * 1e3;
         eng_v[i] = t.timings.total * 1e3;
-        srv_v[i] = 0;
       }
       rt_tree_free(&t);
     }
     rtt_ms[s] = median(rt_v, reps[s]);
     eng_ms[s] = median(eng_v, reps[s]);
-    srv_ms[s] = median(srv_v, reps[s]);
     rt_rays_free(&r);
     fprintf(stderr, "bench_daemon: n=%zu round trip %.2f ms, engine %.2f ms\n",
             sizes[s], rtt_ms[s], eng_ms[s]);
@@ -191,6 +189,5 @@ int main(int argc, char **argv) {
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }
-  (void)srv_ms;
   return wrong ? 1 : 0;
 }

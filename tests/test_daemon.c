@@ -77,22 +77,31 @@ static uint64_t stat_of(const char *name) {
   return stat_at(&daemon_main, name);
 }
 
+/* Builds n rays of distribution d (seed) on c and requires the
+ * reference's tree, byte for byte. */
+static void build_and_check(rt_client_t *c, rt_dist_t d, size_t n,
+                            uint64_t seed, const rt_options_t *opt) {
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, n), 0);
+  rt_rays_generate(&r, d, seed);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_tree_t t;
+  rt_error_t err;
+  if (rt_client_build(c, &b, opt, &t, &err) != RT_EOK)
+    fail_msg("build of %zu %s rays: %s", n, rt_dist_name(d), err.msg);
+  expect_reference(&t, &r, opt);
+  rt_tree_free(&t);
+  rt_rays_free(&r);
+}
+
 /* A correct request on a new connection still works. */
 static void expect_alive(void) {
   rt_client_t *c = connect_main();
   rt_error_t err;
   assert_int_equal(rt_client_ping(c, &err), RT_EOK);
-  rt_rays_t r;
-  assert_int_equal(rt_rays_alloc(&r, 3000), 0);
-  rt_rays_generate(&r, RT_DIST_UNIFORM, 77);
-  rt_batch_t b = rt_rays_batch(&r);
   rt_options_t opt;
   rt_options_default(&opt);
-  rt_tree_t t;
-  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
-  expect_reference(&t, &r, &opt);
-  rt_tree_free(&t);
-  rt_rays_free(&r);
+  build_and_check(c, RT_DIST_UNIFORM, 3000, 77, &opt);
   rt_client_close(c);
 }
 
@@ -151,17 +160,9 @@ static void test_tcp(void **state) {
   rt_client_t *c =
       rt_client_connect_tcp("127.0.0.1", daemon_main.tcp_port, &err);
   assert_non_null(c);
-  rt_rays_t r;
-  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
-  rt_rays_generate(&r, RT_DIST_CAMERA, 2);
-  rt_batch_t b = rt_rays_batch(&r);
   rt_options_t opt;
   rt_options_default(&opt);
-  rt_tree_t t;
-  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
-  expect_reference(&t, &r, &opt);
-  rt_tree_free(&t);
-  rt_rays_free(&r);
+  build_and_check(c, RT_DIST_CAMERA, 5000, 2, &opt);
   rt_client_close(c);
 }
 
@@ -531,17 +532,9 @@ static void test_buffered_budget(void **state) {
   usleep(100000);
   rt_error_t err;
   rt_client_t *c = rt_client_connect(d.socket, &err);
-  rt_rays_t r;
-  assert_int_equal(rt_rays_alloc(&r, 40000), 0);
-  rt_rays_generate(&r, RT_DIST_UNIFORM, 5);
-  rt_batch_t b = rt_rays_batch(&r);
   rt_options_t opt;
   rt_options_default(&opt);
-  rt_tree_t t;
-  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
-  expect_reference(&t, &r, &opt);
-  rt_tree_free(&t);
-  rt_rays_free(&r);
+  build_and_check(c, RT_DIST_UNIFORM, 40000, 5, &opt);
   rt_client_close(c);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }

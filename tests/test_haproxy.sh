@@ -72,7 +72,6 @@ if [ $rc -eq 0 ] && grep -q '"errors": {}' "$tmp/both.json" &&
 else
   fail "two daemons: no errors, no wrong answers" "$(cat "$tmp/both.json")"
 fi
-served_a=$(grep -c . "$tmp/a.log")
 
 # 2. One daemon stops mid-run.
 load 6 "$tmp/failover.json" &
@@ -106,6 +105,5 @@ if [ $rc -eq 0 ] && grep -q '"errors": {}' "$tmp/after.json" &&
 else
   fail "after failover: all requests answered by the live daemon" "$(cat "$tmp/after.json")"
 fi
-: "$served_a"
 echo "$passed passed, $failed failed"
 [ "$failed" -eq 0 ]
