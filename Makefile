@@ -10,43 +10,85 @@
 
 BUILD   ?= build
 CC      ?= cc
+CXX     ?= c++
 WARN    := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes
 OPT     ?= -O2
 DEBUG   ?= -g
 # Exactness: no FMA contraction on the host either (docs/ALGORITHM.md).
 EXACT   := -ffp-contract=off -fno-fast-math
-CFLAGS_ALL = -std=c11 -D_GNU_SOURCE $(WARN) $(OPT) $(DEBUG) $(EXACT) \
-	-Iserver -Itests -Iclient -I$(BUILD)/proto -MMD -MP $(CFLAGS)
-LDLIBS  := -lOpenCL -lm -lpthread
+BASE_CFLAGS = -std=c11 -D_GNU_SOURCE $(WARN) $(OPT) $(DEBUG) $(EXACT) -MMD -MP
+LDFLAGS ?=
+CL_LIBS := -lOpenCL -lm -lpthread
+VERSION := $(shell sed -n 's/^\#define RT_VERSION "\(.*\)"/\1/p' include/raytree/version.h)
 
 export POCL_CACHE_DIR ?= $(abspath $(BUILD))/pocl-cache
 
-ENGINE_SRC := server/rt_error.c server/contract.c server/reference.c \
-	server/device.c server/build.c
+# The layers (docs/ARCHITECTURE.md). Each library sees the public headers,
+# the shared protocol layer and its own folder, nothing else:
+#   include/raytree  public API: types, errors, the client (installed)
+#   proto            schema, framing, codec, shared helpers
+#   server/engine    the engine: device, pipeline stages, contract, reference
+#   server/daemon    raytreed: loop, connections, dispatch, queue, stats, log
+#   client           the C client library, its tools, examples, Python
+PROTO_INC  := -Iinclude -Iproto -I$(BUILD)/proto
+ENGINE_INC := -Iinclude -Iproto -Iserver/engine
+DAEMON_INC := $(PROTO_INC) -Iserver/engine -Iserver/daemon
+CLIENT_INC := $(PROTO_INC) -Iclient/tools -Itests
+TEST_INC   := $(DAEMON_INC) -Iclient/tools -Itests
+
+PROTO_SRC  := $(wildcard proto/*.c)
+ENGINE_SRC := $(wildcard server/engine/*.c)
+DAEMON_SRC := $(filter-out server/daemon/main.c,$(wildcard server/daemon/*.c))
 # The program's kernels, in the order they are concatenated (common first).
 KERNELS := kernels/common.cl kernels/classify.cl kernels/bounds.cl \
 	kernels/keys.cl kernels/sort.cl kernels/tree.cl kernels/node_bounds.cl
-ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
-SERVER_SRC := server/frame.c server/proto_io.c server/stats.c server/queue.c \
-	server/conn.c server/loop.c server/log.c
-SERVER_OBJ := $(SERVER_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
-TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
-TESTS := test_contract test_reference test_engine test_sort test_daemon
-TEST_BIN := $(TESTS:%=$(BUILD)/%)
-TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
-	$(BUILD)/raytreed \
-	$(BUILD)/raytree-example $(BUILD)/raytree-load $(BUILD)/raytree-reference \
-	$(BUILD)/raytree-ping $(BUILD)/raytree-ao
 
-.PHONY: all deps run test pytest check install warm-cache bench-ao asan test-asan asan-build bench clean fuzz fuzz-build
-all: $(BUILD)/libraytree_engine.a $(BUILD)/libraytree_client.a $(TEST_BIN) $(TOOLS)
+PROTO_OBJ  := $(PROTO_SRC:%.c=$(BUILD)/%.o) $(BUILD)/proto/raytree.pb-c.o
+ENGINE_OBJ := $(ENGINE_SRC:%.c=$(BUILD)/%.o) $(BUILD)/kernels_embedded.o
+DAEMON_OBJ := $(DAEMON_SRC:%.c=$(BUILD)/%.o)
+CLIENT_OBJ := $(BUILD)/client/lib/client.o
+
+LIB_PROTO  := $(BUILD)/libraytree_proto.a
+LIB_ENGINE := $(BUILD)/libraytree_engine.a
+LIB_SERVER := $(BUILD)/libraytree_server.a
+LIB_CLIENT := $(BUILD)/libraytree_client.a
+# Everything a test may call, in link order.
+TEST_LIBS  := $(LIB_SERVER) $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_PROTO)
+TEST_LDLIBS := -lcmocka -luv -lprotobuf-c $(CL_LIBS)
+
+TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
+# Every tests/test_*.c is a cmocka program; test_daemon drives the daemon.
+TESTS := $(patsubst tests/%.c,%,$(wildcard tests/test_*.c))
+TEST_BIN := $(TESTS:%=$(BUILD)/%)
+
+# The Embree demos build where Embree 3 is installed (make test installs it).
+HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
+EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao)
+
+TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
+	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
+	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
+
+.PHONY: all deps run test pytest check install warm-cache bench-ao asan \
+	test-asan asan-build bench clean fuzz fuzz-build layers
+all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
 deps:
 	@sh scripts/install-deps.sh
 
-$(BUILD)/%.o: %.c
-	@mkdir -p $(dir $@)
-	$(CC) $(CFLAGS_ALL) -c $< -o $@
+# One compile rule per layer, each with that layer's include paths.
+COMPILE = @mkdir -p $(dir $@) && echo "  CC $<" && \
+	$(CC) $(BASE_CFLAGS) $(1) $(CFLAGS) -c $< -o $@
+$(BUILD)/proto/%.o: proto/%.c | $(BUILD)/proto/raytree.pb-c.h
+	$(call COMPILE,$(PROTO_INC))
+$(BUILD)/server/engine/%.o: server/engine/%.c
+	$(call COMPILE,$(ENGINE_INC))
+$(BUILD)/server/daemon/%.o: server/daemon/%.c | $(BUILD)/proto/raytree.pb-c.h
+	$(call COMPILE,$(DAEMON_INC))
+$(BUILD)/client/%.o: client/%.c | $(BUILD)/proto/raytree.pb-c.h
+	$(call COMPILE,$(CLIENT_INC))
+$(BUILD)/tests/%.o: tests/%.c | $(BUILD)/proto/raytree.pb-c.h
+	$(call COMPILE,$(TEST_INC))
 
 # Generated protobuf-c sources are build outputs, never edited.
 $(BUILD)/proto/%.pb-c.c $(BUILD)/proto/%.pb-c.h: proto/%.proto
@@ -54,96 +96,78 @@ $(BUILD)/proto/%.pb-c.c $(BUILD)/proto/%.pb-c.h: proto/%.proto
 	protoc-c --proto_path=proto --c_out=$(BUILD)/proto $<
 
 $(BUILD)/proto/raytree.pb-c.o: $(BUILD)/proto/raytree.pb-c.c
-	$(CC) $(CFLAGS_ALL) -Wno-unused-parameter -c $< -o $@
-
-# Everything that includes the generated header waits for it.
-$(SERVER_OBJ) $(BUILD)/server/main.o: | $(BUILD)/proto/raytree.pb-c.h
-
-# The C client: no OpenCL, no libuv; renderers link it with -lprotobuf-c.
-CLIENT_OBJ := $(BUILD)/client/raytree_client.o $(BUILD)/server/frame.o \
-	$(BUILD)/server/rt_error.o $(BUILD)/server/contract.o \
-	$(BUILD)/proto/raytree.pb-c.o
-$(BUILD)/client/raytree_client.o: | $(BUILD)/proto/raytree.pb-c.h
-
-$(BUILD)/libraytree_client.a: $(CLIENT_OBJ)
-	$(AR) rcs $@ $^
-
-$(BUILD)/client/example.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/raytree-example: $(BUILD)/client/example.o $(BUILD)/libraytree_client.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
-
-# The load harness of SPEC section 11, on the C client.
-$(BUILD)/client/load.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/raytree-load: $(BUILD)/client/load.o $(BUILD)/client/check.o \
-		$(BUILD)/tests/rays.o $(BUILD)/libraytree_client.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lpthread -lm
-
-# The reference builder behind a file, for tests in other languages.
-$(BUILD)/tests/reference_main.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
-		$(BUILD)/libraytree_server.a $(BUILD)/libraytree_engine.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c $(LDLIBS)
-
-$(BUILD)/client/ping.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/raytree-ping: $(BUILD)/client/ping.o $(BUILD)/libraytree_client.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lprotobuf-c -lm
-
-# The ambient-occlusion demo through Embree 3 (client/examples/ao).
-$(BUILD)/client/examples/ao/ao.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(BUILD)/libraytree_client.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lembree3 -lz -lprotobuf-c -lm
-
-$(BUILD)/libraytree_server.a: $(SERVER_OBJ)
-	$(AR) rcs $@ $^
-
-$(BUILD)/raytreed: $(BUILD)/server/main.o $(BUILD)/libraytree_server.a $(BUILD)/libraytree_engine.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -luv -lprotobuf-c $(LDLIBS)
+	$(CC) $(BASE_CFLAGS) $(PROTO_INC) -Wno-unused-parameter $(CFLAGS) -c $< -o $@
 
 $(BUILD)/kernels_embedded.c: $(KERNELS) scripts/embed_kernels.sh
 	@mkdir -p $(dir $@)
 	sh scripts/embed_kernels.sh $@ $(KERNELS)
 
 $(BUILD)/kernels_embedded.o: $(BUILD)/kernels_embedded.c
-	$(CC) $(CFLAGS_ALL) -c $< -o $@
+	$(CC) $(BASE_CFLAGS) $(CFLAGS) -c $< -o $@
 
-$(BUILD)/libraytree_engine.a: $(ENGINE_OBJ)
-	$(AR) rcs $@ $^
+# The libraries. The client library carries the protocol layer inside it,
+# so a renderer links one archive (and -lprotobuf-c).
+$(LIB_PROTO): $(PROTO_OBJ)
+	rm -f $@ && $(AR) rcs $@ $^
+$(LIB_ENGINE): $(ENGINE_OBJ)
+	rm -f $@ && $(AR) rcs $@ $^
+$(LIB_SERVER): $(DAEMON_OBJ)
+	rm -f $@ && $(AR) rcs $@ $^
+$(LIB_CLIENT): $(CLIENT_OBJ) $(PROTO_OBJ)
+	rm -f $@ && $(AR) rcs $@ $^
 
-$(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ -lcmocka $(LDLIBS)
+LINK = $(CC) $(BASE_CFLAGS) $(CFLAGS) $(LDFLAGS) $(filter %.o %.a,$^) -o $@
 
-# The integration test drives the daemon beside it with the C client.
-$(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o: | $(BUILD)/proto/raytree.pb-c.h
-$(BUILD)/test_daemon: $(BUILD)/tests/test_daemon.o $(BUILD)/tests/daemon.o \
-		$(BUILD)/client/check.o \
-		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
-		| $(BUILD)/raytreed $(BUILD)/raytree-load
-	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed $(BUILD)/raytree-load,$^) \
-		-o $@ -lcmocka -lprotobuf-c $(LDLIBS)
+$(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
+		$(LIB_PROTO)
+	$(LINK) -luv -lprotobuf-c $(CL_LIBS)
 
-$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
+# Client tools: the public client library only.
+$(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT)
+	$(LINK) -lprotobuf-c -lm
+$(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT)
+	$(LINK) -lprotobuf-c -lm
+# The load harness of SPEC section 11.
+$(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
+		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT)
+	$(LINK) -lprotobuf-c -lpthread -lm
+# The ambient-occlusion demo through Embree 3 (client/examples/ao).
+$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(LIB_CLIENT)
+	$(LINK) -lembree3 -lz -lprotobuf-c -lm
 
-$(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(BUILD)/libraytree_engine.a
-	$(CC) $(CFLAGS_ALL) $^ -o $@ $(LDLIBS)
-
-$(BUILD)/tests/bench_daemon.o: | $(BUILD)/proto/raytree.pb-c.h
+# Test programs and benchmarks: any library, one link line.
+$(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
+# The integration test drives the daemon and the load harness beside it.
+$(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
+	| $(BUILD)/raytreed $(BUILD)/raytree-load
+$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
+$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
+		$(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
+$(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
-		$(TEST_LIB_OBJ) $(BUILD)/libraytree_client.a $(BUILD)/libraytree_engine.a \
-		| $(BUILD)/raytreed $(BUILD)/raytree-load
-	$(CC) $(CFLAGS_ALL) $(filter-out $(BUILD)/raytreed $(BUILD)/raytree-load,$^) \
-		-o $@ -lprotobuf-c $(LDLIBS)
+		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed $(BUILD)/raytree-load
+	$(LINK) $(TEST_LDLIBS)
+
+# No file of one layer includes another layer's private header.
+layers:
+	@sh tests/check_layers.sh
 
 # The main job: the daemon, and the example client on a default batch.
 run: deps all
 	@BUILD=$(BUILD) sh scripts/run-demo.sh
 
-# The same tests built with AddressSanitizer and UBSan. Leak checks are off:
-# the OpenCL runtime keeps allocations to process exit.
+# The same tests built with AddressSanitizer and UBSan, leak checks on.
+# tests/lsan.supp names the only leaks allowed: the OpenCL runtime's, which
+# it keeps to process exit.
 ASAN_BIN := $(TESTS:%=build/asan/%)
 SAN_FLAGS := -fsanitize=address,undefined -fno-omit-frame-pointer \
 	-fno-sanitize-recover=all
-export ASAN_OPTIONS ?= detect_leaks=0
+export ASAN_OPTIONS ?= detect_leaks=1
+export LSAN_OPTIONS ?= suppressions=$(abspath tests/lsan.supp):print_suppressions=0
 
 asan-build:
 	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
@@ -173,8 +197,8 @@ test: deps
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -m pytest -q -p no:cacheprovider client/python/tests" \
-		BUILD=$(BUILD) sh tests/run_tests.sh $(TEST_BIN) $(ASAN_BIN) \
-		tests/test_install.sh tests/test_haproxy.sh
+		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
+		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -194,19 +218,21 @@ PREFIX ?= /usr/local
 ROOT_DIR := $(DESTDIR)$(PREFIX)
 INSTALL_BIN := $(BUILD)/raytreed $(BUILD)/raytree-load $(BUILD)/raytree-ping \
 	$(BUILD)/raytree-example
-CLIENT_HEADERS := client/raytree_client.h server/engine.h server/rt_error.h
+PUBLIC_HEADERS := $(wildcard include/raytree/*.h)
 
 install: all
 	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
 		$(ROOT_DIR)/include/raytree $(ROOT_DIR)/share/raytree/kernels \
 		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system
 	install -m 0755 $(INSTALL_BIN) $(ROOT_DIR)/bin/
-	install -m 0644 $(CLIENT_HEADERS) $(ROOT_DIR)/include/raytree/
+	install -m 0644 $(PUBLIC_HEADERS) $(ROOT_DIR)/include/raytree/
+	printf '/* The name SPEC section 10 promises. */\n#include "client.h"\n' \
+		> $(ROOT_DIR)/include/raytree/raytree_client.h
 	install -m 0644 $(BUILD)/libraytree_client.a $(ROOT_DIR)/lib/
 	install -m 0644 $(KERNELS) $(ROOT_DIR)/share/raytree/kernels/
 	install -m 0644 docs/PROTOCOL.md docs/ALGORITHM.md docs/SCALING.md \
 		$(ROOT_DIR)/share/doc/raytree/
-	sed 's|@PREFIX@|$(PREFIX)|' client/raytree.pc.in \
+	sed 's|@PREFIX@|$(PREFIX)|; s|@VERSION@|$(VERSION)|' client/raytree.pc.in \
 		> $(ROOT_DIR)/lib/pkgconfig/raytree.pc
 	sed 's|@BINDIR@|$(PREFIX)/bin|' deploy/raytreed.service \
 		> $(ROOT_DIR)/lib/systemd/system/raytreed.service
@@ -225,13 +251,14 @@ FUZZ_CC ?= clang
 FUZZ_TIME ?= 30
 FUZZ_FLAGS := -g -O1 -fsanitize=fuzzer,address,undefined \
 	-fno-sanitize-recover=undefined -fno-omit-frame-pointer
-FUZZ_SRC := tests/fuzz_decode.c server/frame.c server/proto_io.c \
-	server/rt_error.c server/contract.c server/stats.c
+FUZZ_SRC := tests/fuzz_decode.c $(PROTO_SRC) server/daemon/stats.c
 
 $(BUILD)/fuzz_decode: $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
-		$(wildcard server/*.h) | $(BUILD)/proto/raytree.pb-c.h
-	$(FUZZ_CC) $(FUZZ_FLAGS) -Iserver -I$(BUILD)/proto $(FUZZ_SRC) \
-		$(BUILD)/proto/raytree.pb-c.c -lprotobuf-c -lm -o $@
+		$(wildcard proto/*.h include/raytree/*.h server/daemon/stats.h) \
+		| $(BUILD)/proto/raytree.pb-c.h
+	$(FUZZ_CC) $(FUZZ_FLAGS) $(WARN) -Wno-unused-parameter $(PROTO_INC) \
+		-Iserver/daemon $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
+		-lprotobuf-c -lm -o $@
 
 fuzz-build: $(BUILD)/fuzz_decode
 

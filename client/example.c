@@ -12,9 +12,11 @@
 #include <string.h>
 #include <time.h>
 
-#include "raytree_client.h"
+#include "raytree/client.h"
 
-static double now_s(void) {
+/* The example builds against the installed library alone (tests/
+ * test_install.sh), so it keeps its own clock. */
+static double wall_s(void) {
   struct timespec ts;
   clock_gettime(CLOCK_MONOTONIC, &ts);
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
@@ -93,13 +95,13 @@ int main(int argc, char **argv) {
   }
   rt_batch_t batch = {o, d, n};
   rt_tree_t t;
-  double t0 = now_s();
+  double t0 = wall_s();
   if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK) {
     fprintf(stderr, "raytree-example: %s: %s\n", rt_code_name(err.code),
             err.msg);
     return 1;
   }
-  double round_trip = now_s() - t0;
+  double round_trip = wall_s() - t0;
 
   /* Walk the leaves: they tile perm, in order. */
   double widest_sum = 0, widest_max = 0;

@@ -12,24 +12,10 @@
 #include <time.h>
 
 #include "daemon.h"
+#include "engine.h"
 #include "rays.h"
-#include "raytree_client.h"
-
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
-static int cmp(const void *a, const void *b) {
-  double x = *(const double *)a, y = *(const double *)b;
-  return x < y ? -1 : x > y;
-}
-
-static double median(double *v, int n) {
-  qsort(v, (size_t)n, sizeof(*v), cmp);
-  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
-}
+#include "raytree/client.h"
+#include "util.h"
 
 int main(int argc, char **argv) {
   const char *out = argc > 2 && !strcmp(argv[1], "--out") ? argv[2] : NULL;
@@ -63,12 +49,12 @@ int main(int argc, char **argv) {
     double rt_v[64], eng_v[64];
     for (int i = -1; i < reps[s]; i++) { /* i = -1: warm-up, checked */
       rt_tree_t t;
-      double t0 = now_s();
+      double t0 = rt_now_s();
       if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK) {
         fprintf(stderr, "bench_daemon: %s\n", err.msg);
         return 1;
       }
-      double dt = now_s() - t0;
+      double dt = rt_now_s() - t0;
       if (i < 0) {
         rt_tree_t ref;
         char msg[256];
@@ -85,8 +71,8 @@ int main(int argc, char **argv) {
       }
       rt_tree_free(&t);
     }
-    rtt_ms[s] = median(rt_v, reps[s]);
-    eng_ms[s] = median(eng_v, reps[s]);
+    rtt_ms[s] = rt_median(rt_v, (size_t)(reps[s]));
+    eng_ms[s] = rt_median(eng_v, (size_t)(reps[s]));
     rt_rays_free(&r);
     fprintf(stderr, "bench_daemon: n=%zu round trip %.2f ms, engine %.2f ms\n",
             sizes[s], rtt_ms[s], eng_ms[s]);
@@ -111,7 +97,7 @@ int main(int argc, char **argv) {
         eng[i] = t.timings.total;
       rt_tree_free(&t);
     }
-    single_rate = 262144 / median(eng, 11);
+    single_rate = 262144 / rt_median(eng, (size_t)(11));
     rt_rays_free(&r);
     char cmd[8600], line[4096] = "";
     snprintf(cmd, sizeof(cmd),

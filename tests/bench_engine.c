@@ -44,7 +44,9 @@
 #include <sys/stat.h>
 #include <time.h>
 
+#include "engine.h"
 #include "rays.h"
+#include "util.h"
 
 #define MAX_SIZES 16
 #define MAX_REPS 101
@@ -101,25 +103,6 @@ typedef struct {
   double cone_mean_deg, cone_max_deg;
   double extent_mean, extent_max;
 } error_row_t;
-
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
-static int cmp_double(const void *a, const void *b) {
-  double x = *(const double *)a, y = *(const double *)b;
-  return x < y ? -1 : x > y;
-}
-
-/* The median of v[0..k) (sorts v). */
-static double median(double *v, int k) {
-  if (k <= 0)
-    return NAN;
-  qsort(v, (size_t)k, sizeof(double), cmp_double);
-  return k % 2 ? v[k / 2] : 0.5 * (v[k / 2 - 1] + v[k / 2]);
-}
 
 static void die(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
 static void die(const char *fmt, ...) {
@@ -182,10 +165,10 @@ static void device_build(rt_engine_t *e, const rt_batch_t *b,
                          const rt_options_t *opt, rt_tree_t *t,
                          double *wall_s) {
   rt_error_t err = {0};
-  double t0 = now_s();
+  double t0 = rt_now_s();
   rt_code_t rc = rt_engine_build(e, b, opt, t, &err);
   if (wall_s)
-    *wall_s = now_s() - t0;
+    *wall_s = rt_now_s() - t0;
   if (rc != RT_EOK)
     die("device build of %zu rays failed: %s: %s", b->n, rt_code_name(rc),
         err.msg);
@@ -243,7 +226,7 @@ static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
       else
         rt_tree_free(&t);
     }
-    row->ref_ms = 1e3 * median(ref_s, row->ref_reps);
+    row->ref_ms = 1e3 * rt_median(ref_s, (size_t)(row->ref_reps));
   }
 
   /* The warm-up build compiles kernels for new work-group sizes. */
@@ -280,8 +263,8 @@ static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
     rt_tree_free(&t);
   }
   for (int p = 0; p < PH_COUNT; p++)
-    row->phase_ms[p] = 1e3 * median(ph[p], reps);
-  row->wall_ms = 1e3 * median(wall, reps);
+    row->phase_ms[p] = 1e3 * rt_median(ph[p], (size_t)(reps));
+  row->wall_ms = 1e3 * rt_median(wall, (size_t)(reps));
   row->ns_per_ray = 1e6 * row->phase_ms[PH_total] / (double)n;
   if (have_ref)
     row->speedup = row->ref_ms / row->phase_ms[PH_total];
@@ -391,7 +374,7 @@ static void error_run(rt_engine_t *e, const rt_rays_t *rays, int dist,
     ms[r] = 1e3 * t.timings.total;
     rt_tree_free(&t);
   }
-  row->ms = median(ms, reps);
+  row->ms = rt_median(ms, (size_t)(reps));
   row->n_leaves = warm.n_leaves;
   row->n_nodes = warm.n_nodes;
   row->depth = warm.depth;
@@ -681,7 +664,7 @@ int main(int argc, char **argv) {
   double uni_1m = NAN, uni_4m = NAN, min_speedup = NAN;
   for (int s = 0, k = 0; s < n_sizes; s++)
     for (int d = 0; d < n_dists; d++, k++) {
-      double t0 = now_s();
+      double t0 = rt_now_s();
       speed_run(e, sizes[s], dists[d], reps, ref_max, &sp[k]);
       total_mismatches += sp[k].mismatches;
       if (sp[k].dist == RT_DIST_UNIFORM && sp[k].n == 1048576)
@@ -696,7 +679,7 @@ int main(int argc, char **argv) {
         fprintf(stderr, ", reference %.1f ms, speedup %.2fx", sp[k].ref_ms,
                 sp[k].speedup);
       fprintf(stderr, "%s (%.1f s)\n", sp[k].mismatches ? ", MISMATCH" : "",
-              now_s() - t0);
+              rt_now_s() - t0);
     }
   double ratio = uni_4m / uni_1m;
 
@@ -713,14 +696,14 @@ int main(int argc, char **argv) {
     if (rt_rays_alloc(&rays, err_n) < 0)
       die("out of memory for %zu rays", err_n);
     rt_rays_generate(&rays, (rt_dist_t)err_dists[d], 1);
-    double t0 = now_s();
+    double t0 = rt_now_s();
     for (int a = 0; a < n_depths; a++)
       for (int b = 0; b < 3; b++)
         for (int c = 0; c < 2; c++, k++)
           error_run(e, &rays, err_dists[d], (uint32_t)depth_list[a], leafs[b],
                     uvs[c], err_reps, &er[k]);
     fprintf(stderr, "bench_engine: error table %s done (%.1f s)\n",
-            rt_dist_name(err_dists[d]), now_s() - t0);
+            rt_dist_name(err_dists[d]), rt_now_s() - t0);
     rt_rays_free(&rays);
   }
 

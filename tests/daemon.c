@@ -17,6 +17,7 @@
 
 #include "frame.h"
 #include "raytree.pb-c.h"
+#include "util.h"
 
 static char daemon_path[4096] = "build/raytreed";
 
@@ -34,12 +35,6 @@ void rt_sibling_path(const char *argv0, const char *name, char *buf,
 
 void rt_daemon_locate(const char *argv0) {
   rt_sibling_path(argv0, "raytreed", daemon_path, sizeof(daemon_path));
-}
-
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
 int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
@@ -63,8 +58,8 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
     execv(daemon_path, (char *const *)argv);
     _exit(127);
   }
-  double t0 = now_s();
-  while (now_s() - t0 < 120) {
+  double t0 = rt_now_s();
+  while (rt_now_s() - t0 < 120) {
     char buf[4096] = "";
     FILE *f = fopen(d->log, "r");
     if (f) {
@@ -96,9 +91,9 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
 
 int rt_daemon_stop(rt_daemon_t *d, int signum) {
   kill(d->pid, signum);
-  double t0 = now_s();
+  double t0 = rt_now_s();
   int status = -1, rc = -1;
-  while (now_s() - t0 < 60) {
+  while (rt_now_s() - t0 < 60) {
     if (waitpid(d->pid, &status, WNOHANG) == d->pid) {
       rc = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
       break;
@@ -196,8 +191,8 @@ int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len) {
 
 int rt_raw_closed(int fd, int timeout_ms) {
   struct pollfd p = {fd, POLLIN, 0};
-  double t0 = now_s();
-  while ((now_s() - t0) * 1e3 < timeout_ms) {
+  double t0 = rt_now_s();
+  while ((rt_now_s() - t0) * 1e3 < timeout_ms) {
     int r = poll(&p, 1, 50);
     if (r > 0) {
       char buf[4096];

@@ -3,6 +3,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 
+#include "engine.h"
 #include "rays.h"
 
 rt_engine_t *rt_test_engine_open(void) {

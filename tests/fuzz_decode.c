@@ -24,9 +24,9 @@
 #include <string.h>
 
 #include "frame.h"
-#include "proto_io.h"
+#include "codec.h"
 #include "raytree.pb-c.h"
-#include "rt_error.h"
+#include "raytree/error.h"
 #include "stats.h"
 
 #define CHECK(cond)                                                            \
@@ -237,16 +237,15 @@ static void fuzz_encode_pong(const uint8_t *meta, size_t len, uint32_t id) {
 
 static void fuzz_encode_info(src_t *s) {
   char *name = take_str(s, 200);
-  rt_proto_info_t info;
-  info.device_name = name;
-  info.device_is_gpu = take8(s) & 1;
-  info.max_rays = take64(s);
-  info.max_frame_bytes = take64(s);
-  info.max_connections = take64(s);
-  info.queue_depth = take64(s);
-  /* main.c takes seconds in (0, 1e7]. */
-  info.idle_timeout_s = 1e-3 + (double)(take32(s) % 10000000u);
-  info.slow_timeout_s = 1e-3 + (double)(take32(s) % 10000000u);
+  static const char *const names[] = {"max_rays", "max_frame_bytes",
+                                      "queue_depth", "idle_timeout_ms"};
+  rt_proto_named_t limits[16];
+  size_t n = take8(s) % 17;
+  for (size_t i = 0; i < n; i++) {
+    limits[i].name = names[i % 4];
+    limits[i].value = take64(s);
+  }
+  rt_proto_info_t info = {name, take8(s) & 1, limits, n};
   uint32_t id = take32(s);
   rt_encoded_t e;
   CHECK(rt_proto_encode_info(&info, id, &e) == RT_EOK);
@@ -257,11 +256,10 @@ static void fuzz_encode_info(src_t *s) {
   CHECK(m->protocol_version == RT_PROTOCOL_VERSION);
   CHECK(!strcmp(m->device_name, name));
   CHECK(!strcmp(m->device_type, info.device_is_gpu ? "GPU" : "CPU"));
-  CHECK(m->n_limits == 12);
-  CHECK(!strcmp(m->limits[0]->name, "max_rays") &&
-        m->limits[0]->value == info.max_rays);
-  CHECK(!strcmp(m->limits[1]->name, "max_frame_bytes") &&
-        m->limits[1]->value == info.max_frame_bytes);
+  CHECK(m->n_limits == n);
+  for (size_t i = 0; i < n; i++) /* in the order given */
+    CHECK(!strcmp(m->limits[i]->name, limits[i].name) &&
+          m->limits[i]->value == limits[i].value);
   CHECK(m->n_options == 7);
   raytree__info__free_unpacked(m, NULL);
   rt_encoded_free(&e);
@@ -285,8 +283,13 @@ static void fuzz_encode_stats(src_t *s) {
   CHECK(sum == n_lat);
   uint32_t qd = take32(s), conns = take32(s), id = take32(s);
   double up = (double)take32(s) / 1000.0;
+  rt_stats_view_t v;
+  rt_stats_view(&st, &v);
+  v.msg.queue_depth = qd;
+  v.msg.connections = conns;
+  v.msg.uptime_s = up;
   rt_encoded_t e;
-  CHECK(rt_proto_encode_stats(&st, qd, conns, up, id, &e) == RT_EOK);
+  CHECK(rt_proto_encode_stats(&v.msg, id, &e) == RT_EOK);
   check_head(&e, RT_MSG_STATS, id, 0);
   Raytree__Stats *m = raytree__stats__unpack(
       NULL, e.head_len - RT_FRAME_HEADER_SIZE, e.head + RT_FRAME_HEADER_SIZE);

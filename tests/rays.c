@@ -162,16 +162,10 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
         return 1;
       }
   }
-  DIFF_ARRAY(perm, a->n_valid);
-  DIFF_ARRAY(first, a->n_nodes);
-  DIFF_ARRAY(count, a->n_nodes);
-  DIFF_ARRAY(child_first, a->n_nodes);
-  DIFF_ARRAY(child_count, a->n_nodes);
-  DIFF_ARRAY(level, a->n_nodes);
-  DIFF_ARRAY(cell, a->n_nodes);
-  DIFF_ARRAY(leaves, a->n_leaves);
-  DIFF_ARRAY(node_bounds, (size_t)a->n_nodes * 2 * RT_DIMS);
-  DIFF_ARRAY(invalid, a->n_invalid);
+#define XX(name, type, dtype, n, per, want)                                    \
+  DIFF_ARRAY(name, (size_t)(per) * a->n);
+  RT_TREE_ARRAY_MAP(XX)
+#undef XX
   msg[0] = '\0';
   return 0;
 }

@@ -6,7 +6,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "engine.h"
+#include "raytree/tree.h"
 
 typedef enum {
   RT_DIST_UNIFORM,     /* origins in a box, directions on the sphere */
@@ -50,7 +50,9 @@ float rt_rng_float(uint64_t *state);
 int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg, size_t len);
 
 /* Opens the engine on $RAYTREE_DEVICE (default: first GPU, else first
- * device) for a test, or prints why not and returns NULL. */
-rt_engine_t *rt_test_engine_open(void);
+ * device) for a test, or prints why not and returns NULL (tests/fixture.c,
+ * so that the client tools use the generators without the engine). */
+struct rt_engine;
+struct rt_engine *rt_test_engine_open(void);
 
 #endif

@@ -11,7 +11,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "proto_io.h"
+#include "codec.h"
+#include "engine.h"
 
 static int write_frame(const rt_encoded_t *e) {
   if (fwrite(e->head, 1, e->head_len, stdout) != e->head_len)

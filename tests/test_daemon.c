@@ -19,9 +19,10 @@
 #include "check.h"
 #include "daemon.h"
 #include "frame.h"
+#include "engine.h"
 #include "rays.h"
 #include "raytree.pb-c.h"
-#include "raytree_client.h"
+#include "raytree/client.h"
 
 /* One daemon with default limits for most tests. */
 static rt_daemon_t daemon_main;

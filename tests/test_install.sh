@@ -32,7 +32,8 @@ root=$tmp/root
 check "make install" make -s --no-print-directory BUILD="$BUILD" install \
   DESTDIR="$root" PREFIX=/usr
 for f in usr/bin/raytreed usr/bin/raytree-load usr/bin/raytree-ping \
-  usr/include/raytree/raytree_client.h usr/lib/libraytree_client.a \
+  usr/include/raytree/raytree_client.h usr/include/raytree/client.h \
+  usr/include/raytree/raytree.h usr/lib/libraytree_client.a \
   usr/lib/pkgconfig/raytree.pc usr/share/raytree/kernels/keys.cl \
   usr/lib/systemd/system/raytreed.service; do
   check "installed $f" test -s "$root/$f"
@@ -71,6 +72,8 @@ done
 check "installed daemon gets ready" grep -q "raytreed: ready" "$tmp/daemon.log"
 check "installed raytree-ping" "$root/usr/bin/raytree-ping" --socket "$tmp/rt.sock"
 check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/example.c' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
+check "C++ links the installed library through raytree.pc" sh -c "c++ -std=c++11 -Wall -Werror -o '$tmp/cxx' '$top/tests/cxx_link.cpp' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree) && '$tmp/cxx' | grep -q 'from C++: BUSY'"
+check "every public header compiles alone as C" sh -c "for h in '$root'/usr/include/raytree/*.h; do printf '#include \"%s\"\\nint main(void){return 0;}\\n' \"\$h\" | cc -std=c99 -Wall -Werror -x c - -o /dev/null || exit 1; done"
 check "example against the installed daemon" sh -c \
   "'$tmp/example' --socket '$tmp/rt.sock' --rays 20000 | grep -q 'rays            20000'"
 kill -TERM "$pid"

@@ -10,6 +10,7 @@
 
 #include <cmocka.h>
 
+#include "engine.h"
 #include "rays.h"
 
 static rt_engine_t *engine;

@@ -25,13 +25,8 @@
 #include <embree3/rtcore.h>
 #include <zlib.h>
 
-#include "raytree_client.h"
-
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
+#include "raytree/client.h"
+#include "util.h"
 
 static uint64_t rng_state = 88172645463325252ull;
 static float rnd(void) {
@@ -252,7 +247,7 @@ static double trace_single(RTCScene scene, const rays_t *r,
                            const uint32_t *order, uint8_t *hit) {
   struct RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
-  double t0 = now_s();
+  double t0 = rt_now_s();
   for (size_t k = 0; k < r->n; k++) {
     size_t i = order ? order[k] : k;
     struct RTCRay ray;
@@ -265,7 +260,7 @@ static double trace_single(RTCScene scene, const rays_t *r,
     rtcOccluded1(scene, &ctx, &ray);
     hit[i] = ray.tfar < 0;
   }
-  return now_s() - t0;
+  return rt_now_s() - t0;
 }
 
 /* Traces each group [starts[g], starts[g] + counts[g]) of order in
@@ -278,7 +273,7 @@ static double trace_packets(RTCScene scene, const rays_t *r,
   rtcInitIntersectContext(&ctx);
   struct RTCRay16 p;
   int valid[16];
-  double t0 = now_s();
+  double t0 = rt_now_s();
   for (uint32_t g = 0; g < n_groups; g++)
     for (uint32_t at = 0; at < counts[g]; at += 16) {
       uint32_t lanes = counts[g] - at < 16 ? counts[g] - at : 16;
@@ -296,7 +291,7 @@ static double trace_packets(RTCScene scene, const rays_t *r,
       for (uint32_t l = 0; l < lanes; l++)
         hit[order[starts[g] + at + l]] = p.tfar[l] < 0;
     }
-  return now_s() - t0;
+  return rt_now_s() - t0;
 }
 
 /* Spreads the low 10 or 16 bits of x for a Morton code. */
@@ -324,7 +319,7 @@ static uint64_t part1by1(uint64_t x) { /* 2 ways, 32 bits */
  * direction's octahedral map quantized to 16 bits a coordinate (32 bits);
  * sorted by an LSD radix sort of (key, index). */
 static double morton_order(const rays_t *r, const mesh_t *m, uint32_t *order) {
-  double t0 = now_s();
+  double t0 = rt_now_s();
   uint64_t *key = malloc(8 * r->n), *k2 = malloc(8 * r->n);
   uint32_t *v2 = malloc(4 * r->n);
   for (size_t i = 0; i < r->n; i++) {
@@ -362,7 +357,7 @@ static double morton_order(const rays_t *r, const mesh_t *m, uint32_t *order) {
     memcpy(order, v2, 4 * r->n);
   }
   free(key), free(k2), free(v2);
-  return now_s() - t0;
+  return rt_now_s() - t0;
 }
 
 /* Orders the leaves by the Morton code of their first ray's origin
@@ -371,7 +366,7 @@ static double morton_order(const rays_t *r, const mesh_t *m, uint32_t *order) {
 static double order_leaves(const rays_t *r, const mesh_t *m,
                            const rt_tree_t *t, uint32_t *starts,
                            uint32_t *counts) {
-  double t0 = now_s();
+  double t0 = rt_now_s();
   uint32_t n = t->n_leaves;
   uint64_t *key = malloc(8 * (size_t)n + 8), *k2 = malloc(8 * (size_t)n + 8);
   for (uint32_t l = 0; l < n; l++) {
@@ -403,7 +398,7 @@ static double order_leaves(const rays_t *r, const mesh_t *m,
     counts[l] = t->count[leaf];
   }
   free(key), free(k2);
-  return now_s() - t0;
+  return rt_now_s() - t0;
 }
 
 /* ---- output -------------------------------------------------------- */
@@ -451,16 +446,6 @@ static int write_png(const char *path, const uint8_t *grey, int w, int h) {
   png_chunk(f, "IEND", NULL, 0);
   free(raw), free(z);
   return fclose(f);
-}
-
-static int cmp_double(const void *a, const void *b) {
-  double x = *(const double *)a, y = *(const double *)b;
-  return x < y ? -1 : x > y;
-}
-
-static double median(double *v, int n) {
-  qsort(v, (size_t)n, sizeof(double), cmp_double);
-  return v[n / 2];
 }
 
 int main(int argc, char **argv) {
@@ -530,12 +515,12 @@ int main(int argc, char **argv) {
   rt_tree_t t;
   double classify[31], trace[4][31], morton_sort[31];
   for (int k = 0; k < reps; k++) {
-    double t0 = now_s();
+    double t0 = rt_now_s();
     if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK) {
       fprintf(stderr, "raytree-ao: %s\n", err.msg);
       return 1;
     }
-    classify[k] = now_s() - t0;
+    classify[k] = rt_now_s() - t0;
     if (k + 1 < reps)
       rt_tree_free(&t);
   }
@@ -592,11 +577,11 @@ int main(int argc, char **argv) {
     write_png(png, img, w, h);
     free(img), free(open_rays), free(all);
   }
-  double cl = median(classify, reps), ms = median(morton_sort, reps);
-  double ta = median(trace[0], reps), tb = median(trace[1], reps),
-         tc = median(trace[2], reps), td = median(trace[3], reps),
-         tsh = median(shuffled_s, reps), tsp = median(spatial_s, reps),
-         lsort = median(leaf_sort_s, reps);
+  double cl = rt_median(classify, (size_t)(reps)), ms = rt_median(morton_sort, (size_t)(reps));
+  double ta = rt_median(trace[0], (size_t)(reps)), tb = rt_median(trace[1], (size_t)(reps)),
+         tc = rt_median(trace[2], (size_t)(reps)), td = rt_median(trace[3], (size_t)(reps)),
+         tsh = rt_median(shuffled_s, (size_t)(reps)), tsp = rt_median(spatial_s, (size_t)(reps)),
+         lsort = rt_median(leaf_sort_s, (size_t)(reps));
   if (json)
     printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
            "%zu, \"differ\": %zu, \"leaves\": %u, \"classify_s\": %.6f, "

@@ -7,12 +7,7 @@
 #include <time.h>
 
 #include "contract.h"
-
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
+#include "util.h"
 
 typedef struct {
   uint64_t key;
@@ -74,7 +69,7 @@ extern void qsort_r(void *, size_t, size_t,
 
 rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
                              rt_tree_t *out, rt_error_t *err) {
-  double t_start = now_s(), t;
+  double t_start = rt_now_s(), t;
   memset(out, 0, sizeof(*out));
   rt_code_t rc = rt_options_check(opt, err);
   if (rc != RT_EOK)
@@ -122,7 +117,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
     rc = rt_invalid_error(err, n_invalid, first_invalid, why);
     goto error;
   }
-  t = now_s();
+  t = rt_now_s();
   out->timings.classify = t - t_start;
 
   /* 2. Root bounds (SPEC section 3). */
@@ -148,7 +143,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
           out->root_bounds[f][1][k] = 1.0f;
         }
   }
-  double t2 = now_s();
+  double t2 = rt_now_s();
   out->timings.bounds = t2 - t;
 
   /* 3. Exact cell indices and keys (SPEC section 4). */
@@ -168,7 +163,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
     keyed[n_valid].index = i;
     n_valid++;
   }
-  t = now_s();
+  t = rt_now_s();
   out->timings.keys = t - t2;
 
   /* 4. Sort by (key, index) (SPEC section 5). */
@@ -180,7 +175,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
   }
   for (uint32_t i = 0; i < n_valid; i++)
     out->perm[i] = keyed[i].index;
-  t2 = now_s();
+  t2 = rt_now_s();
   out->timings.sort = t2 - t;
 
   /* 5. The breadth-first tree (SPEC section 6): the node array is its own
@@ -227,7 +222,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
       out->leaves[out->n_leaves++] = i;
   qsort_r(out->leaves, out->n_leaves, sizeof(uint32_t), compare_first,
           out->first);
-  t = now_s();
+  t = rt_now_s();
   out->timings.tree = t - t2;
 
   /* 6. Node bounds (SPEC section 7), only when asked for. */
@@ -252,7 +247,7 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
       rt_widen_uv(&lo[4], &hi[4]);
     }
   }
-  t2 = now_s();
+  t2 = rt_now_s();
   out->timings.node_bounds = t2 - t;
 
   /* 7. Only what was asked for goes out. */
@@ -263,23 +258,10 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
     out->invalid = invalid;
     invalid = NULL;
   }
-  if (!(opt->want & RT_WANT_LEAVES)) {
-    free(out->leaves);
-    out->leaves = NULL;
-    out->n_leaves = 0;
-  }
-  if (!(opt->want & RT_WANT_NODES)) {
-    free(out->first), free(out->count), free(out->child_first);
-    free(out->child_count), free(out->level), free(out->cell);
-    out->first = out->count = out->child_first = NULL;
-    out->child_count = out->level = NULL;
-    out->cell = NULL;
-    if (!(opt->want & RT_WANT_NODE_BOUNDS))
-      out->n_nodes = 0;
-  }
+  rt_tree_keep_wanted(out, opt->want);
   free(p), free(face), free(keyed), free(bnd), free(invalid);
-  out->timings.output = now_s() - t2;
-  out->timings.total = now_s() - t_start;
+  out->timings.output = rt_now_s() - t2;
+  out->timings.total = rt_now_s() - t_start;
   return RT_EOK;
 
 oom:

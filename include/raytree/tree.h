@@ -1,14 +1,18 @@
-/* The raytree engine: builds the 5D ray tree of ../shared/SPEC.md (sections
- * 1-9) from a batch of rays. Two builders share this API and must agree bit
- * for bit: the OpenCL device path (rt_engine_*) and the plain C reference
- * (rt_reference_build). Nothing here knows about sockets. */
-#ifndef RT_ENGINE_H
-#define RT_ENGINE_H
+/* The vocabulary every part of raytree shares: a batch of rays, the options
+ * of a build and the tree that comes back (../shared/SPEC.md sections 1-8).
+ * The engine fills these, the protocol carries them, the client library
+ * hands them to renderers. */
+#ifndef RAYTREE_TREE_H
+#define RAYTREE_TREE_H
 
 #include <stddef.h>
 #include <stdint.h>
 
-#include "rt_error.h"
+#include "error.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
 
 #define RT_ROOTS 6      /* faces -X, +X, -Y, +Y, -Z, +Z */
 #define RT_DIMS 5       /* ox, oy, oz, u, v */
@@ -32,7 +36,7 @@ typedef struct {
   unsigned want;            /* RT_WANT_* bits */
 } rt_options_t;
 
-/* A batch borrowed from the caller; the engine never frees it. */
+/* A batch borrowed from the caller; nothing in raytree frees it. */
 typedef struct {
   const float *origins;    /* n x 3 floats: ox, oy, oz per ray */
   const float *directions; /* n x 3 floats: dx, dy, dz per ray */
@@ -56,9 +60,28 @@ typedef struct {
 #undef XX
 } rt_timings_t;
 
-/* The result of a build (SPEC section 8). Every array is malloc'ed by the
- * builder and owned by the tree: release all of them with rt_tree_free.
- * Arrays not asked for are NULL with their counts 0. */
+/* The arrays of a tree, in the order they travel in a BuildResponse's data
+ * section (docs/PROTOCOL.md). XX(name, C type, numpy dtype, the count field
+ * that sizes it, elements per count, the RT_WANT_* bit that asks for it or
+ * 0 for arrays that always come when they apply). Every list of the tree's
+ * arrays in raytree (freeing, dropping what was not asked for, the wire
+ * encoder and decoder, the tests' diff) is generated from this one. */
+#define RT_TREE_ARRAY_MAP(XX)                                                  \
+  XX(perm, uint32_t, "<u4", n_valid, 1, 0)                                     \
+  XX(first, uint32_t, "<u4", n_nodes, 1, RT_WANT_NODES)                        \
+  XX(count, uint32_t, "<u4", n_nodes, 1, RT_WANT_NODES)                        \
+  XX(child_first, uint32_t, "<u4", n_nodes, 1, RT_WANT_NODES)                  \
+  XX(child_count, uint8_t, "<u1", n_nodes, 1, RT_WANT_NODES)                   \
+  XX(level, uint8_t, "<u1", n_nodes, 1, RT_WANT_NODES)                         \
+  XX(cell, uint64_t, "<u8", n_nodes, 1, RT_WANT_NODES)                         \
+  XX(leaves, uint32_t, "<u4", n_leaves, 1, RT_WANT_LEAVES)                     \
+  XX(invalid, uint32_t, "<u4", n_invalid, 1, 0)                                \
+  XX(node_bounds, float, "<f4", n_nodes, 2 * RT_DIMS, RT_WANT_NODE_BOUNDS)
+
+/* The result of a build (SPEC section 8). Every array is malloc'ed and
+ * owned by the tree: release all of them with rt_tree_free. Arrays not
+ * asked for are NULL with their counts 0 (n_nodes stays set when only
+ * node_bounds were asked for). */
 typedef struct {
   uint32_t n_rays;       /* rays in the batch, valid or not */
   uint32_t n_valid;      /* length of perm */
@@ -90,51 +113,12 @@ rt_code_t rt_options_check(const rt_options_t *opt, rt_error_t *err);
 /* Frees every array of t and zeroes it; t itself belongs to the caller. */
 void rt_tree_free(rt_tree_t *t);
 
-/* The plain C reference builder: single-threaded, written for clarity. It
- * fills *out (which the caller frees with rt_tree_free) and returns RT_EOK,
- * or returns an error code with err filled and *out left empty. */
-rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
-                             rt_tree_t *out, rt_error_t *err);
+/* Frees the arrays opt->want did not ask for (SPEC section 1: nothing that
+ * is not asked for comes back). */
+void rt_tree_keep_wanted(rt_tree_t *t, unsigned want);
 
-/* The OpenCL engine: one device, its compiled program and resident buffers,
- * reused across builds. Not thread-safe: one build at a time per engine. */
-typedef struct rt_engine rt_engine_t;
-
-typedef struct {
-  const char *device;     /* "" or NULL: first GPU, else first device;
-                             "cpu", "gpu", or "P:D" (platform, device index) */
-  const char *kernel_dir; /* NULL: $RAYTREE_KERNELS if set, else the kernels
-                             built into the library; or a folder of .cl
-                             files, for kernel work without relinking */
-  int verbose;            /* print device and build details to stderr */
-} rt_engine_config_t;
-
-/* Opens the device, checks it has what the kernels need (cl_khr_fp64),
- * compiles the program once (PoCL caches it in $POCL_CACHE_DIR) and returns
- * the engine, or NULL with err saying why. Free with rt_engine_close. */
-rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err);
-
-/* Releases the device, program and buffers. NULL is allowed. */
-void rt_engine_close(rt_engine_t *e);
-
-/* A description of the device ("pthread-skylake-avx512 (CPU, PoCL)"),
- * owned by the engine. */
-const char *rt_engine_device_name(const rt_engine_t *e);
-
-/* 1 if the engine's device is a GPU, 0 otherwise. */
-int rt_engine_device_is_gpu(const rt_engine_t *e);
-
-/* Builds the tree of batch on the device; same contract and ownership as
- * rt_reference_build. A failed device call gives RT_EDEVICE_ERROR and leaves
- * the engine usable for the next build. */
-rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
-                          const rt_options_t *opt, rt_tree_t *out,
-                          rt_error_t *err);
-
-/* Sorts (keys[i], vals[i]) pairs stably by bits [lo_bit, hi_bit) of the key
- * with the device radix sort, in place. For tests of the sort itself. */
-rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,
-                               size_t n, unsigned lo_bit, unsigned hi_bit,
-                               rt_error_t *err);
+#ifdef __cplusplus
+}
+#endif
 
 #endif

@@ -1,9 +1,13 @@
 /* raytree error codes: one X-macro table for the enum, the wire names and the
  * default messages (the pattern of libuv's UV_ERRNO_MAP). */
-#ifndef RT_ERROR_H
-#define RT_ERROR_H
+#ifndef RAYTREE_ERROR_H
+#define RAYTREE_ERROR_H
 
 #include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
 
 /* XX(enum suffix, wire name, default message) */
 #define RT_ERROR_MAP(XX)                                                       \
@@ -46,5 +50,9 @@ rt_code_t rt_set_error(rt_error_t *err, rt_code_t code, const char *fmt, ...)
 
 /* Resets err to RT_EOK. */
 void rt_clear_error(rt_error_t *err);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif

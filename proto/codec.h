@@ -1,15 +1,14 @@
 /* Decoding, validating and encoding the protocol's messages
  * (docs/PROTOCOL.md) with protobuf-c. No sockets: the daemon, the C client
  * and the fuzzer call these on bytes. */
-#ifndef RT_PROTO_IO_H
-#define RT_PROTO_IO_H
+#ifndef RT_CODEC_H
+#define RT_CODEC_H
 
 #include <stddef.h>
 #include <stdint.h>
 
-#include "engine.h"
 #include "frame.h"
-#include "stats.h"
+#include "raytree/tree.h"
 
 /* An answer ready to write: `head` (header and meta, malloc'ed) and the
  * data section as borrowed parts, in order (tree arrays and padding). */
@@ -56,27 +55,41 @@ rt_code_t rt_proto_encode_error(rt_code_t code, const char *message,
 rt_code_t rt_proto_encode_pong(const uint8_t *meta, size_t meta_len,
                                uint32_t request_id, rt_encoded_t *out);
 
-/* What an Info frame says. */
+/* One named number of an Info or Stats frame. */
+typedef struct {
+  const char *name;
+  uint64_t value;
+} rt_proto_named_t;
+
+/* What an Info frame says: the limits in the order given (the daemon's
+ * settings table, then the fixed limits of the contract). */
 typedef struct {
   const char *device_name;
   int device_is_gpu;
-  uint64_t max_rays, max_frame_bytes, max_connections, queue_depth;
-  double idle_timeout_s, slow_timeout_s;
-  uint64_t max_inflight, max_queued_output, max_buffered_bytes;
+  const rt_proto_named_t *limits;
+  size_t n_limits;
 } rt_proto_info_t;
 
 rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
                                rt_encoded_t *out);
 
-/* Encodes a Stats frame. */
-rt_code_t rt_proto_encode_stats(const rt_stats_t *s, uint32_t queue_depth,
-                                uint32_t connections, double uptime_s,
+/* What a Stats frame says. */
+typedef struct {
+  const rt_proto_named_t *counters;
+  size_t n_counters;
+  const double *latency_bounds_ms; /* n_buckets upper bounds */
+  const uint64_t *latency_counts;  /* n_buckets + 1: the last overflows */
+  size_t n_buckets;
+  uint32_t queue_depth; /* jobs waiting or running on the device now */
+  uint32_t connections; /* open now */
+  double uptime_s;
+} rt_proto_stats_t;
+
+rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,
                                 uint32_t request_id, rt_encoded_t *out);
 
 /* Frees out->head; the parts are borrowed. */
 void rt_encoded_free(rt_encoded_t *out);
-
-#define RT_VERSION "0.1.0"
 
 /* Largest meta message accepted; the data section has its own limit. */
 #define RT_MAX_META_BYTES (1u << 20)

@@ -310,26 +310,35 @@ static void frame_complete(rt_conn_t *c) {
     p->ready = 1;
     break;
   case RT_MSG_INFO_REQUEST: {
+    const rt_proto_named_t limits[] = {
+        {"max_rays", s->cfg.max_rays},
+        {"max_frame_bytes", s->cfg.max_frame_bytes},
+        {"max_connections", s->cfg.max_connections},
+        {"queue_depth", s->cfg.queue_depth},
+        {"idle_timeout_ms", (uint64_t)(s->cfg.idle_timeout_s * 1e3)},
+        {"slow_timeout_ms", (uint64_t)(s->cfg.slow_timeout_s * 1e3)},
+        {"max_inflight", s->cfg.max_inflight},
+        {"max_queued_output", s->cfg.max_queued_out},
+        {"max_buffered_bytes", s->cfg.max_buffered_bytes},
+        {"max_meta_bytes", RT_MAX_META_BYTES},
+        {"max_leaf_size", RT_MAX_LEAF_SIZE},
+        {"max_depth", RT_MAX_DEPTH},
+    };
     rt_proto_info_t info = {rt_engine_device_name(s->engine),
-                            rt_engine_device_is_gpu(s->engine),
-                            s->cfg.max_rays,
-                            s->cfg.max_frame_bytes,
-                            s->cfg.max_connections,
-                            s->cfg.queue_depth,
-                            s->cfg.idle_timeout_s,
-                            s->cfg.slow_timeout_s,
-                            s->cfg.max_inflight,
-                            s->cfg.max_queued_out,
-                            s->cfg.max_buffered_bytes};
+                            rt_engine_device_is_gpu(s->engine), limits,
+                            sizeof(limits) / sizeof(*limits)};
     if (rt_proto_encode_info(&info, h->request_id, &p->enc) != RT_EOK)
       p->enc.head = NULL;
     p->ready = 1;
     break;
   }
   case RT_MSG_STATS_REQUEST: {
-    double up = (double)uv_hrtime() / 1e9 - s->stats.started;
-    if (rt_proto_encode_stats(&s->stats, rt_queue_depth(&s->queue), s->n_conns,
-                              up, h->request_id, &p->enc) != RT_EOK)
+    rt_stats_view_t v;
+    rt_stats_view(&s->stats, &v);
+    v.msg.queue_depth = rt_queue_depth(&s->queue);
+    v.msg.connections = s->n_conns;
+    v.msg.uptime_s = (double)uv_hrtime() / 1e9 - s->stats.started;
+    if (rt_proto_encode_stats(&v.msg, h->request_id, &p->enc) != RT_EOK)
       p->enc.head = NULL;
     p->ready = 1;
     break;

@@ -8,7 +8,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "rt_error.h"
+#include "raytree/error.h"
 
 #define RT_FRAME_MAGIC "RTRE"
 #define RT_PROTOCOL_VERSION 1

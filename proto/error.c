@@ -1,4 +1,4 @@
-#include "rt_error.h"
+#include "raytree/error.h"
 
 #include <stdarg.h>
 #include <stdio.h>

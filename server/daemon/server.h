@@ -10,7 +10,7 @@
 
 #include "engine.h"
 #include "frame.h"
-#include "proto_io.h"
+#include "codec.h"
 #include "queue.h"
 #include "stats.h"
 

@@ -5,7 +5,7 @@
 
 #include <stddef.h>
 
-#include "engine.h"
+#include "raytree/tree.h"
 
 /* 0 when t answers a build of n valid rays with a valid permutation and a
  * leaf list that tiles it in order; else 1 with the reason in msg. */

@@ -11,6 +11,7 @@
 
 #include "contract.h"
 #include "device.h"
+#include "util.h"
 
 /* Widest radix digit of one sort pass; more bits mean fewer passes but a
  * histogram that spills out of L1 on a CPU. */
@@ -48,12 +49,6 @@ typedef struct {
   uint64_t *cell;
 } nodes_t;
 
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
 #define ARG(k, i, v)                                                           \
   do {                                                                         \
     if (st == CL_SUCCESS)                                                      \
@@ -81,7 +76,7 @@ static rt_code_t launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
     return RT_EOK;
   size_t local = e->dev.local_size;
   size_t global = (items + local - 1) / local * local;
-  double t0 = e->profile ? (clFinish(e->dev.queue), now_s()) : 0;
+  double t0 = e->profile ? (clFinish(e->dev.queue), rt_now_s()) : 0;
   cl_int st = clEnqueueNDRangeKernel(e->dev.queue, e->dev.kernel[k], 1, NULL,
                                      &global, &local, 0, NULL, NULL);
   if (st != CL_SUCCESS)
@@ -89,9 +84,9 @@ static rt_code_t launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
   if (e->profile) {
     clFinish(e->dev.queue);
     if (e->kernel_calls[k]++ == 0)
-      e->first_s[k] = now_s() - t0;
+      e->first_s[k] = rt_now_s() - t0;
     else
-      e->kernel_s[k] += now_s() - t0;
+      e->kernel_s[k] += rt_now_s() - t0;
   }
   return RT_EOK;
 }
@@ -461,7 +456,7 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
             nodes->sorted_to[i] = (uint8_t)(m + k);
           }
         }
-      double t0 = now_s();
+      double t0 = rt_now_s();
       rc = sort_segments(e, nb, nc, j, 5 * (depth - m - k), 5 * (depth - m), 0,
                          err);
       if (rc == RT_EOK && jl > 0) {
@@ -476,7 +471,7 @@ static rt_code_t build_tree(rt_engine_t *e, const rt_options_t *opt,
         return rc;
       if ((rc = finish(e, err)) != RT_EOK)
         return rc;
-      *t_sort += now_s() - t0;
+      *t_sort += rt_now_s() - t0;
       sc = scratch(e, 2 * (size_t)n_par * 32, err);
       if (sc == NULL)
         return RT_EOUT_OF_MEMORY;
@@ -660,7 +655,7 @@ error:
 rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
-  double t_start = now_s(), t, t2;
+  double t_start = rt_now_s(), t, t2;
   rt_code_t rc;
   cl_int st = CL_SUCCESS;
   nodes_t nodes = {0};
@@ -707,7 +702,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   CHECK("clSetKernelArg (classify)");
   TRY(launch(e, RT_K_rt_classify, items, err));
   TRY(finish(e, err));
-  t = now_s();
+  t = rt_now_s();
   out->timings.classify = t - t_start;
 
   /* 2. Root bounds and counts. */
@@ -730,7 +725,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
         rt_invalid_error(err, n_invalid, totals[7], (rt_ray_status_t)totals[8]);
     goto error;
   }
-  t2 = now_s();
+  t2 = rt_now_s();
   out->timings.bounds = t2 - t;
 
   /* 3. Exact keys, from the root bounds still on the device. */
@@ -747,7 +742,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   CHECK("clSetKernelArg (keys)");
   TRY(launch(e, RT_K_rt_keys, items, err));
   TRY(finish(e, err));
-  t = now_s();
+  t = rt_now_s();
   out->timings.keys = t - t2;
 
   /* 4. Sort by face and the levels every root needs at least, but only
@@ -766,7 +761,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   TRY(sort_segments(e, &all_begin, &n, 1, 5 * (depth - l0), 5 * depth + 3, 1,
                     err));
   TRY(finish(e, err));
-  t2 = now_s();
+  t2 = rt_now_s();
   out->timings.sort = t2 - t;
 
   /* 5. The tree, refining the sort where nodes split deeper. */
@@ -780,7 +775,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   TRY(build_tree(e, opt, &nodes, level_start, &refine, err));
   TRY(sort_leaves(e, opt, &nodes, err));
   TRY(finish(e, err));
-  t = now_s();
+  t = rt_now_s();
   out->timings.sort += refine;
   out->timings.tree = t - t2 - refine;
 
@@ -791,7 +786,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
       goto oom;
     TRY(node_bounds(e, &nodes, level_start, depth, out->node_bounds, err));
   }
-  t2 = now_s();
+  t2 = rt_now_s();
   out->timings.node_bounds = t2 - t;
 
   /* 7. Output: perm, invalid rays, and only the arrays asked for. */
@@ -821,16 +816,8 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   memset(&nodes, 0, sizeof(nodes));
   if (opt->want & RT_WANT_LEAVES)
     TRY(rt_collect_leaves(out, err));
-  if (!(opt->want & RT_WANT_NODES)) {
-    free(out->first), free(out->count), free(out->child_first);
-    free(out->child_count), free(out->level), free(out->cell);
-    out->first = out->count = out->child_first = NULL;
-    out->child_count = out->level = NULL;
-    out->cell = NULL;
-    if (!(opt->want & RT_WANT_NODE_BOUNDS))
-      out->n_nodes = 0;
-  }
-  t = now_s();
+  rt_tree_keep_wanted(out, opt->want);
+  t = rt_now_s();
   out->timings.output = t - t2;
   out->timings.total = t - t_start;
   return RT_EOK;

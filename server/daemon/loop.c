@@ -13,6 +13,7 @@
 
 #include "log.h"
 #include "server.h"
+#include "util.h"
 
 void rt_block_signals(int block) {
   sigset_t set;
@@ -141,29 +142,18 @@ static int bind_unix(rt_server_t *s) {
 
 /* Binds --tcp [HOST:]PORT; without a host, loopback. */
 static int bind_tcp(rt_server_t *s) {
-  char host[96] = "127.0.0.1";
-  const char *spec = s->cfg.tcp, *colon = strrchr(spec, ':');
-  const char *port_s = colon ? colon + 1 : spec;
-  if (colon && colon > spec) {
-    size_t len = (size_t)(colon - spec);
-    if (spec[0] == '[' && colon[-1] == ']') /* [::1]:7000 */
-      spec++, len -= 2;
-    if (len >= sizeof(host))
-      len = sizeof(host) - 1;
-    memcpy(host, spec, len);
-    host[len] = '\0';
-  }
-  char *end;
-  long port = strtol(port_s, &end, 10);
-  if (*port_s == '\0' || *end != '\0' || port < 0 || port > 65535) {
+  char host[96];
+  int port;
+  if (rt_parse_hostport(s->cfg.tcp, "127.0.0.1", host, sizeof(host), &port) <
+      0) {
     fprintf(stderr, "raytreed: --tcp takes [HOST:]PORT, got '%s'\n",
             s->cfg.tcp);
     return -1;
   }
   struct sockaddr_storage addr;
   int r = strchr(host, ':')
-              ? uv_ip6_addr(host, (int)port, (struct sockaddr_in6 *)&addr)
-              : uv_ip4_addr(host, (int)port, (struct sockaddr_in *)&addr);
+              ? uv_ip6_addr(host, port, (struct sockaddr_in6 *)&addr)
+              : uv_ip4_addr(host, port, (struct sockaddr_in *)&addr);
   if (r < 0) {
     fprintf(stderr, "raytreed: --tcp host '%s' is not an IP address\n", host);
     return -1;

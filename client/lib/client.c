@@ -1,4 +1,4 @@
-#include "raytree_client.h"
+#include "raytree/client.h"
 
 #include <errno.h>
 #include <limits.h>
@@ -242,29 +242,18 @@ rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                     24 * (uint64_t)batch->n, request_id, err);
 }
 
-/* Where each array of a BuildResponse goes in the tree, and its size. */
-static void **tree_slot(rt_tree_t *t, const char *name, unsigned *elem) {
-  struct {
-    const char *name;
-    void **slot;
-    unsigned elem;
-  } map[] = {
-      {"perm", (void **)&t->perm, 4},
-      {"first", (void **)&t->first, 4},
-      {"count", (void **)&t->count, 4},
-      {"child_first", (void **)&t->child_first, 4},
-      {"child_count", (void **)&t->child_count, 1},
-      {"level", (void **)&t->level, 1},
-      {"cell", (void **)&t->cell, 8},
-      {"leaves", (void **)&t->leaves, 4},
-      {"invalid", (void **)&t->invalid, 4},
-      {"node_bounds", (void **)&t->node_bounds, 4},
-  };
-  for (size_t i = 0; i < sizeof(map) / sizeof(*map); i++)
-    if (!strcmp(map[i].name, name)) {
-      *elem = map[i].elem;
-      return map[i].slot;
-    }
+/* Where each array of a BuildResponse goes in the tree, its element size
+ * and the element count its tree's counts call for. */
+static void **tree_slot(rt_tree_t *t, const char *name, unsigned *elem,
+                        uint64_t *expect) {
+#define XX(field, type, dtype, n, per, want)                                   \
+  if (!strcmp(name, #field)) {                                                 \
+    *elem = sizeof(type);                                                      \
+    *expect = (uint64_t)(per) * t->n;                                          \
+    return (void **)&t->field;                                                 \
+  }
+  RT_TREE_ARRAY_MAP(XX)
+#undef XX
   return NULL;
 }
 
@@ -318,20 +307,10 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
   for (size_t i = 0; i < r->n_arrays && rc == RT_EOK; i++) {
     Raytree__Array *a = r->arrays[i];
     unsigned elem = 1;
-    void **slot = tree_slot(out, a->name, &elem);
     /* Never trust the sizes: each array must fit the data section and
      * hold exactly what the counts say, or the caller would read past it. */
     uint64_t expect = UINT64_MAX;
-    if (slot == (void **)&out->perm)
-      expect = out->n_valid;
-    else if (slot == (void **)&out->leaves)
-      expect = out->n_leaves;
-    else if (slot == (void **)&out->invalid)
-      expect = out->n_invalid;
-    else if (slot == (void **)&out->node_bounds)
-      expect = 2 * RT_DIMS * (uint64_t)out->n_nodes;
-    else if (slot != NULL)
-      expect = out->n_nodes;
+    void **slot = tree_slot(out, a->name, &elem, &expect);
     if (slot != NULL && a->count != expect) {
       rc = rt_set_error(
           err, RT_EPROTOCOL, "array %s holds %llu elements, expected %llu",

@@ -15,7 +15,8 @@
 
 #include "check.h"
 #include "rays.h"
-#include "raytree_client.h"
+#include "raytree/client.h"
+#include "util.h"
 
 typedef struct {
   const char *socket_path, *tcp_host;
@@ -45,17 +46,11 @@ static atomic_long answered;      /* for the progress line */
 static atomic_int stop_sending;
 static double t_start;
 
-static double now_s(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-}
-
 /* May this thread send one more build? */
 static int take_request(const load_cfg_t *cfg) {
   if (atomic_load(&stop_sending))
     return 0;
-  if (cfg->duration > 0 && now_s() - t_start >= cfg->duration)
+  if (cfg->duration > 0 && rt_now_s() - t_start >= cfg->duration)
     return 0;
   if (cfg->requests > 0 && atomic_fetch_sub(&requests_left, 1) <= 0)
     return 0;
@@ -111,13 +106,13 @@ static void *worker_main(void *arg) {
         broken = 1;
         break;
       }
-      sent[(head + in_flight++) % cfg->inflight] = now_s();
+      sent[(head + in_flight++) % cfg->inflight] = rt_now_s();
     }
     if (in_flight == 0)
       break;
     rt_tree_t t;
     rt_code_t rc = rt_client_recv_build(c, NULL, &t, &err);
-    double ms = (now_s() - sent[head]) * 1e3;
+    double ms = (rt_now_s() - sent[head]) * 1e3;
     head = (head + 1) % cfg->inflight;
     in_flight--;
     atomic_fetch_add(&answered, 1);
@@ -214,14 +209,13 @@ int main(int argc, char **argv) {
     if (!strcmp(a, "--socket") && v)
       cfg.socket_path = v;
     else if (!strcmp(a, "--tcp") && v) {
-      const char *colon = strrchr(v, ':');
-      if (!colon || colon == v || (size_t)(colon - v) >= sizeof(host)) {
-        fprintf(stderr, "raytree-load: --tcp takes HOST:PORT, got '%s'\n", v);
+      if (rt_parse_hostport(v, "127.0.0.1", host, sizeof(host),
+                            &cfg.tcp_port) < 0) {
+        fprintf(stderr, "raytree-load: --tcp takes [HOST:]PORT, got '%s'\n",
+                v);
         return 2;
       }
-      memcpy(host, v, (size_t)(colon - v));
       cfg.tcp_host = host;
-      cfg.tcp_port = (int)positive("--tcp port", colon + 1, 65535);
     } else if (!strcmp(a, "--connections"))
       cfg.connections = (int)positive(a, v, 4096);
     else if (!strcmp(a, "--inflight"))
@@ -273,7 +267,7 @@ int main(int argc, char **argv) {
   atomic_store(&requests_left, cfg.requests);
 
   worker_t *w = calloc((size_t)cfg.connections, sizeof(*w));
-  t_start = now_s();
+  t_start = rt_now_s();
   for (int i = 0; i < cfg.connections; i++) {
     w[i].cfg = &cfg;
     w[i].index = i;
@@ -292,7 +286,7 @@ int main(int argc, char **argv) {
       else
         done = 0;
     }
-    double t = now_s();
+    double t = rt_now_s();
     if (t - last >= 1.0 || done) {
       fprintf(stderr, "\rraytree-load: %.0f s, %ld answers, %.1f answers/s ",
               t - t_start, atomic_load(&answered),
@@ -305,7 +299,7 @@ int main(int argc, char **argv) {
   for (int i = 0; i < cfg.connections; i++)
     if (w[i].thread)
       pthread_join(w[i].thread, NULL);
-  double seconds = now_s() - t_start;
+  double seconds = rt_now_s() - t_start;
   fprintf(stderr, "\n");
 
   size_t n_lat = 0;

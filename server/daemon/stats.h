@@ -5,6 +5,8 @@
 
 #include <stdint.h>
 
+#include "codec.h"
+
 /* XX(name): one counter each, reported under that name. */
 #define RT_COUNTER_MAP(XX)                                                     \
   XX(connections_accepted)                                                     \
@@ -57,5 +59,15 @@ double rt_latency_bound_ms(int i);
 
 /* Counts one answered request of `ms` milliseconds. */
 void rt_stats_latency(rt_stats_t *s, double ms);
+
+/* Room for the Stats frame's view of s, filled by rt_stats_view. */
+typedef struct {
+  rt_proto_named_t counters[RT_STAT_COUNT];
+  double bounds_ms[RT_LATENCY_BUCKETS];
+  rt_proto_stats_t msg; /* points into the arrays above and into s */
+} rt_stats_view_t;
+
+/* Fills v from s; queue_depth, connections and uptime_s are the caller's. */
+void rt_stats_view(const rt_stats_t *s, rt_stats_view_t *v);
 
 #endif

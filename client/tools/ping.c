@@ -4,7 +4,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "raytree_client.h"
+#include "raytree/client.h"
+#include "util.h"
 
 int main(int argc, char **argv) {
   const char *path = NULL, *tcp = NULL;
@@ -24,15 +25,13 @@ int main(int argc, char **argv) {
     c = rt_client_connect(path, &err);
   else {
     char host[256];
-    const char *colon = strrchr(tcp, ':');
-    size_t len = colon ? (size_t)(colon - tcp) : 0;
-    if (!colon || len >= sizeof(host)) {
-      fprintf(stderr, "raytree-ping: --tcp takes HOST:PORT\n");
+    int port;
+    if (rt_parse_hostport(tcp, "127.0.0.1", host, sizeof(host), &port) < 0) {
+      fprintf(stderr, "raytree-ping: --tcp takes [HOST:]PORT, got '%s'\n",
+              tcp);
       return 2;
     }
-    memcpy(host, tcp, len);
-    host[len] = '\0';
-    c = rt_client_connect_tcp(host, atoi(colon + 1), &err);
+    c = rt_client_connect_tcp(host, port, &err);
   }
   if (c == NULL || rt_client_ping(c, &err) != RT_EOK) {
     fprintf(stderr, "raytree-ping: %s\n", err.msg);

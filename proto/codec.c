@@ -1,10 +1,11 @@
-#include "proto_io.h"
+#include "codec.h"
 
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "raytree.pb-c.h"
+#include "raytree/version.h"
 
 /* Zeros to pad each array of a data section to RT_FRAME_ALIGN. */
 static const uint8_t zero_pad[RT_FRAME_ALIGN];
@@ -97,17 +98,10 @@ rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
     uint64_t count;
     unsigned size;
   } arrays[] = {
-      {"perm", "<u4", t->perm, t->n_valid, 4},
-      {"first", "<u4", t->first, t->n_nodes, 4},
-      {"count", "<u4", t->count, t->n_nodes, 4},
-      {"child_first", "<u4", t->child_first, t->n_nodes, 4},
-      {"child_count", "<u1", t->child_count, t->n_nodes, 1},
-      {"level", "<u1", t->level, t->n_nodes, 1},
-      {"cell", "<u8", t->cell, t->n_nodes, 8},
-      {"leaves", "<u4", t->leaves, t->n_leaves, 4},
-      {"invalid", "<u4", t->invalid, t->n_invalid, 4},
-      {"node_bounds", "<f4", t->node_bounds, 2 * RT_DIMS * (uint64_t)t->n_nodes,
-       4},
+#define XX(name, type, dtype, n, per, want)                                    \
+  {#name, dtype, t->name, (uint64_t)(per) * t->n, sizeof(type)},
+      RT_TREE_ARRAY_MAP(XX)
+#undef XX
   };
   enum { N_ARRAYS = sizeof(arrays) / sizeof(*arrays) };
   Raytree__Array msg_arrays[N_ARRAYS], *arr_ptrs[N_ARRAYS];
@@ -195,34 +189,28 @@ rt_code_t rt_proto_encode_pong(const uint8_t *meta, size_t meta_len,
   return RT_EOK;
 }
 
+/* Fills msgs and ptrs (n each) with the named numbers. */
+static void named_list(const rt_proto_named_t *v, size_t n,
+                       Raytree__Limit *lim, Raytree__Limit **ptrs) {
+  for (size_t i = 0; i < n; i++) {
+    raytree__limit__init(&lim[i]);
+    lim[i].name = (char *)v[i].name;
+    lim[i].value = v[i].value;
+    ptrs[i] = &lim[i];
+  }
+}
+
 rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
                                rt_encoded_t *out) {
   memset(out, 0, sizeof(*out));
-  struct {
-    const char *name;
-    uint64_t value;
-  } limits[] = {
-      {"max_rays", info->max_rays},
-      {"max_frame_bytes", info->max_frame_bytes},
-      {"max_connections", info->max_connections},
-      {"queue_depth", info->queue_depth},
-      {"idle_timeout_ms", (uint64_t)(info->idle_timeout_s * 1e3)},
-      {"slow_timeout_ms", (uint64_t)(info->slow_timeout_s * 1e3)},
-      {"max_inflight", info->max_inflight},
-      {"max_queued_output", info->max_queued_output},
-      {"max_buffered_bytes", info->max_buffered_bytes},
-      {"max_meta_bytes", RT_MAX_META_BYTES},
-      {"max_leaf_size", RT_MAX_LEAF_SIZE},
-      {"max_depth", RT_MAX_DEPTH},
-  };
-  enum { N = sizeof(limits) / sizeof(*limits) };
-  Raytree__Limit lim[N], *lim_ptrs[N];
-  for (size_t i = 0; i < N; i++) {
-    raytree__limit__init(&lim[i]);
-    lim[i].name = (char *)limits[i].name;
-    lim[i].value = limits[i].value;
-    lim_ptrs[i] = &lim[i];
+  size_t n = info->n_limits;
+  Raytree__Limit *lim = calloc(n ? n : 1, sizeof(*lim));
+  Raytree__Limit **ptrs = calloc(n ? n : 1, sizeof(*ptrs));
+  if (lim == NULL || ptrs == NULL) {
+    free(lim), free(ptrs);
+    return RT_EOUT_OF_MEMORY;
   }
+  named_list(info->limits, n, lim, ptrs);
   static char *options[] = {"leaf_size",       "max_depth",  "uv_bounds",
                             "invalid",         "want_nodes", "want_leaves",
                             "want_node_bounds"};
@@ -231,40 +219,45 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
   msg.protocol_version = RT_PROTOCOL_VERSION;
   msg.device_name = (char *)info->device_name;
   msg.device_type = info->device_is_gpu ? "GPU" : "CPU";
-  msg.n_limits = N;
-  msg.limits = lim_ptrs;
+  msg.n_limits = n;
+  msg.limits = ptrs;
   msg.n_options = sizeof(options) / sizeof(*options);
   msg.options = options;
-  return encode_meta(&msg.base, RT_MSG_INFO, request_id, 0, out);
+  rt_code_t rc = encode_meta(&msg.base, RT_MSG_INFO, request_id, 0, out);
+  free(lim), free(ptrs);
+  return rc;
 }
 
-rt_code_t rt_proto_encode_stats(const rt_stats_t *s, uint32_t queue_depth,
-                                uint32_t connections, double uptime_s,
+rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,
                                 uint32_t request_id, rt_encoded_t *out) {
   memset(out, 0, sizeof(*out));
-  Raytree__Counter cnt[RT_STAT_COUNT], *cnt_ptrs[RT_STAT_COUNT];
-  for (int i = 0; i < RT_STAT_COUNT; i++) {
-    raytree__counter__init(&cnt[i]);
-    cnt[i].name = (char *)rt_stat_name((rt_stat_id_t)i);
-    cnt[i].value = s->counter[i];
-    cnt_ptrs[i] = &cnt[i];
+  size_t n = st->n_counters;
+  /* Counter and Limit are the same shape (name, value), two messages. */
+  Raytree__Counter *cnt = calloc(n ? n : 1, sizeof(*cnt));
+  Raytree__Counter **ptrs = calloc(n ? n : 1, sizeof(*ptrs));
+  if (cnt == NULL || ptrs == NULL) {
+    free(cnt), free(ptrs);
+    return RT_EOUT_OF_MEMORY;
   }
-  double bounds[RT_LATENCY_BUCKETS];
-  uint64_t counts[RT_LATENCY_BUCKETS + 1];
-  for (int i = 0; i < RT_LATENCY_BUCKETS; i++)
-    bounds[i] = rt_latency_bound_ms(i);
-  memcpy(counts, s->latency, sizeof(counts));
+  for (size_t i = 0; i < n; i++) {
+    raytree__counter__init(&cnt[i]);
+    cnt[i].name = (char *)st->counters[i].name;
+    cnt[i].value = st->counters[i].value;
+    ptrs[i] = &cnt[i];
+  }
   Raytree__Stats msg = RAYTREE__STATS__INIT;
-  msg.n_counters = RT_STAT_COUNT;
-  msg.counters = cnt_ptrs;
-  msg.queue_depth = queue_depth;
-  msg.connections = connections;
-  msg.n_latency_bounds_ms = RT_LATENCY_BUCKETS;
-  msg.latency_bounds_ms = bounds;
-  msg.n_latency_counts = RT_LATENCY_BUCKETS + 1;
-  msg.latency_counts = counts;
-  msg.uptime_s = uptime_s;
-  return encode_meta(&msg.base, RT_MSG_STATS, request_id, 0, out);
+  msg.n_counters = n;
+  msg.counters = ptrs;
+  msg.queue_depth = st->queue_depth;
+  msg.connections = st->connections;
+  msg.n_latency_bounds_ms = st->n_buckets;
+  msg.latency_bounds_ms = (double *)st->latency_bounds_ms;
+  msg.n_latency_counts = st->n_buckets + 1;
+  msg.latency_counts = (uint64_t *)st->latency_counts;
+  msg.uptime_s = st->uptime_s;
+  rt_code_t rc = encode_meta(&msg.base, RT_MSG_STATS, request_id, 0, out);
+  free(cnt), free(ptrs);
+  return rc;
 }
 
 void rt_encoded_free(rt_encoded_t *out) {

@@ -1,0 +1,22 @@
+/* The few helpers every part of raytree uses: a monotonic clock, a median,
+ * and the [HOST:]PORT parser of --tcp flags. The one home for them. */
+#ifndef RT_UTIL_H
+#define RT_UTIL_H
+
+#include <stddef.h>
+
+/* Seconds on CLOCK_MONOTONIC. */
+double rt_now_s(void);
+
+/* The median of v[0..n) (the mean of the middle two when n is even), NaN
+ * when n is 0. Sorts v in place. */
+double rt_median(double *v, size_t n);
+
+/* Parses "[HOST:]PORT" ("7000", "127.0.0.1:7000", "[::1]:7000",
+ * "localhost:7000") into host (default_host when none is named) and port.
+ * Returns 0, or -1 when the port is not a number in 0..65535 or the host is
+ * longer than host_len - 1. */
+int rt_parse_hostport(const char *spec, const char *default_host, char *host,
+                      size_t host_len, int *port);
+
+#endif

@@ -1,0 +1,61 @@
+/* The raytree engine's interface, the only header of server/engine/ that
+ * code outside it includes: builds the 5D ray tree of ../shared/SPEC.md
+ * (sections 1-9) from a batch of rays. Two builders share this API and must
+ * agree bit for bit: the OpenCL device path (rt_engine_*) and the plain C
+ * reference (rt_reference_build). Nothing here knows about sockets. */
+#ifndef RT_ENGINE_H
+#define RT_ENGINE_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "raytree/tree.h"
+
+/* The plain C reference builder: single-threaded, written for clarity. It
+ * fills *out (which the caller frees with rt_tree_free) and returns RT_EOK,
+ * or returns an error code with err filled and *out left empty. */
+rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
+                             rt_tree_t *out, rt_error_t *err);
+
+/* The OpenCL engine: one device, its compiled program and resident buffers,
+ * reused across builds. Not thread-safe: one build at a time per engine. */
+typedef struct rt_engine rt_engine_t;
+
+typedef struct {
+  const char *device;     /* "" or NULL: first GPU, else first device;
+                             "cpu", "gpu", or "P:D" (platform, device index) */
+  const char *kernel_dir; /* NULL: $RAYTREE_KERNELS if set, else the kernels
+                             built into the library; or a folder of .cl
+                             files, for kernel work without relinking */
+  int verbose;            /* print device and build details to stderr */
+} rt_engine_config_t;
+
+/* Opens the device, checks it has what the kernels need (cl_khr_fp64),
+ * compiles the program once (PoCL caches it in $POCL_CACHE_DIR) and returns
+ * the engine, or NULL with err saying why. Free with rt_engine_close. */
+rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err);
+
+/* Releases the device, program and buffers. NULL is allowed. */
+void rt_engine_close(rt_engine_t *e);
+
+/* A description of the device ("pthread-skylake-avx512 (CPU, PoCL)"),
+ * owned by the engine. */
+const char *rt_engine_device_name(const rt_engine_t *e);
+
+/* 1 if the engine's device is a GPU, 0 otherwise. */
+int rt_engine_device_is_gpu(const rt_engine_t *e);
+
+/* Builds the tree of batch on the device; same contract and ownership as
+ * rt_reference_build. A failed device call gives RT_EDEVICE_ERROR and leaves
+ * the engine usable for the next build. */
+rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
+                          const rt_options_t *opt, rt_tree_t *out,
+                          rt_error_t *err);
+
+/* Sorts (keys[i], vals[i]) pairs stably by bits [lo_bit, hi_bit) of the key
+ * with the device radix sort, in place. For tests of the sort itself. */
+rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,
+                               size_t n, unsigned lo_bit, unsigned hi_bit,
+                               rt_error_t *err);
+
+#endif
