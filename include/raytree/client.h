@@ -28,6 +28,11 @@
 extern "C" {
 #endif
 
+/* Where raytreed listens unless told otherwise: the systemd unit's runtime
+ * directory and the Docker images' socket volume. Every tool defaults to
+ * it. */
+#define RT_DEFAULT_SOCKET "/run/raytree/raytree.sock"
+
 typedef struct rt_client rt_client_t;
 
 /* Connects to a daemon's Unix socket. NULL with err on failure; free with
