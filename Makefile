@@ -66,6 +66,7 @@ HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
 EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao)
 
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
+	$(BUILD)/bench_ratio \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
@@ -148,6 +149,8 @@ $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
+$(BUILD)/bench_ratio: $(BUILD)/tests/bench_ratio.o $(TEST_LIB_OBJ) $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
 		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed $(BUILD)/raytree-load
 	$(LINK) $(TEST_LDLIBS)
@@ -203,12 +206,17 @@ test: deps
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
 
-bench: deps all
-	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
+# The plots use the virtualenv's matplotlib (Debian's pip will not install
+# into the system Python).
+bench: deps all $(BUILD)/venv/.installed
 	@mkdir -p docs/bench
 	$(BUILD)/bench_engine --out docs/bench
-	python3 tests/bench_plot.py docs/bench/error.json docs/bench/error.png
+	$(BUILD)/venv/bin/python tests/bench_plot.py docs/bench/error.json \
+		docs/bench/error.png
 	$(BUILD)/bench_daemon --out docs/bench
+	$(BUILD)/bench_ratio --out docs/bench
+	$(BUILD)/venv/bin/python tests/bench_ratio_plot.py docs/bench/ratio.json \
+		docs/bench/ratio.png
 
 # make install [PREFIX=/usr/local] [DESTDIR=]: the daemon and tools, the C
 # client's headers, library and pkg-config file, the kernels (the daemon

@@ -1,0 +1,518 @@
+/* bench_ratio: the engine against a yardstick, the way issue 10 measures.
+ *
+ * This machine's speed moves by +-50 % from one run to the next, so no lone
+ * time means anything. Each round runs the yardstick, a plain 2-thread LSD
+ * radix sort (8-bit digits, 8 passes) of the batch's own 58-bit keys with
+ * 32-bit values, and then the engine's build of the same batch, and takes
+ * their ratio; the table reports the median ratio over at least 7 rounds and
+ * its spread (min .. max), per distribution, batch size and leaf order, with
+ * the engine's median ns a ray (rt_tree_t.timings.total, the figure the
+ * daemon reports). Every timed tree is checked against the first one built
+ * of the same batch (SPEC section 8: the same bytes every run).
+ *
+ * Distributions: uniform; a pinhole camera (one origin); an area light
+ * (origins on a square, directions in a narrow cone); clustered; AO rays on
+ * ../shared/data/bunny.obj (skipped, with a note, where it is absent).
+ *
+ * usage: bench_ratio [--out DIR] [--sizes N,N,...] [--rounds R]
+ *                    [--dists NAME,...] [--obj FILE]
+ * Writes DIR/ratio.md and DIR/ratio.json when --out is given.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <time.h>
+
+#include "contract.h"
+#include "engine.h"
+#include "rays.h"
+#include "util.h"
+
+#define MAX_ROUNDS 101
+#define MAX_SIZES 8
+static const double PI = 3.14159265358979323846;
+
+/* ---- the yardstick ---------------------------------------------------- */
+
+typedef struct {
+  const uint64_t *keys_in;
+  const uint32_t *vals_in;
+  uint64_t *keys_out;
+  uint32_t *vals_out;
+  size_t lo, hi;     /* this thread's share of the input */
+  unsigned shift;    /* the digit of this pass */
+  size_t hist[256];  /* counts, then this thread's first output slot */
+} lsd_part_t;
+
+static void *lsd_count(void *arg) {
+  lsd_part_t *p = arg;
+  memset(p->hist, 0, sizeof(p->hist));
+  for (size_t i = p->lo; i < p->hi; i++)
+    p->hist[(p->keys_in[i] >> p->shift) & 255]++;
+  return NULL;
+}
+
+static void *lsd_scatter(void *arg) {
+  lsd_part_t *p = arg;
+  for (size_t i = p->lo; i < p->hi; i++) {
+    size_t at = p->hist[(p->keys_in[i] >> p->shift) & 255]++;
+    p->keys_out[at] = p->keys_in[i];
+    p->vals_out[at] = p->vals_in[i];
+  }
+  return NULL;
+}
+
+/* Sorts (k, v) stably by the low 64 bits in 8 passes on 2 threads; t and
+ * tv are scratch of n entries. The result ends in k, v. */
+static void lsd_sort(uint64_t *k, uint32_t *v, uint64_t *t, uint32_t *tv,
+                     size_t n) {
+  lsd_part_t part[2];
+  for (unsigned shift = 0; shift < 64; shift += 8) {
+    for (int w = 0; w < 2; w++) {
+      part[w].keys_in = k, part[w].vals_in = v;
+      part[w].keys_out = t, part[w].vals_out = tv;
+      part[w].lo = n * (size_t)w / 2, part[w].hi = n * (size_t)(w + 1) / 2;
+      part[w].shift = shift;
+    }
+    pthread_t th;
+    pthread_create(&th, NULL, lsd_count, &part[1]);
+    lsd_count(&part[0]);
+    pthread_join(th, NULL);
+    size_t at = 0;
+    for (int d = 0; d < 256; d++)
+      for (int w = 0; w < 2; w++) {
+        size_t c = part[w].hist[d];
+        part[w].hist[d] = at;
+        at += c;
+      }
+    pthread_create(&th, NULL, lsd_scatter, &part[1]);
+    lsd_scatter(&part[0]);
+    pthread_join(th, NULL);
+    uint64_t *sk = k;
+    k = t, t = sk;
+    uint32_t *sv = v;
+    v = tv, tv = sv;
+  }
+  /* 8 passes: an even number of swaps, so the result is back in k, v. */
+}
+
+/* The batch's exact keys (SPEC section 4, tight bounds, depth 11), from the
+ * contract's own functions. Returns 0, or -1 for a batch with invalid
+ * rays (the bench makes none). */
+static int batch_keys(const rt_batch_t *b, uint64_t *keys) {
+  const unsigned depth = RT_MAX_DEPTH;
+  float *p = malloc(sizeof(float) * RT_DIMS * (b->n ? b->n : 1));
+  unsigned *face = malloc(sizeof(unsigned) * (b->n ? b->n : 1));
+  float lo[RT_ROOTS][RT_DIMS], hi[RT_ROOTS][RT_DIMS];
+  int seen[RT_ROOTS] = {0};
+  for (size_t i = 0; i < b->n; i++) {
+    if (rt_classify_ray(b->origins + 3 * i, b->directions + 3 * i,
+                        p + RT_DIMS * i, &face[i]) != RT_RAY_VALID) {
+      free(p), free(face);
+      return -1;
+    }
+    for (int k = 0; k < RT_DIMS; k++) {
+      float x = p[RT_DIMS * i + k];
+      if (!seen[face[i]] || x < lo[face[i]][k])
+        lo[face[i]][k] = x;
+      if (!seen[face[i]] || x > hi[face[i]][k])
+        hi[face[i]][k] = x;
+    }
+    seen[face[i]] = 1;
+  }
+  float *table = malloc(sizeof(float) * RT_ROOTS * RT_DIMS << depth);
+  for (int f = 0; f < RT_ROOTS; f++)
+    for (int k = 0; k < RT_DIMS && seen[f]; k++)
+      rt_fill_boundaries(lo[f][k], hi[f][k], depth, depth,
+                         table + ((size_t)(f * RT_DIMS + k) << depth));
+  for (size_t i = 0; i < b->n; i++) {
+    uint32_t q[RT_DIMS];
+    for (int k = 0; k < RT_DIMS; k++)
+      q[k] = rt_cell_index(p[RT_DIMS * i + k],
+                           table + ((size_t)(face[i] * RT_DIMS + k) << depth),
+                           depth);
+    keys[i] = rt_make_key(face[i], q, depth);
+  }
+  free(table), free(p), free(face);
+  return 0;
+}
+
+/* ---- the batches ------------------------------------------------------ */
+
+typedef enum { D_UNIFORM, D_CAMERA, D_AREA, D_CLUSTERED, D_BUNNY, D_COUNT } dist_t;
+static const char *const dist_names[D_COUNT] = {"uniform", "camera", "area",
+                                                "clustered", "bunny-ao"};
+
+typedef struct {
+  float *v;  /* nv x 3 */
+  int *f;    /* nf x 3 vertex indices */
+  size_t nv, nf;
+} mesh_t;
+
+/* The vertices and triangles of an OBJ file (faces of more sides are fanned;
+ * "v/t/n" indices keep their vertex). Returns 0, or -1 when unreadable. */
+static int load_obj(mesh_t *m, const char *path) {
+  FILE *fp = fopen(path, "r");
+  if (fp == NULL)
+    return -1;
+  size_t cv = 1024, cf = 1024;
+  m->v = malloc(12 * cv), m->f = malloc(12 * cf), m->nv = m->nf = 0;
+  char line[1024];
+  while (fgets(line, sizeof(line), fp)) {
+    if (line[0] == 'v' && line[1] == ' ') {
+      if (m->nv == cv)
+        m->v = realloc(m->v, 12 * (cv *= 2));
+      float *x = m->v + 3 * m->nv;
+      if (sscanf(line + 2, "%f %f %f", x, x + 1, x + 2) == 3)
+        m->nv++;
+    } else if (line[0] == 'f' && line[1] == ' ') {
+      int idx[64], k = 0;
+      for (char *s = strtok(line + 2, " \t\r\n"); s && k < 64;
+           s = strtok(NULL, " \t\r\n"))
+        idx[k++] = atoi(s);
+      for (int j = 1; j + 1 < k; j++) {
+        if (m->nf == cf)
+          m->f = realloc(m->f, 12 * (cf *= 2));
+        int t[3] = {idx[0], idx[j], idx[j + 1]};
+        for (int c = 0; c < 3; c++)
+          m->f[3 * m->nf + c] = t[c] > 0 ? t[c] - 1 : (int)m->nv + t[c];
+        m->nf++;
+      }
+    }
+  }
+  fclose(fp);
+  for (size_t i = 0; i < 3 * m->nf; i++)
+    if (m->f[i] < 0 || (size_t)m->f[i] >= m->nv)
+      return -1;
+  return m->nf > 0 ? 0 : -1;
+}
+
+/* A direction in the cone of half-angle `half` (radians) around axis a
+ * (unit), from two uniform numbers. */
+static void cone_dir(const float a[3], double half, float u1, float u2,
+                     float out[3]) {
+  double c = 1 - u1 * (1 - cos(half)), s = sqrt(fmax(0, 1 - c * c));
+  double phi = 2 * PI * u2;
+  float t[3] = {fabsf(a[0]) < 0.9f ? 1.0f : 0.0f, fabsf(a[0]) < 0.9f ? 0.0f : 1.0f,
+                0};
+  float b1[3] = {a[1] * t[2] - a[2] * t[1], a[2] * t[0] - a[0] * t[2],
+                 a[0] * t[1] - a[1] * t[0]};
+  float l = sqrtf(b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2]);
+  for (int k = 0; k < 3; k++)
+    b1[k] /= l;
+  float b2[3] = {a[1] * b1[2] - a[2] * b1[1], a[2] * b1[0] - a[0] * b1[2],
+                 a[0] * b1[1] - a[1] * b1[0]};
+  for (int k = 0; k < 3; k++)
+    out[k] = (float)(c * a[k] + s * (cos(phi) * b1[k] + sin(phi) * b2[k]));
+}
+
+/* AO rays: a point on a random triangle (area-uniform within it), a
+ * cosine-weighted direction about its normal. */
+static void bunny_rays(rt_rays_t *r, const mesh_t *m, uint64_t seed) {
+  uint64_t st = seed;
+  for (size_t i = 0; i < r->n; i++) {
+    const int *t = m->f + 3 * (rt_rng_next(&st) % m->nf);
+    const float *a = m->v + 3 * t[0], *b = m->v + 3 * t[1], *c = m->v + 3 * t[2];
+    float s = sqrtf(rt_rng_float(&st)), w = rt_rng_float(&st);
+    float e1[3], e2[3], n[3];
+    for (int k = 0; k < 3; k++) {
+      r->origins[3 * i + k] = (1 - s) * a[k] + s * (1 - w) * b[k] + s * w * c[k];
+      e1[k] = b[k] - a[k], e2[k] = c[k] - a[k];
+    }
+    n[0] = e1[1] * e2[2] - e1[2] * e2[1];
+    n[1] = e1[2] * e2[0] - e1[0] * e2[2];
+    n[2] = e1[0] * e2[1] - e1[1] * e2[0];
+    float l = sqrtf(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+    if (!(l > 0))
+      n[0] = 0, n[1] = 1, n[2] = 0, l = 1;
+    for (int k = 0; k < 3; k++)
+      n[k] /= l;
+    /* Cosine-weighted: a cone of 90 degrees with cos^2 uniform. */
+    float u1 = rt_rng_float(&st), u2 = rt_rng_float(&st);
+    cone_dir(n, PI / 2, 1 - sqrtf(1 - u1), u2, r->directions + 3 * i);
+  }
+}
+
+/* Origins on a 2 x 2 square at y = 10, directions within 10 degrees of -y. */
+static void area_rays(rt_rays_t *r, uint64_t seed) {
+  uint64_t st = seed;
+  const float down[3] = {0, -1, 0};
+  for (size_t i = 0; i < r->n; i++) {
+    r->origins[3 * i] = 2 * rt_rng_float(&st) - 1;
+    r->origins[3 * i + 1] = 10;
+    r->origins[3 * i + 2] = 2 * rt_rng_float(&st) - 1;
+    float u1 = rt_rng_float(&st), u2 = rt_rng_float(&st);
+    cone_dir(down, 10 * PI / 180, u1, u2, r->directions + 3 * i);
+  }
+}
+
+static int make_batch(rt_rays_t *r, dist_t d, size_t n, const mesh_t *bunny) {
+  if (rt_rays_alloc(r, n) < 0)
+    return -1;
+  switch (d) {
+  case D_UNIFORM:
+    rt_rays_generate(r, RT_DIST_UNIFORM, 1);
+    break;
+  case D_CAMERA:
+    rt_rays_generate(r, RT_DIST_CAMERA, 1);
+    break;
+  case D_CLUSTERED:
+    rt_rays_generate(r, RT_DIST_CLUSTERED, 1);
+    break;
+  case D_AREA:
+    area_rays(r, 1);
+    break;
+  case D_BUNNY:
+    bunny_rays(r, bunny, 1);
+    break;
+  default:
+    return -1;
+  }
+  return 0;
+}
+
+/* ---- rounds ------------------------------------------------------------ */
+
+typedef struct {
+  const char *dist;
+  size_t n;
+  const char *order;
+  int rounds;
+  double ratio_med, ratio_min, ratio_max; /* engine / yardstick */
+  double engine_ms, yard_ms;              /* medians */
+  double ns_per_ray;                      /* engine median / n */
+  int wrong;                              /* trees that differed */
+} row_t;
+
+/* Alternates yardstick and engine `rounds` times on one batch. */
+static int measure(rt_engine_t *e, const rt_rays_t *r, unsigned leaf_order,
+                   int rounds, row_t *row) {
+  size_t n = r->n;
+  rt_batch_t b = rt_rays_batch(r);
+  uint64_t *keys = malloc(8 * n), *k = malloc(8 * n), *t = malloc(8 * n);
+  uint32_t *v = malloc(4 * n), *tv = malloc(4 * n);
+  if (!keys || !k || !t || !v || !tv || batch_keys(&b, keys) < 0) {
+    free(keys), free(k), free(t), free(v), free(tv);
+    return -1;
+  }
+  rt_options_t opt;
+  rt_options_default(&opt);
+#ifdef RT_HAVE_LEAF_ORDER
+  opt.leaf_order = leaf_order;
+#else
+  (void)leaf_order;
+#endif
+  rt_error_t err;
+  rt_tree_t first;
+  if (rt_engine_build(e, &b, &opt, &first, &err) != RT_EOK) { /* warm-up */
+    fprintf(stderr, "bench_ratio: %s\n", err.msg);
+    exit(1);
+  }
+  double ratio[MAX_ROUNDS], eng[MAX_ROUNDS], yard[MAX_ROUNDS];
+  row->wrong = 0;
+  for (int i = 0; i < rounds; i++) {
+    memcpy(k, keys, 8 * n);
+    for (size_t j = 0; j < n; j++)
+      v[j] = (uint32_t)j;
+    double t0 = rt_now_s();
+    lsd_sort(k, v, t, tv, n);
+    yard[i] = rt_now_s() - t0;
+    rt_tree_t tree;
+    if (rt_engine_build(e, &b, &opt, &tree, &err) != RT_EOK) {
+      fprintf(stderr, "bench_ratio: %s\n", err.msg);
+      exit(1);
+    }
+    eng[i] = tree.timings.total;
+    char msg[256];
+    row->wrong += rt_tree_diff(&tree, &first, msg, sizeof(msg)) != 0;
+    rt_tree_free(&tree);
+    ratio[i] = eng[i] / yard[i];
+  }
+  /* The yardstick must sort: its last result is checked once. */
+  for (size_t j = 1; j < n; j++)
+    if (k[j - 1] > k[j] || (k[j - 1] == k[j] && v[j - 1] > v[j]))
+      row->wrong++;
+  rt_tree_free(&first);
+  free(keys), free(k), free(t), free(v), free(tv);
+  double lo = ratio[0], hi = ratio[0];
+  for (int i = 1; i < rounds; i++)
+    lo = fmin(lo, ratio[i]), hi = fmax(hi, ratio[i]);
+  row->rounds = rounds;
+  row->ratio_min = lo, row->ratio_max = hi;
+  row->ratio_med = rt_median(ratio, (size_t)rounds);
+  row->engine_ms = 1e3 * rt_median(eng, (size_t)rounds);
+  row->yard_ms = 1e3 * rt_median(yard, (size_t)rounds);
+  row->ns_per_ray = row->engine_ms * 1e6 / (double)n;
+  return 0;
+}
+
+static void write_tables(const char *dir, const row_t *rows, int n_rows,
+                         const char *device, const char *note) {
+  char path[4096];
+  snprintf(path, sizeof(path), "%s/ratio.md", dir);
+  FILE *md = fopen(path, "w");
+  snprintf(path, sizeof(path), "%s/ratio.json", dir);
+  FILE *js = fopen(path, "w");
+  if (md == NULL || js == NULL) {
+    fprintf(stderr, "bench_ratio: cannot write into %s\n", dir);
+    exit(1);
+  }
+  fprintf(md, "# Engine against the yardstick\n\n"
+              "`build/bench_ratio --out docs/bench` (part of `make bench`). "
+              "Device: %s. Each round runs a plain 2-thread LSD radix sort of "
+              "the batch's own 58-bit keys with 32-bit values (8 passes of 8 "
+              "bits), then the engine's build of the batch (leaf_size 64, "
+              "depth 11, tight bounds; rt_tree_t.timings.total); ratio = "
+              "engine / yardstick, median over the rounds and its spread. "
+              "Only ratios from one run mean anything on this machine.%s\n\n"
+              "| batch | rays | leaf_order | rounds | engine / yardstick | "
+              "spread | engine ms | yardstick ms | ns a ray | wrong |\n"
+              "| --- | ---: | --- | ---: | ---: | --- | ---: | ---: | ---: | "
+              "---: |\n",
+          device, note);
+  fprintf(js, "{\"device\": \"%s\", \"rows\": [\n", device);
+  for (int i = 0; i < n_rows; i++) {
+    const row_t *r = &rows[i];
+    fprintf(md, "| %s | %zu | %s | %d | %.2f | %.2f .. %.2f | %.2f | %.2f | "
+                "%.1f | %d |\n",
+            r->dist, r->n, r->order, r->rounds, r->ratio_med, r->ratio_min,
+            r->ratio_max, r->engine_ms, r->yard_ms, r->ns_per_ray, r->wrong);
+    fprintf(js,
+            "  {\"dist\": \"%s\", \"rays\": %zu, \"leaf_order\": \"%s\", "
+            "\"rounds\": %d, \"ratio\": %.4f, \"ratio_min\": %.4f, "
+            "\"ratio_max\": %.4f, \"engine_ms\": %.3f, \"yardstick_ms\": "
+            "%.3f, \"ns_per_ray\": %.2f, \"wrong\": %d}%s\n",
+            r->dist, r->n, r->order, r->rounds, r->ratio_med, r->ratio_min,
+            r->ratio_max, r->engine_ms, r->yard_ms, r->ns_per_ray, r->wrong,
+            i + 1 < n_rows ? "," : "");
+  }
+  fprintf(js, "]}\n");
+  fclose(md), fclose(js);
+}
+
+static void usage(FILE *f) {
+  fprintf(f, "usage: bench_ratio [--out DIR] [--sizes N,N,...] [--rounds R]\n"
+             "                   [--dists NAME,...] [--obj FILE]\n"
+             "  --sizes   batch sizes (default 65536,1048576,4194304)\n"
+             "  --rounds  rounds per row, 7 .. %d (default 7)\n"
+             "  --dists   uniform,camera,area,clustered,bunny-ao (default: "
+             "all)\n"
+             "  --obj     the mesh of bunny-ao (default "
+             "../shared/data/bunny.obj)\n",
+          MAX_ROUNDS);
+}
+
+int main(int argc, char **argv) {
+  const char *out = NULL, *obj = "../shared/data/bunny.obj";
+  size_t sizes[MAX_SIZES] = {65536, 1048576, 4194304};
+  int n_sizes = 3, rounds = 7, want[D_COUNT] = {1, 1, 1, 1, 1};
+  for (int i = 1; i < argc; i++) {
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage(stdout);
+      return 0;
+    }
+    if (v == NULL) {
+      fprintf(stderr, "bench_ratio: %s needs a value\n", a);
+      return 2;
+    }
+    i++;
+    if (!strcmp(a, "--out"))
+      out = v;
+    else if (!strcmp(a, "--obj"))
+      obj = v;
+    else if (!strcmp(a, "--rounds")) {
+      rounds = atoi(v);
+      if (rounds < 7 || rounds > MAX_ROUNDS) {
+        fprintf(stderr, "bench_ratio: --rounds takes 7 .. %d\n", MAX_ROUNDS);
+        return 2;
+      }
+    } else if (!strcmp(a, "--sizes")) {
+      n_sizes = 0;
+      char *copy = strdup(v);
+      for (char *s = strtok(copy, ","); s && n_sizes < MAX_SIZES;
+           s = strtok(NULL, ","))
+        if ((sizes[n_sizes++] = strtoull(s, NULL, 10)) == 0) {
+          fprintf(stderr, "bench_ratio: bad size '%s'\n", s);
+          return 2;
+        }
+      free(copy);
+    } else if (!strcmp(a, "--dists")) {
+      memset(want, 0, sizeof(want));
+      char *copy = strdup(v);
+      for (char *s = strtok(copy, ","); s; s = strtok(NULL, ",")) {
+        int d = 0;
+        while (d < D_COUNT && strcmp(dist_names[d], s))
+          d++;
+        if (d == D_COUNT) {
+          fprintf(stderr, "bench_ratio: unknown distribution '%s'\n", s);
+          return 2;
+        }
+        want[d] = 1;
+      }
+      free(copy);
+    } else {
+      fprintf(stderr, "bench_ratio: unknown option %s\n", a);
+      usage(stderr);
+      return 2;
+    }
+  }
+  mesh_t bunny = {0};
+  char note[512] = "";
+  if (want[D_BUNNY] && load_obj(&bunny, obj) < 0) {
+    snprintf(note, sizeof(note), " AO rays on the bunny skipped: %s is "
+                                 "absent or unreadable.", obj);
+    fprintf(stderr, "bench_ratio: %s cannot be read: bunny-ao skipped\n", obj);
+    want[D_BUNNY] = 0;
+  }
+  rt_engine_t *e = rt_test_engine_open();
+  if (e == NULL)
+    return 1;
+#ifdef RT_HAVE_LEAF_ORDER
+  static const char *const orders[] = {"key", "index"};
+  const int n_orders = 2;
+#else
+  static const char *const orders[] = {"key"};
+  const int n_orders = 1;
+#endif
+  row_t rows[D_COUNT * MAX_SIZES * 2];
+  int n_rows = 0, wrong = 0;
+  printf("%-10s %9s %-6s %7s %15s %9s %9s %8s\n", "batch", "rays", "order",
+         "ratio", "spread", "engine", "yard", "ns/ray");
+  for (int d = 0; d < D_COUNT; d++)
+    for (int s = 0; s < n_sizes && want[d]; s++) {
+      rt_rays_t r;
+      if (make_batch(&r, (dist_t)d, sizes[s], &bunny) < 0) {
+        fprintf(stderr, "bench_ratio: out of memory for %zu rays\n", sizes[s]);
+        return 1;
+      }
+      for (int o = 0; o < n_orders; o++) {
+        row_t *row = &rows[n_rows++];
+        row->dist = dist_names[d], row->n = sizes[s], row->order = orders[o];
+        if (measure(e, &r, (unsigned)o, rounds, row) < 0) {
+          fprintf(stderr, "bench_ratio: the %s batch has invalid rays\n",
+                  dist_names[d]);
+          return 1;
+        }
+        wrong += row->wrong;
+        printf("%-10s %9zu %-6s %7.2f %7.2f..%5.2f %7.2fms %7.2fms %8.1f%s\n",
+               row->dist, row->n, row->order, row->ratio_med, row->ratio_min,
+               row->ratio_max, row->engine_ms, row->yard_ms, row->ns_per_ray,
+               row->wrong ? "  WRONG" : "");
+        fflush(stdout);
+      }
+      rt_rays_free(&r);
+    }
+  if (out) {
+    mkdir(out, 0777);
+    write_tables(out, rows, n_rows, rt_engine_device_name(e), note);
+  }
+  rt_engine_close(e);
+  free(bunny.v), free(bunny.f);
+  if (wrong)
+    fprintf(stderr, "bench_ratio: %d trees or sorts were wrong\n", wrong);
+  return wrong ? 1 : 0;
+}
