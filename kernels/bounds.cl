@@ -1,6 +1,7 @@
 /* Stage 2: per-root bounds (SPEC section 3). One work-item folds the
  * partials of stage 1, in work-item order so the first invalid ray is the
- * lowest index. Output: bounds[face][lo, hi][dim] and the 9 counters. */
+ * lowest index. Output: bounds[face][lo, hi][dim] and the reduced counter
+ * block (layout.h). */
 kernel void rt_reduce_bounds(global const float *restrict partial,
                              global const uint *restrict counters, uint n_wi,
                              uint uv_full, global float *restrict bounds,
@@ -21,19 +22,19 @@ kernel void rt_reduce_bounds(global const float *restrict partial,
       lo = -1.0f;
       hi = 1.0f;
     }
-    bounds[(f * 2) * RT_DIMS + k] = lo;
-    bounds[(f * 2 + 1) * RT_DIMS + k] = hi;
+    bounds[f * RT_BOX_FLOATS + k] = lo;
+    bounds[f * RT_BOX_FLOATS + RT_DIMS + k] = hi;
   }
   uint cnt[RT_COUNTERS] = {0};
   for (uint w = 0; w < n_wi; w++) {
     global const uint *c = counters + (size_t)w * RT_COUNTERS;
     for (int f = 0; f < RT_ROOTS; f++)
       cnt[f] += c[f];
-    if (c[6] > 0 && cnt[6] == 0) {
-      cnt[7] = c[7];
-      cnt[8] = c[8];
+    if (c[RT_CNT_INVALID] > 0 && cnt[RT_CNT_INVALID] == 0) {
+      cnt[RT_CNT_FIRST_INVALID] = c[RT_CNT_FIRST_INVALID];
+      cnt[RT_CNT_WHY] = c[RT_CNT_WHY];
     }
-    cnt[6] += c[6];
+    cnt[RT_CNT_INVALID] += c[RT_CNT_INVALID];
   }
   for (int i = 0; i < RT_COUNTERS; i++)
     totals[i] = cnt[i];

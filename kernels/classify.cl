@@ -143,7 +143,7 @@ kernel void rt_classify(global const float *restrict origins,
     int4 v4 = v.lo + v.hi;
     c[r] = (uint)(v4.x + v4.y + v4.z + v4.w);
   }
-  c[6] = n_invalid;
-  c[7] = first_invalid;
-  c[8] = why;
+  c[RT_CNT_INVALID] = n_invalid;
+  c[RT_CNT_FIRST_INVALID] = first_invalid;
+  c[RT_CNT_WHY] = why;
 }

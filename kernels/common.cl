@@ -1,24 +1,18 @@
 /* Shared definitions of every raytree kernel. The host concatenates the
- * kernel files, this one first, into one program (server/device.c), so no
- * #include paths are needed and PoCL's cache sees the whole source.
+ * kernel files, this one first, into one program behind the layouts it
+ * shares with the kernels (server/engine/layout.h: RT_ROOTS, RT_DIMS, the
+ * counter and bounds blocks); see server/engine/device.c. So no #include
+ * paths are needed and PoCL's cache sees the whole source.
  *
  * Exactness (docs/ALGORITHM.md, "Exactness"): no contraction of a*b+c into
  * FMA, no fast-math options; u, v use a binary64 quotient. */
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #pragma OPENCL FP_CONTRACT OFF
 
-#define RT_ROOTS 6
-#define RT_DIMS 5
 /* face byte of an invalid ray: RT_FACE_INVALID | reason (1..3) */
 #define RT_FACE_INVALID 0x80
 /* key of an invalid ray: sorts after every valid key (face 7) */
 #define RT_KEY_INVALID 0xffffffffffffffffUL
-/* per work-item partials of classify: lo[6][5], hi[6][5] */
-#define RT_PARTIAL_FLOATS (2 * RT_ROOTS * RT_DIMS)
-/* per work-item counters: rays per root, invalid count, first invalid index,
- * its reason */
-#define RT_COUNTERS 9
-#define RT_MAX_RADIX_BITS 10
 /* runs up to this long get an insertion sort (kernels/sort.cl) */
 #define RT_SMALL_RUN 48
 

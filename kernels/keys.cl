@@ -40,7 +40,7 @@ inline void two_sum(double a, double b, double *s, double *e) {
 
 /* Exactly whether q(x) >= j for 1 <= j < 2^depth: the sign of
  * 2^depth * x - (2^depth - j) * lo - j * hi, whose three products are exact
- * in binary64 (the host's side_of_boundary, server/contract.c). */
+ * in binary64 (the host's side_of_boundary, server/engine/contract.c). */
 inline int at_least(double x, double lo, double hi, double cells, double j) {
   double s, e, q, h0, h1;
   two_sum(x * cells, -(cells - j) * lo, &s, &e);
@@ -65,8 +65,8 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
     double e = ((double)x - lo_f[fk]) * sc_f[fk];
     uint q = (uint)(e > 0.0 ? (e < top ? e : top) : 0.0);
     if (sc_f[fk] != 0.0) {
-      double lo = bounds[(f * 2) * RT_DIMS + k];
-      double hi = bounds[(f * 2 + 1) * RT_DIMS + k];
+      double lo = bounds[f * RT_BOX_FLOATS + k];
+      double hi = bounds[f * RT_BOX_FLOATS + RT_DIMS + k];
       if (q > 0 && !at_least(x, lo, hi, dcells, (double)q))
         q--;
       else if (q < cells - 1 && at_least(x, lo, hi, dcells, (double)(q + 1)))
@@ -88,8 +88,8 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
   double lo_f[RT_ROOTS * RT_DIMS], sc_f[RT_ROOTS * RT_DIMS];
   for (int j = 0; j < RT_ROOTS * RT_DIMS; j++) {
     int f = j / RT_DIMS, k = j % RT_DIMS;
-    double lo = bounds[(f * 2) * RT_DIMS + k];
-    double hi = bounds[(f * 2 + 1) * RT_DIMS + k];
+    double lo = bounds[f * RT_BOX_FLOATS + k];
+    double hi = bounds[f * RT_BOX_FLOATS + RT_DIMS + k];
     lo_f[j] = lo;
     sc_f[j] = hi > lo ? (double)(1u << depth) / (hi - lo) : 0.0;
   }

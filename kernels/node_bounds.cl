@@ -29,7 +29,7 @@ kernel void rt_leaf_bounds(global const float8 *restrict records,
   uint gid = get_global_id(0), l_end = chunk_end(gid, chunk, n_leaves);
   for (uint l = chunk_begin(gid, chunk, n_leaves); l < l_end; l++)
     leaf_box(records, perm, node_first[leaf_ids[l]], node_count[leaf_ids[l]],
-             box + (size_t)leaf_ids[l] * 2 * RT_DIMS);
+             box + (size_t)leaf_ids[l] * RT_BOX_FLOATS);
 }
 
 /* One internal node's box from its children's boxes. */
@@ -45,13 +45,13 @@ inline void combine(global const uint *restrict child_first,
   }
   uint c0 = child_first[node], nc = child_count[node];
   for (uint c = c0; c < c0 + nc; c++) {
-    global const float *cb = box + (size_t)c * 2 * RT_DIMS;
+    global const float *cb = box + (size_t)c * RT_BOX_FLOATS;
     for (int k = 0; k < RT_DIMS; k++) {
       lo[k] = fmin(lo[k], cb[k]);
       hi[k] = fmax(hi[k], cb[RT_DIMS + k]);
     }
   }
-  global float *out = box + (size_t)node * 2 * RT_DIMS;
+  global float *out = box + (size_t)node * RT_BOX_FLOATS;
   for (int k = 0; k < RT_DIMS; k++) {
     out[k] = lo[k];
     out[RT_DIMS + k] = hi[k];
@@ -75,7 +75,7 @@ kernel void rt_widen_bounds(global const uint *restrict node_count,
   for (uint node = chunk_begin(gid, chunk, n_nodes); node < end; node++) {
     if (node_count[node] == 0)
       continue;
-    global float *b = box + (size_t)node * 2 * RT_DIMS;
+    global float *b = box + (size_t)node * RT_BOX_FLOATS;
     for (int k = 3; k < RT_DIMS; k++) {
       b[k] = fmax(-1.0f, nextafter(b[k], -INFINITY));
       b[RT_DIMS + k] = fmin(1.0f, nextafter(b[RT_DIMS + k], INFINITY));

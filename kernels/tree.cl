@@ -3,14 +3,14 @@
  * prefix one level below it, and finds its children as the runs of equal
  * prefix (key >> shift), by galloping then binary search, so a parent costs
  * O(children * log(rays)) rather than a scan of its rays. Children land in
- * the parent's 32 slots by digit; empty slots get count 0. The host numbers
+ * the parent's RT_CHILD_SLOTS slots by digit; empty slots get count 0. The host numbers
  * them breadth-first. */
 
-/* Fills the 32 slots of one parent whose pairs are [pos, end). */
+/* Fills the RT_CHILD_SLOTS slots of one parent whose pairs are [pos, end). */
 inline void find_children(global const ulong *restrict keys, uint pos,
                           uint end, uint shift, global uint *restrict sf,
                           global uint *restrict sc) {
-  for (int d = 0; d < 32; d++)
+  for (int d = 0; d < RT_CHILD_SLOTS; d++)
     sc[d] = 0;
   while (pos < end) {
     ulong cell = keys[pos] >> shift;
@@ -33,7 +33,7 @@ inline void find_children(global const ulong *restrict keys, uint pos,
       else
         hi = mid;
     }
-    uint d = (uint)cell & 31u;
+    uint d = (uint)cell & (RT_CHILD_SLOTS - 1);
     sf[d] = pos;
     sc[d] = hi - pos;
     pos = hi;
@@ -50,5 +50,6 @@ kernel void rt_tree_children(global const ulong *restrict keys,
   uint p_end = chunk_end(gid, chunk, n_par);
   for (uint p = chunk_begin(gid, chunk, n_par); p < p_end; p++)
     find_children(keys, par_first[p], par_first[p] + par_count[p], shift,
-                  slot_first + (size_t)p * 32, slot_count + (size_t)p * 32);
+                  slot_first + (size_t)p * RT_CHILD_SLOTS,
+                  slot_count + (size_t)p * RT_CHILD_SLOTS);
 }

@@ -4,7 +4,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* The kernels as built into the library (build/kernels_embedded.c). */
+/* The kernels as built into the library, and the layouts the host shares
+ * with them (build/kernels_embedded.c, from server/engine/layout.h). */
+extern const char rt_embedded_layout[];
 extern const char rt_embedded_kernels[];
 
 /* The program's files, concatenated in this order (common.cl first); the
@@ -14,36 +16,58 @@ static const char *const kernel_files[] = {
     "sort.cl",   "tree.cl",     "node_bounds.cl",
 };
 
+static const char *const kernel_names[] = {
+#define XX(name) #name,
+    RT_KERNEL_MAP(XX)
+#undef XX
+};
+
+const char *rt_kernel_name(rt_kernel_id_t k) {
+  return k < RT_K_COUNT ? kernel_names[k] : "(no such kernel)";
+}
+
+/* The CL error codes raytree can meet, by name. */
+#define RT_CL_ERROR_MAP(XX)                                                    \
+  XX(CL_SUCCESS)                                                               \
+  XX(CL_DEVICE_NOT_FOUND)                                                      \
+  XX(CL_DEVICE_NOT_AVAILABLE)                                                  \
+  XX(CL_COMPILER_NOT_AVAILABLE)                                                \
+  XX(CL_MEM_OBJECT_ALLOCATION_FAILURE)                                         \
+  XX(CL_OUT_OF_RESOURCES)                                                      \
+  XX(CL_OUT_OF_HOST_MEMORY)                                                    \
+  XX(CL_BUILD_PROGRAM_FAILURE)                                                 \
+  XX(CL_INVALID_VALUE)                                                         \
+  XX(CL_INVALID_DEVICE)                                                        \
+  XX(CL_INVALID_CONTEXT)                                                       \
+  XX(CL_INVALID_COMMAND_QUEUE)                                                 \
+  XX(CL_INVALID_MEM_OBJECT)                                                    \
+  XX(CL_INVALID_BUFFER_SIZE)                                                   \
+  XX(CL_INVALID_PROGRAM)                                                       \
+  XX(CL_INVALID_PROGRAM_EXECUTABLE)                                            \
+  XX(CL_INVALID_KERNEL_NAME)                                                   \
+  XX(CL_INVALID_KERNEL)                                                        \
+  XX(CL_INVALID_ARG_INDEX)                                                     \
+  XX(CL_INVALID_ARG_VALUE)                                                     \
+  XX(CL_INVALID_ARG_SIZE)                                                      \
+  XX(CL_INVALID_KERNEL_ARGS)                                                   \
+  XX(CL_INVALID_WORK_DIMENSION)                                                \
+  XX(CL_INVALID_WORK_GROUP_SIZE)                                               \
+  XX(CL_INVALID_WORK_ITEM_SIZE)                                                \
+  XX(CL_INVALID_GLOBAL_OFFSET)                                                 \
+  XX(CL_INVALID_EVENT_WAIT_LIST)                                               \
+  XX(CL_INVALID_OPERATION)                                                     \
+  XX(CL_INVALID_BUILD_OPTIONS)                                                 \
+  XX(CL_INVALID_GLOBAL_WORK_SIZE)
+
 const char *rt_cl_error_name(cl_int status) {
   switch (status) {
-#define CASE(c)                                                                \
-  case c:                                                                      \
-    return #c;
-    CASE(CL_SUCCESS)
-    CASE(CL_DEVICE_NOT_FOUND)
-    CASE(CL_DEVICE_NOT_AVAILABLE)
-    CASE(CL_COMPILER_NOT_AVAILABLE)
-    CASE(CL_MEM_OBJECT_ALLOCATION_FAILURE)
-    CASE(CL_OUT_OF_RESOURCES)
-    CASE(CL_OUT_OF_HOST_MEMORY)
-    CASE(CL_BUILD_PROGRAM_FAILURE)
-    CASE(CL_INVALID_VALUE)
-    CASE(CL_INVALID_DEVICE)
-    CASE(CL_INVALID_CONTEXT) CASE(CL_INVALID_COMMAND_QUEUE)
-        CASE(CL_INVALID_MEM_OBJECT) CASE(CL_INVALID_BUFFER_SIZE) CASE(
-            CL_INVALID_PROGRAM) CASE(CL_INVALID_PROGRAM_EXECUTABLE)
-            CASE(CL_INVALID_KERNEL_NAME) CASE(CL_INVALID_KERNEL) CASE(
-                CL_INVALID_ARG_INDEX) CASE(CL_INVALID_ARG_VALUE)
-                CASE(CL_INVALID_ARG_SIZE) CASE(CL_INVALID_KERNEL_ARGS) CASE(
-                    CL_INVALID_WORK_DIMENSION) CASE(CL_INVALID_WORK_GROUP_SIZE)
-                    CASE(CL_INVALID_WORK_ITEM_SIZE)
-                        CASE(CL_INVALID_GLOBAL_OFFSET)
-                            CASE(CL_INVALID_EVENT_WAIT_LIST)
-                                CASE(CL_INVALID_OPERATION)
-                                    CASE(CL_INVALID_BUILD_OPTIONS)
-                                        CASE(CL_INVALID_GLOBAL_WORK_SIZE)
-#undef CASE
-                                            default : return "CL_UNKNOWN_ERROR";
+#define XX(code)                                                               \
+  case code:                                                                   \
+    return #code;
+    RT_CL_ERROR_MAP(XX)
+#undef XX
+  default:
+    return "CL_UNKNOWN_ERROR";
   }
 }
 
@@ -52,7 +76,9 @@ rt_code_t rt_cl_fail(rt_error_t *err, const char *call, cl_int status) {
                       rt_cl_error_name(status), (int)status);
 }
 
-/* Reads one kernel file and appends it to *src (of *len bytes). */
+/* Reads one kernel file and appends it to *src (of *len bytes, NUL
+ * terminated). On failure *src is unchanged and still the caller's to
+ * free. */
 static rt_code_t append_file(const char *dir, const char *name, char **src,
                              size_t *len, rt_error_t *err) {
   char path[4096];
@@ -64,11 +90,15 @@ static rt_code_t append_file(const char *dir, const char *name, char **src,
                         "at a folder holding the kernel .cl files, or unset "
                         "it to use the kernels built into the library",
                         path);
-  fseek(f, 0, SEEK_END);
-  long size = ftell(f);
-  fseek(f, 0, SEEK_SET);
+  long size = -1;
+  if (fseek(f, 0, SEEK_END) == 0)
+    size = ftell(f);
+  if (size < 0 || fseek(f, 0, SEEK_SET) != 0) {
+    fclose(f);
+    return rt_set_error(err, RT_EIO, "cannot find the size of %s", path);
+  }
   char *grown = realloc(*src, *len + (size_t)size + 2);
-  if (grown == NULL || size < 0) {
+  if (grown == NULL) {
     fclose(f);
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "cannot load %s", path);
   }
@@ -137,16 +167,9 @@ static rt_code_t pick_device(rt_device_t *dev, const char *spec,
                       "no OpenCL device matches '%s'; clinfo lists them", spec);
 }
 
-rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
-                         rt_error_t *err) {
-  memset(dev, 0, sizeof(*dev));
-  char *src = NULL;
-  size_t len = 0;
-  cl_int st;
-  rt_code_t rc = pick_device(dev, cfg ? cfg->device : NULL, err);
-  if (rc != RT_EOK)
-    return rc;
-
+/* Reads what the engine needs to know of the picked device, and checks it
+ * can run the kernels (OpenCL 1.2, cl_khr_fp64). */
+static rt_code_t query_device(rt_device_t *dev, rt_error_t *err) {
   char dname[128] = "", pname[96] = "", ext[8192] = "", ver[128] = "";
   clGetDeviceInfo(dev->device, CL_DEVICE_NAME, sizeof(dname), dname, NULL);
   clGetPlatformInfo(dev->platform, CL_PLATFORM_NAME, sizeof(pname), pname,
@@ -183,7 +206,77 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
   /* PoCL runs a work-group on one thread: one work-item per group, each on
    * a contiguous chunk, is its fastest shape (POCL_NOTES pitfall 4). */
   dev->local_size = dev->is_gpu ? 64 : 1;
+  return RT_EOK;
+}
 
+/* The kernel sources: the embedded ones, unless a folder of .cl files is
+ * named (for working on the kernels without relinking). Sets *src to a
+ * copy the caller frees (NULL for the embedded kernels), *text to the
+ * sources and *from to where they came from. The layouts always come from
+ * the host's own copy (rt_embedded_layout), so they match the host. */
+static rt_code_t kernel_source(const rt_engine_config_t *cfg, char **src,
+                               const char **text, const char **from,
+                               rt_error_t *err) {
+  const char *dir = cfg && cfg->kernel_dir ? cfg->kernel_dir : NULL;
+  if (dir == NULL)
+    dir = getenv("RAYTREE_KERNELS");
+  *src = NULL;
+  *text = rt_embedded_kernels;
+  *from = "(built in)";
+  if (dir == NULL || *dir == '\0')
+    return RT_EOK;
+  size_t len = 0;
+  for (size_t i = 0; i < sizeof(kernel_files) / sizeof(*kernel_files); i++) {
+    rt_code_t rc = append_file(dir, kernel_files[i], src, &len, err);
+    if (rc != RT_EOK)
+      return rc;
+  }
+  *text = *src;
+  *from = dir;
+  return RT_EOK;
+}
+
+/* Builds the program from the layouts and the kernel sources, with the
+ * build log in the error when it fails, and creates every kernel. */
+static rt_code_t build_program(rt_device_t *dev, const char *text,
+                               const char *from, rt_error_t *err) {
+  cl_int st;
+  const char *parts[] = {rt_embedded_layout, text};
+  dev->program = clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
+  if (st != CL_SUCCESS)
+    return rt_cl_fail(err, "clCreateProgramWithSource", st);
+  st = clBuildProgram(dev->program, 1, &dev->device, "-cl-std=CL1.2", NULL,
+                      NULL);
+  if (st != CL_SUCCESS) {
+    char log[4096] = "";
+    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
+                          sizeof(log) - 1, log, NULL);
+    return rt_set_error(err, RT_EDEVICE_ERROR,
+                        "building kernels from %s failed (%s):\n%s", from,
+                        rt_cl_error_name(st), log);
+  }
+  for (int k = 0; k < RT_K_COUNT; k++) {
+    dev->kernel[k] = clCreateKernel(dev->program, kernel_names[k], &st);
+    if (st != CL_SUCCESS)
+      return rt_cl_fail(err, kernel_names[k], st);
+    /* The argument binder checks every launch binds exactly this many. */
+    st = clGetKernelInfo(dev->kernel[k], CL_KERNEL_NUM_ARGS,
+                         sizeof(dev->n_args[k]), &dev->n_args[k], NULL);
+    if (st != CL_SUCCESS)
+      return rt_cl_fail(err, "clGetKernelInfo (CL_KERNEL_NUM_ARGS)", st);
+  }
+  return RT_EOK;
+}
+
+rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
+                         rt_error_t *err) {
+  memset(dev, 0, sizeof(*dev));
+  char *src = NULL;
+  const char *text, *from;
+  cl_int st;
+  rt_code_t rc = pick_device(dev, cfg ? cfg->device : NULL, err);
+  if (rc != RT_EOK || (rc = query_device(dev, err)) != RT_EOK)
+    return rc;
   dev->context = clCreateContext(NULL, 1, &dev->device, NULL, NULL, &st);
   if (st != CL_SUCCESS) {
     rc = rt_cl_fail(err, "clCreateContext", st);
@@ -194,53 +287,12 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
     rc = rt_cl_fail(err, "clCreateCommandQueue", st);
     goto error;
   }
-
-  /* The embedded kernels, unless a folder of .cl files is named (for
-   * working on the kernels without relinking). */
-  const char *dir = cfg && cfg->kernel_dir ? cfg->kernel_dir : NULL;
-  if (dir == NULL)
-    dir = getenv("RAYTREE_KERNELS");
-  const char *csrc = rt_embedded_kernels;
-  len = strlen(rt_embedded_kernels);
-  if (dir != NULL && *dir) {
-    len = 0;
-    for (size_t i = 0; i < sizeof(kernel_files) / sizeof(*kernel_files); i++)
-      if ((rc = append_file(dir, kernel_files[i], &src, &len, err)) != RT_EOK)
-        goto error;
-    csrc = src;
-  } else
-    dir = "(built in)";
-  dev->program = clCreateProgramWithSource(dev->context, 1, &csrc, &len, &st);
-  if (st != CL_SUCCESS) {
-    rc = rt_cl_fail(err, "clCreateProgramWithSource", st);
+  if ((rc = kernel_source(cfg, &src, &text, &from, err)) != RT_EOK ||
+      (rc = build_program(dev, text, from, err)) != RT_EOK)
     goto error;
-  }
-  st = clBuildProgram(dev->program, 1, &dev->device, "-cl-std=CL1.2", NULL,
-                      NULL);
-  if (st != CL_SUCCESS) {
-    char log[4096] = "";
-    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
-                          sizeof(log) - 1, log, NULL);
-    rc = rt_set_error(err, RT_EDEVICE_ERROR,
-                      "building kernels from %s failed (%s):\n%s", dir,
-                      rt_cl_error_name(st), log);
-    goto error;
-  }
-  static const char *const names[] = {
-#define XX(name) #name,
-      RT_KERNEL_MAP(XX)
-#undef XX
-  };
-  for (int k = 0; k < RT_K_COUNT; k++) {
-    dev->kernel[k] = clCreateKernel(dev->program, names[k], &st);
-    if (st != CL_SUCCESS) {
-      rc = rt_cl_fail(err, names[k], st);
-      goto error;
-    }
-  }
   if (cfg && cfg->verbose)
     fprintf(stderr, "raytree: device %s, %u compute units, kernels from %s\n",
-            dev->name, dev->compute_units, dir);
+            dev->name, dev->compute_units, from);
   free(src);
   return RT_EOK;
 

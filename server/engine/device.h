@@ -32,10 +32,10 @@
   XX(pts)        /* 5 x n floats: the 5D points, structure of arrays */        \
   XX(face)       /* n bytes */                                                 \
   XX(records)    /* n x 8 floats: the points as records, for node bounds */    \
-  XX(partial)    /* per work-item bounds of classify */                        \
-  XX(counters)   /* per work-item counters of classify */                      \
-  XX(bounds)     /* 6 x 2 x 5 floats of root bounds */                         \
-  XX(totals)     /* the 9 reduced counters */                                  \
+  XX(partial)    /* RT_PARTIAL_FLOATS per work-item of classify */             \
+  XX(counters)   /* a counter block (layout.h) per work-item of classify */    \
+  XX(bounds)     /* RT_BOUNDS_FLOATS: root bounds [face][lo, hi][dim] */       \
+  XX(totals)     /* the reduced counter block */                               \
   XX(keys)       /* n keys, the sorted ones */                                 \
   XX(vals)       /* n ray indices, sorted with keys */                         \
   XX(keys_alt)   /* ping-pong partners of keys and vals */                     \
@@ -77,6 +77,7 @@ typedef struct {
   cl_command_queue queue;
   cl_program program;
   cl_kernel kernel[RT_K_COUNT];  /* created once at open */
+  cl_uint n_args[RT_K_COUNT];    /* CL_KERNEL_NUM_ARGS of each */
   cl_mem buf[RT_BUF_COUNT];      /* NULL until first needed */
   size_t buf_size[RT_BUF_COUNT]; /* bytes allocated for each */
   char name[256];                /* "NAME (CPU, PLATFORM)" */
@@ -89,6 +90,9 @@ typedef struct {
 
 /* The name of a CL error code ("CL_OUT_OF_RESOURCES"); a static string. */
 const char *rt_cl_error_name(cl_int status);
+
+/* The name of kernel k in the program ("rt_keys"); a static string. */
+const char *rt_kernel_name(rt_kernel_id_t k);
 
 /* Opens the device cfg->device names, builds the program and its kernels.
  * Returns RT_EOK or an error (RT_ENO_DEVICE, RT_EIO, RT_EDEVICE_ERROR with

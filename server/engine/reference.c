@@ -67,9 +67,236 @@ static int compare_first(const void *a, const void *b, void *nodes) {
 extern void qsort_r(void *, size_t, size_t,
                     int (*)(const void *, const void *, void *), void *);
 
+/* One reference build in flight. */
+typedef struct {
+  const rt_batch_t *batch;
+  const rt_options_t *opt;
+  uint32_t n, depth;
+  float (*p)[RT_DIMS]; /* the 5D point of each ray */
+  uint8_t *face;       /* its root, or 0xff when invalid */
+  keyed_ray_t *keyed;  /* the valid rays, sorted in step 4 */
+  uint32_t n_valid;
+  uint32_t *invalid; /* invalid ray indices, ascending */
+  uint32_t n_invalid, first_invalid;
+  rt_ray_status_t why; /* of the first invalid ray */
+  uint32_t root_count[RT_ROOTS];
+  node_list_t nodes;
+} ref_build_t;
+
+static void ref_free(ref_build_t *r) {
+  free(r->p), free(r->face), free(r->keyed), free(r->invalid);
+  free(r->nodes.first), free(r->nodes.count), free(r->nodes.child_first);
+  free(r->nodes.child_count), free(r->nodes.level), free(r->nodes.cell);
+  memset(r, 0, sizeof(*r));
+}
+
+/* 1. Classify (SPEC section 2). */
+static rt_code_t classify(ref_build_t *r, rt_error_t *err) {
+  size_t n1 = r->n ? r->n : 1;
+  r->p = malloc(sizeof(*r->p) * n1);
+  r->face = malloc(n1);
+  r->keyed = malloc(sizeof(*r->keyed) * n1);
+  r->invalid = malloc(sizeof(uint32_t) * n1);
+  if (!r->p || !r->face || !r->keyed || !r->invalid)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for %u rays", r->n);
+  for (uint32_t i = 0; i < r->n; i++) {
+    unsigned f = 0;
+    rt_ray_status_t s =
+        rt_classify_ray(r->batch->origins + 3 * (size_t)i,
+                        r->batch->directions + 3 * (size_t)i, r->p[i], &f);
+    if (s != RT_RAY_VALID) {
+      if (r->n_invalid == 0) {
+        r->first_invalid = i;
+        r->why = s;
+      }
+      r->invalid[r->n_invalid++] = i;
+      r->face[i] = 0xff;
+      continue;
+    }
+    r->face[i] = (uint8_t)f;
+    r->root_count[f]++;
+  }
+  if (r->n_invalid > 0 && r->opt->invalid == RT_INVALID_REJECT)
+    return rt_invalid_error(err, r->n_invalid, r->first_invalid, r->why);
+  return RT_EOK;
+}
+
+/* 2. Root bounds (SPEC section 3); empty roots keep the zeros of *rb. */
+static void root_bounds(const ref_build_t *r, float rb[RT_ROOTS][2][RT_DIMS]) {
+  int seen[RT_ROOTS] = {0};
+  for (uint32_t i = 0; i < r->n; i++) {
+    unsigned f = r->face[i];
+    if (f == 0xff)
+      continue;
+    for (int k = 0; k < RT_DIMS; k++) {
+      if (!seen[f] || r->p[i][k] < rb[f][0][k])
+        rb[f][0][k] = r->p[i][k];
+      if (!seen[f] || r->p[i][k] > rb[f][1][k])
+        rb[f][1][k] = r->p[i][k];
+    }
+    seen[f] = 1;
+  }
+  for (int f = 0; f < RT_ROOTS; f++)
+    if (seen[f] && r->opt->uv_bounds == RT_UV_FULL)
+      for (int k = 3; k < RT_DIMS; k++) {
+        rb[f][0][k] = -1.0f;
+        rb[f][1][k] = 1.0f;
+      }
+}
+
+/* 3. Exact cell indices and keys (SPEC section 4), from a full table of
+ * boundaries per root and dimension. */
+static rt_code_t make_keys(ref_build_t *r, const float rb[RT_ROOTS][2][RT_DIMS],
+                           rt_error_t *err) {
+  const uint32_t cells = 1u << r->depth;
+  float *bnd = malloc(sizeof(float) * RT_ROOTS * RT_DIMS * cells);
+  if (bnd == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for the boundaries");
+  for (int f = 0; f < RT_ROOTS; f++)
+    for (int k = 0; k < RT_DIMS; k++)
+      rt_fill_boundaries(rb[f][0][k], rb[f][1][k], r->depth, r->depth,
+                         bnd + ((size_t)f * RT_DIMS + k) * cells);
+  for (uint32_t i = 0; i < r->n; i++) {
+    if (r->face[i] == 0xff)
+      continue;
+    uint32_t q[RT_DIMS];
+    for (int k = 0; k < RT_DIMS; k++)
+      q[k] = rt_cell_index(r->p[i][k],
+                           bnd + ((size_t)r->face[i] * RT_DIMS + k) * cells,
+                           r->depth);
+    r->keyed[r->n_valid].key = rt_make_key(r->face[i], q, r->depth);
+    r->keyed[r->n_valid].index = i;
+    r->n_valid++;
+  }
+  free(bnd);
+  return RT_EOK;
+}
+
+/* 5. The breadth-first tree (SPEC section 6): the node array is its own
+ * queue, so children are numbered level by level in cell order. */
+static rt_code_t build_nodes(ref_build_t *r, rt_error_t *err) {
+  node_list_t *nodes = &r->nodes;
+  uint32_t offset = 0;
+  for (uint32_t f = 0; f < RT_ROOTS; f++) {
+    if (node_push(nodes, offset, r->root_count[f], 0, f) < 0)
+      goto oom;
+    offset += r->root_count[f];
+  }
+  for (uint32_t i = 0; i < nodes->n; i++) {
+    uint32_t lvl = nodes->level[i];
+    if (nodes->count[i] <= r->opt->leaf_size || lvl >= r->depth)
+      continue;
+    unsigned shift = 5 * (r->depth - lvl - 1);
+    uint32_t end = nodes->first[i] + nodes->count[i];
+    nodes->child_first[i] = nodes->n;
+    for (uint32_t k = nodes->first[i]; k < end;) {
+      uint64_t cell = r->keyed[k].key >> shift;
+      uint32_t s = k;
+      while (k < end && r->keyed[k].key >> shift == cell)
+        k++;
+      if (node_push(nodes, s, k - s, (uint8_t)(lvl + 1), cell) < 0)
+        goto oom;
+      nodes->child_count[i]++;
+    }
+  }
+  return RT_EOK;
+oom:
+  return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                      "out of host memory for the tree");
+}
+
+/* Moves the nodes into out, and lists the leaves: every node without
+ * children that holds rays, by first. */
+static rt_code_t take_nodes(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
+  out->n_nodes = r->nodes.n;
+  out->first = r->nodes.first;
+  out->count = r->nodes.count;
+  out->child_first = r->nodes.child_first;
+  out->child_count = r->nodes.child_count;
+  out->level = r->nodes.level;
+  out->cell = r->nodes.cell;
+  memset(&r->nodes, 0, sizeof(r->nodes));
+  out->depth = out->level[out->n_nodes - 1];
+  out->leaves = malloc(sizeof(uint32_t) * out->n_nodes);
+  if (out->leaves == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for the leaves");
+  for (uint32_t i = 0; i < out->n_nodes; i++)
+    if (out->child_count[i] == 0 && out->count[i] > 0)
+      out->leaves[out->n_leaves++] = i;
+  qsort_r(out->leaves, out->n_leaves, sizeof(uint32_t), compare_first,
+          out->first);
+  return RT_EOK;
+}
+
+/* 6. Node bounds (SPEC section 7): each node's box over its rays. */
+static rt_code_t node_bounds(const ref_build_t *r, rt_tree_t *out,
+                             rt_error_t *err) {
+  out->node_bounds = calloc((size_t)out->n_nodes * 2 * RT_DIMS, sizeof(float));
+  if (out->node_bounds == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for node bounds");
+  for (uint32_t i = 0; i < out->n_nodes; i++) {
+    float *lo = out->node_bounds + (size_t)i * 2 * RT_DIMS, *hi = lo + RT_DIMS;
+    if (out->count[i] == 0)
+      continue;
+    const uint32_t *perm = out->perm + out->first[i];
+    for (int k = 0; k < RT_DIMS; k++)
+      lo[k] = hi[k] = r->p[perm[0]][k];
+    for (uint32_t j = 0; j < out->count[i]; j++)
+      for (int k = 0; k < RT_DIMS; k++) {
+        lo[k] = fminf(lo[k], r->p[perm[j]][k]);
+        hi[k] = fmaxf(hi[k], r->p[perm[j]][k]);
+      }
+    rt_widen_uv(&lo[3], &hi[3]);
+    rt_widen_uv(&lo[4], &hi[4]);
+  }
+  return RT_EOK;
+}
+
+/* Seconds since *t, which moves to now. */
+static double lap(double *t) {
+  double now = rt_now_s(), d = now - *t;
+  *t = now;
+  return d;
+}
+
+/* The steps in order, each timed as its phase. */
+static rt_code_t run_steps(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
+  double t = rt_now_s();
+  rt_code_t rc;
+  if ((rc = classify(r, err)) != RT_EOK)
+    return rc;
+  out->timings.classify = lap(&t);
+  root_bounds(r, out->root_bounds);
+  out->timings.bounds = lap(&t);
+  if ((rc = make_keys(r, out->root_bounds, err)) != RT_EOK)
+    return rc;
+  out->timings.keys = lap(&t);
+  /* 4. Sort by (key, index) (SPEC section 5). */
+  qsort(r->keyed, r->n_valid, sizeof(*r->keyed), compare_keyed);
+  out->perm = malloc(sizeof(uint32_t) * (r->n_valid ? r->n_valid : 1));
+  if (out->perm == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for perm");
+  for (uint32_t i = 0; i < r->n_valid; i++)
+    out->perm[i] = r->keyed[i].index;
+  out->timings.sort = lap(&t);
+  if ((rc = build_nodes(r, err)) != RT_EOK ||
+      (rc = take_nodes(r, out, err)) != RT_EOK)
+    return rc;
+  out->timings.tree = lap(&t);
+  if ((r->opt->want & RT_WANT_NODE_BOUNDS) &&
+      (rc = node_bounds(r, out, err)) != RT_EOK)
+    return rc;
+  out->timings.node_bounds = lap(&t);
+  return RT_EOK;
+}
+
 rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
                              rt_tree_t *out, rt_error_t *err) {
-  double t_start = rt_now_s(), t;
+  double t_start = rt_now_s();
   memset(out, 0, sizeof(*out));
   rt_code_t rc = rt_options_check(opt, err);
   if (rc != RT_EOK)
@@ -78,198 +305,27 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
     return rt_set_error(err, RT_ETOO_LARGE,
                         "a batch holds at most %u rays, got %zu",
                         RT_ENGINE_MAX_RAYS, batch->n);
-  const uint32_t n = (uint32_t)batch->n, depth = opt->max_depth;
-  const uint32_t cells = 1u << depth;
-  float(*p)[RT_DIMS] = malloc(sizeof(*p) * (n ? n : 1));
-  uint8_t *face = malloc(n ? n : 1);
-  keyed_ray_t *keyed = malloc(sizeof(*keyed) * (n ? n : 1));
-  float *bnd = malloc(sizeof(float) * RT_ROOTS * RT_DIMS * cells);
-  uint32_t *invalid = malloc(sizeof(uint32_t) * (n ? n : 1));
-  node_list_t nodes = {0};
-  if (!p || !face || !keyed || !bnd || !invalid) {
-    rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for %u rays",
-                      n);
-    goto error;
+  ref_build_t r = {.batch = batch,
+                   .opt = opt,
+                   .n = (uint32_t)batch->n,
+                   .depth = opt->max_depth};
+  if ((rc = run_steps(&r, out, err)) != RT_EOK) {
+    ref_free(&r);
+    rt_tree_free(out);
+    return rc;
   }
-
-  /* 1. Classify (SPEC section 2). */
-  uint32_t n_invalid = 0, first_invalid = 0;
-  rt_ray_status_t why = RT_RAY_VALID;
-  uint32_t root_count[RT_ROOTS] = {0};
-  for (uint32_t i = 0; i < n; i++) {
-    unsigned f = 0;
-    rt_ray_status_t s =
-        rt_classify_ray(batch->origins + 3 * (size_t)i,
-                        batch->directions + 3 * (size_t)i, p[i], &f);
-    if (s != RT_RAY_VALID) {
-      if (n_invalid == 0) {
-        first_invalid = i;
-        why = s;
-      }
-      invalid[n_invalid++] = i;
-      face[i] = 0xff;
-      continue;
-    }
-    face[i] = (uint8_t)f;
-    root_count[f]++;
-  }
-  if (n_invalid > 0 && opt->invalid == RT_INVALID_REJECT) {
-    rc = rt_invalid_error(err, n_invalid, first_invalid, why);
-    goto error;
-  }
-  t = rt_now_s();
-  out->timings.classify = t - t_start;
-
-  /* 2. Root bounds (SPEC section 3). */
-  /* memset above zeroed the bounds of empty roots. */
-  {
-    int seen[RT_ROOTS] = {0};
-    for (uint32_t i = 0; i < n; i++) {
-      if (face[i] == 0xff)
-        continue;
-      float(*rb)[RT_DIMS] = out->root_bounds[face[i]];
-      for (int k = 0; k < RT_DIMS; k++) {
-        if (!seen[face[i]] || p[i][k] < rb[0][k])
-          rb[0][k] = p[i][k];
-        if (!seen[face[i]] || p[i][k] > rb[1][k])
-          rb[1][k] = p[i][k];
-      }
-      seen[face[i]] = 1;
-    }
-    for (int f = 0; f < RT_ROOTS; f++)
-      if (seen[f] && opt->uv_bounds == RT_UV_FULL)
-        for (int k = 3; k < RT_DIMS; k++) {
-          out->root_bounds[f][0][k] = -1.0f;
-          out->root_bounds[f][1][k] = 1.0f;
-        }
-  }
-  double t2 = rt_now_s();
-  out->timings.bounds = t2 - t;
-
-  /* 3. Exact cell indices and keys (SPEC section 4). */
-  for (int f = 0; f < RT_ROOTS; f++)
-    for (int k = 0; k < RT_DIMS; k++)
-      rt_fill_boundaries(out->root_bounds[f][0][k], out->root_bounds[f][1][k],
-                         depth, depth, bnd + ((size_t)f * RT_DIMS + k) * cells);
-  uint32_t n_valid = 0;
-  for (uint32_t i = 0; i < n; i++) {
-    if (face[i] == 0xff)
-      continue;
-    uint32_t q[RT_DIMS];
-    for (int k = 0; k < RT_DIMS; k++)
-      q[k] = rt_cell_index(
-          p[i][k], bnd + ((size_t)face[i] * RT_DIMS + k) * cells, depth);
-    keyed[n_valid].key = rt_make_key(face[i], q, depth);
-    keyed[n_valid].index = i;
-    n_valid++;
-  }
-  t = rt_now_s();
-  out->timings.keys = t - t2;
-
-  /* 4. Sort by (key, index) (SPEC section 5). */
-  qsort(keyed, n_valid, sizeof(*keyed), compare_keyed);
-  out->perm = malloc(sizeof(uint32_t) * (n_valid ? n_valid : 1));
-  if (out->perm == NULL) {
-    rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for perm");
-    goto error;
-  }
-  for (uint32_t i = 0; i < n_valid; i++)
-    out->perm[i] = keyed[i].index;
-  t2 = rt_now_s();
-  out->timings.sort = t2 - t;
-
-  /* 5. The breadth-first tree (SPEC section 6): the node array is its own
-   * queue, so children are numbered level by level in cell order. */
-  uint32_t offset = 0;
-  for (uint32_t f = 0; f < RT_ROOTS; f++) {
-    if (node_push(&nodes, offset, root_count[f], 0, f) < 0)
-      goto oom;
-    offset += root_count[f];
-  }
-  for (uint32_t i = 0; i < nodes.n; i++) {
-    uint32_t lvl = nodes.level[i];
-    if (nodes.count[i] <= opt->leaf_size || lvl >= depth)
-      continue;
-    unsigned shift = 5 * (depth - lvl - 1);
-    uint32_t end = nodes.first[i] + nodes.count[i];
-    nodes.child_first[i] = nodes.n;
-    for (uint32_t r = nodes.first[i]; r < end;) {
-      uint64_t cell = keyed[r].key >> shift;
-      uint32_t s = r;
-      while (r < end && keyed[r].key >> shift == cell)
-        r++;
-      if (node_push(&nodes, s, r - s, (uint8_t)(lvl + 1), cell) < 0)
-        goto oom;
-      nodes.child_count[i]++;
-    }
-  }
-  out->n_nodes = nodes.n;
-  out->first = nodes.first;
-  out->count = nodes.count;
-  out->child_first = nodes.child_first;
-  out->child_count = nodes.child_count;
-  out->level = nodes.level;
-  out->cell = nodes.cell;
-  memset(&nodes, 0, sizeof(nodes));
-  out->depth = out->level[out->n_nodes - 1];
-
-  /* Leaves: every node without children that holds rays, by first. */
-  out->leaves = malloc(sizeof(uint32_t) * out->n_nodes);
-  if (out->leaves == NULL)
-    goto oom;
-  for (uint32_t i = 0; i < out->n_nodes; i++)
-    if (out->child_count[i] == 0 && out->count[i] > 0)
-      out->leaves[out->n_leaves++] = i;
-  qsort_r(out->leaves, out->n_leaves, sizeof(uint32_t), compare_first,
-          out->first);
-  t = rt_now_s();
-  out->timings.tree = t - t2;
-
-  /* 6. Node bounds (SPEC section 7), only when asked for. */
-  if (opt->want & RT_WANT_NODE_BOUNDS) {
-    out->node_bounds =
-        calloc((size_t)out->n_nodes * 2 * RT_DIMS, sizeof(float));
-    if (out->node_bounds == NULL)
-      goto oom;
-    for (uint32_t i = 0; i < out->n_nodes; i++) {
-      float *lo = out->node_bounds + (size_t)i * 2 * RT_DIMS,
-            *hi = lo + RT_DIMS;
-      if (out->count[i] == 0)
-        continue;
-      for (int k = 0; k < RT_DIMS; k++)
-        lo[k] = hi[k] = p[out->perm[out->first[i]]][k];
-      for (uint32_t r = out->first[i]; r < out->first[i] + out->count[i]; r++)
-        for (int k = 0; k < RT_DIMS; k++) {
-          lo[k] = fminf(lo[k], p[out->perm[r]][k]);
-          hi[k] = fmaxf(hi[k], p[out->perm[r]][k]);
-        }
-      rt_widen_uv(&lo[3], &hi[3]);
-      rt_widen_uv(&lo[4], &hi[4]);
-    }
-  }
-  t2 = rt_now_s();
-  out->timings.node_bounds = t2 - t;
-
   /* 7. Only what was asked for goes out. */
-  out->n_rays = n;
-  out->n_valid = n_valid;
+  double t = rt_now_s();
+  out->n_rays = r.n;
+  out->n_valid = r.n_valid;
   if (opt->invalid == RT_INVALID_SEPARATE) {
-    out->n_invalid = n_invalid;
-    out->invalid = invalid;
-    invalid = NULL;
+    out->n_invalid = r.n_invalid;
+    out->invalid = r.invalid;
+    r.invalid = NULL;
   }
   rt_tree_keep_wanted(out, opt->want);
-  free(p), free(face), free(keyed), free(bnd), free(invalid);
-  out->timings.output = rt_now_s() - t2;
+  ref_free(&r);
+  out->timings.output = rt_now_s() - t;
   out->timings.total = rt_now_s() - t_start;
   return RT_EOK;
-
-oom:
-  rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for the tree");
-error:
-  free(p), free(face), free(keyed), free(bnd), free(invalid);
-  free(nodes.first), free(nodes.count), free(nodes.child_first);
-  free(nodes.child_count), free(nodes.level), free(nodes.cell);
-  rt_tree_free(out);
-  return rc;
 }

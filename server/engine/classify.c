@@ -1,0 +1,106 @@
+/* Stages 1-3 of the device path (docs/ALGORITHM.md, "The device path"):
+ * classify the rays, reduce the root bounds and counts, and make the exact
+ * keys (kernels/classify.cl, bounds.cl, keys.cl). */
+#include "contract.h"
+#include "pipeline.h"
+
+/* Every buffer classify writes, sized for this batch. Point records only
+ * when node bounds will read them. */
+static rt_code_t reserve_classify(rt_engine_t *e, const rt_build_t *b,
+                                  int want_records, rt_error_t *err) {
+  rt_device_t *d = &e->dev;
+  size_t stride = b->stride, items = b->items;
+  rt_code_t rc;
+  if ((rc = rt_device_reserve(d, RT_BUF_pts, sizeof(float) * RT_DIMS * stride,
+                              err)) ||
+      (rc = rt_device_reserve(d, RT_BUF_face, b->n, err)) ||
+      (rc =
+           rt_device_reserve(d, RT_BUF_partial,
+                             sizeof(float) * RT_PARTIAL_FLOATS * items, err)) ||
+      (rc = rt_device_reserve(d, RT_BUF_counters,
+                              sizeof(uint32_t) * RT_COUNTERS * items, err)) ||
+      (rc = rt_device_reserve(d, RT_BUF_bounds,
+                              sizeof(float) * RT_BOUNDS_FLOATS, err)) ||
+      (rc = rt_device_reserve(d, RT_BUF_totals, sizeof(uint32_t) * RT_COUNTERS,
+                              err)) ||
+      (rc = rt_device_reserve(d, RT_BUF_records,
+                              want_records ? 8 * sizeof(float) * stride : 32,
+                              err)))
+    return rc;
+  return rt_reserve_pairs(e, b->n, err);
+}
+
+/* Rays in; 5D points, faces and per-item partials out. */
+rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  rt_code_t rc;
+  int want_records = (b->opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  if ((rc = rt_stage_input(e, RT_BUF_origins, b->batch->origins, b->n, err)) ||
+      (rc = rt_stage_input(e, RT_BUF_directions, b->batch->directions, b->n,
+                           err)) ||
+      (rc = reserve_classify(e, b, want_records, err)))
+    return rc;
+  rt_args_t a = rt_args(e, RT_K_rt_classify);
+  rt_arg_buf(&a, RT_BUF_origins);
+  rt_arg_buf(&a, RT_BUF_directions);
+  rt_arg_u32(&a, b->n);
+  rt_arg_u32(&a, b->chunk);
+  rt_arg_buf(&a, RT_BUF_pts);
+  rt_arg_u32(&a, b->stride);
+  rt_arg_buf(&a, RT_BUF_face);
+  rt_arg_buf(&a, RT_BUF_partial);
+  rt_arg_buf(&a, RT_BUF_counters);
+  rt_arg_buf(&a, RT_BUF_records);
+  rt_arg_u32(&a, want_records);
+  if ((rc = rt_args_done(&a, err)) ||
+      (rc = rt_launch(e, RT_K_rt_classify, b->items, err)))
+    return rc;
+  return rt_finish(e, err);
+}
+
+_Static_assert(sizeof(((rt_tree_t *)0)->root_bounds) ==
+                   sizeof(float) * RT_BOUNDS_FLOATS,
+               "root bounds are laid out as layout.h says");
+
+rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
+                               float bounds[RT_ROOTS][2][RT_DIMS],
+                               rt_error_t *err) {
+  rt_code_t rc;
+  rt_args_t a = rt_args(e, RT_K_rt_reduce_bounds);
+  rt_arg_buf(&a, RT_BUF_partial);
+  rt_arg_buf(&a, RT_BUF_counters);
+  rt_arg_u32(&a, b->items);
+  rt_arg_u32(&a, b->opt->uv_bounds == RT_UV_FULL);
+  rt_arg_buf(&a, RT_BUF_bounds);
+  rt_arg_buf(&a, RT_BUF_totals);
+  if ((rc = rt_args_done(&a, err)) ||
+      (rc = rt_launch(e, RT_K_rt_reduce_bounds, 1, err)) ||
+      (rc = rt_download(e, RT_BUF_bounds, 0, bounds,
+                        sizeof(float) * RT_BOUNDS_FLOATS, err)) ||
+      (rc =
+           rt_download(e, RT_BUF_totals, 0, b->totals, sizeof(b->totals), err)))
+    return rc;
+  const uint32_t *t = b->totals;
+  if (t[RT_CNT_INVALID] > 0 && b->opt->invalid == RT_INVALID_REJECT)
+    return rt_invalid_error(err, t[RT_CNT_INVALID], t[RT_CNT_FIRST_INVALID],
+                            (rt_ray_status_t)t[RT_CNT_WHY]);
+  return RT_EOK;
+}
+
+/* Exact keys, from the root bounds still on the device; vals = 0 .. n-1. */
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  rt_code_t rc;
+  rt_args_t a = rt_args(e, RT_K_rt_keys);
+  rt_arg_buf(&a, RT_BUF_pts);
+  rt_arg_u32(&a, b->stride);
+  rt_arg_buf(&a, RT_BUF_face);
+  rt_arg_u32(&a, b->n);
+  rt_arg_u32(&a, b->chunk);
+  rt_arg_buf(&a, RT_BUF_bounds);
+  rt_arg_u32(&a, b->depth);
+  rt_arg_buf(&a, RT_BUF_keys);
+  rt_arg_buf(&a, RT_BUF_vals);
+  if ((rc = rt_args_done(&a, err)) ||
+      (rc = rt_launch(e, RT_K_rt_keys, b->items, err)))
+    return rc;
+  return rt_finish(e, err);
+}

@@ -1,0 +1,34 @@
+/* The memory layouts the host and the kernels share: which slot of a
+ * counter block or a bounds block holds what. Both sides read this one
+ * file: the host includes it, and the kernel loader puts it in front of the
+ * kernel sources (scripts/embed_kernels.sh, server/engine/device.c), so the
+ * two can never disagree. Plain #defines only: it is C and OpenCL C at
+ * once. RT_ROOTS and RT_DIMS repeat include/raytree/tree.h token for token
+ * (a differing copy is a compile error on the host). */
+#ifndef RT_LAYOUT_H
+#define RT_LAYOUT_H
+
+#define RT_ROOTS 6 /* faces -X, +X, -Y, +Y, -Z, +Z */
+#define RT_DIMS 5  /* ox, oy, oz, u, v */
+
+/* A box: lo[RT_DIMS] then hi[RT_DIMS]. Node bounds are one box a node. */
+#define RT_BOX_FLOATS (2 * RT_DIMS)
+/* Root bounds: one box a face, [face][lo, hi][dim]. */
+#define RT_BOUNDS_FLOATS (RT_ROOTS * RT_BOX_FLOATS)
+/* Per work-item partials of classify: lo[face][dim], then hi[face][dim]. */
+#define RT_PARTIAL_FLOATS (2 * RT_ROOTS * RT_DIMS)
+
+/* A counter block, per work-item from classify and reduced to the totals:
+ * rays per face at 0 .. RT_ROOTS - 1, then these. */
+#define RT_CNT_INVALID RT_ROOTS             /* invalid rays */
+#define RT_CNT_FIRST_INVALID (RT_ROOTS + 1) /* lowest invalid index */
+#define RT_CNT_WHY (RT_ROOTS + 2)           /* its rt_ray_status_t */
+#define RT_COUNTERS (RT_ROOTS + 3)          /* uints in a block */
+
+/* Child slots of one parent in a tree level: one per 5-bit digit. */
+#define RT_CHILD_SLOTS 32
+/* Widest digit a device radix pass takes (its histogram lives in private
+ * memory). */
+#define RT_MAX_RADIX_BITS 10
+
+#endif

@@ -1,0 +1,122 @@
+/* The device pipeline that builds one tree (docs/ALGORITHM.md, "The device
+ * path"): classify, reduce root bounds, exact keys, a radix sort of only the
+ * key bits the tree needs, the tree level by level (refining by more key
+ * bits only the nodes that must split further), a final sort inside each
+ * leaf, and node bounds when asked for. Each stage is one call; this file
+ * only orders them, times them and assembles the output. */
+#include <stdlib.h>
+#include <string.h>
+
+#include "contract.h"
+#include "pipeline.h"
+#include "util.h"
+
+/* Seconds since *t, which moves to now. */
+static double lap(double *t) {
+  double now = rt_now_s(), d = now - *t;
+  *t = now;
+  return d;
+}
+
+/* Moves the nodes and the sorted rays into out: perm, the invalid rays
+ * (sorted last, in index order) and the node arrays. */
+static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
+                        rt_error_t *err) {
+  uint32_t n_invalid = b->totals[RT_CNT_INVALID], n_valid = b->n - n_invalid;
+  rt_code_t rc;
+  out->n_rays = b->n;
+  out->n_valid = n_valid;
+  out->perm = malloc(4 * (size_t)(n_valid ? n_valid : 1));
+  if (out->perm == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
+  if ((rc = rt_download(e, RT_BUF_vals, 0, out->perm, 4 * (size_t)n_valid,
+                        err)) != RT_EOK)
+    return rc;
+  if (b->opt->invalid == RT_INVALID_SEPARATE) {
+    out->n_invalid = n_invalid;
+    out->invalid = malloc(4 * (size_t)(n_invalid ? n_invalid : 1));
+    if (out->invalid == NULL)
+      return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                          "out of host memory for the invalid rays");
+    if ((rc = rt_download(e, RT_BUF_vals, 4 * (size_t)n_valid, out->invalid,
+                          4 * (size_t)n_invalid, err)) != RT_EOK)
+      return rc;
+  }
+  nodes_t *nodes = &b->nodes;
+  out->depth = nodes->level[nodes->n - 1];
+  out->n_nodes = nodes->n;
+  out->first = nodes->first;
+  out->count = nodes->count;
+  out->child_first = nodes->child_first;
+  out->child_count = nodes->child_count;
+  out->level = nodes->level;
+  out->cell = nodes->cell;
+  free(nodes->sorted_to);
+  memset(nodes, 0, sizeof(*nodes));
+  if (b->opt->want & RT_WANT_LEAVES)
+    return rt_collect_leaves(out, err);
+  return RT_EOK;
+}
+
+/* Node bounds, only when asked for. */
+static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
+                             rt_error_t *err) {
+  if (!(b->opt->want & RT_WANT_NODE_BOUNDS))
+    return RT_EOK;
+  out->node_bounds = malloc(sizeof(float) * RT_BOX_FLOATS * b->nodes.n);
+  if (out->node_bounds == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for node bounds");
+  return rt_stage_node_bounds(e, b, out->node_bounds, err);
+}
+
+rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
+                          const rt_options_t *opt, rt_tree_t *out,
+                          rt_error_t *err) {
+  double t_start = rt_now_s(), t = t_start;
+  rt_timings_t *tm = &out->timings;
+  memset(out, 0, sizeof(*out));
+  rt_code_t rc = rt_options_check(opt, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (batch->n > RT_ENGINE_MAX_RAYS)
+    return rt_set_error(err, RT_ETOO_LARGE,
+                        "a batch holds at most %u rays, got %zu",
+                        RT_ENGINE_MAX_RAYS, batch->n);
+  rt_build_t b = {.batch = batch,
+                  .opt = opt,
+                  .n = (uint32_t)batch->n,
+                  .depth = opt->max_depth};
+  b.stride = b.n ? b.n : 1;
+  b.items = rt_ray_items(e, b.n);
+  /* Chunks are whole groups of 8 rays (the kernels' vector width). */
+  b.chunk = ((b.n + b.items - 1) / b.items + 7) / 8 * 8;
+
+  RT_TRY(rt_stage_classify(e, &b, err));
+  tm->classify = lap(&t);
+  RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
+  tm->bounds = lap(&t);
+  RT_TRY(rt_stage_keys(e, &b, err));
+  tm->keys = lap(&t);
+  RT_TRY(rt_stage_first_sort(e, &b, err));
+  tm->sort = lap(&t);
+  /* The sorts inside the tree stage count as sorting. */
+  RT_TRY(rt_stage_tree(e, &b, err));
+  RT_TRY(rt_stage_sort_leaves(e, &b, err));
+  RT_TRY(rt_finish(e, err));
+  tm->tree = lap(&t) - b.refine_s;
+  tm->sort += b.refine_s;
+  RT_TRY(node_bounds(e, &b, out, err));
+  tm->node_bounds = lap(&t);
+  RT_TRY(output(e, &b, out, err));
+  rt_tree_keep_wanted(out, opt->want);
+  tm->output = lap(&t);
+  tm->total = t - t_start;
+  return RT_EOK;
+
+error:
+  clFinish(e->dev.queue);
+  rt_nodes_free(&b.nodes);
+  rt_tree_free(out);
+  return rc;
+}

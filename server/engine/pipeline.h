@@ -1,0 +1,192 @@
+/* The engine's private half: struct rt_engine, the state of one build, and
+ * the helpers every stage of the device pipeline shares. Only the files of
+ * server/engine/ include it; everything else sees engine.h.
+ *
+ * The stages, in the order rt_engine_build (pipeline.c) runs them
+ * (docs/ALGORITHM.md, "The device path"):
+ *   classify.c     classify, root bounds and counts, exact keys
+ *   sort.c         the segmented radix sort and the in-cache local sort
+ *   tree.c         the tree level by level, refining the sort where needed
+ *   leaves.c       the final sort inside each leaf
+ *   node_bounds.c  node bounds, when asked for
+ * launch.c holds what they share: kernel launches, transfers, the argument
+ * binder and the host scratch buffer.
+ *
+ * Errors: every function returns rt_code_t and fills an rt_error_t; a
+ * failed CL call becomes RT_EDEVICE_ERROR through rt_cl_fail. */
+#ifndef RT_PIPELINE_H
+#define RT_PIPELINE_H
+
+#include "device.h"
+#include "layout.h"
+
+/* Widest radix digit of one device sort pass; more bits mean fewer passes
+ * but a histogram that spills out of L1 on a CPU. */
+#define RT_SORT_PASS_BITS 8
+#if RT_SORT_PASS_BITS > RT_MAX_RADIX_BITS
+#error "a sort pass is wider than the kernels' histograms"
+#endif
+/* Segments up to this many pairs are sorted whole by one work-item while
+ * they sit in cache (rt_sort_local); longer ones by blocked radix passes
+ * over the device. The first, global sort goes deep enough to bring the
+ * segments of an even batch below RT_LOCAL_TARGET. */
+#define RT_LOCAL_MAX 65536
+#define RT_LOCAL_TARGET 32768
+/* The local sort radix-sorts this many levels past those the tree needs:
+ * the perm orders rays inside leaves by full key anyway, and a radix pass
+ * in cache is cheaper than insertion-sorting the runs it leaves (1M
+ * uniform rays: local sort 10 -> 5.5 ms). */
+#define RT_LOCAL_EXTRA_LEVELS 2
+
+struct rt_engine {
+  rt_device_t dev;
+  uint32_t *scratch;           /* host scratch, see rt_scratch */
+  size_t scratch_cap;          /* uint32s */
+  int profile;                 /* $RAYTREE_PROFILE: time every kernel apart */
+  double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
+                                  its first call (which compiles it) */
+  double first_s[RT_K_COUNT];  /* the first call's seconds */
+  uint32_t kernel_calls[RT_K_COUNT]; /* with profile: launches per kernel */
+};
+
+/* Growable node arrays, the host's half of the tree (tree.c). */
+typedef struct {
+  uint32_t n, cap;       /* nodes, and room for them */
+  uint32_t *first;       /* offset of the node's first pair */
+  uint32_t *count;       /* pairs in the node */
+  uint32_t *child_first; /* first child, 0 for a leaf */
+  uint8_t *child_count;  /* 0 .. 32 */
+  uint8_t *level;        /* 0 .. max_depth */
+  uint8_t *sorted_to;    /* the node's pairs are sorted by their key down
+                            to this level (docs/ALGORITHM.md, section 3) */
+  uint64_t *cell;        /* (face << 5 * level) | digits */
+} nodes_t;
+
+/* One build in flight: what the stages hand each other. */
+typedef struct {
+  const rt_batch_t *batch;      /* borrowed from the caller */
+  const rt_options_t *opt;      /* checked */
+  uint32_t n, depth;            /* rays; opt->max_depth */
+  cl_uint stride;               /* floats between point components */
+  uint32_t items;               /* work-items of classify and keys */
+  cl_uint chunk;                /* rays a work-item, a multiple of 8 */
+  uint32_t totals[RT_COUNTERS]; /* the reduced counter block */
+  unsigned first_levels;        /* levels the first sort covers */
+  nodes_t nodes;                /* the tree so far */
+  uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
+  double refine_s; /* sorting time inside the tree stage */
+} rt_build_t;
+
+/* Jumps to the function's `error:` label with rc set when expr fails. */
+#define RT_TRY(expr)                                                           \
+  do {                                                                         \
+    if ((rc = (expr)) != RT_EOK)                                               \
+      goto error;                                                              \
+  } while (0)
+
+/* The resident buffer `id` of engine e. */
+#define RT_BUF(e, id) ((e)->dev.buf[RT_BUF_##id])
+
+/* launch.c: the device calls of every stage. */
+
+/* Enqueues kernel k over `items` work-items (rounded up to the fixed
+ * work-group size; the kernels ignore the excess). */
+rt_code_t rt_launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
+                    rt_error_t *err);
+/* Grows buffer id to `bytes` and writes src there, blocking. */
+rt_code_t rt_upload(rt_engine_t *e, rt_buffer_id_t id, const void *src,
+                    size_t bytes, rt_error_t *err);
+/* Reads `bytes` of buffer id from `offset` into dst, blocking. */
+rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
+                      void *dst, size_t bytes, rt_error_t *err);
+/* Waits for everything enqueued. */
+rt_code_t rt_finish(rt_engine_t *e, rt_error_t *err);
+/* Puts n rays' worth of one input array (3 floats a ray) where the
+ * kernels read it; see launch.c for why the CPU reads it in place. */
+rt_code_t rt_stage_input(rt_engine_t *e, rt_buffer_id_t id, const float *src,
+                         uint32_t n, rt_error_t *err);
+/* Swaps the roles (and sizes) of two resident buffers. */
+void rt_swap_buffers(rt_engine_t *e, rt_buffer_id_t a, rt_buffer_id_t b);
+
+/* The host scratch buffer: room for n uint32s, or NULL with err filled.
+ * A later rt_scratch call may move it, so a caller takes one region, uses
+ * it and drops it before calling anything else that takes scratch (the
+ * sorts do): no pointer into scratch lives across such a call. */
+uint32_t *rt_scratch(rt_engine_t *e, size_t n, rt_error_t *err);
+
+/* How many work-items take a batch of n rays, one contiguous chunk each. */
+uint32_t rt_ray_items(const rt_engine_t *e, uint32_t n);
+/* Spreads n small independent tasks over the device; returns the
+ * work-items and sets *chunk to the tasks of each. */
+uint32_t rt_task_items(const rt_engine_t *e, uint32_t n, cl_uint *chunk);
+
+/* The kernel-argument binder. Arguments are bound in the kernel's order,
+ * each call numbering the next; the first failure is kept, and
+ * rt_args_done reports it (kernel and argument index) or a count that
+ * differs from the kernel's CL_KERNEL_NUM_ARGS. A buffer is bound as the
+ * cl_mem it is now, so bind after every rt_device_reserve or rt_upload
+ * that may grow it:
+ *   rt_args_t a = rt_args(e, RT_K_rt_keys);
+ *   rt_arg_buf(&a, RT_BUF_pts);
+ *   rt_arg_u32(&a, stride);
+ *   ...
+ *   rc = rt_args_done(&a, err); */
+typedef struct {
+  rt_engine_t *e;    /* whose kernel */
+  rt_kernel_id_t k;  /* the kernel being bound */
+  cl_uint next;      /* index of the next argument */
+  cl_int status;     /* first failure, CL_SUCCESS while none */
+  cl_uint failed_at; /* the argument that failed */
+} rt_args_t;
+
+rt_args_t rt_args(rt_engine_t *e, rt_kernel_id_t k);
+void rt_arg_buf(rt_args_t *a, rt_buffer_id_t id);
+void rt_arg_u32(rt_args_t *a, cl_uint v);
+rt_code_t rt_args_done(rt_args_t *a, rt_error_t *err);
+
+/* classify.c */
+rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+/* Reduces root bounds into `bounds` and the totals into b->totals;
+ * RT_EINVALID_RAY when the batch holds invalid rays and opt rejects them. */
+rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
+                               float bounds[RT_ROOTS][2][RT_DIMS],
+                               rt_error_t *err);
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+
+/* sort.c */
+/* The fewest levels below a node of `count` rays that could bring every
+ * part of it to leaf size, were its rays spread evenly (at most `most`). */
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most);
+/* Reserves the keys, vals and their ping-pong partners for n pairs. */
+rt_code_t rt_reserve_pairs(rt_engine_t *e, size_t n, rt_error_t *err);
+/* Sorts each segment [begin[s], begin[s] + count[s]) of the device's
+ * (keys, vals) stably by key bits [lo_bit, hi_bit); `whole`: the segments
+ * cover the array, so the ping-pong buffers may swap. Takes scratch. */
+rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
+                           const uint32_t *count, uint32_t n_segs,
+                           unsigned lo_bit, unsigned hi_bit, int whole,
+                           rt_error_t *err);
+/* Sorts segments of at most RT_LOCAL_MAX pairs into full (key, index)
+ * order, first by key bits [lo, hi) (kernels/sort.cl, rt_sort_local). */
+rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
+                        const uint32_t *count, uint32_t n_segs, unsigned lo,
+                        unsigned hi, rt_error_t *err);
+/* The first, global sort: by face and the levels every root needs. */
+rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+
+/* tree.c */
+rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
+                        uint8_t level, uint64_t cell, uint8_t sorted_to,
+                        rt_error_t *err);
+void rt_nodes_free(nodes_t *l);
+/* The roots and every level below them; sorting time into b->refine_s. */
+rt_code_t rt_stage_tree(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+
+/* leaves.c */
+rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+
+/* node_bounds.c: fills out (n_nodes boxes). */
+rt_code_t rt_stage_node_bounds(rt_engine_t *e, const rt_build_t *b, float *out,
+                               rt_error_t *err);
+
+#endif

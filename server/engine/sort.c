@@ -1,0 +1,225 @@
+/* The device sorts (kernels/sort.cl; docs/ALGORITHM.md, section 3): a
+ * stable, segmented LSD radix sort by blocks over the whole device, and a
+ * local sort that takes short segments whole, one work-item each, in
+ * cache. Pairs are (key, ray index) in the resident keys and vals. */
+#include "pipeline.h"
+
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most) {
+  unsigned l = 0;
+  uint64_t cap = leaf_size;
+  while (count > cap && l < most) {
+    l++;
+    cap = cap > UINT64_MAX / 32 ? UINT64_MAX : cap * 32;
+  }
+  return l;
+}
+
+rt_code_t rt_reserve_pairs(rt_engine_t *e, size_t n, rt_error_t *err) {
+  rt_code_t rc;
+  if ((rc = rt_device_reserve(&e->dev, RT_BUF_keys, 8 * n, err)) ||
+      (rc = rt_device_reserve(&e->dev, RT_BUF_keys_alt, 8 * n, err)) ||
+      (rc = rt_device_reserve(&e->dev, RT_BUF_vals, 4 * n, err)) ||
+      (rc = rt_device_reserve(&e->dev, RT_BUF_vals_alt, 4 * n, err)))
+    return rc;
+  return RT_EOK;
+}
+
+/* Cuts the segments into blocks, one work-item each, none straddling two
+ * segments, and uploads the block and segment descriptors. Sets
+ * *n_blocks. */
+static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
+                               const uint32_t *count, uint32_t n_segs,
+                               uint32_t *n_blocks, rt_error_t *err) {
+  uint64_t total = 0;
+  for (uint32_t s = 0; s < n_segs; s++)
+    total += count[s];
+  /* A block per work-item: big enough to amortize a histogram, small
+   * enough to keep every compute unit busy. */
+  uint64_t bs = e->dev.is_gpu ? 1024 : total / (8 * e->dev.compute_units) + 1;
+  if (bs < 4096)
+    bs = 4096;
+  uint32_t nb = 0;
+  for (uint32_t s = 0; s < n_segs; s++)
+    nb += (uint32_t)((count[s] + bs - 1) / bs);
+  uint32_t *sc = rt_scratch(e, 2 * (size_t)nb + 2 * (size_t)n_segs, err);
+  if (sc == NULL)
+    return RT_EOUT_OF_MEMORY;
+  uint32_t *bb = sc, *be = sc + nb, *sbf = be + nb, *sbc = sbf + n_segs;
+  uint32_t j = 0;
+  for (uint32_t s = 0; s < n_segs; s++) {
+    sbf[s] = j;
+    for (uint64_t off = 0; off < count[s]; off += bs, j++) {
+      bb[j] = begin[s] + (uint32_t)off;
+      be[j] = begin[s] + (uint32_t)(off + bs < count[s] ? off + bs : count[s]);
+    }
+    sbc[s] = j - sbf[s];
+  }
+  *n_blocks = nb;
+  rt_code_t rc;
+  if ((rc = rt_upload(e, RT_BUF_block_begin, bb, 4 * (size_t)nb, err)) ||
+      (rc = rt_upload(e, RT_BUF_block_end, be, 4 * (size_t)nb, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_block_first, sbf, 4 * (size_t)n_segs,
+                      err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_block_count, sbc, 4 * (size_t)n_segs, err)))
+    return rc;
+  return RT_EOK;
+}
+
+/* One radix pass by the `bits` key bits at `shift`: histogram, scan,
+ * scatter into the ping-pong partners, then either swap them in (whole)
+ * or copy the sorted blocks back. */
+static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
+                           cl_uint shift, cl_uint bits, int whole,
+                           rt_error_t *err) {
+  rt_code_t rc;
+  rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
+  rt_arg_buf(&h, RT_BUF_keys);
+  rt_arg_buf(&h, RT_BUF_block_begin);
+  rt_arg_buf(&h, RT_BUF_block_end);
+  rt_arg_u32(&h, n_blocks);
+  rt_arg_u32(&h, shift);
+  rt_arg_u32(&h, bits);
+  rt_arg_buf(&h, RT_BUF_hist);
+  rt_args_t s = rt_args(e, RT_K_rt_sort_scan);
+  rt_arg_buf(&s, RT_BUF_hist);
+  rt_arg_buf(&s, RT_BUF_seg_begin);
+  rt_arg_buf(&s, RT_BUF_seg_block_first);
+  rt_arg_buf(&s, RT_BUF_seg_block_count);
+  rt_arg_u32(&s, n_segs);
+  rt_arg_u32(&s, bits);
+  rt_args_t x = rt_args(e, RT_K_rt_sort_scatter);
+  rt_arg_buf(&x, RT_BUF_keys);
+  rt_arg_buf(&x, RT_BUF_vals);
+  rt_arg_buf(&x, RT_BUF_keys_alt);
+  rt_arg_buf(&x, RT_BUF_vals_alt);
+  rt_arg_buf(&x, RT_BUF_block_begin);
+  rt_arg_buf(&x, RT_BUF_block_end);
+  rt_arg_u32(&x, n_blocks);
+  rt_arg_u32(&x, shift);
+  rt_arg_u32(&x, bits);
+  rt_arg_buf(&x, RT_BUF_hist);
+  if ((rc = rt_args_done(&h, err)) || (rc = rt_args_done(&s, err)) ||
+      (rc = rt_args_done(&x, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err)))
+    return rc;
+  if (whole) {
+    rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
+    rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
+    return RT_EOK;
+  }
+  rt_args_t c = rt_args(e, RT_K_rt_sort_copy);
+  rt_arg_buf(&c, RT_BUF_keys_alt);
+  rt_arg_buf(&c, RT_BUF_vals_alt);
+  rt_arg_buf(&c, RT_BUF_keys);
+  rt_arg_buf(&c, RT_BUF_vals);
+  rt_arg_buf(&c, RT_BUF_block_begin);
+  rt_arg_buf(&c, RT_BUF_block_end);
+  rt_arg_u32(&c, n_blocks);
+  if ((rc = rt_args_done(&c, err)))
+    return rc;
+  return rt_launch(e, RT_K_rt_sort_copy, n_blocks, err);
+}
+
+rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
+                           const uint32_t *count, uint32_t n_segs,
+                           unsigned lo_bit, unsigned hi_bit, int whole,
+                           rt_error_t *err) {
+  if (hi_bit <= lo_bit || n_segs == 0)
+    return RT_EOK;
+  uint32_t n_blocks;
+  rt_code_t rc = upload_blocks(e, begin, count, n_segs, &n_blocks, err);
+  if (rc != RT_EOK)
+    return rc;
+  unsigned bits_total = hi_bit - lo_bit;
+  unsigned passes = (bits_total + RT_SORT_PASS_BITS - 1) / RT_SORT_PASS_BITS;
+  unsigned per_pass = (bits_total + passes - 1) / passes;
+  rc = rt_device_reserve(&e->dev, RT_BUF_hist,
+                         sizeof(uint32_t) * (size_t)n_blocks << per_pass, err);
+  for (unsigned shift = lo_bit; rc == RT_EOK && shift < hi_bit;
+       shift += per_pass) {
+    unsigned bits = hi_bit - shift < per_pass ? hi_bit - shift : per_pass;
+    rc = sort_pass(e, n_blocks, n_segs, shift, bits, whole, err);
+  }
+  return rc;
+}
+
+rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
+                        const uint32_t *count, uint32_t n_segs, unsigned lo,
+                        unsigned hi, rt_error_t *err) {
+  rt_code_t rc;
+  /* On a CPU each work-item reuses one scratch region as long as the
+   * longest segment, in the spare pair buffers; elsewhere segments use
+   * their own offsets. */
+  cl_uint chunk, stride = 0;
+  for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
+    if (count[i] > stride)
+      stride = count[i];
+  uint32_t items = rt_task_items(e, n_segs, &chunk);
+  size_t pairs = (size_t)items * stride;
+  if (stride &&
+      ((rc = rt_device_reserve(&e->dev, RT_BUF_keys_alt, 8 * pairs, err)) ||
+       (rc = rt_device_reserve(&e->dev, RT_BUF_vals_alt, 4 * pairs, err))))
+    return rc;
+  if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
+    return rc;
+  rt_args_t a = rt_args(e, RT_K_rt_sort_local);
+  rt_arg_buf(&a, RT_BUF_keys);
+  rt_arg_buf(&a, RT_BUF_vals);
+  rt_arg_buf(&a, RT_BUF_keys_alt);
+  rt_arg_buf(&a, RT_BUF_vals_alt);
+  rt_arg_buf(&a, RT_BUF_seg_begin);
+  rt_arg_buf(&a, RT_BUF_seg_count);
+  rt_arg_u32(&a, n_segs);
+  rt_arg_u32(&a, chunk);
+  rt_arg_u32(&a, lo);
+  rt_arg_u32(&a, hi);
+  rt_arg_u32(&a, stride);
+  if ((rc = rt_args_done(&a, err)))
+    return rc;
+  return rt_launch(e, RT_K_rt_sort_local, items, err);
+}
+
+/* By face and the levels every root needs at least, but only as deep as
+ * it takes to cut an even batch into segments that the local sort takes
+ * in cache. */
+rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  const rt_options_t *opt = b->opt;
+  unsigned l0 = 0;
+  for (int f = 0; f < RT_ROOTS; f++) {
+    unsigned l = rt_levels_needed(b->totals[f], opt->leaf_size, b->depth);
+    unsigned local = rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth);
+    if (l > local)
+      l = local;
+    if (l > l0)
+      l0 = l;
+  }
+  b->first_levels = l0;
+  uint32_t all_begin = 0;
+  /* Bits 5 * depth .. + 3 hold the face (7 for invalid rays). */
+  rt_code_t rc = rt_sort_segments(e, &all_begin, &b->n, 1, 5 * (b->depth - l0),
+                                  5 * b->depth + 3, 1, err);
+  return rc != RT_EOK ? rc : rt_finish(e, err);
+}
+
+rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,
+                               size_t n, unsigned lo_bit, unsigned hi_bit,
+                               rt_error_t *err) {
+  rt_code_t rc;
+  if (n > RT_ENGINE_MAX_RAYS || hi_bit > 64 || lo_bit > hi_bit)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "sort_pairs needs n < 2^31 and 0 <= lo_bit <= hi_bit "
+                        "<= 64");
+  uint32_t begin = 0, count = (uint32_t)n;
+  if ((rc = rt_reserve_pairs(e, n, err)) ||
+      (rc = rt_upload(e, RT_BUF_keys, keys, 8 * n, err)) ||
+      (rc = rt_upload(e, RT_BUF_vals, vals, 4 * n, err)) ||
+      (rc = rt_sort_segments(e, &begin, &count, 1, lo_bit, hi_bit, 1, err)) ||
+      (rc = rt_download(e, RT_BUF_keys, 0, keys, 8 * n, err)) ||
+      (rc = rt_download(e, RT_BUF_vals, 0, vals, 4 * n, err)))
+    return rc;
+  return RT_EOK;
+}

@@ -1,0 +1,197 @@
+/* Stage 5 of the device path: the tree below the roots, level by level
+ * (SPEC section 6; docs/ALGORITHM.md, section 3). Before a level is split,
+ * the parents whose pairs are not yet sorted deep enough are sorted further
+ * (refine_level); then each parent's children are found on the device as
+ * the runs of equal key prefix (kernels/tree.cl) and numbered here,
+ * breadth-first (split_level). */
+#include <stdlib.h>
+#include <string.h>
+
+#include "pipeline.h"
+#include "util.h"
+
+rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
+                        uint8_t level, uint64_t cell, uint8_t sorted_to,
+                        rt_error_t *err) {
+  if (l->n == l->cap) {
+    uint32_t cap = l->cap ? 2 * l->cap : 1024;
+    void *p;
+#define GROW(field)                                                            \
+  if ((p = realloc(l->field, sizeof(*l->field) * cap)) == NULL)                \
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,                                \
+                        "out of host memory for "                              \
+                        "the tree's nodes");                                   \
+  l->field = p;
+    GROW(first)
+    GROW(count)
+    GROW(child_first)
+    GROW(child_count)
+    GROW(level)
+    GROW(sorted_to)
+    GROW(cell)
+#undef GROW
+    l->cap = cap;
+  }
+  uint32_t i = l->n++;
+  l->first[i] = first;
+  l->count[i] = count;
+  l->child_first[i] = 0;
+  l->child_count[i] = 0;
+  l->level[i] = level;
+  l->cell[i] = cell;
+  l->sorted_to[i] = sorted_to;
+  return RT_EOK;
+}
+
+void rt_nodes_free(nodes_t *l) {
+  free(l->first), free(l->count), free(l->child_first);
+  free(l->child_count), free(l->level), free(l->sorted_to), free(l->cell);
+  memset(l, 0, sizeof(*l));
+}
+
+/* Sorts the split nodes [ls, le) of level m whose pairs are sorted only to
+ * level m: short ones whole in cache, long ones by the levels they need at
+ * least, over the whole device. */
+static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
+                              uint32_t le, unsigned m, rt_error_t *err) {
+  nodes_t *nodes = &b->nodes;
+  const uint32_t leaf_size = b->opt->leaf_size, depth = b->depth;
+  uint32_t n_need = 0, need_max = 0;
+  for (uint32_t i = ls; i < le; i++)
+    if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
+      n_need++;
+      if (nodes->count[i] > need_max)
+        need_max = nodes->count[i];
+    }
+  if (n_need == 0)
+    return RT_EOK;
+  unsigned k = rt_levels_needed(need_max, leaf_size, depth - m);
+  uint32_t *nb = malloc(16 * (size_t)n_need), *nc = nb + n_need;
+  uint32_t *lb = nc + n_need, *lc = lb + n_need, j = 0, jl = 0;
+  if (nb == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  for (uint32_t i = ls; i < le; i++)
+    if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
+      if (nodes->count[i] <= RT_LOCAL_MAX) {
+        lb[jl] = nodes->first[i];
+        lc[jl++] = nodes->count[i];
+        nodes->sorted_to[i] = (uint8_t)depth;
+      } else {
+        nb[j] = nodes->first[i];
+        nc[j++] = nodes->count[i];
+        nodes->sorted_to[i] = (uint8_t)(m + k);
+      }
+    }
+  double t0 = rt_now_s();
+  rt_code_t rc = rt_sort_segments(e, nb, nc, j, 5 * (depth - m - k),
+                                  5 * (depth - m), 0, err);
+  if (rc == RT_EOK && jl > 0) {
+    unsigned extra = RT_LOCAL_EXTRA_LEVELS;
+    if (m + k + extra > depth)
+      extra = depth - m - k;
+    rc = rt_sort_local(e, lb, lc, jl, 5 * (depth - m - k - extra),
+                       5 * (depth - m), err);
+  }
+  free(nb);
+  if (rc == RT_EOK)
+    rc = rt_finish(e, err);
+  b->refine_s += rt_now_s() - t0;
+  return rc;
+}
+
+/* Finds the children of the n_par split nodes among [ls, le) of level m
+ * on the device, and appends them breadth-first: parents in order, digits
+ * in order. */
+static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
+                             uint32_t le, unsigned m, uint32_t n_par,
+                             rt_error_t *err) {
+  nodes_t *nodes = &b->nodes;
+  const uint32_t leaf_size = b->opt->leaf_size;
+  const size_t slots = RT_CHILD_SLOTS * (size_t)n_par;
+  /* One region for this level: parents out, then child slots back. */
+  uint32_t *sc = rt_scratch(e, 2 * slots, err), j = 0;
+  if (sc == NULL)
+    return RT_EOUT_OF_MEMORY;
+  uint32_t *pf = sc, *pc = sc + n_par;
+  for (uint32_t i = ls; i < le; i++)
+    if (nodes->count[i] > leaf_size) {
+      pf[j] = nodes->first[i];
+      pc[j++] = nodes->count[i];
+    }
+  cl_uint chunk;
+  uint32_t items = rt_task_items(e, n_par, &chunk);
+  rt_code_t rc;
+  if ((rc = rt_upload(e, RT_BUF_seg_begin, pf, 4 * (size_t)n_par, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_count, pc, 4 * (size_t)n_par, err)) ||
+      (rc = rt_device_reserve(&e->dev, RT_BUF_slot_first, 4 * slots, err)) ||
+      (rc = rt_device_reserve(&e->dev, RT_BUF_slot_count, 4 * slots, err)))
+    return rc;
+  rt_args_t a = rt_args(e, RT_K_rt_tree_children);
+  rt_arg_buf(&a, RT_BUF_keys);
+  rt_arg_buf(&a, RT_BUF_seg_begin);
+  rt_arg_buf(&a, RT_BUF_seg_count);
+  rt_arg_u32(&a, n_par);
+  rt_arg_u32(&a, chunk);
+  rt_arg_u32(&a, 5 * (b->depth - m - 1));
+  rt_arg_buf(&a, RT_BUF_slot_first);
+  rt_arg_buf(&a, RT_BUF_slot_count);
+  uint32_t *sf = sc, *scnt = sc + slots;
+  if ((rc = rt_args_done(&a, err)) ||
+      (rc = rt_launch(e, RT_K_rt_tree_children, items, err)) ||
+      (rc = rt_download(e, RT_BUF_slot_first, 0, sf, 4 * slots, err)) ||
+      (rc = rt_download(e, RT_BUF_slot_count, 0, scnt, 4 * slots, err)))
+    return rc;
+  j = 0;
+  for (uint32_t i = ls; i < le; i++) {
+    if (nodes->count[i] <= leaf_size)
+      continue;
+    nodes->child_first[i] = nodes->n;
+    const uint32_t *f = sf + RT_CHILD_SLOTS * (size_t)j,
+                   *c = scnt + RT_CHILD_SLOTS * (size_t)j;
+    for (uint32_t d = 0; d < RT_CHILD_SLOTS; d++) {
+      if (c[d] == 0)
+        continue;
+      if ((rc = rt_nodes_push(nodes, f[d], c[d], (uint8_t)(m + 1),
+                              (nodes->cell[i] << 5) | d, nodes->sorted_to[i],
+                              err)) != RT_EOK)
+        return rc;
+      nodes->child_count[i]++;
+    }
+    j++;
+  }
+  return RT_EOK;
+}
+
+/* The roots, one a face over the sorted pairs, then every level below:
+ * the node array is its own queue. Leaves every split node's pairs sorted
+ * by the key prefix of its children. */
+rt_code_t rt_stage_tree(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  nodes_t *nodes = &b->nodes;
+  rt_code_t rc;
+  uint32_t offset = 0;
+  for (uint32_t f = 0; f < RT_ROOTS; f++) {
+    if ((rc = rt_nodes_push(nodes, offset, b->totals[f], 0, f,
+                            (uint8_t)b->first_levels, err)) != RT_EOK)
+      return rc;
+    offset += b->totals[f];
+  }
+  uint32_t ls = 0, le = nodes->n;
+  b->level_start[0] = 0;
+  unsigned m;
+  for (m = 0; m < b->depth; m++) {
+    uint32_t n_par = 0;
+    for (uint32_t i = ls; i < le; i++)
+      n_par += nodes->count[i] > b->opt->leaf_size;
+    if (n_par == 0)
+      break;
+    if ((rc = refine_level(e, b, ls, le, m, err)) != RT_EOK ||
+        (rc = split_level(e, b, ls, le, m, n_par, err)) != RT_EOK)
+      return rc;
+    ls = le;
+    le = nodes->n;
+    b->level_start[m + 1] = ls;
+  }
+  for (unsigned l = m + 1; l <= b->depth + 1; l++)
+    b->level_start[l] = nodes->n;
+  return RT_EOK;
+}
