@@ -10,6 +10,34 @@
 /* Zeros to pad each array of a data section to RT_FRAME_ALIGN. */
 static const uint8_t zero_pad[RT_FRAME_ALIGN];
 
+/* Copies a decoded Options into opt; -1 with err when an enum is not one
+ * of its values (the message is still alive: its values go in the text). */
+static rt_code_t options_from(const Raytree__Options *o, rt_options_t *opt,
+                              rt_error_t *err) {
+  if ((unsigned)o->uv_bounds > RAYTREE__UV_BOUNDS__UV_FULL)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "uv_bounds must be UV_TIGHT (0) or UV_FULL (1), got %d",
+                        (int)o->uv_bounds);
+  if ((unsigned)o->invalid > RAYTREE__INVALID_POLICY__INVALID_SEPARATE)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "invalid must be INVALID_REJECT (0) or "
+                        "INVALID_SEPARATE (1), got %d",
+                        (int)o->invalid);
+  opt->leaf_size = o->leaf_size;
+  opt->max_depth = o->max_depth;
+  opt->uv_bounds =
+      o->uv_bounds == RAYTREE__UV_BOUNDS__UV_FULL ? RT_UV_FULL : RT_UV_TIGHT;
+  opt->invalid = o->invalid == RAYTREE__INVALID_POLICY__INVALID_SEPARATE
+                     ? RT_INVALID_SEPARATE
+                     : RT_INVALID_REJECT;
+  opt->want = (o->want_nodes ? RT_WANT_NODES : 0) |
+              (o->want_leaves ? RT_WANT_LEAVES : 0) |
+              (o->want_node_bounds ? RT_WANT_NODE_BOUNDS : 0);
+  return RT_EOK;
+}
+
+/* The checks run in the order of docs/PROTOCOL.md section 4.1: the ray
+ * count, the data section's size, then the options. */
 rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                                 uint64_t data_len,
                                 const rt_proto_limits_t *limits,
@@ -24,33 +52,6 @@ rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                         meta_len);
   rt_code_t rc = RT_EOK;
   rt_options_default(opt);
-  const Raytree__Options *o = req->options;
-  if (o != NULL && (unsigned)o->uv_bounds > RAYTREE__UV_BOUNDS__UV_FULL) {
-    raytree__build_request__free_unpacked(req, NULL);
-    return rt_set_error(err, RT_EINVALID_ARGUMENT,
-                        "uv_bounds must be UV_TIGHT (0) or UV_FULL (1), got %d",
-                        (int)o->uv_bounds);
-  }
-  if (o != NULL &&
-      (unsigned)o->invalid > RAYTREE__INVALID_POLICY__INVALID_SEPARATE) {
-    raytree__build_request__free_unpacked(req, NULL);
-    return rt_set_error(err, RT_EINVALID_ARGUMENT,
-                        "invalid must be INVALID_REJECT (0) or "
-                        "INVALID_SEPARATE (1), got %d",
-                        (int)o->invalid);
-  }
-  if (o != NULL) {
-    opt->leaf_size = o->leaf_size;
-    opt->max_depth = o->max_depth;
-    opt->uv_bounds =
-        o->uv_bounds == RAYTREE__UV_BOUNDS__UV_FULL ? RT_UV_FULL : RT_UV_TIGHT;
-    opt->invalid = o->invalid == RAYTREE__INVALID_POLICY__INVALID_SEPARATE
-                       ? RT_INVALID_SEPARATE
-                       : RT_INVALID_REJECT;
-    opt->want = (o->want_nodes ? RT_WANT_NODES : 0) |
-                (o->want_leaves ? RT_WANT_LEAVES : 0) |
-                (o->want_node_bounds ? RT_WANT_NODE_BOUNDS : 0);
-  }
   *n_rays = req->n_rays;
   if (req->n_rays > limits->max_rays)
     rc = rt_set_error(err, RT_ETOO_LARGE,
@@ -65,7 +66,9 @@ rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                       req->n_rays, req->n_rays,
                       (unsigned long long)(24 * (uint64_t)req->n_rays),
                       (unsigned long long)data_len);
-  else
+  else if (req->options != NULL)
+    rc = options_from(req->options, opt, err);
+  if (rc == RT_EOK)
     rc = rt_options_check(opt, err);
   raytree__build_request__free_unpacked(req, NULL);
   return rc;

@@ -30,10 +30,11 @@ typedef struct {
 } rt_proto_limits_t;
 
 /* Decodes and checks a BuildRequest meta whose frame has data_len bytes of
- * data: fills *opt and *n_rays. Returns RT_EOK, RT_EPROTOCOL (cannot
- * decode), RT_EINVALID_ARGUMENT (an option out of range, a data section of
- * the wrong size) or RT_ETOO_LARGE (more rays than max_rays), each with a
- * message that says what to change. */
+ * data: fills *opt and *n_rays. Checks in the order of docs/PROTOCOL.md
+ * section 4.1 and returns the first failure: RT_EPROTOCOL (cannot decode),
+ * RT_ETOO_LARGE (more rays than max_rays), RT_EINVALID_ARGUMENT (a data
+ * section of the wrong size, then an option out of range), each with a
+ * message that says what to change; or RT_EOK. */
 rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                                 uint64_t data_len,
                                 const rt_proto_limits_t *limits,

@@ -17,6 +17,7 @@
 
 #include "frame.h"
 #include "raytree.pb-c.h"
+#include "raytree/client.h"
 #include "util.h"
 
 static char daemon_path[4096] = "build/raytreed";
@@ -202,4 +203,53 @@ int rt_raw_closed(int fd, int timeout_ms) {
     }
   }
   return 0;
+}
+
+uint64_t rt_daemon_stat(const rt_daemon_t *d, const char *name) {
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d->socket, &err);
+  uint64_t v = UINT64_MAX;
+  if (c == NULL)
+    return v;
+  if (rt_client_stat(c, name, &v, &err) != RT_EOK)
+    v = UINT64_MAX;
+  rt_client_close(c);
+  return v;
+}
+
+uint64_t rt_daemon_wait_stat(const rt_daemon_t *d, const char *name,
+                             uint64_t min, double timeout_s) {
+  double t0 = rt_now_s();
+  uint64_t v;
+  while ((v = rt_daemon_stat(d, name)) < min || v == UINT64_MAX) {
+    if (rt_now_s() - t0 > timeout_s)
+      break;
+    usleep(5000);
+  }
+  return v;
+}
+
+int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
+                            double timeout_s) {
+  double t0 = rt_now_s();
+  uint64_t base = rt_daemon_stat(d, "requests"), polls = 1;
+  if (base == UINT64_MAX)
+    return -1;
+  /* base counted the frames read so far and that first poll itself. */
+  for (;;) {
+    uint64_t v = rt_daemon_stat(d, "requests");
+    polls++;
+    if (v != UINT64_MAX && v - polls >= n)
+      return 0;
+    if (rt_now_s() - t0 > timeout_s)
+      return -1;
+    usleep(5000);
+  }
+}
+
+uint64_t rt_daemon_open_conns(const rt_daemon_t *d) {
+  /* The asking connection is accepted before and closed after the read. */
+  uint64_t acc = rt_daemon_stat(d, "connections_accepted");
+  uint64_t closed = rt_daemon_stat(d, "connections_closed");
+  return acc - closed - 1;
 }

@@ -4,6 +4,7 @@
 #define RT_TEST_DAEMON_H
 
 #include <stddef.h>
+#include <stdint.h>
 #include <sys/types.h>
 
 typedef struct {
@@ -28,6 +29,23 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra);
 /* Sends signum and waits up to 60 s; returns the exit status, or -1 when
  * it did not exit (it is then killed). Removes the directory. */
 int rt_daemon_stop(rt_daemon_t *d, int signum);
+
+/* Counter `name` of d's Stats, over a fresh connection; UINT64_MAX when
+ * it cannot be read. */
+uint64_t rt_daemon_stat(const rt_daemon_t *d, const char *name);
+
+/* Polls counter `name` until it reaches at least `min`, for up to
+ * timeout_s; returns its last value. Tests wait on this, not on sleeps. */
+uint64_t rt_daemon_wait_stat(const rt_daemon_t *d, const char *name,
+                             uint64_t min, double timeout_s);
+
+/* Polls until d has read n frames whole besides the Stats requests of
+ * this poll (nobody else may ask meanwhile); 0, or -1 after timeout_s. */
+int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
+                            double timeout_s);
+
+/* Connections open on d, not counting the one that asks. */
+uint64_t rt_daemon_open_conns(const rt_daemon_t *d);
 
 /* A raw connection to d's socket, or -1. */
 int rt_daemon_raw_connect(const rt_daemon_t *d);

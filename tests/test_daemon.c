@@ -23,6 +23,7 @@
 #include "rays.h"
 #include "raytree.pb-c.h"
 #include "raytree/client.h"
+#include "util.h"
 
 /* One daemon with default limits for most tests. */
 static rt_daemon_t daemon_main;
@@ -302,9 +303,8 @@ static void test_bad_frames(void **state) {
     assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
   rt_client_close(c);
   rt_rays_free(&r);
-  for (int i = 0; i < 200 && stat_of("clients_gone") == before; i++)
-    usleep(20000);
-  assert_true(stat_of("clients_gone") > before);
+  assert_true(rt_daemon_wait_stat(&daemon_main, "clients_gone", before + 1,
+                                  10) > before);
   expect_alive();
 }
 
@@ -424,8 +424,11 @@ static void test_limits(void **state) {
   for (int k = 0; k < 2; k++)
     rt_client_close(more[k]);
 
-  /* --idle-timeout: a silent connection is closed. */
-  usleep(100000);
+  /* --idle-timeout: a silent connection is closed (once the two above have
+   * gone, so it is within --max-connections). */
+  double t0 = rt_now_s();
+  while (rt_daemon_open_conns(&d) > 1 && rt_now_s() - t0 < 10)
+    usleep(5000);
   fd = rt_daemon_raw_connect(&d);
   assert_true(rt_raw_closed(fd, 3000));
   close(fd);
@@ -450,9 +453,7 @@ static void test_limits(void **state) {
       if (rt_client_send_build(writer, &b, &big, NULL, &err) != RT_EOK)
         assert_int_equal(err.code, RT_EIO);
     uint64_t slow_before = stat_at(&d, "closed_slow");
-    for (int i = 0; i < 100 && (v = stat_at(&d, "closed_slow")) == slow_before;
-         i++)
-      usleep(50000);
+    v = rt_daemon_wait_stat(&d, "closed_slow", slow_before + 1, 10);
     assert_true(v > slow_before);
     rt_client_close(writer);
   }
@@ -518,7 +519,9 @@ static void test_buffered_budget(void **state) {
     assert_int_equal(rt_raw_write(held[k], meta, ml), 0);
     assert_int_equal(rt_raw_write(held[k], some, sizeof(some)), 0);
   }
-  usleep(100000);
+  /* Wait until the daemon has read both partial frames. */
+  uint64_t sent = 2 * (RT_FRAME_HEADER_SIZE + ml + sizeof(some));
+  assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
   int fd = rt_daemon_raw_connect(&d);
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml, 24 * 40000);
   unsigned type;
@@ -528,9 +531,12 @@ static void test_buffered_budget(void **state) {
   assert_true(rt_raw_closed(fd, 2000));
   close(fd);
   assert_int_equal(stat_at(&d, "limit_buffered"), 1);
+  uint64_t closed = stat_at(&d, "connections_closed");
   for (int k = 0; k < 2; k++)
     close(held[k]);
-  usleep(100000);
+  /* Their frames' bytes return to the budget when they close. */
+  assert_true(rt_daemon_wait_stat(&d, "connections_closed", closed + 2, 10) >=
+              closed + 2);
   rt_error_t err;
   rt_client_t *c = rt_client_connect(d.socket, &err);
   rt_options_t opt;
@@ -602,7 +608,8 @@ static void test_sigterm_answers_in_flight(void **state) {
       assert_int_equal(rt_client_send_build(c[k], &b, &opt, NULL, &err),
                        RT_EOK);
   }
-  usleep(50000); /* let the daemon read the frames whole */
+  /* The signal comes once the daemon has read all 8 frames whole. */
+  assert_int_equal(rt_daemon_wait_requests(&d, 8, 30), 0);
   kill(d.pid, SIGTERM);
   int answered = 0;
   for (int k = 0; k < 2; k++)

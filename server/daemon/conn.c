@@ -1,7 +1,8 @@
 /* Connections: reading frames straight into their final buffers, answering
- * in request order, backpressure and timeouts (docs/PROTOCOL.md). Handlers
- * never free a connection: they close it, and memory goes when the close
- * callback has run and no answer slot refers to it any more. */
+ * in request order, backpressure and timeouts (docs/PROTOCOL.md). What a
+ * frame means is dispatch.c's. Handlers never free a connection: they close
+ * it, and memory goes when the close callback has run and no answer slot
+ * refers to it any more. The one call upward is s->on_settled. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -43,15 +44,14 @@ static void conn_free_if_done(rt_conn_t *c) {
     conn_frame_release(c);
     free(c);
     s->live_conns--;
-    rt_server_maybe_finish(s);
+    s->on_settled(s);
   }
 }
 
 /* Releases an answer slot that is no longer in the connection's queue. */
 static void slot_free(rt_pending_t *p) {
   rt_conn_t *c = p->conn;
-  rt_encoded_free(&p->enc);
-  rt_tree_free(&p->job.tree);
+  rt_answer_free(&p->a);
   slot_frame_release(p);
   free(p);
   c->refs--;
@@ -77,9 +77,9 @@ static rt_pending_t *slot_new(rt_conn_t *c, uint32_t request_id) {
   if (p == NULL)
     return NULL;
   p->conn = c;
-  p->request_id = request_id;
+  p->a.request_id = request_id;
   p->received_ns = uv_hrtime();
-  p->job.owner = p;
+  p->a.job.owner = p;
   c->refs++;
   if (c->tail)
     c->tail->next = p;
@@ -90,51 +90,15 @@ static rt_pending_t *slot_new(rt_conn_t *c, uint32_t request_id) {
   return p;
 }
 
-/* Makes p an Error answer and counts it under its code. */
-static void slot_error(rt_pending_t *p, rt_code_t code, const char *msg) {
-  rt_server_t *s = p->conn->server;
-  count(s, RT_STAT_errors, 1);
-  switch (code) {
-  case RT_EINVALID_RAY:
-    count(s, RT_STAT_error_invalid_ray, 1);
-    break;
-  case RT_EINVALID_ARGUMENT:
-    count(s, RT_STAT_error_invalid_argument, 1);
-    break;
-  case RT_ETOO_LARGE:
-    count(s, RT_STAT_error_too_large, 1);
-    break;
-  case RT_EBUSY:
-    count(s, RT_STAT_error_busy, 1);
-    break;
-  case RT_EDEVICE_ERROR:
-  case RT_ENO_DEVICE:
-  case RT_EOUT_OF_MEMORY:
-    count(s, RT_STAT_error_device, 1);
-    break;
-  case RT_EPROTOCOL:
-    count(s, RT_STAT_error_protocol, 1);
-    break;
-  case RT_ESHUTTING_DOWN:
-    count(s, RT_STAT_error_shutting_down, 1);
-    break;
-  default:
-    break;
-  }
-  rt_encoded_free(&p->enc);
-  if (rt_proto_encode_error(code, msg, p->request_id, &p->enc) != RT_EOK)
-    p->enc.head = NULL;
-  p->ready = 1;
-}
-
-/* Answers with an error and closes after it: the framing is lost. */
-static void conn_refuse(rt_conn_t *c, rt_code_t code, const char *msg,
+/* Answers with err and closes after it: the framing is lost. */
+static void conn_refuse(rt_conn_t *c, const rt_error_t *err,
                         rt_stat_id_t why) {
   count(c->server, why, 1);
-  rt_log(RT_LOG_WARN, "closing a connection: %s: %s", rt_code_name(code), msg);
+  rt_log(RT_LOG_WARN, "closing a connection: %s: %s", rt_code_name(err->code),
+         err->msg);
   rt_pending_t *p = slot_new(c, c->fh.request_id);
   if (p != NULL)
-    slot_error(p, code, msg);
+    rt_answer_error(&c->server->dispatch, &p->a, err->code, err->msg);
   c->flags |= RT_CONN_FAREWELL;
   uv_read_stop(&c->h.stream);
   conn_flush(c);
@@ -143,7 +107,7 @@ static void conn_refuse(rt_conn_t *c, rt_code_t code, const char *msg,
 static int over_marks(const rt_conn_t *c) {
   const rt_config_t *cfg = &c->server->cfg;
   return c->n_pending >= cfg->max_inflight ||
-         c->h.stream.write_queue_size >= cfg->max_queued_out;
+         c->h.stream.write_queue_size >= cfg->max_queued_output;
 }
 
 static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
@@ -212,36 +176,42 @@ static void on_write(uv_write_t *req, int status) {
   conn_close_if_farewell_done(c);
 }
 
+/* Fills bufs (1 + n_parts) with the answer; returns its size in bytes.
+ * uv_buf_t holds a size_t on Unix: set it directly, since uv_buf_init
+ * would cut an array over 4 GiB to 32 bits. */
+static uint64_t answer_bufs(const rt_encoded_t *enc, uv_buf_t *bufs) {
+  bufs[0].base = (char *)enc->head;
+  bufs[0].len = enc->head_len;
+  uint64_t bytes = enc->head_len;
+  for (int i = 0; i < enc->n_parts; i++) {
+    bufs[i + 1].base = (char *)enc->part[i].base;
+    bufs[i + 1].len = enc->part[i].len;
+    bytes += enc->part[i].len;
+  }
+  return bytes;
+}
+
 /* Writes every ready answer at the head of the queue, in order. */
 static void conn_flush(rt_conn_t *c) {
   rt_server_t *s = c->server;
-  while (c->head && c->head->ready && !(c->flags & RT_CONN_CLOSING)) {
+  while (c->head && c->head->a.ready && !(c->flags & RT_CONN_CLOSING)) {
     rt_pending_t *p = c->head;
     c->head = p->next;
     if (c->head == NULL)
       c->tail = NULL;
     c->n_pending--;
-    if (p->enc.head == NULL) { /* could not even encode an error */
+    if (p->a.enc.head == NULL) { /* could not even encode an error */
       slot_free(p);
       conn_close(c);
       return;
     }
-    /* uv_buf_t holds a size_t on Unix: set it directly, since
-     * uv_buf_init would cut an array over 4 GiB to 32 bits. */
     uv_buf_t bufs[RT_MAX_PARTS + 1];
-    bufs[0].base = (char *)p->enc.head;
-    bufs[0].len = p->enc.head_len;
-    uint64_t bytes = p->enc.head_len;
-    for (int i = 0; i < p->enc.n_parts; i++) {
-      bufs[i + 1].base = (char *)p->enc.part[i].base;
-      bufs[i + 1].len = p->enc.part[i].len;
-      bytes += p->enc.part[i].len;
-    }
+    uint64_t bytes = answer_bufs(&p->a.enc, bufs);
     p->write.data = p;
     if (c->h.stream.write_queue_size == 0)
       c->write_progress_ns = uv_hrtime();
     int r = uv_write(&p->write, &c->h.stream, bufs,
-                     (unsigned)p->enc.n_parts + 1, on_write);
+                     (unsigned)p->a.enc.n_parts + 1, on_write);
     if (r < 0) {
       slot_free(p);
       conn_close(c);
@@ -256,103 +226,25 @@ static void conn_flush(rt_conn_t *c) {
 /* A whole frame is in c->frame: turn it into an answer slot. */
 static void frame_complete(rt_conn_t *c) {
   rt_server_t *s = c->server;
-  rt_frame_header_t *h = &c->fh;
-  count(s, RT_STAT_requests, 1);
-  rt_pending_t *p = slot_new(c, h->request_id);
+  rt_pending_t *p = slot_new(c, c->fh.request_id);
   c->hdr_got = 0;
   c->read_progress_ns = 0;
   if (p == NULL) {
+    s->stats.counter[RT_STAT_requests]++;
     conn_frame_release(c);
     conn_close(c);
     return;
   }
   /* The request's bytes pass to its answer slot. */
-  uint8_t *frame = p->frame = c->frame;
+  p->frame = c->frame;
   p->frame_bytes = c->frame_bytes;
   c->frame = NULL;
   c->frame_bytes = 0;
-  rt_error_t err = {0};
-  switch (h->type) {
-  case RT_MSG_BUILD_REQUEST: {
-    rt_proto_limits_t limits = {s->cfg.max_rays};
-    uint32_t n = 0;
-    rt_code_t rc = rt_proto_decode_build(frame, h->meta_len, h->data_len,
-                                         &limits, &p->job.opt, &n, &err);
-    if (rc == RT_ETOO_LARGE)
-      count(s, RT_STAT_limit_rays, 1);
-    if (rc == RT_EOK && s->stopping)
-      rc = rt_set_error(&err, RT_ESHUTTING_DOWN,
-                        "the daemon is shutting down: send the request to "
-                        "another daemon or retry when it is back");
-    if (rc != RT_EOK) {
-      slot_error(p, rc, err.msg);
-      break;
-    }
-    const float *rays = (const float *)(frame + c->data_off);
-    p->job.batch.origins = rays;
-    p->job.batch.directions = rays + 3 * (size_t)n;
-    p->job.batch.n = n;
-    if (rt_queue_push(&s->queue, &p->job) < 0) {
-      count(s, RT_STAT_limit_queue, 1);
-      char msg[160];
-      snprintf(msg, sizeof(msg),
-               "the device queue is full (%u builds waiting, --queue-depth): "
-               "retry later or send to another daemon",
-               s->cfg.queue_depth);
-      slot_error(p, RT_EBUSY, msg);
-    }
-    break;
-  }
-  case RT_MSG_PING:
-    if (rt_proto_encode_pong(frame, h->meta_len, h->request_id, &p->enc) !=
-        RT_EOK)
-      p->enc.head = NULL;
-    p->ready = 1;
-    break;
-  case RT_MSG_INFO_REQUEST: {
-    const rt_proto_named_t limits[] = {
-        {"max_rays", s->cfg.max_rays},
-        {"max_frame_bytes", s->cfg.max_frame_bytes},
-        {"max_connections", s->cfg.max_connections},
-        {"queue_depth", s->cfg.queue_depth},
-        {"idle_timeout_ms", (uint64_t)(s->cfg.idle_timeout_s * 1e3)},
-        {"slow_timeout_ms", (uint64_t)(s->cfg.slow_timeout_s * 1e3)},
-        {"max_inflight", s->cfg.max_inflight},
-        {"max_queued_output", s->cfg.max_queued_out},
-        {"max_buffered_bytes", s->cfg.max_buffered_bytes},
-        {"max_meta_bytes", RT_MAX_META_BYTES},
-        {"max_leaf_size", RT_MAX_LEAF_SIZE},
-        {"max_depth", RT_MAX_DEPTH},
-    };
-    rt_proto_info_t info = {rt_engine_device_name(s->engine),
-                            rt_engine_device_is_gpu(s->engine), limits,
-                            sizeof(limits) / sizeof(*limits)};
-    if (rt_proto_encode_info(&info, h->request_id, &p->enc) != RT_EOK)
-      p->enc.head = NULL;
-    p->ready = 1;
-    break;
-  }
-  case RT_MSG_STATS_REQUEST: {
-    rt_stats_view_t v;
-    rt_stats_view(&s->stats, &v);
-    v.msg.queue_depth = rt_queue_depth(&s->queue);
-    v.msg.connections = s->n_conns;
-    v.msg.uptime_s = (double)uv_hrtime() / 1e9 - s->stats.started;
-    if (rt_proto_encode_stats(&v.msg, h->request_id, &p->enc) != RT_EOK)
-      p->enc.head = NULL;
-    p->ready = 1;
-    break;
-  }
-  default: {
-    char msg[160];
-    snprintf(msg, sizeof(msg),
-             "frame type %u (%s) is not a request: send BUILD_REQUEST (1), "
-             "INFO_REQUEST (4), STATS_REQUEST (6) or PING (8)",
-             h->type, rt_msg_type_name(h->type));
-    slot_error(p, RT_EPROTOCOL, msg);
-  }
-  }
-  if (p->ready) /* nothing refers to the request bytes any more */
+  s->dispatch.stopping = s->stopping;
+  s->dispatch.connections = s->n_conns;
+  rt_dispatch_frame(&s->dispatch, &c->fh, p->frame, p->frame + c->data_off,
+                    &p->a);
+  if (p->a.ready) /* nothing refers to the request bytes any more */
     slot_frame_release(p);
   if (over_marks(c) && !(c->flags & RT_CONN_PAUSED)) {
     c->flags |= RT_CONN_PAUSED;
@@ -362,72 +254,82 @@ static void frame_complete(rt_conn_t *c) {
   conn_flush(c);
 }
 
-/* The header is whole: check it before allocating anything for the body. */
-static void header_complete(rt_conn_t *c) {
+/* Checks a whole header before anything is allocated for its body: 0, or
+ * -1 with err and the counter of the refusal. */
+static int header_check(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
   rt_server_t *s = c->server;
-  rt_error_t err = {0};
-  if (rt_frame_header_read(c->hdr, &c->fh, &err) != RT_EOK) {
+  *why = RT_STAT_closed_protocol;
+  if (rt_frame_header_read(c->hdr, &c->fh, err) != RT_EOK) {
     c->fh.request_id = 0; /* an unreadable header has no request id */
-    conn_refuse(c, RT_EPROTOCOL, err.msg, RT_STAT_closed_protocol);
-    return;
+    return -1;
   }
   uint64_t body = (uint64_t)c->fh.meta_len + c->fh.data_len;
-  if (c->fh.data_len > UINT64_MAX - c->fh.meta_len ||
-      body > s->cfg.max_frame_bytes) {
-    char msg[200];
-    snprintf(msg, sizeof(msg),
-             "a frame of %llu bytes is over this daemon's limit of %llu "
-             "(--max-frame-bytes): send fewer rays per request",
-             (unsigned long long)(body < c->fh.data_len ? UINT64_MAX : body),
-             (unsigned long long)s->cfg.max_frame_bytes);
-    conn_refuse(c, RT_ETOO_LARGE, msg, RT_STAT_limit_frame_bytes);
-    return;
+  int wraps = c->fh.data_len > UINT64_MAX - c->fh.meta_len;
+  *why = RT_STAT_limit_frame_bytes;
+  if (wraps || body > s->cfg.max_frame_bytes) {
+    rt_set_error(err, RT_ETOO_LARGE,
+                 "a frame of %llu bytes is over this daemon's limit of %llu "
+                 "(--max-frame-bytes): send fewer rays per request",
+                 (unsigned long long)(wraps ? UINT64_MAX : body),
+                 (unsigned long long)s->cfg.max_frame_bytes);
+    return -1;
   }
+  *why = RT_STAT_closed_protocol;
   if (c->fh.meta_len > RT_MAX_META_BYTES) {
-    char msg[160];
-    snprintf(msg, sizeof(msg),
-             "a meta message of %u bytes is over the limit of %u: bulk "
-             "arrays go in the data section",
-             c->fh.meta_len, RT_MAX_META_BYTES);
-    conn_refuse(c, RT_EPROTOCOL, msg, RT_STAT_closed_protocol);
-    return;
+    rt_set_error(err, RT_EPROTOCOL,
+                 "a meta message of %u bytes is over the limit of %u: bulk "
+                 "arrays go in the data section",
+                 c->fh.meta_len, RT_MAX_META_BYTES);
+    return -1;
   }
   /* The data starts 64-byte aligned, for the device to read in place. */
   c->data_off = (c->fh.meta_len + 63u) & ~(size_t)63u;
+  *why = RT_STAT_limit_frame_bytes;
   if (c->fh.data_len > SIZE_MAX - c->data_off - 64) {
-    conn_refuse(c, RT_ETOO_LARGE,
-                "a frame this large cannot be held in memory: send fewer "
-                "rays per request",
-                RT_STAT_limit_frame_bytes);
+    rt_set_error(err, RT_ETOO_LARGE,
+                 "a frame this large cannot be held in memory: send fewer "
+                 "rays per request");
+    return -1;
+  }
+  c->body_len = body;
+  return 0;
+}
+
+/* The header is whole: check it, then allocate the body within the
+ * --max-buffered-bytes budget. */
+static void header_complete(rt_conn_t *c) {
+  rt_server_t *s = c->server;
+  rt_error_t err = {0};
+  rt_stat_id_t why;
+  if (header_check(c, &err, &why) < 0) {
+    conn_refuse(c, &err, why);
     return;
   }
   size_t bytes = c->data_off + c->fh.data_len + 1;
   if (bytes > s->cfg.max_buffered_bytes - s->buffered) {
-    char msg[240];
-    snprintf(msg, sizeof(msg),
-             "the daemon already holds %llu bytes of requests (of %llu, "
-             "--max-buffered-bytes): retry later or send to another daemon",
-             (unsigned long long)s->buffered,
-             (unsigned long long)s->cfg.max_buffered_bytes);
-    conn_refuse(c, RT_EBUSY, msg, RT_STAT_limit_buffered);
+    rt_set_error(&err, RT_EBUSY,
+                 "the daemon already holds %llu bytes of requests (of %llu, "
+                 "--max-buffered-bytes): retry later or send to another "
+                 "daemon",
+                 (unsigned long long)s->buffered,
+                 (unsigned long long)s->cfg.max_buffered_bytes);
+    conn_refuse(c, &err, RT_STAT_limit_buffered);
     return;
   }
-  c->body_len = body;
   c->body_got = 0;
   void *mem = NULL;
-  if (posix_memalign(&mem, 64, bytes) != 0)
-    mem = NULL;
-  c->frame = mem;
-  if (mem != NULL) {
-    c->frame_bytes = bytes;
-    s->buffered += bytes;
-  }
-  if (c->frame == NULL) {
-    conn_refuse(c, RT_EOUT_OF_MEMORY, "out of memory for the frame",
-                RT_STAT_closed_protocol);
+  if (posix_memalign(&mem, 64, bytes) != 0) {
+    rt_set_error(&err, RT_EOUT_OF_MEMORY,
+                 "out of memory for a frame of %zu bytes: send fewer rays "
+                 "per request",
+                 bytes);
+    conn_refuse(c, &err, RT_STAT_closed_protocol);
     return;
   }
-  if (body == 0)
+  c->frame = mem;
+  c->frame_bytes = bytes;
+  s->buffered += bytes;
+  if (c->body_len == 0)
     frame_complete(c);
 }
 
@@ -507,7 +409,7 @@ static void on_close(uv_handle_t *h) {
   while (p) {
     rt_pending_t *next = p->next;
     p->next = NULL;
-    if (p->ready) {
+    if (p->a.ready) {
       c->n_pending--;
       slot_free(p);
     } else {
@@ -594,12 +496,12 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
   if (listener != (uv_stream_t *)&s->unix_listener)
     uv_tcp_nodelay(&c->h.tcp, 1);
   if (s->n_conns > s->cfg.max_connections) {
-    char msg[160];
-    snprintf(msg, sizeof(msg),
-             "too many connections (%u, --max-connections): close idle ones "
-             "or retry later",
-             s->cfg.max_connections);
-    conn_refuse(c, RT_EBUSY, msg, RT_STAT_limit_connections);
+    rt_error_t err;
+    rt_set_error(&err, RT_EBUSY,
+                 "too many connections (%u, --max-connections): close idle "
+                 "ones or retry later",
+                 s->cfg.max_connections);
+    conn_refuse(c, &err, RT_STAT_limit_connections);
     return;
   }
   uv_read_start(&c->h.stream, on_alloc, on_read);
@@ -617,32 +519,25 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
     slot_free(p);
     return;
   }
-  if (job->rc == RT_EOK) {
-    double server_s = (double)(uv_hrtime() - p->received_ns) / 1e9;
-    rt_error_t err;
-    if (rt_proto_encode_tree(&job->tree, p->request_id, server_s, &p->enc,
-                             &err) != RT_EOK)
-      slot_error(p, RT_EOUT_OF_MEMORY, err.msg);
-    else {
-      p->ready = 1;
-      count(s, RT_STAT_builds, 1);
-      count(s, RT_STAT_rays, job->tree.n_rays);
-    }
-  } else {
-    rt_log(job->rc == RT_EDEVICE_ERROR ? RT_LOG_ERROR : RT_LOG_DEBUG,
-           "build refused: %s: %s", rt_code_name(job->rc), job->err.msg);
-    slot_error(p, job->rc, job->err.msg);
-  }
+  rt_dispatch_job_done(&s->dispatch, &p->a,
+                       (double)(uv_hrtime() - p->received_ns) / 1e9);
   conn_flush(c);
   conn_resume_if_below(c);
-  rt_server_maybe_finish(s);
+  s->on_settled(s);
+}
+
+unsigned rt_conn_owed(const rt_server_t *s) {
+  unsigned owed = 0;
+  for (const rt_conn_t *c = s->conns; c; c = c->next)
+    owed += c->refs;
+  return owed;
 }
 
 void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
-  const uint64_t idle = (uint64_t)(s->cfg.idle_timeout_s * 1e9);
-  const uint64_t slow = (uint64_t)(s->cfg.slow_timeout_s * 1e9);
-  const double drain_s = s->cfg.slow_timeout_s < RT_DRAIN_MAX_S
-                             ? s->cfg.slow_timeout_s
+  const uint64_t idle = (uint64_t)(s->cfg.idle_timeout * 1e9);
+  const uint64_t slow = (uint64_t)(s->cfg.slow_timeout * 1e9);
+  const double drain_s = s->cfg.slow_timeout < RT_DRAIN_MAX_S
+                             ? s->cfg.slow_timeout
                              : RT_DRAIN_MAX_S;
   const uint64_t drain = (uint64_t)(drain_s * 1e9);
   for (rt_conn_t *c = s->conns, *next; c; c = next) {
@@ -669,7 +564,7 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
              "closing a connection stuck %s for %.1f s "
              "(--slow-timeout)",
              stuck_reading ? "mid-frame" : "not reading its answers",
-             s->cfg.slow_timeout_s);
+             s->cfg.slow_timeout);
       conn_close(c);
     } else if (!mid_frame && !queued && c->n_pending == 0 && c->refs == 0 &&
                now - c->last_activity_ns > idle) {

@@ -23,20 +23,6 @@ void rt_block_signals(int block) {
   pthread_sigmask(block ? SIG_BLOCK : SIG_UNBLOCK, &set, NULL);
 }
 
-void rt_config_default(rt_config_t *c) {
-  memset(c, 0, sizeof(*c));
-  c->socket_mode = 0600;
-  c->max_rays = 1u << 24;
-  c->max_frame_bytes = 24ull * c->max_rays + (1u << 20);
-  c->max_connections = 256;
-  c->queue_depth = 64;
-  c->max_inflight = 32;
-  c->max_queued_out = 256ull << 20;
-  c->idle_timeout_s = 300;
-  c->slow_timeout_s = 30;
-  c->max_buffered_bytes = 4ull << 30;
-}
-
 static void on_connection(uv_stream_t *listener, int status) {
   rt_server_t *s = listener->data;
   if (status < 0 || s->stopping)
@@ -49,13 +35,13 @@ static void on_tick(uv_timer_t *t) {
   rt_conn_check_timeouts(s, uv_hrtime());
 }
 
+static void maybe_finish(rt_server_t *s);
+
 static void on_signal(uv_signal_t *sig, int signum) {
   rt_server_t *s = sig->data;
   if (s->stopping)
     return;
-  unsigned owed = 0;
-  for (rt_conn_t *c = s->conns; c; c = c->next)
-    owed += c->refs;
+  unsigned owed = rt_conn_owed(s);
   rt_log(RT_LOG_INFO, "%s: answering %u accepted requests, then exiting",
          signum == SIGTERM ? "SIGTERM" : "SIGINT", owed);
   s->stopping = 1;
@@ -63,10 +49,13 @@ static void on_signal(uv_signal_t *sig, int signum) {
   if (s->have_tcp)
     uv_close((uv_handle_t *)&s->tcp_listener, NULL);
   rt_conn_begin_shutdown(s);
-  rt_server_maybe_finish(s);
+  maybe_finish(s);
 }
 
-void rt_server_maybe_finish(rt_server_t *s) {
+/* The lifecycle's one check, called after every change that can end it (the
+ * signal, a connection freed, a build done): once stopping, with no
+ * connection left and the device idle, shutdown is complete. */
+static void maybe_finish(rt_server_t *s) {
   if (!s->stopping || s->finished || s->live_conns > 0 ||
       rt_queue_depth(&s->queue) > 0)
     return;
@@ -84,7 +73,7 @@ void rt_server_maybe_finish(rt_server_t *s) {
 /* Binds the Unix socket; a stale socket file (nobody listening) is
  * replaced, a live one is an error. */
 static int bind_unix(rt_server_t *s) {
-  const char *path = s->cfg.socket_path;
+  const char *path = s->cfg.socket;
   struct sockaddr_un sa;
   if (strlen(path) >= sizeof(sa.sun_path)) {
     fprintf(stderr,
@@ -185,13 +174,33 @@ static int bind_tcp(rt_server_t *s) {
   return 0;
 }
 
+static int submit_build(rt_dispatch_t *d, rt_job_t *job) {
+  rt_server_t *s = d->data;
+  return rt_queue_push(&s->queue, job);
+}
+
+static unsigned queue_depth(rt_dispatch_t *d) {
+  rt_server_t *s = d->data;
+  return rt_queue_depth(&s->queue);
+}
+
 int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
                     const rt_config_t *cfg) {
   memset(s, 0, sizeof(*s));
   s->loop = loop;
   s->cfg = *cfg;
   s->engine = engine;
-  s->stats.started = (double)uv_hrtime() / 1e9;
+  s->stats.started = rt_now_s();
+  s->on_settled = maybe_finish;
+  s->dispatch = (rt_dispatch_t){&s->cfg,
+                                &s->stats,
+                                rt_engine_device_name(engine),
+                                rt_engine_device_is_gpu(engine),
+                                0,
+                                0,
+                                submit_build,
+                                queue_depth,
+                                s};
   signal(SIGPIPE, SIG_IGN); /* a vanished client is an error code, not death */
   if (bind_unix(s) < 0 || (cfg->tcp && bind_tcp(s) < 0))
     return -1;
@@ -213,9 +222,9 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   uv_signal_start(&s->sigterm, on_signal, SIGTERM);
   uv_signal_start(&s->sigint, on_signal, SIGINT);
   rt_block_signals(0);
-  double shortest = cfg->idle_timeout_s < cfg->slow_timeout_s
-                        ? cfg->idle_timeout_s
-                        : cfg->slow_timeout_s;
+  double shortest = cfg->idle_timeout < cfg->slow_timeout
+                        ? cfg->idle_timeout
+                        : cfg->slow_timeout;
   uint64_t every_ms = (uint64_t)(shortest * 1e3 / 4);
   if (every_ms < 5)
     every_ms = 5;
@@ -225,7 +234,7 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   s->tick.data = s;
   uv_timer_start(&s->tick, on_tick, every_ms, every_ms);
   fprintf(stderr, "raytreed: ready socket=%s%s%s device=\"%s\" max_rays=%u\n",
-          cfg->socket_path, s->have_tcp ? " tcp=" : "",
+          cfg->socket, s->have_tcp ? " tcp=" : "",
           s->have_tcp ? s->tcp_name : "", rt_engine_device_name(engine),
           cfg->max_rays);
   return 0;
@@ -233,7 +242,7 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
 
 int rt_server_run(rt_server_t *s) {
   uv_run(s->loop, UV_RUN_DEFAULT);
-  unlink(s->cfg.socket_path);
+  unlink(s->cfg.socket);
   int busy = uv_loop_close(s->loop);
   if (busy) {
     fprintf(stderr, "raytreed: handles left open at exit\n");

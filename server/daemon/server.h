@@ -13,47 +13,22 @@
 #include "codec.h"
 #include "queue.h"
 #include "stats.h"
+#include "dispatch.h"
+#include "settings.h"
 
 typedef struct rt_conn rt_conn_t;
 typedef struct rt_server rt_server_t;
-
-/* Limits and flags of one daemon, with their defaults in rt_config_default. */
-typedef struct {
-  const char *socket_path; /* --socket PATH */
-  unsigned socket_mode;    /* --socket-mode, default 0600 */
-  const char *tcp;         /* --tcp [HOST:]PORT, NULL for none */
-  const char *device;      /* --device SPEC */
-  uint32_t max_rays;       /* --max-rays, default 2^24 */
-  uint64_t
-      max_frame_bytes; /* --max-frame-bytes, default 24 * max_rays + 1 MiB */
-  uint32_t max_connections;    /* --max-connections, default 256 */
-  uint32_t queue_depth;        /* --queue-depth: jobs waiting for the device */
-  uint32_t max_inflight;       /* --max-inflight: answers pending per connection
-                                  before reading stops */
-  uint64_t max_queued_out;     /* --max-queued-output: bytes not yet written
-                                  per connection before reading stops */
-  double idle_timeout_s;       /* --idle-timeout: close a silent connection */
-  double slow_timeout_s;       /* --slow-timeout: close one stuck mid-frame or
-                                  not reading its answers */
-  uint64_t max_buffered_bytes; /* --max-buffered-bytes: request bytes held
-                                  over all connections at once */
-} rt_config_t;
-
-void rt_config_default(rt_config_t *c);
 
 /* One answer slot, in request order per connection. */
 typedef struct rt_pending rt_pending_t;
 struct rt_pending {
   rt_pending_t *next;   /* next answer of the same connection */
   rt_conn_t *conn;      /* owner; its refs count this slot */
-  int ready;            /* enc holds the answer */
-  rt_encoded_t enc;     /* header + meta, and the data parts */
+  rt_answer_t a;        /* the answer (dispatch.h), its job when a build */
   uint8_t *frame;       /* the request's meta + data (its rays) */
   size_t frame_bytes;   /* its size, counted in the server's buffered */
-  rt_job_t job;         /* the build, when it is one */
-  uint32_t request_id;  /* from the request header */
   uint64_t received_ns; /* uv_hrtime when the frame was whole */
-  uv_write_t write;     /* the write of enc */
+  uv_write_t write;     /* the write of a.enc */
 };
 
 /* Connection flags. */
@@ -99,6 +74,7 @@ struct rt_server {
   rt_config_t cfg;
   rt_engine_t *engine;
   rt_queue_t queue;        /* the device's queue */
+  rt_dispatch_t dispatch;  /* what the request handlers see */
   uv_pipe_t unix_listener; /* --socket */
   uv_tcp_t tcp_listener;   /* --tcp, when asked */
   int have_tcp;
@@ -108,6 +84,9 @@ struct rt_server {
   unsigned n_conns;    /* open connections */
   unsigned live_conns; /* connection structs not yet freed (a closed
                           one lives while a build refers to it) */
+  /* The connection layer's one call upward: a connection was freed or a
+   * build finished, so shutdown may be complete. Set by loop.c. */
+  void (*on_settled)(rt_server_t *s);
   int finished;        /* shutdown complete: handles closing */
   int stopping;        /* SIGTERM or SIGINT seen */
   rt_stats_t stats;
@@ -143,7 +122,8 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now_ns);
  * answers. */
 void rt_conn_begin_shutdown(rt_server_t *s);
 
-/* loop.c: a connection or job went away; finish shutdown if it is time. */
-void rt_server_maybe_finish(rt_server_t *s);
+/* conn.c: answers owed over all connections (queued, on the device or
+ * being written). */
+unsigned rt_conn_owed(const rt_server_t *s);
 
 #endif

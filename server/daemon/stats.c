@@ -1,5 +1,7 @@
 #include "stats.h"
 
+#include "util.h"
+
 const char *rt_stat_name(rt_stat_id_t id) {
   static const char *const names[] = {
 #define XX(name) #name,
@@ -32,4 +34,8 @@ void rt_stats_view(const rt_stats_t *s, rt_stats_view_t *v) {
   v->msg.latency_bounds_ms = v->bounds_ms;
   v->msg.latency_counts = s->latency;
   v->msg.n_buckets = RT_LATENCY_BUCKETS;
+}
+
+double rt_stats_uptime_s(const rt_stats_t *s) {
+  return rt_now_s() - s->started;
 }

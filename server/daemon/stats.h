@@ -33,7 +33,8 @@
   XX(clients_gone)      /* answers dropped: the client left first */           \
   XX(read_paused)       /* times a connection hit a backpressure mark */       \
   XX(bytes_in)                                                                 \
-  XX(bytes_out)
+  XX(bytes_out)                                                                \
+  XX(error_out_of_memory) /* Error frames OUT_OF_MEMORY */
 
 typedef enum {
 #define XX(name) RT_STAT_##name,
@@ -48,8 +49,11 @@ typedef enum {
 typedef struct {
   uint64_t counter[RT_STAT_COUNT];
   uint64_t latency[RT_LATENCY_BUCKETS + 1];
-  double started; /* uv_hrtime at start, seconds */
+  double started; /* rt_now_s() at start */
 } rt_stats_t;
+
+/* Seconds since s->started. */
+double rt_stats_uptime_s(const rt_stats_t *s);
 
 /* The counter's name ("builds"); a static string. */
 const char *rt_stat_name(rt_stat_id_t id);

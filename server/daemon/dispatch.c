@@ -1,0 +1,184 @@
+/* The request handlers (dispatch.h): decode, check, answer or hand the build
+ * to the device. Every refusal is an rt_error_t made by rt_set_error. */
+#include "dispatch.h"
+
+#include <stdlib.h>
+#include <string.h>
+
+#include "log.h"
+
+static void count(rt_dispatch_t *d, rt_stat_id_t id, uint64_t n) {
+  d->stats->counter[id] += n;
+}
+
+/* The counter of each error code, in one place. */
+static int error_counter(rt_code_t code) {
+  switch (code) {
+  case RT_EINVALID_RAY:
+    return RT_STAT_error_invalid_ray;
+  case RT_EINVALID_ARGUMENT:
+    return RT_STAT_error_invalid_argument;
+  case RT_ETOO_LARGE:
+    return RT_STAT_error_too_large;
+  case RT_EBUSY:
+    return RT_STAT_error_busy;
+  case RT_EDEVICE_ERROR:
+  case RT_ENO_DEVICE:
+    return RT_STAT_error_device;
+  case RT_EOUT_OF_MEMORY:
+    return RT_STAT_error_out_of_memory;
+  case RT_EPROTOCOL:
+    return RT_STAT_error_protocol;
+  case RT_ESHUTTING_DOWN:
+    return RT_STAT_error_shutting_down;
+  default:
+    return -1;
+  }
+}
+
+void rt_answer_error(rt_dispatch_t *d, rt_answer_t *a, rt_code_t code,
+                     const char *msg) {
+  count(d, RT_STAT_errors, 1);
+  int id = error_counter(code);
+  if (id >= 0)
+    count(d, (rt_stat_id_t)id, 1);
+  rt_encoded_free(&a->enc);
+  if (rt_proto_encode_error(code, msg, a->request_id, &a->enc) != RT_EOK)
+    a->enc.head = NULL;
+  a->ready = 1;
+}
+
+void rt_answer_free(rt_answer_t *a) {
+  rt_encoded_free(&a->enc);
+  rt_tree_free(&a->job.tree);
+}
+
+/* An encoder's result: the answer, or none at all when memory ran out. */
+static void encoded(rt_answer_t *a, rt_code_t rc) {
+  if (rc != RT_EOK)
+    a->enc.head = NULL;
+  a->ready = 1;
+}
+
+static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
+                         const uint8_t *meta, const uint8_t *data,
+                         rt_answer_t *a) {
+  rt_proto_limits_t limits = {d->cfg->max_rays};
+  rt_error_t err = {0};
+  uint32_t n = 0;
+  rt_code_t rc = rt_proto_decode_build(meta, h->meta_len, h->data_len, &limits,
+                                       &a->job.opt, &n, &err);
+  if (rc == RT_ETOO_LARGE)
+    count(d, RT_STAT_limit_rays, 1);
+  if (rc == RT_EOK && d->stopping)
+    rc = rt_set_error(&err, RT_ESHUTTING_DOWN,
+                      "the daemon is shutting down: send the request to "
+                      "another daemon or retry when it is back");
+  if (rc != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
+    return;
+  }
+  const float *rays = (const float *)data;
+  a->job.batch.origins = rays;
+  a->job.batch.directions = rays + 3 * (size_t)n;
+  a->job.batch.n = n;
+  if (d->submit(d, &a->job) < 0) {
+    count(d, RT_STAT_limit_queue, 1);
+    rt_set_error(&err, RT_EBUSY,
+                 "the device queue is full (%u builds waiting, "
+                 "--queue-depth): retry later or send to another daemon",
+                 d->cfg->queue_depth);
+    rt_answer_error(d, a, RT_EBUSY, err.msg);
+    return;
+  }
+  a->queued = 1;
+}
+
+static void handle_ping(rt_dispatch_t *d, const rt_frame_header_t *h,
+                        const uint8_t *meta, const uint8_t *data,
+                        rt_answer_t *a) {
+  (void)d, (void)data;
+  encoded(a, rt_proto_encode_pong(meta, h->meta_len, h->request_id, &a->enc));
+}
+
+static void handle_info(rt_dispatch_t *d, const rt_frame_header_t *h,
+                        const uint8_t *meta, const uint8_t *data,
+                        rt_answer_t *a) {
+  (void)meta, (void)data;
+  rt_proto_named_t limits[RT_INFO_LIMITS];
+  rt_config_info_limits(d->cfg, limits);
+  rt_proto_info_t info = {d->device_name, d->device_is_gpu, limits,
+                          RT_INFO_LIMITS};
+  encoded(a, rt_proto_encode_info(&info, h->request_id, &a->enc));
+}
+
+static void handle_stats(rt_dispatch_t *d, const rt_frame_header_t *h,
+                         const uint8_t *meta, const uint8_t *data,
+                         rt_answer_t *a) {
+  (void)meta, (void)data;
+  rt_stats_view_t v;
+  rt_stats_view(d->stats, &v);
+  v.msg.queue_depth = d->queue_depth(d);
+  v.msg.connections = d->connections;
+  v.msg.uptime_s = rt_stats_uptime_s(d->stats);
+  encoded(a, rt_proto_encode_stats(&v.msg, h->request_id, &a->enc));
+}
+
+static void handle_unknown(rt_dispatch_t *d, const rt_frame_header_t *h,
+                           const uint8_t *meta, const uint8_t *data,
+                           rt_answer_t *a) {
+  (void)meta, (void)data;
+  rt_error_t err;
+  rt_set_error(&err, RT_EPROTOCOL,
+               "frame type %u (%s) is not a request: send BUILD_REQUEST (1), "
+               "INFO_REQUEST (4), STATS_REQUEST (6) or PING (8)",
+               h->type, rt_msg_type_name(h->type));
+  rt_answer_error(d, a, RT_EPROTOCOL, err.msg);
+}
+
+typedef void (*handler_t)(rt_dispatch_t *d, const rt_frame_header_t *h,
+                          const uint8_t *meta, const uint8_t *data,
+                          rt_answer_t *a);
+
+void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
+                       const uint8_t *meta, const uint8_t *data,
+                       rt_answer_t *a) {
+  count(d, RT_STAT_requests, 1);
+  a->request_id = h->request_id;
+  handler_t handle = handle_unknown;
+  switch (h->type) {
+  case RT_MSG_BUILD_REQUEST:
+    handle = handle_build;
+    break;
+  case RT_MSG_PING:
+    handle = handle_ping;
+    break;
+  case RT_MSG_INFO_REQUEST:
+    handle = handle_info;
+    break;
+  case RT_MSG_STATS_REQUEST:
+    handle = handle_stats;
+    break;
+  }
+  handle(d, h, meta, data, a);
+}
+
+void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
+  rt_job_t *job = &a->job;
+  a->queued = 0;
+  if (job->rc != RT_EOK) {
+    rt_log(job->rc == RT_EDEVICE_ERROR ? RT_LOG_ERROR : RT_LOG_DEBUG,
+           "build refused: %s: %s", rt_code_name(job->rc), job->err.msg);
+    rt_answer_error(d, a, job->rc, job->err.msg);
+    return;
+  }
+  rt_error_t err;
+  if (rt_proto_encode_tree(&job->tree, a->request_id, server_s, &a->enc,
+                           &err) != RT_EOK) {
+    rt_answer_error(d, a, RT_EOUT_OF_MEMORY, err.msg);
+    return;
+  }
+  a->ready = 1;
+  count(d, RT_STAT_builds, 1);
+  count(d, RT_STAT_rays, job->tree.n_rays);
+}

@@ -1,0 +1,64 @@
+/* Dispatch: one handler per request frame type (build, ping, info, stats,
+ * and the refusal of any other type). Handlers see a whole frame as bytes
+ * and fill an answer slot; they know nothing of sockets, so a test can call
+ * them on a request and decode what they wrote. */
+#ifndef RT_DISPATCH_H
+#define RT_DISPATCH_H
+
+#include <stdint.h>
+
+#include "codec.h"
+#include "frame.h"
+#include "queue.h"
+#include "settings.h"
+#include "stats.h"
+
+typedef struct rt_dispatch rt_dispatch_t;
+
+/* What the handlers need of the daemon; the daemon fills it in once, a test
+ * with its own submit and depth. */
+struct rt_dispatch {
+  const rt_config_t *cfg;  /* limits */
+  rt_stats_t *stats;       /* counted into */
+  const char *device_name; /* for Info */
+  int device_is_gpu;       /* for Info */
+  int stopping;            /* shutdown began: builds get SHUTTING_DOWN */
+  unsigned connections;    /* open now, for Stats */
+  /* Hands a checked build to the device: 0, or -1 when its queue is full. */
+  int (*submit)(rt_dispatch_t *d, rt_job_t *job);
+  /* Builds waiting or running on the device now, for Stats. */
+  unsigned (*queue_depth)(rt_dispatch_t *d);
+  void *data; /* for submit and queue_depth */
+};
+
+/* One request's answer. After rt_dispatch_frame either `ready` is set and
+ * enc holds the answer (enc.head NULL: not even an Error could be encoded),
+ * or `queued` is set and the job is on the device: the frame's rays must
+ * live until rt_dispatch_job_done. */
+typedef struct {
+  uint32_t request_id; /* echoed in the answer */
+  int ready;           /* enc holds the answer */
+  int queued;          /* job handed to submit, not yet done */
+  rt_encoded_t enc;    /* the answer frame: header + meta, then parts */
+  rt_job_t job;        /* the build, for a build request */
+} rt_answer_t;
+
+/* Answers the whole frame h (meta_len bytes at meta, data_len at data) into
+ * a, which the caller zeroed. Counts it under `requests`. */
+void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
+                       const uint8_t *meta, const uint8_t *data,
+                       rt_answer_t *a);
+
+/* The device finished a's job: encodes its tree (which the job keeps, for
+ * the write) or its error. server_s is the time since the frame was read. */
+void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s);
+
+/* Makes a an Error answer of code with msg, counted under `errors` and the
+ * code's counter. */
+void rt_answer_error(rt_dispatch_t *d, rt_answer_t *a, rt_code_t code,
+                     const char *msg);
+
+/* Frees what a holds: its encoded answer and its job's tree. */
+void rt_answer_free(rt_answer_t *a);
+
+#endif
