@@ -1,118 +1,113 @@
 #include "raytree/client.h"
 
 #include <errno.h>
+#include <fcntl.h>
 #include <limits.h>
 #include <netdb.h>
 #include <netinet/in.h>
 #include <netinet/tcp.h>
+#include <poll.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
 #include <sys/uio.h>
 #include <sys/un.h>
+#include <time.h>
 #include <unistd.h>
 
+#include "codec.h"
 #include "frame.h"
 #include "raytree.pb-c.h"
 
+/* Padding a daemon may put after the last array of a data section: more
+ * is not a raytreed answer, and a client must not wait to skip it. */
+#define MAX_TRAILING_DATA 4096
+/* The data an Info, Stats, Pong or Error answer may carry (none today). */
+#define MAX_SMALL_DATA (1u << 20)
+
 struct rt_client {
-  int fd;           /* the connection */
-  uint32_t next_id; /* request ids, counted up */
+  int fd;             /* the connection */
+  uint32_t next_id;   /* id of the next request sent, counted up */
+  uint32_t expect_id; /* id of the oldest request not yet answered */
+  int timeout_ms;     /* of each call; <= 0 waits for ever */
+  double deadline;    /* of the call in progress, monotonic seconds */
+  char broken[600];   /* why the connection is unusable; "" while usable */
 };
 
-static rt_code_t io_error(rt_error_t *err, const char *what) {
-  return rt_set_error(err, RT_EIO, "%s: %s", what,
-                      errno ? strerror(errno)
-                            : "the daemon closed the "
-                              "connection");
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
-/* The client of a connected socket fd (closed when this fails). */
-static rt_client_t *client_new(int fd, rt_error_t *err) {
-  rt_client_t *c = calloc(1, sizeof(*c));
-  if (c == NULL) {
-    close(fd);
-    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
-    return NULL;
-  }
-  c->fd = fd;
-  c->next_id = 1;
-  return c;
+/* Starts a public call: clears err, refuses a broken connection and sets
+ * the call's deadline. */
+static rt_code_t begin(rt_client_t *c, rt_error_t *err) {
+  rt_clear_error(err);
+  if (c->broken[0])
+    return rt_set_error(err, RT_EIO,
+                        "the connection broke earlier (%s): close it and "
+                        "connect again",
+                        c->broken);
+  c->deadline = c->timeout_ms > 0 ? now_s() + c->timeout_ms / 1e3 : 0;
+  return RT_EOK;
 }
 
-rt_client_t *rt_client_connect(const char *path, rt_error_t *err) {
-  struct sockaddr_un sa;
-  if (strlen(path) >= sizeof(sa.sun_path)) {
-    rt_set_error(err, RT_EINVALID_ARGUMENT, "socket path %s is too long", path);
-    return NULL;
-  }
-  int fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
-  memset(&sa, 0, sizeof(sa));
-  sa.sun_family = AF_UNIX;
-  strcpy(sa.sun_path, path);
-  if (fd < 0 || connect(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0) {
-    rt_set_error(err, RT_EIO,
-                 "cannot connect to %s: %s (is raytreed running there?)", path,
-                 strerror(errno));
-    if (fd >= 0)
-      close(fd);
-    return NULL;
-  }
-  return client_new(fd, err);
+/* Marks the connection unusable after a failure mid-frame: what it would
+ * read next could be any part of any answer. Returns err's code. */
+static rt_code_t broke(rt_client_t *c, rt_code_t code, rt_error_t *err) {
+  snprintf(c->broken, sizeof(c->broken), "%s: %s", rt_code_name(code),
+           err && err->msg[0] ? err->msg : "a failure mid-frame");
+  shutdown(c->fd, SHUT_RDWR);
+  return code;
 }
 
-rt_client_t *rt_client_connect_tcp(const char *host, int port,
-                                   rt_error_t *err) {
-  char ports[16];
-  snprintf(ports, sizeof(ports), "%d", port);
-  struct addrinfo hints = {0}, *res = NULL;
-  hints.ai_socktype = SOCK_STREAM;
-  int r = getaddrinfo(host, ports, &hints, &res);
-  if (r != 0) {
-    rt_set_error(err, RT_EIO, "cannot resolve %s: %s", host, gai_strerror(r));
-    return NULL;
+/* Waits until fd is ready for `events` or the deadline passes. */
+static rt_code_t wait_fd(rt_client_t *c, short events, const char *what,
+                         rt_error_t *err) {
+  for (;;) {
+    int ms = -1;
+    if (c->deadline > 0) {
+      double left = c->deadline - now_s();
+      if (left <= 0)
+        return rt_set_error(err, RT_EIO,
+                            "%s: no progress within the timeout of %d ms "
+                            "(rt_client_set_timeout, --timeout)",
+                            what, c->timeout_ms);
+      ms = (int)(left * 1e3) + 1;
+    }
+    struct pollfd p = {c->fd, events, 0};
+    int r = poll(&p, 1, ms);
+    if (r > 0)
+      return RT_EOK;
+    if (r < 0 && errno != EINTR)
+      return rt_set_error(err, RT_EIO, "%s: poll: %s", what, strerror(errno));
   }
-  int fd = -1;
-  for (struct addrinfo *a = res; a; a = a->ai_next) {
-    fd = socket(a->ai_family, a->ai_socktype | SOCK_CLOEXEC, a->ai_protocol);
-    if (fd >= 0 && connect(fd, a->ai_addr, a->ai_addrlen) == 0)
-      break;
-    if (fd >= 0)
-      close(fd);
-    fd = -1;
-  }
-  freeaddrinfo(res);
-  if (fd < 0) {
-    rt_set_error(err, RT_EIO, "cannot connect to %s:%d: %s", host, port,
-                 strerror(errno));
-    return NULL;
-  }
-  int one = 1;
-  setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof(one));
-  return client_new(fd, err);
-}
-
-void rt_client_close(rt_client_t *c) {
-  if (c == NULL)
-    return;
-  close(c->fd);
-  free(c);
 }
 
 static rt_code_t write_all(rt_client_t *c, struct iovec *iov, int n,
                            rt_error_t *err) {
   while (n > 0) {
-    /* sendmsg with MSG_NOSIGNAL: a daemon that hung up is an error code
-     * for the caller, never a SIGPIPE that kills the renderer. */
+    /* MSG_NOSIGNAL: a daemon that hung up is an error code for the caller,
+     * never a SIGPIPE that kills the renderer. MSG_DONTWAIT: poll bounds
+     * every wait. */
     struct msghdr m = {0};
     m.msg_iov = iov;
     m.msg_iovlen = (size_t)(n > IOV_MAX ? IOV_MAX : n);
-    ssize_t w = sendmsg(c->fd, &m, MSG_NOSIGNAL);
+    ssize_t w = sendmsg(c->fd, &m, MSG_NOSIGNAL | MSG_DONTWAIT);
     if (w < 0) {
       if (errno == EINTR)
         continue;
-      return io_error(err, "sending to raytreed");
+      rt_code_t rc;
+      if (errno == EAGAIN || errno == EWOULDBLOCK)
+        rc = wait_fd(c, POLLOUT, "sending to raytreed", err);
+      else
+        rc = rt_set_error(err, RT_EIO, "sending to raytreed: %s",
+                          strerror(errno));
+      if (rc != RT_EOK)
+        return rc;
+      continue;
     }
     while (n > 0 && (size_t)w >= iov->iov_len) {
       w -= (ssize_t)iov->iov_len;
@@ -130,16 +125,24 @@ static rt_code_t read_all(rt_client_t *c, void *buf, size_t len,
                           rt_error_t *err) {
   char *p = buf;
   while (len > 0) {
-    ssize_t r = read(c->fd, p, len);
-    if (r < 0 && errno == EINTR)
+    ssize_t r = recv(c->fd, p, len, MSG_DONTWAIT);
+    if (r > 0) {
+      p += r;
+      len -= (size_t)r;
       continue;
-    if (r <= 0) {
-      if (r == 0)
-        errno = 0;
-      return io_error(err, "reading from raytreed");
     }
-    p += r;
-    len -= (size_t)r;
+    if (r == 0)
+      return rt_set_error(err, RT_EIO,
+                          "reading from raytreed: the daemon closed the "
+                          "connection");
+    if (errno == EINTR)
+      continue;
+    if (errno != EAGAIN && errno != EWOULDBLOCK)
+      return rt_set_error(err, RT_EIO, "reading from raytreed: %s",
+                          strerror(errno));
+    rt_code_t rc = wait_fd(c, POLLIN, "waiting for raytreed's answer", err);
+    if (rc != RT_EOK)
+      return rc;
   }
   return RT_EOK;
 }
@@ -157,11 +160,144 @@ static rt_code_t skip(rt_client_t *c, uint64_t len, rt_error_t *err) {
   return RT_EOK;
 }
 
+/* Connects fd to sa within timeout_ms (<= 0: for ever); fd is left
+ * blocking. */
+static int connect_within(int fd, const struct sockaddr *sa, socklen_t len,
+                          int timeout_ms) {
+  int flags = fcntl(fd, F_GETFL);
+  if (flags < 0 || fcntl(fd, F_SETFL, flags | O_NONBLOCK) < 0)
+    return -1;
+  int r = connect(fd, sa, len);
+  if (r < 0 && errno == EINPROGRESS) {
+    struct pollfd p = {fd, POLLOUT, 0};
+    do
+      r = poll(&p, 1, timeout_ms > 0 ? timeout_ms : -1);
+    while (r < 0 && errno == EINTR);
+    int soerr = 0;
+    socklen_t sl = sizeof(soerr);
+    if (r == 0) {
+      errno = ETIMEDOUT;
+      r = -1;
+    } else if (r > 0 && getsockopt(fd, SOL_SOCKET, SO_ERROR, &soerr, &sl) == 0) {
+      errno = soerr;
+      r = soerr ? -1 : 0;
+    } else
+      r = -1;
+  }
+  int saved = errno;
+  fcntl(fd, F_SETFL, flags);
+  errno = saved;
+  return r;
+}
+
+/* The client of a connected socket fd (closed when this fails). */
+static rt_client_t *client_new(int fd, int timeout_ms, rt_error_t *err) {
+  rt_client_t *c = calloc(1, sizeof(*c));
+  if (c == NULL) {
+    close(fd);
+    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    return NULL;
+  }
+  c->fd = fd;
+  c->next_id = c->expect_id = 1;
+  c->timeout_ms = timeout_ms;
+  rt_clear_error(err);
+  return c;
+}
+
+rt_client_t *rt_client_connect_timeout(const char *path, int timeout_ms,
+                                       rt_error_t *err) {
+  struct sockaddr_un sa;
+  if (strlen(path) >= sizeof(sa.sun_path)) {
+    rt_set_error(err, RT_EINVALID_ARGUMENT,
+                 "socket path %s is too long: at most %zu bytes", path,
+                 sizeof(sa.sun_path) - 1);
+    return NULL;
+  }
+  int fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  memset(&sa, 0, sizeof(sa));
+  sa.sun_family = AF_UNIX;
+  strcpy(sa.sun_path, path);
+  if (fd < 0 ||
+      connect_within(fd, (struct sockaddr *)&sa, sizeof(sa), timeout_ms) < 0) {
+    rt_set_error(err, RT_EIO,
+                 "cannot connect to %s: %s (is raytreed running there?)", path,
+                 strerror(errno));
+    if (fd >= 0)
+      close(fd);
+    return NULL;
+  }
+  return client_new(fd, timeout_ms, err);
+}
+
+rt_client_t *rt_client_connect(const char *path, rt_error_t *err) {
+  return rt_client_connect_timeout(path, RT_CLIENT_TIMEOUT_MS, err);
+}
+
+rt_client_t *rt_client_connect_tcp_timeout(const char *host, int port,
+                                           int timeout_ms, rt_error_t *err) {
+  char ports[16];
+  snprintf(ports, sizeof(ports), "%d", port);
+  struct addrinfo hints = {0}, *res = NULL;
+  hints.ai_socktype = SOCK_STREAM;
+  int r = getaddrinfo(host, ports, &hints, &res);
+  if (r != 0) {
+    rt_set_error(err, RT_EIO, "cannot resolve %s: %s", host, gai_strerror(r));
+    return NULL;
+  }
+  int fd = -1;
+  for (struct addrinfo *a = res; a; a = a->ai_next) {
+    fd = socket(a->ai_family, a->ai_socktype | SOCK_CLOEXEC, a->ai_protocol);
+    if (fd >= 0 && connect_within(fd, a->ai_addr, a->ai_addrlen,
+                                  timeout_ms) == 0)
+      break;
+    if (fd >= 0) {
+      int saved = errno;
+      close(fd);
+      errno = saved;
+    }
+    fd = -1;
+  }
+  freeaddrinfo(res);
+  if (fd < 0) {
+    rt_set_error(err, RT_EIO,
+                 "cannot connect to %s:%d: %s (is raytreed listening there?)",
+                 host, port, strerror(errno));
+    return NULL;
+  }
+  int one = 1;
+  setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof(one));
+  return client_new(fd, timeout_ms, err);
+}
+
+rt_client_t *rt_client_connect_tcp(const char *host, int port,
+                                   rt_error_t *err) {
+  return rt_client_connect_tcp_timeout(host, port, RT_CLIENT_TIMEOUT_MS, err);
+}
+
+void rt_client_set_timeout(rt_client_t *c, int timeout_ms) {
+  c->timeout_ms = timeout_ms;
+}
+
+int rt_client_fd(const rt_client_t *c) { return c->fd; }
+
+uint32_t rt_client_in_flight(const rt_client_t *c) {
+  return c->next_id - c->expect_id;
+}
+
+void rt_client_close(rt_client_t *c) {
+  if (c == NULL)
+    return;
+  close(c->fd);
+  free(c);
+}
+
+/* Sends one frame; a partial write breaks the connection. */
 static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
                             size_t meta_len, struct iovec *data, int n_data,
                             uint64_t data_len, uint32_t *id, rt_error_t *err) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, c->next_id++,
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, c->next_id,
                          (uint32_t)meta_len, data_len};
   rt_frame_header_write(hdr, &h);
   struct iovec iov[8];
@@ -171,53 +307,106 @@ static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
   iov[1].iov_len = meta_len;
   for (int i = 0; i < n_data; i++)
     iov[2 + i] = data[i];
+  rt_code_t rc = write_all(c, iov, 2 + n_data, err);
+  if (rc != RT_EOK)
+    return broke(c, rc, err);
+  c->next_id++;
+  if (c->next_id == 0) /* 0 is the daemon's "no request" id */
+    c->next_id = 1;
   if (id)
     *id = h.request_id;
-  return write_all(c, iov, 2 + n_data, err);
+  return RT_EOK;
 }
 
-/* Reads a header and its meta (malloc'ed into *meta). An Error frame is
- * turned into its code and message here. */
+/* Reads the header and meta (malloc'ed into *meta) of the answer to the
+ * oldest request in flight, checking its request id. An Error frame is
+ * turned into its code and message here. Every failure that leaves the
+ * stream mid-frame breaks the connection. */
 static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
                            rt_error_t *err) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  *meta = NULL;
   rt_code_t rc = read_all(c, hdr, sizeof(hdr), err);
+  if (rc == RT_EOK)
+    rc = rt_frame_header_read(hdr, h, err);
   if (rc != RT_EOK)
-    return rc;
-  if ((rc = rt_frame_header_read(hdr, h, err)) != RT_EOK)
-    return rc;
-  if (h->meta_len > (1u << 20)) /* the daemon's own limit: never more */
-    return rt_set_error(err, RT_EPROTOCOL,
-                        "an answer's meta of %u bytes is over 1 MiB: this is "
-                        "not a raytreed answer",
-                        h->meta_len);
+    return broke(c, rc, err);
+  uint32_t want = c->expect_id;
+  /* An Error with id 0 refuses the connection itself (too many
+   * connections, a frame it could not read): the daemon closes after it. */
+  int farewell = h->type == RT_MSG_ERROR && h->request_id == 0;
+  if (h->request_id != want && !farewell) {
+    rt_set_error(err, RT_EPROTOCOL,
+                 "an answer to request %u came where the answer to request "
+                 "%u was due: this is not a raytreed answer",
+                 h->request_id, want);
+    return broke(c, RT_EPROTOCOL, err);
+  }
+  if (h->meta_len > RT_MAX_META_BYTES) { /* the daemon's own limit */
+    rt_set_error(err, RT_EPROTOCOL,
+                 "an answer's meta of %u bytes is over 1 MiB: this is not a "
+                 "raytreed answer",
+                 h->meta_len);
+    return broke(c, RT_EPROTOCOL, err);
+  }
+  if (h->type != RT_MSG_BUILD_RESPONSE && h->data_len > MAX_SMALL_DATA) {
+    rt_set_error(err, RT_EPROTOCOL,
+                 "a %s answer with %llu bytes of data: this is not a "
+                 "raytreed answer",
+                 rt_msg_type_name(h->type), (unsigned long long)h->data_len);
+    return broke(c, RT_EPROTOCOL, err);
+  }
   *meta = malloc((size_t)h->meta_len + 1);
-  if (*meta == NULL)
-    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+  if (*meta == NULL) {
+    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    return broke(c, RT_EOUT_OF_MEMORY, err);
+  }
   if ((rc = read_all(c, *meta, h->meta_len, err)) != RT_EOK) {
     free(*meta);
-    return rc;
+    *meta = NULL;
+    return broke(c, rc, err);
   }
-  if (h->type != RT_MSG_ERROR)
+  if (h->type != RT_MSG_ERROR) {
+    c->expect_id = want + 1 ? want + 1 : 1;
     return RT_EOK;
+  }
   Raytree__Error *e = raytree__error__unpack(NULL, h->meta_len, *meta);
   free(*meta);
   *meta = NULL;
-  skip(c, h->data_len, err);
-  if (e == NULL)
-    return rt_set_error(err, RT_EPROTOCOL, "cannot decode an Error frame");
+  if (e == NULL) {
+    rt_set_error(err, RT_EPROTOCOL, "cannot decode an Error frame");
+    return broke(c, RT_EPROTOCOL, err);
+  }
   rt_code_t code = rt_code_from_name(e->code);
-  rt_set_error(err, code == RT_E_COUNT ? RT_EPROTOCOL : code, "%s: %s", e->code,
-               e->message);
+  if (code == RT_E_COUNT || code == RT_EOK)
+    rt_set_error(err, RT_EPROTOCOL, "unknown error code %s: %s", e->code,
+                 e->message);
+  else
+    rt_set_error(err, code, "%s", e->message);
   raytree__error__free_unpacked(e, NULL);
-  return err ? err->code : RT_EPROTOCOL;
+  code = err ? err->code : RT_EPROTOCOL;
+  if (farewell || code == RT_EPROTOCOL)
+    return broke(c, code, err);
+  if ((rc = skip(c, h->data_len, err)) != RT_EOK)
+    return broke(c, rc, err);
+  c->expect_id = want + 1 ? want + 1 : 1;
+  return code;
 }
 
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err) {
+  rt_code_t rc = begin(c, err);
+  if (rc != RT_EOK)
+    return rc;
   if (batch->n > UINT32_MAX)
-    return rt_set_error(err, RT_ETOO_LARGE, "at most 2^32 - 1 rays a request");
+    return rt_set_error(err, RT_ETOO_LARGE,
+                        "%zu rays in one request: send at most 2^32 - 1",
+                        batch->n);
+  if (batch->n > 0 && (batch->origins == NULL || batch->directions == NULL))
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "a batch of %zu rays needs origins and directions",
+                        batch->n);
   Raytree__Options o = RAYTREE__OPTIONS__INIT;
   o.has_leaf_size = o.has_max_depth = o.has_uv_bounds = o.has_invalid = 1;
   o.has_want_nodes = o.has_want_leaves = o.has_want_node_bounds = 1;
@@ -263,12 +452,70 @@ static int by_offset(const void *a, const void *b) {
   return x->offset < y->offset ? -1 : x->offset > y->offset;
 }
 
+/* Reads the data section of a BuildResponse r into out, in offset order,
+ * each array straight into its own allocation. Never trusts the sizes:
+ * each array must fit the data section and hold exactly what the counts
+ * say, or the caller would read past it. */
+static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
+                             uint64_t data_len, rt_tree_t *out,
+                             rt_error_t *err) {
+  qsort(r->arrays, r->n_arrays, sizeof(*r->arrays), by_offset);
+  uint64_t at = 0;
+  for (size_t i = 0; i < r->n_arrays; i++) {
+    Raytree__Array *a = r->arrays[i];
+    unsigned elem = 1;
+    uint64_t expect = UINT64_MAX;
+    void **slot = tree_slot(out, a->name, &elem, &expect);
+    if (slot != NULL && a->count != expect)
+      return rt_set_error(err, RT_EPROTOCOL,
+                          "array %s holds %llu elements, expected %llu",
+                          a->name, (unsigned long long)a->count,
+                          (unsigned long long)expect);
+    if (a->count > data_len / elem || a->offset < at ||
+        a->offset > data_len || a->count * elem > data_len - a->offset)
+      return rt_set_error(err, RT_EPROTOCOL, "array %s lies outside the data",
+                          a->name);
+    uint64_t bytes = a->count * elem;
+    rt_code_t rc = skip(c, a->offset - at, err);
+    if (rc != RT_EOK)
+      return rc;
+    at = a->offset;
+    if (slot == NULL || *slot != NULL) /* unknown, or twice: drop */
+      continue;
+    if ((*slot = malloc(bytes ? bytes : 1)) == NULL)
+      return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    if ((rc = read_all(c, *slot, bytes, err)) != RT_EOK)
+      return rc;
+    at += bytes;
+  }
+  /* Each wanted array must have come: a NULL perm is not a tree. */
+#define XX(field, type, dtype, n, per, want)                                   \
+  if (out->field == NULL && (uint64_t)(per)*out->n > 0)                        \
+    return rt_set_error(err, RT_EPROTOCOL, "the answer lacks array %s",        \
+                        #field);
+  RT_TREE_ARRAY_MAP(XX)
+#undef XX
+  if (data_len - at > MAX_TRAILING_DATA)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "%llu bytes of data after the last array: this is "
+                        "not a raytreed answer",
+                        (unsigned long long)(data_len - at));
+  return skip(c, data_len - at, err);
+}
+
 rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
                                rt_tree_t *out, rt_error_t *err) {
   memset(out, 0, sizeof(*out));
+  rt_code_t rc = begin(c, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (rt_client_in_flight(c) == 0)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "no build request is in flight: call "
+                        "rt_client_send_build first");
   rt_frame_header_t h = {0};
   uint8_t *meta = NULL;
-  rt_code_t rc = recv_head(c, &h, &meta, err);
+  rc = recv_head(c, &h, &meta, err);
   if (request_id)
     *request_id = h.request_id;
   if (rc != RT_EOK)
@@ -280,10 +527,10 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
     free(meta);
     if (r)
       raytree__build_response__free_unpacked(r, NULL);
-    skip(c, h.data_len, err); /* keep the framing for the next answer */
-    return rt_set_error(err, RT_EPROTOCOL,
-                        "expected a BuildResponse, got frame type %u (%s)",
-                        h.type, rt_msg_type_name(h.type));
+    rt_set_error(err, RT_EPROTOCOL,
+                 "expected a BuildResponse, got frame type %u (%s)", h.type,
+                 rt_msg_type_name(h.type));
+    return broke(c, RT_EPROTOCOL, err);
   }
   free(meta);
   out->n_rays = r->n_rays;
@@ -300,89 +547,83 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
     RT_PHASE_MAP(XX)
 #undef XX
   }
-  /* Read the data section in offset order, each array straight into its
-   * own allocation. */
-  qsort(r->arrays, r->n_arrays, sizeof(*r->arrays), by_offset);
-  uint64_t at = 0;
-  for (size_t i = 0; i < r->n_arrays && rc == RT_EOK; i++) {
-    Raytree__Array *a = r->arrays[i];
-    unsigned elem = 1;
-    /* Never trust the sizes: each array must fit the data section and
-     * hold exactly what the counts say, or the caller would read past it. */
-    uint64_t expect = UINT64_MAX;
-    void **slot = tree_slot(out, a->name, &elem, &expect);
-    if (slot != NULL && a->count != expect) {
-      rc = rt_set_error(
-          err, RT_EPROTOCOL, "array %s holds %llu elements, expected %llu",
-          a->name, (unsigned long long)a->count, (unsigned long long)expect);
-      break;
-    }
-    uint64_t bytes = a->count * elem;
-    if (a->count > h.data_len || a->offset < at || a->offset > h.data_len ||
-        bytes > h.data_len - a->offset) {
-      rc = rt_set_error(err, RT_EPROTOCOL, "array %s lies outside the data",
-                        a->name);
-      break;
-    }
-    if ((rc = skip(c, a->offset - at, err)) != RT_EOK)
-      break;
-    at = a->offset;
-    if (slot == NULL || *slot != NULL) /* unknown, or twice: drop */
-      continue;
-    *slot = malloc(bytes ? bytes : 1);
-    if (*slot == NULL) {
-      rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
-      break;
-    }
-    rc = read_all(c, *slot, bytes, err);
-    at += bytes;
-  }
-  if (rc == RT_EOK)
-    rc = skip(c, h.data_len - at, err);
+  rc = read_arrays(c, r, h.data_len, out, err);
   raytree__build_response__free_unpacked(r, NULL);
-  if (rc != RT_EOK)
+  if (rc != RT_EOK) {
     rt_tree_free(out);
-  return rc;
+    return broke(c, rc, err);
+  }
+  return RT_EOK;
 }
 
 rt_code_t rt_client_build(rt_client_t *c, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
   rt_code_t rc = rt_client_send_build(c, batch, opt, NULL, err);
-  if (rc != RT_EOK) {
-    memset(out, 0, sizeof(*out));
+  if (rc != RT_EOK)
     return rc;
-  }
   return rt_client_recv_build(c, NULL, out, err);
 }
 
-rt_code_t rt_client_ping(rt_client_t *c, rt_error_t *err) {
-  rt_code_t rc = send_frame(c, RT_MSG_PING, NULL, 0, NULL, 0, 0, NULL, err);
-  rt_frame_header_t h;
-  uint8_t *meta = NULL;
-  if (rc == RT_EOK && (rc = recv_head(c, &h, &meta, err)) == RT_EOK) {
-    free(meta);
-    skip(c, h.data_len, err); /* keep the framing if a Pong carries data */
-    if (h.type != RT_MSG_PONG)
-      rc = rt_set_error(err, RT_EPROTOCOL, "expected PONG, got %s",
-                        rt_msg_type_name(h.type));
+/* Sends a request of `type` with `meta` and reads the head of its answer,
+ * which must be of type `answer`; its data is skipped. *got is malloc'ed
+ * (free it) and *got_len its length. */
+static rt_code_t round_trip(rt_client_t *c, unsigned type, const void *meta,
+                            size_t meta_len, unsigned answer, uint8_t **got,
+                            uint32_t *got_len, rt_error_t *err) {
+  *got = NULL;
+  rt_code_t rc = begin(c, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (rt_client_in_flight(c) > 0)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "%u builds are in flight: receive their answers "
+                        "first",
+                        rt_client_in_flight(c));
+  rt_frame_header_t h = {0};
+  if ((rc = send_frame(c, type, meta, meta_len, NULL, 0, 0, NULL, err)) !=
+          RT_EOK ||
+      (rc = recv_head(c, &h, got, err)) != RT_EOK)
+    return rc;
+  if (h.type != answer) {
+    free(*got);
+    *got = NULL;
+    rt_set_error(err, RT_EPROTOCOL, "expected %s, got %s",
+                 rt_msg_type_name(answer), rt_msg_type_name(h.type));
+    return broke(c, RT_EPROTOCOL, err);
   }
+  if ((rc = skip(c, h.data_len, err)) != RT_EOK) {
+    free(*got);
+    *got = NULL;
+    return broke(c, rc, err);
+  }
+  *got_len = h.meta_len;
+  return RT_EOK;
+}
+
+rt_code_t rt_client_ping(rt_client_t *c, rt_error_t *err) {
+  uint8_t *meta;
+  uint32_t len;
+  rt_code_t rc =
+      round_trip(c, RT_MSG_PING, NULL, 0, RT_MSG_PONG, &meta, &len, err);
+  free(meta);
   return rc;
 }
 
 /* Sends an empty request of `type` and unpacks the answer's meta with
  * `desc` (a message of proto/raytree.proto): *msg is the caller's to free
  * with protobuf_c_message_free_unpacked. */
-static rt_code_t ask(rt_client_t *c, unsigned type,
+static rt_code_t ask(rt_client_t *c, unsigned type, unsigned answer,
                      const ProtobufCMessageDescriptor *desc,
                      ProtobufCMessage **msg, rt_error_t *err) {
-  rt_frame_header_t h = {0};
-  uint8_t *meta = NULL;
-  rt_code_t rc = send_frame(c, type, NULL, 0, NULL, 0, 0, NULL, err);
-  if (rc != RT_EOK || (rc = recv_head(c, &h, &meta, err)) != RT_EOK)
+  uint8_t *meta;
+  uint32_t len = 0;
+  *msg = NULL;
+  rt_code_t rc = round_trip(c, type, NULL, 0, answer, &meta, &len, err);
+  if (rc != RT_EOK)
     return rc;
-  skip(c, h.data_len, err);
-  *msg = protobuf_c_message_unpack(desc, NULL, h.meta_len, meta);
+  *msg = protobuf_c_message_unpack(desc, NULL, len, meta);
   free(meta);
   if (*msg == NULL)
     return rt_set_error(err, RT_EPROTOCOL, "cannot decode %s", desc->name);
@@ -392,12 +633,14 @@ static rt_code_t ask(rt_client_t *c, unsigned type,
 rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
                          rt_error_t *err) {
   ProtobufCMessage *msg;
-  rt_code_t rc =
-      ask(c, RT_MSG_STATS_REQUEST, &raytree__stats__descriptor, &msg, err);
+  rt_code_t rc = ask(c, RT_MSG_STATS_REQUEST, RT_MSG_STATS,
+                     &raytree__stats__descriptor, &msg, err);
   if (rc != RT_EOK)
     return rc;
   Raytree__Stats *s = (Raytree__Stats *)msg;
-  rc = rt_set_error(err, RT_EINVALID_ARGUMENT, "no counter named %s", name);
+  rc = rt_set_error(err, RT_EINVALID_ARGUMENT, "raytreed has no counter named "
+                    "%s",
+                    name);
   for (size_t i = 0; i < s->n_counters; i++)
     if (!strcmp(s->counters[i]->name, name)) {
       *value = s->counters[i]->value;
@@ -408,14 +651,34 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
   return rc;
 }
 
-rt_code_t rt_client_device(rt_client_t *c, char *buf, size_t len,
-                           rt_error_t *err) {
+rt_code_t rt_client_info(rt_client_t *c, rt_info_t *info, rt_error_t *err) {
+  memset(info, 0, sizeof(*info));
   ProtobufCMessage *msg;
-  rt_code_t rc =
-      ask(c, RT_MSG_INFO_REQUEST, &raytree__info__descriptor, &msg, err);
+  rt_code_t rc = ask(c, RT_MSG_INFO_REQUEST, RT_MSG_INFO,
+                     &raytree__info__descriptor, &msg, err);
   if (rc != RT_EOK)
     return rc;
-  snprintf(buf, len, "%s", ((Raytree__Info *)msg)->device_name);
+  Raytree__Info *m = (Raytree__Info *)msg;
+  snprintf(info->version, sizeof(info->version), "%s", m->version);
+  info->protocol_version = m->protocol_version;
+  snprintf(info->device_name, sizeof(info->device_name), "%s", m->device_name);
+  snprintf(info->device_type, sizeof(info->device_type), "%s", m->device_type);
+  for (size_t i = 0; i < m->n_limits; i++) {
+#define XX(limit)                                                              \
+  if (!strcmp(m->limits[i]->name, #limit))                                     \
+    info->limit = m->limits[i]->value;
+    RT_INFO_LIMIT_MAP(XX)
+#undef XX
+  }
   protobuf_c_message_free_unpacked(msg, NULL);
   return RT_EOK;
+}
+
+rt_code_t rt_client_device(rt_client_t *c, char *buf, size_t len,
+                           rt_error_t *err) {
+  rt_info_t info;
+  rt_code_t rc = rt_client_info(c, &info, err);
+  if (rc == RT_EOK)
+    snprintf(buf, len, "%s", info.device_name);
+  return rc;
 }

@@ -1,20 +1,28 @@
 /* The raytree C client: talks to raytreed over a Unix socket or TCP
- * (docs/PROTOCOL.md). Blocking calls, no globals, no threads. One client is
- * one connection; use it from one thread at a time.
+ * (docs/PROTOCOL.md). Blocking calls, each bounded by the client's timeout;
+ * no globals, no threads. One client is one connection; use it from one
+ * thread at a time.
  *
- *   rt_client_t *c = rt_client_connect("/run/raytree/raytree.sock", &err);
+ *   rt_error_t err;
+ *   rt_client_t *c = rt_client_connect(RT_DEFAULT_SOCKET, &err);
  *   rt_tree_t t;
- *   if (rt_client_build(c, &batch, &opt, &t, &err) == RT_EOK) {
+ *   if (c && rt_client_build(c, &batch, &opt, &t, &err) == RT_EOK) {
  *     ... t.perm, t.leaves, t.first, t.count ...
  *     rt_tree_free(&t);
  *   }
  *   rt_client_close(c);
  *
  * To keep several requests in flight, call rt_client_send_build several
- * times, then rt_client_recv_build as often: answers come in request order.
- * Errors are rt_code_t codes with a message in rt_error_t; a request the
- * daemon refused returns its code (RT_EINVALID_RAY, RT_EBUSY, ...), and the
- * connection stays usable unless the code is RT_EIO or RT_EPROTOCOL. */
+ * times, then rt_client_recv_build as often: answers come in request order,
+ * and each answer's request id is checked against the request it answers.
+ *
+ * Every call clears err when it succeeds. A request the daemon refused
+ * returns its code (RT_EINVALID_RAY, RT_EBUSY, ...) with the daemon's
+ * message, and the connection stays usable. A failure that leaves the
+ * connection mid-frame (a timeout, a daemon that hung up, an answer that is
+ * not what was asked for: RT_EIO or RT_EPROTOCOL) breaks the connection:
+ * every later call on it fails with RT_EIO, so no stale answer can ever be
+ * taken for a later request's. Close it and connect again. */
 #ifndef RAYTREE_CLIENT_H
 #define RAYTREE_CLIENT_H
 
@@ -33,27 +41,53 @@ extern "C" {
  * it. */
 #define RT_DEFAULT_SOCKET "/run/raytree/raytree.sock"
 
+/* How long connecting, and then each call, may take unless
+ * rt_client_set_timeout says otherwise: 30 s, room for a 16M-ray build on a
+ * CPU device. */
+#define RT_CLIENT_TIMEOUT_MS 30000
+
 typedef struct rt_client rt_client_t;
 
-/* Connects to a daemon's Unix socket. NULL with err on failure; free with
- * rt_client_close. */
+/* Connects to a daemon's Unix socket, waiting at most RT_CLIENT_TIMEOUT_MS.
+ * NULL with err on failure; free with rt_client_close. */
 rt_client_t *rt_client_connect(const char *socket_path, rt_error_t *err);
 
 /* Connects over TCP to host (an IP address or name) and port. */
 rt_client_t *rt_client_connect_tcp(const char *host, int port, rt_error_t *err);
 
+/* The same, waiting at most timeout_ms to connect (<= 0: for ever); the
+ * client's calls then get the same timeout. */
+rt_client_t *rt_client_connect_timeout(const char *socket_path, int timeout_ms,
+                                       rt_error_t *err);
+rt_client_t *rt_client_connect_tcp_timeout(const char *host, int port,
+                                           int timeout_ms, rt_error_t *err);
+
+/* Sets how long each later call may take, in milliseconds, from its start
+ * to its last byte (<= 0: wait for ever). A call that runs out fails with
+ * RT_EIO and breaks the connection. */
+void rt_client_set_timeout(rt_client_t *c, int timeout_ms);
+
+/* The connection's file descriptor, to poll() for an answer before
+ * rt_client_recv_build; it stays the client's (never close it). */
+int rt_client_fd(const rt_client_t *c);
+
+/* Requests sent whose answers have not been received. */
+uint32_t rt_client_in_flight(const rt_client_t *c);
+
 /* Closes the connection and frees c. NULL is allowed. */
 void rt_client_close(rt_client_t *c);
 
 /* Sends one build request (the rays are copied onto the socket before it
- * returns) and gives its request id. */
+ * returns) and gives its request id when request_id is not NULL. A batch
+ * of 0 rays is a valid request. */
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err);
 
-/* Receives the next answer, in request order: a tree in *out (free it with
- * rt_tree_free), or the daemon's refusal as its code and message. The
- * answer's request id goes to *request_id when not NULL. */
+/* Receives the answer to the oldest request in flight: a tree in *out
+ * (free it with rt_tree_free; zeroed on failure), or the daemon's refusal
+ * as its code and message. The answer's request id goes to *request_id
+ * when not NULL. RT_EINVALID_ARGUMENT when no request is in flight. */
 rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
                                rt_tree_t *out, rt_error_t *err);
 
@@ -62,13 +96,45 @@ rt_code_t rt_client_build(rt_client_t *c, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
-/* A round trip with no work: RT_EOK when the daemon answers. */
+/* A round trip with no work: RT_EOK when the daemon answers. Like
+ * rt_client_stat and rt_client_info, it needs no builds in flight
+ * (RT_EINVALID_ARGUMENT otherwise). */
 rt_code_t rt_client_ping(rt_client_t *c, rt_error_t *err);
 
 /* Reads one counter of the daemon's stats by name ("builds",
  * "limit_rays", ...); RT_EINVALID_ARGUMENT when there is no such one. */
 rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
                          rt_error_t *err);
+
+/* The limits a daemon reports in its Info answer (docs/PROTOCOL.md), one
+ * uint64_t field each in rt_info_t; 0 when the daemon does not report it. */
+#define RT_INFO_LIMIT_MAP(XX)                                                  \
+  XX(max_rays)           /* rays in one build request */                      \
+  XX(max_frame_bytes)    /* bytes of one request frame */                     \
+  XX(max_connections)    /* connections open at once */                       \
+  XX(queue_depth)        /* builds waiting for the device */                  \
+  XX(idle_timeout_ms)    /* an idle connection is closed after this */        \
+  XX(slow_timeout_ms)    /* a frame must arrive whole within this */          \
+  XX(max_inflight)       /* requests in flight on one connection */           \
+  XX(max_queued_output)  /* answer bytes queued for one connection */         \
+  XX(max_buffered_bytes) /* request bytes held over all connections */        \
+  XX(max_meta_bytes)     /* bytes of one meta message */                      \
+  XX(max_leaf_size)      /* largest leaf_size option */                       \
+  XX(max_depth)          /* largest max_depth option */
+
+/* What the daemon says about itself. */
+typedef struct {
+  char version[32];          /* raytreed's version, e.g. "0.1.0" */
+  uint32_t protocol_version; /* the frame version it speaks */
+  char device_name[256];     /* the OpenCL device's name */
+  char device_type[8];       /* "GPU" or "CPU" */
+#define XX(name) uint64_t name;
+  RT_INFO_LIMIT_MAP(XX)
+#undef XX
+} rt_info_t;
+
+/* Asks the daemon for its version, device and limits, into *info. */
+rt_code_t rt_client_info(rt_client_t *c, rt_info_t *info, rt_error_t *err);
 
 /* The daemon's device name, into buf. */
 rt_code_t rt_client_device(rt_client_t *c, char *buf, size_t len,

@@ -1,0 +1,476 @@
+/* Unit tests of the C client (client/lib/client.c) against a fake daemon:
+ * a Unix socket in a fresh temporary directory, served by a thread that
+ * answers from a script. It shows that every call is bounded by its
+ * timeout, that a stale or foreign answer is never returned (request ids
+ * are checked, and a connection broken mid-frame refuses later calls),
+ * that err is cleared on success and that hostile lengths are refused
+ * without waiting or allocating for them. */
+#include <poll.h>
+#include <pthread.h>
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <unistd.h>
+
+#include <cmocka.h>
+
+#include "codec.h"
+#include "frame.h"
+#include "raytree/client.h"
+#include "util.h"
+
+typedef void (*serve_fn)(int fd);
+
+/* One fake daemon: a listener and the thread serving its first
+ * connection with `serve`. */
+typedef struct {
+  char dir[40], path[80];
+  int listen_fd;
+  serve_fn serve;
+  pthread_t thread;
+} fake_t;
+
+static void *fake_main(void *arg) {
+  fake_t *f = arg;
+  int fd = accept(f->listen_fd, NULL, NULL);
+  if (fd >= 0) {
+    f->serve(fd);
+    close(fd);
+  }
+  return NULL;
+}
+
+static void fake_start(fake_t *f, serve_fn serve) {
+  snprintf(f->dir, sizeof(f->dir), "/tmp/raytree-client-XXXXXX");
+  assert_non_null(mkdtemp(f->dir));
+  snprintf(f->path, sizeof(f->path), "%s/fake.sock", f->dir);
+  struct sockaddr_un sa = {0};
+  sa.sun_family = AF_UNIX;
+  snprintf(sa.sun_path, sizeof(sa.sun_path), "%s", f->path);
+  f->listen_fd = socket(AF_UNIX, SOCK_STREAM, 0);
+  assert_true(f->listen_fd >= 0);
+  assert_int_equal(bind(f->listen_fd, (struct sockaddr *)&sa, sizeof(sa)), 0);
+  assert_int_equal(listen(f->listen_fd, 4), 0);
+  f->serve = serve;
+  assert_int_equal(pthread_create(&f->thread, NULL, fake_main, f), 0);
+}
+
+static void fake_stop(fake_t *f) {
+  pthread_join(f->thread, NULL);
+  close(f->listen_fd);
+  unlink(f->path);
+  rmdir(f->dir);
+}
+
+static rt_client_t *fake_connect(fake_t *f, int timeout_ms) {
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect_timeout(f->path, timeout_ms, &err);
+  if (c == NULL)
+    fail_msg("connect: %s", err.msg);
+  assert_int_equal(err.code, RT_EOK);
+  return c;
+}
+
+/* --- the fake daemon's side ------------------------------------------- */
+
+static int read_n(int fd, void *buf, size_t n) {
+  char *p = buf;
+  while (n > 0) {
+    ssize_t r = read(fd, p, n);
+    if (r <= 0)
+      return -1;
+    p += r;
+    n -= (size_t)r;
+  }
+  return 0;
+}
+
+/* Reads one request whole; its header goes to *h. */
+static int read_request(int fd, rt_frame_header_t *h) {
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_error_t err;
+  if (read_n(fd, hdr, sizeof(hdr)) < 0 ||
+      rt_frame_header_read(hdr, h, &err) != RT_EOK)
+    return -1;
+  uint64_t left = h->meta_len + h->data_len;
+  char buf[4096];
+  while (left > 0) {
+    size_t n = left < sizeof(buf) ? (size_t)left : sizeof(buf);
+    if (read_n(fd, buf, n) < 0)
+      return -1;
+    left -= n;
+  }
+  return 0;
+}
+
+static void write_n(int fd, const void *buf, size_t n) {
+  const char *p = buf;
+  while (n > 0) {
+    ssize_t w = send(fd, p, n, MSG_NOSIGNAL);
+    if (w <= 0)
+      return;
+    p += w;
+    n -= (size_t)w;
+  }
+}
+
+static void send_encoded(int fd, rt_encoded_t *e) {
+  write_n(fd, e->head, e->head_len);
+  for (int i = 0; i < e->n_parts; i++)
+    write_n(fd, e->part[i].base, e->part[i].len);
+  rt_encoded_free(e);
+}
+
+static void send_pong(int fd, uint32_t id) {
+  rt_encoded_t e;
+  assert_int_equal(rt_proto_encode_pong(NULL, 0, id, &e), RT_EOK);
+  send_encoded(fd, &e);
+}
+
+static void send_error(int fd, rt_code_t code, const char *msg, uint32_t id) {
+  rt_encoded_t e;
+  assert_int_equal(rt_proto_encode_error(code, msg, id, &e), RT_EOK);
+  send_encoded(fd, &e);
+}
+
+/* The answer to a build of 0 rays: no nodes, no leaves, an empty perm. */
+static void send_empty_tree(int fd, uint32_t id) {
+  rt_tree_t t = {0};
+  rt_encoded_t e;
+  rt_error_t err;
+  assert_int_equal(rt_proto_encode_tree(&t, id, 0.001, &e, &err), RT_EOK);
+  send_encoded(fd, &e);
+}
+
+/* A bare header, as a hostile or broken daemon might send one. */
+static void send_header(int fd, unsigned type, uint32_t id, uint32_t meta_len,
+                        uint64_t data_len) {
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, id, meta_len,
+                         data_len};
+  rt_frame_header_write(hdr, &h);
+  write_n(fd, hdr, sizeof(hdr));
+}
+
+/* Waits until the client hangs up. */
+static void wait_hangup(int fd) {
+  char b;
+  while (read(fd, &b, 1) > 0)
+    ;
+}
+
+/* --- scripts and their tests ------------------------------------------ */
+
+/* Reads a ping and answers it late: after the client gave up. */
+static void serve_late(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  usleep(500000);
+  send_pong(fd, h.request_id);
+  wait_hangup(fd);
+}
+
+static void test_timeout_then_refuse_stale(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_late);
+  rt_client_t *c = fake_connect(&f, 30000);
+  rt_client_set_timeout(c, 150);
+  rt_error_t err;
+  double t0 = rt_now_s();
+  assert_int_equal(rt_client_ping(c, &err), RT_EIO);
+  double waited = rt_now_s() - t0;
+  assert_true(waited >= 0.14 && waited < 0.45);
+  assert_non_null(strstr(err.msg, "timeout of 150 ms"));
+  usleep(600000); /* the late Pong is in the socket now */
+  rt_client_set_timeout(c, 2000);
+  assert_int_equal(rt_client_ping(c, &err), RT_EIO); /* not that Pong */
+  assert_non_null(strstr(err.msg, "broke earlier"));
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+/* Answers a ping with another request's id. */
+static void serve_wrong_id(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_pong(fd, h.request_id + 1);
+  send_pong(fd, h.request_id + 1); /* what a second call would read */
+  wait_hangup(fd);
+}
+
+static void test_wrong_id_refused(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_wrong_id);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  assert_int_equal(rt_client_ping(c, &err), RT_EPROTOCOL);
+  assert_non_null(strstr(err.msg, "answer to request 2 came where"));
+  assert_int_equal(rt_client_ping(c, &err), RT_EIO);
+  assert_non_null(strstr(err.msg, "broke earlier"));
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+/* Hangs up in the middle of an answer. */
+static void serve_half_frame(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_header(fd, RT_MSG_BUILD_RESPONSE, h.request_id, 100, 0);
+  write_n(fd, "0123456789", 10);
+  shutdown(fd, SHUT_WR);
+  wait_hangup(fd);
+}
+
+static void test_mid_frame_breaks(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_half_frame);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_batch_t b = {NULL, NULL, 0};
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EIO);
+  assert_null(t.perm);
+  assert_non_null(strstr(err.msg, "closed the connection"));
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EIO);
+  assert_non_null(strstr(err.msg, "broke earlier"));
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+/* A refused build, then a good answer to each of three kinds. */
+static void serve_refuse_then_answer(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_error(fd, RT_EINVALID_RAY, "ray 3 has a zero direction",
+             h.request_id);
+  if (read_request(fd, &h) < 0)
+    return;
+  send_empty_tree(fd, h.request_id);
+  if (read_request(fd, &h) < 0)
+    return;
+  send_error(fd, RT_EBUSY, "the queue is full", h.request_id);
+  if (read_request(fd, &h) < 0)
+    return;
+  send_pong(fd, h.request_id);
+  wait_hangup(fd);
+}
+
+static void test_err_cleared_on_success(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_refuse_then_answer);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_batch_t b = {NULL, NULL, 0};
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EINVALID_RAY);
+  assert_int_equal(err.code, RT_EINVALID_RAY);
+  /* The daemon's message alone: callers print the code themselves. */
+  assert_string_equal(err.msg, "ray 3 has a zero direction");
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  assert_int_equal(err.code, RT_EOK);
+  assert_string_equal(err.msg, "");
+  assert_int_equal(t.n_rays, 0);
+  assert_int_equal(t.n_valid, 0);
+  rt_tree_free(&t);
+  assert_int_equal(rt_client_ping(c, &err), RT_EBUSY);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK); /* still usable */
+  assert_int_equal(err.code, RT_EOK);
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+/* A meta length far over the daemon's limit. */
+static void serve_huge_meta(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_header(fd, RT_MSG_PONG, h.request_id, 0xffffffffu, 0);
+  wait_hangup(fd);
+}
+
+/* A Pong claiming 2^60 bytes of data. */
+static void serve_huge_data(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_header(fd, RT_MSG_PONG, h.request_id, 0, 1ull << 60);
+  wait_hangup(fd);
+}
+
+/* A tree whose perm claims more elements than its data holds. */
+static void serve_lying_tree(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  uint32_t perm[4] = {0, 1, 2, 3};
+  rt_tree_t t = {0};
+  t.n_rays = t.n_valid = 4;
+  t.perm = perm;
+  rt_encoded_t e;
+  rt_error_t err;
+  assert_int_equal(rt_proto_encode_tree(&t, h.request_id, 0, &e, &err),
+                   RT_EOK);
+  /* Shrink the data section under the arrays' feet. */
+  rt_frame_header_t eh;
+  assert_int_equal(rt_frame_header_read(e.head, &eh, &err), RT_EOK);
+  eh.data_len = 8;
+  rt_frame_header_write(e.head, &eh);
+  write_n(fd, e.head, e.head_len);
+  write_n(fd, perm, 8);
+  rt_encoded_free(&e);
+  wait_hangup(fd);
+}
+
+static void expect_protocol_fast(serve_fn serve, int build) {
+  fake_t f;
+  fake_start(&f, serve);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  double t0 = rt_now_s();
+  if (build) {
+    uint32_t perm_rays[4 * 6] = {0};
+    rt_batch_t b = {(const float *)perm_rays, (const float *)perm_rays, 4};
+    rt_options_t opt;
+    rt_options_default(&opt);
+    rt_tree_t t;
+    assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EPROTOCOL);
+    assert_null(t.perm);
+  } else
+    assert_int_equal(rt_client_ping(c, &err), RT_EPROTOCOL);
+  assert_true(rt_now_s() - t0 < 2.0); /* refused, not waited on */
+  assert_non_null(strstr(err.msg, "raytreed answer") ?: strstr(err.msg, "outside"));
+  assert_int_equal(rt_client_ping(c, &err), RT_EIO);
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+static void test_hostile_lengths(void **state) {
+  (void)state;
+  expect_protocol_fast(serve_huge_meta, 0);
+  expect_protocol_fast(serve_huge_data, 0);
+  expect_protocol_fast(serve_lying_tree, 1);
+}
+
+/* Three pipelined builds of 0 rays, answered in order; an Info. */
+static void serve_pipeline(int fd) {
+  rt_frame_header_t h[3];
+  for (int i = 0; i < 3; i++)
+    if (read_request(fd, &h[i]) < 0)
+      return;
+  for (int i = 0; i < 3; i++)
+    send_empty_tree(fd, h[i].request_id);
+  rt_frame_header_t q;
+  if (read_request(fd, &q) < 0)
+    return;
+  const rt_proto_named_t limits[] = {{"max_rays", 5000},
+                                     {"max_depth", 11},
+                                     {"a_limit_from_the_future", 7}};
+  rt_proto_info_t info = {"Fake Device", 1, limits, 3};
+  rt_encoded_t e;
+  assert_int_equal(rt_proto_encode_info(&info, q.request_id, &e), RT_EOK);
+  send_encoded(fd, &e);
+  wait_hangup(fd);
+}
+
+static void test_pipeline_ids_and_info(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_pipeline);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_batch_t b = {NULL, NULL, 0};
+  rt_tree_t t;
+  /* Nothing in flight: refused at once, nothing read. */
+  assert_int_equal(rt_client_recv_build(c, NULL, &t, &err),
+                   RT_EINVALID_ARGUMENT);
+  uint32_t ids[3], got;
+  for (int i = 0; i < 3; i++)
+    assert_int_equal(rt_client_send_build(c, &b, &opt, &ids[i], &err), RT_EOK);
+  assert_int_equal(rt_client_in_flight(c), 3);
+  rt_info_t info;
+  assert_int_equal(rt_client_info(c, &info, &err), RT_EINVALID_ARGUMENT);
+  struct pollfd p = {rt_client_fd(c), POLLIN, 0};
+  assert_int_equal(poll(&p, 1, 5000), 1); /* the fd polls for answers */
+  for (int i = 0; i < 3; i++) {
+    assert_int_equal(rt_client_recv_build(c, &got, &t, &err), RT_EOK);
+    assert_int_equal(got, ids[i]);
+    rt_tree_free(&t);
+  }
+  assert_int_equal(rt_client_info(c, &info, &err), RT_EOK);
+  assert_string_equal(info.device_name, "Fake Device");
+  assert_string_equal(info.device_type, "GPU");
+  assert_int_equal(info.max_rays, 5000);
+  assert_int_equal(info.max_depth, 11);
+  assert_int_equal(info.max_frame_bytes, 0); /* not reported */
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+/* Refuses the connection itself, as a daemon over --max-connections does:
+ * an Error with id 0, then it closes. */
+static void serve_farewell(int fd) {
+  send_error(fd, RT_EBUSY, "too many connections", 0);
+  shutdown(fd, SHUT_WR);
+  wait_hangup(fd);
+}
+
+static void test_farewell(void **state) {
+  (void)state;
+  fake_t f;
+  fake_start(&f, serve_farewell);
+  rt_client_t *c = fake_connect(&f, 5000);
+  rt_error_t err;
+  assert_int_equal(rt_client_ping(c, &err), RT_EBUSY);
+  assert_string_equal(err.msg, "too many connections");
+  assert_int_equal(rt_client_ping(c, &err), RT_EIO);
+  rt_client_close(c);
+  fake_stop(&f);
+}
+
+static void test_connect_fails_cleanly(void **state) {
+  (void)state;
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect("/nonexistent/raytree.sock", &err);
+  assert_null(c);
+  assert_int_equal(err.code, RT_EIO);
+  assert_non_null(strstr(err.msg, "is raytreed running there?"));
+  char longpath[200];
+  memset(longpath, 'a', sizeof(longpath) - 1);
+  longpath[sizeof(longpath) - 1] = '\0';
+  assert_null(rt_client_connect(longpath, &err));
+  assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
+}
+
+int main(void) {
+  const struct CMUnitTest tests[] = {
+      cmocka_unit_test(test_timeout_then_refuse_stale),
+      cmocka_unit_test(test_wrong_id_refused),
+      cmocka_unit_test(test_mid_frame_breaks),
+      cmocka_unit_test(test_err_cleared_on_success),
+      cmocka_unit_test(test_hostile_lengths),
+      cmocka_unit_test(test_pipeline_ids_and_info),
+      cmocka_unit_test(test_farewell),
+      cmocka_unit_test(test_connect_fails_cleanly),
+  };
+  return cmocka_run_group_tests(tests, NULL, NULL);
+}
