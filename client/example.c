@@ -13,6 +13,7 @@
 #include <time.h>
 
 #include "raytree/client.h"
+#include "raytree/version.h"
 
 /* The example builds against the installed library alone (tests/
  * test_install.sh), so it keeps its own clock. */
@@ -64,23 +65,69 @@ static double trace_group(const float *d, const uint32_t *rays, uint32_t n) {
   return widest;
 }
 
+static void usage(FILE *f, size_t n, const rt_options_t *opt) {
+  fprintf(f,
+          "usage: raytree-example [--socket PATH] [--rays N] [--leaf-size N] "
+          "[--timeout SECONDS]\n"
+          "  --socket PATH       the daemon's Unix socket (default %s)\n"
+          "  --rays N            AO rays to classify (default %zu)\n"
+          "  --leaf-size N       split leaves with more rays (default %u)\n"
+          "  --timeout SECONDS   give up on the daemon after this long "
+          "(default %d)\n"
+          "  --help, --version\n",
+          RT_DEFAULT_SOCKET, n, opt->leaf_size, RT_CLIENT_TIMEOUT_MS / 1000);
+}
+
+/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
+static unsigned long long number(const char *flag, const char *v,
+                                 unsigned long long lo,
+                                 unsigned long long hi) {
+  char *end;
+  unsigned long long x = strtoull(v, &end, 10);
+  if (*v == '-' || *end || end == v || x < lo || x > hi) {
+    fprintf(stderr, "raytree-example: %s takes a number in %llu .. %llu, got "
+                    "'%s'\n",
+            flag, lo, hi, v);
+    exit(2);
+  }
+  return x;
+}
+
 int main(int argc, char **argv) {
-  const char *socket_path = NULL;
+  const char *socket_path = RT_DEFAULT_SOCKET;
   size_t n = 1u << 20;
+  int timeout_ms = RT_CLIENT_TIMEOUT_MS;
   rt_options_t opt;
   rt_options_default(&opt); /* leaf_size 64, max_depth 11, tight bounds */
-  for (int i = 1; i + 1 < argc; i += 2) {
-    if (!strcmp(argv[i], "--socket"))
-      socket_path = argv[i + 1];
-    else if (!strcmp(argv[i], "--rays"))
-      n = strtoull(argv[i + 1], NULL, 10);
-    else if (!strcmp(argv[i], "--leaf-size"))
-      opt.leaf_size = (uint32_t)strtoul(argv[i + 1], NULL, 10);
-  }
-  if (socket_path == NULL) {
-    fprintf(stderr, "usage: raytree-example --socket PATH [--rays N] "
-                    "[--leaf-size N]\n");
-    return 2;
+  for (int i = 1; i < argc; i++) {
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage(stdout, n, &opt);
+      return 0;
+    }
+    if (!strcmp(a, "--version")) {
+      printf("raytree-example %s\n", RT_VERSION);
+      return 0;
+    }
+    if (strcmp(a, "--socket") && strcmp(a, "--rays") &&
+        strcmp(a, "--leaf-size") && strcmp(a, "--timeout")) {
+      fprintf(stderr, "raytree-example: unknown option '%s' (see --help)\n",
+              a);
+      return 2;
+    }
+    if (v == NULL) {
+      fprintf(stderr, "raytree-example: %s needs a value\n", a);
+      return 2;
+    }
+    i++;
+    if (!strcmp(a, "--socket"))
+      socket_path = v;
+    else if (!strcmp(a, "--rays"))
+      n = (size_t)number(a, v, 0, 1u << 24);
+    else if (!strcmp(a, "--leaf-size"))
+      opt.leaf_size = (uint32_t)number(a, v, 1, RT_MAX_LEAF_SIZE);
+    else
+      timeout_ms = 1000 * (int)number(a, v, 1, 86400);
   }
   float *o = malloc(12 * n + 12), *d = malloc(12 * n + 12);
   if (!o || !d)
@@ -88,9 +135,10 @@ int main(int argc, char **argv) {
   make_rays(o, d, n);
 
   rt_error_t err;
-  rt_client_t *c = rt_client_connect(socket_path, &err);
+  rt_client_t *c = rt_client_connect_timeout(socket_path, timeout_ms, &err);
   if (c == NULL) {
-    fprintf(stderr, "raytree-example: %s\n", err.msg);
+    fprintf(stderr, "raytree-example: %s: %s\n", rt_code_name(err.code),
+            err.msg);
     return 1;
   }
   rt_batch_t batch = {o, d, n};

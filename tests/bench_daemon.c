@@ -15,10 +15,36 @@
 #include "engine.h"
 #include "rays.h"
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
 
+static void usage(FILE *f) {
+  fprintf(f, "usage: bench_daemon [--out DIR]\n"
+             "  Starts raytreed beside this program and times round trips of "
+             "64K, 1M and 4M rays.\n"
+             "  --out DIR   also write DIR/daemon.md and DIR/daemon.json "
+             "(default: stdout only)\n"
+             "  --help, --version\n");
+}
+
 int main(int argc, char **argv) {
-  const char *out = argc > 2 && !strcmp(argv[1], "--out") ? argv[2] : NULL;
+  const char *out = NULL;
+  for (int i = 1; i < argc; i++) {
+    if (!strcmp(argv[i], "--help") || !strcmp(argv[i], "-h")) {
+      usage(stdout);
+      return 0;
+    } else if (!strcmp(argv[i], "--version")) {
+      printf("bench_daemon %s\n", RT_VERSION);
+      return 0;
+    } else if (!strcmp(argv[i], "--out") && i + 1 < argc)
+      out = argv[++i];
+    else {
+      fprintf(stderr, "bench_daemon: unknown option or missing value '%s' "
+                      "(see --help)\n",
+              argv[i]);
+      return 2;
+    }
+  }
   rt_daemon_locate(argv[0]);
   if (out)
     mkdir(out, 0777);

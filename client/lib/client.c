@@ -488,13 +488,9 @@ static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
       return rc;
     at += bytes;
   }
-  /* Each wanted array must have come: a NULL perm is not a tree. */
-#define XX(field, type, dtype, n, per, want)                                   \
-  if (out->field == NULL && (uint64_t)(per)*out->n > 0)                        \
-    return rt_set_error(err, RT_EPROTOCOL, "the answer lacks array %s",        \
-                        #field);
-  RT_TREE_ARRAY_MAP(XX)
-#undef XX
+  /* The permutation always comes: a tree without it is not a tree. */
+  if (out->perm == NULL && out->n_valid > 0)
+    return rt_set_error(err, RT_EPROTOCOL, "the answer lacks array perm");
   if (data_len - at > MAX_TRAILING_DATA)
     return rt_set_error(err, RT_EPROTOCOL,
                         "%llu bytes of data after the last array: this is "

@@ -26,6 +26,7 @@
 #include <zlib.h>
 
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
 
 static uint64_t rng_state = 88172645463325252ull;
@@ -448,14 +449,65 @@ static int write_png(const char *path, const uint8_t *grey, int w, int h) {
   return fclose(f);
 }
 
+static void usage(FILE *f) {
+  fprintf(f,
+          "usage: raytree-ao [--socket PATH] [--size G | --obj FILE] "
+          "[--width W] [--height H]\n"
+          "                  [--spp S] [--png OUT.png] [--reps N] "
+          "[--timeout SECONDS] [--json]\n"
+          "  --socket PATH       the daemon's Unix socket (default %s)\n"
+          "  --size G            terrain of G x G cells (default 300)\n"
+          "  --obj FILE          triangles of a Wavefront .obj instead\n"
+          "  --width W, --height H  the image (default 320 x 240)\n"
+          "  --spp S             AO rays a pixel (default 8)\n"
+          "  --png OUT.png       write the AO image\n"
+          "  --reps N            timed repetitions, 1 .. 31 (default 3)\n"
+          "  --timeout SECONDS   give up on the daemon after this long "
+          "(default %d)\n"
+          "  --json              one JSON object instead of text\n"
+          "  --help, --version\n",
+          RT_DEFAULT_SOCKET, RT_CLIENT_TIMEOUT_MS / 1000);
+}
+
+/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
+static int number(const char *flag, const char *v, long lo, long hi) {
+  char *end;
+  long x = strtol(v, &end, 10);
+  if (*end || end == v || x < lo || x > hi) {
+    fprintf(stderr, "raytree-ao: %s takes a number in %ld .. %ld, got '%s'\n",
+            flag, lo, hi, v);
+    exit(2);
+  }
+  return (int)x;
+}
+
 int main(int argc, char **argv) {
-  const char *socket_path = NULL, *obj = NULL, *png = NULL;
+  const char *socket_path = RT_DEFAULT_SOCKET, *obj = NULL, *png = NULL;
   int g = 300, w = 320, h = 240, spp = 8, reps = 3, json = 0;
+  int timeout_ms = RT_CLIENT_TIMEOUT_MS;
+  static const char *const valued[] = {"--socket", "--obj",  "--png",
+                                       "--size",   "--width", "--height",
+                                       "--spp",    "--reps", "--timeout"};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage(stdout);
+      return 0;
+    }
+    if (!strcmp(a, "--version")) {
+      printf("raytree-ao %s\n", RT_VERSION);
+      return 0;
+    }
     if (!strcmp(a, "--json")) {
       json = 1;
       continue;
+    }
+    int known = 0;
+    for (size_t k = 0; k < sizeof(valued) / sizeof(*valued); k++)
+      known |= !strcmp(a, valued[k]);
+    if (!known) {
+      fprintf(stderr, "raytree-ao: unknown option '%s' (see --help)\n", a);
+      return 2;
     }
     if (v == NULL) {
       fprintf(stderr, "raytree-ao: %s needs a value\n", a);
@@ -469,26 +521,17 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--png"))
       png = v;
     else if (!strcmp(a, "--size"))
-      g = atoi(v);
+      g = number(a, v, 2, 4096);
     else if (!strcmp(a, "--width"))
-      w = atoi(v);
+      w = number(a, v, 1, 16384);
     else if (!strcmp(a, "--height"))
-      h = atoi(v);
+      h = number(a, v, 1, 16384);
     else if (!strcmp(a, "--spp"))
-      spp = atoi(v);
+      spp = number(a, v, 1, 4096);
     else if (!strcmp(a, "--reps"))
-      reps = atoi(v);
-    else {
-      fprintf(stderr, "raytree-ao: unknown option %s\n", a);
-      return 2;
-    }
-  }
-  if (socket_path == NULL || g < 2 || w < 1 || h < 1 || spp < 1 || reps < 1 ||
-      reps > 31) {
-    fprintf(stderr, "usage: raytree-ao --socket PATH [--size G | --obj FILE] "
-                    "[--width W] [--height H] [--spp S] [--png OUT.png] "
-                    "[--reps N] [--json]\n");
-    return 2;
+      reps = number(a, v, 1, 31);
+    else
+      timeout_ms = 1000 * number(a, v, 1, 86400);
   }
   mesh_t m = {0};
   if (obj ? load_obj(&m, obj) : (make_terrain(&m, g), 0)) {
@@ -504,9 +547,9 @@ int main(int argc, char **argv) {
 
   /* Classify with the daemon: the round trip is the cost of (b), (c). */
   rt_error_t err;
-  rt_client_t *c = rt_client_connect(socket_path, &err);
+  rt_client_t *c = rt_client_connect_timeout(socket_path, timeout_ms, &err);
   if (c == NULL) {
-    fprintf(stderr, "raytree-ao: %s\n", err.msg);
+    fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
     return 1;
   }
   rt_batch_t batch = {r.o, r.d, r.n};
@@ -517,7 +560,7 @@ int main(int argc, char **argv) {
   for (int k = 0; k < reps; k++) {
     double t0 = rt_now_s();
     if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK) {
-      fprintf(stderr, "raytree-ao: %s\n", err.msg);
+      fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
       return 1;
     }
     classify[k] = rt_now_s() - t0;
