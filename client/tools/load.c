@@ -2,9 +2,19 @@
  * connections, keeps --inflight builds in flight on each (one thread a
  * connection, the blocking C client), checks every answer for a valid
  * permutation with a tiling leaf list, and reports requests/s, rays/s,
- * latency percentiles and errors by code, as text or one JSON object. Exits
- * 1 if any answer was wrong, 2 on bad flags. */
+ * bytes/s, latency (min, mean, stdev, percentiles, a histogram) and errors
+ * by code, as text or one JSON object.
+ *
+ * Closed loop by default: each connection sends as soon as an answer frees
+ * a slot. With --rate R it is open loop, as wrk2 is: sends are scheduled at
+ * R requests/s over all connections, and latency is measured from each
+ * request's scheduled time, so a daemon that falls behind shows its queueing
+ * in the latency instead of slowing the sender down (coordinated omission).
+ *
+ * Exits 1 if any answer was wrong or no build was answered at all (a
+ * daemon that cannot be reached is a failed run), 2 on bad flags. */
 #include <math.h>
+#include <poll.h>
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
@@ -16,7 +26,15 @@
 #include "check.h"
 #include "rays.h"
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
+
+/* Upper bounds (ms) of the latency histogram's buckets; one more bucket
+ * holds the rest. */
+static const double hist_bounds_ms[] = {0.1, 0.2, 0.5, 1,    2,    5,
+                                        10,  20,  50,  100,  200,  500,
+                                        1e3, 2e3, 5e3, 10e3, 30e3, 60e3};
+#define N_HIST (sizeof(hist_bounds_ms) / sizeof(*hist_bounds_ms) + 1)
 
 typedef struct {
   const char *socket_path, *tcp_host;
@@ -26,6 +44,8 @@ typedef struct {
   rt_options_t opt;
   double duration; /* seconds, when > 0 */
   long requests;   /* total, when > 0 */
+  double rate;     /* open loop: requests/s over all connections, when > 0 */
+  int timeout_ms;  /* of connecting and of each call */
 } load_cfg_t;
 
 /* What one connection's thread measured. */
@@ -35,7 +55,9 @@ typedef struct {
   pthread_t thread;
   double *lat_ms; /* one per answered request */
   size_t n_lat, cap_lat;
-  uint64_t rays; /* rays in answered builds */
+  uint64_t rays;           /* rays in answered builds */
+  uint64_t bytes_sent;     /* frames of the builds sent */
+  uint64_t bytes_received; /* data sections of the trees answered */
   uint64_t errors[RT_E_COUNT + 1];
   uint64_t wrong;
   char first_wrong[256];
@@ -57,6 +79,17 @@ static int take_request(const load_cfg_t *cfg) {
   return 1;
 }
 
+/* Is there work left to send (without taking it)? */
+static int take_request_pending(const load_cfg_t *cfg) {
+  if (atomic_load(&stop_sending))
+    return 0;
+  if (cfg->duration > 0 && rt_now_s() - t_start >= cfg->duration)
+    return 0;
+  if (cfg->requests > 0 && atomic_load(&requests_left) <= 0)
+    return 0;
+  return 1;
+}
+
 static void record_latency(worker_t *w, double ms) {
   if (w->n_lat == w->cap_lat) {
     size_t cap = w->cap_lat ? 2 * w->cap_lat : 1024;
@@ -71,21 +104,39 @@ static void record_latency(worker_t *w, double ms) {
 
 static rt_client_t *connect_cfg(const load_cfg_t *cfg, rt_error_t *err) {
   return cfg->socket_path
-             ? rt_client_connect(cfg->socket_path, err)
-             : rt_client_connect_tcp(cfg->tcp_host, cfg->tcp_port, err);
+             ? rt_client_connect_timeout(cfg->socket_path, cfg->timeout_ms,
+                                         err)
+             : rt_client_connect_tcp_timeout(cfg->tcp_host, cfg->tcp_port,
+                                             cfg->timeout_ms, err);
+}
+
+/* Bytes of a tree's arrays, as they came in the data section. */
+static uint64_t tree_bytes(const rt_tree_t *t) {
+  uint64_t b = 0;
+#define XX(field, type, dtype, n, per, want)                                   \
+  if (t->field)                                                                \
+    b += (uint64_t)sizeof(type) * (per) * t->n;
+  RT_TREE_ARRAY_MAP(XX)
+#undef XX
+  return b;
+}
+
+/* Sleeps until `until` (rt_now_s's clock). */
+static void sleep_until(double until) {
+  double left = until - rt_now_s();
+  if (left > 0)
+    usleep((useconds_t)(left * 1e6));
 }
 
 static void *worker_main(void *arg) {
   worker_t *w = arg;
   const load_cfg_t *cfg = w->cfg;
   rt_error_t err;
-  rt_client_t *c =
-      cfg->socket_path
-          ? rt_client_connect(cfg->socket_path, &err)
-          : rt_client_connect_tcp(cfg->tcp_host, cfg->tcp_port, &err);
+  rt_client_t *c = connect_cfg(cfg, &err);
   if (c == NULL) {
-    w->errors[RT_EIO]++;
-    fprintf(stderr, "raytree-load: connection %d: %s\n", w->index, err.msg);
+    w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
+    fprintf(stderr, "raytree-load: connection %d: %s: %s\n", w->index,
+            rt_code_name(err.code), err.msg);
     return NULL;
   }
   rt_rays_t rays;
@@ -95,21 +146,43 @@ static void *worker_main(void *arg) {
   }
   rt_rays_generate(&rays, (rt_dist_t)cfg->dist, 1000 + (uint64_t)w->index);
   rt_batch_t b = rt_rays_batch(&rays);
-  /* Send times of the builds in flight, oldest first: answers come in
-   * request order. */
+  /* Open loop: this connection's share of the rate, its sends spread
+   * evenly over the connections' phases. */
+  double period = cfg->rate > 0 ? cfg->connections / cfg->rate : 0;
+  double next_send = t_start + period * w->index / cfg->connections;
+  /* Send times (scheduled times, open loop) of the builds in flight,
+   * oldest first: answers come in request order. */
   double *sent = calloc((size_t)cfg->inflight, sizeof(double));
   int head = 0, in_flight = 0, broken = 0;
   for (;;) {
-    while (!broken && in_flight < cfg->inflight && take_request(cfg)) {
+    while (!broken && in_flight < cfg->inflight) {
+      if (period > 0 && rt_now_s() < next_send) {
+        /* Not due yet: take an answer if one comes first. */
+        double left = next_send - rt_now_s();
+        struct pollfd pfd = {rt_client_fd(c), POLLIN, 0};
+        if (in_flight > 0 && poll(&pfd, 1, (int)(left * 1e3) + 1) > 0)
+          break;
+        if (in_flight == 0)
+          sleep_until(next_send);
+        if (rt_now_s() < next_send)
+          continue;
+      }
+      if (!take_request(cfg))
+        break;
       if (rt_client_send_build(c, &b, &cfg->opt, NULL, &err) != RT_EOK) {
         w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
         broken = 1;
         break;
       }
-      sent[(head + in_flight++) % cfg->inflight] = rt_now_s();
+      w->bytes_sent += 24 + 24 * (uint64_t)cfg->rays;
+      sent[(head + in_flight++) % cfg->inflight] =
+          period > 0 ? next_send : rt_now_s();
+      next_send += period;
     }
-    if (in_flight == 0)
+    if (in_flight == 0 && (broken || !take_request_pending(cfg)))
       break;
+    if (in_flight == 0)
+      continue;
     rt_tree_t t;
     rt_code_t rc = rt_client_recv_build(c, NULL, &t, &err);
     double ms = (rt_now_s() - sent[head]) * 1e3;
@@ -120,6 +193,7 @@ static void *worker_main(void *arg) {
       char msg[256];
       record_latency(w, ms);
       w->rays += t.n_rays;
+      w->bytes_received += 24 + tree_bytes(&t);
       if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg))) {
         if (w->wrong++ == 0)
           snprintf(w->first_wrong, sizeof(w->first_wrong), "%s", msg);
@@ -127,7 +201,7 @@ static void *worker_main(void *arg) {
       rt_tree_free(&t);
     } else {
       w->errors[rc < RT_E_COUNT ? rc : RT_E_COUNT]++;
-      if (rc == RT_EIO || rc == RT_EPROTOCOL) {
+      if (rc == RT_EIO || rc == RT_EPROTOCOL || broken) {
         /* The connection is gone, and the builds in flight on it with it.
          * Builds are idempotent: reconnect (behind a load balancer, to a
          * live daemon) and go on while there is work left. */
@@ -169,12 +243,47 @@ static double percentile(const double *v, size_t n, double p) {
 
 static void usage(FILE *f) {
   fprintf(f,
-          "usage: raytree-load --socket PATH | --tcp HOST:PORT\n"
+          "usage: raytree-load [--socket PATH | --tcp [HOST:]PORT]\n"
           "                    [--connections N] [--inflight M] [--rays N]\n"
-          "                    [--distribution uniform|camera|hemisphere|"
-          "directional|clustered]\n"
-          "                    [--leaf-size N] [--max-depth D]\n"
-          "                    [--duration SECONDS | --requests N] [--json]\n");
+          "                    [--distribution NAME] [--leaf-size N] "
+          "[--max-depth D]\n"
+          "                    [--duration SECONDS | --requests N] [--rate R]\n"
+          "                    [--timeout SECONDS] [--json]\n"
+          "  --socket PATH       the daemon's Unix socket (default %s)\n"
+          "  --tcp [HOST:]PORT   TCP instead (HOST defaults to 127.0.0.1)\n"
+          "  --connections N     connections, one thread each (default 8)\n"
+          "  --inflight M        builds in flight on each (default 4)\n"
+          "  --rays N            rays a build (default 262144)\n"
+          "  --distribution NAME uniform, camera, hemisphere, directional or "
+          "clustered\n"
+          "                      (default uniform)\n"
+          "  --leaf-size N, --max-depth D   build options (default 64, 11)\n"
+          "  --duration SECONDS  run this long (default 10)\n"
+          "  --requests N        or send this many builds in all\n"
+          "  --rate R            open loop: R requests/s over all "
+          "connections, latency from\n"
+          "                      each request's scheduled send time "
+          "(default: closed loop)\n"
+          "  --timeout SECONDS   of connecting and of each answer (default "
+          "%d)\n"
+          "  --json              one JSON object instead of text\n"
+          "  --help, --version\n"
+          "Exits 1 when an answer was wrong or nothing was answered, 2 on bad "
+          "flags.\n",
+          RT_DEFAULT_SOCKET, RT_CLIENT_TIMEOUT_MS / 1000);
+}
+
+/* A number of seconds > 0 (at most a day), or exit 2. */
+static double seconds_flag(const char *flag, const char *v) {
+  char *end;
+  double x = v ? strtod(v, &end) : 0;
+  if (!v || *end || !(x > 0 && x <= 86400)) {
+    fprintf(stderr, "raytree-load: %s takes a number of seconds > 0, got "
+                    "'%s'\n",
+            flag, v ? v : "");
+    exit(2);
+  }
+  return x;
 }
 
 static long positive(const char *flag, const char *v, long most) {
@@ -194,6 +303,7 @@ int main(int argc, char **argv) {
   cfg.inflight = 4;
   cfg.rays = 262144;
   cfg.dist = RT_DIST_UNIFORM;
+  cfg.timeout_ms = RT_CLIENT_TIMEOUT_MS;
   rt_options_default(&cfg.opt);
   static char host[256];
   for (int i = 1; i < argc; i++) {
@@ -201,14 +311,32 @@ int main(int argc, char **argv) {
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
       usage(stdout);
       return 0;
+    } else if (!strcmp(a, "--version")) {
+      printf("raytree-load %s\n", RT_VERSION);
+      return 0;
     } else if (!strcmp(a, "--json")) {
       cfg.json = 1;
       continue;
     }
     i++;
-    if (!strcmp(a, "--socket") && v)
+    static const char *const valued[] = {
+        "--socket",    "--tcp",       "--connections", "--inflight",
+        "--rays",      "--distribution", "--leaf-size", "--max-depth",
+        "--duration",  "--requests",  "--rate",        "--timeout"};
+    int known = 0;
+    for (size_t k = 0; k < sizeof(valued) / sizeof(*valued); k++)
+      known |= !strcmp(a, valued[k]);
+    if (!known) {
+      fprintf(stderr, "raytree-load: unknown option '%s' (see --help)\n", a);
+      return 2;
+    }
+    if (v == NULL) {
+      fprintf(stderr, "raytree-load: %s needs a value (see --help)\n", a);
+      return 2;
+    }
+    if (!strcmp(a, "--socket"))
       cfg.socket_path = v;
-    else if (!strcmp(a, "--tcp") && v) {
+    else if (!strcmp(a, "--tcp")) {
       if (rt_parse_hostport(v, "127.0.0.1", host, sizeof(host),
                             &cfg.tcp_port) < 0) {
         fprintf(stderr, "raytree-load: --tcp takes [HOST:]PORT, got '%s'\n",
@@ -239,25 +367,32 @@ int main(int argc, char **argv) {
         return 2;
       }
       cfg.opt.max_depth = (uint32_t)d;
-    } else if (!strcmp(a, "--duration")) {
-      cfg.duration = v ? atof(v) : 0;
-      if (!(cfg.duration > 0)) {
-        fprintf(stderr, "raytree-load: --duration takes seconds > 0\n");
+    } else if (!strcmp(a, "--duration"))
+      cfg.duration = seconds_flag(a, v);
+    else if (!strcmp(a, "--timeout"))
+      cfg.timeout_ms = (int)(seconds_flag(a, v) * 1e3 + 0.5);
+    else if (!strcmp(a, "--rate")) {
+      char *end;
+      cfg.rate = v ? strtod(v, &end) : 0;
+      if (!v || *end || !(cfg.rate > 0 && cfg.rate <= 1e6)) {
+        fprintf(stderr, "raytree-load: --rate takes requests/s in (0, 1e6], "
+                        "got '%s'\n",
+                v ? v : "");
         return 2;
       }
     } else if (!strcmp(a, "--requests"))
       cfg.requests = positive(a, v, 1L << 40);
     else {
-      fprintf(stderr, "raytree-load: unknown option %s\n", a);
-      usage(stderr);
+      fprintf(stderr, "raytree-load: unknown option '%s' (see --help)\n", a);
       return 2;
     }
   }
-  if (!cfg.socket_path == !cfg.tcp_host) {
-    fprintf(stderr, "raytree-load: give one of --socket PATH, --tcp "
-                    "HOST:PORT\n");
+  if (cfg.socket_path && cfg.tcp_host) {
+    fprintf(stderr, "raytree-load: give --socket or --tcp, not both\n");
     return 2;
   }
+  if (cfg.tcp_host == NULL && cfg.socket_path == NULL)
+    cfg.socket_path = RT_DEFAULT_SOCKET;
   if (cfg.duration > 0 && cfg.requests > 0) {
     fprintf(stderr, "raytree-load: give --duration or --requests, not both\n");
     return 2;
@@ -304,10 +439,13 @@ int main(int argc, char **argv) {
 
   size_t n_lat = 0;
   uint64_t rays = 0, wrong = 0, errors[RT_E_COUNT + 1] = {0};
+  uint64_t sent_bytes = 0, received_bytes = 0;
   for (int i = 0; i < cfg.connections; i++) {
     n_lat += w[i].n_lat;
     rays += w[i].rays;
     wrong += w[i].wrong;
+    sent_bytes += w[i].bytes_sent;
+    received_bytes += w[i].bytes_received;
     for (int e = 0; e <= RT_E_COUNT; e++)
       errors[e] += w[i].errors[e];
     if (w[i].wrong)
@@ -324,18 +462,45 @@ int main(int argc, char **argv) {
     free(w[i].lat_ms);
   }
   qsort(lat, n_lat, sizeof(double), cmp_double);
+  double sum = 0, sum2 = 0;
+  uint64_t hist[N_HIST] = {0};
+  for (size_t i = 0; i < n_lat; i++) {
+    sum += lat[i];
+    size_t b = 0;
+    while (b < N_HIST - 1 && lat[i] > hist_bounds_ms[b])
+      b++;
+    hist[b]++;
+  }
+  double mean = n_lat ? sum / (double)n_lat : 0;
+  for (size_t i = 0; i < n_lat; i++)
+    sum2 += (lat[i] - mean) * (lat[i] - mean);
+  double stdev = n_lat > 1 ? sqrt(sum2 / (double)(n_lat - 1)) : 0;
   double p50 = percentile(lat, n_lat, 50), p90 = percentile(lat, n_lat, 90),
          p99 = percentile(lat, n_lat, 99), p999 = percentile(lat, n_lat, 99.9),
-         mx = n_lat ? lat[n_lat - 1] : 0;
+         mn = n_lat ? lat[0] : 0, mx = n_lat ? lat[n_lat - 1] : 0;
+  const char *mode = cfg.rate > 0 ? "open" : "closed";
   if (cfg.json) {
     printf("{\"requests\": %zu, \"rays\": %llu, \"seconds\": %.6f, "
            "\"requests_per_s\": %.3f, \"rays_per_s\": %.1f, "
+           "\"sent_bytes_per_s\": %.1f, \"received_bytes_per_s\": %.1f, "
            "\"connections\": %d, \"inflight\": %d, \"rays_per_request\": %zu, "
-           "\"latency_ms\": {\"p50\": %.4f, \"p90\": %.4f, \"p99\": %.4f, "
-           "\"p999\": %.4f, \"max\": %.4f}, \"errors\": {",
+           "\"loop\": \"%s\", \"rate\": %.3f, "
+           "\"latency_ms\": {\"min\": %.4f, \"mean\": %.4f, \"stdev\": %.4f, "
+           "\"p50\": %.4f, \"p90\": %.4f, \"p99\": %.4f, "
+           "\"p999\": %.4f, \"max\": %.4f}, \"histogram_ms\": [",
            n_lat, (unsigned long long)rays, seconds, (double)n_lat / seconds,
-           (double)rays / seconds, cfg.connections, cfg.inflight, cfg.rays, p50,
-           p90, p99, p999, mx);
+           (double)rays / seconds, (double)sent_bytes / seconds,
+           (double)received_bytes / seconds, cfg.connections, cfg.inflight,
+           cfg.rays, mode, cfg.rate, mn, mean, stdev, p50, p90, p99, p999, mx);
+    for (size_t b = 0; b < N_HIST; b++) {
+      if (b < N_HIST - 1)
+        printf("%s{\"le\": %g, \"count\": %llu}", b ? ", " : "",
+               hist_bounds_ms[b], (unsigned long long)hist[b]);
+      else
+        printf(", {\"le\": \"inf\", \"count\": %llu}",
+               (unsigned long long)hist[b]);
+    }
+    printf("], \"errors\": {");
     int first = 1;
     for (int e = 1; e <= RT_E_COUNT; e++)
       if (errors[e]) {
@@ -347,12 +512,36 @@ int main(int argc, char **argv) {
     printf("}, \"wrong\": %llu}\n", (unsigned long long)wrong);
   } else {
     printf("requests      %zu answered in %.2f s (%d connections x %d in "
-           "flight, %zu rays each)\n",
-           n_lat, seconds, cfg.connections, cfg.inflight, cfg.rays);
-    printf("throughput    %.1f requests/s, %.3g rays/s\n",
-           (double)n_lat / seconds, (double)rays / seconds);
-    printf("latency ms    p50 %.2f  p90 %.2f  p99 %.2f  p99.9 %.2f  max %.2f\n",
-           p50, p90, p99, p999, mx);
+           "flight, %zu rays each, %s loop",
+           n_lat, seconds, cfg.connections, cfg.inflight, cfg.rays, mode);
+    if (cfg.rate > 0)
+      printf(" at %g requests/s", cfg.rate);
+    printf(")\n");
+    printf("throughput    %.1f requests/s, %.3g rays/s, %.3g MB/s sent, "
+           "%.3g MB/s received\n",
+           (double)n_lat / seconds, (double)rays / seconds,
+           (double)sent_bytes / seconds / 1e6,
+           (double)received_bytes / seconds / 1e6);
+    printf("latency ms    min %.2f  mean %.2f  stdev %.2f  max %.2f\n", mn,
+           mean, stdev, mx);
+    printf("              p50 %.2f  p90 %.2f  p99 %.2f  p99.9 %.2f\n", p50,
+           p90, p99, p999);
+    uint64_t most = 1;
+    for (size_t b = 0; b < N_HIST; b++)
+      most = hist[b] > most ? hist[b] : most;
+    for (size_t b = 0; b < N_HIST; b++) {
+      if (hist[b] == 0)
+        continue;
+      char label[32];
+      if (b < N_HIST - 1)
+        snprintf(label, sizeof(label), "<= %g", hist_bounds_ms[b]);
+      else
+        snprintf(label, sizeof(label), "> %g", hist_bounds_ms[b - 1]);
+      int bar = (int)(40.0 * (double)hist[b] / (double)most + 0.5);
+      printf("  %10s ms %8llu %.*s\n", label, (unsigned long long)hist[b],
+             bar > 0 ? bar : 1,
+             "########################################");
+    }
     printf("errors       ");
     int any = 0;
     for (int e = 1; e <= RT_E_COUNT; e++)
@@ -365,7 +554,11 @@ int main(int argc, char **argv) {
     printf("%s\nwrong         %llu\n", any ? "" : " none",
            (unsigned long long)wrong);
   }
+  if (n_lat == 0)
+    fprintf(stderr, "raytree-load: no build was answered: is raytreed "
+                    "running at %s?\n",
+            cfg.socket_path ? cfg.socket_path : "the --tcp address");
   free(lat);
   free(w);
-  return wrong ? 1 : 0;
+  return wrong || n_lat == 0 ? 1 : 0;
 }
