@@ -173,21 +173,31 @@ asan-build:
 	@$(MAKE) --no-print-directory BUILD=build/asan OPT=-O1 \
 		CFLAGS="$(SAN_FLAGS)" $(ASAN_BIN)
 
-# The Python client in a virtualenv of its own, with pytest and matplotlib
-# (for the --plot test); reinstalled when its sources change.
+# The Python client in a virtualenv of its own, with pytest, matplotlib
+# (for the --plot test) and prometheus-client (its OpenMetrics parser). The
+# package is built the standard way, `python -m build` (an sdist, then a
+# wheel from it), into $(BUILD)/dist, and that wheel is installed: the
+# tests import what a user would, from outside the checkout.
 PY ?= python3
 VENV := $(BUILD)/venv
 PY_SRC := client/python/pyproject.toml client/python/setup.py \
-	$(wildcard client/python/raytree/*.py) proto/raytree.proto
+	client/python/README.md client/python/raytree/py.typed \
+	$(wildcard client/python/raytree/*.py) proto/raytree.proto LICENSE
 $(VENV)/.installed: $(PY_SRC)
 	@test -x $(VENV)/bin/pip || $(PY) -m venv $(VENV)
-	@$(VENV)/bin/pip install -q --disable-pip-version-check \
-		"./client/python[plot]" pytest
+	@$(VENV)/bin/pip install -q --disable-pip-version-check build pytest \
+		matplotlib numpy protobuf prometheus-client
+	@rm -rf $(BUILD)/dist
+	@$(VENV)/bin/python -m build -q --outdir $(BUILD)/dist client/python \
+		>$(BUILD)/python-build.log 2>&1 || \
+		{ tail -30 $(BUILD)/python-build.log; exit 1; }
+	@$(VENV)/bin/pip install -q --disable-pip-version-check --no-deps \
+		--force-reinstall $(BUILD)/dist/raytree-*.whl
 	@touch $@
 
 pytest: deps all $(VENV)/.installed
-	RAYTREE_BUILD=$(abspath $(BUILD)) $(VENV)/bin/python -m pytest -q \
-		-p no:cacheprovider client/python/tests
+	RAYTREE_BUILD=$(abspath $(BUILD)) $(VENV)/bin/python -P -m pytest -q \
+		-p no:cacheprovider $(abspath client/python/tests)
 
 check: test
 test: deps
@@ -196,7 +206,7 @@ test: deps
 		{ tail -40 $(BUILD)/fuzz.log; echo "fuzz: the decoder fuzzer failed"; exit 1; }
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
-		PYTEST="$(VENV)/bin/python -m pytest -q -p no:cacheprovider client/python/tests" \
+		PYTEST="$(VENV)/bin/python -P -m pytest -q -p no:cacheprovider $(abspath client/python/tests)" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh
 

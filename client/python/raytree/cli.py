@@ -1,11 +1,14 @@
 """The `raytree` console script.
 
-    raytree [--socket PATH | --tcp HOST:PORT] [RAYS.npy|RAYS.npz]
-            [--rays N] [--distribution NAME] [--leaf-size N] [--max-depth D]
+    raytree [GLOBAL] [classify] [RAYS.npy|RAYS.npz] [--rays N]
+            [--distribution NAME] [--leaf-size N] [--max-depth D]
             [--uv-bounds tight|full] [--invalid reject|separate]
             [--node-bounds] [--plot OUT.png] [--json]
-    raytree info  [--socket PATH | --tcp HOST:PORT]
-    raytree stats [--socket PATH | --tcp HOST:PORT]
+    raytree [GLOBAL] info
+    raytree [GLOBAL] stats [--prometheus | --openmetrics | --serve [HOST:]PORT]
+
+GLOBAL options (--socket PATH, --tcp [HOST:]PORT, --timeout SECONDS) go
+before or after the command, as git's do. Without a command, classify.
 
 A .npy file holds an (n, 6) array (origins, then directions, per row); a
 .npz file holds `origins` and `directions`, each (n, 3). Without a file the
@@ -22,7 +25,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ._client import Client, RaytreeError, Tree
+from . import __version__
+from ._client import DEFAULT_SOCKET, DEFAULT_TIMEOUT, Client, RaytreeError, Tree
 
 DISTRIBUTIONS = ("uniform", "camera", "hemisphere", "directional", "clustered")
 
@@ -82,11 +86,12 @@ def load_rays(path: str) -> Tuple[np.ndarray, np.ndarray]:
     return a[:, :3], a[:, 3:]
 
 
-def coherence(t: Tree, directions: np.ndarray) -> Dict[str, float]:
-    """Per leaf with >= 2 rays: the widest angle between a ray and the
-    leaf's mean direction (degrees); mean and max over leaves."""
+def leaf_cones(t: Tree, directions: np.ndarray) -> Tuple[np.ndarray,
+                                                        np.ndarray]:
+    """Per leaf: its ray count, and the widest angle (degrees) between one
+    of its rays and the leaf's mean direction (0 for a leaf of one ray)."""
     if t.leaves is None or t.first is None or len(t.leaves) == 0:
-        return {}
+        return np.zeros(0, np.int64), np.zeros(0)
     d = np.asarray(directions, dtype=np.float64)[t.perm]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     starts = t.first[t.leaves].astype(np.int64)
@@ -96,6 +101,13 @@ def coherence(t: Tree, directions: np.ndarray) -> Dict[str, float]:
     leaf_of_ray = np.repeat(np.arange(len(starts)), counts)
     cos = np.clip(np.einsum("ij,ij->i", d, mean[leaf_of_ray]), -1, 1)
     widest = np.degrees(np.maximum.reduceat(np.arccos(cos), starts))
+    return counts, np.where(counts >= 2, widest, 0.0)
+
+
+def coherence(t: Tree, directions: np.ndarray) -> Dict[str, float]:
+    """Per leaf with >= 2 rays: the widest angle between a ray and the
+    leaf's mean direction (degrees); mean and max over leaves."""
+    counts, widest = leaf_cones(t, directions)
     widest = widest[counts >= 2]
     if len(widest) == 0:
         return {}
@@ -104,10 +116,13 @@ def coherence(t: Tree, directions: np.ndarray) -> Dict[str, float]:
 
 
 def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
-                path: str, n_leaves: int = 12) -> None:
-    """Like the paper's Figure 1: the largest leaves of the fullest root,
-    each ray a short segment from its origin, one colour a leaf; and the
-    same rays' (u, v) on the root's cube face."""
+                path: str, n_leaves: int = 8) -> Dict[str, Any]:
+    """How coherent the leaves are, at a glance. Top: like the paper's
+    Figure 1, the largest leaves of the fullest root, each ray a short
+    segment from its origin, one colour (and one legend entry) a leaf, and
+    the same rays' (u, v) on the root's cube face. Bottom: over every leaf,
+    histograms of the cone half-angle and of the leaf size. Returns what
+    was drawn."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -115,51 +130,111 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
     except ImportError as e:
         raise RaytreeError("INVALID_ARGUMENT", "--plot needs matplotlib: "
                            "pip install matplotlib") from e
+    if t.leaves is None or t.first is None or len(t.leaves) == 0:
+        raise RaytreeError("INVALID_ARGUMENT", "--plot needs a tree with "
+                           "leaves: give more than 0 valid rays")
+    counts, widest = leaf_cones(t, directions)
     root = int(np.argmax(t.count[:6]))
     a, b, c = root // 2, (root // 2 + 1) % 3, (root // 2 + 2) % 3
     lo, hi = int(t.first[root]), int(t.first[root] + t.count[root])
-    leaves = [int(x) for x in t.leaves if lo <= t.first[x] < hi]
-    leaves.sort(key=lambda x: -int(t.count[x]))
-    fig, ax = plt.subplots(1, 2, figsize=(12, 5.5))
+    in_root = [k for k, x in enumerate(t.leaves) if lo <= t.first[x] < hi]
+    in_root.sort(key=lambda k: -int(counts[k]))
+    drawn = in_root[:n_leaves]
+    fig, ax = plt.subplots(2, 2, figsize=(13, 10.5))
     o_all = np.asarray(origins, np.float64)
     d_all = np.asarray(directions, np.float64)
     scale = 0.08 * float(np.ptp(o_all[t.perm[lo:hi]][:, [b, c]]) or 1.0)
-    for k, leaf in enumerate(leaves[:n_leaves]):
+    for j, k in enumerate(drawn):
+        leaf = int(t.leaves[k])
         rays = t.perm[t.first[leaf]:t.first[leaf] + t.count[leaf]]
         o, d = o_all[rays], d_all[rays]
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        colour = plt.cm.tab20(k % 20)
-        for oi, di in zip(o, d):
-            ax[0].plot([oi[b], oi[b] + scale * di[b]],
-                       [oi[c], oi[c] + scale * di[c]], color=colour, lw=0.6)
-        ax[1].scatter(d[:, b] / np.abs(d[:, a]), d[:, c] / np.abs(d[:, a]),
-                      color=colour, s=4)
+        colour = plt.cm.tab10(j % 10)
+        label = f"leaf {k}: {int(counts[k])} rays, cone {widest[k]:.1f} deg"
+        segs = np.stack([o[:, [b, c]], o[:, [b, c]] + scale * d[:, [b, c]]],
+                        axis=1)
+        from matplotlib.collections import LineCollection
+        ax[0, 0].add_collection(LineCollection(segs, colors=[colour],
+                                               linewidths=0.6, label=label))
+        ax[0, 1].scatter(d[:, b] / np.abs(d[:, a]), d[:, c] / np.abs(d[:, a]),
+                         color=colour, s=4, label=label)
+    ax[0, 0].autoscale()
     face = "-+"[root % 2] + "XYZ"[a]
-    ax[0].set(title=f"rays of the {min(n_leaves, len(leaves))} largest "
-                    f"leaves of root {face}: origin, direction",
-              xlabel="xyz"[b], ylabel="xyz"[c], aspect="equal")
-    ax[1].set(title="their directions (u, v) on the cube face",
-              xlabel="u", ylabel="v", xlim=(-1, 1), ylim=(-1, 1),
-              aspect="equal")
-    fig.suptitle(f"raytree: {len(t.perm)} rays in {len(t.leaves)} leaves, "
-                 "one colour a leaf")
+    ax[0, 0].set(title=f"the {len(drawn)} largest leaves of root {face}: "
+                       "ray origins and directions",
+                 xlabel="xyz"[b], ylabel="xyz"[c], aspect="equal")
+    ax[0, 0].legend(loc="upper right", fontsize=7, framealpha=0.85)
+    ax[0, 1].set(title="their directions (u, v) on the cube face",
+                 xlabel="u", ylabel="v", xlim=(-1, 1), ylim=(-1, 1),
+                 aspect="equal")
+    ax[0, 1].legend(loc="upper right", fontsize=7, markerscale=3,
+                    framealpha=0.85)
+    multi = counts >= 2
+    cone_hist, edges = np.histogram(widest[multi], bins=40,
+                                    range=(0, max(1.0, float(widest.max()))))
+    ax[1, 0].bar(edges[:-1], cone_hist, width=np.diff(edges), align="edge",
+                 color="tab:blue")
+    if multi.any():
+        med = float(np.median(widest[multi]))
+        ax[1, 0].axvline(med, color="k", ls="--", lw=1,
+                         label=f"median {med:.1f} deg")
+        ax[1, 0].legend()
+    ax[1, 0].set(title=f"cone half-angle of all {int(multi.sum())} leaves "
+                       "with >= 2 rays",
+                 xlabel="widest ray-to-mean angle in the leaf (deg)",
+                 ylabel="leaves")
+    size_edges = np.unique(np.geomspace(1, max(2, int(counts.max()) + 1),
+                                        30).astype(int))
+    size_hist, _ = np.histogram(counts, bins=size_edges)
+    ax[1, 1].bar(size_edges[:-1], size_hist, width=np.diff(size_edges),
+                 align="edge", color="tab:orange")
+    ax[1, 1].set(title=f"size of all {len(counts)} leaves", xscale="log",
+                 xlabel="rays in the leaf", ylabel="leaves")
+    fig.suptitle(f"raytree: {len(t.perm)} rays in {len(t.leaves)} leaves; "
+                 f"top: {len(drawn)} of them, one colour a leaf")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return {"leaves": int(len(counts)), "leaves_drawn": len(drawn),
+            "cone_histogram_leaves": int(cone_hist.sum()),
+            "size_histogram_leaves": int(size_hist.sum()),
+            "legend_entries": len(ax[0, 0].get_legend().get_texts())}
 
 
 def _client(args: argparse.Namespace) -> Client:
     if args.tcp:
         host, _, port = args.tcp.rpartition(":")
-        return Client(host=host or "127.0.0.1", port=int(port))
-    return Client(socket=args.socket)
+        if not port.isdigit():
+            raise ValueError(f"--tcp takes [HOST:]PORT, got {args.tcp!r}")
+        return Client(host=host or "127.0.0.1", port=int(port),
+                      timeout=args.timeout)
+    return Client(socket=args.socket, timeout=args.timeout)
 
 
-def _connection_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--socket", default=os.environ.get("RAYTREE_SOCKET",
-                                                      "/run/raytree.sock"),
-                   help="the daemon's Unix socket (default $RAYTREE_SOCKET "
-                        "or /run/raytree.sock)")
-    p.add_argument("--tcp", help="HOST:PORT instead of the Unix socket")
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def _global_flags(p: argparse.ArgumentParser, defaults: bool) -> None:
+    """The options every command takes. The commands' own copies have no
+    defaults, so that a value given before the command is not reset by the
+    command's parser."""
+    env = os.environ.get("RAYTREE_SOCKET", DEFAULT_SOCKET)
+    keep = {} if defaults else {"default": argparse.SUPPRESS}
+    p.add_argument("--socket", metavar="PATH",
+                   help=f"the daemon's Unix socket (default $RAYTREE_SOCKET "
+                        f"or {DEFAULT_SOCKET}; now {env})",
+                   **({"default": env} if defaults else keep))
+    p.add_argument("--tcp", metavar="[HOST:]PORT",
+                   help="TCP instead of the Unix socket",
+                   **({"default": None} if defaults else keep))
+    p.add_argument("--timeout", metavar="SECONDS", type=_positive,
+                   help="give up on the daemon after this long (default "
+                        f"{DEFAULT_TIMEOUT:g})",
+                   **({"default": DEFAULT_TIMEOUT} if defaults else keep))
 
 
 def cmd_classify(args: argparse.Namespace) -> int:
@@ -181,8 +256,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
                "timings_ms": {k: v * 1e3 for k, v in t.timings.items()},
                **coherence(t, directions)}
     if args.plot:
-        plot_leaves(t, origins, directions, args.plot)
         summary["plot"] = args.plot
+        summary["plotted"] = plot_leaves(t, origins, directions, args.plot)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -213,37 +288,181 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def prometheus(s: Dict, info: Dict) -> str:
-    """The stats in the Prometheus text format (node exporter's textfile
-    collector reads it): counters, gauges and the latency histogram."""
-    lines = []
-    for name, value in s["counters"].items():
-        metric = f"raytree_{name}_total"
-        lines += [f"# TYPE {metric} counter", f"{metric} {value}"]
-    for name, value in (("queue_depth", s["queue_depth"]),
-                        ("connections", s["connections"]),
-                        ("uptime_seconds", s["uptime_s"])):
-        lines += [f"# TYPE raytree_{name} gauge", f"raytree_{name} {value}"]
-    lines.append("# TYPE raytree_latency_seconds histogram")
+# The daemon's counters as Prometheus metrics: (metric, label or None,
+# help). Counters of one kind become one metric with a label, so that
+# summing a metric never counts anything twice.
+_ERROR_CODES = {"error_device": "DEVICE_ERROR"}
+_COUNTERS = {
+    "connections_accepted": ("raytree_connections_accepted_total", None,
+                             "Connections accepted."),
+    "connections_closed": ("raytree_connections_closed_total", None,
+                           "Connections closed, for any reason."),
+    "requests": ("raytree_requests_total", None, "Request frames read whole."),
+    "builds": ("raytree_builds_total", None,
+               "Build requests answered with a tree."),
+    "rays": ("raytree_rays_total", None, "Rays in the builds answered."),
+    "clients_gone": ("raytree_answers_dropped_total", None,
+                     "Answers dropped because the client left first."),
+    "read_paused": ("raytree_read_pauses_total", None,
+                    "Times a connection hit a backpressure mark."),
+    "bytes_in": ("raytree_received_bytes_total", None,
+                 "Bytes read from clients."),
+    "bytes_out": ("raytree_sent_bytes_total", None,
+                  "Bytes written to clients."),
+}
+_FAMILIES = {  # prefix of the daemon's name: metric, label, help
+    "error_": ("raytree_errors_total", "code",
+               "Error answers by code (INVALID_RAY, BUSY, ...)."),
+    "limit_": ("raytree_limit_refusals_total", "limit",
+               "Requests or connections refused by a limit (--max-rays, "
+               "--queue-depth, ...)."),
+    "closed_": ("raytree_forced_closes_total", "reason",
+                "Connections the daemon closed itself: idle, slow, "
+                "protocol."),
+}
+
+
+def _label(value: str) -> str:
+    return value.replace("\\", "\\\\").replace('"', '\\"').replace("\n",
+                                                                    "\\n")
+
+
+def metrics(s: Dict, info: Dict) -> List[Tuple[str, str, str, List[Tuple[
+        str, str, float]]]]:
+    """The stats as metric families: (name, type, help, samples), each
+    sample (suffix, labels, value)."""
+    fams: Dict[str, Tuple[str, str, str, List]] = {}
+
+    def add(name, typ, help_, suffix, labels, value):
+        fams.setdefault(name, (name, typ, help_, []))[3].append(
+            (suffix, labels, value))
+
+    counters = dict(s["counters"])
+    errors_total = counters.pop("errors", None)
+    by_code = 0
+    for name, value in counters.items():
+        if name in _COUNTERS:
+            metric, _, help_ = _COUNTERS[name]
+            add(metric[:-len("_total")], "counter", help_, "_total", "", value)
+            continue
+        for prefix, (metric, label, help_) in _FAMILIES.items():
+            if name.startswith(prefix):
+                key = name[len(prefix):]
+                if prefix == "error_":
+                    key = _ERROR_CODES.get(name, key.upper())
+                    by_code += value
+                add(metric[:-len("_total")], "counter", help_, "_total",
+                    f'{label}="{_label(key)}"', value)
+                break
+        else:
+            add(f"raytree_{name}", "counter", f"The daemon's counter {name}.",
+                "_total", "", value)
+    if errors_total is not None and errors_total > by_code:
+        # Codes the daemon counts only in its total (OUT_OF_MEMORY, ...).
+        add("raytree_errors", "counter", _FAMILIES["error_"][2], "_total",
+            'code="OTHER"', errors_total - by_code)
+    add("raytree_queue_depth", "gauge", "Builds waiting for or running on "
+        "the device.", "", "", s["queue_depth"])
+    add("raytree_open_connections", "gauge", "Connections open now.", "", "",
+        s["connections"])
+    add("raytree_uptime_seconds", "gauge", "Seconds since the daemon "
+        "started.", "", "", s["uptime_s"])
+    bounds = [b / 1e3 for b in s["latency_bounds_ms"]]
+    counts = s["latency_counts"]
+    if s.get("latency_sum_ms") is not None:
+        est, latency_sum = "", s["latency_sum_ms"] / 1e3
+    else:
+        # The daemon reports buckets only: _sum from each bucket's middle
+        # (the last bound for the overflow bucket) until it reports its sum.
+        mids = [(lo + hi) / 2 for lo, hi in zip([0.0] + bounds, bounds)]
+        latency_sum = sum(m * n for m, n in zip(mids + bounds[-1:], counts))
+        est = " _sum is estimated from the bucket middles."
+    hist_help = ("Build latency on the daemon, from a whole request to its "
+                 f"answer queued.{est}")
     total = 0
-    for bound, n in zip(s["latency_bounds_ms"] + [float("inf")],
-                        s["latency_counts"]):
+    for le, n in zip([repr(b) for b in bounds] + ["+Inf"], counts):
         total += n
-        le = "+Inf" if bound == float("inf") else repr(bound / 1e3)
-        lines.append(f'raytree_latency_seconds_bucket{{le="{le}"}} {total}')
-    lines.append(f"raytree_latency_seconds_count {total}")
-    device = info["device_name"].replace("\\", "\\\\").replace('"', '\\"')
-    lines += ["# TYPE raytree_info gauge",
-              f'raytree_info{{version="{info["version"]}",device="{device}",'
-              f'device_type="{info["device_type"]}"}} 1']
+        add("raytree_latency_seconds", "histogram", hist_help, "_bucket",
+            f'le="{le}"', total)
+    add("raytree_latency_seconds", "histogram", hist_help, "_sum", "",
+        latency_sum)
+    add("raytree_latency_seconds", "histogram", hist_help, "_count", "",
+        total)
+    add("raytree_info", "gauge", "The daemon's version and device; always "
+        "1.", "", f'version="{_label(info["version"])}",device='
+        f'"{_label(info["device_name"])}",device_type='
+        f'"{_label(info["device_type"])}"', 1)
+    return list(fams.values())
+
+
+def _number(v: float) -> str:
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def prometheus(s: Dict, info: Dict, openmetrics: bool = False) -> str:
+    """The stats in the Prometheus text format (version 0.0.4, which
+    node exporter's textfile collector and `promtool check metrics` read),
+    or in OpenMetrics 1.0 (family names without _total, ending in # EOF)."""
+    lines = []
+    for name, typ, help_, samples in metrics(s, info):
+        family = name if openmetrics or typ != "counter" else name + "_total"
+        lines += [f"# HELP {family} {help_}", f"# TYPE {family} {typ}"]
+        for suffix, labels, value in samples:
+            lab = f"{{{labels}}}" if labels else ""
+            lines.append(f"{name}{suffix}{lab} {_number(value)}")
+    if openmetrics:
+        lines.append("# EOF")
     return "\n".join(lines) + "\n"
 
 
+def serve_metrics(args: argparse.Namespace) -> int:
+    """Serves /metrics over HTTP: each scrape asks the daemon afresh."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+    host, _, port = args.serve.rpartition(":")
+    if not port.isdigit():
+        raise ValueError(f"--serve takes [HOST:]PORT, got {args.serve!r}")
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (the http.server name)
+            if self.path.split("?")[0] != "/metrics":
+                self.send_error(404, "only /metrics is here")
+                return
+            try:
+                with _client(args) as c:
+                    body = prometheus(c.stats(), c.info()).encode()
+            except RaytreeError as e:
+                self.send_error(503, f"raytreed: {e.code}: {e.message}")
+                return
+            self.send_response(200)
+            self.send_header("Content-Type",
+                             "text/plain; version=0.0.4; charset=utf-8")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, fmt, *a):  # quiet: scrapes are frequent
+            pass
+
+    server = ThreadingHTTPServer((host or "127.0.0.1", int(port)), Handler)
+    h, p = server.server_address[:2]
+    print(f"raytree: serving http://{h}:{p}/metrics", file=sys.stderr,
+          flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
+
+
 def cmd_stats(args: argparse.Namespace) -> int:
+    if args.serve:
+        return serve_metrics(args)
     with _client(args) as c:
         s = c.stats()
-        if args.prometheus:
-            sys.stdout.write(prometheus(s, c.info()))
+        if args.prometheus or args.openmetrics:
+            sys.stdout.write(prometheus(s, c.info(), args.openmetrics))
             return 0
     print(f"uptime       {s['uptime_s']:.1f} s, {s['connections']} "
           f"connections, {s['queue_depth']} builds queued")
@@ -256,34 +475,78 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return 0
 
 
+COMMANDS = ("classify", "info", "stats")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="raytree", description="Classify rays with raytreed, or ask it "
+        "about itself. Without a command, classify.",
+        epilog="Global options go before or after the command.")
+    _global_flags(p, defaults=True)
+    p.add_argument("--version", action="version",
+                   version=f"raytree {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    c = sub.add_parser("classify", help="classify a batch of rays (the "
+                       "default)", description="Classify a batch of rays: "
+                       "from a file, or generated.")
+    _global_flags(c, defaults=False)
+    c.add_argument("input", nargs="?", help="rays in .npy (n, 6) or .npz")
+    c.add_argument("--rays", type=int, default=1 << 20,
+                   help="rays to generate (default %(default)s)")
+    c.add_argument("--distribution", choices=DISTRIBUTIONS, default="uniform",
+                   help="of the generated rays (default %(default)s)")
+    c.add_argument("--leaf-size", type=int, default=64,
+                   help="split leaves with more rays (default %(default)s)")
+    c.add_argument("--max-depth", type=int, default=11,
+                   help="0 .. 11 (default %(default)s)")
+    c.add_argument("--uv-bounds", choices=("tight", "full"), default="tight",
+                   help="(default %(default)s)")
+    c.add_argument("--invalid", choices=("reject", "separate"),
+                   default="reject", help="(default %(default)s)")
+    c.add_argument("--node-bounds", action="store_true",
+                   help="ask for node bounds too")
+    c.add_argument("--plot", metavar="OUT.png",
+                   help="draw the leaves and their coherence")
+    c.add_argument("--json", action="store_true", help="one JSON object")
+    i = sub.add_parser("info", help="the daemon's version, device and limits")
+    _global_flags(i, defaults=False)
+    st = sub.add_parser("stats", help="the daemon's counters and latency")
+    _global_flags(st, defaults=False)
+    fmt = st.add_mutually_exclusive_group()
+    fmt.add_argument("--prometheus", action="store_true",
+                     help="the Prometheus text format")
+    fmt.add_argument("--openmetrics", action="store_true",
+                     help="the OpenMetrics text format")
+    fmt.add_argument("--serve", metavar="[HOST:]PORT",
+                     help="serve the Prometheus format at /metrics over HTTP "
+                          "(HOST defaults to 127.0.0.1)")
+    return p
+
+
 def main(argv: Optional[List[str]] = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    command = "classify"
-    if argv and argv[0] in ("info", "stats", "classify"):
-        command, argv = argv[0], argv[1:]
-    p = argparse.ArgumentParser(prog=f"raytree {command}".strip())
-    _connection_flags(p)
-    if command == "stats":
-        p.add_argument("--prometheus", action="store_true",
-                       help="the Prometheus text format")
-    if command == "classify":
-        p.add_argument("input", nargs="?", help="rays in .npy (n, 6) or .npz")
-        p.add_argument("--rays", type=int, default=1 << 20)
-        p.add_argument("--distribution", choices=DISTRIBUTIONS,
-                       default="uniform")
-        p.add_argument("--leaf-size", type=int, default=64)
-        p.add_argument("--max-depth", type=int, default=11)
-        p.add_argument("--uv-bounds", choices=("tight", "full"),
-                       default="tight")
-        p.add_argument("--invalid", choices=("reject", "separate"),
-                       default="reject")
-        p.add_argument("--node-bounds", action="store_true")
-        p.add_argument("--plot", metavar="OUT.png")
-        p.add_argument("--json", action="store_true")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = parser()
+    # Without a command, classify. The global options (and their values)
+    # and --help or --version alone leave the top level's help and version.
+    if not any(w in COMMANDS for w in argv):
+        takes_value = {"--socket", "--tcp", "--timeout"}
+        rest, k = [], 0
+        while k < len(argv):
+            w = argv[k]
+            if w in takes_value:
+                k += 2
+                continue
+            if w.split("=", 1)[0] not in takes_value:
+                rest.append(w)
+            k += 1
+        top = {"-h", "--help", "--version"}
+        if any(w not in top for w in rest) or not any(w in top for w in rest):
+            argv.insert(0, "classify")
     args = p.parse_args(argv)
     try:
         return {"classify": cmd_classify, "info": cmd_info,
-                "stats": cmd_stats}[command](args)
+                "stats": cmd_stats}[args.command](args)
     except RaytreeError as e:
         print(f"raytree: {e.code}: {e.message}", file=sys.stderr)
         return 1
