@@ -63,7 +63,7 @@ TEST_BIN := $(TESTS:%=$(BUILD)/%)
 
 # The Embree demos build where Embree 3 is installed (make test installs it).
 HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
-EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao)
+EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
@@ -134,6 +134,10 @@ $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
 $(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(LIB_CLIENT)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
+# The wavefront path tracer through Embree 3 (client/examples/pt).
+PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
+$(BUILD)/raytree-pt: $(PT_OBJ) $(LIB_CLIENT)
+	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.
 $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(TEST_LIBS)

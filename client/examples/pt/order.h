@@ -1,0 +1,41 @@
+/* The orders raytree-pt traces a bounce's batch in, besides the one the
+ * wavefront made: the Morton origin-direction sort (the competing
+ * technique), raytreed's leaves in spatial order (raytree-ao's (c')), the
+ * leaf_order = index variant of a tree, and a shuffle. */
+#ifndef PT_ORDER_H
+#define PT_ORDER_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "raytree/client.h"
+#include "trace.h"
+
+/* Sorts the rays base .. base + n - 1 of s by a 64-bit key, the Morton
+ * code of the origin quantized to 10 bits an axis within [lo, hi] above
+ * the Morton code of the direction's octahedral map at 16 bits a
+ * coordinate (Meister et al., I3D 2020), into order[0 .. n) (stream
+ * indices). LSD radix sort on (key, index), so ties keep stream order. */
+void pt_morton_order(const pt_stream_t *s, size_t base, size_t n,
+                     const float lo[3], const float hi[3], uint32_t *order);
+
+/* The groups of one tree over the rays base .. of s: its leaves ordered by
+ * the Morton code of their first ray's origin (21 bits an axis within
+ * [lo, hi]), ties by leaf, so that consecutive leaves are neighbours in
+ * space as well. Writes order[base + j] = base + t->perm[j] and, for each
+ * leaf in that order, start[] (an offset into order) and count[]. Returns
+ * the number of groups (t->n_leaves). */
+size_t pt_leaf_groups(const pt_stream_t *s, size_t base, const rt_tree_t *t,
+                      const float lo[3], const float hi[3], uint32_t *order,
+                      uint32_t *start, uint32_t *count);
+
+/* SPEC section 5's leaf_order = index, made from a key-ordered tree on the
+ * client: each leaf's range of perm sorted by ray index. The stand-in
+ * while the daemon and the C client lack the option (pt.c's
+ * request_leaf_order). */
+void pt_leaf_order_index(rt_tree_t *t);
+
+/* order[0 .. n) = a Fisher-Yates shuffle of 0 .. n-1, from seed. */
+void pt_shuffle(uint32_t *order, size_t n, uint64_t seed);
+
+#endif

@@ -1,0 +1,665 @@
+/* raytree-pt: does the ray tree pay where rays are incoherent? A small
+ * wavefront diffuse path tracer on Embree 3 (README.md). Each bounce's
+ * batch of rays, in the order the wavefront makes it (pixel x sample, dead
+ * paths compacted out), is traced in several orders:
+ *   natural          as made, one ray at a time;
+ *   natural_packets  as made, 16 consecutive rays a packet;
+ *   tree_key         raytreed's leaves ordered by origin, each leaf in
+ *                    packets of 16 (raytree-ao's (c')), leaf_order = key;
+ *   tree_index       the same with leaf_order = index;
+ *   morton           a radix sort by a Morton origin-direction key;
+ *   shuffled         a random order, the incoherent yardstick.
+ * Every order runs a wavefront of its own from its own hits, and must give
+ * the same hit for every ray of every bounce and the same radiance for
+ * every path: it checks both. The tree and Morton orders classify the
+ * stream in chunks; they are timed twice: serial (classify a chunk, then
+ * trace it) and overlapped (chunk k + 1 is classified while chunk k is
+ * traced: sent to raytreed before the trace, or sorted on a thread).
+ *
+ * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
+ *          [--height H] [--spp S] [--bounces B] [--threads N]
+ *          [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]
+ *          [--reps R] [--png OUT.png] [--json] */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <embree3/rtcore.h>
+
+#include "order.h"
+#include "png.h"
+#include "raytree/client.h"
+#include "scene.h"
+#include "trace.h"
+#include "util.h"
+#include "wavefront.h"
+
+#define MAX_REPS 31
+
+typedef enum {
+  K_NATURAL,
+  K_NATURAL_PACKETS,
+  K_TREE,
+  K_MORTON,
+  K_SHUFFLED
+} kind_t;
+
+/* One order, with the wavefront it runs and its timings of the bounce
+ * being measured. */
+typedef struct {
+  const char *name;
+  kind_t kind;
+  int leaf_index;       /* tree: leaf_order = index */
+  int candidate;        /* a renderer might choose it: may be best_order */
+  rt_options_t opt;     /* tree: the build options */
+  pt_stream_t s, next;  /* this bounce's rays, the next bounce's */
+  pt_paths_t paths;     /* every path's throughput and radiance */
+  pt_hit_t *hit, *hit2; /* hits of the serial and the overlapped run */
+  uint32_t *order;      /* stream indices in trace order */
+  uint32_t *start, *count; /* groups (leaves or packets) of order */
+  size_t n_groups, cap;
+  double trace[MAX_REPS], classify[MAX_REPS], roundtrip[MAX_REPS],
+      leafwork[MAX_REPS], overlapped[MAX_REPS]; /* seconds, per rep */
+} order_t;
+
+typedef struct {
+  pt_scene_t sc;
+  RTCScene scene;
+  rt_client_t *client;
+  int threads;
+  size_t chunk; /* rays a classification request */
+} ctx_t;
+
+static void *xcalloc(size_t n, size_t size) {
+  void *p = calloc(n ? n : 1, size);
+  if (p == NULL) {
+    fprintf(stderr, "raytree-pt: out of memory (%zu x %zu bytes)\n", n, size);
+    exit(1);
+  }
+  return p;
+}
+
+/* ---- leaf_order ----------------------------------------------------- */
+
+/* SPEC section 1's leaf_order is not yet in rt_options_t. Until it is,
+ * index order is made on the client from the key-ordered tree
+ * (pt_leaf_order_index: each leaf's range sorted by ray index, SPEC
+ * section 5's definition), and the JSON says "leaf_order_source":
+ * "client". To use the daemon's: set opt->leaf_order in
+ * leaf_order_request, make leaf_order_apply a no-op and the source
+ * "server". */
+static const char *const leaf_order_source = "client";
+
+static void leaf_order_request(rt_options_t *opt, int index) {
+  (void)opt;
+  (void)index;
+}
+
+static void leaf_order_apply(rt_tree_t *t, int index) {
+  if (index)
+    pt_leaf_order_index(t);
+}
+
+/* ---- classification -------------------------------------------------- */
+
+static void die_rt(const char *what, const rt_error_t *err) {
+  fprintf(stderr, "raytree-pt: %s: %s\n", what, err->msg);
+  exit(1);
+}
+
+static size_t n_chunks(const ctx_t *x, size_t n) {
+  return x->chunk ? (n + x->chunk - 1) / x->chunk : 1;
+}
+
+static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s,
+                              size_t c) {
+  size_t base = x->chunk ? c * x->chunk : 0;
+  size_t len = x->chunk && s->n - base > x->chunk ? x->chunk : s->n - base;
+  rt_batch_t b = {s->o + 3 * base, s->d + 3 * base, len};
+  return b;
+}
+
+static void send_chunk(ctx_t *x, order_t *o, size_t c) {
+  rt_batch_t b = chunk_batch(x, &o->s, c);
+  rt_error_t err;
+  uint32_t id;
+  if (rt_client_send_build(x->client, &b, &o->opt, &id, &err) != RT_EOK)
+    die_rt("sending a batch to raytreed", &err);
+}
+
+static void recv_chunk(ctx_t *x, rt_tree_t *t) {
+  rt_error_t err;
+  if (rt_client_recv_build(x->client, NULL, t, &err) != RT_EOK)
+    die_rt("raytreed refused a batch", &err);
+}
+
+/* Turns chunk c's tree into groups appended to o's; returns the first. */
+static size_t tree_groups(ctx_t *x, order_t *o, size_t c, rt_tree_t *t) {
+  size_t base = x->chunk ? c * x->chunk : 0, g0 = o->n_groups;
+  if (t->n_valid != t->n_rays) {
+    fprintf(stderr, "raytree-pt: raytreed left out %u rays\n",
+            t->n_rays - t->n_valid);
+    exit(1);
+  }
+  leaf_order_apply(t, o->leaf_index);
+  o->n_groups += pt_leaf_groups(&o->s, base, t, x->sc.lo, x->sc.hi, o->order,
+                                o->start + g0, o->count + g0);
+  return g0;
+}
+
+static void trace_tree_groups(ctx_t *x, order_t *o, size_t g0,
+                              pt_hit_t *hit) {
+  pt_trace_groups(x->scene, &o->s, o->order, o->start + g0, o->count + g0,
+                  o->n_groups - g0, hit, x->threads);
+}
+
+/* Classify a chunk, then trace it; chunk after chunk. */
+static void tree_serial(ctx_t *x, order_t *o, int rep) {
+  double rt = 0, leaf = 0, tr = 0;
+  o->n_groups = 0;
+  for (size_t c = 0; c < n_chunks(x, o->s.n); c++) {
+    double t0 = rt_now_s();
+    rt_tree_t t;
+    send_chunk(x, o, c);
+    recv_chunk(x, &t);
+    double t1 = rt_now_s();
+    size_t g0 = tree_groups(x, o, c, &t);
+    rt_tree_free(&t);
+    double t2 = rt_now_s();
+    trace_tree_groups(x, o, g0, o->hit);
+    double t3 = rt_now_s();
+    rt += t1 - t0, leaf += t2 - t1, tr += t3 - t2;
+  }
+  o->roundtrip[rep] = rt, o->leafwork[rep] = leaf;
+  o->classify[rep] = rt + leaf, o->trace[rep] = tr;
+}
+
+/* Two chunks ahead at raytreed: it classifies chunk c + 1 (and holds
+ * c + 2) while chunk c is traced here. */
+static void tree_overlapped(ctx_t *x, order_t *o, int rep) {
+  size_t nc = n_chunks(x, o->s.n), sent = 0;
+  double t0 = rt_now_s();
+  o->n_groups = 0;
+  for (; sent < nc && sent < 2; sent++)
+    send_chunk(x, o, sent);
+  for (size_t c = 0; c < nc; c++) {
+    rt_tree_t t;
+    recv_chunk(x, &t);
+    if (sent < nc)
+      send_chunk(x, o, sent++);
+    size_t g0 = tree_groups(x, o, c, &t);
+    rt_tree_free(&t);
+    trace_tree_groups(x, o, g0, o->hit2);
+  }
+  o->overlapped[rep] = rt_now_s() - t0;
+}
+
+/* ---- the Morton sort ------------------------------------------------ */
+
+typedef struct {
+  ctx_t *x;
+  order_t *o;
+  size_t c;
+} sort_job_t;
+
+static void *morton_chunk(void *arg) {
+  sort_job_t *j = arg;
+  rt_batch_t b = chunk_batch(j->x, &j->o->s, j->c);
+  size_t base = (size_t)(b.origins - j->o->s.o) / 3;
+  pt_morton_order(&j->o->s, base, b.n, j->x->sc.lo, j->x->sc.hi,
+                  j->o->order + base);
+  return NULL;
+}
+
+static void morton_trace(ctx_t *x, order_t *o, size_t c, pt_hit_t *hit) {
+  rt_batch_t b = chunk_batch(x, &o->s, c);
+  size_t base = (size_t)(b.origins - o->s.o) / 3;
+  pt_trace_single(x->scene, &o->s, o->order + base, b.n, hit, x->threads);
+}
+
+static void morton_serial(ctx_t *x, order_t *o, int rep) {
+  double so = 0, tr = 0;
+  for (size_t c = 0; c < n_chunks(x, o->s.n); c++) {
+    sort_job_t j = {x, o, c};
+    double t0 = rt_now_s();
+    morton_chunk(&j);
+    double t1 = rt_now_s();
+    morton_trace(x, o, c, o->hit);
+    tr += rt_now_s() - t1, so += t1 - t0;
+  }
+  o->classify[rep] = so, o->trace[rep] = tr;
+  o->roundtrip[rep] = o->leafwork[rep] = 0;
+}
+
+/* Chunk c + 1 is sorted on a thread of its own while chunk c is traced. */
+static void morton_overlapped(ctx_t *x, order_t *o, int rep) {
+  size_t nc = n_chunks(x, o->s.n);
+  double t0 = rt_now_s();
+  sort_job_t j = {x, o, 0};
+  morton_chunk(&j);
+  for (size_t c = 0; c < nc; c++) {
+    sort_job_t next = {x, o, c + 1};
+    pthread_t tid;
+    int threaded = c + 1 < nc &&
+                   pthread_create(&tid, NULL, morton_chunk, &next) == 0;
+    morton_trace(x, o, c, o->hit2);
+    if (threaded)
+      pthread_join(tid, NULL);
+    else if (c + 1 < nc)
+      morton_chunk(&next);
+  }
+  o->overlapped[rep] = rt_now_s() - t0;
+}
+
+/* ---- one bounce ----------------------------------------------------- */
+
+static void run_order(ctx_t *x, order_t *o, int rep) {
+  size_t n = o->s.n;
+  double t0 = rt_now_s();
+  switch (o->kind) {
+  case K_NATURAL:
+    pt_trace_single(x->scene, &o->s, NULL, n, o->hit, x->threads);
+    break;
+  case K_NATURAL_PACKETS:
+    pt_trace_groups(x->scene, &o->s, NULL, o->start, o->count, o->n_groups,
+                    o->hit, x->threads);
+    break;
+  case K_SHUFFLED:
+    pt_trace_single(x->scene, &o->s, o->order, n, o->hit, x->threads);
+    break;
+  case K_TREE:
+    tree_serial(x, o, rep);
+    tree_overlapped(x, o, rep);
+    return;
+  case K_MORTON:
+    morton_serial(x, o, rep);
+    morton_overlapped(x, o, rep);
+    return;
+  }
+  o->trace[rep] = o->overlapped[rep] = rt_now_s() - t0;
+  o->classify[rep] = o->roundtrip[rep] = o->leafwork[rep] = 0;
+}
+
+/* Sizes o's arrays for its stream and makes the orders that cost the
+ * renderer nothing: packets of 16 in stream order, the shuffle. */
+static void prepare(order_t *o, int bounce) {
+  size_t n = o->s.n;
+  if (n + 1 > o->cap) {
+    free(o->hit), free(o->hit2), free(o->order), free(o->start),
+        free(o->count);
+    o->cap = n + 1;
+    o->hit = xcalloc(o->cap, sizeof(pt_hit_t));
+    o->hit2 = xcalloc(o->cap, sizeof(pt_hit_t));
+    o->order = xcalloc(o->cap, 4);
+    o->start = xcalloc(o->cap, 4);
+    o->count = xcalloc(o->cap, 4);
+  }
+  if (o->kind == K_NATURAL_PACKETS) {
+    o->n_groups = 0;
+    for (size_t at = 0; at < n; at += 16, o->n_groups++) {
+      o->start[o->n_groups] = (uint32_t)at;
+      o->count[o->n_groups] = (uint32_t)(n - at < 16 ? n - at : 16);
+    }
+  }
+  if (o->kind == K_SHUFFLED)
+    pt_shuffle(o->order, n, 0x5eed0000u + (uint64_t)bounce);
+}
+
+static int same_stream(const pt_stream_t *a, const pt_stream_t *b) {
+  return a->n == b->n && !memcmp(a->o, b->o, 12 * a->n) &&
+         !memcmp(a->d, b->d, 12 * a->n) && !memcmp(a->path, b->path, 4 * a->n);
+}
+
+/* Rays of o whose hit differs from ref's (every ray when the streams
+ * differ): same triangle and the same t, bit for bit. */
+static size_t hit_differences(const order_t *ref, const order_t *o,
+                              const pt_hit_t *hit) {
+  if (!same_stream(&ref->s, &o->s))
+    return o->s.n > ref->s.n ? o->s.n : ref->s.n;
+  size_t diff = 0;
+  for (size_t i = 0; i < o->s.n; i++)
+    diff += ref->hit[i].prim != hit[i].prim ||
+            memcmp(&ref->hit[i].t, &hit[i].t, sizeof(float)) != 0;
+  return diff;
+}
+
+/* ---- results -------------------------------------------------------- */
+
+#define MAX_ORDERS 8
+
+typedef struct {
+  double trace, classify, roundtrip, leaf, serial, overlapped; /* ms */
+} order_result_t;
+
+typedef struct {
+  size_t rays;
+  order_result_t r[MAX_ORDERS];
+  size_t hit_diff; /* rays, over every order but natural, both runs */
+} bounce_result_t;
+
+static double median_ms(double *v, int reps) {
+  return 1e3 * rt_median(v, (size_t)reps);
+}
+
+static void summarize(order_t *o, int reps, order_result_t *r) {
+  double serial[MAX_REPS];
+  for (int k = 0; k < reps; k++)
+    serial[k] = o->trace[k] + o->classify[k];
+  r->serial = median_ms(serial, reps);
+  r->trace = median_ms(o->trace, reps);
+  r->classify = median_ms(o->classify, reps);
+  r->roundtrip = median_ms(o->roundtrip, reps);
+  r->leaf = median_ms(o->leafwork, reps);
+  r->overlapped = median_ms(o->overlapped, reps);
+}
+
+/* The candidate with the least overlapped net time (natural among them:
+ * it wins when no classification pays), and the best tree order. */
+static void best_orders(const order_t *ords, int n_ord,
+                        const bounce_result_t *b, int *best, int *best_tree) {
+  *best = 0, *best_tree = -1;
+  for (int i = 0; i < n_ord; i++) {
+    double t = b->r[i].overlapped;
+    if (ords[i].candidate && t < b->r[*best].overlapped)
+      *best = i;
+    if (ords[i].kind == K_TREE &&
+        (*best_tree < 0 || t < b->r[*best_tree].overlapped))
+      *best_tree = i;
+  }
+}
+
+static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
+                       const bounce_result_t *res, int n_b, int w, int h,
+                       int spp, int reps, size_t image_diff,
+                       size_t hit_diff) {
+  printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
+         "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
+         "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
+         "\"reps\": %d, \"leaf_order_source\": \"%s\", \"rays_per_bounce\": [",
+         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b,
+         x->threads, x->chunk, ords[0].opt.leaf_size, reps, leaf_order_source);
+  for (int b = 0; b < n_b; b++)
+    printf("%s%zu", b ? ", " : "", res[b].rays);
+  printf("], \"identical\": %s, \"hit_differences\": %zu, "
+         "\"image_differences\": %zu, \"bounces\": [",
+         hit_diff || image_diff ? "false" : "true", hit_diff, image_diff);
+  for (int b = 0; b < n_b; b++) {
+    const bounce_result_t *r = &res[b];
+    int best, best_tree;
+    best_orders(ords, n_ord, r, &best, &best_tree);
+    double nat = r->r[0].trace;
+    printf("%s{\"bounce\": %d, \"rays\": %zu, \"natural_ms\": %.3f, "
+           "\"orders\": {",
+           b ? ", " : "", b, r->rays, nat);
+    for (int i = 0; i < n_ord; i++) {
+      const order_result_t *o = &r->r[i];
+      printf("%s\"%s\": {\"trace_ms\": %.3f, \"classify_ms\": %.3f, "
+             "\"net_ms_serial\": %.3f, \"net_ms_overlapped\": %.3f, "
+             "\"roundtrip_ms\": %.3f, \"leaf_ms\": %.3f, "
+             "\"trace_speedup\": %.4f, \"net_speedup_serial\": %.4f, "
+             "\"net_speedup_overlapped\": %.4f}",
+             i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
+             o->overlapped, o->roundtrip, o->leaf, nat / o->trace,
+             nat / o->serial, nat / o->overlapped);
+    }
+    printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
+           "\"policy\": \"%s\"",
+           ords[best].name, nat / r->r[best].overlapped,
+           ords[best].kind == K_TREE || ords[best].kind == K_MORTON
+               ? "reorder"
+               : "keep the natural order: no classification pays");
+    if (best_tree >= 0) {
+      const order_result_t *t = &r->r[best_tree];
+      printf(", \"best_tree_order\": \"%s\", \"tree_net_speedup\": %.4f, "
+             "\"tree_net_speedup_serial\": %.4f, \"tree_trace_speedup\": "
+             "%.4f, \"tree_hidden_fraction\": %.4f",
+             ords[best_tree].name, nat / t->overlapped, nat / t->serial,
+             nat / t->trace,
+             t->classify > 0 ? (t->serial - t->overlapped) / t->classify : 0);
+    }
+    printf("}");
+  }
+  printf("]}\n");
+}
+
+static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
+                       const bounce_result_t *res, int n_b, size_t image_diff,
+                       size_t hit_diff) {
+  printf("scene    %zu triangles (%s), Embree on %d thread%s, chunks of "
+         "%zu rays; leaf_order index made on the %s\n",
+         x->sc.nt, x->sc.sky ? "terrain and boxes, sky" : "room with a light",
+         x->threads, x->threads > 1 ? "s" : "", x->chunk, leaf_order_source);
+  for (int b = 0; b < n_b; b++) {
+    const bounce_result_t *r = &res[b];
+    int best, best_tree;
+    best_orders(ords, n_ord, r, &best, &best_tree);
+    printf("bounce %d %zu rays: natural %.1f ms\n", b, r->rays, r->r[0].trace);
+    for (int i = 1; i < n_ord; i++) {
+      const order_result_t *o = &r->r[i];
+      printf("  %-16s trace %8.1f  classify %7.1f  net serial %8.1f  "
+             "overlapped %8.1f ms  (%.2fx)\n",
+             ords[i].name, o->trace, o->classify, o->serial, o->overlapped,
+             r->r[0].trace / o->overlapped);
+    }
+    printf("  best %s: %.2fx net%s\n", ords[best].name,
+           r->r[0].trace / r->r[best].overlapped,
+           best == 0 ? " (keeps the natural order: no classification pays)"
+                     : "");
+  }
+  printf("check    %s (%zu hit, %zu radiance differences)\n",
+         hit_diff || image_diff ? "ORDERS DISAGREE"
+                                : "every order gives the same hit for every "
+                                  "ray and the same image",
+         hit_diff, image_diff);
+}
+
+/* ---- main ----------------------------------------------------------- */
+
+static const char usage[] =
+    "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
+    "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
+    "         [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]\n"
+    "         [--reps R] [--png OUT.png] [--json]\n";
+
+static long number(const char *flag, const char *v, long lo, long hi) {
+  char *end;
+  long x = strtol(v, &end, 10);
+  if (*v == '\0' || *end != '\0' || x < lo || x > hi) {
+    fprintf(stderr, "raytree-pt: %s must be a whole number in %ld .. %ld, "
+                    "got \"%s\"\n%s",
+            flag, lo, hi, v, usage);
+    exit(2);
+  }
+  return x;
+}
+
+/* Adds the tree orders --leaf-orders names ("key", "index", or both). */
+static int add_tree_orders(order_t *ords, int n, const char *list,
+                           uint32_t leaf_size) {
+  char buf[64];
+  snprintf(buf, sizeof(buf), "%s", list);
+  char *save = NULL;
+  for (char *tok = strtok_r(buf, ",", &save); tok;
+       tok = strtok_r(NULL, ",", &save)) {
+    int index = !strcmp(tok, "index");
+    if (!index && strcmp(tok, "key")) {
+      fprintf(stderr, "raytree-pt: --leaf-orders takes key, index or "
+                      "key,index, got \"%s\"\n",
+              list);
+      exit(2);
+    }
+    order_t *o = &ords[n++];
+    o->name = index ? "tree_index" : "tree_key";
+    o->kind = K_TREE;
+    o->leaf_index = index;
+    o->candidate = 1;
+    rt_options_default(&o->opt);
+    o->opt.leaf_size = leaf_size;
+    leaf_order_request(&o->opt, index);
+  }
+  return n;
+}
+
+int main(int argc, char **argv) {
+  const char *socket_path = NULL, *obj = NULL, *png = NULL,
+             *leaf_orders = "key,index";
+  int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
+      json = 0;
+  long chunk = 1 << 17, leaf_size = 64;
+  for (int i = 1; i < argc; i++) {
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--json")) {
+      json = 1;
+      continue;
+    }
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      fputs(usage, stdout);
+      return 0;
+    }
+    if (v == NULL) {
+      fprintf(stderr, "raytree-pt: %s needs a value\n%s", a, usage);
+      return 2;
+    }
+    i++;
+    if (!strcmp(a, "--socket"))
+      socket_path = v;
+    else if (!strcmp(a, "--obj"))
+      obj = v;
+    else if (!strcmp(a, "--png"))
+      png = v;
+    else if (!strcmp(a, "--leaf-orders"))
+      leaf_orders = v;
+    else if (!strcmp(a, "--size"))
+      g = (int)number(a, v, 2, 20000);
+    else if (!strcmp(a, "--width"))
+      w = (int)number(a, v, 1, 16384);
+    else if (!strcmp(a, "--height"))
+      h = (int)number(a, v, 1, 16384);
+    else if (!strcmp(a, "--spp"))
+      spp = (int)number(a, v, 1, 4096);
+    else if (!strcmp(a, "--bounces"))
+      bounces = (int)number(a, v, 0, 64);
+    else if (!strcmp(a, "--threads"))
+      threads = (int)number(a, v, 1, 64);
+    else if (!strcmp(a, "--chunk-rays"))
+      chunk = number(a, v, 0, 1l << 30);
+    else if (!strcmp(a, "--leaf-size"))
+      leaf_size = number(a, v, 1, 1l << 30);
+    else if (!strcmp(a, "--reps"))
+      reps = (int)number(a, v, 1, MAX_REPS);
+    else {
+      fprintf(stderr, "raytree-pt: unknown option %s\n%s", a, usage);
+      return 2;
+    }
+  }
+  if (socket_path == NULL) {
+    fprintf(stderr, "raytree-pt: --socket PATH is required (raytreed's "
+                    "socket)\n%s",
+            usage);
+    return 2;
+  }
+  if ((double)w * h * spp > 0x7fffffff) {
+    fprintf(stderr, "raytree-pt: width x height x spp must stay below 2^31 "
+                    "paths\n");
+    return 2;
+  }
+
+  /* The daemon first: with none to talk to there is nothing to measure. */
+  ctx_t x = {.threads = threads, .chunk = (size_t)chunk};
+  rt_error_t err;
+  x.client = rt_client_connect(socket_path, &err);
+  if (x.client == NULL) {
+    fprintf(stderr, "raytree-pt: cannot reach raytreed at %s: %s (start "
+                    "one with: raytreed --socket %s)\n",
+            socket_path, err.msg, socket_path);
+    return 1;
+  }
+  order_t ords[MAX_ORDERS] = {
+      {.name = "natural", .kind = K_NATURAL, .candidate = 1},
+      {.name = "natural_packets", .kind = K_NATURAL_PACKETS, .candidate = 1},
+  };
+  int n_ord = add_tree_orders(ords, 2, leaf_orders, (uint32_t)leaf_size);
+  ords[n_ord++] = (order_t){.name = "morton", .kind = K_MORTON, .candidate = 1};
+  ords[n_ord++] = (order_t){.name = "shuffled", .kind = K_SHUFFLED};
+  for (int i = 0; i < n_ord; i++)
+    if (ords[i].kind != K_TREE) {
+      rt_options_default(&ords[i].opt);
+      ords[i].opt.leaf_size = (uint32_t)leaf_size;
+    }
+
+  if (obj ? pt_scene_room(&x.sc, obj) : (pt_scene_terrain(&x.sc, g), 0)) {
+    fprintf(stderr, "raytree-pt: cannot read triangles from %s\n", obj);
+    return 2;
+  }
+  char cfg[32];
+  snprintf(cfg, sizeof(cfg), "threads=%d", threads);
+  RTCDevice dev = rtcNewDevice(cfg);
+  x.scene = pt_scene_bvh(dev, &x.sc);
+
+  for (int i = 0; i < n_ord; i++) {
+    pt_paths_init(&ords[i].paths, w, h, spp);
+    pt_camera_rays(&x.sc, w, h, spp, &ords[i].paths, &ords[i].s);
+  }
+  bounce_result_t *res = xcalloc((size_t)bounces + 1, sizeof(*res));
+  size_t hit_diff = 0;
+  int n_b = 0;
+  for (int b = 0; b <= bounces && ords[0].s.n > 0; b++, n_b++) {
+    for (int i = 0; i < n_ord; i++)
+      prepare(&ords[i], b);
+    for (int k = 0; k < reps; k++)
+      for (int j = 0; j < n_ord; j++) /* a new first order each rep */
+        run_order(&x, &ords[(j + k) % n_ord], k);
+    res[b].rays = ords[0].s.n;
+    for (int i = 0; i < n_ord; i++) {
+      summarize(&ords[i], reps, &res[b].r[i]);
+      if (i > 0) {
+        res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
+        if (ords[i].kind == K_TREE || ords[i].kind == K_MORTON)
+          res[b].hit_diff +=
+              hit_differences(&ords[0], &ords[i], ords[i].hit2);
+      }
+    }
+    hit_diff += res[b].hit_diff;
+    for (int i = 0; i < n_ord; i++) {
+      order_t *o = &ords[i];
+      pt_shade(&x.sc, &o->s, o->hit, b, bounces, &o->paths, &o->next);
+      pt_stream_t t = o->s;
+      o->s = o->next, o->next = t;
+    }
+  }
+  /* The image: every order's radiance, path by path, bit for bit. */
+  size_t image_diff = 0;
+  for (int i = 1; i < n_ord; i++)
+    for (size_t p = 0; p < 3 * ords[0].paths.n_paths; p++)
+      image_diff += memcmp(&ords[i].paths.radiance[p],
+                           &ords[0].paths.radiance[p], sizeof(float)) != 0;
+  if (png) {
+    uint8_t *rgb = xcalloc(3 * (size_t)w * (size_t)h, 1);
+    pt_image(&ords[0].paths, w, h, spp, rgb);
+    if (pt_write_png(png, rgb, w, h) != 0)
+      fprintf(stderr, "raytree-pt: cannot write %s\n", png);
+    free(rgb);
+  }
+  if (json)
+    print_json(&x, ords, n_ord, res, n_b, w, h, spp, reps, image_diff,
+               hit_diff);
+  else
+    print_text(&x, ords, n_ord, res, n_b, image_diff, hit_diff);
+
+  for (int i = 0; i < n_ord; i++) {
+    order_t *o = &ords[i];
+    pt_stream_free(&o->s), pt_stream_free(&o->next);
+    pt_paths_free(&o->paths);
+    free(o->hit), free(o->hit2), free(o->order), free(o->start),
+        free(o->count);
+  }
+  free(res);
+  rt_client_close(x.client);
+  rtcReleaseScene(x.scene);
+  rtcReleaseDevice(dev);
+  pt_scene_free(&x.sc);
+  return hit_diff || image_diff ? 1 : 0;
+}

@@ -1,0 +1,153 @@
+/* The wavefront's shading (wavefront.h). */
+#include "wavefront.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* A uniform number in [0, 1) from (path, bounce, dimension): the
+ * splitmix64 finalizer over the three packed into one word. */
+static float rng(uint32_t path, int bounce, int dim) {
+  uint64_t x = ((uint64_t)path << 32 | (uint64_t)bounce << 8 | (uint64_t)dim) +
+               0x9e3779b97f4a7c15ull;
+  x = (x ^ (x >> 30)) * 0xbf58476d1ce4e5b9ull;
+  x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
+  x ^= x >> 31;
+  return (float)(x >> 40) * (1.0f / 16777216.0f);
+}
+
+void pt_paths_init(pt_paths_t *p, int w, int h, int spp) {
+  p->n_paths = (size_t)w * (size_t)h * (size_t)spp;
+  p->throughput = malloc(12 * p->n_paths + 12);
+  p->radiance = calloc(3 * p->n_paths + 3, sizeof(float));
+  if (p->throughput == NULL || p->radiance == NULL) {
+    fprintf(stderr, "raytree-pt: out of memory for %zu paths\n", p->n_paths);
+    exit(1);
+  }
+}
+
+void pt_paths_free(pt_paths_t *p) {
+  free(p->throughput);
+  free(p->radiance);
+  memset(p, 0, sizeof(*p));
+}
+
+void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp,
+                    pt_paths_t *p, pt_stream_t *out) {
+  pt_stream_reserve(out, p->n_paths);
+  out->n = 0;
+  float aspect = (float)w / (float)h;
+  for (int y = 0; y < h; y++)
+    for (int x = 0; x < w; x++)
+      for (int s = 0; s < spp; s++) {
+        uint32_t path = (uint32_t)(((size_t)y * w + x) * spp + s);
+        float sx = (2 * (x + rng(path, 0, 0)) / w - 1) * sc->fov * aspect;
+        float sy = (1 - 2 * (y + rng(path, 0, 1)) / h) * sc->fov;
+        float *o = out->o + 3 * out->n, *d = out->d + 3 * out->n;
+        for (int k = 0; k < 3; k++) {
+          o[k] = sc->eye[k];
+          d[k] = sc->fwd[k] + sx * sc->right[k] + sy * sc->up[k];
+          p->throughput[3 * (size_t)path + k] = 1;
+        }
+        out->path[out->n++] = path;
+      }
+}
+
+/* The sky: a gradient from a pale horizon to a blue zenith, a broad sun,
+ * dark below the horizon. */
+static void sky(const float d[3], float c[3]) {
+  static const float sun[3] = {0.42f, 0.80f, 0.43f};
+  float l = sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  float y = d[1] / l, s = (d[0] * sun[0] + d[1] * sun[1] + d[2] * sun[2]) / l;
+  float t = fmaxf(0.0f, y), glow = s > 0 ? 3.0f * powf(s, 16.0f) : 0.0f;
+  static const float horizon[3] = {0.85f, 0.85f, 0.90f},
+                     zenith[3] = {0.30f, 0.50f, 0.95f};
+  for (int k = 0; k < 3; k++)
+    c[k] = y < 0 ? 0.15f : horizon[k] + (zenith[k] - horizon[k]) * t + glow;
+}
+
+/* A cosine-weighted direction about the unit normal n. */
+static void cosine_dir(const float n[3], float u1, float u2, float d[3]) {
+  float t[3] = {fabsf(n[0]) > 0.9f ? 0.0f : 1.0f,
+                fabsf(n[0]) > 0.9f ? 1.0f : 0.0f, 0};
+  float b1[3] = {n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2],
+                 n[0] * t[1] - n[1] * t[0]};
+  float bl = sqrtf(b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2]);
+  for (int k = 0; k < 3; k++)
+    b1[k] /= bl;
+  float b2[3] = {n[1] * b1[2] - n[2] * b1[1], n[2] * b1[0] - n[0] * b1[2],
+                 n[0] * b1[1] - n[1] * b1[0]};
+  float r = sqrtf(u1), phi = 6.2831853f * u2;
+  float a = r * cosf(phi), b = r * sinf(phi), c = sqrtf(1 - u1);
+  for (int k = 0; k < 3; k++)
+    d[k] = a * b1[k] + b * b2[k] + c * n[k];
+}
+
+void pt_shade(const pt_scene_t *sc, const pt_stream_t *in,
+              const pt_hit_t *hit, int bounce, int bounces, pt_paths_t *p,
+              pt_stream_t *out) {
+  float ext = 0;
+  for (int k = 0; k < 3; k++)
+    ext = fmaxf(ext, sc->hi[k] - sc->lo[k]);
+  pt_stream_reserve(out, in->n);
+  out->n = 0;
+  for (size_t j = 0; j < in->n; j++) {
+    uint32_t path = in->path[j];
+    float *thr = p->throughput + 3 * (size_t)path,
+          *rad = p->radiance + 3 * (size_t)path;
+    const float *o = in->o + 3 * j, *d = in->d + 3 * j;
+    if (hit[j].prim == PT_MISS) {
+      float c[3] = {0, 0, 0};
+      if (sc->sky)
+        sky(d, c);
+      for (int k = 0; k < 3; k++)
+        rad[k] += thr[k] * c[k];
+      continue;
+    }
+    const pt_material_desc_t *m = &pt_materials[sc->mat[hit[j].prim]];
+    for (int k = 0; k < 3; k++) {
+      rad[k] += thr[k] * m->emission[k];
+      thr[k] *= m->albedo[k];
+    }
+    int next = bounce + 1;
+    float live = fmaxf(thr[0], fmaxf(thr[1], thr[2]));
+    if (next > bounces || live <= 0)
+      continue;
+    if (next >= 2) { /* Russian roulette */
+      float keep = fminf(0.95f, live);
+      if (rng(path, next, 2) >= keep)
+        continue;
+      for (int k = 0; k < 3; k++)
+        thr[k] /= keep;
+    }
+    float n[3];
+    pt_scene_normal(sc, hit[j].prim, n);
+    if (!(n[0] == n[0])) /* a degenerate triangle: turn back */
+      for (int k = 0; k < 3; k++)
+        n[k] = -d[k];
+    if (n[0] * d[0] + n[1] * d[1] + n[2] * d[2] > 0)
+      for (int k = 0; k < 3; k++)
+        n[k] = -n[k]; /* face the side the ray came from */
+    float *no = out->o + 3 * out->n, *nd = out->d + 3 * out->n;
+    for (int k = 0; k < 3; k++)
+      no[k] = o[k] + hit[j].t * d[k] + 1e-4f * ext * n[k];
+    cosine_dir(n, rng(path, next, 0), rng(path, next, 1), nd);
+    out->path[out->n++] = path;
+  }
+}
+
+static uint8_t tone(float x) {
+  x = x / (1 + x); /* Reinhard */
+  return (uint8_t)(255.0f * powf(fminf(1.0f, fmaxf(0.0f, x)), 1 / 2.2f) + 0.5f);
+}
+
+void pt_image(const pt_paths_t *p, int w, int h, int spp, uint8_t *rgb) {
+  for (size_t px = 0; px < (size_t)w * (size_t)h; px++)
+    for (int k = 0; k < 3; k++) {
+      float sum = 0;
+      for (int s = 0; s < spp; s++)
+        sum += p->radiance[3 * (px * (size_t)spp + (size_t)s) + k];
+      rgb[3 * px + k] = tone(1.6f * sum / (float)spp);
+    }
+}
