@@ -69,7 +69,7 @@ TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
-.PHONY: all deps run test pytest check install warm-cache bench-ao asan \
+.PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
 	test-asan asan-build bench clean fuzz fuzz-build layers
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
@@ -202,7 +202,8 @@ test: deps
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -m pytest -q -p no:cacheprovider client/python/tests" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
-		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh
+		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
+		tests/test_pt.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -276,6 +277,11 @@ fuzz: $(BUILD)/fuzz_decode
 bench-ao: deps all
 	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
 	RAYTREE_BUILD=$(BUILD) python3 tests/bench_ao.py docs/bench
+
+# The wavefront path tracer's orders, bounce by bounce (docs/bench/pt.md).
+bench-pt: deps all
+	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
+	RAYTREE_BUILD=$(BUILD) python3 tests/bench_pt.py docs/bench
 
 clean:
 	rm -rf $(BUILD)

@@ -55,7 +55,7 @@ typedef struct {
   int leaf_index;       /* tree: leaf_order = index */
   int candidate;        /* a renderer might choose it: may be best_order */
   rt_options_t opt;     /* tree: the build options */
-  pt_stream_t s, next;  /* this bounce's rays, the next bounce's */
+  pt_stream_t s;        /* this bounce's rays */
   pt_paths_t paths;     /* every path's throughput and radiance */
   pt_hit_t *hit, *hit2; /* hits of the serial and the overlapped run */
   uint32_t *order;      /* stream indices in trace order */
@@ -71,6 +71,7 @@ typedef struct {
   rt_client_t *client;
   int threads;
   size_t chunk; /* rays a classification request */
+  int fault;    /* --inject-fault: the test's proof that the check bites */
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -269,6 +270,8 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
     break;
   case K_SHUFFLED:
     pt_trace_single(x->scene, &o->s, o->order, n, o->hit, x->threads);
+    if (x->fault && n > 0) /* one ray's hit a step further away */
+      o->hit[n / 2].t = nextafterf(o->hit[n / 2].t, INFINITY);
     break;
   case K_TREE:
     tree_serial(x, o, rep);
@@ -287,15 +290,17 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
  * renderer nothing: packets of 16 in stream order, the shuffle. */
 static void prepare(order_t *o, int bounce) {
   size_t n = o->s.n;
-  if (n + 1 > o->cap) {
+  if (n + 1 > o->cap) { /* only what the order uses: big scenes are big */
+    int chunked = o->kind == K_TREE || o->kind == K_MORTON,
+        grouped = o->kind == K_TREE || o->kind == K_NATURAL_PACKETS;
     free(o->hit), free(o->hit2), free(o->order), free(o->start),
         free(o->count);
     o->cap = n + 1;
     o->hit = xcalloc(o->cap, sizeof(pt_hit_t));
-    o->hit2 = xcalloc(o->cap, sizeof(pt_hit_t));
-    o->order = xcalloc(o->cap, 4);
-    o->start = xcalloc(o->cap, 4);
-    o->count = xcalloc(o->cap, 4);
+    o->hit2 = chunked ? xcalloc(o->cap, sizeof(pt_hit_t)) : NULL;
+    o->order = chunked || o->kind == K_SHUFFLED ? xcalloc(o->cap, 4) : NULL;
+    o->start = grouped ? xcalloc(o->cap, 4) : NULL;
+    o->count = grouped ? xcalloc(o->cap, 4) : NULL;
   }
   if (o->kind == K_NATURAL_PACKETS) {
     o->n_groups = 0;
@@ -391,14 +396,14 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
     int best, best_tree;
     best_orders(ords, n_ord, r, &best, &best_tree);
     double nat = r->r[0].trace;
-    printf("%s{\"bounce\": %d, \"rays\": %zu, \"natural_ms\": %.3f, "
+    printf("%s{\"bounce\": %d, \"rays\": %zu, \"natural_ms\": %.6f, "
            "\"orders\": {",
            b ? ", " : "", b, r->rays, nat);
     for (int i = 0; i < n_ord; i++) {
       const order_result_t *o = &r->r[i];
-      printf("%s\"%s\": {\"trace_ms\": %.3f, \"classify_ms\": %.3f, "
-             "\"net_ms_serial\": %.3f, \"net_ms_overlapped\": %.3f, "
-             "\"roundtrip_ms\": %.3f, \"leaf_ms\": %.3f, "
+      printf("%s\"%s\": {\"trace_ms\": %.6f, \"classify_ms\": %.6f, "
+             "\"net_ms_serial\": %.6f, \"net_ms_overlapped\": %.6f, "
+             "\"roundtrip_ms\": %.6f, \"leaf_ms\": %.6f, "
              "\"trace_speedup\": %.4f, \"net_speedup_serial\": %.4f, "
              "\"net_speedup_overlapped\": %.4f}",
              i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
@@ -507,12 +512,16 @@ int main(int argc, char **argv) {
   const char *socket_path = NULL, *obj = NULL, *png = NULL,
              *leaf_orders = "key,index";
   int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
-      json = 0;
+      json = 0, fault = 0;
   long chunk = 1 << 17, leaf_size = 64;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--json")) {
       json = 1;
+      continue;
+    }
+    if (!strcmp(a, "--inject-fault")) { /* for tests/test_pt.sh only */
+      fault = 1;
       continue;
     }
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -568,7 +577,7 @@ int main(int argc, char **argv) {
   }
 
   /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = threads, .chunk = (size_t)chunk};
+  ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault};
   rt_error_t err;
   x.client = rt_client_connect(socket_path, &err);
   if (x.client == NULL) {
@@ -625,9 +634,7 @@ int main(int argc, char **argv) {
     hit_diff += res[b].hit_diff;
     for (int i = 0; i < n_ord; i++) {
       order_t *o = &ords[i];
-      pt_shade(&x.sc, &o->s, o->hit, b, bounces, &o->paths, &o->next);
-      pt_stream_t t = o->s;
-      o->s = o->next, o->next = t;
+      pt_shade(&x.sc, &o->s, o->hit, b, bounces, &o->paths, &o->s);
     }
   }
   /* The image: every order's radiance, path by path, bit for bit. */
@@ -651,7 +658,7 @@ int main(int argc, char **argv) {
 
   for (int i = 0; i < n_ord; i++) {
     order_t *o = &ords[i];
-    pt_stream_free(&o->s), pt_stream_free(&o->next);
+    pt_stream_free(&o->s);
     pt_paths_free(&o->paths);
     free(o->hit), free(o->hit2), free(o->order), free(o->start),
         free(o->count);

@@ -90,13 +90,16 @@ void pt_shade(const pt_scene_t *sc, const pt_stream_t *in,
   float ext = 0;
   for (int k = 0; k < 3; k++)
     ext = fmaxf(ext, sc->hi[k] - sc->lo[k]);
-  pt_stream_reserve(out, in->n);
+  size_t n_in = in->n; /* in may be out: compaction in place */
+  pt_stream_reserve(out, n_in);
   out->n = 0;
-  for (size_t j = 0; j < in->n; j++) {
+  for (size_t j = 0; j < n_in; j++) {
     uint32_t path = in->path[j];
     float *thr = p->throughput + 3 * (size_t)path,
           *rad = p->radiance + 3 * (size_t)path;
-    const float *o = in->o + 3 * j, *d = in->d + 3 * j;
+    float o[3], d[3];
+    memcpy(o, in->o + 3 * j, 12);
+    memcpy(d, in->d + 3 * j, 12);
     if (hit[j].prim == PT_MISS) {
       float c[3] = {0, 0, 0};
       if (sc->sky)

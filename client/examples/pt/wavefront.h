@@ -32,8 +32,8 @@ void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp,
  * light from the sky or an emitter joins the path's radiance; a path hit
  * on a diffuse surface continues, unless this was the last bounce
  * (`bounces`) or Russian roulette (from bounce 2) ends it. The next
- * bounce's rays go to out (replaced) in the same order, dead paths
- * compacted out. */
+ * bounce's rays go to out (replaced; it may be in) in the same order,
+ * dead paths compacted out. */
 void pt_shade(const pt_scene_t *sc, const pt_stream_t *in,
               const pt_hit_t *hit, int bounce, int bounces, pt_paths_t *p,
               pt_stream_t *out);
