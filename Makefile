@@ -63,14 +63,14 @@ TEST_BIN := $(TESTS:%=$(BUILD)/%)
 
 # The Embree demos build where Embree 3 is installed (make test installs it).
 HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
-EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao)
+EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/bench_ratio \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
-.PHONY: all deps run test pytest check install warm-cache bench-ao asan \
+.PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
 	test-asan asan-build bench clean fuzz fuzz-build layers
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
@@ -135,6 +135,10 @@ $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
 $(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(LIB_CLIENT)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
+# The wavefront path tracer through Embree 3 (client/examples/pt).
+PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
+$(BUILD)/raytree-pt: $(PT_OBJ) $(LIB_CLIENT)
+	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.
 $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(TEST_LIBS)
@@ -211,7 +215,8 @@ test: deps
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -P -m pytest -q -p no:cacheprovider $(abspath client/python/tests)" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
-		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh
+		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
+		tests/test_pt.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -290,6 +295,11 @@ fuzz: $(BUILD)/fuzz_decode
 bench-ao: deps all
 	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
 	RAYTREE_BUILD=$(BUILD) python3 tests/bench_ao.py docs/bench
+
+# The wavefront path tracer's orders, bounce by bounce (docs/bench/pt.md).
+bench-pt: deps all
+	@python3 -c "import matplotlib" 2>/dev/null || pip install -q matplotlib
+	RAYTREE_BUILD=$(BUILD) python3 tests/bench_pt.py docs/bench
 
 clean:
 	rm -rf $(BUILD)
