@@ -215,6 +215,7 @@ test: deps
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -P -m pytest -q -p no:cacheprovider $(abspath client/python/tests)" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
+		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
 		tests/test_pt.sh
 
