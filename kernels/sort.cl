@@ -8,7 +8,8 @@
  * order: that is what keeps the sort stable), rt_sort_scatter moves each
  * block's pairs in order. rt_sort_copy copies sorted segments back when only
  * part of the array was sorted. rt_sort_local sorts short segments whole,
- * one work-item each. */
+ * one work-item each; under leaf_order = index rt_sort_local_tree sorts
+ * them only as deep as the tree below them needs. */
 
 kernel void rt_sort_histogram(global const ulong *restrict keys,
                               global const uint *restrict block_begin,
@@ -188,4 +189,101 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
       r = re;
     }
   }
+}
+
+/* The 5-bit digit of key k at `shift`. */
+#define RT_DIGIT(k, shift) ((uint)((k) >> (shift)) & (RT_CHILD_SLOTS - 1))
+
+/* leaf_order = index (docs/ALGORITHM.md, section 3): moves n pairs from
+ * (sk, sv) to (dk, dv), stably by the 5-bit digit at `shift`, and fills
+ * start[d] with the offset of digit d's run. */
+inline void digit_scatter(global const ulong *restrict sk,
+                          global const uint *restrict sv,
+                          global ulong *restrict dk, global uint *restrict dv,
+                          uint n, uint shift, uint *start) {
+  uint cnt[RT_CHILD_SLOTS];
+  for (uint d = 0; d < RT_CHILD_SLOTS; d++)
+    cnt[d] = 0;
+  for (uint i = 0; i < n; i++)
+    cnt[RT_DIGIT(sk[i], shift)]++;
+  uint run = 0;
+  for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
+    start[d] = run;
+    run += cnt[d];
+    cnt[d] = start[d];
+  }
+  for (uint i = 0; i < n; i++) {
+    ulong k = sk[i];
+    uint pos = cnt[RT_DIGIT(k, shift)]++;
+    dk[pos] = k;
+    dv[pos] = sv[i];
+  }
+}
+
+/* Pending nodes of one segment's subtree, depth first: at most 31 siblings
+ * wait at each of RT_MAX_DEPTH levels, plus the one being split. */
+#define RT_TREE_STACK (1 + 31 * RT_MAX_DEPTH)
+
+/* leaf_order = index: sorts whole segments, each by one work-item, just as
+ * the tree below them needs and no deeper. A segment is a node at `level`
+ * whose pairs are in index order; a node that splits (more than leaf_size
+ * pairs, above max_depth) is sorted stably by its children's digit, and so
+ * on down, so every leaf's pairs stay in index order. A node's pairs move
+ * between (keys, vals) and the scratch pairs at each level; a leaf left in
+ * the scratch pairs is copied back. */
+kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
+                               global ulong *tkeys, global uint *tvals,
+                               global const uint *restrict seg_begin,
+                               global const uint *restrict seg_count,
+                               uint n_segs, uint chunk, uint level, uint depth,
+                               uint leaf_size, uint scratch_stride) {
+  uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
+  uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], start[RT_CHILD_SLOTS];
+  uchar sl[RT_TREE_STACK], st[RT_TREE_STACK];
+  for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
+    uint b = seg_begin[s], top = 0;
+    /* Scratch as in rt_sort_local; pair b + i of the segment uses slot i. */
+    global ulong *tk = tkeys + (scratch_stride ? (size_t)gid * scratch_stride
+                                               : b);
+    global uint *tv = tvals + (scratch_stride ? (size_t)gid * scratch_stride
+                                              : b);
+    global ulong *k0 = keys + b;
+    global uint *v0 = vals + b;
+    sb[0] = 0, sn[0] = seg_count[s], sl[0] = (uchar)level, st[0] = 0;
+    top = 1;
+    while (top > 0) {
+      top--;
+      uint o = sb[top], n = sn[top], l = sl[top], in_t = st[top];
+      global ulong *sk = in_t ? tk : k0, *dk = in_t ? k0 : tk;
+      global uint *sv = in_t ? tv : v0, *dv = in_t ? v0 : tv;
+      digit_scatter(sk + o, sv + o, dk + o, dv + o, n, 5 * (depth - l - 1),
+                    start);
+      for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
+        uint c0 = start[d], c = (d + 1 < RT_CHILD_SLOTS ? start[d + 1] : n) - c0;
+        if (c > leaf_size && l + 1 < depth) {
+          sb[top] = o + c0, sn[top] = c, sl[top] = (uchar)(l + 1);
+          st[top++] = (uchar)!in_t;
+        } else if (!in_t) /* a leaf, now in the scratch pairs */
+          for (uint i = o + c0; i < o + c0 + c; i++) {
+            k0[i] = tk[i];
+            v0[i] = tv[i];
+          }
+      }
+    }
+  }
+}
+
+/* leaf_order = index, for the leaves a sort took below their own level:
+ * the key of each pair becomes its ray index, so sorting the range by key
+ * puts it back in index order. The tree is built, so no key is read
+ * again. */
+kernel void rt_index_keys(global ulong *restrict keys,
+                          global const uint *restrict vals,
+                          global const uint *restrict seg_begin,
+                          global const uint *restrict seg_count, uint n_segs,
+                          uint chunk) {
+  uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
+  for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++)
+    for (uint i = seg_begin[s], e = i + seg_count[s]; i < e; i++)
+      keys[i] = vals[i];
 }

@@ -11,6 +11,7 @@ void rt_options_default(rt_options_t *opt) {
   opt->uv_bounds = RT_UV_TIGHT;
   opt->invalid = RT_INVALID_REJECT;
   opt->want = RT_WANT_NODES | RT_WANT_LEAVES;
+  opt->leaf_order = RT_LEAF_ORDER_KEY;
 }
 
 rt_code_t rt_options_check(const rt_options_t *opt, rt_error_t *err) {
@@ -35,6 +36,11 @@ rt_code_t rt_options_check(const rt_options_t *opt, rt_error_t *err) {
                         "want may hold only nodes, leaves and node_bounds "
                         "(bits 1, 2, 4), got 0x%x",
                         opt->want);
+  if (opt->leaf_order != RT_LEAF_ORDER_KEY &&
+      opt->leaf_order != RT_LEAF_ORDER_INDEX)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "leaf_order must be key or index, got %d",
+                        (int)opt->leaf_order);
   return RT_EOK;
 }
 

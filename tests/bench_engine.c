@@ -29,6 +29,7 @@
  * usage: bench_engine --out DIR [--sizes N,N,...] [--dists NAME,...]
  *                     [--reps N] [--ref-max N] [--quick] [--device SPEC]
  *                     [--error-dists NAME,...] [--error-depths D,D,...]
+ *                     [--leaf-order key|index]
  * The error table defaults to max_depth 1, 2, 3, 5, 11. For uniform and
  * hemisphere rays u, v already span [-1, 1] (so tight and full agree) and a
  * batch of 1M rays is split finer than leaf_size 16 by level 3 (6 x 32^3
@@ -115,12 +116,15 @@ static void die(const char *fmt, ...) {
   exit(1);
 }
 
+/* The leaf_order of every build (--leaf-order). */
+static rt_leaf_order_t leaf_order = RT_LEAF_ORDER_KEY;
+
 static void usage(void) {
   fprintf(stderr,
           "usage: bench_engine --out DIR [--sizes N,N,...] [--dists "
           "NAME,...] [--reps N] [--ref-max N] [--quick] [--device SPEC]\n"
           "                    [--error-dists NAME,...] [--error-depths "
-          "D,D,...]\n"
+          "D,D,...] [--leaf-order key|index]\n"
           "  distributions: uniform camera hemisphere directional "
           "clustered\n");
 }
@@ -202,6 +206,7 @@ static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
   rt_batch_t batch = rt_rays_batch(&rays);
   rt_options_t opt;
   rt_options_default(&opt);
+  opt.leaf_order = leaf_order;
   rt_error_t err = {0};
   char msg[512];
 
@@ -362,6 +367,7 @@ static void error_run(rt_engine_t *e, const rt_rays_t *rays, int dist,
   rt_batch_t batch = rt_rays_batch(rays);
   rt_options_t opt;
   rt_options_default(&opt);
+  opt.leaf_order = leaf_order;
   opt.max_depth = max_depth;
   opt.leaf_size = leaf_size;
   opt.uv_bounds = uv;
@@ -604,7 +610,12 @@ int main(int argc, char **argv) {
       device = v, i++;
     else if (!strcmp(a, "--quick"))
       quick = 1;
-    else {
+    else if (!strcmp(a, "--leaf-order") && v) {
+      if (strcmp(v, "key") && strcmp(v, "index"))
+        die("--leaf-order must be key or index, got '%s'", v);
+      leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
+      i++;
+    } else {
       usage();
       return 2;
     }

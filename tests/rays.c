@@ -169,3 +169,30 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
   msg[0] = '\0';
   return 0;
 }
+
+static int compare_index(const void *a, const void *b) {
+  uint32_t x = *(const uint32_t *)a, y = *(const uint32_t *)b;
+  return x < y ? -1 : x > y;
+}
+
+int rt_leaf_orders_diff(const rt_tree_t *key, const rt_tree_t *index, char *msg,
+                        size_t len) {
+  if (key->first == NULL || key->child_count == NULL) {
+    snprintf(msg, len, "the key-order tree has no nodes to find leaves by");
+    return 1;
+  }
+  uint32_t *want = malloc(4 * (size_t)(key->n_valid ? key->n_valid : 1));
+  if (want == NULL) {
+    snprintf(msg, len, "out of memory");
+    return 1;
+  }
+  memcpy(want, key->perm, 4 * (size_t)key->n_valid);
+  for (uint32_t i = 0; i < key->n_nodes; i++)
+    if (key->child_count[i] == 0)
+      qsort(want + key->first[i], key->count[i], 4, compare_index);
+  rt_tree_t expect = *key;
+  expect.perm = want;
+  int rc = rt_tree_diff(&expect, index, msg, len);
+  free(want);
+  return rc;
+}

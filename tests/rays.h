@@ -49,6 +49,13 @@ float rt_rng_float(uint64_t *state);
  * non-zero with a description of the first difference in msg. */
 int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg, size_t len);
 
+/* 0 when `index`, built with leaf_order = index, is `key` (the same batch
+ * and options with leaf_order = key) with each leaf's range of perm sorted
+ * by ray index and every other byte the same (SPEC section 5); else
+ * non-zero with the first difference in msg. Both need their nodes. */
+int rt_leaf_orders_diff(const rt_tree_t *key, const rt_tree_t *index, char *msg,
+                        size_t len);
+
 /* Opens the engine on $RAYTREE_DEVICE (default: first GPU, else first
  * device) for a test, or prints why not and returns NULL (tests/fixture.c,
  * so that the client tools use the generators without the engine). */

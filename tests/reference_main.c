@@ -5,7 +5,7 @@
  *
  * usage: raytree-reference RAYS [--leaf-size N] [--max-depth D]
  *          [--uv-bounds tight|full] [--invalid reject|separate]
- *          [--want nodes,leaves,node_bounds]
+ *          [--want nodes,leaves,node_bounds] [--leaf-order key|index]
  * RAYS holds n x 3 float32 origins, then n x 3 float32 directions. */
 #include <stdio.h>
 #include <stdlib.h>
@@ -41,7 +41,17 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--invalid"))
       opt.invalid =
           strcmp(v, "separate") ? RT_INVALID_REJECT : RT_INVALID_SEPARATE;
-    else if (!strcmp(a, "--want")) {
+    else if (!strcmp(a, "--leaf-order")) {
+      if (strcmp(v, "key") && strcmp(v, "index")) {
+        fprintf(stderr,
+                "raytree-reference: --leaf-order must be key or "
+                "index, got %s\n",
+                v);
+        return 2;
+      }
+      opt.leaf_order =
+          strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
+    } else if (!strcmp(a, "--want")) {
       char list[256];
       snprintf(list, sizeof(list), "%s", v);
       opt.want = 0;

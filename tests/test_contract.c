@@ -299,6 +299,13 @@ static void test_options_check(void **state) {
   rt_options_default(&o);
   o.invalid = (rt_invalid_t)5;
   assert_int_equal(rt_options_check(&o, &err), RT_EINVALID_ARGUMENT);
+  rt_options_default(&o);
+  assert_int_equal(o.leaf_order, RT_LEAF_ORDER_KEY);
+  o.leaf_order = RT_LEAF_ORDER_INDEX;
+  assert_int_equal(rt_options_check(&o, &err), RT_EOK);
+  o.leaf_order = (rt_leaf_order_t)2;
+  assert_int_equal(rt_options_check(&o, &err), RT_EINVALID_ARGUMENT);
+  assert_non_null(strstr(err.msg, "leaf_order must be key or index, got 2"));
 }
 
 static void test_widen_uv(void **state) {

@@ -1,5 +1,6 @@
 /* The device path against the reference builder, byte for byte, on the
- * hard cases of issue #2 and on random batches of every distribution. */
+ * hard cases of issue #2 and on random batches of every distribution, under
+ * both leaf orders; and the engine's argument binder. */
 #include <float.h>
 #include <math.h>
 #include <setjmp.h>
@@ -13,6 +14,7 @@
 #include <cmocka.h>
 
 #include "contract.h"
+#include "pipeline.h"
 #include "rays.h"
 
 static rt_engine_t *engine;
@@ -30,8 +32,8 @@ static int close_engine(void **state) {
 
 /* Builds with both builders and requires the same result: the same tree
  * byte for byte, or the same error code and message. */
-static void expect_same_opt(const rt_rays_t *r, const rt_options_t *opt,
-                            const char *what) {
+static void expect_same_order(const rt_rays_t *r, const rt_options_t *opt,
+                              const char *what) {
   rt_batch_t b = rt_rays_batch(r);
   rt_tree_t dev, ref;
   rt_error_t e1 = {0}, e2 = {0};
@@ -43,12 +45,21 @@ static void expect_same_opt(const rt_rays_t *r, const rt_options_t *opt,
   if (c1 == RT_EOK) {
     char msg[256];
     if (rt_tree_diff(&dev, &ref, msg, sizeof(msg)))
-      fail_msg("%s (n=%zu leaf %u depth %u uv %d want %u): %s", what, r->n,
-               opt->leaf_size, opt->max_depth, (int)opt->uv_bounds, opt->want,
-               msg);
+      fail_msg("%s (n=%zu leaf %u depth %u uv %d want %u order %d): %s", what,
+               r->n, opt->leaf_size, opt->max_depth, (int)opt->uv_bounds,
+               opt->want, (int)opt->leaf_order, msg);
     rt_tree_free(&dev);
     rt_tree_free(&ref);
   }
+}
+
+/* The same under both leaf orders. */
+static void expect_same_opt(const rt_rays_t *r, const rt_options_t *opt,
+                            const char *what) {
+  rt_options_t o = *opt;
+  expect_same_order(r, &o, what);
+  o.leaf_order = RT_LEAF_ORDER_INDEX;
+  expect_same_order(r, &o, what);
 }
 
 /* The same under several option sets: defaults, node bounds, full uv,
@@ -340,6 +351,97 @@ static void test_tree_invariants(void **state) {
   rt_rays_free(&r);
 }
 
+/* Device builds under both leaf orders: the index tree is the key tree
+ * with each leaf's range sorted by index (SPEC section 5). */
+static void expect_orders_agree(const rt_rays_t *r, const rt_options_t *opt,
+                                const char *what) {
+  rt_batch_t b = rt_rays_batch(r);
+  rt_options_t o = *opt;
+  rt_tree_t key, index;
+  rt_error_t err;
+  o.want |= RT_WANT_NODES;
+  o.leaf_order = RT_LEAF_ORDER_KEY;
+  assert_int_equal(rt_engine_build(engine, &b, &o, &key, &err), RT_EOK);
+  o.leaf_order = RT_LEAF_ORDER_INDEX;
+  assert_int_equal(rt_engine_build(engine, &b, &o, &index, &err), RT_EOK);
+  char msg[256];
+  if (rt_leaf_orders_diff(&key, &index, msg, sizeof(msg)))
+    fail_msg("%s (n=%zu leaf %u depth %u): %s", what, r->n, o.leaf_size,
+             o.max_depth, msg);
+  rt_tree_free(&key);
+  rt_tree_free(&index);
+}
+
+/* leaf_order = index on the device, where each of its paths is taken:
+ * segments sorted in cache only as deep as their subtrees split; leaves a
+ * wider sort took below their level (a small root after the first sort,
+ * the children of a long node), short and longer than a local sort takes;
+ * max_depth reached with many rays in a leaf. */
+static void test_leaf_order_index(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 400000), 0);
+  const rt_dist_t dists[] = {RT_DIST_UNIFORM, RT_DIST_CAMERA,
+                             RT_DIST_CLUSTERED};
+  const uint32_t leaves[] = {1, 16, 64, 5000};
+  r.n = 100000;
+  for (size_t d = 0; d < sizeof(dists) / sizeof(*dists); d++) {
+    rt_rays_generate(&r, dists[d], 60 + d);
+    for (size_t l = 0; l < sizeof(leaves) / sizeof(*leaves); l++) {
+      rt_options_t opt;
+      rt_options_default(&opt);
+      opt.leaf_size = leaves[l];
+      opt.want |= RT_WANT_NODE_BOUNDS;
+      expect_orders_agree(&r, &opt, rt_dist_name(dists[d]));
+      opt.max_depth = 2;
+      expect_orders_agree(&r, &opt, rt_dist_name(dists[d]));
+    }
+  }
+  /* 300000 rays on +X and 100000 on -Y: with leaf_size 150000 the first
+   * sort covers level 1 for +X, and the -Y root, a leaf of 100000 rays (more
+   * than a local sort takes), is sorted below its level. A 40-ray +Z root
+   * is a short leaf sorted below its level. */
+  r.n = 400000;
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  for (size_t i = 0; i < r.n; i++) {
+    float *dir = r.directions + 3 * i;
+    int f = i < 300000 ? 0 : i < 400000 - 40 ? 1 : 2;
+    dir[f] = f == 0 ? 4.0f : -4.0f;
+    dir[(f + 1) % 3] *= 0.5f, dir[(f + 2) % 3] *= 0.5f;
+  }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 150000;
+  expect_same_opt(&r, &opt, "a long root leaf");
+  expect_orders_agree(&r, &opt, "a long root leaf");
+  rt_rays_free(&r);
+}
+
+/* The argument binder numbers the arguments itself and refuses a launch
+ * with one missing, or with a failed one, naming the kernel and index. */
+static void test_argument_binder(void **state) {
+  (void)state;
+  rt_error_t err = {0};
+  rt_args_t a = rt_args(engine, RT_K_rt_widen_bounds);
+  rt_arg_buf(&a, RT_BUF_node_count);
+  rt_arg_u32(&a, 0);
+  rt_arg_u32(&a, 1);
+  assert_int_equal(rt_args_done(&a, &err), RT_EDEVICE_ERROR);
+  assert_non_null(strstr(
+      err.msg, "rt_widen_bounds takes 4 arguments but the host bound 3"));
+  rt_arg_buf(&a, RT_BUF_box);
+  assert_int_equal(rt_args_done(&a, &err), RT_EOK);
+  /* A buffer argument given 4 bytes of value: clSetKernelArg fails. */
+  a = rt_args(engine, RT_K_rt_widen_bounds);
+  rt_arg_u32(&a, 7);
+  rt_arg_u32(&a, 0);
+  rt_arg_u32(&a, 1);
+  rt_arg_buf(&a, RT_BUF_box);
+  assert_int_equal(rt_args_done(&a, &err), RT_EDEVICE_ERROR);
+  assert_non_null(strstr(err.msg, "clSetKernelArg (rt_widen_bounds, "
+                                  "argument 0) failed"));
+}
+
 /* A device spec that names nothing, or is malformed, fails at open with a
  * message that says what to give. */
 static void test_bad_device_spec(void **state) {
@@ -371,6 +473,8 @@ int main(void) {
       cmocka_unit_test(test_invalid_rays),
       cmocka_unit_test(test_random_batches),
       cmocka_unit_test(test_tree_invariants),
+      cmocka_unit_test(test_leaf_order_index),
+      cmocka_unit_test(test_argument_binder),
       cmocka_unit_test(test_bad_device_spec),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);

@@ -116,6 +116,55 @@ static void test_leaf_orders_by_key(void **state) {
   rt_tree_free(&t);
 }
 
+/* leaf_order = index: the same four rays, one leaf (the root), now in
+ * index order; with leaf_size 1 and depth 2 the three distinct keys are
+ * leaves of their own and rays 1 and 3 (equal keys) share one, so the
+ * order is that of the keys again. */
+static void test_leaf_order_index(void **state) {
+  (void)state;
+  float o[12] = {1, 0, 0, 0, 0, 0, 0.5f, 0, 0, 0, 0, 0};
+  float d[12] = {1, 0, 0, 1, 0, 0, 1, 0, 0, 1, 0, 0};
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.max_depth = 2;
+  opt.leaf_order = RT_LEAF_ORDER_INDEX;
+  rt_tree_t t = build(o, d, 4, &opt);
+  uint32_t want[4] = {0, 1, 2, 3};
+  assert_memory_equal(t.perm, want, sizeof(want));
+  assert_int_equal(t.n_nodes, 6);
+  rt_tree_free(&t);
+  opt.leaf_size = 1;
+  t = build(o, d, 4, &opt);
+  uint32_t split[4] = {1, 3, 2, 0};
+  assert_memory_equal(t.perm, split, sizeof(split));
+  rt_tree_free(&t);
+}
+
+/* Under leaf_order = index the reference's perm is its key-order perm with
+ * each leaf's range sorted by index, and everything else is the same. */
+static void test_leaf_orders_agree(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 30000), 0);
+  for (int dist = 0; dist < RT_DIST_COUNT; dist++) {
+    rt_rays_generate(&r, (rt_dist_t)dist, 40 + dist);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.want |= RT_WANT_NODE_BOUNDS;
+    opt.leaf_size = dist % 2 ? 16 : 200;
+    opt.max_depth = dist == 1 ? 2 : 11;
+    rt_tree_t key = build(r.origins, r.directions, r.n, &opt);
+    opt.leaf_order = RT_LEAF_ORDER_INDEX;
+    rt_tree_t index = build(r.origins, r.directions, r.n, &opt);
+    char msg[256];
+    if (rt_leaf_orders_diff(&key, &index, msg, sizeof(msg)))
+      fail_msg("%s: %s", rt_dist_name(dist), msg);
+    rt_tree_free(&key);
+    rt_tree_free(&index);
+  }
+  rt_rays_free(&r);
+}
+
 /* uv_bounds = full: u in [-1, 1], so u = 0 lies on the middle boundary and
  * takes the upper half: q(0) = floor(2 * 1 / 2) = 1 at depth 1. */
 static void test_full_uv_bounds(void **state) {
@@ -250,6 +299,8 @@ int main(void) {
       cmocka_unit_test(test_two_rays_one_split),
       cmocka_unit_test(test_three_faces),
       cmocka_unit_test(test_leaf_orders_by_key),
+      cmocka_unit_test(test_leaf_order_index),
+      cmocka_unit_test(test_leaf_orders_agree),
       cmocka_unit_test(test_full_uv_bounds),
       cmocka_unit_test(test_depth_zero),
       cmocka_unit_test(test_identical_rays_reach_max_depth),

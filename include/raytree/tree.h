@@ -22,6 +22,11 @@ extern "C" {
 
 typedef enum { RT_UV_TIGHT = 0, RT_UV_FULL = 1 } rt_uv_bounds_t;
 typedef enum { RT_INVALID_REJECT = 0, RT_INVALID_SEPARATE = 1 } rt_invalid_t;
+/* The order of the rays inside each leaf (SPEC sections 1 and 5). */
+typedef enum {
+  RT_LEAF_ORDER_KEY = 0,  /* by full key, then index: perm sorted by key */
+  RT_LEAF_ORDER_INDEX = 1 /* by ray index: no key bit below the leaf sorted */
+} rt_leaf_order_t;
 
 /* Bits of rt_options_t.want. The permutation always comes back. */
 #define RT_WANT_NODES 1u
@@ -34,6 +39,9 @@ typedef struct {
   rt_uv_bounds_t uv_bounds; /* tight: the batch's own u, v range */
   rt_invalid_t invalid;     /* reject the batch, or list invalid rays */
   unsigned want;            /* RT_WANT_* bits */
+  /* The rays inside each leaf by full key, or by ray index (last, so
+   * older initializers keep the default). */
+  rt_leaf_order_t leaf_order;
 } rt_options_t;
 
 /* A batch borrowed from the caller; nothing in raytree frees it. */

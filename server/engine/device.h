@@ -20,6 +20,8 @@
   XX(rt_sort_scatter)                                                          \
   XX(rt_sort_copy)                                                             \
   XX(rt_sort_local)                                                            \
+  XX(rt_sort_local_tree)                                                       \
+  XX(rt_index_keys)                                                            \
   XX(rt_tree_children)                                                         \
   XX(rt_leaf_bounds)                                                           \
   XX(rt_combine_bounds)                                                        \

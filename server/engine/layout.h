@@ -3,13 +3,14 @@
  * file: the host includes it, and the kernel loader puts it in front of the
  * kernel sources (scripts/embed_kernels.sh, server/engine/device.c), so the
  * two can never disagree. Plain #defines only: it is C and OpenCL C at
- * once. RT_ROOTS and RT_DIMS repeat include/raytree/tree.h token for token
- * (a differing copy is a compile error on the host). */
+ * once. RT_ROOTS, RT_DIMS and RT_MAX_DEPTH repeat include/raytree/tree.h
+ * token for token (a differing copy is a compile error on the host). */
 #ifndef RT_LAYOUT_H
 #define RT_LAYOUT_H
 
-#define RT_ROOTS 6 /* faces -X, +X, -Y, +Y, -Z, +Z */
-#define RT_DIMS 5  /* ox, oy, oz, u, v */
+#define RT_ROOTS 6      /* faces -X, +X, -Y, +Y, -Z, +Z */
+#define RT_DIMS 5       /* ox, oy, oz, u, v */
+#define RT_MAX_DEPTH 11 /* 3 + 5 * 11 = 58 key bits */
 
 /* A box: lo[RT_DIMS] then hi[RT_DIMS]. Node bounds are one box a node. */
 #define RT_BOX_FLOATS (2 * RT_DIMS)

@@ -1,7 +1,11 @@
-/* The last sort of the device path: the rays of every leaf in full key
- * order (SPEC section 5). A leaf whose pairs are already sorted down to
- * max_depth is left alone; the others are sorted whole, in cache when short
- * enough, else by radix passes over the device. */
+/* The last sort of the device path: the order of the rays inside each leaf
+ * (SPEC section 5). Under leaf_order = key, every leaf in full key order: a
+ * leaf whose pairs are already sorted down to max_depth is left alone; the
+ * others are sorted whole, in cache when short enough, else by radix passes
+ * over the device. Under index, no key bit below a leaf is sorted: only the
+ * few leaves that a sort took below their own level (the first sort, or a
+ * long node's refinement, sorts whole levels at once) are put back in index
+ * order. */
 #include <stdlib.h>
 
 #include "pipeline.h"
@@ -12,19 +16,24 @@ static int needs_sort(const nodes_t *nodes, uint32_t i, unsigned depth) {
          nodes->sorted_to[i] < depth;
 }
 
-rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   const nodes_t *nodes = &b->nodes;
   const unsigned depth = b->depth;
   uint32_t n_local = 0, n_big = 0;
-  unsigned local_from = depth, big_from = depth;
+  unsigned local_from = depth; /* the least sorted_to of the short leaves */
+  unsigned big_from = depth;   /* the least level of the long ones */
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (!needs_sort(nodes, i, depth))
       continue;
-    int local = nodes->count[i] <= RT_LOCAL_MAX;
-    unsigned *from = local ? &local_from : &big_from;
-    *(local ? &n_local : &n_big) += 1;
-    if (nodes->sorted_to[i] < *from)
-      *from = nodes->sorted_to[i];
+    if (nodes->count[i] <= RT_LOCAL_MAX) {
+      n_local++;
+      if (nodes->sorted_to[i] < local_from)
+        local_from = nodes->sorted_to[i];
+    } else {
+      n_big++;
+      if (nodes->level[i] < big_from)
+        big_from = nodes->level[i];
+    }
   }
   if (n_local + n_big == 0)
     return RT_EOK;
@@ -44,8 +53,12 @@ rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
       bc[jb++] = nodes->count[i];
     }
   }
-  /* A leaf's pairs share their key above bit 5 * (depth - sorted_to), so
-   * sorting from the lowest such bit of all leaves is a full sort of each. */
+  /* The local sort takes each run of equal prefix at level sorted_to (the
+   * pairs are sorted that far) and sorts it by the bits below. The radix
+   * passes sort whole segments, least significant digit first, so they
+   * must cover every bit below the prefix a leaf's pairs share, that of
+   * its own level: passes over only the bits below sorted_to would undo
+   * the order of the levels between. */
   rt_code_t rc = RT_EOK;
   if (n_big > 0)
     rc = rt_sort_segments(e, bb, bc, n_big, 0, 5 * (depth - big_from), 0, err);
@@ -54,4 +67,81 @@ rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
                        5 * (depth - local_from), err);
   free(lb);
   return rc;
+}
+
+/* Whether leaf i's pairs were sorted below its level, so no longer in index
+ * order. rt_sort_local_tree never does that (RT_SORTED_TREE). */
+static int out_of_index_order(const nodes_t *nodes, uint32_t i) {
+  return nodes->child_count[i] == 0 && nodes->count[i] >= 2 &&
+         nodes->sorted_to[i] != RT_SORTED_TREE &&
+         nodes->sorted_to[i] > nodes->level[i];
+}
+
+/* Sorts the ranges [begin[s], begin[s] + count[s]) by ray index: the keys
+ * there become the indices (rt_index_keys), then a sort by their low
+ * `bits` bits. */
+static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
+                               const uint32_t *count, uint32_t n_segs,
+                               unsigned bits, int local, rt_error_t *err) {
+  rt_code_t rc;
+  if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
+    return rc;
+  cl_uint chunk;
+  uint32_t items = rt_task_items(e, n_segs, &chunk);
+  rt_args_t a = rt_args(e, RT_K_rt_index_keys);
+  rt_arg_buf(&a, RT_BUF_keys);
+  rt_arg_buf(&a, RT_BUF_vals);
+  rt_arg_buf(&a, RT_BUF_seg_begin);
+  rt_arg_buf(&a, RT_BUF_seg_count);
+  rt_arg_u32(&a, n_segs);
+  rt_arg_u32(&a, chunk);
+  if ((rc = rt_args_done(&a, err)) ||
+      (rc = rt_launch(e, RT_K_rt_index_keys, items, err)))
+    return rc;
+  if (local)
+    return rt_sort_local(e, begin, count, n_segs, bits, bits, err);
+  return rt_sort_segments(e, begin, count, n_segs, 0, bits, 0, err);
+}
+
+static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  const nodes_t *nodes = &b->nodes;
+  uint32_t n_local = 0, n_big = 0;
+  for (uint32_t i = 0; i < nodes->n; i++)
+    if (out_of_index_order(nodes, i))
+      *(nodes->count[i] <= RT_LOCAL_MAX ? &n_local : &n_big) += 1;
+  if (n_local + n_big == 0)
+    return RT_EOK;
+  uint32_t *lb = malloc(8 * (size_t)(n_local + n_big));
+  if (lb == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  uint32_t *lc = lb + n_local, *bb = lc + n_local, *bc = bb + n_big;
+  uint32_t jl = 0, jb = 0;
+  for (uint32_t i = 0; i < nodes->n; i++) {
+    if (!out_of_index_order(nodes, i))
+      continue;
+    if (nodes->count[i] <= RT_LOCAL_MAX) {
+      lb[jl] = nodes->first[i];
+      lc[jl++] = nodes->count[i];
+    } else {
+      bb[jb] = nodes->first[i];
+      bc[jb++] = nodes->count[i];
+    }
+  }
+  unsigned bits = 1; /* indices are below n <= 2^bits */
+  while (bits < 31 && (1u << bits) < b->n)
+    bits++;
+  rt_code_t rc = RT_EOK;
+  if (n_big > 0)
+    rc = sort_by_index(e, bb, bc, n_big, bits, 0, err);
+  if (rc == RT_EOK && n_local > 0)
+    rc = sort_by_index(e, lb, lc, n_local, bits, 1, err);
+  free(lb);
+  return rc;
+}
+
+rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  if (b->opt->leaf_order == RT_LEAF_ORDER_INDEX)
+    return index_order(e, b, err);
+  return key_order(e, b, err);
 }

@@ -37,6 +37,9 @@
  * in cache is cheaper than insertion-sorting the runs it leaves (1M
  * uniform rays: local sort 10 -> 5.5 ms). */
 #define RT_LOCAL_EXTRA_LEVELS 2
+/* sorted_to of a node whose pairs rt_sort_local_tree sorted: each split
+ * node below it by its children's digit, each leaf in index order. */
+#define RT_SORTED_TREE 0xff
 
 struct rt_engine {
   rt_device_t dev;
@@ -171,6 +174,13 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
 rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
                         const uint32_t *count, uint32_t n_segs, unsigned lo,
                         unsigned hi, rt_error_t *err);
+/* leaf_order = index: sorts segments of at most RT_LOCAL_MAX pairs, each a
+ * node at `level` whose pairs are in index order, by the digits of every
+ * node below it that splits, and no deeper (rt_sort_local_tree). */
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
+                             const uint32_t *count, uint32_t n_segs,
+                             unsigned level, unsigned depth, uint32_t leaf_size,
+                             rt_error_t *err);
 /* The first, global sort: by face and the levels every root needs. */
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 

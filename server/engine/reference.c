@@ -231,6 +231,21 @@ static rt_code_t take_nodes(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
   return RT_EOK;
 }
 
+static int compare_u32(const void *a, const void *b) {
+  uint32_t x = *(const uint32_t *)a, y = *(const uint32_t *)b;
+  return x < y ? -1 : x > y;
+}
+
+/* leaf_order = index (SPEC section 5): each leaf's range of perm by
+ * ascending ray index. */
+static void index_order(rt_tree_t *out) {
+  for (uint32_t l = 0; l < out->n_leaves; l++) {
+    uint32_t i = out->leaves[l];
+    qsort(out->perm + out->first[i], out->count[i], sizeof(uint32_t),
+          compare_u32);
+  }
+}
+
 /* 6. Node bounds (SPEC section 7): each node's box over its rays. */
 static rt_code_t node_bounds(const ref_build_t *r, rt_tree_t *out,
                              rt_error_t *err) {
@@ -286,6 +301,8 @@ static rt_code_t run_steps(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
   if ((rc = build_nodes(r, err)) != RT_EOK ||
       (rc = take_nodes(r, out, err)) != RT_EOK)
     return rc;
+  if (r->opt->leaf_order == RT_LEAF_ORDER_INDEX)
+    index_order(out);
   out->timings.tree = lap(&t);
   if ((r->opt->want & RT_WANT_NODE_BOUNDS) &&
       (rc = node_bounds(r, out, err)) != RT_EOK)

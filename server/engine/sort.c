@@ -146,27 +146,35 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
   return rc;
 }
 
-rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
-                        const uint32_t *count, uint32_t n_segs, unsigned lo,
-                        unsigned hi, rt_error_t *err) {
+/* What both local sorts need: the segments on the device, and on a CPU
+ * one scratch region a work-item as long as the longest segment (reused,
+ * so it stays in cache; elsewhere segments use their own offsets). Sets
+ * *items, *chunk and *stride (0: no per-item regions). */
+static rt_code_t local_setup(rt_engine_t *e, const uint32_t *begin,
+                             const uint32_t *count, uint32_t n_segs,
+                             uint32_t *items, cl_uint *chunk, cl_uint *stride,
+                             rt_error_t *err) {
   rt_code_t rc;
-  /* On a CPU each work-item reuses one scratch region as long as the
-   * longest segment, in the spare pair buffers; elsewhere segments use
-   * their own offsets. */
-  cl_uint chunk, stride = 0;
+  *stride = 0;
   for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
-    if (count[i] > stride)
-      stride = count[i];
-  uint32_t items = rt_task_items(e, n_segs, &chunk);
-  size_t pairs = (size_t)items * stride;
-  if (stride &&
+    if (count[i] > *stride)
+      *stride = count[i];
+  *items = rt_task_items(e, n_segs, chunk);
+  size_t pairs = (size_t)*items * *stride;
+  if (*stride &&
       ((rc = rt_device_reserve(&e->dev, RT_BUF_keys_alt, 8 * pairs, err)) ||
        (rc = rt_device_reserve(&e->dev, RT_BUF_vals_alt, 4 * pairs, err))))
     return rc;
   if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
       (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
     return rc;
-  rt_args_t a = rt_args(e, RT_K_rt_sort_local);
+  return RT_EOK;
+}
+
+/* Binds the arguments both local sorts start with. */
+static rt_args_t local_args(rt_engine_t *e, rt_kernel_id_t k, uint32_t n_segs,
+                            cl_uint chunk) {
+  rt_args_t a = rt_args(e, k);
   rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
   rt_arg_buf(&a, RT_BUF_keys_alt);
@@ -175,12 +183,45 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
   rt_arg_buf(&a, RT_BUF_seg_count);
   rt_arg_u32(&a, n_segs);
   rt_arg_u32(&a, chunk);
+  return a;
+}
+
+rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
+                        const uint32_t *count, uint32_t n_segs, unsigned lo,
+                        unsigned hi, rt_error_t *err) {
+  uint32_t items;
+  cl_uint chunk, stride;
+  rt_code_t rc =
+      local_setup(e, begin, count, n_segs, &items, &chunk, &stride, err);
+  if (rc != RT_EOK)
+    return rc;
+  rt_args_t a = local_args(e, RT_K_rt_sort_local, n_segs, chunk);
   rt_arg_u32(&a, lo);
   rt_arg_u32(&a, hi);
   rt_arg_u32(&a, stride);
   if ((rc = rt_args_done(&a, err)))
     return rc;
   return rt_launch(e, RT_K_rt_sort_local, items, err);
+}
+
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
+                             const uint32_t *count, uint32_t n_segs,
+                             unsigned level, unsigned depth, uint32_t leaf_size,
+                             rt_error_t *err) {
+  uint32_t items;
+  cl_uint chunk, stride;
+  rt_code_t rc =
+      local_setup(e, begin, count, n_segs, &items, &chunk, &stride, err);
+  if (rc != RT_EOK)
+    return rc;
+  rt_args_t a = local_args(e, RT_K_rt_sort_local_tree, n_segs, chunk);
+  rt_arg_u32(&a, level);
+  rt_arg_u32(&a, depth);
+  rt_arg_u32(&a, leaf_size);
+  rt_arg_u32(&a, stride);
+  if ((rc = rt_args_done(&a, err)))
+    return rc;
+  return rt_launch(e, RT_K_rt_sort_local_tree, items, err);
 }
 
 /* By face and the levels every root needs at least, but only as deep as

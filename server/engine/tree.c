@@ -50,12 +50,14 @@ void rt_nodes_free(nodes_t *l) {
 }
 
 /* Sorts the split nodes [ls, le) of level m whose pairs are sorted only to
- * level m: short ones whole in cache, long ones by the levels they need at
- * least, over the whole device. */
+ * level m: short ones whole in cache (under leaf_order = index only as deep
+ * as their subtree splits), long ones by the levels they need at least,
+ * over the whole device. */
 static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
                               uint32_t le, unsigned m, rt_error_t *err) {
   nodes_t *nodes = &b->nodes;
   const uint32_t leaf_size = b->opt->leaf_size, depth = b->depth;
+  const int index = b->opt->leaf_order == RT_LEAF_ORDER_INDEX;
   uint32_t n_need = 0, need_max = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
@@ -75,7 +77,7 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
       if (nodes->count[i] <= RT_LOCAL_MAX) {
         lb[jl] = nodes->first[i];
         lc[jl++] = nodes->count[i];
-        nodes->sorted_to[i] = (uint8_t)depth;
+        nodes->sorted_to[i] = index ? RT_SORTED_TREE : (uint8_t)depth;
       } else {
         nb[j] = nodes->first[i];
         nc[j++] = nodes->count[i];
@@ -85,7 +87,9 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   double t0 = rt_now_s();
   rt_code_t rc = rt_sort_segments(e, nb, nc, j, 5 * (depth - m - k),
                                   5 * (depth - m), 0, err);
-  if (rc == RT_EOK && jl > 0) {
+  if (rc == RT_EOK && jl > 0 && index)
+    rc = rt_sort_local_tree(e, lb, lc, jl, m, depth, leaf_size, err);
+  else if (rc == RT_EOK && jl > 0) {
     unsigned extra = RT_LOCAL_EXTRA_LEVELS;
     if (m + k + extra > depth)
       extra = depth - m - k;
