@@ -300,11 +300,7 @@ static int measure(rt_engine_t *e, const rt_rays_t *r, unsigned leaf_order,
   }
   rt_options_t opt;
   rt_options_default(&opt);
-#ifdef RT_HAVE_LEAF_ORDER
-  opt.leaf_order = leaf_order;
-#else
-  (void)leaf_order;
-#endif
+  opt.leaf_order = (rt_leaf_order_t)leaf_order;
   rt_error_t err;
   rt_tree_t first;
   if (rt_engine_build(e, &b, &opt, &first, &err) != RT_EOK) { /* warm-up */
@@ -471,13 +467,8 @@ int main(int argc, char **argv) {
   rt_engine_t *e = rt_test_engine_open();
   if (e == NULL)
     return 1;
-#ifdef RT_HAVE_LEAF_ORDER
-  static const char *const orders[] = {"key", "index"};
+  static const char *const orders[] = {"key", "index"}; /* RT_LEAF_ORDER_* */
   const int n_orders = 2;
-#else
-  static const char *const orders[] = {"key"};
-  const int n_orders = 1;
-#endif
   row_t rows[D_COUNT * MAX_SIZES * 2];
   int n_rows = 0, wrong = 0;
   printf("%-10s %9s %-6s %7s %15s %9s %9s %8s\n", "batch", "rays", "order",
