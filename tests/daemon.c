@@ -38,36 +38,59 @@ void rt_daemon_locate(const char *argv0) {
   rt_sibling_path(argv0, "raytreed", daemon_path, sizeof(daemon_path));
 }
 
-int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
+void rt_daemon_log(const rt_daemon_t *d, char *buf, size_t len) {
+  buf[0] = '\0';
+  FILE *f = fopen(d->log, "r");
+  if (f) {
+    size_t n = fread(buf, 1, len - 1, f);
+    buf[n] = '\0';
+    fclose(f);
+  }
+}
+
+/* The child: its output to d->log, its environment, then exec. */
+static void exec_daemon(const rt_daemon_t *d, const rt_daemon_opts_t *o,
+                        const char *const *argv) {
+  prctl(PR_SET_PDEATHSIG, SIGKILL); /* never outlive a failed test */
+  int fd = open(d->log, O_WRONLY | O_CREAT | O_TRUNC, 0600);
+  dup2(fd, 1);
+  dup2(fd, 2);
+  for (int i = 0; o->env && o->env[i]; i++)
+    putenv((char *)o->env[i]);
+  execvp(argv[0], (char *const *)argv);
+  _exit(127);
+}
+
+int rt_daemon_start_opts(rt_daemon_t *d, const rt_daemon_opts_t *o,
+                         const char *const *extra) {
+  static const rt_daemon_opts_t none = {0};
+  o = o ? o : &none;
   memset(d, 0, sizeof(*d));
   snprintf(d->dir, sizeof(d->dir), "/tmp/raytree-test-XXXXXX");
   if (mkdtemp(d->dir) == NULL)
     return -1;
-  snprintf(d->socket, sizeof(d->socket), "%s/rt.sock", d->dir);
+  if (o->socket)
+    snprintf(d->socket, sizeof(d->socket), "%s", o->socket);
+  else
+    snprintf(d->socket, sizeof(d->socket), "%s/rt.sock", d->dir);
   snprintf(d->log, sizeof(d->log), "%s/stderr", d->dir);
-  const char *argv[64] = {daemon_path, "--socket", d->socket};
-  int argc = 3;
-  for (int i = 0; extra && extra[i] && argc < 62; i++)
+  const char *argv[80];
+  int argc = 0;
+  for (int i = 0; o->wrapper && o->wrapper[i] && argc < 8; i++)
+    argv[argc++] = o->wrapper[i];
+  argv[argc++] = daemon_path;
+  argv[argc++] = "--socket";
+  argv[argc++] = d->socket;
+  for (int i = 0; extra && extra[i] && argc < 78; i++)
     argv[argc++] = extra[i];
   argv[argc] = NULL;
   d->pid = fork();
-  if (d->pid == 0) {
-    prctl(PR_SET_PDEATHSIG, SIGKILL); /* never outlive a failed test */
-    int fd = open(d->log, O_WRONLY | O_CREAT | O_TRUNC, 0600);
-    dup2(fd, 1);
-    dup2(fd, 2);
-    execv(daemon_path, (char *const *)argv);
-    _exit(127);
-  }
+  if (d->pid == 0)
+    exec_daemon(d, o, argv);
   double t0 = rt_now_s();
   while (rt_now_s() - t0 < 120) {
-    char buf[4096] = "";
-    FILE *f = fopen(d->log, "r");
-    if (f) {
-      size_t n = fread(buf, 1, sizeof(buf) - 1, f);
-      buf[n] = '\0';
-      fclose(f);
-    }
+    char buf[4096];
+    rt_daemon_log(d, buf, sizeof(buf));
     char *ready = strstr(buf, "raytreed: ready");
     if (ready) {
       char *tcp = strstr(ready, " tcp=");
@@ -82,6 +105,7 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
     int status;
     if (waitpid(d->pid, &status, WNOHANG) == d->pid) {
       fprintf(stderr, "raytreed exited before ready:\n%s\n", buf);
+      d->pid = 0;
       return -1;
     }
     usleep(10000);
@@ -90,28 +114,51 @@ int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
   return -1;
 }
 
-int rt_daemon_stop(rt_daemon_t *d, int signum) {
-  kill(d->pid, signum);
+int rt_daemon_start(rt_daemon_t *d, const char *const *extra) {
+  return rt_daemon_start_opts(d, NULL, extra);
+}
+
+int rt_daemon_wait_exit(rt_daemon_t *d, double timeout_s) {
   double t0 = rt_now_s();
-  int status = -1, rc = -1;
-  while (rt_now_s() - t0 < 60) {
+  int status;
+  while (rt_now_s() - t0 < timeout_s) {
     if (waitpid(d->pid, &status, WNOHANG) == d->pid) {
-      rc = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-      break;
+      d->pid = 0;
+      return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
     }
     usleep(5000);
   }
-  if (rc < 0) {
-    kill(d->pid, SIGKILL);
-    waitpid(d->pid, &status, 0);
+  return -1;
+}
+
+long rt_daemon_status_kb(const rt_daemon_t *d, const char *field) {
+  char path[64], line[256];
+  snprintf(path, sizeof(path), "/proc/%d/status", (int)d->pid);
+  FILE *f = fopen(path, "r");
+  long kb = -1;
+  size_t n = strlen(field);
+  while (f && fgets(line, sizeof(line), f))
+    if (strncmp(line, field, n) == 0 && line[n] == ':')
+      kb = atol(line + n + 1);
+  if (f)
+    fclose(f);
+  return kb;
+}
+
+int rt_daemon_stop(rt_daemon_t *d, int signum) {
+  int rc = 0;
+  if (d->pid > 0) { /* 0: it has exited already */
+    kill(d->pid, signum);
+    rc = rt_daemon_wait_exit(d, 60);
+    if (rc < 0) {
+      int status;
+      kill(d->pid, SIGKILL);
+      waitpid(d->pid, &status, 0);
+    }
   }
   if (rc != 0) {
-    char buf[8192] = "";
-    FILE *f = fopen(d->log, "r");
-    if (f) {
-      buf[fread(buf, 1, sizeof(buf) - 1, f)] = '\0';
-      fclose(f);
-    }
+    char buf[8192];
+    rt_daemon_log(d, buf, sizeof(buf));
     fprintf(stderr, "raytreed exit status %d; its stderr:\n%s\n", rc, buf);
   }
   char cmd[400];

@@ -26,6 +26,28 @@ void rt_sibling_path(const char *argv0, const char *name, char *buf,
  * arguments; waits up to 120 s for "raytreed: ready". 0 or -1. */
 int rt_daemon_start(rt_daemon_t *d, const char *const *extra);
 
+/* How to start one, beyond its flags; every field may be NULL. */
+typedef struct {
+  const char *socket;         /* the --socket path; NULL: dir/rt.sock */
+  const char *const *wrapper; /* a command that runs raytreed, as prlimit
+                                 does ({"prlimit", "--as=...", NULL}) */
+  const char *const *env;     /* "NAME=VALUE" strings set for the daemon */
+} rt_daemon_opts_t;
+
+/* rt_daemon_start with opts. */
+int rt_daemon_start_opts(rt_daemon_t *d, const rt_daemon_opts_t *opts,
+                         const char *const *extra);
+
+/* Waits up to timeout_s for d to exit by itself: its exit status (128 +
+ * the signal when killed by one), or -1 when it is still running. */
+int rt_daemon_wait_exit(rt_daemon_t *d, double timeout_s);
+
+/* A line of /proc/PID/status of d in kB ("VmHWM", "VmRSS"), or -1. */
+long rt_daemon_status_kb(const rt_daemon_t *d, const char *field);
+
+/* Everything d printed so far, in buf (NUL-terminated). */
+void rt_daemon_log(const rt_daemon_t *d, char *buf, size_t len);
+
 /* Sends signum and waits up to 60 s; returns the exit status, or -1 when
  * it did not exit (it is then killed). Removes the directory. */
 int rt_daemon_stop(rt_daemon_t *d, int signum);

@@ -11,6 +11,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <sys/time.h>
 #include <sys/un.h>
 #include <unistd.h>
 
@@ -18,6 +19,7 @@
 
 #include "check.h"
 #include "daemon.h"
+#include "dispatch.h"
 #include "frame.h"
 #include "engine.h"
 #include "rays.h"
@@ -497,33 +499,65 @@ static void test_device_error(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* Sends one BUILD_REQUEST of b with opt's leaf_size and node bounds as raw
+ * bytes: 0, or -1 when a send failed (or timed out). */
+static int send_raw_build(int fd, const rt_batch_t *b, const rt_options_t *opt) {
+  Raytree__Options o = RAYTREE__OPTIONS__INIT;
+  o.has_leaf_size = 1;
+  o.leaf_size = opt->leaf_size;
+  o.has_want_node_bounds = 1;
+  o.want_node_bounds = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = (uint32_t)b->n;
+  req.options = &o;
+  uint8_t hdr[RT_FRAME_HEADER_SIZE + 64];
+  size_t ml = raytree__build_request__pack(&req, hdr + RT_FRAME_HEADER_SIZE);
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, (uint32_t)ml,
+                          24 * (uint64_t)b->n};
+  rt_frame_header_write(hdr, &fh);
+  if (rt_raw_write(fd, hdr, RT_FRAME_HEADER_SIZE + ml) < 0 ||
+      rt_raw_write(fd, b->origins, 12 * b->n) < 0 ||
+      rt_raw_write(fd, b->directions, 12 * b->n) < 0)
+    return -1;
+  return 0;
+}
+
+/* A BuildRequest meta for n rays with default options, in meta. */
+static size_t build_meta(uint32_t n, uint8_t meta[32]) {
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = n;
+  return raytree__build_request__pack(&req, meta);
+}
+
 /* --max-buffered-bytes: request bytes held over all connections are
- * bounded; a header that would pass the budget is refused BUSY at once,
- * before anything is allocated, and the budget comes back when frames go. */
+ * bounded; a frame whose bytes would pass the budget is refused BUSY, and
+ * the budget comes back when frames go. What counts is what arrived (the
+ * buffer grows with it, at most doubling), not what a header declares. */
 static void test_buffered_budget(void **state) {
   (void)state;
   rt_daemon_t d;
   const char *extra[] = {"--max-frame-bytes", "1100000", "--max-buffered-bytes",
                          "2300000", NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
-  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
-  req.n_rays = 40000; /* 960000 bytes of rays */
   uint8_t meta[32];
-  size_t ml = raytree__build_request__pack(&req, meta);
+  size_t ml = build_meta(40000, meta); /* 960000 bytes of rays */
   int held[2];
-  static const uint8_t some[4096];
+  static uint8_t most[900000];
   for (int k = 0; k < 2; k++) { /* two partial frames hold ~1.9 MB */
     held[k] = rt_daemon_raw_connect(&d);
     write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml,
                  24 * 40000);
     assert_int_equal(rt_raw_write(held[k], meta, ml), 0);
-    assert_int_equal(rt_raw_write(held[k], some, sizeof(some)), 0);
+    assert_int_equal(rt_raw_write(held[k], most, sizeof(most)), 0);
   }
   /* Wait until the daemon has read both partial frames. */
-  uint64_t sent = 2 * (RT_FRAME_HEADER_SIZE + ml + sizeof(some));
+  uint64_t sent = 2 * (RT_FRAME_HEADER_SIZE + ml + sizeof(most));
   assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
+  /* A third frame fits in the budget only for its first part. */
   int fd = rt_daemon_raw_connect(&d);
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml, 24 * 40000);
+  rt_raw_write(fd, meta, ml); /* may fail once refused: that is the point */
+  rt_raw_write(fd, most, sizeof(most));
   unsigned type;
   char code[64];
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
@@ -543,6 +577,124 @@ static void test_buffered_budget(void **state) {
   rt_options_default(&opt);
   build_and_check(c, RT_DIST_UNIFORM, 40000, 5, &opt);
   rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 2: headers alone, each declaring a frame near
+ * --max-frame-bytes and sending nothing more, take no budget from anyone
+ * else's builds. */
+static void test_headers_cannot_starve(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-frame-bytes", "1100000", "--max-buffered-bytes",
+                         "2300000", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int held[10];
+  for (int k = 0; k < 10; k++) {
+    held[k] = rt_daemon_raw_connect(&d);
+    assert_true(held[k] >= 0);
+    write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, 10, 1100000 - 3 - 10);
+  }
+  uint64_t sent = 10 * RT_FRAME_HEADER_SIZE;
+  assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  build_and_check(c, RT_DIST_UNIFORM, 1, 5, &opt);
+  build_and_check(c, RT_DIST_UNIFORM, 40000, 6, &opt);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "limit_buffered", &v, &err), RT_EOK);
+  assert_int_equal(v, 0);
+  rt_client_close(c);
+  for (int k = 0; k < 10; k++) {
+    assert_false(rt_raw_closed(held[k], 0)); /* none was refused */
+    close(held[k]);
+  }
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Slowloris on connection slots: a frame trickled a byte at a time is
+ * closed at its deadline (--frame-timeout plus its size at
+ * --min-frame-rate), though each byte restarts --slow-timeout. */
+static void test_frame_deadline(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--frame-timeout", "0.5", "--slow-timeout", "20",
+                         NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  uint8_t frame[RT_FRAME_HEADER_SIZE + 2 + 48];
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, 2, 48};
+  rt_frame_header_write(frame, &fh);
+  frame[24] = 0x08, frame[25] = 0x02;
+  double t0 = rt_now_s();
+  int closed = 0;
+  for (size_t i = 0; i < sizeof(frame) - 1 && !closed; i++) {
+    if (rt_raw_write(fd, frame + i, 1) < 0)
+      break;
+    closed = rt_raw_closed(fd, 100);
+  }
+  if (!closed)
+    closed = rt_raw_closed(fd, 2000);
+  double took = rt_now_s() - t0;
+  close(fd);
+  assert_true(closed);
+  assert_true(took < 5);
+  assert_int_equal(stat_at(&d, "closed_frame_deadline"), 1);
+  assert_int_equal(stat_at(&d, "closed_slow"), 0);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+#if defined(__SANITIZE_ADDRESS__)
+#define RT_ASAN 1 /* ASan keeps freed memory and maps terabytes of shadow */
+#else
+#define RT_ASAN 0
+#endif
+
+/* Issue 12, fault 3: a client that pipelines big builds and never reads
+ * holds at most --max-queued-output of answers plus the one that crossed
+ * it; reading stops before more builds are accepted. */
+static void test_never_reading_client(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-queued-output", "8000000", "--slow-timeout",
+                         "30", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  long rss0 = rt_daemon_status_kb(&d, "VmRSS");
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 100000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  /* Raw frames with a send timeout: once the daemon stops reading, the
+   * sends stop too, instead of blocking the test. */
+  int fd = rt_daemon_raw_connect(&d);
+  struct timeval tv = {0, 300000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  for (int i = 0; i < 12; i++)
+    if (send_raw_build(fd, &b, &big) < 0)
+      break;
+  assert_true(rt_daemon_wait_stat(&d, "builds", 1, 30) >= 1);
+  /* Nothing more is built while the answer stays unread. */
+  double t0 = rt_now_s();
+  uint64_t builds = 0;
+  while (rt_now_s() - t0 < 2)
+    builds = rt_daemon_stat(&d, "builds");
+  assert_true(builds <= 2);
+  assert_true(rt_daemon_stat(&d, "read_paused") >= 1);
+  long hwm = rt_daemon_status_kb(&d, "VmHWM");
+  uint64_t bound = 8000000 + rt_build_work_bytes(100000, &big) + (16u << 20);
+  if (!RT_ASAN && (uint64_t)(hwm - rss0) * 1024 > bound)
+    fail_msg("the daemon grew by %ld kB under a client that never reads; "
+             "the bound is %llu kB",
+             hwm - rss0, (unsigned long long)bound / 1024);
+  close(fd);
+  rt_rays_free(&r);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -705,6 +857,9 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_client_refuses_hostile_lengths),
       cmocka_unit_test(test_buffered_budget),
+      cmocka_unit_test(test_headers_cannot_starve),
+      cmocka_unit_test(test_frame_deadline),
+      cmocka_unit_test(test_never_reading_client),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);

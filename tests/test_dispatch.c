@@ -50,8 +50,13 @@ static void env_init(env_t *e) {
   rt_config_default(&e->cfg);
   rt_config_derive(&e->cfg);
   e->q.room = 4;
-  e->d = (rt_dispatch_t){&e->cfg, &e->stats, "fake device", 0, 0, 3,
-                         fake_submit, fake_depth, &e->q};
+  e->d = (rt_dispatch_t){.cfg = &e->cfg,
+                         .stats = &e->stats,
+                         .device_name = "fake device",
+                         .connections = 3,
+                         .submit = fake_submit,
+                         .queue_depth = fake_depth,
+                         .data = &e->q};
 }
 
 /* Dispatches one frame of type with meta and data. */

@@ -3,9 +3,11 @@
  * frame means is dispatch.c's. Handlers never free a connection: they close
  * it, and memory goes when the close callback has run and no answer slot
  * refers to it any more. The one call upward is s->on_settled. */
+#include <netinet/in.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/socket.h>
 
 #include "log.h"
 #include "server.h"
@@ -26,6 +28,7 @@ static void count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
 static void conn_frame_release(rt_conn_t *c) {
   free(c->frame);
   c->frame = NULL;
+  c->data_off = 0;
   c->server->buffered -= c->frame_bytes;
   c->frame_bytes = 0;
 }
@@ -48,9 +51,23 @@ static void conn_free_if_done(rt_conn_t *c) {
   }
 }
 
+/* Counts bytes as what p owes its client (--max-queued-output per
+ * connection, --max-output-bytes over all). */
+static void slot_owe(rt_pending_t *p, uint64_t bytes) {
+  rt_conn_t *c = p->conn;
+  c->owed_out += bytes - p->owed;
+  c->server->owed_out += bytes - p->owed;
+  p->owed = bytes;
+}
+
+static uint64_t encoded_bytes(const rt_encoded_t *enc) {
+  return enc->head ? enc->head_len + enc->data_len : 0;
+}
+
 /* Releases an answer slot that is no longer in the connection's queue. */
 static void slot_free(rt_pending_t *p) {
   rt_conn_t *c = p->conn;
+  slot_owe(p, 0);
   rt_answer_free(&p->a);
   slot_frame_release(p);
   free(p);
@@ -96,18 +113,24 @@ static void conn_refuse(rt_conn_t *c, const rt_error_t *err,
   count(c->server, why, 1);
   rt_log(RT_LOG_WARN, "closing a connection: %s: %s", rt_code_name(err->code),
          err->msg);
+  conn_frame_release(c); /* a frame not yet whole is dropped */
+  c->hdr_got = 0;
   rt_pending_t *p = slot_new(c, c->fh.request_id);
-  if (p != NULL)
+  if (p != NULL) {
     rt_answer_error(&c->server->dispatch, &p->a, err->code, err->msg);
+    slot_owe(p, encoded_bytes(&p->a.enc));
+  }
   c->flags |= RT_CONN_FAREWELL;
   uv_read_stop(&c->h.stream);
   conn_flush(c);
 }
 
+/* Reading stops while the connection owes --max-inflight answers, or
+ * --max-queued-output bytes of answers being built or not yet written. */
 static int over_marks(const rt_conn_t *c) {
   const rt_config_t *cfg = &c->server->cfg;
   return c->n_pending >= cfg->max_inflight ||
-         c->h.stream.write_queue_size >= cfg->max_queued_output;
+         c->owed_out >= cfg->max_queued_output;
 }
 
 static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
@@ -242,10 +265,12 @@ static void frame_complete(rt_conn_t *c) {
   c->frame_bytes = 0;
   s->dispatch.stopping = s->stopping;
   s->dispatch.connections = s->n_conns;
+  s->dispatch.output_held = s->owed_out;
   rt_dispatch_frame(&s->dispatch, &c->fh, p->frame, p->frame + c->data_off,
                     &p->a);
   if (p->a.ready) /* nothing refers to the request bytes any more */
     slot_frame_release(p);
+  slot_owe(p, p->a.ready ? encoded_bytes(&p->a.enc) : p->a.est_out);
   if (over_marks(c) && !(c->flags & RT_CONN_PAUSED)) {
     c->flags |= RT_CONN_PAUSED;
     count(s, RT_STAT_read_paused, 1);
@@ -282,10 +307,8 @@ static int header_check(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                  c->fh.meta_len, RT_MAX_META_BYTES);
     return -1;
   }
-  /* The data starts 64-byte aligned, for the device to read in place. */
-  c->data_off = (c->fh.meta_len + 63u) & ~(size_t)63u;
   *why = RT_STAT_limit_frame_bytes;
-  if (c->fh.data_len > SIZE_MAX - c->data_off - 64) {
+  if (c->fh.data_len > SIZE_MAX - (size_t)c->fh.meta_len - 128) {
     rt_set_error(err, RT_ETOO_LARGE,
                  "a frame this large cannot be held in memory: send fewer "
                  "rays per request");
@@ -295,8 +318,77 @@ static int header_check(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
   return 0;
 }
 
-/* The header is whole: check it, then allocate the body within the
- * --max-buffered-bytes budget. */
+/* Where the data starts in a frame buffer at `frame`: after the meta, at
+ * the next 64-byte boundary in memory, for the device to read in place. */
+static size_t data_offset(const uint8_t *frame, uint32_t meta_len) {
+  uintptr_t at = (uintptr_t)frame + meta_len;
+  return (size_t)(((at + 63) & ~(uintptr_t)63) - (uintptr_t)frame);
+}
+
+/* The most a frame's buffer needs: meta, alignment, data, one spare. */
+static size_t frame_full_bytes(const rt_conn_t *c) {
+  return (size_t)c->fh.meta_len + 63 + (size_t)c->fh.data_len + 1;
+}
+
+/* Grows the frame buffer to `bytes` (its first allocation when there is
+ * none), within --max-buffered-bytes. Only bytes that are allocated are
+ * charged, and a buffer at most doubles, so a frame holds no more than
+ * twice what its client really sent (issue 12, fault 2). 0, or -1 after
+ * refusing the connection. */
+static int frame_reserve(rt_conn_t *c, size_t bytes) {
+  rt_server_t *s = c->server;
+  rt_error_t err;
+  size_t extra = bytes - c->frame_bytes;
+  if (extra > s->cfg.max_buffered_bytes - s->buffered) {
+    rt_set_error(&err, RT_EBUSY,
+                 "the daemon already holds %llu bytes of requests (of %llu, "
+                 "--max-buffered-bytes): retry later or send to another "
+                 "daemon",
+                 (unsigned long long)s->buffered,
+                 (unsigned long long)s->cfg.max_buffered_bytes);
+    conn_refuse(c, &err, RT_STAT_limit_buffered);
+    return -1;
+  }
+  size_t old_off = c->data_off;
+  uint8_t *mem = realloc(c->frame, bytes);
+  if (mem == NULL) {
+    rt_set_error(&err, RT_EOUT_OF_MEMORY,
+                 "out of memory for a frame of %zu bytes: send fewer rays "
+                 "per request",
+                 frame_full_bytes(c));
+    conn_refuse(c, &err, RT_STAT_closed_protocol);
+    return -1;
+  }
+  /* realloc keeps the bytes but not the alignment: move the data read so
+   * far to the new boundary. */
+  c->data_off = data_offset(mem, c->fh.meta_len);
+  uint64_t data_got =
+      c->body_got > c->fh.meta_len ? c->body_got - c->fh.meta_len : 0;
+  if (c->frame != NULL && c->data_off != old_off && data_got > 0)
+    memmove(mem + c->data_off, mem + old_off, (size_t)data_got);
+  c->frame = mem;
+  s->buffered += extra;
+  c->frame_bytes = bytes;
+  return 0;
+}
+
+/* Room for the next bytes of the body: grows the buffer when it is full. */
+static int frame_room(rt_conn_t *c) {
+  uint64_t data_got =
+      c->body_got > c->fh.meta_len ? c->body_got - c->fh.meta_len : 0;
+  if (c->body_got < c->body_len &&
+      c->data_off + data_got >= c->frame_bytes - 1) {
+    size_t full = frame_full_bytes(c), next = 2 * c->frame_bytes;
+    return frame_reserve(c, next < full ? next : full);
+  }
+  return 0;
+}
+
+/* The first chunk of a frame's buffer, before its client has sent more. */
+#define RT_FRAME_FIRST_CHUNK (64u << 10)
+
+/* The header is whole: check it, set the frame's deadline, then allocate
+ * the first part of its body. */
 static void header_complete(rt_conn_t *c) {
   rt_server_t *s = c->server;
   rt_error_t err = {0};
@@ -305,30 +397,16 @@ static void header_complete(rt_conn_t *c) {
     conn_refuse(c, &err, why);
     return;
   }
-  size_t bytes = c->data_off + c->fh.data_len + 1;
-  if (bytes > s->cfg.max_buffered_bytes - s->buffered) {
-    rt_set_error(&err, RT_EBUSY,
-                 "the daemon already holds %llu bytes of requests (of %llu, "
-                 "--max-buffered-bytes): retry later or send to another "
-                 "daemon",
-                 (unsigned long long)s->buffered,
-                 (unsigned long long)s->cfg.max_buffered_bytes);
-    conn_refuse(c, &err, RT_STAT_limit_buffered);
-    return;
-  }
+  /* A whole frame within --frame-timeout of its first byte, plus its size
+   * at --min-frame-rate: a trickle cannot hold a slot for ever. */
+  double allowed = s->cfg.frame_timeout +
+                   (double)c->body_len / (double)s->cfg.min_frame_rate;
+  c->frame_deadline_ns = c->frame_start_ns + (uint64_t)(allowed * 1e9);
   c->body_got = 0;
-  void *mem = NULL;
-  if (posix_memalign(&mem, 64, bytes) != 0) {
-    rt_set_error(&err, RT_EOUT_OF_MEMORY,
-                 "out of memory for a frame of %zu bytes: send fewer rays "
-                 "per request",
-                 bytes);
-    conn_refuse(c, &err, RT_STAT_closed_protocol);
+  size_t full = frame_full_bytes(c);
+  size_t first = (size_t)c->fh.meta_len + 64 + RT_FRAME_FIRST_CHUNK;
+  if (frame_reserve(c, first < full ? first : full) < 0)
     return;
-  }
-  c->frame = mem;
-  c->frame_bytes = bytes;
-  s->buffered += bytes;
   if (c->body_len == 0)
     frame_complete(c);
 }
@@ -341,19 +419,37 @@ static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf) {
                        (unsigned)(RT_FRAME_HEADER_SIZE - c->hdr_got));
     return;
   }
-  /* Read the body straight into place: meta first, then the data. */
+  /* Read the body straight into place: meta first, then the data, up to
+   * what the buffer holds so far (frame_room grows it). */
   uint64_t at = c->body_got, left;
   char *dst;
   if (at < c->fh.meta_len) {
     dst = (char *)c->frame + at;
     left = c->fh.meta_len - at;
   } else {
-    dst = (char *)c->frame + c->data_off + (at - c->fh.meta_len);
+    uint64_t data_at = at - c->fh.meta_len;
+    dst = (char *)c->frame + c->data_off + data_at;
     left = c->body_len - at;
+    uint64_t room = c->frame_bytes - 1 - c->data_off - data_at;
+    if (left > room)
+      left = room;
   }
   if (left > (1u << 30))
     left = 1u << 30;
   *buf = uv_buf_init(dst, (unsigned)left);
+}
+
+/* The client is done sending (EOF), or the connection broke. */
+static void on_read_end(rt_conn_t *c, ssize_t nread) {
+  uv_read_stop(&c->h.stream);
+  conn_frame_release(c);
+  c->hdr_got = 0;
+  c->read_progress_ns = 0;
+  c->flags |= RT_CONN_FAREWELL | RT_CONN_EOF;
+  if (nread != UV_EOF)
+    conn_close(c); /* a reset: nobody is left to read answers */
+  else
+    conn_close_if_farewell_done(c); /* answer what it asked, then close */
 }
 
 static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
@@ -362,16 +458,7 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
   if (nread == 0)
     return;
   if (nread < 0) {
-    /* The client is done sending. Answer what it asked, then close. */
-    uv_read_stop(st);
-    conn_frame_release(c);
-    c->hdr_got = 0;
-    c->read_progress_ns = 0;
-    c->flags |= RT_CONN_FAREWELL | RT_CONN_EOF;
-    if (nread != UV_EOF)
-      conn_close(c); /* a reset: nobody is left to read answers */
-    else
-      conn_close_if_farewell_done(c);
+    on_read_end(c, nread);
     return;
   }
   uint64_t now = uv_hrtime();
@@ -379,6 +466,11 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
   c->last_activity_ns = now;
   c->read_progress_ns = now;
   if (c->hdr_got < RT_FRAME_HEADER_SIZE) {
+    if (c->hdr_got == 0) {
+      c->frame_start_ns = now;
+      c->frame_deadline_ns =
+          now + (uint64_t)(c->server->cfg.frame_timeout * 1e9);
+    }
     c->hdr_got += (size_t)nread;
     if (c->hdr_got == RT_FRAME_HEADER_SIZE)
       header_complete(c);
@@ -387,6 +479,8 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
   c->body_got += (uint64_t)nread;
   if (c->body_got == c->body_len)
     frame_complete(c);
+  else
+    frame_room(c);
 }
 
 static void on_close(uv_handle_t *h) {
@@ -401,15 +495,19 @@ static void on_close(uv_handle_t *h) {
     c->next->prev = c->prev;
   s->n_conns--;
   count(s, RT_STAT_connections_closed, 1);
-  /* Answers still queued go with the connection; builds on the device
-   * finish and are dropped in rt_conn_job_done. */
+  /* Answers still queued go with the connection, and so do builds still
+   * waiting for the device: nobody will read them. The one running
+   * finishes and is dropped in rt_conn_job_done. */
   rt_pending_t *p = c->head, *keep = NULL, *keep_tail = NULL;
   c->head = c->tail = NULL;
   c->refs++; /* hold c while freeing slots */
   while (p) {
     rt_pending_t *next = p->next;
     p->next = NULL;
-    if (p->a.ready) {
+    int unrun = !p->a.ready && rt_queue_cancel(&s->queue, &p->a.job) == 0;
+    if (unrun)
+      rt_dispatch_job_cancelled(&s->dispatch, &p->a);
+    if (p->a.ready || unrun) {
       c->n_pending--;
       slot_free(p);
     } else {
@@ -450,12 +548,12 @@ static void on_spare_close(uv_handle_t *h) {
   spare_busy = 0;
 }
 
-static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener) {
+static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener,
+                                  int is_unix) {
   if (spare_busy)
     return;
-  int r = listener == (uv_stream_t *)&s->unix_listener
-              ? uv_pipe_init(s->loop, &spare.pipe, 0)
-              : uv_tcp_init(s->loop, &spare.tcp);
+  int r = is_unix ? uv_pipe_init(s->loop, &spare.pipe, 0)
+                  : uv_tcp_init(s->loop, &spare.tcp);
   if (r < 0)
     return;
   spare_busy = 1;
@@ -464,19 +562,88 @@ static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener) {
   rt_log(RT_LOG_ERROR, "out of memory for a connection: closed it");
 }
 
-void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
+/* Who is at the other end: the user id on a Unix socket (SO_PEERCRED),
+ * the address on TCP. */
+static void peer_identify(rt_conn_t *c, int is_unix) {
+  uv_os_fd_t fd;
+  if (uv_fileno(&c->h.handle, &fd) < 0)
+    return;
+  if (is_unix) {
+    struct ucred cred;
+    socklen_t len = sizeof(cred);
+    if (getsockopt(fd, SOL_SOCKET, SO_PEERCRED, &cred, &len) == 0) {
+      c->peer_kind = RT_PEER_UID;
+      c->peer_uid = (uint32_t)cred.uid;
+    }
+    return;
+  }
+  struct sockaddr_storage sa;
+  int len = sizeof(sa);
+  if (uv_tcp_getpeername(&c->h.tcp, (struct sockaddr *)&sa, &len) < 0)
+    return;
+  if (sa.ss_family == AF_INET) {
+    c->peer_kind = RT_PEER_IPV4;
+    memcpy(c->peer_addr, &((struct sockaddr_in *)&sa)->sin_addr, 4);
+  } else if (sa.ss_family == AF_INET6) {
+    c->peer_kind = RT_PEER_IPV6;
+    memcpy(c->peer_addr, &((struct sockaddr_in6 *)&sa)->sin6_addr, 16);
+  }
+}
+
+static int same_peer(const rt_conn_t *a, const rt_conn_t *b) {
+  if (a->peer_kind != b->peer_kind || a->peer_kind == RT_PEER_NONE)
+    return 0;
+  if (a->peer_kind == RT_PEER_UID)
+    return a->peer_uid == b->peer_uid;
+  return memcmp(a->peer_addr, b->peer_addr,
+                a->peer_kind == RT_PEER_IPV4 ? 4 : 16) == 0;
+}
+
+/* A refusal for a connection over a cap, or 0 when it may stay:
+ * --max-connections, then --max-connections-per-uid or -per-ip. */
+static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
+  rt_server_t *s = c->server;
+  *why = RT_STAT_limit_connections;
+  if (s->n_conns > s->cfg.max_connections)
+    return rt_set_error(err, RT_EBUSY,
+                        "too many connections (%u, --max-connections): close "
+                        "idle ones or retry later",
+                        s->cfg.max_connections);
+  unsigned cap = c->peer_kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
+                                             : s->cfg.max_connections_per_ip;
+  if (cap == 0 || c->peer_kind == RT_PEER_NONE)
+    return 0;
+  unsigned same = 0;
+  for (const rt_conn_t *o = s->conns; o; o = o->next)
+    same += !(o->flags & RT_CONN_CLOSING) && same_peer(o, c);
+  *why = RT_STAT_limit_peer;
+  if (same <= cap)
+    return 0;
+  if (c->peer_kind == RT_PEER_UID)
+    return rt_set_error(err, RT_EBUSY,
+                        "too many connections from user id %u (%u, "
+                        "--max-connections-per-uid): close idle ones or "
+                        "retry later",
+                        c->peer_uid, cap);
+  return rt_set_error(err, RT_EBUSY,
+                      "too many connections from this address (%u, "
+                      "--max-connections-per-ip): close idle ones or retry "
+                      "later",
+                      cap);
+}
+
+void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
   rt_conn_t *c = calloc(1, sizeof(*c));
   if (c == NULL) {
-    refuse_without_memory(s, listener);
+    refuse_without_memory(s, listener, is_unix);
     return;
   }
   c->server = s;
-  int r = listener == (uv_stream_t *)&s->unix_listener
-              ? uv_pipe_init(s->loop, &c->h.pipe, 0)
-              : uv_tcp_init(s->loop, &c->h.tcp);
+  int r = is_unix ? uv_pipe_init(s->loop, &c->h.pipe, 0)
+                  : uv_tcp_init(s->loop, &c->h.tcp);
   if (r < 0) {
     free(c);
-    refuse_without_memory(s, listener);
+    refuse_without_memory(s, listener, is_unix);
     return;
   }
   c->h.handle.data = c;
@@ -493,15 +660,13 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener) {
   }
   count(s, RT_STAT_connections_accepted, 1);
   rt_log(RT_LOG_DEBUG, "connection accepted (%u open)", s->n_conns);
-  if (listener != (uv_stream_t *)&s->unix_listener)
+  if (!is_unix)
     uv_tcp_nodelay(&c->h.tcp, 1);
-  if (s->n_conns > s->cfg.max_connections) {
-    rt_error_t err;
-    rt_set_error(&err, RT_EBUSY,
-                 "too many connections (%u, --max-connections): close idle "
-                 "ones or retry later",
-                 s->cfg.max_connections);
-    conn_refuse(c, &err, RT_STAT_limit_connections);
+  peer_identify(c, is_unix);
+  rt_error_t err;
+  rt_stat_id_t why;
+  if (over_caps(c, &err, &why)) {
+    conn_refuse(c, &err, why);
     return;
   }
   uv_read_start(&c->h.stream, on_alloc, on_read);
@@ -514,6 +679,7 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
   rt_server_t *s = c->server;
   slot_frame_release(p); /* the rays are no longer needed */
   if (c->flags & RT_CONN_CLOSING) {
+    s->dispatch.work_held -= p->a.est_work;
     count(s, RT_STAT_clients_gone, 1);
     slot_unlink(c, p);
     slot_free(p);
@@ -521,6 +687,7 @@ void rt_conn_job_done(rt_queue_t *q, rt_job_t *job) {
   }
   rt_dispatch_job_done(&s->dispatch, &p->a,
                        (double)(uv_hrtime() - p->received_ns) / 1e9);
+  slot_owe(p, encoded_bytes(&p->a.enc));
   conn_flush(c);
   conn_resume_if_below(c);
   s->on_settled(s);
@@ -531,6 +698,28 @@ unsigned rt_conn_owed(const rt_server_t *s) {
   for (const rt_conn_t *c = s->conns; c; c = c->next)
     owed += c->refs;
   return owed;
+}
+
+/* Why a connection must close now, or NULL: stuck mid-frame, past its
+ * frame's deadline, or not reading its answers. */
+static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
+                         rt_stat_id_t *why) {
+  /* The client reads its answers as long as the unwritten bytes shrink
+   * or whole answers complete (on_write). */
+  size_t queued = c->h.stream.write_queue_size;
+  if (queued < c->last_queue_size || (queued && !c->last_queue_size))
+    c->write_progress_ns = now;
+  c->last_queue_size = queued;
+  int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
+  *why = RT_STAT_closed_slow;
+  if (mid_frame && now - c->read_progress_ns > slow)
+    return "stuck mid-frame (--slow-timeout)";
+  if (queued > 0 && now - c->write_progress_ns > slow)
+    return "not reading its answers (--slow-timeout)";
+  *why = RT_STAT_closed_frame_deadline;
+  if (mid_frame && now > c->frame_deadline_ns)
+    return "sending a frame too slowly (--frame-timeout, --min-frame-rate)";
+  return NULL;
 }
 
 void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
@@ -549,24 +738,14 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
         conn_close(c);
       continue;
     }
-    /* The client reads its answers as long as the unwritten bytes shrink
-     * or whole answers complete (on_write). */
-    size_t queued = c->h.stream.write_queue_size;
-    if (queued < c->last_queue_size || (queued && !c->last_queue_size))
-      c->write_progress_ns = now;
-    c->last_queue_size = queued;
-    int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
-    int stuck_reading = mid_frame && now - c->read_progress_ns > slow;
-    int stuck_writing = queued > 0 && now - c->write_progress_ns > slow;
-    if (stuck_reading || stuck_writing) {
-      count(s, RT_STAT_closed_slow, 1);
-      rt_log(RT_LOG_WARN,
-             "closing a connection stuck %s for %.1f s "
-             "(--slow-timeout)",
-             stuck_reading ? "mid-frame" : "not reading its answers",
-             s->cfg.slow_timeout);
+    rt_stat_id_t why;
+    const char *reason = stuck(c, now, slow, &why);
+    if (reason != NULL) {
+      count(s, why, 1);
+      rt_log(RT_LOG_WARN, "closing a connection %s", reason);
       conn_close(c);
-    } else if (!mid_frame && !queued && c->n_pending == 0 && c->refs == 0 &&
+    } else if (c->hdr_got == 0 && c->h.stream.write_queue_size == 0 &&
+               c->n_pending == 0 && c->refs == 0 &&
                now - c->last_activity_ns > idle) {
       count(s, RT_STAT_closed_idle, 1);
       conn_close(c);

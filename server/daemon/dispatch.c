@@ -60,6 +60,75 @@ static void encoded(rt_answer_t *a, rt_code_t rc) {
   a->ready = 1;
 }
 
+/* Nodes of a tree of n rays, at most: measured at 1.7 n with leaf_size 1
+ * (docs/SCALING.md), far fewer with larger leaves. */
+static uint64_t nodes_bound(uint32_t n, const rt_options_t *opt) {
+  uint64_t leaf = opt->leaf_size ? opt->leaf_size : 1;
+  uint64_t twice = 2 * (uint64_t)n;
+  return 6 + (leaf < 16 ? twice : twice * 16 / leaf + 1);
+}
+
+uint64_t rt_build_answer_bytes(uint32_t n, const rt_options_t *opt) {
+  uint64_t nodes = nodes_bound(n, opt);
+  /* perm and invalid; per node its arrays (22 bytes), a leaf index, and
+   * node bounds (40 bytes) when asked; meta and padding. */
+  uint64_t per_node = 26 + (opt->want & RT_WANT_NODE_BOUNDS ? 40 : 0);
+  return 8 * (uint64_t)n + nodes * per_node + 8192;
+}
+
+uint64_t rt_build_work_bytes(uint32_t n, const rt_options_t *opt) {
+  /* Measured on PoCL's CPU device (docs/SCALING.md): about 96 bytes a ray
+   * for keys, sort and classification, and up to 190 a node for the tree,
+   * its bounds and its copy out. */
+  return 96 * (uint64_t)n + nodes_bound(n, opt) * 190 + (1u << 20);
+}
+
+/* Refuses a build whose estimated memory cannot be had: over
+ * --max-build-bytes (OUT_OF_MEMORY, the same every time here), or over
+ * what RLIMIT_AS leaves (OUT_OF_MEMORY when nothing else runs, else BUSY).
+ * RT_EOK when it fits. */
+static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
+                              rt_error_t *err) {
+  uint32_t n = a->job.batch.n;
+  uint64_t need = a->est_work = rt_build_work_bytes(n, &a->job.opt);
+  a->est_out = rt_build_answer_bytes(n, &a->job.opt);
+  if (need > d->cfg->max_build_bytes) {
+    count(d, RT_STAT_limit_build_bytes, 1);
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "a build of %u rays with leaf_size %u needs about %llu "
+                        "bytes of memory; this daemon allows %llu "
+                        "(--max-build-bytes): send fewer rays or a larger "
+                        "leaf_size",
+                        n, a->job.opt.leaf_size, (unsigned long long)need,
+                        (unsigned long long)d->cfg->max_build_bytes);
+  }
+  uint64_t left = d->memory_left ? d->memory_left(d) : UINT64_MAX;
+  if (left != UINT64_MAX && need + d->work_held > left) {
+    count(d, RT_STAT_limit_build_bytes, 1);
+    return rt_set_error(err, d->work_held ? RT_EBUSY : RT_EOUT_OF_MEMORY,
+                        "a build of %u rays with leaf_size %u needs about %llu "
+                        "bytes of memory; the daemon's address-space limit "
+                        "(RLIMIT_AS) leaves %llu%s: send fewer rays or a "
+                        "larger leaf_size, or raise the limit",
+                        n, a->job.opt.leaf_size, (unsigned long long)need,
+                        (unsigned long long)(left > d->work_held
+                                                 ? left - d->work_held
+                                                 : 0),
+                        d->work_held ? " beside the builds queued" : "");
+  }
+  if (d->output_held > 0 &&
+      d->output_held + a->est_out > d->cfg->max_output_bytes) {
+    count(d, RT_STAT_limit_output, 1);
+    return rt_set_error(err, RT_EBUSY,
+                        "the daemon owes %llu bytes of answers not yet read "
+                        "(of %llu, --max-output-bytes): retry later or send "
+                        "to another daemon",
+                        (unsigned long long)d->output_held,
+                        (unsigned long long)d->cfg->max_output_bytes);
+  }
+  return RT_EOK;
+}
+
 static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
@@ -82,6 +151,10 @@ static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->job.batch.origins = rays;
   a->job.batch.directions = rays + 3 * (size_t)n;
   a->job.batch.n = n;
+  if ((rc = check_memory(d, a, &err)) != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
+    return;
+  }
   if (d->submit(d, &a->job) < 0) {
     count(d, RT_STAT_limit_queue, 1);
     rt_set_error(&err, RT_EBUSY,
@@ -92,6 +165,7 @@ static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
     return;
   }
   a->queued = 1;
+  d->work_held += a->est_work;
 }
 
 static void handle_ping(rt_dispatch_t *d, const rt_frame_header_t *h,
@@ -163,9 +237,16 @@ void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
   handle(d, h, meta, data, a);
 }
 
+void rt_dispatch_job_cancelled(rt_dispatch_t *d, rt_answer_t *a) {
+  a->queued = 0;
+  d->work_held -= a->est_work;
+  count(d, RT_STAT_builds_cancelled, 1);
+}
+
 void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   rt_job_t *job = &a->job;
   a->queued = 0;
+  d->work_held -= a->est_work;
   if (job->rc != RT_EOK) {
     rt_log(job->rc == RT_EDEVICE_ERROR ? RT_LOG_ERROR : RT_LOG_DEBUG,
            "build refused: %s: %s", rt_code_name(job->rc), job->err.msg);

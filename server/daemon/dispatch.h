@@ -24,10 +24,17 @@ struct rt_dispatch {
   int device_is_gpu;       /* for Info */
   int stopping;            /* shutdown began: builds get SHUTTING_DOWN */
   unsigned connections;    /* open now, for Stats */
+  uint64_t output_held;    /* answer bytes owed over all connections (being
+                              built, or not yet written) */
+  uint64_t work_held;      /* memory estimates of the builds queued or
+                              running */
   /* Hands a checked build to the device: 0, or -1 when its queue is full. */
   int (*submit)(rt_dispatch_t *d, rt_job_t *job);
   /* Builds waiting or running on the device now, for Stats. */
   unsigned (*queue_depth)(rt_dispatch_t *d);
+  /* Bytes of address space the process may still map (RLIMIT_AS less what
+   * it maps now), UINT64_MAX when unlimited; NULL: unlimited. */
+  uint64_t (*memory_left)(rt_dispatch_t *d);
   void *data; /* for submit and queue_depth */
 };
 
@@ -41,7 +48,15 @@ typedef struct {
   int queued;          /* job handed to submit, not yet done */
   rt_encoded_t enc;    /* the answer frame: header + meta, then parts */
   rt_job_t job;        /* the build, for a build request */
+  uint64_t est_out;    /* a queued build: its answer's size, estimated */
+  uint64_t est_work;   /* a queued build: the memory it needs, estimated */
 } rt_answer_t;
+
+/* Estimates from a build request alone, before any work: the bytes of its
+ * answer frame and the memory the build needs (the engine's buffers and
+ * the tree), both meant as upper bounds for the rays a renderer sends. */
+uint64_t rt_build_answer_bytes(uint32_t n_rays, const rt_options_t *opt);
+uint64_t rt_build_work_bytes(uint32_t n_rays, const rt_options_t *opt);
 
 /* Answers the whole frame h (meta_len bytes at meta, data_len at data) into
  * a, which the caller zeroed. Counts it under `requests`. */
@@ -52,6 +67,9 @@ void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
 /* The device finished a's job: encodes its tree (which the job keeps, for
  * the write) or its error. server_s is the time since the frame was read. */
 void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s);
+
+/* a's queued job was taken off the queue unrun: its client left. */
+void rt_dispatch_job_cancelled(rt_dispatch_t *d, rt_answer_t *a);
 
 /* Makes a an Error answer of code with msg, counted under `errors` and the
  * code's counter. */

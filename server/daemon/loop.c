@@ -1,11 +1,15 @@
 /* The daemon's loop: listeners on a Unix socket and optionally TCP, the
- * device queue, SIGTERM/SIGINT and the timeout tick. */
+ * device queue, signals, systemd's readiness protocol and the timeout
+ * tick. It owns the daemon's lifecycle: start, the signal, the check that
+ * shutdown is complete (maybe_finish) and the socket file. */
 #include <errno.h>
+#include <stddef.h>
 #include <pthread.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/resource.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <sys/un.h>
@@ -18,16 +22,62 @@
 void rt_block_signals(int block) {
   sigset_t set;
   sigemptyset(&set);
-  sigaddset(&set, SIGTERM);
-  sigaddset(&set, SIGINT);
+#define XX(sig, action) sigaddset(&set, sig);
+  RT_SIGNAL_MAP(XX)
+#undef XX
   pthread_sigmask(block ? SIG_BLOCK : SIG_UNBLOCK, &set, NULL);
+}
+
+/* Tells systemd (Type=notify) how the daemon stands, when $NOTIFY_SOCKET
+ * names its datagram socket ("@..." for an abstract one); else nothing. */
+static void notify_systemd(const char *state) {
+  const char *path = getenv("NOTIFY_SOCKET");
+  struct sockaddr_un sa = {0};
+  size_t n = path ? strlen(path) : 0;
+  if (n == 0 || n >= sizeof(sa.sun_path) || (path[0] != '/' && path[0] != '@'))
+    return;
+  sa.sun_family = AF_UNIX;
+  memcpy(sa.sun_path, path, n);
+  if (sa.sun_path[0] == '@')
+    sa.sun_path[0] = '\0';
+  int fd = socket(AF_UNIX, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+  if (fd < 0)
+    return;
+  char msg[256];
+  int len = snprintf(msg, sizeof(msg), "%s\nMAINPID=%d", state, (int)getpid());
+  if (sendto(fd, msg, (size_t)len, MSG_NOSIGNAL, (struct sockaddr *)&sa,
+             (socklen_t)(offsetof(struct sockaddr_un, sun_path) + n)) < 0)
+    rt_log(RT_LOG_WARN, "cannot notify systemd at %s: %s", path,
+           strerror(errno));
+  close(fd);
+}
+
+/* Accepting failed, most often for want of file descriptors (libuv then
+ * closes the pending connection): say so, at most once a second. */
+static void accept_failed(rt_server_t *s, int status) {
+  s->stats.counter[RT_STAT_accept_failed]++;
+  s->accept_failures++;
+  uint64_t now = uv_hrtime();
+  if (s->accept_logged_ns != 0 && now - s->accept_logged_ns < 1000000000ull)
+    return;
+  rt_log(RT_LOG_ERROR,
+         "refused %u connection%s: cannot accept: %s: raise the open-file "
+         "limit (ulimit -n, LimitNOFILE=) or lower --max-connections",
+         s->accept_failures, s->accept_failures == 1 ? "" : "s",
+         uv_strerror(status));
+  s->accept_failures = 0;
+  s->accept_logged_ns = now;
 }
 
 static void on_connection(uv_stream_t *listener, int status) {
   rt_server_t *s = listener->data;
-  if (status < 0 || s->stopping)
+  if (s->stopping)
     return;
-  rt_conn_accept(s, listener);
+  if (status < 0) {
+    accept_failed(s, status);
+    return;
+  }
+  rt_conn_accept(s, listener, listener == (uv_stream_t *)&s->unix_listener);
 }
 
 static void on_tick(uv_timer_t *t) {
@@ -37,13 +87,36 @@ static void on_tick(uv_timer_t *t) {
 
 static void maybe_finish(rt_server_t *s);
 
+static const char *signal_name(int signum) {
+#define XX(sig, action)                                                        \
+  if (signum == sig)                                                           \
+    return #sig;
+  RT_SIGNAL_MAP(XX)
+#undef XX
+  return "a signal";
+}
+
+/* STOP: stop accepting, answer what was accepted, exit 0. A second one
+ * changes nothing. IGNORE: a line in the log, nothing else (the log is
+ * stderr, with nothing to reopen). */
 static void on_signal(uv_signal_t *sig, int signum) {
   rt_server_t *s = sig->data;
+  int stop = 0;
+#define XX(name, action)                                                       \
+  if (signum == name)                                                          \
+    stop = RT_SIGNAL_##action;
+  RT_SIGNAL_MAP(XX)
+#undef XX
+  if (!stop) {
+    rt_log(RT_LOG_INFO, "%s: ignored (stop raytreed with SIGTERM)",
+           signal_name(signum));
+    return;
+  }
   if (s->stopping)
     return;
-  unsigned owed = rt_conn_owed(s);
   rt_log(RT_LOG_INFO, "%s: answering %u accepted requests, then exiting",
-         signum == SIGTERM ? "SIGTERM" : "SIGINT", owed);
+         signal_name(signum), rt_conn_owed(s));
+  notify_systemd("STOPPING=1");
   s->stopping = 1;
   uv_close((uv_handle_t *)&s->unix_listener, NULL);
   if (s->have_tcp)
@@ -64,68 +137,97 @@ static void maybe_finish(rt_server_t *s) {
    * in this thread, the only one that takes them (rt_block_signals), so a
    * second SIGTERM stays pending and cannot cut the orderly exit short. */
   rt_block_signals(1);
-  uv_close((uv_handle_t *)&s->sigterm, NULL);
-  uv_close((uv_handle_t *)&s->sigint, NULL);
+  for (int i = 0; i < RT_N_SIGNALS; i++)
+    uv_close((uv_handle_t *)&s->signals[i], NULL);
   uv_close((uv_handle_t *)&s->tick, NULL);
   rt_queue_stop(&s->queue);
 }
 
-/* Binds the Unix socket; a stale socket file (nobody listening) is
- * replaced, a live one is an error. */
+/* Removes the socket file if it is still the one this daemon bound: a
+ * successor may have bound the path since (issue 12, fault 4). */
+static void unlink_own_socket(rt_server_t *s) {
+  struct stat st;
+  if (s->sock_bound && stat(s->cfg.socket, &st) == 0 &&
+      st.st_dev == s->sock_dev && st.st_ino == s->sock_ino)
+    unlink(s->cfg.socket);
+  s->sock_bound = 0;
+}
+
+/* Refuses a path that is not a socket or that a live daemon answers on;
+ * a stale socket file (nobody listening) is removed. 0 or -1. */
+static int clear_stale_socket(const char *path, struct sockaddr_un *sa) {
+  struct stat st;
+  if (stat(path, &st) != 0)
+    return 0;
+  if (!S_ISSOCK(st.st_mode)) {
+    fprintf(stderr,
+            "raytreed: %s exists and is not a socket: choose another "
+            "--socket\n",
+            path);
+    return -1;
+  }
+  int fd = socket(AF_UNIX, SOCK_STREAM, 0);
+  int live = fd >= 0 && connect(fd, (struct sockaddr *)sa, sizeof(*sa)) == 0;
+  if (fd >= 0)
+    close(fd);
+  if (live) {
+    fprintf(stderr,
+            "raytreed: another daemon listens on %s: stop it or choose "
+            "another --socket\n",
+            path);
+    return -1;
+  }
+  unlink(path);
+  return 0;
+}
+
+/* Binds the Unix socket itself and hands libuv the descriptor, so libuv
+ * never unlinks the path (it would at the signal, not at exit); the
+ * socket file's identity is kept for unlink_own_socket. */
 static int bind_unix(rt_server_t *s) {
   const char *path = s->cfg.socket;
-  struct sockaddr_un sa;
+  struct sockaddr_un sa = {0};
   if (strlen(path) >= sizeof(sa.sun_path)) {
     fprintf(stderr,
-            "raytreed: socket path %s is longer than %zu bytes: "
-            "choose a shorter --socket\n",
+            "raytreed: socket path %s is longer than %zu bytes: choose a "
+            "shorter --socket\n",
             path, sizeof(sa.sun_path) - 1);
     return -1;
   }
-  struct stat st;
-  if (stat(path, &st) == 0) {
-    if (!S_ISSOCK(st.st_mode)) {
-      fprintf(stderr,
-              "raytreed: %s exists and is not a socket: choose "
-              "another --socket\n",
-              path);
-      return -1;
-    }
-    int fd = socket(AF_UNIX, SOCK_STREAM, 0);
-    memset(&sa, 0, sizeof(sa));
-    sa.sun_family = AF_UNIX;
-    strcpy(sa.sun_path, path);
-    int live = fd >= 0 && connect(fd, (struct sockaddr *)&sa, sizeof(sa)) == 0;
-    if (fd >= 0)
-      close(fd);
-    if (live) {
-      fprintf(stderr,
-              "raytreed: another daemon listens on %s: stop it or "
-              "choose another --socket\n",
-              path);
-      return -1;
-    }
-    unlink(path);
-  }
-  int r;
+  sa.sun_family = AF_UNIX;
+  strcpy(sa.sun_path, path);
+  if (clear_stale_socket(path, &sa) < 0)
+    return -1;
+  int fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
   /* The socket is born with --socket-mode's permissions or fewer: no window
    * in which the umask's wider ones let others connect. */
   mode_t old_umask = umask(0777 & ~s->cfg.socket_mode);
-  if ((r = uv_pipe_init(s->loop, &s->unix_listener, 0)) < 0 ||
-      (r = uv_pipe_bind(&s->unix_listener, path)) < 0) {
-    umask(old_umask);
-    fprintf(stderr, "raytreed: cannot bind %s: %s\n", path, uv_strerror(r));
-    return -1;
-  }
+  int r = fd < 0 ? -errno
+                 : bind(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0 ? -errno
+                                                                    : 0;
   umask(old_umask);
-  s->unix_listener.data = s;
-  if (chmod(path, s->cfg.socket_mode) < 0 ||
-      (r = uv_listen((uv_stream_t *)&s->unix_listener, 128, on_connection)) <
-          0) {
+  struct stat st;
+  if (r == 0 && stat(path, &st) == 0) {
+    s->sock_bound = 1;
+    s->sock_dev = st.st_dev;
+    s->sock_ino = st.st_ino;
+  }
+  if (r == 0 && chmod(path, s->cfg.socket_mode) < 0)
+    r = -errno;
+  if (r == 0)
+    r = uv_pipe_init(s->loop, &s->unix_listener, 0);
+  if (r == 0 && (r = uv_pipe_open(&s->unix_listener, fd)) == 0)
+    fd = -1; /* the handle owns it now */
+  if (r == 0)
+    r = uv_listen((uv_stream_t *)&s->unix_listener, 128, on_connection);
+  if (r < 0) {
     fprintf(stderr, "raytreed: cannot listen on %s: %s\n", path,
-            uv_strerror(r < 0 ? r : -errno));
+            uv_strerror(r));
+    if (fd >= 0)
+      close(fd);
     return -1;
   }
+  s->unix_listener.data = s;
   return 0;
 }
 
@@ -184,6 +286,63 @@ static unsigned queue_depth(rt_dispatch_t *d) {
   return rt_queue_depth(&s->queue);
 }
 
+/* Every other thread (the device thread, the OpenCL runtime's) was made
+ * with these signals blocked: only this thread takes them. They go in after
+ * the engine opened, since libLLVM (loaded by PoCL) installs its own
+ * handlers then, and first of all, so a signal that came during start-up
+ * (still pending) is handled, not fatal, once unblocked. */
+static void start_signals(rt_server_t *s) {
+  signal(SIGPIPE, SIG_IGN); /* a vanished client is an error code, not death */
+  int i = 0;
+#define XX(sig, action)                                                        \
+  uv_signal_init(s->loop, &s->signals[i]);                                     \
+  s->signals[i].data = s;                                                      \
+  uv_signal_start(&s->signals[i++], on_signal, sig);
+  RT_SIGNAL_MAP(XX)
+#undef XX
+  rt_block_signals(0);
+}
+
+/* The tick that checks timeouts: a quarter of the shortest one, 5 ms to
+ * 1 s. */
+static void start_tick(rt_server_t *s) {
+  const rt_config_t *cfg = &s->cfg;
+  double shortest = cfg->idle_timeout;
+  if (cfg->slow_timeout < shortest)
+    shortest = cfg->slow_timeout;
+  if (cfg->frame_timeout < shortest)
+    shortest = cfg->frame_timeout;
+  uint64_t every_ms = (uint64_t)(shortest * 1e3 / 4);
+  if (every_ms < 5)
+    every_ms = 5;
+  if (every_ms > 1000)
+    every_ms = 1000;
+  uv_timer_init(s->loop, &s->tick);
+  s->tick.data = s;
+  uv_timer_start(&s->tick, on_tick, every_ms, every_ms);
+}
+
+/* What RLIMIT_AS still allows the process to map: the limit less the
+ * size it maps now (/proc/self/statm), UINT64_MAX when unlimited. PoCL
+ * allocates lazily and aborts when memory runs out inside a launch, so the
+ * daemon refuses builds that would not fit (issue 12, fault 6). */
+static uint64_t memory_left(rt_dispatch_t *d) {
+  (void)d;
+  struct rlimit lim;
+  if (getrlimit(RLIMIT_AS, &lim) < 0 || lim.rlim_cur == RLIM_INFINITY)
+    return UINT64_MAX;
+  unsigned long pages = 0;
+  FILE *f = fopen("/proc/self/statm", "r");
+  if (f == NULL)
+    return UINT64_MAX;
+  int ok = fscanf(f, "%lu", &pages) == 1;
+  fclose(f);
+  uint64_t mapped = ok ? (uint64_t)pages * (uint64_t)sysconf(_SC_PAGESIZE) : 0;
+  /* Room for the loop's own allocations besides the build. */
+  uint64_t reserve = 32ull << 20;
+  return lim.rlim_cur > mapped + reserve ? lim.rlim_cur - mapped - reserve : 0;
+}
+
 int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
                     const rt_config_t *cfg) {
   memset(s, 0, sizeof(*s));
@@ -192,57 +351,42 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   s->engine = engine;
   s->stats.started = rt_now_s();
   s->on_settled = maybe_finish;
-  s->dispatch = (rt_dispatch_t){&s->cfg,
-                                &s->stats,
-                                rt_engine_device_name(engine),
-                                rt_engine_device_is_gpu(engine),
-                                0,
-                                0,
-                                submit_build,
-                                queue_depth,
-                                s};
-  signal(SIGPIPE, SIG_IGN); /* a vanished client is an error code, not death */
-  if (bind_unix(s) < 0 || (cfg->tcp && bind_tcp(s) < 0))
+  s->dispatch = (rt_dispatch_t){.cfg = &s->cfg,
+                                .stats = &s->stats,
+                                .device_name = rt_engine_device_name(engine),
+                                .device_is_gpu =
+                                    rt_engine_device_is_gpu(engine),
+                                .submit = submit_build,
+                                .queue_depth = queue_depth,
+                                .memory_left = memory_left,
+                                .data = s};
+  if (bind_unix(s) < 0 || (cfg->tcp && bind_tcp(s) < 0)) {
+    unlink_own_socket(s); /* a failed start leaves no socket file */
     return -1;
+  }
   int r = rt_queue_start(&s->queue, loop, engine, cfg->queue_depth,
                          rt_conn_job_done);
   if (r < 0) {
     fprintf(stderr, "raytreed: cannot start the device thread: %s\n",
             uv_strerror(r));
+    unlink_own_socket(s);
     return -1;
   }
   s->queue.data = s;
-  /* Every other thread (the device thread, the OpenCL runtime's) was made
-   * with SIGTERM and SIGINT blocked: only this thread takes them. The
-   * handlers go in first, so a signal that came during start-up (still
-   * pending) is handled, not fatal, once unblocked. */
-  uv_signal_init(loop, &s->sigterm);
-  uv_signal_init(loop, &s->sigint);
-  s->sigterm.data = s->sigint.data = s;
-  uv_signal_start(&s->sigterm, on_signal, SIGTERM);
-  uv_signal_start(&s->sigint, on_signal, SIGINT);
-  rt_block_signals(0);
-  double shortest = cfg->idle_timeout < cfg->slow_timeout
-                        ? cfg->idle_timeout
-                        : cfg->slow_timeout;
-  uint64_t every_ms = (uint64_t)(shortest * 1e3 / 4);
-  if (every_ms < 5)
-    every_ms = 5;
-  if (every_ms > 1000)
-    every_ms = 1000;
-  uv_timer_init(loop, &s->tick);
-  s->tick.data = s;
-  uv_timer_start(&s->tick, on_tick, every_ms, every_ms);
+  start_signals(s);
+  start_tick(s);
+  /* The first line on stderr: scripts and tests wait for it. */
   fprintf(stderr, "raytreed: ready socket=%s%s%s device=\"%s\" max_rays=%u\n",
           cfg->socket, s->have_tcp ? " tcp=" : "",
           s->have_tcp ? s->tcp_name : "", rt_engine_device_name(engine),
           cfg->max_rays);
+  notify_systemd("READY=1\nSTATUS=serving");
   return 0;
 }
 
 int rt_server_run(rt_server_t *s) {
   uv_run(s->loop, UV_RUN_DEFAULT);
-  unlink(s->cfg.socket);
+  unlink_own_socket(s);
   int busy = uv_loop_close(s->loop);
   if (busy) {
     fprintf(stderr, "raytreed: handles left open at exit\n");

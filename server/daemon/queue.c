@@ -83,6 +83,25 @@ int rt_queue_push(rt_queue_t *q, rt_job_t *job) {
   return 0;
 }
 
+int rt_queue_cancel(rt_queue_t *q, rt_job_t *job) {
+  uv_mutex_lock(&q->lock);
+  rt_job_t **at = &q->head, *prev = NULL;
+  while (*at && *at != job) {
+    prev = *at;
+    at = &(*at)->next;
+  }
+  int found = *at == job;
+  if (found) {
+    *at = job->next;
+    if (q->tail == job)
+      q->tail = prev;
+    q->waiting--;
+    job->next = NULL;
+  }
+  uv_mutex_unlock(&q->lock);
+  return found ? 0 : -1;
+}
+
 unsigned rt_queue_depth(rt_queue_t *q) {
   uv_mutex_lock(&q->lock);
   unsigned d = q->waiting + q->running;

@@ -50,6 +50,10 @@ int rt_queue_start(rt_queue_t *q, uv_loop_t *loop, rt_engine_t *engine,
  * (the caller answers BUSY). Loop thread only. */
 int rt_queue_push(rt_queue_t *q, rt_job_t *job);
 
+/* Takes a job that is still waiting off the queue: 0, or -1 when it is
+ * running or done already (on_done will still see it). Loop thread only. */
+int rt_queue_cancel(rt_queue_t *q, rt_job_t *job);
+
 /* Jobs waiting or running now. */
 unsigned rt_queue_depth(rt_queue_t *q);
 

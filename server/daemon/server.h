@@ -5,7 +5,9 @@
 #ifndef RT_SERVER_H
 #define RT_SERVER_H
 
+#include <signal.h>
 #include <stdint.h>
+#include <sys/types.h>
 #include <uv.h>
 
 #include "engine.h"
@@ -15,6 +17,25 @@
 #include "stats.h"
 #include "dispatch.h"
 #include "settings.h"
+
+/* XX(signal, action): what each signal does to the daemon. STOP: stop
+ * accepting, answer every accepted request, exit 0 (docs/PROTOCOL.md
+ * section 8). IGNORE: a log line and nothing else; the log is stderr, with
+ * nothing to reopen. libLLVM's handlers would kill at once, or worse, undo
+ * the other handlers (issue 12, fault 5). */
+#define RT_SIGNAL_MAP(XX)                                                      \
+  XX(SIGTERM, STOP)                                                            \
+  XX(SIGINT, STOP)                                                             \
+  XX(SIGQUIT, STOP)                                                            \
+  XX(SIGHUP, IGNORE)                                                           \
+  XX(SIGUSR2, IGNORE)
+#define RT_SIGNAL_STOP 1
+#define RT_SIGNAL_IGNORE 0
+enum {
+#define XX(sig, action) +1
+  RT_N_SIGNALS = 0 RT_SIGNAL_MAP(XX)
+#undef XX
+};
 
 typedef struct rt_conn rt_conn_t;
 typedef struct rt_server rt_server_t;
@@ -28,8 +49,17 @@ struct rt_pending {
   uint8_t *frame;       /* the request's meta + data (its rays) */
   size_t frame_bytes;   /* its size, counted in the server's buffered */
   uint64_t received_ns; /* uv_hrtime when the frame was whole */
+  uint64_t owed;        /* answer bytes counted for it in the connection's
+                           and server's owed_out: an estimate while it is
+                           built, then the encoded size until written */
   uv_write_t write;     /* the write of a.enc */
 };
+
+/* How a connection's peer is known, for the per-peer caps. */
+#define RT_PEER_NONE 0
+#define RT_PEER_UID 1  /* Unix socket: SO_PEERCRED's uid */
+#define RT_PEER_IPV4 2 /* TCP over IPv4: peer_addr[0..4) */
+#define RT_PEER_IPV6 3 /* TCP over IPv6: peer_addr */
 
 /* Connection flags. */
 #define RT_CONN_CLOSING 1u  /* uv_close called; freed when refs drop to 0 */
@@ -56,12 +86,20 @@ struct rt_conn {
   rt_frame_header_t fh;        /* the parsed header, once hdr_got is full */
   uint8_t *frame;              /* meta, then data at data_off */
   size_t data_off;             /* where the data starts in frame (aligned) */
-  size_t frame_bytes;          /* frame's size, counted in server->buffered */
+  size_t frame_bytes;          /* frame's allocated size, counted in
+                                  server->buffered; grows with what arrives */
   uint64_t body_len, body_got; /* meta_len + data_len, and bytes read */
   rt_pending_t *head, *tail;   /* answers not yet written, in request order */
   unsigned n_pending;          /* slots in head..tail */
   uint64_t last_activity_ns;   /* the last byte read or written */
   uint64_t read_progress_ns;   /* the last byte of a partial frame */
+  uint64_t frame_start_ns;     /* when its first header byte came */
+  uint64_t frame_deadline_ns;  /* the partial frame must be whole by then */
+  uint64_t owed_out;           /* answer bytes owed: being built or not
+                                  yet written (rt_pending_t.owed) */
+  int peer_kind;               /* RT_PEER_*: how the peer is known */
+  uint32_t peer_uid;           /* Unix: the client's user id */
+  uint8_t peer_addr[16];       /* TCP: the client's address (4 or 16 bytes) */
   uint64_t write_progress_ns;  /* the last sign of the client reading: a
                                   write done, or the queue shrinking */
   size_t last_queue_size;      /* write_queue_size at the last tick */
@@ -78,7 +116,12 @@ struct rt_server {
   uv_pipe_t unix_listener; /* --socket */
   uv_tcp_t tcp_listener;   /* --tcp, when asked */
   int have_tcp;
-  uv_signal_t sigterm, sigint;
+  uv_signal_t signals[RT_N_SIGNALS]; /* RT_SIGNAL_MAP, in order */
+  int sock_bound;                    /* the socket file below is ours */
+  dev_t sock_dev;                    /* its device and inode, as bound */
+  ino_t sock_ino;
+  unsigned accept_failures;          /* since the last log line about them */
+  uint64_t accept_logged_ns;         /* that line's time */
   uv_timer_t tick;     /* timeouts */
   rt_conn_t *conns;    /* open connections */
   unsigned n_conns;    /* open connections */
@@ -92,10 +135,12 @@ struct rt_server {
   rt_stats_t stats;
   uint64_t buffered;  /* request bytes held now: frames being read or
                          waiting for the device */
+  uint64_t owed_out;  /* answer bytes owed over all connections */
   char tcp_name[128]; /* the bound TCP address, for the ready line */
 };
 
-/* Blocks (1) or unblocks (0) SIGTERM and SIGINT in the calling thread.
+/* Blocks (1) or unblocks (0) the signals of RT_SIGNAL_MAP in the calling
+ * thread.
  * main() blocks them before any thread starts, so threads inherit the
  * block; rt_server_start unblocks them in the loop thread alone. */
 void rt_block_signals(int block);
@@ -109,8 +154,9 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
  * removes the socket file. Returns the process exit status. */
 int rt_server_run(rt_server_t *s);
 
-/* conn.c: accepts one connection from a listener. */
-void rt_conn_accept(rt_server_t *s, uv_stream_t *listener);
+/* conn.c: accepts one connection from a listener (the Unix one when
+ * is_unix). */
+void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix);
 
 /* conn.c: the device finished a job. */
 void rt_conn_job_done(rt_queue_t *q, rt_job_t *job);

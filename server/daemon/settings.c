@@ -5,6 +5,7 @@
 #include <errno.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include "raytree/version.h"
 
@@ -48,6 +49,12 @@ void rt_config_derive(rt_config_t *c) {
   /* One largest request must always fit the budget. */
   if (c->max_buffered_bytes < c->max_frame_bytes + 128)
     c->max_buffered_bytes = c->max_frame_bytes + 128;
+  if (c->max_build_bytes == 0) {
+    long pages = sysconf(_SC_PHYS_PAGES), page = sysconf(_SC_PAGESIZE);
+    c->max_build_bytes = pages > 0 && page > 0
+                             ? (uint64_t)pages * (uint64_t)page / 4 * 3
+                             : UINT64_MAX;
+  }
 }
 
 /* "--max-rays" for "max_rays". */

@@ -48,6 +48,20 @@
      NULL, "answer bytes owed per connection before reading stops")            \
   XX(max_buffered_bytes, U64, 4ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL, \
      "request bytes held over all connections (at least one frame)")           \
+  XX(frame_timeout, SEC, 30, 0, 0, MS, "S", NULL,                              \
+     "a frame must be whole this long after its first byte, plus its size "    \
+     "at --min-frame-rate")                                                    \
+  XX(min_frame_rate, U64, 1u << 20, 1, UINT64_MAX, VALUE, "BYTES", NULL,       \
+     "bytes per second a frame must average beyond --frame-timeout")           \
+  XX(max_connections_per_uid, U32, 0, 0, 1u << 20, VALUE, "N", "0: no cap",    \
+     "Unix connections of one user id (SO_PEERCRED) open at once")             \
+  XX(max_connections_per_ip, U32, 0, 0, 1u << 20, VALUE, "N", "0: no cap",     \
+     "TCP connections from one IP address open at once")                       \
+  XX(max_output_bytes, U64, 1ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL,   \
+     "answer bytes owed over all connections before builds are refused "       \
+     "BUSY")                                                                   \
+  XX(max_build_bytes, U64, 0, 1u << 20, UINT64_MAX, VALUE, "BYTES",            \
+     "3/4 of the RAM", "memory one build may need, by its estimate")           \
   XX(log_level, LEVEL, RT_LOG_INFO, 0, 0, NONE, "LEVEL", "info",                         \
      "error, warn, info or debug, on stderr")                                  \
   XX(warm_cache, FLAG, 0, 0, 0, NONE, "", "off",                               \
@@ -90,8 +104,9 @@ enum {
 /* Every setting at its default (derived ones still 0). */
 void rt_config_default(rt_config_t *c);
 
-/* Applies the derived defaults: max_frame_bytes from max_rays, and a
- * --max-buffered-bytes that holds at least one largest frame. */
+/* Applies the derived defaults: max_frame_bytes from max_rays, a
+ * --max-buffered-bytes that holds at least one largest frame, and
+ * max_build_bytes from the machine's memory. */
 void rt_config_derive(rt_config_t *c);
 
 /* What the command line asks for. */

@@ -34,7 +34,13 @@
   XX(read_paused)       /* times a connection hit a backpressure mark */       \
   XX(bytes_in)                                                                 \
   XX(bytes_out)                                                                \
-  XX(error_out_of_memory) /* Error frames OUT_OF_MEMORY */
+  XX(error_out_of_memory)   /* Error frames OUT_OF_MEMORY */                 \
+  XX(accept_failed)         /* connections refused for want of fds */        \
+  XX(closed_frame_deadline) /* closed by --frame-timeout/--min-frame-rate */ \
+  XX(limit_peer)            /* refused by --max-connections-per-uid/-ip */   \
+  XX(limit_output)          /* builds refused BUSY by --max-output-bytes */  \
+  XX(limit_build_bytes)     /* builds refused for their memory estimate */   \
+  XX(builds_cancelled)      /* queued builds dropped: their client left */
 
 typedef enum {
 #define XX(name) RT_STAT_##name,
