@@ -57,6 +57,12 @@ static rt_engine_t *open_engine(const rt_config_t *cfg) {
   return engine;
 }
 
+static void close_handle(uv_handle_t *h, void *arg) {
+  (void)arg;
+  if (!uv_is_closing(h))
+    uv_close(h, NULL);
+}
+
 int main(int argc, char **argv) {
   rt_config_t cfg;
   switch (rt_config_parse(&cfg, argc, argv)) {
@@ -83,6 +89,9 @@ int main(int argc, char **argv) {
   uv_loop_init(&loop);
   rt_server_t server;
   if (rt_server_start(&server, &loop, engine, &cfg) < 0) {
+    uv_walk(&loop, close_handle, NULL); /* what the start had opened */
+    uv_run(&loop, UV_RUN_DEFAULT);
+    uv_loop_close(&loop);
     rt_engine_close(engine);
     return 1;
   }
