@@ -70,7 +70,7 @@ TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
 .PHONY: all deps run test pytest check install warm-cache bench-ao asan \
-	test-asan asan-build bench clean fuzz fuzz-build layers
+	test-asan asan-build bench clean fuzz fuzz-build layers soak
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -267,6 +267,14 @@ fuzz: $(BUILD)/fuzz_decode
 	ASAN_OPTIONS=detect_leaks=1 $(BUILD)/fuzz_decode -max_total_time=$(FUZZ_TIME) \
 		-max_len=4096 -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 \
 		-artifact_prefix=$(BUILD)/ $(BUILD)/fuzz-corpus
+
+# make soak [SOAK_TIME=600]: raytreed under mixed load with faults injected
+# (tests/soak.py); report and resident-memory plot in $(BUILD)/soak. Not
+# part of make test.
+SOAK_TIME ?= 600
+soak: deps all $(VENV)/.installed
+	$(VENV)/bin/python tests/soak.py --build $(BUILD) --seconds $(SOAK_TIME) \
+		--out $(BUILD)/soak
 
 # Ambient occlusion through Embree in four orders (docs/bench/ao.md).
 bench-ao: deps all

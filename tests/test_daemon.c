@@ -12,6 +12,9 @@
 #include <string.h>
 #include <sys/socket.h>
 #include <sys/time.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <arpa/inet.h>
 #include <sys/un.h>
 #include <unistd.h>
 
@@ -291,8 +294,9 @@ static void test_bad_frames(void **state) {
   close(fd);
   expect_alive();
 
-  /* A client that leaves before reading its answer. */
-  before = stat_of("clients_gone");
+  /* A client that leaves before reading its answer: the builds are dropped
+   * (run, or cancelled while still queued). */
+  before = stat_of("clients_gone") + stat_of("builds_cancelled");
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 300000), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 8);
@@ -305,8 +309,11 @@ static void test_bad_frames(void **state) {
     assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
   rt_client_close(c);
   rt_rays_free(&r);
-  assert_true(rt_daemon_wait_stat(&daemon_main, "clients_gone", before + 1,
-                                  10) > before);
+  double t0 = rt_now_s();
+  while (stat_of("clients_gone") + stat_of("builds_cancelled") <= before &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_true(stat_of("clients_gone") + stat_of("builds_cancelled") > before);
   expect_alive();
 }
 
@@ -698,6 +705,323 @@ static void test_never_reading_client(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* Builds still queued for a client that has gone are dropped, not run. */
+static void test_departed_client_builds_cancelled(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 300000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 9);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 1;
+  int fd = rt_daemon_raw_connect(&d);
+  for (int i = 0; i < 10; i++)
+    assert_int_equal(send_raw_build(fd, &b, &opt), 0);
+  assert_int_equal(rt_daemon_wait_requests(&d, 10, 30), 0);
+  close(fd);
+  assert_true(rt_daemon_wait_stat(&d, "builds_cancelled", 1, 30) >= 1);
+  uint64_t cancelled = rt_daemon_stat(&d, "builds_cancelled");
+  assert_true(cancelled != UINT64_MAX);
+  /* Every accepted build is either built, dropped after running, or
+   * cancelled; the queue is empty once they are all accounted for. */
+  double t0 = rt_now_s();
+  uint64_t done = 0;
+  while (rt_now_s() - t0 < 30 &&
+         (done = rt_daemon_stat(&d, "builds") +
+                 rt_daemon_stat(&d, "clients_gone") +
+                 rt_daemon_stat(&d, "builds_cancelled")) < 10)
+    usleep(5000);
+  assert_int_equal(done, 10);
+  assert_true(rt_daemon_stat(&d, "builds") + rt_daemon_stat(&d, "clients_gone") <
+              10);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 4: a daemon that exits after its successor bound the
+ * same path leaves the successor's socket alone. */
+static void test_successor_socket_kept(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-succ-XXXXXX", path[64];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/rt.sock", dir);
+  rt_daemon_t a, b;
+  rt_daemon_opts_t o = {.socket = path};
+  const char *slow[] = {"--slow-timeout", "3", NULL};
+  assert_int_equal(rt_daemon_start_opts(&a, &o, slow), 0);
+  /* A client that never reads a big answer keeps A draining. */
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 2);
+  rt_batch_t batch = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  int fd = rt_daemon_raw_connect(&a);
+  assert_int_equal(send_raw_build(fd, &batch, &big), 0);
+  assert_true(rt_daemon_wait_stat(&a, "builds", 1, 30) >= 1);
+  kill(a.pid, SIGTERM);
+  assert_int_equal(rt_daemon_start_opts(&b, &o, NULL), 0);
+  assert_int_equal(rt_daemon_wait_exit(&a, 30), 0); /* slow-timeout ends A */
+  assert_int_equal(access(path, F_OK), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(path, &err);
+  if (c == NULL)
+    fail_msg("the successor is unreachable: %s", err.msg);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_client_close(c);
+  close(fd);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&a, SIGTERM), 0);
+  assert_int_equal(rt_daemon_stop(&b, SIGTERM), 0);
+  assert_int_equal(access(path, F_OK), -1); /* B removed its own */
+  rmdir(dir);
+}
+
+/* Issue 12, fault 7: a start that fails after binding leaves no socket. */
+static void test_failed_start_leaves_no_socket(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-fail-XXXXXX", path[64];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/rt.sock", dir);
+  rt_daemon_t d;
+  rt_daemon_opts_t o = {.socket = path};
+  const char *extra[] = {"--tcp", "localhost:0", NULL};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, extra), -1);
+  char log[4096];
+  rt_daemon_log(&d, log, sizeof(log));
+  assert_non_null(strstr(log, "is not an IP address"));
+  assert_int_equal(access(path, F_OK), -1);
+  rt_daemon_stop(&d, SIGTERM);
+  rmdir(dir);
+}
+
+/* Polls d's log for `text` for up to timeout_s. */
+static int log_has(const rt_daemon_t *d, const char *text, double timeout_s) {
+  double t0 = rt_now_s();
+  char log[16384];
+  do {
+    rt_daemon_log(d, log, sizeof(log));
+    if (strstr(log, text))
+      return 1;
+    usleep(5000);
+  } while (rt_now_s() - t0 < timeout_s);
+  return 0;
+}
+
+/* Issue 12, fault 5: SIGHUP and SIGUSR2 are logged and ignored; SIGQUIT
+ * stops gracefully like SIGTERM, and a SIGTERM after it changes nothing:
+ * every accepted build is answered and the exit status is 0. */
+static void test_signals(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  kill(d.pid, SIGHUP);
+  assert_true(log_has(&d, "SIGHUP: ignored", 10));
+  kill(d.pid, SIGUSR2);
+  assert_true(log_has(&d, "SIGUSR2: ignored", 10));
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_CAMERA, 4);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  for (int i = 0; i < 4; i++)
+    assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
+  /* The ping above and these 4 builds; the stats polls are not counted. */
+  assert_int_equal(rt_daemon_wait_requests(&d, 5, 30), 0);
+  kill(d.pid, SIGQUIT);
+  assert_true(log_has(&d, "SIGQUIT: answering", 10));
+  kill(d.pid, SIGTERM);
+  for (int i = 0; i < 4; i++) {
+    rt_tree_t t;
+    if (rt_client_recv_build(c, NULL, &t, &err) != RT_EOK)
+      fail_msg("build %d after SIGQUIT: %s", i, err.msg);
+    rt_tree_free(&t);
+  }
+  rt_client_close(c);
+  rt_rays_free(&r);
+  char sock[300];
+  snprintf(sock, sizeof(sock), "%s", d.socket);
+  assert_int_equal(rt_daemon_wait_exit(&d, 60), 0);
+  assert_int_equal(access(sock, F_OK), -1);
+  rt_daemon_stop(&d, SIGTERM);
+}
+
+/* Reads one datagram from fd within timeout_ms into buf; its length or -1. */
+static ssize_t recv_within(int fd, char *buf, size_t len, int timeout_ms) {
+  struct pollfd p = {fd, POLLIN, 0};
+  if (poll(&p, 1, timeout_ms) <= 0)
+    return -1;
+  ssize_t n = recv(fd, buf, len - 1, 0);
+  if (n >= 0)
+    buf[n] = '\0';
+  return n;
+}
+
+/* systemd's Type=notify: READY=1 once serving, STOPPING=1 at the signal;
+ * the ready line stays the first line on stderr. */
+static void test_systemd_notify(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-notify-XXXXXX", path[64], env[96];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/notify", dir);
+  int fd = socket(AF_UNIX, SOCK_DGRAM, 0);
+  struct sockaddr_un sa = {0};
+  sa.sun_family = AF_UNIX;
+  snprintf(sa.sun_path, sizeof(sa.sun_path), "%s", path);
+  assert_int_equal(bind(fd, (struct sockaddr *)&sa, sizeof(sa)), 0);
+  snprintf(env, sizeof(env), "NOTIFY_SOCKET=%s", path);
+  const char *envs[] = {env, NULL};
+  rt_daemon_opts_t o = {.env = envs};
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  char msg[512];
+  assert_true(recv_within(fd, msg, sizeof(msg), 10000) > 0);
+  assert_non_null(strstr(msg, "READY=1"));
+  char want[64];
+  snprintf(want, sizeof(want), "MAINPID=%d", (int)d.pid);
+  assert_non_null(strstr(msg, want));
+  char log[4096];
+  rt_daemon_log(&d, log, sizeof(log));
+  assert_true(strncmp(log, "raytreed: ready ", 16) == 0);
+  kill(d.pid, SIGTERM);
+  assert_true(recv_within(fd, msg, sizeof(msg), 10000) > 0);
+  assert_non_null(strstr(msg, "STOPPING=1"));
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+  close(fd);
+  unlink(path);
+  rmdir(dir);
+}
+
+static int tcp_connect(int port) {
+  int fd = socket(AF_INET, SOCK_STREAM, 0);
+  struct sockaddr_in sa = {0};
+  sa.sin_family = AF_INET;
+  sa.sin_port = htons((uint16_t)port);
+  sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  if (connect(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0) {
+    close(fd);
+    return -1;
+  }
+  return fd;
+}
+
+/* --max-connections-per-uid (SO_PEERCRED) and --max-connections-per-ip. */
+static void test_peer_caps(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--tcp", "127.0.0.1:0", "--max-connections-per-uid",
+                         "2", "--max-connections-per-ip", "1", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int held[2];
+  for (int k = 0; k < 2; k++)
+    held[k] = rt_daemon_raw_connect(&d);
+  unsigned type;
+  char code[64];
+  int fd = rt_daemon_raw_connect(&d);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  int t1 = tcp_connect(d.tcp_port), t2 = tcp_connect(d.tcp_port);
+  assert_true(t1 >= 0 && t2 >= 0);
+  assert_int_equal(rt_raw_read_frame(t2, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  close(t2);
+  /* The first TCP connection is served. */
+  write_header(t1, "RTRE", 1, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(t1, &type, code, sizeof(code)), 0);
+  assert_int_equal(type, RT_MSG_PONG);
+  close(t1);
+  close(held[1]);
+  uint64_t closed = 0;
+  double t0 = rt_now_s();
+  while ((closed = rt_daemon_stat(&d, "limit_peer")) == UINT64_MAX &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_int_equal(closed, 2);
+  close(held[0]);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Out of file descriptors: connections are refused, the log says so and
+ * why, and the daemon serves again once descriptors are free. */
+static void test_fd_exhaustion_logged(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *wrap[] = {"prlimit", "--nofile=40", NULL};
+  rt_daemon_opts_t o = {.wrapper = wrap};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  int fds[64], n = 0;
+  for (; n < 64; n++)
+    if ((fds[n] = rt_daemon_raw_connect(&d)) < 0)
+      break;
+  assert_true(log_has(&d, "open-file limit", 10));
+  for (int i = 0; i < n; i++)
+    if (fds[i] >= 0)
+      close(fds[i]);
+  double t0 = rt_now_s();
+  uint64_t failed = UINT64_MAX;
+  while ((failed = rt_daemon_stat(&d, "accept_failed")) == UINT64_MAX &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_true(failed >= 1 && failed != UINT64_MAX);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 6: under an address-space limit, a build whose memory
+ * estimate does not fit is answered OUT_OF_MEMORY before any work, and the
+ * daemon goes on serving (it used to abort inside PoCL). */
+static void test_memory_limit_answers(void **state) {
+  (void)state;
+  if (RT_ASAN) {
+    skip(); /* ASan's shadow memory does not fit under RLIMIT_AS */
+    return;
+  }
+  rt_daemon_t d;
+  const char *wrap[] = {"prlimit", "--as=1500000000", NULL};
+  rt_daemon_opts_t o = {.wrapper = wrap};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 4u << 20), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_tree_t t;
+  rt_code_t rc = rt_client_build(c, &b, &big, &t, &err);
+  if (rc == RT_EOK)
+    rt_tree_free(&t);
+  assert_int_equal(rc, RT_EOUT_OF_MEMORY);
+  assert_non_null(strstr(err.msg, "RLIMIT_AS"));
+  rt_rays_free(&r);
+  rt_client_close(c);
+  c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  build_and_check(c, RT_DIST_UNIFORM, 1000, 3, &opt);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "error_out_of_memory", &v, &err), RT_EOK);
+  assert_int_equal(v, 1);
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 /* A fake daemon that answers a Ping with a header claiming a 4 GiB meta. */
 static void *hostile_server(void *arg) {
   int lfd = *(int *)arg, fd = accept(lfd, NULL, NULL);
@@ -860,6 +1184,14 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_headers_cannot_starve),
       cmocka_unit_test(test_frame_deadline),
       cmocka_unit_test(test_never_reading_client),
+      cmocka_unit_test(test_departed_client_builds_cancelled),
+      cmocka_unit_test(test_successor_socket_kept),
+      cmocka_unit_test(test_failed_start_leaves_no_socket),
+      cmocka_unit_test(test_signals),
+      cmocka_unit_test(test_systemd_notify),
+      cmocka_unit_test(test_peer_caps),
+      cmocka_unit_test(test_fd_exhaustion_logged),
+      cmocka_unit_test(test_memory_limit_answers),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);

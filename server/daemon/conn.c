@@ -609,6 +609,13 @@ static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                         "too many connections (%u, --max-connections): close "
                         "idle ones or retry later",
                         s->cfg.max_connections);
+  *why = RT_STAT_accept_failed;
+  if (s->fd_room > 0 && s->n_conns > s->fd_room)
+    return rt_set_error(err, RT_EBUSY,
+                        "out of file descriptors: the open-file limit allows "
+                        "about %u connections: raise it (ulimit -n, "
+                        "LimitNOFILE=) or lower --max-connections",
+                        s->fd_room);
   unsigned cap = c->peer_kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
                                              : s->cfg.max_connections_per_ip;
   if (cap == 0 || c->peer_kind == RT_PEER_NONE)

@@ -2,6 +2,7 @@
  * device queue, signals, systemd's readiness protocol and the timeout
  * tick. It owns the daemon's lifecycle: start, the signal, the check that
  * shutdown is complete (maybe_finish) and the socket file. */
+#include <dirent.h>
 #include <errno.h>
 #include <stddef.h>
 #include <pthread.h>
@@ -343,6 +344,25 @@ static uint64_t memory_left(rt_dispatch_t *d) {
   return lim.rlim_cur > mapped + reserve ? lim.rlim_cur - mapped - reserve : 0;
 }
 
+/* Connections the open-file limit leaves room for: the limit less the
+ * descriptors open now and a few for the loop's own use. 0 when unknown. */
+static unsigned fd_room(void) {
+  struct rlimit lim;
+  if (getrlimit(RLIMIT_NOFILE, &lim) < 0 || lim.rlim_cur == RLIM_INFINITY)
+    return 0;
+  DIR *dir = opendir("/proc/self/fd");
+  if (dir == NULL)
+    return 0;
+  unsigned open_now = 0;
+  while (readdir(dir) != NULL)
+    open_now++;
+  closedir(dir);
+  uint64_t reserve = 16; /* accepting, the spare, logs, PoCL */
+  return lim.rlim_cur > open_now + reserve
+             ? (unsigned)(lim.rlim_cur - open_now - reserve)
+             : 1;
+}
+
 int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
                     const rt_config_t *cfg) {
   memset(s, 0, sizeof(*s));
@@ -373,6 +393,7 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
     return -1;
   }
   s->queue.data = s;
+  s->fd_room = fd_room();
   start_signals(s);
   start_tick(s);
   /* The first line on stderr: scripts and tests wait for it. */

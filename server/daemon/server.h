@@ -120,6 +120,8 @@ struct rt_server {
   int sock_bound;                    /* the socket file below is ours */
   dev_t sock_dev;                    /* its device and inode, as bound */
   ino_t sock_ino;
+  unsigned fd_room;                  /* connections the open-file limit
+                                        leaves room for; 0: no limit known */
   unsigned accept_failures;          /* since the last log line about them */
   uint64_t accept_logged_ns;         /* that line's time */
   uv_timer_t tick;     /* timeouts */
