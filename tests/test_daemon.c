@@ -284,6 +284,18 @@ static void test_bad_frames(void **state) {
   assert_int_equal(rt_raw_write(fd, zeros, sizeof(zeros)), 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
   assert_string_equal(code, "INVALID_ARGUMENT");
+  /* Issue 12, fault 1: enums out of range are refused with their value
+   * (the decoder used to read them after freeing the message: the ASan
+   * daemon aborted), and the connection stays usable. */
+  static const uint8_t bad_enums[2][6] = {{0x08, 0x02, 0x12, 0x02, 0x18, 0x02},
+                                          {0x08, 0x02, 0x12, 0x02, 0x20, 0x07}};
+  for (int k = 0; k < 2; k++) {
+    write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 6, 48);
+    assert_int_equal(rt_raw_write(fd, bad_enums[k], 6), 0);
+    assert_int_equal(rt_raw_write(fd, zeros, 48), 0);
+    assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+    assert_string_equal(code, "INVALID_ARGUMENT");
+  }
   /* A frame type that is not a request. */
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_RESPONSE, 0, 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);

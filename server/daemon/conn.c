@@ -3,11 +3,9 @@
  * frame means is dispatch.c's. Handlers never free a connection: they close
  * it, and memory goes when the close callback has run and no answer slot
  * refers to it any more. The one call upward is s->on_settled. */
-#include <netinet/in.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <sys/socket.h>
 
 #include "log.h"
 #include "server.h"
@@ -562,43 +560,6 @@ static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener,
   rt_log(RT_LOG_ERROR, "out of memory for a connection: closed it");
 }
 
-/* Who is at the other end: the user id on a Unix socket (SO_PEERCRED),
- * the address on TCP. */
-static void peer_identify(rt_conn_t *c, int is_unix) {
-  uv_os_fd_t fd;
-  if (uv_fileno(&c->h.handle, &fd) < 0)
-    return;
-  if (is_unix) {
-    struct ucred cred;
-    socklen_t len = sizeof(cred);
-    if (getsockopt(fd, SOL_SOCKET, SO_PEERCRED, &cred, &len) == 0) {
-      c->peer_kind = RT_PEER_UID;
-      c->peer_uid = (uint32_t)cred.uid;
-    }
-    return;
-  }
-  struct sockaddr_storage sa;
-  int len = sizeof(sa);
-  if (uv_tcp_getpeername(&c->h.tcp, (struct sockaddr *)&sa, &len) < 0)
-    return;
-  if (sa.ss_family == AF_INET) {
-    c->peer_kind = RT_PEER_IPV4;
-    memcpy(c->peer_addr, &((struct sockaddr_in *)&sa)->sin_addr, 4);
-  } else if (sa.ss_family == AF_INET6) {
-    c->peer_kind = RT_PEER_IPV6;
-    memcpy(c->peer_addr, &((struct sockaddr_in6 *)&sa)->sin6_addr, 16);
-  }
-}
-
-static int same_peer(const rt_conn_t *a, const rt_conn_t *b) {
-  if (a->peer_kind != b->peer_kind || a->peer_kind == RT_PEER_NONE)
-    return 0;
-  if (a->peer_kind == RT_PEER_UID)
-    return a->peer_uid == b->peer_uid;
-  return memcmp(a->peer_addr, b->peer_addr,
-                a->peer_kind == RT_PEER_IPV4 ? 4 : 16) == 0;
-}
-
 /* A refusal for a connection over a cap, or 0 when it may stay:
  * --max-connections, then --max-connections-per-uid or -per-ip. */
 static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
@@ -616,22 +577,22 @@ static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                         "about %u connections: raise it (ulimit -n, "
                         "LimitNOFILE=) or lower --max-connections",
                         s->fd_room);
-  unsigned cap = c->peer_kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
+  unsigned cap = c->peer.kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
                                              : s->cfg.max_connections_per_ip;
-  if (cap == 0 || c->peer_kind == RT_PEER_NONE)
+  if (cap == 0 || c->peer.kind == RT_PEER_NONE)
     return 0;
   unsigned same = 0;
   for (const rt_conn_t *o = s->conns; o; o = o->next)
-    same += !(o->flags & RT_CONN_CLOSING) && same_peer(o, c);
+    same += !(o->flags & RT_CONN_CLOSING) && rt_peer_same(&o->peer, &c->peer);
   *why = RT_STAT_limit_peer;
   if (same <= cap)
     return 0;
-  if (c->peer_kind == RT_PEER_UID)
+  if (c->peer.kind == RT_PEER_UID)
     return rt_set_error(err, RT_EBUSY,
                         "too many connections from user id %u (%u, "
                         "--max-connections-per-uid): close idle ones or "
                         "retry later",
-                        c->peer_uid, cap);
+                        c->peer.uid, cap);
   return rt_set_error(err, RT_EBUSY,
                       "too many connections from this address (%u, "
                       "--max-connections-per-ip): close idle ones or retry "
@@ -669,7 +630,7 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
   rt_log(RT_LOG_DEBUG, "connection accepted (%u open)", s->n_conns);
   if (!is_unix)
     uv_tcp_nodelay(&c->h.tcp, 1);
-  peer_identify(c, is_unix);
+  rt_peer_identify(&c->peer, &c->h.stream, is_unix);
   rt_error_t err;
   rt_stat_id_t why;
   if (over_caps(c, &err, &why)) {

@@ -1,7 +1,10 @@
-/* raytreed: the daemon around the engine. server/loop.c owns the libuv
- * loop, listeners, signals and shutdown; server/conn.c owns connections:
- * framing, answers in request order, backpressure and timeouts. Neither
- * knows about kernels: builds go through the device queue. */
+/* raytreed: the daemon around the engine. loop.c owns the libuv loop,
+ * listeners, signals and the lifecycle (start, shutdown, the socket file);
+ * conn.c owns connections: framing, answers in request order, budgets,
+ * backpressure and timeouts, and reports upward only through
+ * rt_server_t.on_settled; dispatch.c answers each whole frame; settings.h
+ * lists every flag. None knows about kernels: builds go through the device
+ * queue (queue.h). */
 #ifndef RT_SERVER_H
 #define RT_SERVER_H
 
@@ -16,6 +19,7 @@
 #include "queue.h"
 #include "stats.h"
 #include "dispatch.h"
+#include "peer.h"
 #include "settings.h"
 
 /* XX(signal, action): what each signal does to the daemon. STOP: stop
@@ -55,12 +59,6 @@ struct rt_pending {
   uv_write_t write;     /* the write of a.enc */
 };
 
-/* How a connection's peer is known, for the per-peer caps. */
-#define RT_PEER_NONE 0
-#define RT_PEER_UID 1  /* Unix socket: SO_PEERCRED's uid */
-#define RT_PEER_IPV4 2 /* TCP over IPv4: peer_addr[0..4) */
-#define RT_PEER_IPV6 3 /* TCP over IPv6: peer_addr */
-
 /* Connection flags. */
 #define RT_CONN_CLOSING 1u  /* uv_close called; freed when refs drop to 0 */
 #define RT_CONN_PAUSED 2u   /* reading stopped by backpressure */
@@ -97,9 +95,7 @@ struct rt_conn {
   uint64_t frame_deadline_ns;  /* the partial frame must be whole by then */
   uint64_t owed_out;           /* answer bytes owed: being built or not
                                   yet written (rt_pending_t.owed) */
-  int peer_kind;               /* RT_PEER_*: how the peer is known */
-  uint32_t peer_uid;           /* Unix: the client's user id */
-  uint8_t peer_addr[16];       /* TCP: the client's address (4 or 16 bytes) */
+  rt_peer_t peer;              /* who is at the other end */
   uint64_t write_progress_ns;  /* the last sign of the client reading: a
                                   write done, or the queue shrinking */
   size_t last_queue_size;      /* write_queue_size at the last tick */
