@@ -173,8 +173,15 @@ static void fuzz_decode_build(const uint8_t *meta, size_t len,
     CHECK(n > max_rays);
     check_error(rc, &err);
     break;
-  case RT_EPROTOCOL:
   case RT_EINVALID_ARGUMENT:
+    /* The ray count is checked first (docs/PROTOCOL.md section 4.1), and a
+     * data section of the wrong size before any option. */
+    CHECK(n <= max_rays);
+    if (data_len != 24 * (uint64_t)n)
+      CHECK(strstr(err.msg, "the data section must hold") != NULL);
+    check_error(rc, &err);
+    break;
+  case RT_EPROTOCOL:
     check_error(rc, &err);
     break;
   default:
