@@ -168,6 +168,18 @@ int rt_daemon_stop(rt_daemon_t *d, int signum) {
   return rc;
 }
 
+int rt_daemon_command(const char *args, char *out, size_t len) {
+  char cmd[8192];
+  snprintf(cmd, sizeof(cmd), "'%s' %s 2>&1", daemon_path, args);
+  FILE *p = popen(cmd, "r");
+  if (p == NULL)
+    return -1;
+  size_t n = fread(out, 1, len - 1, p);
+  out[n] = '\0';
+  int status = pclose(p);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+}
+
 int rt_daemon_raw_connect(const rt_daemon_t *d) {
   int fd = socket(AF_UNIX, SOCK_STREAM, 0);
   struct sockaddr_un sa = {0};

@@ -69,6 +69,11 @@ int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
 /* Connections open on d, not counting the one that asks. */
 uint64_t rt_daemon_open_conns(const rt_daemon_t *d);
 
+/* Runs raytreed with the shell words args (no daemon is started unless
+ * they ask for one) and its output, stdout then stderr, into out; returns
+ * its exit status, or -1. */
+int rt_daemon_command(const char *args, char *out, size_t len);
+
 /* A raw connection to d's socket, or -1. */
 int rt_daemon_raw_connect(const rt_daemon_t *d);
 

@@ -28,6 +28,7 @@
 #include "rays.h"
 #include "raytree.pb-c.h"
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
 
 /* One daemon with default limits for most tests. */
@@ -1034,6 +1035,37 @@ static void test_memory_limit_answers(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* The command line: --help shows every flag with its default, --version
+ * the version; both exit 0. A bad flag or value exits 2 naming it. */
+static void test_command_line(void **state) {
+  (void)state;
+  char out[16384];
+  assert_int_equal(rt_daemon_command("--help", out, sizeof(out)), 0);
+  const char *shown[] = {"--max-rays N", "[default: 16777216]",
+                         "--max-frame-bytes", "[default: 24 * max_rays + 1 MiB]",
+                         "--frame-timeout", "--max-build-bytes",
+                         "--socket-mode OCTAL", "[default: 0600]", "--version"};
+  for (size_t i = 0; i < sizeof(shown) / sizeof(*shown); i++)
+    if (strstr(out, shown[i]) == NULL)
+      fail_msg("--help lacks \"%s\":\n%s", shown[i], out);
+  assert_int_equal(rt_daemon_command("--version", out, sizeof(out)), 0);
+  assert_string_equal(out, "raytreed " RT_VERSION "\n");
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --bogus", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "unknown option --bogus"));
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --max-rays 0", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "--max-rays takes a number in 1 .."));
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --idle-timeout=-1", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "--idle-timeout takes seconds > 0"));
+  assert_int_equal(rt_daemon_command("--max-rays 10", out, sizeof(out)), 2);
+  assert_non_null(strstr(out, "--socket PATH is required"));
+}
+
 /* A fake daemon that answers a Ping with a header claiming a 4 GiB meta. */
 static void *hostile_server(void *arg) {
   int lfd = *(int *)arg, fd = accept(lfd, NULL, NULL);
@@ -1204,6 +1236,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_peer_caps),
       cmocka_unit_test(test_fd_exhaustion_logged),
       cmocka_unit_test(test_memory_limit_answers),
+      cmocka_unit_test(test_command_line),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);
