@@ -383,6 +383,12 @@ class Soak:
                    label="first sample + --max-queued-output (one client)")
         ax.axhline(base + MAX_OUTPUT_BYTES / 2**20, color="gray", ls="--",
                    label="first sample + --max-output-bytes (all clients)")
+        # The biggest build a fault sends: 300K rays, leaf_size 1, node
+        # bounds, at the daemon's own estimate (rt_build_work_bytes).
+        n = 300000
+        work = 96 * n + (6 + 2 * n) * 190 + (1 << 20)
+        ax.axhline(base + (MAX_OUTPUT_BYTES + work) / 2**20, color="black",
+                   ls="--", label="... + one build's working set")
         ax.set_xlabel("seconds")
         ax.set_ylabel("MiB")
         ax.set_title(f"raytreed under {self.args.seconds:g} s of mixed load "
