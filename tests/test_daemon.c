@@ -11,6 +11,10 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <sys/time.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <arpa/inet.h>
 #include <sys/un.h>
 #include <unistd.h>
 
@@ -18,11 +22,13 @@
 
 #include "check.h"
 #include "daemon.h"
+#include "dispatch.h"
 #include "frame.h"
 #include "engine.h"
 #include "rays.h"
 #include "raytree.pb-c.h"
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
 
 /* One daemon with default limits for most tests. */
@@ -279,6 +285,18 @@ static void test_bad_frames(void **state) {
   assert_int_equal(rt_raw_write(fd, zeros, sizeof(zeros)), 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
   assert_string_equal(code, "INVALID_ARGUMENT");
+  /* Issue 12, fault 1: enums out of range are refused with their value
+   * (the decoder used to read them after freeing the message: the ASan
+   * daemon aborted), and the connection stays usable. */
+  static const uint8_t bad_enums[2][6] = {{0x08, 0x02, 0x12, 0x02, 0x18, 0x02},
+                                          {0x08, 0x02, 0x12, 0x02, 0x20, 0x07}};
+  for (int k = 0; k < 2; k++) {
+    write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 6, 48);
+    assert_int_equal(rt_raw_write(fd, bad_enums[k], 6), 0);
+    assert_int_equal(rt_raw_write(fd, zeros, 48), 0);
+    assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+    assert_string_equal(code, "INVALID_ARGUMENT");
+  }
   /* A frame type that is not a request. */
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_RESPONSE, 0, 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
@@ -289,8 +307,9 @@ static void test_bad_frames(void **state) {
   close(fd);
   expect_alive();
 
-  /* A client that leaves before reading its answer. */
-  before = stat_of("clients_gone");
+  /* A client that leaves before reading its answer: the builds are dropped
+   * (run, or cancelled while still queued). */
+  before = stat_of("clients_gone") + stat_of("builds_cancelled");
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 300000), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 8);
@@ -303,8 +322,11 @@ static void test_bad_frames(void **state) {
     assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
   rt_client_close(c);
   rt_rays_free(&r);
-  assert_true(rt_daemon_wait_stat(&daemon_main, "clients_gone", before + 1,
-                                  10) > before);
+  double t0 = rt_now_s();
+  while (stat_of("clients_gone") + stat_of("builds_cancelled") <= before &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_true(stat_of("clients_gone") + stat_of("builds_cancelled") > before);
   expect_alive();
 }
 
@@ -497,33 +519,65 @@ static void test_device_error(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* Sends one BUILD_REQUEST of b with opt's leaf_size and node bounds as raw
+ * bytes: 0, or -1 when a send failed (or timed out). */
+static int send_raw_build(int fd, const rt_batch_t *b, const rt_options_t *opt) {
+  Raytree__Options o = RAYTREE__OPTIONS__INIT;
+  o.has_leaf_size = 1;
+  o.leaf_size = opt->leaf_size;
+  o.has_want_node_bounds = 1;
+  o.want_node_bounds = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = (uint32_t)b->n;
+  req.options = &o;
+  uint8_t hdr[RT_FRAME_HEADER_SIZE + 64];
+  size_t ml = raytree__build_request__pack(&req, hdr + RT_FRAME_HEADER_SIZE);
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, (uint32_t)ml,
+                          24 * (uint64_t)b->n};
+  rt_frame_header_write(hdr, &fh);
+  if (rt_raw_write(fd, hdr, RT_FRAME_HEADER_SIZE + ml) < 0 ||
+      rt_raw_write(fd, b->origins, 12 * b->n) < 0 ||
+      rt_raw_write(fd, b->directions, 12 * b->n) < 0)
+    return -1;
+  return 0;
+}
+
+/* A BuildRequest meta for n rays with default options, in meta. */
+static size_t build_meta(uint32_t n, uint8_t meta[32]) {
+  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
+  req.n_rays = n;
+  return raytree__build_request__pack(&req, meta);
+}
+
 /* --max-buffered-bytes: request bytes held over all connections are
- * bounded; a header that would pass the budget is refused BUSY at once,
- * before anything is allocated, and the budget comes back when frames go. */
+ * bounded; a frame whose bytes would pass the budget is refused BUSY, and
+ * the budget comes back when frames go. What counts is what arrived (the
+ * buffer grows with it, at most doubling), not what a header declares. */
 static void test_buffered_budget(void **state) {
   (void)state;
   rt_daemon_t d;
   const char *extra[] = {"--max-frame-bytes", "1100000", "--max-buffered-bytes",
                          "2300000", NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
-  Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
-  req.n_rays = 40000; /* 960000 bytes of rays */
   uint8_t meta[32];
-  size_t ml = raytree__build_request__pack(&req, meta);
+  size_t ml = build_meta(40000, meta); /* 960000 bytes of rays */
   int held[2];
-  static const uint8_t some[4096];
+  static uint8_t most[900000];
   for (int k = 0; k < 2; k++) { /* two partial frames hold ~1.9 MB */
     held[k] = rt_daemon_raw_connect(&d);
     write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml,
                  24 * 40000);
     assert_int_equal(rt_raw_write(held[k], meta, ml), 0);
-    assert_int_equal(rt_raw_write(held[k], some, sizeof(some)), 0);
+    assert_int_equal(rt_raw_write(held[k], most, sizeof(most)), 0);
   }
   /* Wait until the daemon has read both partial frames. */
-  uint64_t sent = 2 * (RT_FRAME_HEADER_SIZE + ml + sizeof(some));
+  uint64_t sent = 2 * (RT_FRAME_HEADER_SIZE + ml + sizeof(most));
   assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
+  /* A third frame fits in the budget only for its first part. */
   int fd = rt_daemon_raw_connect(&d);
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, (uint32_t)ml, 24 * 40000);
+  rt_raw_write(fd, meta, ml); /* may fail once refused: that is the point */
+  rt_raw_write(fd, most, sizeof(most));
   unsigned type;
   char code[64];
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
@@ -544,6 +598,472 @@ static void test_buffered_budget(void **state) {
   build_and_check(c, RT_DIST_UNIFORM, 40000, 5, &opt);
   rt_client_close(c);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 2: headers alone, each declaring a frame near
+ * --max-frame-bytes and sending nothing more, take no budget from anyone
+ * else's builds. */
+static void test_headers_cannot_starve(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-frame-bytes", "1100000", "--max-buffered-bytes",
+                         "2300000", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int held[10];
+  for (int k = 0; k < 10; k++) {
+    held[k] = rt_daemon_raw_connect(&d);
+    assert_true(held[k] >= 0);
+    write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, 10, 1100000 - 3 - 10);
+  }
+  uint64_t sent = 10 * RT_FRAME_HEADER_SIZE;
+  assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  build_and_check(c, RT_DIST_UNIFORM, 1, 5, &opt);
+  build_and_check(c, RT_DIST_UNIFORM, 40000, 6, &opt);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "limit_buffered", &v, &err), RT_EOK);
+  assert_int_equal(v, 0);
+  rt_client_close(c);
+  for (int k = 0; k < 10; k++) {
+    assert_false(rt_raw_closed(held[k], 0)); /* none was refused */
+    close(held[k]);
+  }
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Slowloris on connection slots: a frame trickled a byte at a time is
+ * closed at its deadline (--frame-timeout plus its size at
+ * --min-frame-rate), though each byte restarts --slow-timeout. */
+static void test_frame_deadline(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--frame-timeout", "0.5", "--slow-timeout", "20",
+                         NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  uint8_t frame[RT_FRAME_HEADER_SIZE + 2 + 48];
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, 2, 48};
+  rt_frame_header_write(frame, &fh);
+  frame[24] = 0x08, frame[25] = 0x02;
+  double t0 = rt_now_s();
+  int closed = 0;
+  for (size_t i = 0; i < sizeof(frame) - 1 && !closed; i++) {
+    if (rt_raw_write(fd, frame + i, 1) < 0)
+      break;
+    closed = rt_raw_closed(fd, 100);
+  }
+  if (!closed)
+    closed = rt_raw_closed(fd, 2000);
+  double took = rt_now_s() - t0;
+  close(fd);
+  assert_true(closed);
+  assert_true(took < 5);
+  assert_int_equal(stat_at(&d, "closed_frame_deadline"), 1);
+  assert_int_equal(stat_at(&d, "closed_slow"), 0);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+#if defined(__SANITIZE_ADDRESS__)
+#define RT_ASAN 1 /* ASan keeps freed memory and maps terabytes of shadow */
+#else
+#define RT_ASAN 0
+#endif
+
+/* Issue 12, fault 3: a client that pipelines big builds and never reads
+ * holds at most --max-queued-output of answers plus the one that crossed
+ * it; reading stops before more builds are accepted. */
+static void test_never_reading_client(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-queued-output", "8000000", "--slow-timeout",
+                         "30", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  long rss0 = rt_daemon_status_kb(&d, "VmRSS");
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 100000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  /* Raw frames with a send timeout: once the daemon stops reading, the
+   * sends stop too, instead of blocking the test. */
+  int fd = rt_daemon_raw_connect(&d);
+  struct timeval tv = {0, 300000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  for (int i = 0; i < 12; i++)
+    if (send_raw_build(fd, &b, &big) < 0)
+      break;
+  assert_true(rt_daemon_wait_stat(&d, "builds", 1, 30) >= 1);
+  /* Nothing more is built while the answer stays unread. */
+  double t0 = rt_now_s();
+  uint64_t builds = 0;
+  while (rt_now_s() - t0 < 2)
+    builds = rt_daemon_stat(&d, "builds");
+  assert_true(builds <= 2);
+  assert_true(rt_daemon_stat(&d, "read_paused") >= 1);
+  long hwm = rt_daemon_status_kb(&d, "VmHWM");
+  uint64_t bound = 8000000 + rt_build_work_bytes(100000, &big) + (16u << 20);
+  if (!RT_ASAN && (uint64_t)(hwm - rss0) * 1024 > bound)
+    fail_msg("the daemon grew by %ld kB under a client that never reads; "
+             "the bound is %llu kB",
+             hwm - rss0, (unsigned long long)bound / 1024);
+  close(fd);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Builds still queued for a client that has gone are dropped, not run. */
+static void test_departed_client_builds_cancelled(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 300000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 9);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 1;
+  int fd = rt_daemon_raw_connect(&d);
+  for (int i = 0; i < 10; i++)
+    assert_int_equal(send_raw_build(fd, &b, &opt), 0);
+  assert_int_equal(rt_daemon_wait_requests(&d, 10, 30), 0);
+  close(fd);
+  assert_true(rt_daemon_wait_stat(&d, "builds_cancelled", 1, 30) >= 1);
+  uint64_t cancelled = rt_daemon_stat(&d, "builds_cancelled");
+  assert_true(cancelled != UINT64_MAX);
+  /* Every accepted build is either built, dropped after running, or
+   * cancelled; the queue is empty once they are all accounted for. */
+  double t0 = rt_now_s();
+  uint64_t done = 0;
+  while (rt_now_s() - t0 < 30 &&
+         (done = rt_daemon_stat(&d, "builds") +
+                 rt_daemon_stat(&d, "clients_gone") +
+                 rt_daemon_stat(&d, "builds_cancelled")) < 10)
+    usleep(5000);
+  assert_int_equal(done, 10);
+  assert_true(rt_daemon_stat(&d, "builds") + rt_daemon_stat(&d, "clients_gone") <
+              10);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 4: a daemon that exits after its successor bound the
+ * same path leaves the successor's socket alone. */
+static void test_successor_socket_kept(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-succ-XXXXXX", path[64];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/rt.sock", dir);
+  rt_daemon_t a, b;
+  rt_daemon_opts_t o = {.socket = path};
+  const char *slow[] = {"--slow-timeout", "3", NULL};
+  assert_int_equal(rt_daemon_start_opts(&a, &o, slow), 0);
+  /* A client that never reads a big answer keeps A draining. */
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 2);
+  rt_batch_t batch = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  int fd = rt_daemon_raw_connect(&a);
+  assert_int_equal(send_raw_build(fd, &batch, &big), 0);
+  assert_true(rt_daemon_wait_stat(&a, "builds", 1, 30) >= 1);
+  kill(a.pid, SIGTERM);
+  assert_int_equal(rt_daemon_start_opts(&b, &o, NULL), 0);
+  assert_int_equal(rt_daemon_wait_exit(&a, 30), 0); /* slow-timeout ends A */
+  assert_int_equal(access(path, F_OK), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(path, &err);
+  if (c == NULL)
+    fail_msg("the successor is unreachable: %s", err.msg);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_client_close(c);
+  close(fd);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&a, SIGTERM), 0);
+  assert_int_equal(rt_daemon_stop(&b, SIGTERM), 0);
+  assert_int_equal(access(path, F_OK), -1); /* B removed its own */
+  rmdir(dir);
+}
+
+/* Issue 12, fault 7: a start that fails after binding leaves no socket. */
+static void test_failed_start_leaves_no_socket(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-fail-XXXXXX", path[64];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/rt.sock", dir);
+  rt_daemon_t d;
+  rt_daemon_opts_t o = {.socket = path};
+  const char *extra[] = {"--tcp", "localhost:0", NULL};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, extra), -1);
+  char log[4096];
+  rt_daemon_log(&d, log, sizeof(log));
+  assert_non_null(strstr(log, "is not an IP address"));
+  assert_int_equal(access(path, F_OK), -1);
+  rt_daemon_stop(&d, SIGTERM);
+  rmdir(dir);
+}
+
+/* Polls d's log for `text` for up to timeout_s. */
+static int log_has(const rt_daemon_t *d, const char *text, double timeout_s) {
+  double t0 = rt_now_s();
+  char log[16384];
+  do {
+    rt_daemon_log(d, log, sizeof(log));
+    if (strstr(log, text))
+      return 1;
+    usleep(5000);
+  } while (rt_now_s() - t0 < timeout_s);
+  return 0;
+}
+
+/* Issue 12, fault 5: SIGHUP and SIGUSR2 are logged and ignored; SIGQUIT
+ * stops gracefully like SIGTERM, and a SIGTERM after it changes nothing:
+ * every accepted build is answered and the exit status is 0. */
+static void test_signals(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  kill(d.pid, SIGHUP);
+  assert_true(log_has(&d, "SIGHUP: ignored", 10));
+  kill(d.pid, SIGUSR2);
+  assert_true(log_has(&d, "SIGUSR2: ignored", 10));
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_CAMERA, 4);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  for (int i = 0; i < 4; i++)
+    assert_int_equal(rt_client_send_build(c, &b, &opt, NULL, &err), RT_EOK);
+  /* The ping above and these 4 builds; the stats polls are not counted. */
+  assert_int_equal(rt_daemon_wait_requests(&d, 5, 30), 0);
+  kill(d.pid, SIGQUIT);
+  assert_true(log_has(&d, "SIGQUIT: answering", 10));
+  kill(d.pid, SIGTERM);
+  for (int i = 0; i < 4; i++) {
+    rt_tree_t t;
+    if (rt_client_recv_build(c, NULL, &t, &err) != RT_EOK)
+      fail_msg("build %d after SIGQUIT: %s", i, err.msg);
+    rt_tree_free(&t);
+  }
+  rt_client_close(c);
+  rt_rays_free(&r);
+  char sock[300];
+  snprintf(sock, sizeof(sock), "%s", d.socket);
+  assert_int_equal(rt_daemon_wait_exit(&d, 60), 0);
+  assert_int_equal(access(sock, F_OK), -1);
+  rt_daemon_stop(&d, SIGTERM);
+}
+
+/* Reads one datagram from fd within timeout_ms into buf; its length or -1. */
+static ssize_t recv_within(int fd, char *buf, size_t len, int timeout_ms) {
+  struct pollfd p = {fd, POLLIN, 0};
+  if (poll(&p, 1, timeout_ms) <= 0)
+    return -1;
+  ssize_t n = recv(fd, buf, len - 1, 0);
+  if (n >= 0)
+    buf[n] = '\0';
+  return n;
+}
+
+/* systemd's Type=notify: READY=1 once serving, STOPPING=1 at the signal;
+ * the ready line stays the first line on stderr. */
+static void test_systemd_notify(void **state) {
+  (void)state;
+  char dir[] = "/tmp/raytree-notify-XXXXXX", path[64], env[96];
+  assert_non_null(mkdtemp(dir));
+  snprintf(path, sizeof(path), "%s/notify", dir);
+  int fd = socket(AF_UNIX, SOCK_DGRAM, 0);
+  struct sockaddr_un sa = {0};
+  sa.sun_family = AF_UNIX;
+  snprintf(sa.sun_path, sizeof(sa.sun_path), "%s", path);
+  assert_int_equal(bind(fd, (struct sockaddr *)&sa, sizeof(sa)), 0);
+  snprintf(env, sizeof(env), "NOTIFY_SOCKET=%s", path);
+  const char *envs[] = {env, NULL};
+  rt_daemon_opts_t o = {.env = envs};
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  char msg[512];
+  assert_true(recv_within(fd, msg, sizeof(msg), 10000) > 0);
+  assert_non_null(strstr(msg, "READY=1"));
+  char want[64];
+  snprintf(want, sizeof(want), "MAINPID=%d", (int)d.pid);
+  assert_non_null(strstr(msg, want));
+  char log[4096];
+  rt_daemon_log(&d, log, sizeof(log));
+  assert_true(strncmp(log, "raytreed: ready ", 16) == 0);
+  kill(d.pid, SIGTERM);
+  assert_true(recv_within(fd, msg, sizeof(msg), 10000) > 0);
+  assert_non_null(strstr(msg, "STOPPING=1"));
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+  close(fd);
+  unlink(path);
+  rmdir(dir);
+}
+
+static int tcp_connect(int port) {
+  int fd = socket(AF_INET, SOCK_STREAM, 0);
+  struct sockaddr_in sa = {0};
+  sa.sin_family = AF_INET;
+  sa.sin_port = htons((uint16_t)port);
+  sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  if (connect(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0) {
+    close(fd);
+    return -1;
+  }
+  return fd;
+}
+
+/* --max-connections-per-uid (SO_PEERCRED) and --max-connections-per-ip. */
+static void test_peer_caps(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--tcp", "127.0.0.1:0", "--max-connections-per-uid",
+                         "2", "--max-connections-per-ip", "1", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int held[2];
+  for (int k = 0; k < 2; k++)
+    held[k] = rt_daemon_raw_connect(&d);
+  unsigned type;
+  char code[64];
+  int fd = rt_daemon_raw_connect(&d);
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  int t1 = tcp_connect(d.tcp_port), t2 = tcp_connect(d.tcp_port);
+  assert_true(t1 >= 0 && t2 >= 0);
+  assert_int_equal(rt_raw_read_frame(t2, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  close(t2);
+  /* The first TCP connection is served. */
+  write_header(t1, "RTRE", 1, RT_MSG_PING, 0, 0);
+  assert_int_equal(rt_raw_read_frame(t1, &type, code, sizeof(code)), 0);
+  assert_int_equal(type, RT_MSG_PONG);
+  close(t1);
+  close(held[1]);
+  uint64_t closed = 0;
+  double t0 = rt_now_s();
+  while ((closed = rt_daemon_stat(&d, "limit_peer")) == UINT64_MAX &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_int_equal(closed, 2);
+  close(held[0]);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Out of file descriptors: connections are refused, the log says so and
+ * why, and the daemon serves again once descriptors are free. */
+static void test_fd_exhaustion_logged(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *wrap[] = {"prlimit", "--nofile=40", NULL};
+  rt_daemon_opts_t o = {.wrapper = wrap};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  int fds[64], n = 0;
+  for (; n < 64; n++)
+    if ((fds[n] = rt_daemon_raw_connect(&d)) < 0)
+      break;
+  assert_true(log_has(&d, "open-file limit", 10));
+  for (int i = 0; i < n; i++)
+    if (fds[i] >= 0)
+      close(fds[i]);
+  double t0 = rt_now_s();
+  uint64_t failed = UINT64_MAX;
+  while ((failed = rt_daemon_stat(&d, "accept_failed")) == UINT64_MAX &&
+         rt_now_s() - t0 < 10)
+    usleep(5000);
+  assert_true(failed >= 1 && failed != UINT64_MAX);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Issue 12, fault 6: under an address-space limit, a build whose memory
+ * estimate does not fit is answered OUT_OF_MEMORY before any work, and the
+ * daemon goes on serving (it used to abort inside PoCL). */
+static void test_memory_limit_answers(void **state) {
+  (void)state;
+  if (RT_ASAN) {
+    skip(); /* ASan's shadow memory does not fit under RLIMIT_AS */
+    return;
+  }
+  rt_daemon_t d;
+  const char *wrap[] = {"prlimit", "--as=1500000000", NULL};
+  rt_daemon_opts_t o = {.wrapper = wrap};
+  assert_int_equal(rt_daemon_start_opts(&d, &o, NULL), 0);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 4u << 20), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_tree_t t;
+  rt_code_t rc = rt_client_build(c, &b, &big, &t, &err);
+  if (rc == RT_EOK)
+    rt_tree_free(&t);
+  assert_int_equal(rc, RT_EOUT_OF_MEMORY);
+  assert_non_null(strstr(err.msg, "RLIMIT_AS"));
+  rt_rays_free(&r);
+  rt_client_close(c);
+  c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  build_and_check(c, RT_DIST_UNIFORM, 1000, 3, &opt);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "error_out_of_memory", &v, &err), RT_EOK);
+  assert_int_equal(v, 1);
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* The command line: --help shows every flag with its default, --version
+ * the version; both exit 0. A bad flag or value exits 2 naming it. */
+static void test_command_line(void **state) {
+  (void)state;
+  char out[16384];
+  assert_int_equal(rt_daemon_command("--help", out, sizeof(out)), 0);
+  const char *shown[] = {"--max-rays N", "[default: 16777216]",
+                         "--max-frame-bytes", "[default: 24 * max_rays + 1 MiB]",
+                         "--frame-timeout", "--max-build-bytes",
+                         "--socket-mode OCTAL", "[default: 0600]", "--version"};
+  for (size_t i = 0; i < sizeof(shown) / sizeof(*shown); i++)
+    if (strstr(out, shown[i]) == NULL)
+      fail_msg("--help lacks \"%s\":\n%s", shown[i], out);
+  assert_int_equal(rt_daemon_command("--version", out, sizeof(out)), 0);
+  assert_string_equal(out, "raytreed " RT_VERSION "\n");
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --bogus", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "unknown option --bogus"));
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --max-rays 0", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "--max-rays takes a number in 1 .."));
+  assert_int_equal(rt_daemon_command("--socket /tmp/x --idle-timeout=-1", out,
+                                     sizeof(out)),
+                   2);
+  assert_non_null(strstr(out, "--idle-timeout takes seconds > 0"));
+  assert_int_equal(rt_daemon_command("--max-rays 10", out, sizeof(out)), 2);
+  assert_non_null(strstr(out, "--socket PATH is required"));
 }
 
 /* A fake daemon that answers a Ping with a header claiming a 4 GiB meta. */
@@ -705,6 +1225,18 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_client_refuses_hostile_lengths),
       cmocka_unit_test(test_buffered_budget),
+      cmocka_unit_test(test_headers_cannot_starve),
+      cmocka_unit_test(test_frame_deadline),
+      cmocka_unit_test(test_never_reading_client),
+      cmocka_unit_test(test_departed_client_builds_cancelled),
+      cmocka_unit_test(test_successor_socket_kept),
+      cmocka_unit_test(test_failed_start_leaves_no_socket),
+      cmocka_unit_test(test_signals),
+      cmocka_unit_test(test_systemd_notify),
+      cmocka_unit_test(test_peer_caps),
+      cmocka_unit_test(test_fd_exhaustion_logged),
+      cmocka_unit_test(test_memory_limit_answers),
+      cmocka_unit_test(test_command_line),
       cmocka_unit_test(test_sigterm_answers_in_flight),
   };
   return cmocka_run_group_tests(tests, start_main, stop_main);
