@@ -23,8 +23,16 @@ static rt_code_t options_from(const Raytree__Options *o, rt_options_t *opt,
                         "invalid must be INVALID_REJECT (0) or "
                         "INVALID_SEPARATE (1), got %d",
                         (int)o->invalid);
+  if ((unsigned)o->leaf_order > RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "leaf_order must be LEAF_ORDER_KEY (0) or "
+                        "LEAF_ORDER_INDEX (1), got %d",
+                        (int)o->leaf_order);
   opt->leaf_size = o->leaf_size;
   opt->max_depth = o->max_depth;
+  opt->leaf_order = o->leaf_order == RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX
+                        ? RT_LEAF_ORDER_INDEX
+                        : RT_LEAF_ORDER_KEY;
   opt->uv_bounds =
       o->uv_bounds == RAYTREE__UV_BOUNDS__UV_FULL ? RT_UV_FULL : RT_UV_TIGHT;
   opt->invalid = o->invalid == RAYTREE__INVALID_POLICY__INVALID_SEPARATE
@@ -216,7 +224,7 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
   named_list(info->limits, n, lim, ptrs);
   static char *options[] = {"leaf_size",       "max_depth",  "uv_bounds",
                             "invalid",         "want_nodes", "want_leaves",
-                            "want_node_bounds"};
+                            "want_node_bounds", "leaf_order"};
   Raytree__Info msg = RAYTREE__INFO__INIT;
   msg.version = RT_VERSION;
   msg.protocol_version = RT_PROTOCOL_VERSION;

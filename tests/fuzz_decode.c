@@ -267,7 +267,7 @@ static void fuzz_encode_info(src_t *s) {
   for (size_t i = 0; i < n; i++) /* in the order given */
     CHECK(!strcmp(m->limits[i]->name, limits[i].name) &&
           m->limits[i]->value == limits[i].value);
-  CHECK(m->n_options == 7);
+  CHECK(m->n_options == 8);
   raytree__info__free_unpacked(m, NULL);
   rt_encoded_free(&e);
   free(name);

@@ -55,6 +55,8 @@ static void test_decode_options(void **state) {
   o.invalid = RAYTREE__INVALID_POLICY__INVALID_SEPARATE;
   o.want_nodes = 0;
   o.want_node_bounds = 1;
+  o.has_leaf_order = 1;
+  o.leaf_order = RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX;
   uint8_t meta[64];
   size_t len = pack_request(meta, 2, &o);
   rt_options_t opt;
@@ -66,6 +68,7 @@ static void test_decode_options(void **state) {
   assert_int_equal(opt.uv_bounds, RT_UV_FULL);
   assert_int_equal(opt.invalid, RT_INVALID_SEPARATE);
   assert_int_equal(opt.want, RT_WANT_LEAVES | RT_WANT_NODE_BOUNDS);
+  assert_int_equal(opt.leaf_order, RT_LEAF_ORDER_INDEX);
 }
 
 /* Each refusal names what to change. */
@@ -104,6 +107,12 @@ static void test_decode_refusals(void **state) {
   o.max_depth = RT_MAX_DEPTH + 1;
   len = pack_request(meta, 10, &o);
   expect_refusal(meta, len, 240, 100, RT_EINVALID_ARGUMENT, "max_depth");
+  /* An enum value the schema does not have (a newer or broken client). */
+  o = (Raytree__Options)RAYTREE__OPTIONS__INIT;
+  o.has_leaf_order = 1;
+  o.leaf_order = (Raytree__LeafOrder)5;
+  len = pack_request(meta, 10, &o);
+  expect_refusal(meta, len, 240, 100, RT_EINVALID_ARGUMENT, "leaf_order");
 }
 
 /* A small real tree, encoded, then read back the way a client would. */
