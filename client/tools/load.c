@@ -61,6 +61,7 @@ typedef struct {
   uint64_t errors[RT_E_COUNT + 1];
   uint64_t wrong;
   char first_wrong[256];
+  char first_error[600]; /* the first refusal or failure, with its code */
 } worker_t;
 
 static atomic_long requests_left; /* with --requests: builds not yet sent */
@@ -201,6 +202,9 @@ static void *worker_main(void *arg) {
       rt_tree_free(&t);
     } else {
       w->errors[rc < RT_E_COUNT ? rc : RT_E_COUNT]++;
+      if (!w->first_error[0])
+        snprintf(w->first_error, sizeof(w->first_error), "%s: %s",
+                 rt_code_name(rc), err.msg);
       if (rc == RT_EIO || rc == RT_EPROTOCOL || broken) {
         /* The connection is gone, and the builds in flight on it with it.
          * Builds are idempotent: reconnect (behind a load balancer, to a
@@ -453,6 +457,9 @@ int main(int argc, char **argv) {
               "raytree-load: connection %d: %llu wrong answers, the "
               "first: %s\n",
               i, (unsigned long long)w[i].wrong, w[i].first_wrong);
+    if (w[i].first_error[0])
+      fprintf(stderr, "raytree-load: connection %d: the first error: %s\n", i,
+              w[i].first_error);
   }
   double *lat = malloc((n_lat ? n_lat : 1) * sizeof(double));
   size_t k = 0;

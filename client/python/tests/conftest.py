@@ -4,8 +4,10 @@ build/raytree-reference."""
 
 import os
 import signal
+import socket as socketlib
 import subprocess
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -81,3 +83,74 @@ def reference(origins, directions, leaf_size=64, max_depth=11,
         e.ParseFromString(meta)
         raise raytree.RaytreeError(e.code, e.message)
     return raytree.decode_tree(meta, out[24 + meta_len:])
+
+
+class Fake:
+    """A fake daemon: a Unix socket in a fresh temporary directory whose
+    first connection a thread serves with serve(conn)."""
+
+    def __init__(self, serve):
+        self.dir = tempfile.mkdtemp(prefix="raytree-fake-")
+        self.socket = os.path.join(self.dir, "fake.sock")
+        self._listener = socketlib.socket(socketlib.AF_UNIX,
+                                          socketlib.SOCK_STREAM)
+        self._listener.bind(self.socket)
+        self._listener.listen(4)
+        self._thread = threading.Thread(target=self._main, args=(serve,),
+                                        daemon=True)
+        self._thread.start()
+
+    def _main(self, serve):
+        conn, _ = self._listener.accept()
+        with conn:
+            try:
+                serve(conn)
+            except OSError:
+                pass
+
+    def close(self):
+        self._thread.join(timeout=10)
+        self._listener.close()
+        os.unlink(self.socket)
+        os.rmdir(self.dir)
+
+
+def read_request(conn):
+    """One whole request frame: (type, request id)."""
+    head = b""
+    while len(head) < _client.HEADER.size:
+        got = conn.recv(_client.HEADER.size - len(head))
+        if not got:
+            raise OSError("client gone")
+        head += got
+    _, _, mtype, rid, meta_len, data_len = _client.HEADER.unpack(head)
+    left = meta_len + data_len
+    while left:
+        got = conn.recv(min(left, 1 << 16))
+        if not got:
+            raise OSError("client gone")
+        left -= len(got)
+    return mtype, rid
+
+
+def frame(mtype, rid, meta=b"", data=b""):
+    return _client.HEADER.pack(_client.MAGIC, 1, mtype, rid, len(meta),
+                               len(data)) + meta + data
+
+
+def wait_hangup(conn):
+    while conn.recv(4096):
+        pass
+
+
+@pytest.fixture
+def fake():
+    made = []
+
+    def start(serve):
+        f = Fake(serve)
+        made.append(f)
+        return f
+    yield start
+    for f in made:
+        f.close()
