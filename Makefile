@@ -208,7 +208,8 @@ test: deps
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -P -m pytest -q -p no:cacheprovider $(abspath client/python/tests)" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
-		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh
+		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
+		tests/test_ops.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -233,7 +234,8 @@ PUBLIC_HEADERS := $(wildcard include/raytree/*.h)
 install: all
 	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
 		$(ROOT_DIR)/include/raytree $(ROOT_DIR)/share/raytree/kernels \
-		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system
+		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system \
+		$(ROOT_DIR)/lib/sysusers.d
 	install -m 0755 $(INSTALL_BIN) $(ROOT_DIR)/bin/
 	install -m 0644 $(PUBLIC_HEADERS) $(ROOT_DIR)/include/raytree/
 	printf '/* The name SPEC section 10 promises. */\n#include "client.h"\n' \
@@ -241,7 +243,8 @@ install: all
 	install -m 0644 $(BUILD)/libraytree_client.a $(ROOT_DIR)/lib/
 	install -m 0644 $(KERNELS) $(ROOT_DIR)/share/raytree/kernels/
 	install -m 0644 docs/PROTOCOL.md docs/ALGORITHM.md docs/SCALING.md \
-		$(ROOT_DIR)/share/doc/raytree/
+		LICENSE $(ROOT_DIR)/share/doc/raytree/
+	install -m 0644 deploy/raytree.sysusers $(ROOT_DIR)/lib/sysusers.d/raytree.conf
 	sed 's|@PREFIX@|$(PREFIX)|; s|@VERSION@|$(VERSION)|' client/raytree.pc.in \
 		> $(ROOT_DIR)/lib/pkgconfig/raytree.pc
 	sed 's|@BINDIR@|$(PREFIX)/bin|' deploy/raytreed.service \

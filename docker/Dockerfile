@@ -5,6 +5,13 @@
 #
 #   docker build -f docker/Dockerfile -t raytree .
 #   docker run -v raytree-run:/run/raytree raytree
+#
+# Clients connect to the socket in the volume. TCP is opt-in, and carries no
+# authentication: give RAYTREE_TCP and publish the port on loopback only
+# (or on a network you trust), never on 0.0.0.0 of the host:
+#
+#   docker run -v raytree-run:/run/raytree -e RAYTREE_TCP=0.0.0.0:7000 \
+#       -p 127.0.0.1:7000:7000 raytree
 FROM debian:12 AS build
 RUN apt-get update && apt-get install -y --no-install-recommends make sudo \
     && rm -rf /var/lib/apt/lists/*
@@ -30,8 +37,9 @@ RUN chown -R raytree:raytree /run/raytree /var/cache/raytree
 USER raytree
 ENV POCL_CACHE_DIR=/var/cache/raytree
 VOLUME /run/raytree
+# Only with RAYTREE_TCP set (see above).
 EXPOSE 7000
 HEALTHCHECK --interval=10s --timeout=5s \
-    CMD ["raytree-ping", "--socket", "/run/raytree/raytree.sock"]
-CMD ["raytreed", "--socket", "/run/raytree/raytree.sock", \
-     "--socket-mode", "0666", "--tcp", "0.0.0.0:7000", "--log-level", "info"]
+    CMD ["raytree-ping", "--socket", "/run/raytree/raytree.sock", "--timeout", "3"]
+# exec: raytreed is PID 1 and gets docker stop's SIGTERM itself.
+CMD ["sh", "-c", "exec raytreed --socket /run/raytree/raytree.sock --socket-mode 0666 --log-level info ${RAYTREE_TCP:+--tcp \"$RAYTREE_TCP\"}"]

@@ -9,6 +9,11 @@ services:
     volumes:
       - raytree-run:/run/raytree
     restart: unless-stopped
+    # TCP is opt-in and unauthenticated: publish it on loopback only.
+    # environment:
+    #   RAYTREE_TCP: 0.0.0.0:7000
+    # ports:
+    #   - "127.0.0.1:7000:7000"
 
   load:
     image: raytree

@@ -35,7 +35,8 @@ for f in usr/bin/raytreed usr/bin/raytree-load usr/bin/raytree-ping \
   usr/include/raytree/raytree_client.h usr/include/raytree/client.h \
   usr/include/raytree/raytree.h usr/lib/libraytree_client.a \
   usr/lib/pkgconfig/raytree.pc usr/share/raytree/kernels/keys.cl \
-  usr/lib/systemd/system/raytreed.service; do
+  usr/lib/systemd/system/raytreed.service usr/lib/sysusers.d/raytree.conf \
+  usr/share/doc/raytree/LICENSE; do
   check "installed $f" test -s "$root/$f"
 done
 check "unit runs the installed daemon" grep -q "ExecStart=/usr/bin/raytreed" \
