@@ -8,11 +8,40 @@ dist, device, n, max_depth, leaf_size, uv_bounds, ms (median build time) and
 cone_mean_deg (mean over leaves of the cone half-angle about the mean
 direction). One panel per distribution: build time (ms) on x, mean leaf cone
 angle (degrees) on y; one colour and marker per leaf_size, filled markers for
-uv_bounds tight and hollow for full, each point annotated with its max_depth,
-and a line through the points of each (leaf_size, uv_bounds) in depth order.
+uv_bounds tight and hollow for full, and a line through the points of each
+(leaf_size, uv_bounds) in depth order. Points are labelled with their
+max_depth where a label fits: labels are placed greedily, each at the first
+of a few offsets where it overlaps no other label and no marker, and left
+out where none is free (the line's order still tells the depth).
 """
 import json
 import sys
+
+DPI = 110
+
+
+def place_labels(fig, ax, labels):
+    """Annotates each point with its text at the first offset where the
+    label's box (as the renderer measures it) overlaps no placed label and
+    no marker; skips it where none is free."""
+    renderer = fig.canvas.get_renderer()
+    to_px = ax.transData.transform
+    half = 4.5 * fig.dpi / 72.0  # half a marker's width, in pixels
+    taken = [(x - half, y - half, x + half, y + half)
+             for x, y in (to_px((lx, ly)) for lx, ly, _, _ in labels)]
+    offsets = [(6, 5), (6, -12), (-6, 5), (-6, -12), (9, -4), (-9, -4)]
+    for lx, ly, text, colour in labels:
+        for dx, dy in offsets:
+            t = ax.annotate(text, (lx, ly), textcoords="offset points",
+                            xytext=(dx, dy), fontsize=7, color=colour,
+                            ha="left" if dx > 0 else "right")
+            e = t.get_window_extent(renderer)
+            box = (e.x0 - 1, e.y0 - 1, e.x1 + 1, e.y1 + 1)
+            if all(box[2] <= o[0] or box[0] >= o[2] or box[3] <= o[1] or
+                   box[1] >= o[3] for o in taken):
+                taken.append(box)
+                break
+            t.remove()
 
 
 def main(argv):
@@ -26,15 +55,22 @@ def main(argv):
               "matplotlib`", file=sys.stderr)
         return 1
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-
     with open(argv[1]) as f:
         rows = json.load(f)
     if not isinstance(rows, list) or not rows:
         print("bench_plot.py: %s holds no error rows" % argv[1],
               file=sys.stderr)
         return 1
+    fig = plot(rows)
+    fig.savefig(argv[2], dpi=DPI)
+    print("bench_plot.py: wrote %s" % argv[2])
+    return 0
+
+
+def plot(rows):
+    """The figure of error.json's rows (a list of dicts)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     dists = []
     for r in rows:
@@ -49,9 +85,15 @@ def main(argv):
     style = {ls: (colours[i % len(colours)], markers[i % len(markers)])
              for i, ls in enumerate(leaf_sizes)}
 
-    fig, axes = plt.subplots(1, len(dists), figsize=(6.5 * len(dists), 5.2),
-                             squeeze=False)
-    for ax, dist in zip(axes[0], dists):
+    cols = 2 if len(dists) > 1 else 1
+    nrows = (len(dists) + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(7.5 * cols, 5.8 * nrows),
+                             squeeze=False, dpi=DPI)
+    for ax in axes.flat[len(dists):]:
+        ax.set_visible(False)
+    to_label = []
+    for ax, dist in zip(axes.flat, dists):
+        labels = []  # (x, y, text, colour) to place once the axes are set
         sub = [r for r in rows if r["dist"] == dist]
         for ls in leaf_sizes:
             colour, marker = style[ls]
@@ -70,16 +112,14 @@ def main(argv):
                 ax.scatter(xs, ys, marker=marker, s=46, edgecolors=colour,
                            facecolors=colour if uv == "tight" else "none",
                            linewidths=1.4, zorder=3)
-                for r in pts:
-                    ax.annotate("d%d" % r["max_depth"],
-                                (r["ms"], r["cone_mean_deg"]),
-                                textcoords="offset points", xytext=(5, 4),
-                                fontsize=7, color=colour)
+                labels += [(r["ms"], r["cone_mean_deg"],
+                            "d%d" % r["max_depth"], colour) for r in pts]
         n = sub[0].get("n")
         ax.set_title("%s rays%s" % (dist, " (n = %d)" % n if n else ""))
         ax.set_xlabel("median build time (ms)")
         ax.set_ylabel("mean leaf cone half-angle (degrees)")
         ax.grid(True, alpha=0.3)
+        to_label.append((ax, labels))
 
     handles = [Line2D([], [], color=style[ls][0], marker=style[ls][1],
                       linestyle="", markersize=7, label="leaf_size %d" % ls)
@@ -95,10 +135,10 @@ def main(argv):
     device = rows[0].get("device", "unknown device")
     fig.suptitle("raytree build time against coherence error "
                  "(labels: max_depth)\n%s" % device, fontsize=11)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    fig.savefig(argv[2], dpi=110)
-    print("bench_plot.py: wrote %s" % argv[2])
-    return 0
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    for ax, labels in to_label:  # where the layout has put each panel
+        place_labels(fig, ax, labels)
+    return fig
 
 
 if __name__ == "__main__":

@@ -264,3 +264,29 @@ def test_plot_shows_every_leaf(daemon, tmp_path):
     assert 0 < p["cone_histogram_leaves"] <= s["leaves"]
     assert p["legend_entries"] == p["leaves_drawn"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_plot_labels_do_not_overlap():
+    """docs/bench/error.png: no two depth labels overlap, and none covers a
+    marker."""
+    pytest.importorskip("matplotlib")
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "bench_plot", os.path.join(ROOT, "tests", "bench_plot.py"))
+    bench_plot = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_plot)
+    with open(os.path.join(ROOT, "docs", "bench", "error.json")) as f:
+        fig = bench_plot.plot(json.load(f))
+    renderer = fig.canvas.get_renderer()
+    placed = 0
+    for ax in fig.axes:
+        boxes = [t.get_window_extent(renderer) for t in ax.texts]
+        placed += len(boxes)
+        for i, a in enumerate(boxes):
+            for b in boxes[:i]:
+                assert not a.overlaps(b), (ax.get_title(), a, b)
+        for coll in ax.collections:  # the markers
+            for x, y in ax.transData.transform(coll.get_offsets()):
+                for a in boxes:
+                    assert not a.shrunk(0.8, 0.8).contains(x, y)
+    assert placed > 40  # most points keep their label
