@@ -140,7 +140,7 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
     in_root = [k for k, x in enumerate(t.leaves) if lo <= t.first[x] < hi]
     in_root.sort(key=lambda k: -int(counts[k]))
     drawn = in_root[:n_leaves]
-    fig, ax = plt.subplots(2, 2, figsize=(13, 10.5))
+    fig, ax = plt.subplots(2, 2, figsize=(13, 11.5))
     o_all = np.asarray(origins, np.float64)
     d_all = np.asarray(directions, np.float64)
     scale = 0.08 * float(np.ptp(o_all[t.perm[lo:hi]][:, [b, c]]) or 1.0)
@@ -163,12 +163,11 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
     ax[0, 0].set(title=f"the {len(drawn)} largest leaves of root {face}: "
                        "ray origins and directions",
                  xlabel="xyz"[b], ylabel="xyz"[c], aspect="equal")
-    ax[0, 0].legend(loc="upper right", fontsize=7, framealpha=0.85)
+    ax[0, 0].legend(loc="upper left", bbox_to_anchor=(0, -0.12), ncol=2,
+                    fontsize=7, frameon=False)
     ax[0, 1].set(title="their directions (u, v) on the cube face",
                  xlabel="u", ylabel="v", xlim=(-1, 1), ylim=(-1, 1),
                  aspect="equal")
-    ax[0, 1].legend(loc="upper right", fontsize=7, markerscale=3,
-                    framealpha=0.85)
     multi = counts >= 2
     cone_hist, edges = np.histogram(widest[multi], bins=40,
                                     range=(0, max(1.0, float(widest.max()))))
