@@ -459,7 +459,8 @@ static int by_offset(const void *a, const void *b) {
 static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
                              uint64_t data_len, rt_tree_t *out,
                              rt_error_t *err) {
-  qsort(r->arrays, r->n_arrays, sizeof(*r->arrays), by_offset);
+  if (r->n_arrays > 1) /* an empty tree may have none (and a NULL list) */
+    qsort(r->arrays, r->n_arrays, sizeof(*r->arrays), by_offset);
   uint64_t at = 0;
   for (size_t i = 0; i < r->n_arrays; i++) {
     Raytree__Array *a = r->arrays[i];
