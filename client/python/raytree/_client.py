@@ -341,7 +341,11 @@ class Client:
         self._expect = (self._expect + 1) & 0xFFFFFFFF or 1
         if mtype == ERROR:
             e = _schema.Error()
-            e.ParseFromString(bytes(meta))
+            try:
+                e.ParseFromString(bytes(meta))
+            except Exception as x:  # protobuf's DecodeError, or a missing
+                raise self._break(ProtocolError(   # required field
+                    "PROTOCOL", f"cannot decode an Error frame: {x}")) from x
             err = error(e.code, e.message)
             if farewell:
                 raise self._break(err)
