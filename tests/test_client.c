@@ -407,6 +407,11 @@ static void test_pipeline_ids_and_info(void **state) {
   for (int i = 0; i < 3; i++)
     assert_int_equal(rt_client_send_build(c, &b, &opt, &ids[i], &err), RT_EOK);
   assert_int_equal(rt_client_in_flight(c), 3);
+  /* A blocking build now would get the first answer: refused, nothing
+   * sent. */
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err),
+                   RT_EINVALID_ARGUMENT);
+  assert_int_equal(rt_client_in_flight(c), 3);
   rt_info_t info;
   assert_int_equal(rt_client_info(c, &info, &err), RT_EINVALID_ARGUMENT);
   struct pollfd p = {rt_client_fd(c), POLLIN, 0};

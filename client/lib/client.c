@@ -393,12 +393,10 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
   return code;
 }
 
-rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
-                               const rt_options_t *opt, uint32_t *request_id,
-                               rt_error_t *err) {
-  rt_code_t rc = begin(c, err);
-  if (rc != RT_EOK)
-    return rc;
+/* rt_client_send_build within the call begun already. */
+static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
+                            const rt_options_t *opt, uint32_t *request_id,
+                            rt_error_t *err) {
   if (batch->n > UINT32_MAX)
     return rt_set_error(err, RT_ETOO_LARGE,
                         "%zu rays in one request: send at most 2^32 - 1",
@@ -500,12 +498,17 @@ static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
   return skip(c, data_len - at, err);
 }
 
-rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
-                               rt_tree_t *out, rt_error_t *err) {
-  memset(out, 0, sizeof(*out));
+rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
+                               const rt_options_t *opt, uint32_t *request_id,
+                               rt_error_t *err) {
   rt_code_t rc = begin(c, err);
-  if (rc != RT_EOK)
-    return rc;
+  return rc != RT_EOK ? rc : send_build(c, batch, opt, request_id, err);
+}
+
+/* rt_client_recv_build within the call begun already. */
+static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
+                            rt_tree_t *out, rt_error_t *err) {
+  rt_code_t rc;
   if (rt_client_in_flight(c) == 0)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "no build request is in flight: call "
@@ -553,14 +556,26 @@ rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
   return RT_EOK;
 }
 
+rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
+                               rt_tree_t *out, rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
+  rt_code_t rc = begin(c, err);
+  return rc != RT_EOK ? rc : recv_build(c, request_id, out, err);
+}
+
+/* One call, one deadline: the send and the answer together. */
 rt_code_t rt_client_build(rt_client_t *c, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
   memset(out, 0, sizeof(*out));
-  rt_code_t rc = rt_client_send_build(c, batch, opt, NULL, err);
-  if (rc != RT_EOK)
-    return rc;
-  return rt_client_recv_build(c, NULL, out, err);
+  rt_code_t rc = begin(c, err);
+  if (rc == RT_EOK && rt_client_in_flight(c) > 0)
+    rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
+                      "%u builds are in flight: receive their answers first",
+                      rt_client_in_flight(c));
+  if (rc == RT_EOK)
+    rc = send_build(c, batch, opt, NULL, err);
+  return rc != RT_EOK ? rc : recv_build(c, NULL, out, err);
 }
 
 /* Sends a request of `type` with `meta` and reads the head of its answer,

@@ -91,7 +91,8 @@ rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
 rt_code_t rt_client_recv_build(rt_client_t *c, uint32_t *request_id,
                                rt_tree_t *out, rt_error_t *err);
 
-/* Sends one request and waits for its answer. */
+/* Sends one request and waits for its answer, both within one timeout.
+ * Needs no builds in flight (RT_EINVALID_ARGUMENT otherwise). */
 rt_code_t rt_client_build(rt_client_t *c, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);

@@ -375,6 +375,11 @@ class Client:
         """Sends one build request; returns its request id. A batch of 0
         rays is a valid request."""
         self._begin()
+        return self._send_build(origins, directions, leaf_size, max_depth,
+                                uv_bounds, invalid, want)
+
+    def _send_build(self, origins, directions, leaf_size, max_depth,
+                    uv_bounds, invalid, want) -> int:
         o, d = _rays("origins", origins), _rays("directions", directions)
         if o.shape != d.shape:
             raise InvalidRequestError(
@@ -406,6 +411,9 @@ class Client:
     def recv_tree(self) -> Tree:
         """Receives the answer to the oldest request in flight."""
         self._begin()
+        return self._recv_tree()
+
+    def _recv_tree(self) -> Tree:
         if not self.in_flight:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
@@ -423,10 +431,17 @@ class Client:
               max_depth: int = 11, uv_bounds: str = "tight",
               invalid: str = "reject",
               want: Union[str, Iterable[str]] = ("nodes", "leaves")) -> Tree:
-        """Classifies one batch: origins and directions, shape (n, 3)."""
-        self.send_build(origins, directions, leaf_size, max_depth, uv_bounds,
-                        invalid, want)
-        return self.recv_tree()
+        """Classifies one batch: origins and directions, shape (n, 3). The
+        send and the answer share one timeout; no builds may be in flight
+        (their answers would come first)."""
+        self._begin()
+        if self.in_flight:
+            raise InvalidRequestError(
+                "INVALID_ARGUMENT", f"{self.in_flight} builds are in flight: "
+                "receive their answers with recv_tree() first")
+        self._send_build(origins, directions, leaf_size, max_depth, uv_bounds,
+                         invalid, want)
+        return self._recv_tree()
 
     def ping(self, payload: bytes = b"") -> bytes:
         """A round trip with no work; returns the echoed payload."""

@@ -190,3 +190,28 @@ def test_recv_without_request(client):
     with pytest.raises(ValueError):
         client.recv_tree()
     assert client.ping(b"x") == b"x"
+
+
+def test_build_waits_for_pipelined_answers_first(client):
+    o, d = generate("uniform", 200)
+    client.send_build(o, d)
+    with pytest.raises(ValueError) as e:
+        client.build(o, d)  # would have got the first request's answer
+    assert "1 builds are in flight" in e.value.message
+    assert client.recv_tree().n_rays == 200
+    assert client.build(o[:50], d[:50]).n_rays == 50
+
+
+def test_one_timeout_for_a_whole_build(fake):
+    """build() is one call: the answer gets what the send left of the
+    timeout, not a fresh one."""
+    def slow(conn):
+        read_request(conn)
+        wait_hangup(conn)
+    f = fake(slow)
+    o, d = generate("uniform", 10)
+    with raytree.Client(socket=f.socket, timeout=0.5) as c:
+        t0 = time.monotonic()
+        with pytest.raises(OSError):
+            c.build(o, d)
+        assert time.monotonic() - t0 < 1.5
