@@ -339,6 +339,15 @@ static void serve_lying_tree(int fd) {
   wait_hangup(fd);
 }
 
+/* The answer to another request: a tree of 0 rays for a build of 4. */
+static void serve_wrong_size(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  send_empty_tree(fd, h.request_id);
+  wait_hangup(fd);
+}
+
 static void expect_protocol_fast(serve_fn serve, int build) {
   fake_t f;
   fake_start(&f, serve);
@@ -356,7 +365,9 @@ static void expect_protocol_fast(serve_fn serve, int build) {
   } else
     assert_int_equal(rt_client_ping(c, &err), RT_EPROTOCOL);
   assert_true(rt_now_s() - t0 < 2.0); /* refused, not waited on */
-  assert_non_null(strstr(err.msg, "raytreed answer") ?: strstr(err.msg, "outside"));
+  assert_true(strstr(err.msg, "raytreed answer") ||
+              strstr(err.msg, "outside") ||
+              strstr(err.msg, "not the answer to that request"));
   assert_int_equal(rt_client_ping(c, &err), RT_EIO);
   rt_client_close(c);
   fake_stop(&f);
@@ -367,6 +378,7 @@ static void test_hostile_lengths(void **state) {
   expect_protocol_fast(serve_huge_meta, 0);
   expect_protocol_fast(serve_huge_data, 0);
   expect_protocol_fast(serve_lying_tree, 1);
+  expect_protocol_fast(serve_wrong_size, 1);
 }
 
 /* Three pipelined builds of 0 rays, answered in order; an Info. */

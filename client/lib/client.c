@@ -30,6 +30,9 @@ struct rt_client {
   int fd;             /* the connection */
   uint32_t next_id;   /* id of the next request sent, counted up */
   uint32_t expect_id; /* id of the oldest request not yet answered */
+  uint32_t in_flight; /* builds sent whose answers have not been read */
+  uint32_t *rays;     /* ring of their ray counts, oldest at rays_head */
+  uint32_t rays_cap, rays_head;
   int timeout_ms;     /* of each call; <= 0 waits for ever */
   double deadline;    /* of the call in progress, monotonic seconds */
   char broken[600];   /* why the connection is unusable; "" while usable */
@@ -281,14 +284,13 @@ void rt_client_set_timeout(rt_client_t *c, int timeout_ms) {
 
 int rt_client_fd(const rt_client_t *c) { return c->fd; }
 
-uint32_t rt_client_in_flight(const rt_client_t *c) {
-  return c->next_id - c->expect_id;
-}
+uint32_t rt_client_in_flight(const rt_client_t *c) { return c->in_flight; }
 
 void rt_client_close(rt_client_t *c) {
   if (c == NULL)
     return;
   close(c->fd);
+  free(c->rays);
   free(c);
 }
 
@@ -423,10 +425,26 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
   req.options = &o;
   uint8_t meta[128];
   size_t meta_len = raytree__build_request__pack(&req, meta);
+  if (c->in_flight == c->rays_cap) { /* grow the ring, oldest first */
+    uint32_t cap = c->rays_cap ? 2 * c->rays_cap : 16;
+    uint32_t *ring = malloc(cap * sizeof(*ring));
+    if (ring == NULL)
+      return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    for (uint32_t i = 0; i < c->in_flight; i++)
+      ring[i] = c->rays[(c->rays_head + i) % c->rays_cap];
+    free(c->rays);
+    c->rays = ring;
+    c->rays_cap = cap;
+    c->rays_head = 0;
+  }
   struct iovec data[2] = {{(void *)batch->origins, 12 * batch->n},
                           {(void *)batch->directions, 12 * batch->n}};
-  return send_frame(c, RT_MSG_BUILD_REQUEST, meta, meta_len, data, 2,
-                    24 * (uint64_t)batch->n, request_id, err);
+  rt_code_t rc = send_frame(c, RT_MSG_BUILD_REQUEST, meta, meta_len, data, 2,
+                            24 * (uint64_t)batch->n, request_id, err);
+  if (rc == RT_EOK)
+    c->rays[(c->rays_head + c->in_flight++) % c->rays_cap] =
+        (uint32_t)batch->n;
+  return rc;
 }
 
 /* Where each array of a BuildResponse goes in the tree, its element size
@@ -515,6 +533,10 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
                         "rt_client_send_build first");
   rt_frame_header_t h = {0};
   uint8_t *meta = NULL;
+  /* Whatever comes answers the oldest build: it leaves the ring. */
+  uint32_t n_sent = c->rays[c->rays_head];
+  c->rays_head = (c->rays_head + 1) % c->rays_cap;
+  c->in_flight--;
   rc = recv_head(c, &h, &meta, err);
   if (request_id)
     *request_id = h.request_id;
@@ -533,6 +555,14 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
     return broke(c, RT_EPROTOCOL, err);
   }
   free(meta);
+  if (r->n_rays != n_sent || r->n_valid > r->n_rays) {
+    rt_set_error(err, RT_EPROTOCOL,
+                 "an answer for %u rays (%u valid) to a request of %u rays: "
+                 "this is not the answer to that request",
+                 r->n_rays, r->n_valid, n_sent);
+    raytree__build_response__free_unpacked(r, NULL);
+    return broke(c, RT_EPROTOCOL, err);
+  }
   out->n_rays = r->n_rays;
   out->n_valid = r->n_valid;
   out->n_nodes = r->n_nodes;

@@ -7,7 +7,9 @@ import socket as _socket
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, Iterable, Optional, Sequence, Tuple, Union
+from collections import deque
+from typing import (Any, Deque, Dict, Iterable, Optional, Sequence, Tuple,
+                    Union)
 
 import numpy as np
 
@@ -195,6 +197,7 @@ class Client:
         self._broken: Optional[str] = None
         self._next_id = 1
         self._expect = 1  # id of the oldest request not yet answered
+        self._rays: Deque[int] = deque()  # ray counts of the builds in flight
         self._deadline: Optional[float] = None
         where = socket if socket is not None else f"{host}:{port}"
         try:
@@ -234,8 +237,8 @@ class Client:
 
     @property
     def in_flight(self) -> int:
-        """Requests sent whose answers have not been received."""
-        return (self._next_id - self._expect) & 0xFFFFFFFF
+        """Builds sent whose answers have not been received."""
+        return len(self._rays)
 
     # -- frames ----------------------------------------------------------
     def _begin(self) -> None:
@@ -406,7 +409,9 @@ class Client:
         opt.want_nodes = "nodes" in wants
         opt.want_leaves = "leaves" in wants
         opt.want_node_bounds = "node_bounds" in wants
-        return self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
+        rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
+        self._rays.append(o.shape[0])
+        return rid
 
     def recv_tree(self) -> Tree:
         """Receives the answer to the oldest request in flight."""
@@ -417,15 +422,21 @@ class Client:
         if not self.in_flight:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
+        sent = self._rays.popleft()  # whatever comes answers the oldest
         mtype, _, meta, data = self._recv()
         if mtype != BUILD_RESPONSE:
             raise self._break(ProtocolError(
                 "PROTOCOL", f"expected a BuildResponse, got type {mtype}"))
         try:
-            return decode_tree(meta, data)
+            t = decode_tree(meta, data)
         except RaytreeError as e:
             self._break(e)
             raise
+        if t.n_rays != sent:
+            raise self._break(ProtocolError(
+                "PROTOCOL", f"an answer for {t.n_rays} rays to a request of "
+                f"{sent} rays: this is not the answer to that request"))
+        return t
 
     def build(self, origins: Any, directions: Any, leaf_size: int = 64,
               max_depth: int = 11, uv_bounds: str = "tight",

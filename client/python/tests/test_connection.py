@@ -215,3 +215,22 @@ def test_one_timeout_for_a_whole_build(fake):
         with pytest.raises(OSError):
             c.build(o, d)
         assert time.monotonic() - t0 < 1.5
+
+
+def test_answer_for_another_batch_refused(fake):
+    """A tree whose ray count is not the request's is not its answer."""
+    def other(conn):
+        _, rid = read_request(conn)
+        r = _client._schema.BuildResponse(n_rays=0, n_valid=0, n_nodes=0,
+                                          n_leaves=0, n_invalid=0, depth=0)
+        r.root_bounds.extend([0.0] * 60)
+        conn.sendall(frame(_client.BUILD_RESPONSE, rid, r.SerializeToString()))
+        wait_hangup(conn)
+    f = fake(other)
+    o, d = generate("uniform", 10)
+    with raytree.Client(socket=f.socket, timeout=5) as c:
+        with pytest.raises(raytree.ProtocolError) as e:
+            c.build(o, d)
+        assert "answer for 0 rays to a request of 10" in e.value.message
+        with pytest.raises(OSError):
+            c.ping()
