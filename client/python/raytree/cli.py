@@ -21,7 +21,7 @@ import argparse
 import json
 import os
 import sys
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -127,6 +127,7 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.collections import LineCollection
     except ImportError as e:
         raise RaytreeError("INVALID_ARGUMENT", "--plot needs matplotlib: "
                            "pip install matplotlib") from e
@@ -153,7 +154,6 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
         label = f"leaf {k}: {int(counts[k])} rays, cone {widest[k]:.1f} deg"
         segs = np.stack([o[:, [b, c]], o[:, [b, c]] + scale * d[:, [b, c]]],
                         axis=1)
-        from matplotlib.collections import LineCollection
         ax[0, 0].add_collection(LineCollection(segs, colors=[colour],
                                                linewidths=0.6, label=label))
         ax[0, 1].scatter(d[:, b] / np.abs(d[:, a]), d[:, c] / np.abs(d[:, a]),
