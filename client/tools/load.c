@@ -62,6 +62,7 @@ typedef struct {
   uint64_t wrong;
   char first_wrong[256];
   char first_error[600]; /* the first refusal or failure, with its code */
+  double t_end;          /* when the thread finished, rt_now_s's clock */
 } worker_t;
 
 static atomic_long requests_left; /* with --requests: builds not yet sent */
@@ -170,6 +171,7 @@ static void *worker_main(void *arg) {
       }
       if (!take_request(cfg))
         break;
+      double t_send = rt_now_s(); /* latency counts the upload too */
       if (rt_client_send_build(c, &b, &cfg->opt, NULL, &err) != RT_EOK) {
         w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
         broken = 1;
@@ -177,7 +179,7 @@ static void *worker_main(void *arg) {
       }
       w->bytes_sent += 24 + 24 * (uint64_t)cfg->rays;
       sent[(head + in_flight++) % cfg->inflight] =
-          period > 0 ? next_send : rt_now_s();
+          period > 0 ? next_send : t_send;
       next_send += period;
     }
     if (in_flight == 0 && (broken || !take_request_pending(cfg)))
@@ -229,6 +231,7 @@ static void *worker_main(void *arg) {
   free(sent);
   rt_rays_free(&rays);
   rt_client_close(c);
+  w->t_end = rt_now_s();
   return NULL;
 }
 
@@ -438,7 +441,12 @@ int main(int argc, char **argv) {
   for (int i = 0; i < cfg.connections; i++)
     if (w[i].thread)
       pthread_join(w[i].thread, NULL);
-  double seconds = rt_now_s() - t_start;
+  /* The run lasted until its last thread finished (not until the loop
+   * above noticed, up to 0.1 s later). */
+  double t_last = t_start;
+  for (int i = 0; i < cfg.connections; i++)
+    t_last = w[i].t_end > t_last ? w[i].t_end : t_last;
+  double seconds = t_last > t_start ? t_last - t_start : rt_now_s() - t_start;
   fprintf(stderr, "\n");
 
   size_t n_lat = 0;

@@ -165,23 +165,24 @@ def test_load_report(daemon):
 
 
 def test_load_open_loop_counts_queueing(daemon):
-    """Closed loop measures the service time S. Open loop at a third of
-    the capacity keeps the rate and S; at three times the capacity the
-    requests queue, and latency from the scheduled send shows it (a closed
-    loop would still report about S: coordinated omission)."""
+    """A closed loop measures the capacity and the service time S. Open
+    loop well under the capacity keeps its rate; far over it, requests
+    queue, and latency from the scheduled send shows the wait (a closed
+    loop would still report about S: coordinated omission). The machine is
+    shared and noisy, so the margins are wide: 4x under, 10x over."""
     one = ("--connections", "1", "--inflight", "1")
-    closed = load(daemon, *one, "--requests", "15")
+    load(daemon, *one, "--requests", "20")  # warm the daemon's buffers
+    closed = load(daemon, *one, "--requests", "60")
+    capacity = closed["requests_per_s"]
     service = closed["latency_ms"]["p50"]
-    capacity = 1e3 / service
-    slow = load(daemon, *one, "--rate", f"{capacity / 3:.3f}", "--duration",
+    slow = load(daemon, *one, "--rate", f"{capacity / 4:.3f}", "--duration",
                 "2")
-    assert slow["loop"] == "open"
-    # (the machine is shared and noisy: wide margins)
-    assert slow["requests_per_s"] == pytest.approx(capacity / 3, rel=0.5)
-    fast = load(daemon, *one, "--rate", f"{capacity * 3:.3f}", "--duration",
-                "1.5")
+    assert slow["loop"] == "open" and closed["loop"] == "closed"
+    assert slow["requests_per_s"] == pytest.approx(capacity / 4, rel=0.5)
+    rate = capacity * 10
+    fast = load(daemon, *one, "--rate", f"{rate:.3f}", "--duration", "1.5")
+    assert fast["requests_per_s"] < 0.6 * rate, (capacity, fast)
     assert fast["latency_ms"]["p90"] > 5 * service, (service, fast)
-    assert fast["requests_per_s"] < capacity * 2
 
 
 def prom(daemon, *extra):
