@@ -6,6 +6,7 @@
  * that err is cleared on success and that hostile lengths are refused
  * without waiting or allocating for them. */
 #include <poll.h>
+#include <signal.h>
 #include <pthread.h>
 #include <setjmp.h>
 #include <stdarg.h>
@@ -21,8 +22,10 @@
 #include <cmocka.h>
 
 #include "codec.h"
+#include "daemon.h"
 #include "frame.h"
 #include "raytree/client.h"
+#include "raytree/version.h"
 #include "util.h"
 
 typedef void (*serve_fn)(int fd);
@@ -478,7 +481,52 @@ static void test_connect_fails_cleanly(void **state) {
   assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
 }
 
-int main(void) {
+/* The real daemon: its limits are reachable from C, a refusal's message is
+ * the daemon's alone (no doubled code prefix), and err is clear after the
+ * next good call. */
+static void test_real_daemon_info_and_messages(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_info_t info;
+  assert_int_equal(rt_client_info(c, &info, &err), RT_EOK);
+  assert_string_equal(info.version, RT_VERSION);
+  assert_int_equal(info.protocol_version, RT_PROTOCOL_VERSION);
+  assert_true(info.device_name[0] != '\0');
+  assert_int_equal(info.max_rays, 1u << 24);
+  assert_int_equal(info.max_depth, RT_MAX_DEPTH);
+  assert_int_equal(info.max_leaf_size, RT_MAX_LEAF_SIZE);
+  assert_true(info.max_frame_bytes >= 24ull * info.max_rays);
+  float o[3 * 8] = {0}, dir[3 * 8];
+  for (int i = 0; i < 3 * 8; i++)
+    dir[i] = i % 3 == 2 ? 1.0f : 0.1f * (float)(i % 5);
+  rt_batch_t b = {o, dir, 8};
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 0;
+  rt_tree_t t;
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err),
+                   RT_EINVALID_ARGUMENT);
+  assert_ptr_equal(strstr(err.msg, "leaf_size must be"), err.msg);
+  rt_options_default(&opt);
+  assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+  assert_int_equal(err.code, RT_EOK);
+  assert_int_equal(t.n_rays, 8);
+  rt_tree_free(&t);
+  rt_batch_t none = {NULL, NULL, 0}; /* 0 rays: a valid request */
+  assert_int_equal(rt_client_build(c, &none, &opt, &t, &err), RT_EOK);
+  assert_int_equal(t.n_rays, 0);
+  rt_tree_free(&t);
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+int main(int argc, char **argv) {
+  (void)argc;
+  rt_daemon_locate(argv[0]);
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_timeout_then_refuse_stale),
       cmocka_unit_test(test_wrong_id_refused),
@@ -488,6 +536,7 @@ int main(void) {
       cmocka_unit_test(test_pipeline_ids_and_info),
       cmocka_unit_test(test_farewell),
       cmocka_unit_test(test_connect_fails_cleanly),
+      cmocka_unit_test(test_real_daemon_info_and_messages),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }
