@@ -9,6 +9,7 @@
 set -u
 tmp=$(mktemp -d /tmp/raytree-ops-XXXXXX)
 trap 'rm -rf "$tmp"' EXIT
+trap 'exit 1' HUP INT TERM PIPE # through the EXIT trap
 passed=0
 failed=0
 ok() { passed=$((passed + 1)); echo "ok   $1"; }

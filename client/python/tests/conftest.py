@@ -3,6 +3,7 @@
 build/raytree-reference."""
 
 import os
+import shutil
 import signal
 import socket as socketlib
 import subprocess
@@ -46,6 +47,11 @@ class Daemon:
         self.proc.send_signal(signal.SIGTERM)
         return self.proc.wait(timeout=60)
 
+    def close(self) -> None:
+        """Removes the temporary directory (after stop)."""
+        self.log.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
 
 @pytest.fixture(scope="session")
 def daemon():
@@ -53,6 +59,7 @@ def daemon():
     yield d
     assert d.stop() == 0
     assert not os.path.exists(d.socket)
+    d.close()
 
 
 @pytest.fixture

@@ -71,6 +71,7 @@ def test_stopped_daemon_times_out_and_never_answers_stale():
     finally:
         d.proc.send_signal(signal.SIGCONT)
         assert d.stop() == 0
+        d.close()
 
 
 def test_default_timeout_bounds_a_silent_daemon(fake):
