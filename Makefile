@@ -146,6 +146,8 @@ $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 # The integration test drives the daemon and the load harness beside it.
 $(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
 	| $(BUILD)/raytreed $(BUILD)/raytree-load
+# The C client's tests end against the real daemon.
+$(BUILD)/test_client: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
 $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
@@ -217,7 +219,7 @@ test: deps
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
 		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
-		tests/test_pt.sh
+		tests/test_pt.sh tests/test_ops.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
@@ -247,7 +249,8 @@ PUBLIC_HEADERS := $(wildcard include/raytree/*.h)
 install: all
 	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
 		$(ROOT_DIR)/include/raytree $(ROOT_DIR)/share/raytree/kernels \
-		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system
+		$(ROOT_DIR)/share/doc/raytree $(ROOT_DIR)/lib/systemd/system \
+		$(ROOT_DIR)/lib/sysusers.d
 	install -m 0755 $(INSTALL_BIN) $(ROOT_DIR)/bin/
 	install -m 0644 $(PUBLIC_HEADERS) $(ROOT_DIR)/include/raytree/
 	printf '/* The name SPEC section 10 promises. */\n#include "client.h"\n' \
@@ -255,7 +258,8 @@ install: all
 	install -m 0644 $(BUILD)/libraytree_client.a $(ROOT_DIR)/lib/
 	install -m 0644 $(KERNELS) $(ROOT_DIR)/share/raytree/kernels/
 	install -m 0644 docs/PROTOCOL.md docs/ALGORITHM.md docs/SCALING.md \
-		$(ROOT_DIR)/share/doc/raytree/
+		LICENSE $(ROOT_DIR)/share/doc/raytree/
+	install -m 0644 deploy/raytree.sysusers $(ROOT_DIR)/lib/sysusers.d/raytree.conf
 	sed 's|@PREFIX@|$(PREFIX)|; s|@VERSION@|$(VERSION)|' client/raytree.pc.in \
 		> $(ROOT_DIR)/lib/pkgconfig/raytree.pc
 	sed 's|@BINDIR@|$(PREFIX)/bin|' deploy/raytreed.service \

@@ -7,7 +7,9 @@ import socket as _socket
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, Iterable, Optional, Sequence, Tuple, Union
+from collections import deque
+from typing import (Any, Deque, Dict, Iterable, Optional, Sequence, Tuple,
+                    Union)
 
 import numpy as np
 
@@ -195,6 +197,7 @@ class Client:
         self._broken: Optional[str] = None
         self._next_id = 1
         self._expect = 1  # id of the oldest request not yet answered
+        self._rays: Deque[int] = deque()  # ray counts of the builds in flight
         self._deadline: Optional[float] = None
         where = socket if socket is not None else f"{host}:{port}"
         try:
@@ -234,8 +237,8 @@ class Client:
 
     @property
     def in_flight(self) -> int:
-        """Requests sent whose answers have not been received."""
-        return (self._next_id - self._expect) & 0xFFFFFFFF
+        """Builds sent whose answers have not been received."""
+        return len(self._rays)
 
     # -- frames ----------------------------------------------------------
     def _begin(self) -> None:
@@ -341,7 +344,11 @@ class Client:
         self._expect = (self._expect + 1) & 0xFFFFFFFF or 1
         if mtype == ERROR:
             e = _schema.Error()
-            e.ParseFromString(bytes(meta))
+            try:
+                e.ParseFromString(bytes(meta))
+            except Exception as x:  # protobuf's DecodeError, or a missing
+                raise self._break(ProtocolError(   # required field
+                    "PROTOCOL", f"cannot decode an Error frame: {x}")) from x
             err = error(e.code, e.message)
             if farewell:
                 raise self._break(err)
@@ -371,6 +378,11 @@ class Client:
         """Sends one build request; returns its request id. A batch of 0
         rays is a valid request."""
         self._begin()
+        return self._send_build(origins, directions, leaf_size, max_depth,
+                                uv_bounds, invalid, want)
+
+    def _send_build(self, origins, directions, leaf_size, max_depth,
+                    uv_bounds, invalid, want) -> int:
         o, d = _rays("origins", origins), _rays("directions", directions)
         if o.shape != d.shape:
             raise InvalidRequestError(
@@ -397,32 +409,50 @@ class Client:
         opt.want_nodes = "nodes" in wants
         opt.want_leaves = "leaves" in wants
         opt.want_node_bounds = "node_bounds" in wants
-        return self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
+        rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
+        self._rays.append(o.shape[0])
+        return rid
 
     def recv_tree(self) -> Tree:
         """Receives the answer to the oldest request in flight."""
         self._begin()
+        return self._recv_tree()
+
+    def _recv_tree(self) -> Tree:
         if not self.in_flight:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
+        sent = self._rays.popleft()  # whatever comes answers the oldest
         mtype, _, meta, data = self._recv()
         if mtype != BUILD_RESPONSE:
             raise self._break(ProtocolError(
                 "PROTOCOL", f"expected a BuildResponse, got type {mtype}"))
         try:
-            return decode_tree(meta, data)
+            t = decode_tree(meta, data)
         except RaytreeError as e:
             self._break(e)
             raise
+        if t.n_rays != sent:
+            raise self._break(ProtocolError(
+                "PROTOCOL", f"an answer for {t.n_rays} rays to a request of "
+                f"{sent} rays: this is not the answer to that request"))
+        return t
 
     def build(self, origins: Any, directions: Any, leaf_size: int = 64,
               max_depth: int = 11, uv_bounds: str = "tight",
               invalid: str = "reject",
               want: Union[str, Iterable[str]] = ("nodes", "leaves")) -> Tree:
-        """Classifies one batch: origins and directions, shape (n, 3)."""
-        self.send_build(origins, directions, leaf_size, max_depth, uv_bounds,
-                        invalid, want)
-        return self.recv_tree()
+        """Classifies one batch: origins and directions, shape (n, 3). The
+        send and the answer share one timeout; no builds may be in flight
+        (their answers would come first)."""
+        self._begin()
+        if self.in_flight:
+            raise InvalidRequestError(
+                "INVALID_ARGUMENT", f"{self.in_flight} builds are in flight: "
+                "receive their answers with recv_tree() first")
+        self._send_build(origins, directions, leaf_size, max_depth, uv_bounds,
+                         invalid, want)
+        return self._recv_tree()
 
     def ping(self, payload: bytes = b"") -> bytes:
         """A round trip with no work; returns the echoed payload."""

@@ -21,7 +21,7 @@ import argparse
 import json
 import os
 import sys
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -127,6 +127,7 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.collections import LineCollection
     except ImportError as e:
         raise RaytreeError("INVALID_ARGUMENT", "--plot needs matplotlib: "
                            "pip install matplotlib") from e
@@ -140,7 +141,7 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
     in_root = [k for k, x in enumerate(t.leaves) if lo <= t.first[x] < hi]
     in_root.sort(key=lambda k: -int(counts[k]))
     drawn = in_root[:n_leaves]
-    fig, ax = plt.subplots(2, 2, figsize=(13, 10.5))
+    fig, ax = plt.subplots(2, 2, figsize=(13, 11.5))
     o_all = np.asarray(origins, np.float64)
     d_all = np.asarray(directions, np.float64)
     scale = 0.08 * float(np.ptp(o_all[t.perm[lo:hi]][:, [b, c]]) or 1.0)
@@ -153,7 +154,6 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
         label = f"leaf {k}: {int(counts[k])} rays, cone {widest[k]:.1f} deg"
         segs = np.stack([o[:, [b, c]], o[:, [b, c]] + scale * d[:, [b, c]]],
                         axis=1)
-        from matplotlib.collections import LineCollection
         ax[0, 0].add_collection(LineCollection(segs, colors=[colour],
                                                linewidths=0.6, label=label))
         ax[0, 1].scatter(d[:, b] / np.abs(d[:, a]), d[:, c] / np.abs(d[:, a]),
@@ -163,12 +163,11 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
     ax[0, 0].set(title=f"the {len(drawn)} largest leaves of root {face}: "
                        "ray origins and directions",
                  xlabel="xyz"[b], ylabel="xyz"[c], aspect="equal")
-    ax[0, 0].legend(loc="upper right", fontsize=7, framealpha=0.85)
+    ax[0, 0].legend(loc="upper left", bbox_to_anchor=(0, -0.12), ncol=2,
+                    fontsize=7, frameon=False)
     ax[0, 1].set(title="their directions (u, v) on the cube face",
                  xlabel="u", ylabel="v", xlim=(-1, 1), ylim=(-1, 1),
                  aspect="equal")
-    ax[0, 1].legend(loc="upper right", fontsize=7, markerscale=3,
-                    framealpha=0.85)
     multi = counts >= 2
     cone_hist, edges = np.histogram(widest[multi], bins=40,
                                     range=(0, max(1.0, float(widest.max()))))
