@@ -132,6 +132,16 @@ static void test_builds_match_reference(void **state) {
     assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
     expect_reference(&t, &r, &opt);
     assert_true(t.timings.total > 0);
+    /* leaf_order=index travels: the reference's index tree, byte for
+     * byte, and (with leaves) in index order inside every leaf. */
+    rt_tree_t ti;
+    opt.leaf_order = RT_LEAF_ORDER_INDEX;
+    assert_int_equal(rt_client_build(c, &b, &opt, &ti, &err), RT_EOK);
+    expect_reference(&ti, &r, &opt);
+    char msg[256];
+    if (ti.first != NULL)
+      assert_int_equal(rt_check_index_order(&ti, msg, sizeof(msg)), 0);
+    rt_tree_free(&ti);
     rt_tree_free(&t);
     rt_rays_free(&r);
   }
@@ -1176,6 +1186,10 @@ static void test_load_check(void **state) {
   assert_int_equal(rt_check_answer(&t, r.n, msg, sizeof(msg)), 1);
   t.count[t.leaves[3]]--;
   assert_int_equal(rt_check_answer(&t, r.n + 1, msg, sizeof(msg)), 1);
+  /* A key-order answer is not an index-order one (clustered rays: some
+   * leaf holds rays out of index order). */
+  assert_int_equal(rt_check_index_order(&t, msg, sizeof(msg)), 1);
+  assert_non_null(strstr(msg, "leaf_order=index"));
   rt_tree_free(&t);
   rt_rays_free(&r);
 }

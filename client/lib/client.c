@@ -420,6 +420,12 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
   o.want_nodes = (opt->want & RT_WANT_NODES) != 0;
   o.want_leaves = (opt->want & RT_WANT_LEAVES) != 0;
   o.want_node_bounds = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  /* Sent only when it is not the default, so a default request's bytes
+   * are what they always were. */
+  o.has_leaf_order = opt->leaf_order != RT_LEAF_ORDER_KEY;
+  o.leaf_order = opt->leaf_order == RT_LEAF_ORDER_INDEX
+                     ? RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX
+                     : RAYTREE__LEAF_ORDER__LEAF_ORDER_KEY;
   Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
   req.n_rays = (uint32_t)batch->n;
   req.options = &o;

@@ -47,3 +47,19 @@ int rt_check_answer(const rt_tree_t *t, size_t n, char *msg, size_t len) {
   }
   return 0;
 }
+
+int rt_check_index_order(const rt_tree_t *t, char *msg, size_t len) {
+  for (uint32_t l = 0; l < t->n_leaves; l++) {
+    uint32_t node = t->leaves[l], f = t->first[node];
+    for (uint32_t i = f + 1; i < f + t->count[node]; i++)
+      if (t->perm[i - 1] >= t->perm[i]) {
+        snprintf(msg, len,
+                 "leaf %u is not in index order under leaf_order=index: "
+                 "perm[%u] = %u before perm[%u] = %u (a daemon without "
+                 "leaf_order?)",
+                 l, i - 1, t->perm[i - 1], i, t->perm[i]);
+        return 1;
+      }
+  }
+  return 0;
+}

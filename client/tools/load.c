@@ -197,7 +197,9 @@ static void *worker_main(void *arg) {
       record_latency(w, ms);
       w->rays += t.n_rays;
       w->bytes_received += 24 + tree_bytes(&t);
-      if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg))) {
+      if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg)) ||
+          (cfg->opt.leaf_order == RT_LEAF_ORDER_INDEX &&
+           rt_check_index_order(&t, msg, sizeof(msg)))) {
         if (w->wrong++ == 0)
           snprintf(w->first_wrong, sizeof(w->first_wrong), "%s", msg);
       }
@@ -254,6 +256,7 @@ static void usage(FILE *f) {
           "                    [--connections N] [--inflight M] [--rays N]\n"
           "                    [--distribution NAME] [--leaf-size N] "
           "[--max-depth D]\n"
+          "                    [--leaf-order key|index]\n"
           "                    [--duration SECONDS | --requests N] [--rate R]\n"
           "                    [--timeout SECONDS] [--json]\n"
           "  --socket PATH       the daemon's Unix socket (default %s)\n"
@@ -265,6 +268,9 @@ static void usage(FILE *f) {
           "clustered\n"
           "                      (default uniform)\n"
           "  --leaf-size N, --max-depth D   build options (default 64, 11)\n"
+          "  --leaf-order key|index         rays inside a leaf by key or by "
+          "index\n"
+          "                                 (default key)\n"
           "  --duration SECONDS  run this long (default 10)\n"
           "  --requests N        or send this many builds in all\n"
           "  --rate R            open loop: R requests/s over all "
@@ -329,6 +335,7 @@ int main(int argc, char **argv) {
     static const char *const valued[] = {
         "--socket",    "--tcp",       "--connections", "--inflight",
         "--rays",      "--distribution", "--leaf-size", "--max-depth",
+        "--leaf-order",
         "--duration",  "--requests",  "--rate",        "--timeout"};
     int known = 0;
     for (size_t k = 0; k < sizeof(valued) / sizeof(*valued); k++)
@@ -374,6 +381,15 @@ int main(int argc, char **argv) {
         return 2;
       }
       cfg.opt.max_depth = (uint32_t)d;
+    } else if (!strcmp(a, "--leaf-order")) {
+      if (strcmp(v, "key") && strcmp(v, "index")) {
+        fprintf(stderr, "raytree-load: --leaf-order takes key or index, "
+                        "got '%s'\n",
+                v);
+        return 2;
+      }
+      cfg.opt.leaf_order =
+          strcmp(v, "index") ? RT_LEAF_ORDER_KEY : RT_LEAF_ORDER_INDEX;
     } else if (!strcmp(a, "--duration"))
       cfg.duration = seconds_flag(a, v);
     else if (!strcmp(a, "--timeout"))

@@ -373,16 +373,16 @@ class Client:
     def send_build(self, origins: Any, directions: Any, leaf_size: int = 64,
                    max_depth: int = 11, uv_bounds: str = "tight",
                    invalid: str = "reject",
-                   want: Union[str, Iterable[str]] = ("nodes", "leaves")
-                   ) -> int:
+                   want: Union[str, Iterable[str]] = ("nodes", "leaves"),
+                   leaf_order: str = "key") -> int:
         """Sends one build request; returns its request id. A batch of 0
         rays is a valid request."""
         self._begin()
         return self._send_build(origins, directions, leaf_size, max_depth,
-                                uv_bounds, invalid, want)
+                                uv_bounds, invalid, want, leaf_order)
 
     def _send_build(self, origins, directions, leaf_size, max_depth,
-                    uv_bounds, invalid, want) -> int:
+                    uv_bounds, invalid, want, leaf_order="key") -> int:
         o, d = _rays("origins", origins), _rays("directions", directions)
         if o.shape != d.shape:
             raise InvalidRequestError(
@@ -391,6 +391,10 @@ class Client:
         if uv_bounds not in ("tight", "full"):
             raise InvalidRequestError("INVALID_ARGUMENT", "uv_bounds must be "
                                       f"'tight' or 'full', got {uv_bounds!r}")
+        if leaf_order not in ("key", "index"):
+            raise InvalidRequestError("INVALID_ARGUMENT", "leaf_order must be "
+                                      "'key' or 'index', got "
+                                      f"{leaf_order!r}")
         if invalid not in ("reject", "separate"):
             raise InvalidRequestError("INVALID_ARGUMENT", "invalid must be "
                                       "'reject' or 'separate', got "
@@ -409,6 +413,8 @@ class Client:
         opt.want_nodes = "nodes" in wants
         opt.want_leaves = "leaves" in wants
         opt.want_node_bounds = "node_bounds" in wants
+        if leaf_order == "index":  # the default stays off the wire
+            opt.leaf_order = 1
         rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
         self._rays.append(o.shape[0])
         return rid
@@ -441,7 +447,8 @@ class Client:
     def build(self, origins: Any, directions: Any, leaf_size: int = 64,
               max_depth: int = 11, uv_bounds: str = "tight",
               invalid: str = "reject",
-              want: Union[str, Iterable[str]] = ("nodes", "leaves")) -> Tree:
+              want: Union[str, Iterable[str]] = ("nodes", "leaves"),
+              leaf_order: str = "key") -> Tree:
         """Classifies one batch: origins and directions, shape (n, 3). The
         send and the answer share one timeout; no builds may be in flight
         (their answers would come first)."""
@@ -451,7 +458,7 @@ class Client:
                 "INVALID_ARGUMENT", f"{self.in_flight} builds are in flight: "
                 "receive their answers with recv_tree() first")
         self._send_build(origins, directions, leaf_size, max_depth, uv_bounds,
-                         invalid, want)
+                         invalid, want, leaf_order)
         return self._recv_tree()
 
     def ping(self, payload: bytes = b"") -> bytes:

@@ -3,6 +3,7 @@
     raytree [GLOBAL] [classify] [RAYS.npy|RAYS.npz] [--rays N]
             [--distribution NAME] [--leaf-size N] [--max-depth D]
             [--uv-bounds tight|full] [--invalid reject|separate]
+            [--leaf-order key|index]
             [--node-bounds] [--plot OUT.png] [--json]
     raytree [GLOBAL] info
     raytree [GLOBAL] stats [--prometheus | --openmetrics | --serve [HOST:]PORT]
@@ -247,7 +248,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
     with _client(args) as c:
         t = c.build(origins, directions, leaf_size=args.leaf_size,
                     max_depth=args.max_depth, uv_bounds=args.uv_bounds,
-                    invalid=args.invalid, want=want)
+                    invalid=args.invalid, want=want,
+                    leaf_order=args.leaf_order)
     summary = {"rays": int(t.n_rays), "valid": int(len(t.perm)),
                "invalid": int(len(t.invalid)), "nodes": int(t.n_nodes),
                "leaves": int(len(t.leaves)), "depth": int(t.depth),
@@ -503,6 +505,9 @@ def parser() -> argparse.ArgumentParser:
                    help="(default %(default)s)")
     c.add_argument("--invalid", choices=("reject", "separate"),
                    default="reject", help="(default %(default)s)")
+    c.add_argument("--leaf-order", choices=("key", "index"), default="key",
+                   help="the order of the rays inside a leaf (default "
+                   "%(default)s)")
     c.add_argument("--node-bounds", action="store_true",
                    help="ask for node bounds too")
     c.add_argument("--plot", metavar="OUT.png",

@@ -69,7 +69,8 @@ def client(daemon):
 
 
 def reference(origins, directions, leaf_size=64, max_depth=11,
-              uv_bounds="tight", invalid="reject", want=("nodes", "leaves")):
+              uv_bounds="tight", invalid="reject", want=("nodes", "leaves"),
+              leaf_order="key"):
     """The reference builder's tree, decoded like a daemon answer."""
     o = np.ascontiguousarray(np.asarray(origins, "<f4"))
     d = np.ascontiguousarray(np.asarray(directions, "<f4"))
@@ -80,7 +81,7 @@ def reference(origins, directions, leaf_size=64, max_depth=11,
             [os.path.join(BUILD, "raytree-reference"), f.name,
              "--leaf-size", str(leaf_size), "--max-depth", str(max_depth),
              "--uv-bounds", uv_bounds, "--invalid", invalid,
-             "--want", ",".join(want) or "none"],
+             "--want", ",".join(want) or "none", "--leaf-order", leaf_order],
             check=True, capture_output=True).stdout
     magic, version, mtype, rid, meta_len, data_len = _client.HEADER.unpack(
         out[:24])

@@ -53,10 +53,31 @@ def test_build_equals_reference(client, dist):
     dict(want=()),
     dict(want=("leaves",)),
     dict(max_depth=0),
+    dict(leaf_order="index"),
+    dict(leaf_order="index", leaf_size=7, want=("leaves", "node_bounds")),
 ])
 def test_options_equal_reference(client, opts):
     o, d = generate("clustered", 5000, seed=9)
     assert_same_tree(client.build(o, d, **opts), reference(o, d, **opts))
+
+
+def test_leaf_order_index(client):
+    """Under leaf_order="index" the tree is the key order's with each leaf's
+    rays in index order (SPEC section 5); a bad value is a ValueError."""
+    o, d = generate("camera", 20000, seed=4)
+    key = client.build(o, d, leaf_size=32)
+    idx = client.build(o, d, leaf_size=32, leaf_order="index")
+    for name in ("first", "count", "child_first", "cell", "leaves"):
+        np.testing.assert_array_equal(getattr(key, name), getattr(idx, name))
+    moved = 0
+    for leaf in idx.leaves:
+        a, n = idx.first[leaf], idx.count[leaf]
+        np.testing.assert_array_equal(idx.perm[a:a + n],
+                                      np.sort(key.perm[a:a + n]))
+        moved += not np.array_equal(idx.perm[a:a + n], key.perm[a:a + n])
+    assert moved > 0  # the two orders differ somewhere in this batch
+    with pytest.raises(ValueError):
+        client.build(o, d, leaf_order="random")
 
 
 def test_invalid_rays(client):
