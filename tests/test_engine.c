@@ -10,6 +10,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <cmocka.h>
 
@@ -462,7 +465,89 @@ static void test_bad_device_spec(void **state) {
   assert_non_null(strstr(err.msg, "/nonexistent/common.cl"));
 }
 
-int main(void) {
+/* rt_engine_warm reaches every kernel, so none compiles at a real
+ * batch's first build; and the engine builds as before after it. */
+static void test_warm_reaches_every_kernel(void **state) {
+  (void)state;
+  setenv("RAYTREE_PROFILE", "1", 1); /* counts launches per kernel */
+  rt_engine_t *e = rt_test_engine_open();
+  unsetenv("RAYTREE_PROFILE");
+  assert_non_null(e);
+  rt_error_t err;
+  assert_int_equal(rt_engine_warm(e, 1000, &err), RT_EOK);
+  for (int k = 0; k < RT_K_COUNT; k++) {
+    if (e->kernel_calls[k] == 0)
+      fail_msg("rt_engine_warm never launched %s",
+               rt_kernel_name((rt_kernel_id_t)k));
+  }
+  rt_engine_close(e);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 3);
+  expect_same(&r, "clustered, after another engine's warm-up");
+  rt_rays_free(&r);
+}
+
+/* The address-space limit of the out-of-memory test, and a batch that
+ * needs more: 4M rays at leaf size 1 with node bounds took the daemon down
+ * with an assertion inside PoCL under `prlimit --as=1500000000`. */
+#define OOM_LIMIT 1500000000
+#define OOM_RAYS (4u << 20)
+
+/* The child of test_out_of_memory, in a fresh process (PoCL's threads do
+ * not survive a fork): under the limit, the build must answer with an
+ * error code. Exits 0 for RT_EOUT_OF_MEMORY or RT_EDEVICE_ERROR, 2 when the
+ * build succeeded, 3 when setup failed; an abort is a signal. */
+static int oom_child(void) {
+  struct rlimit lim = {OOM_LIMIT, OOM_LIMIT};
+  if (setrlimit(RLIMIT_AS, &lim) != 0)
+    return 3;
+  rt_engine_t *e = rt_test_engine_open();
+  rt_rays_t r;
+  if (e == NULL || rt_rays_alloc(&r, OOM_RAYS) != 0)
+    return 3;
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 17);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 1;
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  rt_tree_t tree;
+  rt_error_t err;
+  rt_code_t rc = rt_engine_build(e, &b, &opt, &tree, &err);
+  fprintf(stderr, "oom child: %s: %s\n", rt_code_name(rc),
+          rc == RT_EOK ? "built" : err.msg);
+  if (rc == RT_EOK)
+    rt_tree_free(&tree);
+  rt_rays_free(&r);
+  rt_engine_close(e);
+  return rc == RT_EOK ? 2 : rc == RT_EOUT_OF_MEMORY || rc == RT_EDEVICE_ERROR ? 0 : 3;
+}
+
+/* A batch too big for the process's memory gets an error code, not an
+ * abort (issue 12, fault 6): PoCL allocates buffers lazily, so the engine
+ * commits their memory itself when it reserves them. */
+static void test_out_of_memory(void **state) {
+  (void)state;
+#if defined(__SANITIZE_ADDRESS__)
+  skip(); /* ASan's shadow memory needs more address space than the limit */
+#else
+  pid_t pid = fork();
+  assert_true(pid >= 0);
+  if (pid == 0) {
+    execl("/proc/self/exe", "test_engine", "--oom-child", (char *)NULL);
+    _exit(4);
+  }
+  int status = 0;
+  assert_int_equal(waitpid(pid, &status, 0), pid);
+  assert_true(WIFEXITED(status)); /* not killed by SIGABRT */
+  assert_int_equal(WEXITSTATUS(status), 0);
+#endif
+}
+
+int main(int argc, char **argv) {
+  if (argc > 1 && !strcmp(argv[1], "--oom-child"))
+    return oom_child();
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_points_on_boundaries),
       cmocka_unit_test(test_uv_on_boundaries),
@@ -476,6 +561,8 @@ int main(void) {
       cmocka_unit_test(test_leaf_order_index),
       cmocka_unit_test(test_argument_binder),
       cmocka_unit_test(test_bad_device_spec),
+      cmocka_unit_test(test_warm_reaches_every_kernel),
+      cmocka_unit_test(test_out_of_memory),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);
 }

@@ -302,10 +302,20 @@ error:
   return rc;
 }
 
+void rt_device_release(rt_device_t *dev, rt_buffer_id_t id) {
+  if (dev->host_mem[id] && dev->queue)
+    clFinish(dev->queue);
+  if (dev->buf[id])
+    clReleaseMemObject(dev->buf[id]);
+  free(dev->host_mem[id]);
+  dev->buf[id] = NULL;
+  dev->host_mem[id] = NULL;
+  dev->buf_size[id] = 0;
+}
+
 void rt_device_close(rt_device_t *dev) {
   for (int b = 0; b < RT_BUF_COUNT; b++)
-    if (dev->buf[b])
-      clReleaseMemObject(dev->buf[b]);
+    rt_device_release(dev, (rt_buffer_id_t)b);
   for (int k = 0; k < RT_K_COUNT; k++)
     if (dev->kernel[k])
       clReleaseKernel(dev->kernel[k]);
@@ -316,6 +326,23 @@ void rt_device_close(rt_device_t *dev) {
   if (dev->context)
     clReleaseContext(dev->context);
   memset(dev, 0, sizeof(*dev));
+}
+
+/* A CPU buffer's memory, allocated and touched here so that a shortage is
+ * an answer now rather than an abort inside PoCL at the next launch (it
+ * allocates lazily), and so that the first build after start-up pays no
+ * page faults once rt_engine_warm has reserved the buffers. */
+static rt_code_t commit_host_memory(rt_device_t *dev, rt_buffer_id_t id,
+                                    size_t bytes, rt_error_t *err) {
+  void *p = NULL;
+  if (posix_memalign(&p, 4096, bytes) != 0 || p == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of memory for a %zu-byte device buffer; send "
+                        "smaller batches or give raytreed more memory",
+                        bytes);
+  memset(p, 0, bytes);
+  dev->host_mem[id] = p;
+  return RT_EOK;
 }
 
 rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
@@ -329,21 +356,27 @@ rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
                         "the batch needs a %zu-byte device buffer; device %s "
                         "allows at most %llu: send smaller batches",
                         bytes, dev->name, (unsigned long long)dev->max_alloc);
-  if (dev->buf[id]) {
-    clReleaseMemObject(dev->buf[id]);
-    dev->buf[id] = NULL;
-    dev->buf_size[id] = 0;
-  }
+  rt_device_release(dev, id);
   /* Grow by a quarter more than asked, so a slowly growing stream of
    * batches does not reallocate every time. */
   size_t want = bytes + bytes / 4;
   if (want > dev->max_alloc)
     want = bytes;
   cl_int st;
-  dev->buf[id] =
-      clCreateBuffer(dev->context, CL_MEM_READ_WRITE, want, NULL, &st);
+  if (dev->is_gpu) {
+    dev->buf[id] =
+        clCreateBuffer(dev->context, CL_MEM_READ_WRITE, want, NULL, &st);
+  } else {
+    rt_code_t rc = commit_host_memory(dev, id, want, err);
+    if (rc != RT_EOK)
+      return rc;
+    dev->buf[id] =
+        clCreateBuffer(dev->context, CL_MEM_READ_WRITE | CL_MEM_USE_HOST_PTR,
+                       want, dev->host_mem[id], &st);
+  }
   if (st != CL_SUCCESS) {
     dev->buf[id] = NULL;
+    rt_device_release(dev, id);
     return rt_cl_fail(err, "clCreateBuffer", st);
   }
   dev->buf_size[id] = want;

@@ -82,6 +82,7 @@ typedef struct {
   cl_uint n_args[RT_K_COUNT];    /* CL_KERNEL_NUM_ARGS of each */
   cl_mem buf[RT_BUF_COUNT];      /* NULL until first needed */
   size_t buf_size[RT_BUF_COUNT]; /* bytes allocated for each */
+  void *host_mem[RT_BUF_COUNT];  /* CPU: the memory behind buf, ours */
   char name[256];                /* "NAME (CPU, PLATFORM)" */
   int is_gpu;                    /* CL_DEVICE_TYPE_GPU */
   cl_uint compute_units;         /* CL_DEVICE_MAX_COMPUTE_UNITS */
@@ -106,11 +107,19 @@ rt_code_t rt_device_open(rt_device_t *dev, const rt_engine_config_t *cfg,
 void rt_device_close(rt_device_t *dev);
 
 /* Makes buffer `id` at least `bytes` long (contents are lost when it
- * grows). Returns RT_EOK, or RT_EDEVICE_ERROR when the device cannot hold
- * it (over CL_DEVICE_MAX_MEM_ALLOC_SIZE, or $RAYTREE_MAX_ALLOC) or the
- * allocation fails. */
+ * grows), its memory committed: on a CPU device the engine allocates and
+ * touches it itself and wraps it (CL_MEM_USE_HOST_PTR), because PoCL
+ * allocates lazily and aborts at the first launch when that fails. Returns
+ * RT_EOK; RT_EDEVICE_ERROR when the device cannot hold it (over
+ * CL_DEVICE_MAX_MEM_ALLOC_SIZE, or $RAYTREE_MAX_ALLOC) or clCreateBuffer
+ * fails; RT_EOUT_OF_MEMORY when the host memory cannot be had. */
 rt_code_t rt_device_reserve(rt_device_t *dev, rt_buffer_id_t id, size_t bytes,
                             rt_error_t *err);
+
+/* Releases buffer id and the memory behind it; waits for the queue first
+ * when that memory is the engine's, since a queued kernel may still use
+ * it. */
+void rt_device_release(rt_device_t *dev, rt_buffer_id_t id);
 
 /* Fills err with the failed call and the CL error's name and returns
  * RT_EDEVICE_ERROR. */

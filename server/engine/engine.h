@@ -52,6 +52,16 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
+/* Readies the engine for batches of about n_rays_hint rays: builds a
+ * made-up batch of that many (at least 196608) under both leaf orders with
+ * node bounds, so that every kernel is compiled (PoCL compiles each at its
+ * first enqueue) and every resident buffer is allocated and committed. A
+ * daemon calls it once after rt_engine_open, before it says it is ready, so
+ * that its first answer is as fast as its tenth. Returns RT_EOK, or the
+ * build's error (RT_EOUT_OF_MEMORY when the hint is more than memory
+ * holds); the engine stays usable either way. */
+rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err);
+
 /* Sorts (keys[i], vals[i]) pairs stably by bits [lo_bit, hi_bit) of the key
  * with the device radix sort, in place. For tests of the sort itself. */
 rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,

@@ -46,8 +46,7 @@ rt_code_t rt_stage_input(rt_engine_t *e, rt_buffer_id_t id, const float *src,
                          uint32_t n, rt_error_t *err) {
   if (e->dev.is_gpu || n == 0)
     return rt_upload(e, id, src, 3 * sizeof(float) * (size_t)n, err);
-  if (e->dev.buf[id])
-    clReleaseMemObject(e->dev.buf[id]);
+  rt_device_release(&e->dev, id);
   cl_int st;
   e->dev.buf[id] =
       clCreateBuffer(e->dev.context, CL_MEM_READ_ONLY | CL_MEM_USE_HOST_PTR,
@@ -81,6 +80,9 @@ void rt_swap_buffers(rt_engine_t *e, rt_buffer_id_t a, rt_buffer_id_t b) {
   size_t z = e->dev.buf_size[a];
   e->dev.buf_size[a] = e->dev.buf_size[b];
   e->dev.buf_size[b] = z;
+  void *h = e->dev.host_mem[a];
+  e->dev.host_mem[a] = e->dev.host_mem[b];
+  e->dev.host_mem[b] = h;
 }
 
 uint32_t *rt_scratch(rt_engine_t *e, size_t n, rt_error_t *err) {

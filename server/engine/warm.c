@@ -1,0 +1,72 @@
+/* rt_engine_warm: builds made up at start-up so that the first real build
+ * is as fast as the tenth. PoCL compiles each kernel at its first enqueue,
+ * and the resident buffers are allocated (and, on a CPU, touched) when they
+ * first grow; both cost a cold first build several times a warm one. */
+#include <stdlib.h>
+
+#include "pipeline.h"
+
+/* A splitmix64 step: the made-up batch is the same every time. */
+static uint64_t next_random(uint64_t *s) {
+  uint64_t z = (*s += 0x9e3779b97f4a7c15ULL);
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+  return z ^ (z >> 31);
+}
+
+/* A float in [-1, 1). */
+static float signed_unit(uint64_t *s) {
+  return (float)(next_random(s) >> 40) * 0x1p-23f - 1.0f;
+}
+
+/* n rays shaped to reach every kernel: half in one tight cluster (nodes too
+ * long for the local sort: the blocked passes and their copies), a few alone
+ * in the -X root (a small root that the first sort takes below its level,
+ * which leaf_order = index puts back by rt_index_keys), the rest spread over
+ * the other roots. */
+static void made_up_rays(float *o, float *d, uint32_t n) {
+  uint64_t s = 1;
+  for (uint32_t i = 0; i < n; i++, o += 3, d += 3) {
+    for (int k = 0; k < 3; k++)
+      o[k] = signed_unit(&s);
+    if (i < 16) {
+      d[0] = -1.0f, d[1] = 0.1f * signed_unit(&s), d[2] = 0.1f * signed_unit(&s);
+    } else if (i % 2) {
+      /* Off every cell boundary of the first levels. */
+      for (int k = 0; k < 3; k++)
+        o[k] = 0.3f + 0.001f * o[k];
+      d[0] = 0.3f + 0.01f * signed_unit(&s);
+      d[1] = 0.3f + 0.01f * signed_unit(&s);
+      d[2] = 1.0f;
+    } else {
+      d[0] = 0.5f * signed_unit(&s), d[1] = signed_unit(&s);
+      d[2] = signed_unit(&s);
+    }
+  }
+}
+
+rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
+  /* Enough rays for a cluster past the local sort's limit. */
+  size_t n = n_rays_hint > 3 * RT_LOCAL_MAX ? n_rays_hint : 3 * RT_LOCAL_MAX;
+  if (n > RT_ENGINE_MAX_RAYS)
+    n = RT_ENGINE_MAX_RAYS;
+  float *rays = malloc(6 * sizeof(float) * n);
+  if (rays == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "out of host memory for the warm-up batch");
+  made_up_rays(rays, rays + 3 * n, (uint32_t)n);
+  rt_batch_t batch = {.origins = rays, .directions = rays + 3 * n, .n = n};
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.want = RT_WANT_NODES | RT_WANT_LEAVES | RT_WANT_NODE_BOUNDS;
+  rt_code_t rc = RT_EOK;
+  const rt_leaf_order_t orders[] = {RT_LEAF_ORDER_KEY, RT_LEAF_ORDER_INDEX};
+  for (int i = 0; i < 2 && rc == RT_EOK; i++) {
+    opt.leaf_order = orders[i];
+    rt_tree_t tree;
+    if ((rc = rt_engine_build(e, &batch, &opt, &tree, err)) == RT_EOK)
+      rt_tree_free(&tree);
+  }
+  free(rays);
+  return rc;
+}
