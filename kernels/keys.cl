@@ -10,7 +10,9 @@
  * that is 2^depth * x >= (2^depth - j) * lo + j * hi, evaluated without
  * rounding error as a Shewchuk expansion in binary64, settles it. The
  * bounds come straight from stage 2 (bounds[face][lo, hi][dim]); hi == lo
- * gives scale 0 and q = 0. */
+ * gives scale 0 and q = 0. Only the `dims` that vary somewhere in the batch
+ * (dbits of them) take bits in the key: the others are 0 in every ray, so
+ * leaving them out keeps the order and every level's digit takes dbits. */
 
 #define RT_NEAR_INTEGER 0x1p-30
 
@@ -30,6 +32,28 @@ inline ulong spread5(ulong x) {
 inline ulong8 spread5_8(ulong8 x) {
   SPREAD5(x);
   return x;
+}
+
+/* Moves bit b of q to bit n * b, for the n < 5 dimensions a batch varies
+ * in (docs/ALGORITHM.md, section 3). */
+#define SPREAD_N(x, n, depth, out)                                             \
+  do {                                                                         \
+    for (uint b_ = 0; b_ < (depth); b_++)                                      \
+      out |= ((x >> b_) & 1) << (b_ * (n));                                    \
+  } while (0)
+inline ulong spread_n(ulong x, uint n, uint depth) {
+  if (n == RT_DIMS)
+    return spread5(x);
+  ulong r = 0;
+  SPREAD_N(x, n, depth, r);
+  return r;
+}
+inline ulong8 spread_n8(ulong8 x, uint n, uint depth) {
+  if (n == RT_DIMS)
+    return spread5_8(x);
+  ulong8 r = (ulong8)0;
+  SPREAD_N(x, (ulong)n, depth, r);
+  return r;
 }
 
 inline void two_sum(double a, double b, double *s, double *e) {
@@ -53,13 +77,16 @@ inline int at_least(double x, double lo, double hi, double cells, double j) {
 /* The exact key of ray i, one ray at a time. */
 inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
                        size_t i, global const float *restrict bounds,
-                       const double *lo_f, const double *sc_f, uint depth) {
+                       const double *lo_f, const double *sc_f, uint depth,
+                       uint dims, uint dbits) {
   if (f >= RT_ROOTS)
     return RT_KEY_INVALID;
   const uint cells = 1u << depth;
   const double top = (double)(cells - 1), dcells = (double)cells;
   ulong bits = 0;
-  for (int k = 0; k < RT_DIMS; k++) {
+  for (uint k = 0, rank = 0; k < RT_DIMS; k++) {
+    if (!((dims >> k) & 1))
+      continue;
     float x = pts[k * (size_t)stride + i];
     uint fk = f * RT_DIMS + k;
     double e = ((double)x - lo_f[fk]) * sc_f[fk];
@@ -72,15 +99,15 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
       else if (q < cells - 1 && at_least(x, lo, hi, dcells, (double)(q + 1)))
         q++;
     }
-    bits |= spread5(q) << (4 - k);
+    bits |= spread_n(q, dbits, depth) << (dbits - 1 - rank++);
   }
-  return ((ulong)f << (5 * depth)) | bits;
+  return ((ulong)f << (dbits * depth)) | bits;
 }
 
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
                     global const float *restrict bounds, uint depth,
-                    global ulong *restrict keys, global uint *restrict idx) {
+                    uint dims, uint dbits, global ulong *restrict keys, global uint *restrict idx) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   const double top = (double)((1u << depth) - 1);
@@ -105,8 +132,11 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
 #pragma unroll
     for (int r = 1; r < RT_ROOTS; r++)
       is_face[r] = f == r;
+    uint rank = 0;
 #pragma unroll
     for (int k = 0; k < RT_DIMS; k++) {
+      if (!((dims >> k) & 1))
+        continue;
       double8 x = convert_double8(vload8(0, pts + k * (size_t)stride + i));
       double8 lo = (double8)lo_f[k], sc = (double8)sc_f[k];
 #pragma unroll
@@ -121,19 +151,21 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       double8 frac = e - convert_double8(t);
       near |= (frac < RT_NEAR_INTEGER & t >= 1 & t <= ltop) |
               (frac > 1.0 - RT_NEAR_INTEGER & t < ltop);
-      bits |= spread5_8(as_ulong8(min(t, ltop))) << (ulong)(4 - k);
+      bits |= spread_n8(as_ulong8(min(t, ltop)), dbits, depth)
+              << (ulong)(dbits - 1 - rank++);
     }
-    ulong8 key = (convert_ulong8(f) << (ulong)(5 * depth)) | bits;
+    ulong8 key = (convert_ulong8(f) << (ulong)(dbits * depth)) | bits;
     key = select(key, (ulong8)RT_KEY_INVALID, valid == 0);
     if (any(near & valid))
       for (int l = 0; l < 8; l++)
         key[l] = exact_key(pts, stride, (uint)f[l], i + l, bounds, lo_f, sc_f,
-                           depth);
+                           depth, dims, dbits);
     vstore8(key, 0, keys + i);
     vstore8(lane + i, 0, idx + i);
   }
   for (; i < end; i++) {
-    keys[i] = exact_key(pts, stride, face[i], i, bounds, lo_f, sc_f, depth);
+    keys[i] = exact_key(pts, stride, face[i], i, bounds, lo_f, sc_f, depth,
+                        dims, dbits);
     idx[i] = i;
   }
 }

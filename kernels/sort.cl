@@ -90,6 +90,24 @@ kernel void rt_sort_copy(global const ulong *restrict keys_in,
   }
 }
 
+/* rt_key_spread: for each block, the OR and the AND of its keys; where
+ * they differ, a key bit varies in the block. */
+kernel void rt_key_spread(global const ulong *restrict keys,
+                          global const uint *restrict block_begin,
+                          global const uint *restrict block_end,
+                          uint n_blocks, global ulong *restrict out) {
+  uint b = get_global_id(0);
+  if (b >= n_blocks)
+    return;
+  ulong any = 0, all = ~0UL;
+  for (uint i = block_begin[b], e = block_end[b]; i < e; i++) {
+    any |= keys[i];
+    all &= keys[i];
+  }
+  out[2 * b] = any;
+  out[2 * b + 1] = all;
+}
+
 /* Sorts pairs [b, e) by (key, index); short ranges only. */
 inline void insertion_sort(global ulong *restrict keys,
                            global uint *restrict vals, uint b, uint e) {
@@ -136,6 +154,8 @@ radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
 
 /* A stable LSD radix sort of n pairs (keys, vals) by key bits [lo, hi),
  * through n scratch pairs (tkeys, tvals); the result ends in (keys, vals).
+ * Bits that are the same in every pair of the range are skipped at either
+ * end (clustered rays share long prefixes).
  * Digits are as wide as RT_MAX_RADIX_BITS: the ranges sorted here are
  * short, so a wide histogram costs little and saves passes. */
 __attribute__((always_inline)) inline void
@@ -143,6 +163,18 @@ radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
             global uint *tvals, uint n, uint lo, uint hi) {
   if (hi <= lo || n < 2)
     return;
+  /* Only the bits that vary in the range need passes: OR != AND there. */
+  ulong any = 0, all = ~0UL;
+  for (uint i = 0; i < n; i++) {
+    any |= keys[i];
+    all &= keys[i];
+  }
+  ulong vary = (any ^ all) & (hi < 64 ? (1UL << hi) - 1 : ~0UL) &
+               ~((1UL << lo) - 1);
+  if (vary == 0)
+    return;
+  lo = 63 - (uint)clz(vary & (~vary + 1)); /* the lowest set bit */
+  hi = 64 - (uint)clz(vary);
   uint passes = (hi - lo + RT_MAX_RADIX_BITS - 1) / RT_MAX_RADIX_BITS;
   uint per = (hi - lo + passes - 1) / passes, pass = 0;
   for (uint shift = lo; shift < hi; shift += per, pass++) {
@@ -191,21 +223,21 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
   }
 }
 
-/* The 5-bit digit of key k at `shift`. */
-#define RT_DIGIT(k, shift) ((uint)((k) >> (shift)) & (RT_CHILD_SLOTS - 1))
+/* The digit (mask) of key k at `shift`: one tree level's. */
+#define RT_DIGIT(k, shift, mask) ((uint)((k) >> (shift)) & (mask))
 
 /* leaf_order = index (docs/ALGORITHM.md, section 3): moves n pairs from
- * (sk, sv) to (dk, dv), stably by the 5-bit digit at `shift`, and fills
+ * (sk, sv) to (dk, dv), stably by the level digit (mask) at `shift`, and fills
  * start[d] with the offset of digit d's run. */
 inline void digit_scatter(global const ulong *restrict sk,
                           global const uint *restrict sv,
                           global ulong *restrict dk, global uint *restrict dv,
-                          uint n, uint shift, uint *start) {
+                          uint n, uint shift, uint mask, uint *start) {
   uint cnt[RT_CHILD_SLOTS];
   for (uint d = 0; d < RT_CHILD_SLOTS; d++)
     cnt[d] = 0;
   for (uint i = 0; i < n; i++)
-    cnt[RT_DIGIT(sk[i], shift)]++;
+    cnt[RT_DIGIT(sk[i], shift, mask)]++;
   uint run = 0;
   for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
     start[d] = run;
@@ -214,7 +246,7 @@ inline void digit_scatter(global const ulong *restrict sk,
   }
   for (uint i = 0; i < n; i++) {
     ulong k = sk[i];
-    uint pos = cnt[RT_DIGIT(k, shift)]++;
+    uint pos = cnt[RT_DIGIT(k, shift, mask)]++;
     dk[pos] = k;
     dv[pos] = sv[i];
   }
@@ -236,7 +268,8 @@ kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
                                global const uint *restrict seg_begin,
                                global const uint *restrict seg_count,
                                uint n_segs, uint chunk, uint level, uint depth,
-                               uint leaf_size, uint scratch_stride) {
+                               uint dbits, uint leaf_size,
+                               uint scratch_stride) {
   uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
   uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], start[RT_CHILD_SLOTS];
   uchar sl[RT_TREE_STACK], st[RT_TREE_STACK];
@@ -256,8 +289,8 @@ kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
       uint o = sb[top], n = sn[top], l = sl[top], in_t = st[top];
       global ulong *sk = in_t ? tk : k0, *dk = in_t ? k0 : tk;
       global uint *sv = in_t ? tv : v0, *dv = in_t ? v0 : tv;
-      digit_scatter(sk + o, sv + o, dk + o, dv + o, n, 5 * (depth - l - 1),
-                    start);
+      digit_scatter(sk + o, sv + o, dk + o, dv + o, n, dbits * (depth - l - 1),
+                    (1u << dbits) - 1, start);
       for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
         uint c0 = start[d], c = (d + 1 < RT_CHILD_SLOTS ? start[d + 1] : n) - c0;
         if (c > leaf_size && l + 1 < depth) {

@@ -3,14 +3,15 @@
  * prefix one level below it, and finds its children as the runs of equal
  * prefix (key >> shift), by galloping then binary search, so a parent costs
  * O(children * log(rays)) rather than a scan of its rays. Children land in
- * the parent's RT_CHILD_SLOTS slots by digit; empty slots get count 0. The host numbers
- * them breadth-first. */
+ * the parent's `slots` slots by digit (one a value of a level's digit, of
+ * dbits bits); empty slots get count 0. The host numbers them
+ * breadth-first. */
 
-/* Fills the RT_CHILD_SLOTS slots of one parent whose pairs are [pos, end). */
+/* Fills the `slots` slots of one parent whose pairs are [pos, end). */
 inline void find_children(global const ulong *restrict keys, uint pos,
-                          uint end, uint shift, global uint *restrict sf,
-                          global uint *restrict sc) {
-  for (int d = 0; d < RT_CHILD_SLOTS; d++)
+                          uint end, uint shift, uint slots,
+                          global uint *restrict sf, global uint *restrict sc) {
+  for (uint d = 0; d < slots; d++)
     sc[d] = 0;
   while (pos < end) {
     ulong cell = keys[pos] >> shift;
@@ -33,7 +34,7 @@ inline void find_children(global const ulong *restrict keys, uint pos,
       else
         hi = mid;
     }
-    uint d = (uint)cell & (RT_CHILD_SLOTS - 1);
+    uint d = (uint)cell & (slots - 1);
     sf[d] = pos;
     sc[d] = hi - pos;
     pos = hi;
@@ -43,13 +44,13 @@ inline void find_children(global const ulong *restrict keys, uint pos,
 kernel void rt_tree_children(global const ulong *restrict keys,
                              global const uint *restrict par_first,
                              global const uint *restrict par_count,
-                             uint n_par, uint chunk, uint shift,
+                             uint n_par, uint chunk, uint shift, uint slots,
                              global uint *restrict slot_first,
                              global uint *restrict slot_count) {
   uint gid = get_global_id(0);
   uint p_end = chunk_end(gid, chunk, n_par);
   for (uint p = chunk_begin(gid, chunk, n_par); p < p_end; p++)
     find_children(keys, par_first[p], par_first[p] + par_count[p], shift,
-                  slot_first + (size_t)p * RT_CHILD_SLOTS,
-                  slot_count + (size_t)p * RT_CHILD_SLOTS);
+                  slots, slot_first + (size_t)p * slots,
+                  slot_count + (size_t)p * slots);
 }

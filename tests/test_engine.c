@@ -217,6 +217,21 @@ static void test_degenerate_batches(void **state) {
   expect_same(&r, "pinhole camera");
   rt_rays_generate(&r, RT_DIST_DIRECTIONAL, 5);
   expect_same(&r, "directional light");
+  /* A dimension constant in one root but not in another keeps its key bits
+   * (only those constant in every root are left out): one origin in +Z,
+   * origins along y in -X, one direction in +Y; oz is 2 everywhere, so
+   * it alone is left out. */
+  uint64_t s = 8;
+  for (size_t i = 0; i < r.n; i++) {
+    float a = rt_rng_float(&s), c = rt_rng_float(&s);
+    if (i % 3 == 0)
+      set_ray(&r, i, 0.5f, 0.5f, 2.0f, a - 0.5f, c - 0.5f, 1.0f);
+    else if (i % 3 == 1)
+      set_ray(&r, i, 2.0f, a, 2.0f, -1.0f, 0.3f * c, 0.2f);
+    else
+      set_ray(&r, i, a, c, 2.0f, 0.1f, 1.0f, 0.2f);
+  }
+  expect_same(&r, "dimensions constant in some roots");
   r.n = 1;
   expect_same(&r, "one ray");
   r.n = 0;

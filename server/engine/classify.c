@@ -86,9 +86,37 @@ rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
   return RT_EOK;
 }
 
+/* A dimension with lo == hi in every root is 0 in every key; the key
+ * leaves it out. One dimension always stays, so a level has a digit. */
+static void varying_dims(rt_build_t *b,
+                         const float bounds[RT_ROOTS][2][RT_DIMS]) {
+  b->dims = 0;
+  for (int f = 0; f < RT_ROOTS; f++)
+    for (int k = 0; k < RT_DIMS; k++)
+      if (b->totals[f] > 0 && bounds[f][1][k] > bounds[f][0][k])
+        b->dims |= 1u << k;
+  if (b->dims == 0)
+    b->dims = 1;
+  b->dbits = 0;
+  for (int k = 0; k < RT_DIMS; k++)
+    b->dbits += (b->dims >> k) & 1;
+  /* Key digit bit dbits - 1 - r is the r-th varying dimension k, whose
+   * bit in the contract's digit is 4 - k. */
+  for (uint32_t d = 0; d < (1u << b->dbits); d++) {
+    unsigned full = 0, r = 0;
+    for (int k = 0; k < RT_DIMS; k++)
+      if ((b->dims >> k) & 1)
+        full |= ((d >> (b->dbits - 1 - r++)) & 1) << (RT_DIMS - 1 - k);
+    b->full_digit[d] = (uint8_t)full;
+  }
+}
+
 /* Exact keys, from the root bounds still on the device; vals = 0 .. n-1. */
-rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
+                        const float bounds[RT_ROOTS][2][RT_DIMS],
+                        rt_error_t *err) {
   rt_code_t rc;
+  varying_dims(b, bounds);
   rt_args_t a = rt_args(e, RT_K_rt_keys);
   rt_arg_buf(&a, RT_BUF_pts);
   rt_arg_u32(&a, b->stride);
@@ -97,6 +125,8 @@ rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   rt_arg_u32(&a, b->chunk);
   rt_arg_buf(&a, RT_BUF_bounds);
   rt_arg_u32(&a, b->depth);
+  rt_arg_u32(&a, b->dims);
+  rt_arg_u32(&a, b->dbits);
   rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
   if ((rc = rt_args_done(&a, err)) ||

@@ -19,6 +19,7 @@
   XX(rt_sort_scan)                                                             \
   XX(rt_sort_scatter)                                                          \
   XX(rt_sort_copy)                                                             \
+  XX(rt_key_spread)                                                            \
   XX(rt_sort_local)                                                            \
   XX(rt_sort_local_tree)                                                       \
   XX(rt_index_keys)                                                            \
@@ -45,6 +46,7 @@
   XX(block_begin) /* radix sort blocks */                                      \
   XX(block_end)                                                                \
   XX(hist)      /* per block digit counts, then offsets */                     \
+  XX(spread)    /* per block OR and AND of its keys */                         \
   XX(seg_begin) /* radix sort segments, or parents of a tree level */          \
   XX(seg_count)                                                                \
   XX(seg_block_first)                                                          \

@@ -61,10 +61,11 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
    * the order of the levels between. */
   rt_code_t rc = RT_EOK;
   if (n_big > 0)
-    rc = rt_sort_segments(e, bb, bc, n_big, 0, 5 * (depth - big_from), 0, err);
+    rc = rt_sort_segments(e, bb, bc, n_big, 0, b->dbits * (depth - big_from),
+                          0, err);
   if (rc == RT_EOK && n_local > 0)
-    rc = rt_sort_local(e, lb, lc, n_local, 5 * (depth - local_from),
-                       5 * (depth - local_from), err);
+    rc = rt_sort_local(e, lb, lc, n_local, b->dbits * (depth - local_from),
+                       b->dbits * (depth - local_from), err);
   free(lb);
   return rc;
 }

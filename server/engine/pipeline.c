@@ -96,7 +96,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   tm->classify = lap(&t);
   RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
   tm->bounds = lap(&t);
-  RT_TRY(rt_stage_keys(e, &b, err));
+  RT_TRY(rt_stage_keys(e, &b, out->root_bounds, err));
   tm->keys = lap(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));
   tm->sort = lap(&t);

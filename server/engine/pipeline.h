@@ -75,6 +75,12 @@ typedef struct {
   cl_uint chunk;                /* rays a work-item, a multiple of 8 */
   uint32_t totals[RT_COUNTERS]; /* the reduced counter block */
   unsigned first_levels;        /* levels the first sort covers */
+  /* The dimensions that vary in the batch (bit k: dimension k varies in
+   * some root), and how many: only they take key bits, dbits a level
+   * (docs/ALGORITHM.md, section 3). full_digit maps a level's key digit to
+   * the 5-bit digit of the contract's cells. */
+  unsigned dims, dbits;
+  uint8_t full_digit[RT_CHILD_SLOTS];
   nodes_t nodes;                /* the tree so far */
   uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
   double refine_s; /* sorting time inside the tree stage */
@@ -154,12 +160,18 @@ rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
                                float bounds[RT_ROOTS][2][RT_DIMS],
                                rt_error_t *err);
-rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+/* Which dimensions vary (b->dims, b->dbits, b->full_digit), from the root
+ * bounds; then the exact keys. */
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
+                        const float bounds[RT_ROOTS][2][RT_DIMS],
+                        rt_error_t *err);
 
 /* sort.c */
 /* The fewest levels below a node of `count` rays that could bring every
- * part of it to leaf size, were its rays spread evenly (at most `most`). */
-unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most);
+ * part of it to leaf size, were its rays spread evenly over the 2^dbits
+ * children a level (at most `most`). */
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
+                          unsigned dbits);
 /* Reserves the keys, vals and their ping-pong partners for n pairs. */
 rt_code_t rt_reserve_pairs(rt_engine_t *e, size_t n, rt_error_t *err);
 /* Sorts each segment [begin[s], begin[s] + count[s]) of the device's
@@ -169,6 +181,11 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
                            const uint32_t *count, uint32_t n_segs,
                            unsigned lo_bit, unsigned hi_bit, int whole,
                            rt_error_t *err);
+/* Sets *vary to the key bits that differ between two pairs of one segment,
+ * for any of the segments (0: every segment holds one key). Takes scratch. */
+rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
+                          const uint32_t *count, uint32_t n_segs,
+                          uint64_t *vary, rt_error_t *err);
 /* Sorts segments of at most RT_LOCAL_MAX pairs into full (key, index)
  * order, first by key bits [lo, hi) (kernels/sort.cl, rt_sort_local). */
 rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
@@ -177,10 +194,9 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
 /* leaf_order = index: sorts segments of at most RT_LOCAL_MAX pairs, each a
  * node at `level` whose pairs are in index order, by the digits of every
  * node below it that splits, and no deeper (rt_sort_local_tree). */
-rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
-                             const uint32_t *count, uint32_t n_segs,
-                             unsigned level, unsigned depth, uint32_t leaf_size,
-                             rt_error_t *err);
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,
+                             const uint32_t *begin, const uint32_t *count,
+                             uint32_t n_segs, unsigned level, rt_error_t *err);
 /* The first, global sort: by face and the levels every root needs. */
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 

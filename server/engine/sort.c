@@ -2,14 +2,17 @@
  * stable, segmented LSD radix sort by blocks over the whole device, and a
  * local sort that takes short segments whole, one work-item each, in
  * cache. Pairs are (key, ray index) in the resident keys and vals. */
+#include <stdlib.h>
+
 #include "pipeline.h"
 
-unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most) {
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
+                          unsigned dbits) {
   unsigned l = 0;
   uint64_t cap = leaf_size;
   while (count > cap && l < most) {
     l++;
-    cap = cap > UINT64_MAX / 32 ? UINT64_MAX : cap * 32;
+    cap = cap > UINT64_MAX >> dbits ? UINT64_MAX : cap << dbits;
   }
   return l;
 }
@@ -146,6 +149,41 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
   return rc;
 }
 
+rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
+                          const uint32_t *count, uint32_t n_segs,
+                          uint64_t *vary, rt_error_t *err) {
+  uint32_t nb;
+  rt_code_t rc = upload_blocks(e, begin, count, n_segs, &nb, err);
+  if (rc != RT_EOK)
+    return rc;
+  /* upload_blocks left the blocks of each segment in scratch. */
+  const uint32_t *sbf = e->scratch + 2 * (size_t)nb, *sbc = sbf + n_segs;
+  uint64_t *spread = malloc(16 * (size_t)nb);
+  if (spread == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  rt_args_t a = rt_args(e, RT_K_rt_key_spread);
+  if ((rc = rt_device_reserve(&e->dev, RT_BUF_spread, 16 * (size_t)nb, err)) ==
+      RT_EOK) {
+    rt_arg_buf(&a, RT_BUF_keys);
+    rt_arg_buf(&a, RT_BUF_block_begin);
+    rt_arg_buf(&a, RT_BUF_block_end);
+    rt_arg_u32(&a, nb);
+    rt_arg_buf(&a, RT_BUF_spread);
+  }
+  if (rc == RT_EOK && (rc = rt_args_done(&a, err)) == RT_EOK &&
+      (rc = rt_launch(e, RT_K_rt_key_spread, nb, err)) == RT_EOK)
+    rc = rt_download(e, RT_BUF_spread, 0, spread, 16 * (size_t)nb, err);
+  *vary = 0;
+  for (uint32_t s = 0; rc == RT_EOK && s < n_segs; s++) {
+    uint64_t any = 0, all = ~0ULL;
+    for (uint32_t j = sbf[s]; j < sbf[s] + sbc[s]; j++)
+      any |= spread[2 * j], all &= spread[2 * j + 1];
+    *vary |= any ^ all;
+  }
+  free(spread);
+  return rc;
+}
+
 /* What both local sorts need: the segments on the device, and on a CPU
  * one scratch region a work-item as long as the longest segment (reused,
  * so it stays in cache; elsewhere segments use their own offsets). Sets
@@ -204,10 +242,9 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
   return rt_launch(e, RT_K_rt_sort_local, items, err);
 }
 
-rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
-                             const uint32_t *count, uint32_t n_segs,
-                             unsigned level, unsigned depth, uint32_t leaf_size,
-                             rt_error_t *err) {
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,
+                             const uint32_t *begin, const uint32_t *count,
+                             uint32_t n_segs, unsigned level, rt_error_t *err) {
   uint32_t items;
   cl_uint chunk, stride;
   rt_code_t rc =
@@ -216,8 +253,9 @@ rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
     return rc;
   rt_args_t a = local_args(e, RT_K_rt_sort_local_tree, n_segs, chunk);
   rt_arg_u32(&a, level);
-  rt_arg_u32(&a, depth);
-  rt_arg_u32(&a, leaf_size);
+  rt_arg_u32(&a, b->depth);
+  rt_arg_u32(&a, b->dbits);
+  rt_arg_u32(&a, b->opt->leaf_size);
   rt_arg_u32(&a, stride);
   if ((rc = rt_args_done(&a, err)))
     return rc;
@@ -231,8 +269,10 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   const rt_options_t *opt = b->opt;
   unsigned l0 = 0;
   for (int f = 0; f < RT_ROOTS; f++) {
-    unsigned l = rt_levels_needed(b->totals[f], opt->leaf_size, b->depth);
-    unsigned local = rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth);
+    unsigned l =
+        rt_levels_needed(b->totals[f], opt->leaf_size, b->depth, b->dbits);
+    unsigned local =
+        rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth, b->dbits);
     if (l > local)
       l = local;
     if (l > l0)
@@ -240,9 +280,15 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   }
   b->first_levels = l0;
   uint32_t all_begin = 0;
-  /* Bits 5 * depth .. + 3 hold the face (7 for invalid rays). */
-  rt_code_t rc = rt_sort_segments(e, &all_begin, &b->n, 1, 5 * (b->depth - l0),
-                                  5 * b->depth + 3, 1, err);
+  /* Bits dbits * depth .. + 3 hold the face (7 for invalid rays); when
+   * every ray has the same, they need no sorting. */
+  unsigned faces = 0, hi = b->dbits * b->depth;
+  for (int f = 0; f < RT_ROOTS; f++)
+    faces += b->totals[f] > 0;
+  if (faces + (b->totals[RT_CNT_INVALID] > 0) > 1)
+    hi += 3;
+  rt_code_t rc = rt_sort_segments(e, &all_begin, &b->n, 1,
+                                  b->dbits * (b->depth - l0), hi, 1, err);
   return rc != RT_EOK ? rc : rt_finish(e, err);
 }
 

@@ -49,25 +49,73 @@ void rt_nodes_free(nodes_t *l) {
   memset(l, 0, sizeof(*l));
 }
 
+/* Sorts the j long nodes (over RT_LOCAL_MAX pairs) [nb[i], nb[i] + nc[i])
+ * of level m, sorted to m, by radix passes over the device, and sets
+ * *sorted_to to the level they are sorted to then. The levels just below m
+ * where no node's keys vary (a tight cluster stays in one cell for several
+ * levels) are skipped: the passes start at the first level that varies in
+ * some node, and go as deep as the largest needs from there. */
+static rt_code_t refine_long(rt_engine_t *e, rt_build_t *b, const uint32_t *nb,
+                             const uint32_t *nc, uint32_t j, unsigned m,
+                             uint32_t need_max, uint8_t *sorted_to,
+                             rt_error_t *err) {
+  const unsigned w = b->dbits, depth = b->depth; /* w: key bits a level */
+  uint64_t vary;
+  rt_code_t rc = rt_varying_bits(e, nb, nc, j, &vary, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (vary == 0) { /* every node holds one key: sorted all the way */
+    *sorted_to = (uint8_t)depth;
+    return RT_EOK;
+  }
+  /* The highest varying bit lies in the digit of level top + 1; the keys
+   * are the same down to level top, which is at least m. */
+  unsigned top = depth - 1 - (63 - (unsigned)__builtin_clzll(vary)) / w;
+  if (top < m) /* cannot happen: a node's keys share its level-m prefix */
+    top = m;
+  unsigned k = rt_levels_needed(need_max, b->opt->leaf_size, depth - top, w);
+  *sorted_to = (uint8_t)(top + k);
+  return rt_sort_segments(e, nb, nc, j, w * (depth - top - k),
+                          w * (depth - top), 0, err);
+}
+
+/* Sorts the n_local short nodes of level m whole in cache: by the levels
+ * their largest needs, need_max pairs, and some more (under leaf_order =
+ * index only as deep as their subtrees split). */
+static rt_code_t refine_short(rt_engine_t *e, rt_build_t *b, const uint32_t *lb,
+                              const uint32_t *lc, uint32_t n_local, unsigned m,
+                              uint32_t need_max, rt_error_t *err) {
+  const unsigned w = b->dbits, depth = b->depth;
+  if (b->opt->leaf_order == RT_LEAF_ORDER_INDEX)
+    return rt_sort_local_tree(e, b, lb, lc, n_local, m, err);
+  unsigned k = rt_levels_needed(need_max, b->opt->leaf_size, depth - m, w);
+  /* As many key bits past the tree's as RT_LOCAL_EXTRA_LEVELS full levels
+   * would hold. */
+  unsigned extra = (RT_DIMS * RT_LOCAL_EXTRA_LEVELS + w - 1) / w;
+  if (m + k + extra > depth)
+    extra = depth - m - k;
+  return rt_sort_local(e, lb, lc, n_local, w * (depth - m - k - extra),
+                       w * (depth - m), err);
+}
+
 /* Sorts the split nodes [ls, le) of level m whose pairs are sorted only to
- * level m: short ones whole in cache (under leaf_order = index only as deep
- * as their subtree splits), long ones by the levels they need at least,
- * over the whole device. */
+ * level m: short ones whole in cache, long ones by the levels they need at
+ * least, over the whole device. */
 static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
                               uint32_t le, unsigned m, rt_error_t *err) {
   nodes_t *nodes = &b->nodes;
-  const uint32_t leaf_size = b->opt->leaf_size, depth = b->depth;
+  const uint32_t leaf_size = b->opt->leaf_size;
   const int index = b->opt->leaf_order == RT_LEAF_ORDER_INDEX;
-  uint32_t n_need = 0, need_max = 0;
+  uint32_t n_need = 0, long_max = 0, short_max = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
       n_need++;
-      if (nodes->count[i] > need_max)
-        need_max = nodes->count[i];
+      uint32_t *most = nodes->count[i] > RT_LOCAL_MAX ? &long_max : &short_max;
+      if (nodes->count[i] > *most)
+        *most = nodes->count[i];
     }
   if (n_need == 0)
     return RT_EOK;
-  unsigned k = rt_levels_needed(need_max, leaf_size, depth - m);
   uint32_t *nb = malloc(16 * (size_t)n_need), *nc = nb + n_need;
   uint32_t *lb = nc + n_need, *lc = lb + n_need, j = 0, jl = 0;
   if (nb == NULL)
@@ -77,25 +125,22 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
       if (nodes->count[i] <= RT_LOCAL_MAX) {
         lb[jl] = nodes->first[i];
         lc[jl++] = nodes->count[i];
-        nodes->sorted_to[i] = index ? RT_SORTED_TREE : (uint8_t)depth;
+        nodes->sorted_to[i] = index ? RT_SORTED_TREE : (uint8_t)b->depth;
       } else {
         nb[j] = nodes->first[i];
         nc[j++] = nodes->count[i];
-        nodes->sorted_to[i] = (uint8_t)(m + k);
       }
     }
   double t0 = rt_now_s();
-  rt_code_t rc = rt_sort_segments(e, nb, nc, j, 5 * (depth - m - k),
-                                  5 * (depth - m), 0, err);
-  if (rc == RT_EOK && jl > 0 && index)
-    rc = rt_sort_local_tree(e, lb, lc, jl, m, depth, leaf_size, err);
-  else if (rc == RT_EOK && jl > 0) {
-    unsigned extra = RT_LOCAL_EXTRA_LEVELS;
-    if (m + k + extra > depth)
-      extra = depth - m - k;
-    rc = rt_sort_local(e, lb, lc, jl, 5 * (depth - m - k - extra),
-                       5 * (depth - m), err);
-  }
+  uint8_t long_to = 0;
+  rt_code_t rc = RT_EOK;
+  if (j > 0 &&
+      (rc = refine_long(e, b, nb, nc, j, m, long_max, &long_to, err)) == RT_EOK)
+    for (uint32_t i = ls; i < le; i++)
+      if (nodes->count[i] > RT_LOCAL_MAX && nodes->sorted_to[i] == m)
+        nodes->sorted_to[i] = long_to;
+  if (rc == RT_EOK && jl > 0)
+    rc = refine_short(e, b, lb, lc, jl, m, short_max, err);
   free(nb);
   if (rc == RT_EOK)
     rc = rt_finish(e, err);
@@ -110,8 +155,8 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
                              uint32_t le, unsigned m, uint32_t n_par,
                              rt_error_t *err) {
   nodes_t *nodes = &b->nodes;
-  const uint32_t leaf_size = b->opt->leaf_size;
-  const size_t slots = RT_CHILD_SLOTS * (size_t)n_par;
+  const uint32_t leaf_size = b->opt->leaf_size, per = 1u << b->dbits;
+  const size_t slots = per * (size_t)n_par;
   /* One region for this level: parents out, then child slots back. */
   uint32_t *sc = rt_scratch(e, 2 * slots, err), j = 0;
   if (sc == NULL)
@@ -136,7 +181,8 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   rt_arg_buf(&a, RT_BUF_seg_count);
   rt_arg_u32(&a, n_par);
   rt_arg_u32(&a, chunk);
-  rt_arg_u32(&a, 5 * (b->depth - m - 1));
+  rt_arg_u32(&a, b->dbits * (b->depth - m - 1));
+  rt_arg_u32(&a, per);
   rt_arg_buf(&a, RT_BUF_slot_first);
   rt_arg_buf(&a, RT_BUF_slot_count);
   uint32_t *sf = sc, *scnt = sc + slots;
@@ -150,14 +196,14 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     if (nodes->count[i] <= leaf_size)
       continue;
     nodes->child_first[i] = nodes->n;
-    const uint32_t *f = sf + RT_CHILD_SLOTS * (size_t)j,
-                   *c = scnt + RT_CHILD_SLOTS * (size_t)j;
-    for (uint32_t d = 0; d < RT_CHILD_SLOTS; d++) {
+    const uint32_t *f = sf + per * (size_t)j, *c = scnt + per * (size_t)j;
+    /* Key digits and the contract's 5-bit digits are in the same order. */
+    for (uint32_t d = 0; d < per; d++) {
       if (c[d] == 0)
         continue;
       if ((rc = rt_nodes_push(nodes, f[d], c[d], (uint8_t)(m + 1),
-                              (nodes->cell[i] << 5) | d, nodes->sorted_to[i],
-                              err)) != RT_EOK)
+                              (nodes->cell[i] << 5) | b->full_digit[d],
+                              nodes->sorted_to[i], err)) != RT_EOK)
         return rc;
       nodes->child_count[i]++;
     }
