@@ -226,18 +226,30 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
 /* The digit (mask) of key k at `shift`: one tree level's. */
 #define RT_DIGIT(k, shift, mask) ((uint)((k) >> (shift)) & (mask))
 
-/* leaf_order = index (docs/ALGORITHM.md, section 3): moves n pairs from
- * (sk, sv) to (dk, dv), stably by the level digit (mask) at `shift`, and fills
- * start[d] with the offset of digit d's run. */
+/* leaf_order = index (docs/ALGORITHM.md, section 3): counts n pairs by
+ * the level digit (mask) at `shift` into cnt, and returns the key bits that
+ * vary among them. */
+inline ulong digit_count(global const ulong *restrict sk, uint n, uint shift,
+                         uint mask, uint *cnt) {
+  ulong any = 0, all = ~0UL;
+  for (uint d = 0; d < RT_CHILD_SLOTS; d++)
+    cnt[d] = 0;
+  for (uint i = 0; i < n; i++) {
+    ulong k = sk[i];
+    cnt[RT_DIGIT(k, shift, mask)]++;
+    any |= k;
+    all &= k;
+  }
+  return any ^ all;
+}
+
+/* Moves n pairs from (sk, sv) to (dk, dv), stably by the digit that cnt
+ * counted, and fills start[d] with the offset of digit d's run. */
 inline void digit_scatter(global const ulong *restrict sk,
                           global const uint *restrict sv,
                           global ulong *restrict dk, global uint *restrict dv,
-                          uint n, uint shift, uint mask, uint *start) {
-  uint cnt[RT_CHILD_SLOTS];
-  for (uint d = 0; d < RT_CHILD_SLOTS; d++)
-    cnt[d] = 0;
-  for (uint i = 0; i < n; i++)
-    cnt[RT_DIGIT(sk[i], shift, mask)]++;
+                          uint n, uint shift, uint mask, uint *cnt,
+                          uint *start) {
   uint run = 0;
   for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
     start[d] = run;
@@ -272,6 +284,7 @@ kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
                                uint scratch_stride) {
   uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
   uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], start[RT_CHILD_SLOTS];
+  uint cnt[RT_CHILD_SLOTS];
   uchar sl[RT_TREE_STACK], st[RT_TREE_STACK];
   for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
     uint b = seg_begin[s], top = 0;
@@ -289,8 +302,20 @@ kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
       uint o = sb[top], n = sn[top], l = sl[top], in_t = st[top];
       global ulong *sk = in_t ? tk : k0, *dk = in_t ? k0 : tk;
       global uint *sv = in_t ? tv : v0, *dv = in_t ? v0 : tv;
+      const uint mask = (1u << dbits) - 1;
+      ulong vary = digit_count(sk + o, n, dbits * (depth - l - 1), mask, cnt);
+      if (cnt[RT_DIGIT(sk[o], dbits * (depth - l - 1), mask)] == n &&
+          l + 2 < depth) {
+        /* One child: the levels down to the first whose digit varies are
+         * each a single child of n pairs, with nothing to move. */
+        uint l2 = vary ? depth - 1 - (63 - (uint)clz(vary)) / dbits : depth - 1;
+        if (l2 > l) {
+          l = l2;
+          digit_count(sk + o, n, dbits * (depth - l - 1), mask, cnt);
+        }
+      }
       digit_scatter(sk + o, sv + o, dk + o, dv + o, n, dbits * (depth - l - 1),
-                    (1u << dbits) - 1, start);
+                    mask, cnt, start);
       for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
         uint c0 = start[d], c = (d + 1 < RT_CHILD_SLOTS ? start[d + 1] : n) - c0;
         if (c > leaf_size && l + 1 < depth) {

@@ -326,6 +326,28 @@ static void test_random_batches(void **state) {
     }
 }
 
+/* A cluster too long for the local sort (over RT_LOCAL_MAX rays in one
+ * cell for several levels) takes the blocked radix passes, which skip the
+ * levels where no key varies; half the rays elsewhere. */
+static void test_long_cluster(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, RT_LOCAL_MAX + RT_LOCAL_MAX / 2), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 21);
+  uint64_t s = 5;
+  for (size_t i = 0; i < r.n; i++) /* 3 in 4 in the cluster, in pairs */
+    for (size_t k = 0; k < 3 && i % 4; k++) {
+      float o = 0.3f + 1e-4f * rt_rng_float(&s);
+      float d = (k == 2 ? 1.0f : 0.2f) + 1e-3f * rt_rng_float(&s);
+      r.origins[3 * i + k] = i % 4 == 3 ? r.origins[3 * i - 3 + k] : o;
+      r.directions[3 * i + k] = i % 4 == 3 ? r.directions[3 * i - 3 + k] : d;
+    }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  expect_same_opt(&r, &opt, "a cluster over RT_LOCAL_MAX rays");
+  rt_rays_free(&r);
+}
+
 /* The tree's own invariants, checked on a device build: perm is a
  * permutation, children tile their parent in order, leaves tile perm. */
 static void test_tree_invariants(void **state) {
@@ -572,6 +594,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_option_edges),
       cmocka_unit_test(test_invalid_rays),
       cmocka_unit_test(test_random_batches),
+      cmocka_unit_test(test_long_cluster),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
       cmocka_unit_test(test_argument_binder),

@@ -26,11 +26,21 @@
 #if RT_SORT_PASS_BITS > RT_MAX_RADIX_BITS
 #error "a sort pass is wider than the kernels' histograms"
 #endif
-/* Segments up to this many pairs are sorted whole by one work-item while
- * they sit in cache (rt_sort_local); longer ones by blocked radix passes
- * over the device. The first, global sort goes deep enough to bring the
- * segments of an even batch below RT_LOCAL_TARGET. */
-#define RT_LOCAL_MAX 65536
+/* Segments up to this many pairs are sorted whole by one work-item
+ * (rt_sort_local); longer ones by blocked radix passes over the device.
+ * Past the cache, one work-item's radix passes still beat blocked passes,
+ * each with a copy back, over a few long segments (1M clustered rays:
+ * sort 9 -> 5 ms of CPU a build). Under leaf_order = index the local sort
+ * walks the subtree, a pass a level, and stays within cache
+ * (RT_LOCAL_MAX_TREE). The first, global sort goes deep enough to bring
+ * the segments of an even batch below RT_LOCAL_TARGET. */
+#define RT_LOCAL_MAX 262144
+#define RT_LOCAL_MAX_TREE 65536
+#define RT_LOCAL_TARGET 32768
+/* The longest segment for which the local sort gives each work-item its
+ * own scratch region (reused segment after segment, so it stays in
+ * cache). */
+#define RT_LOCAL_REGION 65536
 #define RT_LOCAL_TARGET 32768
 /* The local sort radix-sorts this many levels past those the tree needs:
  * the perm orders rays inside leaves by full key anyway, and a radix pass
@@ -85,6 +95,13 @@ typedef struct {
   uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;
+
+/* The longest node the local sorts of build b take (RT_LOCAL_MAX or, under
+ * leaf_order = index, RT_LOCAL_MAX_TREE). */
+static inline uint32_t rt_local_max(const rt_build_t *b) {
+  return b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_LOCAL_MAX_TREE
+                                                   : RT_LOCAL_MAX;
+}
 
 /* Jumps to the function's `error:` label with rc set when expr fails. */
 #define RT_TRY(expr)                                                           \
@@ -191,7 +208,7 @@ rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
 rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
                         const uint32_t *count, uint32_t n_segs, unsigned lo,
                         unsigned hi, rt_error_t *err);
-/* leaf_order = index: sorts segments of at most RT_LOCAL_MAX pairs, each a
+/* leaf_order = index: sorts segments of at most RT_LOCAL_MAX_TREE pairs, each a
  * node at `level` whose pairs are in index order, by the digits of every
  * node below it that splits, and no deeper (rt_sort_local_tree). */
 rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,

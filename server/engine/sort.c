@@ -197,6 +197,10 @@ static rt_code_t local_setup(rt_engine_t *e, const uint32_t *begin,
   for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
     if (count[i] > *stride)
       *stride = count[i];
+  /* A segment past RT_LOCAL_REGION pairs does not stay in cache anyway:
+   * then every segment uses its own offsets, and the scratch stays n. */
+  if (*stride > RT_LOCAL_REGION)
+    *stride = 0;
   *items = rt_task_items(e, n_segs, chunk);
   size_t pairs = (size_t)*items * *stride;
   if (*stride &&

@@ -49,7 +49,7 @@ void rt_nodes_free(nodes_t *l) {
   memset(l, 0, sizeof(*l));
 }
 
-/* Sorts the j long nodes (over RT_LOCAL_MAX pairs) [nb[i], nb[i] + nc[i])
+/* Sorts the j long nodes (over rt_local_max pairs) [nb[i], nb[i] + nc[i])
  * of level m, sorted to m, by radix passes over the device, and sets
  * *sorted_to to the level they are sorted to then. The levels just below m
  * where no node's keys vary (a tight cluster stays in one cell for several
@@ -106,11 +106,12 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   nodes_t *nodes = &b->nodes;
   const uint32_t leaf_size = b->opt->leaf_size;
   const int index = b->opt->leaf_order == RT_LEAF_ORDER_INDEX;
+  const uint32_t local_max = rt_local_max(b);
   uint32_t n_need = 0, long_max = 0, short_max = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
       n_need++;
-      uint32_t *most = nodes->count[i] > RT_LOCAL_MAX ? &long_max : &short_max;
+      uint32_t *most = nodes->count[i] > local_max ? &long_max : &short_max;
       if (nodes->count[i] > *most)
         *most = nodes->count[i];
     }
@@ -122,7 +123,7 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
-      if (nodes->count[i] <= RT_LOCAL_MAX) {
+      if (nodes->count[i] <= local_max) {
         lb[jl] = nodes->first[i];
         lc[jl++] = nodes->count[i];
         nodes->sorted_to[i] = index ? RT_SORTED_TREE : (uint8_t)b->depth;
@@ -137,7 +138,7 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   if (j > 0 &&
       (rc = refine_long(e, b, nb, nc, j, m, long_max, &long_to, err)) == RT_EOK)
     for (uint32_t i = ls; i < le; i++)
-      if (nodes->count[i] > RT_LOCAL_MAX && nodes->sorted_to[i] == m)
+      if (nodes->count[i] > local_max && nodes->sorted_to[i] == m)
         nodes->sorted_to[i] = long_to;
   if (rc == RT_EOK && jl > 0)
     rc = refine_short(e, b, lb, lc, jl, m, short_max, err);

@@ -19,8 +19,8 @@ static float signed_unit(uint64_t *s) {
   return (float)(next_random(s) >> 40) * 0x1p-23f - 1.0f;
 }
 
-/* n rays shaped to reach every kernel: half in one tight cluster (nodes too
- * long for the local sort: the blocked passes and their copies), a few alone
+/* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (nodes
+ * too long for the local sort: the blocked passes and their copies), a few alone
  * in the -X root (a small root that the first sort takes below its level,
  * which leaf_order = index puts back by rt_index_keys), the rest spread over
  * the other roots. */
@@ -31,7 +31,7 @@ static void made_up_rays(float *o, float *d, uint32_t n) {
       o[k] = signed_unit(&s);
     if (i < 16) {
       d[0] = -1.0f, d[1] = 0.1f * signed_unit(&s), d[2] = 0.1f * signed_unit(&s);
-    } else if (i % 2) {
+    } else if (i % 4) {
       /* Off every cell boundary of the first levels. */
       for (int k = 0; k < 3; k++)
         o[k] = 0.3f + 0.001f * o[k];
@@ -47,7 +47,8 @@ static void made_up_rays(float *o, float *d, uint32_t n) {
 
 rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
   /* Enough rays for a cluster past the local sort's limit. */
-  size_t n = n_rays_hint > 3 * RT_LOCAL_MAX ? n_rays_hint : 3 * RT_LOCAL_MAX;
+  size_t least = RT_LOCAL_MAX * 3 / 2;
+  size_t n = n_rays_hint > least ? n_rays_hint : least;
   if (n > RT_ENGINE_MAX_RAYS)
     n = RT_ENGINE_MAX_RAYS;
   float *rays = malloc(6 * sizeof(float) * n);
