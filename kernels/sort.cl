@@ -227,12 +227,12 @@ kernel void rt_sort_local(global ulong *keys, global uint *vals,
 #define RT_DIGIT(k, shift, mask) ((uint)((k) >> (shift)) & (mask))
 
 /* leaf_order = index (docs/ALGORITHM.md, section 3): counts n pairs by
- * the level digit (mask) at `shift` into cnt, and returns the key bits that
- * vary among them. */
+ * the digit (mask) at `shift` into cnt, and returns the key bits that vary
+ * among them. */
 inline ulong digit_count(global const ulong *restrict sk, uint n, uint shift,
                          uint mask, uint *cnt) {
   ulong any = 0, all = ~0UL;
-  for (uint d = 0; d < RT_CHILD_SLOTS; d++)
+  for (uint d = 0; d <= mask; d++)
     cnt[d] = 0;
   for (uint i = 0; i < n; i++) {
     ulong k = sk[i];
@@ -243,18 +243,17 @@ inline ulong digit_count(global const ulong *restrict sk, uint n, uint shift,
   return any ^ all;
 }
 
-/* Moves n pairs from (sk, sv) to (dk, dv), stably by the digit that cnt
- * counted, and fills start[d] with the offset of digit d's run. */
+/* Moves n pairs from (sk, sv) to (dk, dv), stably by the digit (mask) at
+ * `shift` whose counts are cnt, and turns cnt into each digit's offset. */
 inline void digit_scatter(global const ulong *restrict sk,
                           global const uint *restrict sv,
                           global ulong *restrict dk, global uint *restrict dv,
-                          uint n, uint shift, uint mask, uint *cnt,
-                          uint *start) {
+                          uint n, uint shift, uint mask, uint *cnt) {
   uint run = 0;
-  for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
-    start[d] = run;
-    run += cnt[d];
-    cnt[d] = start[d];
+  for (uint d = 0; d <= mask; d++) {
+    uint c = cnt[d];
+    cnt[d] = run;
+    run += c;
   }
   for (uint i = 0; i < n; i++) {
     ulong k = sk[i];
@@ -264,28 +263,80 @@ inline void digit_scatter(global const ulong *restrict sk,
   }
 }
 
-/* Pending nodes of one segment's subtree, depth first: at most 31 siblings
- * wait at each of RT_MAX_DEPTH levels, plus the one being split. */
-#define RT_TREE_STACK (1 + 31 * RT_MAX_DEPTH)
+/* The widest digit a step of the subtree walk scatters by: up to this many
+ * bits' worth of whole levels at once (10 made full 5-bit levels slower:
+ * a 1024-bucket scatter of a few thousand pairs). */
+#define RT_TREE_STEP_BITS 8
+
+/* How many of the g levels below a node, whose pairs cnt counts by the
+ * digits of those g levels (w bits each), one scatter may take at once:
+ * the most g2 such that every non-empty node of the levels between splits
+ * (more than leaf_size pairs), so that no leaf is sorted below its level.
+ * Leaves the counts of the g2-level digit in cnt. */
+inline uint tree_step(uint *cnt, uint g, uint w, uint leaf_size) {
+  uint g2 = g;
+  for (; g2 > 1; g2--) {
+    int ok = 1;
+    for (uint j = 1; j < g2 && ok; j++) { /* the nodes j levels down */
+      uint group = 1u << ((g - j) * w), sum = 0;
+      for (uint d = 0; d < (1u << (g * w)) && ok; d++) {
+        sum += cnt[d];
+        if ((d + 1) % group == 0) {
+          ok = sum == 0 || sum > leaf_size;
+          sum = 0;
+        }
+      }
+    }
+    if (ok)
+      break;
+  }
+  uint group = 1u << ((g - g2) * w);
+  for (uint d = 0; d < (1u << (g2 * w)); d++) {
+    uint sum = 0;
+    for (uint x = 0; x < group; x++)
+      sum += cnt[d * group + x];
+    cnt[d] = sum;
+  }
+  return g2;
+}
+
+/* The levels (of w bits) a step of the walk counts a node of n pairs by:
+ * as many as n / leaf_size needs, at least 1, at most `most` and `left`.
+ * A wider histogram than the node needs costs more than its pairs. */
+inline uint step_levels(uint n, uint leaf_size, uint w, uint most,
+                        uint left) {
+  uint bits = 0;
+  while (bits < 31 && ((ulong)leaf_size << bits) < n)
+    bits++;
+  uint g = max(1u, (bits + w - 1) / w);
+  return min(g, min(most, left));
+}
+
+/* Pending nodes of one segment's subtree, depth first: at most
+ * 2^RT_TREE_STEP_BITS - 1 siblings wait at each of RT_MAX_DEPTH steps,
+ * plus the one being split. */
+#define RT_TREE_STACK (1 + ((1 << RT_TREE_STEP_BITS) - 1) * RT_MAX_DEPTH)
 
 /* leaf_order = index: sorts whole segments, each by one work-item, just as
  * the tree below them needs and no deeper. A segment is a node at `level`
  * whose pairs are in index order; a node that splits (more than leaf_size
  * pairs, above max_depth) is sorted stably by its children's digit, and so
- * on down, so every leaf's pairs stay in index order. A node's pairs move
- * between (keys, vals) and the scratch pairs at each level; a leaf left in
- * the scratch pairs is copied back. */
+ * on down, so every leaf's pairs stay in index order. Levels where the
+ * node's keys share the digit take no pass, and where every node of the
+ * levels between splits, one pass takes several levels at once. A node's
+ * pairs move between (keys, vals) and the scratch pairs at each pass; a
+ * leaf left in the scratch pairs is copied back. */
 kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
                                global ulong *tkeys, global uint *tvals,
                                global const uint *restrict seg_begin,
                                global const uint *restrict seg_count,
                                uint n_segs, uint chunk, uint level, uint depth,
-                               uint dbits, uint leaf_size,
-                               uint scratch_stride) {
+                               uint w, uint leaf_size, uint scratch_stride) {
   uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
-  uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], start[RT_CHILD_SLOTS];
-  uint cnt[RT_CHILD_SLOTS];
+  uint sb[RT_TREE_STACK], sn[RT_TREE_STACK];
+  uint cnt[1 << RT_TREE_STEP_BITS];
   uchar sl[RT_TREE_STACK], st[RT_TREE_STACK];
+  const uint g_most = RT_TREE_STEP_BITS / w;
   for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
     uint b = seg_begin[s], top = 0;
     /* Scratch as in rt_sort_local; pair b + i of the segment uses slot i. */
@@ -302,24 +353,25 @@ kernel void rt_sort_local_tree(global ulong *keys, global uint *vals,
       uint o = sb[top], n = sn[top], l = sl[top], in_t = st[top];
       global ulong *sk = in_t ? tk : k0, *dk = in_t ? k0 : tk;
       global uint *sv = in_t ? tv : v0, *dv = in_t ? v0 : tv;
-      const uint mask = (1u << dbits) - 1;
-      ulong vary = digit_count(sk + o, n, dbits * (depth - l - 1), mask, cnt);
-      if (cnt[RT_DIGIT(sk[o], dbits * (depth - l - 1), mask)] == n &&
-          l + 2 < depth) {
-        /* One child: the levels down to the first whose digit varies are
-         * each a single child of n pairs, with nothing to move. */
-        uint l2 = vary ? depth - 1 - (63 - (uint)clz(vary)) / dbits : depth - 1;
-        if (l2 > l) {
-          l = l2;
-          digit_count(sk + o, n, dbits * (depth - l - 1), mask, cnt);
-        }
+      uint g = step_levels(n, leaf_size, w, g_most, depth - l);
+      ulong vary = digit_count(sk + o, n, w * (depth - l - g),
+                               (1u << (g * w)) - 1, cnt);
+      /* Levels where every pair has the same digit: a chain of single
+       * children of n pairs, with nothing to move. */
+      uint l2 = vary ? depth - 1 - (63 - (uint)clz(vary)) / w : depth - 1;
+      if (l2 > l) {
+        l = l2;
+        g = step_levels(n, leaf_size, w, g_most, depth - l);
+        digit_count(sk + o, n, w * (depth - l - g), (1u << (g * w)) - 1, cnt);
       }
-      digit_scatter(sk + o, sv + o, dk + o, dv + o, n, dbits * (depth - l - 1),
-                    mask, cnt, start);
-      for (uint d = 0; d < RT_CHILD_SLOTS; d++) {
-        uint c0 = start[d], c = (d + 1 < RT_CHILD_SLOTS ? start[d + 1] : n) - c0;
-        if (c > leaf_size && l + 1 < depth) {
-          sb[top] = o + c0, sn[top] = c, sl[top] = (uchar)(l + 1);
+      g = tree_step(cnt, g, w, leaf_size);
+      uint shift = w * (depth - l - g), mask = (1u << (g * w)) - 1;
+      digit_scatter(sk + o, sv + o, dk + o, dv + o, n, shift, mask, cnt);
+      /* cnt[d] is now the end of digit d's run. */
+      for (uint d = 0, c0 = 0; d <= mask; c0 = cnt[d++]) {
+        uint c = cnt[d] - c0;
+        if (c > leaf_size && l + g < depth) {
+          sb[top] = o + c0, sn[top] = c, sl[top] = (uchar)(l + g);
           st[top++] = (uchar)!in_t;
         } else if (!in_t) /* a leaf, now in the scratch pairs */
           for (uint i = o + c0; i < o + c0 + c; i++) {
