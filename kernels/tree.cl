@@ -2,10 +2,14 @@
  * work-item takes one split parent, whose pairs are sorted by their key
  * prefix one level below it, and finds its children as the runs of equal
  * prefix (key >> shift), by galloping then binary search, so a parent costs
- * O(children * log(rays)) rather than a scan of its rays. Children land in
+ * O(children * log(rays)) rather than a scan of its rays; short parents,
+ * where a search per child costs more than the scan, are scanned. Children land in
  * the parent's `slots` slots by digit (one a value of a level's digit, of
  * dbits bits); empty slots get count 0. The host numbers them
  * breadth-first. */
+
+/* Parents of up to this many keys a slot are scanned, not searched. */
+#define RT_SCAN_MAX 16
 
 /* Fills the `slots` slots of one parent whose pairs are [pos, end). */
 inline void find_children(global const ulong *restrict keys, uint pos,
@@ -13,6 +17,23 @@ inline void find_children(global const ulong *restrict keys, uint pos,
                           global uint *restrict sf, global uint *restrict sc) {
   for (uint d = 0; d < slots; d++)
     sc[d] = 0;
+  if (end - pos <= RT_SCAN_MAX * slots) {
+    /* A short parent: one pass over its keys beats a search per child. */
+    uint first[RT_CHILD_SLOTS], count[RT_CHILD_SLOTS];
+    for (uint d = 0; d < slots; d++)
+      count[d] = 0;
+    for (uint i = pos; i < end; i++) {
+      uint d = (uint)(keys[i] >> shift) & (slots - 1);
+      if (count[d]++ == 0)
+        first[d] = i;
+    }
+    for (uint d = 0; d < slots; d++)
+      if (count[d]) {
+        sf[d] = first[d];
+        sc[d] = count[d];
+      }
+    return;
+  }
   while (pos < end) {
     ulong cell = keys[pos] >> shift;
     /* Find the first index in (pos, end] whose prefix differs. */
