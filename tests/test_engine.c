@@ -345,6 +345,10 @@ static void test_long_cluster(void **state) {
   rt_options_t opt;
   rt_options_default(&opt);
   expect_same_opt(&r, &opt, "a cluster over RT_LOCAL_MAX rays");
+  /* Roots as leaves over RT_LOCAL_MAX rays: blocked passes over all key
+   * bits, an odd number of them (7 of 55 bits), copied back at the end. */
+  opt.leaf_size = RT_MAX_LEAF_SIZE;
+  expect_same_opt(&r, &opt, "leaves over RT_LOCAL_MAX rays");
   rt_rays_free(&r);
 }
 

@@ -69,15 +69,17 @@ static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
   return RT_EOK;
 }
 
-/* One radix pass by the `bits` key bits at `shift`: histogram, scan,
- * scatter into the ping-pong partners, then either swap them in (whole)
- * or copy the sorted blocks back. */
+/* One radix pass by the `bits` key bits at `shift`: histogram, scan, and a
+ * scatter of the blocks from (keys, vals) of side `from` into the other
+ * side (0: keys and vals, 1: their ping-pong partners). */
 static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
-                           cl_uint shift, cl_uint bits, int whole,
+                           cl_uint shift, cl_uint bits, int from,
                            rt_error_t *err) {
+  const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
+  const rt_buffer_id_t vals[2] = {RT_BUF_vals, RT_BUF_vals_alt};
   rt_code_t rc;
   rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
-  rt_arg_buf(&h, RT_BUF_keys);
+  rt_arg_buf(&h, keys[from]);
   rt_arg_buf(&h, RT_BUF_block_begin);
   rt_arg_buf(&h, RT_BUF_block_end);
   rt_arg_u32(&h, n_blocks);
@@ -92,10 +94,10 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   rt_arg_u32(&s, n_segs);
   rt_arg_u32(&s, bits);
   rt_args_t x = rt_args(e, RT_K_rt_sort_scatter);
-  rt_arg_buf(&x, RT_BUF_keys);
-  rt_arg_buf(&x, RT_BUF_vals);
-  rt_arg_buf(&x, RT_BUF_keys_alt);
-  rt_arg_buf(&x, RT_BUF_vals_alt);
+  rt_arg_buf(&x, keys[from]);
+  rt_arg_buf(&x, vals[from]);
+  rt_arg_buf(&x, keys[!from]);
+  rt_arg_buf(&x, vals[!from]);
   rt_arg_buf(&x, RT_BUF_block_begin);
   rt_arg_buf(&x, RT_BUF_block_end);
   rt_arg_u32(&x, n_blocks);
@@ -105,14 +107,16 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   if ((rc = rt_args_done(&h, err)) || (rc = rt_args_done(&s, err)) ||
       (rc = rt_args_done(&x, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err)))
+      (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)))
     return rc;
-  if (whole) {
-    rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
-    rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
-    return RT_EOK;
-  }
+  return rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err);
+}
+
+/* Copies the blocks' pairs from the ping-pong partners back into keys and
+ * vals. */
+static rt_code_t copy_back(rt_engine_t *e, uint32_t n_blocks,
+                           rt_error_t *err) {
+  rt_code_t rc;
   rt_args_t c = rt_args(e, RT_K_rt_sort_copy);
   rt_arg_buf(&c, RT_BUF_keys_alt);
   rt_arg_buf(&c, RT_BUF_vals_alt);
@@ -126,6 +130,10 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   return rt_launch(e, RT_K_rt_sort_copy, n_blocks, err);
 }
 
+/* The passes go back and forth between the pairs and their partners; at
+ * the end, the result is swapped in (whole) or, after an odd number of
+ * passes, its blocks copied back. Every pass scatters exactly the
+ * segments' pairs, so the side a pass reads holds them all. */
 rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
                            const uint32_t *count, uint32_t n_segs,
                            unsigned lo_bit, unsigned hi_bit, int whole,
@@ -141,12 +149,19 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
   unsigned per_pass = (bits_total + passes - 1) / passes;
   rc = rt_device_reserve(&e->dev, RT_BUF_hist,
                          sizeof(uint32_t) * (size_t)n_blocks << per_pass, err);
+  int side = 0;
   for (unsigned shift = lo_bit; rc == RT_EOK && shift < hi_bit;
-       shift += per_pass) {
+       shift += per_pass, side = !side) {
     unsigned bits = hi_bit - shift < per_pass ? hi_bit - shift : per_pass;
-    rc = sort_pass(e, n_blocks, n_segs, shift, bits, whole, err);
+    rc = sort_pass(e, n_blocks, n_segs, shift, bits, side, err);
   }
-  return rc;
+  if (rc != RT_EOK || side == 0)
+    return rc;
+  if (!whole)
+    return copy_back(e, n_blocks, err);
+  rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
+  rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
+  return RT_EOK;
 }
 
 rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,

@@ -61,9 +61,14 @@ rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
   rt_options_default(&opt);
   opt.want = RT_WANT_NODES | RT_WANT_LEAVES | RT_WANT_NODE_BOUNDS;
   rt_code_t rc = RT_EOK;
-  const rt_leaf_order_t orders[] = {RT_LEAF_ORDER_KEY, RT_LEAF_ORDER_INDEX};
-  for (int i = 0; i < 2 && rc == RT_EOK; i++) {
+  /* Both orders; then roots as leaves, longer than the local sort takes
+   * (an odd number of blocked passes: rt_sort_copy). */
+  const rt_leaf_order_t orders[] = {RT_LEAF_ORDER_KEY, RT_LEAF_ORDER_INDEX,
+                                    RT_LEAF_ORDER_KEY};
+  for (int i = 0; i < 3 && rc == RT_EOK; i++) {
     opt.leaf_order = orders[i];
+    if (i == 2)
+      opt.leaf_size = RT_MAX_LEAF_SIZE;
     rt_tree_t tree;
     if ((rc = rt_engine_build(e, &batch, &opt, &tree, err)) == RT_EOK)
       rt_tree_free(&tree);
