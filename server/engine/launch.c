@@ -2,6 +2,7 @@
  * apart under $RAYTREE_PROFILE), transfers, the kernel-argument binder,
  * the host scratch buffer and how work is spread over work-items. */
 #include <stdlib.h>
+#include <string.h>
 
 #include "pipeline.h"
 #include "util.h"
@@ -17,6 +18,7 @@ rt_code_t rt_launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
                                      &global, &local, 0, NULL, NULL);
   if (st != CL_SUCCESS)
     return rt_cl_fail(err, "clEnqueueNDRangeKernel", st);
+  e->pending = 1;
   if (e->profile) {
     clFinish(e->dev.queue);
     if (e->kernel_calls[k]++ == 0)
@@ -27,10 +29,31 @@ rt_code_t rt_launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
   return RT_EOK;
 }
 
+/* The engine's own memory behind buffer id on a CPU device, or NULL. A
+ * transfer there is a memcpy once the queue is idle: each blocking
+ * transfer through the queue is a round trip to PoCL's threads, and a
+ * small batch makes some twenty of them. */
+static void *host_side(rt_engine_t *e, rt_buffer_id_t id, rt_code_t *rc,
+                       rt_error_t *err) {
+  *rc = RT_EOK;
+  if (e->dev.is_gpu || e->dev.host_mem[id] == NULL)
+    return NULL;
+  if (e->pending && (*rc = rt_finish(e, err)) != RT_EOK)
+    return NULL;
+  return e->dev.host_mem[id];
+}
+
 rt_code_t rt_upload(rt_engine_t *e, rt_buffer_id_t id, const void *src,
                     size_t bytes, rt_error_t *err) {
   rt_code_t rc = rt_device_reserve(&e->dev, id, bytes, err);
   if (rc != RT_EOK || bytes == 0)
+    return rc;
+  void *dst = host_side(e, id, &rc, err);
+  if (dst != NULL) {
+    memcpy(dst, src, bytes);
+    return RT_EOK;
+  }
+  if (rc != RT_EOK)
     return rc;
   cl_int st = clEnqueueWriteBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE, 0,
                                    bytes, src, 0, NULL, NULL);
@@ -63,13 +86,26 @@ rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
                       void *dst, size_t bytes, rt_error_t *err) {
   if (bytes == 0)
     return RT_EOK;
+  rt_code_t rc;
+  const char *src = host_side(e, id, &rc, err);
+  if (src != NULL) {
+    memcpy(dst, src + offset, bytes);
+    return RT_EOK;
+  }
+  if (rc != RT_EOK)
+    return rc;
   cl_int st = clEnqueueReadBuffer(e->dev.queue, e->dev.buf[id], CL_TRUE, offset,
                                   bytes, dst, 0, NULL, NULL);
-  return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clEnqueueReadBuffer", st);
+  if (st != CL_SUCCESS)
+    return rt_cl_fail(err, "clEnqueueReadBuffer", st);
+  e->pending = 0; /* an in-order queue: everything before it is done */
+  return RT_EOK;
 }
 
 rt_code_t rt_finish(rt_engine_t *e, rt_error_t *err) {
   cl_int st = clFinish(e->dev.queue);
+  if (st == CL_SUCCESS)
+    e->pending = 0;
   return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clFinish", st);
 }
 

@@ -56,6 +56,7 @@ struct rt_engine {
   uint32_t *scratch;           /* host scratch, see rt_scratch */
   size_t scratch_cap;          /* uint32s */
   int profile;                 /* $RAYTREE_PROFILE: time every kernel apart */
+  int pending;                 /* kernels enqueued since the last finish */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */
