@@ -219,6 +219,8 @@ rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 
 /* tree.c */
+/* Makes room for `more` nodes past l->n. */
+rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err);
 rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
                         uint8_t level, uint64_t cell, uint8_t sorted_to,
                         rt_error_t *err);

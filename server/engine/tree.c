@@ -10,28 +10,37 @@
 #include "pipeline.h"
 #include "util.h"
 
-rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
-                        uint8_t level, uint64_t cell, uint8_t sorted_to,
-                        rt_error_t *err) {
-  if (l->n == l->cap) {
-    uint32_t cap = l->cap ? 2 * l->cap : 1024;
-    void *p;
+rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
+  if ((uint64_t)l->n + more <= l->cap)
+    return RT_EOK;
+  uint64_t want = l->cap ? 2 * (uint64_t)l->cap : 1024;
+  if (want < (uint64_t)l->n + more)
+    want = (uint64_t)l->n + more;
+  if (want > UINT32_MAX)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "too many nodes");
+  uint32_t cap = (uint32_t)want;
+  void *p;
 #define GROW(field)                                                            \
   if ((p = realloc(l->field, sizeof(*l->field) * cap)) == NULL)                \
     return rt_set_error(err, RT_EOUT_OF_MEMORY,                                \
                         "out of host memory for "                              \
                         "the tree's nodes");                                   \
   l->field = p;
-    GROW(first)
-    GROW(count)
-    GROW(child_first)
-    GROW(child_count)
-    GROW(level)
-    GROW(sorted_to)
-    GROW(cell)
+  GROW(first)
+  GROW(count)
+  GROW(child_first)
+  GROW(child_count)
+  GROW(level)
+  GROW(sorted_to)
+  GROW(cell)
 #undef GROW
-    l->cap = cap;
-  }
+  l->cap = cap;
+  return RT_EOK;
+}
+
+/* Appends a node; room for it must be reserved. */
+static inline void put_node(nodes_t *l, uint32_t first, uint32_t count,
+                            uint8_t level, uint64_t cell, uint8_t sorted_to) {
   uint32_t i = l->n++;
   l->first[i] = first;
   l->count[i] = count;
@@ -40,7 +49,15 @@ rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
   l->level[i] = level;
   l->cell[i] = cell;
   l->sorted_to[i] = sorted_to;
-  return RT_EOK;
+}
+
+rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
+                        uint8_t level, uint64_t cell, uint8_t sorted_to,
+                        rt_error_t *err) {
+  rt_code_t rc = rt_nodes_reserve(l, 1, err);
+  if (rc == RT_EOK)
+    put_node(l, first, count, level, cell, sorted_to);
+  return rc;
 }
 
 void rt_nodes_free(nodes_t *l) {
@@ -192,6 +209,11 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
       (rc = rt_download(e, RT_BUF_slot_first, 0, sf, 4 * slots, err)) ||
       (rc = rt_download(e, RT_BUF_slot_count, 0, scnt, 4 * slots, err)))
     return rc;
+  uint32_t n_children = 0;
+  for (size_t x = 0; x < slots; x++)
+    n_children += scnt[x] != 0;
+  if ((rc = rt_nodes_reserve(nodes, n_children, err)) != RT_EOK)
+    return rc;
   j = 0;
   for (uint32_t i = ls; i < le; i++) {
     if (nodes->count[i] <= leaf_size)
@@ -199,15 +221,12 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     nodes->child_first[i] = nodes->n;
     const uint32_t *f = sf + per * (size_t)j, *c = scnt + per * (size_t)j;
     /* Key digits and the contract's 5-bit digits are in the same order. */
-    for (uint32_t d = 0; d < per; d++) {
-      if (c[d] == 0)
-        continue;
-      if ((rc = rt_nodes_push(nodes, f[d], c[d], (uint8_t)(m + 1),
-                              (nodes->cell[i] << 5) | b->full_digit[d],
-                              nodes->sorted_to[i], err)) != RT_EOK)
-        return rc;
-      nodes->child_count[i]++;
-    }
+    for (uint32_t d = 0; d < per; d++)
+      if (c[d] != 0) {
+        put_node(nodes, f[d], c[d], (uint8_t)(m + 1),
+                 (nodes->cell[i] << 5) | b->full_digit[d], nodes->sorted_to[i]);
+        nodes->child_count[i]++;
+      }
     j++;
   }
   return RT_EOK;
