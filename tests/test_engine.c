@@ -326,13 +326,18 @@ static void test_random_batches(void **state) {
     }
 }
 
-/* A cluster too long for the local sort (over RT_LOCAL_MAX rays in one
+/* The local sort's limit in the tests that go past it: RT_LOCAL_MAX itself
+ * would make them 4x longer. */
+#define TEST_LOCAL_MAX 262144
+
+/* A cluster too long for the local sort (over its limit in one
  * cell for several levels) takes the blocked radix passes, which skip the
  * levels where no key varies; half the rays elsewhere. */
 static void test_long_cluster(void **state) {
   (void)state;
   rt_rays_t r;
-  assert_int_equal(rt_rays_alloc(&r, RT_LOCAL_MAX + RT_LOCAL_MAX / 2), 0);
+  engine->local_max = TEST_LOCAL_MAX;
+  assert_int_equal(rt_rays_alloc(&r, TEST_LOCAL_MAX + TEST_LOCAL_MAX / 2), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 21);
   uint64_t s = 5;
   for (size_t i = 0; i < r.n; i++) /* 3 in 4 in the cluster, in pairs */
@@ -344,12 +349,13 @@ static void test_long_cluster(void **state) {
     }
   rt_options_t opt;
   rt_options_default(&opt);
-  expect_same_opt(&r, &opt, "a cluster over RT_LOCAL_MAX rays");
-  /* Roots as leaves over RT_LOCAL_MAX rays: blocked passes over all key
+  expect_same_opt(&r, &opt, "a cluster over the local sort's limit");
+  /* Roots as leaves over the limit: blocked passes over all key
    * bits, an odd number of them (7 of 55 bits), copied back at the end. */
   opt.leaf_size = RT_MAX_LEAF_SIZE;
-  expect_same_opt(&r, &opt, "leaves over RT_LOCAL_MAX rays");
+  expect_same_opt(&r, &opt, "leaves over the local sort's limit");
   rt_rays_free(&r);
+  engine->local_max = RT_LOCAL_MAX;
 }
 
 /* The tree's own invariants, checked on a device build: perm is a

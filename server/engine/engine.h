@@ -53,7 +53,7 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           rt_error_t *err);
 
 /* Readies the engine for batches of about n_rays_hint rays: builds a
- * made-up batch of that many (at least 393216) under both leaf orders with
+ * made-up batch of that many (at least 98304) under both leaf orders with
  * node bounds, so that every kernel is compiled (PoCL compiles each at its
  * first enqueue) and every resident buffer is allocated and committed. A
  * daemon calls it once after rt_engine_open, before it says it is ready, so

@@ -25,7 +25,7 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (!needs_sort(nodes, i, depth))
       continue;
-    if (nodes->count[i] <= RT_LOCAL_MAX) {
+    if (nodes->count[i] <= e->local_max) {
       n_local++;
       if (nodes->sorted_to[i] < local_from)
         local_from = nodes->sorted_to[i];
@@ -45,7 +45,7 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (!needs_sort(nodes, i, depth))
       continue;
-    if (nodes->count[i] <= RT_LOCAL_MAX) {
+    if (nodes->count[i] <= e->local_max) {
       lb[jl] = nodes->first[i];
       lc[jl++] = nodes->count[i];
     } else {
@@ -110,7 +110,7 @@ static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   uint32_t n_local = 0, n_big = 0;
   for (uint32_t i = 0; i < nodes->n; i++)
     if (out_of_index_order(nodes, i))
-      *(nodes->count[i] <= RT_LOCAL_MAX ? &n_local : &n_big) += 1;
+      *(nodes->count[i] <= e->local_max ? &n_local : &n_big) += 1;
   if (n_local + n_big == 0)
     return RT_EOK;
   uint32_t *lb = malloc(8 * (size_t)(n_local + n_big));
@@ -121,7 +121,7 @@ static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   for (uint32_t i = 0; i < nodes->n; i++) {
     if (!out_of_index_order(nodes, i))
       continue;
-    if (nodes->count[i] <= RT_LOCAL_MAX) {
+    if (nodes->count[i] <= e->local_max) {
       lb[jl] = nodes->first[i];
       lc[jl++] = nodes->count[i];
     } else {

@@ -30,11 +30,12 @@
  * (rt_sort_local); longer ones by blocked radix passes over the device.
  * Past the cache, one work-item's radix passes still beat blocked passes,
  * each with a copy back, over a few long segments (1M clustered rays:
- * sort 9 -> 5 ms of CPU a build). Under leaf_order = index the local sort
+ * sort 9 -> 5 ms of CPU a build; 4M clustered rays, with 1M: 224 -> 174
+ * ms of CPU a build, against 256K). Under leaf_order = index the local sort
  * walks the subtree, a pass a level, and stays within cache
  * (RT_LOCAL_MAX_TREE). The first, global sort goes deep enough to bring
  * the segments of an even batch below RT_LOCAL_TARGET. */
-#define RT_LOCAL_MAX 262144
+#define RT_LOCAL_MAX 1048576
 #define RT_LOCAL_MAX_TREE 65536
 #define RT_LOCAL_TARGET 32768
 /* The longest segment for which the local sort gives each work-item its
@@ -57,6 +58,7 @@ struct rt_engine {
   size_t scratch_cap;          /* uint32s */
   int profile;                 /* $RAYTREE_PROFILE: time every kernel apart */
   int pending;                 /* kernels enqueued since the last finish */
+  uint32_t local_max;          /* RT_LOCAL_MAX (tests lower it) */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */
@@ -97,11 +99,11 @@ typedef struct {
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;
 
-/* The longest node the local sorts of build b take (RT_LOCAL_MAX or, under
+/* The longest node the local sorts of build b take (e->local_max or, under
  * leaf_order = index, RT_LOCAL_MAX_TREE). */
-static inline uint32_t rt_local_max(const rt_build_t *b) {
+static inline uint32_t rt_local_max(const rt_engine_t *e, const rt_build_t *b) {
   return b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_LOCAL_MAX_TREE
-                                                   : RT_LOCAL_MAX;
+                                                   : e->local_max;
 }
 
 /* Jumps to the function's `error:` label with rc set when expr fails. */
@@ -204,7 +206,7 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
 rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
                           const uint32_t *count, uint32_t n_segs,
                           uint64_t *vary, rt_error_t *err);
-/* Sorts segments of at most RT_LOCAL_MAX pairs into full (key, index)
+/* Sorts segments of at most e->local_max pairs into full (key, index)
  * order, first by key bits [lo, hi) (kernels/sort.cl, rt_sort_local). */
 rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
                         const uint32_t *count, uint32_t n_segs, unsigned lo,

@@ -123,7 +123,7 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   nodes_t *nodes = &b->nodes;
   const uint32_t leaf_size = b->opt->leaf_size;
   const int index = b->opt->leaf_order == RT_LEAF_ORDER_INDEX;
-  const uint32_t local_max = rt_local_max(b);
+  const uint32_t local_max = rt_local_max(e, b);
   uint32_t n_need = 0, long_max = 0, short_max = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {

@@ -46,15 +46,21 @@ static void made_up_rays(float *o, float *d, uint32_t n) {
 }
 
 rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
-  /* Enough rays for a cluster past the local sort's limit. */
-  size_t least = RT_LOCAL_MAX * 3 / 2;
+  /* Enough rays for a cluster past the local sort's limit, lowered for the
+   * warm-up so that a small hint commits no more memory than it needs: the
+   * kernels are the same at any size. */
+  const uint32_t local_max = e->local_max;
+  e->local_max = RT_LOCAL_MAX_TREE;
+  size_t least = (size_t)e->local_max * 3 / 2;
   size_t n = n_rays_hint > least ? n_rays_hint : least;
   if (n > RT_ENGINE_MAX_RAYS)
     n = RT_ENGINE_MAX_RAYS;
   float *rays = malloc(6 * sizeof(float) * n);
-  if (rays == NULL)
+  if (rays == NULL) {
+    e->local_max = local_max;
     return rt_set_error(err, RT_EOUT_OF_MEMORY,
                         "out of host memory for the warm-up batch");
+  }
   made_up_rays(rays, rays + 3 * n, (uint32_t)n);
   rt_batch_t batch = {.origins = rays, .directions = rays + 3 * n, .n = n};
   rt_options_t opt;
@@ -74,5 +80,6 @@ rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
       rt_tree_free(&tree);
   }
   free(rays);
+  e->local_max = local_max;
   return rc;
 }
