@@ -88,16 +88,39 @@ kernel void rt_classify(global const float *restrict origins,
     load8(directions, i, end, &dx, &dy, &dz);
     int8 f = classify8(ox, oy, oz, dx, dy, dz, p);
     int8 live = lane < (int8)(int)(end - i);
+    if (all(f == (int8)f.s0) && f.s0 < RT_ROOTS) {
+      /* Eight rays of one root, the common case in a coherent batch:
+       * only that root's extremes move. Lanes past `end` repeat the last
+       * ray, so they move nothing. */
+      switch (f.s0) {
+#define RT_ONE_ROOT(r)                                                         \
+  case r:                                                                      \
+    cnt[r] -= live;                                                            \
+    for (int k = 0; k < RT_DIMS; k++) {                                        \
+      lo[r * RT_DIMS + k] = fmin(lo[r * RT_DIMS + k], p[k]);                   \
+      hi[r * RT_DIMS + k] = fmax(hi[r * RT_DIMS + k], p[k]);                   \
+    }                                                                          \
+    break;
+        RT_ONE_ROOT(0)
+        RT_ONE_ROOT(1)
+        RT_ONE_ROOT(2)
+        RT_ONE_ROOT(3)
+        RT_ONE_ROOT(4)
+        RT_ONE_ROOT(5)
+#undef RT_ONE_ROOT
+      }
+    } else {
 #pragma unroll
-    for (int r = 0; r < RT_ROOTS; r++) {
-      int8 m = f == r;
-      cnt[r] -= m & live;
+      for (int r = 0; r < RT_ROOTS; r++) {
+        int8 m = f == r;
+        cnt[r] -= m & live;
 #pragma unroll
-      for (int k = 0; k < RT_DIMS; k++) {
-        lo[r * RT_DIMS + k] =
-            select(lo[r * RT_DIMS + k], p[k], m & (p[k] < lo[r * RT_DIMS + k]));
-        hi[r * RT_DIMS + k] =
-            select(hi[r * RT_DIMS + k], p[k], m & (p[k] > hi[r * RT_DIMS + k]));
+        for (int k = 0; k < RT_DIMS; k++) {
+          lo[r * RT_DIMS + k] = select(lo[r * RT_DIMS + k], p[k],
+                                       m & (p[k] < lo[r * RT_DIMS + k]));
+          hi[r * RT_DIMS + k] = select(hi[r * RT_DIMS + k], p[k],
+                                       m & (p[k] > hi[r * RT_DIMS + k]));
+        }
       }
     }
     int8 bad = (f >= RT_ROOTS) & live;
