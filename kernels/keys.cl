@@ -106,8 +106,9 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
 
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
-                    global const float *restrict bounds, uint depth,
-                    uint dims, uint dbits, global ulong *restrict keys, global uint *restrict idx) {
+                    global const float *restrict bounds, uint depth, uint dims,
+                    uint dbits, global ulong *restrict keys,
+                    global uint *restrict idx) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   const double top = (double)((1u << depth) - 1);

@@ -3,8 +3,8 @@
  * prefix one level below it, and finds its children as the runs of equal
  * prefix (key >> shift), by galloping then binary search, so a parent costs
  * O(children * log(rays)) rather than a scan of its rays; short parents,
- * where a search per child costs more than the scan, are scanned. Children land in
- * the parent's `slots` slots by digit (one a value of a level's digit, of
+ * where a search per child costs more than the scan, are scanned. Children land
+ * in the parent's `slots` slots by digit (one a value of a level's digit, of
  * dbits bits); empty slots get count 0. The host numbers them
  * breadth-first. */
 
@@ -12,9 +12,9 @@
 #define RT_SCAN_MAX 16
 
 /* Fills the `slots` slots of one parent whose pairs are [pos, end). */
-inline void find_children(global const ulong *restrict keys, uint pos,
-                          uint end, uint shift, uint slots,
-                          global uint *restrict sf, global uint *restrict sc) {
+inline void find_children(global const ulong *restrict keys, uint pos, uint end,
+                          uint shift, uint slots, global uint *restrict sf,
+                          global uint *restrict sc) {
   for (uint d = 0; d < slots; d++)
     sc[d] = 0;
   if (end - pos <= RT_SCAN_MAX * slots) {
@@ -64,14 +64,14 @@ inline void find_children(global const ulong *restrict keys, uint pos,
 
 kernel void rt_tree_children(global const ulong *restrict keys,
                              global const uint *restrict par_first,
-                             global const uint *restrict par_count,
-                             uint n_par, uint chunk, uint shift, uint slots,
+                             global const uint *restrict par_count, uint n_par,
+                             uint chunk, uint shift, uint slots,
                              global uint *restrict slot_first,
                              global uint *restrict slot_count) {
   uint gid = get_global_id(0);
   uint p_end = chunk_end(gid, chunk, n_par);
   for (uint p = chunk_begin(gid, chunk, n_par); p < p_end; p++)
-    find_children(keys, par_first[p], par_first[p] + par_count[p], shift,
-                  slots, slot_first + (size_t)p * slots,
+    find_children(keys, par_first[p], par_first[p] + par_count[p], shift, slots,
+                  slot_first + (size_t)p * slots,
                   slot_count + (size_t)p * slots);
 }

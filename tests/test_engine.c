@@ -568,7 +568,9 @@ static int oom_child(void) {
     rt_tree_free(&tree);
   rt_rays_free(&r);
   rt_engine_close(e);
-  return rc == RT_EOK ? 2 : rc == RT_EOUT_OF_MEMORY || rc == RT_EDEVICE_ERROR ? 0 : 3;
+  if (rc == RT_EOK)
+    return 2;
+  return rc == RT_EOUT_OF_MEMORY || rc == RT_EDEVICE_ERROR ? 0 : 3;
 }
 
 /* A batch too big for the process's memory gets an error code, not an

@@ -94,7 +94,7 @@ typedef struct {
    * the 5-bit digit of the contract's cells. */
   unsigned dims, dbits;
   uint8_t full_digit[RT_CHILD_SLOTS];
-  nodes_t nodes;                /* the tree so far */
+  nodes_t nodes;                          /* the tree so far */
   uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;

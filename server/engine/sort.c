@@ -114,8 +114,7 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
 
 /* Copies the blocks' pairs from the ping-pong partners back into keys and
  * vals. */
-static rt_code_t copy_back(rt_engine_t *e, uint32_t n_blocks,
-                           rt_error_t *err) {
+static rt_code_t copy_back(rt_engine_t *e, uint32_t n_blocks, rt_error_t *err) {
   rt_code_t rc;
   rt_args_t c = rt_args(e, RT_K_rt_sort_copy);
   rt_arg_buf(&c, RT_BUF_keys_alt);

@@ -20,8 +20,8 @@ static float signed_unit(uint64_t *s) {
 }
 
 /* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (nodes
- * too long for the local sort: the blocked passes and their copies), a few alone
- * in the -X root (a small root that the first sort takes below its level,
+ * too long for the local sort: the blocked passes and their copies), a few
+ * alone in the -X root (a small root that the first sort takes below its level,
  * which leaf_order = index puts back by rt_index_keys), the rest spread over
  * the other roots. */
 static void made_up_rays(float *o, float *d, uint32_t n) {
@@ -30,7 +30,8 @@ static void made_up_rays(float *o, float *d, uint32_t n) {
     for (int k = 0; k < 3; k++)
       o[k] = signed_unit(&s);
     if (i < 16) {
-      d[0] = -1.0f, d[1] = 0.1f * signed_unit(&s), d[2] = 0.1f * signed_unit(&s);
+      d[0] = -1.0f, d[1] = 0.1f * signed_unit(&s),
+      d[2] = 0.1f * signed_unit(&s);
     } else if (i % 4) {
       /* Off every cell boundary of the first levels. */
       for (int k = 0; k < 3; k++)
