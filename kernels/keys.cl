@@ -34,26 +34,55 @@ inline ulong8 spread5_8(ulong8 x) {
   return x;
 }
 
-/* Moves bit b of q to bit n * b, for the n < 5 dimensions a batch varies
- * in (docs/ALGORITHM.md, section 3). */
-#define SPREAD_N(x, n, depth, out)                                             \
+/* Moves bit b of an 11-bit q to bit n * b, for the n < 5 dimensions a
+ * batch varies in (docs/ALGORITHM.md, section 3), by shift-or-mask steps
+ * like SPREAD5; for a ulong or a ulong8. */
+#define SPREAD2(x)                                                             \
   do {                                                                         \
-    for (uint b_ = 0; b_ < (depth); b_++)                                      \
-      out |= ((x >> b_) & 1) << (b_ * (n));                                    \
+    x = (x | (x << 8)) & 0x00ff00ffUL;                                         \
+    x = (x | (x << 4)) & 0x0f0f0f0fUL;                                         \
+    x = (x | (x << 2)) & 0x33333333UL;                                         \
+    x = (x | (x << 1)) & 0x55555555UL;                                         \
   } while (0)
-inline ulong spread_n(ulong x, uint n, uint depth) {
-  if (n == RT_DIMS)
-    return spread5(x);
-  ulong r = 0;
-  SPREAD_N(x, n, depth, r);
-  return r;
+#define SPREAD3(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 32)) & 0x1f00000000ffffUL;                                  \
+    x = (x | (x << 16)) & 0x1f0000ff0000ffUL;                                  \
+    x = (x | (x << 8)) & 0x100f00f00f00f00fUL;                                 \
+    x = (x | (x << 4)) & 0x10c30c30c30c30c3UL;                                 \
+    x = (x | (x << 2)) & 0x1249249249249249UL;                                 \
+  } while (0)
+#define SPREAD4(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 24)) & 0x000000ff000000ffUL;                                \
+    x = (x | (x << 12)) & 0x000f000f000f000fUL;                                \
+    x = (x | (x << 6)) & 0x0303030303030303UL;                                 \
+    x = (x | (x << 3)) & 0x1111111111111111UL;                                 \
+  } while (0)
+#define SPREAD_N(x, n)                                                         \
+  do {                                                                         \
+    switch (n) {                                                               \
+    case 2:                                                                    \
+      SPREAD2(x);                                                              \
+      break;                                                                   \
+    case 3:                                                                    \
+      SPREAD3(x);                                                              \
+      break;                                                                   \
+    case 4:                                                                    \
+      SPREAD4(x);                                                              \
+      break;                                                                   \
+    case 5:                                                                    \
+      SPREAD5(x);                                                              \
+      break;                                                                   \
+    }                                                                          \
+  } while (0)
+inline ulong spread_n(ulong x, uint n) {
+  SPREAD_N(x, n);
+  return x;
 }
-inline ulong8 spread_n8(ulong8 x, uint n, uint depth) {
-  if (n == RT_DIMS)
-    return spread5_8(x);
-  ulong8 r = (ulong8)0;
-  SPREAD_N(x, (ulong)n, depth, r);
-  return r;
+inline ulong8 spread_n8(ulong8 x, uint n) {
+  SPREAD_N(x, n);
+  return x;
 }
 
 inline void two_sum(double a, double b, double *s, double *e) {
@@ -99,7 +128,7 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
       else if (q < cells - 1 && at_least(x, lo, hi, dcells, (double)(q + 1)))
         q++;
     }
-    bits |= spread_n(q, dbits, depth) << (dbits - 1 - rank++);
+    bits |= spread_n(q, dbits) << (dbits - 1 - rank++);
   }
   return ((ulong)f << (dbits * depth)) | bits;
 }
@@ -152,7 +181,7 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       double8 frac = e - convert_double8(t);
       near |= (frac < RT_NEAR_INTEGER & t >= 1 & t <= ltop) |
               (frac > 1.0 - RT_NEAR_INTEGER & t < ltop);
-      bits |= spread_n8(as_ulong8(min(t, ltop)), dbits, depth)
+      bits |= spread_n8(as_ulong8(min(t, ltop)), dbits)
               << (ulong)(dbits - 1 - rank++);
     }
     ulong8 key = (convert_ulong8(f) << (ulong)(dbits * depth)) | bits;

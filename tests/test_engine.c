@@ -232,6 +232,10 @@ static void test_degenerate_batches(void **state) {
       set_ray(&r, i, a, c, 2.0f, 0.1f, 1.0f, 0.2f);
   }
   expect_same(&r, "dimensions constant in some roots");
+  /* One dimension varies: origins along x, one direction (1 bit a level). */
+  for (size_t i = 0; i < r.n; i++)
+    set_ray(&r, i, rt_rng_float(&s), 1.0f, 2.0f, 0.3f, -0.2f, 1.0f);
+  expect_same(&r, "one varying dimension");
   r.n = 1;
   expect_same(&r, "one ray");
   r.n = 0;
