@@ -29,9 +29,9 @@
 /* Segments up to this many pairs are sorted whole by one work-item
  * (rt_sort_local); longer ones by blocked radix passes over the device.
  * Past the cache, one work-item's radix passes still beat blocked passes,
- * each with a copy back, over a few long segments (1M clustered rays:
- * sort 9 -> 5 ms of CPU a build; 4M clustered rays, with 1M: 224 -> 174
- * ms of CPU a build, against 256K). Under leaf_order = index the local sort
+ * each with a copy back, over a few long segments (CPU a build: 1M
+ * clustered rays, 256K against 64K, 47-53 -> 38-40 ms; 4M clustered rays,
+ * 1M against 256K, 224 -> 174 ms). Under leaf_order = index the local sort
  * walks the subtree, a pass a level, and stays within cache
  * (RT_LOCAL_MAX_TREE). The first, global sort goes deep enough to bring
  * the segments of an even batch below RT_LOCAL_TARGET. */
@@ -42,7 +42,6 @@
  * own scratch region (reused segment after segment, so it stays in
  * cache). */
 #define RT_LOCAL_REGION 65536
-#define RT_LOCAL_TARGET 32768
 /* The local sort radix-sorts this many levels past those the tree needs:
  * the perm orders rays inside leaves by full key anyway, and a radix pass
  * in cache is cheaper than insertion-sorting the runs it leaves (1M
