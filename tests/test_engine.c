@@ -531,6 +531,7 @@ static void test_warm_reaches_every_kernel(void **state) {
       fail_msg("rt_engine_warm never launched %s",
                rt_kernel_name((rt_kernel_id_t)k));
   }
+  e->profile = 0; /* no profile report at close */
   rt_engine_close(e);
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 5000), 0);
