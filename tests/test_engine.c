@@ -548,8 +548,9 @@ static void test_warm_reaches_every_kernel(void **state) {
 
 /* The child of test_out_of_memory, in a fresh process (PoCL's threads do
  * not survive a fork): under the limit, the build must answer with an
- * error code. Exits 0 for RT_EOUT_OF_MEMORY or RT_EDEVICE_ERROR, 2 when the
- * build succeeded, 3 when setup failed; an abort is a signal. */
+ * error code, and a small batch must build after it. Exits 0 for
+ * RT_EOUT_OF_MEMORY or RT_EDEVICE_ERROR, 2 when the build succeeded, 3 when
+ * setup failed, 4 when the small batch failed; an abort is a signal. */
 static int oom_child(void) {
   struct rlimit lim = {OOM_LIMIT, OOM_LIMIT};
   if (setrlimit(RLIMIT_AS, &lim) != 0)
@@ -571,10 +572,17 @@ static int oom_child(void) {
           rc == RT_EOK ? "built" : err.msg);
   if (rc == RT_EOK)
     rt_tree_free(&tree);
+  /* The engine stays usable: a small batch builds after the failure. */
+  b.n = 1000;
+  rt_code_t after = rt_engine_build(e, &b, &opt, &tree, &err);
+  if (after == RT_EOK)
+    rt_tree_free(&tree);
   rt_rays_free(&r);
   rt_engine_close(e);
   if (rc == RT_EOK)
     return 2;
+  if (after != RT_EOK)
+    return 4;
   return rc == RT_EOUT_OF_MEMORY || rc == RT_EDEVICE_ERROR ? 0 : 3;
 }
 
@@ -590,7 +598,7 @@ static void test_out_of_memory(void **state) {
   assert_true(pid >= 0);
   if (pid == 0) {
     execl("/proc/self/exe", "test_engine", "--oom-child", (char *)NULL);
-    _exit(4);
+    _exit(5); /* exec failed */
   }
   int status = 0;
   assert_int_equal(waitpid(pid, &status, 0), pid);
