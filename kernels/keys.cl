@@ -10,7 +10,9 @@
  * that is 2^depth * x >= (2^depth - j) * lo + j * hi, evaluated without
  * rounding error as a Shewchuk expansion in binary64, settles it. The
  * bounds come straight from stage 2 (bounds[face][lo, hi][dim]); hi == lo
- * gives scale 0 and q = 0. */
+ * gives scale 0 and q = 0. Only the `dims` that vary somewhere in the batch
+ * (dbits of them) take bits in the key: the others are 0 in every ray, so
+ * leaving them out keeps the order and every level's digit takes dbits. */
 
 #define RT_NEAR_INTEGER 0x1p-30
 
@@ -29,6 +31,57 @@ inline ulong spread5(ulong x) {
 }
 inline ulong8 spread5_8(ulong8 x) {
   SPREAD5(x);
+  return x;
+}
+
+/* Moves bit b of an 11-bit q to bit n * b, for the n < 5 dimensions a
+ * batch varies in (docs/ALGORITHM.md, section 3), by shift-or-mask steps
+ * like SPREAD5; for a ulong or a ulong8. */
+#define SPREAD2(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 8)) & 0x00ff00ffUL;                                         \
+    x = (x | (x << 4)) & 0x0f0f0f0fUL;                                         \
+    x = (x | (x << 2)) & 0x33333333UL;                                         \
+    x = (x | (x << 1)) & 0x55555555UL;                                         \
+  } while (0)
+#define SPREAD3(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 32)) & 0x1f00000000ffffUL;                                  \
+    x = (x | (x << 16)) & 0x1f0000ff0000ffUL;                                  \
+    x = (x | (x << 8)) & 0x100f00f00f00f00fUL;                                 \
+    x = (x | (x << 4)) & 0x10c30c30c30c30c3UL;                                 \
+    x = (x | (x << 2)) & 0x1249249249249249UL;                                 \
+  } while (0)
+#define SPREAD4(x)                                                             \
+  do {                                                                         \
+    x = (x | (x << 24)) & 0x000000ff000000ffUL;                                \
+    x = (x | (x << 12)) & 0x000f000f000f000fUL;                                \
+    x = (x | (x << 6)) & 0x0303030303030303UL;                                 \
+    x = (x | (x << 3)) & 0x1111111111111111UL;                                 \
+  } while (0)
+#define SPREAD_N(x, n)                                                         \
+  do {                                                                         \
+    switch (n) {                                                               \
+    case 2:                                                                    \
+      SPREAD2(x);                                                              \
+      break;                                                                   \
+    case 3:                                                                    \
+      SPREAD3(x);                                                              \
+      break;                                                                   \
+    case 4:                                                                    \
+      SPREAD4(x);                                                              \
+      break;                                                                   \
+    case 5:                                                                    \
+      SPREAD5(x);                                                              \
+      break;                                                                   \
+    }                                                                          \
+  } while (0)
+inline ulong spread_n(ulong x, uint n) {
+  SPREAD_N(x, n);
+  return x;
+}
+inline ulong8 spread_n8(ulong8 x, uint n) {
+  SPREAD_N(x, n);
   return x;
 }
 
@@ -53,13 +106,16 @@ inline int at_least(double x, double lo, double hi, double cells, double j) {
 /* The exact key of ray i, one ray at a time. */
 inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
                        size_t i, global const float *restrict bounds,
-                       const double *lo_f, const double *sc_f, uint depth) {
+                       const double *lo_f, const double *sc_f, uint depth,
+                       uint dims, uint dbits) {
   if (f >= RT_ROOTS)
     return RT_KEY_INVALID;
   const uint cells = 1u << depth;
   const double top = (double)(cells - 1), dcells = (double)cells;
   ulong bits = 0;
-  for (int k = 0; k < RT_DIMS; k++) {
+  for (uint k = 0, rank = 0; k < RT_DIMS; k++) {
+    if (!((dims >> k) & 1))
+      continue;
     float x = pts[k * (size_t)stride + i];
     uint fk = f * RT_DIMS + k;
     double e = ((double)x - lo_f[fk]) * sc_f[fk];
@@ -72,15 +128,16 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
       else if (q < cells - 1 && at_least(x, lo, hi, dcells, (double)(q + 1)))
         q++;
     }
-    bits |= spread5(q) << (4 - k);
+    bits |= spread_n(q, dbits) << (dbits - 1 - rank++);
   }
-  return ((ulong)f << (5 * depth)) | bits;
+  return ((ulong)f << (dbits * depth)) | bits;
 }
 
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
-                    global const float *restrict bounds, uint depth,
-                    global ulong *restrict keys, global uint *restrict idx) {
+                    global const float *restrict bounds, uint depth, uint dims,
+                    uint dbits, global ulong *restrict keys,
+                    global uint *restrict idx) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   const double top = (double)((1u << depth) - 1);
@@ -105,8 +162,11 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
 #pragma unroll
     for (int r = 1; r < RT_ROOTS; r++)
       is_face[r] = f == r;
+    uint rank = 0;
 #pragma unroll
     for (int k = 0; k < RT_DIMS; k++) {
+      if (!((dims >> k) & 1))
+        continue;
       double8 x = convert_double8(vload8(0, pts + k * (size_t)stride + i));
       double8 lo = (double8)lo_f[k], sc = (double8)sc_f[k];
 #pragma unroll
@@ -121,19 +181,21 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       double8 frac = e - convert_double8(t);
       near |= (frac < RT_NEAR_INTEGER & t >= 1 & t <= ltop) |
               (frac > 1.0 - RT_NEAR_INTEGER & t < ltop);
-      bits |= spread5_8(as_ulong8(min(t, ltop))) << (ulong)(4 - k);
+      bits |= spread_n8(as_ulong8(min(t, ltop)), dbits)
+              << (ulong)(dbits - 1 - rank++);
     }
-    ulong8 key = (convert_ulong8(f) << (ulong)(5 * depth)) | bits;
+    ulong8 key = (convert_ulong8(f) << (ulong)(dbits * depth)) | bits;
     key = select(key, (ulong8)RT_KEY_INVALID, valid == 0);
     if (any(near & valid))
       for (int l = 0; l < 8; l++)
         key[l] = exact_key(pts, stride, (uint)f[l], i + l, bounds, lo_f, sc_f,
-                           depth);
+                           depth, dims, dbits);
     vstore8(key, 0, keys + i);
     vstore8(lane + i, 0, idx + i);
   }
   for (; i < end; i++) {
-    keys[i] = exact_key(pts, stride, face[i], i, bounds, lo_f, sc_f, depth);
+    keys[i] = exact_key(pts, stride, face[i], i, bounds, lo_f, sc_f, depth,
+                        dims, dbits);
     idx[i] = i;
   }
 }

@@ -10,6 +10,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <cmocka.h>
 
@@ -214,6 +217,25 @@ static void test_degenerate_batches(void **state) {
   expect_same(&r, "pinhole camera");
   rt_rays_generate(&r, RT_DIST_DIRECTIONAL, 5);
   expect_same(&r, "directional light");
+  /* A dimension constant in one root but not in another keeps its key bits
+   * (only those constant in every root are left out): one origin in +Z,
+   * origins along y in -X, one direction in +Y; oz is 2 everywhere, so
+   * it alone is left out. */
+  uint64_t s = 8;
+  for (size_t i = 0; i < r.n; i++) {
+    float a = rt_rng_float(&s), c = rt_rng_float(&s);
+    if (i % 3 == 0)
+      set_ray(&r, i, 0.5f, 0.5f, 2.0f, a - 0.5f, c - 0.5f, 1.0f);
+    else if (i % 3 == 1)
+      set_ray(&r, i, 2.0f, a, 2.0f, -1.0f, 0.3f * c, 0.2f);
+    else
+      set_ray(&r, i, a, c, 2.0f, 0.1f, 1.0f, 0.2f);
+  }
+  expect_same(&r, "dimensions constant in some roots");
+  /* One dimension varies: origins along x, one direction (1 bit a level). */
+  for (size_t i = 0; i < r.n; i++)
+    set_ray(&r, i, rt_rng_float(&s), 1.0f, 2.0f, 0.3f, -0.2f, 1.0f);
+  expect_same(&r, "one varying dimension");
   r.n = 1;
   expect_same(&r, "one ray");
   r.n = 0;
@@ -306,6 +328,38 @@ static void test_random_batches(void **state) {
         expect_same(&r, what);
       rt_rays_free(&r);
     }
+}
+
+/* The local sort's limit in the tests that go past it: RT_LOCAL_MAX itself
+ * would make them 4x longer. */
+#define TEST_LOCAL_MAX 262144
+
+/* A cluster too long for the local sort (over its limit in one
+ * cell for several levels) takes the blocked radix passes, which skip the
+ * levels where no key varies; half the rays elsewhere. */
+static void test_long_cluster(void **state) {
+  (void)state;
+  rt_rays_t r;
+  engine->local_max = TEST_LOCAL_MAX;
+  assert_int_equal(rt_rays_alloc(&r, TEST_LOCAL_MAX + TEST_LOCAL_MAX / 2), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 21);
+  uint64_t s = 5;
+  for (size_t i = 0; i < r.n; i++) /* 3 in 4 in the cluster, in pairs */
+    for (size_t k = 0; k < 3 && i % 4; k++) {
+      float o = 0.3f + 1e-4f * rt_rng_float(&s);
+      float d = (k == 2 ? 1.0f : 0.2f) + 1e-3f * rt_rng_float(&s);
+      r.origins[3 * i + k] = i % 4 == 3 ? r.origins[3 * i - 3 + k] : o;
+      r.directions[3 * i + k] = i % 4 == 3 ? r.directions[3 * i - 3 + k] : d;
+    }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  expect_same_opt(&r, &opt, "a cluster over the local sort's limit");
+  /* Roots as leaves over the limit: blocked passes over all key
+   * bits, an odd number of them (7 of 55 bits), copied back at the end. */
+  opt.leaf_size = RT_MAX_LEAF_SIZE;
+  expect_same_opt(&r, &opt, "leaves over the local sort's limit");
+  rt_rays_free(&r);
+  engine->local_max = RT_LOCAL_MAX;
 }
 
 /* The tree's own invariants, checked on a device build: perm is a
@@ -462,7 +516,100 @@ static void test_bad_device_spec(void **state) {
   assert_non_null(strstr(err.msg, "/nonexistent/common.cl"));
 }
 
-int main(void) {
+/* rt_engine_warm reaches every kernel, so none compiles at a real
+ * batch's first build; and the engine builds as before after it. */
+static void test_warm_reaches_every_kernel(void **state) {
+  (void)state;
+  setenv("RAYTREE_PROFILE", "1", 1); /* counts launches per kernel */
+  rt_engine_t *e = rt_test_engine_open();
+  unsetenv("RAYTREE_PROFILE");
+  assert_non_null(e);
+  rt_error_t err;
+  assert_int_equal(rt_engine_warm(e, 1000, &err), RT_EOK);
+  for (int k = 0; k < RT_K_COUNT; k++) {
+    if (e->kernel_calls[k] == 0)
+      fail_msg("rt_engine_warm never launched %s",
+               rt_kernel_name((rt_kernel_id_t)k));
+  }
+  e->profile = 0; /* no profile report at close */
+  rt_engine_close(e);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 5000), 0);
+  rt_rays_generate(&r, RT_DIST_CLUSTERED, 3);
+  expect_same(&r, "clustered, after another engine's warm-up");
+  rt_rays_free(&r);
+}
+
+/* The address-space limit of the out-of-memory test, and a batch that
+ * needs more: 4M rays at leaf size 1 with node bounds took the daemon down
+ * with an assertion inside PoCL under `prlimit --as=1500000000`. */
+#define OOM_LIMIT 1500000000
+#define OOM_RAYS (4u << 20)
+
+/* The child of test_out_of_memory, in a fresh process (PoCL's threads do
+ * not survive a fork): under the limit, the build must answer with an
+ * error code, and a small batch must build after it. Exits 0 for
+ * RT_EOUT_OF_MEMORY or RT_EDEVICE_ERROR, 2 when the build succeeded, 3 when
+ * setup failed, 4 when the small batch failed; an abort is a signal. */
+static int oom_child(void) {
+  struct rlimit lim = {OOM_LIMIT, OOM_LIMIT};
+  if (setrlimit(RLIMIT_AS, &lim) != 0)
+    return 3;
+  rt_engine_t *e = rt_test_engine_open();
+  rt_rays_t r;
+  if (e == NULL || rt_rays_alloc(&r, OOM_RAYS) != 0)
+    return 3;
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 17);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 1;
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  rt_tree_t tree;
+  rt_error_t err;
+  rt_code_t rc = rt_engine_build(e, &b, &opt, &tree, &err);
+  fprintf(stderr, "oom child: %s: %s\n", rt_code_name(rc),
+          rc == RT_EOK ? "built" : err.msg);
+  if (rc == RT_EOK)
+    rt_tree_free(&tree);
+  /* The engine stays usable: a small batch builds after the failure. */
+  b.n = 1000;
+  rt_code_t after = rt_engine_build(e, &b, &opt, &tree, &err);
+  if (after == RT_EOK)
+    rt_tree_free(&tree);
+  rt_rays_free(&r);
+  rt_engine_close(e);
+  if (rc == RT_EOK)
+    return 2;
+  if (after != RT_EOK)
+    return 4;
+  return rc == RT_EOUT_OF_MEMORY || rc == RT_EDEVICE_ERROR ? 0 : 3;
+}
+
+/* A batch too big for the process's memory gets an error code, not an
+ * abort (issue 12, fault 6): PoCL allocates buffers lazily, so the engine
+ * commits their memory itself when it reserves them. */
+static void test_out_of_memory(void **state) {
+  (void)state;
+#if defined(__SANITIZE_ADDRESS__)
+  skip(); /* ASan's shadow memory needs more address space than the limit */
+#else
+  pid_t pid = fork();
+  assert_true(pid >= 0);
+  if (pid == 0) {
+    execl("/proc/self/exe", "test_engine", "--oom-child", (char *)NULL);
+    _exit(5); /* exec failed */
+  }
+  int status = 0;
+  assert_int_equal(waitpid(pid, &status, 0), pid);
+  assert_true(WIFEXITED(status)); /* not killed by SIGABRT */
+  assert_int_equal(WEXITSTATUS(status), 0);
+#endif
+}
+
+int main(int argc, char **argv) {
+  if (argc > 1 && !strcmp(argv[1], "--oom-child"))
+    return oom_child();
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_points_on_boundaries),
       cmocka_unit_test(test_uv_on_boundaries),
@@ -472,10 +619,13 @@ int main(void) {
       cmocka_unit_test(test_option_edges),
       cmocka_unit_test(test_invalid_rays),
       cmocka_unit_test(test_random_batches),
+      cmocka_unit_test(test_long_cluster),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
       cmocka_unit_test(test_argument_binder),
       cmocka_unit_test(test_bad_device_spec),
+      cmocka_unit_test(test_warm_reaches_every_kernel),
+      cmocka_unit_test(test_out_of_memory),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);
 }

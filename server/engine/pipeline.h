@@ -26,12 +26,22 @@
 #if RT_SORT_PASS_BITS > RT_MAX_RADIX_BITS
 #error "a sort pass is wider than the kernels' histograms"
 #endif
-/* Segments up to this many pairs are sorted whole by one work-item while
- * they sit in cache (rt_sort_local); longer ones by blocked radix passes
- * over the device. The first, global sort goes deep enough to bring the
- * segments of an even batch below RT_LOCAL_TARGET. */
-#define RT_LOCAL_MAX 65536
+/* Segments up to this many pairs are sorted whole by one work-item
+ * (rt_sort_local); longer ones by blocked radix passes over the device.
+ * Past the cache, one work-item's radix passes still beat blocked passes,
+ * each with a copy back, over a few long segments (CPU a build: 1M
+ * clustered rays, 256K against 64K, 47-53 -> 38-40 ms; 4M clustered rays,
+ * 1M against 256K, 224 -> 174 ms). Under leaf_order = index the local sort
+ * walks the subtree, a pass a level, and stays within cache
+ * (RT_LOCAL_MAX_TREE). The first, global sort goes deep enough to bring
+ * the segments of an even batch below RT_LOCAL_TARGET. */
+#define RT_LOCAL_MAX 1048576
+#define RT_LOCAL_MAX_TREE 65536
 #define RT_LOCAL_TARGET 32768
+/* The longest segment for which the local sort gives each work-item its
+ * own scratch region (reused segment after segment, so it stays in
+ * cache). */
+#define RT_LOCAL_REGION 65536
 /* The local sort radix-sorts this many levels past those the tree needs:
  * the perm orders rays inside leaves by full key anyway, and a radix pass
  * in cache is cheaper than insertion-sorting the runs it leaves (1M
@@ -46,6 +56,8 @@ struct rt_engine {
   uint32_t *scratch;           /* host scratch, see rt_scratch */
   size_t scratch_cap;          /* uint32s */
   int profile;                 /* $RAYTREE_PROFILE: time every kernel apart */
+  int pending;                 /* kernels enqueued since the last finish */
+  uint32_t local_max;          /* RT_LOCAL_MAX (tests lower it) */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */
@@ -75,10 +87,23 @@ typedef struct {
   cl_uint chunk;                /* rays a work-item, a multiple of 8 */
   uint32_t totals[RT_COUNTERS]; /* the reduced counter block */
   unsigned first_levels;        /* levels the first sort covers */
-  nodes_t nodes;                /* the tree so far */
+  /* The dimensions that vary in the batch (bit k: dimension k varies in
+   * some root), and how many: only they take key bits, dbits a level
+   * (docs/ALGORITHM.md, section 3). full_digit maps a level's key digit to
+   * the 5-bit digit of the contract's cells. */
+  unsigned dims, dbits;
+  uint8_t full_digit[RT_CHILD_SLOTS];
+  nodes_t nodes;                          /* the tree so far */
   uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;
+
+/* The longest node the local sorts of build b take (e->local_max or, under
+ * leaf_order = index, RT_LOCAL_MAX_TREE). */
+static inline uint32_t rt_local_max(const rt_engine_t *e, const rt_build_t *b) {
+  return b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_LOCAL_MAX_TREE
+                                                   : e->local_max;
+}
 
 /* Jumps to the function's `error:` label with rc set when expr fails. */
 #define RT_TRY(expr)                                                           \
@@ -154,12 +179,18 @@ rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
                                float bounds[RT_ROOTS][2][RT_DIMS],
                                rt_error_t *err);
-rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+/* Which dimensions vary (b->dims, b->dbits, b->full_digit), from the root
+ * bounds; then the exact keys. */
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
+                        const float bounds[RT_ROOTS][2][RT_DIMS],
+                        rt_error_t *err);
 
 /* sort.c */
 /* The fewest levels below a node of `count` rays that could bring every
- * part of it to leaf size, were its rays spread evenly (at most `most`). */
-unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most);
+ * part of it to leaf size, were its rays spread evenly over the 2^dbits
+ * children a level (at most `most`). */
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
+                          unsigned dbits);
 /* Reserves the keys, vals and their ping-pong partners for n pairs. */
 rt_code_t rt_reserve_pairs(rt_engine_t *e, size_t n, rt_error_t *err);
 /* Sorts each segment [begin[s], begin[s] + count[s]) of the device's
@@ -169,22 +200,28 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
                            const uint32_t *count, uint32_t n_segs,
                            unsigned lo_bit, unsigned hi_bit, int whole,
                            rt_error_t *err);
-/* Sorts segments of at most RT_LOCAL_MAX pairs into full (key, index)
+/* Sets *vary to the key bits that differ between two pairs of one segment,
+ * for any of the segments (0: every segment holds one key). Takes scratch. */
+rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
+                          const uint32_t *count, uint32_t n_segs,
+                          uint64_t *vary, rt_error_t *err);
+/* Sorts segments of at most e->local_max pairs into full (key, index)
  * order, first by key bits [lo, hi) (kernels/sort.cl, rt_sort_local). */
 rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
                         const uint32_t *count, uint32_t n_segs, unsigned lo,
                         unsigned hi, rt_error_t *err);
-/* leaf_order = index: sorts segments of at most RT_LOCAL_MAX pairs, each a
+/* leaf_order = index: sorts segments of at most RT_LOCAL_MAX_TREE pairs, each a
  * node at `level` whose pairs are in index order, by the digits of every
  * node below it that splits, and no deeper (rt_sort_local_tree). */
-rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
-                             const uint32_t *count, uint32_t n_segs,
-                             unsigned level, unsigned depth, uint32_t leaf_size,
-                             rt_error_t *err);
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,
+                             const uint32_t *begin, const uint32_t *count,
+                             uint32_t n_segs, unsigned level, rt_error_t *err);
 /* The first, global sort: by face and the levels every root needs. */
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 
 /* tree.c */
+/* Makes room for `more` nodes past l->n. */
+rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err);
 rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
                         uint8_t level, uint64_t cell, uint8_t sorted_to,
                         rt_error_t *err);

@@ -2,14 +2,17 @@
  * stable, segmented LSD radix sort by blocks over the whole device, and a
  * local sort that takes short segments whole, one work-item each, in
  * cache. Pairs are (key, ray index) in the resident keys and vals. */
+#include <stdlib.h>
+
 #include "pipeline.h"
 
-unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most) {
+unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
+                          unsigned dbits) {
   unsigned l = 0;
   uint64_t cap = leaf_size;
   while (count > cap && l < most) {
     l++;
-    cap = cap > UINT64_MAX / 32 ? UINT64_MAX : cap * 32;
+    cap = cap > UINT64_MAX >> dbits ? UINT64_MAX : cap << dbits;
   }
   return l;
 }
@@ -66,15 +69,17 @@ static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
   return RT_EOK;
 }
 
-/* One radix pass by the `bits` key bits at `shift`: histogram, scan,
- * scatter into the ping-pong partners, then either swap them in (whole)
- * or copy the sorted blocks back. */
+/* One radix pass by the `bits` key bits at `shift`: histogram, scan, and a
+ * scatter of the blocks from (keys, vals) of side `from` into the other
+ * side (0: keys and vals, 1: their ping-pong partners). */
 static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
-                           cl_uint shift, cl_uint bits, int whole,
+                           cl_uint shift, cl_uint bits, int from,
                            rt_error_t *err) {
+  const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
+  const rt_buffer_id_t vals[2] = {RT_BUF_vals, RT_BUF_vals_alt};
   rt_code_t rc;
   rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
-  rt_arg_buf(&h, RT_BUF_keys);
+  rt_arg_buf(&h, keys[from]);
   rt_arg_buf(&h, RT_BUF_block_begin);
   rt_arg_buf(&h, RT_BUF_block_end);
   rt_arg_u32(&h, n_blocks);
@@ -89,10 +94,10 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   rt_arg_u32(&s, n_segs);
   rt_arg_u32(&s, bits);
   rt_args_t x = rt_args(e, RT_K_rt_sort_scatter);
-  rt_arg_buf(&x, RT_BUF_keys);
-  rt_arg_buf(&x, RT_BUF_vals);
-  rt_arg_buf(&x, RT_BUF_keys_alt);
-  rt_arg_buf(&x, RT_BUF_vals_alt);
+  rt_arg_buf(&x, keys[from]);
+  rt_arg_buf(&x, vals[from]);
+  rt_arg_buf(&x, keys[!from]);
+  rt_arg_buf(&x, vals[!from]);
   rt_arg_buf(&x, RT_BUF_block_begin);
   rt_arg_buf(&x, RT_BUF_block_end);
   rt_arg_u32(&x, n_blocks);
@@ -102,14 +107,15 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   if ((rc = rt_args_done(&h, err)) || (rc = rt_args_done(&s, err)) ||
       (rc = rt_args_done(&x, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err)))
+      (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)))
     return rc;
-  if (whole) {
-    rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
-    rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
-    return RT_EOK;
-  }
+  return rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err);
+}
+
+/* Copies the blocks' pairs from the ping-pong partners back into keys and
+ * vals. */
+static rt_code_t copy_back(rt_engine_t *e, uint32_t n_blocks, rt_error_t *err) {
+  rt_code_t rc;
   rt_args_t c = rt_args(e, RT_K_rt_sort_copy);
   rt_arg_buf(&c, RT_BUF_keys_alt);
   rt_arg_buf(&c, RT_BUF_vals_alt);
@@ -123,6 +129,10 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   return rt_launch(e, RT_K_rt_sort_copy, n_blocks, err);
 }
 
+/* The passes go back and forth between the pairs and their partners; at
+ * the end, the result is swapped in (whole) or, after an odd number of
+ * passes, its blocks copied back. Every pass scatters exactly the
+ * segments' pairs, so the side a pass reads holds them all. */
 rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
                            const uint32_t *count, uint32_t n_segs,
                            unsigned lo_bit, unsigned hi_bit, int whole,
@@ -138,11 +148,53 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
   unsigned per_pass = (bits_total + passes - 1) / passes;
   rc = rt_device_reserve(&e->dev, RT_BUF_hist,
                          sizeof(uint32_t) * (size_t)n_blocks << per_pass, err);
+  int side = 0;
   for (unsigned shift = lo_bit; rc == RT_EOK && shift < hi_bit;
-       shift += per_pass) {
+       shift += per_pass, side = !side) {
     unsigned bits = hi_bit - shift < per_pass ? hi_bit - shift : per_pass;
-    rc = sort_pass(e, n_blocks, n_segs, shift, bits, whole, err);
+    rc = sort_pass(e, n_blocks, n_segs, shift, bits, side, err);
   }
+  if (rc != RT_EOK || side == 0)
+    return rc;
+  if (!whole)
+    return copy_back(e, n_blocks, err);
+  rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
+  rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
+  return RT_EOK;
+}
+
+rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
+                          const uint32_t *count, uint32_t n_segs,
+                          uint64_t *vary, rt_error_t *err) {
+  uint32_t nb;
+  rt_code_t rc = upload_blocks(e, begin, count, n_segs, &nb, err);
+  if (rc != RT_EOK)
+    return rc;
+  /* upload_blocks left the blocks of each segment in scratch. */
+  const uint32_t *sbf = e->scratch + 2 * (size_t)nb, *sbc = sbf + n_segs;
+  uint64_t *spread = malloc(16 * (size_t)nb);
+  if (spread == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  rt_args_t a = rt_args(e, RT_K_rt_key_spread);
+  if ((rc = rt_device_reserve(&e->dev, RT_BUF_spread, 16 * (size_t)nb, err)) ==
+      RT_EOK) {
+    rt_arg_buf(&a, RT_BUF_keys);
+    rt_arg_buf(&a, RT_BUF_block_begin);
+    rt_arg_buf(&a, RT_BUF_block_end);
+    rt_arg_u32(&a, nb);
+    rt_arg_buf(&a, RT_BUF_spread);
+  }
+  if (rc == RT_EOK && (rc = rt_args_done(&a, err)) == RT_EOK &&
+      (rc = rt_launch(e, RT_K_rt_key_spread, nb, err)) == RT_EOK)
+    rc = rt_download(e, RT_BUF_spread, 0, spread, 16 * (size_t)nb, err);
+  *vary = 0;
+  for (uint32_t s = 0; rc == RT_EOK && s < n_segs; s++) {
+    uint64_t any = 0, all = ~0ULL;
+    for (uint32_t j = sbf[s]; j < sbf[s] + sbc[s]; j++)
+      any |= spread[2 * j], all &= spread[2 * j + 1];
+    *vary |= any ^ all;
+  }
+  free(spread);
   return rc;
 }
 
@@ -159,6 +211,10 @@ static rt_code_t local_setup(rt_engine_t *e, const uint32_t *begin,
   for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
     if (count[i] > *stride)
       *stride = count[i];
+  /* A segment past RT_LOCAL_REGION pairs does not stay in cache anyway:
+   * then every segment uses its own offsets, and the scratch stays n. */
+  if (*stride > RT_LOCAL_REGION)
+    *stride = 0;
   *items = rt_task_items(e, n_segs, chunk);
   size_t pairs = (size_t)*items * *stride;
   if (*stride &&
@@ -204,10 +260,9 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
   return rt_launch(e, RT_K_rt_sort_local, items, err);
 }
 
-rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
-                             const uint32_t *count, uint32_t n_segs,
-                             unsigned level, unsigned depth, uint32_t leaf_size,
-                             rt_error_t *err) {
+rt_code_t rt_sort_local_tree(rt_engine_t *e, const rt_build_t *b,
+                             const uint32_t *begin, const uint32_t *count,
+                             uint32_t n_segs, unsigned level, rt_error_t *err) {
   uint32_t items;
   cl_uint chunk, stride;
   rt_code_t rc =
@@ -216,8 +271,9 @@ rt_code_t rt_sort_local_tree(rt_engine_t *e, const uint32_t *begin,
     return rc;
   rt_args_t a = local_args(e, RT_K_rt_sort_local_tree, n_segs, chunk);
   rt_arg_u32(&a, level);
-  rt_arg_u32(&a, depth);
-  rt_arg_u32(&a, leaf_size);
+  rt_arg_u32(&a, b->depth);
+  rt_arg_u32(&a, b->dbits);
+  rt_arg_u32(&a, b->opt->leaf_size);
   rt_arg_u32(&a, stride);
   if ((rc = rt_args_done(&a, err)))
     return rc;
@@ -231,8 +287,10 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   const rt_options_t *opt = b->opt;
   unsigned l0 = 0;
   for (int f = 0; f < RT_ROOTS; f++) {
-    unsigned l = rt_levels_needed(b->totals[f], opt->leaf_size, b->depth);
-    unsigned local = rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth);
+    unsigned l =
+        rt_levels_needed(b->totals[f], opt->leaf_size, b->depth, b->dbits);
+    unsigned local =
+        rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth, b->dbits);
     if (l > local)
       l = local;
     if (l > l0)
@@ -240,9 +298,15 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   }
   b->first_levels = l0;
   uint32_t all_begin = 0;
-  /* Bits 5 * depth .. + 3 hold the face (7 for invalid rays). */
-  rt_code_t rc = rt_sort_segments(e, &all_begin, &b->n, 1, 5 * (b->depth - l0),
-                                  5 * b->depth + 3, 1, err);
+  /* Bits dbits * depth .. + 3 hold the face (7 for invalid rays); when
+   * every ray has the same, they need no sorting. */
+  unsigned faces = 0, hi = b->dbits * b->depth;
+  for (int f = 0; f < RT_ROOTS; f++)
+    faces += b->totals[f] > 0;
+  if (faces + (b->totals[RT_CNT_INVALID] > 0) > 1)
+    hi += 3;
+  rt_code_t rc = rt_sort_segments(e, &all_begin, &b->n, 1,
+                                  b->dbits * (b->depth - l0), hi, 1, err);
   return rc != RT_EOK ? rc : rt_finish(e, err);
 }
 
