@@ -133,7 +133,7 @@ void pt_leaf_order_index(rt_tree_t *t) {
   for (uint32_t l = 0; l < t->n_leaves; l++) {
     uint32_t *r = t->perm + t->first[t->leaves[l]];
     uint32_t c = t->count[t->leaves[l]];
-    if (c > 32) {
+    if (c > 128) { /* only leaves at max_depth grow this big */
       qsort(r, c, 4, by_value);
       continue;
     }
@@ -156,5 +156,24 @@ void pt_shuffle(uint32_t *order, size_t n, uint64_t seed) {
     uint32_t v = order[i - 1];
     order[i - 1] = order[j];
     order[j] = v;
+  }
+}
+
+void pt_sort_by_origin(const pt_stream_t *s, uint32_t *idx, size_t n,
+                       const float lo[3], const float hi[3]) {
+  uint64_t key[256];
+  for (size_t at = 0; at < n; at += 256) { /* big leaves: in runs of 256 */
+    size_t m = n - at < 256 ? n - at : 256;
+    uint32_t *r = idx + at;
+    for (size_t i = 0; i < m; i++)
+      key[i] = origin_code(s->o + 3 * (size_t)r[i], lo, hi, 21);
+    for (size_t i = 1; i < m; i++) {
+      uint64_t k = key[i];
+      uint32_t v = r[i];
+      size_t j = i;
+      for (; j > 0 && key[j - 1] > k; j--)
+        key[j] = key[j - 1], r[j] = r[j - 1];
+      key[j] = k, r[j] = v;
+    }
   }
 }

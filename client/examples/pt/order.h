@@ -35,6 +35,11 @@ size_t pt_leaf_groups(const pt_stream_t *s, size_t base, const rt_tree_t *t,
  * request_leaf_order). */
 void pt_leaf_order_index(rt_tree_t *t);
 
+/* Sorts the stream indices idx[0 .. n) by the Morton code of their
+ * rays' origins (21 bits an axis within [lo, hi]), in runs of 256. */
+void pt_sort_by_origin(const pt_stream_t *s, uint32_t *idx, size_t n,
+                       const float lo[3], const float hi[3]);
+
 /* order[0 .. n) = a Fisher-Yates shuffle of 0 .. n-1, from seed. */
 void pt_shuffle(uint32_t *order, size_t n, uint64_t seed);
 

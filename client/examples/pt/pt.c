@@ -7,6 +7,8 @@
  *   tree_key         raytreed's leaves ordered by origin, each leaf in
  *                    packets of 16 (raytree-ao's (c')), leaf_order = key;
  *   tree_index       the same with leaf_order = index;
+ *   tree_origin      the same with each leaf's rays sorted by origin (a
+ *                    finer origin order inside leaves; --leaf-orders);
  *   morton           a radix sort by a Morton origin-direction key;
  *   shuffled         a random order, the incoherent yardstick.
  * Every order runs a wavefront of its own from its own hits, and must give
@@ -18,7 +20,8 @@
  *
  * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
  *          [--height H] [--spp S] [--bounces B] [--threads N]
- *          [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]
+ *          [--chunk-rays C] [--leaf-size L]
+ *          [--leaf-orders key,index,origin] [--tree-trace packets|single]
  *          [--reps R] [--png OUT.png] [--json] */
 #include <math.h>
 #include <pthread.h>
@@ -47,12 +50,16 @@ typedef enum {
   K_SHUFFLED
 } kind_t;
 
+/* The order of the rays inside a tree's leaves: SPEC section 5's key and
+ * index, or by origin (a Morton code at 21 bits an axis, sorted here). */
+typedef enum { LEAF_KEY, LEAF_INDEX, LEAF_ORIGIN } leaf_mode_t;
+
 /* One order, with the wavefront it runs and its timings of the bounce
  * being measured. */
 typedef struct {
   const char *name;
   kind_t kind;
-  int leaf_index;       /* tree: leaf_order = index */
+  leaf_mode_t leaf_mode; /* tree: the order inside each leaf */
   int candidate;        /* a renderer might choose it: may be best_order */
   rt_options_t opt;     /* tree: the build options */
   pt_stream_t s;        /* this bounce's rays */
@@ -72,6 +79,7 @@ typedef struct {
   int threads;
   size_t chunk; /* rays a classification request */
   int fault;    /* --inject-fault: the test's proof that the check bites */
+  int tree_single; /* --tree-trace single: leaves one ray at a time */
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -145,14 +153,24 @@ static size_t tree_groups(ctx_t *x, order_t *o, size_t c, rt_tree_t *t) {
             t->n_rays - t->n_valid);
     exit(1);
   }
-  leaf_order_apply(t, o->leaf_index);
+  leaf_order_apply(t, o->leaf_mode == LEAF_INDEX);
   o->n_groups += pt_leaf_groups(&o->s, base, t, x->sc.lo, x->sc.hi, o->order,
                                 o->start + g0, o->count + g0);
+  if (o->leaf_mode == LEAF_ORIGIN)
+    for (size_t g = g0; g < o->n_groups; g++)
+      pt_sort_by_origin(&o->s, o->order + o->start[g], o->count[g], x->sc.lo,
+                        x->sc.hi);
   return g0;
 }
 
 static void trace_tree_groups(ctx_t *x, order_t *o, size_t g0,
                               pt_hit_t *hit) {
+  if (x->tree_single) {
+    for (size_t g = g0; g < o->n_groups; g++)
+      pt_trace_single(x->scene, &o->s, o->order + o->start[g], o->count[g],
+                      hit, 1);
+    return;
+  }
   pt_trace_groups(x->scene, &o->s, o->order, o->start + g0, o->count + g0,
                   o->n_groups - g0, hit, x->threads);
 }
@@ -337,6 +355,9 @@ static size_t hit_differences(const order_t *ref, const order_t *o,
 
 typedef struct {
   double trace, classify, roundtrip, leaf, serial, overlapped; /* ms */
+  double origin_step; /* mean origin distance of rays traced one after
+                         the other, in scene extents */
+  double dir_step;    /* mean angle between their directions, degrees */
 } order_result_t;
 
 typedef struct {
@@ -344,6 +365,44 @@ typedef struct {
   order_result_t r[MAX_ORDERS];
   size_t hit_diff; /* rays, over every order but natural, both runs */
 } bounce_result_t;
+
+/* The k-th ray o traced in its last run. */
+static uint32_t traced(const order_t *o, size_t *g, size_t *r, size_t k) {
+  if (o->kind == K_NATURAL || o->kind == K_NATURAL_PACKETS)
+    return (uint32_t)k;
+  if (o->kind != K_TREE)
+    return o->order[k];
+  while (*r >= o->count[*g]) /* groups in trace order */
+    *r = 0, ++*g;
+  return o->order[o->start[*g] + (*r)++];
+}
+
+/* How coherent o's sequence was: the mean step in origin and direction
+ * from one traced ray to the next, the quantities the orders trade. */
+static void coherence(const order_t *o, const pt_scene_t *sc,
+                      order_result_t *r) {
+  double ext = 0, os = 0, ds = 0;
+  for (int k = 0; k < 3; k++)
+    ext = fmax(ext, sc->hi[k] - sc->lo[k]);
+  size_t g = 0, at = 0, n = o->s.n;
+  uint32_t prev = n ? traced(o, &g, &at, 0) : 0;
+  for (size_t k = 1; k < n; k++) {
+    uint32_t i = traced(o, &g, &at, k);
+    const float *a = o->s.o + 3 * (size_t)prev, *b = o->s.o + 3 * (size_t)i,
+                *da = o->s.d + 3 * (size_t)prev, *db = o->s.d + 3 * (size_t)i;
+    double dot = 0, la = 0, lb = 0, dist = 0;
+    for (int c = 0; c < 3; c++) {
+      dist += ((double)a[c] - b[c]) * ((double)a[c] - b[c]);
+      dot += (double)da[c] * db[c];
+      la += (double)da[c] * da[c], lb += (double)db[c] * db[c];
+    }
+    os += sqrt(dist);
+    ds += acos(fmax(-1.0, fmin(1.0, dot / sqrt(la * lb))));
+    prev = i;
+  }
+  r->origin_step = n > 1 ? os / ((double)(n - 1) * ext) : 0;
+  r->dir_step = n > 1 ? ds / (double)(n - 1) * 180 / M_PI : 0;
+}
 
 static double median_ms(double *v, int reps) {
   return 1e3 * rt_median(v, (size_t)reps);
@@ -405,10 +464,12 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
              "\"net_ms_serial\": %.6f, \"net_ms_overlapped\": %.6f, "
              "\"roundtrip_ms\": %.6f, \"leaf_ms\": %.6f, "
              "\"trace_speedup\": %.4f, \"net_speedup_serial\": %.4f, "
-             "\"net_speedup_overlapped\": %.4f}",
+             "\"net_speedup_overlapped\": %.4f, \"origin_step\": %.6f, "
+             "\"direction_step_deg\": %.3f}",
              i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
              o->overlapped, o->roundtrip, o->leaf, nat / o->trace,
-             nat / o->serial, nat / o->overlapped);
+             nat / o->serial, nat / o->overlapped, o->origin_step,
+             o->dir_step);
     }
     printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
            "\"policy\": \"%s\"",
@@ -466,7 +527,8 @@ static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
 static const char usage[] =
     "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
     "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
-    "         [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]\n"
+    "         [--chunk-rays C] [--leaf-size L]\n"
+    "         [--leaf-orders key,index,origin] [--tree-trace packets|single]\n"
     "         [--reps R] [--png OUT.png] [--json]\n";
 
 static long number(const char *flag, const char *v, long lo, long hi) {
@@ -481,7 +543,7 @@ static long number(const char *flag, const char *v, long lo, long hi) {
   return x;
 }
 
-/* Adds the tree orders --leaf-orders names ("key", "index", or both). */
+/* Adds the tree orders --leaf-orders names: any of key, index, origin. */
 static int add_tree_orders(order_t *ords, int n, const char *list,
                            uint32_t leaf_size) {
   char buf[64];
@@ -489,21 +551,26 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
   char *save = NULL;
   for (char *tok = strtok_r(buf, ",", &save); tok;
        tok = strtok_r(NULL, ",", &save)) {
-    int index = !strcmp(tok, "index");
-    if (!index && strcmp(tok, "key")) {
-      fprintf(stderr, "raytree-pt: --leaf-orders takes key, index or "
-                      "key,index, got \"%s\"\n",
+    static const char *const modes[] = {"key", "index", "origin"},
+                             *const names[] = {"tree_key", "tree_index",
+                                               "tree_origin"};
+    int m = 0;
+    while (m < 3 && strcmp(tok, modes[m]))
+      m++;
+    if (m == 3 || n == MAX_ORDERS - 2) {
+      fprintf(stderr, "raytree-pt: --leaf-orders takes a list of key, "
+                      "index and origin, such as key,index; got \"%s\"\n",
               list);
       exit(2);
     }
     order_t *o = &ords[n++];
-    o->name = index ? "tree_index" : "tree_key";
+    o->name = names[m];
     o->kind = K_TREE;
-    o->leaf_index = index;
+    o->leaf_mode = (leaf_mode_t)m;
     o->candidate = 1;
     rt_options_default(&o->opt);
     o->opt.leaf_size = leaf_size;
-    leaf_order_request(&o->opt, index);
+    leaf_order_request(&o->opt, m == LEAF_INDEX);
   }
   return n;
 }
@@ -512,7 +579,7 @@ int main(int argc, char **argv) {
   const char *socket_path = NULL, *obj = NULL, *png = NULL,
              *leaf_orders = "key,index";
   int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
-      json = 0, fault = 0;
+      json = 0, fault = 0, tree_single = 0;
   long chunk = 1 << 17, leaf_size = 64;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -541,6 +608,15 @@ int main(int argc, char **argv) {
       png = v;
     else if (!strcmp(a, "--leaf-orders"))
       leaf_orders = v;
+    else if (!strcmp(a, "--tree-trace")) {
+      tree_single = !strcmp(v, "single");
+      if (!tree_single && strcmp(v, "packets")) {
+        fprintf(stderr, "raytree-pt: --tree-trace is packets or single, "
+                        "got \"%s\"\n",
+                v);
+        return 2;
+      }
+    }
     else if (!strcmp(a, "--size"))
       g = (int)number(a, v, 2, 20000);
     else if (!strcmp(a, "--width"))
@@ -577,7 +653,8 @@ int main(int argc, char **argv) {
   }
 
   /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault};
+  ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault,
+             .tree_single = tree_single};
   rt_error_t err;
   x.client = rt_client_connect(socket_path, &err);
   if (x.client == NULL) {
@@ -624,6 +701,7 @@ int main(int argc, char **argv) {
     res[b].rays = ords[0].s.n;
     for (int i = 0; i < n_ord; i++) {
       summarize(&ords[i], reps, &res[b].r[i]);
+      coherence(&ords[i], &x.sc, &res[b].r[i]);
       if (i > 0) {
         res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
         if (ords[i].kind == K_TREE || ords[i].kind == K_MORTON)
