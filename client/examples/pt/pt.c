@@ -21,7 +21,7 @@
  * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
  *          [--height H] [--spp S] [--bounces B] [--threads N]
  *          [--chunk-rays C] [--leaf-size L]
- *          [--leaf-orders key,index,origin] [--tree-trace packets|single]
+ *          [--leaf-orders key,index,origin] [--group-trace packets|single|stream]
  *          [--reps R] [--png OUT.png] [--json] */
 #include <math.h>
 #include <pthread.h>
@@ -72,6 +72,13 @@ typedef struct {
       leafwork[MAX_REPS], overlapped[MAX_REPS]; /* seconds, per rep */
 } order_t;
 
+/* How the grouped orders (natural_packets, tree_*) trace a group: in
+ * packets of 16, one ray at a time, or as one rtcIntersect1M stream
+ * (natural_packets then groups 64 rays, a leaf's worth). */
+enum { TRACE_PACKETS, TRACE_SINGLE, TRACE_STREAM };
+static const char *const group_trace_names[] = {"packets", "single",
+                                                "stream"};
+
 typedef struct {
   pt_scene_t sc;
   RTCScene scene;
@@ -79,7 +86,7 @@ typedef struct {
   int threads;
   size_t chunk; /* rays a classification request */
   int fault;    /* --inject-fault: the test's proof that the check bites */
-  int tree_single; /* --tree-trace single: leaves one ray at a time */
+  int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -163,16 +170,25 @@ static size_t tree_groups(ctx_t *x, order_t *o, size_t c, rt_tree_t *t) {
   return g0;
 }
 
-static void trace_tree_groups(ctx_t *x, order_t *o, size_t g0,
-                              pt_hit_t *hit) {
-  if (x->tree_single) {
-    for (size_t g = g0; g < o->n_groups; g++)
-      pt_trace_single(x->scene, &o->s, o->order + o->start[g], o->count[g],
-                      hit, 1);
-    return;
-  }
-  pt_trace_groups(x->scene, &o->s, o->order, o->start + g0, o->count + g0,
-                  o->n_groups - g0, hit, x->threads);
+/* Traces o's groups g0 .. n_groups of order the way --group-trace says. */
+static void trace_grouped(ctx_t *x, order_t *o, const uint32_t *order,
+                          size_t g0, pt_hit_t *hit) {
+  const uint32_t *start = o->start + g0, *count = o->count + g0;
+  size_t n_groups = o->n_groups - g0;
+  if (x->group_trace == TRACE_STREAM)
+    pt_trace_streams(x->scene, &o->s, order, start, count, n_groups, hit,
+                     x->threads);
+  else if (x->group_trace == TRACE_PACKETS)
+    pt_trace_groups(x->scene, &o->s, order, start, count, n_groups, hit,
+                    x->threads);
+  else /* one ray at a time, group after group */
+    for (size_t g = 0; g < n_groups; g++) {
+      pt_stream_t view = o->s; /* with no order: the rays from start[g] */
+      size_t skip = order ? 0 : start[g];
+      view.o += 3 * skip, view.d += 3 * skip, view.path += skip;
+      pt_trace_single(x->scene, &view, order ? order + start[g] : NULL,
+                      count[g], hit + skip, 1);
+    }
 }
 
 /* Classify a chunk, then trace it; chunk after chunk. */
@@ -188,7 +204,7 @@ static void tree_serial(ctx_t *x, order_t *o, int rep) {
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
     double t2 = rt_now_s();
-    trace_tree_groups(x, o, g0, o->hit);
+    trace_grouped(x, o, o->order, g0, o->hit);
     double t3 = rt_now_s();
     rt += t1 - t0, leaf += t2 - t1, tr += t3 - t2;
   }
@@ -211,7 +227,7 @@ static void tree_overlapped(ctx_t *x, order_t *o, int rep) {
       send_chunk(x, o, sent++);
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
-    trace_tree_groups(x, o, g0, o->hit2);
+    trace_grouped(x, o, o->order, g0, o->hit2);
   }
   o->overlapped[rep] = rt_now_s() - t0;
 }
@@ -283,8 +299,7 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
     pt_trace_single(x->scene, &o->s, NULL, n, o->hit, x->threads);
     break;
   case K_NATURAL_PACKETS:
-    pt_trace_groups(x->scene, &o->s, NULL, o->start, o->count, o->n_groups,
-                    o->hit, x->threads);
+    trace_grouped(x, o, NULL, 0, o->hit);
     break;
   case K_SHUFFLED:
     pt_trace_single(x->scene, &o->s, o->order, n, o->hit, x->threads);
@@ -306,7 +321,7 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
 
 /* Sizes o's arrays for its stream and makes the orders that cost the
  * renderer nothing: packets of 16 in stream order, the shuffle. */
-static void prepare(order_t *o, int bounce) {
+static void prepare(order_t *o, int bounce, int group_trace) {
   size_t n = o->s.n;
   if (n + 1 > o->cap) { /* only what the order uses: big scenes are big */
     int chunked = o->kind == K_TREE || o->kind == K_MORTON,
@@ -322,9 +337,10 @@ static void prepare(order_t *o, int bounce) {
   }
   if (o->kind == K_NATURAL_PACKETS) {
     o->n_groups = 0;
-    for (size_t at = 0; at < n; at += 16, o->n_groups++) {
+    size_t gs = group_trace == TRACE_STREAM ? 64 : 16; /* a leaf's worth */
+    for (size_t at = 0; at < n; at += gs, o->n_groups++) {
       o->start[o->n_groups] = (uint32_t)at;
-      o->count[o->n_groups] = (uint32_t)(n - at < 16 ? n - at : 16);
+      o->count[o->n_groups] = (uint32_t)(n - at < gs ? n - at : gs);
     }
   }
   if (o->kind == K_SHUFFLED)
@@ -442,9 +458,11 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
   printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
          "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
          "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
-         "\"reps\": %d, \"leaf_order_source\": \"%s\", \"rays_per_bounce\": [",
+         "\"reps\": %d, \"group_trace\": \"%s\", \"leaf_order_source\": "
+         "\"%s\", \"rays_per_bounce\": [",
          x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b,
-         x->threads, x->chunk, ords[0].opt.leaf_size, reps, leaf_order_source);
+         x->threads, x->chunk, ords[0].opt.leaf_size, reps,
+         group_trace_names[x->group_trace], leaf_order_source);
   for (int b = 0; b < n_b; b++)
     printf("%s%zu", b ? ", " : "", res[b].rays);
   printf("], \"identical\": %s, \"hit_differences\": %zu, "
@@ -528,7 +546,7 @@ static const char usage[] =
     "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
     "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
     "         [--chunk-rays C] [--leaf-size L]\n"
-    "         [--leaf-orders key,index,origin] [--tree-trace packets|single]\n"
+    "         [--leaf-orders key,index,origin] [--group-trace packets|single|stream]\n"
     "         [--reps R] [--png OUT.png] [--json]\n";
 
 static long number(const char *flag, const char *v, long lo, long hi) {
@@ -579,7 +597,7 @@ int main(int argc, char **argv) {
   const char *socket_path = NULL, *obj = NULL, *png = NULL,
              *leaf_orders = "key,index";
   int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
-      json = 0, fault = 0, tree_single = 0;
+      json = 0, fault = 0, group_trace = TRACE_PACKETS;
   long chunk = 1 << 17, leaf_size = 64;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -608,11 +626,13 @@ int main(int argc, char **argv) {
       png = v;
     else if (!strcmp(a, "--leaf-orders"))
       leaf_orders = v;
-    else if (!strcmp(a, "--tree-trace")) {
-      tree_single = !strcmp(v, "single");
-      if (!tree_single && strcmp(v, "packets")) {
-        fprintf(stderr, "raytree-pt: --tree-trace is packets or single, "
-                        "got \"%s\"\n",
+    else if (!strcmp(a, "--group-trace")) {
+      for (group_trace = 0;
+           group_trace < 3 && strcmp(v, group_trace_names[group_trace]);)
+        group_trace++;
+      if (group_trace == 3) {
+        fprintf(stderr, "raytree-pt: --group-trace is packets, single or "
+                        "stream, got \"%s\"\n",
                 v);
         return 2;
       }
@@ -654,7 +674,7 @@ int main(int argc, char **argv) {
 
   /* The daemon first: with none to talk to there is nothing to measure. */
   ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault,
-             .tree_single = tree_single};
+             .group_trace = group_trace};
   rt_error_t err;
   x.client = rt_client_connect(socket_path, &err);
   if (x.client == NULL) {
@@ -694,7 +714,7 @@ int main(int argc, char **argv) {
   int n_b = 0;
   for (int b = 0; b <= bounces && ords[0].s.n > 0; b++, n_b++) {
     for (int i = 0; i < n_ord; i++)
-      prepare(&ords[i], b);
+      prepare(&ords[i], b, x.group_trace);
     for (int k = 0; k < reps; k++)
       for (int j = 0; j < n_ord; j++) /* a new first order each rep */
         run_order(&x, &ords[(j + k) % n_ord], k);

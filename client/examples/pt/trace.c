@@ -94,6 +94,51 @@ static void *groups_slice(void *arg) {
   return NULL;
 }
 
+/* Each group through rtcIntersect1M as one coherent stream: Embree 3
+ * repacks the stream into packets by direction octant itself. */
+static void *stream_slice(void *arg) {
+  const slice_t *w = arg;
+  struct RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+  size_t cap = 0;
+  struct RTCRayHit *rh = NULL;
+  for (size_t g = w->begin; g < w->end; g++) {
+    uint32_t c = w->count[g];
+    if (c > cap) {
+      free(rh);
+      cap = c;
+      rh = aligned_alloc(64, (sizeof(*rh) * cap + 63) / 64 * 64);
+      if (rh == NULL) {
+        fprintf(stderr, "raytree-pt: out of memory for a stream\n");
+        exit(1);
+      }
+    }
+    for (uint32_t r = 0; r < c; r++) {
+      size_t k = (size_t)w->start[g] + r;
+      size_t i = w->order ? w->order[k] : k;
+      const float *o = w->s->o + 3 * i, *d = w->s->d + 3 * i;
+      rh[r].ray.org_x = o[0], rh[r].ray.org_y = o[1], rh[r].ray.org_z = o[2];
+      rh[r].ray.dir_x = d[0], rh[r].ray.dir_y = d[1], rh[r].ray.dir_z = d[2];
+      rh[r].ray.tnear = 0, rh[r].ray.tfar = INFINITY, rh[r].ray.time = 0;
+      rh[r].ray.mask = 0xffffffff, rh[r].ray.id = r, rh[r].ray.flags = 0;
+      rh[r].hit.geomID = RTC_INVALID_GEOMETRY_ID;
+      rh[r].hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    }
+    rtcIntersect1M(w->scene, &ctx, rh, c, sizeof(*rh));
+    for (uint32_t r = 0; r < c; r++) {
+      size_t k = (size_t)w->start[g] + r;
+      size_t i = w->order ? w->order[k] : k;
+      w->hit[i].prim = rh[r].hit.geomID == RTC_INVALID_GEOMETRY_ID
+                           ? PT_MISS
+                           : rh[r].hit.primID;
+      w->hit[i].t = rh[r].ray.tfar;
+    }
+  }
+  free(rh);
+  return NULL;
+}
+
 /* Runs fn over [0, n) cut into `threads` slices; the calling thread takes
  * the first. */
 static void run_slices(void *(*fn)(void *), slice_t proto, size_t n,
@@ -133,4 +178,12 @@ void pt_trace_groups(RTCScene scene, const pt_stream_t *s,
                      int threads) {
   slice_t w = {scene, s, order, start, count, 0, 0, hit};
   run_slices(groups_slice, w, n_groups, threads);
+}
+
+void pt_trace_streams(RTCScene scene, const pt_stream_t *s,
+                      const uint32_t *order, const uint32_t *start,
+                      const uint32_t *count, size_t n_groups, pt_hit_t *hit,
+                      int threads) {
+  slice_t w = {scene, s, order, start, count, 0, 0, hit};
+  run_slices(stream_slice, w, n_groups, threads);
 }

@@ -43,4 +43,10 @@ void pt_trace_groups(RTCScene scene, const pt_stream_t *s,
                      const uint32_t *count, size_t n_groups, pt_hit_t *hit,
                      int threads);
 
+/* The same groups, each one rtcIntersect1M call flagged coherent. */
+void pt_trace_streams(RTCScene scene, const pt_stream_t *s,
+                      const uint32_t *order, const uint32_t *start,
+                      const uint32_t *count, size_t n_groups, pt_hit_t *hit,
+                      int threads);
+
 #endif
