@@ -21,7 +21,8 @@
  * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
  *          [--height H] [--spp S] [--bounces B] [--threads N]
  *          [--chunk-rays C] [--leaf-size L]
- *          [--leaf-orders key,index,origin] [--group-trace packets|single|stream]
+ *          [--leaf-orders key,index,origin] [--group-trace
+ * packets|single|stream]
  *          [--reps R] [--png OUT.png] [--json] */
 #include <math.h>
 #include <pthread.h>
@@ -59,13 +60,13 @@ typedef enum { LEAF_KEY, LEAF_INDEX, LEAF_ORIGIN } leaf_mode_t;
 typedef struct {
   const char *name;
   kind_t kind;
-  leaf_mode_t leaf_mode; /* tree: the order inside each leaf */
-  int candidate;        /* a renderer might choose it: may be best_order */
-  rt_options_t opt;     /* tree: the build options */
-  pt_stream_t s;        /* this bounce's rays */
-  pt_paths_t paths;     /* every path's throughput and radiance */
-  pt_hit_t *hit, *hit2; /* hits of the serial and the overlapped run */
-  uint32_t *order;      /* stream indices in trace order */
+  leaf_mode_t leaf_mode;   /* tree: the order inside each leaf */
+  int candidate;           /* a renderer might choose it: may be best_order */
+  rt_options_t opt;        /* tree: the build options */
+  pt_stream_t s;           /* this bounce's rays */
+  pt_paths_t paths;        /* every path's throughput and radiance */
+  pt_hit_t *hit, *hit2;    /* hits of the serial and the overlapped run */
+  uint32_t *order;         /* stream indices in trace order */
   uint32_t *start, *count; /* groups (leaves or packets) of order */
   size_t n_groups, cap;
   double trace[MAX_REPS], classify[MAX_REPS], roundtrip[MAX_REPS],
@@ -76,16 +77,15 @@ typedef struct {
  * packets of 16, one ray at a time, or as one rtcIntersect1M stream
  * (natural_packets then groups 64 rays, a leaf's worth). */
 enum { TRACE_PACKETS, TRACE_SINGLE, TRACE_STREAM };
-static const char *const group_trace_names[] = {"packets", "single",
-                                                "stream"};
+static const char *const group_trace_names[] = {"packets", "single", "stream"};
 
 typedef struct {
   pt_scene_t sc;
   RTCScene scene;
   rt_client_t *client;
   int threads;
-  size_t chunk; /* rays a classification request */
-  int fault;    /* --inject-fault: the test's proof that the check bites */
+  size_t chunk;    /* rays a classification request */
+  int fault;       /* --inject-fault: the test's proof that the check bites */
   int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
 } ctx_t;
 
@@ -130,8 +130,7 @@ static size_t n_chunks(const ctx_t *x, size_t n) {
   return x->chunk ? (n + x->chunk - 1) / x->chunk : 1;
 }
 
-static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s,
-                              size_t c) {
+static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s, size_t c) {
   size_t base = x->chunk ? c * x->chunk : 0;
   size_t len = x->chunk && s->n - base > x->chunk ? x->chunk : s->n - base;
   rt_batch_t b = {s->o + 3 * base, s->d + 3 * base, len};
@@ -278,8 +277,8 @@ static void morton_overlapped(ctx_t *x, order_t *o, int rep) {
   for (size_t c = 0; c < nc; c++) {
     sort_job_t next = {x, o, c + 1};
     pthread_t tid;
-    int threaded = c + 1 < nc &&
-                   pthread_create(&tid, NULL, morton_chunk, &next) == 0;
+    int threaded =
+        c + 1 < nc && pthread_create(&tid, NULL, morton_chunk, &next) == 0;
     morton_trace(x, o, c, o->hit2);
     if (threaded)
       pthread_join(tid, NULL);
@@ -326,8 +325,7 @@ static void prepare(order_t *o, int bounce, int group_trace) {
   if (n + 1 > o->cap) { /* only what the order uses: big scenes are big */
     int chunked = o->kind == K_TREE || o->kind == K_MORTON,
         grouped = o->kind == K_TREE || o->kind == K_NATURAL_PACKETS;
-    free(o->hit), free(o->hit2), free(o->order), free(o->start),
-        free(o->count);
+    free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
     o->cap = n + 1;
     o->hit = xcalloc(o->cap, sizeof(pt_hit_t));
     o->hit2 = chunked ? xcalloc(o->cap, sizeof(pt_hit_t)) : NULL;
@@ -453,15 +451,14 @@ static void best_orders(const order_t *ords, int n_ord,
 
 static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
                        const bounce_result_t *res, int n_b, int w, int h,
-                       int spp, int reps, size_t image_diff,
-                       size_t hit_diff) {
+                       int spp, int reps, size_t image_diff, size_t hit_diff) {
   printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
          "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
          "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
          "\"reps\": %d, \"group_trace\": \"%s\", \"leaf_order_source\": "
          "\"%s\", \"rays_per_bounce\": [",
-         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b,
-         x->threads, x->chunk, ords[0].opt.leaf_size, reps,
+         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
+         x->chunk, ords[0].opt.leaf_size, reps,
          group_trace_names[x->group_trace], leaf_order_source);
   for (int b = 0; b < n_b; b++)
     printf("%s%zu", b ? ", " : "", res[b].rays);
@@ -486,8 +483,7 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
              "\"direction_step_deg\": %.3f}",
              i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
              o->overlapped, o->roundtrip, o->leaf, nat / o->trace,
-             nat / o->serial, nat / o->overlapped, o->origin_step,
-             o->dir_step);
+             nat / o->serial, nat / o->overlapped, o->origin_step, o->dir_step);
     }
     printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
            "\"policy\": \"%s\"",
@@ -546,15 +542,17 @@ static const char usage[] =
     "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
     "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
     "         [--chunk-rays C] [--leaf-size L]\n"
-    "         [--leaf-orders key,index,origin] [--group-trace packets|single|stream]\n"
+    "         [--leaf-orders key,index,origin] [--group-trace "
+    "packets|single|stream]\n"
     "         [--reps R] [--png OUT.png] [--json]\n";
 
 static long number(const char *flag, const char *v, long lo, long hi) {
   char *end;
   long x = strtol(v, &end, 10);
   if (*v == '\0' || *end != '\0' || x < lo || x > hi) {
-    fprintf(stderr, "raytree-pt: %s must be a whole number in %ld .. %ld, "
-                    "got \"%s\"\n%s",
+    fprintf(stderr,
+            "raytree-pt: %s must be a whole number in %ld .. %ld, "
+            "got \"%s\"\n%s",
             flag, lo, hi, v, usage);
     exit(2);
   }
@@ -576,8 +574,9 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
     while (m < 3 && strcmp(tok, modes[m]))
       m++;
     if (m == 3 || n == MAX_ORDERS - 2) {
-      fprintf(stderr, "raytree-pt: --leaf-orders takes a list of key, "
-                      "index and origin, such as key,index; got \"%s\"\n",
+      fprintf(stderr,
+              "raytree-pt: --leaf-orders takes a list of key, "
+              "index and origin, such as key,index; got \"%s\"\n",
               list);
       exit(2);
     }
@@ -631,13 +630,13 @@ int main(int argc, char **argv) {
            group_trace < 3 && strcmp(v, group_trace_names[group_trace]);)
         group_trace++;
       if (group_trace == 3) {
-        fprintf(stderr, "raytree-pt: --group-trace is packets, single or "
-                        "stream, got \"%s\"\n",
+        fprintf(stderr,
+                "raytree-pt: --group-trace is packets, single or "
+                "stream, got \"%s\"\n",
                 v);
         return 2;
       }
-    }
-    else if (!strcmp(a, "--size"))
+    } else if (!strcmp(a, "--size"))
       g = (int)number(a, v, 2, 20000);
     else if (!strcmp(a, "--width"))
       w = (int)number(a, v, 1, 16384);
@@ -661,8 +660,9 @@ int main(int argc, char **argv) {
     }
   }
   if (socket_path == NULL) {
-    fprintf(stderr, "raytree-pt: --socket PATH is required (raytreed's "
-                    "socket)\n%s",
+    fprintf(stderr,
+            "raytree-pt: --socket PATH is required (raytreed's "
+            "socket)\n%s",
             usage);
     return 2;
   }
@@ -673,13 +673,16 @@ int main(int argc, char **argv) {
   }
 
   /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault,
+  ctx_t x = {.threads = threads,
+             .chunk = (size_t)chunk,
+             .fault = fault,
              .group_trace = group_trace};
   rt_error_t err;
   x.client = rt_client_connect(socket_path, &err);
   if (x.client == NULL) {
-    fprintf(stderr, "raytree-pt: cannot reach raytreed at %s: %s (start "
-                    "one with: raytreed --socket %s)\n",
+    fprintf(stderr,
+            "raytree-pt: cannot reach raytreed at %s: %s (start "
+            "one with: raytreed --socket %s)\n",
             socket_path, err.msg, socket_path);
     return 1;
   }
@@ -725,8 +728,7 @@ int main(int argc, char **argv) {
       if (i > 0) {
         res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
         if (ords[i].kind == K_TREE || ords[i].kind == K_MORTON)
-          res[b].hit_diff +=
-              hit_differences(&ords[0], &ords[i], ords[i].hit2);
+          res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit2);
       }
     }
     hit_diff += res[b].hit_diff;
@@ -758,8 +760,7 @@ int main(int argc, char **argv) {
     order_t *o = &ords[i];
     pt_stream_free(&o->s);
     pt_paths_free(&o->paths);
-    free(o->hit), free(o->hit2), free(o->order), free(o->start),
-        free(o->count);
+    free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
   }
   free(res);
   rt_client_close(x.client);

@@ -106,10 +106,9 @@ static float terrain_height(float x, float z) {
 /* The six faces of an axis-aligned box from its 8 corners (corner c has
  * x high when c & 1, y when c & 2, z when c & 4). */
 static void box_faces(pt_scene_t *s, unsigned base, pt_material_t m) {
-  static const unsigned f[12][3] = {{0, 1, 3}, {0, 3, 2}, {4, 6, 7},
-                                    {4, 7, 5}, {0, 4, 5}, {0, 5, 1},
-                                    {2, 3, 7}, {2, 7, 6}, {0, 2, 6},
-                                    {0, 6, 4}, {1, 5, 7}, {1, 7, 3}};
+  static const unsigned f[12][3] = {{0, 1, 3}, {0, 3, 2}, {4, 6, 7}, {4, 7, 5},
+                                    {0, 4, 5}, {0, 5, 1}, {2, 3, 7}, {2, 7, 6},
+                                    {0, 2, 6}, {0, 6, 4}, {1, 5, 7}, {1, 7, 3}};
   for (int t = 0; t < 12; t++)
     triangle(s, base + f[t][0], base + f[t][1], base + f[t][2], m);
 }
@@ -168,8 +167,8 @@ static void wall(pt_scene_t *s, const float o[3], const float a[3],
       unsigned p = base + (unsigned)(j * (n + 1) + i), q = p + 1,
                r = p + (unsigned)(n + 1), t = r + 1;
       /* the middle cells of the ceiling glow */
-      int lit = light && 4 * i >= n && 4 * i < 3 * n && 4 * j >= n &&
-                4 * j < 3 * n;
+      int lit =
+          light && 4 * i >= n && 4 * i < 3 * n && 4 * j >= n && 4 * j < 3 * n;
       pt_material_t cm = lit ? PT_MAT_light : m;
       triangle(s, p, r, q, cm);
       triangle(s, q, r, t, cm);
@@ -203,8 +202,8 @@ static int load_obj(pt_scene_t *s, const char *path) {
         }
       for (int k = 2; k < n; k++)
         triangle(s, (unsigned)(first_v + idx[0]),
-                 (unsigned)(first_v + idx[k - 1]),
-                 (unsigned)(first_v + idx[k]), PT_MAT_bunny);
+                 (unsigned)(first_v + idx[k - 1]), (unsigned)(first_v + idx[k]),
+                 PT_MAT_bunny);
     }
   }
   fclose(f);

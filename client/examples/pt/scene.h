@@ -17,7 +17,7 @@
   XX(white, 0.75f, 0.75f, 0.75f, 0, 0, 0)                                      \
   XX(red, 0.75f, 0.14f, 0.11f, 0, 0, 0)                                        \
   XX(green, 0.15f, 0.60f, 0.16f, 0, 0, 0)                                      \
-  XX(light, 0, 0, 0, 6.0f, 5.4f, 4.4f)                                        \
+  XX(light, 0, 0, 0, 6.0f, 5.4f, 4.4f)                                         \
   XX(bunny, 0.80f, 0.74f, 0.60f, 0, 0, 0)                                      \
   XX(ground, 0.55f, 0.50f, 0.40f, 0, 0, 0)                                     \
   XX(box, 0.70f, 0.70f, 0.72f, 0, 0, 0)
@@ -26,7 +26,7 @@ typedef enum {
 #define XX(name, ar, ag, ab, er, eg, eb) PT_MAT_##name,
   PT_MATERIAL_MAP(XX)
 #undef XX
-  PT_MAT_COUNT
+      PT_MAT_COUNT
 } pt_material_t;
 
 typedef struct {
@@ -38,15 +38,15 @@ typedef struct {
 extern const pt_material_desc_t pt_materials[PT_MAT_COUNT];
 
 typedef struct {
-  float *v;           /* vertices, 3 floats each */
-  unsigned *tri;      /* triangles, 3 vertex indices each */
-  uint8_t *mat;       /* a pt_material_t a triangle */
-  size_t nv, nt;      /* vertices, triangles */
+  float *v;      /* vertices, 3 floats each */
+  unsigned *tri; /* triangles, 3 vertex indices each */
+  uint8_t *mat;  /* a pt_material_t a triangle */
+  size_t nv, nt; /* vertices, triangles */
   size_t cap_v, cap_t;
   float lo[3], hi[3]; /* bounds of the vertices */
   int sky;            /* 1: misses see the sky; 0: a closed room */
   float eye[3], fwd[3], right[3], up[3]; /* the camera, fwd normalized */
-  float fov;          /* tan of half the vertical field of view */
+  float fov; /* tan of half the vertical field of view */
 } pt_scene_t;
 
 /* A G x G displaced terrain over [-1, 1]^2 (2 G^2 triangles) with

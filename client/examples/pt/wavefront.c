@@ -33,8 +33,8 @@ void pt_paths_free(pt_paths_t *p) {
   memset(p, 0, sizeof(*p));
 }
 
-void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp,
-                    pt_paths_t *p, pt_stream_t *out) {
+void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp, pt_paths_t *p,
+                    pt_stream_t *out) {
   pt_stream_reserve(out, p->n_paths);
   out->n = 0;
   float aspect = (float)w / (float)h;
@@ -84,9 +84,8 @@ static void cosine_dir(const float n[3], float u1, float u2, float d[3]) {
     d[k] = a * b1[k] + b * b2[k] + c * n[k];
 }
 
-void pt_shade(const pt_scene_t *sc, const pt_stream_t *in,
-              const pt_hit_t *hit, int bounce, int bounces, pt_paths_t *p,
-              pt_stream_t *out) {
+void pt_shade(const pt_scene_t *sc, const pt_stream_t *in, const pt_hit_t *hit,
+              int bounce, int bounces, pt_paths_t *p, pt_stream_t *out) {
   float ext = 0;
   for (int k = 0; k < 3; k++)
     ext = fmaxf(ext, sc->hi[k] - sc->lo[k]);

@@ -25,8 +25,8 @@ void pt_paths_free(pt_paths_t *p);
 
 /* Bounce 0: one camera ray a pixel and sample into out (replaced), in
  * pixel x sample order; throughputs set to one. */
-void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp,
-                    pt_paths_t *p, pt_stream_t *out);
+void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp, pt_paths_t *p,
+                    pt_stream_t *out);
 
 /* Shades the hits of the rays of bounce `bounce` of in, in stream order:
  * light from the sky or an emitter joins the path's radiance; a path hit
@@ -34,9 +34,8 @@ void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp,
  * (`bounces`) or Russian roulette (from bounce 2) ends it. The next
  * bounce's rays go to out (replaced; it may be in) in the same order,
  * dead paths compacted out. */
-void pt_shade(const pt_scene_t *sc, const pt_stream_t *in,
-              const pt_hit_t *hit, int bounce, int bounces, pt_paths_t *p,
-              pt_stream_t *out);
+void pt_shade(const pt_scene_t *sc, const pt_stream_t *in, const pt_hit_t *hit,
+              int bounce, int bounces, pt_paths_t *p, pt_stream_t *out);
 
 /* The image of the paths: each pixel the mean of its spp paths (summed in
  * sample order), tone mapped to 8-bit sRGB-ish RGB into rgb (w * h * 3). */
