@@ -7,7 +7,7 @@ Writes docs/bench/pt.md (a summary per scene and bounce, then every
 order), pt.json (the raw runs), pt.png (net speedup against bounce for each
 scene) and the rendered images pt-terrain.png and pt-room.png.
 
-PT_REPS (default 3) sets the repetitions of each measurement; PT_QUICK=1
+PT_REPS (default 7) sets the repetitions of each measurement; PT_QUICK=1
 shrinks every scene and batch, to try the script out."""
 
 import json
@@ -20,17 +20,17 @@ import time
 
 BUILD = os.environ.get("RAYTREE_BUILD", "build")
 OUT = sys.argv[1] if len(sys.argv) > 1 else "docs/bench"
-REPS = int(os.environ.get("PT_REPS", "3"))
+REPS = int(os.environ.get("PT_REPS", "7"))
 QUICK = os.environ.get("PT_QUICK") == "1"
 # (label, scene arguments, width, height, spp, bounces, image file): the
 # two big terrains get enough camera rays for 1M rays at bounce 2 (about
-# 17 % and 10 % of camera rays survive to it).
+# 17 % and 10 % of camera rays survive to it). The biggest run last.
 SCENES = [
     ("5K terrain", ["--size", "50"], 1024, 768, 4, 3, None),
-    ("731K terrain", ["--size", "600"], 1280, 960, 5, 3, "pt-terrain.png"),
-    ("8M terrain", ["--size", "2000"], 1280, 960, 8, 3, None),
     ("bunny room", ["--obj", "../shared/data/bunny.obj"], 640, 480, 8, 4,
      "pt-room.png"),
+    ("731K terrain", ["--size", "600"], 1280, 960, 5, 3, "pt-terrain.png"),
+    ("8M terrain", ["--size", "2000"], 1280, 960, 8, 3, None),
 ]
 LEAF_ORDERS = "key,index,origin"
 
@@ -83,23 +83,25 @@ def summary_table(rows):
     lines = [
         "| scene | triangles | bounce | rays | natural ms | best order | "
         "net speedup | best tree order | tree trace alone | tree net serial "
-        "| tree net overlapped | classification hidden | Morton net "
-        "overlapped |",
+        "| tree net overlapped | classification hidden | Morton trace alone "
+        "| Morton net overlapped |",
         "| --- | ---: | ---: | ---: | ---: | --- | ---: | --- | ---: | ---: | "
-        "---: | ---: | ---: |",
+        "---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         for b in r["bounces"]:
             m = b["orders"]["morton"]
+            t = b["orders"][b["best_tree_order"]]
             lines.append(
                 f"| {r['label']} | {r['triangles']} | {b['bounce']} | "
                 f"{b['rays']} | {b['natural_ms']:.1f} | {b['best_order']} | "
                 f"{fmt_x(b['net_speedup'])} | {b['best_tree_order']} | "
-                f"{fmt_x(b['tree_trace_speedup'])} | "
+                f"{fmt_x(t['trace_ratio_median'])} | "
                 f"{fmt_x(b['tree_net_speedup_serial'])} | "
-                f"{fmt_x(b['tree_net_speedup'])} | "
+                f"{fmt_x(t['net_ratio_median'])} | "
                 f"{100 * b['tree_hidden_fraction']:.0f} % | "
-                f"{fmt_x(b['natural_ms'] / m['net_ms_overlapped'])} |")
+                f"{fmt_x(m['trace_ratio_median'])} | "
+                f"{fmt_x(m['net_ratio_median'])} |")
     return lines
 
 
@@ -195,14 +197,16 @@ def main():
         "every ray of every bounce and the same radiance for every path in "
         "every scene.",
         "",
-        "net speedup = natural trace time / the best order's overlapped net "
-        "time (natural itself among the candidates: the policy keeps it when "
-        "no classification pays). Tree figures are for the best tree order "
-        "(least overlapped net time): trace alone = natural / its trace "
-        "time; net serial = natural / (trace + classification); net "
-        "overlapped = natural / the wall time of the pipeline that sends "
-        "chunk k + 1 before tracing chunk k. Classification hidden = the "
-        "part of the classification time the pipeline saved.",
+        "net speedup = median natural trace time / the best order's median "
+        "overlapped net time (natural itself among the candidates: the "
+        "policy keeps it when no classification pays). Tree figures are for "
+        "the best tree order (least overlapped net time): trace alone = the "
+        "median over runs of natural's trace time / its trace time in the "
+        "same run; net serial = natural / (trace + classification), medians; "
+        "net overlapped = the median over runs of natural / the wall time of "
+        "the pipeline that sends chunk k + 1 before tracing chunk k. "
+        "Classification hidden = the part of the classification time the "
+        "pipeline saved. The Morton columns are medians of ratios too.",
         "",
         *summary_table(rows),
         "",

@@ -372,6 +372,8 @@ typedef struct {
   double origin_step; /* mean origin distance of rays traced one after
                          the other, in scene extents */
   double dir_step;    /* mean angle between their directions, degrees */
+  double trace_ratio, net_ratio; /* medians of natural's trace time over
+                                    this order's trace, overlapped net */
 } order_result_t;
 
 typedef struct {
@@ -422,16 +424,26 @@ static double median_ms(double *v, int reps) {
   return 1e3 * rt_median(v, (size_t)reps);
 }
 
-static void summarize(order_t *o, int reps, order_result_t *r) {
-  double serial[MAX_REPS];
-  for (int k = 0; k < reps; k++)
-    serial[k] = o->trace[k] + o->classify[k];
-  r->serial = median_ms(serial, reps);
-  r->trace = median_ms(o->trace, reps);
-  r->classify = median_ms(o->classify, reps);
-  r->roundtrip = median_ms(o->roundtrip, reps);
-  r->leaf = median_ms(o->leafwork, reps);
-  r->overlapped = median_ms(o->overlapped, reps);
+/* Medians over the reps of o's times, and of its ratios to natural's
+ * (nat) in the same rep: the orders of a rep ran one after the other, so
+ * a rep's ratio is the steadier figure on a shared machine. */
+static void summarize(const order_t *o, const order_t *nat, int reps,
+                      order_result_t *r) {
+  double v[6][MAX_REPS];
+  for (int k = 0; k < reps; k++) {
+    v[0][k] = o->trace[k], v[1][k] = o->classify[k];
+    v[2][k] = o->roundtrip[k], v[3][k] = o->leafwork[k];
+    v[4][k] = o->overlapped[k], v[5][k] = o->trace[k] + o->classify[k];
+  }
+  r->trace = median_ms(v[0], reps), r->classify = median_ms(v[1], reps);
+  r->roundtrip = median_ms(v[2], reps), r->leaf = median_ms(v[3], reps);
+  r->overlapped = median_ms(v[4], reps), r->serial = median_ms(v[5], reps);
+  for (int k = 0; k < reps; k++) {
+    v[0][k] = nat->trace[k] / o->trace[k];
+    v[1][k] = nat->trace[k] / o->overlapped[k];
+  }
+  r->trace_ratio = rt_median(v[0], (size_t)reps);
+  r->net_ratio = rt_median(v[1], (size_t)reps);
 }
 
 /* The candidate with the least overlapped net time (natural among them:
@@ -479,11 +491,13 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
              "\"net_ms_serial\": %.6f, \"net_ms_overlapped\": %.6f, "
              "\"roundtrip_ms\": %.6f, \"leaf_ms\": %.6f, "
              "\"trace_speedup\": %.4f, \"net_speedup_serial\": %.4f, "
-             "\"net_speedup_overlapped\": %.4f, \"origin_step\": %.6f, "
+             "\"net_speedup_overlapped\": %.4f, \"trace_ratio_median\": "
+             "%.4f, \"net_ratio_median\": %.4f, \"origin_step\": %.6f, "
              "\"direction_step_deg\": %.3f}",
              i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
              o->overlapped, o->roundtrip, o->leaf, nat / o->trace,
-             nat / o->serial, nat / o->overlapped, o->origin_step, o->dir_step);
+             nat / o->serial, nat / o->overlapped, o->trace_ratio, o->net_ratio,
+             o->origin_step, o->dir_step);
     }
     printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
            "\"policy\": \"%s\"",
@@ -723,7 +737,7 @@ int main(int argc, char **argv) {
         run_order(&x, &ords[(j + k) % n_ord], k);
     res[b].rays = ords[0].s.n;
     for (int i = 0; i < n_ord; i++) {
-      summarize(&ords[i], reps, &res[b].r[i]);
+      summarize(&ords[i], &ords[0], reps, &res[b].r[i]);
       coherence(&ords[i], &x.sc, &res[b].r[i]);
       if (i > 0) {
         res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
