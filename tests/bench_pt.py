@@ -7,8 +7,9 @@ Writes docs/bench/pt.md (a summary per scene and bounce, then every
 order), pt.json (the raw runs), pt.png (net speedup against bounce for each
 scene) and the rendered images pt-terrain.png and pt-room.png.
 
-PT_REPS (default 7) sets the repetitions of each measurement; PT_QUICK=1
-shrinks every scene and batch, to try the script out."""
+Each measurement is repeated 7 times (5 on the 8M scene, whose run takes
+minutes a repetition here); PT_REPS overrides that. PT_QUICK=1 shrinks
+every scene and batch, to try the script out."""
 
 import json
 import os
@@ -20,19 +21,23 @@ import time
 
 BUILD = os.environ.get("RAYTREE_BUILD", "build")
 OUT = sys.argv[1] if len(sys.argv) > 1 else "docs/bench"
-REPS = int(os.environ.get("PT_REPS", "7"))
+REPS = os.environ.get("PT_REPS")
 QUICK = os.environ.get("PT_QUICK") == "1"
-# (label, scene arguments, width, height, spp, bounces, image file): the
-# two big terrains get enough camera rays for 1M rays at bounce 2 (about
-# 17 % and 10 % of camera rays survive to it). The biggest run last.
+# (label, scene arguments, width, height, spp, bounces, repetitions, tree
+# orders, image file): the two big terrains get enough camera rays for 1M
+# rays at bounce 2 (about 17 % and 10 % of camera rays survive to it). The
+# biggest run last, without tree_origin (it never paid on the others), to
+# keep it to minutes and under 5 GB.
 SCENES = [
-    ("5K terrain", ["--size", "50"], 1024, 768, 4, 3, None),
-    ("bunny room", ["--obj", "../shared/data/bunny.obj"], 640, 480, 8, 4,
-     "pt-room.png"),
-    ("731K terrain", ["--size", "600"], 1280, 960, 5, 3, "pt-terrain.png"),
-    ("8M terrain", ["--size", "2000"], 1280, 960, 8, 3, None),
+    ("5K terrain", ["--size", "50"], 1024, 768, 4, 3, 7, "key,index,origin",
+     None),
+    ("bunny room", ["--obj", "../shared/data/bunny.obj"], 640, 480, 8, 4, 7,
+     "key,index,origin", "pt-room.png"),
+    ("731K terrain", ["--size", "600"], 1280, 960, 5, 3, 7,
+     "key,index,origin", "pt-terrain.png"),
+    ("8M terrain", ["--size", "2000"], 1280, 960, 8, 3, 5, "key,index",
+     None),
 ]
-LEAF_ORDERS = "key,index,origin"
 
 
 def start_daemon(tmp):
@@ -48,14 +53,15 @@ def start_daemon(tmp):
     return d, sock, device
 
 
-def run_scene(sock, label, args, w, h, spp, bounces, image):
+def run_scene(sock, label, args, w, h, spp, bounces, reps, leaf_orders,
+              image):
     if QUICK:
         args = ["--size", "30"] if args[0] == "--size" else args
         w, h, spp = 96, 64, 2
     cmd = [os.path.join(BUILD, "raytree-pt"), "--socket", sock, *args,
            "--width", str(w), "--height", str(h), "--spp", str(spp),
-           "--bounces", str(bounces), "--reps", str(REPS),
-           "--leaf-orders", LEAF_ORDERS, "--json"]
+           "--bounces", str(bounces), "--reps", REPS or str(reps),
+           "--leaf-orders", leaf_orders, "--json"]
     if image:
         cmd += ["--png", os.path.join(OUT, image)]
     t0 = time.time()
@@ -180,16 +186,16 @@ def main():
         d.send_signal(signal.SIGTERM)
         d.wait()
     with open(os.path.join(OUT, "pt.json"), "w") as f:
-        json.dump({"device": device, "reps": REPS, "rows": rows}, f,
-                  indent=1)
+        json.dump({"device": device, "rows": rows}, f, indent=1)
     r0 = rows[0]
     lines = [
         "# A wavefront path tracer through Embree, bounce by bounce",
         "",
         f"Daemon device: {device}. Embree 3 on {r0['threads']} thread(s); "
         f"the daemon classifies chunks of {r0['chunk_rays']} rays "
-        f"(leaf_size {r0['leaf_size']}); medians of {REPS} runs of each "
-        "measurement, orders interleaved, measured in one run of `make "
+        f"(leaf_size {r0['leaf_size']}); medians of "
+        f"{' / '.join(str(r['reps']) for r in rows)} runs of each "
+        "measurement (scene by scene), orders interleaved, in one run of `make "
         "bench-pt` (`tests/bench_pt.py`) on the shared 2-core development "
         "machine, so single figures carry about ±20 % noise. "
         f"leaf_order index made on the {r0['leaf_order_source']} "
