@@ -148,7 +148,7 @@ static void send_chunk(ctx_t *x, order_t *o, size_t c) {
 static void recv_chunk(ctx_t *x, rt_tree_t *t) {
   rt_error_t err;
   if (rt_client_recv_build(x->client, NULL, t, &err) != RT_EOK)
-    die_rt("raytreed refused a batch", &err);
+    die_rt("raytreed did not classify a chunk", &err);
 }
 
 /* Turns chunk c's tree into groups appended to o's; returns the first. */
