@@ -73,12 +73,28 @@ def run_scene(sock, label, args, w, h, spp, bounces, reps, leaf_orders,
     r.update(label=label, command=" ".join(cmd[0:1] + cmd[3:]),
              seconds=round(time.time() - t0, 1))
     assert r["identical"], f"{label}: the orders disagree"
+    if image:
+        shrink(os.path.join(OUT, image))
     print(f"bench_pt: {label}: {r['triangles']} triangles, rays a bounce "
           f"{r['rays_per_bounce']}, {r['seconds']} s; net speedup "
           + ", ".join(f"b{b['bounce']} {b['net_speedup']:.2f}x "
                       f"({b['best_order']}; tree {b['tree_net_speedup']:.2f}x)"
                       for b in r["bounces"]), file=sys.stderr)
     return r
+
+
+def shrink(path, width=640):
+    """Halves an image until it is at most width wide (box filter), so a
+    noisy frame stays a few hundred KB in docs/. Needs Pillow, which
+    matplotlib brings."""
+    try:
+        from PIL import Image
+    except ImportError:
+        return
+    im = Image.open(path)
+    while im.width > width:
+        im = im.resize((im.width // 2, im.height // 2), Image.BOX)
+    im.save(path, optimize=True)
 
 
 def fmt_x(v):
@@ -169,7 +185,7 @@ def plot(rows, path):
         ax.set(title=f"{r['label']} ({r['triangles'] // 1000}K tris)",
                xlabel="bounce", xticks=bs)
     axes[0].set_ylabel("speedup over natural order")
-    axes[-1].legend(fontsize=7)
+    axes[0].legend(fontsize=7)  # the first scene has every order
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
