@@ -13,6 +13,7 @@ every scene and batch, to try the script out."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -201,6 +202,7 @@ def main():
     finally:
         d.send_signal(signal.SIGTERM)
         d.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
     with open(os.path.join(OUT, "pt.json"), "w") as f:
         json.dump({"device": device, "rows": rows}, f, indent=1)
     r0 = rows[0]
