@@ -7,6 +7,8 @@
  *   tree_key         raytreed's leaves ordered by origin, each leaf in
  *                    packets of 16 (raytree-ao's (c')), leaf_order = key;
  *   tree_index       the same with leaf_order = index;
+ *   tree_origin      the same with each leaf's rays sorted by origin (a
+ *                    finer origin order inside leaves; --leaf-orders);
  *   morton           a radix sort by a Morton origin-direction key;
  *   shuffled         a random order, the incoherent yardstick.
  * Every order runs a wavefront of its own from its own hits, and must give
@@ -18,7 +20,9 @@
  *
  * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
  *          [--height H] [--spp S] [--bounces B] [--threads N]
- *          [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]
+ *          [--chunk-rays C] [--leaf-size L]
+ *          [--leaf-orders key,index,origin] [--group-trace
+ * packets|single|stream]
  *          [--reps R] [--png OUT.png] [--json] */
 #include <math.h>
 #include <pthread.h>
@@ -47,31 +51,42 @@ typedef enum {
   K_SHUFFLED
 } kind_t;
 
+/* The order of the rays inside a tree's leaves: SPEC section 5's key and
+ * index, or by origin (a Morton code at 21 bits an axis, sorted here). */
+typedef enum { LEAF_KEY, LEAF_INDEX, LEAF_ORIGIN } leaf_mode_t;
+
 /* One order, with the wavefront it runs and its timings of the bounce
  * being measured. */
 typedef struct {
   const char *name;
   kind_t kind;
-  int leaf_index;       /* tree: leaf_order = index */
-  int candidate;        /* a renderer might choose it: may be best_order */
-  rt_options_t opt;     /* tree: the build options */
-  pt_stream_t s;        /* this bounce's rays */
-  pt_paths_t paths;     /* every path's throughput and radiance */
-  pt_hit_t *hit, *hit2; /* hits of the serial and the overlapped run */
-  uint32_t *order;      /* stream indices in trace order */
+  leaf_mode_t leaf_mode;   /* tree: the order inside each leaf */
+  int candidate;           /* a renderer might choose it: may be best_order */
+  rt_options_t opt;        /* tree: the build options */
+  pt_stream_t s;           /* this bounce's rays */
+  pt_paths_t paths;        /* every path's throughput and radiance */
+  pt_hit_t *hit, *hit2;    /* hits of the serial and the overlapped run */
+  uint32_t *order;         /* stream indices in trace order */
   uint32_t *start, *count; /* groups (leaves or packets) of order */
   size_t n_groups, cap;
   double trace[MAX_REPS], classify[MAX_REPS], roundtrip[MAX_REPS],
       leafwork[MAX_REPS], overlapped[MAX_REPS]; /* seconds, per rep */
 } order_t;
 
+/* How the grouped orders (natural_packets, tree_*) trace a group: in
+ * packets of 16, one ray at a time, or as one rtcIntersect1M stream
+ * (natural_packets then groups 64 rays, a leaf's worth). */
+enum { TRACE_PACKETS, TRACE_SINGLE, TRACE_STREAM };
+static const char *const group_trace_names[] = {"packets", "single", "stream"};
+
 typedef struct {
   pt_scene_t sc;
   RTCScene scene;
   rt_client_t *client;
   int threads;
-  size_t chunk; /* rays a classification request */
-  int fault;    /* --inject-fault: the test's proof that the check bites */
+  size_t chunk;    /* rays a classification request */
+  int fault;       /* --inject-fault: the test's proof that the check bites */
+  int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -115,8 +130,7 @@ static size_t n_chunks(const ctx_t *x, size_t n) {
   return x->chunk ? (n + x->chunk - 1) / x->chunk : 1;
 }
 
-static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s,
-                              size_t c) {
+static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s, size_t c) {
   size_t base = x->chunk ? c * x->chunk : 0;
   size_t len = x->chunk && s->n - base > x->chunk ? x->chunk : s->n - base;
   rt_batch_t b = {s->o + 3 * base, s->d + 3 * base, len};
@@ -134,7 +148,7 @@ static void send_chunk(ctx_t *x, order_t *o, size_t c) {
 static void recv_chunk(ctx_t *x, rt_tree_t *t) {
   rt_error_t err;
   if (rt_client_recv_build(x->client, NULL, t, &err) != RT_EOK)
-    die_rt("raytreed refused a batch", &err);
+    die_rt("raytreed did not classify a chunk", &err);
 }
 
 /* Turns chunk c's tree into groups appended to o's; returns the first. */
@@ -145,16 +159,35 @@ static size_t tree_groups(ctx_t *x, order_t *o, size_t c, rt_tree_t *t) {
             t->n_rays - t->n_valid);
     exit(1);
   }
-  leaf_order_apply(t, o->leaf_index);
+  leaf_order_apply(t, o->leaf_mode == LEAF_INDEX);
   o->n_groups += pt_leaf_groups(&o->s, base, t, x->sc.lo, x->sc.hi, o->order,
                                 o->start + g0, o->count + g0);
+  if (o->leaf_mode == LEAF_ORIGIN)
+    for (size_t g = g0; g < o->n_groups; g++)
+      pt_sort_by_origin(&o->s, o->order + o->start[g], o->count[g], x->sc.lo,
+                        x->sc.hi);
   return g0;
 }
 
-static void trace_tree_groups(ctx_t *x, order_t *o, size_t g0,
-                              pt_hit_t *hit) {
-  pt_trace_groups(x->scene, &o->s, o->order, o->start + g0, o->count + g0,
-                  o->n_groups - g0, hit, x->threads);
+/* Traces o's groups g0 .. n_groups of order the way --group-trace says. */
+static void trace_grouped(ctx_t *x, order_t *o, const uint32_t *order,
+                          size_t g0, pt_hit_t *hit) {
+  const uint32_t *start = o->start + g0, *count = o->count + g0;
+  size_t n_groups = o->n_groups - g0;
+  if (x->group_trace == TRACE_STREAM)
+    pt_trace_streams(x->scene, &o->s, order, start, count, n_groups, hit,
+                     x->threads);
+  else if (x->group_trace == TRACE_PACKETS)
+    pt_trace_groups(x->scene, &o->s, order, start, count, n_groups, hit,
+                    x->threads);
+  else /* one ray at a time, group after group */
+    for (size_t g = 0; g < n_groups; g++) {
+      pt_stream_t view = o->s; /* with no order: the rays from start[g] */
+      size_t skip = order ? 0 : start[g];
+      view.o += 3 * skip, view.d += 3 * skip, view.path += skip;
+      pt_trace_single(x->scene, &view, order ? order + start[g] : NULL,
+                      count[g], hit + skip, 1);
+    }
 }
 
 /* Classify a chunk, then trace it; chunk after chunk. */
@@ -170,7 +203,7 @@ static void tree_serial(ctx_t *x, order_t *o, int rep) {
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
     double t2 = rt_now_s();
-    trace_tree_groups(x, o, g0, o->hit);
+    trace_grouped(x, o, o->order, g0, o->hit);
     double t3 = rt_now_s();
     rt += t1 - t0, leaf += t2 - t1, tr += t3 - t2;
   }
@@ -193,7 +226,7 @@ static void tree_overlapped(ctx_t *x, order_t *o, int rep) {
       send_chunk(x, o, sent++);
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
-    trace_tree_groups(x, o, g0, o->hit2);
+    trace_grouped(x, o, o->order, g0, o->hit2);
   }
   o->overlapped[rep] = rt_now_s() - t0;
 }
@@ -244,8 +277,8 @@ static void morton_overlapped(ctx_t *x, order_t *o, int rep) {
   for (size_t c = 0; c < nc; c++) {
     sort_job_t next = {x, o, c + 1};
     pthread_t tid;
-    int threaded = c + 1 < nc &&
-                   pthread_create(&tid, NULL, morton_chunk, &next) == 0;
+    int threaded =
+        c + 1 < nc && pthread_create(&tid, NULL, morton_chunk, &next) == 0;
     morton_trace(x, o, c, o->hit2);
     if (threaded)
       pthread_join(tid, NULL);
@@ -265,8 +298,7 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
     pt_trace_single(x->scene, &o->s, NULL, n, o->hit, x->threads);
     break;
   case K_NATURAL_PACKETS:
-    pt_trace_groups(x->scene, &o->s, NULL, o->start, o->count, o->n_groups,
-                    o->hit, x->threads);
+    trace_grouped(x, o, NULL, 0, o->hit);
     break;
   case K_SHUFFLED:
     pt_trace_single(x->scene, &o->s, o->order, n, o->hit, x->threads);
@@ -288,13 +320,12 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
 
 /* Sizes o's arrays for its stream and makes the orders that cost the
  * renderer nothing: packets of 16 in stream order, the shuffle. */
-static void prepare(order_t *o, int bounce) {
+static void prepare(order_t *o, int bounce, int group_trace) {
   size_t n = o->s.n;
   if (n + 1 > o->cap) { /* only what the order uses: big scenes are big */
     int chunked = o->kind == K_TREE || o->kind == K_MORTON,
         grouped = o->kind == K_TREE || o->kind == K_NATURAL_PACKETS;
-    free(o->hit), free(o->hit2), free(o->order), free(o->start),
-        free(o->count);
+    free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
     o->cap = n + 1;
     o->hit = xcalloc(o->cap, sizeof(pt_hit_t));
     o->hit2 = chunked ? xcalloc(o->cap, sizeof(pt_hit_t)) : NULL;
@@ -304,9 +335,10 @@ static void prepare(order_t *o, int bounce) {
   }
   if (o->kind == K_NATURAL_PACKETS) {
     o->n_groups = 0;
-    for (size_t at = 0; at < n; at += 16, o->n_groups++) {
+    size_t gs = group_trace == TRACE_STREAM ? 64 : 16; /* a leaf's worth */
+    for (size_t at = 0; at < n; at += gs, o->n_groups++) {
       o->start[o->n_groups] = (uint32_t)at;
-      o->count[o->n_groups] = (uint32_t)(n - at < 16 ? n - at : 16);
+      o->count[o->n_groups] = (uint32_t)(n - at < gs ? n - at : gs);
     }
   }
   if (o->kind == K_SHUFFLED)
@@ -337,6 +369,11 @@ static size_t hit_differences(const order_t *ref, const order_t *o,
 
 typedef struct {
   double trace, classify, roundtrip, leaf, serial, overlapped; /* ms */
+  double origin_step; /* mean origin distance of rays traced one after
+                         the other, in scene extents */
+  double dir_step;    /* mean angle between their directions, degrees */
+  double trace_ratio, net_ratio; /* medians of natural's trace time over
+                                    this order's trace, overlapped net */
 } order_result_t;
 
 typedef struct {
@@ -345,20 +382,68 @@ typedef struct {
   size_t hit_diff; /* rays, over every order but natural, both runs */
 } bounce_result_t;
 
+/* The k-th ray o traced in its last run. */
+static uint32_t traced(const order_t *o, size_t *g, size_t *r, size_t k) {
+  if (o->kind == K_NATURAL || o->kind == K_NATURAL_PACKETS)
+    return (uint32_t)k;
+  if (o->kind != K_TREE)
+    return o->order[k];
+  while (*r >= o->count[*g]) /* groups in trace order */
+    *r = 0, ++*g;
+  return o->order[o->start[*g] + (*r)++];
+}
+
+/* How coherent o's sequence was: the mean step in origin and direction
+ * from one traced ray to the next, the quantities the orders trade. */
+static void coherence(const order_t *o, const pt_scene_t *sc,
+                      order_result_t *r) {
+  double ext = 0, os = 0, ds = 0;
+  for (int k = 0; k < 3; k++)
+    ext = fmax(ext, sc->hi[k] - sc->lo[k]);
+  size_t g = 0, at = 0, n = o->s.n;
+  uint32_t prev = n ? traced(o, &g, &at, 0) : 0;
+  for (size_t k = 1; k < n; k++) {
+    uint32_t i = traced(o, &g, &at, k);
+    const float *a = o->s.o + 3 * (size_t)prev, *b = o->s.o + 3 * (size_t)i,
+                *da = o->s.d + 3 * (size_t)prev, *db = o->s.d + 3 * (size_t)i;
+    double dot = 0, la = 0, lb = 0, dist = 0;
+    for (int c = 0; c < 3; c++) {
+      dist += ((double)a[c] - b[c]) * ((double)a[c] - b[c]);
+      dot += (double)da[c] * db[c];
+      la += (double)da[c] * da[c], lb += (double)db[c] * db[c];
+    }
+    os += sqrt(dist);
+    ds += acos(fmax(-1.0, fmin(1.0, dot / sqrt(la * lb))));
+    prev = i;
+  }
+  r->origin_step = n > 1 ? os / ((double)(n - 1) * ext) : 0;
+  r->dir_step = n > 1 ? ds / (double)(n - 1) * 180 / M_PI : 0;
+}
+
 static double median_ms(double *v, int reps) {
   return 1e3 * rt_median(v, (size_t)reps);
 }
 
-static void summarize(order_t *o, int reps, order_result_t *r) {
-  double serial[MAX_REPS];
-  for (int k = 0; k < reps; k++)
-    serial[k] = o->trace[k] + o->classify[k];
-  r->serial = median_ms(serial, reps);
-  r->trace = median_ms(o->trace, reps);
-  r->classify = median_ms(o->classify, reps);
-  r->roundtrip = median_ms(o->roundtrip, reps);
-  r->leaf = median_ms(o->leafwork, reps);
-  r->overlapped = median_ms(o->overlapped, reps);
+/* Medians over the reps of o's times, and of its ratios to natural's
+ * (nat) in the same rep: the orders of a rep ran one after the other, so
+ * a rep's ratio is the steadier figure on a shared machine. */
+static void summarize(const order_t *o, const order_t *nat, int reps,
+                      order_result_t *r) {
+  double v[6][MAX_REPS];
+  for (int k = 0; k < reps; k++) {
+    v[0][k] = o->trace[k], v[1][k] = o->classify[k];
+    v[2][k] = o->roundtrip[k], v[3][k] = o->leafwork[k];
+    v[4][k] = o->overlapped[k], v[5][k] = o->trace[k] + o->classify[k];
+  }
+  r->trace = median_ms(v[0], reps), r->classify = median_ms(v[1], reps);
+  r->roundtrip = median_ms(v[2], reps), r->leaf = median_ms(v[3], reps);
+  r->overlapped = median_ms(v[4], reps), r->serial = median_ms(v[5], reps);
+  for (int k = 0; k < reps; k++) {
+    v[0][k] = nat->trace[k] / o->trace[k];
+    v[1][k] = nat->trace[k] / o->overlapped[k];
+  }
+  r->trace_ratio = rt_median(v[0], (size_t)reps);
+  r->net_ratio = rt_median(v[1], (size_t)reps);
 }
 
 /* The candidate with the least overlapped net time (natural among them:
@@ -378,14 +463,15 @@ static void best_orders(const order_t *ords, int n_ord,
 
 static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
                        const bounce_result_t *res, int n_b, int w, int h,
-                       int spp, int reps, size_t image_diff,
-                       size_t hit_diff) {
+                       int spp, int reps, size_t image_diff, size_t hit_diff) {
   printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
          "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
          "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
-         "\"reps\": %d, \"leaf_order_source\": \"%s\", \"rays_per_bounce\": [",
-         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b,
-         x->threads, x->chunk, ords[0].opt.leaf_size, reps, leaf_order_source);
+         "\"reps\": %d, \"group_trace\": \"%s\", \"leaf_order_source\": "
+         "\"%s\", \"rays_per_bounce\": [",
+         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
+         x->chunk, ords[0].opt.leaf_size, reps,
+         group_trace_names[x->group_trace], leaf_order_source);
   for (int b = 0; b < n_b; b++)
     printf("%s%zu", b ? ", " : "", res[b].rays);
   printf("], \"identical\": %s, \"hit_differences\": %zu, "
@@ -405,10 +491,13 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
              "\"net_ms_serial\": %.6f, \"net_ms_overlapped\": %.6f, "
              "\"roundtrip_ms\": %.6f, \"leaf_ms\": %.6f, "
              "\"trace_speedup\": %.4f, \"net_speedup_serial\": %.4f, "
-             "\"net_speedup_overlapped\": %.4f}",
+             "\"net_speedup_overlapped\": %.4f, \"trace_ratio_median\": "
+             "%.4f, \"net_ratio_median\": %.4f, \"origin_step\": %.6f, "
+             "\"direction_step_deg\": %.3f}",
              i ? ", " : "", ords[i].name, o->trace, o->classify, o->serial,
              o->overlapped, o->roundtrip, o->leaf, nat / o->trace,
-             nat / o->serial, nat / o->overlapped);
+             nat / o->serial, nat / o->overlapped, o->trace_ratio, o->net_ratio,
+             o->origin_step, o->dir_step);
     }
     printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
            "\"policy\": \"%s\"",
@@ -466,22 +555,25 @@ static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
 static const char usage[] =
     "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
     "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
-    "         [--chunk-rays C] [--leaf-size L] [--leaf-orders key,index]\n"
+    "         [--chunk-rays C] [--leaf-size L]\n"
+    "         [--leaf-orders key,index,origin] [--group-trace "
+    "packets|single|stream]\n"
     "         [--reps R] [--png OUT.png] [--json]\n";
 
 static long number(const char *flag, const char *v, long lo, long hi) {
   char *end;
   long x = strtol(v, &end, 10);
   if (*v == '\0' || *end != '\0' || x < lo || x > hi) {
-    fprintf(stderr, "raytree-pt: %s must be a whole number in %ld .. %ld, "
-                    "got \"%s\"\n%s",
+    fprintf(stderr,
+            "raytree-pt: %s must be a whole number in %ld .. %ld, "
+            "got \"%s\"\n%s",
             flag, lo, hi, v, usage);
     exit(2);
   }
   return x;
 }
 
-/* Adds the tree orders --leaf-orders names ("key", "index", or both). */
+/* Adds the tree orders --leaf-orders names: any of key, index, origin. */
 static int add_tree_orders(order_t *ords, int n, const char *list,
                            uint32_t leaf_size) {
   char buf[64];
@@ -489,21 +581,27 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
   char *save = NULL;
   for (char *tok = strtok_r(buf, ",", &save); tok;
        tok = strtok_r(NULL, ",", &save)) {
-    int index = !strcmp(tok, "index");
-    if (!index && strcmp(tok, "key")) {
-      fprintf(stderr, "raytree-pt: --leaf-orders takes key, index or "
-                      "key,index, got \"%s\"\n",
+    static const char *const modes[] = {"key", "index", "origin"},
+                             *const names[] = {"tree_key", "tree_index",
+                                               "tree_origin"};
+    int m = 0;
+    while (m < 3 && strcmp(tok, modes[m]))
+      m++;
+    if (m == 3 || n == MAX_ORDERS - 2) {
+      fprintf(stderr,
+              "raytree-pt: --leaf-orders takes a list of key, "
+              "index and origin, such as key,index; got \"%s\"\n",
               list);
       exit(2);
     }
     order_t *o = &ords[n++];
-    o->name = index ? "tree_index" : "tree_key";
+    o->name = names[m];
     o->kind = K_TREE;
-    o->leaf_index = index;
+    o->leaf_mode = (leaf_mode_t)m;
     o->candidate = 1;
     rt_options_default(&o->opt);
     o->opt.leaf_size = leaf_size;
-    leaf_order_request(&o->opt, index);
+    leaf_order_request(&o->opt, m == LEAF_INDEX);
   }
   return n;
 }
@@ -512,7 +610,7 @@ int main(int argc, char **argv) {
   const char *socket_path = NULL, *obj = NULL, *png = NULL,
              *leaf_orders = "key,index";
   int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
-      json = 0, fault = 0;
+      json = 0, fault = 0, group_trace = TRACE_PACKETS;
   long chunk = 1 << 17, leaf_size = 64;
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -541,7 +639,18 @@ int main(int argc, char **argv) {
       png = v;
     else if (!strcmp(a, "--leaf-orders"))
       leaf_orders = v;
-    else if (!strcmp(a, "--size"))
+    else if (!strcmp(a, "--group-trace")) {
+      for (group_trace = 0;
+           group_trace < 3 && strcmp(v, group_trace_names[group_trace]);)
+        group_trace++;
+      if (group_trace == 3) {
+        fprintf(stderr,
+                "raytree-pt: --group-trace is packets, single or "
+                "stream, got \"%s\"\n",
+                v);
+        return 2;
+      }
+    } else if (!strcmp(a, "--size"))
       g = (int)number(a, v, 2, 20000);
     else if (!strcmp(a, "--width"))
       w = (int)number(a, v, 1, 16384);
@@ -565,8 +674,9 @@ int main(int argc, char **argv) {
     }
   }
   if (socket_path == NULL) {
-    fprintf(stderr, "raytree-pt: --socket PATH is required (raytreed's "
-                    "socket)\n%s",
+    fprintf(stderr,
+            "raytree-pt: --socket PATH is required (raytreed's "
+            "socket)\n%s",
             usage);
     return 2;
   }
@@ -577,12 +687,16 @@ int main(int argc, char **argv) {
   }
 
   /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = threads, .chunk = (size_t)chunk, .fault = fault};
+  ctx_t x = {.threads = threads,
+             .chunk = (size_t)chunk,
+             .fault = fault,
+             .group_trace = group_trace};
   rt_error_t err;
   x.client = rt_client_connect(socket_path, &err);
   if (x.client == NULL) {
-    fprintf(stderr, "raytree-pt: cannot reach raytreed at %s: %s (start "
-                    "one with: raytreed --socket %s)\n",
+    fprintf(stderr,
+            "raytree-pt: cannot reach raytreed at %s: %s (start "
+            "one with: raytreed --socket %s)\n",
             socket_path, err.msg, socket_path);
     return 1;
   }
@@ -617,18 +731,18 @@ int main(int argc, char **argv) {
   int n_b = 0;
   for (int b = 0; b <= bounces && ords[0].s.n > 0; b++, n_b++) {
     for (int i = 0; i < n_ord; i++)
-      prepare(&ords[i], b);
+      prepare(&ords[i], b, x.group_trace);
     for (int k = 0; k < reps; k++)
       for (int j = 0; j < n_ord; j++) /* a new first order each rep */
         run_order(&x, &ords[(j + k) % n_ord], k);
     res[b].rays = ords[0].s.n;
     for (int i = 0; i < n_ord; i++) {
-      summarize(&ords[i], reps, &res[b].r[i]);
+      summarize(&ords[i], &ords[0], reps, &res[b].r[i]);
+      coherence(&ords[i], &x.sc, &res[b].r[i]);
       if (i > 0) {
         res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
         if (ords[i].kind == K_TREE || ords[i].kind == K_MORTON)
-          res[b].hit_diff +=
-              hit_differences(&ords[0], &ords[i], ords[i].hit2);
+          res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit2);
       }
     }
     hit_diff += res[b].hit_diff;
@@ -660,8 +774,7 @@ int main(int argc, char **argv) {
     order_t *o = &ords[i];
     pt_stream_free(&o->s);
     pt_paths_free(&o->paths);
-    free(o->hit), free(o->hit2), free(o->order), free(o->start),
-        free(o->count);
+    free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
   }
   free(res);
   rt_client_close(x.client);
