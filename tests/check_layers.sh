@@ -44,6 +44,7 @@ allowed client/lib "$public $(own proto) raytree.pb-c.h"
 allowed client/tools "$public util.h $(own client/tools) rays.h"
 allowed client "$public ../include/raytree/client.h"
 allowed client/examples/ao "$public util.h"
+allowed client/examples/pt "$public util.h $(own client/examples/pt)"
 # The engine's private headers are the engine's alone.
 priv=$(cd server/engine && ls *.h | grep -v '^engine.h$')
 leak=""

@@ -61,7 +61,7 @@ for k in ("triangles", "rays_per_bounce", "identical", "bounces",
     assert k in r, f"no {k}"
 assert r["identical"] is True, "orders disagree"
 assert r["hit_differences"] == 0 and r["image_differences"] == 0
-assert r["leaf_order_source"] in ("client", "server")
+assert r["leaf_order_source"] == "server"  # this daemon knows leaf_order
 assert r["triangles"] > 0 and len(r["bounces"]) == len(r["rays_per_bounce"])
 assert len(r["bounces"]) >= 3, "fewer than 3 bounces traced"
 want = {"natural", "natural_packets", "tree_key", "tree_index", "morton",

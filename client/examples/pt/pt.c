@@ -100,23 +100,28 @@ static void *xcalloc(size_t n, size_t size) {
 
 /* ---- leaf_order ----------------------------------------------------- */
 
-/* SPEC section 1's leaf_order is not yet in rt_options_t. Until it is,
- * index order is made on the client from the key-ordered tree
- * (pt_leaf_order_index: each leaf's range sorted by ray index, SPEC
- * section 5's definition), and the JSON says "leaf_order_source":
- * "client". To use the daemon's: set opt->leaf_order in
- * leaf_order_request, make leaf_order_apply a no-op and the source
- * "server". */
-static const char *const leaf_order_source = "client";
+/* The daemon makes the index order (SPEC sections 1 and 5: leaf_order).
+ * A daemon too old to know the option answers in key order; then each
+ * leaf's range is sorted by ray index here (pt_leaf_order_index, the same
+ * definition), and the JSON's "leaf_order_source" says "client". */
+static const char *leaf_order_source = "server";
 
 static void leaf_order_request(rt_options_t *opt, int index) {
-  (void)opt;
-  (void)index;
+  opt->leaf_order = index ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
 }
 
 static void leaf_order_apply(rt_tree_t *t, int index) {
-  if (index)
-    pt_leaf_order_index(t);
+  if (!index)
+    return;
+  for (uint32_t l = 0; l < t->n_leaves; l++) {
+    uint32_t f = t->first[t->leaves[l]], n = t->count[t->leaves[l]];
+    for (uint32_t i = f + 1; i < f + n; i++)
+      if (t->perm[i - 1] > t->perm[i]) {
+        pt_leaf_order_index(t);
+        leaf_order_source = "client";
+        return;
+      }
+  }
 }
 
 /* ---- classification -------------------------------------------------- */
