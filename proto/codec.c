@@ -99,46 +99,56 @@ static rt_code_t encode_meta(const ProtobufCMessage *msg, unsigned type,
   return RT_EOK;
 }
 
-rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
-                               double server_s, rt_encoded_t *out,
-                               rt_error_t *err) {
-  memset(out, 0, sizeof(*out));
-  struct {
-    const char *name, *dtype;
-    const void *base;
-    uint64_t count;
-    unsigned size;
-  } arrays[] = {
+/* The tree's arrays present, each with its place in the answer: offsets
+ * from `base`, each array padded to RT_FRAME_ALIGN. Returns their count;
+ * *end is the byte after the last padded array. */
+typedef struct {
+  const char *name, *dtype;
+  const void *base;
+  uint64_t count, bytes, offset;
+} placed_array_t;
+enum {
+#define XX(...) +1
+  N_TREE_ARRAYS = 0 RT_TREE_ARRAY_MAP(XX)
+#undef XX
+};
+
+static size_t place_arrays(const rt_tree_t *t, uint64_t base,
+                           placed_array_t *out, uint64_t *end) {
+  placed_array_t all[] = {
 #define XX(name, type, dtype, n, per, want)                                    \
-  {#name, dtype, t->name, (uint64_t)(per) * t->n, sizeof(type)},
+  {#name, dtype, t->name, (uint64_t)(per) * t->n,                              \
+   (uint64_t)(per) * t->n * sizeof(type), 0},
       RT_TREE_ARRAY_MAP(XX)
 #undef XX
   };
-  enum { N_ARRAYS = sizeof(arrays) / sizeof(*arrays) };
-  Raytree__Array msg_arrays[N_ARRAYS], *arr_ptrs[N_ARRAYS];
-  size_t n_arr = 0;
-  uint64_t offset = 0;
-  for (size_t i = 0; i < N_ARRAYS; i++) {
-    if (arrays[i].base == NULL)
+  size_t n = 0;
+  uint64_t offset = base;
+  for (size_t i = 0; i < N_TREE_ARRAYS; i++) {
+    if (all[i].base == NULL)
       continue; /* not asked for */
-    uint64_t bytes = arrays[i].count * arrays[i].size;
-    raytree__array__init(&msg_arrays[n_arr]);
-    msg_arrays[n_arr].name = (char *)arrays[i].name;
-    msg_arrays[n_arr].dtype = (char *)arrays[i].dtype;
-    msg_arrays[n_arr].offset = offset;
-    msg_arrays[n_arr].count = arrays[i].count;
-    arr_ptrs[n_arr] = &msg_arrays[n_arr];
-    n_arr++;
-    if (bytes > 0) {
-      out->part[out->n_parts].base = arrays[i].base;
-      out->part[out->n_parts++].len = (size_t)bytes;
-    }
-    uint64_t padded = rt_frame_align(bytes);
-    if (padded > bytes) {
-      out->part[out->n_parts].base = zero_pad;
-      out->part[out->n_parts++].len = (size_t)(padded - bytes);
-    }
-    offset += padded;
+    out[n] = all[i];
+    out[n++].offset = offset;
+    offset += rt_frame_align(all[i].bytes);
+  }
+  *end = offset;
+  return n;
+}
+
+/* Encodes the BuildResponse meta of t with arrays placed as `placed`. */
+static rt_code_t encode_tree_meta(const rt_tree_t *t, const placed_array_t *pl,
+                                  size_t n_arr, unsigned type, int region,
+                                  uint32_t region_id, uint32_t request_id,
+                                  double server_s, uint64_t data_len,
+                                  rt_encoded_t *out, rt_error_t *err) {
+  Raytree__Array msg_arrays[N_TREE_ARRAYS], *arr_ptrs[N_TREE_ARRAYS];
+  for (size_t i = 0; i < n_arr; i++) {
+    raytree__array__init(&msg_arrays[i]);
+    msg_arrays[i].name = (char *)pl[i].name;
+    msg_arrays[i].dtype = (char *)pl[i].dtype;
+    msg_arrays[i].offset = pl[i].offset;
+    msg_arrays[i].count = pl[i].count;
+    arr_ptrs[i] = &msg_arrays[i];
   }
   const char *phase_names[] = {
 #define XX(name) #name,
@@ -171,9 +181,137 @@ rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
   resp.arrays = arr_ptrs;
   resp.n_timings = N_PHASES + 1;
   resp.timings = tim_ptrs;
-  if (encode_meta(&resp.base, RT_MSG_BUILD_RESPONSE, request_id, offset, out))
+  resp.has_region = region;
+  resp.region = region_id;
+  if (encode_meta(&resp.base, type, request_id, data_len, out))
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for an answer");
   return RT_EOK;
+}
+
+rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
+                               double server_s, rt_encoded_t *out,
+                               rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
+  placed_array_t pl[N_TREE_ARRAYS];
+  uint64_t end;
+  size_t n_arr = place_arrays(t, 0, pl, &end);
+  for (size_t i = 0; i < n_arr; i++) {
+    if (pl[i].bytes > 0) {
+      out->part[out->n_parts].base = pl[i].base;
+      out->part[out->n_parts++].len = (size_t)pl[i].bytes;
+    }
+    uint64_t padded = rt_frame_align(pl[i].bytes);
+    if (padded > pl[i].bytes) {
+      out->part[out->n_parts].base = zero_pad;
+      out->part[out->n_parts++].len = (size_t)(padded - pl[i].bytes);
+    }
+  }
+  return encode_tree_meta(t, pl, n_arr, RT_MSG_BUILD_RESPONSE, 0, 0,
+                          request_id, server_s, end, out, err);
+}
+
+uint64_t rt_proto_tree_bytes(const rt_tree_t *t) {
+  placed_array_t pl[N_TREE_ARRAYS];
+  uint64_t end;
+  place_arrays(t, 0, pl, &end);
+  return end;
+}
+
+rt_code_t rt_proto_encode_tree_into(const rt_tree_t *t, uint32_t request_id,
+                                    double server_s,
+                                    const rt_proto_out_area_t *area,
+                                    rt_encoded_t *out, rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
+  placed_array_t pl[N_TREE_ARRAYS];
+  uint64_t end;
+  size_t n_arr = place_arrays(t, area->offset, pl, &end);
+  uint64_t need = end - area->offset;
+  if (need > area->size)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "the answer's arrays take %llu bytes; out_size gives "
+                        "%llu: give an output area of at least %llu bytes",
+                        (unsigned long long)need,
+                        (unsigned long long)area->size,
+                        (unsigned long long)need);
+  for (size_t i = 0; i < n_arr; i++) {
+    uint8_t *dst = area->base + pl[i].offset;
+    if (pl[i].bytes > 0)
+      memcpy(dst, pl[i].base, (size_t)pl[i].bytes);
+    uint64_t padded = rt_frame_align(pl[i].bytes);
+    memset(dst + pl[i].bytes, 0, (size_t)(padded - pl[i].bytes));
+  }
+  return encode_tree_meta(t, pl, n_arr, RT_MSG_BUILD_SHM_RESPONSE, 1,
+                          area->region, request_id, server_s, 0, out, err);
+}
+
+rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
+                                    const rt_proto_limits_t *limits,
+                                    rt_proto_shm_build_t *req,
+                                    rt_options_t *opt, rt_error_t *err) {
+  Raytree__ShmBuildRequest *m =
+      raytree__shm_build_request__unpack(NULL, meta_len, meta);
+  if (m == NULL)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "cannot decode the ShmBuildRequest message (%zu "
+                        "bytes): send a raytree.ShmBuildRequest of "
+                        "proto/raytree.proto with every required field",
+                        meta_len);
+  rt_code_t rc = RT_EOK;
+  rt_options_default(opt);
+  req->region = m->region;
+  req->n_rays = m->n_rays;
+  req->origins_offset = m->origins_offset;
+  req->directions_offset = m->directions_offset;
+  req->out_offset = m->out_offset;
+  req->out_size = m->out_size;
+  if (m->n_rays > limits->max_rays)
+    rc = rt_set_error(err, RT_ETOO_LARGE,
+                      "%u rays in one request; this daemon takes at most %u "
+                      "(--max-rays): split the batch",
+                      m->n_rays, limits->max_rays);
+  else if (m->options != NULL)
+    rc = options_from(m->options, opt, err);
+  if (rc == RT_EOK)
+    rc = rt_options_check(opt, err);
+  raytree__shm_build_request__free_unpacked(m, NULL);
+  return rc;
+}
+
+rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
+                                   uint64_t *size, rt_error_t *err) {
+  Raytree__RegisterRegion *m =
+      raytree__register_region__unpack(NULL, meta_len, meta);
+  if (m == NULL)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "cannot decode the RegisterRegion message (%zu "
+                        "bytes)",
+                        meta_len);
+  *size = m->has_size ? m->size : 0;
+  raytree__register_region__free_unpacked(m, NULL);
+  return RT_EOK;
+}
+
+rt_code_t rt_proto_decode_unregister(const uint8_t *meta, size_t meta_len,
+                                     uint32_t *region, rt_error_t *err) {
+  Raytree__UnregisterRegion *m =
+      raytree__unregister_region__unpack(NULL, meta_len, meta);
+  if (m == NULL)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "cannot decode the UnregisterRegion message (%zu "
+                        "bytes): it needs the field region",
+                        meta_len);
+  *region = m->region;
+  raytree__unregister_region__free_unpacked(m, NULL);
+  return RT_EOK;
+}
+
+rt_code_t rt_proto_encode_region(uint32_t region, uint64_t size,
+                                 uint32_t request_id, rt_encoded_t *out) {
+  memset(out, 0, sizeof(*out));
+  Raytree__Region m = RAYTREE__REGION__INIT;
+  m.region = region;
+  m.size = size;
+  return encode_meta(&m.base, RT_MSG_REGION, request_id, 0, out);
 }
 
 rt_code_t rt_proto_encode_error(rt_code_t code, const char *message,
@@ -224,7 +362,7 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
   named_list(info->limits, n, lim, ptrs);
   static char *options[] = {"leaf_size",       "max_depth",  "uv_bounds",
                             "invalid",         "want_nodes", "want_leaves",
-                            "want_node_bounds", "leaf_order"};
+                            "want_node_bounds", "leaf_order", "shm"};
   Raytree__Info msg = RAYTREE__INFO__INIT;
   msg.version = RT_VERSION;
   msg.protocol_version = RT_PROTOCOL_VERSION;

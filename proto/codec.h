@@ -48,6 +48,56 @@ rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
                                double server_s, rt_encoded_t *out,
                                rt_error_t *err);
 
+/* The bytes of t's arrays as an answer lays them out (each padded to
+ * RT_FRAME_ALIGN): the data_len of its BuildResponse, and what an output
+ * area in a region must hold for it. */
+uint64_t rt_proto_tree_bytes(const rt_tree_t *t);
+
+/* Where a shared-memory answer goes: the region (its id and the mapping's
+ * first byte) and the output area in it, checked against the mapping by
+ * the caller. */
+typedef struct {
+  uint32_t region;
+  uint8_t *base;
+  uint64_t offset, size;
+} rt_proto_out_area_t;
+
+/* Copies t's arrays into area (each at a multiple of RT_FRAME_ALIGN from
+ * the region's start, padded with zeros) and encodes a BUILD_SHM_RESPONSE
+ * whose arrays' offsets count from the region's first byte. Returns
+ * RT_EINVALID_ARGUMENT (writing nothing) when the arrays do not fit, or
+ * RT_EOUT_OF_MEMORY. */
+rt_code_t rt_proto_encode_tree_into(const rt_tree_t *t, uint32_t request_id,
+                                    double server_s,
+                                    const rt_proto_out_area_t *area,
+                                    rt_encoded_t *out, rt_error_t *err);
+
+/* A decoded ShmBuildRequest: offsets as sent, not yet checked against any
+ * region. */
+typedef struct {
+  uint32_t region, n_rays;
+  uint64_t origins_offset, directions_offset, out_offset, out_size;
+} rt_proto_shm_build_t;
+
+/* Decodes and checks a ShmBuildRequest meta: RT_EPROTOCOL (cannot decode),
+ * RT_ETOO_LARGE (more rays than max_rays), RT_EINVALID_ARGUMENT (an option
+ * out of range), or RT_EOK. */
+rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
+                                    const rt_proto_limits_t *limits,
+                                    rt_proto_shm_build_t *req,
+                                    rt_options_t *opt, rt_error_t *err);
+
+/* Decodes a RegisterRegion (*size 0 when it names none) or an
+ * UnregisterRegion meta; RT_EPROTOCOL when it does not decode. */
+rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
+                                   uint64_t *size, rt_error_t *err);
+rt_code_t rt_proto_decode_unregister(const uint8_t *meta, size_t meta_len,
+                                     uint32_t *region, rt_error_t *err);
+
+/* Encodes a Region answer (REGISTER_REGION's and UNREGISTER_REGION's). */
+rt_code_t rt_proto_encode_region(uint32_t region, uint64_t size,
+                                 uint32_t request_id, rt_encoded_t *out);
+
 /* Encodes an Error frame with the code's wire name and message. */
 rt_code_t rt_proto_encode_error(rt_code_t code, const char *message,
                                 uint32_t request_id, rt_encoded_t *out);

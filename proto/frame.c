@@ -84,6 +84,16 @@ const char *rt_msg_type_name(unsigned type) {
     return "PING";
   case RT_MSG_PONG:
     return "PONG";
+  case RT_MSG_REGISTER_REGION:
+    return "REGISTER_REGION";
+  case RT_MSG_REGION:
+    return "REGION";
+  case RT_MSG_UNREGISTER_REGION:
+    return "UNREGISTER_REGION";
+  case RT_MSG_BUILD_SHM_REQUEST:
+    return "BUILD_SHM_REQUEST";
+  case RT_MSG_BUILD_SHM_RESPONSE:
+    return "BUILD_SHM_RESPONSE";
   }
   return "UNKNOWN";
 }

@@ -26,6 +26,11 @@ typedef enum {
   RT_MSG_STATS = 7,
   RT_MSG_PING = 8,
   RT_MSG_PONG = 9,
+  RT_MSG_REGISTER_REGION = 16,   /* one memfd with the frame (SCM_RIGHTS) */
+  RT_MSG_REGION = 17,            /* answers 16 and 18 */
+  RT_MSG_UNREGISTER_REGION = 18,
+  RT_MSG_BUILD_SHM_REQUEST = 19, /* rays and answer in a region */
+  RT_MSG_BUILD_SHM_RESPONSE = 20,
 } rt_msg_type_t;
 
 typedef struct {

@@ -3,9 +3,11 @@
  * frame means is dispatch.c's. Handlers never free a connection: they close
  * it, and memory goes when the close callback has run and no answer slot
  * refers to it any more. The one call upward is s->on_settled. */
+#include <fcntl.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include "log.h"
 #include "server.h"
@@ -24,6 +26,10 @@ static void count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
 /* Frees the frame a connection is reading and returns its bytes to the
  * server's --max-buffered-bytes budget. */
 static void conn_frame_release(rt_conn_t *c) {
+  if (c->frame_fd >= 0)
+    close(c->frame_fd); /* came with a frame that is dropped */
+  c->frame_fd = -1;
+  c->frame_fds = 0;
   free(c->frame);
   c->frame = NULL;
   c->data_off = 0;
@@ -43,6 +49,7 @@ static void conn_free_if_done(rt_conn_t *c) {
   if ((c->flags & RT_CONN_CLOSED) && c->refs == 0) {
     rt_server_t *s = c->server;
     conn_frame_release(c);
+    rt_regions_clear(&c->regions); /* no build refers to any now */
     free(c);
     s->live_conns--;
     s->on_settled(s);
@@ -131,6 +138,36 @@ static int over_marks(const rt_conn_t *c) {
          c->owed_out >= cfg->max_queued_output;
 }
 
+static void on_taker_close(uv_handle_t *h) { free(h->data); }
+
+/* Takes the descriptors libuv received with the bytes just read (an ipc
+ * pipe collects them); they belong to the frame being read: the first is
+ * kept for it, the others closed and counted. libuv hands a descriptor
+ * over only through uv_accept onto a handle, so it goes through a pipe
+ * handle that is closed at once, keeping a duplicate. Called while the
+ * connection is reading: uv_accept restarts the read watcher. */
+static void conn_take_fds(rt_conn_t *c) {
+  while (c->is_unix && uv_pipe_pending_count(&c->h.pipe) > 0) {
+    uv_pipe_t *t = malloc(sizeof(*t));
+    if (t == NULL || uv_pipe_init(c->server->loop, t, 0) < 0) {
+      free(t);
+      return; /* libuv closes what is left with the connection */
+    }
+    t->data = t;
+    uv_os_fd_t fd = -1;
+    int dup_fd = -1;
+    if (uv_accept(&c->h.stream, (uv_stream_t *)t) == 0 &&
+        uv_fileno((uv_handle_t *)t, &fd) == 0)
+      dup_fd = fcntl(fd, F_DUPFD_CLOEXEC, 0);
+    uv_close((uv_handle_t *)t, on_taker_close);
+    c->frame_fds++;
+    if (c->frame_fd < 0 && c->frame_fds == 1)
+      c->frame_fd = dup_fd;
+    else if (dup_fd >= 0)
+      close(dup_fd);
+  }
+}
+
 static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
 static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf);
 
@@ -151,6 +188,12 @@ static void on_drain_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf) {
 
 static void on_drain_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *b) {
   (void)b;
+  rt_conn_t *c = st->data;
+  conn_take_fds(c);
+  if (c->frame_fd >= 0)
+    close(c->frame_fd);
+  c->frame_fd = -1;
+  c->frame_fds = 0;
   if (nread < 0)
     conn_close(st->data);
 }
@@ -264,8 +307,18 @@ static void frame_complete(rt_conn_t *c) {
   s->dispatch.stopping = s->stopping;
   s->dispatch.connections = s->n_conns;
   s->dispatch.output_held = s->owed_out;
+  s->dispatch.is_unix = c->is_unix;
+  s->dispatch.regions = &c->regions;
+  s->dispatch.fd = c->frame_fd;
+  s->dispatch.n_fds = c->frame_fds;
+  c->frame_fd = -1;
+  c->frame_fds = 0;
   rt_dispatch_frame(&s->dispatch, &c->fh, p->frame, p->frame + c->data_off,
                     &p->a);
+  if (s->dispatch.n_fds > 0 && s->dispatch.fd >= 0) /* none was taken */
+    close(s->dispatch.fd);
+  s->dispatch.fd = -1;
+  s->dispatch.n_fds = 0;
   if (p->a.ready) /* nothing refers to the request bytes any more */
     slot_frame_release(p);
   slot_owe(p, p->a.ready ? encoded_bytes(&p->a.enc) : p->a.est_out);
@@ -459,6 +512,7 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
     on_read_end(c, nread);
     return;
   }
+  conn_take_fds(c); /* before anything that may stop reading */
   uint64_t now = uv_hrtime();
   count(c->server, RT_STAT_bytes_in, (uint64_t)nread);
   c->last_activity_ns = now;
@@ -607,7 +661,12 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
     return;
   }
   c->server = s;
-  int r = is_unix ? uv_pipe_init(s->loop, &c->h.pipe, 0)
+  c->is_unix = is_unix;
+  c->frame_fd = -1;
+  c->regions.buffered = &s->buffered;
+  /* ipc = 1: libuv reads with recvmsg and collects descriptors sent with
+   * the bytes (the byte stream itself is the same). */
+  int r = is_unix ? uv_pipe_init(s->loop, &c->h.pipe, 1)
                   : uv_tcp_init(s->loop, &c->h.tcp);
   if (r < 0) {
     free(c);

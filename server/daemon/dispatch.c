@@ -4,6 +4,7 @@
 
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include "log.h"
 
@@ -51,6 +52,9 @@ void rt_answer_error(rt_dispatch_t *d, rt_answer_t *a, rt_code_t code,
 void rt_answer_free(rt_answer_t *a) {
   rt_encoded_free(&a->enc);
   rt_tree_free(&a->job.tree);
+  if (a->region != NULL)
+    rt_region_unref(a->regions, a->region);
+  a->region = NULL;
 }
 
 /* An encoder's result: the answer, or none at all when memory ran out. */
@@ -129,6 +133,8 @@ static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
   return RT_EOK;
 }
 
+static void submit_build(rt_dispatch_t *d, rt_answer_t *a);
+
 static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
@@ -151,6 +157,14 @@ static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->job.batch.origins = rays;
   a->job.batch.directions = rays + 3 * (size_t)n;
   a->job.batch.n = n;
+  submit_build(d, a);
+}
+
+/* Hands a decoded build (a->job's batch and options set) to the device
+ * after the memory checks; answers the refusal when there is one. */
+static void submit_build(rt_dispatch_t *d, rt_answer_t *a) {
+  rt_error_t err = {0};
+  rt_code_t rc;
   if ((rc = check_memory(d, a, &err)) != RT_EOK) {
     rt_answer_error(d, a, rc, err.msg);
     return;
@@ -166,6 +180,124 @@ static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
   }
   a->queued = 1;
   d->work_held += a->est_work;
+}
+
+/* What a shared-memory request on TCP is told. */
+#define RT_SHM_UNIX_ONLY                                                       \
+  "shared-memory regions work only on the Unix socket (descriptors cannot "  \
+  "travel over TCP): send inline BUILD_REQUEST frames"
+
+/* Registers the memfd that came with the frame (section 12.2). */
+static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
+                            const uint8_t *meta, const uint8_t *data,
+                            rt_answer_t *a) {
+  (void)data;
+  rt_error_t err = {0};
+  uint64_t want = 0, size = 0;
+  uint32_t id = 0;
+  int fd = d->n_fds > 0 ? d->fd : -1;
+  d->fd = -1; /* ours to close, whatever happens */
+  rt_code_t rc = rt_proto_decode_register(meta, h->meta_len, &want, &err);
+  if (rc == RT_EOK && !d->is_unix)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
+  else if (rc == RT_EOK && d->n_fds == 0)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
+                      "REGISTER_REGION came without a file descriptor: send "
+                      "one memfd with SCM_RIGHTS on the frame's bytes");
+  else if (rc == RT_EOK && d->n_fds > 1)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
+                      "REGISTER_REGION came with %u file descriptors: send "
+                      "exactly one memfd per registration",
+                      d->n_fds);
+  if (rc == RT_EOK) {
+    rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
+                           d->cfg->max_buffered_bytes};
+    rc = rt_regions_add(d->regions, &lim, fd, want, &id, &size, &err);
+    fd = -1; /* closed by rt_regions_add */
+  }
+  if (fd >= 0)
+    close(fd);
+  if (rc != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
+    return;
+  }
+  encoded(a, rt_proto_encode_region(id, size, h->request_id, &a->enc));
+}
+
+static void handle_unregister(rt_dispatch_t *d, const rt_frame_header_t *h,
+                              const uint8_t *meta, const uint8_t *data,
+                              rt_answer_t *a) {
+  (void)data;
+  rt_error_t err = {0};
+  uint32_t id = 0;
+  rt_code_t rc = rt_proto_decode_unregister(meta, h->meta_len, &id, &err);
+  if (rc == RT_EOK && !d->is_unix)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
+  if (rc == RT_EOK)
+    rc = rt_regions_remove(d->regions, id, &err);
+  if (rc != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
+    return;
+  }
+  encoded(a, rt_proto_encode_region(id, 0, h->request_id, &a->enc));
+}
+
+/* Descriptors that came with any frame but a registration are closed
+ * unused, and the frame is refused. */
+static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
+                       rt_answer_t *a) {
+  if (d->fd >= 0)
+    close(d->fd);
+  d->fd = -1;
+  rt_error_t err;
+  rt_set_error(&err, RT_EINVALID_ARGUMENT,
+               "%u file descriptors came with a %s frame: only "
+               "REGISTER_REGION (16) carries one, and nothing else was done "
+               "with this request",
+               d->n_fds, rt_msg_type_name(h->type));
+  rt_answer_error(d, a, RT_EINVALID_ARGUMENT, err.msg);
+}
+
+/* A build whose rays are read in place from a region and whose answer
+ * goes into it (docs/PROTOCOL.md section 12.3). */
+static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
+                             const uint8_t *meta, const uint8_t *data,
+                             rt_answer_t *a) {
+  (void)data;
+  rt_proto_limits_t limits = {d->cfg->max_rays};
+  rt_proto_shm_build_t req;
+  rt_error_t err = {0};
+  rt_region_t *g = NULL;
+  rt_code_t rc = rt_proto_decode_shm_build(meta, h->meta_len, &limits, &req,
+                                           &a->job.opt, &err);
+  if (rc == RT_ETOO_LARGE)
+    count(d, RT_STAT_limit_rays, 1);
+  if (rc == RT_EOK && !d->is_unix)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
+  if (rc == RT_EOK && (g = rt_regions_find(d->regions, req.region, &err)) ==
+                          NULL)
+    rc = err.code;
+  if (rc == RT_EOK)
+    rc = rt_region_check_build(g, &req, &err);
+  if (rc == RT_EOK && d->stopping)
+    rc = rt_set_error(&err, RT_ESHUTTING_DOWN,
+                      "the daemon is shutting down: send the request to "
+                      "another daemon or retry when it is back");
+  if (rc != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
+    return;
+  }
+  a->job.batch.origins = (const float *)(g->base + req.origins_offset);
+  a->job.batch.directions = (const float *)(g->base + req.directions_offset);
+  a->job.batch.n = req.n_rays;
+  a->regions = d->regions;
+  a->region = g;
+  a->out_offset = req.out_offset;
+  a->out_size = req.out_size;
+  g->refs++;
+  submit_build(d, a);
+  if (a->queued) /* its answer is a meta message; the arrays go in g */
+    a->est_out = 8192;
 }
 
 static void handle_ping(rt_dispatch_t *d, const rt_frame_header_t *h,
@@ -205,7 +337,9 @@ static void handle_unknown(rt_dispatch_t *d, const rt_frame_header_t *h,
   rt_error_t err;
   rt_set_error(&err, RT_EPROTOCOL,
                "frame type %u (%s) is not a request: send BUILD_REQUEST (1), "
-               "INFO_REQUEST (4), STATS_REQUEST (6) or PING (8)",
+               "INFO_REQUEST (4), STATS_REQUEST (6), PING (8), "
+               "REGISTER_REGION (16), UNREGISTER_REGION (18) or "
+               "BUILD_SHM_REQUEST (19)",
                h->type, rt_msg_type_name(h->type));
   rt_answer_error(d, a, RT_EPROTOCOL, err.msg);
 }
@@ -233,6 +367,19 @@ void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
   case RT_MSG_STATS_REQUEST:
     handle = handle_stats;
     break;
+  case RT_MSG_REGISTER_REGION:
+    handle = handle_register;
+    break;
+  case RT_MSG_UNREGISTER_REGION:
+    handle = handle_unregister;
+    break;
+  case RT_MSG_BUILD_SHM_REQUEST:
+    handle = handle_build_shm;
+    break;
+  }
+  if (d->n_fds > 0 && h->type != RT_MSG_REGISTER_REGION) {
+    refuse_fds(d, h, a);
+    return;
   }
   handle(d, h, meta, data, a);
 }
@@ -254,9 +401,19 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
     return;
   }
   rt_error_t err;
-  if (rt_proto_encode_tree(&job->tree, a->request_id, server_s, &a->enc,
-                           &err) != RT_EOK) {
-    rt_answer_error(d, a, RT_EOUT_OF_MEMORY, err.msg);
+  rt_code_t rc;
+  if (a->region != NULL) {
+    /* The one copy of the answer: the engine's arrays into the region. */
+    rt_proto_out_area_t area = {a->region->id, a->region->base, a->out_offset,
+                                a->out_size};
+    rc = rt_proto_encode_tree_into(&job->tree, a->request_id, server_s, &area,
+                                   &a->enc, &err);
+    rt_tree_free(&job->tree);
+  } else
+    rc = rt_proto_encode_tree(&job->tree, a->request_id, server_s, &a->enc,
+                              &err);
+  if (rc != RT_EOK) {
+    rt_answer_error(d, a, rc, err.msg);
     return;
   }
   a->ready = 1;

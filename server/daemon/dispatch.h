@@ -11,6 +11,7 @@
 #include "frame.h"
 #include "queue.h"
 #include "settings.h"
+#include "shm.h"
 #include "stats.h"
 
 typedef struct rt_dispatch rt_dispatch_t;
@@ -28,6 +29,12 @@ struct rt_dispatch {
                               built, or not yet written) */
   uint64_t work_held;      /* memory estimates of the builds queued or
                               running */
+  /* Per frame, set by the connection before rt_dispatch_frame: */
+  int is_unix;             /* it came on the Unix socket */
+  rt_regions_t *regions;   /* its connection's shared-memory regions */
+  int fd;                  /* the first descriptor that came with it, or
+                              -1; the handler closes it */
+  unsigned n_fds;          /* descriptors that came with it */
   /* Hands a checked build to the device: 0, or -1 when its queue is full. */
   int (*submit)(rt_dispatch_t *d, rt_job_t *job);
   /* Builds waiting or running on the device now, for Stats. */
@@ -50,6 +57,9 @@ typedef struct {
   rt_job_t job;        /* the build, for a build request */
   uint64_t est_out;    /* a queued build: its answer's size, estimated */
   uint64_t est_work;   /* a queued build: the memory it needs, estimated */
+  rt_regions_t *regions; /* a shared-memory build: its connection's */
+  rt_region_t *region;   /* and its region, referenced until freed */
+  uint64_t out_offset, out_size; /* where its answer goes in the region */
 } rt_answer_t;
 
 /* Estimates from a build request alone, before any work: the bytes of its
@@ -76,7 +86,8 @@ void rt_dispatch_job_cancelled(rt_dispatch_t *d, rt_answer_t *a);
 void rt_answer_error(rt_dispatch_t *d, rt_answer_t *a, rt_code_t code,
                      const char *msg);
 
-/* Frees what a holds: its encoded answer and its job's tree. */
+/* Frees what a holds: its encoded answer, its job's tree and its
+ * reference to a region. */
 void rt_answer_free(rt_answer_t *a);
 
 #endif

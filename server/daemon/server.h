@@ -21,6 +21,7 @@
 #include "dispatch.h"
 #include "peer.h"
 #include "settings.h"
+#include "shm.h"
 
 /* XX(signal, action): what each signal does to the daemon. STOP: stop
  * accepting, answer every accepted request, exit 0 (docs/PROTOCOL.md
@@ -101,6 +102,12 @@ struct rt_conn {
   size_t last_queue_size;      /* write_queue_size at the last tick */
   uint64_t drain_since_ns;     /* when the goodbye's drain started */
   uv_shutdown_t shutdown;      /* the goodbye: our write side closed first */
+  int is_unix;                 /* on the Unix socket: an ipc pipe, which
+                                  receives descriptors (SCM_RIGHTS) */
+  int frame_fd;                /* the first descriptor that came with the
+                                  frame being read, or -1 */
+  unsigned frame_fds;          /* descriptors that came with it */
+  rt_regions_t regions;        /* its shared-memory regions (shm.h) */
 };
 
 struct rt_server {

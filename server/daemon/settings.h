@@ -62,6 +62,10 @@
      "BUSY")                                                                   \
   XX(max_build_bytes, U64, 0, 1u << 20, UINT64_MAX, VALUE, "BYTES",            \
      "3/4 of the RAM", "memory one build may need, by its estimate")           \
+  XX(max_shm_bytes, U64, 1ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL,      \
+     "bytes of shared-memory regions one connection may have mapped")        \
+  XX(max_regions, U32, 16, 1, 4096, VALUE, "N", NULL,                          \
+     "shared-memory regions one connection may have registered")             \
   XX(log_level, LEVEL, RT_LOG_INFO, 0, 0, NONE, "LEVEL", "info",                         \
      "error, warn, info or debug, on stderr")                                  \
   XX(warm_cache, FLAG, 0, 0, 0, NONE, "", "off",                               \
