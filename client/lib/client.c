@@ -10,6 +10,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/uio.h>
 #include <sys/un.h>
@@ -26,12 +27,26 @@
 /* The data an Info, Stats, Pong or Error answer may carry (none today). */
 #define MAX_SMALL_DATA (1u << 20)
 
+/* A build in flight: what its answer must match. */
+typedef struct {
+  uint32_t n_rays;     /* rays sent */
+  rt_region_t *region; /* a shared-memory build's region, else NULL */
+  uint64_t out_offset, out_size; /* and where its answer may lie */
+} sent_t;
+
+struct rt_region {
+  uint8_t *base; /* the client's mapping */
+  size_t size;
+  uint32_t id;   /* the daemon's name for it */
+};
+
 struct rt_client {
   int fd;             /* the connection */
+  int is_unix;        /* shared memory needs the Unix socket */
   uint32_t next_id;   /* id of the next request sent, counted up */
   uint32_t expect_id; /* id of the oldest request not yet answered */
   uint32_t in_flight; /* builds sent whose answers have not been read */
-  uint32_t *rays;     /* ring of their ray counts, oldest at rays_head */
+  sent_t *rays;       /* ring of the builds in flight, oldest at rays_head */
   uint32_t rays_cap, rays_head;
   int timeout_ms;     /* of each call; <= 0 waits for ever */
   double deadline;    /* of the call in progress, monotonic seconds */
@@ -89,8 +104,14 @@ static rt_code_t wait_fd(rt_client_t *c, short events, const char *what,
   }
 }
 
+/* Writes iov; pass_fd (>= 0) travels with the first bytes that go
+ * (SCM_RIGHTS). */
 static rt_code_t write_all(rt_client_t *c, struct iovec *iov, int n,
-                           rt_error_t *err) {
+                           int pass_fd, rt_error_t *err) {
+  union {
+    char buf[CMSG_SPACE(sizeof(int))];
+    struct cmsghdr align;
+  } ctl;
   while (n > 0) {
     /* MSG_NOSIGNAL: a daemon that hung up is an error code for the caller,
      * never a SIGPIPE that kills the renderer. MSG_DONTWAIT: poll bounds
@@ -98,7 +119,19 @@ static rt_code_t write_all(rt_client_t *c, struct iovec *iov, int n,
     struct msghdr m = {0};
     m.msg_iov = iov;
     m.msg_iovlen = (size_t)(n > IOV_MAX ? IOV_MAX : n);
+    if (pass_fd >= 0) {
+      memset(&ctl, 0, sizeof(ctl));
+      m.msg_control = ctl.buf;
+      m.msg_controllen = sizeof(ctl.buf);
+      struct cmsghdr *cm = CMSG_FIRSTHDR(&m);
+      cm->cmsg_level = SOL_SOCKET;
+      cm->cmsg_type = SCM_RIGHTS;
+      cm->cmsg_len = CMSG_LEN(sizeof(int));
+      memcpy(CMSG_DATA(cm), &pass_fd, sizeof(int));
+    }
     ssize_t w = sendmsg(c->fd, &m, MSG_NOSIGNAL | MSG_DONTWAIT);
+    if (w > 0)
+      pass_fd = -1; /* it went with these bytes */
     if (w < 0) {
       if (errno == EINTR)
         continue;
@@ -194,7 +227,8 @@ static int connect_within(int fd, const struct sockaddr *sa, socklen_t len,
 }
 
 /* The client of a connected socket fd (closed when this fails). */
-static rt_client_t *client_new(int fd, int timeout_ms, rt_error_t *err) {
+static rt_client_t *client_new(int fd, int is_unix, int timeout_ms,
+                               rt_error_t *err) {
   rt_client_t *c = calloc(1, sizeof(*c));
   if (c == NULL) {
     close(fd);
@@ -202,6 +236,7 @@ static rt_client_t *client_new(int fd, int timeout_ms, rt_error_t *err) {
     return NULL;
   }
   c->fd = fd;
+  c->is_unix = is_unix;
   c->next_id = c->expect_id = 1;
   c->timeout_ms = timeout_ms;
   rt_clear_error(err);
@@ -230,7 +265,7 @@ rt_client_t *rt_client_connect_timeout(const char *path, int timeout_ms,
       close(fd);
     return NULL;
   }
-  return client_new(fd, timeout_ms, err);
+  return client_new(fd, 1, timeout_ms, err);
 }
 
 rt_client_t *rt_client_connect(const char *path, rt_error_t *err) {
@@ -270,7 +305,7 @@ rt_client_t *rt_client_connect_tcp_timeout(const char *host, int port,
   }
   int one = 1;
   setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof(one));
-  return client_new(fd, timeout_ms, err);
+  return client_new(fd, 0, timeout_ms, err);
 }
 
 rt_client_t *rt_client_connect_tcp(const char *host, int port,
@@ -294,10 +329,12 @@ void rt_client_close(rt_client_t *c) {
   free(c);
 }
 
-/* Sends one frame; a partial write breaks the connection. */
-static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
-                            size_t meta_len, struct iovec *data, int n_data,
-                            uint64_t data_len, uint32_t *id, rt_error_t *err) {
+/* Sends one frame, with pass_fd (>= 0) on its bytes; a partial write
+ * breaks the connection. */
+static rt_code_t send_frame_fd(rt_client_t *c, unsigned type, const void *meta,
+                               size_t meta_len, struct iovec *data, int n_data,
+                               uint64_t data_len, int pass_fd, uint32_t *id,
+                               rt_error_t *err) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
   rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, c->next_id,
                          (uint32_t)meta_len, data_len};
@@ -309,7 +346,7 @@ static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
   iov[1].iov_len = meta_len;
   for (int i = 0; i < n_data; i++)
     iov[2 + i] = data[i];
-  rt_code_t rc = write_all(c, iov, 2 + n_data, err);
+  rt_code_t rc = write_all(c, iov, 2 + n_data, pass_fd, err);
   if (rc != RT_EOK)
     return broke(c, rc, err);
   c->next_id++;
@@ -318,6 +355,13 @@ static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
   if (id)
     *id = h.request_id;
   return RT_EOK;
+}
+
+static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
+                            size_t meta_len, struct iovec *data, int n_data,
+                            uint64_t data_len, uint32_t *id, rt_error_t *err) {
+  return send_frame_fd(c, type, meta, meta_len, data, n_data, data_len, -1,
+                       id, err);
 }
 
 /* Reads the header and meta (malloc'ed into *meta) of the answer to the
@@ -395,6 +439,50 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
   return code;
 }
 
+/* The wire form of opt. */
+static void options_msg(const rt_options_t *opt, Raytree__Options *o) {
+  raytree__options__init(o);
+  o->has_leaf_size = o->has_max_depth = o->has_uv_bounds = o->has_invalid = 1;
+  o->has_want_nodes = o->has_want_leaves = o->has_want_node_bounds = 1;
+  o->leaf_size = opt->leaf_size;
+  o->max_depth = opt->max_depth;
+  o->uv_bounds = opt->uv_bounds == RT_UV_FULL ? RAYTREE__UV_BOUNDS__UV_FULL
+                                              : RAYTREE__UV_BOUNDS__UV_TIGHT;
+  o->invalid = opt->invalid == RT_INVALID_SEPARATE
+                   ? RAYTREE__INVALID_POLICY__INVALID_SEPARATE
+                   : RAYTREE__INVALID_POLICY__INVALID_REJECT;
+  o->want_nodes = (opt->want & RT_WANT_NODES) != 0;
+  o->want_leaves = (opt->want & RT_WANT_LEAVES) != 0;
+  o->want_node_bounds = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
+  /* Sent only when it is not the default, so a default request's bytes
+   * are what they always were. */
+  o->has_leaf_order = opt->leaf_order != RT_LEAF_ORDER_KEY;
+  o->leaf_order = opt->leaf_order == RT_LEAF_ORDER_INDEX
+                      ? RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX
+                      : RAYTREE__LEAF_ORDER__LEAF_ORDER_KEY;
+}
+
+/* Room for one more build in the ring of those in flight. */
+static rt_code_t ring_room(rt_client_t *c, rt_error_t *err) {
+  if (c->in_flight < c->rays_cap)
+    return RT_EOK;
+  uint32_t cap = c->rays_cap ? 2 * c->rays_cap : 16; /* oldest first */
+  sent_t *ring = malloc(cap * sizeof(*ring));
+  if (ring == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+  for (uint32_t i = 0; i < c->in_flight; i++)
+    ring[i] = c->rays[(c->rays_head + i) % c->rays_cap];
+  free(c->rays);
+  c->rays = ring;
+  c->rays_cap = cap;
+  c->rays_head = 0;
+  return RT_EOK;
+}
+
+static void ring_push(rt_client_t *c, sent_t sent) {
+  c->rays[(c->rays_head + c->in_flight++) % c->rays_cap] = sent;
+}
+
 /* rt_client_send_build within the call begun already. */
 static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
                             const rt_options_t *opt, uint32_t *request_id,
@@ -407,49 +495,54 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "a batch of %zu rays needs origins and directions",
                         batch->n);
-  Raytree__Options o = RAYTREE__OPTIONS__INIT;
-  o.has_leaf_size = o.has_max_depth = o.has_uv_bounds = o.has_invalid = 1;
-  o.has_want_nodes = o.has_want_leaves = o.has_want_node_bounds = 1;
-  o.leaf_size = opt->leaf_size;
-  o.max_depth = opt->max_depth;
-  o.uv_bounds = opt->uv_bounds == RT_UV_FULL ? RAYTREE__UV_BOUNDS__UV_FULL
-                                             : RAYTREE__UV_BOUNDS__UV_TIGHT;
-  o.invalid = opt->invalid == RT_INVALID_SEPARATE
-                  ? RAYTREE__INVALID_POLICY__INVALID_SEPARATE
-                  : RAYTREE__INVALID_POLICY__INVALID_REJECT;
-  o.want_nodes = (opt->want & RT_WANT_NODES) != 0;
-  o.want_leaves = (opt->want & RT_WANT_LEAVES) != 0;
-  o.want_node_bounds = (opt->want & RT_WANT_NODE_BOUNDS) != 0;
-  /* Sent only when it is not the default, so a default request's bytes
-   * are what they always were. */
-  o.has_leaf_order = opt->leaf_order != RT_LEAF_ORDER_KEY;
-  o.leaf_order = opt->leaf_order == RT_LEAF_ORDER_INDEX
-                     ? RAYTREE__LEAF_ORDER__LEAF_ORDER_INDEX
-                     : RAYTREE__LEAF_ORDER__LEAF_ORDER_KEY;
+  Raytree__Options o;
+  options_msg(opt, &o);
   Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
   req.n_rays = (uint32_t)batch->n;
   req.options = &o;
   uint8_t meta[128];
   size_t meta_len = raytree__build_request__pack(&req, meta);
-  if (c->in_flight == c->rays_cap) { /* grow the ring, oldest first */
-    uint32_t cap = c->rays_cap ? 2 * c->rays_cap : 16;
-    uint32_t *ring = malloc(cap * sizeof(*ring));
-    if (ring == NULL)
-      return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
-    for (uint32_t i = 0; i < c->in_flight; i++)
-      ring[i] = c->rays[(c->rays_head + i) % c->rays_cap];
-    free(c->rays);
-    c->rays = ring;
-    c->rays_cap = cap;
-    c->rays_head = 0;
-  }
+  rt_code_t rc = ring_room(c, err);
+  if (rc != RT_EOK)
+    return rc;
   struct iovec data[2] = {{(void *)batch->origins, 12 * batch->n},
                           {(void *)batch->directions, 12 * batch->n}};
-  rt_code_t rc = send_frame(c, RT_MSG_BUILD_REQUEST, meta, meta_len, data, 2,
-                            24 * (uint64_t)batch->n, request_id, err);
+  rc = send_frame(c, RT_MSG_BUILD_REQUEST, meta, meta_len, data, 2,
+                  24 * (uint64_t)batch->n, request_id, err);
   if (rc == RT_EOK)
-    c->rays[(c->rays_head + c->in_flight++) % c->rays_cap] =
-        (uint32_t)batch->n;
+    ring_push(c, (sent_t){(uint32_t)batch->n, NULL, 0, 0});
+  return rc;
+}
+
+/* rt_client_send_build_shm within the call begun already. */
+static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
+                                const rt_shm_batch_t *b,
+                                const rt_options_t *opt, uint32_t *request_id,
+                                rt_error_t *err) {
+  if (r == NULL || b->n > UINT32_MAX)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        r ? "%zu rays in one request: send at most 2^32 - 1"
+                          : "no region given",
+                        b->n);
+  Raytree__Options o;
+  options_msg(opt, &o);
+  Raytree__ShmBuildRequest req = RAYTREE__SHM_BUILD_REQUEST__INIT;
+  req.region = r->id;
+  req.n_rays = (uint32_t)b->n;
+  req.origins_offset = b->origins_offset;
+  req.directions_offset = b->directions_offset;
+  req.out_offset = b->out_offset;
+  req.out_size = b->out_size;
+  req.options = &o;
+  uint8_t meta[192];
+  size_t meta_len = raytree__shm_build_request__pack(&req, meta);
+  rt_code_t rc = ring_room(c, err);
+  if (rc != RT_EOK)
+    return rc;
+  rc = send_frame(c, RT_MSG_BUILD_SHM_REQUEST, meta, meta_len, NULL, 0, 0,
+                  request_id, err);
+  if (rc == RT_EOK)
+    ring_push(c, (sent_t){(uint32_t)b->n, r, b->out_offset, b->out_size});
   return rc;
 }
 
@@ -522,6 +615,44 @@ static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
   return skip(c, data_len - at, err);
 }
 
+/* Points out's arrays into the region of a shared-memory answer r. Never
+ * trusts the offsets: each array must lie in the output area the request
+ * gave, aligned to its elements, and hold what the counts say. */
+static rt_code_t view_arrays(const sent_t *sent, Raytree__BuildResponse *r,
+                             uint64_t data_len, rt_tree_t *out,
+                             rt_error_t *err) {
+  if (data_len != 0 || !r->has_region || r->region != sent->region->id)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "a shared-memory answer with a data section or for "
+                        "another region: this is not a raytreed answer");
+  uint64_t lo = sent->out_offset, hi = sent->out_offset + sent->out_size;
+  if (hi < lo || hi > sent->region->size)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "the output area lies outside the region");
+  for (size_t i = 0; i < r->n_arrays; i++) {
+    Raytree__Array *a = r->arrays[i];
+    unsigned elem = 1;
+    uint64_t expect = UINT64_MAX;
+    void **slot = tree_slot(out, a->name, &elem, &expect);
+    if (slot == NULL || *slot != NULL) /* unknown, or twice: skip */
+      continue;
+    if (a->count != expect)
+      return rt_set_error(err, RT_EPROTOCOL,
+                          "array %s holds %llu elements, expected %llu",
+                          a->name, (unsigned long long)a->count,
+                          (unsigned long long)expect);
+    if (a->offset < lo || a->offset > hi || a->offset % elem != 0 ||
+        a->count > (hi - a->offset) / elem)
+      return rt_set_error(err, RT_EPROTOCOL,
+                          "array %s lies outside the output area",
+                          a->name);
+    *slot = sent->region->base + a->offset;
+  }
+  if (out->perm == NULL && out->n_valid > 0)
+    return rt_set_error(err, RT_EPROTOCOL, "the answer lacks array perm");
+  return RT_EOK;
+}
+
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err) {
@@ -540,7 +671,10 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
   rt_frame_header_t h = {0};
   uint8_t *meta = NULL;
   /* Whatever comes answers the oldest build: it leaves the ring. */
-  uint32_t n_sent = c->rays[c->rays_head];
+  sent_t sent = c->rays[c->rays_head];
+  uint32_t n_sent = sent.n_rays;
+  unsigned want_type =
+      sent.region ? RT_MSG_BUILD_SHM_RESPONSE : RT_MSG_BUILD_RESPONSE;
   c->rays_head = (c->rays_head + 1) % c->rays_cap;
   c->in_flight--;
   rc = recv_head(c, &h, &meta, err);
@@ -549,14 +683,15 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
   if (rc != RT_EOK)
     return rc;
   Raytree__BuildResponse *r = NULL;
-  if (h.type != RT_MSG_BUILD_RESPONSE ||
+  if (h.type != want_type ||
       (r = raytree__build_response__unpack(NULL, h.meta_len, meta)) == NULL ||
       r->n_root_bounds != RT_ROOTS * 2 * RT_DIMS) {
     free(meta);
     if (r)
       raytree__build_response__free_unpacked(r, NULL);
     rt_set_error(err, RT_EPROTOCOL,
-                 "expected a BuildResponse, got frame type %u (%s)", h.type,
+                 "expected a %s, got frame type %u (%s)",
+                 rt_msg_type_name(want_type), h.type,
                  rt_msg_type_name(h.type));
     return broke(c, RT_EPROTOCOL, err);
   }
@@ -583,10 +718,19 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
     RT_PHASE_MAP(XX)
 #undef XX
   }
-  rc = read_arrays(c, r, h.data_len, out, err);
+  if (sent.region == NULL) {
+    rc = read_arrays(c, r, h.data_len, out, err);
+    raytree__build_response__free_unpacked(r, NULL);
+    if (rc != RT_EOK) {
+      rt_tree_free(out);
+      return broke(c, rc, err);
+    }
+    return RT_EOK;
+  }
+  rc = view_arrays(&sent, r, h.data_len, out, err);
   raytree__build_response__free_unpacked(r, NULL);
   if (rc != RT_EOK) {
-    rt_tree_free(out);
+    memset(out, 0, sizeof(*out)); /* a view: nothing to free */
     return broke(c, rc, err);
   }
   return RT_EOK;
@@ -728,5 +872,150 @@ rt_code_t rt_client_device(rt_client_t *c, char *buf, size_t len,
   rt_code_t rc = rt_client_info(c, &info, err);
   if (rc == RT_EOK)
     snprintf(buf, len, "%s", info.device_name);
+  return rc;
+}
+
+rt_code_t rt_client_send_build_shm(rt_client_t *c, rt_region_t *r,
+                                   const rt_shm_batch_t *b,
+                                   const rt_options_t *opt,
+                                   uint32_t *request_id, rt_error_t *err) {
+  rt_code_t rc = begin(c, err);
+  return rc != RT_EOK ? rc
+                      : send_build_shm(c, r, b, opt, request_id, err);
+}
+
+rt_code_t rt_client_build_shm(rt_client_t *c, rt_region_t *r,
+                              const rt_shm_batch_t *b, const rt_options_t *opt,
+                              rt_tree_t *out, rt_error_t *err) {
+  memset(out, 0, sizeof(*out));
+  rt_code_t rc = begin(c, err);
+  if (rc == RT_EOK && rt_client_in_flight(c) > 0)
+    rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
+                      "%u builds are in flight: receive their answers first",
+                      rt_client_in_flight(c));
+  if (rc == RT_EOK)
+    rc = send_build_shm(c, r, b, opt, NULL, err);
+  return rc != RT_EOK ? rc : recv_build(c, NULL, out, err);
+}
+
+uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt) {
+  /* dispatch.c's rt_build_answer_bytes, less the meta. */
+  uint64_t leaf = opt->leaf_size ? opt->leaf_size : 1;
+  uint64_t twice = 2 * (uint64_t)n;
+  uint64_t nodes = 6 + (leaf < 16 ? twice : twice * 16 / leaf + 1);
+  uint64_t per_node = 26 + (opt->want & RT_WANT_NODE_BOUNDS ? 40 : 0);
+  return 8 * (uint64_t)n + nodes * per_node + 16 * RT_FRAME_ALIGN;
+}
+
+void *rt_region_data(const rt_region_t *r) { return r->base; }
+
+size_t rt_region_size(const rt_region_t *r) { return r->size; }
+
+/* A memfd of `bytes`, sealed so that it can neither shrink nor grow, and
+ * mapped: -1 with err, or its descriptor. */
+static int region_create(rt_region_t *g, size_t bytes, rt_error_t *err) {
+  int fd = memfd_create("raytree-region", MFD_CLOEXEC | MFD_ALLOW_SEALING);
+  if (fd < 0 || ftruncate(fd, (off_t)bytes) < 0 ||
+      fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_GROW) < 0) {
+    rt_set_error(err, RT_EIO, "cannot create a memfd of %zu bytes: %s",
+                 bytes, strerror(errno));
+    if (fd >= 0)
+      close(fd);
+    return -1;
+  }
+  void *base = mmap(NULL, bytes, PROT_READ | PROT_WRITE,
+                    MAP_SHARED | MAP_POPULATE, fd, 0);
+  if (base == MAP_FAILED) {
+    rt_set_error(err, RT_EOUT_OF_MEMORY, "cannot map a region of %zu bytes: %s",
+                 bytes, strerror(errno));
+    close(fd);
+    return -1;
+  }
+  g->base = base;
+  g->size = bytes;
+  return fd;
+}
+
+/* Sends the registration of fd and reads its Region answer. */
+static rt_code_t region_register(rt_client_t *c, rt_region_t *g, int fd,
+                                 rt_error_t *err) {
+  Raytree__RegisterRegion reg = RAYTREE__REGISTER_REGION__INIT;
+  reg.has_size = 1;
+  reg.size = g->size;
+  uint8_t meta[32];
+  size_t meta_len = raytree__register_region__pack(&reg, meta);
+  rt_frame_header_t h = {0};
+  uint8_t *got = NULL;
+  rt_code_t rc = send_frame_fd(c, RT_MSG_REGISTER_REGION, meta, meta_len,
+                               NULL, 0, 0, fd, NULL, err);
+  if (rc == RT_EOK)
+    rc = recv_head(c, &h, &got, err);
+  if (rc != RT_EOK)
+    return rc;
+  Raytree__Region *m = h.type == RT_MSG_REGION && h.data_len == 0
+                           ? raytree__region__unpack(NULL, h.meta_len, got)
+                           : NULL;
+  free(got);
+  if (m == NULL || m->size != g->size) {
+    if (m)
+      raytree__region__free_unpacked(m, NULL);
+    rt_set_error(err, RT_EPROTOCOL, "expected a Region answer, got %s",
+                 rt_msg_type_name(h.type));
+    return broke(c, RT_EPROTOCOL, err);
+  }
+  g->id = m->region;
+  raytree__region__free_unpacked(m, NULL);
+  return RT_EOK;
+}
+
+rt_region_t *rt_client_region_new(rt_client_t *c, size_t bytes,
+                                  rt_error_t *err) {
+  if (begin(c, err) != RT_EOK)
+    return NULL;
+  if (!c->is_unix || bytes == 0 || rt_client_in_flight(c) > 0) {
+    rt_set_error(err, RT_EINVALID_ARGUMENT,
+                 !c->is_unix ? "shared-memory regions need a Unix socket "
+                               "connection (rt_client_connect)"
+                 : bytes == 0 ? "a region of 0 bytes"
+                              : "builds are in flight: receive their answers "
+                                "first");
+    return NULL;
+  }
+  rt_region_t *g = calloc(1, sizeof(*g));
+  if (g == NULL) {
+    rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory");
+    return NULL;
+  }
+  int fd = region_create(g, bytes, err);
+  rt_code_t rc = fd < 0 ? RT_EIO : region_register(c, g, fd, err);
+  if (fd >= 0)
+    close(fd); /* the mappings keep the memory, here and in the daemon */
+  if (rc != RT_EOK) {
+    if (g->base)
+      munmap(g->base, g->size);
+    free(g);
+    return NULL;
+  }
+  return g;
+}
+
+rt_code_t rt_client_region_free(rt_client_t *c, rt_region_t *r,
+                                rt_error_t *err) {
+  rt_clear_error(err);
+  if (r == NULL)
+    return RT_EOK;
+  rt_code_t rc = RT_EOK;
+  if (c != NULL) {
+    Raytree__UnregisterRegion m = RAYTREE__UNREGISTER_REGION__INIT;
+    m.region = r->id;
+    uint8_t meta[16], *got = NULL;
+    uint32_t len = 0;
+    size_t meta_len = raytree__unregister_region__pack(&m, meta);
+    rc = round_trip(c, RT_MSG_UNREGISTER_REGION, meta, meta_len,
+                    RT_MSG_REGION, &got, &len, err);
+    free(got);
+  }
+  munmap(r->base, r->size);
+  free(r);
   return rc;
 }

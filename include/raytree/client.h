@@ -15,6 +15,9 @@
  * To keep several requests in flight, call rt_client_send_build several
  * times, then rt_client_recv_build as often: answers come in request order,
  * and each answer's request id is checked against the request it answers.
+ * poll() rt_client_fd for POLLIN to learn that an answer is arriving, so a
+ * renderer can trace one batch while the daemon classifies the next
+ * (client/overlap.c).
  *
  * Every call clears err when it succeeds. A request the daemon refused
  * returns its code (RT_EINVALID_RAY, RT_EBUSY, ...) with the daemon's
@@ -97,6 +100,72 @@ rt_code_t rt_client_build(rt_client_t *c, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
+/* Shared-memory batches (Unix socket only; docs/PROTOCOL.md section 12).
+ * A region is a memfd the client creates, seals against shrinking, maps
+ * and registers once; then many builds read their rays from it in place
+ * and get their answers written into it, with no ray or result array on
+ * the socket. The renderer writes its rays at rt_region_data(r) + offset.
+ *
+ *   rt_region_t *r = rt_client_region_new(c, bytes, &err);
+ *   float *o = rt_region_data(r), *d = o + 3 * n;   (fill them)
+ *   rt_shm_batch_t b = {n, 0, 12 * n, 24 * n, rt_region_size(r) - 24 * n};
+ *   rt_client_build_shm(c, r, &b, &opt, &t, &err);  (t's arrays lie in r)
+ *   rt_client_region_free(c, r, &err);
+ *
+ * A tree that answers a shared-memory build (from rt_client_build_shm, or
+ * from rt_client_recv_build for a request sent by rt_client_send_build_shm)
+ * is a view: its arrays point into the region's output area and stay
+ * valid until that area is reused or the region freed. Never rt_tree_free
+ * it. */
+typedef struct rt_region rt_region_t;
+
+/* Where a shared-memory build's rays and answer lie in its region, in
+ * bytes from the region's start: origins and directions n x 3 float32
+ * each (offsets a multiple of 4; 64 lets a CPU device read them best),
+ * the answer's arrays in [out_offset, out_offset + out_size) (a multiple
+ * of 8). rt_shm_out_bytes gives an out_size that fits. */
+typedef struct {
+  size_t n;
+  uint64_t origins_offset, directions_offset;
+  uint64_t out_offset, out_size;
+} rt_shm_batch_t;
+
+/* Creates a region of `bytes` (memfd_create with MFD_ALLOW_SEALING, sealed
+ * F_SEAL_SHRINK | F_SEAL_GROW, mapped) and registers it with the daemon
+ * in one round trip. NULL with err on failure (RT_EINVALID_ARGUMENT on
+ * TCP, the daemon's refusal, RT_EIO ...). */
+rt_region_t *rt_client_region_new(rt_client_t *c, size_t bytes,
+                                  rt_error_t *err);
+
+/* The region's first byte (page aligned) and its size. */
+void *rt_region_data(const rt_region_t *r);
+size_t rt_region_size(const rt_region_t *r);
+
+/* Unregisters r (a round trip; needs no builds in flight) and unmaps it;
+ * r is freed whatever the daemon says. With c NULL (the connection is
+ * gone, and the daemon unmapped it then), it only unmaps. */
+rt_code_t rt_client_region_free(rt_client_t *c, rt_region_t *r,
+                                rt_error_t *err);
+
+/* The output area a build of n rays with opt needs at most, by the same
+ * estimate the daemon budgets with (8 bytes a ray, 26 a node, 40 more with
+ * node bounds). The daemon answers RT_EINVALID_ARGUMENT, naming the size
+ * needed, when an answer does not fit. */
+uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt);
+
+/* Sends a build whose rays lie in r; its answer comes through
+ * rt_client_recv_build, in order with the other requests. */
+rt_code_t rt_client_send_build_shm(rt_client_t *c, rt_region_t *r,
+                                   const rt_shm_batch_t *b,
+                                   const rt_options_t *opt,
+                                   uint32_t *request_id, rt_error_t *err);
+
+/* Sends and waits for one shared-memory build within one timeout; *out is
+ * a view into r (see above). */
+rt_code_t rt_client_build_shm(rt_client_t *c, rt_region_t *r,
+                              const rt_shm_batch_t *b, const rt_options_t *opt,
+                              rt_tree_t *out, rt_error_t *err);
+
 /* A round trip with no work: RT_EOK when the daemon answers. Like
  * rt_client_stat and rt_client_info, it needs no builds in flight
  * (RT_EINVALID_ARGUMENT otherwise). */
@@ -121,7 +190,9 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
   XX(max_buffered_bytes) /* request bytes held over all connections */        \
   XX(max_meta_bytes)     /* bytes of one meta message */                      \
   XX(max_leaf_size)      /* largest leaf_size option */                       \
-  XX(max_depth)          /* largest max_depth option */
+  XX(max_depth)          /* largest max_depth option */                       \
+  XX(max_shm_bytes)      /* bytes of regions one connection may map */        \
+  XX(max_regions)        /* regions one connection may register */
 
 /* What the daemon says about itself. */
 typedef struct {

@@ -1,0 +1,595 @@
+/* Shared-memory batches through the real daemon (docs/PROTOCOL.md section
+ * 12): the same trees as inline builds, every refusal with its message,
+ * and no descriptor or mapping left behind after many requests and
+ * clients killed mid-request. RT_SHM_REQUESTS and RT_SHM_KILLS raise the
+ * leak test's counts (make soak-shm: 10000 and 200). */
+#include <errno.h>
+#include <fcntl.h>
+#include <setjmp.h>
+#include <signal.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <dirent.h>
+#include <netinet/in.h>
+#include <sys/mman.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cmocka.h>
+
+#include "codec.h"
+#include "daemon.h"
+#include "frame.h"
+#include "raytree.pb-c.h"
+#include "raytree/client.h"
+#include "rays.h"
+#include "util.h"
+
+/* A memfd of `bytes`; sealed against shrinking when `seal`. */
+static int make_memfd(size_t bytes, int seal) {
+  int fd = memfd_create("test", MFD_CLOEXEC | (seal >= 0 ? MFD_ALLOW_SEALING
+                                                         : 0));
+  assert_true(fd >= 0);
+  assert_int_equal(ftruncate(fd, (off_t)bytes), 0);
+  if (seal > 0)
+    assert_int_equal(fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK), 0);
+  return fd;
+}
+
+/* Sends one frame of type with meta, passing n_fds descriptors on it. */
+static void send_raw(int sock, unsigned type, uint32_t id, const void *meta,
+                     size_t meta_len, const int *fds, int n_fds) {
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, id,
+                         (uint32_t)meta_len, 0};
+  rt_frame_header_write(hdr, &h);
+  struct iovec iov[2] = {{hdr, sizeof(hdr)}, {(void *)meta, meta_len}};
+  union {
+    char buf[CMSG_SPACE(8 * sizeof(int))];
+    struct cmsghdr align;
+  } ctl;
+  struct msghdr m = {0};
+  m.msg_iov = iov;
+  m.msg_iovlen = meta_len ? 2 : 1;
+  if (n_fds > 0) {
+    memset(&ctl, 0, sizeof(ctl));
+    m.msg_control = ctl.buf;
+    m.msg_controllen = CMSG_SPACE(n_fds * sizeof(int));
+    struct cmsghdr *cm = CMSG_FIRSTHDR(&m);
+    cm->cmsg_level = SOL_SOCKET;
+    cm->cmsg_type = SCM_RIGHTS;
+    cm->cmsg_len = CMSG_LEN(n_fds * sizeof(int));
+    memcpy(CMSG_DATA(cm), fds, n_fds * sizeof(int));
+  }
+  assert_int_equal(sendmsg(sock, &m, MSG_NOSIGNAL),
+                   (ssize_t)(sizeof(hdr) + meta_len));
+}
+
+static void read_exact(int fd, void *buf, size_t n) {
+  char *p = buf;
+  while (n > 0) {
+    ssize_t r = read(fd, p, n);
+    assert_true(r > 0);
+    p += r;
+    n -= (size_t)r;
+  }
+}
+
+/* Reads one answer: its type; an Error's code and message into msg; a
+ * Region's id and size. */
+typedef struct {
+  unsigned type;
+  char code[32];
+  char msg[600];
+  uint32_t region;
+  uint64_t size;
+} answer_t;
+
+static answer_t read_answer(int sock) {
+  answer_t a = {0};
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h;
+  read_exact(sock, hdr, sizeof(hdr));
+  assert_int_equal(rt_frame_header_read(hdr, &h, NULL), RT_EOK);
+  assert_int_equal(h.data_len, 0);
+  uint8_t *meta = malloc(h.meta_len + 1);
+  read_exact(sock, meta, h.meta_len);
+  a.type = h.type;
+  if (h.type == RT_MSG_ERROR) {
+    Raytree__Error *e = raytree__error__unpack(NULL, h.meta_len, meta);
+    assert_non_null(e);
+    snprintf(a.code, sizeof(a.code), "%s", e->code);
+    snprintf(a.msg, sizeof(a.msg), "%s", e->message);
+    raytree__error__free_unpacked(e, NULL);
+  } else if (h.type == RT_MSG_REGION) {
+    Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, meta);
+    assert_non_null(r);
+    a.region = r->region;
+    a.size = r->size;
+    raytree__region__free_unpacked(r, NULL);
+  }
+  free(meta);
+  return a;
+}
+
+/* Sends a registration of the given descriptors; the answer. */
+static answer_t do_register(int sock, const int *fds, int n_fds,
+                            uint64_t size) {
+  Raytree__RegisterRegion m = RAYTREE__REGISTER_REGION__INIT;
+  m.has_size = size != 0;
+  m.size = size;
+  uint8_t meta[32];
+  size_t len = raytree__register_region__pack(&m, meta);
+  send_raw(sock, RT_MSG_REGISTER_REGION, 5, meta, len, fds, n_fds);
+  return read_answer(sock);
+}
+
+static void expect_error(answer_t a, const char *code, const char *text) {
+  if (a.type != RT_MSG_ERROR || strcmp(a.code, code) ||
+      strstr(a.msg, text) == NULL)
+    fail_msg("expected %s with \"%s\", got type %u %s: %s", code, text,
+             a.type, a.code, a.msg);
+}
+
+/* The connection is still usable: a Ping gets its Pong. */
+static void expect_alive(int sock) {
+  send_raw(sock, RT_MSG_PING, 9, NULL, 0, NULL, 0);
+  assert_int_equal(read_answer(sock).type, RT_MSG_PONG);
+}
+
+static answer_t shm_build(int sock, uint32_t region, uint32_t n,
+                          uint64_t o_off, uint64_t d_off, uint64_t out_off,
+                          uint64_t out_size) {
+  Raytree__ShmBuildRequest m = RAYTREE__SHM_BUILD_REQUEST__INIT;
+  m.region = region;
+  m.n_rays = n;
+  m.origins_offset = o_off;
+  m.directions_offset = d_off;
+  m.out_offset = out_off;
+  m.out_size = out_size;
+  uint8_t meta[128];
+  size_t len = raytree__shm_build_request__pack(&m, meta);
+  send_raw(sock, RT_MSG_BUILD_SHM_REQUEST, 7, meta, len, NULL, 0);
+  return read_answer(sock);
+}
+
+/* Writes r's rays into a region at offset 0: origins, then directions. */
+static rt_shm_batch_t fill_region(rt_region_t *g, const rt_rays_t *r,
+                                  const rt_options_t *opt) {
+  uint8_t *base = rt_region_data(g);
+  memcpy(base, r->origins, 12 * r->n);
+  memcpy(base + 12 * r->n, r->directions, 12 * r->n);
+  uint64_t out = (24 * r->n + 63) / 64 * 64;
+  rt_shm_batch_t b = {r->n, 0, 12 * r->n, out, rt_region_size(g) - out};
+  (void)opt;
+  return b;
+}
+
+static size_t region_bytes(size_t n, const rt_options_t *opt) {
+  return (24 * n + 63) / 64 * 64 + rt_shm_out_bytes(n, opt);
+}
+
+/* Shared-memory trees are the inline trees, byte for byte, for every
+ * distribution and with node bounds and invalid rays listed. */
+static void test_same_trees(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_info_t info;
+  assert_int_equal(rt_client_info(c, &info, &err), RT_EOK);
+  assert_int_equal(info.max_regions, 16);
+  assert_int_equal(info.max_shm_bytes, 1ull << 30);
+  for (int dist = 0; dist < RT_DIST_COUNT; dist++) {
+    rt_rays_t r;
+    size_t n = 3000 + 1000 * (size_t)dist;
+    assert_int_equal(rt_rays_alloc(&r, n), 0);
+    rt_rays_generate(&r, (rt_dist_t)dist, 11 + (uint64_t)dist);
+    if (dist == 2)
+      r.directions[3 * 5] = r.directions[3 * 5 + 1] =
+          r.directions[3 * 5 + 2] = 0; /* an invalid ray */
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.leaf_size = dist == 1 ? 1 : 16;
+    opt.want |= RT_WANT_NODE_BOUNDS;
+    opt.invalid = RT_INVALID_SEPARATE;
+    rt_region_t *g = rt_client_region_new(c, region_bytes(n, &opt), &err);
+    assert_non_null(g);
+    rt_shm_batch_t b = fill_region(g, &r, &opt);
+    rt_tree_t shm, inl;
+    assert_int_equal(rt_client_build_shm(c, g, &b, &opt, &shm, &err), RT_EOK);
+    rt_batch_t batch = rt_rays_batch(&r);
+    assert_int_equal(rt_client_build(c, &batch, &opt, &inl, &err), RT_EOK);
+    char msg[256];
+    if (rt_tree_diff(&shm, &inl, msg, sizeof(msg)))
+      fail_msg("%s: %s", rt_dist_name((rt_dist_t)dist), msg);
+    assert_true((uint8_t *)shm.perm >= (uint8_t *)rt_region_data(g) +
+                                           b.out_offset);
+    assert_true(shm.timings.total > 0);
+    rt_tree_free(&inl);
+    assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
+    rt_rays_free(&r);
+  }
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Every wrong registration is refused with what to change, and the
+ * connection stays usable. */
+static void test_register_refusals(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-shm-bytes", "1048576", "--max-regions", "2",
+                         NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int s = rt_daemon_raw_connect(&d);
+  assert_true(s >= 0);
+  expect_error(do_register(s, NULL, 0, 0), "INVALID_ARGUMENT",
+               "without a file descriptor");
+  expect_alive(s);
+  int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)};
+  expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT",
+               "came with 2 file descriptors");
+  expect_alive(s);
+  int p[2];
+  assert_int_equal(pipe(p), 0);
+  expect_error(do_register(s, p, 1, 0), "INVALID_ARGUMENT",
+               "not a sealable memfd");
+  int unsealable = make_memfd(4096, -1), unsealed = make_memfd(4096, 0);
+  expect_error(do_register(s, &unsealable, 1, 0), "INVALID_ARGUMENT",
+               "not sealed against shrinking");
+  expect_error(do_register(s, &unsealed, 1, 0), "INVALID_ARGUMENT",
+               "F_SEAL_SHRINK");
+  int empty = make_memfd(0, 1), small = make_memfd(4096, 1);
+  expect_error(do_register(s, &empty, 1, 0), "INVALID_ARGUMENT",
+               "holds 0 bytes");
+  expect_error(do_register(s, &small, 1, 8192), "INVALID_ARGUMENT",
+               "holds 4096 bytes, not the 8192");
+  char path[64];
+  snprintf(path, sizeof(path), "/proc/self/fd/%d", small);
+  int readonly = open(path, O_RDONLY);
+  assert_true(readonly >= 0);
+  expect_error(do_register(s, &readonly, 1, 0), "INVALID_ARGUMENT",
+               "cannot map the memfd");
+  int big = make_memfd(2 << 20, 1);
+  expect_error(do_register(s, &big, 1, 0), "BUSY", "--max-shm-bytes");
+  /* The kernel keeps the seal: a registered file can never shrink. */
+  assert_int_equal(ftruncate(small, 100), -1);
+  assert_int_equal(errno, EPERM);
+  answer_t r1 = do_register(s, &small, 1, 4096);
+  answer_t r2 = do_register(s, &small, 1, 0);
+  assert_int_equal(r1.type, RT_MSG_REGION);
+  assert_int_equal(r1.size, 4096);
+  assert_int_equal(r2.type, RT_MSG_REGION);
+  assert_true(r2.region != r1.region);
+  expect_error(do_register(s, &small, 1, 0), "BUSY", "--max-regions");
+  send_raw(s, RT_MSG_PING, 3, NULL, 0, &small, 1);
+  expect_error(read_answer(s), "INVALID_ARGUMENT", "came with a PING frame");
+  Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
+  u.region = 99;
+  uint8_t meta[16];
+  size_t len = raytree__unregister_region__pack(&u, meta);
+  send_raw(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
+  expect_error(read_answer(s), "INVALID_ARGUMENT", "no region 99");
+  u.region = r1.region;
+  len = raytree__unregister_region__pack(&u, meta);
+  send_raw(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
+  answer_t gone = read_answer(s);
+  assert_int_equal(gone.type, RT_MSG_REGION);
+  assert_int_equal(gone.size, 0);
+  /* Its slot is free again. */
+  assert_int_equal(do_register(s, &small, 1, 0).type, RT_MSG_REGION);
+  int all[] = {two[0], two[1], p[0], p[1], unsealable, unsealed, empty,
+               small, readonly, big};
+  for (size_t i = 0; i < sizeof(all) / sizeof(*all); i++)
+    close(all[i]);
+  close(s);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* A build names ranges of a region: each out of range or misaligned
+ * offset, an unknown region and a too small output area are refused. */
+static void test_build_refusals(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  int s = rt_daemon_raw_connect(&d);
+  int fd = make_memfd(65536, 1);
+  float *m = mmap(NULL, 65536, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  assert_true(m != MAP_FAILED);
+  for (int i = 0; i < 3 * 1000; i++)
+    m[3000 + i] = i % 3 == 2 ? 1.0f : 0.01f * (float)(i % 7);
+  answer_t r = do_register(s, &fd, 1, 0);
+  assert_int_equal(r.type, RT_MSG_REGION);
+  uint32_t g = r.region;
+  expect_error(shm_build(s, g + 1, 10, 0, 120, 0, 0), "INVALID_ARGUMENT",
+               "no region");
+  expect_error(shm_build(s, g, 1000, 60000, 12000, 24000, 4096),
+               "INVALID_ARGUMENT", "origins_offset 60000");
+  expect_error(shm_build(s, g, 1000, 0, UINT64_MAX - 3, 24000, 4096),
+               "INVALID_ARGUMENT", "outside the region of 65536 bytes");
+  expect_error(shm_build(s, g, 1000, 2, 12000, 24000, 4096),
+               "INVALID_ARGUMENT", "origins_offset 2 is not a multiple of 4");
+  expect_error(shm_build(s, g, 1000, 0, 12000, 24004, 4096),
+               "INVALID_ARGUMENT", "out_offset 24004 is not a multiple of 8");
+  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536),
+               "INVALID_ARGUMENT", "out_offset 24000 with 65536 bytes");
+  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
+               "give an output area of at least");
+  expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
+               "--max-rays");
+  expect_alive(s);
+  answer_t ok = shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000);
+  assert_int_equal(ok.type, RT_MSG_BUILD_SHM_RESPONSE);
+  /* Growing the file and punching out its pages changes nothing the
+   * daemon maps: the rays read as zeros, which are invalid. */
+  assert_int_equal(ftruncate(fd, 1 << 20), 0);
+  assert_int_equal(fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE,
+                             0, 1 << 20),
+                   0);
+  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000),
+               "INVALID_RAY", "invalid");
+  munmap(m, 65536);
+  close(fd);
+  close(s);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Over TCP no descriptor can come: registrations and shared-memory builds
+ * are refused, and the C client says so before asking. Mapped bytes count
+ * against --max-buffered-bytes. */
+static void test_tcp_and_budget(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--tcp", "0", "--max-rays", "1000",
+                         "--max-buffered-bytes", "1", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int t = socket(AF_INET, SOCK_STREAM, 0);
+  struct sockaddr_in sa = {0};
+  sa.sin_family = AF_INET;
+  sa.sin_port = htons((uint16_t)d.tcp_port);
+  sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  assert_int_equal(connect(t, (struct sockaddr *)&sa, sizeof(sa)), 0);
+  expect_error(do_register(t, NULL, 0, 0), "INVALID_ARGUMENT",
+               "only on the Unix socket");
+  expect_error(shm_build(t, 1, 10, 0, 120, 240, 4096), "INVALID_ARGUMENT",
+               "only on the Unix socket");
+  expect_alive(t);
+  close(t);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect_tcp("127.0.0.1", d.tcp_port, &err);
+  assert_non_null(c);
+  assert_null(rt_client_region_new(c, 4096, &err));
+  assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
+  rt_client_close(c);
+  /* --max-buffered-bytes is raised to one frame (24 * 1000 + 1 MiB + 128):
+   * a region of 2 MiB does not fit beside it. */
+  int s = rt_daemon_raw_connect(&d);
+  int big = make_memfd(2 << 20, 1);
+  expect_error(do_register(s, &big, 1, 0), "BUSY", "--max-buffered-bytes");
+  int fits = make_memfd(1 << 20, 1);
+  assert_int_equal(do_register(s, &fits, 1, 0).type, RT_MSG_REGION);
+  expect_error(do_register(s, &fits, 1, 0), "BUSY", "--max-buffered-bytes");
+  close(big);
+  close(fits);
+  close(s);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* A client may scribble over its rays (NaNs, garbage) while the daemon
+ * builds from them: wrong trees for that client at worst, never a
+ * crash. */
+static void test_hostile_writer(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.invalid = RT_INVALID_SEPARATE;
+  size_t n = 100000;
+  rt_region_t *g = rt_client_region_new(c, region_bytes(n, &opt), &err);
+  assert_non_null(g);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, n), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 5);
+  rt_shm_batch_t b = fill_region(g, &r, &opt);
+  pid_t child = fork();
+  if (child == 0) { /* the scribbler: writes through its own mapping */
+    uint32_t *w = rt_region_data(g);
+    uint64_t seed = 1;
+    for (;;)
+      for (size_t i = 0; i < 6 * n; i++)
+        w[i] = (uint32_t)rt_rng_next(&seed) | (i % 7 ? 0 : 0x7fc00000u);
+  }
+  for (int i = 0; i < 20; i++) {
+    rt_tree_t t;
+    rt_code_t rc = rt_client_build_shm(c, g, &b, &opt, &t, &err);
+    assert_true(rc == RT_EOK || rc == RT_EINVALID_RAY);
+    if (rc == RT_EOK)
+      assert_true(t.n_valid + t.n_invalid == n);
+  }
+  kill(child, SIGKILL);
+  waitpid(child, NULL, 0);
+  assert_int_equal(rt_client_ping(c, &err), RT_EOK);
+  rt_client_close(c);
+  assert_int_equal(rt_client_region_free(NULL, g, &err), RT_EOK);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* The daemon's open descriptors (their targets, sorted into one string)
+ * and its mappings: the count of lines, and of memfd lines. */
+typedef struct {
+  char fds[8192];
+  int maps, memfd_maps;
+} footprint_t;
+
+static int by_name(const struct dirent **a, const struct dirent **b) {
+  return strcmp((*a)->d_name, (*b)->d_name);
+}
+
+static footprint_t footprint(pid_t pid) {
+  footprint_t f = {{0}, 0, 0};
+  char path[64], target[256], line[512];
+  snprintf(path, sizeof(path), "/proc/%d/fd", (int)pid);
+  struct dirent **names;
+  int n = scandir(path, &names, NULL, by_name);
+  for (int i = 0; i < n; i++) {
+    char link[320];
+    snprintf(link, sizeof(link), "%s/%s", path, names[i]->d_name);
+    ssize_t len = readlink(link, target, sizeof(target) - 1);
+    target[len > 0 ? len : 0] = '\0';
+    /* socket:[inode] differs per connection; the kind is what counts. */
+    char *inode = strchr(target, '[');
+    if (inode && strncmp(target, "socket:", 7) == 0)
+      *inode = '\0';
+    size_t at = strlen(f.fds);
+    snprintf(f.fds + at, sizeof(f.fds) - at, "%s=%s ", names[i]->d_name,
+             target);
+    free(names[i]);
+  }
+  free(names);
+  snprintf(path, sizeof(path), "/proc/%d/maps", (int)pid);
+  FILE *m = fopen(path, "r");
+  while (m && fgets(line, sizeof(line), m)) {
+    f.maps++;
+    f.memfd_maps += strstr(line, "/memfd:") != NULL;
+  }
+  if (m)
+    fclose(m);
+  return f;
+}
+
+static long env_count(const char *name, long dflt) {
+  const char *v = getenv(name);
+  return v && atol(v) > 0 ? atol(v) : dflt;
+}
+
+/* One client's work: region registered, requests through it, the region
+ * swapped for a new one every 50. */
+static void many_requests(const rt_daemon_t *d, long requests) {
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d->socket, &err);
+  assert_non_null(c);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 2000), 0);
+  rt_rays_generate(&r, RT_DIST_CAMERA, 3);
+  rt_region_t *g = NULL;
+  rt_shm_batch_t b;
+  for (long i = 0; i < requests; i++) {
+    if (i % 50 == 0) {
+      assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
+      assert_non_null(g = rt_client_region_new(c, region_bytes(r.n, &opt),
+                                               &err));
+      b = fill_region(g, &r, &opt);
+    }
+    rt_tree_t t;
+    assert_int_equal(rt_client_build_shm(c, g, &b, &opt, &t, &err), RT_EOK);
+    assert_int_equal(t.n_valid, r.n);
+  }
+  rt_client_close(c); /* the daemon unmaps g with the connection */
+  rt_client_region_free(NULL, g, &err);
+  rt_rays_free(&r);
+}
+
+/* A child that registers a region, sends a big build and waits to be
+ * killed; it says on `ready` when its build is sent. */
+static void doomed_client(const rt_daemon_t *d, int ready, size_t n) {
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d->socket, &err);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_region_t *g = c ? rt_client_region_new(c, region_bytes(n, &opt), &err)
+                     : NULL;
+  if (g != NULL) {
+    float *o = rt_region_data(g);
+    for (size_t i = 0; i < 6 * n; i++)
+      o[i] = i >= 3 * n && i % 3 == 2 ? 1.0f : 0.001f * (float)(i % 997);
+    rt_shm_batch_t b = {n, 0, 12 * n, 24 * n, rt_region_size(g) - 24 * n};
+    rt_client_send_build_shm(c, g, &b, &opt, NULL, &err);
+  }
+  if (write(ready, "x", 1) != 1)
+    _exit(1);
+  pause();
+  _exit(0);
+}
+
+/* Polls until d's footprint is `want` again (builds of killed clients
+ * may still be finishing): the last one seen. */
+static footprint_t settle(const rt_daemon_t *d, const footprint_t *want) {
+  footprint_t now = footprint(d->pid);
+  for (double t0 = rt_now_s(); rt_now_s() - t0 < 30;) {
+    if (rt_daemon_open_conns(d) == 0 && !strcmp(now.fds, want->fds) &&
+        now.memfd_maps == 0 && now.maps == want->maps)
+      break;
+    usleep(100000);
+    now = footprint(d->pid);
+  }
+  return now;
+}
+
+/* The same descriptors and mappings before and after many requests,
+ * regions swapped, and clients killed with builds queued or running. */
+static void test_no_leaks(void **state) {
+  (void)state;
+  long requests = env_count("RT_SHM_REQUESTS", 600);
+  long kills = env_count("RT_SHM_KILLS", 16);
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  many_requests(&d, 60); /* warm: the device, its buffers, malloc arenas */
+  footprint_t before = footprint(d.pid);
+  footprint_t warm = settle(&d, &before);
+  before = warm;
+  many_requests(&d, requests);
+  for (long k = 0; k < kills; k++) {
+    int p[2];
+    assert_int_equal(pipe(p), 0);
+    pid_t child = fork();
+    if (child == 0) {
+      close(p[0]);
+      doomed_client(&d, p[1], k % 2 ? 200000 : 20000);
+    }
+    close(p[1]);
+    char x;
+    assert_int_equal(read(p[0], &x, 1), 1);
+    if (k % 3 == 0)
+      usleep(20000); /* some die with their build running */
+    kill(child, SIGKILL);
+    waitpid(child, NULL, 0);
+    close(p[0]);
+  }
+  footprint_t after = settle(&d, &before);
+  if (strcmp(before.fds, after.fds))
+    fail_msg("descriptors before: %s\nafter: %s", before.fds, after.fds);
+  assert_int_equal(after.memfd_maps, 0);
+  assert_int_equal(after.maps, before.maps);
+  assert_true(rt_daemon_stat(&d, "builds") >= (uint64_t)requests);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+int main(int argc, char **argv) {
+  (void)argc;
+  signal(SIGPIPE, SIG_IGN);
+  rt_daemon_locate(argv[0]);
+  const struct CMUnitTest tests[] = {
+      cmocka_unit_test(test_same_trees),
+      cmocka_unit_test(test_register_refusals),
+      cmocka_unit_test(test_build_refusals),
+      cmocka_unit_test(test_tcp_and_budget),
+      cmocka_unit_test(test_hostile_writer),
+      cmocka_unit_test(test_no_leaks),
+  };
+  return cmocka_run_group_tests(tests, NULL, NULL);
+}
