@@ -71,7 +71,7 @@ TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
 .PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
-	test-asan asan-build bench clean fuzz fuzz-build layers soak
+	test-asan asan-build bench clean fuzz fuzz-build layers soak soak-shm
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -305,6 +305,11 @@ SOAK_TIME ?= 600
 soak: deps all $(VENV)/.installed
 	$(VENV)/bin/python tests/soak.py --build $(BUILD) --seconds $(SOAK_TIME) \
 		--out $(BUILD)/soak
+
+# make soak-shm: the shared-memory leak test at full size (10,000 requests,
+# 200 clients killed mid-request); make test runs it smaller.
+soak-shm: $(BUILD)/test_shm
+	RT_SHM_REQUESTS=10000 RT_SHM_KILLS=200 RT_SHM_VERBOSE=1 $(BUILD)/test_shm
 
 # Ambient occlusion through Embree in four orders (docs/bench/ao.md).
 bench-ao: deps all

@@ -527,16 +527,23 @@ static void doomed_client(const rt_daemon_t *d, int ready, size_t n) {
 }
 
 /* Polls until d's footprint is `want` again (builds of killed clients
- * may still be finishing): the last one seen. */
+ * may still be finishing, closes still on their way), or with want NULL
+ * until it holds no region and is the same twice in a row: the last one
+ * seen. */
 static footprint_t settle(const rt_daemon_t *d, const footprint_t *want) {
-  footprint_t now = footprint(d->pid);
+  footprint_t now = footprint(d->pid), last = now;
   for (double t0 = rt_now_s(); rt_now_s() - t0 < 30;) {
-    if (rt_daemon_open_conns(d) == 0 && !strcmp(now.fds, want->fds) &&
-        now.memfd_maps == 0 && now.maps == want->maps)
+    const footprint_t *w = want ? want : &last;
+    if (now.memfd_maps == 0 && !strcmp(now.fds, w->fds) && now.maps == w->maps &&
+        (want || now.maps > 0))
       break;
     usleep(100000);
+    last = now;
     now = footprint(d->pid);
   }
+  if (getenv("RT_SHM_VERBOSE"))
+    fprintf(stderr, "settle: maps %d memfd %d fds %s\n", now.maps,
+            now.memfd_maps, now.fds);
   return now;
 }
 
@@ -549,9 +556,8 @@ static void test_no_leaks(void **state) {
   rt_daemon_t d;
   assert_int_equal(rt_daemon_start(&d, NULL), 0);
   many_requests(&d, 60); /* warm: the device, its buffers, malloc arenas */
-  footprint_t before = footprint(d.pid);
-  footprint_t warm = settle(&d, &before);
-  before = warm;
+  footprint_t before = settle(&d, NULL);
+  assert_int_equal(before.memfd_maps, 0);
   many_requests(&d, requests);
   for (long k = 0; k < kills; k++) {
     int p[2];
