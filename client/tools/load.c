@@ -39,6 +39,7 @@ static const double hist_bounds_ms[] = {0.1, 0.2, 0.5, 1,    2,    5,
 typedef struct {
   const char *socket_path, *tcp_host;
   int tcp_port, connections, inflight, json;
+  int shm; /* --shm: rays and answers through a shared-memory region */
   size_t rays;
   int dist;
   rt_options_t opt;
@@ -130,23 +131,71 @@ static void sleep_until(double until) {
     usleep((useconds_t)(left * 1e6));
 }
 
+/* --shm: one region per connection, the rays written into it once, then
+ * one output area per build in flight, reused in turn (answers come in
+ * order, so the oldest area is free again once its answer is read). */
+typedef struct {
+  rt_region_t *region;
+  rt_shm_batch_t batch; /* the rays; out_offset of area 0 */
+} shm_rays_t;
+
+static rt_code_t shm_setup(rt_client_t *c, const load_cfg_t *cfg,
+                           const rt_rays_t *r, shm_rays_t *sr,
+                           rt_error_t *err) {
+  size_t n = r->n;
+  uint64_t rays = (24 * (uint64_t)n + 63) / 64 * 64;
+  uint64_t area = (rt_shm_out_bytes(n, &cfg->opt) + 63) / 64 * 64;
+  sr->region = rt_client_region_new(c, rays + area * cfg->inflight, err);
+  if (sr->region == NULL)
+    return err->code;
+  uint8_t *base = rt_region_data(sr->region);
+  memcpy(base, r->origins, 12 * n);
+  memcpy(base + 12 * n, r->directions, 12 * n);
+  sr->batch = (rt_shm_batch_t){n, 0, 12 * n, rays, area};
+  return RT_EOK;
+}
+
+/* Sends one build: inline, or through area `slot` of the region. */
+static rt_code_t send_one(rt_client_t *c, const load_cfg_t *cfg,
+                          const rt_batch_t *b, const shm_rays_t *sr, int slot,
+                          rt_error_t *err) {
+  if (!cfg->shm)
+    return rt_client_send_build(c, b, &cfg->opt, NULL, err);
+  rt_shm_batch_t sb = sr->batch;
+  sb.out_offset += (uint64_t)slot * sb.out_size;
+  return rt_client_send_build_shm(c, sr->region, &sb, &cfg->opt, NULL, err);
+}
+
+/* Connects, and with --shm registers the region: NULL with err. */
+static rt_client_t *connect_worker(const load_cfg_t *cfg, const rt_rays_t *r,
+                                   shm_rays_t *sr, rt_error_t *err) {
+  rt_client_t *c = connect_cfg(cfg, err);
+  rt_client_region_free(NULL, sr->region, err); /* the last connection's */
+  sr->region = NULL;
+  if (c != NULL && cfg->shm && shm_setup(c, cfg, r, sr, err) != RT_EOK) {
+    rt_client_close(c);
+    c = NULL;
+  }
+  return c;
+}
+
 static void *worker_main(void *arg) {
   worker_t *w = arg;
   const load_cfg_t *cfg = w->cfg;
   rt_error_t err;
-  rt_client_t *c = connect_cfg(cfg, &err);
+  rt_rays_t rays;
+  if (rt_rays_alloc(&rays, cfg->rays) < 0)
+    return NULL;
+  rt_rays_generate(&rays, (rt_dist_t)cfg->dist, 1000 + (uint64_t)w->index);
+  shm_rays_t sr = {NULL, {0}};
+  rt_client_t *c = connect_worker(cfg, &rays, &sr, &err);
   if (c == NULL) {
     w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
     fprintf(stderr, "raytree-load: connection %d: %s: %s\n", w->index,
             rt_code_name(err.code), err.msg);
+    rt_rays_free(&rays);
     return NULL;
   }
-  rt_rays_t rays;
-  if (rt_rays_alloc(&rays, cfg->rays) < 0) {
-    rt_client_close(c);
-    return NULL;
-  }
-  rt_rays_generate(&rays, (rt_dist_t)cfg->dist, 1000 + (uint64_t)w->index);
   rt_batch_t b = rt_rays_batch(&rays);
   /* Open loop: this connection's share of the rate, its sends spread
    * evenly over the connections' phases. */
@@ -172,12 +221,13 @@ static void *worker_main(void *arg) {
       if (!take_request(cfg))
         break;
       double t_send = rt_now_s(); /* latency counts the upload too */
-      if (rt_client_send_build(c, &b, &cfg->opt, NULL, &err) != RT_EOK) {
+      if (send_one(c, cfg, &b, &sr, (head + in_flight) % cfg->inflight,
+                   &err) != RT_EOK) {
         w->errors[err.code < RT_E_COUNT ? err.code : RT_E_COUNT]++;
         broken = 1;
         break;
       }
-      w->bytes_sent += 24 + 24 * (uint64_t)cfg->rays;
+      w->bytes_sent += 24 + (cfg->shm ? 0 : 24 * (uint64_t)cfg->rays);
       sent[(head + in_flight++) % cfg->inflight] =
           period > 0 ? next_send : t_send;
       next_send += period;
@@ -196,14 +246,15 @@ static void *worker_main(void *arg) {
       char msg[256];
       record_latency(w, ms);
       w->rays += t.n_rays;
-      w->bytes_received += 24 + tree_bytes(&t);
+      w->bytes_received += 24 + (cfg->shm ? 0 : tree_bytes(&t));
       if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg)) ||
           (cfg->opt.leaf_order == RT_LEAF_ORDER_INDEX &&
            rt_check_index_order(&t, msg, sizeof(msg)))) {
         if (w->wrong++ == 0)
           snprintf(w->first_wrong, sizeof(w->first_wrong), "%s", msg);
       }
-      rt_tree_free(&t);
+      if (!cfg->shm) /* a shared-memory answer is a view of the region */
+        rt_tree_free(&t);
     } else {
       w->errors[rc < RT_E_COUNT ? rc : RT_E_COUNT]++;
       if (!w->first_error[0])
@@ -222,7 +273,7 @@ static void *worker_main(void *arg) {
         c = NULL;
         for (int tries = 0;
              tries < 50 && c == NULL && !atomic_load(&stop_sending); tries++)
-          if ((c = connect_cfg(cfg, &err)) == NULL)
+          if ((c = connect_worker(cfg, &rays, &sr, &err)) == NULL)
             usleep(100000);
         if (c == NULL)
           break;
@@ -233,6 +284,7 @@ static void *worker_main(void *arg) {
   free(sent);
   rt_rays_free(&rays);
   rt_client_close(c);
+  rt_client_region_free(NULL, sr.region, &err); /* unmapped with c */
   w->t_end = rt_now_s();
   return NULL;
 }
@@ -258,7 +310,7 @@ static void usage(FILE *f) {
           "[--max-depth D]\n"
           "                    [--leaf-order key|index]\n"
           "                    [--duration SECONDS | --requests N] [--rate R]\n"
-          "                    [--timeout SECONDS] [--json]\n"
+          "                    [--timeout SECONDS] [--shm] [--json]\n"
           "  --socket PATH       the daemon's Unix socket (default %s)\n"
           "  --tcp [HOST:]PORT   TCP instead (HOST defaults to 127.0.0.1)\n"
           "  --connections N     connections, one thread each (default 8)\n"
@@ -279,6 +331,10 @@ static void usage(FILE *f) {
           "(default: closed loop)\n"
           "  --timeout SECONDS   of connecting and of each answer (default "
           "%d)\n"
+          "  --shm               rays and answers through a shared-memory "
+          "region per\n"
+          "                      connection (Unix socket only): no array "
+          "on the socket\n"
           "  --json              one JSON object instead of text\n"
           "  --help, --version\n"
           "Exits 1 when an answer was wrong or nothing was answered, 2 on bad "
@@ -329,6 +385,9 @@ int main(int argc, char **argv) {
       return 0;
     } else if (!strcmp(a, "--json")) {
       cfg.json = 1;
+      continue;
+    } else if (!strcmp(a, "--shm")) {
+      cfg.shm = 1;
       continue;
     }
     i++;
@@ -416,6 +475,11 @@ int main(int argc, char **argv) {
   }
   if (cfg.tcp_host == NULL && cfg.socket_path == NULL)
     cfg.socket_path = RT_DEFAULT_SOCKET;
+  if (cfg.shm && cfg.tcp_host) {
+    fprintf(stderr, "raytree-load: --shm needs the Unix socket (--socket): "
+                    "descriptors cannot travel over TCP\n");
+    return 2;
+  }
   if (cfg.duration > 0 && cfg.requests > 0) {
     fprintf(stderr, "raytree-load: give --duration or --requests, not both\n");
     return 2;
