@@ -1,5 +1,7 @@
 /* bench_daemon: round-trip latency over the Unix socket against the
- * engine's own build time, for 64K, 1M and 4M rays (make bench). Starts
+ * engine's own build time, for 64K, 1M and 4M rays, inline and through
+ * a shared-memory region in turn, and raytree-load in both modes (make
+ * bench). Starts
  * the real daemon (tests/daemon.c) and measures with the C client; every
  * answer's first one is checked against the reference builder. Writes
  * DIR/daemon.md and DIR/daemon.json. */
@@ -21,10 +23,204 @@
 static void usage(FILE *f) {
   fprintf(f, "usage: bench_daemon [--out DIR]\n"
              "  Starts raytreed beside this program and times round trips of "
-             "64K, 1M and 4M rays.\n"
+             "64K, 1M and 4M rays,\n"
+             "  inline and through shared memory, and raytree-load in both "
+             "modes.\n"
              "  --out DIR   also write DIR/daemon.md and DIR/daemon.json "
              "(default: stdout only)\n"
              "  --help, --version\n");
+}
+
+/* One size's medians: [0] inline, [1] shared memory. */
+typedef struct {
+  double rtt[2], eng[2];
+  double copy_ms; /* the daemon's one copy of an answer into a region,
+                     timed here as the same memcpy */
+} row_t;
+
+/* Bytes of a tree's arrays. */
+static uint64_t tree_bytes(const rt_tree_t *t) {
+  uint64_t b = 0;
+#define XX(field, type, dtype, n, per, want)                                   \
+  if (t->field)                                                                \
+    b += (uint64_t)sizeof(type) * (per) * t->n;
+  RT_TREE_ARRAY_MAP(XX)
+#undef XX
+  return b;
+}
+
+/* Checks t against the reference build of b; counts a wrong answer. */
+static void check(const rt_batch_t *b, const rt_options_t *opt,
+                  const rt_tree_t *t, const char *how, int *wrong) {
+  rt_tree_t ref;
+  rt_error_t err;
+  char msg[256];
+  rt_reference_build(b, opt, &ref, &err);
+  if (rt_tree_diff(t, &ref, msg, sizeof(msg))) {
+    fprintf(stderr, "bench_daemon: WRONG %s answer at n=%zu: %s\n", how, b->n,
+            msg);
+    (*wrong)++;
+  }
+  rt_tree_free(&ref);
+}
+
+/* Round trips of n rays, inline and through a region in turn: inline
+ * sends the rays and reads every array; shm sends the request (the rays
+ * are in the region already, as a renderer writes them there) and reads
+ * the answer's meta, its arrays a view of the region. */
+static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
+                        int *wrong) {
+  rt_rays_t r;
+  rt_error_t err;
+  rt_rays_alloc(&r, n);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  uint64_t rays = (24 * (uint64_t)n + 63) / 64 * 64;
+  rt_region_t *g =
+      rt_client_region_new(c, rays + rt_shm_out_bytes(n, &opt), &err);
+  if (g == NULL) {
+    fprintf(stderr, "bench_daemon: %s\n", err.msg);
+    return -1;
+  }
+  uint8_t *base = rt_region_data(g);
+  memcpy(base, r.origins, 12 * n);
+  memcpy(base + 12 * n, r.directions, 12 * n);
+  rt_shm_batch_t sb = {n, 0, 12 * n, rays, rt_region_size(g) - rays};
+  double v[2][2][64], copy[64];
+  for (int i = -1; i < reps; i++) { /* i = -1: warm-up, checked */
+    for (int mode = 0; mode < 2; mode++) {
+      rt_tree_t t;
+      double t0 = rt_now_s();
+      rt_code_t rc = mode ? rt_client_build_shm(c, g, &sb, &opt, &t, &err)
+                          : rt_client_build(c, &b, &opt, &t, &err);
+      double dt = rt_now_s() - t0;
+      if (rc != RT_EOK) {
+        fprintf(stderr, "bench_daemon: %s\n", err.msg);
+        return -1;
+      }
+      if (i < 0)
+        check(&b, &opt, &t, mode ? "shm" : "inline", wrong);
+      else {
+        v[mode][0][i] = dt * 1e3;
+        v[mode][1][i] = t.timings.total * 1e3;
+      }
+      if (mode == 0 && i >= 0) { /* the same bytes the daemon copies */
+        uint64_t bytes = tree_bytes(&t);
+        uint8_t *src = malloc(bytes);
+        memset(src, 1, bytes);
+        double c0 = rt_now_s();
+        memcpy(base + rays, src, bytes);
+        copy[i] = (rt_now_s() - c0) * 1e3;
+        free(src);
+      }
+      if (mode == 0)
+        rt_tree_free(&t);
+    }
+  }
+  for (int mode = 0; mode < 2; mode++) {
+    row->rtt[mode] = rt_median(v[mode][0], (size_t)reps);
+    row->eng[mode] = rt_median(v[mode][1], (size_t)reps);
+  }
+  row->copy_ms = rt_median(copy, (size_t)reps);
+  rt_client_region_free(c, g, &err);
+  rt_rays_free(&r);
+  return 0;
+}
+
+/* Runs raytree-load (8 connections x 4 in flight, 256K rays, 10 s) with
+ * extra flags: its rays/s and p99 latency; 0 when it failed. */
+static int run_load(const char *load_path, const char *sock,
+                    const char *extra, double *rate, double *p99,
+                    int *wrong) {
+  char cmd[8600], line[4096] = "";
+  snprintf(cmd, sizeof(cmd),
+           "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
+           "--duration 10 %s --json 2>/dev/null",
+           load_path, sock, extra);
+  FILE *p = popen(cmd, "r");
+  if (p == NULL || fgets(line, sizeof(line), p) == NULL) {
+    fprintf(stderr, "bench_daemon: raytree-load gave no report\n");
+    if (p)
+      pclose(p);
+    return -1;
+  }
+  if (pclose(p) != 0)
+    (*wrong)++;
+  const char *rs = strstr(line, "\"rays_per_s\": ");
+  const char *q = strstr(line, "\"p99\": ");
+  *rate = rs ? atof(rs + 14) : 0;
+  *p99 = q ? atof(q + 7) : 0;
+  fprintf(stderr, "bench_daemon: load %s: %s", extra[0] ? extra : "inline",
+          line);
+  return 0;
+}
+
+/* The engine's single-batch rate at 256K rays: median of 11 builds. */
+static double single_batch_rate(rt_client_t *c) {
+  rt_rays_t r;
+  rt_error_t err;
+  rt_rays_alloc(&r, 262144);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 1000);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  double eng[11];
+  for (int i = -1; i < 11; i++) {
+    rt_tree_t t;
+    if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK)
+      return 0;
+    if (i >= 0)
+      eng[i] = t.timings.total;
+    rt_tree_free(&t);
+  }
+  rt_rays_free(&r);
+  return 262144 / rt_median(eng, 11);
+}
+
+/* The report, in Markdown. */
+static void write_md(FILE *f, const char *dev, const char *date,
+                     const row_t *rows, const size_t *sizes,
+                     const double *single, const double *load_rate,
+                     const double *load_p99) {
+  fprintf(f,
+          "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
+          "default options, one connection over the Unix socket, the C "
+          "client; medians of 31 / 11 / 7 warm requests of each kind, "
+          "inline and shared memory alternating, measured in one run. "
+          "Inline: send the rays, receive and decode every array. Shm: the "
+          "rays are in a registered region already; send the request, "
+          "receive the answer's meta, the arrays a view of the region. "
+          "Engine: the build alone (`timings.total` of the same answers). "
+          "Answer copy: the daemon's one copy of the tree's arrays into the "
+          "region, timed as the same memcpy in this process.\n\n",
+          dev, date);
+  fprintf(f, "| n | inline ms | inline / engine | shm ms | shm / engine | "
+             "shm - engine ms | engine ms (shm) | answer copy ms |\n"
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+  for (int s = 0; s < 3; s++)
+    fprintf(f, "| %zu | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n",
+            sizes[s], rows[s].rtt[0], rows[s].rtt[0] / rows[s].eng[0],
+            rows[s].rtt[1], rows[s].rtt[1] / rows[s].eng[1],
+            rows[s].rtt[1] - rows[s].eng[1], rows[s].eng[1], rows[s].copy_ms);
+  fprintf(f,
+          "\nTargets: a 1M shm round trip at most 1.10x the engine "
+          "(measured %.2fx); a 64K shm round trip at most the engine + "
+          "0.5 ms (measured + %.2f ms).\n",
+          rows[1].rtt[1] / rows[1].eng[1], rows[0].rtt[1] - rows[0].eng[1]);
+  const char *name[2] = {"inline", "`--shm`"};
+  fprintf(f, "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
+             "--rays 262144 --duration 10`, against the engine's "
+             "single-batch rate at 256K (median of 11 builds, same daemon, "
+             "just before each run):\n\n| mode | rays/s | p99 ms | "
+             "single-batch rays/s | share |\n| --- | ---: | ---: | ---: | "
+             "---: |\n");
+  for (int m = 0; m < 2; m++)
+    fprintf(f, "| %s | %.3g | %.1f | %.3g | %.0f%% |\n", name[m],
+            load_rate[m], load_p99[m], single[m],
+            100 * load_rate[m] / single[m]);
+  fprintf(f, "\nTargets: inline at least 70%%, `--shm` at least 90%%.\n");
 }
 
 int main(int argc, char **argv) {
@@ -62,86 +258,30 @@ int main(int argc, char **argv) {
   char dev[256] = "";
   rt_client_device(c, dev, sizeof(dev), &err);
   const size_t sizes[] = {65536, 1048576, 4194304};
-  const int reps[] = {31, 11, 5};
-  double rtt_ms[3], eng_ms[3];
+  const int reps[] = {31, 11, 7};
+  row_t rows[3];
   int wrong = 0;
   for (int s = 0; s < 3; s++) {
-    rt_rays_t r;
-    rt_rays_alloc(&r, sizes[s]);
-    rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
-    rt_batch_t b = rt_rays_batch(&r);
-    rt_options_t opt;
-    rt_options_default(&opt);
-    double rt_v[64], eng_v[64];
-    for (int i = -1; i < reps[s]; i++) { /* i = -1: warm-up, checked */
-      rt_tree_t t;
-      double t0 = rt_now_s();
-      if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK) {
-        fprintf(stderr, "bench_daemon: %s\n", err.msg);
-        return 1;
-      }
-      double dt = rt_now_s() - t0;
-      if (i < 0) {
-        rt_tree_t ref;
-        char msg[256];
-        rt_reference_build(&b, &opt, &ref, &err);
-        if (rt_tree_diff(&t, &ref, msg, sizeof(msg))) {
-          fprintf(stderr, "bench_daemon: WRONG answer at n=%zu: %s\n", sizes[s],
-                  msg);
-          wrong++;
-        }
-        rt_tree_free(&ref);
-      } else {
-        rt_v[i] = dt * 1e3;
-        eng_v[i] = t.timings.total * 1e3;
-      }
-      rt_tree_free(&t);
-    }
-    rtt_ms[s] = rt_median(rt_v, (size_t)(reps[s]));
-    eng_ms[s] = rt_median(eng_v, (size_t)(reps[s]));
-    rt_rays_free(&r);
-    fprintf(stderr, "bench_daemon: n=%zu round trip %.2f ms, engine %.2f ms\n",
-            sizes[s], rtt_ms[s], eng_ms[s]);
+    if (measure_size(c, sizes[s], reps[s], &rows[s], &wrong) < 0)
+      return 1;
+    fprintf(stderr,
+            "bench_daemon: n=%zu inline %.2f ms (engine %.2f), shm %.2f ms "
+            "(engine %.2f), answer copy %.2f ms\n",
+            sizes[s], rows[s].rtt[0], rows[s].eng[0], rows[s].rtt[1],
+            rows[s].eng[1], rows[s].copy_ms);
   }
   /* Under load (SPEC section 11's harness): 8 connections x 4 in flight,
-   * 256K-ray batches, against the engine's single-batch rate at 256K
-   * measured just before on the same daemon. */
-  double single_rate = 0, load_rate = 0, load_p99 = 0;
-  {
-    rt_rays_t r;
-    rt_rays_alloc(&r, 262144);
-    rt_rays_generate(&r, RT_DIST_UNIFORM, 1000);
-    rt_batch_t b = rt_rays_batch(&r);
-    rt_options_t opt;
-    rt_options_default(&opt);
-    double eng[11];
-    for (int i = -1; i < 11; i++) {
-      rt_tree_t t;
-      if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK)
-        return 1;
-      if (i >= 0)
-        eng[i] = t.timings.total;
-      rt_tree_free(&t);
-    }
-    single_rate = 262144 / rt_median(eng, (size_t)(11));
-    rt_rays_free(&r);
-    char cmd[8600], line[4096] = "";
-    snprintf(cmd, sizeof(cmd),
-             "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
-             "--duration 10 --json 2>/dev/null",
-             load_path, d.socket);
-    FILE *p = popen(cmd, "r");
-    if (p == NULL || fgets(line, sizeof(line), p) == NULL) {
-      fprintf(stderr, "bench_daemon: raytree-load gave no report\n");
+   * 256K-ray batches, inline then through shared memory, against the
+   * engine's single-batch rate at 256K measured just before each on the
+   * same daemon. */
+  double single[2], load_rate[2], load_p99[2];
+  const char *load_flags[2] = {"", "--shm"};
+  for (int mode = 0; mode < 2; mode++) {
+    single[mode] = single_batch_rate(c);
+    if (single[mode] == 0 ||
+        run_load(load_path, d.socket, load_flags[mode], &load_rate[mode],
+                 &load_p99[mode], &wrong) < 0)
       return 1;
-    }
-    if (pclose(p) != 0)
-      wrong++;
-    const char *rs = strstr(line, "\"rays_per_s\": ");
-    const char *p99 = strstr(line, "\"p99\": ");
-    load_rate = rs ? atof(rs + 14) : 0;
-    load_p99 = p99 ? atof(p99 + 7) : 0;
-    fprintf(stderr, "bench_daemon: load %s", line);
   }
   rt_client_close(c);
   rt_daemon_stop(&d, SIGTERM);
@@ -159,30 +299,7 @@ int main(int argc, char **argv) {
       if ((f = fopen(path, "w")) == NULL)
         return 1;
     }
-    fprintf(f,
-            "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
-            "default options, one connection over the Unix socket, the C "
-            "client; medians of 31 / 11 / 5 warm requests measured in one "
-            "run. Round trip: send the rays, receive and decode every "
-            "array. Engine: the build alone (`timings.total`).\n\n",
-            dev, date);
-    fprintf(f, "| n | round trip ms | engine ms | round trip / engine | "
-               "overhead ms |\n| ---: | ---: | ---: | ---: | ---: |\n");
-    for (int s = 0; s < 3; s++)
-      fprintf(f, "| %zu | %.2f | %.2f | %.2f | %.2f |\n", sizes[s], rtt_ms[s],
-              eng_ms[s], rtt_ms[s] / eng_ms[s], rtt_ms[s] - eng_ms[s]);
-    fprintf(f,
-            "\nTargets: a 1M round trip at most 2x the engine build "
-            "(measured %.2fx); a 64K round trip at most 2 ms (measured "
-            "%.2f ms).\n",
-            rtt_ms[1] / eng_ms[1], rtt_ms[0]);
-    fprintf(f,
-            "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
-            "--rays 262144 --duration 10`: sustained %.3g rays/s, p99 latency "
-            "%.1f ms, against the engine's single-batch rate of %.3g rays/s "
-            "at 256K (median of 11 builds, same daemon, just before): %.0f%% "
-            "(target: at least 70%%).\n",
-            load_rate, load_p99, single_rate, 100 * load_rate / single_rate);
+    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99);
     if (pass == 1)
       fclose(f);
   }
@@ -192,12 +309,19 @@ int main(int argc, char **argv) {
       return 1;
     fprintf(f, "{\"device\": \"%s\", \"date\": \"%s\", \"rows\": [", dev, date);
     for (int s = 0; s < 3; s++)
-      fprintf(f, "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f}",
-              s ? ", " : "", sizes[s], rtt_ms[s], eng_ms[s]);
+      fprintf(f,
+              "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f, "
+              "\"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f, "
+              "\"answer_copy_ms\": %.4f}",
+              s ? ", " : "", sizes[s], rows[s].rtt[0], rows[s].eng[0],
+              rows[s].rtt[1], rows[s].eng[1], rows[s].copy_ms);
     fprintf(f,
             "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
+            "\"single_batch_rays_per_s\": %.1f}, \"load_shm\": "
+            "{\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
             "\"single_batch_rays_per_s\": %.1f}, \"wrong\": %d}\n",
-            load_rate, load_p99, single_rate, wrong);
+            load_rate[0], load_p99[0], single[0], load_rate[1], load_p99[1],
+            single[1], wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }
