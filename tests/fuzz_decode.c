@@ -189,6 +189,28 @@ static void fuzz_decode_build(const uint8_t *meta, size_t len,
   }
 }
 
+/* The shared-memory decoders: a success keeps the limits; every refusal
+ * has its message. */
+static void fuzz_decode_shm(const uint8_t *meta, size_t len,
+                            uint32_t max_rays) {
+  rt_proto_limits_t limits = {max_rays};
+  rt_proto_shm_build_t req;
+  rt_options_t opt;
+  rt_error_t err = {0};
+  rt_code_t rc = rt_proto_decode_shm_build(meta, len, &limits, &req, &opt,
+                                           &err);
+  if (rc == RT_EOK)
+    CHECK(req.n_rays <= max_rays && rt_options_check(&opt, &err) == RT_EOK);
+  else
+    check_error(rc, &err);
+  uint64_t size;
+  uint32_t region;
+  if ((rc = rt_proto_decode_register(meta, len, &size, &err)) != RT_EOK)
+    check_error(rc, &err);
+  if ((rc = rt_proto_decode_unregister(meta, len, &region, &err)) != RT_EOK)
+    check_error(rc, &err);
+}
+
 /* The encoded head must read back as the frame it claims to be. */
 static void check_head(const rt_encoded_t *e, unsigned type, uint32_t id,
                        uint64_t data_len) {
@@ -267,7 +289,7 @@ static void fuzz_encode_info(src_t *s) {
   for (size_t i = 0; i < n; i++) /* in the order given */
     CHECK(!strcmp(m->limits[i]->name, limits[i].name) &&
           m->limits[i]->value == limits[i].value);
-  CHECK(m->n_options == 8);
+  CHECK(m->n_options == 9 && !strcmp(m->options[8], "shm"));
   raytree__info__free_unpacked(m, NULL);
   rt_encoded_free(&e);
   free(name);
@@ -474,6 +496,15 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
   case RT_MSG_STATS:
     UNPACK(Stats, stats, meta, meta_len);
     UNPACK(Counter, counter, meta, meta_len);
+    break;
+  case RT_MSG_REGISTER_REGION:
+  case RT_MSG_UNREGISTER_REGION:
+  case RT_MSG_BUILD_SHM_REQUEST:
+    fuzz_decode_shm(meta, meta_len, max_rays);
+    UNPACK(ShmBuildRequest, shm_build_request, meta, meta_len);
+    UNPACK(RegisterRegion, register_region, meta, meta_len);
+    UNPACK(UnregisterRegion, unregister_region, meta, meta_len);
+    UNPACK(Region, region, meta, meta_len);
     break;
   case RT_MSG_PING:
   case RT_MSG_PONG:

@@ -267,7 +267,7 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
   rt_proto_limits_t limits = {d->cfg->max_rays};
   rt_proto_shm_build_t req;
   rt_error_t err = {0};
-  rt_region_t *g = NULL;
+  rt_shm_region_t *g = NULL;
   rt_code_t rc = rt_proto_decode_shm_build(meta, h->meta_len, &limits, &req,
                                            &a->job.opt, &err);
   if (rc == RT_ETOO_LARGE)

@@ -58,7 +58,7 @@ typedef struct {
   uint64_t est_out;    /* a queued build: its answer's size, estimated */
   uint64_t est_work;   /* a queued build: the memory it needs, estimated */
   rt_regions_t *regions; /* a shared-memory build: its connection's */
-  rt_region_t *region;   /* and its region, referenced until freed */
+  rt_shm_region_t *region;   /* and its region, referenced until freed */
   uint64_t out_offset, out_size; /* where its answer goes in the region */
 } rt_answer_t;
 

@@ -66,7 +66,7 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
 }
 
 /* A free slot of the table (allocated at the first registration). */
-static rt_region_t *free_slot(rt_regions_t *r, const rt_shm_limits_t *lim,
+static rt_shm_region_t *free_slot(rt_regions_t *r, const rt_shm_limits_t *lim,
                               rt_error_t *err) {
   if (r->slot == NULL) {
     r->slot = calloc(lim->max_regions, sizeof(*r->slot));
@@ -89,7 +89,7 @@ static rt_region_t *free_slot(rt_regions_t *r, const rt_shm_limits_t *lim,
 rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
                          uint64_t want_size, uint32_t *id, uint64_t *size,
                          rt_error_t *err) {
-  rt_region_t *g = NULL;
+  rt_shm_region_t *g = NULL;
   rt_code_t rc = check_fd(r, lim, fd, want_size, size, err);
   if (rc == RT_EOK && (g = free_slot(r, lim, err)) == NULL)
     rc = err->code;
@@ -117,7 +117,7 @@ rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
   return RT_EOK;
 }
 
-rt_region_t *rt_regions_find(rt_regions_t *r, uint32_t id, rt_error_t *err) {
+rt_shm_region_t *rt_regions_find(rt_regions_t *r, uint32_t id, rt_error_t *err) {
   for (uint32_t i = 0; id != 0 && i < r->n_slots; i++)
     if (r->slot[i].id == id && !r->slot[i].gone)
       return &r->slot[i];
@@ -149,7 +149,7 @@ static rt_code_t check_range(const char *what, uint64_t off, uint64_t len,
   return RT_EOK;
 }
 
-rt_code_t rt_region_check_build(const rt_region_t *g,
+rt_code_t rt_region_check_build(const rt_shm_region_t *g,
                                 const rt_proto_shm_build_t *req,
                                 rt_error_t *err) {
   uint64_t ray_bytes = 12 * (uint64_t)req->n_rays;
@@ -163,20 +163,20 @@ rt_code_t rt_region_check_build(const rt_region_t *g,
                      8, g->size, err);
 }
 
-static void unmap(rt_regions_t *r, rt_region_t *g) {
+static void unmap(rt_regions_t *r, rt_shm_region_t *g) {
   munmap(g->base, (size_t)g->size);
   r->mapped -= g->size;
   *r->buffered -= g->size;
   memset(g, 0, sizeof(*g));
 }
 
-void rt_region_unref(rt_regions_t *r, rt_region_t *g) {
+void rt_region_unref(rt_regions_t *r, rt_shm_region_t *g) {
   if (--g->refs == 0 && g->gone)
     unmap(r, g);
 }
 
 rt_code_t rt_regions_remove(rt_regions_t *r, uint32_t id, rt_error_t *err) {
-  rt_region_t *g = rt_regions_find(r, id, err);
+  rt_shm_region_t *g = rt_regions_find(r, id, err);
   if (g == NULL)
     return RT_EINVALID_ARGUMENT;
   g->gone = 1;

@@ -17,10 +17,10 @@ typedef struct {
   unsigned refs;  /* builds queued or running on it */
   uint8_t *base;  /* the mapping (MAP_SHARED, read and write) */
   uint64_t size;  /* bytes mapped: the file's size when registered */
-} rt_region_t;
+} rt_shm_region_t;
 
 typedef struct {
-  rt_region_t *slot;  /* max_regions slots, allocated at the first */
+  rt_shm_region_t *slot;  /* max_regions slots, allocated at the first */
   uint32_t n_slots;
   uint32_t next_id;   /* ids count up from 1, never reused */
   uint64_t mapped;    /* bytes mapped for this connection */
@@ -43,18 +43,18 @@ rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
                          rt_error_t *err);
 
 /* The live region with this id, or NULL with err saying so. */
-rt_region_t *rt_regions_find(rt_regions_t *r, uint32_t id, rt_error_t *err);
+rt_shm_region_t *rt_regions_find(rt_regions_t *r, uint32_t id, rt_error_t *err);
 
 /* Checks a build's ranges against the region: every range inside it and
  * aligned (floats at 4 bytes, the answer at 8). RT_EOK or
  * RT_EINVALID_ARGUMENT naming the field. */
-rt_code_t rt_region_check_build(const rt_region_t *g,
+rt_code_t rt_region_check_build(const rt_shm_region_t *g,
                                 const rt_proto_shm_build_t *req,
                                 rt_error_t *err);
 
 /* A build is done with g: unmaps it when it was unregistered and this was
  * its last build. */
-void rt_region_unref(rt_regions_t *r, rt_region_t *g);
+void rt_region_unref(rt_regions_t *r, rt_shm_region_t *g);
 
 /* Unregisters id: unmapped now, or when its last build is done. */
 rt_code_t rt_regions_remove(rt_regions_t *r, uint32_t id, rt_error_t *err);

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import array
+import fcntl
+import mmap
 import operator
+import os
 import socket as _socket
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from collections import deque
-from typing import (Any, Deque, Dict, Iterable, Optional, Sequence, Tuple,
-                    Union)
+from typing import (Any, Deque, Dict, Iterable, List, Optional, Sequence,
+                    Tuple, Union)
 
 import numpy as np
 
@@ -20,7 +25,12 @@ PROTOCOL_VERSION = 1
 HEADER = struct.Struct("<4sHHIIQ")  # magic, version, type, id, meta, data
 BUILD_REQUEST, BUILD_RESPONSE, ERROR = 1, 2, 3
 INFO_REQUEST, INFO, STATS_REQUEST, STATS, PING, PONG = 4, 5, 6, 7, 8, 9
+REGISTER_REGION, REGION, UNREGISTER_REGION = 16, 17, 18
+BUILD_SHM_REQUEST, BUILD_SHM_RESPONSE = 19, 20
 MAX_META_BYTES = 1 << 20  # the daemon's own limit
+#: Regions a shm=True client keeps at most (the daemon's --max-regions
+#: default is 16); with all of them in use a build goes inline.
+MAX_REGIONS = 8
 
 _WANTS = ("nodes", "leaves", "node_bounds")
 _NODE_ARRAYS = ("first", "count", "child_first", "child_count", "level", "cell")
@@ -109,19 +119,27 @@ class Tree:
         return self.perm[start:start + int(self.count[node])]
 
 
-def decode_tree(meta: bytes, data: Any) -> Tree:
-    """A Tree from a BuildResponse's meta bytes and data section."""
+def decode_tree(meta: bytes, data: Any, lo: int = 0,
+                hi: Optional[int] = None) -> Tree:
+    """A Tree from a BuildResponse's meta bytes and data section (or, for a
+    shared-memory answer, the region, each array inside [lo, hi))."""
     r = _schema.BuildResponse()
     r.ParseFromString(bytes(meta))
-    buf = memoryview(data)
+    buf = data if isinstance(data, np.ndarray) else memoryview(data)
+    hi = len(buf) if hi is None else min(hi, len(buf))
     arrays: Dict[str, np.ndarray] = {}
     for a in r.arrays:
         dtype = np.dtype(a.dtype)
-        if a.offset + a.count * dtype.itemsize > len(buf):
+        if (a.offset < lo or a.offset % dtype.itemsize or
+                a.offset + a.count * dtype.itemsize > hi):
             raise ProtocolError("PROTOCOL",
                                 f"array {a.name} lies outside the data")
-        arrays[a.name] = np.frombuffer(buf, dtype=dtype, count=a.count,
-                                       offset=a.offset)
+        if isinstance(buf, np.ndarray):  # views of one array of bytes
+            end = a.offset + a.count * dtype.itemsize
+            arrays[a.name] = buf[a.offset:end].view(dtype)
+        else:
+            arrays[a.name] = np.frombuffer(buf, dtype=dtype, count=a.count,
+                                           offset=a.offset)
     nb = arrays.pop("node_bounds", None)
     known = {"perm", "leaves", "invalid", *_NODE_ARRAYS}
     return Tree(
@@ -165,6 +183,69 @@ def _uint32(name: str, value: Any) -> int:
     return v
 
 
+def _align64(n: int) -> int:
+    return (n + 63) // 64 * 64
+
+
+def shm_out_bytes(n: int, leaf_size: int = 64,
+                  node_bounds: bool = False) -> int:
+    """The output area a shared-memory build of n rays needs at most, by
+    the daemon's own estimate (rt_shm_out_bytes in the C client)."""
+    leaf = leaf_size or 1
+    nodes = 6 + (2 * n if leaf < 16 else 2 * n * 16 // leaf + 1)
+    return 8 * n + nodes * (26 + (40 if node_bounds else 0)) + 128
+
+
+class _Region:
+    """A memfd sealed against shrinking and growing, mapped here and
+    registered with the daemon: one build's rays and answer at a time.
+    The trees answered through it are numpy views of the mapping, all made
+    from one array whose memoryview base the region holds; it is reused
+    only once no array of the last tree is alive, which is when nothing
+    but the region refers to that memoryview any more."""
+
+    def __init__(self, size: int):
+        fd = os.memfd_create("raytree-region",
+                             os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+        try:
+            os.ftruncate(fd, size)
+            fcntl.fcntl(fd, fcntl.F_ADD_SEALS,
+                        fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW)
+            self.mm = mmap.mmap(fd, size)
+        except OSError:
+            os.close(fd)
+            raise
+        self.fd: Optional[int] = fd
+        self.size = size
+        self.id = 0
+        self.busy = False  # a build in flight uses it
+        self._base: Optional[memoryview] = None
+
+    def answer_bytes(self) -> np.ndarray:
+        """The region as bytes for the next tree's arrays to view."""
+        whole = np.frombuffer(self.mm, np.uint8)
+        self._base = whole.base
+        return whole
+
+    def free(self) -> bool:
+        # References to the base: ours and getrefcount's argument; any
+        # more are arrays of the last tree, still alive.
+        return not self.busy and (self._base is None or
+                                  sys.getrefcount(self._base) <= 2)
+
+    def close(self) -> None:
+        """Unmaps it, unless arrays of its last tree are still alive: they
+        keep the mapping until they go."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        if self.free():
+            if self._base is not None:
+                self._base.release()
+            self._base = None
+            self.mm.close()
+
+
 class Client:
     """A connection to raytreed.
 
@@ -179,11 +260,25 @@ class Client:
     timeout, a daemon that hung up, a foreign answer) breaks the connection:
     later calls raise RaytreeIOError instead of reading on, so a stale answer
     is never taken for a later request's.
+
+    With ``shm=True`` (Unix socket only) every build goes through shared
+    memory (docs/PROTOCOL.md section 12): the rays are written into a
+    registered memfd region and the answer comes back in it, so no ray or
+    result array crosses the socket, and the Tree's arrays are numpy views
+    of the mapping (read-only to numpy's eyes as far as raytree cares; a
+    region is reused only when no array of its last tree is alive).
     """
 
     def __init__(self, socket: Optional[str] = None, host: Optional[str] = None,
                  port: Optional[int] = None,
-                 timeout: Optional[float] = DEFAULT_TIMEOUT):
+                 timeout: Optional[float] = DEFAULT_TIMEOUT,
+                 shm: bool = False):
+        if shm and host is not None:
+            raise InvalidRequestError("INVALID_ARGUMENT", "shm=True needs the "
+                                      "Unix socket (socket=PATH): descriptors "
+                                      "cannot travel over TCP")
+        self.shm = bool(shm)
+        self._regions: List[_Region] = []
         if socket is not None and host is not None:
             raise InvalidRequestError("INVALID_ARGUMENT",
                                       "give socket=PATH or host=..., port=..., "
@@ -197,7 +292,9 @@ class Client:
         self._broken: Optional[str] = None
         self._next_id = 1
         self._expect = 1  # id of the oldest request not yet answered
-        self._rays: Deque[int] = deque()  # ray counts of the builds in flight
+        # The builds in flight: ray count, and for a shared-memory build its
+        # region and output area.
+        self._rays: Deque[Tuple[int, Optional[_Region], int, int]] = deque()
         self._deadline: Optional[float] = None
         where = socket if socket is not None else f"{host}:{port}"
         try:
@@ -229,7 +326,10 @@ class Client:
         self.close()
 
     def close(self) -> None:
-        self._sock.close()
+        self._sock.close()  # the daemon unmaps the regions with it
+        for g in self._regions:
+            g.close()
+        self._regions = []
 
     def fileno(self) -> int:
         """The socket's descriptor, for select() before recv_tree()."""
@@ -268,9 +368,10 @@ class Client:
         self._sock.settimeout(left)
 
     def _send(self, mtype: int, meta: bytes = b"",
-              data: Sequence[np.ndarray] = ()) -> int:
-        """Sends one frame; everything that can fail before the first byte
-        is done before it, and a failure after it breaks the connection."""
+              data: Sequence[np.ndarray] = (), fd: Optional[int] = None) -> int:
+        """Sends one frame (with descriptor fd on its first bytes, when
+        given); everything that can fail before the first byte is done
+        before it, and a failure after it breaks the connection."""
         rid = self._next_id
         parts = [d.reshape(-1).view(np.uint8) for d in data]
         data_len = sum(p.nbytes for p in parts)
@@ -278,6 +379,11 @@ class Client:
                            data_len) + meta
         try:
             self._settimeout()
+            if fd is not None:
+                sent = self._sock.sendmsg(
+                    [head], [(_socket.SOL_SOCKET, _socket.SCM_RIGHTS,
+                              array.array("i", [fd]))])
+                head = head[sent:]
             self._sock.sendall(head)
             for p in parts:
                 if p.nbytes:
@@ -404,7 +510,18 @@ class Client:
             if w not in _WANTS:
                 raise InvalidRequestError("INVALID_ARGUMENT", "want may hold "
                                           f"{', '.join(_WANTS)}; got {w!r}")
-        req = _schema.BuildRequest(n_rays=o.shape[0])
+        shm_need = (_align64(24 * o.shape[0]) +
+                    shm_out_bytes(o.shape[0], _uint32("leaf_size", leaf_size),
+                                  "node_bounds" in wants))
+        region = self._region_for(shm_need) if self.shm else None
+        if region is not None:
+            req = _schema.ShmBuildRequest(
+                region=region.id, n_rays=o.shape[0], origins_offset=0,
+                directions_offset=12 * o.shape[0],
+                out_offset=_align64(24 * o.shape[0]),
+                out_size=region.size - _align64(24 * o.shape[0]))
+        else:
+            req = _schema.BuildRequest(n_rays=o.shape[0])
         opt = req.options
         opt.leaf_size = _uint32("leaf_size", leaf_size)
         opt.max_depth = _uint32("max_depth", max_depth)
@@ -415,9 +532,66 @@ class Client:
         opt.want_node_bounds = "node_bounds" in wants
         if leaf_order == "index":  # the default stays off the wire
             opt.leaf_order = 1
+        if region is not None:
+            n = o.shape[0]
+            rays = np.frombuffer(region.mm, dtype="<f4", count=6 * n)
+            rays[:3 * n] = o.reshape(-1)  # the one copy: into the region
+            rays[3 * n:] = d.reshape(-1)
+            del rays
+            rid = self._send(BUILD_SHM_REQUEST, req.SerializeToString())
+            region.busy = True
+            self._rays.append((n, region, req.out_offset, req.out_size))
+            return rid
         rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
-        self._rays.append(o.shape[0])
+        self._rays.append((o.shape[0], None, 0, 0))
         return rid
+
+    def _region_for(self, need: int) -> Optional[_Region]:
+        """A free registered region of at least need bytes: one that fits,
+        else a new one (in place of a free one that is too small). None
+        when every region is in use and no more may be made, or when
+        registering would have to wait behind builds in flight: the build
+        then goes inline."""
+        fits = [g for g in self._regions if g.free() and g.size >= need]
+        if fits:
+            return min(fits, key=lambda g: g.size)
+        if self.in_flight:
+            return None
+        if len(self._regions) >= MAX_REGIONS:
+            small = [g for g in self._regions if g.free()]
+            if not small:
+                return None
+            self._unregister(small[0])
+        size = max(1 << 20, 1 << (need - 1).bit_length())
+        g = _Region(size)
+        try:
+            reg = _schema.RegisterRegion(size=size)
+            self._send(REGISTER_REGION, reg.SerializeToString(), fd=g.fd)
+            os.close(g.fd)  # the daemon has its own; the mapping stays
+            g.fd = None
+            got, _, meta, _ = self._recv()
+        except BaseException:
+            g.close()
+            raise
+        if got != REGION:
+            g.close()
+            raise self._break(ProtocolError(
+                "PROTOCOL", f"expected a Region answer, got type {got}"))
+        m = _schema.Region()
+        m.ParseFromString(bytes(meta))
+        g.id = m.region
+        self._regions.append(g)
+        return g
+
+    def _unregister(self, g: _Region) -> None:
+        m = _schema.UnregisterRegion(region=g.id)
+        self._send(UNREGISTER_REGION, m.SerializeToString())
+        self._regions.remove(g)
+        got, _, _, _ = self._recv()
+        g.close()
+        if got != REGION:
+            raise self._break(ProtocolError(
+                "PROTOCOL", f"expected a Region answer, got type {got}"))
 
     def recv_tree(self) -> Tree:
         """Receives the answer to the oldest request in flight."""
@@ -428,13 +602,24 @@ class Client:
         if not self.in_flight:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
-        sent = self._rays.popleft()  # whatever comes answers the oldest
-        mtype, _, meta, data = self._recv()
-        if mtype != BUILD_RESPONSE:
-            raise self._break(ProtocolError(
-                "PROTOCOL", f"expected a BuildResponse, got type {mtype}"))
+        # Whatever comes answers the oldest.
+        sent, region, out_offset, out_size = self._rays.popleft()
         try:
-            t = decode_tree(meta, data)
+            mtype, _, meta, data = self._recv()
+        finally:
+            if region is not None:
+                region.busy = False
+        want = BUILD_SHM_RESPONSE if region is not None else BUILD_RESPONSE
+        if mtype != want or (region is not None and len(data)):
+            raise self._break(ProtocolError(
+                "PROTOCOL", f"expected a frame of type {want}, got type "
+                f"{mtype}"))
+        try:
+            if region is not None:
+                t = decode_tree(meta, region.answer_bytes(), out_offset,
+                                out_offset + out_size)
+            else:
+                t = decode_tree(meta, data)
         except RaytreeError as e:
             self._break(e)
             raise
