@@ -68,6 +68,7 @@ EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/bench_ratio \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
+	$(BUILD)/raytree-overlap \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
 .PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
@@ -125,6 +126,9 @@ $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 
 # Client tools: the public client library only.
 $(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT)
+	$(LINK) -lprotobuf-c -lm
+# Tracing batch k while batch k + 1 is classified, through shared memory.
+$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o $(LIB_CLIENT)
 	$(LINK) -lprotobuf-c -lm
 $(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT)
 	$(LINK) -lprotobuf-c -lm

@@ -428,7 +428,10 @@ static void test_hostile_writer(void **state) {
 }
 
 /* The daemon's open descriptors (their targets, sorted into one string)
- * and its mappings: the count of lines, and of memfd lines. */
+ * and its mappings of files (the count of lines naming a file, and of
+ * memfd lines). Anonymous mappings are the allocators' (glibc's arenas,
+ * ASan's shadow), made and dropped as they see fit: a region that stays
+ * mapped is a file line, "/memfd:... (deleted)". */
 typedef struct {
   char fds[8192];
   int maps, memfd_maps;
@@ -462,7 +465,7 @@ static footprint_t footprint(pid_t pid) {
   snprintf(path, sizeof(path), "/proc/%d/maps", (int)pid);
   FILE *m = fopen(path, "r");
   while (m && fgets(line, sizeof(line), m)) {
-    f.maps++;
+    f.maps += strchr(line, '/') != NULL;
     f.memfd_maps += strstr(line, "/memfd:") != NULL;
   }
   if (m)

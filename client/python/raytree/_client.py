@@ -271,7 +271,7 @@ class Client:
 
     def __init__(self, socket: Optional[str] = None, host: Optional[str] = None,
                  port: Optional[int] = None,
-                 timeout: Optional[float] = DEFAULT_TIMEOUT,
+                 timeout: Optional[float] = DEFAULT_TIMEOUT, *,
                  shm: bool = False):
         if shm and host is not None:
             raise InvalidRequestError("INVALID_ARGUMENT", "shm=True needs the "
