@@ -133,7 +133,7 @@ static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
  * extra flags: its rays/s and p99 latency; 0 when it failed. */
 static int run_load(const char *load_path, const char *sock,
                     const char *extra, double *rate, double *p99,
-                    int *wrong) {
+                    double *busy, int *wrong) {
   char cmd[8600], line[4096] = "";
   snprintf(cmd, sizeof(cmd),
            "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
@@ -148,10 +148,16 @@ static int run_load(const char *load_path, const char *sock,
   }
   if (pclose(p) != 0)
     (*wrong)++;
+  const char *es = strstr(line, "\"engine_seconds\": ");
+  const char *sec = strstr(line, "\"seconds\": ");
   const char *rs = strstr(line, "\"rays_per_s\": ");
   const char *q = strstr(line, "\"p99\": ");
   *rate = rs ? atof(rs + 14) : 0;
   *p99 = q ? atof(q + 7) : 0;
+  /* How much of the run the device spent building: the builds' own times
+   * over the run's wall time. */
+  *busy = es && sec && atof(sec + 11) > 0 ? atof(es + 18) / atof(sec + 11)
+                                          : 0;
   fprintf(stderr, "bench_daemon: load %s: %s", extra[0] ? extra : "inline",
           line);
   return 0;
@@ -183,7 +189,7 @@ static double single_batch_rate(rt_client_t *c) {
 static void write_md(FILE *f, const char *dev, const char *date,
                      const row_t *rows, const size_t *sizes,
                      const double *single, const double *load_rate,
-                     const double *load_p99) {
+                     const double *load_p99, const double *busy) {
   fprintf(f,
           "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
           "default options, one connection over the Unix socket, the C "
@@ -213,13 +219,16 @@ static void write_md(FILE *f, const char *dev, const char *date,
   fprintf(f, "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
              "--rays 262144 --duration 10`, against the engine's "
              "single-batch rate at 256K (median of 11 builds, same daemon, "
-             "just before each run):\n\n| mode | rays/s | p99 ms | "
-             "single-batch rays/s | share |\n| --- | ---: | ---: | ---: | "
-             "---: |\n");
+             "just before each run). Device busy: the answers' own build "
+             "times over the run's wall time; engine rate under load: the "
+             "rays over those build times.\n\n| mode | rays/s | p99 ms | "
+             "single-batch rays/s | share | device busy | engine rate under "
+             "load |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
   for (int m = 0; m < 2; m++)
-    fprintf(f, "| %s | %.3g | %.1f | %.3g | %.0f%% |\n", name[m],
-            load_rate[m], load_p99[m], single[m],
-            100 * load_rate[m] / single[m]);
+    fprintf(f, "| %s | %.3g | %.1f | %.3g | %.0f%% | %.0f%% | %.3g |\n",
+            name[m], load_rate[m], load_p99[m], single[m],
+            100 * load_rate[m] / single[m], 100 * busy[m],
+            busy[m] > 0 ? load_rate[m] / busy[m] : 0);
   fprintf(f, "\nTargets: inline at least 70%%, `--shm` at least 90%%.\n");
 }
 
@@ -274,13 +283,13 @@ int main(int argc, char **argv) {
    * 256K-ray batches, inline then through shared memory, against the
    * engine's single-batch rate at 256K measured just before each on the
    * same daemon. */
-  double single[2], load_rate[2], load_p99[2];
+  double single[2], load_rate[2], load_p99[2], busy[2];
   const char *load_flags[2] = {"", "--shm"};
   for (int mode = 0; mode < 2; mode++) {
     single[mode] = single_batch_rate(c);
     if (single[mode] == 0 ||
         run_load(load_path, d.socket, load_flags[mode], &load_rate[mode],
-                 &load_p99[mode], &wrong) < 0)
+                 &load_p99[mode], &busy[mode], &wrong) < 0)
       return 1;
   }
   rt_client_close(c);
@@ -299,7 +308,7 @@ int main(int argc, char **argv) {
       if ((f = fopen(path, "w")) == NULL)
         return 1;
     }
-    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99);
+    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99, busy);
     if (pass == 1)
       fclose(f);
   }
@@ -317,11 +326,12 @@ int main(int argc, char **argv) {
               rows[s].rtt[1], rows[s].eng[1], rows[s].copy_ms);
     fprintf(f,
             "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
-            "\"single_batch_rays_per_s\": %.1f}, \"load_shm\": "
-            "{\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
-            "\"single_batch_rays_per_s\": %.1f}, \"wrong\": %d}\n",
-            load_rate[0], load_p99[0], single[0], load_rate[1], load_p99[1],
-            single[1], wrong);
+            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f}, "
+            "\"load_shm\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
+            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f}, "
+            "\"wrong\": %d}\n",
+            load_rate[0], load_p99[0], single[0], busy[0], load_rate[1],
+            load_p99[1], single[1], busy[1], wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }

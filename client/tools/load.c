@@ -59,6 +59,7 @@ typedef struct {
   uint64_t rays;           /* rays in answered builds */
   uint64_t bytes_sent;     /* frames of the builds sent */
   uint64_t bytes_received; /* data sections of the trees answered */
+  double engine_s;         /* the builds' own times (timings.total) */
   uint64_t errors[RT_E_COUNT + 1];
   uint64_t wrong;
   char first_wrong[256];
@@ -247,6 +248,7 @@ static void *worker_main(void *arg) {
       record_latency(w, ms);
       w->rays += t.n_rays;
       w->bytes_received += 24 + (cfg->shm ? 0 : tree_bytes(&t));
+      w->engine_s += t.timings.total;
       if (rt_check_answer(&t, cfg->rays, msg, sizeof(msg)) ||
           (cfg->opt.leaf_order == RT_LEAF_ORDER_INDEX &&
            rt_check_index_order(&t, msg, sizeof(msg)))) {
@@ -532,7 +534,9 @@ int main(int argc, char **argv) {
   size_t n_lat = 0;
   uint64_t rays = 0, wrong = 0, errors[RT_E_COUNT + 1] = {0};
   uint64_t sent_bytes = 0, received_bytes = 0;
+  double engine_s = 0;
   for (int i = 0; i < cfg.connections; i++) {
+    engine_s += w[i].engine_s;
     n_lat += w[i].n_lat;
     rays += w[i].rays;
     wrong += w[i].wrong;
@@ -604,7 +608,9 @@ int main(int argc, char **argv) {
                (unsigned long long)errors[e]);
         first = 0;
       }
-    printf("}, \"wrong\": %llu}\n", (unsigned long long)wrong);
+    /* The device's busy share: the builds' own times over the run's. */
+    printf("}, \"engine_seconds\": %.6f, \"wrong\": %llu}\n", engine_s,
+           (unsigned long long)wrong);
   } else {
     printf("requests      %zu answered in %.2f s (%d connections x %d in "
            "flight, %zu rays each, %s loop",
