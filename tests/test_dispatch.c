@@ -7,7 +7,11 @@
 #include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <errno.h>
+#include <fcntl.h>
 #include <string.h>
+#include <sys/mman.h>
+#include <unistd.h>
 
 #include <cmocka.h>
 
@@ -324,6 +328,126 @@ static void test_unknown_type_refused(void **state) {
   assert_int_equal(counter(&e, RT_STAT_requests), 2);
 }
 
+/* A descriptor that the daemon was handed is closed: fcntl fails. */
+static int is_closed(int fd) { return fcntl(fd, F_GETFD) < 0 && errno == EBADF; }
+
+/* Every descriptor that comes with a frame is closed, whatever becomes of
+ * the frame: with a Ping (refused), with a registration on TCP or of
+ * something that is not a memfd. */
+static void test_descriptors_always_closed(void **state) {
+  (void)state;
+  env_t e;
+  env_init(&e);
+  uint64_t held = 0;
+  rt_regions_t regions = {.buffered = &held};
+  e.d.regions = &regions;
+  rt_answer_t a;
+  int p[2];
+  assert_int_equal(pipe(p), 0);
+  e.d.fd = p[0], e.d.n_fds = 1, e.d.is_unix = 1;
+  dispatch(&e, RT_MSG_PING, 3, NULL, 0, NULL, 0, &a);
+  expect_error(&a, 3, "INVALID_ARGUMENT", "came with a PING frame");
+  assert_true(is_closed(p[0]));
+  rt_answer_free(&a);
+  e.d.fd = p[1], e.d.n_fds = 1, e.d.is_unix = 0;
+  dispatch(&e, RT_MSG_REGISTER_REGION, 4, NULL, 0, NULL, 0, &a);
+  expect_error(&a, 4, "INVALID_ARGUMENT", "only on the Unix socket");
+  assert_true(is_closed(p[1]));
+  rt_answer_free(&a);
+  assert_int_equal(pipe(p), 0);
+  close(p[1]);
+  e.d.fd = p[0], e.d.n_fds = 1, e.d.is_unix = 1;
+  dispatch(&e, RT_MSG_REGISTER_REGION, 5, NULL, 0, NULL, 0, &a);
+  expect_error(&a, 5, "INVALID_ARGUMENT", "not a sealable memfd");
+  assert_true(is_closed(p[0]));
+  rt_answer_free(&a);
+  assert_int_equal(held, 0);
+  rt_regions_clear(&regions);
+}
+
+/* A registered region's build reads its rays in place and writes the
+ * tree into the output area, arrays where the answer says; the mapping
+ * counts against the budget until it is unregistered. */
+static void test_shm_build_into_region(void **state) {
+  (void)state;
+  env_t e;
+  env_init(&e);
+  uint64_t held = 0;
+  rt_regions_t regions = {.buffered = &held};
+  e.d.regions = &regions;
+  e.d.is_unix = 1;
+  size_t size = 1 << 16, n = 500;
+  int fd = memfd_create("t", MFD_ALLOW_SEALING);
+  assert_int_equal(ftruncate(fd, (off_t)size), 0);
+  assert_int_equal(fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK), 0);
+  float *m = mmap(NULL, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  for (size_t i = 0; i < 3 * n; i++)
+    m[i] = 0.01f * (float)(i % 13), m[3 * n + i] = i % 3 ? 0.5f : -1.0f;
+  rt_answer_t a;
+  e.d.fd = fd, e.d.n_fds = 1;
+  dispatch(&e, RT_MSG_REGISTER_REGION, 1, NULL, 0, NULL, 0, &a);
+  rt_frame_header_t h;
+  const uint8_t *meta = answer_meta(&a, RT_MSG_REGION, 1, &h);
+  Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, meta);
+  assert_non_null(r);
+  assert_int_equal(r->size, size);
+  assert_int_equal(held, size);
+  assert_true(is_closed(fd)); /* the mapping is enough */
+  rt_answer_free(&a);
+  Raytree__ShmBuildRequest q = RAYTREE__SHM_BUILD_REQUEST__INIT;
+  q.region = r->region, q.n_rays = (uint32_t)n, q.origins_offset = 0;
+  q.directions_offset = 12 * n, q.out_offset = 24 * n;
+  q.out_size = size - 24 * n;
+  uint8_t req[64];
+  size_t len = raytree__shm_build_request__pack(&q, req);
+  e.d.n_fds = 0;
+  dispatch(&e, RT_MSG_BUILD_SHM_REQUEST, 2, req, len, NULL, 0, &a);
+  assert_true(a.queued);
+  /* In place, no copy: the batch is the daemon's mapping of the file. */
+  float keep = m[1];
+  m[1] = 42.0f;
+  assert_true(a.job.batch.origins[1] == 42.0f);
+  m[1] = keep;
+  assert_true(a.job.batch.directions[0] == m[3 * n]);
+  rt_tree_t ref;
+  rt_error_t err;
+  assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &ref, &err),
+                   RT_EOK);
+  assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &a.job.tree,
+                                      &err),
+                   RT_EOK);
+  a.job.rc = RT_EOK;
+  rt_dispatch_job_done(&e.d, &a, 0.001);
+  meta = answer_meta(&a, RT_MSG_BUILD_SHM_RESPONSE, 2, &h);
+  assert_int_equal(h.data_len, 0);
+  Raytree__BuildResponse *b =
+      raytree__build_response__unpack(NULL, h.meta_len, meta);
+  assert_non_null(b);
+  assert_true(b->has_region && b->region == r->region);
+  for (size_t i = 0; i < b->n_arrays; i++)
+    if (!strcmp(b->arrays[i]->name, "perm")) {
+      assert_true(b->arrays[i]->offset >= q.out_offset);
+      assert_memory_equal((uint8_t *)m + b->arrays[i]->offset, ref.perm,
+                          4 * ref.n_valid);
+    }
+  raytree__build_response__free_unpacked(b, NULL);
+  rt_tree_free(&ref);
+  /* Unregistered while the answer still holds it: unmapped when it goes. */
+  Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
+  u.region = r->region;
+  len = raytree__unregister_region__pack(&u, req);
+  rt_answer_t a2;
+  dispatch(&e, RT_MSG_UNREGISTER_REGION, 3, req, len, NULL, 0, &a2);
+  answer_meta(&a2, RT_MSG_REGION, 3, &h);
+  assert_int_equal(held, size);
+  rt_answer_free(&a);
+  assert_int_equal(held, 0);
+  rt_answer_free(&a2);
+  raytree__region__free_unpacked(r, NULL);
+  munmap(m, size);
+  rt_regions_clear(&regions);
+}
+
 int main(void) {
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_build_queued_then_answered),
@@ -335,6 +459,8 @@ int main(void) {
       cmocka_unit_test(test_info_limits_in_order),
       cmocka_unit_test(test_stats_reports_counters),
       cmocka_unit_test(test_unknown_type_refused),
+      cmocka_unit_test(test_descriptors_always_closed),
+      cmocka_unit_test(test_shm_build_into_region),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }
