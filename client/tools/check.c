@@ -11,15 +11,19 @@ int rt_check_answer(const rt_tree_t *t, size_t n, char *msg, size_t len) {
              t->n_valid, n);
     return 1;
   }
-  uint8_t *seen = calloc(n ? n : 1, 1);
+  /* A bit a ray: 32 KiB for 256K rays stays in the first-level cache,
+   * where perm's scattered indices land (the harness checks every
+   * answer on the cores the engine builds on). */
+  uint64_t *seen = calloc(n / 64 + 1, sizeof(uint64_t));
   int bad = 0;
   for (uint32_t i = 0; i < t->n_valid && !bad; i++) {
-    if (t->perm[i] >= n || seen[t->perm[i]]) {
-      snprintf(msg, len, "perm[%u] = %u is out of range or repeated", i,
-               t->perm[i]);
+    uint32_t r = t->perm[i];
+    uint64_t bit = 1ull << (r % 64);
+    if (r >= n || (seen[r / 64] & bit)) {
+      snprintf(msg, len, "perm[%u] = %u is out of range or repeated", i, r);
       bad = 1;
     } else
-      seen[t->perm[i]] = 1;
+      seen[r / 64] |= bit;
   }
   free(seen);
   if (bad)
