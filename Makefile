@@ -153,7 +153,8 @@ $(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
 # The C client's tests end against the real daemon.
 $(BUILD)/test_client: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
 # Shared-memory batches through the real daemon.
-$(BUILD)/test_shm: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+$(BUILD)/test_shm: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed \
+	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
 $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \

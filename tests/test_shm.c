@@ -588,9 +588,50 @@ static void test_no_leaks(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+static const char *argv0;
+
+/* Runs a tool beside this program with args; its exit status, and its
+ * stdout in out. */
+static int run_tool(const char *tool, const char *args, char *out,
+                    size_t len) {
+  char path[4200], cmd[8600];
+  rt_sibling_path(argv0, tool, path, sizeof(path));
+  snprintf(cmd, sizeof(cmd), "%s %s 2>/dev/null", path, args);
+  FILE *p = popen(cmd, "r");
+  assert_non_null(p);
+  size_t got = fread(out, 1, len - 1, p);
+  out[got] = '\0';
+  return pclose(p);
+}
+
+/* raytree-load --shm checks every answer it gets through shared memory;
+ * the overlap example traces from its regions. */
+static void test_tools(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  char args[600], out[16384];
+  snprintf(args, sizeof(args),
+           "--socket %s --shm --connections 2 --inflight 3 --rays 20000 "
+           "--requests 24 --json",
+           d.socket);
+  assert_int_equal(run_tool("raytree-load", args, out, sizeof(out)), 0);
+  assert_non_null(strstr(out, "\"requests\": 24,"));
+  assert_non_null(strstr(out, "\"errors\": {}"));
+  assert_non_null(strstr(out, "\"wrong\": 0}"));
+  assert_non_null(strstr(out, "\"sent_bytes_per_s\": ")); /* headers only */
+  snprintf(args, sizeof(args), "--socket %s --rays 20000 --batches 4 --work 1",
+           d.socket);
+  assert_int_equal(run_tool("raytree-overlap", args, out, sizeof(out)), 0);
+  assert_non_null(strstr(out, "4 batches of 20000 rays"));
+  assert_true(rt_daemon_stat(&d, "builds") >= 28);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 int main(int argc, char **argv) {
   (void)argc;
   signal(SIGPIPE, SIG_IGN);
+  argv0 = argv[0];
   rt_daemon_locate(argv[0]);
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_same_trees),
@@ -599,6 +640,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_tcp_and_budget),
       cmocka_unit_test(test_hostile_writer),
       cmocka_unit_test(test_no_leaks),
+      cmocka_unit_test(test_tools),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }
