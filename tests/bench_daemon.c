@@ -129,7 +129,10 @@ static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
   return 0;
 }
 
-/* Runs raytree-load (8 connections x 4 in flight, 256K rays, 10 s) with
+/* Rounds of the load comparison. */
+#define LOAD_ROUNDS 3
+
+/* Runs raytree-load (8 connections x 4 in flight, 256K rays, 5 s) with
  * extra flags: its rays/s and p99 latency; 0 when it failed. */
 static int run_load(const char *load_path, const char *sock,
                     const char *extra, double *rate, double *p99,
@@ -137,7 +140,7 @@ static int run_load(const char *load_path, const char *sock,
   char cmd[8600], line[4096] = "";
   snprintf(cmd, sizeof(cmd),
            "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
-           "--duration 10 %s --json 2>/dev/null",
+           "--duration 5 %s --json 2>/dev/null",
            load_path, sock, extra);
   FILE *p = popen(cmd, "r");
   if (p == NULL || fgets(line, sizeof(line), p) == NULL) {
@@ -189,7 +192,8 @@ static double single_batch_rate(rt_client_t *c) {
 static void write_md(FILE *f, const char *dev, const char *date,
                      const row_t *rows, const size_t *sizes,
                      const double *single, const double *load_rate,
-                     const double *load_p99, const double *busy) {
+                     const double *load_p99, const double *busy,
+                     const double *share) {
   fprintf(f,
           "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
           "default options, one connection over the Unix socket, the C "
@@ -217,17 +221,20 @@ static void write_md(FILE *f, const char *dev, const char *date,
           rows[1].rtt[1] / rows[1].eng[1], rows[0].rtt[1] - rows[0].eng[1]);
   const char *name[2] = {"inline", "`--shm`"};
   fprintf(f, "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
-             "--rays 262144 --duration 10`, against the engine's "
+             "--rays 262144 --duration 5`, against the engine's "
              "single-batch rate at 256K (median of 11 builds, same daemon, "
-             "just before each run). Device busy: the answers' own build "
+             "just before each run); %d rounds of inline then `--shm`, "
+             "medians. Share: each run's rate over the single-batch rate "
+             "measured just before it. Device busy: the answers' own build "
              "times over the run's wall time; engine rate under load: the "
              "rays over those build times.\n\n| mode | rays/s | p99 ms | "
              "single-batch rays/s | share | device busy | engine rate under "
-             "load |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+             "load |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+          LOAD_ROUNDS);
   for (int m = 0; m < 2; m++)
     fprintf(f, "| %s | %.3g | %.1f | %.3g | %.0f%% | %.0f%% | %.3g |\n",
             name[m], load_rate[m], load_p99[m], single[m],
-            100 * load_rate[m] / single[m], 100 * busy[m],
+            100 * share[m], 100 * busy[m],
             busy[m] > 0 ? load_rate[m] / busy[m] : 0);
   fprintf(f, "\nTargets: inline at least 70%%, `--shm` at least 90%%.\n");
 }
@@ -283,14 +290,30 @@ int main(int argc, char **argv) {
    * 256K-ray batches, inline then through shared memory, against the
    * engine's single-batch rate at 256K measured just before each on the
    * same daemon. */
-  double single[2], load_rate[2], load_p99[2], busy[2];
+  /* LOAD_ROUNDS rounds of (single-batch rate, inline load, single-batch
+   * rate, --shm load): each share is a load run's rate over the rate
+   * measured just before it, and the table gives the medians, so that a
+   * burst on the shared machine moves one round, not the result. */
+  double single[2], load_rate[2], load_p99[2], busy[2], share[2];
+  double v[5][2][LOAD_ROUNDS];
   const char *load_flags[2] = {"", "--shm"};
+  for (int round = 0; round < LOAD_ROUNDS; round++)
+    for (int mode = 0; mode < 2; mode++) {
+      double *x = &v[0][mode][round];
+      x[0] = single_batch_rate(c);
+      if (x[0] == 0 ||
+          run_load(load_path, d.socket, load_flags[mode],
+                   &v[1][mode][round], &v[2][mode][round],
+                   &v[3][mode][round], &wrong) < 0)
+        return 1;
+      v[4][mode][round] = v[1][mode][round] / x[0];
+    }
   for (int mode = 0; mode < 2; mode++) {
-    single[mode] = single_batch_rate(c);
-    if (single[mode] == 0 ||
-        run_load(load_path, d.socket, load_flags[mode], &load_rate[mode],
-                 &load_p99[mode], &busy[mode], &wrong) < 0)
-      return 1;
+    single[mode] = rt_median(v[0][mode], LOAD_ROUNDS);
+    load_rate[mode] = rt_median(v[1][mode], LOAD_ROUNDS);
+    load_p99[mode] = rt_median(v[2][mode], LOAD_ROUNDS);
+    busy[mode] = rt_median(v[3][mode], LOAD_ROUNDS);
+    share[mode] = rt_median(v[4][mode], LOAD_ROUNDS);
   }
   rt_client_close(c);
   rt_daemon_stop(&d, SIGTERM);
@@ -308,7 +331,8 @@ int main(int argc, char **argv) {
       if ((f = fopen(path, "w")) == NULL)
         return 1;
     }
-    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99, busy);
+    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99, busy,
+             share);
     if (pass == 1)
       fclose(f);
   }
@@ -326,12 +350,12 @@ int main(int argc, char **argv) {
               rows[s].rtt[1], rows[s].eng[1], rows[s].copy_ms);
     fprintf(f,
             "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
-            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f}, "
-            "\"load_shm\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
-            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f}, "
-            "\"wrong\": %d}\n",
-            load_rate[0], load_p99[0], single[0], busy[0], load_rate[1],
-            load_p99[1], single[1], busy[1], wrong);
+            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f, "
+            "\"share\": %.4f}, \"load_shm\": {\"rays_per_s\": %.1f, "
+            "\"p99_ms\": %.3f, \"single_batch_rays_per_s\": %.1f, "
+            "\"device_busy\": %.4f, \"share\": %.4f}, \"wrong\": %d}\n",
+            load_rate[0], load_p99[0], single[0], busy[0], share[0],
+            load_rate[1], load_p99[1], single[1], busy[1], share[1], wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }
