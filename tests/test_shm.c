@@ -562,6 +562,19 @@ static void test_no_leaks(void **state) {
   footprint_t before = settle(&d, NULL);
   assert_int_equal(before.memfd_maps, 0);
   many_requests(&d, requests);
+  /* Descriptors the daemon must close unused: two with a registration,
+   * one with a Ping, one that is no memfd. */
+  int s = rt_daemon_raw_connect(&d);
+  for (int i = 0; i < 20; i++) {
+    int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)}, p[2];
+    assert_int_equal(pipe(p), 0);
+    expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT", "came with");
+    send_raw(s, RT_MSG_PING, 3, NULL, 0, two, 1);
+    expect_error(read_answer(s), "INVALID_ARGUMENT", "PING");
+    expect_error(do_register(s, p, 1, 0), "INVALID_ARGUMENT", "memfd");
+    close(two[0]), close(two[1]), close(p[0]), close(p[1]);
+  }
+  close(s);
   for (long k = 0; k < kills; k++) {
     int p[2];
     assert_int_equal(pipe(p), 0);
