@@ -68,10 +68,11 @@ EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
 	$(BUILD)/bench_ratio \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
+	$(BUILD)/raytree-overlap \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
 .PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
-	test-asan asan-build bench clean fuzz fuzz-build layers soak
+	test-asan asan-build bench clean fuzz fuzz-build layers soak soak-shm
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
 
 deps:
@@ -126,6 +127,9 @@ $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 # Client tools: the public client library only.
 $(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT)
 	$(LINK) -lprotobuf-c -lm
+# Tracing batch k while batch k + 1 is classified, through shared memory.
+$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o $(LIB_CLIENT)
+	$(LINK) -lprotobuf-c -lm
 $(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT)
 	$(LINK) -lprotobuf-c -lm
 # The load harness of SPEC section 11.
@@ -148,6 +152,9 @@ $(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
 	| $(BUILD)/raytreed $(BUILD)/raytree-load
 # The C client's tests end against the real daemon.
 $(BUILD)/test_client: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+# Shared-memory batches through the real daemon.
+$(BUILD)/test_shm: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed \
+	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
 $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
@@ -303,6 +310,11 @@ SOAK_TIME ?= 600
 soak: deps all $(VENV)/.installed
 	$(VENV)/bin/python tests/soak.py --build $(BUILD) --seconds $(SOAK_TIME) \
 		--out $(BUILD)/soak
+
+# make soak-shm: the shared-memory leak test at full size (10,000 requests,
+# 200 clients killed mid-request); make test runs it smaller.
+soak-shm: $(BUILD)/test_shm
+	RT_SHM_REQUESTS=10000 RT_SHM_KILLS=200 RT_SHM_VERBOSE=1 $(BUILD)/test_shm
 
 # Ambient occlusion through Embree in four orders (docs/bench/ao.md).
 bench-ao: deps all
