@@ -81,6 +81,10 @@ int rt_daemon_start_opts(rt_daemon_t *d, const rt_daemon_opts_t *o,
   argv[argc++] = daemon_path;
   argv[argc++] = "--socket";
   argv[argc++] = d->socket;
+  /* Tests start many daemons: no 1M-ray warm-up for each (a test's own
+   * --warm-rays, later on the line, wins). */
+  argv[argc++] = "--warm-rays";
+  argv[argc++] = "0";
   for (int i = 0; extra && extra[i] && argc < 78; i++)
     argv[argc++] = extra[i];
   argv[argc] = NULL;

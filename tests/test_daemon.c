@@ -380,8 +380,12 @@ static void test_concurrent_pipelined(void **state) {
 static void test_limits(void **state) {
   (void)state;
   rt_daemon_t d;
+  /* --warm-rays over --max-rays warms for max_rays: the daemon must start
+   * and answer exactly as without. */
   const char *extra[] = {"--max-rays",
                          "5000",
+                         "--warm-rays",
+                         "100000",
                          "--max-connections",
                          "3",
                          "--queue-depth",

@@ -8,10 +8,12 @@
 #include "log.h"
 #include "server.h"
 
-/* PoCL compiles each kernel at its first launch (POCL_NOTES, pitfall 7):
- * one small build that reaches every stage pays that before the ready
- * line, not on the first request. 0, or -1 with a message. */
-static int warm_up(rt_engine_t *engine) {
+/* PoCL compiles each kernel at its first launch (POCL_NOTES, pitfall 7),
+ * and the first build of a size faults its buffers in: one small build
+ * proves the device works, then rt_engine_warm pays the rest for a batch
+ * of --warm-rays before the ready line, so the first answer is as fast as
+ * the tenth. 0, or -1 with a message. */
+static int warm_up(rt_engine_t *engine, const rt_config_t *cfg) {
   float warm_o[3 * 64], warm_d[3 * 64];
   for (int i = 0; i < 3 * 64; i++) {
     warm_o[i] = (float)(i % 7);
@@ -31,6 +33,11 @@ static int warm_up(rt_engine_t *engine) {
     return -1;
   }
   rt_tree_free(&wt);
+  size_t hint = cfg->warm_rays < cfg->max_rays ? cfg->warm_rays : cfg->max_rays;
+  if (hint > 64 && rt_engine_warm(engine, hint, &err) != RT_EOK)
+    rt_log(RT_LOG_WARN, "warming up for %zu rays failed (%s: %s): the first "
+           "large builds will be slower; lower --warm-rays", hint,
+           rt_code_name(err.code), err.msg);
   return 0;
 }
 
@@ -50,7 +57,7 @@ static rt_engine_t *open_engine(const rt_config_t *cfg) {
     fprintf(stderr, "raytreed: %s: %s\n", rt_code_name(err.code), err.msg);
     return NULL;
   }
-  if (warm_up(engine) < 0) {
+  if (warm_up(engine, cfg) < 0) {
     rt_engine_close(engine);
     return NULL;
   }

@@ -68,6 +68,9 @@
      "shared-memory regions one connection may have registered")             \
   XX(log_level, LEVEL, RT_LOG_INFO, 0, 0, NONE, "LEVEL", "info",                         \
      "error, warn, info or debug, on stderr")                                  \
+  XX(warm_rays, U32, 1u << 20, 0, RT_ENGINE_MAX_RAYS, NONE, "N", NULL,          \
+     "rays of the start-up build that compiles every kernel and commits the "  \
+     "buffers a batch this large needs (0: only a 64-ray build)")             \
   XX(warm_cache, FLAG, 0, 0, 0, NONE, "", "off",                               \
      "compile the kernels into $POCL_CACHE_DIR and exit")
 
