@@ -132,12 +132,14 @@ $(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT)
 $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT)
 	$(LINK) -lprotobuf-c -lpthread -lm
+# What the two Embree demos share: mesh, Morton orders, PNG, sampling.
+DEMO_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/common/*.c))
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
-$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(LIB_CLIENT)
+$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) $(LIB_CLIENT)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
 # The wavefront path tracer through Embree 3 (client/examples/pt).
 PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
-$(BUILD)/raytree-pt: $(PT_OBJ) $(LIB_CLIENT)
+$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.

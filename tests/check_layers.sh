@@ -43,8 +43,11 @@ allowed server/daemon "$public $(own proto) raytree.pb-c.h engine.h $(own server
 allowed client/lib "$public $(own proto) raytree.pb-c.h"
 allowed client/tools "$public util.h $(own client/tools) rays.h"
 allowed client "$public ../include/raytree/client.h"
-allowed client/examples/ao "$public util.h"
-allowed client/examples/pt "$public util.h $(own client/examples/pt)"
+# The Embree demos' shared pieces; each demo includes them as ../common/.
+demo_common=$(for h in $(own client/examples/common); do printf '../common/%s ' "$h"; done)
+allowed client/examples/common "$public $(own client/examples/common)"
+allowed client/examples/ao "$public util.h $demo_common"
+allowed client/examples/pt "$public util.h $(own client/examples/pt) $demo_common"
 # The engine's private headers are the engine's alone.
 priv=$(cd server/engine && ls *.h | grep -v '^engine.h$')
 leak=""

@@ -23,151 +23,32 @@
 #include <time.h>
 
 #include <embree3/rtcore.h>
-#include <zlib.h>
 
+#include "../common/mesh.h"
+#include "../common/morton.h"
+#include "../common/png.h"
+#include "../common/sample.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
 #include "util.h"
 
-static uint64_t rng_state = 88172645463325252ull;
-static float rnd(void) {
-  rng_state ^= rng_state << 13;
-  rng_state ^= rng_state >> 7;
-  rng_state ^= rng_state << 17;
-  return (float)(rng_state >> 40) / 16777216.0f;
-}
-
-/* ---- scene -------------------------------------------------------- */
-
-typedef struct {
-  float *v;       /* vertices, 3 floats each */
-  unsigned *tri;  /* triangles, 3 indices each */
-  size_t nv, nt, cap_v, cap_t;
-  float lo[3], hi[3];
-} mesh_t;
-
-static void mesh_vertex(mesh_t *m, float x, float y, float z) {
-  if (m->nv == m->cap_v) {
-    m->cap_v = m->cap_v ? 2 * m->cap_v : 4096;
-    m->v = realloc(m->v, 12 * m->cap_v);
-  }
-  float *p = m->v + 3 * m->nv++;
-  p[0] = x, p[1] = y, p[2] = z;
-}
-
-static void mesh_tri(mesh_t *m, unsigned a, unsigned b, unsigned c) {
-  if (m->nt == m->cap_t) {
-    m->cap_t = m->cap_t ? 2 * m->cap_t : 4096;
-    m->tri = realloc(m->tri, 12 * m->cap_t);
-  }
-  unsigned *t = m->tri + 3 * m->nt++;
-  t[0] = a, t[1] = b, t[2] = c;
-}
-
-static float terrain_height(float x, float z) {
-  return 0.08f * sinf(3.1f * x) * cosf(2.3f * z) +
-         0.04f * sinf(11.0f * x + 1.3f) * sinf(9.0f * z) +
-         0.015f * cosf(37.0f * x) * sinf(41.0f * z + 0.7f);
-}
-
-/* A G x G terrain over [-1, 1]^2 and G^2 / 400 boxes standing on it. */
-static void make_terrain(mesh_t *m, int g) {
-  for (int j = 0; j <= g; j++)
-    for (int i = 0; i <= g; i++) {
-      float x = -1 + 2.0f * i / g, z = -1 + 2.0f * j / g;
-      mesh_vertex(m, x, terrain_height(x, z), z);
-    }
-  for (int j = 0; j < g; j++)
-    for (int i = 0; i < g; i++) {
-      unsigned a = (unsigned)(j * (g + 1) + i), b = a + 1,
-               c = a + (unsigned)(g + 1), d = c + 1;
-      mesh_tri(m, a, c, b);
-      mesh_tri(m, b, c, d);
-    }
-  int boxes = g * g / 400 + 8;
-  for (int k = 0; k < boxes; k++) {
-    float cx = 1.8f * rnd() - 0.9f, cz = 1.8f * rnd() - 0.9f;
-    float s = 0.01f + 0.04f * rnd(), h = 0.02f + 0.15f * rnd();
-    float y0 = terrain_height(cx, cz) - 0.02f;
-    unsigned base = (unsigned)m->nv;
-    for (int c = 0; c < 8; c++)
-      mesh_vertex(m, cx + (c & 1 ? s : -s), y0 + (c & 2 ? h : 0),
-                  cz + (c & 4 ? s : -s));
-    static const unsigned f[12][3] = {{0, 1, 3}, {0, 3, 2}, {4, 6, 7},
-                                      {4, 7, 5}, {0, 4, 5}, {0, 5, 1},
-                                      {2, 3, 7}, {2, 7, 6}, {0, 2, 6},
-                                      {0, 6, 4}, {1, 5, 7}, {1, 7, 3}};
-    for (int t = 0; t < 12; t++)
-      mesh_tri(m, base + f[t][0], base + f[t][1], base + f[t][2]);
-  }
-}
-
-/* A Wavefront OBJ: v and f lines, polygons fanned into triangles. */
-static int load_obj(mesh_t *m, const char *path) {
-  FILE *f = fopen(path, "r");
-  if (f == NULL)
-    return -1;
-  char line[4096];
-  while (fgets(line, sizeof(line), f)) {
-    if (line[0] == 'v' && line[1] == ' ') {
-      float x, y, z;
-      if (sscanf(line + 2, "%f %f %f", &x, &y, &z) == 3)
-        mesh_vertex(m, x, y, z);
-    } else if (line[0] == 'f' && line[1] == ' ') {
-      long idx[64];
-      int n = 0;
-      for (char *tok = strtok(line + 2, " \t\r\n"); tok && n < 64;
-           tok = strtok(NULL, " \t\r\n")) {
-        long i = strtol(tok, NULL, 10);
-        idx[n++] = i < 0 ? (long)m->nv + i : i - 1;
-      }
-      for (int k = 2; k < n; k++)
-        mesh_tri(m, (unsigned)idx[0], (unsigned)idx[k - 1], (unsigned)idx[k]);
-    }
-  }
-  fclose(f);
-  return m->nt > 0 ? 0 : -1;
-}
-
-static void mesh_bounds(mesh_t *m) {
-  for (int k = 0; k < 3; k++)
-    m->lo[k] = INFINITY, m->hi[k] = -INFINITY;
-  for (size_t i = 0; i < m->nv; i++)
-    for (int k = 0; k < 3; k++) {
-      m->lo[k] = fminf(m->lo[k], m->v[3 * i + k]);
-      m->hi[k] = fmaxf(m->hi[k], m->v[3 * i + k]);
-    }
-}
-
-static RTCScene build_bvh(RTCDevice dev, const mesh_t *m) {
-  RTCScene scene = rtcNewScene(dev);
-  RTCGeometry geom = rtcNewGeometry(dev, RTC_GEOMETRY_TYPE_TRIANGLE);
-  float *v = rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0,
-                                     RTC_FORMAT_FLOAT3, 12, m->nv);
-  unsigned *t = rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0,
-                                        RTC_FORMAT_UINT3, 12, m->nt);
-  memcpy(v, m->v, 12 * m->nv);
-  memcpy(t, m->tri, 12 * m->nt);
-  rtcCommitGeometry(geom);
-  rtcAttachGeometry(scene, geom);
-  rtcReleaseGeometry(geom);
-  rtcCommitScene(scene);
-  return scene;
-}
+/* One sequence for the terrain's boxes, the AO rays and the shuffle, in
+ * that order; raytree-pt's terrain starts it afresh the same way. */
+static demo_rng_t rng = {DEMO_RNG_SEED};
 
 /* ---- rays ---------------------------------------------------------- */
 
 typedef struct {
-  float *o, *d;   /* n x 3 each */
+  float *o, *d; /* n x 3 each */
   size_t n;
-  float tfar;     /* AO radius */
+  float tfar;         /* AO radius */
   uint32_t *pixel_of; /* the pixel each AO ray shades */
 } rays_t;
 
 /* Primary rays of a W x H camera looking at the scene; for each hit, spp
  * cosine-weighted AO rays about the surface normal. */
-static void make_rays(RTCScene scene, const mesh_t *m, int w, int h, int spp,
-                      rays_t *r, uint32_t *n_hits) {
+static void make_rays(RTCScene scene, const demo_mesh_t *m, int w, int h,
+                      int spp, rays_t *r, uint32_t *n_hits) {
   float c[3], ext = 0;
   for (int k = 0; k < 3; k++) {
     c[k] = 0.5f * (m->lo[k] + m->hi[k]);
@@ -178,8 +59,8 @@ static void make_rays(RTCScene scene, const mesh_t *m, int w, int h, int spp,
   float fl = sqrtf(fwd[0] * fwd[0] + fwd[1] * fwd[1] + fwd[2] * fwd[2]);
   for (int k = 0; k < 3; k++)
     fwd[k] /= fl;
-  float right[3] = {fwd[2], 0, -fwd[0]}, rl = sqrtf(fwd[2] * fwd[2] +
-                                                     fwd[0] * fwd[0]);
+  float right[3] = {fwd[2], 0, -fwd[0]},
+        rl = sqrtf(fwd[2] * fwd[2] + fwd[0] * fwd[0]);
   right[0] /= rl, right[2] /= rl;
   float up[3] = {fwd[1] * right[2] - fwd[2] * right[1],
                  fwd[2] * right[0] - fwd[0] * right[2],
@@ -218,24 +99,12 @@ static void make_rays(RTCScene scene, const mesh_t *m, int w, int h, int spp,
         nl = -nl; /* face the camera */
       for (int k = 0; k < 3; k++)
         n[k] /= nl;
-      /* A basis about n, then cosine-weighted directions. */
-      float t[3] = {fabsf(n[0]) > 0.9f ? 0.0f : 1.0f,
-                    fabsf(n[0]) > 0.9f ? 1.0f : 0.0f, 0};
-      float b1[3] = {n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2],
-                     n[0] * t[1] - n[1] * t[0]};
-      float bl = sqrtf(b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2]);
-      for (int k = 0; k < 3; k++)
-        b1[k] /= bl;
-      float b2[3] = {n[1] * b1[2] - n[2] * b1[1], n[2] * b1[0] - n[0] * b1[2],
-                     n[0] * b1[1] - n[1] * b1[0]};
       for (int s = 0; s < spp; s++) {
-        float u1 = rnd(), u2 = rnd(), rr = sqrtf(u1), phi = 6.2831853f * u2;
-        float a = rr * cosf(phi), bb = rr * sinf(phi), cz = sqrtf(1 - u1);
+        float u1 = demo_rnd(&rng), u2 = demo_rnd(&rng);
         float *o = r->o + 3 * r->n, *d = r->d + 3 * r->n;
-        for (int k = 0; k < 3; k++) {
+        demo_cosine_dir(n, u1, u2, d);
+        for (int k = 0; k < 3; k++)
           o[k] = p[k] + 1e-4f * ext * n[k];
-          d[k] = a * b1[k] + bb * b2[k] + cz * n[k];
-        }
         r->pixel_of[r->n++] = (uint32_t)(y * w + x);
       }
     }
@@ -295,160 +164,6 @@ static double trace_packets(RTCScene scene, const rays_t *r,
   return rt_now_s() - t0;
 }
 
-/* Spreads the low 10 or 16 bits of x for a Morton code. */
-static uint64_t part1by2(uint64_t x) { /* 3 ways, 21 bits */
-  x &= 0x1fffff;
-  x = (x | x << 32) & 0x1f00000000ffffull;
-  x = (x | x << 16) & 0x1f0000ff0000ffull;
-  x = (x | x << 8) & 0x100f00f00f00f00full;
-  x = (x | x << 4) & 0x10c30c30c30c30c3ull;
-  x = (x | x << 2) & 0x1249249249249249ull;
-  return x;
-}
-static uint64_t part1by1(uint64_t x) { /* 2 ways, 32 bits */
-  x &= 0xffffffff;
-  x = (x | x << 16) & 0x0000ffff0000ffffull;
-  x = (x | x << 8) & 0x00ff00ff00ff00ffull;
-  x = (x | x << 4) & 0x0f0f0f0f0f0f0f0full;
-  x = (x | x << 2) & 0x3333333333333333ull;
-  x = (x | x << 1) & 0x5555555555555555ull;
-  return x;
-}
-
-/* The competing order: a 64-bit key, the Morton code of the origin
- * quantized to 10 bits an axis (30 bits) above the Morton code of the
- * direction's octahedral map quantized to 16 bits a coordinate (32 bits);
- * sorted by an LSD radix sort of (key, index). */
-static double morton_order(const rays_t *r, const mesh_t *m, uint32_t *order) {
-  double t0 = rt_now_s();
-  uint64_t *key = malloc(8 * r->n), *k2 = malloc(8 * r->n);
-  uint32_t *v2 = malloc(4 * r->n);
-  for (size_t i = 0; i < r->n; i++) {
-    uint64_t q[3];
-    for (int k = 0; k < 3; k++) {
-      float t = (r->o[3 * i + k] - m->lo[k]) / (m->hi[k] - m->lo[k] + 1e-30f);
-      q[k] = (uint64_t)fminf(1023.0f, fmaxf(0.0f, t * 1024.0f));
-    }
-    const float *d = r->d + 3 * i;
-    float s = fabsf(d[0]) + fabsf(d[1]) + fabsf(d[2]);
-    float ox = d[0] / s, oy = d[1] / s;
-    if (d[2] < 0) { /* fold the lower half of the octahedron */
-      float tx = (1 - fabsf(oy)) * (ox >= 0 ? 1.0f : -1.0f);
-      oy = (1 - fabsf(ox)) * (oy >= 0 ? 1.0f : -1.0f);
-      ox = tx;
-    }
-    uint64_t du = (uint64_t)fminf(65535.0f, (ox * 0.5f + 0.5f) * 65536.0f);
-    uint64_t dv = (uint64_t)fminf(65535.0f, (oy * 0.5f + 0.5f) * 65536.0f);
-    key[i] = (part1by2(q[0]) | part1by2(q[1]) << 1 | part1by2(q[2]) << 2) << 32 |
-             (part1by1(du) | part1by1(dv) << 1);
-    order[i] = (uint32_t)i;
-  }
-  for (int shift = 0; shift < 64; shift += 8) {
-    size_t cnt[257] = {0};
-    for (size_t i = 0; i < r->n; i++)
-      cnt[((key[i] >> shift) & 255) + 1]++;
-    for (int b = 0; b < 256; b++)
-      cnt[b + 1] += cnt[b];
-    for (size_t i = 0; i < r->n; i++) {
-      size_t at = cnt[(key[i] >> shift) & 255]++;
-      k2[at] = key[i];
-      v2[at] = order[i];
-    }
-    memcpy(key, k2, 8 * r->n);
-    memcpy(order, v2, 4 * r->n);
-  }
-  free(key), free(k2), free(v2);
-  return rt_now_s() - t0;
-}
-
-/* Orders the leaves by the Morton code of their first ray's origin
- * (10 bits an axis), so consecutive leaves are neighbours in space too;
- * fills starts/counts in that order. Returns the seconds it took. */
-static double order_leaves(const rays_t *r, const mesh_t *m,
-                           const rt_tree_t *t, uint32_t *starts,
-                           uint32_t *counts) {
-  double t0 = rt_now_s();
-  uint32_t n = t->n_leaves;
-  uint64_t *key = malloc(8 * (size_t)n + 8), *k2 = malloc(8 * (size_t)n + 8);
-  for (uint32_t l = 0; l < n; l++) {
-    uint32_t i = t->perm[t->first[t->leaves[l]]];
-    uint64_t q[3];
-    for (int k = 0; k < 3; k++) {
-      float u = (r->o[3 * i + k] - m->lo[k]) / (m->hi[k] - m->lo[k] + 1e-30f);
-      q[k] = (uint64_t)fminf(1023.0f, fmaxf(0.0f, u * 1024.0f));
-    }
-    /* key: Morton code above, leaf number below */
-    key[l] = (part1by2(q[0]) | part1by2(q[1]) << 1 | part1by2(q[2]) << 2)
-                 << 32 |
-             l;
-  }
-  for (int shift = 0; shift < 64; shift += 16) {
-    static uint32_t cnt[65537];
-    memset(cnt, 0, sizeof(cnt));
-    for (uint32_t l = 0; l < n; l++)
-      cnt[((key[l] >> shift) & 0xffff) + 1]++;
-    for (int b = 0; b < 65536; b++)
-      cnt[b + 1] += cnt[b];
-    for (uint32_t l = 0; l < n; l++)
-      k2[cnt[(key[l] >> shift) & 0xffff]++] = key[l];
-    memcpy(key, k2, 8 * (size_t)n);
-  }
-  for (uint32_t l = 0; l < n; l++) {
-    uint32_t leaf = t->leaves[(uint32_t)key[l]];
-    starts[l] = t->first[leaf];
-    counts[l] = t->count[leaf];
-  }
-  free(key), free(k2);
-  return rt_now_s() - t0;
-}
-
-/* ---- output -------------------------------------------------------- */
-
-static void put32(uint8_t *p, uint32_t v) {
-  p[0] = (uint8_t)(v >> 24), p[1] = (uint8_t)(v >> 16), p[2] = (uint8_t)(v >> 8);
-  p[3] = (uint8_t)v;
-}
-
-static void png_chunk(FILE *f, const char *type, const uint8_t *data,
-                      uint32_t len) {
-  uint8_t b[8];
-  put32(b, len);
-  memcpy(b + 4, type, 4);
-  fwrite(b, 1, 8, f);
-  if (len)
-    fwrite(data, 1, len, f);
-  uint32_t crc = (uint32_t)crc32(0, (const Bytef *)type, 4);
-  crc = (uint32_t)crc32(crc, data, len);
-  put32(b, crc);
-  fwrite(b, 1, 4, f);
-}
-
-/* A grey PNG of w x h bytes. */
-static int write_png(const char *path, const uint8_t *grey, int w, int h) {
-  FILE *f = fopen(path, "wb");
-  if (f == NULL)
-    return -1;
-  size_t raw_len = (size_t)(w + 1) * h;
-  uint8_t *raw = malloc(raw_len);
-  for (int y = 0; y < h; y++) {
-    raw[(size_t)y * (w + 1)] = 0; /* no filter */
-    memcpy(raw + (size_t)y * (w + 1) + 1, grey + (size_t)y * w, (size_t)w);
-  }
-  uLongf zlen = compressBound(raw_len);
-  uint8_t *z = malloc(zlen);
-  compress2(z, &zlen, raw, raw_len, 6);
-  uint8_t ihdr[13];
-  put32(ihdr, (uint32_t)w);
-  put32(ihdr + 4, (uint32_t)h);
-  ihdr[8] = 8, ihdr[9] = 0, ihdr[10] = ihdr[11] = ihdr[12] = 0;
-  fwrite("\x89PNG\r\n\x1a\n", 1, 8, f);
-  png_chunk(f, "IHDR", ihdr, 13);
-  png_chunk(f, "IDAT", z, (uint32_t)zlen);
-  png_chunk(f, "IEND", NULL, 0);
-  free(raw), free(z);
-  return fclose(f);
-}
-
 static void usage(FILE *f) {
   fprintf(f,
           "usage: raytree-ao [--socket PATH] [--size G | --obj FILE] "
@@ -485,9 +200,9 @@ int main(int argc, char **argv) {
   const char *socket_path = RT_DEFAULT_SOCKET, *obj = NULL, *png = NULL;
   int g = 300, w = 320, h = 240, spp = 8, reps = 3, json = 0;
   int timeout_ms = RT_CLIENT_TIMEOUT_MS;
-  static const char *const valued[] = {"--socket", "--obj",  "--png",
+  static const char *const valued[] = {"--socket", "--obj",   "--png",
                                        "--size",   "--width", "--height",
-                                       "--spp",    "--reps", "--timeout"};
+                                       "--spp",    "--reps",  "--timeout"};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -533,14 +248,14 @@ int main(int argc, char **argv) {
     else
       timeout_ms = 1000 * number(a, v, 1, 86400);
   }
-  mesh_t m = {0};
-  if (obj ? load_obj(&m, obj) : (make_terrain(&m, g), 0)) {
+  demo_mesh_t m = {0};
+  if (obj ? demo_load_obj(&m, obj, 0) : (demo_terrain(&m, g, &rng, 0, 0), 0)) {
     fprintf(stderr, "raytree-ao: cannot read triangles from %s\n", obj);
     return 2;
   }
-  mesh_bounds(&m);
+  demo_mesh_bounds(&m);
   RTCDevice dev = rtcNewDevice("threads=1");
-  RTCScene scene = build_bvh(dev, &m);
+  RTCScene scene = demo_mesh_bvh(dev, &m);
   rays_t r;
   uint32_t hits;
   make_rays(scene, &m, w, h, spp, &r, &hits);
@@ -578,7 +293,7 @@ int main(int argc, char **argv) {
   for (size_t i = 0; i < r.n; i++)
     shuffled[i] = (uint32_t)i;
   for (size_t i = r.n; i > 1; i--) { /* Fisher-Yates */
-    size_t j = (size_t)(rnd() * (float)i) % i;
+    size_t j = (size_t)(demo_rnd(&rng) * (float)i) % i;
     uint32_t x = shuffled[i - 1];
     shuffled[i - 1] = shuffled[j];
     shuffled[j] = x;
@@ -592,14 +307,19 @@ int main(int argc, char **argv) {
   for (int k = 0; k < reps; k++) {
     trace[0][k] = trace_single(scene, &r, NULL, hit[0]);
     trace[1][k] = trace_single(scene, &r, t.perm, hit[1]);
-    trace[2][k] = trace_packets(scene, &r, t.perm, lstart, lcount, t.n_leaves,
-                                hit[2]);
-    morton_sort[k] = morton_order(&r, &m, morton);
+    trace[2][k] =
+        trace_packets(scene, &r, t.perm, lstart, lcount, t.n_leaves, hit[2]);
+    double t0 = rt_now_s();
+    demo_morton_order(r.o, r.d, 0, r.n, m.lo, m.hi, morton);
+    morton_sort[k] = rt_now_s() - t0;
     trace[3][k] = trace_single(scene, &r, morton, hit[3]);
     shuffled_s[k] = trace_single(scene, &r, shuffled, hit[4]);
-    leaf_sort_s[k] = order_leaves(&r, &m, &t, sstart, scount);
-    spatial_s[k] = trace_packets(scene, &r, t.perm, sstart, scount,
-                                 t.n_leaves, hit[5]);
+    /* (c'): the leaves by their first ray's origin, 10 bits an axis */
+    t0 = rt_now_s();
+    demo_leaf_groups(r.o, 0, &t, m.lo, m.hi, 10, sstart, scount);
+    leaf_sort_s[k] = rt_now_s() - t0;
+    spatial_s[k] =
+        trace_packets(scene, &r, t.perm, sstart, scount, t.n_leaves, hit[5]);
   }
   /* Every order must agree on every ray. */
   size_t differ = 0, occluded = 0;
@@ -610,20 +330,25 @@ int main(int argc, char **argv) {
   }
   if (png) {
     uint8_t *img = malloc((size_t)w * h);
-    uint32_t *open_rays = calloc((size_t)w * h, 4), *all = calloc((size_t)w * h, 4);
+    uint32_t *open_rays = calloc((size_t)w * h, 4),
+             *all = calloc((size_t)w * h, 4);
     for (size_t i = 0; i < r.n; i++) {
       all[r.pixel_of[i]]++;
       open_rays[r.pixel_of[i]] += !hit[2][i];
     }
     for (int p = 0; p < w * h; p++)
       img[p] = all[p] ? (uint8_t)(255.0 * open_rays[p] / all[p] + 0.5) : 40;
-    write_png(png, img, w, h);
+    demo_write_png(png, img, w, h, 1);
     free(img), free(open_rays), free(all);
   }
-  double cl = rt_median(classify, (size_t)(reps)), ms = rt_median(morton_sort, (size_t)(reps));
-  double ta = rt_median(trace[0], (size_t)(reps)), tb = rt_median(trace[1], (size_t)(reps)),
-         tc = rt_median(trace[2], (size_t)(reps)), td = rt_median(trace[3], (size_t)(reps)),
-         tsh = rt_median(shuffled_s, (size_t)(reps)), tsp = rt_median(spatial_s, (size_t)(reps)),
+  double cl = rt_median(classify, (size_t)(reps)),
+         ms = rt_median(morton_sort, (size_t)(reps));
+  double ta = rt_median(trace[0], (size_t)(reps)),
+         tb = rt_median(trace[1], (size_t)(reps)),
+         tc = rt_median(trace[2], (size_t)(reps)),
+         td = rt_median(trace[3], (size_t)(reps)),
+         tsh = rt_median(shuffled_s, (size_t)(reps)),
+         tsp = rt_median(spatial_s, (size_t)(reps)),
          lsort = rt_median(leaf_sort_s, (size_t)(reps));
   if (json)
     printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
@@ -637,11 +362,10 @@ int main(int argc, char **argv) {
            "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
            "\"leaf_packets\": %.4f, \"morton\": %.4f, "
            "\"leaf_packets_spatial\": %.4f}}\n",
-           m.nt, r.n, hits, occluded, differ, t.n_leaves, cl,
-           t.timings.total, ms, ta, tb, tc, td, tsh, tsp, lsort,
-           ta / (tb + cl), ta / (tc + cl), ta / (td + ms),
-           ta / (tsp + cl + lsort), tsh / (tb + cl), tsh / (tc + cl),
-           tsh / (td + ms), tsh / (tsp + cl + lsort));
+           m.nt, r.n, hits, occluded, differ, t.n_leaves, cl, t.timings.total,
+           ms, ta, tb, tc, td, tsh, tsp, lsort, ta / (tb + cl), ta / (tc + cl),
+           ta / (td + ms), ta / (tsp + cl + lsort), tsh / (tb + cl),
+           tsh / (tc + cl), tsh / (td + ms), tsh / (tsp + cl + lsort));
   else {
     printf("scene         %zu triangles%s%s\n", m.nt, obj ? " from " : "",
            obj ? obj : " (terrain and boxes)");
@@ -664,12 +388,13 @@ int main(int argc, char **argv) {
            ta / (tb + cl), ta / (tc + cl), ta / (td + ms));
     printf("              (b) %.2fx  (c) %.2fx  (d) %.2fx over (s)\n",
            tsh / (tb + cl), tsh / (tc + cl), tsh / (td + ms));
-    printf("check         %s\n", differ ? "ORDERS DISAGREE" :
-                                          "every order gives the same "
+    printf("check         %s\n", differ ? "ORDERS DISAGREE"
+                                        : "every order gives the same "
                                           "occlusion for every ray");
   }
   rt_tree_free(&t);
   rtcReleaseScene(scene);
   rtcReleaseDevice(dev);
+  demo_mesh_free(&m);
   return differ ? 1 : 0;
 }

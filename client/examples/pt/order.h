@@ -1,7 +1,8 @@
 /* The orders raytree-pt traces a bounce's batch in, besides the one the
- * wavefront made: the Morton origin-direction sort (the competing
- * technique), raytreed's leaves in spatial order (raytree-ao's (c')), the
- * leaf_order = index variant of a tree, and a shuffle. */
+ * wavefront made and the Morton origin-direction sort (common/morton.h):
+ * raytreed's leaves in spatial order (raytree-ao's (c')), the leaf_order =
+ * index variant of a tree, a finer origin order inside leaves, and a
+ * shuffle. */
 #ifndef PT_ORDER_H
 #define PT_ORDER_H
 
@@ -10,14 +11,6 @@
 
 #include "raytree/client.h"
 #include "trace.h"
-
-/* Sorts the rays base .. base + n - 1 of s by a 64-bit key, the Morton
- * code of the origin quantized to 10 bits an axis within [lo, hi] above
- * the Morton code of the direction's octahedral map at 16 bits a
- * coordinate (Meister et al., I3D 2020), into order[0 .. n) (stream
- * indices). LSD radix sort on (key, index), so ties keep stream order. */
-void pt_morton_order(const pt_stream_t *s, size_t base, size_t n,
-                     const float lo[3], const float hi[3], uint32_t *order);
 
 /* The groups of one tree over the rays base .. of s: its leaves ordered by
  * the Morton code of their first ray's origin (21 bits an axis within

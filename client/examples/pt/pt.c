@@ -33,8 +33,9 @@
 
 #include <embree3/rtcore.h>
 
+#include "../common/morton.h"
+#include "../common/png.h"
 #include "order.h"
-#include "png.h"
 #include "raytree/client.h"
 #include "scene.h"
 #include "trace.h"
@@ -165,12 +166,12 @@ static size_t tree_groups(ctx_t *x, order_t *o, size_t c, rt_tree_t *t) {
     exit(1);
   }
   leaf_order_apply(t, o->leaf_mode == LEAF_INDEX);
-  o->n_groups += pt_leaf_groups(&o->s, base, t, x->sc.lo, x->sc.hi, o->order,
-                                o->start + g0, o->count + g0);
+  o->n_groups += pt_leaf_groups(&o->s, base, t, x->sc.m.lo, x->sc.m.hi,
+                                o->order, o->start + g0, o->count + g0);
   if (o->leaf_mode == LEAF_ORIGIN)
     for (size_t g = g0; g < o->n_groups; g++)
-      pt_sort_by_origin(&o->s, o->order + o->start[g], o->count[g], x->sc.lo,
-                        x->sc.hi);
+      pt_sort_by_origin(&o->s, o->order + o->start[g], o->count[g], x->sc.m.lo,
+                        x->sc.m.hi);
   return g0;
 }
 
@@ -248,8 +249,8 @@ static void *morton_chunk(void *arg) {
   sort_job_t *j = arg;
   rt_batch_t b = chunk_batch(j->x, &j->o->s, j->c);
   size_t base = (size_t)(b.origins - j->o->s.o) / 3;
-  pt_morton_order(&j->o->s, base, b.n, j->x->sc.lo, j->x->sc.hi,
-                  j->o->order + base);
+  demo_morton_order(j->o->s.o, j->o->s.d, base, b.n, j->x->sc.m.lo,
+                    j->x->sc.m.hi, j->o->order + base);
   return NULL;
 }
 
@@ -404,7 +405,7 @@ static void coherence(const order_t *o, const pt_scene_t *sc,
                       order_result_t *r) {
   double ext = 0, os = 0, ds = 0;
   for (int k = 0; k < 3; k++)
-    ext = fmax(ext, sc->hi[k] - sc->lo[k]);
+    ext = fmax(ext, sc->m.hi[k] - sc->m.lo[k]);
   size_t g = 0, at = 0, n = o->s.n;
   uint32_t prev = n ? traced(o, &g, &at, 0) : 0;
   for (size_t k = 1; k < n; k++) {
@@ -474,7 +475,7 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
          "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
          "\"reps\": %d, \"group_trace\": \"%s\", \"leaf_order_source\": "
          "\"%s\", \"rays_per_bounce\": [",
-         x->sc.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
+         x->sc.m.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
          x->chunk, ords[0].opt.leaf_size, reps,
          group_trace_names[x->group_trace], leaf_order_source);
   for (int b = 0; b < n_b; b++)
@@ -529,7 +530,7 @@ static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
                        size_t hit_diff) {
   printf("scene    %zu triangles (%s), Embree on %d thread%s, chunks of "
          "%zu rays; leaf_order index made on the %s\n",
-         x->sc.nt, x->sc.sky ? "terrain and boxes, sky" : "room with a light",
+         x->sc.m.nt, x->sc.sky ? "terrain and boxes, sky" : "room with a light",
          x->threads, x->threads > 1 ? "s" : "", x->chunk, leaf_order_source);
   for (int b = 0; b < n_b; b++) {
     const bounce_result_t *r = &res[b];
@@ -765,7 +766,7 @@ int main(int argc, char **argv) {
   if (png) {
     uint8_t *rgb = xcalloc(3 * (size_t)w * (size_t)h, 1);
     pt_image(&ords[0].paths, w, h, spp, rgb);
-    if (pt_write_png(png, rgb, w, h) != 0)
+    if (demo_write_png(png, rgb, w, h, 3) != 0)
       fprintf(stderr, "raytree-pt: cannot write %s\n", png);
     free(rgb);
   }

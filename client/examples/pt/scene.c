@@ -14,62 +14,13 @@ const pt_material_desc_t pt_materials[PT_MAT_COUNT] = {
 #undef XX
 };
 
-/* raytree-ao's generator and seed: the boxes stand where its boxes do. */
-static uint64_t rng_state = 88172645463325252ull;
-static float rnd(void) {
-  rng_state ^= rng_state << 13;
-  rng_state ^= rng_state >> 7;
-  rng_state ^= rng_state << 17;
-  return (float)(rng_state >> 40) / 16777216.0f;
-}
-
-static void grow(void **p, size_t *cap, size_t need, size_t elem) {
-  if (need <= *cap)
-    return;
-  size_t c = *cap ? *cap : 4096;
-  while (c < need)
-    c *= 2;
-  void *q = realloc(*p, c * elem);
-  if (q == NULL) {
-    fprintf(stderr, "raytree-pt: out of memory for %zu scene elements\n", c);
-    exit(1);
-  }
-  *p = q;
-  *cap = c;
-}
-
 static unsigned vertex(pt_scene_t *s, float x, float y, float z) {
-  grow((void **)&s->v, &s->cap_v, s->nv + 1, 12);
-  float *p = s->v + 3 * s->nv;
-  p[0] = x, p[1] = y, p[2] = z;
-  return (unsigned)s->nv++;
+  return demo_mesh_vertex(&s->m, x, y, z);
 }
 
 static void triangle(pt_scene_t *s, unsigned a, unsigned b, unsigned c,
                      pt_material_t m) {
-  size_t cap = s->cap_t;
-  grow((void **)&s->tri, &s->cap_t, s->nt + 1, 12);
-  if (s->cap_t != cap) {
-    uint8_t *q = realloc(s->mat, s->cap_t);
-    if (q == NULL) {
-      fprintf(stderr, "raytree-pt: out of memory for materials\n");
-      exit(1);
-    }
-    s->mat = q;
-  }
-  unsigned *t = s->tri + 3 * s->nt;
-  t[0] = a, t[1] = b, t[2] = c;
-  s->mat[s->nt++] = (uint8_t)m;
-}
-
-static void bounds(pt_scene_t *s) {
-  for (int k = 0; k < 3; k++)
-    s->lo[k] = INFINITY, s->hi[k] = -INFINITY;
-  for (size_t i = 0; i < s->nv; i++)
-    for (int k = 0; k < 3; k++) {
-      s->lo[k] = fminf(s->lo[k], s->v[3 * i + k]);
-      s->hi[k] = fmaxf(s->hi[k], s->v[3 * i + k]);
-    }
+  demo_mesh_triangle(&s->m, a, b, c, (uint8_t)m);
 }
 
 static void normalize(float v[3]) {
@@ -97,56 +48,18 @@ static void look_at(pt_scene_t *s, const float eye[3], const float target[3],
   s->fov = fov;
 }
 
-static float terrain_height(float x, float z) {
-  return 0.08f * sinf(3.1f * x) * cosf(2.3f * z) +
-         0.04f * sinf(11.0f * x + 1.3f) * sinf(9.0f * z) +
-         0.015f * cosf(37.0f * x) * sinf(41.0f * z + 0.7f);
-}
-
-/* The six faces of an axis-aligned box from its 8 corners (corner c has
- * x high when c & 1, y when c & 2, z when c & 4). */
-static void box_faces(pt_scene_t *s, unsigned base, pt_material_t m) {
-  static const unsigned f[12][3] = {{0, 1, 3}, {0, 3, 2}, {4, 6, 7}, {4, 7, 5},
-                                    {0, 4, 5}, {0, 5, 1}, {2, 3, 7}, {2, 7, 6},
-                                    {0, 2, 6}, {0, 6, 4}, {1, 5, 7}, {1, 7, 3}};
-  for (int t = 0; t < 12; t++)
-    triangle(s, base + f[t][0], base + f[t][1], base + f[t][2], m);
-}
-
 void pt_scene_terrain(pt_scene_t *s, int g) {
   memset(s, 0, sizeof(*s));
-  rng_state = 88172645463325252ull;
-  for (int j = 0; j <= g; j++)
-    for (int i = 0; i <= g; i++) {
-      float x = -1 + 2.0f * i / g, z = -1 + 2.0f * j / g;
-      vertex(s, x, terrain_height(x, z), z);
-    }
-  for (int j = 0; j < g; j++)
-    for (int i = 0; i < g; i++) {
-      unsigned a = (unsigned)(j * (g + 1) + i), b = a + 1,
-               c = a + (unsigned)(g + 1), d = c + 1;
-      triangle(s, a, c, b, PT_MAT_ground);
-      triangle(s, b, c, d, PT_MAT_ground);
-    }
-  int boxes = g * g / 400 + 8;
-  for (int k = 0; k < boxes; k++) {
-    float cx = 1.8f * rnd() - 0.9f, cz = 1.8f * rnd() - 0.9f;
-    float w = 0.01f + 0.04f * rnd(), h = 0.02f + 0.15f * rnd();
-    float y0 = terrain_height(cx, cz) - 0.02f;
-    unsigned base = (unsigned)s->nv;
-    for (int c = 0; c < 8; c++)
-      vertex(s, cx + (c & 1 ? w : -w), y0 + (c & 2 ? h : 0),
-             cz + (c & 4 ? w : -w));
-    box_faces(s, base, PT_MAT_box);
-  }
-  bounds(s);
+  demo_rng_t rng = {DEMO_RNG_SEED}; /* raytree-ao's: its boxes stand here */
+  demo_terrain(&s->m, g, &rng, PT_MAT_ground, PT_MAT_box);
+  demo_mesh_bounds(&s->m);
   s->sky = 1;
   /* From above one corner, towards the middle, steeper than raytree-ao's
    * view so that the terrain fills the frame and few camera rays miss. */
   float c[3], ext = 0;
   for (int k = 0; k < 3; k++) {
-    c[k] = 0.5f * (s->lo[k] + s->hi[k]);
-    ext = fmaxf(ext, s->hi[k] - s->lo[k]);
+    c[k] = 0.5f * (s->m.lo[k] + s->m.hi[k]);
+    ext = fmaxf(ext, s->m.hi[k] - s->m.lo[k]);
   }
   float eye[3] = {c[0] + 0.32f * ext, c[1] + 0.42f * ext, c[2] + 0.40f * ext};
   look_at(s, eye, c, 0.45f);
@@ -156,7 +69,7 @@ void pt_scene_terrain(pt_scene_t *s, int g) {
  * edges a and b; with light set, its middle cells are the light. */
 static void wall(pt_scene_t *s, const float o[3], const float a[3],
                  const float b[3], int n, pt_material_t m, int light) {
-  unsigned base = (unsigned)s->nv;
+  unsigned base = (unsigned)s->m.nv;
   for (int j = 0; j <= n; j++)
     for (int i = 0; i <= n; i++)
       vertex(s, o[0] + a[0] * i / n + b[0] * j / n,
@@ -175,57 +88,22 @@ static void wall(pt_scene_t *s, const float o[3], const float a[3],
     }
 }
 
-static int load_obj(pt_scene_t *s, const char *path) {
-  FILE *f = fopen(path, "r");
-  if (f == NULL)
-    return -1;
-  char line[4096];
-  size_t first_v = s->nv;
-  while (fgets(line, sizeof(line), f)) {
-    if (line[0] == 'v' && line[1] == ' ') {
-      float x, y, z;
-      if (sscanf(line + 2, "%f %f %f", &x, &y, &z) == 3)
-        vertex(s, x, y, z);
-    } else if (line[0] == 'f' && line[1] == ' ') {
-      long idx[64];
-      int n = 0;
-      char *save = NULL;
-      for (char *tok = strtok_r(line + 2, " \t\r\n", &save); tok && n < 64;
-           tok = strtok_r(NULL, " \t\r\n", &save)) {
-        long i = strtol(tok, NULL, 10);
-        idx[n++] = i < 0 ? (long)(s->nv - first_v) + i : i - 1;
-      }
-      for (int k = 0; k < n; k++)
-        if (idx[k] < 0 || idx[k] >= (long)(s->nv - first_v)) {
-          fclose(f);
-          return -1; /* a face naming a vertex not (yet) defined */
-        }
-      for (int k = 2; k < n; k++)
-        triangle(s, (unsigned)(first_v + idx[0]),
-                 (unsigned)(first_v + idx[k - 1]), (unsigned)(first_v + idx[k]),
-                 PT_MAT_bunny);
-    }
-  }
-  fclose(f);
-  return s->nt > 0 ? 0 : -1;
-}
-
 int pt_scene_room(pt_scene_t *s, const char *obj_path) {
   memset(s, 0, sizeof(*s));
-  if (load_obj(s, obj_path) != 0)
+  if (demo_load_obj(&s->m, obj_path, PT_MAT_bunny) != 0)
     return -1;
   /* Scale the mesh to 1.1 across and stand it on the floor y = -1. */
-  bounds(s);
+  demo_mesh_bounds(&s->m);
   float ext = 0, c[3];
   for (int k = 0; k < 3; k++) {
-    ext = fmaxf(ext, s->hi[k] - s->lo[k]);
-    c[k] = 0.5f * (s->lo[k] + s->hi[k]);
+    ext = fmaxf(ext, s->m.hi[k] - s->m.lo[k]);
+    c[k] = 0.5f * (s->m.lo[k] + s->m.hi[k]);
   }
   float scale = 1.1f / ext;
-  for (size_t i = 0; i < s->nv; i++) {
-    float *p = s->v + 3 * i;
+  for (size_t i = 0; i < s->m.nv; i++) {
+    float *p = s->m.v + 3 * i;
     p[0] = (p[0] - c[0]) * scale;
-    p[1] = (p[1] - s->lo[1]) * scale - 1.0f;
+    p[1] = (p[1] - s->m.lo[1]) * scale - 1.0f;
     p[2] = (p[2] - c[2]) * scale - 0.2f;
   }
   /* The room: [-1, 1]^3, every wall an 8 x 8 grid. */
@@ -242,32 +120,20 @@ int pt_scene_room(pt_scene_t *s, const char *obj_path) {
        PT_MAT_red, 0); /* left */
   wall(s, (float[3]){1, -1, -1}, (float[3]){0, 2, 0}, (float[3]){0, 0, 2}, n,
        PT_MAT_green, 0); /* right */
-  bounds(s);
+  demo_mesh_bounds(&s->m);
   s->sky = 0;
   look_at(s, (float[3]){0, 0, 0.97f}, (float[3]){0, -0.2f, -1}, 0.75f);
   return 0;
 }
 
 RTCScene pt_scene_bvh(RTCDevice dev, const pt_scene_t *s) {
-  RTCScene scene = rtcNewScene(dev);
-  RTCGeometry geom = rtcNewGeometry(dev, RTC_GEOMETRY_TYPE_TRIANGLE);
-  float *v = rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0,
-                                     RTC_FORMAT_FLOAT3, 12, s->nv);
-  unsigned *t = rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0,
-                                        RTC_FORMAT_UINT3, 12, s->nt);
-  memcpy(v, s->v, 12 * s->nv);
-  memcpy(t, s->tri, 12 * s->nt);
-  rtcCommitGeometry(geom);
-  rtcAttachGeometry(scene, geom);
-  rtcReleaseGeometry(geom);
-  rtcCommitScene(scene);
-  return scene;
+  return demo_mesh_bvh(dev, &s->m);
 }
 
 void pt_scene_normal(const pt_scene_t *s, unsigned prim, float n[3]) {
-  const unsigned *t = s->tri + 3 * (size_t)prim;
-  const float *a = s->v + 3 * (size_t)t[0], *b = s->v + 3 * (size_t)t[1],
-              *c = s->v + 3 * (size_t)t[2];
+  const unsigned *t = s->m.tri + 3 * (size_t)prim;
+  const float *a = s->m.v + 3 * (size_t)t[0], *b = s->m.v + 3 * (size_t)t[1],
+              *c = s->m.v + 3 * (size_t)t[2];
   float e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
   float e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
   cross(e1, e2, n);
@@ -275,8 +141,6 @@ void pt_scene_normal(const pt_scene_t *s, unsigned prim, float n[3]) {
 }
 
 void pt_scene_free(pt_scene_t *s) {
-  free(s->v);
-  free(s->tri);
-  free(s->mat);
+  demo_mesh_free(&s->m);
   memset(s, 0, sizeof(*s));
 }

@@ -11,6 +11,8 @@
 
 #include <embree3/rtcore.h>
 
+#include "../common/mesh.h"
+
 /* The materials, one X-macro so the table and its names agree:
  * XX(name, albedo r, g, b, emission r, g, b). */
 #define PT_MATERIAL_MAP(XX)                                                    \
@@ -38,13 +40,8 @@ typedef struct {
 extern const pt_material_desc_t pt_materials[PT_MAT_COUNT];
 
 typedef struct {
-  float *v;      /* vertices, 3 floats each */
-  unsigned *tri; /* triangles, 3 vertex indices each */
-  uint8_t *mat;  /* a pt_material_t a triangle */
-  size_t nv, nt; /* vertices, triangles */
-  size_t cap_v, cap_t;
-  float lo[3], hi[3]; /* bounds of the vertices */
-  int sky;            /* 1: misses see the sky; 0: a closed room */
+  demo_mesh_t m; /* the triangles, each tagged with its pt_material_t */
+  int sky;       /* 1: misses see the sky; 0: a closed room */
   float eye[3], fwd[3], right[3], up[3]; /* the camera, fwd normalized */
   float fov; /* tan of half the vertical field of view */
 } pt_scene_t;

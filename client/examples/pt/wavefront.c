@@ -1,6 +1,8 @@
 /* The wavefront's shading (wavefront.h). */
 #include "wavefront.h"
 
+#include "../common/sample.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -67,28 +69,11 @@ static void sky(const float d[3], float c[3]) {
     c[k] = y < 0 ? 0.15f : horizon[k] + (zenith[k] - horizon[k]) * t + glow;
 }
 
-/* A cosine-weighted direction about the unit normal n. */
-static void cosine_dir(const float n[3], float u1, float u2, float d[3]) {
-  float t[3] = {fabsf(n[0]) > 0.9f ? 0.0f : 1.0f,
-                fabsf(n[0]) > 0.9f ? 1.0f : 0.0f, 0};
-  float b1[3] = {n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2],
-                 n[0] * t[1] - n[1] * t[0]};
-  float bl = sqrtf(b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2]);
-  for (int k = 0; k < 3; k++)
-    b1[k] /= bl;
-  float b2[3] = {n[1] * b1[2] - n[2] * b1[1], n[2] * b1[0] - n[0] * b1[2],
-                 n[0] * b1[1] - n[1] * b1[0]};
-  float r = sqrtf(u1), phi = 6.2831853f * u2;
-  float a = r * cosf(phi), b = r * sinf(phi), c = sqrtf(1 - u1);
-  for (int k = 0; k < 3; k++)
-    d[k] = a * b1[k] + b * b2[k] + c * n[k];
-}
-
 void pt_shade(const pt_scene_t *sc, const pt_stream_t *in, const pt_hit_t *hit,
               int bounce, int bounces, pt_paths_t *p, pt_stream_t *out) {
   float ext = 0;
   for (int k = 0; k < 3; k++)
-    ext = fmaxf(ext, sc->hi[k] - sc->lo[k]);
+    ext = fmaxf(ext, sc->m.hi[k] - sc->m.lo[k]);
   size_t n_in = in->n; /* in may be out: compaction in place */
   pt_stream_reserve(out, n_in);
   out->n = 0;
@@ -107,7 +92,7 @@ void pt_shade(const pt_scene_t *sc, const pt_stream_t *in, const pt_hit_t *hit,
         rad[k] += thr[k] * c[k];
       continue;
     }
-    const pt_material_desc_t *m = &pt_materials[sc->mat[hit[j].prim]];
+    const pt_material_desc_t *m = &pt_materials[sc->m.tag[hit[j].prim]];
     for (int k = 0; k < 3; k++) {
       rad[k] += thr[k] * m->emission[k];
       thr[k] *= m->albedo[k];
@@ -134,7 +119,7 @@ void pt_shade(const pt_scene_t *sc, const pt_stream_t *in, const pt_hit_t *hit,
     float *no = out->o + 3 * out->n, *nd = out->d + 3 * out->n;
     for (int k = 0; k < 3; k++)
       no[k] = o[k] + hit[j].t * d[k] + 1e-4f * ext * n[k];
-    cosine_dir(n, rng(path, next, 0), rng(path, next, 1), nd);
+    demo_cosine_dir(n, rng(path, next, 0), rng(path, next, 1), nd);
     out->path[out->n++] = path;
   }
 }

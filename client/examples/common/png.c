@@ -26,8 +26,10 @@ static void chunk(FILE *f, const char *type, const uint8_t *data,
   fwrite(b, 1, 4, f);
 }
 
-int pt_write_png(const char *path, const uint8_t *rgb, int w, int h) {
-  size_t row = 3 * (size_t)w + 1, raw_len = row * (size_t)h;
+int demo_write_png(const char *path, const uint8_t *pixels, int w, int h,
+                   int channels) {
+  size_t line = (size_t)channels * (size_t)w;
+  size_t row = line + 1, raw_len = row * (size_t)h;
   uint8_t *raw = malloc(raw_len);
   uLongf zlen = compressBound(raw_len);
   uint8_t *z = malloc(zlen);
@@ -38,14 +40,15 @@ int pt_write_png(const char *path, const uint8_t *rgb, int w, int h) {
   }
   for (int y = 0; y < h; y++) {
     raw[(size_t)y * row] = 0; /* filter type: none */
-    memcpy(raw + (size_t)y * row + 1, rgb + 3 * (size_t)y * (size_t)w,
-           3 * (size_t)w);
+    memcpy(raw + (size_t)y * row + 1, pixels + (size_t)y * line, line);
   }
   compress2(z, &zlen, raw, raw_len, 6);
   uint8_t ihdr[13];
   put32(ihdr, (uint32_t)w);
   put32(ihdr + 4, (uint32_t)h);
-  ihdr[8] = 8, ihdr[9] = 2, ihdr[10] = ihdr[11] = ihdr[12] = 0; /* RGB */
+  ihdr[8] = 8;                     /* bits a channel */
+  ihdr[9] = channels == 3 ? 2 : 0; /* colour type: RGB or grey */
+  ihdr[10] = ihdr[11] = ihdr[12] = 0;
   fwrite("\x89PNG\r\n\x1a\n", 1, 8, f);
   chunk(f, "IHDR", ihdr, 13);
   chunk(f, "IDAT", z, (uint32_t)zlen);
