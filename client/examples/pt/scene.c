@@ -4,8 +4,6 @@
 #include "scene.h"
 
 #include <math.h>
-#include <stdio.h>
-#include <stdlib.h>
 #include <string.h>
 
 const pt_material_desc_t pt_materials[PT_MAT_COUNT] = {
