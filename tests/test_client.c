@@ -524,6 +524,136 @@ static void test_real_daemon_info_and_messages(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* --- options and leaf order ------------------------------------------ */
+
+static int g_builds_seen; /* build requests the fake below received */
+
+/* Answers pings, counts anything else without answering it. */
+static void serve_count_builds(int fd) {
+  rt_frame_header_t h;
+  while (read_request(fd, &h) == 0) {
+    if (h.type == RT_MSG_PING)
+      send_pong(fd, h.request_id);
+    else
+      g_builds_seen++;
+  }
+}
+
+/* An option out of range never goes out as some other option: it is
+ * refused before a byte is sent, and the connection stays usable. */
+static void test_options_checked_client_side(void **state) {
+  (void)state;
+  g_builds_seen = 0;
+  fake_t f;
+  fake_start(&f, serve_count_builds);
+  rt_client_t *c = fake_connect(&f, 5000);
+  float rays[4 * 3] = {0};
+  rt_batch_t b = {rays, rays, 4};
+  /* Each case spoils one option (the switch below), named here. */
+  const char *cases[] = {"leaf_order", "uv_bounds", "invalid",
+                         "leaf_size",  "max_depth", "want"};
+  for (size_t i = 0; i < sizeof(cases) / sizeof(cases[0]); i++) {
+    rt_options_t opt;
+    rt_options_default(&opt);
+    switch (i) {
+    case 0: opt.leaf_order = (rt_leaf_order_t)7; break;
+    case 1: opt.uv_bounds = (rt_uv_bounds_t)9; break;
+    case 2: opt.invalid = (rt_invalid_t)5; break;
+    case 3: opt.leaf_size = 0; break;
+    case 4: opt.max_depth = 99; break;
+    default: opt.want = 0x40; break;
+    }
+    rt_error_t err;
+    uint32_t id = 0;
+    assert_int_equal(rt_client_send_build(c, &b, &opt, &id, &err),
+                     RT_EINVALID_ARGUMENT);
+    assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
+    if (strstr(err.msg, cases[i]) == NULL)
+      fail_msg("case %s: %s", cases[i], err.msg);
+    assert_int_equal(rt_client_in_flight(c), 0);
+    rt_tree_t t;
+    assert_int_equal(rt_client_build(c, &b, &opt, &t, &err),
+                     RT_EINVALID_ARGUMENT);
+    assert_int_equal(rt_client_ping(c, &err), RT_EOK); /* still usable */
+  }
+  rt_client_close(c);
+  fake_stop(&f);
+  assert_int_equal(g_builds_seen, 0); /* nothing was sent */
+}
+
+static uint32_t g_leaf_perm[4]; /* the one leaf's rays, as the fake sends */
+
+/* One leaf (the root) holding g_leaf_perm: what a daemon that ignores
+ * leaf_order answers when it sorts them by key. */
+static void serve_one_leaf(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  uint32_t first = 0, count = 4, child_first = 0, leaf = 0;
+  uint8_t child_count = 0, level = 0;
+  uint64_t cell = 0;
+  rt_tree_t t = {0};
+  t.n_rays = t.n_valid = 4;
+  t.perm = g_leaf_perm;
+  t.n_nodes = 1;
+  t.first = &first;
+  t.count = &count;
+  t.child_first = &child_first;
+  t.child_count = &child_count;
+  t.level = &level;
+  t.cell = &cell;
+  t.n_leaves = 1;
+  t.leaves = &leaf;
+  t.depth = 0;
+  rt_encoded_t e;
+  rt_error_t err;
+  assert_int_equal(rt_proto_encode_tree(&t, h.request_id, 0, &e, &err),
+                   RT_EOK);
+  send_encoded(fd, &e);
+  wait_hangup(fd);
+}
+
+/* Builds 4 rays against serve_one_leaf sending perm; returns the code. */
+static rt_code_t one_leaf_build(const uint32_t perm[4], rt_leaf_order_t order,
+                                rt_error_t *err) {
+  memcpy(g_leaf_perm, perm, sizeof(g_leaf_perm));
+  fake_t f;
+  fake_start(&f, serve_one_leaf);
+  rt_client_t *c = fake_connect(&f, 5000);
+  float rays[4 * 3] = {0};
+  rt_batch_t b = {rays, rays, 4};
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_order = order;
+  rt_tree_t t;
+  rt_code_t rc = rt_client_build(c, &b, &opt, &t, err);
+  if (rc == RT_EOK) {
+    assert_memory_equal(t.perm, perm, sizeof(g_leaf_perm));
+    rt_tree_free(&t);
+  } else {
+    assert_null(t.perm);
+    rt_error_t e2;
+    assert_int_equal(rt_client_ping(c, &e2), RT_EIO); /* broken */
+  }
+  rt_client_close(c);
+  fake_stop(&f);
+  return rc;
+}
+
+/* A daemon without leaf_order ignores field 8 and answers in key order:
+ * asked for index order, that answer is refused, not handed back. */
+static void test_index_order_checked(void **state) {
+  (void)state;
+  const uint32_t keyed[4] = {2, 0, 3, 1}, sorted[4] = {0, 1, 2, 3};
+  rt_error_t err;
+  assert_int_equal(one_leaf_build(keyed, RT_LEAF_ORDER_INDEX, &err),
+                   RT_EPROTOCOL);
+  if (strstr(err.msg, "does not know leaf_order") == NULL)
+    fail_msg("%s", err.msg);
+  assert_int_equal(one_leaf_build(sorted, RT_LEAF_ORDER_INDEX, &err), RT_EOK);
+  assert_int_equal(one_leaf_build(keyed, RT_LEAF_ORDER_KEY, &err), RT_EOK);
+}
+
 int main(int argc, char **argv) {
   (void)argc;
   rt_daemon_locate(argv[0]);
@@ -537,6 +667,8 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_farewell),
       cmocka_unit_test(test_connect_fails_cleanly),
       cmocka_unit_test(test_real_daemon_info_and_messages),
+      cmocka_unit_test(test_options_checked_client_side),
+      cmocka_unit_test(test_index_order_checked),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }

@@ -7,6 +7,7 @@
 #include <netinet/in.h>
 #include <netinet/tcp.h>
 #include <poll.h>
+#include <stdbool.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -32,6 +33,7 @@ typedef struct {
   uint32_t n_rays;     /* rays sent */
   rt_region_t *region; /* a shared-memory build's region, else NULL */
   uint64_t out_offset, out_size; /* and where its answer may lie */
+  bool index_order;              /* leaf_order = index was asked for */
 } sent_t;
 
 struct rt_region {
@@ -495,6 +497,11 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "a batch of %zu rays needs origins and directions",
                         batch->n);
+  /* Checked here, not only by the daemon: a value out of range would go
+   * out as some other option (options_msg knows only the valid ones). */
+  rt_code_t rc = rt_options_check(opt, err);
+  if (rc != RT_EOK)
+    return rc;
   Raytree__Options o;
   options_msg(opt, &o);
   Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
@@ -502,7 +509,7 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
   req.options = &o;
   uint8_t meta[128];
   size_t meta_len = raytree__build_request__pack(&req, meta);
-  rt_code_t rc = ring_room(c, err);
+  rc = ring_room(c, err);
   if (rc != RT_EOK)
     return rc;
   struct iovec data[2] = {{(void *)batch->origins, 12 * batch->n},
@@ -510,7 +517,8 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
   rc = send_frame(c, RT_MSG_BUILD_REQUEST, meta, meta_len, data, 2,
                   24 * (uint64_t)batch->n, request_id, err);
   if (rc == RT_EOK)
-    ring_push(c, (sent_t){(uint32_t)batch->n, NULL, 0, 0});
+    ring_push(c, (sent_t){(uint32_t)batch->n, NULL, 0, 0,
+                          opt->leaf_order == RT_LEAF_ORDER_INDEX});
   return rc;
 }
 
@@ -524,6 +532,9 @@ static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
                         r ? "%zu rays in one request: send at most 2^32 - 1"
                           : "no region given",
                         b->n);
+  rt_code_t rc = rt_options_check(opt, err);
+  if (rc != RT_EOK)
+    return rc;
   Raytree__Options o;
   options_msg(opt, &o);
   Raytree__ShmBuildRequest req = RAYTREE__SHM_BUILD_REQUEST__INIT;
@@ -536,13 +547,14 @@ static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
   req.options = &o;
   uint8_t meta[192];
   size_t meta_len = raytree__shm_build_request__pack(&req, meta);
-  rt_code_t rc = ring_room(c, err);
+  rc = ring_room(c, err);
   if (rc != RT_EOK)
     return rc;
   rc = send_frame(c, RT_MSG_BUILD_SHM_REQUEST, meta, meta_len, NULL, 0, 0,
                   request_id, err);
   if (rc == RT_EOK)
-    ring_push(c, (sent_t){(uint32_t)b->n, r, b->out_offset, b->out_size});
+    ring_push(c, (sent_t){(uint32_t)b->n, r, b->out_offset, b->out_size,
+                          opt->leaf_order == RT_LEAF_ORDER_INDEX});
   return rc;
 }
 
@@ -653,6 +665,36 @@ static rt_code_t view_arrays(const sent_t *sent, Raytree__BuildResponse *r,
   return RT_EOK;
 }
 
+/* RT_EOK if the rays of each of t's leaves ascend by index (or t has no
+ * nodes or no leaves to tell), in O(n): a daemon that predates leaf_order
+ * ignores the option and answers in key order. */
+static rt_code_t check_index_order(const rt_tree_t *t, rt_error_t *err) {
+  if (t->leaves == NULL || t->first == NULL || t->count == NULL)
+    return RT_EOK;
+  uint64_t total = 0;
+  for (uint32_t l = 0; l < t->n_leaves; l++) {
+    uint32_t node = t->leaves[l];
+    if (node >= t->n_nodes)
+      return rt_set_error(err, RT_EPROTOCOL, "leaf %u names node %u of %u",
+                          l, node, t->n_nodes);
+    uint64_t first = t->first[node], count = t->count[node];
+    total += count; /* leaves are disjoint: bounds the work by n_valid */
+    if (first + count > t->n_valid || total > t->n_valid)
+      return rt_set_error(err, RT_EPROTOCOL,
+                          "the rays of leaf %u lie outside perm", l);
+    for (uint64_t i = first + 1; i < first + count; i++)
+      if (t->perm[i] <= t->perm[i - 1])
+        return rt_set_error(err, RT_EPROTOCOL,
+                            "leaf_order = index was asked for but the rays "
+                            "of leaf %u came in key order: this daemon does "
+                            "not know leaf_order (see the options of "
+                            "rt_client_info); ask for key order or upgrade "
+                            "raytreed",
+                            l);
+  }
+  return RT_EOK;
+}
+
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err) {
@@ -721,6 +763,8 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
   if (sent.region == NULL) {
     rc = read_arrays(c, r, h.data_len, out, err);
     raytree__build_response__free_unpacked(r, NULL);
+    if (rc == RT_EOK && sent.index_order)
+      rc = check_index_order(out, err);
     if (rc != RT_EOK) {
       rt_tree_free(out);
       return broke(c, rc, err);
@@ -729,6 +773,8 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
   }
   rc = view_arrays(&sent, r, h.data_len, out, err);
   raytree__build_response__free_unpacked(r, NULL);
+  if (rc == RT_EOK && sent.index_order)
+    rc = check_index_order(out, err);
   if (rc != RT_EOK) {
     memset(out, 0, sizeof(*out)); /* a view: nothing to free */
     return broke(c, rc, err);

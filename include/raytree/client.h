@@ -82,7 +82,16 @@ void rt_client_close(rt_client_t *c);
 
 /* Sends one build request (the rays are copied onto the socket before it
  * returns) and gives its request id when request_id is not NULL. A batch
- * of 0 rays is a valid request. */
+ * of 0 rays is a valid request. Options out of range are refused here
+ * (rt_options_check: RT_EINVALID_ARGUMENT, nothing sent, the connection
+ * still usable).
+ *
+ * With leaf_order = RT_LEAF_ORDER_INDEX each answer that has nodes and
+ * leaves is checked (O(n)) to hold each leaf's rays in ascending index
+ * order: a daemon that predates leaf_order ignores the option and answers
+ * in key order, and that answer is RT_EPROTOCOL ("does not know
+ * leaf_order") and breaks the connection. Without nodes or leaves there is
+ * nothing to check: look for "leaf_order" in rt_client_info's options. */
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err);
