@@ -119,29 +119,126 @@ class Tree:
         return self.perm[start:start + int(self.count[node])]
 
 
+#: Each array a BuildResponse may carry: its dtype, the count field of the
+#: answer that sizes it and the elements per count (RT_TREE_ARRAY_MAP in
+#: include/raytree/tree.h). Nothing else of an array is taken from the wire.
+ARRAYS: Dict[str, Tuple[str, str, int]] = {
+    "perm": ("<u4", "n_valid", 1),
+    "first": ("<u4", "n_nodes", 1),
+    "count": ("<u4", "n_nodes", 1),
+    "child_first": ("<u4", "n_nodes", 1),
+    "child_count": ("<u1", "n_nodes", 1),
+    "level": ("<u1", "n_nodes", 1),
+    "cell": ("<u8", "n_nodes", 1),
+    "leaves": ("<u4", "n_leaves", 1),
+    "invalid": ("<u4", "n_invalid", 1),
+    "node_bounds": ("<f4", "n_nodes", 10),
+}
+#: Bytes of a data section past what the answer's arrays need (alignment
+#: aside) that are still taken for a raytreed answer: the C client's
+#: MAX_TRAILING_DATA. Arrays of names this client does not know must fit
+#: in it.
+MAX_TRAILING_DATA = 4096
+#: Dtypes an array of an unknown name may have to be kept in Tree.extra;
+#: any other unknown array is skipped.
+_PLAIN_DTYPES = {"<u1", "<u2", "<u4", "<u8", "<i1", "<i2", "<i4", "<i8",
+                 "<f4", "<f8", "|u1", "|i1"}
+_ALIGN = 8  # RT_FRAME_ALIGN
+
+
+def _parse_response(meta: Any) -> Any:
+    r = _schema.BuildResponse()
+    try:
+        r.ParseFromString(bytes(meta))
+    except Exception as x:  # DecodeError, a missing required field
+        raise ProtocolError("PROTOCOL", "cannot decode a BuildResponse: "
+                            f"{x}") from x
+    return r
+
+
+def max_data_bytes(meta: Any) -> int:
+    """The largest data section the BuildResponse meta can go with: its
+    arrays' sizes by its own counts, padded, plus MAX_TRAILING_DATA. A
+    header claiming more is refused before anything is allocated."""
+    r = _parse_response(meta)
+    total = MAX_TRAILING_DATA
+    for dtype, count_field, per in ARRAYS.values():
+        n = per * getattr(r, count_field) * np.dtype(dtype).itemsize
+        total += (n + _ALIGN - 1) // _ALIGN * _ALIGN
+    return total
+
+
 def decode_tree(meta: bytes, data: Any, lo: int = 0,
                 hi: Optional[int] = None) -> Tree:
     """A Tree from a BuildResponse's meta bytes and data section (or, for a
-    shared-memory answer, the region, each array inside [lo, hi))."""
-    r = _schema.BuildResponse()
-    r.ParseFromString(bytes(meta))
+    shared-memory answer, the region, each array inside [lo, hi)).
+
+    Nothing is trusted: each known array must have its dtype of ARRAYS and
+    the count the answer's counts call for, lie inside [lo, hi) aligned to
+    its elements and overlap no other; perm must come whenever there are
+    valid rays. Arrays of unknown names are skipped (kept in ``extra``
+    as they are when their dtype is a plain number). Anything else raises
+    ProtocolError."""
+    try:
+        return _decode_tree(meta, data, lo, hi)
+    except RaytreeError:
+        raise
+    except Exception as x:  # whatever a hostile answer could still provoke
+        raise ProtocolError("PROTOCOL", "cannot decode a BuildResponse: "
+                            f"{type(x).__name__}: {x}") from x
+
+
+def _decode_tree(meta: Any, data: Any, lo: int,
+                 hi: Optional[int]) -> Tree:
+    r = _parse_response(meta)
     buf = data if isinstance(data, np.ndarray) else memoryview(data)
     hi = len(buf) if hi is None else min(hi, len(buf))
     arrays: Dict[str, np.ndarray] = {}
+    extra: Dict[str, np.ndarray] = {}
+    spans: List[Tuple[int, int, str]] = []
     for a in r.arrays:
-        dtype = np.dtype(a.dtype)
-        if (a.offset < lo or a.offset % dtype.itemsize or
-                a.offset + a.count * dtype.itemsize > hi):
+        spec = ARRAYS.get(a.name)
+        if spec is None:
+            if a.dtype not in _PLAIN_DTYPES or a.name in extra:
+                continue  # unknown: skipped
+            dtype = np.dtype(a.dtype)
+        else:
+            if a.dtype != spec[0]:
+                raise ProtocolError("PROTOCOL", f"array {a.name} has dtype "
+                                    f"{a.dtype!r}, expected {spec[0]!r}")
+            if a.name in arrays:
+                raise ProtocolError("PROTOCOL", f"array {a.name} comes twice")
+            expect = spec[2] * getattr(r, spec[1])
+            if a.count != expect:
+                raise ProtocolError("PROTOCOL", f"array {a.name} holds "
+                                    f"{a.count} elements, expected {expect}")
+            dtype = np.dtype(spec[0])
+        end = a.offset + a.count * dtype.itemsize
+        if a.offset < lo or a.offset % dtype.itemsize or end > hi:
+            if spec is None:
+                continue
             raise ProtocolError("PROTOCOL",
                                 f"array {a.name} lies outside the data")
+        spans.append((a.offset, end, a.name))
         if isinstance(buf, np.ndarray):  # views of one array of bytes
-            end = a.offset + a.count * dtype.itemsize
-            arrays[a.name] = buf[a.offset:end].view(dtype)
+            view = buf[a.offset:end].view(dtype)
         else:
-            arrays[a.name] = np.frombuffer(buf, dtype=dtype, count=a.count,
-                                           offset=a.offset)
+            view = np.frombuffer(buf, dtype=dtype, count=a.count,
+                                 offset=a.offset)
+        (arrays if spec is not None else extra)[a.name] = view
+    spans.sort()
+    for (_, end, x), (start, _, y) in zip(spans, spans[1:]):
+        if start < end:
+            raise ProtocolError("PROTOCOL", f"arrays {x} and {y} overlap")
+    # The permutation always comes: a tree without it is not a tree.
+    if "perm" not in arrays and r.n_valid > 0:
+        raise ProtocolError("PROTOCOL", "the answer lacks array perm")
+    if "invalid" not in arrays and r.n_invalid > 0:
+        raise ProtocolError("PROTOCOL", "the answer lacks array invalid")
+    if len(r.root_bounds) != 60:
+        raise ProtocolError("PROTOCOL", f"{len(r.root_bounds)} root bounds, "
+                            "expected 60")
     nb = arrays.pop("node_bounds", None)
-    known = {"perm", "leaves", "invalid", *_NODE_ARRAYS}
     return Tree(
         perm=arrays.pop("perm", np.zeros(0, np.uint32)),
         **{k: arrays.pop(k, None) for k in _NODE_ARRAYS},
@@ -153,8 +250,32 @@ def decode_tree(meta: bytes, data: Any, lo: int = 0,
         n_rays=r.n_rays,
         n_nodes=r.n_nodes,
         depth=r.depth,
-        extra={k: v for k, v in arrays.items() if k not in known},
+        extra=extra,
     )
+
+
+def _in_index_order(t: Tree) -> bool:
+    """Whether the rays of each leaf of t ascend by index, in O(n). True
+    when the answer has no nodes or no leaves: nothing to check then."""
+    if t.leaves is None or t.first is None or t.count is None:
+        return True
+    n = len(t.perm)
+    if len(t.leaves) and int(t.leaves.max()) >= len(t.first):
+        raise ProtocolError("PROTOCOL", "a leaf names no node")
+    first = t.first[t.leaves].astype(np.int64)
+    count = t.count[t.leaves].astype(np.int64)
+    if np.any(first + count > n):
+        raise ProtocolError("PROTOCOL", "a leaf's rays lie outside perm")
+    first, count = first[count > 1], count[count > 1]
+    if n < 2 or len(first) == 0:
+        return True
+    # cover[i]: perm[i] and perm[i + 1] lie in the same leaf.
+    edge = np.zeros(n, np.int64)
+    np.add.at(edge, first, 1)
+    np.add.at(edge, first + count - 1, -1)
+    cover = np.cumsum(edge)[:-1] > 0
+    rising = t.perm[1:].astype(np.int64) > t.perm[:-1]
+    return bool(np.all(rising[cover]))
 
 
 def _rays(name: str, a: Any) -> np.ndarray:
@@ -292,9 +413,10 @@ class Client:
         self._broken: Optional[str] = None
         self._next_id = 1
         self._expect = 1  # id of the oldest request not yet answered
-        # The builds in flight: ray count, and for a shared-memory build its
-        # region and output area.
-        self._rays: Deque[Tuple[int, Optional[_Region], int, int]] = deque()
+        # The builds in flight: ray count, for a shared-memory build its
+        # region and output area, and whether it asked for index order.
+        self._rays: Deque[Tuple[int, Optional[_Region], int, int,
+                                bool]] = deque()
         self._deadline: Optional[float] = None
         where = socket if socket is not None else f"{host}:{port}"
         try:
@@ -443,6 +565,12 @@ class Client:
                 raise ProtocolError("PROTOCOL", f"a type {mtype} answer with "
                                     f"{data_len} bytes of data")
             meta = self._recv_exact(meta_len)
+            # The counts in the meta bound the data: no allocation of a
+            # size only the header claims.
+            if mtype == BUILD_RESPONSE and data_len > max_data_bytes(meta):
+                raise ProtocolError("PROTOCOL", f"an answer with {data_len} "
+                                    "bytes of data, more than its arrays "
+                                    "need: this is not a raytreed answer")
             data = self._recv_exact(data_len)
         except RaytreeError as e:
             self._break(e)
@@ -540,10 +668,11 @@ class Client:
             del rays
             rid = self._send(BUILD_SHM_REQUEST, req.SerializeToString())
             region.busy = True
-            self._rays.append((n, region, req.out_offset, req.out_size))
+            self._rays.append((n, region, req.out_offset, req.out_size,
+                               leaf_order == "index"))
             return rid
         rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
-        self._rays.append((o.shape[0], None, 0, 0))
+        self._rays.append((o.shape[0], None, 0, 0, leaf_order == "index"))
         return rid
 
     def _region_for(self, need: int) -> Optional[_Region]:
@@ -603,7 +732,7 @@ class Client:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
         # Whatever comes answers the oldest.
-        sent, region, out_offset, out_size = self._rays.popleft()
+        sent, region, out_offset, out_size, index = self._rays.popleft()
         try:
             mtype, _, meta, data = self._recv()
         finally:
@@ -616,6 +745,14 @@ class Client:
                 f"{mtype}"))
         try:
             if region is not None:
+                r = _parse_response(meta)
+                if not r.HasField("region") or r.region != region.id:
+                    raise ProtocolError(
+                        "PROTOCOL", "a shared-memory answer for another "
+                        "region: this is not a raytreed answer")
+                if out_offset + out_size > region.size:
+                    raise ProtocolError("PROTOCOL", "the output area lies "
+                                        "outside the region")
                 t = decode_tree(meta, region.answer_bytes(), out_offset,
                                 out_offset + out_size)
             else:
@@ -627,6 +764,16 @@ class Client:
             raise self._break(ProtocolError(
                 "PROTOCOL", f"an answer for {t.n_rays} rays to a request of "
                 f"{sent} rays: this is not the answer to that request"))
+        try:
+            ordered = not index or _in_index_order(t)
+        except RaytreeError as e:
+            raise self._break(e)
+        if not ordered:
+            raise self._break(ProtocolError(
+                "PROTOCOL", "leaf_order='index' was asked for but the rays "
+                "of a leaf came in key order: this daemon does not know "
+                "leaf_order (see 'leaf_order' in info()['options']); ask for "
+                "leaf_order='key' or upgrade raytreed"))
         return t
 
     def build(self, origins: Any, directions: Any, leaf_size: int = 64,
@@ -636,7 +783,13 @@ class Client:
               leaf_order: str = "key") -> Tree:
         """Classifies one batch: origins and directions, shape (n, 3). The
         send and the answer share one timeout; no builds may be in flight
-        (their answers would come first)."""
+        (their answers would come first).
+
+        With leaf_order="index" an answer whose nodes and leaves came is
+        checked (O(n)) to hold each leaf's rays in index order: a daemon
+        that predates leaf_order ignores it and answers in key order, and
+        that raises ProtocolError. Without nodes or leaves there is nothing
+        to check: look for "leaf_order" in info()["options"] first."""
         self._begin()
         if self.in_flight:
             raise InvalidRequestError(
