@@ -654,6 +654,44 @@ static void test_index_order_checked(void **state) {
   assert_int_equal(one_leaf_build(keyed, RT_LEAF_ORDER_KEY, &err), RT_EOK);
 }
 
+/* The shared-memory send checks options too, and a real daemon's index
+ * order answer passes the client's check. */
+static void test_shm_options_checked(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  const size_t n = 2000;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 8;
+  uint64_t out = rt_shm_out_bytes(n, &opt);
+  rt_region_t *r = rt_client_region_new(c, 24 * n + out, &err);
+  if (r == NULL)
+    fail_msg("region: %s", err.msg);
+  float *o = rt_region_data(r), *dir = o + 3 * n;
+  for (size_t i = 0; i < 3 * n; i++) {
+    o[i] = (float)((i * 7919) % 1000) / 1000.0f;
+    dir[i] = i % 3 == 2 ? 1.0f : (float)((i * 104729) % 997) / 997.0f - 0.5f;
+  }
+  rt_shm_batch_t b = {n, 0, 12 * n, 24 * n, out};
+  opt.leaf_order = (rt_leaf_order_t)3;
+  uint32_t id;
+  assert_int_equal(rt_client_send_build_shm(c, r, &b, &opt, &id, &err),
+                   RT_EINVALID_ARGUMENT);
+  assert_non_null(strstr(err.msg, "leaf_order"));
+  assert_int_equal(rt_client_in_flight(c), 0);
+  opt.leaf_order = RT_LEAF_ORDER_INDEX;
+  rt_tree_t t;
+  assert_int_equal(rt_client_build_shm(c, r, &b, &opt, &t, &err), RT_EOK);
+  assert_true(t.n_leaves > 10); /* the check had leaves to look at */
+  assert_int_equal(rt_client_region_free(c, r, &err), RT_EOK);
+  rt_client_close(c);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 int main(int argc, char **argv) {
   (void)argc;
   rt_daemon_locate(argv[0]);
@@ -669,6 +707,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_real_daemon_info_and_messages),
       cmocka_unit_test(test_options_checked_client_side),
       cmocka_unit_test(test_index_order_checked),
+      cmocka_unit_test(test_shm_options_checked),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }
