@@ -149,3 +149,59 @@ def test_index_order_real_daemon(client):
     t = client.build(o, d, leaf_size=16, leaf_order="index")
     assert len(t.leaves) > 10
     assert _client._in_index_order(t)
+
+
+def shm_answer(arrays, region=7):
+    """A server that registers one region (as id 7) and answers one
+    shared-memory build of 4 rays with these (name, dtype, offset, count)
+    arrays, offsets counted from the region's start."""
+    def serve(conn):
+        mtype, rid = read_request(conn)  # the descriptor is dropped
+        assert mtype == _client.REGISTER_REGION
+        m = _client._schema.Region(region=7, size=1 << 20)
+        conn.sendall(frame(_client.REGION, rid, m.SerializeToString()))
+        mtype, rid = read_request(conn)
+        assert mtype == _client.BUILD_SHM_REQUEST
+        r = _client._schema.BuildResponse(
+            n_rays=4, n_valid=4, n_nodes=0, n_leaves=0, n_invalid=0, depth=0,
+            region=region)
+        r.root_bounds.extend([0.0] * 60)
+        for name, dtype, offset, count in arrays:
+            a = r.arrays.add()
+            a.name, a.dtype, a.offset, a.count = name, dtype, offset, count
+        conn.sendall(frame(_client.BUILD_SHM_RESPONSE, rid,
+                           r.SerializeToString()))
+        wait_hangup(conn)
+    return serve
+
+
+OUT = 128  # _align64(24 * 4): where the output area of 4 rays begins
+
+
+@pytest.mark.parametrize("arrays,region,words", [
+    ([("perm", "<u4", 0, 4)], 7, "outside the data"),  # in the rays
+    ([("perm", "<u4", (1 << 20) - 8, 4)], 7, "outside the data"),
+    ([("perm", "<u4", 1 << 40, 4)], 7, "outside the data"),
+    ([("perm", "<u4", OUT, 9)], 7, "perm holds 9 elements"),
+    ([("perm", "<f4", OUT, 4)], 7, "perm has dtype '<f4'"),
+    ([], 7, "lacks array perm"),
+    ([("perm", "<u4", OUT, 4)], 8, "another region"),
+])
+def test_bad_shm_answer_refused(fake, arrays, region, words):
+    f = fake(shm_answer(arrays, region))
+    o, d = generate("uniform", 4)
+    with raytree.Client(socket=f.socket, timeout=5, shm=True) as c:
+        with pytest.raises(raytree.ProtocolError) as e:
+            c.build(o, d)
+        assert words in e.value.message
+        with pytest.raises(raytree.RaytreeIOError):
+            c.ping()
+
+
+def test_sane_shm_answer_accepted(fake):
+    f = fake(shm_answer([("perm", "<u4", OUT, 4)]))
+    o, d = generate("uniform", 4)
+    with raytree.Client(socket=f.socket, timeout=5, shm=True) as c:
+        t = c.build(o, d)
+        assert len(t.perm) == 4
+        del t
