@@ -484,11 +484,13 @@ static void test_limits(void **state) {
     big.leaf_size = 1;
     big.want |= RT_WANT_NODE_BOUNDS;
     /* Sends may fail once the daemon has closed the connection: that is
-     * the point, and an error code rather than a SIGPIPE. */
+     * the point, and an error code rather than a SIGPIPE. They may block
+     * until then (reading stopped at --max-inflight answers unwritten), so
+     * the count is taken first. */
+    uint64_t slow_before = stat_at(&d, "closed_slow");
     for (int i = 0; i < 4; i++)
       if (rt_client_send_build(writer, &b, &big, NULL, &err) != RT_EOK)
         assert_int_equal(err.code, RT_EIO);
-    uint64_t slow_before = stat_at(&d, "closed_slow");
     v = rt_daemon_wait_stat(&d, "closed_slow", slow_before + 1, 10);
     assert_true(v > slow_before);
     rt_client_close(writer);
@@ -729,6 +731,102 @@ static void test_never_reading_client(void **state) {
              hwm - rss0, (unsigned long long)bound / 1024);
   close(fd);
   rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 1: pipelined Pings never read. Each answer is owed until
+ * its write completes and is charged its slot, so reading pauses and the
+ * daemon's memory stays bounded; once the client reads, every Ping is
+ * answered, in order. */
+static void test_ping_flood_bounded(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-inflight", "64", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  long rss0 = rt_daemon_status_kb(&d, "VmRSS");
+  int fd = rt_daemon_raw_connect(&d);
+  int small = 4096;
+  setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &small, sizeof(small));
+  struct timeval tv = {0, 300000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  enum { N = 100000, BATCH = 1000 };
+  static uint8_t batch[BATCH * RT_FRAME_HEADER_SIZE];
+  uint32_t sent = 0;
+  while (sent < N) {
+    for (int i = 0; i < BATCH; i++) {
+      rt_frame_header_t fh = {1, RT_MSG_PING, sent + (uint32_t)i + 1, 0, 0};
+      rt_frame_header_write(batch + i * RT_FRAME_HEADER_SIZE, &fh);
+    }
+    ssize_t w = send(fd, batch, sizeof(batch), MSG_NOSIGNAL);
+    if (w != (ssize_t)sizeof(batch))
+      break; /* the daemon stopped reading: the point */
+    sent += BATCH;
+  }
+  assert_true(sent < N);
+  assert_true(rt_daemon_wait_stat(&d, "read_paused", 1, 5) >= 1);
+  long rss = rt_daemon_status_kb(&d, "VmRSS");
+  if (!RT_ASAN && rss - rss0 > 32 * 1024)
+    fail_msg("the daemon grew by %ld kB under a Ping flood", rss - rss0);
+  /* Read every answer of the whole batches sent, in order. */
+  for (uint32_t k = 1; k <= sent; k++) {
+    uint8_t h[RT_FRAME_HEADER_SIZE];
+    size_t got = 0;
+    while (got < sizeof(h)) {
+      ssize_t r = recv(fd, h + got, sizeof(h) - got, 0);
+      if (r <= 0)
+        fail_msg("the connection closed after %u of %u answers", k - 1, sent);
+      got += (size_t)r;
+    }
+    rt_frame_header_t fh;
+    rt_error_t err;
+    assert_int_equal(rt_frame_header_read(h, &fh, &err), RT_EOK);
+    assert_int_equal(fh.request_id, k);
+    char skip[256];
+    for (uint64_t left = fh.meta_len + fh.data_len; left > 0;) {
+      ssize_t r = recv(fd, skip, left < sizeof(skip) ? left : sizeof(skip), 0);
+      assert_true(r > 0);
+      left -= (uint64_t)r;
+    }
+  }
+  close(fd);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 1: a client that floods Pings and reads 4 KiB now and then
+ * completes a write often, but reads below --min-read-rate: it is closed
+ * within about --slow-timeout. */
+static void test_trickle_reader_closed(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--slow-timeout", "1", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  int small = 4096;
+  setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &small, sizeof(small));
+  struct timeval tv = {0, 50000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  enum { BATCH = 1000 };
+  static uint8_t batch[BATCH * RT_FRAME_HEADER_SIZE];
+  for (int i = 0; i < BATCH; i++) {
+    rt_frame_header_t fh = {1, RT_MSG_PING, (uint32_t)i + 1, 0, 0};
+    rt_frame_header_write(batch + i * RT_FRAME_HEADER_SIZE, &fh);
+  }
+  double t0 = rt_now_s();
+  int closed = 0;
+  char buf[4096];
+  while (!closed && rt_now_s() - t0 < 6) {
+    if (send(fd, batch, sizeof(batch), MSG_NOSIGNAL) < 0 && errno != EAGAIN &&
+        errno != EWOULDBLOCK)
+      closed = 1;
+    ssize_t r = recv(fd, buf, sizeof(buf), MSG_DONTWAIT);
+    if (r == 0 || (r < 0 && errno != EAGAIN && errno != EWOULDBLOCK))
+      closed = 1;
+    usleep(250000); /* 16 KiB/s at most */
+  }
+  if (!closed)
+    fail_msg("a 16 KiB/s reader under a Ping flood was not closed in 6 s");
+  assert_true(rt_daemon_stat(&d, "closed_slow") >= 1);
+  close(fd);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -1246,6 +1344,8 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_headers_cannot_starve),
       cmocka_unit_test(test_frame_deadline),
       cmocka_unit_test(test_never_reading_client),
+      cmocka_unit_test(test_ping_flood_bounded),
+      cmocka_unit_test(test_trickle_reader_closed),
       cmocka_unit_test(test_departed_client_builds_cancelled),
       cmocka_unit_test(test_successor_socket_kept),
       cmocka_unit_test(test_failed_start_leaves_no_socket),

@@ -57,12 +57,18 @@ static void conn_free_if_done(rt_conn_t *c) {
 }
 
 /* Counts bytes as what p owes its client (--max-queued-output per
- * connection, --max-output-bytes over all). */
-static void slot_owe(rt_pending_t *p, uint64_t bytes) {
+ * connection, --max-output-bytes over all), plus the slot itself: a
+ * pipelined Ping's answer is 30 bytes but its slot far more, so a flood of
+ * them must reach the mark too. */
+static void slot_charge(rt_pending_t *p, uint64_t bytes) {
   rt_conn_t *c = p->conn;
   c->owed_out += bytes - p->owed;
   c->server->owed_out += bytes - p->owed;
   p->owed = bytes;
+}
+
+static void slot_owe(rt_pending_t *p, uint64_t bytes) {
+  slot_charge(p, sizeof(rt_pending_t) + bytes);
 }
 
 static uint64_t encoded_bytes(const rt_encoded_t *enc) {
@@ -72,7 +78,7 @@ static uint64_t encoded_bytes(const rt_encoded_t *enc) {
 /* Releases an answer slot that is no longer in the connection's queue. */
 static void slot_free(rt_pending_t *p) {
   rt_conn_t *c = p->conn;
-  slot_owe(p, 0);
+  slot_charge(p, 0);
   rt_answer_free(&p->a);
   slot_frame_release(p);
   free(p);
@@ -131,10 +137,12 @@ static void conn_refuse(rt_conn_t *c, const rt_error_t *err,
 }
 
 /* Reading stops while the connection owes --max-inflight answers, or
- * --max-queued-output bytes of answers being built or not yet written. */
+ * --max-queued-output bytes of answers being built or not yet written. An
+ * answer is owed until its write completes (refs), not just until it is
+ * handed to uv_write: libuv's write queue is memory too. */
 static int over_marks(const rt_conn_t *c) {
   const rt_config_t *cfg = &c->server->cfg;
-  return c->n_pending >= cfg->max_inflight ||
+  return c->refs >= cfg->max_inflight ||
          c->owed_out >= cfg->max_queued_output;
 }
 
@@ -227,7 +235,9 @@ static void conn_close_if_farewell_done(rt_conn_t *c) {
 static void on_write(uv_write_t *req, int status) {
   rt_pending_t *p = req->data;
   rt_conn_t *c = p->conn;
-  c->last_activity_ns = c->write_progress_ns = uv_hrtime();
+  c->last_activity_ns = uv_hrtime();
+  if (status == 0)
+    c->bytes_written += encoded_bytes(&p->a.enc);
   int closed = (c->flags & RT_CONN_CLOSED) != 0;
   slot_free(p);
   if (closed)
@@ -272,8 +282,10 @@ static void conn_flush(rt_conn_t *c) {
     uv_buf_t bufs[RT_MAX_PARTS + 1];
     uint64_t bytes = answer_bufs(&p->a.enc, bufs);
     p->write.data = p;
-    if (c->h.stream.write_queue_size == 0)
-      c->write_progress_ns = uv_hrtime();
+    if (c->h.stream.write_queue_size == 0) {
+      c->write_mark_ns = uv_hrtime();
+      c->write_mark_bytes = c->bytes_written;
+    }
     int r = uv_write(&p->write, &c->h.stream, bufs,
                      (unsigned)p->a.enc.n_parts + 1, on_write);
     if (r < 0) {
@@ -731,18 +743,28 @@ unsigned rt_conn_owed(const rt_server_t *s) {
  * frame's deadline, or not reading its answers. */
 static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
                          rt_stat_id_t *why) {
-  /* The client reads its answers as long as the unwritten bytes shrink
-   * or whole answers complete (on_write). */
+  /* While answers wait to be written, the client must read at least
+   * --min-read-rate over each --slow-timeout: completing a write now and
+   * then (a 4 KiB/s trickle against a flood of requests) is not enough. */
   size_t queued = c->h.stream.write_queue_size;
-  if (queued < c->last_queue_size || (queued && !c->last_queue_size))
-    c->write_progress_ns = now;
-  c->last_queue_size = queued;
+  if (queued == 0) {
+    c->write_mark_ns = now;
+    c->write_mark_bytes = c->bytes_written;
+  }
+  int slow_reader = 0;
+  if (queued > 0 && now - c->write_mark_ns > slow) {
+    double secs = (double)(now - c->write_mark_ns) / 1e9;
+    slow_reader = (double)(c->bytes_written - c->write_mark_bytes) <
+                  secs * (double)c->server->cfg.min_read_rate;
+    c->write_mark_ns = now;
+    c->write_mark_bytes = c->bytes_written;
+  }
   int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
   *why = RT_STAT_closed_slow;
   if (mid_frame && now - c->read_progress_ns > slow)
     return "stuck mid-frame (--slow-timeout)";
-  if (queued > 0 && now - c->write_progress_ns > slow)
-    return "not reading its answers (--slow-timeout)";
+  if (slow_reader)
+    return "not reading its answers (--slow-timeout, --min-read-rate)";
   *why = RT_STAT_closed_frame_deadline;
   if (mid_frame && now > c->frame_deadline_ns)
     return "sending a frame too slowly (--frame-timeout, --min-frame-rate)";

@@ -97,9 +97,12 @@ struct rt_conn {
   uint64_t owed_out;           /* answer bytes owed: being built or not
                                   yet written (rt_pending_t.owed) */
   rt_peer_t peer;              /* who is at the other end */
-  uint64_t write_progress_ns;  /* the last sign of the client reading: a
-                                  write done, or the queue shrinking */
-  size_t last_queue_size;      /* write_queue_size at the last tick */
+  uint64_t bytes_written;      /* answer bytes whose writes completed */
+  uint64_t write_mark_ns;      /* the start of the window in which the
+                                  client must read --min-read-rate: when
+                                  its write queue was last empty, or the
+                                  last window it passed */
+  uint64_t write_mark_bytes;   /* bytes_written then */
   uint64_t drain_since_ns;     /* when the goodbye's drain started */
   uv_shutdown_t shutdown;      /* the goodbye: our write side closed first */
   int is_unix;                 /* on the Unix socket: an ipc pipe, which

@@ -53,6 +53,8 @@
      "at --min-frame-rate")                                                    \
   XX(min_frame_rate, U64, 1u << 20, 1, UINT64_MAX, VALUE, "BYTES", NULL,       \
      "bytes per second a frame must average beyond --frame-timeout")           \
+  XX(min_read_rate, U64, 64u << 10, 1, UINT64_MAX, VALUE, "BYTES", NULL,       \
+     "bytes per second a client must read while answers wait for it")         \
   XX(max_connections_per_uid, U32, 0, 0, 1u << 20, VALUE, "N", "0: no cap",    \
      "Unix connections of one user id (SO_PEERCRED) open at once")             \
   XX(max_connections_per_ip, U32, 0, 0, 1u << 20, VALUE, "N", "0: no cap",     \
