@@ -11,7 +11,9 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <sys/time.h>
+#include <sys/wait.h>
 #include <netinet/in.h>
 #include <poll.h>
 #include <arpa/inet.h>
@@ -1078,6 +1080,62 @@ static void test_peer_caps(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* A ping from user id 65534 in a child: 0 when answered PONG, 1 BUSY,
+ * 2 anything else. */
+static int ping_as_nobody(const rt_daemon_t *d) {
+  pid_t pid = fork();
+  if (pid == 0) {
+    if (setgid(65534) != 0 || setuid(65534) != 0)
+      _exit(3);
+    int fd = rt_daemon_raw_connect(d);
+    rt_frame_header_t fh = {1, RT_MSG_PING, 1, 0, 0};
+    uint8_t h[RT_FRAME_HEADER_SIZE];
+    rt_frame_header_write(h, &fh);
+    unsigned type = 0;
+    char code[64] = "";
+    if (fd < 0 || rt_raw_write(fd, h, sizeof(h)) < 0 ||
+        rt_raw_read_frame(fd, &type, code, sizeof(code)) < 0)
+      _exit(2);
+    _exit(type == RT_MSG_PONG ? 0 : strcmp(code, "BUSY") == 0 ? 1 : 2);
+  }
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 2;
+}
+
+/* Review fault 2: one user's flood of connections, refused by its own
+ * --max-connections-per-uid and held open, neither counts toward
+ * --max-connections nor holds a descriptor: another user is served. */
+static void test_uid_cap_protects_others(void **state) {
+  (void)state;
+  if (geteuid() != 0)
+    skip(); /* needs a second user id */
+  rt_daemon_t d;
+  const char *extra[] = {"--max-connections", "4",
+                         "--max-connections-per-uid", "2",
+                         "--socket-mode", "0666", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  assert_int_equal(chmod(d.dir, 0755), 0);
+  enum { FLOOD = 24 };
+  int held[FLOOD];
+  for (int k = 0; k < FLOOD; k++)
+    assert_true((held[k] = rt_daemon_raw_connect(&d)) >= 0);
+  /* Refused ones are closed once their Error is written, not drained. */
+  unsigned type;
+  char code[64];
+  assert_int_equal(rt_raw_read_frame(held[FLOOD - 1], &type, code,
+                                     sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(held[FLOOD - 1], 500));
+  int rc = ping_as_nobody(&d);
+  if (rc != 0)
+    fail_msg("user 65534 was not served beside a flood from root (%d: %s)",
+             rc, rc == 1 ? "BUSY" : "error");
+  for (int k = 0; k < FLOOD; k++)
+    close(held[k]);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 /* Out of file descriptors: connections are refused, the log says so and
  * why, and the daemon serves again once descriptors are free. */
 static void test_fd_exhaustion_logged(void **state) {
@@ -1352,6 +1410,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_signals),
       cmocka_unit_test(test_systemd_notify),
       cmocka_unit_test(test_peer_caps),
+      cmocka_unit_test(test_uid_cap_protects_others),
       cmocka_unit_test(test_fd_exhaustion_logged),
       cmocka_unit_test(test_memory_limit_answers),
       cmocka_unit_test(test_command_line),

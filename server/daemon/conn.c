@@ -220,13 +220,19 @@ static void on_shutdown(uv_shutdown_t *req, int status) {
   uv_read_start(&c->h.stream, on_drain_alloc, on_drain_read);
 }
 
-/* Says goodbye to a connection owing no answers: shuts our side, drains. */
+/* Says goodbye to a connection owing no answers: shuts our side, drains.
+ * One refused over a cap is closed at once: it sent nothing we read, and a
+ * flood of them must not hold descriptors for the drain. */
 static void conn_close_if_farewell_done(rt_conn_t *c) {
   if (!(c->flags & RT_CONN_FAREWELL) || c->head != NULL ||
       c->h.stream.write_queue_size != 0 || c->refs != 0 ||
       (c->flags & (RT_CONN_CLOSING | RT_CONN_DRAIN)) ||
       c->shutdown.data != NULL)
     return;
+  if (c->flags & RT_CONN_REFUSED) {
+    conn_close(c);
+    return;
+  }
   c->shutdown.data = c;
   if (uv_shutdown(&c->shutdown, &c->h.stream, on_shutdown) < 0)
     conn_close(c);
@@ -558,6 +564,8 @@ static void on_close(uv_handle_t *h) {
   if (c->next)
     c->next->prev = c->prev;
   s->n_conns--;
+  if (c->flags & RT_CONN_REFUSED)
+    s->n_refused--;
   count(s, RT_STAT_connections_closed, 1);
   /* Answers still queued go with the connection, and so do builds still
    * waiting for the device: nobody will read them. The one running
@@ -626,30 +634,20 @@ static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener,
   rt_log(RT_LOG_ERROR, "out of memory for a connection: closed it");
 }
 
-/* A refusal for a connection over a cap, or 0 when it may stay:
- * --max-connections, then --max-connections-per-uid or -per-ip. */
-static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
+/* A refusal for a connection over its peer's cap, or 0 when it may stay:
+ * --max-connections-per-uid or -per-ip. Connections refused and still
+ * writing their Error count toward no cap, or a flood of them from one
+ * user would lock every other user out. */
+static int over_peer_cap(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
   rt_server_t *s = c->server;
-  *why = RT_STAT_limit_connections;
-  if (s->n_conns > s->cfg.max_connections)
-    return rt_set_error(err, RT_EBUSY,
-                        "too many connections (%u, --max-connections): close "
-                        "idle ones or retry later",
-                        s->cfg.max_connections);
-  *why = RT_STAT_accept_failed;
-  if (s->fd_room > 0 && s->n_conns > s->fd_room)
-    return rt_set_error(err, RT_EBUSY,
-                        "out of file descriptors: the open-file limit allows "
-                        "about %u connections: raise it (ulimit -n, "
-                        "LimitNOFILE=) or lower --max-connections",
-                        s->fd_room);
   unsigned cap = c->peer.kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
                                              : s->cfg.max_connections_per_ip;
   if (cap == 0 || c->peer.kind == RT_PEER_NONE)
     return 0;
   unsigned same = 0;
   for (const rt_conn_t *o = s->conns; o; o = o->next)
-    same += !(o->flags & RT_CONN_CLOSING) && rt_peer_same(&o->peer, &c->peer);
+    same += !(o->flags & (RT_CONN_CLOSING | RT_CONN_REFUSED)) &&
+            rt_peer_same(&o->peer, &c->peer);
   *why = RT_STAT_limit_peer;
   if (same <= cap)
     return 0;
@@ -664,6 +662,29 @@ static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                       "--max-connections-per-ip): close idle ones or retry "
                       "later",
                       cap);
+}
+
+/* A refusal for a connection over a cap, or 0 when it may stay: its
+ * peer's cap first (so one peer's flood is refused by its own cap), then
+ * --max-connections and the open-file limit. */
+static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
+  rt_server_t *s = c->server;
+  if (over_peer_cap(c, err, why))
+    return -1;
+  *why = RT_STAT_limit_connections;
+  if (s->n_conns - s->n_refused > s->cfg.max_connections)
+    return rt_set_error(err, RT_EBUSY,
+                        "too many connections (%u, --max-connections): close "
+                        "idle ones or retry later",
+                        s->cfg.max_connections);
+  *why = RT_STAT_accept_failed;
+  if (s->fd_room > 0 && s->n_conns > s->fd_room)
+    return rt_set_error(err, RT_EBUSY,
+                        "out of file descriptors: the open-file limit allows "
+                        "about %u connections: raise it (ulimit -n, "
+                        "LimitNOFILE=) or lower --max-connections",
+                        s->fd_room);
+  return 0;
 }
 
 void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
@@ -705,6 +726,8 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
   rt_error_t err;
   rt_stat_id_t why;
   if (over_caps(c, &err, &why)) {
+    c->flags |= RT_CONN_REFUSED;
+    s->n_refused++;
     conn_refuse(c, &err, why);
     return;
   }

@@ -67,6 +67,8 @@ struct rt_pending {
 #define RT_CONN_CLOSED 8u   /* the close callback ran */
 #define RT_CONN_EOF 16u     /* the client finished sending */
 #define RT_CONN_DRAIN 32u   /* goodbye sent: discard input until EOF */
+#define RT_CONN_REFUSED 64u /* over a connection cap: counts toward none,
+                               closed once its Error is written */
 
 struct rt_conn {
   union {
@@ -133,6 +135,7 @@ struct rt_server {
   uv_timer_t tick;     /* timeouts */
   rt_conn_t *conns;    /* open connections */
   unsigned n_conns;    /* open connections */
+  unsigned n_refused;  /* of those, refused ones writing their Error */
   unsigned live_conns; /* connection structs not yet freed (a closed
                           one lives while a build refers to it) */
   /* The connection layer's one call upward: a connection was freed or a
