@@ -685,6 +685,38 @@ static void test_frame_deadline(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* Review fault 3: a header declaring 300 MiB, then a byte now and then:
+ * past --frame-timeout the body must keep --min-frame-rate, whatever
+ * length it declared, so the connection closes within about
+ * --frame-timeout, not after 300 MiB at that rate. */
+static void test_frame_rate_declared_huge(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--frame-timeout", "1", "--slow-timeout", "3", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  uint8_t h[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, 2, 300u << 20};
+  rt_frame_header_write(h, &fh);
+  assert_int_equal(rt_raw_write(fd, h, sizeof(h)), 0);
+  double t0 = rt_now_s();
+  int closed = 0;
+  while (!closed && rt_now_s() - t0 < 5) {
+    if (send(fd, "\x08", 1, MSG_NOSIGNAL) < 0)
+      break;
+    closed = rt_raw_closed(fd, 500);
+  }
+  if (!closed)
+    closed = rt_raw_closed(fd, 100);
+  double took = rt_now_s() - t0;
+  close(fd);
+  if (!closed || took > 3)
+    fail_msg("a trickle of a declared 300 MiB frame was %s after %.1f s",
+             closed ? "closed only" : "still open", took);
+  assert_int_equal(stat_at(&d, "closed_frame_deadline"), 1);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 #if defined(__SANITIZE_ADDRESS__)
 #define RT_ASAN 1 /* ASan keeps freed memory and maps terabytes of shadow */
 #else
@@ -1401,6 +1433,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_buffered_budget),
       cmocka_unit_test(test_headers_cannot_starve),
       cmocka_unit_test(test_frame_deadline),
+      cmocka_unit_test(test_frame_rate_declared_huge),
       cmocka_unit_test(test_never_reading_client),
       cmocka_unit_test(test_ping_flood_bounded),
       cmocka_unit_test(test_trickle_reader_closed),

@@ -762,6 +762,18 @@ unsigned rt_conn_owed(const rt_server_t *s) {
   return owed;
 }
 
+/* Past --frame-timeout, a frame's body must have come at --min-frame-rate
+ * for the time beyond: the deadline alone trusts the declared length, so
+ * a header declaring 300 MiB would buy a trickle five minutes. */
+static int body_too_slow(const rt_conn_t *c, uint64_t now) {
+  const rt_config_t *cfg = &c->server->cfg;
+  if (c->hdr_got < RT_FRAME_HEADER_SIZE)
+    return 0; /* the header's own deadline is --frame-timeout */
+  double beyond = (double)(now - c->frame_start_ns) / 1e9 - cfg->frame_timeout;
+  return beyond > 0 &&
+         (double)c->body_got < beyond * (double)cfg->min_frame_rate;
+}
+
 /* Why a connection must close now, or NULL: stuck mid-frame, past its
  * frame's deadline, or not reading its answers. */
 static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
@@ -789,7 +801,7 @@ static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
   if (slow_reader)
     return "not reading its answers (--slow-timeout, --min-read-rate)";
   *why = RT_STAT_closed_frame_deadline;
-  if (mid_frame && now > c->frame_deadline_ns)
+  if (mid_frame && (now > c->frame_deadline_ns || body_too_slow(c, now)))
     return "sending a frame too slowly (--frame-timeout, --min-frame-rate)";
   return NULL;
 }
