@@ -371,16 +371,54 @@ static void test_tcp_and_budget(void **state) {
   assert_int_equal(err.code, RT_EINVALID_ARGUMENT);
   rt_client_close(c);
   /* --max-buffered-bytes is raised to one frame (24 * 1000 + 1 MiB + 128):
-   * a region of 2 MiB does not fit beside it. */
+   * regions may never take that frame's room, so none fits. */
   int s = rt_daemon_raw_connect(&d);
-  int big = make_memfd(2 << 20, 1);
-  expect_error(do_register(s, &big, 1, 0), "BUSY", "--max-buffered-bytes");
-  int fits = make_memfd(1 << 20, 1);
-  assert_int_equal(do_register(s, &fits, 1, 0).type, RT_MSG_REGION);
-  expect_error(do_register(s, &fits, 1, 0), "BUSY", "--max-buffered-bytes");
-  close(big);
-  close(fits);
+  int small = make_memfd(4096, 1);
+  expect_error(do_register(s, &small, 1, 0), "BUSY", "--max-frame-bytes");
+  close(small);
   close(s);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 4: regions of two connections may not take the room of one
+ * largest frame out of --max-buffered-bytes: the second registration that
+ * would is refused BUSY (naming the flags), and a third client's inline
+ * build is still served. */
+static void test_regions_leave_a_frame(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  /* One frame: 24 * 1000 + 1 MiB = 1072576 bytes; 4 MiB over all. */
+  const char *extra[] = {"--max-rays", "1000", "--max-buffered-bytes",
+                         "4194304", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int s1 = rt_daemon_raw_connect(&d), s2 = rt_daemon_raw_connect(&d);
+  int a = make_memfd(2 << 20, 1), b = make_memfd((2 << 20) - (16 << 10), 1);
+  assert_int_equal(do_register(s1, &a, 1, 0).type, RT_MSG_REGION);
+  answer_t second = do_register(s2, &b, 1, 0);
+  expect_error(second, "BUSY", "--max-buffered-bytes");
+  assert_non_null(strstr(second.msg, "--max-frame-bytes"));
+  int fits = make_memfd(768 << 10, 1); /* leaves the frame's room */
+  assert_int_equal(do_register(s2, &fits, 1, 0).type, RT_MSG_REGION);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 1000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 5);
+  rt_batch_t batch = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_tree_t t;
+  if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK)
+    fail_msg("an inline build beside two regions: %s", err.msg);
+  rt_tree_free(&t);
+  rt_client_close(c);
+  rt_rays_free(&r);
+  close(a);
+  close(b);
+  close(fits);
+  close(s1);
+  close(s2);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -651,6 +689,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_register_refusals),
       cmocka_unit_test(test_build_refusals),
       cmocka_unit_test(test_tcp_and_budget),
+      cmocka_unit_test(test_regions_leave_a_frame),
       cmocka_unit_test(test_hostile_writer),
       cmocka_unit_test(test_no_leaks),
       cmocka_unit_test(test_tools),

@@ -211,7 +211,8 @@ static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
                       d->n_fds);
   if (rc == RT_EOK) {
     rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
-                           d->cfg->max_buffered_bytes};
+                           d->cfg->max_buffered_bytes,
+                           d->cfg->max_frame_bytes};
     rc = rt_regions_add(d->regions, &lim, fd, want, &id, &size, &err);
     fd = -1; /* closed by rt_regions_add */
   }

@@ -55,12 +55,23 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
                         (unsigned long long)*size,
                         (unsigned long long)lim->max_shm_bytes,
                         (unsigned long long)r->mapped);
-  if (*size > lim->max_buffered_bytes - *r->buffered)
+  /* Regions leave one largest frame's room free: registered regions
+   * would otherwise hold the budget for good and refuse every inline
+   * frame (BUSY, closed). */
+  uint64_t room = lim->max_buffered_bytes > lim->max_frame_bytes
+                      ? lim->max_buffered_bytes - lim->max_frame_bytes
+                      : 0;
+  if (*r->buffered > room || *size > room - *r->buffered)
     return rt_set_error(err, RT_EBUSY,
-                        "the daemon already holds %llu bytes of requests and "
-                        "regions (of %llu, --max-buffered-bytes): retry "
-                        "later or send to another daemon",
+                        "a region of %llu bytes does not fit: the daemon "
+                        "holds %llu bytes of requests and regions, and "
+                        "regions must leave one frame (--max-frame-bytes "
+                        "%llu) of --max-buffered-bytes %llu free: retry "
+                        "later, use a smaller region, or raise "
+                        "--max-buffered-bytes",
+                        (unsigned long long)*size,
                         (unsigned long long)*r->buffered,
+                        (unsigned long long)lim->max_frame_bytes,
                         (unsigned long long)lim->max_buffered_bytes);
   return RT_EOK;
 }

@@ -3,7 +3,9 @@
  * size by fstat), mapped once and reused by many builds. Builds hold a
  * reference; a region unregistered while builds use it is unmapped when
  * the last one is done. Mapped bytes count against the server's
- * --max-buffered-bytes and the connection's --max-shm-bytes. */
+ * --max-buffered-bytes and the connection's --max-shm-bytes; a region may
+ * never take the room of one largest frame (--max-frame-bytes) out of
+ * --max-buffered-bytes, so inline clients are never locked out. */
 #ifndef RT_SHM_H
 #define RT_SHM_H
 
@@ -32,6 +34,8 @@ typedef struct {
   uint32_t max_regions;        /* --max-regions, per connection */
   uint64_t max_shm_bytes;      /* --max-shm-bytes, per connection */
   uint64_t max_buffered_bytes; /* --max-buffered-bytes, over all */
+  uint64_t max_frame_bytes;    /* --max-frame-bytes: the room of one frame
+                                  that regions never take */
 } rt_shm_limits_t;
 
 /* Registers the memfd fd (always closed here, mapped or not): checks its
