@@ -448,6 +448,72 @@ static void test_shm_build_into_region(void **state) {
   rt_regions_clear(&regions);
 }
 
+/* Registers a sealed memfd of size bytes on e; its region id. */
+static uint32_t register_memfd(env_t *e, size_t size) {
+  int fd = memfd_create("t", MFD_ALLOW_SEALING);
+  assert_int_equal(ftruncate(fd, (off_t)size), 0);
+  assert_int_equal(fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK), 0);
+  rt_answer_t a;
+  e->d.fd = fd, e->d.n_fds = 1;
+  dispatch(e, RT_MSG_REGISTER_REGION, 1, NULL, 0, NULL, 0, &a);
+  e->d.n_fds = 0;
+  rt_frame_header_t h;
+  const uint8_t *meta = answer_meta(&a, RT_MSG_REGION, 1, &h);
+  Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, meta);
+  assert_non_null(r);
+  uint32_t id = r->region;
+  raytree__region__free_unpacked(r, NULL);
+  rt_answer_free(&a);
+  return id;
+}
+
+/* Review fault 5: a shared-memory build is sized against
+ * --max-output-bytes by its answer (a meta message), not by the inline
+ * answer it does not send; an output area too small for any tree of its
+ * rays is refused before the build is queued. */
+static void test_shm_build_sizes(void **state) {
+  (void)state;
+  env_t e;
+  env_init(&e);
+  uint64_t held = 0;
+  rt_regions_t regions = {.buffered = &held};
+  e.d.regions = &regions;
+  e.d.is_unix = 1;
+  uint32_t n = 5000;
+  size_t size = 1 << 20;
+  uint32_t id = register_memfd(&e, size);
+  e.cfg.max_output_bytes = 100000; /* below the inline answer of n rays */
+  e.d.output_held = 1;
+  assert_true(rt_build_answer_bytes(n, &(rt_options_t){.leaf_size = 1}) >
+              e.cfg.max_output_bytes);
+  Raytree__ShmBuildRequest q = RAYTREE__SHM_BUILD_REQUEST__INIT;
+  q.region = id, q.n_rays = n, q.origins_offset = 0;
+  q.directions_offset = 12 * n, q.out_offset = 24 * n;
+  q.out_size = size - 24 * n;
+  uint8_t req[64];
+  size_t len = raytree__shm_build_request__pack(&q, req);
+  rt_answer_t a;
+  dispatch(&e, RT_MSG_BUILD_SHM_REQUEST, 2, req, len, NULL, 0, &a);
+  if (!a.queued)
+    fail_msg("a shared-memory build was refused by the inline answer's "
+             "size against --max-output-bytes");
+  assert_true(a.est_out <= 8192);
+  assert_int_equal(counter(&e, RT_STAT_limit_output), 0);
+  rt_answer_t tiny;
+  q.out_size = 8;
+  len = raytree__shm_build_request__pack(&q, req);
+  dispatch(&e, RT_MSG_BUILD_SHM_REQUEST, 3, req, len, NULL, 0, &tiny);
+  expect_error(&tiny, 3, "INVALID_ARGUMENT", "out_size 8 cannot hold");
+  assert_int_equal(e.q.submitted, 1); /* refused before the device */
+  rt_answer_free(&tiny);
+  a.job.rc = RT_EDEVICE_ERROR; /* the queued one, ended unbuilt */
+  rt_set_error(&a.job.err, RT_EDEVICE_ERROR, "test");
+  rt_dispatch_job_done(&e.d, &a, 0.001);
+  rt_answer_free(&a);
+  rt_regions_clear(&regions);
+  assert_int_equal(held, 0);
+}
+
 int main(void) {
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_build_queued_then_answered),
@@ -461,6 +527,7 @@ int main(void) {
       cmocka_unit_test(test_unknown_type_refused),
       cmocka_unit_test(test_descriptors_always_closed),
       cmocka_unit_test(test_shm_build_into_region),
+      cmocka_unit_test(test_shm_build_sizes),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }

@@ -87,6 +87,9 @@ uint64_t rt_build_work_bytes(uint32_t n, const rt_options_t *opt) {
   return 96 * (uint64_t)n + nodes_bound(n, opt) * 190 + (1u << 20);
 }
 
+/* The estimated answer of a shared-memory build: its meta alone. */
+#define RT_SHM_ANSWER_BYTES 8192u
+
 /* Refuses a build whose estimated memory cannot be had: over
  * --max-build-bytes (OUT_OF_MEMORY, the same every time here), or over
  * what RLIMIT_AS leaves (OUT_OF_MEMORY when nothing else runs, else BUSY).
@@ -95,7 +98,10 @@ static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
                               rt_error_t *err) {
   uint32_t n = a->job.batch.n;
   uint64_t need = a->est_work = rt_build_work_bytes(n, &a->job.opt);
-  a->est_out = rt_build_answer_bytes(n, &a->job.opt);
+  /* A shared-memory build's answer is a meta message; its arrays go into
+   * the region, which is already counted. */
+  a->est_out = a->region ? RT_SHM_ANSWER_BYTES
+                         : rt_build_answer_bytes(n, &a->job.opt);
   if (need > d->cfg->max_build_bytes) {
     count(d, RT_STAT_limit_build_bytes, 1);
     return rt_set_error(err, RT_EOUT_OF_MEMORY,
@@ -280,6 +286,13 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
     rc = err.code;
   if (rc == RT_EOK)
     rc = rt_region_check_build(g, &req, &err);
+  if (rc == RT_EOK && req.out_size < 4 * (uint64_t)req.n_rays)
+    rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
+                      "out_size %llu cannot hold the answer of %u rays (its "
+                      "perm and invalid arrays alone take 4 bytes a ray): "
+                      "give an output area of rt_shm_out_bytes(n_rays, "
+                      "options) bytes",
+                      (unsigned long long)req.out_size, req.n_rays);
   if (rc == RT_EOK && d->stopping)
     rc = rt_set_error(&err, RT_ESHUTTING_DOWN,
                       "the daemon is shutting down: send the request to "
@@ -297,8 +310,6 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->out_size = req.out_size;
   g->refs++;
   submit_build(d, a);
-  if (a->queued) /* its answer is a meta message; the arrays go in g */
-    a->est_out = 8192;
 }
 
 static void handle_ping(rt_dispatch_t *d, const rt_frame_header_t *h,
