@@ -51,7 +51,7 @@ static void send_raw(int sock, unsigned type, uint32_t id, const void *meta,
   rt_frame_header_write(hdr, &h);
   struct iovec iov[2] = {{hdr, sizeof(hdr)}, {(void *)meta, meta_len}};
   union {
-    char buf[CMSG_SPACE(8 * sizeof(int))];
+    char buf[CMSG_SPACE(253 * sizeof(int))]; /* SCM_MAX_FD */
     struct cmsghdr align;
   } ctl;
   struct msghdr m = {0};
@@ -322,8 +322,12 @@ static void test_build_refusals(void **state) {
                "INVALID_ARGUMENT", "out_offset 24004 is not a multiple of 8");
   expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536),
                "INVALID_ARGUMENT", "out_offset 24000 with 65536 bytes");
+  /* Too small for any tree of 1000 rays: refused before the build. */
   expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
-               "give an output area of at least");
+               "out_size 64 cannot hold the answer of 1000 rays");
+  /* Room for perm, not for the nodes: found once the tree is built. */
+  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 4000),
+               "INVALID_ARGUMENT", "give an output area of at least");
   expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
                "--max-rays");
   expect_alive(s);
@@ -419,6 +423,43 @@ static void test_regions_leave_a_frame(void **state) {
   close(fits);
   close(s1);
   close(s2);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 6: a hugetlbfs memfd passes the seal checks, but a hole
+ * punched in it may fault: only tmpfs memfds are registered. And 200
+ * descriptors on one frame, of which libuv passes on 64, are reported as
+ * "at least 64". */
+static void test_register_tmpfs_only(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  int s = rt_daemon_raw_connect(&d);
+  int fds[200];
+  int one = make_memfd(4096, 1);
+  for (int i = 0; i < 200; i++)
+    fds[i] = one;
+  expect_error(do_register(s, fds, 200, 0), "INVALID_ARGUMENT",
+               "came with at least 64 file descriptors");
+  int two[2] = {one, one};
+  expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT",
+               "came with 2 file descriptors");
+  close(one);
+  int huge = memfd_create("huge", MFD_CLOEXEC | MFD_HUGETLB |
+                                      MFD_ALLOW_SEALING);
+  if (huge >= 0 && (ftruncate(huge, 2 << 20) < 0 ||
+                    fcntl(huge, F_ADD_SEALS, F_SEAL_SHRINK) < 0)) {
+    close(huge);
+    huge = -1;
+  }
+  if (huge >= 0) {
+    expect_error(do_register(s, &huge, 1, 0), "INVALID_ARGUMENT",
+                 "not on tmpfs");
+    close(huge);
+  } else
+    print_message("no hugetlbfs memfd here: its refusal is not tested\n");
+  expect_alive(s);
+  close(s);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -690,6 +731,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_build_refusals),
       cmocka_unit_test(test_tcp_and_budget),
       cmocka_unit_test(test_regions_leave_a_frame),
+      cmocka_unit_test(test_register_tmpfs_only),
       cmocka_unit_test(test_hostile_writer),
       cmocka_unit_test(test_no_leaks),
       cmocka_unit_test(test_tools),

@@ -194,6 +194,14 @@ static void submit_build(rt_dispatch_t *d, rt_answer_t *a) {
   "travel over TCP): send inline BUILD_REQUEST frames"
 
 /* Registers the memfd that came with the frame (section 12.2). */
+/* libuv takes at most 64 descriptors from one read (UV__CMSG_FD_COUNT);
+ * the kernel closes the rest. So 64 seen may mean more were sent. */
+#define RT_FDS_SEEN_MAX 64u
+
+static const char *fds_at_least(const rt_dispatch_t *d) {
+  return d->n_fds >= RT_FDS_SEEN_MAX ? "at least " : "";
+}
+
 static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
                             const uint8_t *meta, const uint8_t *data,
                             rt_answer_t *a) {
@@ -212,9 +220,9 @@ static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
                       "one memfd with SCM_RIGHTS on the frame's bytes");
   else if (rc == RT_EOK && d->n_fds > 1)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
-                      "REGISTER_REGION came with %u file descriptors: send "
+                      "REGISTER_REGION came with %s%u file descriptors: send "
                       "exactly one memfd per registration",
-                      d->n_fds);
+                      fds_at_least(d), d->n_fds);
   if (rc == RT_EOK) {
     rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
                            d->cfg->max_buffered_bytes,
@@ -258,10 +266,10 @@ static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
   d->fd = -1;
   rt_error_t err;
   rt_set_error(&err, RT_EINVALID_ARGUMENT,
-               "%u file descriptors came with a %s frame: only "
+               "%s%u file descriptors came with a %s frame: only "
                "REGISTER_REGION (16) carries one, and nothing else was done "
                "with this request",
-               d->n_fds, rt_msg_type_name(h->type));
+               fds_at_least(d), d->n_fds, rt_msg_type_name(h->type));
   rt_answer_error(d, a, RT_EINVALID_ARGUMENT, err.msg);
 }
 

@@ -1,7 +1,11 @@
 /* Shared-memory regions (shm.h). Nothing a client does to its memfd after
  * registering can hurt the daemon: the file cannot shrink (F_SEAL_SHRINK),
  * so every mapped byte stays backed and no access can raise SIGBUS; it may
- * grow, but only the size seen at registration is mapped and used. The
+ * grow, but only the size seen at registration is mapped and used. Only
+ * tmpfs memfds are taken: a hole punched in one (F_SEAL_SHRINK does not
+ * stop fallocate(PUNCH_HOLE)) reads back as zeros, while in a hugetlbfs
+ * memfd (MFD_HUGETLB) the page may not come back and the access would
+ * raise SIGBUS. The
  * client can still write while the engine reads its rays: that can give
  * it a wrong tree, never a crash (docs/PROTOCOL.md section 12.5). */
 #include "shm.h"
@@ -12,7 +16,10 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
+#include <sys/vfs.h>
 #include <unistd.h>
+
+#include <linux/magic.h>
 
 /* Checks what fd is before mapping it: a memfd sealed against shrinking,
  * of a size that fits the limits. RT_EOK with *size. */
@@ -35,6 +42,13 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
   if (fstat(fd, &st) < 0 || !S_ISREG(st.st_mode))
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "cannot fstat the memfd: send a memfd");
+  struct statfs fs;
+  if (fstatfs(fd, &fs) < 0 || fs.f_type != TMPFS_MAGIC)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "the memfd is not on tmpfs (a hugetlbfs memfd, "
+                        "MFD_HUGETLB, can fault after a hole punch): create "
+                        "it with memfd_create(name, MFD_ALLOW_SEALING) "
+                        "without MFD_HUGETLB");
   *size = (uint64_t)st.st_size;
   if (*size == 0)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
