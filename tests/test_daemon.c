@@ -11,7 +11,9 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <sys/time.h>
+#include <sys/wait.h>
 #include <netinet/in.h>
 #include <poll.h>
 #include <arpa/inet.h>
@@ -484,11 +486,13 @@ static void test_limits(void **state) {
     big.leaf_size = 1;
     big.want |= RT_WANT_NODE_BOUNDS;
     /* Sends may fail once the daemon has closed the connection: that is
-     * the point, and an error code rather than a SIGPIPE. */
+     * the point, and an error code rather than a SIGPIPE. They may block
+     * until then (reading stopped at --max-inflight answers unwritten), so
+     * the count is taken first. */
+    uint64_t slow_before = stat_at(&d, "closed_slow");
     for (int i = 0; i < 4; i++)
       if (rt_client_send_build(writer, &b, &big, NULL, &err) != RT_EOK)
         assert_int_equal(err.code, RT_EIO);
-    uint64_t slow_before = stat_at(&d, "closed_slow");
     v = rt_daemon_wait_stat(&d, "closed_slow", slow_before + 1, 10);
     assert_true(v > slow_before);
     rt_client_close(writer);
@@ -681,6 +685,38 @@ static void test_frame_deadline(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* Review fault 3: a header declaring 300 MiB, then a byte now and then:
+ * past --frame-timeout the body must keep --min-frame-rate, whatever
+ * length it declared, so the connection closes within about
+ * --frame-timeout, not after 300 MiB at that rate. */
+static void test_frame_rate_declared_huge(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--frame-timeout", "1", "--slow-timeout", "3", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  uint8_t h[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t fh = {1, RT_MSG_BUILD_REQUEST, 1, 2, 300u << 20};
+  rt_frame_header_write(h, &fh);
+  assert_int_equal(rt_raw_write(fd, h, sizeof(h)), 0);
+  double t0 = rt_now_s();
+  int closed = 0;
+  while (!closed && rt_now_s() - t0 < 5) {
+    if (send(fd, "\x08", 1, MSG_NOSIGNAL) < 0)
+      break;
+    closed = rt_raw_closed(fd, 500);
+  }
+  if (!closed)
+    closed = rt_raw_closed(fd, 100);
+  double took = rt_now_s() - t0;
+  close(fd);
+  if (!closed || took > 3)
+    fail_msg("a trickle of a declared 300 MiB frame was %s after %.1f s",
+             closed ? "closed only" : "still open", took);
+  assert_int_equal(stat_at(&d, "closed_frame_deadline"), 1);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 #if defined(__SANITIZE_ADDRESS__)
 #define RT_ASAN 1 /* ASan keeps freed memory and maps terabytes of shadow */
 #else
@@ -729,6 +765,102 @@ static void test_never_reading_client(void **state) {
              hwm - rss0, (unsigned long long)bound / 1024);
   close(fd);
   rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 1: pipelined Pings never read. Each answer is owed until
+ * its write completes and is charged its slot, so reading pauses and the
+ * daemon's memory stays bounded; once the client reads, every Ping is
+ * answered, in order. */
+static void test_ping_flood_bounded(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--max-inflight", "64", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  long rss0 = rt_daemon_status_kb(&d, "VmRSS");
+  int fd = rt_daemon_raw_connect(&d);
+  int small = 4096;
+  setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &small, sizeof(small));
+  struct timeval tv = {0, 300000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  enum { N = 100000, BATCH = 1000 };
+  static uint8_t batch[BATCH * RT_FRAME_HEADER_SIZE];
+  uint32_t sent = 0;
+  while (sent < N) {
+    for (int i = 0; i < BATCH; i++) {
+      rt_frame_header_t fh = {1, RT_MSG_PING, sent + (uint32_t)i + 1, 0, 0};
+      rt_frame_header_write(batch + i * RT_FRAME_HEADER_SIZE, &fh);
+    }
+    ssize_t w = send(fd, batch, sizeof(batch), MSG_NOSIGNAL);
+    if (w != (ssize_t)sizeof(batch))
+      break; /* the daemon stopped reading: the point */
+    sent += BATCH;
+  }
+  assert_true(sent < N);
+  assert_true(rt_daemon_wait_stat(&d, "read_paused", 1, 5) >= 1);
+  long rss = rt_daemon_status_kb(&d, "VmRSS");
+  if (!RT_ASAN && rss - rss0 > 32 * 1024)
+    fail_msg("the daemon grew by %ld kB under a Ping flood", rss - rss0);
+  /* Read every answer of the whole batches sent, in order. */
+  for (uint32_t k = 1; k <= sent; k++) {
+    uint8_t h[RT_FRAME_HEADER_SIZE];
+    size_t got = 0;
+    while (got < sizeof(h)) {
+      ssize_t r = recv(fd, h + got, sizeof(h) - got, 0);
+      if (r <= 0)
+        fail_msg("the connection closed after %u of %u answers", k - 1, sent);
+      got += (size_t)r;
+    }
+    rt_frame_header_t fh;
+    rt_error_t err;
+    assert_int_equal(rt_frame_header_read(h, &fh, &err), RT_EOK);
+    assert_int_equal(fh.request_id, k);
+    char skip[256];
+    for (uint64_t left = fh.meta_len + fh.data_len; left > 0;) {
+      ssize_t r = recv(fd, skip, left < sizeof(skip) ? left : sizeof(skip), 0);
+      assert_true(r > 0);
+      left -= (uint64_t)r;
+    }
+  }
+  close(fd);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* Review fault 1: a client that floods Pings and reads 4 KiB now and then
+ * completes a write often, but reads below --min-read-rate: it is closed
+ * within about --slow-timeout. */
+static void test_trickle_reader_closed(void **state) {
+  (void)state;
+  rt_daemon_t d;
+  const char *extra[] = {"--slow-timeout", "1", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  int fd = rt_daemon_raw_connect(&d);
+  int small = 4096;
+  setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &small, sizeof(small));
+  struct timeval tv = {0, 50000};
+  setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof(tv));
+  enum { BATCH = 1000 };
+  static uint8_t batch[BATCH * RT_FRAME_HEADER_SIZE];
+  for (int i = 0; i < BATCH; i++) {
+    rt_frame_header_t fh = {1, RT_MSG_PING, (uint32_t)i + 1, 0, 0};
+    rt_frame_header_write(batch + i * RT_FRAME_HEADER_SIZE, &fh);
+  }
+  double t0 = rt_now_s();
+  int closed = 0;
+  char buf[4096];
+  while (!closed && rt_now_s() - t0 < 6) {
+    if (send(fd, batch, sizeof(batch), MSG_NOSIGNAL) < 0 && errno != EAGAIN &&
+        errno != EWOULDBLOCK)
+      closed = 1;
+    ssize_t r = recv(fd, buf, sizeof(buf), MSG_DONTWAIT);
+    if (r == 0 || (r < 0 && errno != EAGAIN && errno != EWOULDBLOCK))
+      closed = 1;
+    usleep(250000); /* 16 KiB/s at most */
+  }
+  if (!closed)
+    fail_msg("a 16 KiB/s reader under a Ping flood was not closed in 6 s");
+  assert_true(rt_daemon_stat(&d, "closed_slow") >= 1);
+  close(fd);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -977,6 +1109,62 @@ static void test_peer_caps(void **state) {
     usleep(5000);
   assert_int_equal(closed, 2);
   close(held[0]);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* A ping from user id 65534 in a child: 0 when answered PONG, 1 BUSY,
+ * 2 anything else. */
+static int ping_as_nobody(const rt_daemon_t *d) {
+  pid_t pid = fork();
+  if (pid == 0) {
+    if (setgid(65534) != 0 || setuid(65534) != 0)
+      _exit(3);
+    int fd = rt_daemon_raw_connect(d);
+    rt_frame_header_t fh = {1, RT_MSG_PING, 1, 0, 0};
+    uint8_t h[RT_FRAME_HEADER_SIZE];
+    rt_frame_header_write(h, &fh);
+    unsigned type = 0;
+    char code[64] = "";
+    if (fd < 0 || rt_raw_write(fd, h, sizeof(h)) < 0 ||
+        rt_raw_read_frame(fd, &type, code, sizeof(code)) < 0)
+      _exit(2);
+    _exit(type == RT_MSG_PONG ? 0 : strcmp(code, "BUSY") == 0 ? 1 : 2);
+  }
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 2;
+}
+
+/* Review fault 2: one user's flood of connections, refused by its own
+ * --max-connections-per-uid and held open, neither counts toward
+ * --max-connections nor holds a descriptor: another user is served. */
+static void test_uid_cap_protects_others(void **state) {
+  (void)state;
+  if (geteuid() != 0)
+    skip(); /* needs a second user id */
+  rt_daemon_t d;
+  const char *extra[] = {"--max-connections", "4",
+                         "--max-connections-per-uid", "2",
+                         "--socket-mode", "0666", NULL};
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  assert_int_equal(chmod(d.dir, 0755), 0);
+  enum { FLOOD = 24 };
+  int held[FLOOD];
+  for (int k = 0; k < FLOOD; k++)
+    assert_true((held[k] = rt_daemon_raw_connect(&d)) >= 0);
+  /* Refused ones are closed once their Error is written, not drained. */
+  unsigned type;
+  char code[64];
+  assert_int_equal(rt_raw_read_frame(held[FLOOD - 1], &type, code,
+                                     sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(held[FLOOD - 1], 500));
+  int rc = ping_as_nobody(&d);
+  if (rc != 0)
+    fail_msg("user 65534 was not served beside a flood from root (%d: %s)",
+             rc, rc == 1 ? "BUSY" : "error");
+  for (int k = 0; k < FLOOD; k++)
+    close(held[k]);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -1245,13 +1433,17 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_buffered_budget),
       cmocka_unit_test(test_headers_cannot_starve),
       cmocka_unit_test(test_frame_deadline),
+      cmocka_unit_test(test_frame_rate_declared_huge),
       cmocka_unit_test(test_never_reading_client),
+      cmocka_unit_test(test_ping_flood_bounded),
+      cmocka_unit_test(test_trickle_reader_closed),
       cmocka_unit_test(test_departed_client_builds_cancelled),
       cmocka_unit_test(test_successor_socket_kept),
       cmocka_unit_test(test_failed_start_leaves_no_socket),
       cmocka_unit_test(test_signals),
       cmocka_unit_test(test_systemd_notify),
       cmocka_unit_test(test_peer_caps),
+      cmocka_unit_test(test_uid_cap_protects_others),
       cmocka_unit_test(test_fd_exhaustion_logged),
       cmocka_unit_test(test_memory_limit_answers),
       cmocka_unit_test(test_command_line),

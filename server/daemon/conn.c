@@ -57,12 +57,18 @@ static void conn_free_if_done(rt_conn_t *c) {
 }
 
 /* Counts bytes as what p owes its client (--max-queued-output per
- * connection, --max-output-bytes over all). */
-static void slot_owe(rt_pending_t *p, uint64_t bytes) {
+ * connection, --max-output-bytes over all), plus the slot itself: a
+ * pipelined Ping's answer is 30 bytes but its slot far more, so a flood of
+ * them must reach the mark too. */
+static void slot_charge(rt_pending_t *p, uint64_t bytes) {
   rt_conn_t *c = p->conn;
   c->owed_out += bytes - p->owed;
   c->server->owed_out += bytes - p->owed;
   p->owed = bytes;
+}
+
+static void slot_owe(rt_pending_t *p, uint64_t bytes) {
+  slot_charge(p, sizeof(rt_pending_t) + bytes);
 }
 
 static uint64_t encoded_bytes(const rt_encoded_t *enc) {
@@ -72,7 +78,7 @@ static uint64_t encoded_bytes(const rt_encoded_t *enc) {
 /* Releases an answer slot that is no longer in the connection's queue. */
 static void slot_free(rt_pending_t *p) {
   rt_conn_t *c = p->conn;
-  slot_owe(p, 0);
+  slot_charge(p, 0);
   rt_answer_free(&p->a);
   slot_frame_release(p);
   free(p);
@@ -131,10 +137,12 @@ static void conn_refuse(rt_conn_t *c, const rt_error_t *err,
 }
 
 /* Reading stops while the connection owes --max-inflight answers, or
- * --max-queued-output bytes of answers being built or not yet written. */
+ * --max-queued-output bytes of answers being built or not yet written. An
+ * answer is owed until its write completes (refs), not just until it is
+ * handed to uv_write: libuv's write queue is memory too. */
 static int over_marks(const rt_conn_t *c) {
   const rt_config_t *cfg = &c->server->cfg;
-  return c->n_pending >= cfg->max_inflight ||
+  return c->refs >= cfg->max_inflight ||
          c->owed_out >= cfg->max_queued_output;
 }
 
@@ -212,13 +220,19 @@ static void on_shutdown(uv_shutdown_t *req, int status) {
   uv_read_start(&c->h.stream, on_drain_alloc, on_drain_read);
 }
 
-/* Says goodbye to a connection owing no answers: shuts our side, drains. */
+/* Says goodbye to a connection owing no answers: shuts our side, drains.
+ * One refused over a cap is closed at once: it sent nothing we read, and a
+ * flood of them must not hold descriptors for the drain. */
 static void conn_close_if_farewell_done(rt_conn_t *c) {
   if (!(c->flags & RT_CONN_FAREWELL) || c->head != NULL ||
       c->h.stream.write_queue_size != 0 || c->refs != 0 ||
       (c->flags & (RT_CONN_CLOSING | RT_CONN_DRAIN)) ||
       c->shutdown.data != NULL)
     return;
+  if (c->flags & RT_CONN_REFUSED) {
+    conn_close(c);
+    return;
+  }
   c->shutdown.data = c;
   if (uv_shutdown(&c->shutdown, &c->h.stream, on_shutdown) < 0)
     conn_close(c);
@@ -227,7 +241,9 @@ static void conn_close_if_farewell_done(rt_conn_t *c) {
 static void on_write(uv_write_t *req, int status) {
   rt_pending_t *p = req->data;
   rt_conn_t *c = p->conn;
-  c->last_activity_ns = c->write_progress_ns = uv_hrtime();
+  c->last_activity_ns = uv_hrtime();
+  if (status == 0)
+    c->bytes_written += encoded_bytes(&p->a.enc);
   int closed = (c->flags & RT_CONN_CLOSED) != 0;
   slot_free(p);
   if (closed)
@@ -272,8 +288,10 @@ static void conn_flush(rt_conn_t *c) {
     uv_buf_t bufs[RT_MAX_PARTS + 1];
     uint64_t bytes = answer_bufs(&p->a.enc, bufs);
     p->write.data = p;
-    if (c->h.stream.write_queue_size == 0)
-      c->write_progress_ns = uv_hrtime();
+    if (c->h.stream.write_queue_size == 0) {
+      c->write_mark_ns = uv_hrtime();
+      c->write_mark_bytes = c->bytes_written;
+    }
     int r = uv_write(&p->write, &c->h.stream, bufs,
                      (unsigned)p->a.enc.n_parts + 1, on_write);
     if (r < 0) {
@@ -546,6 +564,8 @@ static void on_close(uv_handle_t *h) {
   if (c->next)
     c->next->prev = c->prev;
   s->n_conns--;
+  if (c->flags & RT_CONN_REFUSED)
+    s->n_refused--;
   count(s, RT_STAT_connections_closed, 1);
   /* Answers still queued go with the connection, and so do builds still
    * waiting for the device: nobody will read them. The one running
@@ -614,30 +634,20 @@ static void refuse_without_memory(rt_server_t *s, uv_stream_t *listener,
   rt_log(RT_LOG_ERROR, "out of memory for a connection: closed it");
 }
 
-/* A refusal for a connection over a cap, or 0 when it may stay:
- * --max-connections, then --max-connections-per-uid or -per-ip. */
-static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
+/* A refusal for a connection over its peer's cap, or 0 when it may stay:
+ * --max-connections-per-uid or -per-ip. Connections refused and still
+ * writing their Error count toward no cap, or a flood of them from one
+ * user would lock every other user out. */
+static int over_peer_cap(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
   rt_server_t *s = c->server;
-  *why = RT_STAT_limit_connections;
-  if (s->n_conns > s->cfg.max_connections)
-    return rt_set_error(err, RT_EBUSY,
-                        "too many connections (%u, --max-connections): close "
-                        "idle ones or retry later",
-                        s->cfg.max_connections);
-  *why = RT_STAT_accept_failed;
-  if (s->fd_room > 0 && s->n_conns > s->fd_room)
-    return rt_set_error(err, RT_EBUSY,
-                        "out of file descriptors: the open-file limit allows "
-                        "about %u connections: raise it (ulimit -n, "
-                        "LimitNOFILE=) or lower --max-connections",
-                        s->fd_room);
   unsigned cap = c->peer.kind == RT_PEER_UID ? s->cfg.max_connections_per_uid
                                              : s->cfg.max_connections_per_ip;
   if (cap == 0 || c->peer.kind == RT_PEER_NONE)
     return 0;
   unsigned same = 0;
   for (const rt_conn_t *o = s->conns; o; o = o->next)
-    same += !(o->flags & RT_CONN_CLOSING) && rt_peer_same(&o->peer, &c->peer);
+    same += !(o->flags & (RT_CONN_CLOSING | RT_CONN_REFUSED)) &&
+            rt_peer_same(&o->peer, &c->peer);
   *why = RT_STAT_limit_peer;
   if (same <= cap)
     return 0;
@@ -652,6 +662,29 @@ static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                       "--max-connections-per-ip): close idle ones or retry "
                       "later",
                       cap);
+}
+
+/* A refusal for a connection over a cap, or 0 when it may stay: its
+ * peer's cap first (so one peer's flood is refused by its own cap), then
+ * --max-connections and the open-file limit. */
+static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
+  rt_server_t *s = c->server;
+  if (over_peer_cap(c, err, why))
+    return -1;
+  *why = RT_STAT_limit_connections;
+  if (s->n_conns - s->n_refused > s->cfg.max_connections)
+    return rt_set_error(err, RT_EBUSY,
+                        "too many connections (%u, --max-connections): close "
+                        "idle ones or retry later",
+                        s->cfg.max_connections);
+  *why = RT_STAT_accept_failed;
+  if (s->fd_room > 0 && s->n_conns > s->fd_room)
+    return rt_set_error(err, RT_EBUSY,
+                        "out of file descriptors: the open-file limit allows "
+                        "about %u connections: raise it (ulimit -n, "
+                        "LimitNOFILE=) or lower --max-connections",
+                        s->fd_room);
+  return 0;
 }
 
 void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
@@ -693,6 +726,8 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
   rt_error_t err;
   rt_stat_id_t why;
   if (over_caps(c, &err, &why)) {
+    c->flags |= RT_CONN_REFUSED;
+    s->n_refused++;
     conn_refuse(c, &err, why);
     return;
   }
@@ -727,24 +762,46 @@ unsigned rt_conn_owed(const rt_server_t *s) {
   return owed;
 }
 
+/* Past --frame-timeout, a frame's body must have come at --min-frame-rate
+ * for the time beyond: the deadline alone trusts the declared length, so
+ * a header declaring 300 MiB would buy a trickle five minutes. */
+static int body_too_slow(const rt_conn_t *c, uint64_t now) {
+  const rt_config_t *cfg = &c->server->cfg;
+  if (c->hdr_got < RT_FRAME_HEADER_SIZE)
+    return 0; /* the header's own deadline is --frame-timeout */
+  double beyond = (double)(now - c->frame_start_ns) / 1e9 - cfg->frame_timeout;
+  return beyond > 0 &&
+         (double)c->body_got < beyond * (double)cfg->min_frame_rate;
+}
+
 /* Why a connection must close now, or NULL: stuck mid-frame, past its
  * frame's deadline, or not reading its answers. */
 static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
                          rt_stat_id_t *why) {
-  /* The client reads its answers as long as the unwritten bytes shrink
-   * or whole answers complete (on_write). */
+  /* While answers wait to be written, the client must read at least
+   * --min-read-rate over each --slow-timeout: completing a write now and
+   * then (a 4 KiB/s trickle against a flood of requests) is not enough. */
   size_t queued = c->h.stream.write_queue_size;
-  if (queued < c->last_queue_size || (queued && !c->last_queue_size))
-    c->write_progress_ns = now;
-  c->last_queue_size = queued;
+  if (queued == 0) {
+    c->write_mark_ns = now;
+    c->write_mark_bytes = c->bytes_written;
+  }
+  int slow_reader = 0;
+  if (queued > 0 && now - c->write_mark_ns > slow) {
+    double secs = (double)(now - c->write_mark_ns) / 1e9;
+    slow_reader = (double)(c->bytes_written - c->write_mark_bytes) <
+                  secs * (double)c->server->cfg.min_read_rate;
+    c->write_mark_ns = now;
+    c->write_mark_bytes = c->bytes_written;
+  }
   int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
   *why = RT_STAT_closed_slow;
   if (mid_frame && now - c->read_progress_ns > slow)
     return "stuck mid-frame (--slow-timeout)";
-  if (queued > 0 && now - c->write_progress_ns > slow)
-    return "not reading its answers (--slow-timeout)";
+  if (slow_reader)
+    return "not reading its answers (--slow-timeout, --min-read-rate)";
   *why = RT_STAT_closed_frame_deadline;
-  if (mid_frame && now > c->frame_deadline_ns)
+  if (mid_frame && (now > c->frame_deadline_ns || body_too_slow(c, now)))
     return "sending a frame too slowly (--frame-timeout, --min-frame-rate)";
   return NULL;
 }

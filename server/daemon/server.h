@@ -67,6 +67,8 @@ struct rt_pending {
 #define RT_CONN_CLOSED 8u   /* the close callback ran */
 #define RT_CONN_EOF 16u     /* the client finished sending */
 #define RT_CONN_DRAIN 32u   /* goodbye sent: discard input until EOF */
+#define RT_CONN_REFUSED 64u /* over a connection cap: counts toward none,
+                               closed once its Error is written */
 
 struct rt_conn {
   union {
@@ -97,9 +99,12 @@ struct rt_conn {
   uint64_t owed_out;           /* answer bytes owed: being built or not
                                   yet written (rt_pending_t.owed) */
   rt_peer_t peer;              /* who is at the other end */
-  uint64_t write_progress_ns;  /* the last sign of the client reading: a
-                                  write done, or the queue shrinking */
-  size_t last_queue_size;      /* write_queue_size at the last tick */
+  uint64_t bytes_written;      /* answer bytes whose writes completed */
+  uint64_t write_mark_ns;      /* the start of the window in which the
+                                  client must read --min-read-rate: when
+                                  its write queue was last empty, or the
+                                  last window it passed */
+  uint64_t write_mark_bytes;   /* bytes_written then */
   uint64_t drain_since_ns;     /* when the goodbye's drain started */
   uv_shutdown_t shutdown;      /* the goodbye: our write side closed first */
   int is_unix;                 /* on the Unix socket: an ipc pipe, which
@@ -130,6 +135,7 @@ struct rt_server {
   uv_timer_t tick;     /* timeouts */
   rt_conn_t *conns;    /* open connections */
   unsigned n_conns;    /* open connections */
+  unsigned n_refused;  /* of those, refused ones writing their Error */
   unsigned live_conns; /* connection structs not yet freed (a closed
                           one lives while a build refers to it) */
   /* The connection layer's one call upward: a connection was freed or a

@@ -1,7 +1,11 @@
 /* Shared-memory regions (shm.h). Nothing a client does to its memfd after
  * registering can hurt the daemon: the file cannot shrink (F_SEAL_SHRINK),
  * so every mapped byte stays backed and no access can raise SIGBUS; it may
- * grow, but only the size seen at registration is mapped and used. The
+ * grow, but only the size seen at registration is mapped and used. Only
+ * tmpfs memfds are taken: a hole punched in one (F_SEAL_SHRINK does not
+ * stop fallocate(PUNCH_HOLE)) reads back as zeros, while in a hugetlbfs
+ * memfd (MFD_HUGETLB) the page may not come back and the access would
+ * raise SIGBUS. The
  * client can still write while the engine reads its rays: that can give
  * it a wrong tree, never a crash (docs/PROTOCOL.md section 12.5). */
 #include "shm.h"
@@ -12,7 +16,10 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
+#include <sys/vfs.h>
 #include <unistd.h>
+
+#include <linux/magic.h>
 
 /* Checks what fd is before mapping it: a memfd sealed against shrinking,
  * of a size that fits the limits. RT_EOK with *size. */
@@ -35,6 +42,13 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
   if (fstat(fd, &st) < 0 || !S_ISREG(st.st_mode))
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "cannot fstat the memfd: send a memfd");
+  struct statfs fs;
+  if (fstatfs(fd, &fs) < 0 || fs.f_type != TMPFS_MAGIC)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "the memfd is not on tmpfs (a hugetlbfs memfd, "
+                        "MFD_HUGETLB, can fault after a hole punch): create "
+                        "it with memfd_create(name, MFD_ALLOW_SEALING) "
+                        "without MFD_HUGETLB");
   *size = (uint64_t)st.st_size;
   if (*size == 0)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
@@ -55,12 +69,23 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
                         (unsigned long long)*size,
                         (unsigned long long)lim->max_shm_bytes,
                         (unsigned long long)r->mapped);
-  if (*size > lim->max_buffered_bytes - *r->buffered)
+  /* Regions leave one largest frame's room free: registered regions
+   * would otherwise hold the budget for good and refuse every inline
+   * frame (BUSY, closed). */
+  uint64_t room = lim->max_buffered_bytes > lim->max_frame_bytes
+                      ? lim->max_buffered_bytes - lim->max_frame_bytes
+                      : 0;
+  if (*r->buffered > room || *size > room - *r->buffered)
     return rt_set_error(err, RT_EBUSY,
-                        "the daemon already holds %llu bytes of requests and "
-                        "regions (of %llu, --max-buffered-bytes): retry "
-                        "later or send to another daemon",
+                        "a region of %llu bytes does not fit: the daemon "
+                        "holds %llu bytes of requests and regions, and "
+                        "regions must leave one frame (--max-frame-bytes "
+                        "%llu) of --max-buffered-bytes %llu free: retry "
+                        "later, use a smaller region, or raise "
+                        "--max-buffered-bytes",
+                        (unsigned long long)*size,
                         (unsigned long long)*r->buffered,
+                        (unsigned long long)lim->max_frame_bytes,
                         (unsigned long long)lim->max_buffered_bytes);
   return RT_EOK;
 }
