@@ -103,7 +103,9 @@ if run terrain --size 20 --width 48 --height 32 --spp 2 --bounces 3 \
 else
   fail "terrain" "$(cat "$tmp/terrain.err") ${msg:-}"
 fi
-if run room --obj ../shared/data/bunny.obj --width 32 --height 24 --spp 4 \
+if [ ! -r ../shared/data/bunny.obj ]; then
+  echo "skip bunny room: ../shared/data/bunny.obj is not here"
+elif run room --obj ../shared/data/bunny.obj --width 32 --height 24 --spp 4 \
   --bounces 3 --threads 2 --chunk-rays 1000 &&
   msg=$(check_json "$tmp/room.json" 2>&1); then
   ok "bunny room on 2 threads: the same hits and image in every order"
