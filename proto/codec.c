@@ -403,6 +403,8 @@ rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,
   msg.latency_bounds_ms = (double *)st->latency_bounds_ms;
   msg.n_latency_counts = st->n_buckets + 1;
   msg.latency_counts = (uint64_t *)st->latency_counts;
+  msg.has_latency_sum_ms = 1;
+  msg.latency_sum_ms = st->latency_sum_ms;
   msg.uptime_s = st->uptime_s;
   rt_code_t rc = encode_meta(&msg.base, RT_MSG_STATS, request_id, 0, out);
   free(cnt), free(ptrs);

@@ -134,6 +134,7 @@ typedef struct {
   uint32_t queue_depth; /* jobs waiting or running on the device now */
   uint32_t connections; /* open now */
   double uptime_s;
+  double latency_sum_ms; /* of every latency counted */
 } rt_proto_stats_t;
 
 rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,

@@ -301,11 +301,14 @@ static void fuzz_encode_stats(src_t *s) {
   for (int i = 0; i < RT_STAT_COUNT; i++)
     st.counter[i] = take8(s) & 1 ? take64(s) : take8(s);
   unsigned n_lat = take8(s) % 32;
+  double want_sum = 0;
   for (unsigned i = 0; i < n_lat; i++) {
     /* Latencies from 0 to ~70 s, the overflow bucket included. */
     double ms = (double)take32(s) / 65536.0;
     rt_stats_latency(&st, ms);
+    want_sum += ms;
   }
+  CHECK(st.latency_sum_ms == want_sum); /* the same additions, in order */
   uint64_t sum = 0;
   for (int i = 0; i <= RT_LATENCY_BUCKETS; i++)
     sum += st.latency[i];
@@ -329,6 +332,7 @@ static void fuzz_encode_stats(src_t *s) {
     CHECK(m->counters[i]->value == st.counter[i]);
   }
   CHECK(m->queue_depth == qd && m->connections == conns);
+  CHECK(m->has_latency_sum_ms && m->latency_sum_ms == want_sum);
   CHECK(m->n_latency_bounds_ms == RT_LATENCY_BUCKETS);
   CHECK(m->n_latency_counts == RT_LATENCY_BUCKETS + 1);
   for (int i = 0; i < RT_LATENCY_BUCKETS; i++)

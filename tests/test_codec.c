@@ -221,7 +221,7 @@ static void test_encode_info_and_stats(void **state) {
   const rt_proto_named_t counters[] = {{"builds", 11}};
   const double bounds[] = {1.0, 2.0};
   const uint64_t counts[] = {3, 4, 5};
-  rt_proto_stats_t st = {counters, 1, bounds, counts, 2, 6, 7, 8.5};
+  rt_proto_stats_t st = {counters, 1, bounds, counts, 2, 6, 7, 8.5, 41.25};
   assert_int_equal(rt_proto_encode_stats(&st, 2, &e), RT_EOK);
   Raytree__Stats *s = raytree__stats__unpack(
       NULL, e.head_len - RT_FRAME_HEADER_SIZE, e.head + RT_FRAME_HEADER_SIZE);
@@ -233,6 +233,7 @@ static void test_encode_info_and_stats(void **state) {
   assert_int_equal(s->queue_depth, 6);
   assert_int_equal(s->connections, 7);
   assert_true(s->uptime_s == 8.5);
+  assert_true(s->has_latency_sum_ms && s->latency_sum_ms == 41.25);
   raytree__stats__free_unpacked(s, NULL);
   rt_encoded_free(&e);
 }

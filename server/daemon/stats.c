@@ -20,6 +20,7 @@ void rt_stats_latency(rt_stats_t *s, double ms) {
   while (i < RT_LATENCY_BUCKETS && ms > rt_latency_bound_ms(i))
     i++;
   s->latency[i]++;
+  s->latency_sum_ms += ms;
 }
 
 void rt_stats_view(const rt_stats_t *s, rt_stats_view_t *v) {
@@ -33,6 +34,7 @@ void rt_stats_view(const rt_stats_t *s, rt_stats_view_t *v) {
   v->msg.n_counters = RT_STAT_COUNT;
   v->msg.latency_bounds_ms = v->bounds_ms;
   v->msg.latency_counts = s->latency;
+  v->msg.latency_sum_ms = s->latency_sum_ms;
   v->msg.n_buckets = RT_LATENCY_BUCKETS;
 }
 

@@ -55,7 +55,8 @@ typedef enum {
 typedef struct {
   uint64_t counter[RT_STAT_COUNT];
   uint64_t latency[RT_LATENCY_BUCKETS + 1];
-  double started; /* rt_now_s() at start */
+  double latency_sum_ms; /* of every latency counted, for a histogram's _sum */
+  double started;        /* rt_now_s() at start */
 } rt_stats_t;
 
 /* Seconds since s->started. */

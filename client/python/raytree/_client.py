@@ -824,4 +824,6 @@ class Client:
                 "queue_depth": m.queue_depth, "connections": m.connections,
                 "latency_bounds_ms": list(m.latency_bounds_ms),
                 "latency_counts": list(m.latency_counts),
+                "latency_sum_ms": (m.latency_sum_ms
+                                   if m.HasField("latency_sum_ms") else None),
                 "uptime_s": m.uptime_s}

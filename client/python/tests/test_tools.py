@@ -221,6 +221,19 @@ def test_prometheus_is_promtool_clean(daemon, client):
     for l in lines:
         if l.startswith("# TYPE"):
             assert f"# HELP {l.split()[2]} " in text
+    # The daemon reports its exact latency sum: no estimate from buckets.
+    assert "estimated" not in text
+    total = [l for l in lines if l.startswith("raytree_latency_seconds_sum")]
+    assert len(total) == 1 and float(total[0].split()[1]) > 0
+
+
+def test_stats_latency_sum_grows(client):
+    import numpy as np
+    before = client.stats()["latency_sum_ms"]
+    o = np.random.default_rng(1).random((20000, 3)).astype("f4")
+    client.build(o, o + 1)
+    after = client.stats()["latency_sum_ms"]
+    assert isinstance(after, float) and after > before >= 0
 
 
 def test_openmetrics_parses(daemon):
