@@ -11,6 +11,12 @@ double rt_now_s(void) {
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+double rt_lap_s(double *t) {
+  double now = rt_now_s(), d = now - *t;
+  *t = now;
+  return d;
+}
+
 static int cmp_double(const void *a, const void *b) {
   double x = *(const double *)a, y = *(const double *)b;
   return (x > y) - (x < y);

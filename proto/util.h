@@ -8,6 +8,10 @@
 /* Seconds on CLOCK_MONOTONIC. */
 double rt_now_s(void);
 
+/* Seconds since *t, and *t moved to now: one phase's time of several
+ * timed in a row. */
+double rt_lap_s(double *t);
+
 /* The median of v[0..n) (the mean of the middle two when n is even), NaN
  * when n is 0. Sorts v in place. */
 double rt_median(double *v, size_t n);

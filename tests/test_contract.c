@@ -12,6 +12,7 @@
 #include <cmocka.h>
 
 #include "contract.h"
+#include "engine.h"
 #include "rays.h"
 
 /* A signed fixed-point integer: value * 2^149 in 10 little-endian 32-bit
@@ -321,6 +322,26 @@ static void test_widen_uv(void **state) {
   assert_true(lo == nextafterf(0.5f, 0) && hi == nextafterf(0.5f, 1));
 }
 
+/* Both builders refuse before touching a ray: a batch over the engine's
+ * limit (its arrays never read, so NULL here) and options out of range. */
+static void test_build_check(void **state) {
+  (void)state;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_batch_t huge = {NULL, NULL, (size_t)RT_ENGINE_MAX_RAYS + 1};
+  rt_error_t err;
+  assert_int_equal(rt_build_check(&huge, &opt, &err), RT_ETOO_LARGE);
+  assert_non_null(strstr(err.msg, "at most"));
+  rt_tree_t t;
+  assert_int_equal(rt_reference_build(&huge, &opt, &t, &err), RT_ETOO_LARGE);
+  assert_null(t.perm);
+  rt_batch_t none = {NULL, NULL, 0};
+  assert_int_equal(rt_build_check(&none, &opt, &err), RT_EOK);
+  opt.max_depth = RT_MAX_DEPTH + 1;
+  assert_int_equal(rt_build_check(&none, &opt, &err), RT_EINVALID_ARGUMENT);
+  assert_non_null(strstr(err.msg, "max_depth"));
+}
+
 int main(void) {
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_boundaries_exact),
@@ -331,6 +352,7 @@ int main(void) {
       cmocka_unit_test(test_classify_invalid),
       cmocka_unit_test(test_options_check),
       cmocka_unit_test(test_widen_uv),
+      cmocka_unit_test(test_build_check),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }

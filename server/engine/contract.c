@@ -213,3 +213,15 @@ rt_code_t rt_collect_leaves(rt_tree_t *t, rt_error_t *err) {
   }
   return RT_EOK;
 }
+
+rt_code_t rt_build_check(const rt_batch_t *batch, const rt_options_t *opt,
+                         rt_error_t *err) {
+  rt_code_t rc = rt_options_check(opt, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (batch->n > RT_ENGINE_MAX_RAYS)
+    return rt_set_error(err, RT_ETOO_LARGE,
+                        "a batch holds at most %u rays, got %zu",
+                        RT_ENGINE_MAX_RAYS, batch->n);
+  return RT_EOK;
+}

@@ -41,6 +41,11 @@ uint32_t rt_cell_index(float x, const float *b, unsigned depth);
 /* The key of SPEC section 4 from a face and five cell indices. */
 uint64_t rt_make_key(unsigned face, const uint32_t q[RT_DIMS], unsigned depth);
 
+/* What both builders check before any work: the options in range and at
+ * most RT_ENGINE_MAX_RAYS rays. RT_EOK, or the error with err filled. */
+rt_code_t rt_build_check(const rt_batch_t *batch, const rt_options_t *opt,
+                         rt_error_t *err);
+
 /* Fills err with the INVALID_RAY message of SPEC section 1: how many, the
  * first index and why, and what to change. Returns RT_EINVALID_RAY. */
 rt_code_t rt_invalid_error(rt_error_t *err, uint32_t n_invalid, uint32_t first,

@@ -12,12 +12,6 @@
 #include "util.h"
 
 /* Seconds since *t, which moves to now. */
-static double lap(double *t) {
-  double now = rt_now_s(), d = now - *t;
-  *t = now;
-  return d;
-}
-
 /* Moves the nodes and the sorted rays into out: perm, the invalid rays
  * (sorted last, in index order) and the node arrays. */
 static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
@@ -76,13 +70,9 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   double t_start = rt_now_s(), t = t_start;
   rt_timings_t *tm = &out->timings;
   memset(out, 0, sizeof(*out));
-  rt_code_t rc = rt_options_check(opt, err);
+  rt_code_t rc = rt_build_check(batch, opt, err);
   if (rc != RT_EOK)
     return rc;
-  if (batch->n > RT_ENGINE_MAX_RAYS)
-    return rt_set_error(err, RT_ETOO_LARGE,
-                        "a batch holds at most %u rays, got %zu",
-                        RT_ENGINE_MAX_RAYS, batch->n);
   rt_build_t b = {.batch = batch,
                   .opt = opt,
                   .n = (uint32_t)batch->n,
@@ -93,24 +83,24 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   b.chunk = ((b.n + b.items - 1) / b.items + 7) / 8 * 8;
 
   RT_TRY(rt_stage_classify(e, &b, err));
-  tm->classify = lap(&t);
+  tm->classify = rt_lap_s(&t);
   RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
-  tm->bounds = lap(&t);
+  tm->bounds = rt_lap_s(&t);
   RT_TRY(rt_stage_keys(e, &b, out->root_bounds, err));
-  tm->keys = lap(&t);
+  tm->keys = rt_lap_s(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));
-  tm->sort = lap(&t);
+  tm->sort = rt_lap_s(&t);
   /* The sorts inside the tree stage count as sorting. */
   RT_TRY(rt_stage_tree(e, &b, err));
   RT_TRY(rt_stage_sort_leaves(e, &b, err));
   RT_TRY(rt_finish(e, err));
-  tm->tree = lap(&t) - b.refine_s;
+  tm->tree = rt_lap_s(&t) - b.refine_s;
   tm->sort += b.refine_s;
   RT_TRY(node_bounds(e, &b, out, err));
-  tm->node_bounds = lap(&t);
+  tm->node_bounds = rt_lap_s(&t);
   RT_TRY(output(e, &b, out, err));
   rt_tree_keep_wanted(out, opt->want);
-  tm->output = lap(&t);
+  tm->output = rt_lap_s(&t);
   tm->total = t - t_start;
   return RT_EOK;
 

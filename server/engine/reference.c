@@ -272,24 +272,18 @@ static rt_code_t node_bounds(const ref_build_t *r, rt_tree_t *out,
 }
 
 /* Seconds since *t, which moves to now. */
-static double lap(double *t) {
-  double now = rt_now_s(), d = now - *t;
-  *t = now;
-  return d;
-}
-
 /* The steps in order, each timed as its phase. */
 static rt_code_t run_steps(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
   double t = rt_now_s();
   rt_code_t rc;
   if ((rc = classify(r, err)) != RT_EOK)
     return rc;
-  out->timings.classify = lap(&t);
+  out->timings.classify = rt_lap_s(&t);
   root_bounds(r, out->root_bounds);
-  out->timings.bounds = lap(&t);
+  out->timings.bounds = rt_lap_s(&t);
   if ((rc = make_keys(r, out->root_bounds, err)) != RT_EOK)
     return rc;
-  out->timings.keys = lap(&t);
+  out->timings.keys = rt_lap_s(&t);
   /* 4. Sort by (key, index) (SPEC section 5). */
   qsort(r->keyed, r->n_valid, sizeof(*r->keyed), compare_keyed);
   out->perm = malloc(sizeof(uint32_t) * (r->n_valid ? r->n_valid : 1));
@@ -297,17 +291,17 @@ static rt_code_t run_steps(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for perm");
   for (uint32_t i = 0; i < r->n_valid; i++)
     out->perm[i] = r->keyed[i].index;
-  out->timings.sort = lap(&t);
+  out->timings.sort = rt_lap_s(&t);
   if ((rc = build_nodes(r, err)) != RT_EOK ||
       (rc = take_nodes(r, out, err)) != RT_EOK)
     return rc;
   if (r->opt->leaf_order == RT_LEAF_ORDER_INDEX)
     index_order(out);
-  out->timings.tree = lap(&t);
+  out->timings.tree = rt_lap_s(&t);
   if ((r->opt->want & RT_WANT_NODE_BOUNDS) &&
       (rc = node_bounds(r, out, err)) != RT_EOK)
     return rc;
-  out->timings.node_bounds = lap(&t);
+  out->timings.node_bounds = rt_lap_s(&t);
   return RT_EOK;
 }
 
@@ -315,13 +309,9 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
                              rt_tree_t *out, rt_error_t *err) {
   double t_start = rt_now_s();
   memset(out, 0, sizeof(*out));
-  rt_code_t rc = rt_options_check(opt, err);
+  rt_code_t rc = rt_build_check(batch, opt, err);
   if (rc != RT_EOK)
     return rc;
-  if (batch->n > RT_ENGINE_MAX_RAYS)
-    return rt_set_error(err, RT_ETOO_LARGE,
-                        "a batch holds at most %u rays, got %zu",
-                        RT_ENGINE_MAX_RAYS, batch->n);
   ref_build_t r = {.batch = batch,
                    .opt = opt,
                    .n = (uint32_t)batch->n,
