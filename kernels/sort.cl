@@ -275,8 +275,26 @@ inline void digit_scatter(global const ulong *restrict sk,
 
 /* The widest digit a step of the subtree walk scatters by: up to this many
  * bits' worth of whole levels at once (10 made full 5-bit levels slower:
- * a 1024-bucket scatter of a few thousand pairs). */
+ * a 1024-bucket scatter of a few thousand pairs), and up to
+ * RT_TREE_WIDE_BITS for a node of RT_TREE_WIDE_MIN pairs or more, whose
+ * buckets are full enough (two 5-bit levels in one pass: a tight cluster
+ * splits a little at every level, so its nodes stay long all the way
+ * down). */
 #define RT_TREE_STEP_BITS 8
+#define RT_TREE_WIDE_BITS 10
+#define RT_TREE_WIDE_MIN 2048
+
+/* Sums the counts of the g-level digits of w bits in cnt into those of
+ * their first g2 levels. */
+inline void coarsen(uint *cnt, uint g, uint g2, uint w) {
+  uint group = 1u << ((g - g2) * w);
+  for (uint d = 0; d < (1u << (g2 * w)); d++) {
+    uint sum = 0;
+    for (uint x = 0; x < group; x++)
+      sum += cnt[d * group + x];
+    cnt[d] = sum;
+  }
+}
 
 /* How many of the g levels below a node, whose pairs cnt counts by the
  * digits of those g levels (w bits each), one scatter may take at once:
@@ -300,13 +318,7 @@ inline uint tree_step(uint *cnt, uint g, uint w, uint leaf_size) {
     if (ok)
       break;
   }
-  uint group = 1u << ((g - g2) * w);
-  for (uint d = 0; d < (1u << (g2 * w)); d++) {
-    uint sum = 0;
-    for (uint x = 0; x < group; x++)
-      sum += cnt[d * group + x];
-    cnt[d] = sum;
-  }
+  coarsen(cnt, g, g2, w);
   return g2;
 }
 
@@ -322,10 +334,14 @@ inline uint step_levels(uint n, uint leaf_size, uint w, uint most,
   return min(g, min(most, left));
 }
 
-/* Pending nodes of one segment's subtree, depth first: at most
- * 2^RT_TREE_STEP_BITS - 1 siblings wait at each of RT_MAX_DEPTH steps,
- * plus the one being split. */
-#define RT_TREE_STACK (1 + ((1 << RT_TREE_STEP_BITS) - 1) * RT_MAX_DEPTH)
+/* Pending nodes of one segment's subtree, depth first: a step of at most
+ * RT_TREE_STEP_BITS replaces the node it splits by at most
+ * RT_TREE_GROWTH more, and there are at most RT_MAX_DEPTH steps down any
+ * path, so the stack holds the segment's and that growth at each level. A
+ * wider step is taken only where the stack keeps that room for every
+ * level below it (walk_index). */
+#define RT_TREE_GROWTH ((1 << RT_TREE_STEP_BITS) - 1)
+#define RT_TREE_STACK (1 + RT_TREE_GROWTH * RT_MAX_DEPTH)
 
 /* leaf_order = index, for the leaves a sort took below their own level:
  * the key of each pair becomes its ray index, so sorting the range by key

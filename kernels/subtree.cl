@@ -130,7 +130,7 @@ inline void walk_sorted(global const ulong *restrict k, uint n, uint first,
 inline void emit_step(global uint *restrict rg, uint *used, uint cap, int *ok,
                       uint r, uint first, const uint *cnt, uint g, uint w,
                       uint *last) {
-  uint prev[1 << RT_TREE_STEP_BITS];
+  uint prev[1 << RT_TREE_WIDE_BITS];
   prev[0] = r;
   for (uint j = 1; j <= g; j++) {
     const uint sh = (g - j) * w, cells = 1u << (j * w);
@@ -159,9 +159,9 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
                        global uint *restrict rg, uint *used, uint cap,
                        int *ok) {
   uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], sr[RT_TREE_STACK];
-  uint cnt[1 << RT_TREE_STEP_BITS], last[1 << RT_TREE_STEP_BITS];
+  uint cnt[1 << RT_TREE_WIDE_BITS], last[1 << RT_TREE_WIDE_BITS];
   uchar sl[RT_TREE_STACK], st[RT_TREE_STACK];
-  const uint g_most = RT_TREE_STEP_BITS / w;
+  const uint g_narrow = RT_TREE_STEP_BITS / w, g_wide = RT_TREE_WIDE_BITS / w;
   sb[0] = 0, sn[0] = n, sl[0] = (uchar)level, st[0] = 0, sr[0] = 0;
   uint top = 1;
   while (top > 0) {
@@ -169,6 +169,7 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
     uint o = sb[top], c = sn[top], l = sl[top], in_t = st[top], r = sr[top];
     global ulong *sk = in_t ? tk : k0, *dk = in_t ? k0 : tk;
     global uint *sv = in_t ? tv : v0, *dv = in_t ? v0 : tv;
+    const uint g_most = c >= RT_TREE_WIDE_MIN ? g_wide : g_narrow;
     uint g = step_levels(c, leaf_size, w, g_most, depth - l);
     ulong vary = digit_count(sk + o, c, w * (depth - l - g),
                              (1u << (g * w)) - 1, cnt);
@@ -183,6 +184,17 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
       digit_count(sk + o, c, w * (depth - l - g), (1u << (g * w)) - 1, cnt);
     }
     g = tree_step(cnt, g, w, leaf_size);
+    if (g > g_narrow) {
+      /* A wide step only where the stack keeps room for narrow steps at
+       * every level below it (RT_TREE_STACK): its children that split. */
+      uint pushed = 0;
+      for (uint d = 0; d < (1u << (g * w)); d++)
+        pushed += cnt[d] > leaf_size && l + g < depth;
+      if (top + pushed + RT_TREE_GROWTH * (depth - l - g) > RT_TREE_STACK) {
+        coarsen(cnt, g, g_narrow, w);
+        g = g_narrow;
+      }
+    }
     uint shift = w * (depth - l - g), mask = (1u << (g * w)) - 1;
     digit_scatter(sk + o, sv + o, dk + o, dv + o, c, shift, mask, cnt);
     /* cnt[d] is now the end of digit d's run. */
