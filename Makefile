@@ -67,7 +67,7 @@ HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
 EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
-	$(BUILD)/bench_ratio \
+	$(BUILD)/bench_ratio $(BUILD)/bench_ab \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
 	$(BUILD)/raytree-overlap \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
@@ -166,6 +166,8 @@ $(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
 $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_ratio: $(BUILD)/tests/bench_ratio.o $(TEST_LIB_OBJ) $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
+$(BUILD)/bench_ab: $(BUILD)/tests/bench_ab.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
 		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed $(BUILD)/raytree-load

@@ -1,8 +1,8 @@
 /* Stage 1: classification (SPEC section 2), and stage 2 (bounds.cl) by
  * the last work-item to finish. Each work-item takes a
- * contiguous chunk of rays (a multiple of 8), eight at a time in explicit
- * vectors, since PoCL does not vectorize this loop itself (POCL_NOTES,
- * pitfall 1). It writes the 5D points (structure of arrays, `stride` floats
+ * contiguous chunk of rays (a multiple of 8), sixteen at a time as two
+ * groups of eight in explicit vectors, since PoCL does not vectorize this
+ * loop itself (POCL_NOTES, pitfall 1). It writes the 5D points (structure of arrays, `stride` floats
  * apart) and face bytes, and keeps per-root minima, maxima and counts in
  * registers, selected by face, for stage 2 to reduce. When node bounds are
  * asked for it also writes each point as one 32-byte record: stage 6 reads
@@ -61,6 +61,30 @@ inline void load8(global const float *restrict a, uint i, uint end,
   *x = vload8(0, tx), *y = vload8(0, ty), *z = vload8(0, tz);
 }
 
+/* Writes the points and faces of rays [i, i + 8) below `end`, and with
+ * want_records each point as one 32-byte record, for node bounds. */
+inline void store8(global float *restrict pts, uint stride,
+                   global uchar *restrict face,
+                   global float8 *restrict records, uint want_records, uint i,
+                   uint end, int8 f, const float8 *p) {
+  if (want_records)
+    for (uint l = 0; l < 8 && i + l < end; l++)
+      records[i + l] =
+          (float8)(p[0][l], p[1][l], p[2][l], p[3][l], p[4][l], 0, 0, 0);
+  if (i + 8 <= end) {
+#pragma unroll
+    for (int k = 0; k < RT_DIMS; k++)
+      vstore8(p[k], 0, pts + (size_t)k * stride + i);
+    vstore8(convert_uchar8(f), 0, face + i);
+  } else {
+    for (uint l = 0; i + l < end; l++) {
+      for (int k = 0; k < RT_DIMS; k++)
+        pts[(size_t)k * stride + i + l] = p[k][l];
+      face[i + l] = (uchar)f[l];
+    }
+  }
+}
+
 kernel void rt_classify(global const float *restrict origins,
                         global const float *restrict directions, uint n,
                         uint chunk, global float *restrict pts, uint stride,
@@ -73,29 +97,45 @@ kernel void rt_classify(global const float *restrict origins,
                         volatile global uint *done, uint reduce_here) {
   uint gid = get_global_id(0);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
-  float8 lo[RT_ROOTS * RT_DIMS], hi[RT_ROOTS * RT_DIMS];
-  int8 cnt[RT_ROOTS];
+  float16 lo[RT_ROOTS * RT_DIMS], hi[RT_ROOTS * RT_DIMS];
+  int16 cnt[RT_ROOTS];
 #pragma unroll
   for (int i = 0; i < RT_ROOTS * RT_DIMS; i++) {
-    lo[i] = (float8)INFINITY;
-    hi[i] = (float8)-INFINITY;
+    lo[i] = (float16)INFINITY;
+    hi[i] = (float16)-INFINITY;
   }
 #pragma unroll
   for (int f = 0; f < RT_ROOTS; f++)
-    cnt[f] = (int8)0;
+    cnt[f] = (int16)0;
   uint n_invalid = 0, first_invalid = 0, why = 0;
-  const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+  const int16 lane =
+      (int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
 
-  for (uint i = begin; i < end; i += 8) {
-    float8 ox, oy, oz, dx, dy, dz, p[RT_DIMS];
+  /* Sixteen rays a step, as two groups of eight: the per-root extremes
+   * are kept sixteen lanes wide, so each compare and select of the 60 of
+   * them (which do not all fit in registers) serves twice the rays. */
+  for (uint i = begin; i < end; i += 16) {
+    float8 ox, oy, oz, dx, dy, dz, p0[RT_DIMS], p1[RT_DIMS];
     load8(origins, i, end, &ox, &oy, &oz);
     load8(directions, i, end, &dx, &dy, &dz);
-    int8 f = classify8(ox, oy, oz, dx, dy, dz, p);
-    int8 live = lane < (int8)(int)(end - i);
-    if (all(f == (int8)f.s0) && f.s0 < RT_ROOTS) {
-      /* Eight rays of one root, the common case in a coherent batch:
-       * only that root's extremes move. Lanes past `end` repeat the last
-       * ray, so they move nothing. */
+    int8 f0 = classify8(ox, oy, oz, dx, dy, dz, p0);
+    store8(pts, stride, face, records, want_records, i, end, f0, p0);
+    /* A second group wholly past `end` repeats ray end - 1 (load8). */
+    load8(origins, i + 8, end, &ox, &oy, &oz);
+    load8(directions, i + 8, end, &dx, &dy, &dz);
+    int8 f1 = classify8(ox, oy, oz, dx, dy, dz, p1);
+    if (i + 8 < end)
+      store8(pts, stride, face, records, want_records, i + 8, end, f1, p1);
+    int16 f = (int16)(f0, f1);
+    float16 p[RT_DIMS];
+#pragma unroll
+    for (int k = 0; k < RT_DIMS; k++)
+      p[k] = (float16)(p0[k], p1[k]);
+    int16 live = lane < (int16)(int)(end - i);
+    if (all(f == (int16)f.s0) && f.s0 < RT_ROOTS) {
+      /* Rays of one root, the common case in a coherent batch: only that
+       * root's extremes move. Lanes past `end` repeat the last ray, so
+       * they move nothing. */
       switch (f.s0) {
 #define RT_ONE_ROOT(r)                                                         \
   case r:                                                                      \
@@ -116,7 +156,7 @@ kernel void rt_classify(global const float *restrict origins,
     } else {
 #pragma unroll
       for (int r = 0; r < RT_ROOTS; r++) {
-        int8 m = f == r;
+        int16 m = f == r;
         cnt[r] -= m & live;
 #pragma unroll
         for (int k = 0; k < RT_DIMS; k++) {
@@ -127,9 +167,9 @@ kernel void rt_classify(global const float *restrict origins,
         }
       }
     }
-    int8 bad = (f >= RT_ROOTS) & live;
+    int16 bad = (f >= RT_ROOTS) & live;
     if (any(bad)) {
-      for (uint l = 0; l < 8; l++)
+      for (uint l = 0; l < 16; l++)
         if (bad[l]) {
           if (n_invalid == 0) {
             first_invalid = i + l;
@@ -138,27 +178,11 @@ kernel void rt_classify(global const float *restrict origins,
           n_invalid++;
         }
     }
-    if (want_records) /* one 32-byte record a ray, for node bounds */
-      for (uint l = 0; l < 8 && i + l < end; l++)
-        records[i + l] =
-            (float8)(p[0][l], p[1][l], p[2][l], p[3][l], p[4][l], 0, 0, 0);
-    if (i + 8 <= end) {
-#pragma unroll
-      for (int k = 0; k < RT_DIMS; k++)
-        vstore8(p[k], 0, pts + (size_t)k * stride + i);
-      vstore8(convert_uchar8(f), 0, face + i);
-    } else {
-      for (uint l = 0; i + l < end; l++) {
-        for (int k = 0; k < RT_DIMS; k++)
-          pts[(size_t)k * stride + i + l] = p[k][l];
-        face[i + l] = (uchar)f[l];
-      }
-    }
   }
 
   global float *out = partial + (size_t)gid * RT_PARTIAL_FLOATS;
   for (int i = 0; i < RT_ROOTS * RT_DIMS; i++) {
-    float8 a = lo[i], b = hi[i];
+    float8 a = fmin(lo[i].lo, lo[i].hi), b = fmax(hi[i].lo, hi[i].hi);
     float4 a4 = fmin(a.lo, a.hi), b4 = fmax(b.lo, b.hi);
     float2 a2 = fmin(a4.lo, a4.hi), b2 = fmax(b4.lo, b4.hi);
     out[i] = fmin(a2.x, a2.y);
@@ -166,7 +190,7 @@ kernel void rt_classify(global const float *restrict origins,
   }
   global uint *c = counters + (size_t)gid * RT_COUNTERS;
   for (int r = 0; r < RT_ROOTS; r++) {
-    int8 v = cnt[r];
+    int8 v = cnt[r].lo + cnt[r].hi;
     int4 v4 = v.lo + v.hi;
     c[r] = (uint)(v4.x + v4.y + v4.z + v4.w);
   }
