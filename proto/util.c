@@ -58,7 +58,11 @@ int rt_parse_hostport(const char *spec, const char *default_host, char *host,
 
 void rt_malloc_keep(void) {
   /* The largest mmap threshold glibc takes on 64-bit is 32 MiB; trimming
-   * only past 512 MiB of free heap. */
+   * only past 512 MiB of free heap. One arena for every thread: raytreed
+   * warms its engine up on the main thread and builds on its device
+   * thread, whose own arena would otherwise start empty, so the first
+   * answer paid a page fault every 4 KiB of its output again. */
   mallopt(M_MMAP_THRESHOLD, 32 << 20);
   mallopt(M_TRIM_THRESHOLD, 512 << 20);
+  mallopt(M_ARENA_MAX, 1);
 }

@@ -55,7 +55,9 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
 /* Readies the engine for batches of about n_rays_hint rays: builds a
  * made-up batch of that many (at least 98304) under both leaf orders with
  * node bounds, so that every kernel is compiled (PoCL compiles each at its
- * first enqueue) and every resident buffer is allocated and committed. A
+ * first enqueue) and every resident buffer is allocated and committed, then
+ * an even batch of that many, which faults in the host arrays of a real
+ * tree (kept for the first build where freed memory is, rt_malloc_keep). A
  * daemon calls it once after rt_engine_open, before it says it is ready, so
  * that its first answer is as fast as its tenth. Returns RT_EOK, or the
  * build's error (RT_EOUT_OF_MEMORY when the hint is more than memory

@@ -19,6 +19,18 @@ static float signed_unit(uint64_t *s) {
   return (float)(next_random(s) >> 40) * 0x1p-23f - 1.0f;
 }
 
+/* n rays spread evenly over every root, as most real batches are: their
+ * build grows the host arrays of a tree of n rays (perm, nodes, leaves),
+ * which the made-up batch below, mostly one cluster, leaves small. */
+static void even_rays(float *o, float *d, uint32_t n) {
+  uint64_t s = 2;
+  for (uint32_t i = 0; i < 3 * n; i++) {
+    o[i] = signed_unit(&s);
+    d[i] = signed_unit(&s);
+  }
+  d[0] = 1.0f; /* never a zero direction, should the draws all be 0 */
+}
+
 /* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (nodes
  * too long for the local sort: the blocked passes and their copies), a few
  * alone in the -X root (a small root that the first sort takes below its level,
@@ -83,9 +95,21 @@ rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
     if ((rc = rt_engine_build(e, &batch, &opt, &tree, err)) == RT_EOK)
       rt_tree_free(&tree);
   }
-  free(rays);
   e->local_max = local_max;
   e->reduce_apart = reduce_apart;
+  /* Last, an even batch with the defaults and the whole tree asked for:
+   * the first real build then finds its host arrays faulted in (a caller
+   * that keeps freed memory, as raytreed does with rt_malloc_keep, reuses
+   * them) and the buffers of an even batch's sorts grown. */
+  if (rc == RT_EOK) {
+    even_rays(rays, rays + 3 * n, (uint32_t)n);
+    rt_options_default(&opt);
+    opt.want = RT_WANT_NODES | RT_WANT_LEAVES;
+    rt_tree_t tree;
+    if ((rc = rt_engine_build(e, &batch, &opt, &tree, err)) == RT_EOK)
+      rt_tree_free(&tree);
+  }
+  free(rays);
   /* Subtree records for a batch of n_rays_hint even rays (their regions
    * hold about 1.2 a ray at leaf size 64; the made-up batch, mostly one
    * cluster, needed fewer), on the device and on the host, faulted in now
