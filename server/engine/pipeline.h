@@ -40,9 +40,11 @@
 #define RT_LOCAL_MAX_TREE 65536
 #define RT_LOCAL_TARGET 32768
 /* The longest node for which the in-cache sort also emits the subtree
- * below it (rt_sort_subtree): longer ones are few, and one work-item's walk
- * of one would leave the other compute units idle (1M clustered rays: the
- * tree and sort phases 11 -> 23 ms with every node up to RT_LOCAL_MAX). */
+ * below it (rt_sort_subtree): longer ones are few, and one work-item's sort
+ * and walk of one would leave the other compute units idle (1M clustered
+ * rays: the tree and sort phases 11 -> 23 ms with every node up to
+ * RT_LOCAL_MAX). Nodes already sorted are walked up to the local sort's
+ * limit (tree.c, walk_candidate). */
 #define RT_SUBTREE_MAX RT_LOCAL_MAX_TREE
 /* The longest segment for which the local sort gives each work-item its
  * own scratch region (reused segment after segment, so it stays in

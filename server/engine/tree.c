@@ -197,13 +197,19 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   return rc;
 }
 
-/* Whether node i of a key-order build is in full key order already (below
- * a node the local sort took whole, or from a long node's passes), splits,
- * has no record yet and fits a walk in cache. */
-static int walk_candidate(const rt_build_t *b, uint32_t i) {
+/* Whether node i of a key-order build is in full key order already (a
+ * node the local sort took whole or one below it, or from a long node's
+ * passes), splits, has no record yet and is no longer than the local sort
+ * takes. A walk of sorted pairs reads each key about once, so one
+ * work-item walking a long node costs less than the launch a level it
+ * saves (1M clustered rays: sort and tree phases 0.91x with nodes up to
+ * the local sort's limit walked rather than up to RT_SUBTREE_MAX, 11
+ * alternating rounds; 4M 0.99x). */
+static int walk_candidate(const rt_engine_t *e, const rt_build_t *b,
+                          uint32_t i) {
   const nodes_t *nodes = &b->nodes;
   return nodes->count[i] > b->opt->leaf_size &&
-         nodes->count[i] <= RT_SUBTREE_MAX &&
+         nodes->count[i] <= e->local_max &&
          nodes->sorted_to[i] == b->depth && nodes->rec[i] == RT_NO_REC;
 }
 
@@ -216,7 +222,7 @@ static rt_code_t walk_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     return RT_EOK;
   uint32_t n = 0;
   for (uint32_t i = ls; i < le; i++)
-    n += walk_candidate(b, i);
+    n += walk_candidate(e, b, i);
   if (n == 0)
     return RT_EOK;
   uint32_t *ids = malloc(16 * (size_t)n), *begin = ids + n;
@@ -224,7 +230,7 @@ static rt_code_t walk_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   if (ids == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
   for (uint32_t i = ls; i < le; i++)
-    if (walk_candidate(b, i)) {
+    if (walk_candidate(e, b, i)) {
       ids[x] = i;
       begin[x] = b->nodes.first[i];
       count[x++] = b->nodes.count[i];
