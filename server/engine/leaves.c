@@ -11,11 +11,13 @@
 
 #include "pipeline.h"
 
-/* Whether node i is a leaf whose pairs need sorting below its level. */
+/* Whether node i is a leaf whose pairs need sorting below its level.
+ * sorted_to first: most nodes are sorted to max_depth, and it is one byte
+ * a node. */
 static int needs_sort(const rt_build_t *b, uint32_t i) {
   const nodes_t *nodes = &b->nodes;
-  return nodes->child_count[i] == 0 && nodes->count[i] >= 2 &&
-         nodes->sorted_to[i] < b->depth;
+  return nodes->sorted_to[i] < b->depth && nodes->child_count[i] == 0 &&
+         nodes->count[i] >= 2;
 }
 
 /* The leaves that `pick` chooses, as pair ranges: those the local sort
@@ -26,7 +28,10 @@ typedef struct {
   uint32_t n_local, n_big;
 } leaf_sets_t;
 
-static rt_code_t pick_leaves(const rt_engine_t *e, const rt_build_t *b,
+/* Inlined, so that each call's `pick` is inlined into its loops: an
+ * indirect call a node cost more than the test (800K nodes: 1.3 ms). */
+static inline __attribute__((always_inline)) rt_code_t
+pick_leaves(const rt_engine_t *e, const rt_build_t *b,
                              int (*pick)(const rt_build_t *, uint32_t),
                              leaf_sets_t *s, rt_error_t *err) {
   const nodes_t *nodes = &b->nodes;
@@ -94,9 +99,9 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
  * order. rt_subtree's index walk never does that (RT_SORTED_TREE). */
 static int out_of_index_order(const rt_build_t *b, uint32_t i) {
   const nodes_t *nodes = &b->nodes;
-  return nodes->child_count[i] == 0 && nodes->count[i] >= 2 &&
-         nodes->sorted_to[i] != RT_SORTED_TREE &&
-         nodes->sorted_to[i] > nodes->level[i];
+  return nodes->sorted_to[i] != RT_SORTED_TREE &&
+         nodes->sorted_to[i] > nodes->level[i] &&
+         nodes->child_count[i] == 0 && nodes->count[i] >= 2;
 }
 
 /* Sorts the ranges [begin[s], begin[s] + count[s]) by ray index: the keys

@@ -98,13 +98,14 @@ typedef struct {
   uint8_t *sorted_to;    /* the node's pairs are sorted by their key down
                             to this level (docs/ALGORITHM.md, section 3) */
   uint64_t *cell;        /* (face << 5 * level) | digits */
-  uint32_t *rec;         /* the node's record in the build's subtree
-                            records, or RT_NO_REC or RT_REC_DEVICE: its
-                            children are then found on the device
-                            (tree.c) */
+  uint32_t *rec;         /* the record of the node's first child in the
+                            build's subtree records (child_count, set with
+                            it, says how many follow), or RT_NO_REC or
+                            RT_REC_DEVICE: its children are then found on
+                            the device (tree.c) */
 } nodes_t;
 
-/* rec of a node without a subtree record. */
+/* rec of a node whose children have no subtree records. */
 #define RT_NO_REC UINT32_MAX
 /* rec of a node whose subtree outgrew its records' region, and of the
  * nodes below it: no walk is tried there again. */

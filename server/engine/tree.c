@@ -39,15 +39,16 @@ rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
   return RT_EOK;
 }
 
-/* Appends a node; room for it must be reserved. */
+/* Appends a node, with rec and child_count as nodes_t says; room for it
+ * must be reserved. */
 static inline void put_node(nodes_t *l, uint32_t first, uint32_t count,
                             uint8_t level, uint64_t cell, uint8_t sorted_to,
-                            uint32_t rec) {
+                            uint32_t rec, uint8_t child_count) {
   uint32_t i = l->n++;
   l->first[i] = first;
   l->count[i] = count;
   l->child_first[i] = 0;
-  l->child_count[i] = 0;
+  l->child_count[i] = child_count;
   l->level[i] = level;
   l->cell[i] = cell;
   l->sorted_to[i] = sorted_to;
@@ -59,7 +60,7 @@ rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
                         rt_error_t *err) {
   rt_code_t rc = rt_nodes_reserve(l, 1, err);
   if (rc == RT_EOK)
-    put_node(l, first, count, level, cell, sorted_to, RT_NO_REC);
+    put_node(l, first, count, level, cell, sorted_to, RT_NO_REC, 0);
   return rc;
 }
 
@@ -68,6 +69,22 @@ void rt_nodes_free(nodes_t *l) {
   free(l->child_count), free(l->level), free(l->sorted_to), free(l->cell);
   free(l->rec);
   memset(l, 0, sizeof(*l));
+}
+
+/* Gives node i the subtree below it from record r of the build's subtree
+ * records (or RT_REC_DEVICE): where its children's records are, and how
+ * many. */
+static void take_record(rt_build_t *b, uint32_t i, uint32_t r) {
+  nodes_t *nodes = &b->nodes;
+  nodes->rec[i] = r;
+  if (!rt_has_rec(r))
+    return;
+  const uint32_t *p = b->sub->rec + RT_REC_UINTS * (size_t)r;
+  uint32_t children = p[RT_REC_META] >> RT_REC_COUNT_SHIFT;
+  /* A segment is a node that splits, so its record has children; should
+   * one have none, the device finds them. */
+  nodes->rec[i] = children ? p[RT_REC_CHILD] : RT_NO_REC;
+  nodes->child_count[i] = (uint8_t)children;
 }
 
 /* Sorts the j long nodes (over rt_local_max pairs) [nb[i], nb[i] + nc[i])
@@ -130,7 +147,7 @@ static rt_code_t refine_short(rt_engine_t *e, rt_build_t *b, const uint32_t *lb,
   if ((rc = rt_sort_subtree(e, b, lb, lc, n_sub, m, lo, hi, 0, rec, err)) ==
       RT_EOK)
     for (uint32_t x = 0; x < n_sub; x++)
-      b->nodes.rec[lid[x]] = rec[x];
+      take_record(b, lid[x], rec[x]);
   free(rec);
   return rc;
 }
@@ -238,7 +255,7 @@ static rt_code_t walk_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   double t0 = rt_now_s();
   rt_code_t rc = rt_sort_subtree(e, b, begin, count, n, m, 0, 0, 1, rec, err);
   for (x = 0; rc == RT_EOK && x < n; x++)
-    b->nodes.rec[ids[x]] = rec[x];
+    take_record(b, ids[x], rec[x]);
   free(ids);
   b->refine_s += rt_now_s() - t0;
   return rc;
@@ -311,9 +328,7 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
       if (!rt_has_rec(nodes->rec[i]))
         n_dev++;
       else
-        n_children +=
-            rec[RT_REC_UINTS * (size_t)nodes->rec[i] + RT_REC_META] >>
-            RT_REC_COUNT_SHIFT;
+        n_children += nodes->child_count[i];
     }
   const uint32_t *slots = NULL;
   rt_code_t rc;
@@ -323,23 +338,30 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   if ((rc = rt_nodes_reserve(nodes, n_children, err)) != RT_EOK)
     return rc;
   const uint32_t *sf = slots, *scnt = slots + per * (size_t)n_dev;
+  /* The children's records of a parent lie together, but those of one
+   * parent and the next apart (each region is emitted depth first): fetch
+   * them this many parents ahead. */
+  const uint32_t ahead = 16;
   for (uint32_t i = ls, j = 0; i < le; i++) {
+    if (i + ahead < le && rt_has_rec(nodes->rec[i + ahead])) {
+      const uint32_t *p = rec + RT_REC_UINTS * (size_t)nodes->rec[i + ahead];
+      for (uint32_t c = 0; c < nodes->child_count[i + ahead]; c += 4)
+        __builtin_prefetch(p + RT_REC_UINTS * (size_t)c);
+    }
     if (nodes->count[i] <= leaf_size)
       continue;
     nodes->child_first[i] = nodes->n;
     const uint64_t cell = nodes->cell[i] << 5;
     const uint8_t sorted_to = nodes->sorted_to[i];
     if (rt_has_rec(nodes->rec[i])) {
-      const uint32_t *p = rec + RT_REC_UINTS * (size_t)nodes->rec[i];
-      uint32_t c0 = p[RT_REC_CHILD], cn = p[RT_REC_META] >> RT_REC_COUNT_SHIFT;
+      const uint32_t c0 = nodes->rec[i], cn = nodes->child_count[i];
       for (uint32_t c = c0; c < c0 + cn; c++) {
         const uint32_t *x = rec + RT_REC_UINTS * (size_t)c;
-        uint32_t meta = x[RT_REC_META];
+        uint32_t meta = x[RT_REC_META], below = meta >> RT_REC_COUNT_SHIFT;
         put_node(nodes, x[RT_REC_FIRST], x[RT_REC_COUNT], (uint8_t)(m + 1),
                  cell | b->full_digit[meta & 0xff], sorted_to,
-                 meta >> RT_REC_COUNT_SHIFT ? c : RT_NO_REC);
+                 below ? x[RT_REC_CHILD] : RT_NO_REC, (uint8_t)below);
       }
-      nodes->child_count[i] = (uint8_t)cn;
       continue;
     }
     const uint32_t *f = sf + per * (size_t)j, *c = scnt + per * (size_t)j;
@@ -347,7 +369,7 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     for (uint32_t d = 0; d < per; d++)
       if (c[d] != 0) {
         put_node(nodes, f[d], c[d], (uint8_t)(m + 1), cell | b->full_digit[d],
-                 sorted_to, nodes->rec[i]);
+                 sorted_to, nodes->rec[i], 0);
         nodes->child_count[i]++;
       }
     j++;
