@@ -231,7 +231,7 @@ test: deps
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
 		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
-		tests/test_pt.sh tests/test_ops.sh
+		tests/test_pt.sh tests/test_ops.sh tests/test_bench_ab.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)

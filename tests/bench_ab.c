@@ -44,45 +44,62 @@ static rt_engine_t *open_engine(const char *dir) {
   return e;
 }
 
-int main(int argc, char **argv) {
-  rt_malloc_keep();
-  const char *dir_a = NULL, *dir_b = NULL;
-  size_t n = 1u << 20;
-  int dist = RT_DIST_UNIFORM, rounds = 21;
+typedef struct {
+  const char *dir_a, *dir_b;
+  size_t n;
+  int dist, rounds;
   rt_options_t opt;
-  rt_options_default(&opt);
+} args_t;
+
+/* 0 with *a filled, else the exit status. */
+static int parse_args(int argc, char **argv, args_t *a) {
+  *a = (args_t){.n = 1u << 20, .dist = RT_DIST_UNIFORM, .rounds = 21};
+  rt_options_default(&a->opt);
   for (int i = 1; i < argc; i++) {
-    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--a") && v)
-      dir_a = v, i++;
-    else if (!strcmp(a, "--b") && v)
-      dir_b = v, i++;
-    else if (!strcmp(a, "--rays") && v)
-      n = strtoull(v, NULL, 10), i++;
-    else if (!strcmp(a, "--distribution") && v) {
-      if ((dist = rt_dist_parse(v)) < 0) {
+    const char *k = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(k, "--a") && v)
+      a->dir_a = v, i++;
+    else if (!strcmp(k, "--b") && v)
+      a->dir_b = v, i++;
+    else if (!strcmp(k, "--rays") && v)
+      a->n = strtoull(v, NULL, 10), i++;
+    else if (!strcmp(k, "--distribution") && v) {
+      if ((a->dist = rt_dist_parse(v)) < 0) {
         fprintf(stderr, "bench_ab: unknown distribution '%s'\n", v);
         return 2;
       }
       i++;
-    } else if (!strcmp(a, "--leaf-order") && v &&
+    } else if (!strcmp(k, "--leaf-order") && v &&
                (!strcmp(v, "key") || !strcmp(v, "index"))) {
-      opt.leaf_order =
+      a->opt.leaf_order =
           strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
       i++;
-    } else if (!strcmp(a, "--leaf-size") && v)
-      opt.leaf_size = (uint32_t)strtoul(v, NULL, 10), i++;
-    else if (!strcmp(a, "--rounds") && v)
-      rounds = atoi(v), i++;
+    } else if (!strcmp(k, "--leaf-size") && v)
+      a->opt.leaf_size = (uint32_t)strtoul(v, NULL, 10), i++;
+    else if (!strcmp(k, "--rounds") && v)
+      a->rounds = atoi(v), i++;
     else {
       usage();
-      return strcmp(a, "--help") ? 2 : 0;
+      return strcmp(k, "--help") ? 2 : 0;
     }
   }
-  if (dir_b == NULL || rounds < 1 || n == 0) {
+  if (a->dir_b == NULL || a->rounds < 1 || a->n == 0) {
     usage();
     return 2;
   }
+  return 0;
+}
+
+int main(int argc, char **argv) {
+  rt_malloc_keep();
+  args_t args;
+  int st = parse_args(argc, argv, &args);
+  if (st != 0 || args.dir_b == NULL)
+    return st;
+  const char *dir_a = args.dir_a, *dir_b = args.dir_b;
+  const size_t n = args.n;
+  const int dist = args.dist, rounds = args.rounds;
+  const rt_options_t opt = args.opt;
   rt_engine_t *ea = open_engine(dir_a), *eb = open_engine(dir_b);
   rt_rays_t rays;
   if (ea == NULL || eb == NULL || rt_rays_alloc(&rays, n) < 0)
