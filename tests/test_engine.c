@@ -1,6 +1,8 @@
 /* The device path against the reference builder, byte for byte, on the
  * hard cases of issue #2 and on random batches of every distribution, under
- * both leaf orders; and the engine's argument binder. */
+ * both leaf orders; the host path (rt_host_build) against it on the same
+ * cases; and the engine's argument binder. The engine's host path is off
+ * here (the device builds every batch) except in test_host_path. */
 #include <float.h>
 #include <math.h>
 #include <setjmp.h>
@@ -24,7 +26,10 @@ static rt_engine_t *engine;
 
 static int open_engine(void **state) {
   (void)state;
-  return (engine = rt_test_engine_open()) != NULL ? 0 : -1;
+  if ((engine = rt_test_engine_open()) == NULL)
+    return -1;
+  rt_engine_set_host_max(engine, 0);
+  return 0;
 }
 
 static int close_engine(void **state) {
@@ -33,27 +38,49 @@ static int close_engine(void **state) {
   return 0;
 }
 
-/* Builds with both builders and requires the same result: the same tree
- * byte for byte, or the same error code and message. */
-static void expect_same_order(const rt_rays_t *r, const rt_options_t *opt,
-                              const char *what) {
+/* The host path is checked on batches up to this long (it finds every
+ * cell index by search: slow for big ones, and those go to the device). */
+#define TEST_HOST_MOST 70000
+
+typedef rt_code_t (*builder_t)(const rt_batch_t *, const rt_options_t *,
+                               rt_tree_t *, rt_error_t *);
+
+static rt_code_t device_build(const rt_batch_t *b, const rt_options_t *opt,
+                              rt_tree_t *out, rt_error_t *err) {
+  return rt_engine_build(engine, b, opt, out, err);
+}
+
+/* Builds with `builder` and the reference and requires the same result:
+ * the same tree byte for byte, or the same error code and message. */
+static void expect_builder(builder_t builder, const char *name,
+                           const rt_rays_t *r, const rt_options_t *opt,
+                           const char *what) {
   rt_batch_t b = rt_rays_batch(r);
   rt_tree_t dev, ref;
   rt_error_t e1 = {0}, e2 = {0};
-  rt_code_t c1 = rt_engine_build(engine, &b, opt, &dev, &e1);
+  rt_code_t c1 = builder(&b, opt, &dev, &e1);
   rt_code_t c2 = rt_reference_build(&b, opt, &ref, &e2);
   if (c1 != c2 || strcmp(e1.msg, e2.msg))
-    fail_msg("%s: device %s '%s', reference %s '%s'", what, rt_code_name(c1),
-             e1.msg, rt_code_name(c2), e2.msg);
+    fail_msg("%s: %s %s '%s', reference %s '%s'", what, name,
+             rt_code_name(c1), e1.msg, rt_code_name(c2), e2.msg);
   if (c1 == RT_EOK) {
     char msg[256];
     if (rt_tree_diff(&dev, &ref, msg, sizeof(msg)))
-      fail_msg("%s (n=%zu leaf %u depth %u uv %d want %u order %d): %s", what,
-               r->n, opt->leaf_size, opt->max_depth, (int)opt->uv_bounds,
-               opt->want, (int)opt->leaf_order, msg);
+      fail_msg("%s, %s (n=%zu leaf %u depth %u uv %d want %u order %d): %s",
+               what, name, r->n, opt->leaf_size, opt->max_depth,
+               (int)opt->uv_bounds, opt->want, (int)opt->leaf_order, msg);
     rt_tree_free(&dev);
     rt_tree_free(&ref);
   }
+}
+
+/* The device path and, on batches it takes, the host path against the
+ * reference. */
+static void expect_same_order(const rt_rays_t *r, const rt_options_t *opt,
+                              const char *what) {
+  expect_builder(device_build, "device", r, opt, what);
+  if (r->n <= TEST_HOST_MOST)
+    expect_builder(rt_host_build, "host path", r, opt, what);
 }
 
 /* The same under both leaf orders. */
@@ -561,6 +588,48 @@ static void test_leaf_order_index(void **state) {
   rt_rays_free(&r);
 }
 
+/* rt_engine_build takes the host path for batches up to the host limit on
+ * a CPU device, and the device past it: the same bytes either way, and
+ * 0 turns the host path off. */
+static void test_host_path(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, RT_HOST_MAX + 1), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 31);
+  assert_int_equal(rt_engine_set_host_max(engine, RT_HOST_MAX), 0);
+  const int on_host = !rt_engine_device_is_gpu(engine);
+  const size_t sizes[] = {1, 64, RT_HOST_MAX, RT_HOST_MAX + 1};
+  for (size_t s = 0; s < sizeof(sizes) / sizeof(*sizes); s++) {
+    r.n = sizes[s];
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.want |= RT_WANT_NODE_BOUNDS;
+    uint64_t before = engine->host_builds;
+    expect_builder(device_build, "rt_engine_build", &r, &opt, "host limit");
+    opt.leaf_order = RT_LEAF_ORDER_INDEX;
+    opt.leaf_size = 3;
+    expect_builder(device_build, "rt_engine_build", &r, &opt, "host limit");
+    uint64_t expect = on_host && sizes[s] <= RT_HOST_MAX ? 2 : 0;
+    if (engine->host_builds - before != expect)
+      fail_msg("%zu rays: %llu of 2 builds on the host, expected %llu",
+               sizes[s], (unsigned long long)(engine->host_builds - before),
+               (unsigned long long)expect);
+  }
+  /* Invalid rays, rejected and listed, by the host path as by the device. */
+  r.n = 100;
+  r.directions[3 * 40] = r.directions[3 * 40 + 1] = r.directions[3 * 40 + 2] =
+      0.0f;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  expect_builder(device_build, "rt_engine_build", &r, &opt, "invalid rays");
+  opt.invalid = RT_INVALID_SEPARATE;
+  expect_builder(device_build, "rt_engine_build", &r, &opt, "invalid rays");
+  assert_int_equal(rt_engine_set_host_max(engine, 0),
+                   on_host ? RT_HOST_MAX : 0);
+  r.n = RT_HOST_MAX + 1;
+  rt_rays_free(&r);
+}
+
 /* The argument binder numbers the arguments itself and refuses a launch
  * with one missing, or with a failed one, naming the kernel and index. */
 static void test_argument_binder(void **state) {
@@ -714,6 +783,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_reduce_apart),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
+      cmocka_unit_test(test_host_path),
       cmocka_unit_test(test_argument_binder),
       cmocka_unit_test(test_bad_device_spec),
       cmocka_unit_test(test_warm_reaches_every_kernel),

@@ -27,7 +27,11 @@ static int warm_up(rt_engine_t *engine, const rt_config_t *cfg) {
   wopt.want |= RT_WANT_NODE_BOUNDS;
   rt_tree_t wt;
   rt_error_t err = {0};
-  if (rt_engine_build(engine, &warm, &wopt, &wt, &err) != RT_EOK) {
+  /* On the device, though batches this small go to the host later. */
+  size_t host_max = rt_engine_set_host_max(engine, 0);
+  rt_code_t rc = rt_engine_build(engine, &warm, &wopt, &wt, &err);
+  rt_engine_set_host_max(engine, host_max);
+  if (rc != RT_EOK) {
     fprintf(stderr, "raytreed: the device failed its first build: %s: %s\n",
             rt_code_name(err.code), err.msg);
     return -1;

@@ -163,6 +163,25 @@ uint32_t rt_cell_index(float x, const float *b, unsigned depth) {
   return q;
 }
 
+uint32_t rt_cell_direct(float x, float lo, float hi, unsigned depth) {
+  if (!(hi > lo))
+    return 0;
+  const uint32_t top = (1u << depth) - 1;
+  const double cells = (double)(1u << depth), dlo = lo, dhi = hi;
+  /* A binary64 estimate (within 2^-40 of the exact quotient, docs/
+   * ALGORITHM.md, "Exactness"), then the exact predicate q(x) >= j, that is
+   * x >= the real boundary j (side_of_boundary), settles the cell: x is a
+   * binary32 value, so it is >= the real boundary exactly when it is >=
+   * the smallest binary32 value above it, the table's b_j. */
+  double e = ((double)x - dlo) * (cells / (dhi - dlo));
+  uint32_t q = e > 0.0 ? (e < (double)top ? (uint32_t)e : top) : 0;
+  while (q > 0 && side_of_boundary(x, dlo, dhi, cells, (double)q) < 0)
+    q--;
+  while (q < top && side_of_boundary(x, dlo, dhi, cells, (double)(q + 1)) >= 0)
+    q++;
+  return q;
+}
+
 uint64_t rt_make_key(unsigned face, const uint32_t q[RT_DIMS], unsigned depth) {
   uint64_t key = face;
   for (unsigned l = 1; l <= depth; l++) {

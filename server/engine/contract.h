@@ -38,8 +38,22 @@ void rt_fill_boundaries(float lo, float hi, unsigned depth, unsigned level,
 /* q(x) of SPEC section 4 by binary search in a full table b (every j). */
 uint32_t rt_cell_index(float x, const float *b, unsigned depth);
 
+/* q(x) of SPEC section 4 with no table: a binary64 estimate, settled by
+ * the exact predicate (the same answer as rt_cell_index over the
+ * boundaries of lo, hi; tests/test_engine.c proves it on the hard cases).
+ * For batches too small to pay for 2^depth boundaries a face and
+ * dimension. */
+uint32_t rt_cell_direct(float x, float lo, float hi, unsigned depth);
+
 /* The key of SPEC section 4 from a face and five cell indices. */
 uint64_t rt_make_key(unsigned face, const uint32_t q[RT_DIMS], unsigned depth);
+
+/* The reference builder with each cell index found by rt_cell_direct
+ * instead of from boundary tables: byte for byte the same tree, without
+ * the tables' fixed cost (6 faces x 5 dimensions x 2^depth boundaries).
+ * The engine's host path for tiny batches on a CPU device (pipeline.c). */
+rt_code_t rt_host_build(const rt_batch_t *batch, const rt_options_t *opt,
+                        rt_tree_t *out, rt_error_t *err);
 
 /* What both builders check before any work: the options in range and at
  * most RT_ENGINE_MAX_RAYS rays. RT_EOK, or the error with err filled. */

@@ -21,7 +21,14 @@ rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err) {
   e->profile = prof != NULL && *prof && strcmp(prof, "0");
   e->local_max = RT_LOCAL_MAX;
   e->reduce_apart = e->dev.is_gpu;
+  e->host_max = e->dev.is_gpu ? 0 : RT_HOST_MAX;
   return e;
+}
+
+size_t rt_engine_set_host_max(rt_engine_t *e, size_t n) {
+  size_t was = e->host_max;
+  e->host_max = e->dev.is_gpu ? 0 : n;
+  return was;
 }
 
 /* Under $RAYTREE_PROFILE: calls and time of every kernel launched. */

@@ -64,6 +64,14 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
  * holds); the engine stays usable either way. */
 rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err);
 
+/* The largest batch rt_engine_build builds on the host rather than the
+ * device, with the same bytes (rt_host_build: the reference builder, each
+ * cell index found directly): on a CPU device, tiny batches whose launches
+ * would cost more than their work; by default RT_HOST_MAX (512) rays, on
+ * other devices none. 0 turns the host path off, as for a build that must
+ * prove the device works. Returns the previous value. */
+size_t rt_engine_set_host_max(rt_engine_t *e, size_t n);
+
 /* Sorts (keys[i], vals[i]) pairs stably by bits [lo_bit, hi_bit) of the key
  * with the device radix sort, in place. For tests of the sort itself. */
 rt_code_t rt_engine_sort_pairs(rt_engine_t *e, uint64_t *keys, uint32_t *vals,

@@ -55,6 +55,16 @@
  * in cache is cheaper than insertion-sorting the runs it leaves (1M
  * uniform rays: local sort 10 -> 5.5 ms). */
 #define RT_LOCAL_EXTRA_LEVELS 2
+/* On a CPU device, batches of up to this many rays are built on the host
+ * (rt_host_build, contract.h): each device launch and wait costs 60-75 us,
+ * a 64-ray device build about 0.19 ms against 0.011 ms on the host. In
+ * process the host falls behind past about 1500 rays (1024: host/device
+ * 0.6-0.8; 2048: 1.2-1.3; uniform, camera and clustered rays, medians of
+ * 41), but in raytreed, one connection, one build in flight, 1024-ray
+ * requests went from 3740 to 3230 a second on the host while 512-ray ones
+ * went from 3.9-4.7K to 5.1-5.2K (and 64-ray ones from 4.4-5.4K to
+ * 8.7-9.1K): the daemon's own thread shares the cores. */
+#define RT_HOST_MAX 512
 /* sorted_to of a node whose pairs rt_subtree sorted under leaf_order =
  * index: each split node below it by its children's digit, each leaf in
  * index order. */
@@ -80,6 +90,10 @@ struct rt_engine {
   uint32_t rec_cap_most;       /* tests: the most records a subtree region
                                   gets, to reach the overflow path (0: no
                                   limit) */
+  size_t host_max;             /* batches up to this many rays are built on
+                                  the host (rt_host_build), CPU devices only:
+                                  RT_HOST_MAX, 0 for none */
+  uint64_t host_builds;        /* builds the host path took */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */

@@ -1,6 +1,8 @@
 /* The plain C reference builder of the contract: single-threaded, every step
  * written the obvious way. It is the oracle the device path is tested
- * against, and it stands for the paper's CPU builder in the benchmark. */
+ * against, and it stands for the paper's CPU builder in the benchmark.
+ * With its cell indices found ray by ray instead of from tables it is also
+ * the engine's host path for tiny batches (rt_host_build). */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -81,6 +83,7 @@ typedef struct {
   rt_ray_status_t why; /* of the first invalid ray */
   uint32_t root_count[RT_ROOTS];
   node_list_t nodes;
+  int direct; /* cell indices by rt_cell_direct, not from tables */
 } ref_build_t;
 
 static void ref_free(ref_build_t *r) {
@@ -147,8 +150,27 @@ static void root_bounds(const ref_build_t *r, float rb[RT_ROOTS][2][RT_DIMS]) {
 
 /* 3. Exact cell indices and keys (SPEC section 4), from a full table of
  * boundaries per root and dimension. */
+/* 3 for rt_host_build: each cell index found directly, no tables. */
+static void make_keys_direct(ref_build_t *r,
+                             const float rb[RT_ROOTS][2][RT_DIMS]) {
+  for (uint32_t i = 0; i < r->n; i++) {
+    unsigned f = r->face[i];
+    if (f == 0xff)
+      continue;
+    uint32_t q[RT_DIMS];
+    for (int k = 0; k < RT_DIMS; k++)
+      q[k] = rt_cell_direct(r->p[i][k], rb[f][0][k], rb[f][1][k], r->depth);
+    r->keyed[r->n_valid].key = rt_make_key(f, q, r->depth);
+    r->keyed[r->n_valid++].index = i;
+  }
+}
+
 static rt_code_t make_keys(ref_build_t *r, const float rb[RT_ROOTS][2][RT_DIMS],
                            rt_error_t *err) {
+  if (r->direct) {
+    make_keys_direct(r, rb);
+    return RT_EOK;
+  }
   const uint32_t cells = 1u << r->depth;
   float *bnd = malloc(sizeof(float) * RT_ROOTS * RT_DIMS * cells);
   if (bnd == NULL)
@@ -305,8 +327,8 @@ static rt_code_t run_steps(ref_build_t *r, rt_tree_t *out, rt_error_t *err) {
   return RT_EOK;
 }
 
-rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
-                             rt_tree_t *out, rt_error_t *err) {
+static rt_code_t build(const rt_batch_t *batch, const rt_options_t *opt,
+                       int direct, rt_tree_t *out, rt_error_t *err) {
   double t_start = rt_now_s();
   memset(out, 0, sizeof(*out));
   rt_code_t rc = rt_build_check(batch, opt, err);
@@ -315,7 +337,8 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
   ref_build_t r = {.batch = batch,
                    .opt = opt,
                    .n = (uint32_t)batch->n,
-                   .depth = opt->max_depth};
+                   .depth = opt->max_depth,
+                   .direct = direct};
   if ((rc = run_steps(&r, out, err)) != RT_EOK) {
     ref_free(&r);
     rt_tree_free(out);
@@ -335,4 +358,14 @@ rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
   out->timings.output = rt_now_s() - t;
   out->timings.total = rt_now_s() - t_start;
   return RT_EOK;
+}
+
+rt_code_t rt_reference_build(const rt_batch_t *batch, const rt_options_t *opt,
+                             rt_tree_t *out, rt_error_t *err) {
+  return build(batch, opt, 0, out, err);
+}
+
+rt_code_t rt_host_build(const rt_batch_t *batch, const rt_options_t *opt,
+                        rt_tree_t *out, rt_error_t *err) {
+  return build(batch, opt, 1, out, err);
 }
