@@ -244,7 +244,7 @@ bench: deps all $(BUILD)/venv/.installed
 	$(BUILD)/venv/bin/python tests/bench_plot.py docs/bench/error.json \
 		docs/bench/error.png
 	$(BUILD)/bench_daemon --out docs/bench
-	$(BUILD)/bench_ratio --out docs/bench
+	$(BUILD)/bench_ratio --out docs/bench --rounds 15
 	$(BUILD)/venv/bin/python tests/bench_ratio_plot.py docs/bench/ratio.json \
 		docs/bench/ratio.png
 
