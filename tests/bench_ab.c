@@ -34,6 +34,8 @@ static void usage(void) {
           "--a defaults to the built-in kernels\n");
 }
 
+/* The engine of one side, its host path off: every batch runs the
+ * kernels under comparison, however small. */
 static rt_engine_t *open_engine(const char *dir) {
   rt_error_t err = {0};
   rt_engine_config_t cfg = {NULL, dir, 0};
@@ -41,6 +43,8 @@ static rt_engine_t *open_engine(const char *dir) {
   if (e == NULL)
     fprintf(stderr, "bench_ab: kernels %s: %s: %s\n", dir ? dir : "built in",
             rt_code_name(err.code), err.msg);
+  else
+    rt_engine_set_host_max(e, 0);
   return e;
 }
 

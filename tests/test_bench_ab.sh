@@ -16,13 +16,16 @@ ok() { passed=$((passed + 1)); echo "ok   $1"; }
 fail() { failed=$((failed + 1)); echo "FAIL $1"; [ -n "${2:-}" ] && echo "$2"; }
 export POCL_CACHE_DIR="${POCL_CACHE_DIR:-$BUILD/pocl-cache}"
 
-out=$("$AB" --a kernels --b kernels --rays 20000 --rounds 3 2>&1)
+out=$("$AB" --a kernels --b kernels --rays 20000 --rounds 5 2>&1)
 rc=$?
+# The same kernels run the same work: their ratio is near 1 (a wide bound,
+# for a noisy machine; a ratio of the wrong builds or of nothing is not).
+total=$(printf '%s\n' "$out" | sed -n 's/^total  *\([0-9.]*\) .*/\1/p')
 if [ $rc = 0 ] && printf '%s\n' "$out" | grep -qE '^classify +[0-9.]+ ' &&
-  printf '%s\n' "$out" | grep -qE '^total +[0-9.]+ '; then
-  ok "the same kernels: every phase's B/A ratio, exit 0"
+  [ -n "$total" ] && awk -v t="$total" 'BEGIN { exit !(t > 0.2 && t < 5) }'; then
+  ok "the same kernels: every phase's B/A ratio, total $total, exit 0"
 else
-  fail "the same kernels: exit $rc" "$out"
+  fail "the same kernels: exit $rc, total ratio '$total'" "$out"
 fi
 
 # B: the vector path of rt_keys puts a dimension's bits one place lower.
@@ -33,13 +36,16 @@ sed 's/<< (ulong)(dbits - 1 - rank++);/<< (ulong)(dbits - 1 - rank++ + 1);/' \
 if cmp -s kernels/keys.cl "$tmp/k/keys.cl"; then
   fail "the mutation of keys.cl no longer applies: update this test"
 else
-  out=$("$AB" --b "$tmp/k" --rays 20000 --rounds 3 2>&1)
-  rc=$?
-  if [ $rc = 1 ] && printf '%s\n' "$out" | grep -q "B's tree differs from A's"; then
-    ok "wrong kernels: says the trees differ, exit 1"
-  else
-    fail "wrong kernels: exit $rc" "$out"
-  fi
+  # 20000 rays, and 500, which the engine would build on the host.
+  for n in 20000 500; do
+    out=$("$AB" --b "$tmp/k" --rays $n --rounds 3 2>&1)
+    rc=$?
+    if [ $rc = 1 ] && printf '%s\n' "$out" | grep -q "B's tree differs from A's"; then
+      ok "wrong kernels, $n rays: says the trees differ, exit 1"
+    else
+      fail "wrong kernels, $n rays: exit $rc" "$out"
+    fi
+  done
 fi
 
 out=$("$AB" --b "$tmp/none" --rays 1000 --rounds 1 2>&1)

@@ -626,6 +626,11 @@ static void test_host_path(void **state) {
   expect_builder(device_build, "rt_engine_build", &r, &opt, "invalid rays");
   assert_int_equal(rt_engine_set_host_max(engine, 0),
                    on_host ? RT_HOST_MAX : 0);
+  /* Off means off, for an empty batch too. */
+  uint64_t before = engine->host_builds;
+  r.n = 0;
+  expect_builder(device_build, "rt_engine_build", &r, &opt, "no rays");
+  assert_int_equal(engine->host_builds, before);
   r.n = RT_HOST_MAX + 1;
   rt_rays_free(&r);
 }

@@ -67,7 +67,7 @@ static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
 rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
-  if (batch != NULL && batch->n <= e->host_max) {
+  if (e->host_max > 0 && batch != NULL && batch->n <= e->host_max) {
     e->host_builds++;
     return rt_host_build(batch, opt, out, err);
   }

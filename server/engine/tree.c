@@ -225,8 +225,10 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
 static int walk_candidate(const rt_engine_t *e, const rt_build_t *b,
                           uint32_t i) {
   const nodes_t *nodes = &b->nodes;
-  return nodes->count[i] > b->opt->leaf_size &&
-         nodes->count[i] <= e->local_max &&
+  /* Measured on a CPU only: elsewhere one work-item's walk of a long node
+   * may cost more, so only nodes that fit a subtree. */
+  const uint32_t most = e->dev.is_gpu ? RT_SUBTREE_MAX : e->local_max;
+  return nodes->count[i] > b->opt->leaf_size && nodes->count[i] <= most &&
          nodes->sorted_to[i] == b->depth && nodes->rec[i] == RT_NO_REC;
 }
 
