@@ -1,7 +1,8 @@
 /* bench_daemon: round-trip latency over the Unix socket against the
- * engine's own build time, for 64K, 1M and 4M rays, inline and through
- * a shared-memory region in turn, and raytree-load in both modes (make
- * bench). Starts
+ * engine's own build time, for 64K, 1M and 4M rays (and 64 and 512),
+ * inline and through a shared-memory region in turn, raytree-load in both
+ * modes, and the first answers of fresh daemons against their later ones
+ * (make bench). Starts
  * the real daemon (tests/daemon.c) and measures with the C client; every
  * answer's first one is checked against the reference builder. Writes
  * DIR/daemon.md and DIR/daemon.json. */
@@ -188,12 +189,78 @@ static double single_batch_rate(rt_client_t *c) {
   return 262144 / rt_median(eng, 11);
 }
 
+/* Fresh daemons for the first-answer measurement, and answers each. */
+#define FIRST_DAEMONS 5
+#define FIRST_ANSWERS 10
+
+/* The first answers of fresh daemons (issue 10: as fast as the tenth):
+ * FIRST_DAEMONS daemons started one after the other, each answering
+ * FIRST_ANSWERS inline builds of 1M uniform rays. For each daemon the
+ * first answer's engine time over the median of the later ones; the
+ * median of those ratios, and its spread, in first[0..2], and the same of
+ * the round trips in first[3..5]. 0, or -1 when a daemon failed. */
+static int first_answers(double first[6], int *wrong) {
+  rt_rays_t r;
+  rt_error_t err;
+  rt_rays_alloc(&r, 1048576);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  double ratio[2][FIRST_DAEMONS];
+  /* The daemon's own default warm-up (tests/daemon.c turns it off). */
+  const char *const warm[] = {"--warm-rays", "1048576", NULL};
+  for (int k = 0; k < FIRST_DAEMONS; k++) {
+    rt_daemon_t d;
+    if (rt_daemon_start(&d, warm) < 0)
+      return -1;
+    rt_client_t *c = rt_client_connect(d.socket, &err);
+    double eng[FIRST_ANSWERS], rtt[FIRST_ANSWERS];
+    for (int i = 0; c != NULL && i < FIRST_ANSWERS; i++) {
+      rt_tree_t t;
+      double t0 = rt_now_s();
+      if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK) {
+        fprintf(stderr, "bench_daemon: %s\n", err.msg);
+        return -1;
+      }
+      rtt[i] = rt_now_s() - t0;
+      eng[i] = t.timings.total;
+      if (i == 0 && k == 0)
+        check(&b, &opt, &t, "first", wrong);
+      rt_tree_free(&t);
+    }
+    if (c == NULL) {
+      fprintf(stderr, "bench_daemon: %s\n", err.msg);
+      return -1;
+    }
+    rt_client_close(c);
+    rt_daemon_stop(&d, SIGTERM);
+    ratio[0][k] = eng[0] / rt_median(eng + 1, FIRST_ANSWERS - 1);
+    ratio[1][k] = rtt[0] / rt_median(rtt + 1, FIRST_ANSWERS - 1);
+    fprintf(stderr,
+            "bench_daemon: daemon %d: first answer engine %.2f ms (later "
+            "median %.2f), first/later %.2f; round trip %.2fx\n",
+            k + 1, 1e3 * eng[0], 1e3 * rt_median(eng + 1, FIRST_ANSWERS - 1),
+            ratio[0][k], ratio[1][k]);
+  }
+  for (int m = 0; m < 2; m++) {
+    double lo = ratio[m][0], hi = ratio[m][0];
+    for (int k = 1; k < FIRST_DAEMONS; k++)
+      lo = fmin(lo, ratio[m][k]), hi = fmax(hi, ratio[m][k]);
+    first[3 * m] = rt_median(ratio[m], FIRST_DAEMONS);
+    first[3 * m + 1] = lo, first[3 * m + 2] = hi;
+  }
+  rt_rays_free(&r);
+  return 0;
+}
+
 /* The report, in Markdown. */
 static void write_md(FILE *f, const char *dev, const char *date,
                      const row_t *rows, const size_t *sizes,
                      const double *single, const double *load_rate,
                      const double *load_p99, const double *busy,
-                     const double *share) {
+                     const double *share, const row_t *tiny,
+                     const size_t *tiny_sizes, const double *first) {
   fprintf(f,
           "# Daemon round trip\n\nDevice: %s. Date: %s. Uniform rays, "
           "default options, one connection over the Unix socket, the C "
@@ -237,6 +304,26 @@ static void write_md(FILE *f, const char *dev, const char *date,
             100 * share[m], 100 * busy[m],
             busy[m] > 0 ? load_rate[m] / busy[m] : 0);
   fprintf(f, "\nTargets: inline at least 70%%, `--shm` at least 90%%.\n");
+  fprintf(f, "\n## Tiny batches\n\nAs the first table, medians of 63 "
+             "requests. On a CPU device batches of up to 512 rays are built "
+             "on the host (docs/ALGORITHM.md, the host path): no launch.\n\n"
+             "| n | inline ms | engine ms | shm ms | engine ms (shm) |\n"
+             "| ---: | ---: | ---: | ---: | ---: |\n");
+  for (int s = 0; s < 2; s++)
+    fprintf(f, "| %zu | %.3f | %.3f | %.3f | %.3f |\n", tiny_sizes[s],
+            tiny[s].rtt[0], tiny[s].eng[0], tiny[s].rtt[1], tiny[s].eng[1]);
+  fprintf(f,
+          "\n## The first answer\n\n%d fresh daemons one after the other "
+          "(the default `--warm-rays 1048576`), each answering %d inline "
+          "builds of 1M uniform rays: the first "
+          "answer's engine time (`timings.total`) over the median of the "
+          "later ones, for each daemon; the median and spread of those "
+          "ratios. The same of the round trips.\n\n| | first / later, "
+          "median | spread |\n| --- | ---: | --- |\n| engine | %.2f | "
+          "%.2f .. %.2f |\n| round trip | %.2f | %.2f .. %.2f |\n\n"
+          "Target: 1.00 (the first answer as fast as the tenth).\n",
+          FIRST_DAEMONS, FIRST_ANSWERS, first[0], first[1], first[2],
+          first[3], first[4], first[5]);
 }
 
 int main(int argc, char **argv) {
@@ -315,8 +402,21 @@ int main(int argc, char **argv) {
     busy[mode] = rt_median(v[3][mode], LOAD_ROUNDS);
     share[mode] = rt_median(v[4][mode], LOAD_ROUNDS);
   }
+  const size_t tiny_sizes[] = {64, 512};
+  row_t tiny[2];
+  for (int s = 0; s < 2; s++) {
+    if (measure_size(c, tiny_sizes[s], 63, &tiny[s], &wrong) < 0)
+      return 1;
+    fprintf(stderr, "bench_daemon: n=%zu inline %.3f ms (engine %.3f), shm "
+                    "%.3f ms (engine %.3f)\n",
+            tiny_sizes[s], tiny[s].rtt[0], tiny[s].eng[0], tiny[s].rtt[1],
+            tiny[s].eng[1]);
+  }
   rt_client_close(c);
   rt_daemon_stop(&d, SIGTERM);
+  double first[6];
+  if (first_answers(first, &wrong) < 0)
+    return 1;
 
   char date[64];
   time_t now = time(NULL);
@@ -332,7 +432,7 @@ int main(int argc, char **argv) {
         return 1;
     }
     write_md(f, dev, date, rows, sizes, single, load_rate, load_p99, busy,
-             share);
+             share, tiny, tiny_sizes, first);
     if (pass == 1)
       fclose(f);
   }
@@ -353,9 +453,22 @@ int main(int argc, char **argv) {
             "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f, "
             "\"share\": %.4f}, \"load_shm\": {\"rays_per_s\": %.1f, "
             "\"p99_ms\": %.3f, \"single_batch_rays_per_s\": %.1f, "
-            "\"device_busy\": %.4f, \"share\": %.4f}, \"wrong\": %d}\n",
+            "\"device_busy\": %.4f, \"share\": %.4f}, \"tiny\": [",
             load_rate[0], load_p99[0], single[0], busy[0], share[0],
-            load_rate[1], load_p99[1], single[1], busy[1], share[1], wrong);
+            load_rate[1], load_p99[1], single[1], busy[1], share[1]);
+    for (int s = 0; s < 2; s++)
+      fprintf(f,
+              "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": "
+              "%.4f, \"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f}",
+              s ? ", " : "", tiny_sizes[s], tiny[s].rtt[0], tiny[s].eng[0],
+              tiny[s].rtt[1], tiny[s].eng[1]);
+    fprintf(f,
+            "], \"first_answer\": {\"engine_ratio\": %.4f, "
+            "\"engine_ratio_min\": %.4f, \"engine_ratio_max\": %.4f, "
+            "\"round_trip_ratio\": %.4f, \"round_trip_ratio_min\": %.4f, "
+            "\"round_trip_ratio_max\": %.4f}, \"wrong\": %d}\n",
+            first[0], first[1], first[2], first[3], first[4], first[5],
+            wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }

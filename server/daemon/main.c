@@ -3,10 +3,31 @@
  * Its flags are the settings of settings.h. */
 #include <stdio.h>
 #include <stdlib.h>
+#include <string.h>
 
 #include "log.h"
 #include "server.h"
 #include "util.h"
+
+/* The first request of `rays` rays reads its frame (24 bytes a ray) into
+ * a buffer it grows as the bytes come, and its answer is encoded into
+ * another (10-16 bytes a ray): both fresh pages, a fault every 4 KiB.
+ * Touched here and freed into the heap that rt_malloc_keep keeps, they
+ * are the first request's pages (bench_daemon, 5 fresh daemons: the first
+ * round trip over the later ones 1.50 -> 1.34). Blocks past glibc's mmap
+ * threshold are unmapped when freed, so each stays below it. */
+static void prefault_heap(size_t rays) {
+  const size_t most = 32u << 20; /* rt_malloc_keep's M_MMAP_THRESHOLD */
+  size_t want[2] = {24 * rays + (1u << 20), 16 * rays};
+  void *p[2] = {NULL, NULL};
+  for (int i = 0; i < 2; i++) {
+    size_t bytes = want[i] < most ? want[i] : most - 4096;
+    if ((p[i] = malloc(bytes)) != NULL)
+      memset(p[i], 0, bytes);
+  }
+  free(p[0]);
+  free(p[1]);
+}
 
 /* PoCL compiles each kernel at its first launch (POCL_NOTES, pitfall 7),
  * and the first build of a size faults its buffers in: one small build
@@ -42,6 +63,8 @@ static int warm_up(rt_engine_t *engine, const rt_config_t *cfg) {
     rt_log(RT_LOG_WARN, "warming up for %zu rays failed (%s: %s): the first "
            "large builds will be slower; lower --warm-rays", hint,
            rt_code_name(err.code), err.msg);
+  else if (hint > 64)
+    prefault_heap(hint);
   return 0;
 }
 
