@@ -136,12 +136,29 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
   return ((ulong)f << (dbits * depth)) | bits;
 }
 
+/* The dimensions that vary in the batch, as the host's varying_dims
+ * (server/engine/classify.c) finds them from the same bounds and totals:
+ * hi > lo in some root that holds rays; one at least. The keys take them
+ * here, so that this launch follows classify's with no wait for the
+ * host. */
+inline uint varying_dims(global const float *restrict bounds,
+                         global const uint *restrict totals) {
+  uint dims = 0;
+  for (int f = 0; f < RT_ROOTS; f++)
+    for (int k = 0; k < RT_DIMS && totals[f] > 0; k++)
+      if (bounds[f * RT_BOX_FLOATS + RT_DIMS + k] > bounds[f * RT_BOX_FLOATS + k])
+        dims |= 1u << k;
+  return dims ? dims : 1u;
+}
+
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
-                    global const float *restrict bounds, uint depth, uint dims,
-                    uint dbits, global const uint *restrict offsets,
+                    global const float *restrict bounds,
+                    global const uint *restrict totals, uint depth,
+                    global const uint *restrict offsets,
                     global ulong *restrict keys, global uint *restrict idx) {
   uint gid = get_global_id(0);
+  const uint dims = varying_dims(bounds, totals), dbits = popcount(dims);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   /* Where this work-item's next pair of each group goes (stage 2). */
   uint at[RT_GROUPS];

@@ -65,32 +65,35 @@ rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   if ((rc = rt_args_done(&a, err)) ||
       (rc = rt_launch(e, RT_K_rt_classify, b->items, err)))
     return rc;
-  return rt_finish(e, err);
+  if (!e->reduce_apart)
+    return RT_EOK;
+  /* Stage 2 as a launch of its own where classify's work-items cannot
+   * reduce (kernels/classify.cl). */
+  rt_args_t r = rt_args(e, RT_K_rt_reduce_bounds);
+  rt_arg_buf(&r, RT_BUF_partial);
+  rt_arg_buf(&r, RT_BUF_counters);
+  rt_arg_u32(&r, b->items);
+  rt_arg_u32(&r, b->opt->uv_bounds == RT_UV_FULL);
+  rt_arg_buf(&r, RT_BUF_bounds);
+  rt_arg_buf(&r, RT_BUF_totals);
+  rt_arg_buf(&r, RT_BUF_offsets);
+  if ((rc = rt_args_done(&r, err)))
+    return rc;
+  return rt_launch(e, RT_K_rt_reduce_bounds, 1, err);
 }
 
 _Static_assert(sizeof(((rt_tree_t *)0)->root_bounds) ==
                    sizeof(float) * RT_BOUNDS_FLOATS,
                "root bounds are laid out as layout.h says");
 
+static void varying_dims(rt_build_t *b,
+                         const float bounds[RT_ROOTS][2][RT_DIMS]);
+
 rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
                                float bounds[RT_ROOTS][2][RT_DIMS],
                                rt_error_t *err) {
   rt_code_t rc;
-  /* Classify's last work-item reduced them (kernels/bounds.cl), unless
-   * this device needs a launch for it. */
-  if (e->reduce_apart) {
-    rt_args_t a = rt_args(e, RT_K_rt_reduce_bounds);
-    rt_arg_buf(&a, RT_BUF_partial);
-    rt_arg_buf(&a, RT_BUF_counters);
-    rt_arg_u32(&a, b->items);
-    rt_arg_u32(&a, b->opt->uv_bounds == RT_UV_FULL);
-    rt_arg_buf(&a, RT_BUF_bounds);
-    rt_arg_buf(&a, RT_BUF_totals);
-    rt_arg_buf(&a, RT_BUF_offsets);
-    if ((rc = rt_args_done(&a, err)) ||
-        (rc = rt_launch(e, RT_K_rt_reduce_bounds, 1, err)))
-      return rc;
-  }
+  /* The download waits for classify (or rt_reduce_bounds) and the keys. */
   if ((rc = rt_download(e, RT_BUF_bounds, 0, bounds,
                         sizeof(float) * RT_BOUNDS_FLOATS, err)) ||
       (rc =
@@ -100,11 +103,13 @@ rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
   if (t[RT_CNT_INVALID] > 0 && b->opt->invalid == RT_INVALID_REJECT)
     return rt_invalid_error(err, t[RT_CNT_INVALID], t[RT_CNT_FIRST_INVALID],
                             (rt_ray_status_t)t[RT_CNT_WHY]);
+  varying_dims(b, bounds);
   return RT_EOK;
 }
 
 /* A dimension with lo == hi in every root is 0 in every key; the key
- * leaves it out. One dimension always stays, so a level has a digit. */
+ * leaves it out. One dimension always stays, so a level has a digit.
+ * rt_keys finds the same dimensions on the device (kernels/keys.cl). */
 static void varying_dims(rt_build_t *b,
                          const float bounds[RT_ROOTS][2][RT_DIMS]) {
   b->dims = 0;
@@ -129,12 +134,11 @@ static void varying_dims(rt_build_t *b,
 }
 
 /* Exact keys, from the root bounds still on the device, with their ray
- * indices in vals: grouped by face, then the invalid rays. */
-rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
-                        const float bounds[RT_ROOTS][2][RT_DIMS],
-                        rt_error_t *err) {
+ * indices in vals: grouped by face, then the invalid rays. Launched right
+ * behind classify, with no wait: the kernel reads the bounds and totals
+ * where stage 2 left them. */
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   rt_code_t rc;
-  varying_dims(b, bounds);
   rt_args_t a = rt_args(e, RT_K_rt_keys);
   rt_arg_buf(&a, RT_BUF_pts);
   rt_arg_u32(&a, b->stride);
@@ -142,14 +146,12 @@ rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
   rt_arg_u32(&a, b->n);
   rt_arg_u32(&a, b->chunk);
   rt_arg_buf(&a, RT_BUF_bounds);
+  rt_arg_buf(&a, RT_BUF_totals);
   rt_arg_u32(&a, b->depth);
-  rt_arg_u32(&a, b->dims);
-  rt_arg_u32(&a, b->dbits);
   rt_arg_buf(&a, RT_BUF_offsets);
   rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
-  if ((rc = rt_args_done(&a, err)) ||
-      (rc = rt_launch(e, RT_K_rt_keys, b->items, err)))
+  if ((rc = rt_args_done(&a, err)))
     return rc;
-  return rt_finish(e, err);
+  return rt_launch(e, RT_K_rt_keys, b->items, err);
 }

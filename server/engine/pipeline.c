@@ -88,11 +88,20 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   /* Chunks are whole groups of 8 rays (the kernels' vector width). */
   b.chunk = ((b.n + b.items - 1) / b.items + 7) / 8 * 8;
 
+  /* Classify, the root bounds and the keys go to the device one behind
+   * the other; the host waits once, for all three (tm->bounds stays 0:
+   * the reduction is classify's last work-item, or a launch inside its
+   * time). */
+  cl_event classified;
   RT_TRY(rt_stage_classify(e, &b, err));
+  RT_TRY(rt_mark(e, &classified, err));
+  if ((rc = rt_stage_keys(e, &b, err)) != RT_EOK) {
+    clReleaseEvent(classified);
+    goto error;
+  }
+  RT_TRY(rt_wait_mark(classified, err));
   tm->classify = rt_lap_s(&t);
   RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
-  tm->bounds = rt_lap_s(&t);
-  RT_TRY(rt_stage_keys(e, &b, out->root_bounds, err));
   tm->keys = rt_lap_s(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));
   tm->sort = rt_lap_s(&t);

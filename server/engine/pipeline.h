@@ -186,6 +186,11 @@ const void *rt_view(rt_engine_t *e, rt_buffer_id_t id, size_t bytes,
                     void **copy, rt_error_t *err);
 /* Waits for everything enqueued. */
 rt_code_t rt_finish(rt_engine_t *e, rt_error_t *err);
+/* An event that completes when everything enqueued so far has; and a wait
+ * for one, which releases it: the host can time a stage while the next
+ * one already runs. */
+rt_code_t rt_mark(rt_engine_t *e, cl_event *ev, rt_error_t *err);
+rt_code_t rt_wait_mark(cl_event ev, rt_error_t *err);
 /* Puts n rays' worth of one input array (3 floats a ray) where the
  * kernels read it; see launch.c for why the CPU reads it in place. */
 rt_code_t rt_stage_input(rt_engine_t *e, rt_buffer_id_t id, const float *src,
@@ -229,18 +234,20 @@ void rt_arg_buf(rt_args_t *a, rt_buffer_id_t id);
 void rt_arg_u32(rt_args_t *a, cl_uint v);
 rt_code_t rt_args_done(rt_args_t *a, rt_error_t *err);
 
-/* classify.c */
+/* classify.c: stages 1 to 3 are launched one behind the other with no
+ * wait (the keys read the root bounds on the device); then
+ * rt_stage_root_bounds waits for them and brings the bounds back. */
+/* Launches classify and the reduction of root bounds and totals. */
 rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
-/* Reduces root bounds into `bounds` and the totals into b->totals;
- * RT_EINVALID_RAY when the batch holds invalid rays and opt rejects them. */
+/* Launches the exact keys. */
+rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
+/* Waits for both, and reads the root bounds into `bounds` and the totals
+ * into b->totals; RT_EINVALID_RAY when the batch holds invalid rays and
+ * opt rejects them; else which dimensions vary (b->dims, b->dbits,
+ * b->full_digit). */
 rt_code_t rt_stage_root_bounds(rt_engine_t *e, rt_build_t *b,
                                float bounds[RT_ROOTS][2][RT_DIMS],
                                rt_error_t *err);
-/* Which dimensions vary (b->dims, b->dbits, b->full_digit), from the root
- * bounds; then the exact keys. */
-rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b,
-                        const float bounds[RT_ROOTS][2][RT_DIMS],
-                        rt_error_t *err);
 
 /* sort.c */
 /* The fewest levels below a node of `count` rays that could bring every
