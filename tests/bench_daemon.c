@@ -210,18 +210,22 @@ static int first_answers(double first[6], int *wrong) {
   double ratio[2][FIRST_DAEMONS];
   /* The daemon's own default warm-up (tests/daemon.c turns it off). */
   const char *const warm[] = {"--warm-rays", "1048576", NULL};
-  for (int k = 0; k < FIRST_DAEMONS; k++) {
+  int failed = 0;
+  for (int k = 0; k < FIRST_DAEMONS && !failed; k++) {
     rt_daemon_t d;
-    if (rt_daemon_start(&d, warm) < 0)
-      return -1;
+    if (rt_daemon_start(&d, warm) < 0) {
+      failed = 1;
+      break;
+    }
     rt_client_t *c = rt_client_connect(d.socket, &err);
     double eng[FIRST_ANSWERS], rtt[FIRST_ANSWERS];
-    for (int i = 0; c != NULL && i < FIRST_ANSWERS; i++) {
+    failed = c == NULL;
+    for (int i = 0; !failed && i < FIRST_ANSWERS; i++) {
       rt_tree_t t;
       double t0 = rt_now_s();
       if (rt_client_build(c, &b, &opt, &t, &err) != RT_EOK) {
-        fprintf(stderr, "bench_daemon: %s\n", err.msg);
-        return -1;
+        failed = 1;
+        break;
       }
       rtt[i] = rt_now_s() - t0;
       eng[i] = t.timings.total;
@@ -229,12 +233,13 @@ static int first_answers(double first[6], int *wrong) {
         check(&b, &opt, &t, "first", wrong);
       rt_tree_free(&t);
     }
-    if (c == NULL) {
-      fprintf(stderr, "bench_daemon: %s\n", err.msg);
-      return -1;
-    }
-    rt_client_close(c);
+    if (c != NULL)
+      rt_client_close(c);
     rt_daemon_stop(&d, SIGTERM);
+    if (failed) {
+      fprintf(stderr, "bench_daemon: %s\n", err.msg);
+      break;
+    }
     ratio[0][k] = eng[0] / rt_median(eng + 1, FIRST_ANSWERS - 1);
     ratio[1][k] = rtt[0] / rt_median(rtt + 1, FIRST_ANSWERS - 1);
     fprintf(stderr,
@@ -243,6 +248,9 @@ static int first_answers(double first[6], int *wrong) {
             k + 1, 1e3 * eng[0], 1e3 * rt_median(eng + 1, FIRST_ANSWERS - 1),
             ratio[0][k], ratio[1][k]);
   }
+  rt_rays_free(&r);
+  if (failed)
+    return -1;
   for (int m = 0; m < 2; m++) {
     double lo = ratio[m][0], hi = ratio[m][0];
     for (int k = 1; k < FIRST_DAEMONS; k++)
@@ -250,7 +258,6 @@ static int first_answers(double first[6], int *wrong) {
     first[3 * m] = rt_median(ratio[m], FIRST_DAEMONS);
     first[3 * m + 1] = lo, first[3 * m + 2] = hi;
   }
-  rt_rays_free(&r);
   return 0;
 }
 

@@ -13,17 +13,24 @@
  * a buffer it grows as the bytes come, and its answer is encoded into
  * another (10-16 bytes a ray): both fresh pages, a fault every 4 KiB.
  * Touched here and freed into the heap that rt_malloc_keep keeps, they
- * are the first request's pages (bench_daemon, 5 fresh daemons: the first
- * round trip over the later ones 1.50 -> 1.34). Blocks past glibc's mmap
- * threshold are unmapped when freed, so each stays below it. */
+ * are the first request's pages; the heap holds them from then on, as it
+ * would after the first request anyway (up to 56 MiB). Its effect on the
+ * first round trip is within this machine's noise (bench_daemon, "The
+ * first answer": 1.45 and 1.22 in two runs, 1.50 before). Blocks past
+ * glibc's mmap threshold are unmapped when freed, so each stays below
+ * it. */
 static void prefault_heap(size_t rays) {
   const size_t most = 32u << 20; /* rt_malloc_keep's M_MMAP_THRESHOLD */
   size_t want[2] = {24 * rays + (1u << 20), 16 * rays};
   void *p[2] = {NULL, NULL};
   for (int i = 0; i < 2; i++) {
     size_t bytes = want[i] < most ? want[i] : most - 4096;
-    if ((p[i] = malloc(bytes)) != NULL)
+    if ((p[i] = malloc(bytes)) != NULL) {
       memset(p[i], 0, bytes);
+      /* The stores must happen: memory written and freed unread is
+       * otherwise no work at all to the compiler. */
+      __asm__ volatile("" : : "r"(p[i]) : "memory");
+    }
   }
   free(p[0]);
   free(p[1]);
