@@ -120,18 +120,6 @@ const void *rt_view(rt_engine_t *e, rt_buffer_id_t id, size_t bytes,
   return *copy;
 }
 
-rt_code_t rt_mark(rt_engine_t *e, cl_event *ev, rt_error_t *err) {
-  cl_int st = clEnqueueMarkerWithWaitList(e->dev.queue, 0, NULL, ev);
-  return st == CL_SUCCESS ? RT_EOK
-                          : rt_cl_fail(err, "clEnqueueMarkerWithWaitList", st);
-}
-
-rt_code_t rt_wait_mark(cl_event ev, rt_error_t *err) {
-  cl_int st = clWaitForEvents(1, &ev);
-  clReleaseEvent(ev);
-  return st == CL_SUCCESS ? RT_EOK : rt_cl_fail(err, "clWaitForEvents", st);
-}
-
 rt_code_t rt_finish(rt_engine_t *e, rt_error_t *err) {
   cl_int st = clFinish(e->dev.queue);
   if (st == CL_SUCCESS)

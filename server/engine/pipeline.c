@@ -88,21 +88,21 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   /* Chunks are whole groups of 8 rays (the kernels' vector width). */
   b.chunk = ((b.n + b.items - 1) / b.items + 7) / 8 * 8;
 
-  /* Classify, the root bounds and the keys go to the device one behind
-   * the other; the host waits once, for all three (tm->bounds stays 0:
-   * the reduction is classify's last work-item, or a launch inside its
-   * time). */
-  cl_event classified;
+  /* Classify with the root bounds' reduction, then the keys, which read
+   * the bounds on the device. A batch of up to RT_OVERLAP_MAX rays, whose
+   * launches cost about as much as its work, gets no wait between them,
+   * and its keys' time counts under classify; a longer one waits, so that
+   * the two phases are timed apart. tm->bounds stays 0: the reduction is
+   * classify's last work-item, or a launch within its time. */
+  const int overlap = b.n <= RT_OVERLAP_MAX;
   RT_TRY(rt_stage_classify(e, &b, err));
-  RT_TRY(rt_mark(e, &classified, err));
-  if ((rc = rt_stage_keys(e, &b, err)) != RT_EOK) {
-    clReleaseEvent(classified);
-    goto error;
+  if (!overlap) {
+    RT_TRY(rt_finish(e, err));
+    tm->classify = rt_lap_s(&t);
   }
-  RT_TRY(rt_wait_mark(classified, err));
-  tm->classify = rt_lap_s(&t);
+  RT_TRY(rt_stage_keys(e, &b, err));
   RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
-  tm->keys = rt_lap_s(&t);
+  *(overlap ? &tm->classify : &tm->keys) = rt_lap_s(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));
   tm->sort = rt_lap_s(&t);
   /* The sorts inside the tree stage count as sorting. */

@@ -65,6 +65,11 @@
  * went from 3.9-4.7K to 5.1-5.2K (and 64-ray ones from 4.4-5.4K to
  * 8.7-9.1K): the daemon's own thread shares the cores. */
 #define RT_HOST_MAX 512
+/* Batches of up to this many rays go from classify to the keys with no
+ * wait for the host (pipeline.c): 4K rays 0.28 -> 0.25 ms, 16K 0.93x (15
+ * alternating rounds of 41 builds); longer ones wait, so that the two
+ * phases' times are apart. */
+#define RT_OVERLAP_MAX 32768
 /* sorted_to of a node whose pairs rt_subtree sorted under leaf_order =
  * index: each split node below it by its children's digit, each leaf in
  * index order. */
@@ -186,11 +191,7 @@ const void *rt_view(rt_engine_t *e, rt_buffer_id_t id, size_t bytes,
                     void **copy, rt_error_t *err);
 /* Waits for everything enqueued. */
 rt_code_t rt_finish(rt_engine_t *e, rt_error_t *err);
-/* An event that completes when everything enqueued so far has; and a wait
- * for one, which releases it: the host can time a stage while the next
- * one already runs. */
-rt_code_t rt_mark(rt_engine_t *e, cl_event *ev, rt_error_t *err);
-rt_code_t rt_wait_mark(cl_event ev, rt_error_t *err);
+
 /* Puts n rays' worth of one input array (3 floats a ray) where the
  * kernels read it; see launch.c for why the CPU reads it in place. */
 rt_code_t rt_stage_input(rt_engine_t *e, rt_buffer_id_t id, const float *src,
@@ -234,9 +235,9 @@ void rt_arg_buf(rt_args_t *a, rt_buffer_id_t id);
 void rt_arg_u32(rt_args_t *a, cl_uint v);
 rt_code_t rt_args_done(rt_args_t *a, rt_error_t *err);
 
-/* classify.c: stages 1 to 3 are launched one behind the other with no
- * wait (the keys read the root bounds on the device); then
- * rt_stage_root_bounds waits for them and brings the bounds back. */
+/* classify.c: stages 1 to 3; the keys read the root bounds on the device,
+ * so they may follow classify with no wait (pipeline.c), and
+ * rt_stage_root_bounds brings the bounds back after both. */
 /* Launches classify and the reduction of root bounds and totals. */
 rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 /* Launches the exact keys. */
