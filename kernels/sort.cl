@@ -283,6 +283,9 @@ inline void digit_scatter(global const ulong *restrict sk,
 #define RT_TREE_STEP_BITS 8
 #define RT_TREE_WIDE_BITS 10
 #define RT_TREE_WIDE_MIN 2048
+/* ... and only when its pairs fill the buckets they use this many deep on
+ * average (a tight cluster's few buckets, not an even spread's many). */
+#define RT_TREE_WIDE_FILL 16
 
 /* Sums the counts of the g-level digits of w bits in cnt into those of
  * their first g2 levels. */

@@ -185,12 +185,17 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
     }
     g = tree_step(cnt, g, w, leaf_size);
     if (g > g_narrow) {
-      /* A wide step only where the stack keeps room for narrow steps at
-       * every level below it (RT_TREE_STACK): its children that split. */
-      uint pushed = 0;
-      for (uint d = 0; d < (1u << (g * w)); d++)
+      /* A wide step only where its buckets are full enough (a node spread
+       * evenly over them scatters faster by the narrow digit, twice), and
+       * where the stack keeps room for narrow steps at every level below
+       * it (RT_TREE_STACK): its children that split. */
+      uint pushed = 0, used = 0;
+      for (uint d = 0; d < (1u << (g * w)); d++) {
         pushed += cnt[d] > leaf_size && l + g < depth;
-      if (top + pushed + RT_TREE_GROWTH * (depth - l - g) > RT_TREE_STACK) {
+        used += cnt[d] > 0;
+      }
+      if (c < RT_TREE_WIDE_FILL * used ||
+          top + pushed + RT_TREE_GROWTH * (depth - l - g) > RT_TREE_STACK) {
         coarsen(cnt, g, g_narrow, w);
         g = g_narrow;
       }

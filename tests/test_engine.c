@@ -458,6 +458,45 @@ static void test_subtree_overflow(void **state) {
   rt_rays_free(&r);
 }
 
+/* A root whose two-level ("wide") step in the index walk would leave the
+ * walk's stack too little room below it (kernels/subtree.cl): 640 of its
+ * 1024 cells two levels down hold 24 rays each, leaves hold 4, so the
+ * step would push 640 nodes that split again; it must narrow. 24 rays a
+ * cell fill the buckets enough for a wide step, so only the stack check
+ * stops it. */
+static void test_wide_step_stack(void **state) {
+  (void)state;
+  const uint32_t cells = 640, per = 24;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 2 + (size_t)cells * per), 0);
+  /* Two rays pin the +X root's bounds to [0, 1] in the origins and
+   * [-0.5, 0.5] in u and v. */
+  set_ray(&r, 0, 0, 0, 0, 1, -0.5f, -0.5f);
+  set_ray(&r, 1, 1, 1, 1, 1, 0.5f, 0.5f);
+  uint64_t s = 17;
+  for (uint32_t c = 0, i = 2; c < cells; c++) {
+    /* Cell c of the 1024: two bits a dimension, 1024 / 640 apart. */
+    uint32_t cell = (uint32_t)((uint64_t)c * 1024 / cells), q[RT_DIMS];
+    for (int k = 0; k < RT_DIMS; k++)
+      q[k] = (cell >> (2 * (RT_DIMS - 1 - k))) & 3;
+    for (uint32_t j = 0; j < per; j++, i++) {
+      float x[RT_DIMS];
+      for (int k = 0; k < RT_DIMS; k++) /* inside the cell, off its edges */
+        x[k] = (q[k] + 0.1f + 0.8f * rt_rng_float(&s)) / 4;
+      set_ray(&r, i, x[0], x[1], x[2], 1, x[3] - 0.5f, x[4] - 0.5f);
+    }
+  }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = 4;
+  opt.leaf_order = RT_LEAF_ORDER_INDEX;
+  expect_same_order(&r, &opt, "a wide step with no room on the stack");
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  opt.max_depth = 6;
+  expect_same_order(&r, &opt, "a wide step with no room on the stack");
+  rt_rays_free(&r);
+}
+
 /* Stage 2 as a launch of its own, as on a GPU (kernels/classify.cl): the
  * same trees, counts and invalid-ray errors. */
 static void test_reduce_apart(void **state) {
@@ -785,6 +824,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_random_batches),
       cmocka_unit_test(test_long_cluster),
       cmocka_unit_test(test_subtree_overflow),
+      cmocka_unit_test(test_wide_step_stack),
       cmocka_unit_test(test_reduce_apart),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
