@@ -50,6 +50,16 @@ static uint64_t tree_bytes(const rt_tree_t *t) {
   return b;
 }
 
+/* n uniform rays from `seed` in *r, their batch and the default options:
+ * what every measurement here sends. */
+static void uniform_batch(size_t n, uint64_t seed, rt_rays_t *r,
+                          rt_batch_t *b, rt_options_t *opt) {
+  rt_rays_alloc(r, n);
+  rt_rays_generate(r, RT_DIST_UNIFORM, seed);
+  *b = rt_rays_batch(r);
+  rt_options_default(opt);
+}
+
 /* Checks t against the reference build of b; counts a wrong answer. */
 static void check(const rt_batch_t *b, const rt_options_t *opt,
                   const rt_tree_t *t, const char *how, int *wrong) {
@@ -73,11 +83,9 @@ static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
                         int *wrong) {
   rt_rays_t r;
   rt_error_t err;
-  rt_rays_alloc(&r, n);
-  rt_rays_generate(&r, RT_DIST_UNIFORM, 1);
-  rt_batch_t b = rt_rays_batch(&r);
+  rt_batch_t b;
   rt_options_t opt;
-  rt_options_default(&opt);
+  uniform_batch(n, 1, &r, &b, &opt);
   uint64_t rays = (24 * (uint64_t)n + 63) / 64 * 64;
   rt_region_t *g =
       rt_client_region_new(c, rays + rt_shm_out_bytes(n, &opt), &err);
@@ -171,11 +179,9 @@ static int run_load(const char *load_path, const char *sock,
 static double single_batch_rate(rt_client_t *c) {
   rt_rays_t r;
   rt_error_t err;
-  rt_rays_alloc(&r, 262144);
-  rt_rays_generate(&r, RT_DIST_UNIFORM, 1000);
-  rt_batch_t b = rt_rays_batch(&r);
+  rt_batch_t b;
   rt_options_t opt;
-  rt_options_default(&opt);
+  uniform_batch(262144, 1000, &r, &b, &opt);
   double eng[11];
   for (int i = -1; i < 11; i++) {
     rt_tree_t t;
@@ -202,11 +208,9 @@ static double single_batch_rate(rt_client_t *c) {
 static int first_answers(double first[6], int *wrong) {
   rt_rays_t r;
   rt_error_t err;
-  rt_rays_alloc(&r, 1048576);
-  rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
-  rt_batch_t b = rt_rays_batch(&r);
+  rt_batch_t b;
   rt_options_t opt;
-  rt_options_default(&opt);
+  uniform_batch(1048576, 3, &r, &b, &opt);
   double ratio[2][FIRST_DAEMONS];
   /* The daemon's own default warm-up (tests/daemon.c turns it off). */
   const char *const warm[] = {"--warm-rays", "1048576", NULL};
