@@ -139,8 +139,8 @@ inline ulong exact_key(global const float *restrict pts, uint stride, uint f,
 /* The dimensions that vary in the batch, as the host's varying_dims
  * (server/engine/classify.c) finds them from the same bounds and totals:
  * hi > lo in some root that holds rays; one at least. The keys take them
- * here, so that this launch follows classify's with no wait for the
- * host. */
+ * here, so that this launch may follow classify's with no wait for the
+ * host (small batches, server/engine/pipeline.c). */
 inline uint varying_dims(global const float *restrict bounds,
                          global const uint *restrict totals) {
   uint dims = 0;

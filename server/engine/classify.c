@@ -134,9 +134,9 @@ static void varying_dims(rt_build_t *b,
 }
 
 /* Exact keys, from the root bounds still on the device, with their ray
- * indices in vals: grouped by face, then the invalid rays. Launched right
- * behind classify, with no wait: the kernel reads the bounds and totals
- * where stage 2 left them. */
+ * indices in vals: grouped by face, then the invalid rays. The kernel
+ * reads the bounds and totals where stage 2 left them, so it may follow
+ * classify with no wait (pipeline.c: batches up to RT_OVERLAP_MAX). */
 rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   rt_code_t rc;
   rt_args_t a = rt_args(e, RT_K_rt_keys);
