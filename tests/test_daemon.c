@@ -378,6 +378,71 @@ static void test_concurrent_pipelined(void **state) {
   }
 }
 
+/* Minor page faults of process pid so far (/proc/PID/stat, field 10). */
+static long minor_faults(pid_t pid) {
+  char path[64], line[1024];
+  snprintf(path, sizeof(path), "/proc/%d/stat", (int)pid);
+  FILE *f = fopen(path, "r");
+  if (f == NULL)
+    return -1;
+  size_t n = fread(line, 1, sizeof(line) - 1, f);
+  fclose(f);
+  line[n] = '\0';
+  /* After the name in parentheses (which may hold spaces): state, then
+   * fields 4 .. 9, then minflt. */
+  const char *p = strrchr(line, ')');
+  long v = -1;
+  if (p == NULL || sscanf(p + 1, " %*c %*d %*d %*d %*d %*d %*u %ld", &v) != 1)
+    return -1;
+  return v;
+}
+
+/* Issue 10, "no cold first build": the first answer after the ready line
+ * takes no page faults the later ones do not. The frame buffer grows by
+ * doubling as its bytes come (conn.c); before the daemon pre-faulted that
+ * very growth, a first request of --warm-rays rays faulted in about a
+ * page of it every 4 KiB (1248 faults at 262144 rays, 10 ms of a 1M-ray
+ * round trip), later ones none. Not under ASan, whose allocator lays the
+ * heap out its own way. */
+static void test_first_answer_faults_nothing(void **state) {
+  (void)state;
+#if defined(__SANITIZE_ADDRESS__)
+  skip();
+#endif
+  enum { RAYS = 262144 };
+  const char *const extra[] = {"--warm-rays", "262144", NULL};
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, extra), 0);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, RAYS), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 10);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  assert_non_null(c);
+  long faults[3];
+  for (int i = 0; i < 2; i++) {
+    rt_tree_t t;
+    faults[i] = minor_faults(d.pid);
+    assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
+    if (i == 0)
+      expect_reference(&t, &r, &opt);
+    rt_tree_free(&t);
+  }
+  faults[2] = minor_faults(d.pid);
+  assert_true(faults[0] >= 0);
+  long first = faults[1] - faults[0], second = faults[2] - faults[1];
+  /* 64 pages of slack (0.4 % of the frame's) for the odd small malloc. */
+  if (first > second + 64)
+    fail_msg("the first answer took %ld page faults, the second %ld", first,
+             second);
+  rt_client_close(c);
+  rt_rays_free(&r);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
 /* Limits, each with its counter: a daemon started with small ones. */
 static void test_limits(void **state) {
   (void)state;
@@ -1428,6 +1493,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_load_check),
       cmocka_unit_test(test_load_harness),
       cmocka_unit_test(test_limits),
+      cmocka_unit_test(test_first_answer_faults_nothing),
       cmocka_unit_test(test_device_error),
       cmocka_unit_test(test_client_refuses_hostile_lengths),
       cmocka_unit_test(test_buffered_budget),

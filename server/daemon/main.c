@@ -1,6 +1,7 @@
 /* raytreed: serves 5D ray trees over a Unix socket (and TCP when asked)
  * until SIGTERM or SIGINT (docs/PROTOCOL.md, ../shared/SPEC.md section 10).
  * Its flags are the settings of settings.h. */
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -10,30 +11,43 @@
 #include "util.h"
 
 /* The first request of `rays` rays reads its frame (24 bytes a ray) into
- * a buffer it grows as the bytes come, and its answer is encoded into
- * another (10-16 bytes a ray): both fresh pages, a fault every 4 KiB.
- * Touched here and freed into the heap that rt_malloc_keep keeps, they
- * are the first request's pages; the heap holds them from then on, as it
- * would after the first request anyway (up to 56 MiB). Its effect on the
- * first round trip is within this machine's noise (bench_daemon, "The
- * first answer": 1.45 and 1.22 in two runs, 1.50 before). Blocks past
- * glibc's mmap threshold are unmapped when freed, so each stays below
- * it. */
+ * a buffer that conn.c grows by doubling as the bytes come (realloc, from
+ * its first 64 KiB chunk), and its answer is encoded into another (10-16
+ * bytes a ray): fresh pages, a fault every 4 KiB. Grown the same way here,
+ * touched and freed into the heap that rt_malloc_keep keeps, they are the
+ * first request's pages; the heap holds them from then on, as it would
+ * after the first request anyway. A copy of the final sizes alone is not
+ * enough: a doubling buffer that realloc moves needs more heap than its
+ * last size, and the first 1M-ray request still took 4372 faults (about
+ * 10 ms of its round trip; test_daemon's test_first_answer_faults_nothing
+ * checks 262144 rays). Blocks past glibc's mmap threshold are unmapped
+ * when freed, so each stays below it. */
 static void prefault_heap(size_t rays) {
   const size_t most = 32u << 20; /* rt_malloc_keep's M_MMAP_THRESHOLD */
-  size_t want[2] = {24 * rays + (1u << 20), 16 * rays};
-  void *p[2] = {NULL, NULL};
-  for (int i = 0; i < 2; i++) {
-    size_t bytes = want[i] < most ? want[i] : most - 4096;
-    if ((p[i] = malloc(bytes)) != NULL) {
-      memset(p[i], 0, bytes);
-      /* The stores must happen: memory written and freed unread is
-       * otherwise no work at all to the compiler. */
-      __asm__ volatile("" : : "r"(p[i]) : "memory");
-    }
+  size_t frame = 24 * rays + (1u << 20), answer = 16 * rays;
+  if (frame > most - 4096)
+    frame = most - 4096;
+  if (answer > most - 4096)
+    answer = most - 4096;
+  /* As conn.c grows a frame: from its first chunk, doubling. */
+  uint8_t *f = NULL;
+  for (size_t size = 64u << 10;; size = 2 * size < frame ? 2 * size : frame) {
+    uint8_t *g = realloc(f, size);
+    if (g == NULL)
+      break;
+    f = g;
+    memset(f, 0, size);
+    if (size == frame)
+      break;
   }
-  free(p[0]);
-  free(p[1]);
+  uint8_t *a = malloc(answer);
+  if (a != NULL)
+    memset(a, 0, answer);
+  /* The stores must happen: memory written and freed unread is
+   * otherwise no work at all to the compiler. */
+  __asm__ volatile("" : : "r"(f), "r"(a) : "memory");
+  free(f);
+  free(a);
 }
 
 /* PoCL compiles each kernel at its first launch (POCL_NOTES, pitfall 7),
