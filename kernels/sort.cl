@@ -11,6 +11,65 @@
  * one work-item each (and rt_subtree, kernels/subtree.cl, sorts them and
  * emits the subtree below them). */
 
+/* Scatters shorter than this take the plain loop: the sample would cost
+ * more than the runs save. */
+#define RT_RUNS_MIN 1024
+
+/* Whether the digits (mask) at `shift` of n > 0 keys come in runs: in
+ * four samples of up to 32 consecutive keys, at most one in four differs
+ * from the one before. */
+inline int digits_run(global const ulong *restrict sk, uint n, uint shift,
+                      uint mask) {
+  uint changes = 0, seen = 0;
+  for (uint q = 0; q < 4; q++) {
+    uint b = (uint)((ulong)n * q / 4), e = min(b + 32, n);
+    uint prev = (uint)(sk[b] >> shift) & mask;
+    for (uint i = b + 1; i < e; i++) {
+      uint d = (uint)(sk[i] >> shift) & mask;
+      changes += d != prev;
+      prev = d;
+    }
+    seen += e - b - 1;
+  }
+  return 4 * changes <= seen;
+}
+
+/* Moves n > 0 pairs from (sk, sv) to (dk, dv) stably by the digit
+ * (mask) at `shift`: off[d] is where digit d's next pair goes, and is
+ * left past its last. Where the digits come in runs (digits_run), the
+ * current run's slot stays in a register: coherent rays (a camera's
+ * neighbouring pixels) share their digits for long runs, and incrementing
+ * off[d] in memory for each made every pair wait for the previous one's
+ * store. Random digits scatter faster the plain way. */
+__attribute__((always_inline)) inline void
+scatter_runs(global const ulong *restrict sk, global const uint *restrict sv,
+             global ulong *restrict dk, global uint *restrict dv, uint n,
+             uint shift, uint mask, uint *off) {
+  if (n < RT_RUNS_MIN || !digits_run(sk, n, shift, mask)) {
+    for (uint i = 0; i < n; i++) {
+      ulong k = sk[i];
+      uint pos = off[(uint)(k >> shift) & mask]++;
+      dk[pos] = k;
+      dv[pos] = sv[i];
+    }
+    return;
+  }
+  uint d_run = (uint)(sk[0] >> shift) & mask, pos = off[d_run];
+  for (uint i = 0; i < n; i++) {
+    ulong k = sk[i];
+    uint d = (uint)(k >> shift) & mask;
+    if (d != d_run) {
+      off[d_run] = pos;
+      d_run = d;
+      pos = off[d];
+    }
+    dk[pos] = k;
+    dv[pos] = sv[i];
+    pos++;
+  }
+  off[d_run] = pos;
+}
+
 kernel void rt_sort_histogram(global const ulong *restrict keys,
                               global const uint *restrict block_begin,
                               global const uint *restrict block_end,
@@ -66,12 +125,10 @@ kernel void rt_sort_scatter(global const ulong *restrict keys_in,
   global const uint *o = offsets + (size_t)b * radix;
   for (uint d = 0; d < radix; d++)
     off[d] = o[d];
-  for (uint i = block_begin[b], e = block_end[b]; i < e; i++) {
-    ulong k = keys_in[i];
-    uint pos = off[(uint)(k >> shift) & mask]++;
-    keys_out[pos] = k;
-    vals_out[pos] = vals_in[i];
-  }
+  uint i = block_begin[b], e = block_end[b];
+  if (i < e)
+    scatter_runs(keys_in + i, vals_in + i, keys_out, vals_out, e - i, shift,
+                 mask, off);
 }
 
 kernel void rt_sort_copy(global const ulong *restrict keys_in,
@@ -144,12 +201,8 @@ radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
     cnt[d] = run;
     run += c;
   }
-  for (uint i = 0; i < n; i++) {
-    ulong k = sk[i];
-    uint pos = cnt[(uint)((k >> shift) & mask)]++;
-    dk[pos] = k;
-    dv[pos] = sv[i];
-  }
+  if (n > 0)
+    scatter_runs(sk, sv, dk, dv, n, shift, (uint)mask, cnt);
 }
 
 /* A stable LSD radix sort of n pairs (keys, vals) by key bits [lo, hi),
@@ -265,12 +318,8 @@ inline void digit_scatter(global const ulong *restrict sk,
     cnt[d] = run;
     run += c;
   }
-  for (uint i = 0; i < n; i++) {
-    ulong k = sk[i];
-    uint pos = cnt[RT_DIGIT(k, shift, mask)]++;
-    dk[pos] = k;
-    dv[pos] = sv[i];
-  }
+  if (n > 0)
+    scatter_runs(sk, sv, dk, dv, n, shift, mask, cnt);
 }
 
 /* The widest digit a step of the subtree walk scatters by: up to this many

@@ -13,7 +13,8 @@
  * machine in the same state and their ns a ray compare. Every timed tree is checked against the first one built
  * of the same batch (SPEC section 8: the same bytes every run).
  *
- * Distributions: uniform; a pinhole camera (one origin); an area light
+ * Distributions: uniform; a pinhole camera (one origin), its rays in random
+ * order and in pixel order (as a renderer sends them); an area light
  * (origins on a square, directions in a narrow cone); clustered; AO rays on
  * ../shared/data/bunny.obj (skipped, with a note, where it is absent).
  *
@@ -146,9 +147,17 @@ static int batch_keys(const rt_batch_t *b, uint64_t *keys) {
 
 /* ---- the batches ------------------------------------------------------ */
 
-typedef enum { D_UNIFORM, D_CAMERA, D_AREA, D_CLUSTERED, D_BUNNY, D_COUNT } dist_t;
-static const char *const dist_names[D_COUNT] = {"uniform", "camera", "area",
-                                                "clustered", "bunny-ao"};
+typedef enum {
+  D_UNIFORM,
+  D_CAMERA,
+  D_PIXELS,
+  D_AREA,
+  D_CLUSTERED,
+  D_BUNNY,
+  D_COUNT
+} dist_t;
+static const char *const dist_names[D_COUNT] = {
+    "uniform", "camera", "pixels", "area", "clustered", "bunny-ao"};
 
 typedef struct {
   float *v;  /* nv x 3 */
@@ -262,6 +271,9 @@ static int make_batch(rt_rays_t *r, dist_t d, size_t n, const mesh_t *bunny) {
     break;
   case D_CAMERA:
     rt_rays_generate(r, RT_DIST_CAMERA, 1);
+    break;
+  case D_PIXELS:
+    rt_rays_generate(r, RT_DIST_PIXELS, 1);
     break;
   case D_CLUSTERED:
     rt_rays_generate(r, RT_DIST_CLUSTERED, 1);
@@ -488,7 +500,7 @@ static void usage(FILE *f) {
              "                   [--dists NAME,...] [--obj FILE]\n"
              "  --sizes   batch sizes (default 65536,1048576,4194304)\n"
              "  --rounds  rounds per row, 7 .. %d (default 7)\n"
-             "  --dists   uniform,camera,area,clustered,bunny-ao (default: "
+             "  --dists   uniform,camera,pixels,area,clustered,bunny-ao (default: "
              "all)\n"
              "  --obj     the mesh of bunny-ao (default "
              "../shared/data/bunny.obj)\n",
@@ -499,7 +511,7 @@ int main(int argc, char **argv) {
   rt_malloc_keep(); /* as raytreed runs the engine */
   const char *out = NULL, *obj = "../shared/data/bunny.obj";
   size_t sizes[MAX_SIZES] = {65536, 1048576, 4194304};
-  int n_sizes = 3, rounds = 7, want[D_COUNT] = {1, 1, 1, 1, 1};
+  int n_sizes = 3, rounds = 7, want[D_COUNT] = {1, 1, 1, 1, 1, 1};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {

@@ -6,7 +6,7 @@
 #include <string.h>
 
 static const char *const dist_names[RT_DIST_COUNT] = {
-    "uniform", "camera", "hemisphere", "directional", "clustered"};
+    "uniform", "camera", "hemisphere", "directional", "clustered", "pixels"};
 
 const char *rt_dist_name(rt_dist_t d) {
   return (unsigned)d < RT_DIST_COUNT ? dist_names[d] : "?";
@@ -85,6 +85,20 @@ void rt_rays_generate(rt_rays_t *r, rt_dist_t d, uint64_t seed) {
       o[0] = 0.5f, o[1] = 1.5f, o[2] = -4.0f;
       float x = 2.0f * rt_rng_float(&s) - 1.0f;
       float y = 2.0f * rt_rng_float(&s) - 1.0f;
+      dir[0] = 0.6f * x, dir[1] = 0.45f * y, dir[2] = 1.0f;
+      break;
+    }
+    case RT_DIST_PIXELS: {
+      /* The camera's frustum, one ray a pixel of a square image, row by
+       * row, at a random point in the pixel: a renderer's primary rays,
+       * where neighbours share their cells for long runs. */
+      size_t w = 1;
+      while (w * w < r->n)
+        w++;
+      size_t h = (r->n + w - 1) / w;
+      o[0] = 0.5f, o[1] = 1.5f, o[2] = -4.0f;
+      float x = 2.0f * ((float)(i % w) + rt_rng_float(&s)) / (float)w - 1.0f;
+      float y = 2.0f * ((float)(i / w) + rt_rng_float(&s)) / (float)h - 1.0f;
       dir[0] = 0.6f * x, dir[1] = 0.45f * y, dir[2] = 1.0f;
       break;
     }

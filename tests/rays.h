@@ -14,6 +14,7 @@ typedef enum {
   RT_DIST_HEMISPHERE,  /* AO rays: points on surfaces, cosine hemisphere */
   RT_DIST_DIRECTIONAL, /* a directional light: one direction */
   RT_DIST_CLUSTERED,   /* a few tight clusters of origins and directions */
+  RT_DIST_PIXELS,      /* the camera's rays in pixel order, as renderers send */
   RT_DIST_COUNT
 } rt_dist_t;
 

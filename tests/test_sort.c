@@ -49,16 +49,14 @@ static void oracle_sort(uint64_t *k, uint32_t *v, size_t n, unsigned lo,
   free(tv);
 }
 
-static void check_sort(size_t n, unsigned distinct_bits, unsigned lo,
-                       unsigned hi, uint64_t seed) {
-  uint64_t *k = malloc(8 * (n ? n : 1)), *k2 = malloc(8 * (n ? n : 1));
+/* Sorts the n keys k (values: their indices) on the device and with the
+ * oracle, by bits [lo, hi), and requires the same pairs; frees k. */
+static void check_sort_keys(uint64_t *k, size_t n, unsigned lo, unsigned hi,
+                            const char *what) {
+  uint64_t *k2 = malloc(8 * (n ? n : 1));
   uint32_t *v = malloc(4 * (n ? n : 1)), *v2 = malloc(4 * (n ? n : 1));
-  uint64_t s = seed;
-  for (size_t i = 0; i < n; i++) {
-    uint64_t x = rt_rng_next(&s);
-    k[i] = distinct_bits >= 64 ? x : x & ((1ull << distinct_bits) - 1);
+  for (size_t i = 0; i < n; i++)
     v[i] = (uint32_t)i;
-  }
   memcpy(k2, k, 8 * n);
   memcpy(v2, v, 4 * n);
   rt_error_t err;
@@ -66,10 +64,45 @@ static void check_sort(size_t n, unsigned distinct_bits, unsigned lo,
   oracle_sort(k2, v2, n, lo, hi);
   for (size_t i = 0; i < n; i++)
     if (k[i] != k2[i] || v[i] != v2[i])
-      fail_msg("n=%zu bits [%u,%u): pair %zu is (%llx, %u), want (%llx, %u)", n,
-               lo, hi, i, (unsigned long long)k[i], v[i],
+      fail_msg("%s, n=%zu bits [%u,%u): pair %zu is (%llx, %u), want (%llx, "
+               "%u)",
+               what, n, lo, hi, i, (unsigned long long)k[i], v[i],
                (unsigned long long)k2[i], v2[i]);
   free(k), free(k2), free(v), free(v2);
+}
+
+static void check_sort(size_t n, unsigned distinct_bits, unsigned lo,
+                       unsigned hi, uint64_t seed) {
+  uint64_t *k = malloc(8 * (n ? n : 1));
+  uint64_t s = seed;
+  for (size_t i = 0; i < n; i++) {
+    uint64_t x = rt_rng_next(&s);
+    k[i] = distinct_bits >= 64 ? x : x & ((1ull << distinct_bits) - 1);
+  }
+  check_sort_keys(k, n, lo, hi, "random keys");
+}
+
+/* Keys whose bits [20, 64) stay the same for runs of 1 to `most` pairs,
+ * as a camera's neighbouring pixels share their top digits, over random
+ * low bits; with `random_half`, the second half random throughout. The
+ * scatters keep a run's slot in a register where a sample of the digits
+ * shows runs (kernels/sort.cl, scatter_runs), and must give the same
+ * order as where it does not. */
+static void check_sort_runs(size_t n, unsigned most, int random_half,
+                            unsigned lo, unsigned hi, uint64_t seed) {
+  uint64_t *k = malloc(8 * (n ? n : 1));
+  uint64_t s = seed, top = 0;
+  size_t left = 0;
+  for (size_t i = 0; i < n; i++) {
+    if (left == 0) {
+      top = rt_rng_next(&s) << 20;
+      left = 1 + rt_rng_next(&s) % most;
+    }
+    left--;
+    uint64_t low = rt_rng_next(&s) & ((1ull << 20) - 1);
+    k[i] = random_half && i >= n / 2 ? rt_rng_next(&s) : top | low;
+  }
+  check_sort_keys(k, n, lo, hi, random_half ? "runs, then random" : "runs");
 }
 
 static void test_random_keys(void **state) {
@@ -94,6 +127,14 @@ static void test_partial_bit_ranges(void **state) {
   check_sort(1000, 64, 20, 20, 10); /* no bits: unchanged */
 }
 
+static void test_runs(void **state) {
+  (void)state;
+  check_sort_runs(300000, 40, 0, 0, 64, 21);
+  check_sort_runs(300000, 40, 0, 20, 64, 22); /* the run bits only */
+  check_sort_runs(200000, 300, 1, 0, 64, 23);
+  check_sort_runs(5000, 8, 0, 0, 64, 24);
+}
+
 static void test_edges(void **state) {
   (void)state;
   check_sort(0, 64, 0, 64, 11);
@@ -111,6 +152,7 @@ int main(void) {
       cmocka_unit_test(test_random_keys),
       cmocka_unit_test(test_many_equal_keys),
       cmocka_unit_test(test_partial_bit_ranges),
+      cmocka_unit_test(test_runs),
       cmocka_unit_test(test_edges),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);
