@@ -1,7 +1,8 @@
 /* Stage 3: exact cell indices and keys (SPEC section 4), written grouped
  * by face and then the invalid rays, each group in index order, at the
  * offsets stage 2 made from stage 1's counts: the sorts that follow then
- * never sort by face (docs/ALGORITHM.md, section 3).
+ * never sort by face (docs/ALGORITHM.md, section 3). Or, on a CPU where a
+ * first sort follows, in index order with that sort's histogram.
  *
  * The binary64 estimate e = (x - lo) * (2^depth / (hi - lo)) is within
  * 2^-40 of the exact quotient (docs/ALGORITHM.md, "Exactness"). Where e is
@@ -151,15 +152,28 @@ inline uint varying_dims(global const float *restrict bounds,
   return dims ? dims : 1u;
 }
 
+/* With hist_bits > 0 (a CPU device, docs/ALGORITHM.md section 3) the keys
+ * go to keys[i] in index order, no index is written (the first sort's
+ * scatter knows it), and each work-item counts the digits of key bits
+ * [hist_shift, hist_shift + hist_bits) of its chunk into its row of hist:
+ * the face and the levels of the first sort, whose histogram pass is then
+ * not needed. Else the pairs go grouped by face, each group in index
+ * order, at the offsets stage 2 made. */
 kernel void rt_keys(global const float *restrict pts, uint stride,
                     global const uchar *restrict face, uint n, uint chunk,
                     global const float *restrict bounds,
                     global const uint *restrict totals, uint depth,
                     global const uint *restrict offsets,
-                    global ulong *restrict keys, global uint *restrict idx) {
+                    global ulong *restrict keys, global uint *restrict idx,
+                    uint hist_shift, uint hist_bits,
+                    global uint *restrict hist) {
   uint gid = get_global_id(0);
   const uint dims = varying_dims(bounds, totals), dbits = popcount(dims);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
+  const uint flat = hist_bits > 0, hmask = (1u << hist_bits) - 1;
+  uint cnt[1 << RT_FLAT_BITS_MAX];
+  for (uint d = 0; flat && d <= hmask; d++)
+    cnt[d] = 0;
   /* Where this work-item's next pair of each group goes (stage 2). */
   uint at[RT_GROUPS];
   for (int g = 0; g < RT_GROUPS; g++)
@@ -214,6 +228,13 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       for (int l = 0; l < 8; l++)
         key[l] = exact_key(pts, stride, (uint)f[l], i + l, bounds, lo_f, sc_f,
                            depth, dims, dbits);
+    if (flat) {
+      vstore8(key, 0, keys + i);
+#pragma unroll
+      for (int l = 0; l < 8; l++)
+        cnt[(uint)(key[l] >> hist_shift) & hmask]++;
+      continue;
+    }
     long8 group = select(f, (long8)RT_GROUP_INVALID, valid == 0);
     if (all(group == (long8)group.s0)) { /* eight of one group */
       uint *g = &at[group.s0];
@@ -231,9 +252,19 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
     }
   }
   for (; i < end; i++) {
-    uint f = face[i], pos = at[f < RT_ROOTS ? f : RT_GROUP_INVALID]++;
-    keys[pos] =
+    uint f = face[i];
+    ulong key =
         exact_key(pts, stride, f, i, bounds, lo_f, sc_f, depth, dims, dbits);
+    if (flat) {
+      keys[i] = key;
+      cnt[(uint)(key >> hist_shift) & hmask]++;
+      continue;
+    }
+    uint pos = at[f < RT_ROOTS ? f : RT_GROUP_INVALID]++;
+    keys[pos] = key;
     idx[pos] = i;
   }
+  global uint *h = hist + ((size_t)gid << hist_bits);
+  for (uint d = 0; flat && d <= hmask; d++)
+    h[d] = cnt[d];
 }

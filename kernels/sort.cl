@@ -35,22 +35,24 @@ inline int digits_run(global const ulong *restrict sk, uint n, uint shift,
 }
 
 /* Moves n > 0 pairs from (sk, sv) to (dk, dv) stably by the digit
- * (mask) at `shift`: off[d] is where digit d's next pair goes, and is
- * left past its last. Where the digits come in runs (digits_run), the
+ * (mask) at `shift` (with index_vals the values are base + i, and sv is
+ * not read): off[d] is where digit d's next pair goes, and is left past
+ * its last. Where the digits come in runs (digits_run), the
  * current run's slot stays in a register: coherent rays (a camera's
  * neighbouring pixels) share their digits for long runs, and incrementing
  * off[d] in memory for each made every pair wait for the previous one's
  * store. Random digits scatter faster the plain way. */
 __attribute__((always_inline)) inline void
-scatter_runs(global const ulong *restrict sk, global const uint *restrict sv,
-             global ulong *restrict dk, global uint *restrict dv, uint n,
-             uint shift, uint mask, uint *off) {
+scatter_runs_vals(global const ulong *restrict sk,
+                  global const uint *restrict sv, global ulong *restrict dk,
+                  global uint *restrict dv, uint n, uint shift, uint mask,
+                  uint *off, int index_vals, uint base) {
   if (n < RT_RUNS_MIN || !digits_run(sk, n, shift, mask)) {
     for (uint i = 0; i < n; i++) {
       ulong k = sk[i];
       uint pos = off[(uint)(k >> shift) & mask]++;
       dk[pos] = k;
-      dv[pos] = sv[i];
+      dv[pos] = index_vals ? base + i : sv[i];
     }
     return;
   }
@@ -64,11 +66,14 @@ scatter_runs(global const ulong *restrict sk, global const uint *restrict sv,
       pos = off[d];
     }
     dk[pos] = k;
-    dv[pos] = sv[i];
+    dv[pos] = index_vals ? base + i : sv[i];
     pos++;
   }
   off[d_run] = pos;
 }
+/* The same with the values read from sv. */
+#define scatter_runs(sk, sv, dk, dv, n, shift, mask, off)                      \
+  scatter_runs_vals(sk, sv, dk, dv, n, shift, mask, off, 0, 0)
 
 kernel void rt_sort_histogram(global const ulong *restrict keys,
                               global const uint *restrict block_begin,
@@ -109,6 +114,8 @@ kernel void rt_sort_scan(global uint *restrict hist,
     }
 }
 
+/* With index_vals the values are not read: each pair's is its position
+ * (the keys stage's pairs in index order, rt_keys). */
 kernel void rt_sort_scatter(global const ulong *restrict keys_in,
                             global const uint *restrict vals_in,
                             global ulong *restrict keys_out,
@@ -116,17 +123,23 @@ kernel void rt_sort_scatter(global const ulong *restrict keys_in,
                             global const uint *restrict block_begin,
                             global const uint *restrict block_end,
                             uint n_blocks, uint shift, uint bits,
-                            global const uint *restrict offsets) {
+                            global const uint *restrict offsets,
+                            uint index_vals) {
   uint b = get_global_id(0);
   if (b >= n_blocks)
     return;
-  uint off[1 << RT_MAX_RADIX_BITS];
+  uint off[1 << RT_FLAT_BITS_MAX];
   const uint radix = 1u << bits, mask = radix - 1;
   global const uint *o = offsets + (size_t)b * radix;
   for (uint d = 0; d < radix; d++)
     off[d] = o[d];
   uint i = block_begin[b], e = block_end[b];
-  if (i < e)
+  if (i >= e)
+    return;
+  if (index_vals)
+    scatter_runs_vals(keys_in + i, vals_in, keys_out, vals_out, e - i, shift,
+                      mask, off, 1, i);
+  else
     scatter_runs(keys_in + i, vals_in + i, keys_out, vals_out, e - i, shift,
                  mask, off);
 }

@@ -518,6 +518,63 @@ static void test_reduce_apart(void **state) {
   engine->reduce_apart = 0;
 }
 
+/* The first sort from the histogram the keys stage counts (a CPU device:
+ * face and first levels in one digit, rt_plan_first_sort) and from its own
+ * passes by face group give the reference's trees, invalid rays among
+ * them; the counted one launches no histogram pass for the first sort. */
+static void test_first_sort_counted(void **state) {
+  (void)state;
+  const struct {
+    rt_dist_t d;
+    size_t n;
+  } cases[] = {{RT_DIST_UNIFORM, 200000},   {RT_DIST_PIXELS, 300000},
+               {RT_DIST_CAMERA, 150000},    {RT_DIST_DIRECTIONAL, 200000},
+               {RT_DIST_CLUSTERED, 100000}, {RT_DIST_HEMISPHERE, 40000}};
+  const int was = engine->hist_in_keys;
+  for (size_t c = 0; c < sizeof(cases) / sizeof(*cases); c++) {
+    rt_rays_t r;
+    assert_int_equal(rt_rays_alloc(&r, cases[c].n), 0);
+    rt_rays_generate(&r, cases[c].d, 60 + c);
+    for (size_t i = 11; i < r.n; i += 1001)
+      r.origins[3 * i + i % 3] = INFINITY;
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.invalid = RT_INVALID_SEPARATE;
+    for (int counted = 1; counted >= 0; counted--) {
+      char what[96];
+      snprintf(what, sizeof(what), "%s n=%zu, first sort %s",
+               rt_dist_name(cases[c].d), r.n,
+               counted ? "counted by the keys" : "by its own passes");
+      engine->hist_in_keys = counted;
+      expect_same_opt(&r, &opt, what);
+    }
+    rt_rays_free(&r);
+  }
+  /* 200K even rays: the first sort is the only one that would count. */
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 5);
+  rt_batch_t b = rt_rays_batch(&r);
+  rt_options_t opt;
+  rt_options_default(&opt);
+  for (int counted = 1; counted >= 0; counted--) {
+    engine->hist_in_keys = counted;
+    engine->profile = 1; /* counts launches */
+    memset(engine->kernel_calls, 0, sizeof(engine->kernel_calls));
+    rt_tree_t t;
+    rt_error_t err;
+    assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
+    engine->profile = 0;
+    rt_tree_free(&t);
+    unsigned hist = engine->kernel_calls[RT_K_rt_sort_histogram];
+    if (counted ? hist != 0 : hist == 0)
+      fail_msg("first sort %s: %u histogram launches",
+               counted ? "counted" : "by passes", hist);
+  }
+  rt_rays_free(&r);
+  engine->hist_in_keys = was;
+}
+
 /* The tree's own invariants, checked on a device build: perm is a
  * permutation, children tile their parent in order, leaves tile perm. */
 static void test_tree_invariants(void **state) {
@@ -826,6 +883,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_subtree_overflow),
       cmocka_unit_test(test_wide_step_stack),
       cmocka_unit_test(test_reduce_apart),
+      cmocka_unit_test(test_first_sort_counted),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
       cmocka_unit_test(test_host_path),

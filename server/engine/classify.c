@@ -134,11 +134,17 @@ static void varying_dims(rt_build_t *b,
 }
 
 /* Exact keys, from the root bounds still on the device, with their ray
- * indices in vals: grouped by face, then the invalid rays. The kernel
- * reads the bounds and totals where stage 2 left them, so it may follow
- * classify with no wait (pipeline.c: batches up to RT_OVERLAP_MAX). */
+ * indices in vals: grouped by face, then the invalid rays; or with
+ * b->hist_bits in index order, with the first sort's histogram. The
+ * kernel reads the bounds and totals where stage 2 left them, so it may
+ * follow classify with no wait (pipeline.c: batches up to
+ * RT_OVERLAP_MAX). */
 rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
-  rt_code_t rc;
+  rt_code_t rc = rt_device_reserve(
+      &e->dev, RT_BUF_hist, sizeof(uint32_t) * ((size_t)b->items << b->hist_bits),
+      err);
+  if (rc != RT_EOK)
+    return rc;
   rt_args_t a = rt_args(e, RT_K_rt_keys);
   rt_arg_buf(&a, RT_BUF_pts);
   rt_arg_u32(&a, b->stride);
@@ -151,6 +157,9 @@ rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   rt_arg_buf(&a, RT_BUF_offsets);
   rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
+  rt_arg_u32(&a, b->hist_shift);
+  rt_arg_u32(&a, b->hist_bits);
+  rt_arg_buf(&a, RT_BUF_hist);
   if ((rc = rt_args_done(&a, err)))
     return rc;
   return rt_launch(e, RT_K_rt_keys, b->items, err);

@@ -37,6 +37,10 @@
 /* Widest digit a device radix pass takes (its histogram lives in private
  * memory). */
 #define RT_MAX_RADIX_BITS 10
+/* Widest digit of the first sort where the keys stage counts it (face and
+ * the first levels, docs/ALGORITHM.md section 3): its histogram and the
+ * scatter's offsets live in private memory too. */
+#define RT_FLAT_BITS_MAX 11
 
 /* The records of the subtrees rt_subtree emits (kernels/subtree.cl): a node
  * a record of RT_REC_UINTS uints, children consecutive, indices relative to

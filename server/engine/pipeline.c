@@ -97,11 +97,18 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
   const int overlap = b.n <= RT_OVERLAP_MAX;
   RT_TRY(rt_stage_classify(e, &b, err));
   if (!overlap) {
+    /* The host has the totals before the keys: the keys may count the
+     * first sort's digits (rt_plan_first_sort). */
     RT_TRY(rt_finish(e, err));
     tm->classify = rt_lap_s(&t);
+    RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
+    rt_plan_first_sort(e, &b);
   }
   RT_TRY(rt_stage_keys(e, &b, err));
-  RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
+  if (overlap)
+    RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
+  else
+    RT_TRY(rt_finish(e, err));
   *(overlap ? &tm->classify : &tm->keys) = rt_lap_s(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));
   tm->sort = rt_lap_s(&t);

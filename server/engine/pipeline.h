@@ -99,6 +99,8 @@ struct rt_engine {
                                   the host (rt_host_build), CPU devices only:
                                   RT_HOST_MAX, 0 for none */
   uint64_t host_builds;        /* builds the host path took */
+  int hist_in_keys;            /* the keys stage may count the first sort's
+                                  digits (CPU devices; tests clear it) */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past
                                   its first call (which compiles it) */
   double first_s[RT_K_COUNT];  /* the first call's seconds */
@@ -143,6 +145,10 @@ typedef struct {
   cl_uint chunk;                /* rays a work-item, a multiple of 8 */
   uint32_t totals[RT_COUNTERS]; /* the reduced counter block */
   unsigned first_levels;        /* levels the first sort covers */
+  /* > 0: the keys stage wrote the keys in index order and counted key
+   * bits [hist_shift, hist_shift + hist_bits), the face and the first
+   * sort's levels, for each of its work-items (rt_plan_first_sort). */
+  unsigned hist_shift, hist_bits;
   /* The dimensions that vary in the batch (bit k: dimension k varies in
    * some root), and how many: only they take key bits, dbits a level
    * (docs/ALGORITHM.md, section 3). full_digit maps a level's key digit to
@@ -297,6 +303,11 @@ rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
                           const uint32_t *count, uint32_t n_segs,
                           unsigned level, unsigned lo, unsigned hi, int sorted,
                           uint32_t *rec, rt_error_t *err);
+/* How deep the first sort goes (b->first_levels, from b->totals and
+ * b->dbits), and whether the keys stage counts its digits (b->hist_bits):
+ * a CPU device, a first sort to do, and a digit of at most
+ * RT_FLAT_BITS_MAX bits. Before rt_stage_keys, or with no hist_bits. */
+void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b);
 /* The first, global sort: by face and the levels every root needs. */
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 

@@ -104,6 +104,7 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   rt_arg_u32(&x, shift);
   rt_arg_u32(&x, bits);
   rt_arg_buf(&x, RT_BUF_hist);
+  rt_arg_u32(&x, 0);
   if ((rc = rt_args_done(&h, err)) || (rc = rt_args_done(&s, err)) ||
       (rc = rt_args_done(&x, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)) ||
@@ -257,14 +258,12 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
 
 /* Each face by the levels every root needs at least, but only as deep as
  * it takes to cut an even batch into segments that the local sort takes
- * in cache. The keys stage wrote the pairs grouped by face, so no pass
- * sorts by face, and none is needed when no level is. */
-rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
-  const rt_options_t *opt = b->opt;
+ * in cache. */
+void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b) {
   unsigned l0 = 0;
   for (int f = 0; f < RT_ROOTS; f++) {
     unsigned l =
-        rt_levels_needed(b->totals[f], opt->leaf_size, b->depth, b->dbits);
+        rt_levels_needed(b->totals[f], b->opt->leaf_size, b->depth, b->dbits);
     unsigned local =
         rt_levels_needed(b->totals[f], RT_LOCAL_TARGET, b->depth, b->dbits);
     if (l > local)
@@ -273,6 +272,76 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
       l0 = l;
   }
   b->first_levels = l0;
+  /* The face's 3 bits sit right above the levels (an invalid ray's key is
+   * all ones: it sorts last), so one digit takes both. */
+  unsigned bits = 3 + b->dbits * l0;
+  b->hist_bits = 0;
+  if (e->hist_in_keys && l0 > 0 && bits <= RT_FLAT_BITS_MAX) {
+    b->hist_bits = bits;
+    b->hist_shift = b->dbits * (b->depth - l0);
+  }
+}
+
+/* The first sort from the keys stage's histogram (b->hist_bits): one pass
+ * over the whole array by face and levels, the keys' work-items as its
+ * blocks, the ray indices made by the scatter. */
+static rt_code_t first_sort_counted(rt_engine_t *e, rt_build_t *b,
+                                    rt_error_t *err) {
+  uint32_t nb = b->items;
+  uint32_t *sc = rt_scratch(e, 2 * (size_t)nb + 3, err);
+  if (sc == NULL)
+    return RT_EOUT_OF_MEMORY;
+  uint32_t *bb = sc, *be = sc + nb, *seg = be + nb;
+  for (uint32_t w = 0; w < nb; w++) {
+    uint64_t lo = (uint64_t)w * b->chunk, hi = lo + b->chunk;
+    bb[w] = (uint32_t)(lo < b->n ? lo : b->n);
+    be[w] = (uint32_t)(hi < b->n ? hi : b->n);
+  }
+  seg[0] = 0, seg[1] = 0, seg[2] = nb; /* begin, first block, blocks */
+  rt_code_t rc;
+  if ((rc = rt_upload(e, RT_BUF_block_begin, bb, 4 * (size_t)nb, err)) ||
+      (rc = rt_upload(e, RT_BUF_block_end, be, 4 * (size_t)nb, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_begin, &seg[0], 4, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_block_first, &seg[1], 4, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_block_count, &seg[2], 4, err)))
+    return rc;
+  rt_args_t s = rt_args(e, RT_K_rt_sort_scan);
+  rt_arg_buf(&s, RT_BUF_hist);
+  rt_arg_buf(&s, RT_BUF_seg_begin);
+  rt_arg_buf(&s, RT_BUF_seg_block_first);
+  rt_arg_buf(&s, RT_BUF_seg_block_count);
+  rt_arg_u32(&s, 1);
+  rt_arg_u32(&s, b->hist_bits);
+  rt_args_t x = rt_args(e, RT_K_rt_sort_scatter);
+  rt_arg_buf(&x, RT_BUF_keys);
+  rt_arg_buf(&x, RT_BUF_vals);
+  rt_arg_buf(&x, RT_BUF_keys_alt);
+  rt_arg_buf(&x, RT_BUF_vals_alt);
+  rt_arg_buf(&x, RT_BUF_block_begin);
+  rt_arg_buf(&x, RT_BUF_block_end);
+  rt_arg_u32(&x, nb);
+  rt_arg_u32(&x, b->hist_shift);
+  rt_arg_u32(&x, b->hist_bits);
+  rt_arg_buf(&x, RT_BUF_hist);
+  rt_arg_u32(&x, 1);
+  if ((rc = rt_args_done(&s, err)) || (rc = rt_args_done(&x, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_scan, 1, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_scatter, nb, err)))
+    return rc;
+  rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
+  rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
+  return rt_finish(e, err);
+}
+
+/* The keys stage wrote the pairs grouped by face (or counted the digits,
+ * first_sort_counted), so no pass sorts by face, and none is needed when
+ * no level is. */
+rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
+  if (b->hist_bits > 0)
+    return first_sort_counted(e, b, err);
+  rt_plan_first_sort(e, b);
+  b->hist_bits = 0;
+  unsigned l0 = b->first_levels;
   if (l0 == 0)
     return RT_EOK;
   /* The groups as segments, the invalid rays' too (their keys are all the
