@@ -171,7 +171,7 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
   const uint dims = varying_dims(bounds, totals), dbits = popcount(dims);
   uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
   const uint flat = hist_bits > 0, hmask = (1u << hist_bits) - 1;
-  uint cnt[1 << RT_FLAT_BITS_MAX];
+  uint cnt[1 << RT_COUNTED_BITS];
   for (uint d = 0; flat && d <= hmask; d++)
     cnt[d] = 0;
   /* Where this work-item's next pair of each group goes (stage 2). */

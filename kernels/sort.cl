@@ -128,7 +128,8 @@ kernel void rt_sort_scatter(global const ulong *restrict keys_in,
   uint b = get_global_id(0);
   if (b >= n_blocks)
     return;
-  uint off[1 << RT_FLAT_BITS_MAX];
+  uint off[1 << (RT_COUNTED_BITS > RT_MAX_RADIX_BITS ? RT_COUNTED_BITS
+                                                    : RT_MAX_RADIX_BITS)];
   const uint radix = 1u << bits, mask = radix - 1;
   global const uint *o = offsets + (size_t)b * radix;
   for (uint d = 0; d < radix; d++)

@@ -72,6 +72,10 @@ void rt_rays_generate(rt_rays_t *r, rt_dist_t d, uint64_t seed) {
   }
   float light[3];
   sphere(&s, light);
+  size_t w = 1; /* RT_DIST_PIXELS: the image, w x h pixels */
+  while (w * w < r->n)
+    w++;
+  size_t h = (r->n + w - 1) / w;
   for (size_t i = 0; i < r->n; i++) {
     float *o = r->origins + 3 * i, *dir = r->directions + 3 * i;
     switch (d) {
@@ -92,10 +96,6 @@ void rt_rays_generate(rt_rays_t *r, rt_dist_t d, uint64_t seed) {
       /* The camera's frustum, one ray a pixel of a square image, row by
        * row, at a random point in the pixel: a renderer's primary rays,
        * where neighbours share their cells for long runs. */
-      size_t w = 1;
-      while (w * w < r->n)
-        w++;
-      size_t h = (r->n + w - 1) / w;
       o[0] = 0.5f, o[1] = 1.5f, o[2] = -4.0f;
       float x = 2.0f * ((float)(i % w) + rt_rng_float(&s)) / (float)w - 1.0f;
       float y = 2.0f * ((float)(i / w) + rt_rng_float(&s)) / (float)h - 1.0f;

@@ -550,7 +550,12 @@ static void test_first_sort_counted(void **state) {
     }
     rt_rays_free(&r);
   }
-  /* 200K even rays: the first sort is the only one that would count. */
+  /* 200K even rays: the first sort is the only one that would count (on
+   * a device that counts: a CPU). */
+  if (engine->dev.counted_bits == 0) {
+    engine->hist_in_keys = was;
+    return;
+  }
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 200000), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 5);

@@ -1,4 +1,5 @@
 #include "device.h"
+#include "layout.h"
 
 #include <stdint.h>
 #include <stdio.h>
@@ -208,6 +209,7 @@ static rt_code_t query_device(rt_device_t *dev, rt_error_t *err) {
   /* PoCL runs a work-group on one thread: one work-item per group, each on
    * a contiguous chunk, is its fastest shape (POCL_NOTES pitfall 4). */
   dev->local_size = dev->is_gpu ? 64 : 1;
+  dev->counted_bits = dev->is_gpu ? 0 : RT_FLAT_BITS_MAX;
   return RT_EOK;
 }
 
@@ -247,8 +249,11 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
   dev->program = clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
   if (st != CL_SUCCESS)
     return rt_cl_fail(err, "clCreateProgramWithSource", st);
-  st = clBuildProgram(dev->program, 1, &dev->device, "-cl-std=CL1.2", NULL,
-                      NULL);
+  /* The private histograms of a counted first sort only where it runs. */
+  char options[64];
+  snprintf(options, sizeof(options), "-cl-std=CL1.2 -DRT_COUNTED_BITS=%u",
+           dev->counted_bits);
+  st = clBuildProgram(dev->program, 1, &dev->device, options, NULL, NULL);
   if (st != CL_SUCCESS) {
     char log[4096] = "";
     clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,

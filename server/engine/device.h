@@ -99,6 +99,11 @@ typedef struct {
   cl_ulong max_alloc;            /* CL_DEVICE_MAX_MEM_ALLOC_SIZE */
   cl_ulong global_mem;           /* CL_DEVICE_GLOBAL_MEM_SIZE */
   size_t local_size;             /* fixed work-group size of every launch */
+  unsigned counted_bits;         /* the widest digit rt_keys may count for
+                                    the first sort (RT_COUNTED_BITS, set at
+                                    build): RT_FLAT_BITS_MAX on a CPU, 0
+                                    elsewhere, whose private arrays would
+                                    cost every work-item */
 } rt_device_t;
 
 /* The name of a CL error code ("CL_OUT_OF_RESOURCES"); a static string. */

@@ -39,8 +39,12 @@
 #define RT_MAX_RADIX_BITS 10
 /* Widest digit of the first sort where the keys stage counts it (face and
  * the first levels, docs/ALGORITHM.md section 3): its histogram and the
- * scatter's offsets live in private memory too. */
+ * scatter's offsets live in private memory too. The program is built
+ * with RT_COUNTED_BITS = this on a CPU and 0 elsewhere (device.c). */
 #define RT_FLAT_BITS_MAX 11
+#ifndef RT_COUNTED_BITS
+#define RT_COUNTED_BITS RT_FLAT_BITS_MAX
+#endif
 
 /* The records of the subtrees rt_subtree emits (kernels/subtree.cl): a node
  * a record of RT_REC_UINTS uints, children consecutive, indices relative to

@@ -276,7 +276,7 @@ void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b) {
    * all ones: it sorts last), so one digit takes both. */
   unsigned bits = 3 + b->dbits * l0;
   b->hist_bits = 0;
-  if (e->hist_in_keys && l0 > 0 && bits <= RT_FLAT_BITS_MAX) {
+  if (e->hist_in_keys && l0 > 0 && bits <= e->dev.counted_bits) {
     b->hist_bits = bits;
     b->hist_shift = b->dbits * (b->depth - l0);
   }
