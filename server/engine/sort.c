@@ -69,23 +69,17 @@ static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
   return RT_EOK;
 }
 
-/* One radix pass by the `bits` key bits at `shift`: histogram, scan, and a
- * scatter of the blocks from (keys, vals) of side `from` into the other
- * side (0: keys and vals, 1: their ping-pong partners). */
-static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
-                           cl_uint shift, cl_uint bits, int from,
-                           rt_error_t *err) {
+/* The scan of the blocks' histograms (RT_BUF_hist) into offsets, and the
+ * scatter of the blocks by the `bits` key bits at `shift` from (keys,
+ * vals) of side `from` into the other side (0: keys and vals, 1: their
+ * ping-pong partners); with index_vals the values written are the pairs'
+ * positions, and the side's vals are not read. */
+static rt_code_t scan_scatter(rt_engine_t *e, uint32_t n_blocks,
+                              uint32_t n_segs, cl_uint shift, cl_uint bits,
+                              int from, int index_vals, rt_error_t *err) {
   const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
   const rt_buffer_id_t vals[2] = {RT_BUF_vals, RT_BUF_vals_alt};
   rt_code_t rc;
-  rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
-  rt_arg_buf(&h, keys[from]);
-  rt_arg_buf(&h, RT_BUF_block_begin);
-  rt_arg_buf(&h, RT_BUF_block_end);
-  rt_arg_u32(&h, n_blocks);
-  rt_arg_u32(&h, shift);
-  rt_arg_u32(&h, bits);
-  rt_arg_buf(&h, RT_BUF_hist);
   rt_args_t s = rt_args(e, RT_K_rt_sort_scan);
   rt_arg_buf(&s, RT_BUF_hist);
   rt_arg_buf(&s, RT_BUF_seg_begin);
@@ -104,13 +98,33 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   rt_arg_u32(&x, shift);
   rt_arg_u32(&x, bits);
   rt_arg_buf(&x, RT_BUF_hist);
-  rt_arg_u32(&x, 0);
-  if ((rc = rt_args_done(&h, err)) || (rc = rt_args_done(&s, err)) ||
-      (rc = rt_args_done(&x, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)) ||
+  rt_arg_u32(&x, (cl_uint)index_vals);
+  if ((rc = rt_args_done(&s, err)) || (rc = rt_args_done(&x, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)))
     return rc;
   return rt_launch(e, RT_K_rt_sort_scatter, n_blocks, err);
+}
+
+/* One radix pass by the `bits` key bits at `shift`: histogram, scan, and a
+ * scatter of the blocks from (keys, vals) of side `from` into the other
+ * side (0: keys and vals, 1: their ping-pong partners). */
+static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
+                           cl_uint shift, cl_uint bits, int from,
+                           rt_error_t *err) {
+  const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
+  rt_code_t rc;
+  rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
+  rt_arg_buf(&h, keys[from]);
+  rt_arg_buf(&h, RT_BUF_block_begin);
+  rt_arg_buf(&h, RT_BUF_block_end);
+  rt_arg_u32(&h, n_blocks);
+  rt_arg_u32(&h, shift);
+  rt_arg_u32(&h, bits);
+  rt_arg_buf(&h, RT_BUF_hist);
+  if ((rc = rt_args_done(&h, err)) ||
+      (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)))
+    return rc;
+  return scan_scatter(e, n_blocks, n_segs, shift, bits, from, 0, err);
 }
 
 /* Copies the blocks' pairs from the ping-pong partners back into keys and
@@ -305,28 +319,7 @@ static rt_code_t first_sort_counted(rt_engine_t *e, rt_build_t *b,
       (rc = rt_upload(e, RT_BUF_seg_block_first, &seg[1], 4, err)) ||
       (rc = rt_upload(e, RT_BUF_seg_block_count, &seg[2], 4, err)))
     return rc;
-  rt_args_t s = rt_args(e, RT_K_rt_sort_scan);
-  rt_arg_buf(&s, RT_BUF_hist);
-  rt_arg_buf(&s, RT_BUF_seg_begin);
-  rt_arg_buf(&s, RT_BUF_seg_block_first);
-  rt_arg_buf(&s, RT_BUF_seg_block_count);
-  rt_arg_u32(&s, 1);
-  rt_arg_u32(&s, b->hist_bits);
-  rt_args_t x = rt_args(e, RT_K_rt_sort_scatter);
-  rt_arg_buf(&x, RT_BUF_keys);
-  rt_arg_buf(&x, RT_BUF_vals);
-  rt_arg_buf(&x, RT_BUF_keys_alt);
-  rt_arg_buf(&x, RT_BUF_vals_alt);
-  rt_arg_buf(&x, RT_BUF_block_begin);
-  rt_arg_buf(&x, RT_BUF_block_end);
-  rt_arg_u32(&x, nb);
-  rt_arg_u32(&x, b->hist_shift);
-  rt_arg_u32(&x, b->hist_bits);
-  rt_arg_buf(&x, RT_BUF_hist);
-  rt_arg_u32(&x, 1);
-  if ((rc = rt_args_done(&s, err)) || (rc = rt_args_done(&x, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scan, 1, err)) ||
-      (rc = rt_launch(e, RT_K_rt_sort_scatter, nb, err)))
+  if ((rc = scan_scatter(e, nb, 1, b->hist_shift, b->hist_bits, 0, 1, err)))
     return rc;
   rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
   rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
