@@ -235,7 +235,8 @@ rt_code_t rt_proto_encode_tree_into(const rt_tree_t *t, uint32_t request_id,
                         (unsigned long long)need);
   for (size_t i = 0; i < n_arr; i++) {
     uint8_t *dst = area->base + pl[i].offset;
-    if (pl[i].bytes > 0)
+    /* An array the engine wrote in place already (perm) is not copied. */
+    if (pl[i].bytes > 0 && dst != (const uint8_t *)pl[i].base)
       memcpy(dst, pl[i].base, (size_t)pl[i].bytes);
     uint64_t padded = rt_frame_align(pl[i].bytes);
     memset(dst + pl[i].bytes, 0, (size_t)(padded - pl[i].bytes));

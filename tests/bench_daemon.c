@@ -116,7 +116,8 @@ static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
         v[mode][1][i] = t.timings.total * 1e3;
       }
       if (mode == 0 && i >= 0) { /* the same bytes the daemon copies */
-        uint64_t bytes = tree_bytes(&t);
+        /* All but perm, which the engine writes into the region itself. */
+        uint64_t bytes = tree_bytes(&t) - 4 * (uint64_t)t.n_valid;
         uint8_t *src = malloc(bytes);
         memset(src, 1, bytes);
         double c0 = rt_now_s();
@@ -282,7 +283,8 @@ static void write_md(FILE *f, const char *dev, const char *date,
           "receive the answer's meta, the arrays a view of the region. "
           "Engine: the build alone (`timings.total` of the same answers). "
           "Answer copy: the daemon's one copy of the tree's arrays into the "
-          "region, timed as the same memcpy in this process.\n\n",
+          "region (all but perm, which the engine downloads into the region "
+          "itself), timed as the same memcpy in this process.\n\n",
           dev, date);
   fprintf(f, "| n | inline ms | inline / engine | shm ms | shm / engine | "
              "shm - engine ms | engine ms (shm) | answer copy ms |\n"

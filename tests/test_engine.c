@@ -580,6 +580,52 @@ static void test_first_sort_counted(void **state) {
   engine->hist_in_keys = was;
 }
 
+/* rt_engine_build_into writes perm into the caller's memory where it fits
+ * (device and host path), gives the same tree as rt_engine_build, falls
+ * back to its own perm where it does not fit, and frees nothing of the
+ * caller's when the build fails. */
+static void test_build_into(void **state) {
+  (void)state;
+  const size_t sizes[] = {300, 70000};
+  for (size_t s = 0; s < sizeof(sizes) / sizeof(*sizes); s++) {
+    rt_rays_t r;
+    assert_int_equal(rt_rays_alloc(&r, sizes[s]), 0);
+    rt_rays_generate(&r, RT_DIST_HEMISPHERE, 90 + s);
+    rt_batch_t b = rt_rays_batch(&r);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    rt_tree_t want, got;
+    rt_error_t err;
+    assert_int_equal(rt_engine_build(engine, &b, &opt, &want, &err), RT_EOK);
+    /* In the middle of a block: a free of it would be caught (ASan). */
+    uint32_t *block = malloc(4 * (r.n + 8));
+    uint32_t *perm = block + 4;
+    for (size_t cap = r.n; cap + 1 >= r.n; cap--) { /* fits, then not */
+      assert_int_equal(
+          rt_engine_build_into(engine, &b, &opt, perm, cap, &got, &err),
+          RT_EOK);
+      if ((got.perm == perm) != (cap >= r.n))
+        fail_msg("n=%zu cap=%zu: perm %s the caller's", r.n, cap,
+                 got.perm == perm ? "in" : "not in");
+      char msg[256];
+      if (rt_tree_diff(&got, &want, msg, sizeof(msg)))
+        fail_msg("n=%zu cap=%zu: %s", r.n, cap, msg);
+      if (got.perm == perm)
+        got.perm = NULL;
+      rt_tree_free(&got);
+    }
+    /* A failed build (a rejected invalid ray) leaves the memory alone. */
+    r.directions[3 * (r.n / 2)] = NAN;
+    assert_int_equal(
+        rt_engine_build_into(engine, &b, &opt, perm, r.n, &got, &err),
+        RT_EINVALID_RAY);
+    assert_null(got.perm);
+    free(block);
+    rt_tree_free(&want);
+    rt_rays_free(&r);
+  }
+}
+
 /* The tree's own invariants, checked on a device build: perm is a
  * permutation, children tile their parent in order, leaves tile perm. */
 static void test_tree_invariants(void **state) {
@@ -889,6 +935,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_wide_step_stack),
       cmocka_unit_test(test_reduce_apart),
       cmocka_unit_test(test_first_sort_counted),
+      cmocka_unit_test(test_build_into),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),
       cmocka_unit_test(test_host_path),

@@ -51,7 +51,7 @@ void rt_answer_error(rt_dispatch_t *d, rt_answer_t *a, rt_code_t code,
 
 void rt_answer_free(rt_answer_t *a) {
   rt_encoded_free(&a->enc);
-  rt_tree_free(&a->job.tree);
+  rt_job_tree_free(&a->job);
   if (a->region != NULL)
     rt_region_unref(a->regions, a->region);
   a->region = NULL;
@@ -316,6 +316,10 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->region = g;
   a->out_offset = req.out_offset;
   a->out_size = req.out_size;
+  /* perm is the first array of the output area (rt_proto_encode_tree_into
+   * places it at out_offset, 8-aligned): the engine writes it there. */
+  a->job.perm_into = (uint32_t *)(g->base + req.out_offset);
+  a->job.perm_cap = (size_t)(req.out_size / 4);
   g->refs++;
   submit_build(d, a);
 }
@@ -423,12 +427,13 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   rt_error_t err;
   rt_code_t rc;
   if (a->region != NULL) {
-    /* The one copy of the answer: the engine's arrays into the region. */
+    /* The one copy of the answer: the engine's arrays into the region,
+     * but for perm, which the engine wrote there (handle_build_shm). */
     rt_proto_out_area_t area = {a->region->id, a->region->base, a->out_offset,
                                 a->out_size};
     rc = rt_proto_encode_tree_into(&job->tree, a->request_id, server_s, &area,
                                    &a->enc, &err);
-    rt_tree_free(&job->tree);
+    rt_job_tree_free(job);
   } else
     rc = rt_proto_encode_tree(&job->tree, a->request_id, server_s, &a->enc,
                               &err);

@@ -16,8 +16,9 @@ static void device_thread(void *arg) {
     q->running = 1;
     uv_mutex_unlock(&q->lock);
 
-    job->rc = rt_engine_build(q->engine, &job->batch, &job->opt, &job->tree,
-                              &job->err);
+    job->rc = rt_engine_build_into(q->engine, &job->batch, &job->opt,
+                                   job->perm_into, job->perm_cap, &job->tree,
+                                   &job->err);
 
     uv_mutex_lock(&q->lock);
     q->running = 0;
@@ -119,4 +120,10 @@ void rt_queue_stop(rt_queue_t *q) {
   uv_close((uv_handle_t *)&q->async, NULL);
   uv_mutex_destroy(&q->lock);
   uv_cond_destroy(&q->wake);
+}
+
+void rt_job_tree_free(rt_job_t *job) {
+  if (job->tree.perm != NULL && job->tree.perm == job->perm_into)
+    job->tree.perm = NULL; /* the region's memory */
+  rt_tree_free(&job->tree);
 }

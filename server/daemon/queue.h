@@ -17,7 +17,11 @@ struct rt_job {
   rt_options_t opt; /* the build's options */
   rt_code_t rc;     /* result: RT_EOK and tree, or an error in err */
   rt_error_t err;   /* the error when rc != RT_EOK */
-  rt_tree_t tree;   /* the tree when rc == RT_EOK; the job's owner frees */
+  rt_tree_t tree;   /* the tree when rc == RT_EOK; the job's owner frees
+                       it with rt_job_tree_free */
+  uint32_t *perm_into; /* where perm goes, or NULL (a shared-memory
+                          answer's output area: rt_engine_build_into) */
+  size_t perm_cap;     /* uint32s there */
   void *owner;      /* for on_done: the connection's answer slot */
 };
 
@@ -60,5 +64,8 @@ unsigned rt_queue_depth(rt_queue_t *q);
 /* Lets the device thread finish every queued job, joins it and closes the
  * async handle (its close completes on the loop). */
 void rt_queue_stop(rt_queue_t *q);
+
+/* Frees job's tree, but not a perm that lies in job->perm_into. */
+void rt_job_tree_free(rt_job_t *job);
 
 #endif

@@ -52,6 +52,17 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
+/* rt_engine_build with perm written straight into the caller's memory
+ * (perm_cap uint32s at perm, say a shared-memory answer's output area)
+ * where it fits: out->perm is then perm, which the tree does not own, so
+ * the caller sets out->perm to NULL before rt_tree_free. Where it does not
+ * fit, or perm is NULL, as rt_engine_build. On failure nothing of the
+ * caller's is freed. */
+rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
+                               const rt_options_t *opt, uint32_t *perm,
+                               size_t perm_cap, rt_tree_t *out,
+                               rt_error_t *err);
+
 /* Readies the engine for batches of about n_rays_hint rays: builds a
  * made-up batch of that many (at least 98304) under both leaf orders with
  * node bounds, so that every kernel is compiled (PoCL compiles each at its

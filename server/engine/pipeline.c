@@ -11,15 +11,18 @@
 #include "pipeline.h"
 #include "util.h"
 
-/* Moves the nodes and the sorted rays into out: perm, the invalid rays
- * (sorted last, in index order) and the node arrays. */
+/* Moves the nodes and the sorted rays into out: perm (into b->perm_into
+ * where it fits), the invalid rays (sorted last, in index order) and the
+ * node arrays. */
 static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
                         rt_error_t *err) {
   uint32_t n_invalid = b->totals[RT_CNT_INVALID], n_valid = b->n - n_invalid;
   rt_code_t rc;
   out->n_rays = b->n;
   out->n_valid = n_valid;
-  out->perm = malloc(4 * (size_t)(n_valid ? n_valid : 1));
+  out->perm = b->perm_into != NULL && n_valid <= b->perm_cap
+                  ? b->perm_into
+                  : malloc(4 * (size_t)(n_valid ? n_valid : 1));
   if (out->perm == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
   if ((rc = rt_download(e, RT_BUF_vals, 0, out->perm, 4 * (size_t)n_valid,
@@ -67,9 +70,31 @@ static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
 rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
+  return rt_engine_build_into(e, batch, opt, NULL, 0, out, err);
+}
+
+/* The host path, its perm then copied into the caller's memory where it
+ * fits. */
+static rt_code_t host_build_into(const rt_batch_t *batch,
+                                 const rt_options_t *opt, uint32_t *perm,
+                                 size_t perm_cap, rt_tree_t *out,
+                                 rt_error_t *err) {
+  rt_code_t rc = rt_host_build(batch, opt, out, err);
+  if (rc == RT_EOK && perm != NULL && out->n_valid <= perm_cap) {
+    memcpy(perm, out->perm, 4 * (size_t)out->n_valid);
+    free(out->perm);
+    out->perm = perm;
+  }
+  return rc;
+}
+
+rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
+                               const rt_options_t *opt, uint32_t *perm,
+                               size_t perm_cap, rt_tree_t *out,
+                               rt_error_t *err) {
   if (e->host_max > 0 && batch != NULL && batch->n <= e->host_max) {
     e->host_builds++;
-    return rt_host_build(batch, opt, out, err);
+    return host_build_into(batch, opt, perm, perm_cap, out, err);
   }
   double t_start = rt_now_s(), t = t_start;
   rt_timings_t *tm = &out->timings;
@@ -81,7 +106,9 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                   .opt = opt,
                   .n = (uint32_t)batch->n,
                   .depth = opt->max_depth,
-                  .sub = &e->sub};
+                  .sub = &e->sub,
+                  .perm_into = perm,
+                  .perm_cap = perm_cap};
   e->sub.n = 0;
   b.stride = b.n ? b.n : 1;
   b.items = rt_ray_items(e, b.n);
@@ -129,6 +156,8 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
 error:
   clFinish(e->dev.queue);
   rt_nodes_free(&b.nodes);
+  if (out->perm == perm)
+    out->perm = NULL; /* the caller's */
   rt_tree_free(out);
   return rc;
 }
