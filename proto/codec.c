@@ -235,9 +235,11 @@ rt_code_t rt_proto_encode_tree_into(const rt_tree_t *t, uint32_t request_id,
                         (unsigned long long)need);
   for (size_t i = 0; i < n_arr; i++) {
     uint8_t *dst = area->base + pl[i].offset;
-    /* An array the engine wrote in place already (perm) is not copied. */
+    /* An array the engine wrote in place already (perm, rt_engine_build_
+     * into) is not copied; memmove, should one ever lie elsewhere in the
+     * area. */
     if (pl[i].bytes > 0 && dst != (const uint8_t *)pl[i].base)
-      memcpy(dst, pl[i].base, (size_t)pl[i].bytes);
+      memmove(dst, pl[i].base, (size_t)pl[i].bytes);
     uint64_t padded = rt_frame_align(pl[i].bytes);
     memset(dst + pl[i].bytes, 0, (size_t)(padded - pl[i].bytes));
   }

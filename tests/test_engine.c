@@ -580,10 +580,26 @@ static void test_first_sort_counted(void **state) {
   engine->hist_in_keys = was;
 }
 
-/* rt_engine_build_into writes perm into the caller's memory where it fits
- * (device and host path), gives the same tree as rt_engine_build, falls
- * back to its own perm where it does not fit, and frees nothing of the
- * caller's when the build fails. */
+/* What test_build_into's rt_perm_place_fn saw and gives. */
+typedef struct {
+  uint32_t *perm; /* the caller's memory */
+  size_t cap;     /* uint32s there */
+  int calls;
+  int complete; /* the tree had every array but perm when asked */
+} place_t;
+
+static uint32_t *place_in(void *ctx, const rt_tree_t *t) {
+  place_t *p = ctx;
+  p->calls++;
+  p->complete = t->perm == NULL && t->first != NULL && t->leaves != NULL;
+  return t->n_valid <= p->cap ? p->perm : NULL;
+}
+
+/* rt_engine_build_into asks where perm goes once the tree is complete but
+ * for it (device and host path), writes it there when given room, gives
+ * the same tree as rt_engine_build, uses memory of its own when refused
+ * room, and neither writes nor frees the caller's memory when the build
+ * fails. */
 static void test_build_into(void **state) {
   (void)state;
   const size_t sizes[] = {300, 70000};
@@ -599,27 +615,39 @@ static void test_build_into(void **state) {
     assert_int_equal(rt_engine_build(engine, &b, &opt, &want, &err), RT_EOK);
     /* In the middle of a block: a free of it would be caught (ASan). */
     uint32_t *block = malloc(4 * (r.n + 8));
-    uint32_t *perm = block + 4;
-    for (size_t cap = r.n; cap + 1 >= r.n; cap--) { /* fits, then not */
+    place_t p = {block + 4, r.n, 0, 0};
+    for (int room = 1; room >= 0; room--, p.cap = r.n - 1) {
+      memset(block, 0xab, 4 * (r.n + 8));
+      p.calls = 0;
       assert_int_equal(
-          rt_engine_build_into(engine, &b, &opt, perm, cap, &got, &err),
+          rt_engine_build_into(engine, &b, &opt, place_in, &p, &got, &err),
           RT_EOK);
-      if ((got.perm == perm) != (cap >= r.n))
-        fail_msg("n=%zu cap=%zu: perm %s the caller's", r.n, cap,
-                 got.perm == perm ? "in" : "not in");
+      if (p.calls != 1 || !p.complete)
+        fail_msg("n=%zu: asked %d times, the tree %s", r.n, p.calls,
+                 p.complete ? "complete" : "not complete but for perm");
+      if ((got.perm == p.perm) != room)
+        fail_msg("n=%zu room=%d: perm %s the caller's", r.n, room,
+                 got.perm == p.perm ? "in" : "not in");
+      if (!room && block[4] != 0xabababab)
+        fail_msg("n=%zu: refused room, but the caller's memory was written",
+                 r.n);
       char msg[256];
       if (rt_tree_diff(&got, &want, msg, sizeof(msg)))
-        fail_msg("n=%zu cap=%zu: %s", r.n, cap, msg);
-      if (got.perm == perm)
+        fail_msg("n=%zu room=%d: %s", r.n, room, msg);
+      if (got.perm == p.perm)
         got.perm = NULL;
       rt_tree_free(&got);
     }
     /* A failed build (a rejected invalid ray) leaves the memory alone. */
+    p.cap = r.n, p.calls = 0;
+    memset(block, 0xab, 4 * (r.n + 8));
     r.directions[3 * (r.n / 2)] = NAN;
     assert_int_equal(
-        rt_engine_build_into(engine, &b, &opt, perm, r.n, &got, &err),
+        rt_engine_build_into(engine, &b, &opt, place_in, &p, &got, &err),
         RT_EINVALID_RAY);
     assert_null(got.perm);
+    assert_int_equal(p.calls, 0);
+    assert_int_equal(block[4], 0xabababab);
     free(block);
     rt_tree_free(&want);
     rt_rays_free(&r);

@@ -188,6 +188,7 @@ static void test_same_trees(void **state) {
   assert_int_equal(rt_client_info(c, &info, &err), RT_EOK);
   assert_int_equal(info.max_regions, 16);
   assert_int_equal(info.max_shm_bytes, 1ull << 30);
+  uint64_t rays = 0; /* built, shared-memory and inline alike */
   for (int dist = 0; dist < RT_DIST_COUNT; dist++) {
     rt_rays_t r;
     size_t n = 3000 + 1000 * (size_t)dist;
@@ -217,7 +218,9 @@ static void test_same_trees(void **state) {
     rt_tree_free(&inl);
     assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
     rt_rays_free(&r);
+    rays += 2 * n;
   }
+  assert_int_equal(rt_daemon_stat(&d, "rays"), rays);
   rt_client_close(c);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
@@ -325,9 +328,18 @@ static void test_build_refusals(void **state) {
   /* Too small for any tree of 1000 rays: refused before the build. */
   expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
                "out_size 64 cannot hold the answer of 1000 rays");
-  /* Room for perm, not for the nodes: found once the tree is built. */
+  /* Room for perm, not for the nodes: found once the tree is built, with
+   * nothing of the area written (perm would go there first), on the
+   * device (1000 rays) and on the host path (300). */
+  uint8_t *out = (uint8_t *)m + 24000;
+  memset(out, 0xab, 4000);
   expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 4000),
                "INVALID_ARGUMENT", "give an output area of at least");
+  expect_error(shm_build(s, g, 300, 0, 12000, 24000, 1200),
+               "INVALID_ARGUMENT", "give an output area of at least");
+  for (int i = 0; i < 4000; i++)
+    if (out[i] != 0xab)
+      fail_msg("a refused build wrote byte %d of its output area", i);
   expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
                "--max-rays");
   expect_alive(s);

@@ -273,6 +273,18 @@ static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
   rt_answer_error(d, a, RT_EINVALID_ARGUMENT, err.msg);
 }
 
+/* rt_perm_place_fn of a shared-memory build (on the device thread): perm
+ * is the first array of the output area (rt_proto_encode_tree_into places
+ * it at out_offset, 8-aligned), so the engine writes it there, but only
+ * where the whole answer fits: else the answer is refused with nothing of
+ * the area written (docs/PROTOCOL.md section 12.3). */
+static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
+  const rt_answer_t *a = ctx;
+  uint64_t need =
+      rt_proto_tree_bytes(t) + rt_frame_align(4 * (uint64_t)t->n_valid);
+  return need <= a->out_size ? a->job.perm_into : NULL;
+}
+
 /* A build whose rays are read in place from a region and whose answer
  * goes into it (docs/PROTOCOL.md section 12.3). */
 static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
@@ -316,10 +328,9 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->region = g;
   a->out_offset = req.out_offset;
   a->out_size = req.out_size;
-  /* perm is the first array of the output area (rt_proto_encode_tree_into
-   * places it at out_offset, 8-aligned): the engine writes it there. */
   a->job.perm_into = (uint32_t *)(g->base + req.out_offset);
-  a->job.perm_cap = (size_t)(req.out_size / 4);
+  a->job.perm_place = perm_in_region;
+  a->job.perm_ctx = a;
   g->refs++;
   submit_build(d, a);
 }
@@ -426,6 +437,7 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   }
   rt_error_t err;
   rt_code_t rc;
+  uint32_t n_rays = job->tree.n_rays; /* a region's tree is freed below */
   if (a->region != NULL) {
     /* The one copy of the answer: the engine's arrays into the region,
      * but for perm, which the engine wrote there (handle_build_shm). */
@@ -443,5 +455,5 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   }
   a->ready = 1;
   count(d, RT_STAT_builds, 1);
-  count(d, RT_STAT_rays, job->tree.n_rays);
+  count(d, RT_STAT_rays, n_rays);
 }

@@ -17,8 +17,8 @@ static void device_thread(void *arg) {
     uv_mutex_unlock(&q->lock);
 
     job->rc = rt_engine_build_into(q->engine, &job->batch, &job->opt,
-                                   job->perm_into, job->perm_cap, &job->tree,
-                                   &job->err);
+                                   job->perm_place, job->perm_ctx,
+                                   &job->tree, &job->err);
 
     uv_mutex_lock(&q->lock);
     q->running = 0;

@@ -19,9 +19,9 @@ struct rt_job {
   rt_error_t err;   /* the error when rc != RT_EOK */
   rt_tree_t tree;   /* the tree when rc == RT_EOK; the job's owner frees
                        it with rt_job_tree_free */
-  uint32_t *perm_into; /* where perm goes, or NULL (a shared-memory
-                          answer's output area: rt_engine_build_into) */
-  size_t perm_cap;     /* uint32s there */
+  rt_perm_place_fn perm_place; /* where perm goes (rt_engine_build_into), */
+  void *perm_ctx;               /* with its context; NULL: the tree's own */
+  uint32_t *perm_into; /* the caller's memory perm_place may give */
   void *owner;      /* for on_done: the connection's answer slot */
 };
 

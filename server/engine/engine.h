@@ -52,16 +52,22 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
-/* rt_engine_build with perm written straight into the caller's memory
- * (perm_cap uint32s at perm, say a shared-memory answer's output area)
- * where it fits: out->perm is then perm, which the tree does not own, so
- * the caller sets out->perm to NULL before rt_tree_free. Where it does not
- * fit, or perm is NULL, as rt_engine_build. On failure nothing of the
- * caller's is freed. */
+/* Where a build's perm goes: called once with the tree complete but for
+ * perm (t->perm NULL; every other array and count final), it returns room
+ * for t->n_valid uint32s of the caller's, or NULL for memory of the
+ * tree's own. */
+typedef uint32_t *(*rt_perm_place_fn)(void *ctx, const rt_tree_t *t);
+
+/* rt_engine_build with perm written straight where `place` says (a
+ * shared-memory answer's output area, say): so the caller can see that the
+ * whole answer fits before any of it is written. out->perm is then the
+ * caller's memory, which the tree does not own: the caller sets out->perm
+ * to NULL before rt_tree_free. place NULL: as rt_engine_build. perm is the
+ * last thing written; on failure nothing of the caller's is freed, and
+ * only a device error in that last download leaves part of it written. */
 rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
-                               const rt_options_t *opt, uint32_t *perm,
-                               size_t perm_cap, rt_tree_t *out,
-                               rt_error_t *err);
+                               const rt_options_t *opt, rt_perm_place_fn place,
+                               void *ctx, rt_tree_t *out, rt_error_t *err);
 
 /* Readies the engine for batches of about n_rays_hint rays: builds a
  * made-up batch of that many (at least 98304) under both leaf orders with

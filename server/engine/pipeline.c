@@ -11,23 +11,14 @@
 #include "pipeline.h"
 #include "util.h"
 
-/* Moves the nodes and the sorted rays into out: perm (into b->perm_into
- * where it fits), the invalid rays (sorted last, in index order) and the
- * node arrays. */
+/* Moves the nodes and the invalid rays (sorted last, in index order) into
+ * out; perm comes last (place_perm). */
 static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
                         rt_error_t *err) {
   uint32_t n_invalid = b->totals[RT_CNT_INVALID], n_valid = b->n - n_invalid;
   rt_code_t rc;
   out->n_rays = b->n;
   out->n_valid = n_valid;
-  out->perm = b->perm_into != NULL && n_valid <= b->perm_cap
-                  ? b->perm_into
-                  : malloc(4 * (size_t)(n_valid ? n_valid : 1));
-  if (out->perm == NULL)
-    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
-  if ((rc = rt_download(e, RT_BUF_vals, 0, out->perm, 4 * (size_t)n_valid,
-                        err)) != RT_EOK)
-    return rc;
   if (b->opt->invalid == RT_INVALID_SEPARATE) {
     out->n_invalid = n_invalid;
     out->invalid = malloc(4 * (size_t)(n_invalid ? n_invalid : 1));
@@ -55,6 +46,29 @@ static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
   return RT_EOK;
 }
 
+/* Where perm goes: the caller's memory where `place` gives it, once
+ * every other array of the tree is final, so that the caller can tell
+ * whether the whole answer fits before anything of its is written; else
+ * memory of the tree's own. perm_out is the caller's memory, or NULL. */
+static uint32_t *perm_room(rt_tree_t *out, rt_perm_place_fn place, void *ctx,
+                           uint32_t **perm_out) {
+  *perm_out = place != NULL ? place(ctx, out) : NULL;
+  if (*perm_out != NULL)
+    return *perm_out;
+  return malloc(4 * (size_t)(out->n_valid ? out->n_valid : 1));
+}
+
+/* The sorted rays into perm, the last array. */
+static rt_code_t place_perm(rt_engine_t *e, rt_tree_t *out,
+                            rt_perm_place_fn place, void *ctx,
+                            uint32_t **perm_out, rt_error_t *err) {
+  uint32_t *p = perm_room(out, place, ctx, perm_out);
+  if (p == NULL)
+    return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
+  out->perm = p;
+  return rt_download(e, RT_BUF_vals, 0, p, 4 * (size_t)out->n_valid, err);
+}
+
 /* Node bounds, only when asked for. */
 static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
                              rt_error_t *err) {
@@ -70,32 +84,36 @@ static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
 rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
-  return rt_engine_build_into(e, batch, opt, NULL, 0, out, err);
+  return rt_engine_build_into(e, batch, opt, NULL, NULL, out, err);
 }
 
-/* The host path, its perm then copied into the caller's memory where it
- * fits. */
+/* The host path, its perm then copied where `place` says. */
 static rt_code_t host_build_into(const rt_batch_t *batch,
-                                 const rt_options_t *opt, uint32_t *perm,
-                                 size_t perm_cap, rt_tree_t *out,
-                                 rt_error_t *err) {
+                                 const rt_options_t *opt,
+                                 rt_perm_place_fn place, void *ctx,
+                                 rt_tree_t *out, rt_error_t *err) {
   rt_code_t rc = rt_host_build(batch, opt, out, err);
-  if (rc == RT_EOK && perm != NULL && out->n_valid <= perm_cap) {
-    memcpy(perm, out->perm, 4 * (size_t)out->n_valid);
-    free(out->perm);
-    out->perm = perm;
+  if (rc != RT_EOK || place == NULL)
+    return rc;
+  uint32_t *own = out->perm, *p;
+  out->perm = NULL; /* as place_perm shows the tree */
+  if ((p = place(ctx, out)) != NULL) {
+    memcpy(p, own, 4 * (size_t)out->n_valid);
+    free(own);
+    own = p;
   }
-  return rc;
+  out->perm = own;
+  return RT_EOK;
 }
 
 rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
-                               const rt_options_t *opt, uint32_t *perm,
-                               size_t perm_cap, rt_tree_t *out,
-                               rt_error_t *err) {
+                               const rt_options_t *opt, rt_perm_place_fn place,
+                               void *ctx, rt_tree_t *out, rt_error_t *err) {
   if (e->host_max > 0 && batch != NULL && batch->n <= e->host_max) {
     e->host_builds++;
-    return host_build_into(batch, opt, perm, perm_cap, out, err);
+    return host_build_into(batch, opt, place, ctx, out, err);
   }
+  uint32_t *perm = NULL; /* the caller's, once placed */
   double t_start = rt_now_s(), t = t_start;
   rt_timings_t *tm = &out->timings;
   memset(out, 0, sizeof(*out));
@@ -106,9 +124,7 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
                   .opt = opt,
                   .n = (uint32_t)batch->n,
                   .depth = opt->max_depth,
-                  .sub = &e->sub,
-                  .perm_into = perm,
-                  .perm_cap = perm_cap};
+                  .sub = &e->sub};
   e->sub.n = 0;
   b.stride = b.n ? b.n : 1;
   b.items = rt_ray_items(e, b.n);
@@ -149,6 +165,7 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
   tm->node_bounds = rt_lap_s(&t);
   RT_TRY(output(e, &b, out, err));
   rt_tree_keep_wanted(out, opt->want);
+  RT_TRY(place_perm(e, out, place, ctx, &perm, err));
   tm->output = rt_lap_s(&t);
   tm->total = t - t_start;
   return RT_EOK;
@@ -156,7 +173,7 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
 error:
   clFinish(e->dev.queue);
   rt_nodes_free(&b.nodes);
-  if (out->perm == perm)
+  if (perm != NULL && out->perm == perm)
     out->perm = NULL; /* the caller's */
   rt_tree_free(out);
   return rc;

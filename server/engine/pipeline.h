@@ -159,8 +159,6 @@ typedef struct {
   subtrees_t *sub;                        /* the subtrees emitted so far */
   uint32_t level_start[RT_MAX_DEPTH + 2]; /* first node of each level */
   double refine_s; /* sorting time inside the tree stage */
-  uint32_t *perm_into; /* the caller's memory for perm, or NULL */
-  size_t perm_cap;     /* uint32s there */
 } rt_build_t;
 
 /* The longest node the local sorts of build b take (e->local_max or, under
