@@ -15,6 +15,7 @@
 #include <string.h>
 #include <dirent.h>
 #include <netinet/in.h>
+#include <poll.h>
 #include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/un.h>
@@ -356,6 +357,67 @@ static void test_build_refusals(void **state) {
   munmap(m, 65536);
   close(fd);
   close(s);
+  assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
+}
+
+/* A client whose connection breaks while its shared-memory build runs
+ * gets nothing more written into its memory: the engine writes perm into
+ * the output area itself (rt_engine_build_into), and the daemon tells it
+ * the client is gone (conn_close). The connection is reset (closed with an
+ * answer unread) right after the build of 2M rays is sent. */
+static void test_gone_client_written_nothing(void **state) {
+  (void)state;
+  enum { N = 2097152 };
+  rt_options_t opt;
+  rt_options_default(&opt);
+  uint64_t rays = (24 * (uint64_t)N + 63) / 64 * 64;
+  uint64_t out = rt_shm_out_bytes(N, &opt), small = rt_shm_out_bytes(64, &opt);
+  size_t bytes = (size_t)(rays + out + small);
+  rt_daemon_t d;
+  assert_int_equal(rt_daemon_start(&d, NULL), 0);
+  int fd = make_memfd(bytes, 1);
+  uint8_t *m = mmap(NULL, bytes, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  assert_true(m != MAP_FAILED);
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, N), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 8);
+  memcpy(m, r.origins, 12 * (size_t)N);
+  memcpy(m + 12 * (size_t)N, r.directions, 12 * (size_t)N);
+  rt_rays_free(&r);
+  memset(m + rays, 0xab, (size_t)out);
+  int s = rt_daemon_raw_connect(&d);
+  answer_t reg = do_register(s, &fd, 1, 0);
+  assert_int_equal(reg.type, RT_MSG_REGION);
+  /* A small build whose answer stays unread, so that close() resets. */
+  Raytree__ShmBuildRequest q = RAYTREE__SHM_BUILD_REQUEST__INIT;
+  q.region = reg.region, q.n_rays = 64;
+  q.origins_offset = 0, q.directions_offset = 12 * (uint64_t)N;
+  q.out_offset = rays + out, q.out_size = small;
+  uint8_t meta[128];
+  send_raw(s, RT_MSG_BUILD_SHM_REQUEST, 7, meta,
+           raytree__shm_build_request__pack(&q, meta), NULL, 0);
+  struct pollfd pf = {s, POLLIN, 0};
+  assert_int_equal(poll(&pf, 1, 60000), 1);
+  q.n_rays = N, q.out_offset = rays, q.out_size = out;
+  send_raw(s, RT_MSG_BUILD_SHM_REQUEST, 8, meta,
+           raytree__shm_build_request__pack(&q, meta), NULL, 0);
+  close(s);
+  /* Dropped once built (clients_gone), or cancelled while still queued. */
+  for (int waited = 0;; waited++) {
+    uint64_t gone = rt_daemon_stat(&d, "clients_gone");
+    uint64_t cancelled = rt_daemon_stat(&d, "builds_cancelled");
+    if (gone != UINT64_MAX && cancelled != UINT64_MAX && gone + cancelled >= 1)
+      break;
+    if (waited > 24000)
+      fail_msg("the gone client's build neither ended nor was cancelled");
+    usleep(5000);
+  }
+  for (uint64_t i = 0; i < out; i++)
+    if (m[rays + i] != 0xab)
+      fail_msg("byte %llu of a gone client's output area was written",
+               (unsigned long long)i);
+  munmap(m, bytes);
+  close(fd);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
@@ -744,6 +806,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_same_trees),
       cmocka_unit_test(test_register_refusals),
       cmocka_unit_test(test_build_refusals),
+      cmocka_unit_test(test_gone_client_written_nothing),
       cmocka_unit_test(test_tcp_and_budget),
       cmocka_unit_test(test_regions_leave_a_frame),
       cmocka_unit_test(test_register_tmpfs_only),

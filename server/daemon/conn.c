@@ -601,6 +601,10 @@ static void conn_close(rt_conn_t *c) {
   if (c->flags & RT_CONN_CLOSING)
     return;
   c->flags |= RT_CONN_CLOSING;
+  /* Its builds still running write nothing more into its regions. */
+  for (rt_pending_t *p = c->head; p != NULL; p = p->next)
+    if (p->a.region != NULL)
+      atomic_store(&p->a.job.abandoned, 1);
   uv_read_stop(&c->h.stream);
   uv_close(&c->h.handle, on_close);
 }

@@ -276,10 +276,15 @@ static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
 /* rt_perm_place_fn of a shared-memory build (on the device thread): perm
  * is the first array of the output area (rt_proto_encode_tree_into places
  * it at out_offset, 8-aligned), so the engine writes it there, but only
- * where the whole answer fits: else the answer is refused with nothing of
- * the area written (docs/PROTOCOL.md section 12.3). */
+ * where the whole answer fits and its client is still there: else the
+ * answer is refused with nothing of the area written (docs/PROTOCOL.md
+ * section 12.3), or dropped. */
 static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
-  const rt_answer_t *a = ctx;
+  rt_answer_t *a = ctx;
+  /* A client that is gone gets nothing more written into its memory
+   * (conn_close); only a download already under way may still land. */
+  if (atomic_load(&a->job.abandoned))
+    return NULL;
   uint64_t need =
       rt_proto_tree_bytes(t) + rt_frame_align(4 * (uint64_t)t->n_valid);
   return need <= a->out_size ? a->job.perm_into : NULL;

@@ -5,6 +5,7 @@
 #ifndef RT_QUEUE_H
 #define RT_QUEUE_H
 
+#include <stdatomic.h>
 #include <uv.h>
 
 #include "engine.h"
@@ -22,6 +23,8 @@ struct rt_job {
   rt_perm_place_fn perm_place; /* where perm goes (rt_engine_build_into), */
   void *perm_ctx;               /* with its context; NULL: the tree's own */
   uint32_t *perm_into; /* the caller's memory perm_place may give */
+  atomic_int abandoned; /* the loop thread's word that the client is gone:
+                           perm_place then gives no room in its region */
   void *owner;      /* for on_done: the connection's answer slot */
 };
 
