@@ -152,7 +152,8 @@ size_t rt_region_size(const rt_region_t *r);
 
 /* Unregisters r (a round trip; needs no builds in flight) and unmaps it;
  * r is freed whatever the daemon says. With c NULL (the connection is
- * gone, and the daemon unmapped it then), it only unmaps. */
+ * gone: the daemon unmaps it once a build still running from it ends,
+ * and writes no answer into it), it only unmaps. */
 rt_code_t rt_client_region_free(rt_client_t *c, rt_region_t *r,
                                 rt_error_t *err);
 
