@@ -585,7 +585,7 @@ int main(int argc, char **argv) {
     } else if (!strcmp(a, "--error-dists") && v) {
       if ((n_err_dists = parse_dists(v, err_dists)) <= 0)
         die("bad --error-dists '%s': give names of uniform, camera, "
-            "hemisphere, directional, clustered, comma-separated",
+            "hemisphere, directional, clustered, pixels, comma-separated",
             v);
       i++;
     } else if (!strcmp(a, "--error-depths") && v) {
