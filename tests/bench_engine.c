@@ -579,7 +579,7 @@ int main(int argc, char **argv) {
     } else if (!strcmp(a, "--dists") && v) {
       if ((n_dists = parse_dists(v, dists)) <= 0)
         die("bad --dists '%s': give names of uniform, camera, hemisphere, "
-            "directional, clustered, comma-separated",
+            "directional, clustered, pixels, comma-separated",
             v);
       i++;
     } else if (!strcmp(a, "--error-dists") && v) {
