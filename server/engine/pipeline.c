@@ -145,12 +145,13 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
     RT_TRY(rt_finish(e, err));
     tm->classify = rt_lap_s(&t);
     RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
-    rt_plan_first_sort(e, &b);
+    rt_plan_first_sort(e, &b, 1);
   }
   RT_TRY(rt_stage_keys(e, &b, err));
-  if (overlap)
+  if (overlap) {
     RT_TRY(rt_stage_root_bounds(e, &b, out->root_bounds, err));
-  else
+    rt_plan_first_sort(e, &b, 0); /* the keys ran: they counted nothing */
+  } else
     RT_TRY(rt_finish(e, err));
   *(overlap ? &tm->classify : &tm->keys) = rt_lap_s(&t);
   RT_TRY(rt_stage_first_sort(e, &b, err));

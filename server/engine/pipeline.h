@@ -305,10 +305,10 @@ rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
                           uint32_t *rec, rt_error_t *err);
 /* How deep the first sort goes (b->first_levels, from b->totals and
  * b->dbits), and whether the keys stage counts its digits (b->hist_bits):
- * e->hist_in_keys, a first sort to do, and a digit of at most
- * e->dev.counted_bits bits (a CPU device). Before rt_stage_keys, or with
- * no hist_bits. */
-void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b);
+ * may_count (the keys are still to launch), e->hist_in_keys, a first sort
+ * to do, and a digit of at most e->dev.counted_bits bits (a CPU device).
+ * Before rt_stage_first_sort. */
+void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b, int may_count);
 /* The first, global sort: by face and the levels every root needs. */
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 

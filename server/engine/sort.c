@@ -273,7 +273,7 @@ rt_code_t rt_sort_local(rt_engine_t *e, const uint32_t *begin,
 /* Each face by the levels every root needs at least, but only as deep as
  * it takes to cut an even batch into segments that the local sort takes
  * in cache. */
-void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b) {
+void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b, int may_count) {
   unsigned l0 = 0;
   for (int f = 0; f < RT_ROOTS; f++) {
     unsigned l =
@@ -290,7 +290,8 @@ void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b) {
    * all ones: it sorts last), so one digit takes both. */
   unsigned bits = 3 + b->dbits * l0;
   b->hist_bits = 0;
-  if (e->hist_in_keys && l0 > 0 && bits <= e->dev.counted_bits) {
+  if (may_count && e->hist_in_keys && l0 > 0 &&
+      bits <= e->dev.counted_bits) {
     b->hist_bits = bits;
     b->hist_shift = b->dbits * (b->depth - l0);
   }
@@ -332,8 +333,6 @@ static rt_code_t first_sort_counted(rt_engine_t *e, rt_build_t *b,
 rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   if (b->hist_bits > 0)
     return first_sort_counted(e, b, err);
-  rt_plan_first_sort(e, b);
-  b->hist_bits = 0;
   unsigned l0 = b->first_levels;
   if (l0 == 0)
     return RT_EOK;
