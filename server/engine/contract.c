@@ -207,16 +207,20 @@ void rt_widen_uv(float *lo, float *hi) {
   *hi = fminf(1.0f, nextafterf(*hi, INFINITY));
 }
 
-rt_code_t rt_collect_leaves(rt_tree_t *t, rt_error_t *err) {
+rt_code_t rt_count_leaves(rt_tree_t *t, rt_error_t *err) {
   uint32_t n_leaves = 0;
   for (uint32_t i = 0; i < t->n_nodes; i++)
     n_leaves += t->child_count[i] == 0 && t->count[i] > 0;
   t->n_leaves = n_leaves;
   t->leaves = malloc(sizeof(uint32_t) * (n_leaves ? n_leaves : 1));
-  /* Depth of the walk is at most max_depth + 1 levels of 32 children. */
-  uint32_t stack[(RT_MAX_DEPTH + 2) * 32];
   if (t->leaves == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of memory for leaves");
+  return RT_EOK;
+}
+
+void rt_fill_leaves(rt_tree_t *t) {
+  /* Depth of the walk is at most max_depth + 1 levels of 32 children. */
+  uint32_t stack[(RT_MAX_DEPTH + 2) * 32];
   uint32_t top = 0, out = 0;
   for (uint32_t r = RT_ROOTS; r-- > 0;)
     stack[top++] = r;
@@ -230,7 +234,13 @@ rt_code_t rt_collect_leaves(rt_tree_t *t, rt_error_t *err) {
     for (uint32_t c = t->child_count[i]; c-- > 0;)
       stack[top++] = t->child_first[i] + c;
   }
-  return RT_EOK;
+}
+
+rt_code_t rt_collect_leaves(rt_tree_t *t, rt_error_t *err) {
+  rt_code_t rc = rt_count_leaves(t, err);
+  if (rc == RT_EOK)
+    rt_fill_leaves(t);
+  return rc;
 }
 
 rt_code_t rt_build_check(const rt_batch_t *batch, const rt_options_t *opt,

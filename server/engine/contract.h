@@ -72,5 +72,9 @@ void rt_widen_uv(float *lo, float *hi);
 /* Fills t->leaves (ascending first) by a depth-first walk of the nodes.
  * Returns RT_EOK or RT_EOUT_OF_MEMORY. */
 rt_code_t rt_collect_leaves(rt_tree_t *t, rt_error_t *err);
+/* The same in two steps: t->n_leaves and room for them, then the walk,
+ * which needs the node arrays (a build overlaps it with perm's copy). */
+rt_code_t rt_count_leaves(rt_tree_t *t, rt_error_t *err);
+void rt_fill_leaves(rt_tree_t *t);
 
 #endif

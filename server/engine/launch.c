@@ -102,6 +102,18 @@ rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
   return RT_EOK;
 }
 
+rt_code_t rt_download_start(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
+                            void *dst, size_t bytes, rt_error_t *err) {
+  if (bytes == 0)
+    return RT_EOK;
+  cl_int st = clEnqueueReadBuffer(e->dev.queue, e->dev.buf[id], CL_FALSE,
+                                  offset, bytes, dst, 0, NULL, NULL);
+  if (st != CL_SUCCESS)
+    return rt_cl_fail(err, "clEnqueueReadBuffer", st);
+  e->pending = 1;
+  return RT_EOK;
+}
+
 const void *rt_view(rt_engine_t *e, rt_buffer_id_t id, size_t bytes,
                     void **copy, rt_error_t *err) {
   rt_code_t rc;

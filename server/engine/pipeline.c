@@ -12,9 +12,11 @@
 #include "util.h"
 
 /* Moves the nodes and the invalid rays (sorted last, in index order) into
- * out; perm comes last (place_perm). */
-static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
-                        rt_error_t *err) {
+ * out, and the leaves when asked for: only counted, with room made, where
+ * fill_leaves_later (rt_fill_leaves once perm's copy is under way); perm
+ * comes last (place_perm). */
+static rt_code_t output(rt_engine_t *e, rt_build_t *b, int fill_leaves_later,
+                        rt_tree_t *out, rt_error_t *err) {
   uint32_t n_invalid = b->totals[RT_CNT_INVALID], n_valid = b->n - n_invalid;
   rt_code_t rc;
   out->n_rays = b->n;
@@ -41,9 +43,11 @@ static rt_code_t output(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
   free(nodes->sorted_to);
   free(nodes->rec);
   memset(nodes, 0, sizeof(*nodes));
-  if (b->opt->want & RT_WANT_LEAVES)
-    return rt_collect_leaves(out, err);
-  return RT_EOK;
+  if (!(b->opt->want & RT_WANT_LEAVES))
+    return RT_EOK;
+  if (fill_leaves_later)
+    return rt_count_leaves(out, err);
+  return rt_collect_leaves(out, err);
 }
 
 /* Where perm goes: the caller's memory where `place` gives it, once
@@ -58,15 +62,19 @@ static uint32_t *perm_room(rt_tree_t *out, rt_perm_place_fn place, void *ctx,
   return malloc(4 * (size_t)(out->n_valid ? out->n_valid : 1));
 }
 
-/* The sorted rays into perm, the last array. */
+/* The sorted rays into perm, the last array; with `start` the copy is
+ * only started (rt_finish waits for it). */
 static rt_code_t place_perm(rt_engine_t *e, rt_tree_t *out,
-                            rt_perm_place_fn place, void *ctx,
+                            rt_perm_place_fn place, void *ctx, int start,
                             uint32_t **perm_out, rt_error_t *err) {
   uint32_t *p = perm_room(out, place, ctx, perm_out);
   if (p == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
   out->perm = p;
-  return rt_download(e, RT_BUF_vals, 0, p, 4 * (size_t)out->n_valid, err);
+  const size_t bytes = 4 * (size_t)out->n_valid;
+  if (start)
+    return rt_download_start(e, RT_BUF_vals, 0, p, bytes, err);
+  return rt_download(e, RT_BUF_vals, 0, p, bytes, err);
 }
 
 /* Node bounds, only when asked for. */
@@ -164,9 +172,19 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
   tm->sort += b.refine_s;
   RT_TRY(node_bounds(e, &b, out, err));
   tm->node_bounds = rt_lap_s(&t);
-  RT_TRY(output(e, &b, out, err));
+  /* The walk for the leaves and perm's copy both read memory the other
+   * does not write: the walk runs while a thread of the queue copies (4M
+   * area-light rays: 2.4 ms each). It needs the node arrays, so only when
+   * they are kept. */
+  const int walk_meanwhile =
+      (opt->want & RT_WANT_LEAVES) && (opt->want & RT_WANT_NODES);
+  RT_TRY(output(e, &b, walk_meanwhile, out, err));
   rt_tree_keep_wanted(out, opt->want);
-  RT_TRY(place_perm(e, out, place, ctx, &perm, err));
+  RT_TRY(place_perm(e, out, place, ctx, walk_meanwhile, &perm, err));
+  if (walk_meanwhile) {
+    rt_fill_leaves(out);
+    RT_TRY(rt_finish(e, err));
+  }
   tm->output = rt_lap_s(&t);
   tm->total = t - t_start;
   return RT_EOK;

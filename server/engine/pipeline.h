@@ -190,6 +190,11 @@ rt_code_t rt_upload(rt_engine_t *e, rt_buffer_id_t id, const void *src,
 /* Reads `bytes` of buffer id from `offset` into dst, blocking. */
 rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
                       void *dst, size_t bytes, rt_error_t *err);
+/* Starts reading `bytes` of buffer id from `offset` into dst, through the
+ * queue even on a CPU device, where one of its threads copies: the host
+ * may work meanwhile. dst must not be read or freed before rt_finish. */
+rt_code_t rt_download_start(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
+                            void *dst, size_t bytes, rt_error_t *err);
 /* Read access to the first `bytes` of buffer id, after everything
  * enqueued: the engine's own memory on a CPU, else a copy in *copy, which
  * the caller frees. NULL with err filled on failure. */
