@@ -52,10 +52,11 @@ rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err);
 
-/* Where a build's perm goes: called once with the tree complete but for
- * perm (t->perm NULL; every other array and count final), it returns room
- * for t->n_valid uint32s of the caller's, or NULL for memory of the
- * tree's own. */
+/* Where a build's perm goes: called once with every count of the tree
+ * final and every array it will have allocated (t->perm NULL), so that
+ * the whole answer's size is known; the leaves may still be filled in
+ * while perm is copied. It returns room for t->n_valid uint32s of the
+ * caller's, or NULL for memory of the tree's own. */
 typedef uint32_t *(*rt_perm_place_fn)(void *ctx, const rt_tree_t *t);
 
 /* rt_engine_build with perm written straight where `place` says (a

@@ -103,15 +103,33 @@ rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
 }
 
 rt_code_t rt_download_start(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
-                            void *dst, size_t bytes, rt_error_t *err) {
+                            void *dst, size_t bytes, cl_event *done,
+                            rt_error_t *err) {
+  *done = NULL;
   if (bytes == 0)
     return RT_EOK;
   cl_int st = clEnqueueReadBuffer(e->dev.queue, e->dev.buf[id], CL_FALSE,
-                                  offset, bytes, dst, 0, NULL, NULL);
-  if (st != CL_SUCCESS)
+                                  offset, bytes, dst, 0, NULL, done);
+  if (st != CL_SUCCESS) {
+    *done = NULL;
     return rt_cl_fail(err, "clEnqueueReadBuffer", st);
+  }
   e->pending = 1;
   return RT_EOK;
+}
+
+rt_code_t rt_download_done(cl_event *done, rt_error_t *err) {
+  if (*done == NULL)
+    return RT_EOK;
+  cl_int status = CL_COMPLETE;
+  cl_int st = clGetEventInfo(*done, CL_EVENT_COMMAND_EXECUTION_STATUS,
+                             sizeof(status), &status, NULL);
+  clReleaseEvent(*done);
+  *done = NULL;
+  if (st != CL_SUCCESS)
+    return rt_cl_fail(err, "clGetEventInfo", st);
+  return status < 0 ? rt_cl_fail(err, "clEnqueueReadBuffer (ended)", status)
+                    : RT_EOK;
 }
 
 const void *rt_view(rt_engine_t *e, rt_buffer_id_t id, size_t bytes,

@@ -62,18 +62,19 @@ static uint32_t *perm_room(rt_tree_t *out, rt_perm_place_fn place, void *ctx,
   return malloc(4 * (size_t)(out->n_valid ? out->n_valid : 1));
 }
 
-/* The sorted rays into perm, the last array; with `start` the copy is
- * only started (rt_finish waits for it). */
+/* The sorted rays into perm, the last array; with `started` the copy is
+ * only started (rt_finish waits for it, rt_download_done checks it). */
 static rt_code_t place_perm(rt_engine_t *e, rt_tree_t *out,
-                            rt_perm_place_fn place, void *ctx, int start,
-                            uint32_t **perm_out, rt_error_t *err) {
+                            rt_perm_place_fn place, void *ctx,
+                            cl_event *started, uint32_t **perm_out,
+                            rt_error_t *err) {
   uint32_t *p = perm_room(out, place, ctx, perm_out);
   if (p == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory for perm");
   out->perm = p;
   const size_t bytes = 4 * (size_t)out->n_valid;
-  if (start)
-    return rt_download_start(e, RT_BUF_vals, 0, p, bytes, err);
+  if (started != NULL)
+    return rt_download_start(e, RT_BUF_vals, 0, p, bytes, started, err);
   return rt_download(e, RT_BUF_vals, 0, p, bytes, err);
 }
 
@@ -121,7 +122,8 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
     e->host_builds++;
     return host_build_into(batch, opt, place, ctx, out, err);
   }
-  uint32_t *perm = NULL; /* the caller's, once placed */
+  uint32_t *perm = NULL;        /* the caller's, once placed */
+  cl_event perm_copied = NULL; /* perm's copy, while it runs */
   double t_start = rt_now_s(), t = t_start;
   rt_timings_t *tm = &out->timings;
   memset(out, 0, sizeof(*out));
@@ -180,10 +182,12 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
       (opt->want & RT_WANT_LEAVES) && (opt->want & RT_WANT_NODES);
   RT_TRY(output(e, &b, walk_meanwhile, out, err));
   rt_tree_keep_wanted(out, opt->want);
-  RT_TRY(place_perm(e, out, place, ctx, walk_meanwhile, &perm, err));
+  RT_TRY(place_perm(e, out, place, ctx, walk_meanwhile ? &perm_copied : NULL,
+                    &perm, err));
   if (walk_meanwhile) {
     rt_fill_leaves(out);
     RT_TRY(rt_finish(e, err));
+    RT_TRY(rt_download_done(&perm_copied, err));
   }
   tm->output = rt_lap_s(&t);
   tm->total = t - t_start;
@@ -191,6 +195,8 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
 
 error:
   clFinish(e->dev.queue);
+  if (perm_copied != NULL)
+    clReleaseEvent(perm_copied);
   rt_nodes_free(&b.nodes);
   if (perm != NULL && out->perm == perm)
     out->perm = NULL; /* the caller's */

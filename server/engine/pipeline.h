@@ -192,9 +192,14 @@ rt_code_t rt_download(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
                       void *dst, size_t bytes, rt_error_t *err);
 /* Starts reading `bytes` of buffer id from `offset` into dst, through the
  * queue even on a CPU device, where one of its threads copies: the host
- * may work meanwhile. dst must not be read or freed before rt_finish. */
+ * may work meanwhile. dst must not be read or freed before rt_finish;
+ * then rt_download_done says whether the read succeeded (clFinish does not
+ * report a command that failed) and releases *done, which is NULL when
+ * nothing was started. */
 rt_code_t rt_download_start(rt_engine_t *e, rt_buffer_id_t id, size_t offset,
-                            void *dst, size_t bytes, rt_error_t *err);
+                            void *dst, size_t bytes, cl_event *done,
+                            rt_error_t *err);
+rt_code_t rt_download_done(cl_event *done, rt_error_t *err);
 /* Read access to the first `bytes` of buffer id, after everything
  * enqueued: the engine's own memory on a CPU, else a copy in *copy, which
  * the caller frees. NULL with err filled on failure. */

@@ -13,11 +13,17 @@
 rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
   if ((uint64_t)l->n + more <= l->cap)
     return RT_EOK;
+  /* Doubling until the nodes fit, never to the exact need: a level that
+   * filled the arrays exactly made the next one, however short, move all
+   * of them (4M bunny AO rays: 2.2-2.8 ms to add 156 nodes to 468K). */
   uint64_t want = l->cap ? 2 * (uint64_t)l->cap : 1024;
-  if (want < (uint64_t)l->n + more)
-    want = (uint64_t)l->n + more;
-  if (want > UINT32_MAX)
-    return rt_set_error(err, RT_EOUT_OF_MEMORY, "too many nodes");
+  while (want < (uint64_t)l->n + more)
+    want *= 2;
+  if (want > UINT32_MAX) {
+    if ((uint64_t)l->n + more > UINT32_MAX)
+      return rt_set_error(err, RT_EOUT_OF_MEMORY, "too many nodes");
+    want = UINT32_MAX;
+  }
   uint32_t cap = (uint32_t)want;
   void *p;
 #define GROW(field)                                                            \
@@ -379,30 +385,11 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   return RT_EOK;
 }
 
-/* The nodes to make room for before the roots. Growing the arrays later
- * moves every node made so far: 4M bunny AO rays paid 2.2-2.8 ms to add
- * their last level's 156 nodes to 468K. At leaf size L the batches of
- * bench_ratio make 7/L (bunny AO) to 13/L (uniform, area light) nodes a
- * valid ray, hence 16/L, and never more than two a ray (leaf size 1
- * makes about that many); room that no node takes costs no memory. */
-static uint32_t nodes_expected(const rt_build_t *b) {
-  const uint64_t n_valid = b->n - b->totals[RT_CNT_INVALID];
-  uint64_t most = 16 * n_valid / b->opt->leaf_size;
-  if (most > 2 * n_valid)
-    most = 2 * n_valid;
-  if (most > UINT32_MAX / 2)
-    most = UINT32_MAX / 2;
-  return (uint32_t)(RT_ROOTS + most);
-}
-
 /* The roots, one a face over the sorted pairs, then every level below:
  * the node array is its own queue. Leaves every split node's pairs sorted
  * by the key prefix of its children. */
 rt_code_t rt_stage_tree(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   nodes_t *nodes = &b->nodes;
-  /* Only a guess: a build that would need less still runs without it. */
-  rt_error_t no_room;
-  (void)rt_nodes_reserve(nodes, nodes_expected(b), &no_room);
   rt_code_t rc;
   uint32_t offset = 0;
   for (uint32_t f = 0; f < RT_ROOTS; f++) {
