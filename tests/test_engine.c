@@ -518,6 +518,41 @@ static void test_reduce_apart(void **state) {
   engine->reduce_apart = 0;
 }
 
+/* Levels numbered by two threads (split_level, every level with at least
+ * one child here) give the reference's trees: parents whose children come
+ * from subtree records, from the device (regions too small, long nodes),
+ * and both in one level, under both orders; a level whose second half is
+ * empty (one parent). */
+static void test_numbered_apart(void **state) {
+  (void)state;
+  const uint32_t was = engine->number_apart;
+  engine->number_apart = 1;
+  const uint64_t levels = engine->levels_apart;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 60000), 0);
+  const uint32_t caps[] = {0, 40};
+  for (int d = 0; d < RT_DIST_COUNT; d++) {
+    rt_rays_generate(&r, (rt_dist_t)d, 120 + d);
+    for (size_t c = 0; c < sizeof(caps) / sizeof(*caps); c++) {
+      engine->rec_cap_most = caps[c];
+      char what[96];
+      snprintf(what, sizeof(what), "%s, two threads a level, regions of %u",
+               rt_dist_name((rt_dist_t)d), caps[c]);
+      rt_options_t opt;
+      rt_options_default(&opt);
+      opt.invalid = RT_INVALID_SEPARATE;
+      expect_same_opt(&r, &opt, what);
+      opt.leaf_size = 7;
+      expect_same_opt(&r, &opt, what);
+    }
+  }
+  engine->rec_cap_most = 0;
+  rt_rays_free(&r);
+  if (engine->levels_apart == levels)
+    fail_msg("no level was numbered by two threads");
+  engine->number_apart = was;
+}
+
 /* The first sort from the histogram the keys stage counts (a CPU device:
  * face and first levels in one digit, rt_plan_first_sort) and from its own
  * passes by face group give the reference's trees, invalid rays among
@@ -963,6 +998,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_wide_step_stack),
       cmocka_unit_test(test_reduce_apart),
       cmocka_unit_test(test_first_sort_counted),
+      cmocka_unit_test(test_numbered_apart),
       cmocka_unit_test(test_build_into),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),

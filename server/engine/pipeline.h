@@ -46,6 +46,9 @@
  * RT_LOCAL_MAX). Nodes already sorted are walked up to the local sort's
  * limit (tree.c, walk_candidate). */
 #define RT_SUBTREE_MAX RT_LOCAL_MAX_TREE
+/* Levels of this many children or more are numbered by two host threads
+ * (tree.c, split_level). */
+#define RT_NUMBER_APART 65536
 /* The longest segment for which the local sort gives each work-item its
  * own scratch region (reused segment after segment, so it stays in
  * cache). */
@@ -99,6 +102,8 @@ struct rt_engine {
                                   the host (rt_host_build), CPU devices only:
                                   RT_HOST_MAX, 0 for none */
   uint64_t host_builds;        /* builds the host path took */
+  uint32_t number_apart;       /* RT_NUMBER_APART (tests lower it) */
+  uint64_t levels_apart;       /* levels two threads numbered */
   int hist_in_keys;            /* the keys stage may count the first sort's
                                   digits (CPU devices; tests clear it) */
   double kernel_s[RT_K_COUNT]; /* with profile: seconds per kernel, past

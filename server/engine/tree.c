@@ -4,6 +4,7 @@
  * (refine_level); then each parent's children are found on the device as
  * the runs of equal key prefix (kernels/tree.cl) and numbered here,
  * breadth-first (split_level). */
+#include <pthread.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -45,12 +46,12 @@ rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
   return RT_EOK;
 }
 
-/* Appends a node, with rec and child_count as nodes_t says; room for it
- * must be reserved. */
-static inline void put_node(nodes_t *l, uint32_t first, uint32_t count,
-                            uint8_t level, uint64_t cell, uint8_t sorted_to,
-                            uint32_t rec, uint8_t child_count) {
-  uint32_t i = l->n++;
+/* Writes node i (room for it reserved): the numbering of a level writes
+ * its children where their parents' child_first says. */
+static inline void put_node_at(nodes_t *l, uint32_t i, uint32_t first,
+                               uint32_t count, uint8_t level, uint64_t cell,
+                               uint8_t sorted_to, uint32_t rec,
+                               uint8_t child_count) {
   l->first[i] = first;
   l->count[i] = count;
   l->child_first[i] = 0;
@@ -59,6 +60,15 @@ static inline void put_node(nodes_t *l, uint32_t first, uint32_t count,
   l->cell[i] = cell;
   l->sorted_to[i] = sorted_to;
   l->rec[i] = rec;
+}
+
+/* Appends a node, with rec and child_count as nodes_t says; room for it
+ * must be reserved. */
+static inline void put_node(nodes_t *l, uint32_t first, uint32_t count,
+                            uint8_t level, uint64_t cell, uint8_t sorted_to,
+                            uint32_t rec, uint8_t child_count) {
+  put_node_at(l, l->n++, first, count, level, cell, sorted_to, rec,
+              child_count);
 }
 
 rt_code_t rt_nodes_push(nodes_t *l, uint32_t first, uint32_t count,
@@ -321,15 +331,76 @@ static rt_code_t device_children(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   return RT_EOK;
 }
 
+/* One share of a level's numbering: the children of the split parents
+ * [from, to) of level m, written where each parent's child_first says;
+ * `j` counts the parents before `from` whose children came from the
+ * device (their slots, per a parent, in sf and scnt). */
+typedef struct {
+  const rt_build_t *b;
+  nodes_t nodes; /* a copy of the header: the arrays are shared */
+  const uint32_t *sf, *scnt;
+  uint32_t from, to, j;
+  unsigned m;
+} numbering_t;
+
+static void number_children(const numbering_t *w) {
+  const rt_build_t *b = w->b;
+  nodes_t nodes = w->nodes;
+  const uint32_t leaf_size = b->opt->leaf_size, per = 1u << b->dbits;
+  const uint32_t *rec = b->sub->rec;
+  const uint8_t level = (uint8_t)(w->m + 1);
+  /* The children's records of a parent lie together, but those of one
+   * parent and the next apart (each region is emitted depth first): fetch
+   * them this many parents ahead. */
+  const uint32_t ahead = 16;
+  for (uint32_t i = w->from, j = w->j; i < w->to; i++) {
+    if (i + ahead < w->to && rt_has_rec(nodes.rec[i + ahead])) {
+      const uint32_t *p = rec + RT_REC_UINTS * (size_t)nodes.rec[i + ahead];
+      for (uint32_t c = 0; c < nodes.child_count[i + ahead]; c += 4)
+        __builtin_prefetch(p + RT_REC_UINTS * (size_t)c);
+    }
+    if (nodes.count[i] <= leaf_size)
+      continue;
+    uint32_t at = nodes.child_first[i];
+    const uint64_t cell = nodes.cell[i] << 5;
+    const uint8_t sorted_to = nodes.sorted_to[i];
+    if (rt_has_rec(nodes.rec[i])) {
+      const uint32_t c0 = nodes.rec[i], cn = nodes.child_count[i];
+      for (uint32_t c = c0; c < c0 + cn; c++) {
+        const uint32_t *x = rec + RT_REC_UINTS * (size_t)c;
+        uint32_t meta = x[RT_REC_META], below = meta >> RT_REC_COUNT_SHIFT;
+        put_node_at(&nodes, at++, x[RT_REC_FIRST], x[RT_REC_COUNT], level,
+                    cell | b->full_digit[meta & 0xff], sorted_to,
+                    below ? x[RT_REC_CHILD] : RT_NO_REC, (uint8_t)below);
+      }
+      continue;
+    }
+    const uint32_t *f = w->sf + per * (size_t)j, *c = w->scnt + per * (size_t)j;
+    /* Key digits and the contract's 5-bit digits are in the same order. */
+    for (uint32_t d = 0; d < per; d++)
+      if (c[d] != 0)
+        put_node_at(&nodes, at++, f[d], c[d], level, cell | b->full_digit[d],
+                    sorted_to, nodes.rec[i], 0);
+    j++;
+  }
+}
+
+static void *number_children_thread(void *w) {
+  number_children(w);
+  return NULL;
+}
+
 /* Appends the children of the split nodes among [ls, le) of level m,
  * breadth-first: parents in order, digits in order. A parent with a
  * subtree record has its children there; the others' are found on the
- * device. */
+ * device. Each parent's first child is known first, so that a level of
+ * e->number_apart children or more (RT_NUMBER_APART) is numbered by two
+ * threads, each a half of them: the copy is bound by memory, and the
+ * queue's threads sleep meanwhile. */
 static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
                              uint32_t le, unsigned m, rt_error_t *err) {
   nodes_t *nodes = &b->nodes;
   const uint32_t leaf_size = b->opt->leaf_size, per = 1u << b->dbits;
-  const uint32_t *rec = b->sub->rec;
   uint32_t n_dev = 0, n_children = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size) {
@@ -346,42 +417,37 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   if ((rc = rt_nodes_reserve(nodes, n_children, err)) != RT_EOK)
     return rc;
   const uint32_t *sf = slots, *scnt = slots + per * (size_t)n_dev;
-  /* The children's records of a parent lie together, but those of one
-   * parent and the next apart (each region is emitted depth first): fetch
-   * them this many parents ahead. */
-  const uint32_t ahead = 16;
+  /* Each parent's first child and count, and where the second half of
+   * the children begins: at parent `mid`, after j_mid device parents. */
+  const uint32_t base = nodes->n;
+  uint32_t at = base, mid = le, j_mid = 0;
   for (uint32_t i = ls, j = 0; i < le; i++) {
-    if (i + ahead < le && rt_has_rec(nodes->rec[i + ahead])) {
-      const uint32_t *p = rec + RT_REC_UINTS * (size_t)nodes->rec[i + ahead];
-      for (uint32_t c = 0; c < nodes->child_count[i + ahead]; c += 4)
-        __builtin_prefetch(p + RT_REC_UINTS * (size_t)c);
-    }
     if (nodes->count[i] <= leaf_size)
       continue;
-    nodes->child_first[i] = nodes->n;
-    const uint64_t cell = nodes->cell[i] << 5;
-    const uint8_t sorted_to = nodes->sorted_to[i];
-    if (rt_has_rec(nodes->rec[i])) {
-      const uint32_t c0 = nodes->rec[i], cn = nodes->child_count[i];
-      for (uint32_t c = c0; c < c0 + cn; c++) {
-        const uint32_t *x = rec + RT_REC_UINTS * (size_t)c;
-        uint32_t meta = x[RT_REC_META], below = meta >> RT_REC_COUNT_SHIFT;
-        put_node(nodes, x[RT_REC_FIRST], x[RT_REC_COUNT], (uint8_t)(m + 1),
-                 cell | b->full_digit[meta & 0xff], sorted_to,
-                 below ? x[RT_REC_CHILD] : RT_NO_REC, (uint8_t)below);
-      }
-      continue;
+    if (mid == le && at - base >= n_children / 2)
+      mid = i, j_mid = j;
+    nodes->child_first[i] = at;
+    if (!rt_has_rec(nodes->rec[i])) {
+      const uint32_t *c = scnt + per * (size_t)j++;
+      uint32_t k = 0;
+      for (uint32_t d = 0; d < per; d++)
+        k += c[d] != 0;
+      nodes->child_count[i] = (uint8_t)k;
     }
-    const uint32_t *f = sf + per * (size_t)j, *c = scnt + per * (size_t)j;
-    /* Key digits and the contract's 5-bit digits are in the same order. */
-    for (uint32_t d = 0; d < per; d++)
-      if (c[d] != 0) {
-        put_node(nodes, f[d], c[d], (uint8_t)(m + 1), cell | b->full_digit[d],
-                 sorted_to, nodes->rec[i], 0);
-        nodes->child_count[i]++;
-      }
-    j++;
+    at += nodes->child_count[i];
   }
+  numbering_t first = {b, *nodes, sf, scnt, ls, mid, 0, m};
+  numbering_t second = {b, *nodes, sf, scnt, mid, le, j_mid, m};
+  pthread_t helper;
+  const int apart = n_children >= e->number_apart &&
+                    pthread_create(&helper, NULL, number_children_thread,
+                                   &second) == 0;
+  e->levels_apart += apart;
+  first.to = apart ? mid : le;
+  number_children(&first);
+  if (apart)
+    pthread_join(helper, NULL);
+  nodes->n = at;
   return RT_EOK;
 }
 
