@@ -530,14 +530,22 @@ static void test_numbered_apart(void **state) {
   const uint64_t levels = engine->levels_apart;
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 60000), 0);
-  const uint32_t caps[] = {0, 40};
+  /* Regions without limit, regions too small (device parents only), and
+   * a local sort's limit so low that short nodes get records while long
+   * ones stay on the device: levels of both kinds of parent. */
+  const struct {
+    uint32_t rec_cap, local_max;
+  } cases[] = {{0, RT_LOCAL_MAX}, {40, RT_LOCAL_MAX}, {0, 2000}};
   for (int d = 0; d < RT_DIST_COUNT; d++) {
     rt_rays_generate(&r, (rt_dist_t)d, 120 + d);
-    for (size_t c = 0; c < sizeof(caps) / sizeof(*caps); c++) {
-      engine->rec_cap_most = caps[c];
-      char what[96];
-      snprintf(what, sizeof(what), "%s, two threads a level, regions of %u",
-               rt_dist_name((rt_dist_t)d), caps[c]);
+    for (size_t c = 0; c < sizeof(cases) / sizeof(*cases); c++) {
+      engine->rec_cap_most = cases[c].rec_cap;
+      engine->local_max = cases[c].local_max;
+      char what[128];
+      snprintf(what, sizeof(what),
+               "%s, two threads a level, regions of %u, local sorts to %u",
+               rt_dist_name((rt_dist_t)d), cases[c].rec_cap,
+               cases[c].local_max);
       rt_options_t opt;
       rt_options_default(&opt);
       opt.invalid = RT_INVALID_SEPARATE;
@@ -547,10 +555,11 @@ static void test_numbered_apart(void **state) {
     }
   }
   engine->rec_cap_most = 0;
+  engine->local_max = RT_LOCAL_MAX;
+  engine->number_apart = was;
   rt_rays_free(&r);
   if (engine->levels_apart == levels)
     fail_msg("no level was numbered by two threads");
-  engine->number_apart = was;
 }
 
 /* The first sort from the histogram the keys stage counts (a CPU device:
