@@ -90,6 +90,31 @@ static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
   return rt_stage_node_bounds(e, b, out->node_bounds, err);
 }
 
+/* output, then perm where `place` says. The walk for the leaves and perm's
+ * copy read memory the other does not write, so the walk runs while a
+ * thread of the queue copies (4M area-light rays: 2.4 ms each); it needs
+ * the node arrays, so only when they are kept. *perm_copied is that copy
+ * while it runs: the caller's error path waits for it and releases it. */
+static rt_code_t output_and_perm(rt_engine_t *e, rt_build_t *b,
+                                 rt_perm_place_fn place, void *ctx,
+                                 rt_tree_t *out, uint32_t **perm,
+                                 cl_event *perm_copied, rt_error_t *err) {
+  const unsigned want = b->opt->want;
+  const int walk_meanwhile = (want & RT_WANT_LEAVES) && (want & RT_WANT_NODES);
+  rt_code_t rc = output(e, b, walk_meanwhile, out, err);
+  if (rc != RT_EOK)
+    return rc;
+  rt_tree_keep_wanted(out, want);
+  rc = place_perm(e, out, place, ctx, walk_meanwhile ? perm_copied : NULL,
+                  perm, err);
+  if (rc != RT_EOK || !walk_meanwhile)
+    return rc;
+  rt_fill_leaves(out);
+  if ((rc = rt_finish(e, err)) != RT_EOK)
+    return rc;
+  return rt_download_done(perm_copied, err);
+}
+
 rt_code_t rt_engine_build(rt_engine_t *e, const rt_batch_t *batch,
                           const rt_options_t *opt, rt_tree_t *out,
                           rt_error_t *err) {
@@ -174,21 +199,7 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
   tm->sort += b.refine_s;
   RT_TRY(node_bounds(e, &b, out, err));
   tm->node_bounds = rt_lap_s(&t);
-  /* The walk for the leaves and perm's copy both read memory the other
-   * does not write: the walk runs while a thread of the queue copies (4M
-   * area-light rays: 2.4 ms each). It needs the node arrays, so only when
-   * they are kept. */
-  const int walk_meanwhile =
-      (opt->want & RT_WANT_LEAVES) && (opt->want & RT_WANT_NODES);
-  RT_TRY(output(e, &b, walk_meanwhile, out, err));
-  rt_tree_keep_wanted(out, opt->want);
-  RT_TRY(place_perm(e, out, place, ctx, walk_meanwhile ? &perm_copied : NULL,
-                    &perm, err));
-  if (walk_meanwhile) {
-    rt_fill_leaves(out);
-    RT_TRY(rt_finish(e, err));
-    RT_TRY(rt_download_done(&perm_copied, err));
-  }
+  RT_TRY(output_and_perm(e, &b, place, ctx, out, &perm, &perm_copied, err));
   tm->output = rt_lap_s(&t);
   tm->total = t - t_start;
   return RT_EOK;
