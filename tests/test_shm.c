@@ -176,8 +176,46 @@ static size_t region_bytes(size_t n, const rt_options_t *opt) {
   return (24 * n + 63) / 64 * 64 + rt_shm_out_bytes(n, opt);
 }
 
+/* One batch built into a region and inline: the trees byte for byte.
+ * Returns the rays built. */
+static uint64_t expect_same_tree(rt_client_t *c, rt_dist_t dist, size_t n,
+                                 uint64_t seed, uint32_t leaf_size,
+                                 int invalid_ray) {
+  rt_error_t err;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, n), 0);
+  rt_rays_generate(&r, dist, seed);
+  if (invalid_ray)
+    r.directions[3 * 5] = r.directions[3 * 5 + 1] = r.directions[3 * 5 + 2] =
+        0;
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.leaf_size = leaf_size;
+  opt.want |= RT_WANT_NODE_BOUNDS;
+  opt.invalid = RT_INVALID_SEPARATE;
+  rt_region_t *g = rt_client_region_new(c, region_bytes(n, &opt), &err);
+  assert_non_null(g);
+  rt_shm_batch_t b = fill_region(g, &r, &opt);
+  rt_tree_t shm, inl;
+  assert_int_equal(rt_client_build_shm(c, g, &b, &opt, &shm, &err), RT_EOK);
+  rt_batch_t batch = rt_rays_batch(&r);
+  assert_int_equal(rt_client_build(c, &batch, &opt, &inl, &err), RT_EOK);
+  char msg[256];
+  if (rt_tree_diff(&shm, &inl, msg, sizeof(msg)))
+    fail_msg("%s, %zu rays: %s", rt_dist_name(dist), n, msg);
+  assert_true((uint8_t *)shm.perm >=
+              (uint8_t *)rt_region_data(g) + b.out_offset);
+  assert_true(shm.timings.total > 0);
+  rt_tree_free(&inl);
+  assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
+  rt_rays_free(&r);
+  return 2 * (uint64_t)n;
+}
+
 /* Shared-memory trees are the inline trees, byte for byte, for every
- * distribution and with node bounds and invalid rays listed. */
+ * distribution and with node bounds and invalid rays listed; and a tree
+ * large enough that its leaves are walked while perm is copied into the
+ * region (RT_WALK_MEANWHILE nodes). */
 static void test_same_trees(void **state) {
   (void)state;
   rt_daemon_t d;
@@ -190,37 +228,11 @@ static void test_same_trees(void **state) {
   assert_int_equal(info.max_regions, 16);
   assert_int_equal(info.max_shm_bytes, 1ull << 30);
   uint64_t rays = 0; /* built, shared-memory and inline alike */
-  for (int dist = 0; dist < RT_DIST_COUNT; dist++) {
-    rt_rays_t r;
-    size_t n = 3000 + 1000 * (size_t)dist;
-    assert_int_equal(rt_rays_alloc(&r, n), 0);
-    rt_rays_generate(&r, (rt_dist_t)dist, 11 + (uint64_t)dist);
-    if (dist == 2)
-      r.directions[3 * 5] = r.directions[3 * 5 + 1] =
-          r.directions[3 * 5 + 2] = 0; /* an invalid ray */
-    rt_options_t opt;
-    rt_options_default(&opt);
-    opt.leaf_size = dist == 1 ? 1 : 16;
-    opt.want |= RT_WANT_NODE_BOUNDS;
-    opt.invalid = RT_INVALID_SEPARATE;
-    rt_region_t *g = rt_client_region_new(c, region_bytes(n, &opt), &err);
-    assert_non_null(g);
-    rt_shm_batch_t b = fill_region(g, &r, &opt);
-    rt_tree_t shm, inl;
-    assert_int_equal(rt_client_build_shm(c, g, &b, &opt, &shm, &err), RT_EOK);
-    rt_batch_t batch = rt_rays_batch(&r);
-    assert_int_equal(rt_client_build(c, &batch, &opt, &inl, &err), RT_EOK);
-    char msg[256];
-    if (rt_tree_diff(&shm, &inl, msg, sizeof(msg)))
-      fail_msg("%s: %s", rt_dist_name((rt_dist_t)dist), msg);
-    assert_true((uint8_t *)shm.perm >= (uint8_t *)rt_region_data(g) +
-                                           b.out_offset);
-    assert_true(shm.timings.total > 0);
-    rt_tree_free(&inl);
-    assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
-    rt_rays_free(&r);
-    rays += 2 * n;
-  }
+  for (int dist = 0; dist < RT_DIST_COUNT; dist++)
+    rays += expect_same_tree(c, (rt_dist_t)dist, 3000 + 1000 * (size_t)dist,
+                             11 + (uint64_t)dist, dist == 1 ? 1 : 16,
+                             dist == 2);
+  rays += expect_same_tree(c, RT_DIST_UNIFORM, 300000, 3, 8, 1);
   assert_int_equal(rt_daemon_stat(&d, "rays"), rays);
   rt_client_close(c);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);

@@ -91,16 +91,20 @@ static rt_code_t node_bounds(rt_engine_t *e, rt_build_t *b, rt_tree_t *out,
 }
 
 /* output, then perm where `place` says. The walk for the leaves and perm's
- * copy read memory the other does not write, so the walk runs while a
- * thread of the queue copies (4M area-light rays: 2.4 ms each); it needs
- * the node arrays, so only when they are kept. *perm_copied is that copy
- * while it runs: the caller's error path waits for it and releases it. */
+ * copy read memory the other does not write, so the walk of a tree of
+ * RT_WALK_MEANWHILE nodes or more runs while a thread of the queue copies
+ * (4M area-light rays: 2.4 ms each); a smaller one is not worth the round
+ * trip to the queue's thread (60-75 us). It needs the node arrays, so only
+ * when they are kept. *perm_copied is that copy while it runs: the
+ * caller's error path waits for it and releases it. */
 static rt_code_t output_and_perm(rt_engine_t *e, rt_build_t *b,
                                  rt_perm_place_fn place, void *ctx,
                                  rt_tree_t *out, uint32_t **perm,
                                  cl_event *perm_copied, rt_error_t *err) {
   const unsigned want = b->opt->want;
-  const int walk_meanwhile = (want & RT_WANT_LEAVES) && (want & RT_WANT_NODES);
+  const int walk_meanwhile = (want & RT_WANT_LEAVES) &&
+                             (want & RT_WANT_NODES) &&
+                             b->nodes.n >= RT_WALK_MEANWHILE;
   rt_code_t rc = output(e, b, walk_meanwhile, out, err);
   if (rc != RT_EOK)
     return rc;

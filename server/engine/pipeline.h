@@ -49,6 +49,9 @@
 /* Levels of this many children or more are numbered by two host threads
  * (tree.c, split_level). */
 #define RT_NUMBER_APART 65536
+/* Trees of this many nodes or more have their leaves walked while perm is
+ * copied (pipeline.c, output_and_perm). */
+#define RT_WALK_MEANWHILE 65536
 /* The longest segment for which the local sort gives each work-item its
  * own scratch region (reused segment after segment, so it stays in
  * cache). */
