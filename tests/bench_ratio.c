@@ -423,6 +423,75 @@ static void cell_row(cell_t *c, int o, int rounds, row_t *row) {
 #undef XX
 }
 
+/* The row of (dist, n, order), or NULL. */
+static const row_t *find_row(const row_t *rows, int n_rows, const char *dist,
+                             size_t n, const char *order) {
+  for (int i = 0; i < n_rows; i++)
+    if (rows[i].n == n && !strcmp(rows[i].dist, dist) &&
+        !strcmp(rows[i].order, order))
+      return &rows[i];
+  return NULL;
+}
+
+/* A table cell: the value, in bold where it meets its target (at most
+ * `most`); "-" where a row is missing. Counts the cells and those met. */
+static void target_cell(FILE *md, double v, int have, double most, int *met,
+                        int *cells) {
+  if (!have) {
+    fprintf(md, " - |");
+    return;
+  }
+  (*cells)++;
+  if (v <= most) {
+    (*met)++;
+    fprintf(md, " **%.2f** |", v);
+  } else {
+    fprintf(md, " %.2f |", v);
+  }
+}
+
+/* Issue 10's targets from the rows: engine / yardstick at most 0.60 under
+ * key and 0.35 under index at every size; ns a ray at 64K within 1.5x of
+ * 1M and at 4M within 1.2x of it. Also said on stdout. */
+static void write_targets(FILE *md, const row_t *rows, int n_rows) {
+  static const char *const orders[] = {"key", "index"};
+  static const double most[] = {0.60, 0.35};
+  const size_t sizes[] = {65536, 1048576, 4194304};
+  int met[4] = {0}, cells[4] = {0}; /* key, index, 64K, 4M */
+  fprintf(md, "\nThe targets of issue 10 from the rows above: engine / "
+              "yardstick at most 0.60 under `key` and 0.35 under `index`; ns "
+              "a ray at 64K within 1.5x of 1M, at 4M within 1.2x. Cells that "
+              "meet their target are in bold.\n\n| batch | leaf_order | 64K "
+              "| 1M | 4M | 64K ns / 1M ns | 4M ns / 1M ns |\n| --- | --- | "
+              "---: | ---: | ---: | ---: | ---: |\n");
+  for (int i = 0; i < n_rows; i++) {
+    if (i > 0 && !strcmp(rows[i].dist, rows[i - 1].dist))
+      continue; /* rows come grouped by distribution */
+    for (int o = 0; o < 2; o++) {
+      const row_t *r[3];
+      for (int s = 0; s < 3; s++)
+        r[s] = find_row(rows, n_rows, rows[i].dist, sizes[s], orders[o]);
+      fprintf(md, "| %s | %s |", rows[i].dist, orders[o]);
+      for (int s = 0; s < 3; s++)
+        target_cell(md, r[s] ? r[s]->ratio_med : 0, r[s] != NULL, most[o],
+                    &met[o], &cells[o]);
+      double mid = r[1] ? r[1]->ns_per_ray : 0;
+      target_cell(md, r[0] && mid > 0 ? r[0]->ns_per_ray / mid : 0,
+                  r[0] && mid > 0, 1.5, &met[2], &cells[2]);
+      target_cell(md, r[2] && mid > 0 ? r[2]->ns_per_ray / mid : 0,
+                  r[2] && mid > 0, 1.2, &met[3], &cells[3]);
+      fprintf(md, "\n");
+    }
+  }
+  char line[256];
+  snprintf(line, sizeof(line),
+           "Met: key %d of %d, index %d of %d, 64K %d of %d, 4M %d of %d.",
+           met[0], cells[0], met[1], cells[1], met[2], cells[2], met[3],
+           cells[3]);
+  fprintf(md, "\n%s\n", line);
+  printf("bench_ratio: targets: %s\n", line);
+}
+
 static void write_tables(const char *dir, const row_t *rows, int n_rows,
                          const char *device, const char *note) {
   char path[4096];
@@ -472,6 +541,7 @@ static void write_tables(const char *dir, const row_t *rows, int n_rows,
     fprintf(js, "}}%s\n", i + 1 < n_rows ? "," : "");
   }
   fprintf(js, "]}\n");
+  write_targets(md, rows, n_rows);
   /* Which phase holds each row: the medians of rt_tree_t.timings. */
   fprintf(md, "\nEach phase's median over the same rounds, ms "
               "(rt_tree_t.timings; the sorts inside the tree stage count as "
