@@ -434,7 +434,8 @@ static const row_t *find_row(const row_t *rows, int n_rows, const char *dist,
 }
 
 /* A table cell: the value, in bold where it meets its target (at most
- * `most`); "-" where a row is missing. Counts the cells and those met. */
+ * `most`, as printed: two decimals); "-" where a row is missing. Counts
+ * the cells and those met. */
 static void target_cell(FILE *md, double v, int have, double most, int *met,
                         int *cells) {
   if (!have) {
@@ -442,7 +443,7 @@ static void target_cell(FILE *md, double v, int have, double most, int *met,
     return;
   }
   (*cells)++;
-  if (v <= most) {
+  if (round(v * 100) <= round(most * 100)) {
     (*met)++;
     fprintf(md, " **%.2f** |", v);
   } else {
@@ -472,9 +473,10 @@ static void write_targets(FILE *md, const row_t *rows, int n_rows) {
       for (int s = 0; s < 3; s++)
         r[s] = find_row(rows, n_rows, rows[i].dist, sizes[s], orders[o]);
       fprintf(md, "| %s | %s |", rows[i].dist, orders[o]);
+      /* A row with a wrong tree meets nothing, however fast. */
       for (int s = 0; s < 3; s++)
-        target_cell(md, r[s] ? r[s]->ratio_med : 0, r[s] != NULL, most[o],
-                    &met[o], &cells[o]);
+        target_cell(md, r[s] ? r[s]->ratio_med : 0, r[s] != NULL,
+                    r[s] && r[s]->wrong ? -1 : most[o], &met[o], &cells[o]);
       double mid = r[1] ? r[1]->ns_per_ray : 0;
       target_cell(md, r[0] && mid > 0 ? r[0]->ns_per_ray / mid : 0,
                   r[0] && mid > 0, 1.5, &met[2], &cells[2]);
