@@ -114,8 +114,90 @@ kernel void rt_sort_scan(global uint *restrict hist,
     }
 }
 
+/* RT_STREAM_STORES (set by the host on a CPU device, server/engine/
+ * device.c): the global scatter gathers each digit's pairs into a line of
+ * RT_LINE_PAIRS in local memory and writes every whole line with
+ * non-temporal stores, which write memory without first reading the line
+ * into the cache (a plain store's read for ownership); pairs scattered
+ * over hundreds of digits are what a global pass writes, so that read is
+ * half its traffic. A GPU writes whole lines by itself and needs none of
+ * this. Clang alone has the builtin. */
+#if !defined(RT_STREAM_STORES) || !defined(__clang__)
+#undef RT_STREAM_STORES
+#define RT_STREAM_STORES 0
+#endif
+#if RT_STREAM_STORES
+/* 16 pairs: two 64-byte lines of keys, one of values. */
+#define RT_LINE_PAIRS 16
+#define RT_SCATTER_DIGITS                                                      \
+  (1 << (RT_COUNTED_BITS > RT_MAX_RADIX_BITS ? RT_COUNTED_BITS                \
+                                             : RT_MAX_RADIX_BITS))
+
+/* The pairs [from, to) of digit d's line, one by one, from its buffer. */
+inline void write_pairs(global ulong *restrict dk, global uint *restrict dv,
+                        local const ulong *restrict lk,
+                        local const uint *restrict lv, uint from, uint to) {
+  for (uint p = from; p < to; p++) {
+    dk[p] = lk[p % RT_LINE_PAIRS];
+    dv[p] = lv[p % RT_LINE_PAIRS];
+  }
+}
+
+/* As scatter_runs_vals, same order and bytes, by lines: pair p of digit d
+ * waits at slot p % RT_LINE_PAIRS of d's buffer (lk, lv) until its line
+ * is full. A line the block's pairs fill whole goes out in three stores
+ * (the arrays are aligned to far more than a line, device.c); the
+ * digit's first and last lines in the block are shared with the
+ * neighbouring blocks' work-items, so only this block's pairs of those
+ * are written, one by one. `start` is scratch for the first offsets. */
+inline void scatter_lines(global const ulong *restrict sk,
+                          global const uint *restrict sv,
+                          global ulong *restrict dk, global uint *restrict dv,
+                          uint n, uint shift, uint mask, uint *off,
+                          int index_vals, uint base, local ulong *restrict lk,
+                          local uint *restrict lv, uint *start) {
+  for (uint d = 0; d <= mask; d++)
+    start[d] = off[d];
+  for (uint i = 0; i < n; i++) {
+    ulong k = sk[i];
+    uint d = (uint)(k >> shift) & mask;
+    uint pos = off[d]++, slot = pos % RT_LINE_PAIRS;
+    local ulong *bk = lk + d * RT_LINE_PAIRS;
+    local uint *bv = lv + d * RT_LINE_PAIRS;
+    bk[slot] = k;
+    bv[slot] = index_vals ? base + i : sv[i];
+    if (slot != RT_LINE_PAIRS - 1)
+      continue;
+    uint line = pos + 1 - RT_LINE_PAIRS;
+    if (line >= start[d]) {
+      __builtin_nontemporal_store(vload16(0, bk),
+                                  (global ulong16 *)(dk + line));
+      __builtin_nontemporal_store(vload16(0, bv),
+                                  (global uint16 *)(dv + line));
+    } else {
+      write_pairs(dk, dv, bk, bv, start[d], pos + 1);
+    }
+  }
+  for (uint d = 0; d <= mask; d++) {
+    uint end = off[d], tail = end - end % RT_LINE_PAIRS;
+    if (end != tail)
+      write_pairs(dk, dv, lk + d * RT_LINE_PAIRS, lv + d * RT_LINE_PAIRS,
+                  max(start[d], tail), end);
+  }
+  /* Non-temporal stores are ordered by no later store or lock, only by a
+   * fence: the next launch reads them on another thread. */
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_sfence();
+#else
+  mem_fence(CLK_GLOBAL_MEM_FENCE);
+#endif
+}
+#endif
+
 /* With index_vals the values are not read: each pair's is its position
- * (the keys stage's pairs in index order, rt_keys). */
+ * (the keys stage's pairs in index order, rt_keys). With stream (the
+ * host's choice for a pass too long to stay in cache, server/engine/
+ * sort.c) a block of random digits goes out by whole lines. */
 kernel void rt_sort_scatter(global const ulong *restrict keys_in,
                             global const uint *restrict vals_in,
                             global ulong *restrict keys_out,
@@ -124,7 +206,12 @@ kernel void rt_sort_scatter(global const ulong *restrict keys_in,
                             global const uint *restrict block_end,
                             uint n_blocks, uint shift, uint bits,
                             global const uint *restrict offsets,
-                            uint index_vals) {
+                            uint index_vals, uint stream) {
+#if RT_STREAM_STORES
+  /* One work-item a group on a CPU (device.c), so these are its own. */
+  local ulong line_keys[RT_SCATTER_DIGITS * RT_LINE_PAIRS];
+  local uint line_vals[RT_SCATTER_DIGITS * RT_LINE_PAIRS];
+#endif
   uint b = get_global_id(0);
   if (b >= n_blocks)
     return;
@@ -137,6 +224,17 @@ kernel void rt_sort_scatter(global const ulong *restrict keys_in,
   uint i = block_begin[b], e = block_end[b];
   if (i >= e)
     return;
+#if RT_STREAM_STORES
+  /* Digits in runs write whole lines already (scatter_runs_vals). */
+  if (stream && e - i >= RT_RUNS_MIN &&
+      !digits_run(keys_in + i, e - i, shift, mask)) {
+    uint start[RT_SCATTER_DIGITS];
+    scatter_lines(keys_in + i, index_vals ? vals_in : vals_in + i, keys_out,
+                  vals_out, e - i, shift, mask, off, index_vals, i, line_keys,
+                  line_vals, start);
+    return;
+  }
+#endif
   if (index_vals)
     scatter_runs_vals(keys_in + i, vals_in, keys_out, vals_out, e - i, shift,
                       mask, off, 1, i);

@@ -624,6 +624,43 @@ static void test_first_sort_counted(void **state) {
   engine->hist_in_keys = was;
 }
 
+/* Every global pass streamed (kernels/sort.c, scatter_lines: each
+ * digit's pairs go out by whole lines, and the first and last lines of a
+ * block's digit pair by pair), however short: the reference's trees, the
+ * first sort counted by the keys and by its own passes, under both
+ * orders, with invalid rays listed apart. */
+static void test_streamed_scatter(void **state) {
+  (void)state;
+  if (!engine->dev.stream_stores)
+    skip();
+  const uint32_t was = engine->stream_min_pairs;
+  const int counted_was = engine->hist_in_keys;
+  const uint64_t passes = engine->passes_streamed;
+  engine->stream_min_pairs = 1;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 90000), 0);
+  for (int d = 0; d < RT_DIST_COUNT; d++) {
+    rt_rays_generate(&r, (rt_dist_t)d, 150 + d);
+    for (size_t i = 5; i < r.n; i += 3001)
+      r.directions[3 * i + i % 3] = NAN;
+    rt_options_t opt;
+    rt_options_default(&opt);
+    opt.invalid = RT_INVALID_SEPARATE;
+    for (int counted = 1; counted >= 0; counted--) {
+      char what[96];
+      snprintf(what, sizeof(what), "%s, streamed passes, first sort %s",
+               rt_dist_name((rt_dist_t)d), counted ? "counted" : "by passes");
+      engine->hist_in_keys = counted;
+      expect_same_opt(&r, &opt, what);
+    }
+  }
+  rt_rays_free(&r);
+  engine->hist_in_keys = counted_was;
+  engine->stream_min_pairs = was;
+  if (engine->passes_streamed == passes)
+    fail_msg("no pass was streamed");
+}
+
 /* What test_build_into's rt_perm_place_fn saw and gives. */
 typedef struct {
   uint32_t *perm; /* the caller's memory */
@@ -1008,6 +1045,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_reduce_apart),
       cmocka_unit_test(test_first_sort_counted),
       cmocka_unit_test(test_numbered_apart),
+      cmocka_unit_test(test_streamed_scatter),
       cmocka_unit_test(test_build_into),
       cmocka_unit_test(test_tree_invariants),
       cmocka_unit_test(test_leaf_order_index),

@@ -11,6 +11,7 @@
 #include <cmocka.h>
 
 #include "engine.h"
+#include "pipeline.h"
 #include "rays.h"
 
 static rt_engine_t *engine;
@@ -135,6 +136,28 @@ static void test_runs(void **state) {
   check_sort_runs(5000, 8, 0, 0, 64, 24);
 }
 
+/* Every pass streamed (kernels/sort.cl, scatter_lines), however short:
+ * the digits' whole lines go out at once and the lines shared with the
+ * neighbouring blocks pair by pair; the same pairs as the oracle's. */
+static void test_streamed(void **state) {
+  (void)state;
+  if (!engine->dev.stream_stores)
+    skip();
+  const uint32_t was = engine->stream_min_pairs;
+  const uint64_t passes = engine->passes_streamed;
+  engine->stream_min_pairs = 1;
+  check_sort(100000, 64, 0, 64, 31);
+  check_sort(300001, 58, 0, 58, 32);
+  check_sort(4097, 64, 0, 64, 33);
+  check_sort(200000, 2, 0, 64, 34); /* four digits, long lines */
+  check_sort(70000, 64, 5, 29, 35);
+  check_sort(100000, 64, 13, 14, 36); /* one bit */
+  check_sort_runs(200000, 300, 1, 0, 64, 37);
+  engine->stream_min_pairs = was;
+  if (engine->passes_streamed == passes)
+    fail_msg("no pass was streamed");
+}
+
 static void test_edges(void **state) {
   (void)state;
   check_sort(0, 64, 0, 64, 11);
@@ -153,6 +176,7 @@ int main(void) {
       cmocka_unit_test(test_many_equal_keys),
       cmocka_unit_test(test_partial_bit_ranges),
       cmocka_unit_test(test_runs),
+      cmocka_unit_test(test_streamed),
       cmocka_unit_test(test_edges),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);

@@ -210,6 +210,7 @@ static rt_code_t query_device(rt_device_t *dev, rt_error_t *err) {
    * a contiguous chunk, is its fastest shape (POCL_NOTES pitfall 4). */
   dev->local_size = dev->is_gpu ? 64 : 1;
   dev->counted_bits = dev->is_gpu ? 0 : RT_FLAT_BITS_MAX;
+  dev->stream_stores = !dev->is_gpu;
   return RT_EOK;
 }
 
@@ -249,10 +250,12 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
   dev->program = clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
   if (st != CL_SUCCESS)
     return rt_cl_fail(err, "clCreateProgramWithSource", st);
-  /* The private histograms of a counted first sort only where it runs. */
-  char options[64];
-  snprintf(options, sizeof(options), "-cl-std=CL1.2 -DRT_COUNTED_BITS=%u",
-           dev->counted_bits);
+  /* The private histograms of a counted first sort only where it runs;
+   * the scatter's lines in local memory likewise (kernels/sort.cl). */
+  char options[96];
+  snprintf(options, sizeof(options),
+           "-cl-std=CL1.2 -DRT_COUNTED_BITS=%u -DRT_STREAM_STORES=%u",
+           dev->counted_bits, dev->stream_stores);
   st = clBuildProgram(dev->program, 1, &dev->device, options, NULL, NULL);
   if (st != CL_SUCCESS) {
     char log[4096] = "";

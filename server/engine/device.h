@@ -104,6 +104,10 @@ typedef struct {
                                     build): RT_FLAT_BITS_MAX on a CPU, 0
                                     elsewhere, whose private arrays would
                                     cost every work-item */
+  unsigned stream_stores;        /* RT_STREAM_STORES: the global scatter
+                                    writes whole lines non-temporally, from
+                                    lines gathered in local memory (a CPU:
+                                    a GPU writes whole lines itself) */
 } rt_device_t;
 
 /* The name of a CL error code ("CL_OUT_OF_RESOURCES"); a static string. */

@@ -24,6 +24,7 @@ rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err) {
   e->host_max = e->dev.is_gpu ? 0 : RT_HOST_MAX;
   e->hist_in_keys = !e->dev.is_gpu;
   e->number_apart = RT_NUMBER_APART;
+  e->stream_min_pairs = RT_STREAM_MIN_PAIRS;
   return e;
 }
 

@@ -46,6 +46,13 @@
  * RT_LOCAL_MAX). Nodes already sorted are walked up to the local sort's
  * limit (tree.c, walk_candidate). */
 #define RT_SUBTREE_MAX RT_LOCAL_MAX_TREE
+/* A global radix pass over this many pairs or more writes them with
+ * non-temporal stores where the device has them (sort.c, stream_pass):
+ * 12 bytes a pair, 6 MiB, past this machine's two 2 MiB L2 caches, so the
+ * pairs go to memory anyway; shorter passes keep them in cache for the
+ * next one (1M clustered rays under index: blocked passes over ~131K-ray
+ * nodes, 1.05x slower streamed). */
+#define RT_STREAM_MIN_PAIRS 524288
 /* Levels of this many children or more are numbered by two host threads
  * (tree.c, split_level). */
 #define RT_NUMBER_APART 65536
@@ -106,6 +113,8 @@ struct rt_engine {
                                   RT_HOST_MAX, 0 for none */
   uint64_t host_builds;        /* builds the host path took */
   uint32_t number_apart;       /* RT_NUMBER_APART (tests lower it) */
+  uint32_t stream_min_pairs;   /* RT_STREAM_MIN_PAIRS (tests lower it) */
+  uint64_t passes_streamed;    /* global passes told to stream (sort.c) */
   uint64_t levels_apart;       /* levels two threads numbered */
   int hist_in_keys;            /* the keys stage may count the first sort's
                                   digits (CPU devices; tests clear it) */

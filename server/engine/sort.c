@@ -74,9 +74,19 @@ static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
  * vals) of side `from` into the other side (0: keys and vals, 1: their
  * ping-pong partners); with index_vals the values written are the pairs'
  * positions, and the side's vals are not read. */
+/* Whether a pass over `pairs` pairs writes whole lines past the caches
+ * (kernels/sort.cl, RT_STREAM_STORES): only where the device can and the
+ * pairs would not stay in cache for the next pass or stage anyway. */
+static cl_uint stream_pass(rt_engine_t *e, uint64_t pairs) {
+  int stream = e->dev.stream_stores && pairs >= e->stream_min_pairs;
+  e->passes_streamed += stream;
+  return (cl_uint)stream;
+}
+
 static rt_code_t scan_scatter(rt_engine_t *e, uint32_t n_blocks,
                               uint32_t n_segs, cl_uint shift, cl_uint bits,
-                              int from, int index_vals, rt_error_t *err) {
+                              int from, int index_vals, cl_uint stream,
+                              rt_error_t *err) {
   const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
   const rt_buffer_id_t vals[2] = {RT_BUF_vals, RT_BUF_vals_alt};
   rt_code_t rc;
@@ -99,6 +109,7 @@ static rt_code_t scan_scatter(rt_engine_t *e, uint32_t n_blocks,
   rt_arg_u32(&x, bits);
   rt_arg_buf(&x, RT_BUF_hist);
   rt_arg_u32(&x, (cl_uint)index_vals);
+  rt_arg_u32(&x, stream);
   if ((rc = rt_args_done(&s, err)) || (rc = rt_args_done(&x, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_scan, n_segs, err)))
     return rc;
@@ -110,7 +121,7 @@ static rt_code_t scan_scatter(rt_engine_t *e, uint32_t n_blocks,
  * side (0: keys and vals, 1: their ping-pong partners). */
 static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
                            cl_uint shift, cl_uint bits, int from,
-                           rt_error_t *err) {
+                           cl_uint stream, rt_error_t *err) {
   const rt_buffer_id_t keys[2] = {RT_BUF_keys, RT_BUF_keys_alt};
   rt_code_t rc;
   rt_args_t h = rt_args(e, RT_K_rt_sort_histogram);
@@ -124,7 +135,7 @@ static rt_code_t sort_pass(rt_engine_t *e, uint32_t n_blocks, uint32_t n_segs,
   if ((rc = rt_args_done(&h, err)) ||
       (rc = rt_launch(e, RT_K_rt_sort_histogram, n_blocks, err)))
     return rc;
-  return scan_scatter(e, n_blocks, n_segs, shift, bits, from, 0, err);
+  return scan_scatter(e, n_blocks, n_segs, shift, bits, from, 0, stream, err);
 }
 
 /* Copies the blocks' pairs from the ping-pong partners back into keys and
@@ -163,11 +174,15 @@ rt_code_t rt_sort_segments(rt_engine_t *e, const uint32_t *begin,
   unsigned per_pass = (bits_total + passes - 1) / passes;
   rc = rt_device_reserve(&e->dev, RT_BUF_hist,
                          sizeof(uint32_t) * (size_t)n_blocks << per_pass, err);
+  uint64_t pairs = 0;
+  for (uint32_t i = 0; i < n_segs; i++)
+    pairs += count[i];
   int side = 0;
   for (unsigned shift = lo_bit; rc == RT_EOK && shift < hi_bit;
        shift += per_pass, side = !side) {
     unsigned bits = hi_bit - shift < per_pass ? hi_bit - shift : per_pass;
-    rc = sort_pass(e, n_blocks, n_segs, shift, bits, side, err);
+    rc = sort_pass(e, n_blocks, n_segs, shift, bits, side,
+                   stream_pass(e, pairs), err);
   }
   if (rc != RT_EOK || side == 0)
     return rc;
@@ -320,7 +335,8 @@ static rt_code_t first_sort_counted(rt_engine_t *e, rt_build_t *b,
       (rc = rt_upload(e, RT_BUF_seg_block_first, &seg[1], 4, err)) ||
       (rc = rt_upload(e, RT_BUF_seg_block_count, &seg[2], 4, err)))
     return rc;
-  if ((rc = scan_scatter(e, nb, 1, b->hist_shift, b->hist_bits, 0, 1, err)))
+  if ((rc = scan_scatter(e, nb, 1, b->hist_shift, b->hist_bits, 0, 1,
+                         stream_pass(e, b->n), err)))
     return rc;
   rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
   rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
