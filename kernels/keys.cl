@@ -21,13 +21,16 @@
 #define RT_NEAR_INTEGER 0x1p-30
 
 /* Moves bit b of an 11-bit q to bit 5b (4 shift-or-mask steps), for a
- * ulong or a ulong8. */
+ * ulong or a ulong8. Each step masks the bits that stay and the bits that
+ * move apart: written as (x | x << c) & m, LLVM proves the two disjoint,
+ * turns the step into a multiply by 2^c + 1, and a vector multiply of
+ * 64-bit lanes is slow (several uops on AVX-512). */
 #define SPREAD5(x)                                                             \
   do {                                                                         \
-    x = (x | (x << 32)) & 0x700000000ffUL;                                     \
-    x = (x | (x << 16)) & 0x70000f0000fUL;                                     \
-    x = (x | (x << 8)) & 0x40300c0300c03UL;                                    \
-    x = (x | (x << 4)) & 0x4210842108421UL;                                    \
+    x = (x & 0xffUL) | ((x << 32) & 0x70000000000UL);                          \
+    x = (x & 0x7000000000fUL) | ((x << 16) & 0xf00000UL);                      \
+    x = (x & 0x30000300003UL) | ((x << 8) & 0x40000c0000c00UL);                \
+    x = (x & 0x4010040100401UL) | ((x << 4) & 0x200802008020UL);               \
   } while (0)
 inline ulong spread5(ulong x) {
   SPREAD5(x);
@@ -39,29 +42,28 @@ inline ulong8 spread5_8(ulong8 x) {
 }
 
 /* Moves bit b of an 11-bit q to bit n * b, for the n < 5 dimensions a
- * batch varies in (docs/ALGORITHM.md, section 3), by shift-or-mask steps
- * like SPREAD5; for a ulong or a ulong8. */
+ * batch varies in (docs/ALGORITHM.md, section 3), by steps like SPREAD5;
+ * for a ulong or a ulong8. */
 #define SPREAD2(x)                                                             \
   do {                                                                         \
-    x = (x | (x << 8)) & 0x00ff00ffUL;                                         \
-    x = (x | (x << 4)) & 0x0f0f0f0fUL;                                         \
-    x = (x | (x << 2)) & 0x33333333UL;                                         \
-    x = (x | (x << 1)) & 0x55555555UL;                                         \
+    x = (x & 0xffUL) | ((x << 8) & 0x70000UL);                                 \
+    x = (x & 0xf000fUL) | ((x << 4) & 0xf000f00UL);                            \
+    x = (x & 0x3030303UL) | ((x << 2) & 0x30303030UL);                         \
+    x = (x & 0x11111111UL) | ((x << 1) & 0x44444444UL);                        \
   } while (0)
 #define SPREAD3(x)                                                             \
   do {                                                                         \
-    x = (x | (x << 32)) & 0x1f00000000ffffUL;                                  \
-    x = (x | (x << 16)) & 0x1f0000ff0000ffUL;                                  \
-    x = (x | (x << 8)) & 0x100f00f00f00f00fUL;                                 \
-    x = (x | (x << 4)) & 0x10c30c30c30c30c3UL;                                 \
-    x = (x | (x << 2)) & 0x1249249249249249UL;                                 \
+    x = (x & 0xffUL) | ((x << 16) & 0x7000000UL);                              \
+    x = (x & 0xf00000fUL) | ((x << 8) & 0xf00000f000UL);                       \
+    x = (x & 0x3003003003UL) | ((x << 4) & 0xc00c00c0UL);                      \
+    x = (x & 0x1041041041UL) | ((x << 2) & 0x208208208UL);                     \
   } while (0)
 #define SPREAD4(x)                                                             \
   do {                                                                         \
-    x = (x | (x << 24)) & 0x000000ff000000ffUL;                                \
-    x = (x | (x << 12)) & 0x000f000f000f000fUL;                                \
-    x = (x | (x << 6)) & 0x0303030303030303UL;                                 \
-    x = (x | (x << 3)) & 0x1111111111111111UL;                                 \
+    x = (x & 0xffUL) | ((x << 24) & 0x700000000UL);                            \
+    x = (x & 0xf0000000fUL) | ((x << 12) & 0xf0000000f0000UL);                 \
+    x = (x & 0x3000300030003UL) | ((x << 6) & 0x300030003000300UL);            \
+    x = (x & 0x101010101010101UL) | ((x << 3) & 0x1010101010101010UL);         \
   } while (0)
 #define SPREAD_N(x, n)                                                         \
   do {                                                                         \
