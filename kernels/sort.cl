@@ -34,6 +34,36 @@ inline int digits_run(global const ulong *restrict sk, uint n, uint shift,
   return 4 * changes <= seen;
 }
 
+/* Adds the digits (mask) at `shift` of n > 0 keys to cnt a run at a time:
+ * for keys whose digits come in runs (sorted ones, or a sample says so,
+ * digits_run). Incrementing cnt[d] in memory for each key makes every key
+ * wait for the previous one's store when the digit repeats. */
+inline void count_runs(global const ulong *restrict sk, uint n, uint shift,
+                       uint mask, uint *cnt) {
+  uint d_run = (uint)(sk[0] >> shift) & mask, run = 0;
+  for (uint i = 0; i < n; i++) {
+    uint d = (uint)(sk[i] >> shift) & mask;
+    if (d != d_run) {
+      cnt[d_run] += run;
+      d_run = d;
+      run = 0;
+    }
+    run++;
+  }
+  cnt[d_run] += run;
+}
+
+/* Adds the digits of n keys to cnt, by runs where a sample shows them. */
+inline void count_digits(global const ulong *restrict sk, uint n, uint shift,
+                         uint mask, uint *cnt) {
+  if (n >= RT_RUNS_MIN && digits_run(sk, n, shift, mask)) {
+    count_runs(sk, n, shift, mask, cnt);
+    return;
+  }
+  for (uint i = 0; i < n; i++)
+    cnt[(uint)(sk[i] >> shift) & mask]++;
+}
+
 /* Moves n > 0 pairs from (sk, sv) to (dk, dv) stably by the digit
  * (mask) at `shift` (with index_vals the values are base + i, and sv is
  * not read): off[d] is where digit d's next pair goes, and is left past
@@ -87,8 +117,8 @@ kernel void rt_sort_histogram(global const ulong *restrict keys,
   const uint radix = 1u << bits, mask = radix - 1;
   for (uint d = 0; d < radix; d++)
     cnt[d] = 0;
-  for (uint i = block_begin[b], e = block_end[b]; i < e; i++)
-    cnt[(uint)(keys[i] >> shift) & mask]++;
+  uint i = block_begin[b], e = block_end[b];
+  count_digits(keys + i, e - i, shift, mask, cnt);
   global uint *h = hist + (size_t)b * radix;
   for (uint d = 0; d < radix; d++)
     h[d] = cnt[d];
@@ -305,8 +335,7 @@ radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
   const ulong mask = radix - 1;
   for (uint d = 0; d < radix; d++)
     cnt[d] = 0;
-  for (uint i = 0; i < n; i++)
-    cnt[(uint)((sk[i] >> shift) & mask)]++;
+  count_digits(sk, n, shift, (uint)mask, cnt);
   uint run = 0;
   for (uint d = 0; d < radix; d++) {
     uint c = cnt[d];
