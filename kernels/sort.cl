@@ -150,15 +150,16 @@ kernel void rt_sort_scan(global uint *restrict hist,
  * non-temporal stores, which write memory without first reading the line
  * into the cache (a plain store's read for ownership); pairs scattered
  * over hundreds of digits are what a global pass writes, so that read is
- * half its traffic. A GPU writes whole lines by itself and needs none of
- * this. Clang alone has the builtin. */
-#if !defined(RT_STREAM_STORES) || !defined(__clang__)
-#undef RT_STREAM_STORES
+ * a third of its traffic. A GPU writes whole lines by itself and needs
+ * none of this. */
+#ifndef RT_STREAM_STORES
 #define RT_STREAM_STORES 0
 #endif
+#if RT_STREAM_STORES && !defined(__clang__)
+/* The host builds again without (device.c), and streams nothing. */
+#error "RT_STREAM_STORES needs clang's __builtin_nontemporal_store"
+#endif
 #if RT_STREAM_STORES
-/* 16 pairs: two 64-byte lines of keys, one of values. */
-#define RT_LINE_PAIRS 16
 #define RT_SCATTER_DIGITS                                                      \
   (1 << (RT_COUNTED_BITS > RT_MAX_RADIX_BITS ? RT_COUNTED_BITS                \
                                              : RT_MAX_RADIX_BITS))
@@ -176,10 +177,11 @@ inline void write_pairs(global ulong *restrict dk, global uint *restrict dv,
 /* As scatter_runs_vals, same order and bytes, by lines: pair p of digit d
  * waits at slot p % RT_LINE_PAIRS of d's buffer (lk, lv) until its line
  * is full. A line the block's pairs fill whole goes out in three stores
- * (the arrays are aligned to far more than a line, device.c); the
- * digit's first and last lines in the block are shared with the
- * neighbouring blocks' work-items, so only this block's pairs of those
- * are written, one by one. `start` is scratch for the first offsets. */
+ * (the arrays are aligned to far more than a line, device.c). A digit's
+ * first line may begin below the block's first pair of it, and its last
+ * end past its last pair: the neighbouring blocks' work-items own the
+ * rest of those, so only this block's pairs of them are written, one by
+ * one. `start` is scratch for the first offsets. */
 inline void scatter_lines(global const ulong *restrict sk,
                           global const uint *restrict sv,
                           global ulong *restrict dk, global uint *restrict dv,

@@ -23,11 +23,29 @@
 #include "rays.h"
 
 static rt_engine_t *engine;
+static int profile_at_open; /* $RAYTREE_PROFILE's, as the engine took it */
 
 static int open_engine(void **state) {
   (void)state;
   if ((engine = rt_test_engine_open()) == NULL)
     return -1;
+  rt_engine_set_host_max(engine, 0);
+  profile_at_open = engine->profile;
+  return 0;
+}
+
+/* After every test, passed or failed: the knobs tests turn back where
+ * open_engine left them, so a failure in one does not run the next under
+ * its settings. */
+static int restore_engine(void **state) {
+  (void)state;
+  engine->local_max = RT_LOCAL_MAX;
+  engine->reduce_apart = engine->dev.is_gpu;
+  engine->rec_cap_most = 0;
+  engine->hist_in_keys = !engine->dev.is_gpu;
+  engine->number_apart = RT_NUMBER_APART;
+  engine->stream_min_pairs = RT_STREAM_MIN_PAIRS;
+  engine->profile = profile_at_open;
   rt_engine_set_host_max(engine, 0);
   return 0;
 }
@@ -624,7 +642,7 @@ static void test_first_sort_counted(void **state) {
   engine->hist_in_keys = was;
 }
 
-/* Every global pass streamed (kernels/sort.c, scatter_lines: each
+/* Every global pass streamed (kernels/sort.cl, scatter_lines: each
  * digit's pairs go out by whole lines, and the first and last lines of a
  * block's digit pair by pair), however short: the reference's trees, the
  * first sort counted by the keys and by its own passes, under both
@@ -1031,29 +1049,29 @@ int main(int argc, char **argv) {
   if (argc > 1 && !strcmp(argv[1], "--oom-child"))
     return oom_child();
   const struct CMUnitTest tests[] = {
-      cmocka_unit_test(test_points_on_boundaries),
-      cmocka_unit_test(test_uv_on_boundaries),
-      cmocka_unit_test(test_extreme_values),
-      cmocka_unit_test(test_ties_and_signed_zeros),
-      cmocka_unit_test(test_degenerate_batches),
-      cmocka_unit_test(test_option_edges),
-      cmocka_unit_test(test_invalid_rays),
-      cmocka_unit_test(test_random_batches),
-      cmocka_unit_test(test_long_cluster),
-      cmocka_unit_test(test_subtree_overflow),
-      cmocka_unit_test(test_wide_step_stack),
-      cmocka_unit_test(test_reduce_apart),
-      cmocka_unit_test(test_first_sort_counted),
-      cmocka_unit_test(test_numbered_apart),
-      cmocka_unit_test(test_streamed_scatter),
-      cmocka_unit_test(test_build_into),
-      cmocka_unit_test(test_tree_invariants),
-      cmocka_unit_test(test_leaf_order_index),
-      cmocka_unit_test(test_host_path),
-      cmocka_unit_test(test_argument_binder),
-      cmocka_unit_test(test_bad_device_spec),
-      cmocka_unit_test(test_warm_reaches_every_kernel),
-      cmocka_unit_test(test_out_of_memory),
+      cmocka_unit_test_teardown(test_points_on_boundaries, restore_engine),
+      cmocka_unit_test_teardown(test_uv_on_boundaries, restore_engine),
+      cmocka_unit_test_teardown(test_extreme_values, restore_engine),
+      cmocka_unit_test_teardown(test_ties_and_signed_zeros, restore_engine),
+      cmocka_unit_test_teardown(test_degenerate_batches, restore_engine),
+      cmocka_unit_test_teardown(test_option_edges, restore_engine),
+      cmocka_unit_test_teardown(test_invalid_rays, restore_engine),
+      cmocka_unit_test_teardown(test_random_batches, restore_engine),
+      cmocka_unit_test_teardown(test_long_cluster, restore_engine),
+      cmocka_unit_test_teardown(test_subtree_overflow, restore_engine),
+      cmocka_unit_test_teardown(test_wide_step_stack, restore_engine),
+      cmocka_unit_test_teardown(test_reduce_apart, restore_engine),
+      cmocka_unit_test_teardown(test_first_sort_counted, restore_engine),
+      cmocka_unit_test_teardown(test_numbered_apart, restore_engine),
+      cmocka_unit_test_teardown(test_streamed_scatter, restore_engine),
+      cmocka_unit_test_teardown(test_build_into, restore_engine),
+      cmocka_unit_test_teardown(test_tree_invariants, restore_engine),
+      cmocka_unit_test_teardown(test_leaf_order_index, restore_engine),
+      cmocka_unit_test_teardown(test_host_path, restore_engine),
+      cmocka_unit_test_teardown(test_argument_binder, restore_engine),
+      cmocka_unit_test_teardown(test_bad_device_spec, restore_engine),
+      cmocka_unit_test_teardown(test_warm_reaches_every_kernel, restore_engine),
+      cmocka_unit_test_teardown(test_out_of_memory, restore_engine),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);
 }

@@ -21,6 +21,14 @@ static int open_engine(void **state) {
   return (engine = rt_test_engine_open()) != NULL ? 0 : -1;
 }
 
+/* After every test: the pass length that streams back at its default,
+ * should test_streamed fail half way. */
+static int restore_engine(void **state) {
+  (void)state;
+  engine->stream_min_pairs = RT_STREAM_MIN_PAIRS;
+  return 0;
+}
+
 static int close_engine(void **state) {
   (void)state;
   rt_engine_close(engine);
@@ -176,7 +184,7 @@ int main(void) {
       cmocka_unit_test(test_many_equal_keys),
       cmocka_unit_test(test_partial_bit_ranges),
       cmocka_unit_test(test_runs),
-      cmocka_unit_test(test_streamed),
+      cmocka_unit_test_teardown(test_streamed, restore_engine),
       cmocka_unit_test(test_edges),
   };
   return cmocka_run_group_tests(tests, open_engine, close_engine);

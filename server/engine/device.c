@@ -210,7 +210,15 @@ static rt_code_t query_device(rt_device_t *dev, rt_error_t *err) {
    * a contiguous chunk, is its fastest shape (POCL_NOTES pitfall 4). */
   dev->local_size = dev->is_gpu ? 64 : 1;
   dev->counted_bits = dev->is_gpu ? 0 : RT_FLAT_BITS_MAX;
-  dev->stream_stores = !dev->is_gpu;
+  /* The scatter's lines live in local memory (kernels/sort.cl): 384 KiB
+   * for an 11-bit digit; PoCL's CPU device has 2 MiB. */
+  cl_ulong local_mem = 0;
+  clGetDeviceInfo(dev->device, CL_DEVICE_LOCAL_MEM_SIZE, sizeof(local_mem),
+                  &local_mem, NULL);
+  unsigned widest = dev->counted_bits > RT_MAX_RADIX_BITS ? dev->counted_bits
+                                                          : RT_MAX_RADIX_BITS;
+  dev->stream_stores =
+      !dev->is_gpu && local_mem >= (cl_ulong)RT_STREAM_LOCAL_BYTES(widest);
   return RT_EOK;
 }
 
@@ -247,16 +255,26 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
                                const char *from, rt_error_t *err) {
   cl_int st;
   const char *parts[] = {rt_embedded_layout, text};
-  dev->program = clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
-  if (st != CL_SUCCESS)
-    return rt_cl_fail(err, "clCreateProgramWithSource", st);
-  /* The private histograms of a counted first sort only where it runs;
-   * the scatter's lines in local memory likewise (kernels/sort.cl). */
-  char options[96];
-  snprintf(options, sizeof(options),
-           "-cl-std=CL1.2 -DRT_COUNTED_BITS=%u -DRT_STREAM_STORES=%u",
-           dev->counted_bits, dev->stream_stores);
-  st = clBuildProgram(dev->program, 1, &dev->device, options, NULL, NULL);
+  for (;;) {
+    dev->program =
+        clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
+    if (st != CL_SUCCESS)
+      return rt_cl_fail(err, "clCreateProgramWithSource", st);
+    /* The private histograms of a counted first sort only where it runs;
+     * the scatter's lines in local memory likewise (kernels/sort.cl). */
+    char options[96];
+    snprintf(options, sizeof(options),
+             "-cl-std=CL1.2 -DRT_COUNTED_BITS=%u -DRT_STREAM_STORES=%u",
+             dev->counted_bits, dev->stream_stores);
+    st = clBuildProgram(dev->program, 1, &dev->device, options, NULL, NULL);
+    if (st == CL_SUCCESS || !dev->stream_stores)
+      break;
+    /* A compiler without clang's non-temporal builtin refuses the streamed
+     * scatter (#error): build once more without it. */
+    clReleaseProgram(dev->program);
+    dev->program = NULL;
+    dev->stream_stores = 0;
+  }
   if (st != CL_SUCCESS) {
     char log[4096] = "";
     clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,

@@ -45,6 +45,13 @@
 #ifndef RT_COUNTED_BITS
 #define RT_COUNTED_BITS RT_FLAT_BITS_MAX
 #endif
+/* Pairs a digit gathers before the global scatter writes them as whole
+ * lines (RT_STREAM_STORES, kernels/sort.cl): two 64-byte lines of keys,
+ * one of values. Its local memory holds that many pairs for each digit of
+ * the widest digit the scatter takes, so the host enables it only where
+ * the device has RT_STREAM_LOCAL_BYTES(widest bits) of local memory. */
+#define RT_LINE_PAIRS 16
+#define RT_STREAM_LOCAL_BYTES(bits) (12 * RT_LINE_PAIRS * (1 << (bits)))
 
 /* The records of the subtrees rt_subtree emits (kernels/subtree.cl): a node
  * a record of RT_REC_UINTS uints, children consecutive, indices relative to

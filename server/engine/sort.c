@@ -69,11 +69,6 @@ static rt_code_t upload_blocks(rt_engine_t *e, const uint32_t *begin,
   return RT_EOK;
 }
 
-/* The scan of the blocks' histograms (RT_BUF_hist) into offsets, and the
- * scatter of the blocks by the `bits` key bits at `shift` from (keys,
- * vals) of side `from` into the other side (0: keys and vals, 1: their
- * ping-pong partners); with index_vals the values written are the pairs'
- * positions, and the side's vals are not read. */
 /* Whether a pass over `pairs` pairs writes whole lines past the caches
  * (kernels/sort.cl, RT_STREAM_STORES): only where the device can and the
  * pairs would not stay in cache for the next pass or stage anyway. */
@@ -83,6 +78,12 @@ static cl_uint stream_pass(rt_engine_t *e, uint64_t pairs) {
   return (cl_uint)stream;
 }
 
+/* The scan of the blocks' histograms (RT_BUF_hist) into offsets, and the
+ * scatter of the blocks by the `bits` key bits at `shift` from (keys,
+ * vals) of side `from` into the other side (0: keys and vals, 1: their
+ * ping-pong partners); with index_vals the values written are the pairs'
+ * positions, and the side's vals are not read; with stream, by whole
+ * lines (stream_pass). */
 static rt_code_t scan_scatter(rt_engine_t *e, uint32_t n_blocks,
                               uint32_t n_segs, cl_uint shift, cl_uint bits,
                               int from, int index_vals, cl_uint stream,
