@@ -18,6 +18,11 @@ OUT = sys.argv[1] if len(sys.argv) > 1 else "docs/bench"
 # (terrain size G: 2 G^2 triangles plus boxes, image side, AO rays a hit)
 SCENES = [50, 200, 600]
 RAYS = [("1M", 640, 4), ("4M", 1280, 4)]
+# How the rays reach the daemon: inline with the default leaf order, and
+# through a shared-memory region under leaf_order = index, the cheapest
+# round trip a renderer can have.
+TRANSPORTS = [("inline, key", []),
+              ("shm, index", ["--shm", "--leaf-order", "index"])]
 
 
 def main():
@@ -35,20 +40,24 @@ def main():
     try:
         for g in SCENES:
             for label, side, spp in RAYS:
-                args = [os.path.join(BUILD, "raytree-ao"), "--socket", sock,
-                        "--size", str(g), "--width", str(side), "--height",
-                        str(side), "--spp", str(spp), "--reps", "3", "--json"]
-                if g == SCENES[-1] and label == "1M":
-                    args += ["--png", os.path.join(OUT, "ao-image.png")]
-                r = json.loads(subprocess.run(args, capture_output=True,
-                                              text=True, check=True).stdout)
-                r.update(size=g, label=label)
-                rows.append(r)
-                print(f"bench_ao: {r['triangles']} triangles, {r['rays']} rays: "
-                      f"net (c') {r['net_speedup']['leaf_packets_spatial']:.2f}x "
-                      "over pixel order, "
-                      f"{r['net_speedup_vs_shuffled']['leaf_packets_spatial']:.2f}x "
-                      "over shuffled", file=sys.stderr)
+                for transport, extra in TRANSPORTS:
+                    args = [os.path.join(BUILD, "raytree-ao"), "--socket",
+                            sock, "--size", str(g), "--width", str(side),
+                            "--height", str(side), "--spp", str(spp),
+                            "--reps", "3", "--json"] + extra
+                    if g == SCENES[-1] and label == "1M" and not extra:
+                        args += ["--png", os.path.join(OUT, "ao-image.png")]
+                    r = json.loads(subprocess.run(
+                        args, capture_output=True, text=True,
+                        check=True).stdout)
+                    r.update(size=g, label=label, transport=transport)
+                    rows.append(r)
+                    print(f"bench_ao: {r['triangles']} triangles, "
+                          f"{r['rays']} rays, {transport}: net (c') "
+                          f"{r['net_speedup']['leaf_packets_spatial']:.2f}x "
+                          "over pixel order, "
+                          f"{r['net_speedup_vs_shuffled']['leaf_packets_spatial']:.2f}x "
+                          "over shuffled", file=sys.stderr)
     finally:
         d.send_signal(signal.SIGTERM)
         d.wait()
@@ -70,17 +79,23 @@ def main():
         "trace time of the base order / (trace time + classification: the "
         "daemon round trip for (b), (c), plus the leaf sort for (c'), the "
         "sort for (d)). Every order gave the same occlusion for every ray in "
-        "every row.",
+        "every row. Each batch goes to the daemon twice: inline (the rays and "
+        "the answer's arrays on the socket) with `leaf_order = key`, and "
+        "through a shared-memory region (`--shm`: the rays written into it "
+        "once, before the timing, as a renderer would make them there) with "
+        "`leaf_order = index`.",
         "",
-        "| triangles | rays | classify ms | Morton sort ms | (a) ms | (b) ms | "
-        "(c) ms | (c') ms | (d) ms | (s) ms | net (c) / (c') / (d) vs (a) | "
-        "net (b) / (c) / (c') / (d) vs (s) |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |",
+        "| triangles | rays | transport | classify ms | Morton sort ms | "
+        "(a) ms | (b) ms | (c) ms | (c') ms | (d) ms | (s) ms | "
+        "net (c) / (c') / (d) vs (a) | net (b) / (c) / (c') / (d) vs (s) |",
+        "| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: | --- | --- |",
     ]
     for r in rows:
         t, n, ns = r["trace_s"], r["net_speedup"], r["net_speedup_vs_shuffled"]
         lines.append(
-            f"| {r['triangles']} | {r['rays']} | {ms(r['classify_s'])} | "
+            f"| {r['triangles']} | {r['rays']} | {r['transport']} | "
+            f"{ms(r['classify_s'])} | "
             f"{ms(r['morton_sort_s'])} | {ms(t['original'])} | {ms(t['perm'])} | "
             f"{ms(t['leaf_packets'])} | {ms(t['leaf_packets_spatial'])} | "
             f"{ms(t['morton'])} | {ms(t['shuffled'])} | "
@@ -104,26 +119,33 @@ def main():
              ("leaf_packets", "(c) leaf packets"),
              ("leaf_packets_spatial", "(c') leaves by origin"),
              ("morton", "(d) Morton"), ("shuffled", "(s) shuffled")]
+    # Trace times do not depend on the transport: the inline rows.
+    traced = [r for r in rows if r["transport"] == TRANSPORTS[0][0]]
     labels = [f"{r['triangles'] // 1000}K tris\n{r['rays'] / 1e6:.1f}M rays"
-              for r in rows]
+              for r in traced]
     width = 0.14
     for k, (key, name) in enumerate(names):
-        ax[0].bar([i + k * width for i in range(len(rows))],
-                  [1e3 * r["trace_s"][key] for r in rows], width, label=name)
-    ax[0].set_xticks([i + 2 * width for i in range(len(rows))], labels,
+        ax[0].bar([i + k * width for i in range(len(traced))],
+                  [1e3 * r["trace_s"][key] for r in traced], width, label=name)
+    ax[0].set_xticks([i + 2 * width for i in range(len(traced))], labels,
                      fontsize=7)
     ax[0].set(ylabel="trace time (ms)", title="trace time per order")
     ax[0].legend(fontsize=7)
     for label, _, _ in RAYS:
-        sub = [r for r in rows if r["label"] == label]
-        tris = [r["triangles"] for r in sub]
-        for key, name, style in (("leaf_packets", "(c)", "o-"),
-                                 ("leaf_packets_spatial", "(c')", "D-"),
-                                 ("morton", "(d)", "s--")):
-            ax[1].plot(tris, [r["net_speedup_vs_shuffled"][key] for r in sub],
-                       style, label=f"{name} vs shuffled, {label} rays")
-        ax[1].plot(tris, [r["net_speedup"]["leaf_packets_spatial"] for r in sub],
-                   "^:", label=f"(c') vs pixel order, {label} rays")
+        for transport, _ in TRANSPORTS:
+            sub = [r for r in rows
+                   if r["label"] == label and r["transport"] == transport]
+            tris = [r["triangles"] for r in sub]
+            ax[1].plot(tris, [r["net_speedup_vs_shuffled"]["leaf_packets_spatial"]
+                              for r in sub], "D-" if sub[0]["shm"] else "o-",
+                       label=f"(c') vs shuffled, {label} rays, {transport}")
+            ax[1].plot(tris, [r["net_speedup"]["leaf_packets_spatial"]
+                              for r in sub], "^:" if sub[0]["shm"] else "v:",
+                       label=f"(c') vs pixel order, {label} rays, {transport}")
+        sub = [r for r in traced if r["label"] == label]
+        ax[1].plot([r["triangles"] for r in sub],
+                   [r["net_speedup_vs_shuffled"]["morton"] for r in sub], "s--",
+                   label=f"(d) vs shuffled, {label} rays")
     ax[1].axhline(1.0, color="grey", lw=0.8)
     ax[1].axhline(1.3, color="green", lw=0.8, ls="--")
     ax[1].set(xscale="log", xlabel="triangles", ylabel="net speedup",

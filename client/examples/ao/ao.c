@@ -170,6 +170,7 @@ static void usage(FILE *f) {
           "[--width W] [--height H]\n"
           "                  [--spp S] [--png OUT.png] [--reps N] "
           "[--timeout SECONDS] [--json]\n"
+          "                  [--leaf-order key|index] [--shm]\n"
           "  --socket PATH       the daemon's Unix socket (default %s)\n"
           "  --size G            terrain of G x G cells (default 300)\n"
           "  --obj FILE          triangles of a Wavefront .obj instead\n"
@@ -177,6 +178,10 @@ static void usage(FILE *f) {
           "  --spp S             AO rays a pixel (default 8)\n"
           "  --png OUT.png       write the AO image\n"
           "  --reps N            timed repetitions, 1 .. 31 (default 3)\n"
+          "  --leaf-order key|index  rays inside a leaf by key (default) or "
+          "by index\n"
+          "  --shm               rays and answer through a shared-memory "
+          "region\n"
           "  --timeout SECONDS   give up on the daemon after this long "
           "(default %d)\n"
           "  --json              one JSON object instead of text\n"
@@ -198,11 +203,12 @@ static int number(const char *flag, const char *v, long lo, long hi) {
 
 int main(int argc, char **argv) {
   const char *socket_path = RT_DEFAULT_SOCKET, *obj = NULL, *png = NULL;
-  int g = 300, w = 320, h = 240, spp = 8, reps = 3, json = 0;
+  int g = 300, w = 320, h = 240, spp = 8, reps = 3, json = 0, shm = 0;
+  rt_leaf_order_t leaf_order = RT_LEAF_ORDER_KEY;
   int timeout_ms = RT_CLIENT_TIMEOUT_MS;
-  static const char *const valued[] = {"--socket", "--obj",   "--png",
-                                       "--size",   "--width", "--height",
-                                       "--spp",    "--reps",  "--timeout"};
+  static const char *const valued[] = {
+      "--socket", "--obj",  "--png",     "--size",      "--width",
+      "--height", "--spp",  "--reps",    "--timeout",   "--leaf-order"};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -215,6 +221,10 @@ int main(int argc, char **argv) {
     }
     if (!strcmp(a, "--json")) {
       json = 1;
+      continue;
+    }
+    if (!strcmp(a, "--shm")) {
+      shm = 1;
       continue;
     }
     int known = 0;
@@ -245,6 +255,14 @@ int main(int argc, char **argv) {
       spp = number(a, v, 1, 4096);
     else if (!strcmp(a, "--reps"))
       reps = number(a, v, 1, 31);
+    else if (!strcmp(a, "--leaf-order")) {
+      if (strcmp(v, "key") && strcmp(v, "index")) {
+        fprintf(stderr, "raytree-ao: --leaf-order takes key or index, got "
+                        "'%s'\n", v);
+        return 2;
+      }
+      leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
+    }
     else
       timeout_ms = 1000 * number(a, v, 1, 86400);
   }
@@ -270,19 +288,38 @@ int main(int argc, char **argv) {
   rt_batch_t batch = {r.o, r.d, r.n};
   rt_options_t opt;
   rt_options_default(&opt);
+  opt.leaf_order = leaf_order;
+  /* --shm: the rays go into a region once, before the timing, as a
+   * renderer would make them there; each build then sends only its
+   * request, and its answer is a view of the region (never freed). */
+  rt_region_t *region = NULL;
+  rt_shm_batch_t sb = {0};
+  if (shm) {
+    uint64_t rays = (24 * (uint64_t)r.n + 63) / 64 * 64;
+    uint64_t out = rt_shm_out_bytes(r.n, &opt);
+    if ((region = rt_client_region_new(c, rays + out, &err)) == NULL) {
+      fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
+      return 1;
+    }
+    float *at = rt_region_data(region);
+    memcpy(at, r.o, 12 * r.n);
+    memcpy(at + 3 * r.n, r.d, 12 * r.n);
+    sb = (rt_shm_batch_t){r.n, 0, 12 * (uint64_t)r.n, rays, out};
+  }
   rt_tree_t t;
   double classify[31], trace[4][31], morton_sort[31];
   for (int k = 0; k < reps; k++) {
     double t0 = rt_now_s();
-    if (rt_client_build(c, &batch, &opt, &t, &err) != RT_EOK) {
+    rt_code_t rc = shm ? rt_client_build_shm(c, region, &sb, &opt, &t, &err)
+                       : rt_client_build(c, &batch, &opt, &t, &err);
+    if (rc != RT_EOK) {
       fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
       return 1;
     }
     classify[k] = rt_now_s() - t0;
-    if (k + 1 < reps)
+    if (k + 1 < reps && !shm)
       rt_tree_free(&t);
   }
-  rt_client_close(c);
   uint32_t *lstart = malloc(4 * (t.n_leaves + 1)),
            *lcount = malloc(4 * (t.n_leaves + 1));
   for (uint32_t l = 0; l < t.n_leaves; l++) {
@@ -361,20 +398,25 @@ int main(int argc, char **argv) {
            "\"morton\": %.4f, \"leaf_packets_spatial\": %.4f}, "
            "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
            "\"leaf_packets\": %.4f, \"morton\": %.4f, "
-           "\"leaf_packets_spatial\": %.4f}}\n",
+           "\"leaf_packets_spatial\": %.4f}, \"shm\": %s, "
+           "\"leaf_order\": \"%s\"}\n",
            m.nt, r.n, hits, occluded, differ, t.n_leaves, cl, t.timings.total,
            ms, ta, tb, tc, td, tsh, tsp, lsort, ta / (tb + cl), ta / (tc + cl),
            ta / (td + ms), ta / (tsp + cl + lsort), tsh / (tb + cl),
-           tsh / (tc + cl), tsh / (td + ms), tsh / (tsp + cl + lsort));
+           tsh / (tc + cl), tsh / (td + ms), tsh / (tsp + cl + lsort),
+           shm ? "true" : "false",
+           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key");
   else {
     printf("scene         %zu triangles%s%s\n", m.nt, obj ? " from " : "",
            obj ? obj : " (terrain and boxes)");
     printf("rays          %zu AO rays from %u hits (%dx%d, %d each), %.1f%% "
            "occluded\n",
            r.n, hits, w, h, spp, 100.0 * occluded / (r.n ? r.n : 1));
-    printf("classify      raytreed round trip %.2f ms (engine %.2f ms), %u "
-           "leaves; Morton sort %.2f ms\n",
-           cl * 1e3, t.timings.total * 1e3, t.n_leaves, ms * 1e3);
+    printf("classify      raytreed round trip %.2f ms (engine %.2f ms; %s, "
+           "leaf_order %s), %u leaves; Morton sort %.2f ms\n",
+           cl * 1e3, t.timings.total * 1e3, shm ? "shared memory" : "inline",
+           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key", t.n_leaves,
+           ms * 1e3);
     printf("trace ms      (a) original %.2f  (b) perm %.2f  (c) leaf packets "
            "%.2f  (d) Morton %.2f\n",
            ta * 1e3, tb * 1e3, tc * 1e3, td * 1e3);
@@ -392,7 +434,11 @@ int main(int argc, char **argv) {
                                         : "every order gives the same "
                                           "occlusion for every ray");
   }
-  rt_tree_free(&t);
+  if (shm) /* t is a view of the region */
+    rt_client_region_free(c, region, &err);
+  else
+    rt_tree_free(&t);
+  rt_client_close(c);
   rtcReleaseScene(scene);
   rtcReleaseDevice(dev);
   demo_mesh_free(&m);

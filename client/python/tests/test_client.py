@@ -251,6 +251,30 @@ def test_ao_orders_agree(daemon, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_ao_shm_index(daemon):
+    """The AO demo through a shared-memory region under leaf_order = index:
+    the same tree as inline (leaves, occlusion), every order agreeing, over
+    more than one build from the region."""
+    runs = {}
+    for extra in ([], ["--shm", "--leaf-order", "index"]):
+        out = subprocess.run(
+            [os.path.join(BUILD, "raytree-ao"), "--socket", daemon.socket,
+             "--size", "40", "--width", "80", "--height", "60", "--spp", "4",
+             "--reps", "2", "--json"] + extra,
+            capture_output=True, text=True, check=True).stdout
+        runs[bool(extra)] = json.loads(out)
+    inline, shm = runs[False], runs[True]
+    assert inline["shm"] is False and inline["leaf_order"] == "key"
+    assert shm["shm"] is True and shm["leaf_order"] == "index"
+    assert shm["differ"] == 0 and inline["differ"] == 0
+    assert shm["leaves"] == inline["leaves"] > 1
+    assert shm["occluded"] == inline["occluded"]
+    bad = subprocess.run(
+        [os.path.join(BUILD, "raytree-ao"), "--socket", daemon.socket,
+         "--leaf-order", "depth"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "key or index" in bad.stderr
+
+
 def test_ao_reads_obj(daemon):
     bunny = os.path.join(os.path.dirname(BUILD), "..", "shared", "data",
                          "bunny.obj")
