@@ -427,6 +427,36 @@ static void test_long_cluster(void **state) {
   engine->local_max = RT_LOCAL_MAX;
 }
 
+/* Under leaf_order = index, a node longer than the subtree walk takes
+ * (RT_SUBTREE_MAX) but within the local sort's limit is sorted whole by
+ * key and walked, and its leaves are put back in index order after
+ * (tree.c, refine_level; leaves.c): a tight cluster of 150K of 200K rays,
+ * the reference's trees under both orders, with two leaf sizes. */
+static void test_index_long_nodes(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  rt_rays_generate(&r, RT_DIST_UNIFORM, 23);
+  uint64_t s = 9;
+  for (size_t i = 0; i < r.n; i++) /* 3 in 4 in the cluster */
+    for (size_t k = 0; k < 3 && i % 4; k++) {
+      r.origins[3 * i + k] = 0.3f + 1e-3f * rt_rng_float(&s);
+      r.directions[3 * i + k] =
+          (k == 2 ? 1.0f : 0.2f) + 1e-2f * rt_rng_float(&s);
+    }
+  rt_options_t opt;
+  rt_options_default(&opt);
+  engine->profile = 1; /* counts launches */
+  memset(engine->kernel_calls, 0, sizeof(engine->kernel_calls));
+  expect_same_opt(&r, &opt, "a cluster past the subtree walk's limit");
+  opt.leaf_size = 5;
+  expect_same_opt(&r, &opt, "the same, leaves of 5");
+  engine->profile = profile_at_open;
+  rt_rays_free(&r);
+  if (engine->kernel_calls[RT_K_rt_sort_local] == 0)
+    fail_msg("no node was sorted whole by the local sort");
+}
+
 /* Subtree regions too small for their subtrees (rt_sort_subtree): such a
  * segment's children are found on the device level by level instead,
  * alone (every region full at its first child) or beside segments whose
@@ -1058,6 +1088,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test_teardown(test_invalid_rays, restore_engine),
       cmocka_unit_test_teardown(test_random_batches, restore_engine),
       cmocka_unit_test_teardown(test_long_cluster, restore_engine),
+      cmocka_unit_test_teardown(test_index_long_nodes, restore_engine),
       cmocka_unit_test_teardown(test_subtree_overflow, restore_engine),
       cmocka_unit_test_teardown(test_wide_step_stack, restore_engine),
       cmocka_unit_test_teardown(test_reduce_apart, restore_engine),

@@ -33,9 +33,11 @@
  * each with a copy back, over a few long segments (CPU a build: 1M
  * clustered rays, 256K against 64K, 47-53 -> 38-40 ms; 4M clustered rays,
  * 1M against 256K, 224 -> 174 ms). Under leaf_order = index the local sort
- * walks the subtree, a pass a level, and stays within cache
- * (RT_LOCAL_MAX_TREE). The first, global sort goes deep enough to bring
- * the segments of an even batch below RT_LOCAL_TARGET. */
+ * of a node up to RT_LOCAL_MAX_TREE walks its subtree, a pass a level,
+ * within cache; a longer one is sorted whole by key as under key order
+ * (4M clustered rays: 0.77 against 0.90 of the yardstick with blocked
+ * passes a level). The first, global sort goes deep enough to bring the
+ * segments of an even batch below RT_LOCAL_TARGET. */
 #define RT_LOCAL_MAX 1048576
 #define RT_LOCAL_MAX_TREE 65536
 #define RT_LOCAL_TARGET 32768
@@ -178,11 +180,13 @@ typedef struct {
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;
 
-/* The longest node the local sorts of build b take (e->local_max or, under
- * leaf_order = index, RT_LOCAL_MAX_TREE). */
+/* The longest node the local sorts of build b take: e->local_max under
+ * either order (under leaf_order = index, a node past RT_SUBTREE_MAX is
+ * sorted by key whole and walked, and its leaves are put back in index
+ * order after: tree.c, refine_level). */
 static inline uint32_t rt_local_max(const rt_engine_t *e, const rt_build_t *b) {
-  return b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_LOCAL_MAX_TREE
-                                                   : e->local_max;
+  (void)b;
+  return e->local_max;
 }
 
 /* Jumps to the function's `error:` label with rc set when expr fails. */

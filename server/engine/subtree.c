@@ -138,9 +138,11 @@ rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
   rt_arg_u32(&a, b->depth);
   rt_arg_u32(&a, b->dbits);
   rt_arg_u32(&a, b->opt->leaf_size);
-  rt_arg_u32(&a, b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_SUBTREE_INDEX
-                 : sorted                                  ? RT_SUBTREE_WALK
-                                                           : RT_SUBTREE_KEY);
+  /* Pairs sorted already are walked under either order (tree.c,
+   * walk_level); else index order walks and moves, key order sorts. */
+  rt_arg_u32(&a, sorted ? RT_SUBTREE_WALK
+                 : b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_SUBTREE_INDEX
+                                                             : RT_SUBTREE_KEY);
   rt_arg_u32(&a, lo);
   rt_arg_u32(&a, hi);
   rt_arg_u32(&a, stride);

@@ -135,11 +135,11 @@ static rt_code_t refine_long(rt_engine_t *e, rt_build_t *b, const uint32_t *nb,
 
 /* Sorts short nodes of level m whole in cache: the n_sub first of
  * (lb, lc), nodes lid, emit their subtrees too (rt_sort_subtree), and get
- * their records; the n_mid after them (past RT_SUBTREE_MAX pairs, under
- * leaf_order = key only) are only sorted, and split level by level on the
- * device, since one work-item's walk of a long node would leave the other
- * compute units idle. Under key order the sort takes the levels the
- * largest node needs, need_max pairs, and some more first. */
+ * their records; the n_mid after them (past RT_SUBTREE_MAX pairs) are
+ * only sorted, by key under either order, and split level by level on the
+ * device or walked (walk_level), since one work-item's sort and walk of a
+ * long node would leave the other compute units idle. The sort takes the
+ * levels the largest node needs, need_max pairs, and some more first. */
 static rt_code_t refine_short(rt_engine_t *e, rt_build_t *b, const uint32_t *lb,
                               const uint32_t *lc, const uint32_t *lid,
                               uint32_t n_sub, uint32_t n_mid, unsigned m,
@@ -202,7 +202,12 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
         lid[x] = i;
         lb[x] = nodes->first[i];
         lc[x] = nodes->count[i];
-        nodes->sorted_to[i] = index ? RT_SORTED_TREE : (uint8_t)b->depth;
+        /* Under index only the subtree's walk leaves index order; a
+         * longer node is in key order, and so will be its leaves, which
+         * the leaf stage puts back in index order (leaves.c). */
+        nodes->sorted_to[i] = index && nodes->count[i] <= RT_SUBTREE_MAX
+                                  ? RT_SORTED_TREE
+                                  : (uint8_t)b->depth;
       } else {
         nb[j] = nodes->first[i];
         nc[j++] = nodes->count[i];
@@ -248,13 +253,13 @@ static int walk_candidate(const rt_engine_t *e, const rt_build_t *b,
          nodes->sorted_to[i] == b->depth && nodes->rec[i] == RT_NO_REC;
 }
 
-/* Under leaf_order = key, walks the candidates among [ls, le), level m,
- * for their subtrees (rt_sort_subtree, sorted: no sort again), so that
- * the levels below them need no launch each. */
+/* Walks the candidates among [ls, le), level m, for their subtrees
+ * (rt_sort_subtree, sorted: no sort again), so that the levels below them
+ * need no launch each. Under leaf_order = index too: the candidates are in
+ * key order (refine_level), and their leaves are put back in index order
+ * by the leaf stage. */
 static rt_code_t walk_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
                             uint32_t le, unsigned m, rt_error_t *err) {
-  if (b->opt->leaf_order != RT_LEAF_ORDER_KEY)
-    return RT_EOK;
   uint32_t n = 0;
   for (uint32_t i = ls; i < le; i++)
     n += walk_candidate(e, b, i);
