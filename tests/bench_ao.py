@@ -119,7 +119,8 @@ def main():
              ("leaf_packets", "(c) leaf packets"),
              ("leaf_packets_spatial", "(c') leaves by origin"),
              ("morton", "(d) Morton"), ("shuffled", "(s) shuffled")]
-    # Trace times do not depend on the transport: the inline rows.
+    # The inline rows' trace times (the shared-memory rows differ in (b),
+    # (c) and (c') by their leaf order, not by the transport).
     traced = [r for r in rows if r["transport"] == TRANSPORTS[0][0]]
     labels = [f"{r['triangles'] // 1000}K tris\n{r['rays'] / 1e6:.1f}M rays"
               for r in traced]

@@ -270,7 +270,13 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
     if (st == CL_SUCCESS || !dev->stream_stores)
       break;
     /* A compiler without clang's non-temporal builtin refuses the streamed
-     * scatter (#error): build once more without it. */
+     * scatter (its #error, kernels/sort.cl): build once more without it.
+     * Any other failure is the kernels' own, and reported. */
+    char log[4096] = "";
+    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
+                          sizeof(log) - 1, log, NULL);
+    if (strstr(log, RT_STREAM_STORES_REFUSED) == NULL)
+      break;
     clReleaseProgram(dev->program);
     dev->program = NULL;
     dev->stream_stores = 0;

@@ -52,6 +52,10 @@
  * the device has RT_STREAM_LOCAL_BYTES(widest bits) of local memory. */
 #define RT_LINE_PAIRS 16
 #define RT_STREAM_LOCAL_BYTES(bits) (12 * RT_LINE_PAIRS * (1 << (bits)))
+/* Words of the #error that a compiler without the builtin stops at
+ * (kernels/sort.cl): found in the build log, the host builds again
+ * without streaming. */
+#define RT_STREAM_STORES_REFUSED "RT_STREAM_STORES needs clang"
 
 /* The records of the subtrees rt_subtree emits (kernels/subtree.cl): a node
  * a record of RT_REC_UINTS uints, children consecutive, indices relative to

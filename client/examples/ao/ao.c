@@ -295,16 +295,18 @@ int main(int argc, char **argv) {
   rt_region_t *region = NULL;
   rt_shm_batch_t sb = {0};
   if (shm) {
-    uint64_t rays = (24 * (uint64_t)r.n + 63) / 64 * 64;
+    /* Origins, directions and the answer each on a 64-byte boundary,
+     * which a CPU device reads best (client.h). */
+    uint64_t half = (12 * (uint64_t)r.n + 63) / 64 * 64;
     uint64_t out = rt_shm_out_bytes(r.n, &opt);
-    if ((region = rt_client_region_new(c, rays + out, &err)) == NULL) {
+    if ((region = rt_client_region_new(c, 2 * half + out, &err)) == NULL) {
       fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
       return 1;
     }
-    float *at = rt_region_data(region);
+    char *at = rt_region_data(region);
     memcpy(at, r.o, 12 * r.n);
-    memcpy(at + 3 * r.n, r.d, 12 * r.n);
-    sb = (rt_shm_batch_t){r.n, 0, 12 * (uint64_t)r.n, rays, out};
+    memcpy(at + half, r.d, 12 * r.n);
+    sb = (rt_shm_batch_t){r.n, 0, half, 2 * half, out};
   }
   rt_tree_t t;
   double classify[31], trace[4][31], morton_sort[31];
@@ -322,9 +324,17 @@ int main(int argc, char **argv) {
   }
   uint32_t *lstart = malloc(4 * (t.n_leaves + 1)),
            *lcount = malloc(4 * (t.n_leaves + 1));
+  /* Leaves whose rays come in index order: all of them under
+   * leaf_order = index (SPEC section 5), which shows the order reached the
+   * daemon. */
+  uint32_t index_leaves = 0;
   for (uint32_t l = 0; l < t.n_leaves; l++) {
     lstart[l] = t.first[t.leaves[l]];
     lcount[l] = t.count[t.leaves[l]];
+    uint32_t up = 1;
+    for (uint32_t k = 1; k < lcount[l] && up; k++)
+      up = t.perm[lstart[l] + k - 1] < t.perm[lstart[l] + k];
+    index_leaves += up;
   }
   uint32_t *morton = malloc(4 * r.n + 4), *shuffled = malloc(4 * r.n + 4);
   for (size_t i = 0; i < r.n; i++)
@@ -399,13 +409,13 @@ int main(int argc, char **argv) {
            "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
            "\"leaf_packets\": %.4f, \"morton\": %.4f, "
            "\"leaf_packets_spatial\": %.4f}, \"shm\": %s, "
-           "\"leaf_order\": \"%s\"}\n",
+           "\"leaf_order\": \"%s\", \"leaves_in_index_order\": %u}\n",
            m.nt, r.n, hits, occluded, differ, t.n_leaves, cl, t.timings.total,
            ms, ta, tb, tc, td, tsh, tsp, lsort, ta / (tb + cl), ta / (tc + cl),
            ta / (td + ms), ta / (tsp + cl + lsort), tsh / (tb + cl),
            tsh / (tc + cl), tsh / (td + ms), tsh / (tsp + cl + lsort),
            shm ? "true" : "false",
-           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key");
+           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key", index_leaves);
   else {
     printf("scene         %zu triangles%s%s\n", m.nt, obj ? " from " : "",
            obj ? obj : " (terrain and boxes)");

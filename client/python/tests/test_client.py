@@ -269,6 +269,10 @@ def test_ao_shm_index(daemon):
     assert shm["differ"] == 0 and inline["differ"] == 0
     assert shm["leaves"] == inline["leaves"] > 1
     assert shm["occluded"] == inline["occluded"]
+    # index order reached the daemon: every leaf in index order, where
+    # key order leaves some leaves out of it
+    assert shm["leaves_in_index_order"] == shm["leaves"]
+    assert inline["leaves_in_index_order"] < inline["leaves"]
     bad = subprocess.run(
         [os.path.join(BUILD, "raytree-ao"), "--socket", daemon.socket,
          "--leaf-order", "depth"], capture_output=True, text=True)
