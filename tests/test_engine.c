@@ -610,6 +610,22 @@ static void test_numbered_apart(void **state) {
     fail_msg("no level was numbered by two threads");
 }
 
+/* The reference's trees with the first sort counted by the keys stage and
+ * by its own passes, under both orders, invalid rays listed apart: the
+ * batch r with `what` in the messages. */
+static void expect_same_first_sorts(const rt_rays_t *r, const char *what) {
+  rt_options_t opt;
+  rt_options_default(&opt);
+  opt.invalid = RT_INVALID_SEPARATE;
+  for (int counted = 1; counted >= 0; counted--) {
+    char msg[128];
+    snprintf(msg, sizeof(msg), "%s, first sort %s", what,
+             counted ? "counted by the keys" : "by its own passes");
+    engine->hist_in_keys = counted;
+    expect_same_opt(r, &opt, msg);
+  }
+}
+
 /* The first sort from the histogram the keys stage counts (a CPU device:
  * face and first levels in one digit, rt_plan_first_sort) and from its own
  * passes by face group give the reference's trees, invalid rays among
@@ -629,17 +645,9 @@ static void test_first_sort_counted(void **state) {
     rt_rays_generate(&r, cases[c].d, 60 + c);
     for (size_t i = 11; i < r.n; i += 1001)
       r.origins[3 * i + i % 3] = INFINITY;
-    rt_options_t opt;
-    rt_options_default(&opt);
-    opt.invalid = RT_INVALID_SEPARATE;
-    for (int counted = 1; counted >= 0; counted--) {
-      char what[96];
-      snprintf(what, sizeof(what), "%s n=%zu, first sort %s",
-               rt_dist_name(cases[c].d), r.n,
-               counted ? "counted by the keys" : "by its own passes");
-      engine->hist_in_keys = counted;
-      expect_same_opt(&r, &opt, what);
-    }
+    char what[64];
+    snprintf(what, sizeof(what), "%s n=%zu", rt_dist_name(cases[c].d), r.n);
+    expect_same_first_sorts(&r, what);
     rt_rays_free(&r);
   }
   /* 200K even rays: the first sort is the only one that would count (on
@@ -691,16 +699,10 @@ static void test_streamed_scatter(void **state) {
     rt_rays_generate(&r, (rt_dist_t)d, 150 + d);
     for (size_t i = 5; i < r.n; i += 3001)
       r.directions[3 * i + i % 3] = NAN;
-    rt_options_t opt;
-    rt_options_default(&opt);
-    opt.invalid = RT_INVALID_SEPARATE;
-    for (int counted = 1; counted >= 0; counted--) {
-      char what[96];
-      snprintf(what, sizeof(what), "%s, streamed passes, first sort %s",
-               rt_dist_name((rt_dist_t)d), counted ? "counted" : "by passes");
-      engine->hist_in_keys = counted;
-      expect_same_opt(&r, &opt, what);
-    }
+    char what[64];
+    snprintf(what, sizeof(what), "%s, streamed passes",
+             rt_dist_name((rt_dist_t)d));
+    expect_same_first_sorts(&r, what);
   }
   rt_rays_free(&r);
   engine->hist_in_keys = counted_was;
