@@ -446,15 +446,16 @@ static void test_index_long_nodes(void **state) {
     }
   rt_options_t opt;
   rt_options_default(&opt);
-  engine->profile = 1; /* counts launches */
-  memset(engine->kernel_calls, 0, sizeof(engine->kernel_calls));
-  expect_same_opt(&r, &opt, "a cluster past the subtree walk's limit");
+  opt.leaf_order = RT_LEAF_ORDER_INDEX;
+  const uint64_t whole = engine->long_sorted_whole;
+  expect_same_order(&r, &opt, "a cluster past the subtree walk's limit");
+  if (engine->long_sorted_whole == whole)
+    fail_msg("under index, no long node was sorted whole by key");
+  opt.leaf_order = RT_LEAF_ORDER_KEY; /* expect_same_opt takes both */
+  expect_same_opt(&r, &opt, "the same, both orders");
   opt.leaf_size = 5;
   expect_same_opt(&r, &opt, "the same, leaves of 5");
-  engine->profile = profile_at_open;
   rt_rays_free(&r);
-  if (engine->kernel_calls[RT_K_rt_sort_local] == 0)
-    fail_msg("no node was sorted whole by the local sort");
 }
 
 /* Subtree regions too small for their subtrees (rt_sort_subtree): such a

@@ -272,10 +272,17 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
     /* A compiler without clang's non-temporal builtin refuses the streamed
      * scatter (its #error, kernels/sort.cl): build once more without it.
      * Any other failure is the kernels' own, and reported. */
-    char log[4096] = "";
-    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
-                          sizeof(log) - 1, log, NULL);
-    if (strstr(log, RT_STREAM_STORES_REFUSED) == NULL)
+    size_t log_size = 0;
+    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG, 0,
+                          NULL, &log_size);
+    char *log = malloc(log_size + 1);
+    int refused = log != NULL &&
+                  clGetProgramBuildInfo(dev->program, dev->device,
+                                        CL_PROGRAM_BUILD_LOG, log_size, log,
+                                        NULL) == CL_SUCCESS &&
+                  (log[log_size] = 0, strstr(log, RT_STREAM_STORES_REFUSED));
+    free(log);
+    if (!refused)
       break;
     clReleaseProgram(dev->program);
     dev->program = NULL;

@@ -3,9 +3,10 @@
  * leaf whose pairs are already sorted down to max_depth is left alone; the
  * others are sorted whole, in cache when short enough, else by radix passes
  * over the device. Under index, no key bit below a leaf is sorted: only the
- * few leaves that a sort took below their own level (the first sort, or a
- * long node's refinement, sorts whole levels at once) are put back in index
- * order. */
+ * leaves that a sort took below their own level are put back in index
+ * order: a few after the first sort or a long node's passes, which sort
+ * whole levels at once, and every leaf below a node that the local sort
+ * took whole by key (past RT_SUBTREE_MAX rays: tree.c, refine_level). */
 #include <stdlib.h>
 #include <string.h>
 

@@ -117,6 +117,8 @@ struct rt_engine {
   uint32_t number_apart;       /* RT_NUMBER_APART (tests lower it) */
   uint32_t stream_min_pairs;   /* RT_STREAM_MIN_PAIRS (tests lower it) */
   uint64_t passes_streamed;    /* global passes told to stream (sort.c) */
+  uint64_t long_sorted_whole;  /* nodes past RT_SUBTREE_MAX the local sort
+                                  took whole (tree.c, refine_short) */
   uint64_t levels_apart;       /* levels two threads numbered */
   int hist_in_keys;            /* the keys stage may count the first sort's
                                   digits (CPU devices; tests clear it) */
@@ -327,9 +329,9 @@ rt_args_t rt_local_args(rt_engine_t *e, rt_kernel_id_t k, uint32_t n_segs,
  * at most rt_local_max pairs) in cache, and emits the subtree below each
  * (kernels/subtree.cl) into b->sub; sets rec[s] to the record of segment
  * s, or RT_REC_DEVICE where its region ran out. Under leaf_order = key the
- * segments end in full key order, with key bits [lo, hi) taken first, or
- * are in it already (`sorted`: they are only walked); under index, sorted
- * as their subtrees split. */
+ * segments end in full key order, with key bits [lo, hi) taken first;
+ * under index, sorted as their subtrees split; under either, with
+ * `sorted`, they are in full key order already and only walked. */
 rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
                           const uint32_t *count, uint32_t n_segs,
                           unsigned level, unsigned lo, unsigned hi, int sorted,

@@ -153,6 +153,7 @@ static rt_code_t refine_short(rt_engine_t *e, rt_build_t *b, const uint32_t *lb,
     extra = depth - m - k;
   const unsigned lo = w * (depth - m - k - extra), hi = w * (depth - m);
   rt_code_t rc = RT_EOK;
+  e->long_sorted_whole += n_mid;
   if (n_mid > 0)
     rc = rt_sort_local(e, lb + n_sub, lc + n_sub, n_mid, lo, hi, err);
   if (rc != RT_EOK || n_sub == 0)
@@ -235,9 +236,9 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   return rc;
 }
 
-/* Whether node i of a key-order build is in full key order already (a
- * node the local sort took whole or one below it, or from a long node's
- * passes), splits, has no record yet and is no longer than the local sort
+/* Whether node i is in full key order already (a node the local sort took
+ * whole or one below it, or from a long node's passes; under index, only
+ * the first kind, past RT_SUBTREE_MAX rays), splits, has no record yet and is no longer than the local sort
  * takes. A walk of sorted pairs reads each key about once, so one
  * work-item walking a long node costs less than the launch a level it
  * saves (1M clustered rays: sort and tree phases 0.91x with nodes up to
