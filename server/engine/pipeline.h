@@ -182,15 +182,6 @@ typedef struct {
   double refine_s; /* sorting time inside the tree stage */
 } rt_build_t;
 
-/* The longest node the local sorts of build b take: e->local_max under
- * either order (under leaf_order = index, a node past RT_SUBTREE_MAX is
- * sorted by key whole and walked, and its leaves are put back in index
- * order after: tree.c, refine_level). */
-static inline uint32_t rt_local_max(const rt_engine_t *e, const rt_build_t *b) {
-  (void)b;
-  return e->local_max;
-}
-
 /* Jumps to the function's `error:` label with rc set when expr fails. */
 #define RT_TRY(expr)                                                           \
   do {                                                                         \
@@ -326,7 +317,7 @@ rt_code_t rt_local_setup(rt_engine_t *e, const uint32_t *begin,
 rt_args_t rt_local_args(rt_engine_t *e, rt_kernel_id_t k, uint32_t n_segs,
                         cl_uint chunk);
 /* subtree.c: sorts the n_segs segments (split nodes at `level`, each of
- * at most rt_local_max pairs) in cache, and emits the subtree below each
+ * at most e->local_max pairs) in cache, and emits the subtree below each
  * (kernels/subtree.cl) into b->sub; sets rec[s] to the record of segment
  * s, or RT_REC_DEVICE where its region ran out. Under leaf_order = key the
  * segments end in full key order, with key bits [lo, hi) taken first;

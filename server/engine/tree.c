@@ -103,7 +103,7 @@ static void take_record(rt_build_t *b, uint32_t i, uint32_t r) {
   nodes->child_count[i] = (uint8_t)children;
 }
 
-/* Sorts the j long nodes (over rt_local_max pairs) [nb[i], nb[i] + nc[i])
+/* Sorts the j long nodes (over e->local_max pairs) [nb[i], nb[i] + nc[i])
  * of level m, sorted to m, by radix passes over the device, and sets
  * *sorted_to to the level they are sorted to then. The levels just below m
  * where no node's keys vary (a tight cluster stays in one cell for several
@@ -177,7 +177,10 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   nodes_t *nodes = &b->nodes;
   const uint32_t leaf_size = b->opt->leaf_size;
   const int index = b->opt->leaf_order == RT_LEAF_ORDER_INDEX;
-  const uint32_t local_max = rt_local_max(e, b);
+  /* Under either order (under index, a node past RT_SUBTREE_MAX is sorted
+   * whole by key and walked, and its leaves are put back in index order
+   * after, leaves.c). */
+  const uint32_t local_max = e->local_max;
   uint32_t n_need = 0, long_max = 0, short_max = 0;
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
