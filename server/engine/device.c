@@ -249,6 +249,24 @@ static rt_code_t kernel_source(const rt_engine_config_t *cfg, char **src,
   return RT_EOK;
 }
 
+/* The program's build log, whole and NUL-terminated (free it), or NULL. */
+static char *build_log(const rt_device_t *dev) {
+  size_t size = 0;
+  if (clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
+                            0, NULL, &size) != CL_SUCCESS)
+    return NULL;
+  char *log = malloc(size + 1);
+  if (log != NULL && clGetProgramBuildInfo(dev->program, dev->device,
+                                           CL_PROGRAM_BUILD_LOG, size, log,
+                                           NULL) != CL_SUCCESS) {
+    free(log);
+    return NULL;
+  }
+  if (log != NULL)
+    log[size] = 0;
+  return log;
+}
+
 /* Builds the program from the layouts and the kernel sources, with the
  * build log in the error when it fails, and creates every kernel. */
 static rt_code_t build_program(rt_device_t *dev, const char *text,
@@ -272,15 +290,8 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
     /* A compiler without clang's non-temporal builtin refuses the streamed
      * scatter (its #error, kernels/sort.cl): build once more without it.
      * Any other failure is the kernels' own, and reported. */
-    size_t log_size = 0;
-    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG, 0,
-                          NULL, &log_size);
-    char *log = malloc(log_size + 1);
-    int refused = log != NULL &&
-                  clGetProgramBuildInfo(dev->program, dev->device,
-                                        CL_PROGRAM_BUILD_LOG, log_size, log,
-                                        NULL) == CL_SUCCESS &&
-                  (log[log_size] = 0, strstr(log, RT_STREAM_STORES_REFUSED));
+    char *log = build_log(dev);
+    int refused = log != NULL && strstr(log, RT_STREAM_STORES_REFUSED);
     free(log);
     if (!refused)
       break;
@@ -289,12 +300,12 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
     dev->stream_stores = 0;
   }
   if (st != CL_SUCCESS) {
-    char log[4096] = "";
-    clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
-                          sizeof(log) - 1, log, NULL);
-    return rt_set_error(err, RT_EDEVICE_ERROR,
-                        "building kernels from %s failed (%s):\n%s", from,
-                        rt_cl_error_name(st), log);
+    char *log = build_log(dev);
+    rt_code_t rc = rt_set_error(err, RT_EDEVICE_ERROR,
+                                "building kernels from %s failed (%s):\n%s",
+                                from, rt_cl_error_name(st), log ? log : "");
+    free(log);
+    return rc;
   }
   for (int k = 0; k < RT_K_COUNT; k++) {
     dev->kernel[k] = clCreateKernel(dev->program, kernel_names[k], &st);
