@@ -353,22 +353,27 @@ radix_pass(global const ulong *sk, global const uint *sv, global ulong *dk,
  * Bits that are the same in every pair of the range are skipped at either
  * end (clustered rays share long prefixes).
  * Digits are as wide as RT_MAX_RADIX_BITS: the ranges sorted here are
- * short, so a wide histogram costs little and saves passes. */
-__attribute__((always_inline)) inline void
+ * short, so a wide histogram costs little and saves passes. Returns the
+ * key bits, all 64, that vary in the range (all ones when hi <= lo: not
+ * looked at). */
+__attribute__((always_inline)) inline ulong
 radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
             global uint *tvals, uint n, uint lo, uint hi) {
-  if (hi <= lo || n < 2)
-    return;
+  if (n < 2)
+    return 0;
+  if (hi <= lo)
+    return ~0UL;
   /* Only the bits that vary in the range need passes: OR != AND there. */
   ulong any = 0, all = ~0UL;
   for (uint i = 0; i < n; i++) {
     any |= keys[i];
     all &= keys[i];
   }
-  ulong vary = (any ^ all) & (hi < 64 ? (1UL << hi) - 1 : ~0UL) &
+  const ulong vary_all = any ^ all;
+  ulong vary = vary_all & (hi < 64 ? (1UL << hi) - 1 : ~0UL) &
                ~((1UL << lo) - 1);
   if (vary == 0)
-    return;
+    return vary_all;
   lo = 63 - (uint)clz(vary & (~vary + 1)); /* the lowest set bit */
   hi = 64 - (uint)clz(vary);
   uint passes = (hi - lo + RT_MAX_RADIX_BITS - 1) / RT_MAX_RADIX_BITS;
@@ -385,6 +390,7 @@ radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
       keys[i] = tkeys[i];
       vals[i] = tvals[i];
     }
+  return vary_all;
 }
 
 /* Sorts pairs [b, e) of (keys, vals), in index order for equal keys, into
@@ -395,7 +401,12 @@ radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
 inline void sort_segment(global ulong *keys, global uint *vals,
                          global ulong *tk, global uint *tv, uint b, uint e,
                          uint lo, uint hi) {
-  radix_range(keys + b, vals + b, tk, tv, e - b, lo, hi);
+  ulong vary = radix_range(keys + b, vals + b, tk, tv, e - b, lo, hi);
+  /* No bit below lo varies (lo is 0 where the tree takes every level: a
+   * camera's keys): equal keys are in index order already, and the runs'
+   * scan would find nothing to sort. */
+  if ((vary & ((1UL << lo) - 1)) == 0)
+    return;
   for (uint r = b; r < e;) {
     ulong prefix = keys[r] >> lo;
     uint re = r + 1;
