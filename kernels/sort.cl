@@ -563,3 +563,33 @@ kernel void rt_index_keys(global ulong *restrict keys,
     for (uint i = seg_begin[s], e = i + seg_count[s]; i < e; i++)
       keys[i] = vals[i];
 }
+
+/* leaf_order = index, for the short leaves a sort took below their own
+ * level (up to RT_INDEX_SORT_MAX rays): sorts each range's ray indices, by
+ * rank (how many of the range are smaller: they are distinct). Padded to
+ * whole vectors with indices past any ray, the count of each is a fixed
+ * loop of compares, branch free, where an insertion sort of a few dozen
+ * random indices mispredicts at every step. Only the values move: the
+ * tree is built, so no key is read again. */
+kernel void rt_index_sort(global uint *restrict vals,
+                          global const uint *restrict seg_begin,
+                          global const uint *restrict seg_count, uint n_segs,
+                          uint chunk) {
+  uint gid = get_global_id(0), s_end = chunk_end(gid, chunk, n_segs);
+  uint v[RT_INDEX_SORT_MAX];
+  for (uint s = chunk_begin(gid, chunk, n_segs); s < s_end; s++) {
+    global uint *x = vals + seg_begin[s];
+    uint n = min(seg_count[s], (uint)RT_INDEX_SORT_MAX);
+    uint padded = min((n + 15) & ~15u, (uint)RT_INDEX_SORT_MAX);
+    for (uint i = 0; i < n; i++)
+      v[i] = x[i];
+    for (uint i = n; i < padded; i++)
+      v[i] = UINT_MAX;
+    for (uint i = 0; i < n; i++) {
+      uint vi = v[i], rank = 0;
+      for (uint j = 0; j < padded; j++)
+        rank += v[j] < vi;
+      x[rank] = vi;
+    }
+  }
+}

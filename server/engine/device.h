@@ -22,6 +22,7 @@
   XX(rt_key_spread)                                                            \
   XX(rt_sort_local)                                                            \
   XX(rt_index_keys)                                                            \
+  XX(rt_index_sort)                                                            \
   XX(rt_subtree)                                                               \
   XX(rt_tree_children)                                                         \
   XX(rt_leaf_bounds)                                                           \

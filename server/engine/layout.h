@@ -45,6 +45,11 @@
 #ifndef RT_COUNTED_BITS
 #define RT_COUNTED_BITS RT_FLAT_BITS_MAX
 #endif
+/* Leaves of up to this many rays that leaf_order = index puts back in
+ * index order (server/engine/leaves.c) are sorted by rt_index_sort, by
+ * rank in private memory; longer ones by the radix sorts. */
+#define RT_INDEX_SORT_MAX 64
+
 /* Pairs a digit gathers before the global scatter writes them as whole
  * lines (RT_STREAM_STORES, kernels/sort.cl): two 64-byte lines of keys,
  * one of values. Its local memory holds that many pairs for each digit of

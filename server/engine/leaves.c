@@ -132,6 +132,43 @@ static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
   return rt_sort_segments(e, begin, count, n_segs, 0, bits, 0, err);
 }
 
+/* Sorts the ray indices of the n_segs ranges (begin, count), each of at
+ * most RT_INDEX_SORT_MAX, in one launch (rt_index_sort): a few dozen rays,
+ * where the radix sort's histograms and the keys' rewrite cost more than
+ * the rays (1M clustered rays: most of their 160K leaves). */
+static rt_code_t sort_short_by_index(rt_engine_t *e, const uint32_t *begin,
+                                     const uint32_t *count, uint32_t n_segs,
+                                     rt_error_t *err) {
+  rt_code_t rc;
+  if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
+      (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
+    return rc;
+  cl_uint chunk;
+  uint32_t items = rt_task_items(e, n_segs, &chunk);
+  rt_args_t a = rt_args(e, RT_K_rt_index_sort);
+  rt_arg_buf(&a, RT_BUF_vals);
+  rt_arg_buf(&a, RT_BUF_seg_begin);
+  rt_arg_buf(&a, RT_BUF_seg_count);
+  rt_arg_u32(&a, n_segs);
+  rt_arg_u32(&a, chunk);
+  if ((rc = rt_args_done(&a, err)))
+    return rc;
+  return rt_launch(e, RT_K_rt_index_sort, items, err);
+}
+
+/* Moves the ranges of at most RT_INDEX_SORT_MAX rays to the front of
+ * (begin, count), in any order, and returns how many there are. */
+static uint32_t short_first(uint32_t *begin, uint32_t *count, uint32_t n) {
+  uint32_t j = 0;
+  for (uint32_t i = 0; i < n; i++)
+    if (count[i] <= RT_INDEX_SORT_MAX) {
+      uint32_t tb = begin[i], tc = count[i];
+      begin[i] = begin[j], count[i] = count[j];
+      begin[j] = tb, count[j++] = tc;
+    }
+  return j;
+}
+
 static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   leaf_sets_t s;
   rt_code_t rc = pick_leaves(e, b, out_of_index_order, &s, err);
@@ -140,10 +177,14 @@ static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   unsigned bits = 1; /* indices are below n <= 2^bits */
   while (bits < 31 && (1u << bits) < b->n)
     bits++;
+  uint32_t n_short = short_first(s.lb, s.lc, s.n_local);
   if (s.n_big > 0)
     rc = sort_by_index(e, s.bb, s.bc, s.n_big, bits, 0, err);
-  if (rc == RT_EOK && s.n_local > 0)
-    rc = sort_by_index(e, s.lb, s.lc, s.n_local, bits, 1, err);
+  if (rc == RT_EOK && n_short > 0)
+    rc = sort_short_by_index(e, s.lb, s.lc, n_short, err);
+  if (rc == RT_EOK && s.n_local > n_short)
+    rc = sort_by_index(e, s.lb + n_short, s.lc + n_short,
+                       s.n_local - n_short, bits, 1, err);
   free(s.lb);
   return rc;
 }

@@ -32,10 +32,12 @@ static void even_rays(float *o, float *d, uint32_t n) {
 }
 
 /* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (nodes
- * too long for the local sort: the blocked passes and their copies), a few
- * alone in the -X root (a small root that the first sort takes below its level,
- * which leaf_order = index puts back by rt_index_keys), the rest spread over
- * the other roots. */
+ * too long for the local sort: the blocked passes and their copies), 16
+ * in the -X root, which the spread rays share (about 1 in 100 of all: a
+ * small root that the first sort takes below its level, which leaf_order
+ * = index puts back in index order, by rt_index_sort where its leaves are
+ * short, by rt_index_keys and a sort where it is one long leaf), the rest
+ * spread over the other roots. */
 static void made_up_rays(float *o, float *d, uint32_t n) {
   uint64_t s = 1;
   for (uint32_t i = 0; i < n; i++, o += 3, d += 3) {
@@ -80,17 +82,25 @@ rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
   rt_options_default(&opt);
   opt.want = RT_WANT_NODES | RT_WANT_LEAVES | RT_WANT_NODE_BOUNDS;
   rt_code_t rc = RT_EOK;
-  /* Both orders; then roots as leaves, longer than the local sort takes
-   * (an odd number of blocked passes: rt_sort_copy). */
-  const rt_leaf_order_t orders[] = {RT_LEAF_ORDER_KEY, RT_LEAF_ORDER_INDEX,
-                                    RT_LEAF_ORDER_KEY};
+  /* Both orders; index again with leaves of up to n / 8, so that the -X
+   * root is one, past what rt_index_sort takes, and the cluster's root
+   * still sorted below its level; then roots as leaves,
+   * longer than the local sort takes (an odd number of blocked passes:
+   * rt_sort_copy). */
+  const struct {
+    rt_leaf_order_t order;
+    uint32_t leaf_size;
+  } runs[] = {{RT_LEAF_ORDER_KEY, opt.leaf_size},
+              {RT_LEAF_ORDER_INDEX, opt.leaf_size},
+              {RT_LEAF_ORDER_INDEX, (uint32_t)(n / 8)},
+              {RT_LEAF_ORDER_KEY, RT_MAX_LEAF_SIZE}};
+  const int n_runs = sizeof(runs) / sizeof(runs[0]);
   const int reduce_apart = e->reduce_apart;
-  for (int i = 0; i < 3 && rc == RT_EOK; i++) {
-    opt.leaf_order = orders[i];
-    if (i == 2) {
-      opt.leaf_size = RT_MAX_LEAF_SIZE;
+  for (int i = 0; i < n_runs && rc == RT_EOK; i++) {
+    opt.leaf_order = runs[i].order;
+    opt.leaf_size = runs[i].leaf_size;
+    if (i == n_runs - 1)
       e->reduce_apart = 1; /* its kernel too, wherever it is used */
-    }
     rt_tree_t tree;
     if ((rc = rt_engine_build(e, &batch, &opt, &tree, err)) == RT_EOK)
       rt_tree_free(&tree);
