@@ -567,10 +567,11 @@ kernel void rt_index_keys(global ulong *restrict keys,
 /* leaf_order = index, for the short leaves a sort took below their own
  * level (up to RT_INDEX_SORT_MAX rays): sorts each range's ray indices, by
  * rank (how many of the range are smaller: they are distinct). Padded to
- * whole vectors with indices past any ray, the count of each is a fixed
- * loop of compares, branch free, where an insertion sort of a few dozen
+ * whole vectors with indices past any ray, the count of each is a loop of
+ * vector compares with no branch, where an insertion sort of a few dozen
  * random indices mispredicts at every step. Only the values move: the
- * tree is built, so no key is read again. */
+ * tree is built, so no key is read again. The host passes no longer range
+ * (leaves.c); the clamp only keeps v in bounds. */
 kernel void rt_index_sort(global uint *restrict vals,
                           global const uint *restrict seg_begin,
                           global const uint *restrict seg_count, uint n_segs,

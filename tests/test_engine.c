@@ -875,17 +875,26 @@ static void test_leaf_order_index(void **state) {
       expect_orders_agree(&r, &opt, rt_dist_name(dists[d]));
     }
   }
-  /* 300000 rays on +X and 100000 on -Y: with leaf_size 150000 the first
-   * sort covers level 1 for +X, and the -Y root, a leaf of 100000 rays (more
-   * than a local sort takes), is sorted below its level. A 40-ray +Z root
-   * is a short leaf sorted below its level. */
+  /* 300000 rays on +X and about 100000 on -Y: with leaf_size 150000 the
+   * first sort covers level 1 for +X, and the -Y root, a leaf of 100000
+   * rays (more than a local sort takes), is sorted below its level. A
+   * 40-ray -Z root and a 64-ray +Y root are short leaves sorted below their
+   * level (rt_index_sort), a 65-ray +Z root one just past what it takes. */
+  const struct {
+    uint32_t rays;
+    int axis;
+    float dir;
+  } roots[] = {{300000, 0, 4.0f}, {99831, 1, -4.0f}, {40, 2, -4.0f},
+               {64, 1, 4.0f}, {65, 2, 4.0f}};
   r.n = 400000;
   rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
-  for (size_t i = 0; i < r.n; i++) {
+  for (size_t i = 0, g = 0, end = roots[0].rays; i < r.n; i++) {
+    if (i == end)
+      end += roots[++g].rays;
     float *dir = r.directions + 3 * i;
-    int f = i < 300000 ? 0 : i < 400000 - 40 ? 1 : 2;
-    dir[f] = f == 0 ? 4.0f : -4.0f;
-    dir[(f + 1) % 3] *= 0.5f, dir[(f + 2) % 3] *= 0.5f;
+    int a = roots[g].axis;
+    dir[a] = roots[g].dir;
+    dir[(a + 1) % 3] *= 0.5f, dir[(a + 2) % 3] *= 0.5f;
   }
   rt_options_t opt;
   rt_options_default(&opt);
@@ -988,7 +997,9 @@ static void test_bad_device_spec(void **state) {
 }
 
 /* rt_engine_warm reaches every kernel, so none compiles at a real
- * batch's first build; and the engine builds as before after it. */
+ * batch's first build, at the least warm-up and at raytreed's default
+ * hint (1M rays: the made-up batch's nodes change with its size); and
+ * the engine builds as before after it. */
 static void test_warm_reaches_every_kernel(void **state) {
   (void)state;
   setenv("RAYTREE_PROFILE", "1", 1); /* counts launches per kernel */
@@ -996,11 +1007,14 @@ static void test_warm_reaches_every_kernel(void **state) {
   unsetenv("RAYTREE_PROFILE");
   assert_non_null(e);
   rt_error_t err;
-  assert_int_equal(rt_engine_warm(e, 1000, &err), RT_EOK);
-  for (int k = 0; k < RT_K_COUNT; k++) {
-    if (e->kernel_calls[k] == 0)
-      fail_msg("rt_engine_warm never launched %s",
-               rt_kernel_name((rt_kernel_id_t)k));
+  const size_t hints[] = {1000, 1u << 20};
+  for (size_t h = 0; h < sizeof(hints) / sizeof(hints[0]); h++) {
+    memset(e->kernel_calls, 0, sizeof(e->kernel_calls));
+    assert_int_equal(rt_engine_warm(e, hints[h], &err), RT_EOK);
+    for (int k = 0; k < RT_K_COUNT; k++)
+      if (e->kernel_calls[k] == 0)
+        fail_msg("rt_engine_warm(%zu rays) never launched %s", hints[h],
+                 rt_kernel_name((rt_kernel_id_t)k));
   }
   e->profile = 0; /* no profile report at close */
   rt_engine_close(e);

@@ -183,8 +183,8 @@ static rt_code_t index_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   if (rc == RT_EOK && n_short > 0)
     rc = sort_short_by_index(e, s.lb, s.lc, n_short, err);
   if (rc == RT_EOK && s.n_local > n_short)
-    rc = sort_by_index(e, s.lb + n_short, s.lc + n_short,
-                       s.n_local - n_short, bits, 1, err);
+    rc = sort_by_index(e, s.lb + n_short, s.lc + n_short, s.n_local - n_short,
+                       bits, 1, err);
   free(s.lb);
   return rc;
 }

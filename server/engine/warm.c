@@ -31,13 +31,14 @@ static void even_rays(float *o, float *d, uint32_t n) {
   d[0] = 1.0f; /* never a zero direction, should the draws all be 0 */
 }
 
-/* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (nodes
- * too long for the local sort: the blocked passes and their copies), 16
- * in the -X root, which the spread rays share (about 1 in 100 of all: a
- * small root that the first sort takes below its level, which leaf_order
- * = index puts back in index order, by rt_index_sort where its leaves are
- * short, by rt_index_keys and a sort where it is one long leaf), the rest
- * spread over the other roots. */
+/* n rays shaped to reach every kernel: 3 in 4 in one tight cluster (a
+ * node too long for the local sort: the blocked passes and their copies,
+ * which sort several levels at once, so under leaf_order = index the
+ * short leaves of the spread rays that share its cell are out of index
+ * order, for rt_index_sort), 16 in the -X root, which the spread rays
+ * share (about 1 in 100 of all: a small root that the first sort takes
+ * below its level; one long leaf under the warm-up's leaf size n / 8, for
+ * rt_index_keys and a sort), the rest spread over the other roots. */
 static void made_up_rays(float *o, float *d, uint32_t n) {
   uint64_t s = 1;
   for (uint32_t i = 0; i < n; i++, o += 3, d += 3) {
@@ -83,10 +84,10 @@ rt_code_t rt_engine_warm(rt_engine_t *e, size_t n_rays_hint, rt_error_t *err) {
   opt.want = RT_WANT_NODES | RT_WANT_LEAVES | RT_WANT_NODE_BOUNDS;
   rt_code_t rc = RT_EOK;
   /* Both orders; index again with leaves of up to n / 8, so that the -X
-   * root is one, past what rt_index_sort takes, and the cluster's root
-   * still sorted below its level; then roots as leaves,
-   * longer than the local sort takes (an odd number of blocked passes:
-   * rt_sort_copy). */
+   * root is one, past what rt_index_sort takes, while the cluster's root
+   * still splits (the first sort then takes a level, below the -X root's);
+   * then roots as leaves, longer than the local sort takes (an odd number
+   * of blocked passes: rt_sort_copy). */
   const struct {
     rt_leaf_order_t order;
     uint32_t leaf_size;
