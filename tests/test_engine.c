@@ -630,7 +630,10 @@ static void expect_same_first_sorts(const rt_rays_t *r, const char *what) {
 /* The first sort from the histogram the keys stage counts (a CPU device:
  * face and first levels in one digit, rt_plan_first_sort) and from its own
  * passes by face group give the reference's trees, invalid rays among
- * them; the counted one launches no histogram pass for the first sort. */
+ * them (a camera's first sort covers two levels, whose nodes the counted
+ * one splits from its digit starts); the counted one launches no
+ * histogram pass for the first sort, and no search for the roots'
+ * children. */
 static void test_first_sort_counted(void **state) {
   (void)state;
   const struct {
@@ -676,6 +679,12 @@ static void test_first_sort_counted(void **state) {
     if (counted ? hist != 0 : hist == 0)
       fail_msg("first sort %s: %u histogram launches",
                counted ? "counted" : "by passes", hist);
+    /* The roots' children come from the counted sort's digit starts (the
+     * level-1 nodes then take subtrees), else from the device. */
+    unsigned children = engine->kernel_calls[RT_K_rt_tree_children];
+    if (counted ? children != 0 : children == 0)
+      fail_msg("first sort %s: %u tree_children launches",
+               counted ? "counted" : "by passes", children);
   }
   rt_rays_free(&r);
   engine->hist_in_keys = was;

@@ -127,6 +127,12 @@ struct rt_engine {
   double first_s[RT_K_COUNT];  /* the first call's seconds */
   uint32_t kernel_calls[RT_K_COUNT]; /* with profile: launches per kernel */
   subtrees_t sub;                    /* the build's subtree records */
+  /* Where each digit of the counted first sort begins in the sorted pairs
+   * (its scan's offsets for the first block), and the pair count after
+   * the last: the tree stage reads the levels that sort covers from them
+   * (tree.c, first_sort_children). Valid while b->starts_bits > 0. */
+  uint32_t first_starts[(1u << RT_FLAT_BITS_MAX) + 1];
+  uint64_t levels_from_starts; /* levels split from first_starts */
 };
 
 /* Growable node arrays, the host's half of the tree (tree.c). */
@@ -170,6 +176,9 @@ typedef struct {
    * bits [hist_shift, hist_shift + hist_bits), the face and the first
    * sort's levels, for each of its work-items (rt_plan_first_sort). */
   unsigned hist_shift, hist_bits;
+  /* > 0: that sort ran, and e->first_starts holds its digit starts, of
+   * this many bits. */
+  unsigned starts_bits;
   /* The dimensions that vary in the batch (bit k: dimension k varies in
    * some root), and how many: only they take key bits, dbits a level
    * (docs/ALGORITHM.md, section 3). full_digit maps a level's key digit to

@@ -3,6 +3,7 @@
  * local sort that takes short segments whole, one work-item each, in
  * cache. Pairs are (key, ray index) in the resident keys and vals. */
 #include <stdlib.h>
+#include <string.h>
 
 #include "pipeline.h"
 
@@ -341,7 +342,21 @@ static rt_code_t first_sort_counted(rt_engine_t *e, rt_build_t *b,
     return rc;
   rt_swap_buffers(e, RT_BUF_keys, RT_BUF_keys_alt);
   rt_swap_buffers(e, RT_BUF_vals, RT_BUF_vals_alt);
-  return rt_finish(e, err);
+  if ((rc = rt_finish(e, err)))
+    return rc;
+  /* The first block's offsets are where each digit begins: the tree stage
+   * splits the levels this sort covers from them, with no launch a level
+   * (tree.c). A CPU device's buffers are host memory: no copy is queued. */
+  const size_t digits = (size_t)1 << b->hist_bits;
+  void *copy;
+  const uint32_t *starts = rt_view(e, RT_BUF_hist, 4 * digits, &copy, err);
+  if (starts == NULL)
+    return err->code;
+  memcpy(e->first_starts, starts, 4 * digits);
+  e->first_starts[digits] = b->n;
+  free(copy);
+  b->starts_bits = b->hist_bits;
+  return RT_EOK;
 }
 
 /* The keys stage wrote the pairs grouped by face (or counted the digits,

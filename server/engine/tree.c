@@ -340,6 +340,54 @@ static rt_code_t device_children(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   return RT_EOK;
 }
 
+/* As device_children, for a level m above the first sort's depth when the
+ * keys stage counted that sort (b->starts_bits): the children of every
+ * split node of the level are ranges of its digits, whose starts the sort
+ * left in e->first_starts, so the host reads them with no launch (each
+ * launch and wait of a CPU device's queue costs 60-75 us, a twentieth of
+ * a 64K-ray build). A node at level m holds the digits of an aligned
+ * block of 2^(dbits * (first_levels - m)); the digit of its first pair is
+ * the last whose start is at most its first. */
+static rt_code_t first_sort_children(rt_engine_t *e, rt_build_t *b,
+                                     uint32_t ls, uint32_t le, unsigned m,
+                                     uint32_t n_dev,
+                                     const uint32_t **slots_out,
+                                     uint32_t *n_children, rt_error_t *err) {
+  const nodes_t *nodes = &b->nodes;
+  const uint32_t leaf_size = b->opt->leaf_size, per = 1u << b->dbits;
+  const size_t slots = per * (size_t)n_dev;
+  uint32_t *sc = rt_scratch(e, 2 * slots, err);
+  if (sc == NULL)
+    return RT_EOUT_OF_MEMORY;
+  const uint32_t *start = e->first_starts;
+  const uint32_t digits = 1u << b->starts_bits;
+  const unsigned below = b->dbits * (b->first_levels - m - 1);
+  uint32_t *sf = sc, *scnt = sc + slots, j = 0;
+  for (uint32_t i = ls; i < le; i++) {
+    if (nodes->count[i] <= leaf_size || rt_has_rec(nodes->rec[i]))
+      continue;
+    uint32_t lo = 0, hi = digits; /* the last digit starting at or before */
+    while (hi - lo > 1) {
+      uint32_t mid = lo + (hi - lo) / 2;
+      if (start[mid] <= nodes->first[i])
+        lo = mid;
+      else
+        hi = mid;
+    }
+    const uint32_t block = lo >> (below + b->dbits) << (below + b->dbits);
+    for (uint32_t d = 0; d < per; d++) {
+      uint32_t from = block + (d << below), to = from + (1u << below);
+      sf[per * (size_t)j + d] = start[from];
+      scnt[per * (size_t)j + d] = start[to] - start[from];
+      *n_children += start[to] != start[from];
+    }
+    j++;
+  }
+  e->levels_from_starts++;
+  *slots_out = sc;
+  return RT_EOK;
+}
+
 /* One share of a level's numbering: the children of the split parents
  * [from, to) of level m, written where each parent's child_first says;
  * `j` counts the parents before `from` whose children came from the
@@ -420,8 +468,14 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     }
   const uint32_t *slots = NULL;
   rt_code_t rc;
-  if (n_dev > 0 && (rc = device_children(e, b, ls, le, m, n_dev, &slots,
-                                         &n_children, err)) != RT_EOK)
+  if (n_dev > 0 && m < b->first_levels && b->starts_bits > 0)
+    rc = first_sort_children(e, b, ls, le, m, n_dev, &slots, &n_children,
+                             err);
+  else if (n_dev > 0)
+    rc = device_children(e, b, ls, le, m, n_dev, &slots, &n_children, err);
+  else
+    rc = RT_EOK;
+  if (rc != RT_EOK)
     return rc;
   if ((rc = rt_nodes_reserve(nodes, n_children, err)) != RT_EOK)
     return rc;
