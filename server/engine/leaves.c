@@ -105,27 +105,41 @@ static int out_of_index_order(const rt_build_t *b, uint32_t i) {
          nodes->child_count[i] == 0 && nodes->count[i] >= 2;
 }
 
-/* Sorts the ranges [begin[s], begin[s] + count[s]) by ray index: the keys
- * there become the indices (rt_index_keys), then a sort by their low
- * `bits` bits. */
-static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
-                               const uint32_t *count, uint32_t n_segs,
-                               unsigned bits, int local, rt_error_t *err) {
+/* Launches kernel k over the ranges (begin, count) of the pairs: its
+ * arguments the keys (with_keys), the values, the ranges and the chunk of
+ * them a work-item takes (rt_index_keys, rt_index_sort). */
+static rt_code_t launch_on_ranges(rt_engine_t *e, rt_kernel_id_t k,
+                                  int with_keys, const uint32_t *begin,
+                                  const uint32_t *count, uint32_t n_segs,
+                                  rt_error_t *err) {
   rt_code_t rc;
   if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
       (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
     return rc;
   cl_uint chunk;
   uint32_t items = rt_task_items(e, n_segs, &chunk);
-  rt_args_t a = rt_args(e, RT_K_rt_index_keys);
-  rt_arg_buf(&a, RT_BUF_keys);
+  rt_args_t a = rt_args(e, k);
+  if (with_keys)
+    rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
   rt_arg_buf(&a, RT_BUF_seg_begin);
   rt_arg_buf(&a, RT_BUF_seg_count);
   rt_arg_u32(&a, n_segs);
   rt_arg_u32(&a, chunk);
-  if ((rc = rt_args_done(&a, err)) ||
-      (rc = rt_launch(e, RT_K_rt_index_keys, items, err)))
+  if ((rc = rt_args_done(&a, err)))
+    return rc;
+  return rt_launch(e, k, items, err);
+}
+
+/* Sorts the ranges [begin[s], begin[s] + count[s]) by ray index: the keys
+ * there become the indices (rt_index_keys), then a sort by their low
+ * `bits` bits. */
+static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
+                               const uint32_t *count, uint32_t n_segs,
+                               unsigned bits, int local, rt_error_t *err) {
+  rt_code_t rc =
+      launch_on_ranges(e, RT_K_rt_index_keys, 1, begin, count, n_segs, err);
+  if (rc != RT_EOK)
     return rc;
   if (local)
     return rt_sort_local(e, begin, count, n_segs, bits, bits, err);
@@ -139,21 +153,8 @@ static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
 static rt_code_t sort_short_by_index(rt_engine_t *e, const uint32_t *begin,
                                      const uint32_t *count, uint32_t n_segs,
                                      rt_error_t *err) {
-  rt_code_t rc;
-  if ((rc = rt_upload(e, RT_BUF_seg_begin, begin, 4 * (size_t)n_segs, err)) ||
-      (rc = rt_upload(e, RT_BUF_seg_count, count, 4 * (size_t)n_segs, err)))
-    return rc;
-  cl_uint chunk;
-  uint32_t items = rt_task_items(e, n_segs, &chunk);
-  rt_args_t a = rt_args(e, RT_K_rt_index_sort);
-  rt_arg_buf(&a, RT_BUF_vals);
-  rt_arg_buf(&a, RT_BUF_seg_begin);
-  rt_arg_buf(&a, RT_BUF_seg_count);
-  rt_arg_u32(&a, n_segs);
-  rt_arg_u32(&a, chunk);
-  if ((rc = rt_args_done(&a, err)))
-    return rc;
-  return rt_launch(e, RT_K_rt_index_sort, items, err);
+  return launch_on_ranges(e, RT_K_rt_index_sort, 0, begin, count, n_segs,
+                          err);
 }
 
 /* Moves the ranges of at most RT_INDEX_SORT_MAX rays to the front of
