@@ -652,6 +652,24 @@ static void test_first_sort_counted(void **state) {
     char what[64];
     snprintf(what, sizeof(what), "%s n=%zu", rt_dist_name(cases[c].d), r.n);
     expect_same_first_sorts(&r, what);
+    /* The camera's first sort covers two levels (150K rays, 2-bit
+     * levels), and a counted build splits both from its digit starts. */
+    if (cases[c].d == RT_DIST_CAMERA && engine->dev.counted_bits > 0) {
+      engine->hist_in_keys = 1;
+      const uint64_t from_starts = engine->levels_from_starts;
+      rt_batch_t b = rt_rays_batch(&r);
+      rt_options_t opt;
+      rt_options_default(&opt);
+      opt.invalid = RT_INVALID_SEPARATE; /* the rays above with INFINITY */
+      rt_tree_t t;
+      rt_error_t err;
+      assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
+      rt_tree_free(&t);
+      if (engine->levels_from_starts - from_starts != 2)
+        fail_msg("%s: %llu levels split from the first sort's starts", what,
+                 (unsigned long long)(engine->levels_from_starts -
+                                      from_starts));
+    }
     rt_rays_free(&r);
   }
   /* 200K even rays: the first sort is the only one that would count (on
