@@ -148,14 +148,34 @@ inline void emit_step(global uint *restrict rg, uint *used, uint cap, int *ok,
   }
 }
 
+/* Leaves of up to this many pairs are sorted by insertion, longer ones by
+ * radix passes (sort_leaf): the insertions of about 32 rays in pixel order,
+ * a tile read row by row, made 2M such rays' sort 1.4x slower. */
+#define RT_LEAF_INSERTION_MAX 8
+
+/* Sorts a leaf's n pairs, in index order, into (key, index) order by
+ * their key bits below the leaf's level (`bits`), through the scratch
+ * pairs at the same offsets. */
+inline void sort_leaf(global ulong *k, global uint *v, global ulong *tk,
+                      global uint *tv, uint n, uint bits) {
+  if (bits == 0 || n < 2)
+    return;
+  if (n <= RT_LEAF_INSERTION_MAX)
+    insertion_sort(k, v, 0, n);
+  else
+    radix_range(k, v, tk, tv, n, 0, bits);
+}
+
 /* leaf_order = index: the walk of one segment of n pairs (k0, v0) in index
  * order, sorting as it goes through the scratch pairs (tk, tv): a node that
  * splits is scattered stably by its children's digit (by several levels'
  * digits at once where tree_step allows), levels where every pair shares
- * the digit are a chain with no pass, and every node made is emitted. */
+ * the digit are a chain with no pass, and every node made is emitted.
+ * With leaf_keys (leaf_order = key, coherent rays: rt_subtree) each leaf
+ * is then sorted by the key bits below it (sort_leaf). */
 inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
                        global uint *tv, uint n, uint first, uint level,
-                       uint depth, uint w, uint leaf_size,
+                       uint depth, uint w, uint leaf_size, int leaf_keys,
                        global uint *restrict rg, uint *used, uint cap,
                        int *ok) {
   uint sb[RT_TREE_STACK], sn[RT_TREE_STACK], sr[RT_TREE_STACK];
@@ -210,13 +230,46 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
         sb[top] = o + c0, sn[top] = cd, sl[top] = (uchar)(l + g);
         sr[top] = last[d];
         st[top++] = (uchar)!in_t;
-      } else if (!in_t) /* a leaf, now in the scratch pairs */
-        for (uint i = o + c0; i < o + c0 + cd; i++) {
-          k0[i] = tk[i];
-          v0[i] = tv[i];
-        }
+      } else {
+        if (!in_t) /* a leaf, now in the scratch pairs */
+          for (uint i = o + c0; i < o + c0 + cd; i++) {
+            k0[i] = tk[i];
+            v0[i] = tv[i];
+          }
+        if (leaf_keys)
+          sort_leaf(k0 + o + c0, v0 + o + c0, tk + o + c0, tv + o + c0, cd,
+                    w * (depth - l - g));
+      }
     }
   }
+}
+
+/* The most key bits below a segment's expected leaves for which, under
+ * leaf_order = key, coherent rays take the index walk and then sort each
+ * leaf (coherent_leaves): one pass of 64 digits a leaf. */
+#define RT_LEAF_PASS_BITS 6
+
+/* Whether a segment of n pairs at `level` (in index order for equal keys)
+ * is better sorted under key by the index walk and a sort of each leaf
+ * than by radix passes over the whole of it: where its next level's
+ * digits come in runs (a camera's rays in pixel order), which the walk's
+ * scatters keep and the passes over the low bits would scatter at random,
+ * and where its leaves, as deep as n / leaf_size needs, keep at most
+ * RT_LEAF_PASS_BITS bits below them. 4M pixel-order rays, 6 bits below:
+ * sort 0.62-1.06x, 0.72 the median of 10 bench_ab runs (11 pairs each;
+ * the machine's state moves it); 2M, 6 bits: 0.96-1.00x; without the
+ * bound, 1M and 256K, 8 and 10 bits below: 1.07-1.1x and 1.3-1.5x
+ * slower. */
+inline int coherent_leaves(global const ulong *restrict k, uint n, uint level,
+                           uint depth, uint w, uint leaf_size) {
+  if (n < RT_RUNS_MIN || level + 1 >= depth)
+    return 0;
+  uint need = 0;
+  for (ulong cap = leaf_size; n > cap && level + need < depth; cap <<= w)
+    need++;
+  if (w * (depth - level - need) > RT_LEAF_PASS_BITS)
+    return 0;
+  return digits_run(k, n, w * (depth - level - 1), (1u << w) - 1);
 }
 
 /* mode: RT_SUBTREE_* (layout.h). lo, hi: under RT_SUBTREE_KEY, the key
@@ -244,14 +297,17 @@ kernel void rt_subtree(global ulong *keys, global uint *vals,
       rg[RT_REC_CHILD] = 0;
       rg[RT_REC_META] = 0;
     }
-    if (mode != RT_SUBTREE_INDEX) {
+    const int walk_keys =
+        mode == RT_SUBTREE_KEY && coherent_leaves(keys + b, n, level, depth,
+                                                  w, leaf_size);
+    if (mode == RT_SUBTREE_INDEX || walk_keys) {
+      walk_index(keys + b, vals + b, tkeys + t, tvals + t, n, b, level, depth,
+                 w, leaf_size, walk_keys, rg, &used, cap, &ok);
+    } else {
       if (mode == RT_SUBTREE_KEY)
         sort_segment(keys, vals, tkeys + t, tvals + t, b, b + n, lo, hi);
       walk_sorted(keys + b, n, b, level, depth, w, leaf_size, rg, &used, cap,
                   &ok);
-    } else {
-      walk_index(keys + b, vals + b, tkeys + t, tvals + t, n, b, level, depth,
-                 w, leaf_size, rg, &used, cap, &ok);
     }
     rec_used[s] = ok ? used : 0;
   }

@@ -458,6 +458,33 @@ static void test_index_long_nodes(void **state) {
   rt_rays_free(&r);
 }
 
+/* Under leaf_order = key, segments of coherent rays (pixel order) whose
+ * leaves keep few bits below them take the index walk and then a sort of
+ * each leaf (kernels/subtree.cl, coherent_leaves): shallow trees put their
+ * leaves near max_depth, with 0 to 6 bits below, leaves short and long,
+ * against the reference; and camera rays in random order, which take the
+ * radix passes. */
+static void test_coherent_key_walk(void **state) {
+  (void)state;
+  rt_rays_t r;
+  assert_int_equal(rt_rays_alloc(&r, 200000), 0);
+  const rt_dist_t dists[] = {RT_DIST_PIXELS, RT_DIST_CAMERA};
+  for (size_t d = 0; d < sizeof(dists) / sizeof(*dists); d++) {
+    rt_rays_generate(&r, dists[d], 41 + d);
+    for (unsigned depth = 6; depth <= 9; depth++) {
+      rt_options_t opt;
+      rt_options_default(&opt);
+      opt.max_depth = depth;
+      opt.leaf_size = depth % 2 ? 16 : 64;
+      char what[64];
+      snprintf(what, sizeof(what), "%s, max_depth %u, leaves of %u",
+               rt_dist_name(dists[d]), depth, opt.leaf_size);
+      expect_same_order(&r, &opt, what);
+    }
+  }
+  rt_rays_free(&r);
+}
+
 /* Subtree regions too small for their subtrees (rt_sort_subtree): such a
  * segment's children are found on the device level by level instead,
  * alone (every region full at its first child) or beside segments whose
@@ -1133,6 +1160,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test_teardown(test_random_batches, restore_engine),
       cmocka_unit_test_teardown(test_long_cluster, restore_engine),
       cmocka_unit_test_teardown(test_index_long_nodes, restore_engine),
+      cmocka_unit_test_teardown(test_coherent_key_walk, restore_engine),
       cmocka_unit_test_teardown(test_subtree_overflow, restore_engine),
       cmocka_unit_test_teardown(test_wide_step_stack, restore_engine),
       cmocka_unit_test_teardown(test_reduce_apart, restore_engine),
