@@ -6,11 +6,12 @@
  *
  * Under leaf_order = key the segment is sorted into full (key, index)
  * order as rt_sort_local does, then walked: each split node's children are
- * the runs of its sorted pairs by the next level's digit. Under index the
- * walk sorts as it goes, as deep as the tree splits and no deeper: a split
- * node is scattered stably by its children's digit (several levels at once
- * where every node between splits), so each leaf's pairs stay in index
- * order.
+ * the runs of its sorted pairs by the next level's digit (or, for coherent
+ * rays whose leaves keep few bits below them, walked as under index and
+ * then each leaf sorted: coherent_leaves). Under index the walk sorts as
+ * it goes, as deep as the tree splits and no deeper: a split node is
+ * scattered stably by its children's digit (several levels at once where
+ * every node between splits), so each leaf's pairs stay in index order.
  *
  * Records (layout.h, RT_REC_*): segment s owns rec_begin[s] ..
  * rec_begin[s] + rec_cap[s]; its record 0 is the segment's own node, and a

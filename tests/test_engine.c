@@ -460,28 +460,38 @@ static void test_index_long_nodes(void **state) {
 
 /* Under leaf_order = key, segments of coherent rays (pixel order) whose
  * leaves keep few bits below them take the index walk and then a sort of
- * each leaf (kernels/subtree.cl, coherent_leaves): shallow trees put their
- * leaves near max_depth, with 0 to 6 bits below, leaves short and long,
- * against the reference; and camera rays in random order, which take the
- * radix passes. */
+ * each leaf (kernels/subtree.cl, coherent_leaves), against the reference:
+ * 200K rays, 16 segments at level 2 of 2-bit levels; leaves at max_depth
+ * (nothing below), with 2 to 6 bits below, and leaves of 3 (sorted by
+ * insertion); once with subtree regions too small (the walk still sorts
+ * every leaf, the host finds the children); and camera rays in random
+ * order, which take the radix passes. */
 static void test_coherent_key_walk(void **state) {
   (void)state;
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 200000), 0);
   const rt_dist_t dists[] = {RT_DIST_PIXELS, RT_DIST_CAMERA};
+  const struct {
+    unsigned depth;
+    uint32_t leaf_size, rec_cap_most;
+  } cases[] = {{7, 16, 0}, {8, 16, 0}, {9, 64, 0},
+               {10, 16, 0}, {11, 3, 0}, {9, 64, 40}};
   for (size_t d = 0; d < sizeof(dists) / sizeof(*dists); d++) {
     rt_rays_generate(&r, dists[d], 41 + d);
-    for (unsigned depth = 6; depth <= 9; depth++) {
+    for (size_t c = 0; c < sizeof(cases) / sizeof(*cases); c++) {
       rt_options_t opt;
       rt_options_default(&opt);
-      opt.max_depth = depth;
-      opt.leaf_size = depth % 2 ? 16 : 64;
-      char what[64];
-      snprintf(what, sizeof(what), "%s, max_depth %u, leaves of %u",
-               rt_dist_name(dists[d]), depth, opt.leaf_size);
+      opt.max_depth = cases[c].depth;
+      opt.leaf_size = cases[c].leaf_size;
+      engine->rec_cap_most = cases[c].rec_cap_most;
+      char what[96];
+      snprintf(what, sizeof(what), "%s, max_depth %u, leaves of %u%s",
+               rt_dist_name(dists[d]), opt.max_depth, opt.leaf_size,
+               cases[c].rec_cap_most ? ", regions of 40" : "");
       expect_same_order(&r, &opt, what);
     }
   }
+  engine->rec_cap_most = 0;
   rt_rays_free(&r);
 }
 

@@ -72,8 +72,9 @@
 #define RT_REC_UINTS 4
 #define RT_REC_COUNT_SHIFT 8
 /* What rt_subtree does with its segments: walk them as leaf_order = index
- * sorts, sort them into key order and walk them, or only walk them (they
- * are in key order already). */
+ * sorts, sort them into key order and walk them (or, coherent ones, walk
+ * them as under index and sort each leaf), or only walk them (they are in
+ * key order already). */
 #define RT_SUBTREE_INDEX 0
 #define RT_SUBTREE_KEY 1
 #define RT_SUBTREE_WALK 2
