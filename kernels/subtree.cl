@@ -257,7 +257,7 @@ inline void walk_index(global ulong *k0, global uint *v0, global ulong *tk,
  * scatters keep and the passes over the low bits would scatter at random,
  * and where its leaves, as deep as n / leaf_size needs, keep at most
  * RT_LEAF_PASS_BITS bits below them. 4M pixel-order rays, 6 bits below:
- * sort 0.62-1.06x, 0.72 the median of 10 bench_ab runs (11 pairs each;
+ * sort 0.62-1.06x, 0.75 the median of 6 bench_ab runs (11 pairs each;
  * the machine's state moves it); 2M, 6 bits: 0.96-1.00x; without the
  * bound, 1M and 256K, 8 and 10 bits below: 1.07-1.1x and 1.3-1.5x
  * slower. */
