@@ -393,6 +393,10 @@ radix_range(global ulong *keys, global uint *vals, global ulong *tkeys,
   return vary_all;
 }
 
+/* After a tie, the runs' scan of sort_segment finds this many pairs' runs
+ * one by one before it tests eight pairs at once again. */
+#define RT_RUN_RETEST 64
+
 /* Sorts pairs [b, e) of (keys, vals), in index order for equal keys, into
  * full (key, index) order through the scratch pairs (tk, tv): first by key
  * bits [lo, hi) (the levels the tree is expected to need below them), then
@@ -407,16 +411,28 @@ inline void sort_segment(global ulong *keys, global uint *vals,
    * scan would find nothing to sort. */
   if ((vary & ((1UL << lo) - 1)) == 0)
     return;
+  /* Where the passes went two levels below the leaves, most runs are
+   * single pairs: eight at a time are skipped while none shares its prefix
+   * with the next. After a test finds a tie, the next RT_RUN_RETEST pairs'
+   * runs are found one by one, so ranges full of ties (AO rays at 4M) pay
+   * one test for that many pairs. */
   for (uint r = b; r < e;) {
-    ulong prefix = keys[r] >> lo;
-    uint re = r + 1;
-    while (re < e && keys[re] >> lo == prefix)
-      re++;
-    if (re - r <= RT_SMALL_RUN)
-      insertion_sort(keys, vals, r, re);
-    else
-      radix_range(keys + r, vals + r, tk, tv, re - r, 0, lo);
-    r = re;
+    if (r + 8 < e && !any((vload8(0, keys + r) >> (ulong)lo) ==
+                          (vload8(0, keys + r + 1) >> (ulong)lo))) {
+      r += 8;
+      continue;
+    }
+    for (const uint stop = min(r + RT_RUN_RETEST, e); r < stop;) {
+      ulong prefix = keys[r] >> lo;
+      uint re = r + 1;
+      while (re < e && keys[re] >> lo == prefix)
+        re++;
+      if (re - r > RT_SMALL_RUN)
+        radix_range(keys + r, vals + r, tk, tv, re - r, 0, lo);
+      else if (re - r > 1)
+        insertion_sort(keys, vals, r, re);
+      r = re;
+    }
   }
 }
 
