@@ -1,6 +1,6 @@
 /* Stage 1: classification (SPEC section 2), and stage 2 (bounds.cl) by
  * the last work-item to finish. Each work-item takes a
- * contiguous chunk of rays (a multiple of 8), sixteen at a time as two
+ * contiguous chunk of rays (a multiple of 8), thirty-two at a time as four
  * groups of eight in explicit vectors, since PoCL does not vectorize this
  * loop itself (POCL_NOTES, pitfall 1). It writes the 5D points (structure of arrays, `stride` floats
  * apart) and face bytes, and keeps per-root minima, maxima and counts in
@@ -111,38 +111,52 @@ kernel void rt_classify(global const float *restrict origins,
   const int16 lane =
       (int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
 
-  /* Sixteen rays a step, as two groups of eight: the per-root extremes
-   * are kept sixteen lanes wide, so each compare and select of the 60 of
-   * them (which do not all fit in registers) serves twice the rays. */
-  for (uint i = begin; i < end; i += 16) {
-    float8 ox, oy, oz, dx, dy, dz, p0[RT_DIMS], p1[RT_DIMS];
-    load8(origins, i, end, &ox, &oy, &oz);
-    load8(directions, i, end, &dx, &dy, &dz);
-    int8 f0 = classify8(ox, oy, oz, dx, dy, dz, p0);
-    store8(pts, stride, face, records, want_records, i, end, f0, p0);
-    /* A second group wholly past `end` repeats ray end - 1 (load8). */
-    load8(origins, i + 8, end, &ox, &oy, &oz);
-    load8(directions, i + 8, end, &dx, &dy, &dz);
-    int8 f1 = classify8(ox, oy, oz, dx, dy, dz, p1);
-    if (i + 8 < end)
-      store8(pts, stride, face, records, want_records, i + 8, end, f1, p1);
-    int16 f = (int16)(f0, f1);
-    float16 p[RT_DIMS];
-#pragma unroll
-    for (int k = 0; k < RT_DIMS; k++)
-      p[k] = (float16)(p0[k], p1[k]);
-    int16 live = lane < (int16)(int)(end - i);
-    if (all(f == (int16)f.s0) && f.s0 < RT_ROOTS) {
+  /* Thirty-two rays a step, as two halves of sixteen: the per-root
+   * extremes are kept sixteen lanes wide, and since the 60 of them do not
+   * all fit in registers, each is loaded and stored once for both halves
+   * (mixed batches' classify 0.93-0.95x against sixteen rays a step). */
+  for (uint i = begin; i < end; i += 32) {
+    int16 f[2], live[2];
+    float16 p[2][RT_DIMS];
+    for (int h = 0; h < 2; h++) {
+      uint at = i + 16 * h;
+      if (h == 1 && at >= end) { /* nothing left: repeat the first half */
+        f[1] = f[0];
+        live[1] = (int16)0;
+        for (int k = 0; k < RT_DIMS; k++)
+          p[1][k] = p[0][k];
+        break;
+      }
+      float8 ox, oy, oz, dx, dy, dz, p0[RT_DIMS], p1[RT_DIMS];
+      load8(origins, at, end, &ox, &oy, &oz);
+      load8(directions, at, end, &dx, &dy, &dz);
+      int8 f0 = classify8(ox, oy, oz, dx, dy, dz, p0);
+      store8(pts, stride, face, records, want_records, at, end, f0, p0);
+      /* A second group wholly past `end` repeats ray end - 1 (load8). */
+      load8(origins, at + 8, end, &ox, &oy, &oz);
+      load8(directions, at + 8, end, &dx, &dy, &dz);
+      int8 f1 = classify8(ox, oy, oz, dx, dy, dz, p1);
+      if (at + 8 < end)
+        store8(pts, stride, face, records, want_records, at + 8, end, f1, p1);
+      f[h] = (int16)(f0, f1);
+      for (int k = 0; k < RT_DIMS; k++)
+        p[h][k] = (float16)(p0[k], p1[k]);
+      live[h] = lane < (int16)(int)(end - at);
+    }
+    if (all(f[0] == (int16)f[0].s0) && all(f[1] == (int16)f[0].s0) &&
+        f[0].s0 < RT_ROOTS) {
       /* Rays of one root, the common case in a coherent batch: only that
        * root's extremes move. Lanes past `end` repeat the last ray, so
        * they move nothing. */
-      switch (f.s0) {
+      switch (f[0].s0) {
 #define RT_ONE_ROOT(r)                                                         \
   case r:                                                                      \
-    cnt[r] -= live;                                                            \
+    cnt[r] -= live[0] + live[1];                                               \
     for (int k = 0; k < RT_DIMS; k++) {                                        \
-      lo[r * RT_DIMS + k] = fmin(lo[r * RT_DIMS + k], p[k]);                   \
-      hi[r * RT_DIMS + k] = fmax(hi[r * RT_DIMS + k], p[k]);                   \
+      lo[r * RT_DIMS + k] =                                                    \
+          fmin(lo[r * RT_DIMS + k], fmin(p[0][k], p[1][k]));                   \
+      hi[r * RT_DIMS + k] =                                                    \
+          fmax(hi[r * RT_DIMS + k], fmax(p[0][k], p[1][k]));                   \
     }                                                                          \
     break;
         RT_ONE_ROOT(0)
@@ -156,27 +170,31 @@ kernel void rt_classify(global const float *restrict origins,
     } else {
 #pragma unroll
       for (int r = 0; r < RT_ROOTS; r++) {
-        int16 m = f == r;
-        cnt[r] -= m & live;
+        int16 m0 = f[0] == r, m1 = f[1] == r;
+        cnt[r] -= (m0 & live[0]) + (m1 & live[1]);
 #pragma unroll
         for (int k = 0; k < RT_DIMS; k++) {
-          lo[r * RT_DIMS + k] = select(lo[r * RT_DIMS + k], p[k],
-                                       m & (p[k] < lo[r * RT_DIMS + k]));
-          hi[r * RT_DIMS + k] = select(hi[r * RT_DIMS + k], p[k],
-                                       m & (p[k] > hi[r * RT_DIMS + k]));
+          float16 l = lo[r * RT_DIMS + k], u = hi[r * RT_DIMS + k];
+          l = select(l, p[0][k], m0 & (p[0][k] < l));
+          u = select(u, p[0][k], m0 & (p[0][k] > u));
+          l = select(l, p[1][k], m1 & (p[1][k] < l));
+          u = select(u, p[1][k], m1 & (p[1][k] > u));
+          lo[r * RT_DIMS + k] = l, hi[r * RT_DIMS + k] = u;
         }
       }
     }
-    int16 bad = (f >= RT_ROOTS) & live;
-    if (any(bad)) {
-      for (uint l = 0; l < 16; l++)
-        if (bad[l]) {
-          if (n_invalid == 0) {
-            first_invalid = i + l;
-            why = (uint)f[l] & 3u;
+    for (int h = 0; h < 2; h++) {
+      int16 bad = (f[h] >= RT_ROOTS) & live[h];
+      if (any(bad)) {
+        for (uint l = 0; l < 16; l++)
+          if (bad[l]) {
+            if (n_invalid == 0) {
+              first_invalid = i + 16 * h + l;
+              why = (uint)f[h][l] & 3u;
+            }
+            n_invalid++;
           }
-          n_invalid++;
-        }
+      }
     }
   }
 

@@ -326,7 +326,9 @@ static void test_invalid_rays(void **state) {
   assert_int_equal(rt_rays_alloc(&r, 30000), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 2);
   r.directions[3 * 20001 + 1] = INFINITY;
-  r.origins[3 * 777] = NAN;
+  /* 790: in the second half of a classify step of 32 rays, so that the
+   * first index counts the half. */
+  r.origins[3 * 790] = NAN;
   r.directions[3 * 29999] = r.directions[3 * 29999 + 1] =
       r.directions[3 * 29999 + 2] = -0.0f;
   rt_options_t opt;
@@ -337,13 +339,13 @@ static void test_invalid_rays(void **state) {
   rt_error_t err;
   assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err),
                    RT_EINVALID_RAY);
-  assert_non_null(strstr(err.msg, "3 rays are invalid; the first is ray 777"));
+  assert_non_null(strstr(err.msg, "3 rays are invalid; the first is ray 790"));
   opt.invalid = RT_INVALID_SEPARATE;
   opt.want |= RT_WANT_NODE_BOUNDS;
   expect_same_opt(&r, &opt, "invalid, separate");
   assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
   assert_int_equal(t.n_invalid, 3);
-  assert_int_equal(t.invalid[0], 777);
+  assert_int_equal(t.invalid[0], 790);
   assert_int_equal(t.invalid[2], 29999);
   rt_tree_free(&t);
   /* Every ray invalid. */
