@@ -143,7 +143,7 @@ kernel void rt_classify(global const float *restrict origins,
         p[h][k] = (float16)(p0[k], p1[k]);
       live[h] = lane < (int16)(int)(end - at);
     }
-    if (all(f[0] == (int16)f[0].s0) && all(f[1] == (int16)f[0].s0) &&
+    if (all_set16((f[0] == (int16)f[0].s0) & (f[1] == (int16)f[0].s0)) &&
         f[0].s0 < RT_ROOTS) {
       /* Rays of one root, the common case in a coherent batch: only that
        * root's extremes move. Lanes past `end` repeat the last ray, so
@@ -185,7 +185,7 @@ kernel void rt_classify(global const float *restrict origins,
     }
     for (int h = 0; h < 2; h++) {
       int16 bad = (f[h] >= RT_ROOTS) & live[h];
-      if (any(bad)) {
+      if (any_set16(bad)) {
         for (uint l = 0; l < 16; l++)
           if (bad[l]) {
             if (n_invalid == 0) {

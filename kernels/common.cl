@@ -16,6 +16,32 @@
 /* runs up to this long get an insertion sort (kernels/sort.cl) */
 #define RT_SMALL_RUN 48
 
+/* any() and all() of a mask vector (the lanes' top bits) without
+ * branches: PoCL's own test lane pair by lane pair, a compare and a
+ * branch each, in the hot loops that call them once a group of rays. */
+inline int any_set8(long8 m) {
+  long4 a = m.lo | m.hi;
+  long2 b = a.lo | a.hi;
+  return (b.x | b.y) < 0;
+}
+inline int any_set16(int16 m) {
+  int8 a = m.lo | m.hi;
+  int4 b = a.lo | a.hi;
+  int2 c = b.lo | b.hi;
+  return (c.x | c.y) < 0;
+}
+inline int all_set8(long8 m) {
+  long4 a = m.lo & m.hi;
+  long2 b = a.lo & a.hi;
+  return (b.x & b.y) < 0;
+}
+inline int all_set16(int16 m) {
+  int8 a = m.lo & m.hi;
+  int4 b = a.lo & a.hi;
+  int2 c = b.lo & b.hi;
+  return (c.x & c.y) < 0;
+}
+
 /* [begin, end) of the rays of work-item `gid` when each takes `chunk`. */
 inline uint chunk_begin(uint gid, uint chunk, uint n) {
   ulong b = (ulong)gid * chunk;

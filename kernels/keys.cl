@@ -226,7 +226,7 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
     }
     ulong8 key = (convert_ulong8(f) << (ulong)(dbits * depth)) | bits;
     key = select(key, (ulong8)RT_KEY_INVALID, valid == 0);
-    if (any(near & valid))
+    if (any_set8(near & valid))
       for (int l = 0; l < 8; l++)
         key[l] = exact_key(pts, stride, (uint)f[l], i + l, bounds, lo_f, sc_f,
                            depth, dims, dbits);
@@ -238,7 +238,7 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       continue;
     }
     long8 group = select(f, (long8)RT_GROUP_INVALID, valid == 0);
-    if (all(group == (long8)group.s0)) { /* eight of one group */
+    if (all_set8(group == (long8)group.s0)) { /* eight of one group */
       uint *g = &at[group.s0];
       vstore8(key, 0, keys + *g);
       vstore8(lane + i, 0, idx + *g);

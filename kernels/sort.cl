@@ -417,8 +417,8 @@ inline void sort_segment(global ulong *keys, global uint *vals,
    * runs are found one by one, so ranges full of ties (AO rays at 4M) pay
    * one test for that many pairs. */
   for (uint r = b; r < e;) {
-    if (r + 8 < e && !any((vload8(0, keys + r) >> (ulong)lo) ==
-                          (vload8(0, keys + r + 1) >> (ulong)lo))) {
+    if (r + 8 < e && !any_set8((vload8(0, keys + r) >> (ulong)lo) ==
+                               (vload8(0, keys + r + 1) >> (ulong)lo))) {
       r += 8;
       continue;
     }
