@@ -154,42 +154,23 @@ inline uint varying_dims(global const float *restrict bounds,
   return dims ? dims : 1u;
 }
 
-/* With hist_bits > 0 (a CPU device, docs/ALGORITHM.md section 3) the keys
- * go to keys[i] in index order, no index is written (the first sort's
- * scatter knows it), and each work-item counts the digits of key bits
- * [hist_shift, hist_shift + hist_bits) of its chunk into its row of hist:
- * the face and the levels of the first sort, whose histogram pass is then
- * not needed. Else the pairs go grouped by face, each group in index
- * order, at the offsets stage 2 made. */
-kernel void rt_keys(global const float *restrict pts, uint stride,
-                    global const uchar *restrict face, uint n, uint chunk,
-                    global const float *restrict bounds,
-                    global const uint *restrict totals, uint depth,
-                    global const uint *restrict offsets,
-                    global ulong *restrict keys, global uint *restrict idx,
-                    uint hist_shift, uint hist_bits,
-                    global uint *restrict hist) {
-  uint gid = get_global_id(0);
-  const uint dims = varying_dims(bounds, totals), dbits = popcount(dims);
-  uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
-  const uint flat = hist_bits > 0, hmask = (1u << hist_bits) - 1;
-  uint cnt[1 << RT_COUNTED_BITS];
-  for (uint d = 0; flat && d <= hmask; d++)
-    cnt[d] = 0;
-  /* Where this work-item's next pair of each group goes (stage 2). */
-  uint at[RT_GROUPS];
-  for (int g = 0; g < RT_GROUPS; g++)
-    at[g] = offsets[(size_t)gid * RT_GROUPS + g];
+/* The keys of rays [begin, end) eight at a time, as rt_keys describes;
+ * returns the first ray left for the one-by-one tail. rt_keys inlines a
+ * copy with `dims` and `dbits` constant for the sets of varying
+ * dimensions renderers send most (all five: secondary and AO rays; the
+ * origin alone: a directional light; u and v alone: a pinhole camera):
+ * no branch a dimension, the spread of each fixed, the dimensions'
+ * arithmetic free to interleave. 1M rays' keys (bench_ab, 21 pairs):
+ * uniform 0.87x, AO 0.84x, directional 0.90x, camera and pixel-order
+ * 0.97x. */
+__attribute__((always_inline)) inline uint
+keys_by_eight(global const float *restrict pts, uint stride,
+              global const uchar *restrict face, uint begin, uint end,
+              global const float *restrict bounds, uint depth,
+              const double *lo_f, const double *sc_f, uint dims, uint dbits,
+              uint flat, uint hist_shift, uint hmask, uint *cnt, uint *at,
+              global ulong *restrict keys, global uint *restrict idx) {
   const double top = (double)((1u << depth) - 1);
-  /* The estimate's parameters of each face and dimension. */
-  double lo_f[RT_ROOTS * RT_DIMS], sc_f[RT_ROOTS * RT_DIMS];
-  for (int j = 0; j < RT_ROOTS * RT_DIMS; j++) {
-    int f = j / RT_DIMS, k = j % RT_DIMS;
-    double lo = bounds[f * RT_BOX_FLOATS + k];
-    double hi = bounds[f * RT_BOX_FLOATS + RT_DIMS + k];
-    lo_f[j] = lo;
-    sc_f[j] = hi > lo ? (double)(1u << depth) / (hi - lo) : 0.0;
-  }
   const uint8 lane = (uint8)(0, 1, 2, 3, 4, 5, 6, 7);
   const long ltop = (long)top;
   uint i = begin;
@@ -253,6 +234,75 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
       }
     }
   }
+  return i;
+}
+
+/* keys_by_eight for any other set of dimensions, compiled on its own:
+ * inlined next to the constant copies it came out slower (area-light
+ * rays' keys 1.3-1.7x). */
+__attribute__((noinline)) uint
+keys_by_eight_any(global const float *restrict pts, uint stride,
+                  global const uchar *restrict face, uint begin, uint end,
+                  global const float *restrict bounds, uint depth,
+                  const double *lo_f, const double *sc_f, uint dims,
+                  uint dbits, uint flat, uint hist_shift, uint hmask,
+                  uint *cnt, uint *at, global ulong *restrict keys,
+                  global uint *restrict idx) {
+  return keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f,
+                       sc_f, dims, dbits, flat, hist_shift, hmask, cnt, at,
+                       keys, idx);
+}
+
+/* With hist_bits > 0 (a CPU device, docs/ALGORITHM.md section 3) the keys
+ * go to keys[i] in index order, no index is written (the first sort's
+ * scatter knows it), and each work-item counts the digits of key bits
+ * [hist_shift, hist_shift + hist_bits) of its chunk into its row of hist:
+ * the face and the levels of the first sort, whose histogram pass is then
+ * not needed. Else the pairs go grouped by face, each group in index
+ * order, at the offsets stage 2 made. */
+kernel void rt_keys(global const float *restrict pts, uint stride,
+                    global const uchar *restrict face, uint n, uint chunk,
+                    global const float *restrict bounds,
+                    global const uint *restrict totals, uint depth,
+                    global const uint *restrict offsets,
+                    global ulong *restrict keys, global uint *restrict idx,
+                    uint hist_shift, uint hist_bits,
+                    global uint *restrict hist) {
+  uint gid = get_global_id(0);
+  const uint dims = varying_dims(bounds, totals), dbits = popcount(dims);
+  uint begin = chunk_begin(gid, chunk, n), end = chunk_end(gid, chunk, n);
+  const uint flat = hist_bits > 0, hmask = (1u << hist_bits) - 1;
+  uint cnt[1 << RT_COUNTED_BITS];
+  for (uint d = 0; flat && d <= hmask; d++)
+    cnt[d] = 0;
+  /* Where this work-item's next pair of each group goes (stage 2). */
+  uint at[RT_GROUPS];
+  for (int g = 0; g < RT_GROUPS; g++)
+    at[g] = offsets[(size_t)gid * RT_GROUPS + g];
+  /* The estimate's parameters of each face and dimension. */
+  double lo_f[RT_ROOTS * RT_DIMS], sc_f[RT_ROOTS * RT_DIMS];
+  for (int j = 0; j < RT_ROOTS * RT_DIMS; j++) {
+    int f = j / RT_DIMS, k = j % RT_DIMS;
+    double lo = bounds[f * RT_BOX_FLOATS + k];
+    double hi = bounds[f * RT_BOX_FLOATS + RT_DIMS + k];
+    lo_f[j] = lo;
+    sc_f[j] = hi > lo ? (double)(1u << depth) / (hi - lo) : 0.0;
+  }
+  /* Constant copies of keys_by_eight, else the copy compiled alone. */
+  uint i;
+  if (dims == 0x1fu)
+    i = keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f, sc_f,
+                      0x1fu, 5, flat, hist_shift, hmask, cnt, at, keys, idx);
+  else if (dims == 0x07u)
+    i = keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f, sc_f,
+                      0x07u, 3, flat, hist_shift, hmask, cnt, at, keys, idx);
+  else if (dims == 0x18u)
+    i = keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f, sc_f,
+                      0x18u, 2, flat, hist_shift, hmask, cnt, at, keys, idx);
+  else
+    i = keys_by_eight_any(pts, stride, face, begin, end, bounds, depth, lo_f,
+                          sc_f, dims, dbits, flat, hist_shift, hmask, cnt, at,
+                          keys, idx);
   for (; i < end; i++) {
     uint f = face[i];
     ulong key =
