@@ -411,14 +411,21 @@ inline void sort_segment(global ulong *keys, global uint *vals,
    * scan would find nothing to sort. */
   if ((vary & ((1UL << lo) - 1)) == 0)
     return;
-  /* Where the passes went two levels below the leaves, most runs are
-   * single pairs: eight at a time are skipped while none shares its prefix
-   * with the next. After a test finds a tie, the next RT_RUN_RETEST pairs'
-   * runs are found one by one, so ranges full of ties (AO rays at 4M) pay
-   * one test for that many pairs. */
+  /* Where the pairs are few against the cells their varying bits above
+   * lo make (uniform rays: passes two levels below the leaves), most runs
+   * are single pairs: eight at a time are skipped while none shares its
+   * prefix with the next. After a test finds a tie, the next
+   * RT_RUN_RETEST pairs' runs are found one by one, so ranges full of ties
+   * (AO rays at 4M) pay one test for that many pairs; where the pairs are
+   * an eighth of the cells or more (a camera's 16K-ray segments over
+   * 4096 cells), no test is made. */
+  const uint cell_bits = popcount(vary >> lo);
+  const int sparse =
+      cell_bits >= 32 || ((ulong)(e - b) << 3) < (1UL << cell_bits);
   for (uint r = b; r < e;) {
-    if (r + 8 < e && !any_set8((vload8(0, keys + r) >> (ulong)lo) ==
-                               (vload8(0, keys + r + 1) >> (ulong)lo))) {
+    if (sparse && r + 8 < e &&
+        !any_set8((vload8(0, keys + r) >> (ulong)lo) ==
+                  (vload8(0, keys + r + 1) >> (ulong)lo))) {
       r += 8;
       continue;
     }
