@@ -249,6 +249,41 @@ static void test_ties_and_signed_zeros(void **state) {
   rt_rays_free(&r);
 }
 
+/* Every set of varying dimensions that leaves out origin coordinates,
+ * and one without u: rt_keys has constant copies of its loop for some
+ * sets (all five, the origin alone, u and v alone) and a general copy for
+ * the rest (an area light on a plane varies in four). Batches of 20000
+ * rays (keys launched behind classify) and 70000 (the first sort counted
+ * by the keys), against the reference under both orders. */
+static void test_varying_dims(void **state) {
+  (void)state;
+  const size_t sizes[] = {20000, 70000};
+  for (size_t z = 0; z < sizeof sizes / sizeof sizes[0]; z++) {
+    rt_rays_t r;
+    assert_int_equal(rt_rays_alloc(&r, sizes[z]), 0);
+    rt_options_t opt;
+    rt_options_default(&opt);
+    for (unsigned fixed = 1; fixed < 8; fixed++) { /* origin coordinates */
+      rt_rays_generate(&r, RT_DIST_UNIFORM, 30 + fixed);
+      for (size_t i = 0; i < r.n; i++)
+        for (int k = 0; k < 3; k++)
+          if (fixed >> k & 1)
+            r.origins[3 * i + k] = 0.25f;
+      char what[64];
+      snprintf(what, sizeof what, "%zu rays, origin axes %u fixed", r.n,
+               fixed);
+      expect_same_opt(&r, &opt, what);
+    }
+    /* Directions in the xz plane, major axis +x: u = dy / dx is 0. */
+    uint64_t s = 12;
+    for (size_t i = 0; i < r.n; i++)
+      set_ray(&r, i, rt_rng_float(&s), rt_rng_float(&s), rt_rng_float(&s),
+              1.0f, 0.0f, 1.8f * rt_rng_float(&s) - 0.9f);
+    expect_same_opt(&r, &opt, "u fixed");
+    rt_rays_free(&r);
+  }
+}
+
 /* Degenerate batches: identical rays, one origin, one direction, 0 and 1
  * rays. */
 static void test_degenerate_batches(void **state) {
@@ -1166,6 +1201,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test_teardown(test_uv_on_boundaries, restore_engine),
       cmocka_unit_test_teardown(test_extreme_values, restore_engine),
       cmocka_unit_test_teardown(test_ties_and_signed_zeros, restore_engine),
+      cmocka_unit_test_teardown(test_varying_dims, restore_engine),
       cmocka_unit_test_teardown(test_degenerate_batches, restore_engine),
       cmocka_unit_test_teardown(test_option_edges, restore_engine),
       cmocka_unit_test_teardown(test_invalid_rays, restore_engine),
