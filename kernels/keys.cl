@@ -158,11 +158,12 @@ inline uint varying_dims(global const float *restrict bounds,
  * returns the first ray left for the one-by-one tail. rt_keys inlines a
  * copy with `dims` and `dbits` constant for the sets of varying
  * dimensions renderers send most (all five: secondary and AO rays; the
- * origin alone: a directional light; u and v alone: a pinhole camera):
- * no branch a dimension, the spread of each fixed, the dimensions'
- * arithmetic free to interleave. 1M rays' keys (bench_ab, 21 pairs):
- * uniform 0.87x, AO 0.84x, directional 0.90x, camera and pixel-order
- * 0.97x. */
+ * origin alone: a directional light; u and v alone: a pinhole camera; all
+ * but oy: a ceiling light or a floor's AO rays): no branch a dimension,
+ * the spread of each fixed, the dimensions' arithmetic free to
+ * interleave. 1M rays' keys (bench_ab, 21 pairs): uniform 0.87x, AO
+ * 0.84x, directional 0.90x, camera and pixel-order 0.97x; a ceiling
+ * light's 0.90-0.94x at 1M and 4M (6 alternating bench_ratio runs). */
 __attribute__((always_inline)) inline uint
 keys_by_eight(global const float *restrict pts, uint stride,
               global const uchar *restrict face, uint begin, uint end,
@@ -299,6 +300,9 @@ kernel void rt_keys(global const float *restrict pts, uint stride,
   else if (dims == 0x18u)
     i = keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f, sc_f,
                       0x18u, 2, flat, hist_shift, hmask, cnt, at, keys, idx);
+  else if (dims == 0x1du)
+    i = keys_by_eight(pts, stride, face, begin, end, bounds, depth, lo_f, sc_f,
+                      0x1du, 4, flat, hist_shift, hmask, cnt, at, keys, idx);
   else
     i = keys_by_eight_any(pts, stride, face, begin, end, bounds, depth, lo_f,
                           sc_f, dims, dbits, flat, hist_shift, hmask, cnt, at,
