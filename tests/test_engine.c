@@ -251,10 +251,10 @@ static void test_ties_and_signed_zeros(void **state) {
 
 /* Every set of varying dimensions that leaves out origin coordinates,
  * and one without u: rt_keys has constant copies of its loop for some
- * sets (all five, the origin alone, u and v alone) and a general copy for
- * the rest (an area light on a plane varies in four). Batches of 20000
- * rays (keys launched behind classify) and 70000 (the first sort counted
- * by the keys), against the reference under both orders. */
+ * sets (all five, the origin alone, u and v alone, all but oy: fixed = 2
+ * here) and a general copy for the rest (the other sets here). Batches
+ * of 20000 rays (keys launched behind classify) and 70000 (the first sort
+ * counted by the keys), against the reference under both orders. */
 static void test_varying_dims(void **state) {
   (void)state;
   const size_t sizes[] = {20000, 70000};
