@@ -60,21 +60,34 @@ TEST_LDLIBS := -lcmocka -luv -lprotobuf-c $(CL_LIBS)
 TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
 # Every tests/test_*.c is a cmocka program; test_daemon drives the daemon.
 TESTS := $(patsubst tests/%.c,%,$(wildcard tests/test_*.c))
+# test_trace needs Embree 3 (the tracer's BVH builder and its reference).
+ifeq ($(wildcard /usr/include/embree3/rtcore.h),)
+TESTS := $(filter-out test_trace,$(TESTS))
+endif
 TEST_BIN := $(TESTS:%=$(BUILD)/%)
 
 # The Embree demos build where Embree 3 is installed (make test installs it).
 HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
 EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
+# The ray-stream tracer (client/trace, include/raytree/trace.h): Embree
+# builds its BVH. Its includes are path-qualified from the repository root.
+TRACE_INC := -I. -Iinclude
+TRACE_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/trace/*.c))
+LIB_TRACE := $(if $(HAVE_EMBREE),$(BUILD)/libraytree_trace.a)
+TRACE_LDLIBS := -lembree3 -lpthread -lm
 
 TOOLS := $(BUILD)/raytree-classify $(BUILD)/bench_engine $(BUILD)/bench_daemon \
-	$(BUILD)/bench_ratio $(BUILD)/bench_ab \
+	$(BUILD)/bench_ratio $(BUILD)/bench_ab $(BUILD)/bench_check \
 	$(BUILD)/raytreed $(BUILD)/raytree-example $(BUILD)/raytree-load \
 	$(BUILD)/raytree-overlap \
 	$(BUILD)/raytree-reference $(BUILD)/raytree-ping $(EMBREE_TOOLS)
 
 .PHONY: all deps run test pytest check install warm-cache bench-ao bench-pt asan \
-	test-asan asan-build bench clean fuzz fuzz-build layers soak soak-shm
+	test-asan asan-build bench clean fuzz fuzz-build fuzz-client layers soak \
+	soak-shm
 all: $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_SERVER) $(TEST_BIN) $(TOOLS)
+
+all: $(LIB_TRACE)
 
 deps:
 	@sh scripts/install-deps.sh
@@ -92,6 +105,10 @@ $(BUILD)/client/%.o: client/%.c | $(BUILD)/proto/raytree.pb-c.h
 	$(call COMPILE,$(CLIENT_INC))
 $(BUILD)/tests/%.o: tests/%.c | $(BUILD)/proto/raytree.pb-c.h
 	$(call COMPILE,$(TEST_INC))
+$(BUILD)/client/trace/%.o: client/trace/%.c
+	$(call COMPILE,$(TRACE_INC))
+$(BUILD)/tests/test_trace.o: tests/test_trace.c
+	$(call COMPILE,$(TEST_INC) $(TRACE_INC))
 
 # Generated protobuf-c sources are build outputs, never edited.
 $(BUILD)/proto/%.pb-c.c $(BUILD)/proto/%.pb-c.h: proto/%.proto
@@ -118,6 +135,9 @@ $(LIB_SERVER): $(DAEMON_OBJ)
 	rm -f $@ && $(AR) rcs $@ $^
 $(LIB_CLIENT): $(CLIENT_OBJ) $(PROTO_OBJ)
 	rm -f $@ && $(AR) rcs $@ $^
+# It carries the error helpers (proto/error.c), so it links alone.
+$(BUILD)/libraytree_trace.a: $(TRACE_OBJ) $(BUILD)/proto/error.o
+	rm -f $@ && $(AR) rcs $@ $^
 
 LINK = $(CC) $(BASE_CFLAGS) $(CFLAGS) $(LDFLAGS) $(filter %.o %.a,$^) -o $@
 
@@ -140,21 +160,32 @@ $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 # What the two Embree demos share: mesh, Morton orders, PNG, sampling.
 DEMO_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/common/*.c))
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
-$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) $(LIB_CLIENT)
+$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) $(LIB_CLIENT) \
+		$(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
 # The wavefront path tracer through Embree 3 (client/examples/pt).
 PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
-$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT)
+$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT) $(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.
 $(BUILD)/test_%: $(BUILD)/tests/test_%.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
+# The tracer against Embree, on trees of the reference builder.
+$(BUILD)/test_trace: $(BUILD)/tests/test_trace.o $(TEST_LIB_OBJ) \
+		$(BUILD)/client/examples/common/mesh.o \
+		$(BUILD)/client/examples/common/sample.o \
+		$(BUILD)/libraytree_trace.a $(TEST_LIBS)
+	$(LINK) $(TRACE_LDLIBS) $(TEST_LDLIBS)
 # The integration test drives the daemon and the load harness beside it.
 $(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
 	| $(BUILD)/raytreed $(BUILD)/raytree-load
 # The C client's tests end against the real daemon.
 $(BUILD)/test_client: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+# The client API's traps, against the real daemon and a fake one.
+$(BUILD)/test_client_api: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+# The daemon's budgets under clients that do not play fair.
+$(BUILD)/test_budgets: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
 # Shared-memory batches through the real daemon.
 $(BUILD)/test_shm: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed \
 	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
@@ -168,6 +199,10 @@ $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS
 $(BUILD)/bench_ratio: $(BUILD)/tests/bench_ratio.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_ab: $(BUILD)/tests/bench_ab.o $(TEST_LIB_OBJ) $(TEST_LIBS)
+	$(LINK) $(TEST_LDLIBS)
+# The client's check of every answer against a 1M-ray round trip.
+$(BUILD)/bench_check: $(BUILD)/tests/bench_check.o $(BUILD)/tests/daemon.o \
+		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
 		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed $(BUILD)/raytree-load
@@ -226,15 +261,67 @@ test: deps
 	@$(MAKE) --no-print-directory fuzz FUZZ_TIME=5 >$(BUILD)/fuzz.log 2>&1 || \
 		{ tail -40 $(BUILD)/fuzz.log; echo "fuzz: the decoder fuzzer failed"; exit 1; }
 	@echo "fuzz: 5 s of the decoder fuzzer, no crash"
+	@$(MAKE) --no-print-directory fuzz-client FUZZ_TIME=5 >$(BUILD)/fuzz-client.log 2>&1 || \
+		{ tail -40 $(BUILD)/fuzz-client.log; echo "fuzz: the client's fuzzer failed"; exit 1; }
+	@echo "fuzz: 5 s of the client's answer fuzzer, no crash"
 	@RAYTREE_BUILD=$(abspath $(BUILD)) \
 		PYTEST="$(VENV)/bin/python -P -m pytest -q -p no:cacheprovider $(abspath client/python/tests)" \
 		BUILD=$(BUILD) sh tests/run_tests.sh tests/check_layers.sh \
 		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
-		tests/test_pt.sh tests/test_ops.sh tests/test_bench_ab.sh
+		tests/test_pt.sh tests/test_ops.sh tests/test_bench_ab.sh \
+		tests/test_tools_cli.sh tests/check_docs.sh
+
+# The code in the docs a user reads compiles and runs against a real
+# daemon (tests/check_docs.py); part of make test too.
+.PHONY: check-docs
+check-docs: deps all $(VENV)/.installed
+	@BUILD=$(BUILD) sh tests/check_docs.sh
+
+# make test-docker: both images built, the CPU image's daemon serving this
+# machine's clients through its volume (tests/test_docker.sh). With Docker
+# where `docker info` answers, else buildah on a debootstrap debian:12.
+# Minutes, so not part of make test.
+.PHONY: test-docker
+test-docker: deps
+	@$(MAKE) --no-print-directory $(BUILD)/raytree-ping $(BUILD)/raytree-load \
+		$(BUILD)/raytree-example
+	@BUILD=$(BUILD) sh tests/test_docker.sh
 
 asan test-asan: deps asan-build
 	@sh tests/run_tests.sh $(ASAN_BIN)
+
+# make test-repeat [REPEAT=20] [LOAD=1|N] [REPEAT_TESTS="test_shm ..."]:
+# every daemon-facing test, plain and under ASan, REPEAT rounds, with LOAD
+# busy processes (1: one per CPU) started and stopped beside them
+# (tests/repeat.sh); one summary line. Not part of make test: it hunts for
+# tests that fail by chance.
+REPEAT ?= 20
+LOAD ?= 0
+REPEAT_TESTS ?= $(filter test_daemon test_shm test_client test_client_api \
+	test_budgets,$(TESTS))
+REPEAT_BIN := $(REPEAT_TESTS:%=$(BUILD)/%) $(REPEAT_TESTS:%=build/asan/%)
+.PHONY: test-repeat tsan tsan-build
+test-repeat: deps
+	@$(MAKE) --no-print-directory $(REPEAT_TESTS:%=$(BUILD)/%) asan-build
+	@REPEAT=$(REPEAT) LOAD=$(LOAD) OUT=$(BUILD)/repeat \
+		sh tests/repeat.sh $(REPEAT_BIN)
+
+# make tsan: ThreadSanitizer over the tests whose threads meet (the loop
+# and the device queue's thread, the tree's numbering thread beside the
+# queue's) and the raytreed they start, built in build/tsan.
+# tests/tsan.supp names only the OpenCL runtime's internals.
+TSAN_TESTS := test_queue test_dispatch test_engine test_sort test_daemon \
+	test_shm
+TSAN_BIN := $(TSAN_TESTS:%=build/tsan/%)
+TSAN_FLAGS := -fsanitize=thread -fno-omit-frame-pointer
+tsan-build:
+	@$(MAKE) --no-print-directory BUILD=build/tsan OPT=-O1 \
+		CFLAGS="$(TSAN_FLAGS)" $(TSAN_BIN)
+tsan: deps tsan-build
+	@TSAN_OPTIONS="suppressions=$(abspath tests/tsan.supp) halt_on_error=0 \
+		exitcode=66 second_deadlock_stack=1 history_size=4" \
+		sh tests/run_tests.sh $(TSAN_BIN)
 
 # The plots use the virtualenv's matplotlib (Debian's pip will not install
 # into the system Python).
@@ -257,6 +344,10 @@ ROOT_DIR := $(DESTDIR)$(PREFIX)
 INSTALL_BIN := $(BUILD)/raytreed $(BUILD)/raytree-load $(BUILD)/raytree-ping \
 	$(BUILD)/raytree-example
 PUBLIC_HEADERS := $(wildcard include/raytree/*.h)
+# The docs a user reads with no source tree at hand; they refer only to
+# each other.
+INSTALL_DOCS := README.md docs/TREE.md docs/USING.md docs/PROTOCOL.md \
+	docs/ALGORITHM.md docs/ARCHITECTURE.md docs/SCALING.md
 
 install: all
 	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
@@ -265,12 +356,17 @@ install: all
 		$(ROOT_DIR)/lib/sysusers.d
 	install -m 0755 $(INSTALL_BIN) $(ROOT_DIR)/bin/
 	install -m 0644 $(PUBLIC_HEADERS) $(ROOT_DIR)/include/raytree/
-	printf '/* The name SPEC section 10 promises. */\n#include "client.h"\n' \
+	printf '/* The C client under its short name. */\n#include "client.h"\n' \
 		> $(ROOT_DIR)/include/raytree/raytree_client.h
+	printf '/* The C client under its short name, for -I$${includedir}. */\n#include <raytree/client.h>\n' \
+		> $(ROOT_DIR)/include/raytree_client.h
 	install -m 0644 $(BUILD)/libraytree_client.a $(ROOT_DIR)/lib/
+	$(if $(LIB_TRACE),install -m 0644 $(LIB_TRACE) $(ROOT_DIR)/lib/)
+	$(if $(LIB_TRACE),sed 's|@PREFIX@|$(PREFIX)|; s|@VERSION@|$(VERSION)|' \
+		client/trace/raytree-trace.pc.in > $(ROOT_DIR)/lib/pkgconfig/raytree-trace.pc)
 	install -m 0644 $(KERNELS) $(ROOT_DIR)/share/raytree/kernels/
-	install -m 0644 docs/PROTOCOL.md docs/ALGORITHM.md docs/SCALING.md \
-		LICENSE $(ROOT_DIR)/share/doc/raytree/
+	install -m 0644 $(INSTALL_DOCS) LICENSE $(ROOT_DIR)/share/doc/raytree/
+	install -m 0644 proto/raytree.proto $(ROOT_DIR)/share/raytree/
 	install -m 0644 deploy/raytree.sysusers $(ROOT_DIR)/lib/sysusers.d/raytree.conf
 	sed 's|@PREFIX@|$(PREFIX)|; s|@VERSION@|$(VERSION)|' client/raytree.pc.in \
 		> $(ROOT_DIR)/lib/pkgconfig/raytree.pc
@@ -300,7 +396,24 @@ $(BUILD)/fuzz_decode: $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
 		-Iserver/daemon $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
 		-lprotobuf-c -lm -o $@
 
-fuzz-build: $(BUILD)/fuzz_decode
+# The C client's answer decoder (tests/fuzz_client.c): `make fuzz-client`
+# runs FUZZ_TIME seconds from the seeds in tests/corpus/client.
+FUZZ_CLIENT_SRC := tests/fuzz_client.c client/lib/client.c $(PROTO_SRC)
+
+$(BUILD)/fuzz_client: $(FUZZ_CLIENT_SRC) $(BUILD)/proto/raytree.pb-c.c \
+		$(wildcard proto/*.h include/raytree/*.h) \
+		| $(BUILD)/proto/raytree.pb-c.h
+	$(FUZZ_CC) -std=c11 -D_GNU_SOURCE $(FUZZ_FLAGS) $(WARN) \
+		-Wno-unused-parameter $(PROTO_INC) $(FUZZ_CLIENT_SRC) $(BUILD)/proto/raytree.pb-c.c -lprotobuf-c -lm -o $@
+
+fuzz-build: $(BUILD)/fuzz_decode $(BUILD)/fuzz_client
+
+fuzz-client: $(BUILD)/fuzz_client
+	@mkdir -p $(BUILD)/fuzz-client-corpus
+	ASAN_OPTIONS=detect_leaks=1 $(BUILD)/fuzz_client -max_total_time=$(FUZZ_TIME) \
+		-max_len=16384 -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 \
+		-artifact_prefix=$(BUILD)/client- $(BUILD)/fuzz-client-corpus \
+		tests/corpus/client
 
 fuzz: $(BUILD)/fuzz_decode
 	@mkdir -p $(BUILD)/fuzz-corpus

@@ -151,10 +151,12 @@ int main(int argc, char **argv) {
   }
   double round_trip = wall_s() - t0;
 
-  /* Walk the leaves: they tile perm, in order. */
+  /* Walk the leaves: they tile perm, in order. The client checked the
+   * tree (every index in range), and hands back the nodes and leaves asked
+   * for; a renderer that asks for fewer must look before it walks. */
   double widest_sum = 0, widest_max = 0;
   uint32_t groups = 0;
-  for (uint32_t l = 0; l < t.n_leaves; l++) {
+  for (uint32_t l = 0; t.first && t.leaves && l < t.n_leaves; l++) {
     uint32_t node = t.leaves[l];
     const uint32_t *rays = t.perm + t.first[node];
     if (t.count[node] < 2)

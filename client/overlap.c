@@ -18,6 +18,7 @@
 #include <time.h>
 
 #include "raytree/client.h"
+#include "raytree/version.h"
 
 static double wall_s(void) {
   struct timespec ts;
@@ -63,26 +64,91 @@ typedef struct {
   int work;
 } cfg_t;
 
-static int parse(cfg_t *cfg, int argc, char **argv) {
+static void usage(FILE *f) {
+  fprintf(f, "usage: raytree-overlap [--socket PATH] [--rays N] "
+             "[--batches K] [--work W]\n"
+             "  --socket PATH  the daemon's Unix socket (default %s)\n"
+             "  --rays N       rays a batch, 1 .. the daemon's max_rays "
+             "(default 262144)\n"
+             "  --batches K    batches, 1 .. 100000 (default 8)\n"
+             "  --work W       tracing work a ray, 0 .. 100000 (default 20)\n"
+             "  --help, --version\n",
+             RT_DEFAULT_SOCKET);
+}
+
+/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
+static unsigned long long number(const char *flag, const char *v,
+                                 unsigned long long lo,
+                                 unsigned long long hi) {
+  char *end;
+  unsigned long long x = v ? strtoull(v, &end, 10) : 0;
+  if (v == NULL || *v == '-' || *end || end == v || x < lo || x > hi) {
+    fprintf(stderr, "raytree-overlap: %s takes a number in %llu .. %llu, "
+                    "got '%s'\n",
+            flag, lo, hi, v ? v : "");
+    exit(2);
+  }
+  return x;
+}
+
+/* The flags into cfg; exits 0 for --help and --version, 2 on a bad one.
+ * --rays is checked against the daemon's limits once connected. */
+static void parse(cfg_t *cfg, int argc, char **argv) {
   *cfg = (cfg_t){RT_DEFAULT_SOCKET, 262144, 8, 20};
   for (int i = 1; i < argc; i++) {
-    const char *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(argv[i], "--socket") && v)
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+      usage(stdout);
+      exit(0);
+    }
+    if (!strcmp(a, "--version")) {
+      printf("raytree-overlap %s\n", RT_VERSION);
+      exit(0);
+    }
+    if (!strcmp(a, "--socket") && v)
       cfg->socket = v;
-    else if (!strcmp(argv[i], "--rays") && v && atol(v) > 0)
-      cfg->n = (size_t)atol(v);
-    else if (!strcmp(argv[i], "--batches") && v && atoi(v) > 0)
-      cfg->batches = (unsigned)atoi(v);
-    else if (!strcmp(argv[i], "--work") && v && atoi(v) >= 0)
-      cfg->work = atoi(v);
+    else if (!strcmp(a, "--rays"))
+      cfg->n = (size_t)number(a, v, 1, RT_ENGINE_MAX_RAYS);
+    else if (!strcmp(a, "--batches"))
+      cfg->batches = (unsigned)number(a, v, 1, 100000);
+    else if (!strcmp(a, "--work"))
+      cfg->work = (int)number(a, v, 0, 100000);
     else {
-      fprintf(stderr, "usage: raytree-overlap [--socket PATH] [--rays N] "
-                      "[--batches K] [--work W]\n");
-      return -1;
+      fprintf(stderr, "raytree-overlap: unknown option '%s' or no value "
+                      "(see --help)\n",
+              a);
+      exit(2);
     }
     i++;
   }
-  return 0;
+}
+
+/* The bytes of one region for batches of n rays, if the daemon takes
+ * them: n within its max_rays, two regions within its max_shm_bytes.
+ * Asked before anything is allocated; exits 2 naming the limit. */
+static size_t region_bytes(rt_client_t *c, size_t n, const rt_options_t *opt) {
+  rt_info_t info;
+  rt_error_t err;
+  if (rt_client_info(c, &info, &err) != RT_EOK) {
+    fprintf(stderr, "raytree-overlap: info: %s: %s\n",
+            rt_code_name(err.code), err.msg);
+    exit(1);
+  }
+  uint64_t bytes = (24 * (uint64_t)n + 63) / 64 * 64 + rt_shm_out_bytes(n, opt);
+  if (info.max_rays && n > info.max_rays) {
+    fprintf(stderr, "raytree-overlap: --rays %zu is over the daemon's "
+                    "max_rays %llu\n",
+            n, (unsigned long long)info.max_rays);
+    exit(2);
+  }
+  if (info.max_shm_bytes && 2 * bytes > info.max_shm_bytes) {
+    fprintf(stderr, "raytree-overlap: --rays %zu needs two regions of %llu "
+                    "bytes, over the daemon's max_shm_bytes %llu\n",
+            n, (unsigned long long)bytes,
+            (unsigned long long)info.max_shm_bytes);
+    exit(2);
+  }
+  return (size_t)bytes;
 }
 
 /* Batch k's place: region k % 2, rays first, the answer after them. */
@@ -110,16 +176,14 @@ static rt_code_t send_batch(rt_client_t *c, rt_region_t *g[2], size_t n,
 
 int main(int argc, char **argv) {
   cfg_t cfg;
-  if (parse(&cfg, argc, argv) < 0)
-    return 2;
+  parse(&cfg, argc, argv);
   rt_error_t err;
   rt_client_t *c = rt_client_connect_timeout(cfg.socket, 10000, &err);
   if (c == NULL)
     return fail("connect", &err);
   rt_options_t opt;
   rt_options_default(&opt);
-  size_t bytes =
-      (24 * cfg.n + 63) / 64 * 64 + rt_shm_out_bytes(cfg.n, &opt);
+  size_t bytes = region_bytes(c, cfg.n, &opt);
   rt_region_t *g[2] = {rt_client_region_new(c, bytes, &err), NULL};
   if (g[0] == NULL || (g[1] = rt_client_region_new(c, bytes, &err)) == NULL)
     return fail("register a region", &err);

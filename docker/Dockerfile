@@ -1,7 +1,8 @@
 # raytreed in a container, on PoCL's CPU device (docker/Dockerfile.nvidia
 # for NVIDIA GPUs). Every step is a make target that `make test` also runs
-# (tests/test_install.sh), so what the image does is tested where Docker is
-# not available.
+# (tests/test_install.sh); `make test-docker` builds and runs the image
+# itself (tests/test_docker.sh; with buildah where Docker is not available,
+# which keeps the HEALTHCHECK only with --format docker).
 #
 #   docker build -f docker/Dockerfile -t raytree .
 #   docker run -v raytree-run:/run/raytree raytree
@@ -16,12 +17,14 @@ FROM debian:12 AS build
 RUN apt-get update && apt-get install -y --no-install-recommends make sudo \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
+# The packages in a layer of their own, cached while the sources change
+# (docker/Dockerfile.nvidia shares it, and the next step too).
+COPY scripts/install-deps.sh scripts/
+RUN sh scripts/install-deps.sh
 COPY . .
-# Packages, build, install into /out, warm PoCL's kernel cache there.
-RUN sh scripts/install-deps.sh \
-    && make all \
-    && make install DESTDIR=/out PREFIX=/usr \
-    && make warm-cache DESTDIR=/out PREFIX=/usr CACHE=/out/var/cache/raytree
+# Build, install into /out, warm PoCL's kernel cache there.
+RUN make -j"$(nproc)" all && make install DESTDIR=/out PREFIX=/usr
+RUN make warm-cache DESTDIR=/out PREFIX=/usr CACHE=/out/var/cache/raytree
 
 FROM debian:12
 # The runtime packages: tests/test_install.sh checks that they provide

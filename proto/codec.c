@@ -44,6 +44,83 @@ static rt_code_t options_from(const Raytree__Options *o, rt_options_t *opt,
   return RT_EOK;
 }
 
+/* Reads a varint at *at (before end); 0, or -1 when it is cut short or
+ * longer than 10 bytes. */
+static int read_varint(const uint8_t **at, const uint8_t *end, uint64_t *v) {
+  *v = 0;
+  for (int shift = 0; shift < 70 && *at < end; shift += 7) {
+    uint8_t b = *(*at)++;
+    *v |= (uint64_t)(b & 0x7f) << shift;
+    if (!(b & 0x80))
+      return 0;
+  }
+  return -1;
+}
+
+/* Counts the fields of a message of type desc in [at, end), and of the
+ * messages nested in it, into *fields; stops with -1 once they pass
+ * RT_MAX_META_FIELDS or the bytes are not protobuf's wire format. protobuf-c
+ * allocates for every field, an unknown one too, so a 1 MiB meta of 350,000
+ * tiny fields would cost the loop thread some 20 ms a frame: this walk
+ * bounds that cost before anything is allocated. */
+static int count_fields(const ProtobufCMessageDescriptor *desc,
+                        const uint8_t *at, const uint8_t *end,
+                        unsigned *fields) {
+  while (at < end) {
+    uint64_t tag, len;
+    if (read_varint(&at, end, &tag) < 0 || ++*fields > RT_MAX_META_FIELDS)
+      return -1;
+    switch (tag & 7) {
+    case 0: /* varint */
+      if (read_varint(&at, end, &len) < 0)
+        return -1;
+      break;
+    case 1: /* 64-bit */
+      len = 8;
+      goto skip;
+    case 5: /* 32-bit */
+      len = 4;
+      goto skip;
+    case 2: { /* length-delimited: a nested message is counted too */
+      if (read_varint(&at, end, &len) < 0 || len > (uint64_t)(end - at))
+        return -1;
+      const ProtobufCFieldDescriptor *f =
+          tag >> 3 <= UINT32_MAX
+              ? protobuf_c_message_descriptor_get_field(desc,
+                                                        (unsigned)(tag >> 3))
+              : NULL;
+      if (f != NULL && f->type == PROTOBUF_C_TYPE_MESSAGE &&
+          count_fields(f->descriptor, at, at + len, fields) < 0)
+        return -1;
+    skip:
+      if (len > (uint64_t)(end - at))
+        return -1;
+      at += len;
+      break;
+    }
+    default: /* groups: not used by this protocol */
+      return -1;
+    }
+  }
+  return 0;
+}
+
+/* RT_EOK when a meta of type desc may be unpacked: at most
+ * RT_MAX_META_FIELDS fields; else RT_EPROTOCOL with a message. Bytes that
+ * are not the wire format are left to the decoder to refuse. */
+static rt_code_t check_fields(const ProtobufCMessageDescriptor *desc,
+                              const uint8_t *meta, size_t meta_len,
+                              rt_error_t *err) {
+  unsigned fields = 0;
+  if (count_fields(desc, meta, meta + meta_len, &fields) == 0 ||
+      fields <= RT_MAX_META_FIELDS)
+    return RT_EOK;
+  return rt_set_error(err, RT_EPROTOCOL,
+                      "the %s meta holds more than %u fields: send only the "
+                      "fields of proto/raytree.proto",
+                      desc->short_name, RT_MAX_META_FIELDS);
+}
+
 /* The checks run in the order of docs/PROTOCOL.md section 4.1: the ray
  * count, the data section's size, then the options. */
 rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
@@ -51,6 +128,8 @@ rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                                 const rt_proto_limits_t *limits,
                                 rt_options_t *opt, uint32_t *n_rays,
                                 rt_error_t *err) {
+  if (check_fields(&raytree__build_request__descriptor, meta, meta_len, err) != RT_EOK)
+    return RT_EPROTOCOL;
   Raytree__BuildRequest *req =
       raytree__build_request__unpack(NULL, meta_len, meta);
   if (req == NULL)
@@ -251,6 +330,8 @@ rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
                                     const rt_proto_limits_t *limits,
                                     rt_proto_shm_build_t *req,
                                     rt_options_t *opt, rt_error_t *err) {
+  if (check_fields(&raytree__shm_build_request__descriptor, meta, meta_len, err) != RT_EOK)
+    return RT_EPROTOCOL;
   Raytree__ShmBuildRequest *m =
       raytree__shm_build_request__unpack(NULL, meta_len, meta);
   if (m == NULL)
@@ -282,6 +363,8 @@ rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
 
 rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
                                    uint64_t *size, rt_error_t *err) {
+  if (check_fields(&raytree__register_region__descriptor, meta, meta_len, err) != RT_EOK)
+    return RT_EPROTOCOL;
   Raytree__RegisterRegion *m =
       raytree__register_region__unpack(NULL, meta_len, meta);
   if (m == NULL)
@@ -296,6 +379,8 @@ rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
 
 rt_code_t rt_proto_decode_unregister(const uint8_t *meta, size_t meta_len,
                                      uint32_t *region, rt_error_t *err) {
+  if (check_fields(&raytree__unregister_region__descriptor, meta, meta_len, err) != RT_EOK)
+    return RT_EPROTOCOL;
   Raytree__UnregisterRegion *m =
       raytree__unregister_region__unpack(NULL, meta_len, meta);
   if (m == NULL)

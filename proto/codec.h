@@ -146,4 +146,10 @@ void rt_encoded_free(rt_encoded_t *out);
 /* Largest meta message accepted; the data section has its own limit. */
 #define RT_MAX_META_BYTES (1u << 20)
 
+/* Most fields, nested ones counted, in a request meta the daemon decodes
+ * (every decoder above refuses more with RT_EPROTOCOL): its messages have
+ * a dozen, so this leaves room for fields of later versions while bounding
+ * what one frame costs to decode. A Ping's meta is echoed, never decoded. */
+#define RT_MAX_META_FIELDS 256u
+
 #endif

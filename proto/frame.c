@@ -66,34 +66,11 @@ rt_code_t rt_frame_header_read(const uint8_t *buf, rt_frame_header_t *h,
 
 const char *rt_msg_type_name(unsigned type) {
   switch (type) {
-  case RT_MSG_BUILD_REQUEST:
-    return "BUILD_REQUEST";
-  case RT_MSG_BUILD_RESPONSE:
-    return "BUILD_RESPONSE";
-  case RT_MSG_ERROR:
-    return "ERROR";
-  case RT_MSG_INFO_REQUEST:
-    return "INFO_REQUEST";
-  case RT_MSG_INFO:
-    return "INFO";
-  case RT_MSG_STATS_REQUEST:
-    return "STATS_REQUEST";
-  case RT_MSG_STATS:
-    return "STATS";
-  case RT_MSG_PING:
-    return "PING";
-  case RT_MSG_PONG:
-    return "PONG";
-  case RT_MSG_REGISTER_REGION:
-    return "REGISTER_REGION";
-  case RT_MSG_REGION:
-    return "REGION";
-  case RT_MSG_UNREGISTER_REGION:
-    return "UNREGISTER_REGION";
-  case RT_MSG_BUILD_SHM_REQUEST:
-    return "BUILD_SHM_REQUEST";
-  case RT_MSG_BUILD_SHM_RESPONSE:
-    return "BUILD_SHM_RESPONSE";
+#define XX(name, number, kind)                                                 \
+  case number:                                                                 \
+    return #name;
+    RT_MSG_MAP(XX)
+#undef XX
   }
   return "UNKNOWN";
 }

@@ -16,21 +16,31 @@
 /* Data sections are laid out in arrays aligned to this many bytes. */
 #define RT_FRAME_ALIGN 8
 
+/* XX(name, number, kind): every frame type, the one list of them. kind
+ * REQUEST: a client sends it and server/daemon/dispatch.c answers it with
+ * handle_NAME (its dispatch table and its refusal of anything else come
+ * from this list); ANSWER: the daemon sends it. The Python client's table
+ * is checked against this one (client/python/tests/test_tables.py). */
+#define RT_MSG_MAP(XX)                                                         \
+  XX(BUILD_REQUEST, 1, REQUEST)                                                \
+  XX(BUILD_RESPONSE, 2, ANSWER)                                                \
+  XX(ERROR, 3, ANSWER)                                                         \
+  XX(INFO_REQUEST, 4, REQUEST)                                                 \
+  XX(INFO, 5, ANSWER)                                                          \
+  XX(STATS_REQUEST, 6, REQUEST)                                                \
+  XX(STATS, 7, ANSWER)                                                         \
+  XX(PING, 8, REQUEST)                                                         \
+  XX(PONG, 9, ANSWER)                                                          \
+  XX(REGISTER_REGION, 16, REQUEST) /* one memfd with it (SCM_RIGHTS) */       \
+  XX(REGION, 17, ANSWER)           /* answers 16 and 18 */                    \
+  XX(UNREGISTER_REGION, 18, REQUEST)                                           \
+  XX(BUILD_SHM_REQUEST, 19, REQUEST) /* rays and answer in a region */        \
+  XX(BUILD_SHM_RESPONSE, 20, ANSWER)
+
 typedef enum {
-  RT_MSG_BUILD_REQUEST = 1,
-  RT_MSG_BUILD_RESPONSE = 2,
-  RT_MSG_ERROR = 3,
-  RT_MSG_INFO_REQUEST = 4,
-  RT_MSG_INFO = 5,
-  RT_MSG_STATS_REQUEST = 6,
-  RT_MSG_STATS = 7,
-  RT_MSG_PING = 8,
-  RT_MSG_PONG = 9,
-  RT_MSG_REGISTER_REGION = 16,   /* one memfd with the frame (SCM_RIGHTS) */
-  RT_MSG_REGION = 17,            /* answers 16 and 18 */
-  RT_MSG_UNREGISTER_REGION = 18,
-  RT_MSG_BUILD_SHM_REQUEST = 19, /* rays and answer in a region */
-  RT_MSG_BUILD_SHM_RESPONSE = 20,
+#define XX(name, number, kind) RT_MSG_##name = number,
+  RT_MSG_MAP(XX)
+#undef XX
 } rt_msg_type_t;
 
 typedef struct {

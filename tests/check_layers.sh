@@ -35,7 +35,7 @@ allowed() {
   fi
 }
 own() { (cd "$1" && ls *.h 2>/dev/null | tr '\n' ' '); }
-public="raytree/client.h raytree/error.h raytree/tree.h raytree/version.h raytree/raytree.h"
+public="raytree/client.h raytree/error.h raytree/tree.h raytree/version.h raytree/raytree.h raytree/trace.h"
 allowed include/raytree "$(own include/raytree)"
 allowed proto "$public $(own proto) raytree.pb-c.h"
 allowed server/engine "$public util.h $(own server/engine)"

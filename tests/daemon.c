@@ -310,9 +310,65 @@ int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
   }
 }
 
+/* One Stats request over fd, an open raw connection: its connections
+ * (the daemon's own count of open connections, fd's included) and queue
+ * depth. 0, or -1 when no Stats answer came. */
+static int stats_on(int fd, uint32_t *connections, uint32_t *queue_depth) {
+  static uint32_t id = 1u << 30; /* apart from the tests' own ids */
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_STATS_REQUEST, ++id, 0,
+                         0};
+  rt_frame_header_write(hdr, &h);
+  if (rt_raw_write(fd, hdr, sizeof(hdr)) < 0 ||
+      read_exact(fd, hdr, sizeof(hdr)) < 0 ||
+      rt_frame_header_read(hdr, &h, NULL) != RT_EOK ||
+      h.type != RT_MSG_STATS || h.data_len != 0 || h.meta_len > (64u << 20))
+    return -1;
+  uint8_t *meta = malloc(h.meta_len ? h.meta_len : 1);
+  if (meta == NULL || read_exact(fd, meta, h.meta_len) < 0) {
+    free(meta);
+    return -1;
+  }
+  Raytree__Stats *m = raytree__stats__unpack(NULL, h.meta_len, meta);
+  free(meta);
+  if (m == NULL)
+    return -1;
+  *connections = m->connections;
+  if (queue_depth)
+    *queue_depth = m->queue_depth;
+  raytree__stats__free_unpacked(m, NULL);
+  return 0;
+}
+
 uint64_t rt_daemon_open_conns(const rt_daemon_t *d) {
-  /* The asking connection is accepted before and closed after the read. */
-  uint64_t acc = rt_daemon_stat(d, "connections_accepted");
-  uint64_t closed = rt_daemon_stat(d, "connections_closed");
-  return acc - closed - 1;
+  /* One answer, one moment: the daemon's own count, less the asker. (Two
+   * counters read over two connections disagreed whenever the first
+   * asker's close landed between them.) */
+  int fd = rt_daemon_raw_connect(d);
+  uint32_t n = 0;
+  int rc = fd >= 0 ? stats_on(fd, &n, NULL) : -1;
+  if (fd >= 0)
+    close(fd);
+  return rc == 0 && n > 0 ? n - 1 : UINT64_MAX;
+}
+
+int rt_daemon_wait_conns(const rt_daemon_t *d, int fd, uint32_t n,
+                         double timeout_s) {
+  double t0 = rt_now_s();
+  for (;;) {
+    uint32_t conns = 0, depth = 0;
+    int own = fd < 0 ? rt_daemon_raw_connect(d) : fd;
+    int rc = own >= 0 ? stats_on(own, &conns, &depth) : -1;
+    if (own >= 0 && own != fd)
+      close(own);
+    if (rc == 0 && conns == n + 1 && depth == 0)
+      return 0;
+    if (rt_now_s() - t0 > timeout_s) {
+      fprintf(stderr, "raytreed still counts %u connections (want %u) and %u "
+              "queued builds after %.0f s\n", conns ? conns - 1 : 0, n, depth,
+              timeout_s);
+      return -1;
+    }
+    usleep(5000);
+  }
 }

@@ -66,8 +66,21 @@ uint64_t rt_daemon_wait_stat(const rt_daemon_t *d, const char *name,
 int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
                             double timeout_s);
 
-/* Connections open on d, not counting the one that asks. */
+/* Connections open on d, not counting the one that asks: the Stats
+ * answer's `connections`, the daemon's own count. A connection a client
+ * closed counts until the daemon has closed its end. UINT64_MAX when it
+ * cannot be read. */
 uint64_t rt_daemon_open_conns(const rt_daemon_t *d);
+
+/* Polls until d counts exactly n open connections besides the asker and
+ * no build queued or running, for up to timeout_s: 0, or -1 (said on
+ * stderr). The asker is fd, a raw connection kept open by the caller
+ * (so that asking opens and closes nothing), or with fd < 0 a fresh
+ * connection each poll. Once it returns 0, every other connection's
+ * descriptor is closed in the daemon: it counts a connection until libuv
+ * has closed it. Tests wait on this, never on a fixed sleep. */
+int rt_daemon_wait_conns(const rt_daemon_t *d, int fd, uint32_t n,
+                         double timeout_s);
 
 /* Runs raytreed with the shell words args (no daemon is started unless
  * they ask for one) and its output, stdout then stderr, into out; returns

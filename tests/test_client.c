@@ -142,9 +142,48 @@ static void send_error(int fd, rt_code_t code, const char *msg, uint32_t id) {
   send_encoded(fd, &e);
 }
 
-/* The answer to a build of 0 rays: no nodes, no leaves, an empty perm. */
+/* The arrays of a small tree the fakes send: the six roots and up to two
+ * children, four rays at most. */
+typedef struct {
+  uint32_t perm[4], first[8], count[8], child_first[8], leaves[2];
+  uint8_t child_count[8], level[8];
+  uint64_t cell[8];
+  rt_tree_t t;
+} small_tree_t;
+
+/* Six roots, root `face` holding rays 0 .. n - 1 in the order of perm, one
+ * leaf (none for 0 rays). */
+static void small_tree_roots(small_tree_t *s, uint32_t n, unsigned face,
+                             const uint32_t *perm) {
+  memset(s, 0, sizeof(*s));
+  for (unsigned f = 0; f < 6; f++) {
+    s->first[f] = f > face ? n : 0;
+    s->count[f] = f == face ? n : 0;
+    s->cell[f] = f;
+  }
+  if (n > 0)
+    memcpy(s->perm, perm, n * sizeof(*perm));
+  s->leaves[0] = face;
+  rt_tree_t *t = &s->t;
+  t->n_rays = t->n_valid = n;
+  t->perm = s->perm;
+  t->n_nodes = 6;
+  t->first = s->first;
+  t->count = s->count;
+  t->child_first = s->child_first;
+  t->child_count = s->child_count;
+  t->level = s->level;
+  t->cell = s->cell;
+  t->n_leaves = n ? 1 : 0;
+  t->leaves = n ? s->leaves : NULL;
+}
+
+/* The answer to a build of 0 rays: the six empty roots, no leaves, an
+ * empty perm (docs/PROTOCOL.md section 10.2). */
 static void send_empty_tree(int fd, uint32_t id) {
-  rt_tree_t t = {0};
+  small_tree_t s;
+  small_tree_roots(&s, 0, 0, NULL);
+  rt_tree_t t = s.t;
   rt_encoded_t e;
   rt_error_t err;
   assert_int_equal(rt_proto_encode_tree(&t, id, 0.001, &e, &err), RT_EOK);
@@ -191,7 +230,7 @@ static void test_timeout_then_refuse_stale(void **state) {
   assert_int_equal(rt_client_ping(c, &err), RT_EIO);
   double waited = rt_now_s() - t0;
   assert_true(waited >= 0.14 && waited < 1.5); /* a shared, noisy machine */
-  assert_non_null(strstr(err.msg, "timeout of 150 ms"));
+  assert_non_null(strstr(err.msg, "within the 150 ms timeout"));
   usleep(600000); /* the late Pong is in the socket now */
   rt_client_set_timeout(c, 2000);
   assert_int_equal(rt_client_ping(c, &err), RT_EIO); /* not that Pong */
@@ -589,25 +628,11 @@ static void serve_one_leaf(int fd) {
   rt_frame_header_t h;
   if (read_request(fd, &h) < 0)
     return;
-  uint32_t first = 0, count = 4, child_first = 0, leaf = 0;
-  uint8_t child_count = 0, level = 0;
-  uint64_t cell = 0;
-  rt_tree_t t = {0};
-  t.n_rays = t.n_valid = 4;
-  t.perm = g_leaf_perm;
-  t.n_nodes = 1;
-  t.first = &first;
-  t.count = &count;
-  t.child_first = &child_first;
-  t.child_count = &child_count;
-  t.level = &level;
-  t.cell = &cell;
-  t.n_leaves = 1;
-  t.leaves = &leaf;
-  t.depth = 0;
+  small_tree_t s;
+  small_tree_roots(&s, 4, 0, g_leaf_perm);
   rt_encoded_t e;
   rt_error_t err;
-  assert_int_equal(rt_proto_encode_tree(&t, h.request_id, 0, &e, &err),
+  assert_int_equal(rt_proto_encode_tree(&s.t, h.request_id, 0, &e, &err),
                    RT_EOK);
   send_encoded(fd, &e);
   wait_hangup(fd);
@@ -652,6 +677,106 @@ static void test_index_order_checked(void **state) {
     fail_msg("%s", err.msg);
   assert_int_equal(one_leaf_build(sorted, RT_LEAF_ORDER_INDEX, &err), RT_EOK);
   assert_int_equal(one_leaf_build(keyed, RT_LEAF_ORDER_KEY, &err), RT_EOK);
+}
+
+/* --- hostile trees ---------------------------------------------------- */
+
+static small_tree_t g_small; /* the tree serve_small sends */
+
+static void serve_small(int fd) {
+  rt_frame_header_t h;
+  if (read_request(fd, &h) < 0)
+    return;
+  rt_encoded_t e;
+  rt_error_t err;
+  assert_int_equal(rt_proto_encode_tree(&g_small.t, h.request_id, 0, &e,
+                                        &err),
+                   RT_EOK);
+  send_encoded(fd, &e);
+  wait_hangup(fd);
+}
+
+/* A good tree of four rays: root 1 split into nodes 6 and 7, two rays
+ * each, both leaves. */
+static void small_tree_split(small_tree_t *s) {
+  const uint32_t perm[4] = {2, 0, 3, 1};
+  small_tree_roots(s, 4, 1, perm);
+  s->t.n_nodes = 8;
+  s->child_first[1] = 6, s->child_count[1] = 2;
+  s->first[6] = 0, s->count[6] = 2, s->level[6] = 1;
+  s->first[7] = 2, s->count[7] = 2, s->level[7] = 1;
+  s->cell[6] = 1 << 5 | 3, s->cell[7] = 1 << 5 | 17;
+  s->leaves[0] = 6, s->leaves[1] = 7;
+  s->t.n_leaves = 2;
+  s->t.depth = 1;
+}
+
+/* Spoils s as case i does (issue 24 item 5 first, then the rest of what
+ * rt_tree_check refuses); returns what the refusal must say, "" for the
+ * unspoiled tree, NULL past the last case. */
+static const char *spoil(small_tree_t *s, int i) {
+  switch (i) {
+  case 0: return "";
+  case 1: s->perm[1] = 0xfffffff0u; return "perm[1] = 4294967280 is not a ray";
+  case 2: s->leaves[1] = 0x7fffffff; return "leaf 1 names node 2147483647";
+  case 3: s->first[7] = 5; return "node 7 (child 1 of node 1): first 5,";
+  case 4: s->count[6] = 0xffffffffu; return "count 4294967295, level 1";
+  case 5: s->child_first[1] = 0x7ffffff0; return "node 1: its 2 children from";
+  case 6: s->child_count[1] = 200; return "node 1: its 200 children";
+  case 7: s->perm[3] = 2; return "perm[3] = 2 repeats a ray";
+  case 8: s->leaves[1] = 6; return "leaf 1 names node 6";
+  case 9: s->leaves[0] = 1, s->t.n_leaves = 1; return "leaf 0 names node 1";
+  case 10: s->count[7] = 1; return "children of node 1 hold 3 of its 4 rays";
+  case 11: s->child_first[6] = 6, s->child_count[6] = 1;
+    return "node 6: its 1 children from node 6";
+  case 12: s->cell[7] = 2 << 5 | 17; return "node 7 (child 1 of node 1)";
+  case 13: s->level[7] = 3; return "level 3, cell";
+  case 14: s->t.cell = NULL; return "lacks some node arrays";
+  case 15: s->t.n_valid = 3; return "n_valid 3 + n_invalid 0 is not n_rays 4";
+  case 16: s->t.leaves = NULL, s->t.n_leaves = 0;
+    return "leaves were asked for";
+  case 17: s->t.first = s->t.count = s->t.child_first = NULL;
+    s->t.child_count = s->t.level = NULL, s->t.cell = NULL, s->t.n_nodes = 0;
+    return "nodes were asked for";
+  default: return NULL;
+  }
+}
+
+/* Issue 24 item 5: a daemon's answer that is no tree (indices out of
+ * range, a perm that is no permutation, leaves that do not tile it,
+ * children outside their parent) is refused with what is wrong, and the
+ * connection broken, never handed to the caller, who would index with
+ * it. The unspoiled tree passes, so each refusal is that one fault's. */
+static void test_hostile_trees_refused(void **state) {
+  (void)state;
+  const char *want;
+  for (int i = 0; (small_tree_split(&g_small), want = spoil(&g_small, i));
+       i++) {
+    fake_t f;
+    fake_start(&f, serve_small);
+    rt_client_t *c = fake_connect(&f, 5000);
+    float rays[4 * 3] = {0};
+    rt_batch_t b = {rays, rays, 4};
+    rt_options_t opt;
+    rt_options_default(&opt);
+    rt_tree_t t;
+    rt_error_t err;
+    rt_code_t rc = rt_client_build(c, &b, &opt, &t, &err);
+    if (!want[0]) {
+      if (rc != RT_EOK)
+        fail_msg("the good tree was refused: %s", err.msg);
+      assert_int_equal(t.n_nodes, 8);
+      rt_tree_free(&t);
+    } else {
+      if (rc != RT_EPROTOCOL || strstr(err.msg, want) == NULL)
+        fail_msg("case %d: got %s '%s', want PROTOCOL '%s'", i,
+                 rt_code_name(rc), err.msg, want);
+      assert_null(t.perm);
+      assert_int_equal(rt_client_ping(c, &err), RT_EIO); /* broken */
+    }
+    rt_client_close(c);
+    fake_stop(&f);
+  }
 }
 
 /* The shared-memory send checks options too, and a real daemon's index
@@ -708,6 +833,7 @@ int main(int argc, char **argv) {
       cmocka_unit_test(test_options_checked_client_side),
       cmocka_unit_test(test_index_order_checked),
       cmocka_unit_test(test_shm_options_checked),
+      cmocka_unit_test(test_hostile_trees_refused),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }

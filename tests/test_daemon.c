@@ -1,6 +1,7 @@
 /* Integration tests of raytreed: the real daemon on a socket in a fresh
  * temporary directory, driven by the real C client and by raw bytes. Every
  * answer is checked against the reference builder. */
+#include <dirent.h>
 #include <pthread.h>
 #include <setjmp.h>
 #include <signal.h>
@@ -406,8 +407,8 @@ static long minor_faults(pid_t pid) {
  * heap out its own way. */
 static void test_first_answer_faults_nothing(void **state) {
   (void)state;
-#if defined(__SANITIZE_ADDRESS__)
-  skip();
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+  skip(); /* so does TSan's (make tsan) */
 #endif
   enum { RAYS = 262144 };
   const char *const extra[] = {"--warm-rays", "262144", NULL};
@@ -782,8 +783,9 @@ static void test_frame_rate_declared_huge(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
-#if defined(__SANITIZE_ADDRESS__)
-#define RT_ASAN 1 /* ASan keeps freed memory and maps terabytes of shadow */
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+#define RT_ASAN 1 /* ASan (TSan too) keeps freed memory and maps terabytes
+                   * of shadow */
 #else
 #define RT_ASAN 0
 #endif
@@ -1037,17 +1039,68 @@ static int log_has(const rt_daemon_t *d, const char *text, double timeout_s) {
   return 0;
 }
 
-/* Issue 12, fault 5: SIGHUP and SIGUSR2 are logged and ignored; SIGQUIT
- * stops gracefully like SIGTERM, and a SIGTERM after it changes nothing:
- * every accepted build is answered and the exit status is 0. */
+/* How many of pid's threads other than its main one have SIGTERM blocked
+ * (SigBlk of /proc/PID/task/TID/status); fails on one that does not. */
+static int threads_block_sigterm(pid_t pid) {
+  char path[64];
+  snprintf(path, sizeof(path), "/proc/%d/task", (int)pid);
+  DIR *dir = opendir(path);
+  assert_non_null(dir);
+  int blocked = 0;
+  struct dirent *e;
+  while ((e = readdir(dir)) != NULL) {
+    if (e->d_name[0] == '.' || atoi(e->d_name) == (int)pid)
+      continue;
+    char file[400], line[256];
+    snprintf(file, sizeof(file), "%s/%s/status", path, e->d_name);
+    FILE *f = fopen(file, "r");
+    if (f == NULL)
+      continue; /* the thread ended meanwhile */
+    unsigned long long mask = 0;
+    while (fgets(line, sizeof(line), f))
+      if (sscanf(line, "SigBlk: %llx", &mask) == 1)
+        break;
+    fclose(f);
+    if (!(mask & (1ull << (SIGTERM - 1))))
+      fail_msg("thread %s of the daemon does not block SIGTERM", e->d_name);
+    blocked++;
+  }
+  closedir(dir);
+  return blocked;
+}
+
+/* Every signal whose default action kills and that an operator, a timer
+ * library or a profiler may send is logged and ignored (SIGALRM, SIGPROF
+ * and SIGVTALRM killed the daemon with no drain once); SIGQUIT stops
+ * gracefully like SIGTERM, and a SIGTERM after it changes nothing: every
+ * accepted build is answered and the exit status is 0. */
 static void test_signals(void **state) {
   (void)state;
   rt_daemon_t d;
   assert_int_equal(rt_daemon_start(&d, NULL), 0);
-  kill(d.pid, SIGHUP);
-  assert_true(log_has(&d, "SIGHUP: ignored", 10));
-  kill(d.pid, SIGUSR2);
-  assert_true(log_has(&d, "SIGUSR2: ignored", 10));
+  static const struct {
+    int sig;
+    const char *logged;
+  } ignored[] = {{SIGHUP, "SIGHUP: ignored"},       {SIGUSR1, "SIGUSR1: ignored"},
+                 {SIGUSR2, "SIGUSR2: ignored"},     {SIGALRM, "SIGALRM: ignored"},
+                 {SIGVTALRM, "SIGVTALRM: ignored"}, {SIGPROF, "SIGPROF: ignored"},
+                 {SIGIO, "SIGIO: ignored"},         {SIGXFSZ, "SIGXFSZ: ignored"}};
+  for (size_t i = 0; i < sizeof(ignored) / sizeof(ignored[0]); i++) {
+    kill(d.pid, ignored[i].sig);
+    if (!log_has(&d, ignored[i].logged, 10))
+      fail_msg("no '%s' in the log: the signal killed the daemon or went "
+               "unhandled",
+               ignored[i].logged);
+  }
+  /* Ignored without a line: a timer's or a profiler's real-time signals. */
+  int quiet[] = {SIGSTKFLT, SIGRTMIN, SIGRTMIN + 3, SIGRTMAX};
+  for (size_t i = 0; i < sizeof(quiet) / sizeof(quiet[0]); i++)
+    kill(d.pid, quiet[i]);
+  assert_int_equal(rt_daemon_wait_exit(&d, 0.3), -1);
+  /* Every thread but the loop's blocks the stopping signals, the thread
+   * pool's too (started with them blocked): a second SIGTERM during the
+   * orderly exit cannot land where its default action would kill. */
+  assert_true(threads_block_sigterm(d.pid) >= 2);
   rt_error_t err;
   rt_client_t *c = rt_client_connect(d.socket, &err);
   assert_non_null(c);

@@ -16,6 +16,7 @@
 #include <cmocka.h>
 
 #include "dispatch.h"
+#include "raytree/client.h"
 #include "engine.h"
 #include "raytree.pb-c.h"
 #include "settings.h"
@@ -188,6 +189,45 @@ static void test_build_check_order(void **state) {
   assert_int_equal(counter(&e, RT_STAT_errors), 3);
 }
 
+/* A request meta of more than RT_MAX_META_FIELDS fields, nested ones
+ * counted, is refused before protobuf-c allocates for each of them; one
+ * with fewer unknown fields still decodes (later versions may add some). */
+static void test_meta_fields_bounded(void **state) {
+  (void)state;
+  env_t e;
+  env_init(&e);
+  /* n_rays = 2, then unknown varint fields 100 = 1 (3 bytes each). */
+  enum { MAX_EXTRA = RT_MAX_META_FIELDS + 8 };
+  uint8_t meta[2 + 3 * MAX_EXTRA], nested[5 + 3 * MAX_EXTRA];
+  meta[0] = 0x08, meta[1] = 0x02;
+  for (int i = 0; i < MAX_EXTRA; i++)
+    memcpy(meta + 2 + 3 * i, "\xa0\x06\x01", 3);
+  rt_answer_t a;
+  size_t few = 2 + 3 * (RT_MAX_META_FIELDS - 1);
+  dispatch(&e, RT_MSG_BUILD_REQUEST, 1, meta, few, two_rays, 48, &a);
+  assert_true(a.queued);
+  rt_dispatch_job_cancelled(&e.d, &a);
+  rt_answer_free(&a);
+  dispatch(&e, RT_MSG_BUILD_REQUEST, 2, meta, sizeof(meta), two_rays, 48, &a);
+  expect_error(&a, 2, "PROTOCOL", "more than 256 fields");
+  rt_answer_free(&a);
+  /* The same fields inside Options (field 2, a nested message). */
+  size_t inner = 3 * MAX_EXTRA;
+  nested[0] = 0x08, nested[1] = 0x02, nested[2] = 0x12;
+  nested[3] = (uint8_t)(0x80 | (inner & 0x7f));
+  uint8_t *at = nested + 4;
+  *at++ = (uint8_t)(inner >> 7);
+  memcpy(at, meta + 2, inner);
+  dispatch(&e, RT_MSG_BUILD_REQUEST, 3, nested, (size_t)(at - nested) + inner,
+           two_rays, 48, &a);
+  expect_error(&a, 3, "PROTOCOL", "BuildRequest meta holds more than");
+  rt_answer_free(&a);
+  dispatch(&e, RT_MSG_REGISTER_REGION, 4, meta + 2, 3 * MAX_EXTRA, NULL, 0, &a);
+  expect_error(&a, 4, "PROTOCOL", "RegisterRegion meta holds more than");
+  rt_answer_free(&a);
+  assert_int_equal(e.q.submitted, 1);
+}
+
 static void test_build_busy_and_shutting_down(void **state) {
   (void)state;
   env_t e;
@@ -270,13 +310,25 @@ static void test_info_limits_in_order(void **state) {
       "queue_depth",       "idle_timeout_ms",    "slow_timeout_ms",
       "max_inflight",      "max_queued_output",  "max_buffered_bytes"};
   size_t n = sizeof(names) / sizeof(*names);
-  assert_true(info->n_limits >= n + 3);
+  assert_true(info->n_limits >= n + 4);
   for (size_t i = 0; i < n; i++)
     assert_string_equal(info->limits[i]->name, names[i]);
   assert_int_equal(info->limits[0]->value, 1000);
   assert_int_equal(info->limits[4]->value, 2500);
+  /* The C client's rt_info_t has a field for each, in the same order. */
+  static const char *const client_names[] = {
+#define XX(name) #name,
+      RT_INFO_LIMIT_MAP(XX)
+#undef XX
+  };
+  assert_int_equal(info->n_limits,
+                   sizeof(client_names) / sizeof(*client_names));
+  for (size_t i = 0; i < info->n_limits; i++)
+    assert_string_equal(info->limits[i]->name, client_names[i]);
   size_t last = info->n_limits;
-  assert_string_equal(info->limits[last - 3]->name, "max_meta_bytes");
+  assert_string_equal(info->limits[last - 4]->name, "max_meta_bytes");
+  assert_string_equal(info->limits[last - 3]->name, "max_meta_fields");
+  assert_int_equal(info->limits[last - 3]->value, RT_MAX_META_FIELDS);
   assert_string_equal(info->limits[last - 2]->name, "max_leaf_size");
   assert_string_equal(info->limits[last - 1]->name, "max_depth");
   assert_int_equal(info->limits[last - 1]->value, RT_MAX_DEPTH);
@@ -323,6 +375,11 @@ static void test_unknown_type_refused(void **state) {
   rt_answer_free(&a);
   dispatch(&e, 77, 9, NULL, 0, NULL, 0, &a);
   expect_error(&a, 9, "PROTOCOL", "frame type 77 (UNKNOWN)");
+  /* The refusal names every request type of RT_MSG_MAP, and no answer. */
+  expect_error(&a, 9, "PROTOCOL",
+               "send one of BUILD_REQUEST (1), INFO_REQUEST (4), "
+               "STATS_REQUEST (6), PING (8), REGISTER_REGION (16), "
+               "UNREGISTER_REGION (18), BUILD_SHM_REQUEST (19)");
   rt_answer_free(&a);
   assert_int_equal(counter(&e, RT_STAT_error_protocol), 2);
   assert_int_equal(counter(&e, RT_STAT_requests), 2);
@@ -362,6 +419,27 @@ static void test_descriptors_always_closed(void **state) {
   assert_true(is_closed(p[0]));
   rt_answer_free(&a);
   assert_int_equal(held, 0);
+  rt_regions_clear(&regions);
+}
+
+/* A memfd the daemon could not keep (its dup failed at the open-file
+ * limit) is the daemon's state, not the client's fault: BUSY, which a
+ * client retries, naming the limit; never "not a sealable memfd". */
+static void test_descriptor_not_kept_is_busy(void **state) {
+  (void)state;
+  env_t e;
+  env_init(&e);
+  uint64_t held = 0;
+  rt_regions_t regions = {.buffered = &held};
+  e.d.regions = &regions;
+  e.d.fd = -1, e.d.fd_errno = EMFILE, e.d.n_fds = 1, e.d.is_unix = 1;
+  rt_answer_t a;
+  dispatch(&e, RT_MSG_REGISTER_REGION, 6, NULL, 0, NULL, 0, &a);
+  expect_error(&a, 6, "BUSY", "out of file descriptors");
+  expect_error(&a, 6, "BUSY", "LimitNOFILE");
+  rt_answer_free(&a);
+  assert_int_equal(counter(&e, RT_STAT_error_busy), 1);
+  assert_int_equal(counter(&e, RT_STAT_error_invalid_argument), 0);
   rt_regions_clear(&regions);
 }
 
@@ -416,6 +494,15 @@ static void test_shm_build_into_region(void **state) {
   assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &a.job.tree,
                                       &err),
                    RT_EOK);
+  /* As the engine does once the tree's counts are known: the answer fits
+   * the output area, so perm goes there. */
+  uint32_t *perm = a.job.tree.perm;
+  a.job.tree.perm = NULL;
+  uint32_t *into = a.job.perm_place(a.job.perm_ctx, &a.job.tree);
+  assert_ptr_equal(into, a.job.perm_into);
+  memcpy(into, perm, 4 * (size_t)a.job.tree.n_valid);
+  free(perm);
+  a.job.tree.perm = into;
   a.job.rc = RT_EOK;
   rt_dispatch_job_done(&e.d, &a, 0.001);
   meta = answer_meta(&a, RT_MSG_BUILD_SHM_RESPONSE, 2, &h);
@@ -519,6 +606,7 @@ int main(void) {
       cmocka_unit_test(test_build_queued_then_answered),
       cmocka_unit_test(test_build_bad_enums),
       cmocka_unit_test(test_build_check_order),
+      cmocka_unit_test(test_meta_fields_bounded),
       cmocka_unit_test(test_build_busy_and_shutting_down),
       cmocka_unit_test(test_build_failures_counted_by_code),
       cmocka_unit_test(test_ping_echoes_meta),
@@ -526,6 +614,7 @@ int main(void) {
       cmocka_unit_test(test_stats_reports_counters),
       cmocka_unit_test(test_unknown_type_refused),
       cmocka_unit_test(test_descriptors_always_closed),
+      cmocka_unit_test(test_descriptor_not_kept_is_busy),
       cmocka_unit_test(test_shm_build_into_region),
       cmocka_unit_test(test_shm_build_sizes),
   };

@@ -1177,8 +1177,9 @@ static int oom_child(void) {
  * commits their memory itself when it reserves them. */
 static void test_out_of_memory(void **state) {
   (void)state;
-#if defined(__SANITIZE_ADDRESS__)
-  skip(); /* ASan's shadow memory needs more address space than the limit */
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+  skip(); /* ASan's and TSan's shadow memory needs more address space than
+           * the limit */
 #else
   pid_t pid = fork();
   assert_true(pid >= 0);

@@ -36,7 +36,9 @@ for f in usr/bin/raytreed usr/bin/raytree-load usr/bin/raytree-ping \
   usr/include/raytree/raytree.h usr/lib/libraytree_client.a \
   usr/lib/pkgconfig/raytree.pc usr/share/raytree/kernels/keys.cl \
   usr/lib/systemd/system/raytreed.service usr/lib/sysusers.d/raytree.conf \
-  usr/share/doc/raytree/LICENSE; do
+  usr/share/doc/raytree/LICENSE usr/share/doc/raytree/TREE.md \
+  usr/share/doc/raytree/USING.md usr/share/doc/raytree/PROTOCOL.md \
+  usr/share/raytree/raytree.proto usr/include/raytree_client.h; do
   check "installed $f" test -s "$root/$f"
 done
 check "unit runs the installed daemon" grep -q "ExecStart=/usr/bin/raytreed" \
@@ -74,6 +76,11 @@ check "installed daemon gets ready" grep -q "raytreed: ready" "$tmp/daemon.log"
 check "installed raytree-ping" "$root/usr/bin/raytree-ping" --socket "$tmp/rt.sock"
 check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/example.c' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
 check "C++ links the installed library through raytree.pc" sh -c "c++ -std=c++11 -Wall -Werror -o '$tmp/cxx' '$top/tests/cxx_link.cpp' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree) && '$tmp/cxx' | grep -q 'from C++: BUSY'"
+# The installed docs stand alone: none sends the reader to a file that is
+# neither installed nor in the project.
+check "installed docs name no file outside the project" sh -c \
+  "! grep -n 'shared/\\|SPEC\\.md\\|SPEC section' '$root'/usr/share/doc/raytree/*.md"
+check "the short include works with raytree.pc's flags" sh -c "printf '#include <raytree_client.h>\\nint main(void){rt_client_close(0);return 0;}\\n' | cc -x c - -o '$tmp/short' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
 check "every public header compiles alone as C" sh -c "for h in '$root'/usr/include/raytree/*.h; do printf '#include \"%s\"\\nint main(void){return 0;}\\n' \"\$h\" | cc -std=c99 -Wall -Werror -x c - -o /dev/null || exit 1; done"
 check "example against the installed daemon" sh -c \
   "'$tmp/example' --socket '$tmp/rt.sock' --rays 20000 | grep -q 'rays            20000'"

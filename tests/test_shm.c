@@ -90,6 +90,7 @@ typedef struct {
   char msg[600];
   uint32_t region;
   uint64_t size;
+  uint64_t data_len; /* an inline answer's data section */
 } answer_t;
 
 static answer_t read_answer(int sock) {
@@ -98,9 +99,19 @@ static answer_t read_answer(int sock) {
   rt_frame_header_t h;
   read_exact(sock, hdr, sizeof(hdr));
   assert_int_equal(rt_frame_header_read(hdr, &h, NULL), RT_EOK);
-  assert_int_equal(h.data_len, 0);
+  /* Only an inline BUILD_RESPONSE (a shared-memory answer that did not
+   * fit its output area) has a data section: read past it. */
+  if (h.type != RT_MSG_BUILD_RESPONSE)
+    assert_int_equal(h.data_len, 0);
   uint8_t *meta = malloc(h.meta_len + 1);
   read_exact(sock, meta, h.meta_len);
+  for (uint64_t left = h.data_len; left > 0;) {
+    char skip[4096];
+    size_t part = left < sizeof(skip) ? (size_t)left : sizeof(skip);
+    read_exact(sock, skip, part);
+    left -= part;
+  }
+  a.data_len = h.data_len;
   a.type = h.type;
   if (h.type == RT_MSG_ERROR) {
     Raytree__Error *e = raytree__error__unpack(NULL, h.meta_len, meta);
@@ -312,7 +323,8 @@ static void test_register_refusals(void **state) {
 }
 
 /* A build names ranges of a region: each out of range or misaligned
- * offset, an unknown region and a too small output area are refused. */
+ * offset, an unknown region and an output area too small for any tree of
+ * its rays are refused; one too small for this tree gets it inline. */
 static void test_build_refusals(void **state) {
   (void)state;
   rt_daemon_t d;
@@ -341,18 +353,22 @@ static void test_build_refusals(void **state) {
   /* Too small for any tree of 1000 rays: refused before the build. */
   expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
                "out_size 64 cannot hold the answer of 1000 rays");
-  /* Room for perm, not for the nodes: found once the tree is built, with
-   * nothing of the area written (perm would go there first), on the
-   * device (1000 rays) and on the host path (300). */
+  /* Room for perm, not for the nodes: found once the tree is built, and
+   * answered inline (a BUILD_RESPONSE with the arrays in its data
+   * section), so the build is not lost, with nothing of the area written
+   * (perm would go there first); on the device (1000 rays) and on the
+   * host path (300). */
   uint8_t *out = (uint8_t *)m + 24000;
   memset(out, 0xab, 4000);
-  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 4000),
-               "INVALID_ARGUMENT", "give an output area of at least");
-  expect_error(shm_build(s, g, 300, 0, 12000, 24000, 1200),
-               "INVALID_ARGUMENT", "give an output area of at least");
+  answer_t big = shm_build(s, g, 1000, 0, 12000, 24000, 4000);
+  assert_int_equal(big.type, RT_MSG_BUILD_RESPONSE);
+  assert_true(big.data_len > 4000);
+  answer_t host = shm_build(s, g, 300, 0, 12000, 24000, 1200);
+  assert_int_equal(host.type, RT_MSG_BUILD_RESPONSE);
+  assert_true(host.data_len > 1200);
   for (int i = 0; i < 4000; i++)
     if (out[i] != 0xab)
-      fail_msg("a refused build wrote byte %d of its output area", i);
+      fail_msg("an answer sent inline wrote byte %d of its output area", i);
   expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
                "--max-rays");
   expect_alive(s);
@@ -664,7 +680,9 @@ static void many_requests(const rt_daemon_t *d, long requests) {
       b = fill_region(g, &r, &opt);
     }
     rt_tree_t t;
-    assert_int_equal(rt_client_build_shm(c, g, &b, &opt, &t, &err), RT_EOK);
+    if (rt_client_build_shm(c, g, &b, &opt, &t, &err) != RT_EOK)
+      fail_msg("shared-memory build %ld: %s: %s", i, rt_code_name(err.code),
+               err.msg);
     assert_int_equal(t.n_valid, r.n);
   }
   rt_client_close(c); /* the daemon unmaps g with the connection */
@@ -694,11 +712,18 @@ static void doomed_client(const rt_daemon_t *d, int ready, size_t n) {
   _exit(0);
 }
 
-/* Polls until d's footprint is `want` again (builds of killed clients
- * may still be finishing, closes still on their way), or with want NULL
- * until it holds no region and is the same twice in a row: the last one
- * seen. */
-static footprint_t settle(const rt_daemon_t *d, const footprint_t *want) {
+/* Waits until d has closed every connection but `watch` (its own count,
+ * the Stats answer's `connections`, asked over watch, which stays open
+ * from before the first footprint to after the last, so that asking
+ * opens and closes nothing) and runs no build; then polls until d's
+ * footprint is `want` again (builds of killed clients may still be
+ * releasing their regions), or with want NULL until it holds no region
+ * and is the same twice in a row: the last one seen. A snapshot taken
+ * while the daemon was still closing a connection once caught its
+ * descriptor: fd 13 in "before", gone "after". */
+static footprint_t settle(const rt_daemon_t *d, int watch,
+                          const footprint_t *want) {
+  assert_int_equal(rt_daemon_wait_conns(d, watch, 0, 60), 0);
   footprint_t now = footprint(d->pid), last = now;
   for (double t0 = rt_now_s(); rt_now_s() - t0 < 30;) {
     const footprint_t *w = want ? want : &last;
@@ -709,6 +734,8 @@ static footprint_t settle(const rt_daemon_t *d, const footprint_t *want) {
     last = now;
     now = footprint(d->pid);
   }
+  /* Nothing opened meanwhile: the footprint is of an idle daemon. */
+  assert_int_equal(rt_daemon_wait_conns(d, watch, 0, 0), 0);
   if (getenv("RT_SHM_VERBOSE"))
     fprintf(stderr, "settle: maps %d memfd %d fds %s\n", now.maps,
             now.memfd_maps, now.fds);
@@ -726,8 +753,10 @@ static void test_no_leaks(void **state) {
    * code at its first launch, which is no leak. */
   const char *const warm[] = {"--warm-rays", "200000", NULL};
   assert_int_equal(rt_daemon_start(&d, warm), 0);
+  int watch = rt_daemon_raw_connect(&d); /* in both footprints */
+  assert_true(watch >= 0);
   many_requests(&d, 60); /* warm: the device, its buffers, malloc arenas */
-  footprint_t before = settle(&d, NULL);
+  footprint_t before = settle(&d, watch, NULL);
   assert_int_equal(before.memfd_maps, 0);
   many_requests(&d, requests);
   /* Descriptors the daemon must close unused: two with a registration,
@@ -760,11 +789,12 @@ static void test_no_leaks(void **state) {
     waitpid(child, NULL, 0);
     close(p[0]);
   }
-  footprint_t after = settle(&d, &before);
+  footprint_t after = settle(&d, watch, &before);
   if (strcmp(before.fds, after.fds))
     fail_msg("descriptors before: %s\nafter: %s", before.fds, after.fds);
   assert_int_equal(after.memfd_maps, 0);
   assert_int_equal(after.maps, before.maps);
+  close(watch);
   assert_true(rt_daemon_stat(&d, "builds") >= (uint64_t)requests);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
@@ -814,6 +844,8 @@ int main(int argc, char **argv) {
   signal(SIGPIPE, SIG_IGN);
   argv0 = argv[0];
   rt_daemon_locate(argv[0]);
+  if (getenv("RT_TEST_FILTER")) /* one test, e.g. for repeated runs */
+    cmocka_set_test_filter(getenv("RT_TEST_FILTER"));
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_same_trees),
       cmocka_unit_test(test_register_refusals),

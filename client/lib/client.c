@@ -34,6 +34,8 @@ typedef struct {
   rt_region_t *region; /* a shared-memory build's region, else NULL */
   uint64_t out_offset, out_size; /* and where its answer may lie */
   bool index_order;              /* leaf_order = index was asked for */
+  unsigned want;                 /* its RT_WANT_* bits */
+  bool separate;                 /* invalid = separate was asked for */
 } sent_t;
 
 struct rt_region {
@@ -92,8 +94,9 @@ static rt_code_t wait_fd(rt_client_t *c, short events, const char *what,
       double left = c->deadline - now_s();
       if (left <= 0)
         return rt_set_error(err, RT_EIO,
-                            "%s: no progress within the timeout of %d ms "
-                            "(rt_client_set_timeout, --timeout)",
+                            "%s: the call did not complete within the %d ms "
+                            "timeout, which runs from the call's start "
+                            "(raise it: rt_client_set_timeout, --timeout)",
                             what, c->timeout_ms);
       ms = (int)(left * 1e3) + 1;
     }
@@ -104,6 +107,32 @@ static rt_code_t wait_fd(rt_client_t *c, short events, const char *what,
     if (r < 0 && errno != EINTR)
       return rt_set_error(err, RT_EIO, "%s: poll: %s", what, strerror(errno));
   }
+}
+
+static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
+                           rt_error_t *err);
+
+/* The daemon hung up while we sent: it may have refused the connection
+ * first (an Error with request id 0: over a connection cap, out of
+ * descriptors) and that refusal, waiting unread, says why and whether to
+ * retry. Reads it within a short while; else the send's own error. */
+static rt_code_t hung_up(rt_client_t *c, int send_errno, rt_error_t *err) {
+  double deadline = c->deadline;
+  c->deadline = now_s() + 0.2;
+  rt_frame_header_t h = {0};
+  uint8_t *meta = NULL;
+  rt_error_t said;
+  rt_code_t rc = recv_head(c, &h, &meta, &said);
+  free(meta);
+  c->deadline = deadline;
+  if (h.type == RT_MSG_ERROR && h.request_id == 0 && rc != RT_EIO &&
+      rc != RT_EPROTOCOL) {
+    if (err)
+      *err = said;
+    return broke(c, rc, err);
+  }
+  rt_set_error(err, RT_EIO, "sending to raytreed: %s", strerror(send_errno));
+  return broke(c, RT_EIO, err);
 }
 
 /* Writes iov; pass_fd (>= 0) travels with the first bytes that go
@@ -140,6 +169,8 @@ static rt_code_t write_all(rt_client_t *c, struct iovec *iov, int n,
       rt_code_t rc;
       if (errno == EAGAIN || errno == EWOULDBLOCK)
         rc = wait_fd(c, POLLOUT, "sending to raytreed", err);
+      else if (errno == EPIPE || errno == ECONNRESET)
+        return hung_up(c, errno, err);
       else
         rc = rt_set_error(err, RT_EIO, "sending to raytreed: %s",
                           strerror(errno));
@@ -208,9 +239,12 @@ static int connect_within(int fd, const struct sockaddr *sa, socklen_t len,
   int r = connect(fd, sa, len);
   if (r < 0 && errno == EINPROGRESS) {
     struct pollfd p = {fd, POLLOUT, 0};
-    do
-      r = poll(&p, 1, timeout_ms > 0 ? timeout_ms : -1);
-    while (r < 0 && errno == EINTR);
+    /* A deadline, as for every call: a signal does not restart it. */
+    double deadline = now_s() + timeout_ms / 1e3;
+    do {
+      int ms = timeout_ms > 0 ? (int)((deadline - now_s()) * 1e3) + 1 : -1;
+      r = poll(&p, 1, timeout_ms > 0 && ms < 0 ? 0 : ms);
+    } while (r < 0 && errno == EINTR);
     int soerr = 0;
     socklen_t sl = sizeof(soerr);
     if (r == 0) {
@@ -429,8 +463,11 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
   if (code == RT_E_COUNT || code == RT_EOK)
     rt_set_error(err, RT_EPROTOCOL, "unknown error code %s: %s", e->code,
                  e->message);
-  else
+  else if (e->message[0])
     rt_set_error(err, code, "%s", e->message);
+  else /* a caller prints the message: never an empty one */
+    rt_set_error(err, code, "raytreed answered %s without a message",
+                 e->code);
   raytree__error__free_unpacked(e, NULL);
   code = err ? err->code : RT_EPROTOCOL;
   if (farewell || code == RT_EPROTOCOL)
@@ -439,6 +476,17 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
     return broke(c, rc, err);
   c->expect_id = want + 1 ? want + 1 : 1;
   return code;
+}
+
+/* opt, or the defaults in *def when it is NULL: NULL options are the
+ * defaults in every call that takes options, as a missing options field
+ * is on the wire. */
+static const rt_options_t *or_default(const rt_options_t *opt,
+                                      rt_options_t *def) {
+  if (opt != NULL)
+    return opt;
+  rt_options_default(def);
+  return def;
 }
 
 /* The wire form of opt. */
@@ -489,6 +537,10 @@ static void ring_push(rt_client_t *c, sent_t sent) {
 static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
                             const rt_options_t *opt, uint32_t *request_id,
                             rt_error_t *err) {
+  rt_options_t def;
+  opt = or_default(opt, &def);
+  if (batch == NULL)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT, "no batch given");
   if (batch->n > UINT32_MAX)
     return rt_set_error(err, RT_ETOO_LARGE,
                         "%zu rays in one request: send at most 2^32 - 1",
@@ -518,7 +570,8 @@ static rt_code_t send_build(rt_client_t *c, const rt_batch_t *batch,
                   24 * (uint64_t)batch->n, request_id, err);
   if (rc == RT_EOK)
     ring_push(c, (sent_t){(uint32_t)batch->n, NULL, 0, 0,
-                          opt->leaf_order == RT_LEAF_ORDER_INDEX});
+                          opt->leaf_order == RT_LEAF_ORDER_INDEX, opt->want,
+                          opt->invalid == RT_INVALID_SEPARATE});
   return rc;
 }
 
@@ -527,10 +580,15 @@ static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
                                 const rt_shm_batch_t *b,
                                 const rt_options_t *opt, uint32_t *request_id,
                                 rt_error_t *err) {
-  if (r == NULL || b->n > UINT32_MAX)
+  rt_options_t def;
+  opt = or_default(opt, &def);
+  if (r == NULL || b == NULL)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
-                        r ? "%zu rays in one request: send at most 2^32 - 1"
-                          : "no region given",
+                        r ? "no rt_shm_batch_t given (rt_shm_layout fills one)"
+                          : "no region given");
+  if (b->n > UINT32_MAX)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "%zu rays in one request: send at most 2^32 - 1",
                         b->n);
   rt_code_t rc = rt_options_check(opt, err);
   if (rc != RT_EOK)
@@ -554,7 +612,8 @@ static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
                   request_id, err);
   if (rc == RT_EOK)
     ring_push(c, (sent_t){(uint32_t)b->n, r, b->out_offset, b->out_size,
-                          opt->leaf_order == RT_LEAF_ORDER_INDEX});
+                          opt->leaf_order == RT_LEAF_ORDER_INDEX, opt->want,
+                          opt->invalid == RT_INVALID_SEPARATE});
   return rc;
 }
 
@@ -633,6 +692,7 @@ static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
 static rt_code_t view_arrays(const sent_t *sent, Raytree__BuildResponse *r,
                              uint64_t data_len, rt_tree_t *out,
                              rt_error_t *err) {
+  out->view = 1; /* rt_tree_free then frees nothing of the region */
   if (data_len != 0 || !r->has_region || r->region != sent->region->id)
     return rt_set_error(err, RT_EPROTOCOL,
                         "a shared-memory answer with a data section or for "
@@ -695,6 +755,34 @@ static rt_code_t check_index_order(const rt_tree_t *t, rt_error_t *err) {
   return RT_EOK;
 }
 
+/* RT_EOK if t is a tree (rt_tree_check) holding what the request asked
+ * for, so that a caller may walk whatever it asked for without checking:
+ * a hostile or broken daemon's answer is refused, never returned. */
+static rt_code_t check_answer(const sent_t *sent, const rt_tree_t *t,
+                              rt_error_t *err) {
+  rt_code_t rc = rt_tree_check(t, err);
+  if (rc != RT_EOK)
+    return rc;
+  const char *lacks = NULL;
+  if ((sent->want & RT_WANT_NODES) && t->first == NULL)
+    lacks = "nodes";
+  else if ((sent->want & RT_WANT_LEAVES) && t->n_valid && !t->leaves)
+    lacks = "leaves";
+  else if ((sent->want & RT_WANT_NODE_BOUNDS) && !t->node_bounds)
+    lacks = "node_bounds";
+  if (lacks)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "%s were asked for and the answer has none: this is "
+                        "not a raytreed answer",
+                        lacks);
+  if (!sent->separate && t->n_invalid)
+    return rt_set_error(err, RT_EPROTOCOL,
+                        "%u invalid rays listed under invalid = reject: this "
+                        "is not a raytreed answer",
+                        t->n_invalid);
+  return sent->index_order ? check_index_order(t, err) : RT_EOK;
+}
+
 rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
                                const rt_options_t *opt, uint32_t *request_id,
                                rt_error_t *err) {
@@ -702,50 +790,42 @@ rt_code_t rt_client_send_build(rt_client_t *c, const rt_batch_t *batch,
   return rc != RT_EOK ? rc : send_build(c, batch, opt, request_id, err);
 }
 
-/* rt_client_recv_build within the call begun already. */
-static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
-                            rt_tree_t *out, rt_error_t *err) {
-  rt_code_t rc;
-  if (rt_client_in_flight(c) == 0)
-    return rt_set_error(err, RT_EINVALID_ARGUMENT,
-                        "no build request is in flight: call "
-                        "rt_client_send_build first");
-  rt_frame_header_t h = {0};
-  uint8_t *meta = NULL;
-  /* Whatever comes answers the oldest build: it leaves the ring. */
-  sent_t sent = c->rays[c->rays_head];
-  uint32_t n_sent = sent.n_rays;
+/* The meta of the answer to `sent`, checked to be a BuildResponse of the
+ * type it may have: a shared-memory build's answer is a
+ * BUILD_SHM_RESPONSE, or an inline BUILD_RESPONSE when the tree did not
+ * fit its output area (docs/PROTOCOL.md section 12.3). NULL after breaking
+ * the connection. */
+static Raytree__BuildResponse *answer_meta(rt_client_t *c, const sent_t *sent,
+                                           const rt_frame_header_t *h,
+                                           uint8_t *meta, rt_error_t *err) {
   unsigned want_type =
-      sent.region ? RT_MSG_BUILD_SHM_RESPONSE : RT_MSG_BUILD_RESPONSE;
-  c->rays_head = (c->rays_head + 1) % c->rays_cap;
-  c->in_flight--;
-  rc = recv_head(c, &h, &meta, err);
-  if (request_id)
-    *request_id = h.request_id;
-  if (rc != RT_EOK)
-    return rc;
+      sent->region ? RT_MSG_BUILD_SHM_RESPONSE : RT_MSG_BUILD_RESPONSE;
   Raytree__BuildResponse *r = NULL;
-  if (h.type != want_type ||
-      (r = raytree__build_response__unpack(NULL, h.meta_len, meta)) == NULL ||
-      r->n_root_bounds != RT_ROOTS * 2 * RT_DIMS) {
+  if ((h->type == want_type || h->type == RT_MSG_BUILD_RESPONSE) &&
+      (r = raytree__build_response__unpack(NULL, h->meta_len, meta)) != NULL &&
+      r->n_root_bounds == RT_ROOTS * 2 * RT_DIMS && r->n_rays == sent->n_rays &&
+      r->n_valid <= r->n_rays) {
     free(meta);
-    if (r)
-      raytree__build_response__free_unpacked(r, NULL);
-    rt_set_error(err, RT_EPROTOCOL,
-                 "expected a %s, got frame type %u (%s)",
-                 rt_msg_type_name(want_type), h.type,
-                 rt_msg_type_name(h.type));
-    return broke(c, RT_EPROTOCOL, err);
+    return r;
   }
   free(meta);
-  if (r->n_rays != n_sent || r->n_valid > r->n_rays) {
+  if (r && r->n_root_bounds == RT_ROOTS * 2 * RT_DIMS)
     rt_set_error(err, RT_EPROTOCOL,
                  "an answer for %u rays (%u valid) to a request of %u rays: "
                  "this is not the answer to that request",
-                 r->n_rays, r->n_valid, n_sent);
+                 r->n_rays, r->n_valid, sent->n_rays);
+  else
+    rt_set_error(err, RT_EPROTOCOL, "expected a %s, got frame type %u (%s)",
+                 rt_msg_type_name(want_type), h->type,
+                 rt_msg_type_name(h->type));
+  if (r)
     raytree__build_response__free_unpacked(r, NULL);
-    return broke(c, RT_EPROTOCOL, err);
-  }
+  broke(c, RT_EPROTOCOL, err);
+  return NULL;
+}
+
+/* The counts, root bounds and timings of r into out. */
+static void answer_head(const Raytree__BuildResponse *r, rt_tree_t *out) {
   out->n_rays = r->n_rays;
   out->n_valid = r->n_valid;
   out->n_nodes = r->n_nodes;
@@ -760,23 +840,41 @@ static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
     RT_PHASE_MAP(XX)
 #undef XX
   }
-  if (sent.region == NULL) {
-    rc = read_arrays(c, r, h.data_len, out, err);
-    raytree__build_response__free_unpacked(r, NULL);
-    if (rc == RT_EOK && sent.index_order)
-      rc = check_index_order(out, err);
-    if (rc != RT_EOK) {
-      rt_tree_free(out);
-      return broke(c, rc, err);
-    }
-    return RT_EOK;
-  }
-  rc = view_arrays(&sent, r, h.data_len, out, err);
+}
+
+/* rt_client_recv_build within the call begun already. */
+static rt_code_t recv_build(rt_client_t *c, uint32_t *request_id,
+                            rt_tree_t *out, rt_error_t *err) {
+  if (rt_client_in_flight(c) == 0)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "no build request is in flight: call "
+                        "rt_client_send_build first");
+  rt_frame_header_t h = {0};
+  uint8_t *meta = NULL;
+  /* Whatever comes answers the oldest build: it leaves the ring. */
+  sent_t sent = c->rays[c->rays_head];
+  c->rays_head = (c->rays_head + 1) % c->rays_cap;
+  c->in_flight--;
+  rt_code_t rc = recv_head(c, &h, &meta, err);
+  if (request_id)
+    *request_id = h.request_id;
+  if (rc != RT_EOK)
+    return rc;
+  Raytree__BuildResponse *r = answer_meta(c, &sent, &h, meta, err);
+  if (r == NULL)
+    return RT_EPROTOCOL;
+  answer_head(r, out);
+  int in_region = h.type == RT_MSG_BUILD_SHM_RESPONSE;
+  rc = in_region ? view_arrays(&sent, r, h.data_len, out, err)
+                 : read_arrays(c, r, h.data_len, out, err);
   raytree__build_response__free_unpacked(r, NULL);
-  if (rc == RT_EOK && sent.index_order)
-    rc = check_index_order(out, err);
+  if (rc == RT_EOK)
+    rc = check_answer(&sent, out, err);
   if (rc != RT_EOK) {
-    memset(out, 0, sizeof(*out)); /* a view: nothing to free */
+    if (in_region)
+      memset(out, 0, sizeof(*out)); /* a view: nothing to free */
+    else
+      rt_tree_free(out);
     return broke(c, rc, err);
   }
   return RT_EOK;
@@ -944,13 +1042,69 @@ rt_code_t rt_client_build_shm(rt_client_t *c, rt_region_t *r,
   return rc != RT_EOK ? rc : recv_build(c, NULL, out, err);
 }
 
+/* An upper bound of the answer's bytes, array by array as the daemon lays
+ * them out (proto/codec.c place_arrays: each padded to RT_FRAME_ALIGN). */
 uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt) {
-  /* dispatch.c's rt_build_answer_bytes, less the meta. */
-  uint64_t leaf = opt->leaf_size ? opt->leaf_size : 1;
-  uint64_t twice = 2 * (uint64_t)n;
-  uint64_t nodes = 6 + (leaf < 16 ? twice : twice * 16 / leaf + 1);
-  uint64_t per_node = 26 + (opt->want & RT_WANT_NODE_BOUNDS ? 40 : 0);
-  return 8 * (uint64_t)n + nodes * per_node + 16 * RT_FRAME_ALIGN;
+  rt_options_t def;
+  opt = or_default(opt, &def);
+  const uint64_t rays = n, want = opt->want;
+  const uint64_t nodes = rt_tree_max_nodes(rays, opt);
+  /* perm and invalid share the rays, each padded by at most 4 bytes. */
+  uint64_t bytes = 4 * rays + 8;
+  if (want & RT_WANT_NODES) /* first, count, child_first; child_count,
+                               level; cell */
+    bytes += 3 * rt_frame_align(4 * nodes) + 2 * rt_frame_align(nodes) +
+             8 * nodes;
+  if (want & RT_WANT_LEAVES) /* non-empty leaves: at most one a ray */
+    bytes += rt_frame_align(4 * (rays < nodes ? rays : nodes));
+  if (want & RT_WANT_NODE_BOUNDS)
+    bytes += 4 * 2 * RT_DIMS * nodes;
+  return rt_frame_align(bytes);
+}
+
+/* x rounded up to a multiple of 64: a CPU device reads rays best so. */
+static uint64_t align64(uint64_t x) { return (x + 63) / 64 * 64; }
+
+uint64_t rt_shm_layout(size_t n, const rt_options_t *opt, uint64_t at,
+                       rt_shm_batch_t *b) {
+  const uint64_t o = align64(at), d = align64(o + 12 * (uint64_t)n);
+  const uint64_t out = align64(d + 12 * (uint64_t)n);
+  *b = (rt_shm_batch_t){.n = n,
+                        .origins_offset = o,
+                        .directions_offset = d,
+                        .out_offset = out,
+                        .out_size = rt_shm_out_bytes(n, opt)};
+  return out + b->out_size;
+}
+
+rt_region_t *rt_client_region_for_rays(rt_client_t *c, size_t n,
+                                       const rt_options_t *opt,
+                                       rt_shm_batch_t *b, rt_error_t *err) {
+  uint64_t bytes = rt_shm_layout(n, opt, 0, b);
+  if (bytes > SIZE_MAX) {
+    rt_set_error(err, RT_ETOO_LARGE,
+                 "a region for %zu rays takes %llu bytes: send fewer rays",
+                 n, (unsigned long long)bytes);
+    return NULL;
+  }
+  return rt_client_region_new(c, (size_t)bytes, err);
+}
+
+/* Where b puts `which` of its rays in r, when all n x 3 floats lie in r. */
+static float *shm_rays(const rt_region_t *r, const rt_shm_batch_t *b,
+                       uint64_t offset) {
+  if (r == NULL || b == NULL || offset % 4 != 0 || offset > r->size ||
+      12 * (uint64_t)b->n > r->size - offset)
+    return NULL;
+  return (float *)(r->base + offset);
+}
+
+float *rt_shm_origins(const rt_region_t *r, const rt_shm_batch_t *b) {
+  return shm_rays(r, b, b ? b->origins_offset : 0);
+}
+
+float *rt_shm_directions(const rt_region_t *r, const rt_shm_batch_t *b) {
+  return shm_rays(r, b, b ? b->directions_offset : 0);
 }
 
 void *rt_region_data(const rt_region_t *r) { return r->base; }

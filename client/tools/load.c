@@ -126,10 +126,13 @@ static uint64_t tree_bytes(const rt_tree_t *t) {
 }
 
 /* Sleeps until `until` (rt_now_s's clock). */
-static void sleep_until(double until) {
-  double left = until - rt_now_s();
-  if (left > 0)
-    usleep((useconds_t)(left * 1e6));
+/* Sleeps until `until`, in slices of at most 50 ms, and stops early once
+ * there is nothing left to send (the requests all taken, the duration
+ * over): a slow rate never outlives the run. */
+static void sleep_until(const load_cfg_t *cfg, double until) {
+  double left;
+  while ((left = until - rt_now_s()) > 0 && take_request_pending(cfg))
+    usleep((useconds_t)((left < 0.05 ? left : 0.05) * 1e6));
 }
 
 /* --shm: one region per connection, the rays written into it once, then
@@ -212,10 +215,13 @@ static void *worker_main(void *arg) {
         /* Not due yet: take an answer if one comes first. */
         double left = next_send - rt_now_s();
         struct pollfd pfd = {rt_client_fd(c), POLLIN, 0};
-        if (in_flight > 0 && poll(&pfd, 1, (int)(left * 1e3) + 1) > 0)
+        if (in_flight > 0 &&
+            poll(&pfd, 1, left < 1 ? (int)(left * 1e3) + 1 : 1000) > 0)
           break;
         if (in_flight == 0)
-          sleep_until(next_send);
+          sleep_until(cfg, next_send);
+        if (!take_request_pending(cfg))
+          break;
         if (rt_now_s() < next_send)
           continue;
       }
@@ -350,8 +356,9 @@ static void usage(FILE *f) {
 static double seconds_flag(const char *flag, const char *v) {
   char *end;
   double x = v ? strtod(v, &end) : 0;
-  if (!v || *end || !(x > 0 && x <= 86400)) {
-    fprintf(stderr, "raytree-load: %s takes a number of seconds > 0, got "
+  /* Under 1 ms a --timeout rounds to 0 ms, which waits for ever. */
+  if (!v || *end || end == v || !(x >= 1e-3 && x <= 86400)) {
+    fprintf(stderr, "raytree-load: %s takes seconds in 0.001 .. 86400, got "
                     "'%s'\n",
             flag, v ? v : "");
     exit(2);
@@ -460,9 +467,10 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--rate")) {
       char *end;
       cfg.rate = v ? strtod(v, &end) : 0;
-      if (!v || *end || !(cfg.rate > 0 && cfg.rate <= 1e6)) {
-        fprintf(stderr, "raytree-load: --rate takes requests/s in (0, 1e6], "
-                        "got '%s'\n",
+      /* Below one build in 1,000 s a run is a hang, not a load. */
+      if (!v || *end || !(cfg.rate >= 1e-3 && cfg.rate <= 1e6)) {
+        fprintf(stderr, "raytree-load: --rate takes requests/s in 0.001 .. "
+                        "1e6, got '%s'\n",
                 v ? v : "");
         return 2;
       }
@@ -558,7 +566,8 @@ int main(int argc, char **argv) {
   double *lat = malloc((n_lat ? n_lat : 1) * sizeof(double));
   size_t k = 0;
   for (int i = 0; i < cfg.connections; i++) {
-    memcpy(lat + k, w[i].lat_ms, w[i].n_lat * sizeof(double));
+    if (w[i].n_lat > 0) /* lat_ms is NULL on a connection with none */
+      memcpy(lat + k, w[i].lat_ms, w[i].n_lat * sizeof(double));
     k += w[i].n_lat;
     free(w[i].lat_ms);
   }

@@ -53,9 +53,10 @@ int main(int argc, char **argv) {
     else {
       char *end;
       timeout_s = strtod(v, &end);
-      if (*end || !(timeout_s > 0 && timeout_s < 86400)) {
-        fprintf(stderr, "raytree-ping: --timeout takes seconds > 0, got "
-                        "'%s'\n",
+      /* Under 1 ms it would round to 0 ms, which waits for ever. */
+      if (*end || end == v || !(timeout_s >= 1e-3 && timeout_s < 86400)) {
+        fprintf(stderr, "raytree-ping: --timeout takes seconds in 0.001 .. "
+                        "86400, got '%s'\n",
                 v);
         return 2;
       }

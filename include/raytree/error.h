@@ -9,19 +9,34 @@
 extern "C" {
 #endif
 
-/* XX(enum suffix, wire name, default message) */
-#define RT_ERROR_MAP(XX)                                                       \
-  XX(OK, "OK", "success")                                                      \
+/* The one table of codes: XX(enum suffix, wire name, default message)
+ * for each, then YY(enum suffix, counter): the name in raytreed's Stats
+ * that counts Error answers of the code (none: the daemon never answers
+ * it). Use RT_ERROR_MAP(XX) for the first part alone. */
+#define RT_ERROR_TABLE(XX, YY)                                                 \
+  XX(OK, "OK", "success") YY(OK, none)                                         \
   XX(INVALID_RAY, "INVALID_RAY", "the batch holds invalid rays")               \
+  YY(INVALID_RAY, error_invalid_ray)                                           \
   XX(INVALID_ARGUMENT, "INVALID_ARGUMENT", "an option is out of range")        \
+  YY(INVALID_ARGUMENT, error_invalid_argument)                                 \
   XX(TOO_LARGE, "TOO_LARGE", "the batch is larger than a limit")               \
-  XX(BUSY, "BUSY", "the device queue is full")                                 \
+  YY(TOO_LARGE, error_too_large)                                               \
+  XX(BUSY, "BUSY", "the device queue is full") YY(BUSY, error_busy)            \
   XX(DEVICE_ERROR, "DEVICE_ERROR", "the OpenCL device failed")                 \
+  YY(DEVICE_ERROR, error_device)                                               \
   XX(NO_DEVICE, "NO_DEVICE", "no usable OpenCL device")                        \
+  YY(NO_DEVICE, error_device)                                                  \
   XX(OUT_OF_MEMORY, "OUT_OF_MEMORY", "host memory is exhausted")               \
+  YY(OUT_OF_MEMORY, error_out_of_memory)                                       \
   XX(SHUTTING_DOWN, "SHUTTING_DOWN", "the daemon is shutting down")            \
-  XX(IO, "IO", "a file could not be read")                                     \
-  XX(PROTOCOL, "PROTOCOL", "the frame or message is malformed")
+  YY(SHUTTING_DOWN, error_shutting_down)                                       \
+  XX(IO, "IO", "a file could not be read") YY(IO, none)                        \
+  XX(PROTOCOL, "PROTOCOL", "the frame or message is malformed")                \
+  YY(PROTOCOL, error_protocol)
+
+/* XX(enum suffix, wire name, default message) */
+#define RT_ERROR_NO_COUNTER_(code, counter)
+#define RT_ERROR_MAP(XX) RT_ERROR_TABLE(XX, RT_ERROR_NO_COUNTER_)
 
 typedef enum {
 #define XX(name, wire, msg) RT_E##name,

@@ -3,6 +3,7 @@
  * frame means is dispatch.c's. Handlers never free a connection: they close
  * it, and memory goes when the close callback has run and no answer slot
  * refers to it any more. The one call upward is s->on_settled. */
+#include <errno.h>
 #include <fcntl.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -25,10 +26,19 @@ static void count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
 
 /* Frees the frame a connection is reading and returns its bytes to the
  * server's --max-buffered-bytes budget. */
-static void conn_frame_release(rt_conn_t *c) {
-  if (c->frame_fd >= 0)
-    close(c->frame_fd); /* came with a frame that is dropped */
+/* Closes the descriptor held for the frame being read, if any: it came
+ * with a frame that is dropped. */
+static void frame_fd_close(rt_conn_t *c) {
+  if (c->frame_fd >= 0) {
+    close(c->frame_fd);
+    c->server->held_fds--;
+  }
   c->frame_fd = -1;
+}
+
+static void conn_frame_release(rt_conn_t *c) {
+  frame_fd_close(c);
+  c->frame_fd_errno = 0;
   c->frame_fds = 0;
   free(c->frame);
   c->frame = NULL;
@@ -62,9 +72,25 @@ static void conn_free_if_done(rt_conn_t *c) {
  * them must reach the mark too. */
 static void slot_charge(rt_pending_t *p, uint64_t bytes) {
   rt_conn_t *c = p->conn;
+  int owed_before = c->owed_out > 0;
   c->owed_out += bytes - p->owed;
   c->server->owed_out += bytes - p->owed;
+  c->server->n_owing += (c->owed_out > 0) - owed_before;
   p->owed = bytes;
+}
+
+/* The answer bytes c may owe before its reading stops: --max-queued-output,
+ * and no more than an even share, among the connections that owe answers
+ * (c counted), of --max-output-bytes less the reserve that dispatch.c keeps
+ * for connections that owe nothing. So clients that never read hold at most their shares,
+ * however many they are, and a well-behaved one still gets served. */
+static uint64_t owed_share(const rt_conn_t *c) {
+  const rt_server_t *s = c->server;
+  uint64_t max = s->cfg.max_output_bytes;
+  uint64_t pool = max - max / RT_OUTPUT_RESERVE_PART;
+  uint64_t owing = s->n_owing + (c->owed_out == 0);
+  uint64_t share = pool / owing;
+  return share < s->cfg.max_queued_output ? share : s->cfg.max_queued_output;
 }
 
 static void slot_owe(rt_pending_t *p, uint64_t bytes) {
@@ -136,14 +162,13 @@ static void conn_refuse(rt_conn_t *c, const rt_error_t *err,
   conn_flush(c);
 }
 
-/* Reading stops while the connection owes --max-inflight answers, or
- * --max-queued-output bytes of answers being built or not yet written. An
+/* Reading stops while the connection owes --max-inflight answers, or its
+ * share of answer bytes being built or not yet written (owed_share). An
  * answer is owed until its write completes (refs), not just until it is
  * handed to uv_write: libuv's write queue is memory too. */
 static int over_marks(const rt_conn_t *c) {
-  const rt_config_t *cfg = &c->server->cfg;
-  return c->refs >= cfg->max_inflight ||
-         c->owed_out >= cfg->max_queued_output;
+  return c->refs >= c->server->cfg.max_inflight ||
+         (c->owed_out > 0 && c->owed_out >= owed_share(c));
 }
 
 static void on_taker_close(uv_handle_t *h) { free(h->data); }
@@ -163,15 +188,18 @@ static void conn_take_fds(rt_conn_t *c) {
     }
     t->data = t;
     uv_os_fd_t fd = -1;
-    int dup_fd = -1;
+    int dup_fd = -1, dup_errno = 0;
     if (uv_accept(&c->h.stream, (uv_stream_t *)t) == 0 &&
-        uv_fileno((uv_handle_t *)t, &fd) == 0)
-      dup_fd = fcntl(fd, F_DUPFD_CLOEXEC, 0);
+        uv_fileno((uv_handle_t *)t, &fd) == 0 &&
+        (dup_fd = fcntl(fd, F_DUPFD_CLOEXEC, 0)) < 0)
+      dup_errno = errno; /* the daemon's own limit, not the client's fault */
     uv_close((uv_handle_t *)t, on_taker_close);
     c->frame_fds++;
-    if (c->frame_fd < 0 && c->frame_fds == 1)
+    if (c->frame_fd < 0 && c->frame_fds == 1) {
       c->frame_fd = dup_fd;
-    else if (dup_fd >= 0)
+      c->frame_fd_errno = dup_errno;
+      c->server->held_fds += dup_fd >= 0;
+    } else if (dup_fd >= 0)
       close(dup_fd);
   }
 }
@@ -198,9 +226,7 @@ static void on_drain_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *b) {
   (void)b;
   rt_conn_t *c = st->data;
   conn_take_fds(c);
-  if (c->frame_fd >= 0)
-    close(c->frame_fd);
-  c->frame_fd = -1;
+  frame_fd_close(c);
   c->frame_fds = 0;
   if (nread < 0)
     conn_close(st->data);
@@ -242,8 +268,6 @@ static void on_write(uv_write_t *req, int status) {
   rt_pending_t *p = req->data;
   rt_conn_t *c = p->conn;
   c->last_activity_ns = uv_hrtime();
-  if (status == 0)
-    c->bytes_written += encoded_bytes(&p->a.enc);
   int closed = (c->flags & RT_CONN_CLOSED) != 0;
   slot_free(p);
   if (closed)
@@ -271,6 +295,14 @@ static uint64_t answer_bufs(const rt_encoded_t *enc, uv_buf_t *bufs) {
   return bytes;
 }
 
+/* Answer bytes the kernel has taken so far: those handed to uv_write less
+ * those libuv still queues. Unlike completed writes this moves while one
+ * large answer is being read, so a steady reader of a 20 MB answer is seen
+ * reading. */
+static uint64_t bytes_sent(const rt_conn_t *c) {
+  return c->bytes_queued - c->h.stream.write_queue_size;
+}
+
 /* Writes every ready answer at the head of the queue, in order. */
 static void conn_flush(rt_conn_t *c) {
   rt_server_t *s = c->server;
@@ -290,10 +322,12 @@ static void conn_flush(rt_conn_t *c) {
     p->write.data = p;
     if (c->h.stream.write_queue_size == 0) {
       c->write_mark_ns = uv_hrtime();
-      c->write_mark_bytes = c->bytes_written;
+      c->write_mark_bytes = bytes_sent(c);
     }
     int r = uv_write(&p->write, &c->h.stream, bufs,
                      (unsigned)p->a.enc.n_parts + 1, on_write);
+    if (r == 0)
+      c->bytes_queued += bytes;
     if (r < 0) {
       slot_free(p);
       conn_close(c);
@@ -303,6 +337,16 @@ static void conn_flush(rt_conn_t *c) {
     rt_stats_latency(&s->stats, (double)(uv_hrtime() - p->received_ns) / 1e6);
   }
   conn_close_if_farewell_done(c);
+}
+
+/* The open-file limit leaves room for fewer than RT_FDS_SLACK more
+ * descriptors beside the connections and the descriptors frames hold: a
+ * descriptor sent now may be dropped by the kernel (recvmsg's MSG_CTRUNC,
+ * which libuv does not report). */
+#define RT_FDS_SLACK 8u
+
+static int fds_short(const rt_server_t *s) {
+  return s->fd_room > 0 && s->n_conns + s->held_fds + RT_FDS_SLACK > s->fd_room;
 }
 
 /* A whole frame is in c->frame: turn it into an answer slot. */
@@ -325,17 +369,24 @@ static void frame_complete(rt_conn_t *c) {
   s->dispatch.stopping = s->stopping;
   s->dispatch.connections = s->n_conns;
   s->dispatch.output_held = s->owed_out;
+  s->dispatch.conn_owed = c->owed_out; /* before this frame's answer */
+  s->dispatch.owing = s->n_owing + (c->owed_out == 0);
   s->dispatch.is_unix = c->is_unix;
   s->dispatch.regions = &c->regions;
-  s->dispatch.fd = c->frame_fd;
+  s->dispatch.fd = c->frame_fd; /* the handler's to close, from now on */
+  s->dispatch.fd_errno = c->frame_fd_errno;
   s->dispatch.n_fds = c->frame_fds;
+  s->dispatch.fds_short = fds_short(s);
+  s->held_fds -= c->frame_fd >= 0;
   c->frame_fd = -1;
+  c->frame_fd_errno = 0;
   c->frame_fds = 0;
   rt_dispatch_frame(&s->dispatch, &c->fh, p->frame, p->frame + c->data_off,
                     &p->a);
   if (s->dispatch.n_fds > 0 && s->dispatch.fd >= 0) /* none was taken */
     close(s->dispatch.fd);
   s->dispatch.fd = -1;
+  s->dispatch.fd_errno = 0;
   s->dispatch.n_fds = 0;
   if (p->a.ready) /* nothing refers to the request bytes any more */
     slot_frame_release(p);
@@ -682,7 +733,7 @@ static int over_caps(rt_conn_t *c, rt_error_t *err, rt_stat_id_t *why) {
                         "idle ones or retry later",
                         s->cfg.max_connections);
   *why = RT_STAT_accept_failed;
-  if (s->fd_room > 0 && s->n_conns > s->fd_room)
+  if (s->fd_room > 0 && s->n_conns + s->held_fds > s->fd_room)
     return rt_set_error(err, RT_EBUSY,
                         "out of file descriptors: the open-file limit allows "
                         "about %u connections: raise it (ulimit -n, "
@@ -701,6 +752,7 @@ void rt_conn_accept(rt_server_t *s, uv_stream_t *listener, int is_unix) {
   c->is_unix = is_unix;
   c->frame_fd = -1;
   c->regions.buffered = &s->buffered;
+  c->regions.loop = s->loop;
   /* ipc = 1: libuv reads with recvmsg and collects descriptors sent with
    * the bytes (the byte stream itself is the same). */
   int r = is_unix ? uv_pipe_init(s->loop, &c->h.pipe, 1)
@@ -788,15 +840,15 @@ static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
   size_t queued = c->h.stream.write_queue_size;
   if (queued == 0) {
     c->write_mark_ns = now;
-    c->write_mark_bytes = c->bytes_written;
+    c->write_mark_bytes = bytes_sent(c);
   }
   int slow_reader = 0;
   if (queued > 0 && now - c->write_mark_ns > slow) {
     double secs = (double)(now - c->write_mark_ns) / 1e9;
-    slow_reader = (double)(c->bytes_written - c->write_mark_bytes) <
+    slow_reader = (double)(bytes_sent(c) - c->write_mark_bytes) <
                   secs * (double)c->server->cfg.min_read_rate;
     c->write_mark_ns = now;
-    c->write_mark_bytes = c->bytes_written;
+    c->write_mark_bytes = bytes_sent(c);
   }
   int mid_frame = c->hdr_got > 0 && !(c->flags & RT_CONN_FAREWELL);
   *why = RT_STAT_closed_slow;
@@ -810,6 +862,34 @@ static const char *stuck(rt_conn_t *c, uint64_t now, uint64_t slow,
   return NULL;
 }
 
+/* How long a connection whose answers wait may take nothing of them while
+ * the answer budget's reserve is in use, before it is closed to make room
+ * (at most --slow-timeout). */
+#define RT_STALL_EVICT_S 1.0
+
+/* Notes when the kernel last took a byte of c's answers, or when it had
+ * nothing waiting; returns 1 when it has had answers waiting and taken
+ * nothing for longer than `stall` ns. */
+static int stalled(rt_conn_t *c, uint64_t now, uint64_t stall) {
+  uint64_t sent = bytes_sent(c);
+  if (c->h.stream.write_queue_size == 0 || sent != c->sent_seen) {
+    c->sent_seen = sent;
+    c->sent_progress_ns = now;
+    return 0;
+  }
+  return now - c->sent_progress_ns > stall;
+}
+
+/* The answers owed use the reserve of --max-output-bytes (dispatch.c), or
+ * a request was refused for that budget since the last tick. */
+static int output_short(rt_server_t *s) {
+  uint64_t max = s->cfg.max_output_bytes;
+  uint64_t refused = s->stats.counter[RT_STAT_limit_output];
+  int refused_since = refused != s->output_refusals_seen;
+  s->output_refusals_seen = refused;
+  return refused_since || s->owed_out > max - max / RT_OUTPUT_RESERVE_PART;
+}
+
 void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
   const uint64_t idle = (uint64_t)(s->cfg.idle_timeout * 1e9);
   const uint64_t slow = (uint64_t)(s->cfg.slow_timeout * 1e9);
@@ -817,6 +897,11 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
                              ? s->cfg.slow_timeout
                              : RT_DRAIN_MAX_S;
   const uint64_t drain = (uint64_t)(drain_s * 1e9);
+  const double stall_s = s->cfg.slow_timeout < RT_STALL_EVICT_S
+                             ? s->cfg.slow_timeout
+                             : RT_STALL_EVICT_S;
+  const uint64_t stall = (uint64_t)(stall_s * 1e9);
+  const int short_of_output = output_short(s);
   for (rt_conn_t *c = s->conns, *next; c; c = next) {
     next = c->next;
     if (c->flags & RT_CONN_CLOSING)
@@ -828,6 +913,11 @@ void rt_conn_check_timeouts(rt_server_t *s, uint64_t now) {
     }
     rt_stat_id_t why;
     const char *reason = stuck(c, now, slow, &why);
+    if (stalled(c, now, stall) && short_of_output && reason == NULL) {
+      why = RT_STAT_closed_stalled;
+      reason = "not reading its answers while the daemon's answer budget "
+               "is short (--max-output-bytes)";
+    }
     if (reason != NULL) {
       count(s, why, 1);
       rt_log(RT_LOG_WARN, "closing a connection %s", reason);

@@ -2,6 +2,7 @@
  * to the device. Every refusal is an rt_error_t made by rt_set_error. */
 #include "dispatch.h"
 
+#include <errno.h>
 #include <stdlib.h>
 #include <string.h>
 #include <unistd.h>
@@ -12,28 +13,19 @@ static void count(rt_dispatch_t *d, rt_stat_id_t id, uint64_t n) {
   d->stats->counter[id] += n;
 }
 
-/* The counter of each error code, in one place. */
+/* The counter of each error code, from RT_ERROR_TABLE; -1 for none. */
+enum { RT_STAT_none = -1 };
 static int error_counter(rt_code_t code) {
   switch (code) {
-  case RT_EINVALID_RAY:
-    return RT_STAT_error_invalid_ray;
-  case RT_EINVALID_ARGUMENT:
-    return RT_STAT_error_invalid_argument;
-  case RT_ETOO_LARGE:
-    return RT_STAT_error_too_large;
-  case RT_EBUSY:
-    return RT_STAT_error_busy;
-  case RT_EDEVICE_ERROR:
-  case RT_ENO_DEVICE:
-    return RT_STAT_error_device;
-  case RT_EOUT_OF_MEMORY:
-    return RT_STAT_error_out_of_memory;
-  case RT_EPROTOCOL:
-    return RT_STAT_error_protocol;
-  case RT_ESHUTTING_DOWN:
-    return RT_STAT_error_shutting_down;
+#define XX(name, wire, msg)
+#define YY(name, counter)                                                      \
+  case RT_E##name:                                                             \
+    return RT_STAT_##counter;
+    RT_ERROR_TABLE(XX, YY)
+#undef XX
+#undef YY
   default:
-    return -1;
+    return RT_STAT_none;
   }
 }
 
@@ -80,15 +72,60 @@ uint64_t rt_build_answer_bytes(uint32_t n, const rt_options_t *opt) {
   return 8 * (uint64_t)n + nodes * per_node + 8192;
 }
 
+/* Memory a node of the tree takes while it is built: the tree's arrays,
+ * its bounds and their copy out (docs/SCALING.md). */
+#define RT_NODE_WORK_BYTES 190u
+
 uint64_t rt_build_work_bytes(uint32_t n, const rt_options_t *opt) {
   /* Measured on PoCL's CPU device (docs/SCALING.md): about 96 bytes a ray
    * for keys, sort and classification, and up to 190 a node for the tree,
    * its bounds and its copy out. */
-  return 96 * (uint64_t)n + nodes_bound(n, opt) * 190 + (1u << 20);
+  return 96 * (uint64_t)n + nodes_bound(n, opt) * RT_NODE_WORK_BYTES +
+         (1u << 20);
 }
 
 /* The estimated answer of a shared-memory build: its meta alone. */
 #define RT_SHM_ANSWER_BYTES 8192u
+
+/* The answer bytes every connection's answers may owe together, over all
+ * answer types: --max-output-bytes. Its last 1/RT_OUTPUT_RESERVE_PART, the
+ * reserve, takes only requests of connections that owe little: at most an
+ * even share of the reserve among the connections owing answers (this one
+ * counted). So connections that never read their answers fill at most
+ * the rest, however many they are, and a client that reads its answers
+ * still finds room for its next ones; while the reserve is in use, those
+ * that read nothing are closed (conn.c, rt_conn_check_timeouts). The
+ * first answer, when nothing is owed, always passes. */
+static rt_code_t check_output(rt_dispatch_t *d, uint64_t est, rt_error_t *err) {
+  uint64_t max = d->cfg->max_output_bytes, held = d->output_held;
+  uint64_t reserve = max / RT_OUTPUT_RESERVE_PART, pool = max - reserve;
+  uint64_t share = reserve / (d->owing ? d->owing : 1);
+  int fits_max = est <= max && held <= max - est;
+  int fits_pool = est <= pool && held <= pool - est;
+  int owes_little = est <= share && d->conn_owed <= share - est;
+  if (held == 0 || (fits_max && (fits_pool || owes_little)))
+    return RT_EOK;
+  count(d, RT_STAT_limit_output, 1);
+  if (d->conn_owed > 0)
+    return rt_set_error(err, RT_EBUSY,
+                        "the daemon owes %llu bytes of answers not yet read "
+                        "(of %llu, --max-output-bytes), %llu of them to this "
+                        "connection: read its answers before sending more, "
+                        "or retry later",
+                        (unsigned long long)held, (unsigned long long)max,
+                        (unsigned long long)d->conn_owed);
+  return rt_set_error(err, RT_EBUSY,
+                      "the daemon owes %llu bytes of answers not yet read "
+                      "(of %llu, --max-output-bytes): retry later or send "
+                      "to another daemon",
+                      (unsigned long long)held, (unsigned long long)max);
+}
+
+/* What a Pong owes: it echoes its Ping's meta; its slot's bookkeeping is
+ * counted too (conn.c). */
+static uint64_t answer_estimate(const rt_frame_header_t *h) {
+  return RT_FRAME_HEADER_SIZE + (uint64_t)h->meta_len + 1024;
+}
 
 /* Refuses a build whose estimated memory cannot be had: over
  * --max-build-bytes (OUT_OF_MEMORY, the same every time here), or over
@@ -112,7 +149,13 @@ static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
                         n, a->job.opt.leaf_size, (unsigned long long)need,
                         (unsigned long long)d->cfg->max_build_bytes);
   }
-  uint64_t left = d->memory_left ? d->memory_left(d) : UINT64_MAX;
+  uint64_t heap_free = 0;
+  uint64_t left = d->memory_left ? d->memory_left(d, &heap_free) : UINT64_MAX;
+  /* Free heap serves the build's host arrays, the tree's (its nodes'
+   * part of the estimate), never the engine's buffers, which it maps. */
+  uint64_t host_part = nodes_bound(n, &a->job.opt) * RT_NODE_WORK_BYTES;
+  if (left != UINT64_MAX)
+    left += heap_free < host_part ? heap_free : host_part;
   if (left != UINT64_MAX && need + d->work_held > left) {
     count(d, RT_STAT_limit_build_bytes, 1);
     return rt_set_error(err, d->work_held ? RT_EBUSY : RT_EOUT_OF_MEMORY,
@@ -126,22 +169,12 @@ static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
                                                  : 0),
                         d->work_held ? " beside the builds queued" : "");
   }
-  if (d->output_held > 0 &&
-      d->output_held + a->est_out > d->cfg->max_output_bytes) {
-    count(d, RT_STAT_limit_output, 1);
-    return rt_set_error(err, RT_EBUSY,
-                        "the daemon owes %llu bytes of answers not yet read "
-                        "(of %llu, --max-output-bytes): retry later or send "
-                        "to another daemon",
-                        (unsigned long long)d->output_held,
-                        (unsigned long long)d->cfg->max_output_bytes);
-  }
-  return RT_EOK;
+  return check_output(d, a->est_out, err);
 }
 
 static void submit_build(rt_dispatch_t *d, rt_answer_t *a);
 
-static void handle_build(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_BUILD_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
   rt_proto_limits_t limits = {d->cfg->max_rays};
@@ -202,7 +235,24 @@ static const char *fds_at_least(const rt_dispatch_t *d) {
   return d->n_fds >= RT_FDS_SEEN_MAX ? "at least " : "";
 }
 
-static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
+/* A descriptor came but the daemon could not keep it: at its open-file
+ * limit that is the daemon's state, not the client's fault, and a retry
+ * may succeed. */
+static rt_code_t fd_not_kept(const rt_dispatch_t *d, rt_error_t *err) {
+  if (d->fd_errno == EMFILE || d->fd_errno == ENFILE)
+    return rt_set_error(err, RT_EBUSY,
+                        "the daemon is out of file descriptors (%s) and "
+                        "could not keep the memfd: retry later, or ask its "
+                        "operator to raise the open-file limit (ulimit -n, "
+                        "LimitNOFILE=)",
+                        strerror(d->fd_errno));
+  return rt_set_error(err, RT_EBUSY,
+                      "the daemon could not keep the memfd that came with "
+                      "REGISTER_REGION (%s): retry later",
+                      strerror(d->fd_errno ? d->fd_errno : EBADF));
+}
+
+static void handle_REGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *h,
                             const uint8_t *meta, const uint8_t *data,
                             rt_answer_t *a) {
   (void)data;
@@ -214,6 +264,13 @@ static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
   rt_code_t rc = rt_proto_decode_register(meta, h->meta_len, &want, &err);
   if (rc == RT_EOK && !d->is_unix)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
+  else if (rc == RT_EOK && d->n_fds == 0 && d->fds_short)
+    rc = rt_set_error(&err, RT_EBUSY,
+                      "REGISTER_REGION came without a file descriptor while "
+                      "the daemon is at its open-file limit, where the "
+                      "kernel drops descriptors it cannot hold: retry "
+                      "later, or ask its operator to raise the limit "
+                      "(ulimit -n, LimitNOFILE=)");
   else if (rc == RT_EOK && d->n_fds == 0)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
                       "REGISTER_REGION came without a file descriptor: send "
@@ -223,6 +280,8 @@ static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
                       "REGISTER_REGION came with %s%u file descriptors: send "
                       "exactly one memfd per registration",
                       fds_at_least(d), d->n_fds);
+  else if (rc == RT_EOK && fd < 0)
+    rc = fd_not_kept(d, &err);
   if (rc == RT_EOK) {
     rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
                            d->cfg->max_buffered_bytes,
@@ -239,7 +298,7 @@ static void handle_register(rt_dispatch_t *d, const rt_frame_header_t *h,
   encoded(a, rt_proto_encode_region(id, size, h->request_id, &a->enc));
 }
 
-static void handle_unregister(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_UNREGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *h,
                               const uint8_t *meta, const uint8_t *data,
                               rt_answer_t *a) {
   (void)data;
@@ -276,8 +335,8 @@ static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
 /* rt_perm_place_fn of a shared-memory build (on the device thread): perm
  * is the first array of the output area (rt_proto_encode_tree_into places
  * it at out_offset, 8-aligned), so the engine writes it there, but only
- * where the whole answer fits and its client is still there: else the
- * answer is refused with nothing of the area written (docs/PROTOCOL.md
+ * where the whole answer fits and its client is still there: else it is
+ * answered inline with nothing of the area written (docs/PROTOCOL.md
  * section 12.3), or dropped. */
 static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
   rt_answer_t *a = ctx;
@@ -287,12 +346,13 @@ static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
     return NULL;
   uint64_t need =
       rt_proto_tree_bytes(t) + rt_frame_align(4 * (uint64_t)t->n_valid);
-  return need <= a->out_size ? a->job.perm_into : NULL;
+  a->in_region = need <= a->out_size;
+  return a->in_region ? a->job.perm_into : NULL;
 }
 
 /* A build whose rays are read in place from a region and whose answer
  * goes into it (docs/PROTOCOL.md section 12.3). */
-static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
                              const uint8_t *meta, const uint8_t *data,
                              rt_answer_t *a) {
   (void)data;
@@ -340,14 +400,14 @@ static void handle_build_shm(rt_dispatch_t *d, const rt_frame_header_t *h,
   submit_build(d, a);
 }
 
-static void handle_ping(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_PING(rt_dispatch_t *d, const rt_frame_header_t *h,
                         const uint8_t *meta, const uint8_t *data,
                         rt_answer_t *a) {
   (void)d, (void)data;
   encoded(a, rt_proto_encode_pong(meta, h->meta_len, h->request_id, &a->enc));
 }
 
-static void handle_info(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_INFO_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
                         const uint8_t *meta, const uint8_t *data,
                         rt_answer_t *a) {
   (void)meta, (void)data;
@@ -358,7 +418,7 @@ static void handle_info(rt_dispatch_t *d, const rt_frame_header_t *h,
   encoded(a, rt_proto_encode_info(&info, h->request_id, &a->enc));
 }
 
-static void handle_stats(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_STATS_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
   (void)meta, (void)data;
@@ -370,17 +430,23 @@ static void handle_stats(rt_dispatch_t *d, const rt_frame_header_t *h,
   encoded(a, rt_proto_encode_stats(&v.msg, h->request_id, &a->enc));
 }
 
+/* "BUILD_REQUEST (1), INFO_REQUEST (4), ...": every request type, from
+ * RT_MSG_MAP. */
+#define RT_REQUEST_NAME_REQUEST(name, number) #name " (" #number "), "
+#define RT_REQUEST_NAME_ANSWER(name, number)
+#define XX(name, number, kind) RT_REQUEST_NAME_##kind(name, number)
+static const char request_names[] = RT_MSG_MAP(XX);
+#undef XX
+
 static void handle_unknown(rt_dispatch_t *d, const rt_frame_header_t *h,
                            const uint8_t *meta, const uint8_t *data,
                            rt_answer_t *a) {
   (void)meta, (void)data;
   rt_error_t err;
   rt_set_error(&err, RT_EPROTOCOL,
-               "frame type %u (%s) is not a request: send BUILD_REQUEST (1), "
-               "INFO_REQUEST (4), STATS_REQUEST (6), PING (8), "
-               "REGISTER_REGION (16), UNREGISTER_REGION (18) or "
-               "BUILD_SHM_REQUEST (19)",
-               h->type, rt_msg_type_name(h->type));
+               "frame type %u (%s) is not a request: send one of %.*s",
+               h->type, rt_msg_type_name(h->type),
+               (int)sizeof(request_names) - 3, request_names);
   rt_answer_error(d, a, RT_EPROTOCOL, err.msg);
 }
 
@@ -388,37 +454,35 @@ typedef void (*handler_t)(rt_dispatch_t *d, const rt_frame_header_t *h,
                           const uint8_t *meta, const uint8_t *data,
                           rt_answer_t *a);
 
+/* Each request type's handler, from RT_MSG_MAP; answers have none. */
+#define RT_HANDLER_REQUEST(name) [RT_MSG_##name] = handle_##name,
+#define RT_HANDLER_ANSWER(name)
+#define XX(name, number, kind) RT_HANDLER_##kind(name)
+static const handler_t handlers[] = {RT_MSG_MAP(XX)};
+#undef XX
+
 void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
                        const uint8_t *meta, const uint8_t *data,
                        rt_answer_t *a) {
   count(d, RT_STAT_requests, 1);
   a->request_id = h->request_id;
-  handler_t handle = handle_unknown;
-  switch (h->type) {
-  case RT_MSG_BUILD_REQUEST:
-    handle = handle_build;
-    break;
-  case RT_MSG_PING:
-    handle = handle_ping;
-    break;
-  case RT_MSG_INFO_REQUEST:
-    handle = handle_info;
-    break;
-  case RT_MSG_STATS_REQUEST:
-    handle = handle_stats;
-    break;
-  case RT_MSG_REGISTER_REGION:
-    handle = handle_register;
-    break;
-  case RT_MSG_UNREGISTER_REGION:
-    handle = handle_unregister;
-    break;
-  case RT_MSG_BUILD_SHM_REQUEST:
-    handle = handle_build_shm;
-    break;
-  }
+  handler_t handle = h->type < sizeof(handlers) / sizeof(*handlers) &&
+                             handlers[h->type] != NULL
+                         ? handlers[h->type]
+                         : handle_unknown;
   if (d->n_fds > 0 && h->type != RT_MSG_REGISTER_REGION) {
     refuse_fds(d, h, a);
+    return;
+  }
+  /* Builds are checked against the budget by their own estimate
+   * (check_memory), a Pong (as large as its Ping's meta) here. Every other
+   * answer is small, and at most --max-inflight of them a connection:
+   * refusing Stats would blind monitoring, and UNREGISTER_REGION frees
+   * budget. */
+  rt_error_t err;
+  if (h->type == RT_MSG_PING &&
+      check_output(d, answer_estimate(h), &err) != RT_EOK) {
+    rt_answer_error(d, a, RT_EBUSY, err.msg);
     return;
   }
   handle(d, h, meta, data, a);
@@ -443,17 +507,24 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   rt_error_t err;
   rt_code_t rc;
   uint32_t n_rays = job->tree.n_rays; /* a region's tree is freed below */
-  if (a->region != NULL) {
+  if (a->region != NULL && a->in_region) {
     /* The one copy of the answer: the engine's arrays into the region,
-     * but for perm, which the engine wrote there (handle_build_shm). */
+     * but for perm, which the engine wrote there (perm_in_region said the
+     * whole answer fits). */
     rt_proto_out_area_t area = {a->region->id, a->region->base, a->out_offset,
                                 a->out_size};
     rc = rt_proto_encode_tree_into(&job->tree, a->request_id, server_s, &area,
                                    &a->enc, &err);
     rt_job_tree_free(job);
-  } else
+  } else {
+    /* Inline, and so is a shared-memory build whose answer did not fit its
+     * output area (docs/PROTOCOL.md section 12.3): the build is not lost,
+     * and nothing was written into the region. */
+    if (a->region != NULL)
+      count(d, RT_STAT_shm_answered_inline, 1);
     rc = rt_proto_encode_tree(&job->tree, a->request_id, server_s, &a->enc,
                               &err);
+  }
   if (rc != RT_EOK) {
     rt_answer_error(d, a, rc, err.msg);
     return;

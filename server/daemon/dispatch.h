@@ -16,6 +16,11 @@
 
 typedef struct rt_dispatch rt_dispatch_t;
 
+/* The part of --max-output-bytes (1/RT_OUTPUT_RESERVE_PART of it) kept
+ * for connections that owe little: clients that never read their answers
+ * cannot cost the others their service (dispatch.c, check_output). */
+#define RT_OUTPUT_RESERVE_PART 4
+
 /* What the handlers need of the daemon; the daemon fills it in once, a test
  * with its own submit and depth. */
 struct rt_dispatch {
@@ -34,14 +39,23 @@ struct rt_dispatch {
   rt_regions_t *regions;   /* its connection's shared-memory regions */
   int fd;                  /* the first descriptor that came with it, or
                               -1; the handler closes it */
+  int fd_errno;            /* fd is -1 though one came: why the daemon
+                              could not keep it (EMFILE: its own limit) */
   unsigned n_fds;          /* descriptors that came with it */
+  int fds_short;           /* the daemon is near its open-file limit: a
+                              descriptor sent may have been dropped */
+  uint64_t conn_owed;      /* answer bytes its connection owes already */
+  unsigned owing;          /* connections owing answers, its own counted
+                              whether or not it does yet */
   /* Hands a checked build to the device: 0, or -1 when its queue is full. */
   int (*submit)(rt_dispatch_t *d, rt_job_t *job);
   /* Builds waiting or running on the device now, for Stats. */
   unsigned (*queue_depth)(rt_dispatch_t *d);
   /* Bytes of address space the process may still map (RLIMIT_AS less what
-   * it maps now), UINT64_MAX when unlimited; NULL: unlimited. */
-  uint64_t (*memory_left)(rt_dispatch_t *d);
+   * it maps now, but for the engine's buffers kept for reuse), UINT64_MAX
+   * when unlimited, and in *heap_free the heap's free bytes, mapped and
+   * reusable by host arrays; NULL: unlimited. */
+  uint64_t (*memory_left)(rt_dispatch_t *d, uint64_t *heap_free);
   void *data; /* for submit and queue_depth */
 };
 
@@ -60,6 +74,8 @@ typedef struct {
   rt_regions_t *regions; /* a shared-memory build: its connection's */
   rt_shm_region_t *region;   /* and its region, referenced until freed */
   uint64_t out_offset, out_size; /* where its answer goes in the region */
+  int in_region;       /* the whole answer fit there: it goes there, else
+                          inline (set on the device thread, read after) */
 } rt_answer_t;
 
 /* Estimates from a build request alone, before any work: the bytes of its

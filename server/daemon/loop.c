@@ -4,6 +4,7 @@
  * shutdown is complete (maybe_finish) and the socket file. */
 #include <dirent.h>
 #include <errno.h>
+#include <malloc.h>
 #include <stddef.h>
 #include <pthread.h>
 #include <signal.h>
@@ -292,8 +293,22 @@ static unsigned queue_depth(rt_dispatch_t *d) {
  * the engine opened, since libLLVM (loaded by PoCL) installs its own
  * handlers then, and first of all, so a signal that came during start-up
  * (still pending) is handled, not fatal, once unblocked. */
+/* Signals whose default action kills and that none of RT_SIGNAL_MAP's
+ * handlers take, ignored where nobody (a library) has a handler for them:
+ * the real-time signals a timer_create(SIGEV_SIGNAL) or a profiler may
+ * send, and SIGSTKFLT. */
+static void ignore_if_default(int sig) {
+  struct sigaction now;
+  if (sigaction(sig, NULL, &now) == 0 && now.sa_handler == SIG_DFL &&
+      !(now.sa_flags & SA_SIGINFO))
+    signal(sig, SIG_IGN);
+}
+
 static void start_signals(rt_server_t *s) {
   signal(SIGPIPE, SIG_IGN); /* a vanished client is an error code, not death */
+  ignore_if_default(SIGSTKFLT);
+  for (int sig = SIGRTMIN; sig <= SIGRTMAX; sig++)
+    ignore_if_default(sig);
   int i = 0;
 #define XX(sig, action)                                                        \
   uv_signal_init(s->loop, &s->signals[i]);                                     \
@@ -302,6 +317,19 @@ static void start_signals(rt_server_t *s) {
   RT_SIGNAL_MAP(XX)
 #undef XX
   rt_block_signals(0);
+}
+
+/* libuv starts its thread pool (which unmaps shared-memory regions,
+ * shm.c) at the first work request, and its threads inherit the signal
+ * mask of the thread that made it: start it now, while this thread still
+ * blocks the signals of RT_SIGNAL_MAP, so they reach the loop thread
+ * alone. */
+static void pool_noop(uv_work_t *req) { (void)req; }
+static void pool_started(uv_work_t *req, int status) { (void)req, (void)status; }
+
+static void start_pool(rt_server_t *s) {
+  static uv_work_t first;
+  uv_queue_work(s->loop, &first, pool_noop, pool_started);
 }
 
 /* The tick that checks timeouts: a quarter of the shortest one, 5 ms to
@@ -323,12 +351,17 @@ static void start_tick(rt_server_t *s) {
   uv_timer_start(&s->tick, on_tick, every_ms, every_ms);
 }
 
-/* What RLIMIT_AS still allows the process to map: the limit less the
- * size it maps now (/proc/self/statm), UINT64_MAX when unlimited. PoCL
+/* What RLIMIT_AS still allows a build to use: the limit less the size the
+ * process maps now (/proc/self/statm), UINT64_MAX when unlimited. PoCL
  * allocates lazily and aborts when memory runs out inside a launch, so the
- * daemon refuses builds that would not fit (issue 12, fault 6). */
-static uint64_t memory_left(rt_dispatch_t *d) {
-  (void)d;
+ * daemon refuses builds that would not fit. The engine's buffers, kept
+ * mapped for the next build, count as room (a build's estimate already
+ * includes them), or a build that just succeeded would be refused from
+ * then on. The heap's free bytes go to *heap_free: they serve a build's
+ * host arrays (rt_malloc_keep keeps freed memory mapped), but not the
+ * engine's large buffers, which it maps itself (dispatch.c weighs them). */
+static uint64_t memory_left(rt_dispatch_t *d, uint64_t *heap_free) {
+  rt_server_t *s = d->data;
   struct rlimit lim;
   if (getrlimit(RLIMIT_AS, &lim) < 0 || lim.rlim_cur == RLIM_INFINITY)
     return UINT64_MAX;
@@ -339,6 +372,9 @@ static uint64_t memory_left(rt_dispatch_t *d) {
   int ok = fscanf(f, "%lu", &pages) == 1;
   fclose(f);
   uint64_t mapped = ok ? (uint64_t)pages * (uint64_t)sysconf(_SC_PAGESIZE) : 0;
+  uint64_t reusable = rt_queue_engine_held(&s->queue);
+  mapped = mapped > reusable ? mapped - reusable : 0;
+  *heap_free = (uint64_t)mallinfo2().fordblks;
   /* Room for the loop's own allocations besides the build. */
   uint64_t reserve = 32ull << 20;
   return lim.rlim_cur > mapped + reserve ? lim.rlim_cur - mapped - reserve : 0;
@@ -395,6 +431,7 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   }
   s->queue.data = s;
   s->fd_room = fd_room();
+  start_pool(s);
   start_signals(s);
   start_tick(s);
   /* The first line on stderr: scripts and tests wait for it. */

@@ -20,8 +20,10 @@ static void device_thread(void *arg) {
                                    job->perm_place, job->perm_ctx,
                                    &job->tree, &job->err);
 
+    size_t held = rt_engine_held_bytes(q->engine);
     uv_mutex_lock(&q->lock);
     q->running = 0;
+    q->engine_held = held;
     job->next = NULL;
     if (q->done_tail)
       q->done_tail->next = job;
@@ -56,6 +58,7 @@ int rt_queue_start(rt_queue_t *q, uv_loop_t *loop, rt_engine_t *engine,
   q->head = q->tail = q->done = q->done_tail = NULL;
   q->waiting = q->running = 0;
   q->stopping = 0;
+  q->engine_held = rt_engine_held_bytes(engine); /* no thread yet */
   if ((r = uv_mutex_init(&q->lock)) != 0)
     return r;
   if ((r = uv_cond_init(&q->wake)) != 0)
@@ -108,6 +111,13 @@ unsigned rt_queue_depth(rt_queue_t *q) {
   unsigned d = q->waiting + q->running;
   uv_mutex_unlock(&q->lock);
   return d;
+}
+
+size_t rt_queue_engine_held(rt_queue_t *q) {
+  uv_mutex_lock(&q->lock);
+  size_t held = q->engine_held;
+  uv_mutex_unlock(&q->lock);
+  return held;
 }
 
 void rt_queue_stop(rt_queue_t *q) {

@@ -43,6 +43,7 @@ struct rt_queue {
   unsigned waiting;           /* jobs in head..tail */
   unsigned running;           /* 1 while the device works on a job */
   unsigned capacity;          /* --queue-depth: most jobs waiting */
+  size_t engine_held;         /* rt_engine_held_bytes after the last job */
   int stopping;               /* set by rt_queue_stop */
   uv_async_t async;           /* wakes the loop thread for finished jobs */
   rt_job_done_cb on_done;     /* the loop thread's handler */
@@ -63,6 +64,11 @@ int rt_queue_cancel(rt_queue_t *q, rt_job_t *job);
 
 /* Jobs waiting or running now. */
 unsigned rt_queue_depth(rt_queue_t *q);
+
+/* The bytes the engine kept for reuse after its last job
+ * (rt_engine_held_bytes), read without touching the engine while the
+ * device thread may be using it. */
+size_t rt_queue_engine_held(rt_queue_t *q);
 
 /* Lets the device thread finish every queued job, joins it and closes the
  * async handle (its close completes on the loop). */

@@ -26,14 +26,27 @@
 /* XX(signal, action): what each signal does to the daemon. STOP: stop
  * accepting, answer every accepted request, exit 0 (docs/PROTOCOL.md
  * section 8). IGNORE: a log line and nothing else; the log is stderr, with
- * nothing to reopen. libLLVM's handlers would kill at once, or worse, undo
- * the other handlers (issue 12, fault 5). */
+ * nothing to reopen. Every signal whose default action ends the process and
+ * that an operator, a library or a profiler may send is here: a timer
+ * library's SIGALRM, a profiler's SIGPROF or SIGVTALRM, an asynchronous I/O
+ * setup's SIGIO, a file-size limit's SIGXFSZ must not kill the daemon with
+ * answers owed; a CPU-time limit (SIGXCPU) or a power failure (SIGPWR) asks
+ * for an orderly stop. libLLVM's handlers would kill at once, or worse,
+ * undo the other handlers. SIGPIPE is ignored outright (start_signals). */
 #define RT_SIGNAL_MAP(XX)                                                      \
   XX(SIGTERM, STOP)                                                            \
   XX(SIGINT, STOP)                                                             \
   XX(SIGQUIT, STOP)                                                            \
+  XX(SIGXCPU, STOP)                                                            \
+  XX(SIGPWR, STOP)                                                             \
   XX(SIGHUP, IGNORE)                                                           \
-  XX(SIGUSR2, IGNORE)
+  XX(SIGUSR1, IGNORE)                                                          \
+  XX(SIGUSR2, IGNORE)                                                          \
+  XX(SIGALRM, IGNORE)                                                          \
+  XX(SIGVTALRM, IGNORE)                                                        \
+  XX(SIGPROF, IGNORE)                                                          \
+  XX(SIGIO, IGNORE)                                                            \
+  XX(SIGXFSZ, IGNORE)
 #define RT_SIGNAL_STOP 1
 #define RT_SIGNAL_IGNORE 0
 enum {
@@ -99,18 +112,23 @@ struct rt_conn {
   uint64_t owed_out;           /* answer bytes owed: being built or not
                                   yet written (rt_pending_t.owed) */
   rt_peer_t peer;              /* who is at the other end */
-  uint64_t bytes_written;      /* answer bytes whose writes completed */
+  uint64_t bytes_queued;       /* answer bytes handed to uv_write */
+  uint64_t sent_seen;          /* bytes_sent at the last tick */
+  uint64_t sent_progress_ns;   /* when the kernel last took an answer byte,
+                                  or had none waiting */
   uint64_t write_mark_ns;      /* the start of the window in which the
                                   client must read --min-read-rate: when
                                   its write queue was last empty, or the
                                   last window it passed */
-  uint64_t write_mark_bytes;   /* bytes_written then */
+  uint64_t write_mark_bytes;   /* bytes the kernel had taken then */
   uint64_t drain_since_ns;     /* when the goodbye's drain started */
   uv_shutdown_t shutdown;      /* the goodbye: our write side closed first */
   int is_unix;                 /* on the Unix socket: an ipc pipe, which
                                   receives descriptors (SCM_RIGHTS) */
   int frame_fd;                /* the first descriptor that came with the
                                   frame being read, or -1 */
+  int frame_fd_errno;          /* why it is -1 though one came: the
+                                  daemon could not keep it (EMFILE) */
   unsigned frame_fds;          /* descriptors that came with it */
   rt_regions_t regions;        /* its shared-memory regions (shm.h) */
 };
@@ -147,6 +165,9 @@ struct rt_server {
   uint64_t buffered;  /* request bytes held now: frames being read or
                          waiting for the device */
   uint64_t owed_out;  /* answer bytes owed over all connections */
+  unsigned n_owing;   /* connections whose owed_out is not 0 */
+  unsigned held_fds;  /* descriptors held for frames still being read */
+  uint64_t output_refusals_seen; /* limit_output at the last tick */
   char tcp_name[128]; /* the bound TCP address, for the ready line */
 };
 

@@ -45,7 +45,8 @@
   XX(max_inflight, U32, 32, 1, 1u << 20, VALUE, "N", NULL,                     \
      "unanswered requests per connection before reading stops")                \
   XX(max_queued_output, U64, 256ull << 20, 1, UINT64_MAX, VALUE, "BYTES",      \
-     NULL, "answer bytes owed per connection before reading stops")            \
+     NULL, "answer bytes owed per connection before reading stops (less: "   \
+     "a share of --max-output-bytes when many connections owe answers)")     \
   XX(max_buffered_bytes, U64, 4ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL, \
      "request bytes held over all connections (at least one frame)")           \
   XX(frame_timeout, SEC, 30, 0, 0, MS, "S", NULL,                              \
@@ -60,8 +61,8 @@
   XX(max_connections_per_ip, U32, 0, 0, 1u << 20, VALUE, "N", "0: no cap",     \
      "TCP connections from one IP address open at once")                       \
   XX(max_output_bytes, U64, 1ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL,   \
-     "answer bytes owed over all connections before builds are refused "       \
-     "BUSY")                                                                   \
+     "answer bytes owed over all connections, every answer type; its last "   \
+     "quarter only for connections that owe little; past it: BUSY")            \
   XX(max_build_bytes, U64, 0, 1u << 20, UINT64_MAX, VALUE, "BYTES",            \
      "3/4 of the RAM", "memory one build may need, by its estimate")           \
   XX(max_shm_bytes, U64, 1ull << 30, 1, UINT64_MAX, VALUE, "BYTES", NULL,      \
@@ -79,6 +80,7 @@
 /* Limits of the contract that Info reports after the settings. */
 #define RT_FIXED_LIMITS_MAP(XX)                                                \
   XX(max_meta_bytes, RT_MAX_META_BYTES)                                        \
+  XX(max_meta_fields, RT_MAX_META_FIELDS)                                      \
   XX(max_leaf_size, RT_MAX_LEAF_SIZE)                                          \
   XX(max_depth, RT_MAX_DEPTH)
 

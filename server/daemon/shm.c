@@ -15,6 +15,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <uv.h>
 #include <sys/stat.h>
 #include <sys/vfs.h>
 #include <unistd.h>
@@ -119,11 +120,11 @@ rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
   if (rc == RT_EOK && (g = free_slot(r, lim, err)) == NULL)
     rc = err->code;
   void *base = MAP_FAILED;
-  /* MAP_POPULATE: the pages are faulted in once here, not on every
-   * build that reads or writes them. */
+  /* Not MAP_POPULATE: faulting a 1 GiB region in takes most of a second,
+   * and this runs on the loop thread. A page is faulted in once, by the
+   * first build that reads or writes it, on the device thread. */
   if (rc == RT_EOK && (base = mmap(NULL, (size_t)*size, PROT_READ | PROT_WRITE,
-                                   MAP_SHARED | MAP_POPULATE, fd, 0)) ==
-                          MAP_FAILED)
+                                   MAP_SHARED, fd, 0)) == MAP_FAILED)
     rc = rt_set_error(err, errno == ENOMEM ? RT_EOUT_OF_MEMORY
                                            : RT_EINVALID_ARGUMENT,
                       "cannot map the memfd (%s): send a memfd opened for "
@@ -188,8 +189,41 @@ rt_code_t rt_region_check_build(const rt_shm_region_t *g,
                      8, g->size, err);
 }
 
+/* An unmapping handed to libuv's thread pool. */
+typedef struct {
+  uv_work_t req;
+  void *base;
+  size_t size;
+} unmap_work_t;
+
+static void unmap_work(uv_work_t *req) {
+  unmap_work_t *u = req->data;
+  munmap(u->base, u->size);
+}
+
+static void unmap_done(uv_work_t *req, int status) {
+  (void)status; /* never cancelled: nothing cancels it */
+  free(req->data);
+}
+
+/* munmap takes time in proportion to the pages a client's builds faulted
+ * in (tens of ms for a used 1 GiB region): off the loop thread when there
+ * is a loop. The region's bytes leave the budgets at once; the pool's
+ * thread holds the mapping, not the region. */
+static void unmap_memory(rt_regions_t *r, void *base, size_t size) {
+  unmap_work_t *u = r->loop != NULL ? malloc(sizeof(*u)) : NULL;
+  if (u != NULL) {
+    *u = (unmap_work_t){.base = base, .size = size};
+    u->req.data = u;
+    if (uv_queue_work(r->loop, &u->req, unmap_work, unmap_done) == 0)
+      return;
+    free(u);
+  }
+  munmap(base, size);
+}
+
 static void unmap(rt_regions_t *r, rt_shm_region_t *g) {
-  munmap(g->base, (size_t)g->size);
+  unmap_memory(r, g->base, (size_t)g->size);
   r->mapped -= g->size;
   *r->buffered -= g->size;
   memset(g, 0, sizeof(*g));

@@ -10,6 +10,7 @@
 #define RT_SHM_H
 
 #include <stdint.h>
+#include <uv.h>
 
 #include "codec.h"
 
@@ -27,6 +28,7 @@ typedef struct {
   uint32_t next_id;   /* ids count up from 1, never reused */
   uint64_t mapped;    /* bytes mapped for this connection */
   uint64_t *buffered; /* the server's count of held request bytes */
+  uv_loop_t *loop;    /* unmappings go to its thread pool; NULL: here */
 } rt_regions_t;
 
 /* The limits a registration is checked against. */

@@ -38,9 +38,13 @@
   XX(accept_failed)         /* connections refused for want of fds */        \
   XX(closed_frame_deadline) /* closed by --frame-timeout/--min-frame-rate */ \
   XX(limit_peer)            /* refused by --max-connections-per-uid/-ip */   \
-  XX(limit_output)          /* builds refused BUSY by --max-output-bytes */  \
+  XX(limit_output)          /* requests refused BUSY by --max-output-bytes */\
   XX(limit_build_bytes)     /* builds refused for their memory estimate */   \
-  XX(builds_cancelled)      /* queued builds dropped: their client left */
+  XX(builds_cancelled)      /* queued builds dropped: their client left */ \
+  XX(shm_answered_inline)   /* shared-memory builds whose tree did not   \
+                               fit the output area: answered inline */   \
+  XX(closed_stalled)        /* closed for reading none of their answers  \
+                               while --max-output-bytes ran short */
 
 typedef enum {
 #define XX(name) RT_STAT_##name,

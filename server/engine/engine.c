@@ -63,3 +63,10 @@ const char *rt_engine_device_name(const rt_engine_t *e) {
 int rt_engine_device_is_gpu(const rt_engine_t *e) {
   return e->dev.is_gpu;
 }
+
+size_t rt_engine_held_bytes(const rt_engine_t *e) {
+  size_t held = e->scratch_cap * sizeof(uint32_t);
+  for (int id = 0; id < RT_BUF_COUNT; id++)
+    held += e->dev.host_mem[id] != NULL ? e->dev.buf_size[id] : 0;
+  return held;
+}

@@ -45,6 +45,12 @@ const char *rt_engine_device_name(const rt_engine_t *e);
 /* 1 if the engine's device is a GPU, 0 otherwise. */
 int rt_engine_device_is_gpu(const rt_engine_t *e);
 
+/* Bytes of host memory the engine keeps mapped between builds for the
+ * next ones to reuse (its buffers on a CPU device, its scratch): a caller
+ * that checks a build against an address-space limit counts them as
+ * available, since the build's own estimate already includes them. */
+size_t rt_engine_held_bytes(const rt_engine_t *e);
+
 /* Builds the tree of batch on the device; same contract and ownership as
  * rt_reference_build. A failed device call gives RT_EDEVICE_ERROR and leaves
  * the engine usable for the next build. */

@@ -191,11 +191,15 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     }
   if (n_need == 0)
     return RT_EOK;
-  uint32_t *nb = malloc(20 * (size_t)n_need), *nc = nb + n_need;
-  uint32_t *lb = nc + n_need, *lc = lb + n_need, *lid = lc + n_need;
-  uint32_t j = 0, jl = 0, n_mid = 0;
+  /* Five arrays of n_need in one allocation: the long nodes' (nb, nc),
+   * the short ones' (lb, lc, lid). No pointer is formed into it before it
+   * is known to exist. */
+  uint32_t *nb = malloc(5 * sizeof(uint32_t) * (size_t)n_need);
   if (nb == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  uint32_t *nc = nb + n_need, *lb = nc + n_need, *lc = lb + n_need;
+  uint32_t *lid = lc + n_need;
+  uint32_t j = 0, jl = 0, n_mid = 0;
   /* Short nodes: those for a subtree from the front of (lb, lc, lid), the
    * longer ones from the back (refine_short). */
   for (uint32_t i = ls; i < le; i++)
@@ -269,10 +273,11 @@ static rt_code_t walk_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
     n += walk_candidate(e, b, i);
   if (n == 0)
     return RT_EOK;
-  uint32_t *ids = malloc(16 * (size_t)n), *begin = ids + n;
-  uint32_t *count = begin + n, *rec = count + n, x = 0;
+  /* Four arrays of n in one allocation, carved once it exists. */
+  uint32_t *ids = malloc(4 * sizeof(uint32_t) * (size_t)n);
   if (ids == NULL)
     return rt_set_error(err, RT_EOUT_OF_MEMORY, "out of host memory");
+  uint32_t *begin = ids + n, *count = begin + n, *rec = count + n, x = 0;
   for (uint32_t i = ls; i < le; i++)
     if (walk_candidate(e, b, i)) {
       ids[x] = i;

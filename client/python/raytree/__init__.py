@@ -13,9 +13,9 @@ Errors are RaytreeError with ``.code``; invalid input is also a ValueError
 
 from ._client import (DEFAULT_SOCKET, DEFAULT_TIMEOUT, Client,
                       InvalidRequestError, ProtocolError, RaytreeError,
-                      RaytreeIOError, Tree, decode_tree)
+                      RaytreeIOError, Tree, decode_tree, shm_out_bytes)
 
 __all__ = ["Client", "RaytreeError", "InvalidRequestError", "RaytreeIOError",
-           "ProtocolError", "Tree", "decode_tree", "DEFAULT_SOCKET",
-           "DEFAULT_TIMEOUT"]
+           "ProtocolError", "Tree", "decode_tree", "shm_out_bytes",
+           "DEFAULT_SOCKET", "DEFAULT_TIMEOUT"]
 __version__ = "0.1.0"

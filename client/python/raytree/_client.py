@@ -5,20 +5,23 @@ from __future__ import annotations
 import array
 import fcntl
 import mmap
+import numbers
 import operator
 import os
 import socket as _socket
 import struct
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from collections import deque
 from typing import (Any, Deque, Dict, Iterable, List, Optional, Sequence,
                     Tuple, Union)
 
 import numpy as np
 
-from . import _schema
+from . import _schema, _validate
+from ._errors import (InvalidRequestError, ProtocolError, RaytreeError,
+                      RaytreeIOError, error)
 
 MAGIC = b"RTRE"
 PROTOCOL_VERSION = 1
@@ -44,49 +47,9 @@ DEFAULT_SOCKET = "/run/raytree/raytree.sock"
 DEFAULT_TIMEOUT = 30.0
 
 
-class RaytreeError(Exception):
-    """A refused request or a failed connection.
-
-    ``code`` is the daemon's short upper-case name (INVALID_RAY, TOO_LARGE,
-    INVALID_ARGUMENT, BUSY, DEVICE_ERROR, SHUTTING_DOWN, PROTOCOL, ...), or
-    IO when the connection failed; ``message`` says what to change. Invalid
-    input raises InvalidRequestError (also a ValueError), a failed
-    connection RaytreeIOError (also an OSError).
-    """
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-
-class InvalidRequestError(RaytreeError, ValueError):
-    """The request itself is wrong (INVALID_ARGUMENT, INVALID_RAY,
-    TOO_LARGE): change it before sending it again."""
-
-
-class RaytreeIOError(RaytreeError, OSError):
-    """The connection failed or timed out (IO): connect again."""
-
-
-class ProtocolError(RaytreeError):
-    """What came back is not a raytreed answer (PROTOCOL)."""
-
-
-_KINDS = {"INVALID_ARGUMENT": InvalidRequestError,
-          "INVALID_RAY": InvalidRequestError,
-          "TOO_LARGE": InvalidRequestError,
-          "IO": RaytreeIOError, "PROTOCOL": ProtocolError}
-
-
-def error(code: str, message: str) -> RaytreeError:
-    """The exception of a code: the right subclass of RaytreeError."""
-    return _KINDS.get(code, RaytreeError)(code, message)
-
-
 @dataclass
 class Tree:
-    """The 5D ray tree of SPEC section 8, as numpy arrays.
+    """The 5D ray tree of docs/TREE.md section 8, as numpy arrays.
 
     Arrays not asked for are None; ``invalid`` is empty unless
     invalid="separate". Arrays view the received bytes without copying.
@@ -109,11 +72,25 @@ class Tree:
     depth: int = 0
     extra: Dict[str, np.ndarray] = field(default_factory=dict)
 
+    @property
+    def n_valid(self) -> int:
+        """Valid rays: the length of perm (rt_tree_t.n_valid in C)."""
+        return len(self.perm)
+
+    @property
+    def n_leaves(self) -> int:
+        """Leaves with rays, 0 when leaves were not asked for."""
+        return 0 if self.leaves is None else len(self.leaves)
+
     def leaf_rays(self, leaf: int) -> np.ndarray:
-        """The ray indices of leaf number ``leaf`` (an index into leaves)."""
+        """The ray indices of leaf number ``leaf`` (an index into leaves).
+        Every tree the client returns passed _validate.check_tree, so the
+        range lies inside perm."""
         if self.leaves is None or self.first is None or self.count is None:
             raise InvalidRequestError(
                 "INVALID_ARGUMENT", "leaf_rays needs want=('nodes', 'leaves')")
+        if not -len(self.leaves) <= leaf < len(self.leaves):
+            raise IndexError(f"leaf {leaf} of {len(self.leaves)} leaves")
         node = int(self.leaves[leaf])
         start = int(self.first[node])
         return self.perm[start:start + int(self.count[node])]
@@ -153,14 +130,21 @@ def _parse_response(meta: Any) -> Any:
     except Exception as x:  # DecodeError, a missing required field
         raise ProtocolError("PROTOCOL", "cannot decode a BuildResponse: "
                             f"{x}") from x
+    # Not every protobuf runtime's parser refuses a missing required field.
+    if not r.IsInitialized():
+        raise ProtocolError("PROTOCOL", "cannot decode a BuildResponse: it "
+                            "lacks required fields "
+                            f"({', '.join(r.FindInitializationErrors())})")
     return r
 
 
 def max_data_bytes(meta: Any) -> int:
     """The largest data section the BuildResponse meta can go with: its
     arrays' sizes by its own counts, padded, plus MAX_TRAILING_DATA. A
-    header claiming more is refused before anything is allocated."""
-    r = _parse_response(meta)
+    header claiming more is refused before anything is allocated. (The
+    client first bounds the counts by the request: _validate.check_counts.)"""
+    r = meta if isinstance(meta, _schema.BuildResponse) else \
+        _parse_response(meta)
     total = MAX_TRAILING_DATA
     for dtype, count_field, per in ARRAYS.values():
         n = per * getattr(r, count_field) * np.dtype(dtype).itemsize
@@ -177,12 +161,18 @@ def decode_tree(meta: bytes, data: Any, lo: int = 0,
     the count the answer's counts call for, lie inside [lo, hi) aligned to
     its elements and overlap no other; perm must come whenever there are
     valid rays. Arrays of unknown names are skipped (kept in ``extra``
-    as they are when their dtype is a plain number). Anything else raises
-    ProtocolError."""
+    as they are when their dtype is a plain number). The tree must then
+    hold together (_validate.check_tree: perm a permutation, every index
+    and range in bounds, the leaves tiling perm). Anything else raises
+    ProtocolError; running out of memory, RaytreeError OUT_OF_MEMORY."""
     try:
-        return _decode_tree(meta, data, lo, hi)
+        t = _decode_tree(meta, data, lo, hi)
+        _validate.check_tree(t)
+        return t
     except RaytreeError:
         raise
+    except MemoryError as x:
+        raise out_of_memory("decoding a BuildResponse") from x
     except Exception as x:  # whatever a hostile answer could still provoke
         raise ProtocolError("PROTOCOL", "cannot decode a BuildResponse: "
                             f"{type(x).__name__}: {x}") from x
@@ -191,6 +181,7 @@ def decode_tree(meta: bytes, data: Any, lo: int = 0,
 def _decode_tree(meta: Any, data: Any, lo: int,
                  hi: Optional[int]) -> Tree:
     r = _parse_response(meta)
+    _validate.check_counts(r)
     buf = data if isinstance(data, np.ndarray) else memoryview(data)
     hi = len(buf) if hi is None else min(hi, len(buf))
     arrays: Dict[str, np.ndarray] = {}
@@ -254,28 +245,31 @@ def _decode_tree(meta: Any, data: Any, lo: int,
     )
 
 
+def _text(s: Any) -> str:
+    """A proto2 string field as str (it comes as bytes when its bytes are
+    not UTF-8)."""
+    return s if isinstance(s, str) else bytes(s).decode("utf-8", "replace")
+
+
+def out_of_memory(what: str) -> RaytreeError:
+    """The RaytreeError of a MemoryError while doing what."""
+    return error("OUT_OF_MEMORY", f"out of memory {what}: free memory or "
+                 "send smaller batches")
+
+
 def _in_index_order(t: Tree) -> bool:
     """Whether the rays of each leaf of t ascend by index, in O(n). True
-    when the answer has no nodes or no leaves: nothing to check then."""
+    when the answer has no nodes or no leaves: nothing to check then. t
+    has passed _validate.check_tree: its leaves tile perm in order."""
     if t.leaves is None or t.first is None or t.count is None:
         return True
     n = len(t.perm)
-    if len(t.leaves) and int(t.leaves.max()) >= len(t.first):
-        raise ProtocolError("PROTOCOL", "a leaf names no node")
-    first = t.first[t.leaves].astype(np.int64)
-    count = t.count[t.leaves].astype(np.int64)
-    if np.any(first + count > n):
-        raise ProtocolError("PROTOCOL", "a leaf's rays lie outside perm")
-    first, count = first[count > 1], count[count > 1]
-    if n < 2 or len(first) == 0:
+    if n < 2:
         return True
-    # cover[i]: perm[i] and perm[i + 1] lie in the same leaf.
-    edge = np.zeros(n, np.int64)
-    np.add.at(edge, first, 1)
-    np.add.at(edge, first + count - 1, -1)
-    cover = np.cumsum(edge)[:-1] > 0
-    rising = t.perm[1:].astype(np.int64) > t.perm[:-1]
-    return bool(np.all(rising[cover]))
+    # perm[i] and perm[i + 1] lie in one leaf unless a leaf starts at i + 1.
+    start = np.zeros(n, np.bool_)
+    start[t.first[t.leaves]] = True
+    return bool(np.all((t.perm[1:] > t.perm[:-1]) | start[1:]))
 
 
 def _rays(name: str, a: Any) -> np.ndarray:
@@ -308,13 +302,39 @@ def _align64(n: int) -> int:
     return (n + 63) // 64 * 64
 
 
-def shm_out_bytes(n: int, leaf_size: int = 64,
-                  node_bounds: bool = False) -> int:
-    """The output area a shared-memory build of n rays needs at most, by
-    the daemon's own estimate (rt_shm_out_bytes in the C client)."""
-    leaf = leaf_size or 1
-    nodes = 6 + (2 * n if leaf < 16 else 2 * n * 16 // leaf + 1)
-    return 8 * n + nodes * (26 + (40 if node_bounds else 0)) + 128
+def max_nodes(n: int, leaf_size: int = 64, max_depth: int = 11) -> int:
+    """The most nodes any tree of n rays can have (rt_tree_max_nodes in
+    the C client, whose comment has the proof): the nodes of a level hold
+    disjoint rays, a split node more than leaf_size of them and at most 32
+    children, and the leaves are at most n."""
+    q = n // (leaf_size + 1)
+    split = min(6, q)  # split nodes of the level above
+    levels = 0
+    splits_below = 0
+    for level in range(1, max_depth + 1):
+        at = min(32 * split, n)
+        levels += at
+        split = min(at, q) if level < max_depth else 0
+        splits_below += split
+    return 6 + min(levels, n + splits_below)
+
+
+def shm_out_bytes(n: int, leaf_size: int = 64, node_bounds: bool = False,
+                  max_depth: int = 11) -> int:
+    """An output area that holds the answer of any shared-memory build of
+    n rays (rt_shm_out_bytes in the C client: a proven upper bound). A
+    smaller area works too: an answer that does not fit comes inline."""
+    nodes = max_nodes(n, leaf_size or 1, max_depth)
+
+    def a8(b: int) -> int:
+        return (b + 7) // 8 * 8
+
+    total = 4 * n + 8  # perm and invalid, each padded by at most 4 bytes
+    total += 3 * a8(4 * nodes) + 2 * a8(nodes) + 8 * nodes  # node arrays
+    total += a8(4 * min(n, nodes))  # leaves
+    if node_bounds:
+        total += 40 * nodes
+    return a8(total)
 
 
 class _Region:
@@ -367,14 +387,57 @@ class _Region:
             self.mm.close()
 
 
+@dataclass
+class _Pending:
+    """A build in flight: what its answer must fit."""
+
+    n: int  # rays sent
+    region: Optional[_Region]  # of a shared-memory build
+    out_offset: int
+    out_size: int
+    index: bool  # leaf_order="index"
+    max_depth: int
+    wants: Tuple[str, ...]
+    invalid: str
+    leaf_size: int
+
+    def first_bytes(self) -> int:
+        """What the data section of an honest answer takes at most, by the
+        daemon's own estimate: allocated up front; a larger one grows as
+        its bytes arrive."""
+        return (shm_out_bytes(self.n, self.leaf_size,
+                              "node_bounds" in self.wants) +
+                4 * self.n + MAX_TRAILING_DATA)
+
+
+#: The longest timeout a socket takes (its milliseconds fit an int).
+MAX_TIMEOUT = 2147483.0
+
+
+def check_timeout(timeout: Any) -> Optional[float]:
+    """timeout as seconds, or None; InvalidRequestError unless it is a
+    finite number > 0 and at most MAX_TIMEOUT."""
+    if timeout is None:
+        return None
+    real = isinstance(timeout, numbers.Real) and not isinstance(
+        timeout, (bool, np.bool_))
+    t = float(timeout) if real else float("nan")
+    if not 0 < t <= MAX_TIMEOUT:
+        raise InvalidRequestError(
+            "INVALID_ARGUMENT", "timeout must be seconds > 0 and at most "
+            f"{MAX_TIMEOUT:.0f}, or None to wait for ever; got {timeout!r}")
+    return t
+
+
 class Client:
     """A connection to raytreed.
 
         with raytree.Client() as c:   # socket=PATH, or host=..., port=...
             t = c.build(origins, directions, leaf_size=64)
 
-    Every call waits at most ``timeout`` seconds (None: for ever) for its
-    answer. Not thread-safe: one connection, used by one thread at a time.
+    ``timeout`` is a deadline: each call, its send and its whole answer,
+    completes within that many seconds of its start (None: no limit), as
+    in the C client. Not thread-safe: one connection, used by one thread at a time.
     Several requests can be in flight with send_build() and recv_tree():
     answers come in request order, and each answer's request id is checked
     against the request it answers. A failure in the middle of a frame (a
@@ -398,26 +461,14 @@ class Client:
             raise InvalidRequestError("INVALID_ARGUMENT", "shm=True needs the "
                                       "Unix socket (socket=PATH): descriptors "
                                       "cannot travel over TCP")
-        self.shm = bool(shm)
-        self._regions: List[_Region] = []
         if socket is not None and host is not None:
             raise InvalidRequestError("INVALID_ARGUMENT",
                                       "give socket=PATH or host=..., port=..., "
                                       "not both")
         if socket is None and host is None:
             socket = DEFAULT_SOCKET
-        if timeout is not None and not timeout > 0:
-            raise InvalidRequestError("INVALID_ARGUMENT", "timeout must be "
-                                      f"seconds > 0 or None, got {timeout!r}")
-        self.timeout = timeout
-        self._broken: Optional[str] = None
-        self._next_id = 1
-        self._expect = 1  # id of the oldest request not yet answered
-        # The builds in flight: ray count, for a shared-memory build its
-        # region and output area, and whether it asked for index order.
-        self._rays: Deque[Tuple[int, Optional[_Region], int, int,
-                                bool]] = deque()
-        self._deadline: Optional[float] = None
+        self._setup(timeout, shm)
+        timeout = self.timeout
         where = socket if socket is not None else f"{host}:{port}"
         try:
             if socket is not None:
@@ -440,6 +491,29 @@ class Client:
             raise RaytreeIOError("IO", f"cannot connect to raytreed at "
                                  f"{where}: {e} (is raytreed running "
                                  "there?)") from e
+
+    def _setup(self, timeout: Optional[float], shm: bool) -> None:
+        self.shm = bool(shm)
+        self._regions: List[_Region] = []
+        self.timeout = check_timeout(timeout)
+        self._broken: Optional[str] = None
+        self._next_id = 1
+        self._expect = 1  # id of the oldest request not yet answered
+        # The builds in flight, oldest first.
+        self._rays: Deque[_Pending] = deque()
+        self._deadline: Optional[float] = None
+
+    @classmethod
+    def _adopt(cls, sock: _socket.socket,
+               timeout: Optional[float] = DEFAULT_TIMEOUT,
+               shm: bool = False) -> "Client":
+        """A Client over a socket already connected to a daemon (or to a
+        test's or fuzzer's stand-in for one)."""
+        self = cls.__new__(cls)
+        self._setup(timeout, shm)
+        self._sock = sock
+        sock.settimeout(self.timeout)
+        return self
 
     def __enter__(self) -> "Client":
         return self
@@ -471,6 +545,22 @@ class Client:
                                  "again")
         self._deadline = (None if self.timeout is None
                           else time.monotonic() + self.timeout)
+
+    def _break_on(self, e: BaseException, what: str) -> BaseException:
+        """Breaks the connection for a failure in the middle of a frame:
+        a RaytreeError as it is, a MemoryError or any other Exception as a
+        RaytreeError (what the caller should raise); KeyboardInterrupt and
+        the like break it too and are raised as they are."""
+        if isinstance(e, RaytreeError):
+            return self._break(e)
+        if isinstance(e, MemoryError):
+            return self._break(out_of_memory(what))
+        if isinstance(e, Exception):
+            return self._break(ProtocolError(
+                "PROTOCOL", f"{what}: {type(e).__name__}: {e}"))
+        self._break(RaytreeIOError("IO", f"interrupted {what} "
+                                   f"({type(e).__name__})"))
+        return e
 
     def _break(self, e: RaytreeError) -> RaytreeError:
         self._broken = f"{e.code}: {e.message}"
@@ -512,82 +602,108 @@ class Client:
                     self._settimeout()
                     self._sock.sendall(p)
         except OSError as e:
-            what = ("no progress within the timeout of "
+            what = (f"the call did not complete within its timeout of "
                     f"{self.timeout} s" if isinstance(e, _socket.timeout)
                     else str(e))
             raise self._break(RaytreeIOError(
                 "IO", f"sending to raytreed: {what}")) from e
+        except BaseException as e:  # KeyboardInterrupt half-way
+            raise self._break_on(e, "sending to raytreed") from e
         self._next_id = (rid + 1) & 0xFFFFFFFF or 1
         return rid
 
-    def _recv_exact(self, n: int) -> bytearray:
-        buf = bytearray(n)
-        view = memoryview(buf)
+    def _recv_exact(self, n: int, first: Optional[int] = None) -> bytearray:
+        """n bytes. With first, at most that many (but 64 KiB) are
+        allocated before they arrive; the buffer doubles as bytes come, so
+        a header that claims more than is sent costs no more memory."""
+        buf = bytearray(n if first is None else min(n, max(first, 1 << 16)))
         got = 0
         try:
             while got < n:
+                if got == len(buf):
+                    buf.extend(bytes(min(n, 2 * got) - got))
                 self._settimeout()
-                k = self._sock.recv_into(view[got:], n - got)
+                with memoryview(buf) as whole, whole[got:] as view:
+                    k = self._sock.recv_into(view, len(view))
                 if k == 0:
                     raise RaytreeIOError("IO", "raytreed closed the "
                                          "connection")
                 got += k
         except _socket.timeout as e:
-            raise RaytreeIOError("IO", "no answer from raytreed within the "
-                                 f"timeout of {self.timeout} s") from e
+            raise RaytreeIOError("IO", "no whole answer from raytreed "
+                                 "within the call's timeout of "
+                                 f"{self.timeout} s") from e
         except OSError as e:
             if isinstance(e, RaytreeError):
                 raise
             raise RaytreeIOError("IO", f"reading from raytreed: {e}") from e
         return buf
 
-    def _recv(self) -> Tuple[int, int, bytearray, bytearray]:
-        """The answer to the oldest request in flight: its type, id, meta
-        and data. A refusal raises its error; the connection stays usable
-        unless the frame was not whole or not the one due."""
+    def _recv(self, pending: Optional[_Pending] = None
+              ) -> Tuple[int, int, bytearray, bytearray]:
+        """The answer to the oldest request in flight (the build pending,
+        when it is one): its type, id, meta and data. A refusal raises its
+        error; the connection stays usable unless the frame was not whole
+        or not the one due. Any failure in the middle of the frame (a
+        MemoryError too) is a RaytreeError that breaks the connection."""
         try:
-            magic, version, mtype, rid, meta_len, data_len = HEADER.unpack(
-                self._recv_exact(HEADER.size))
-            if magic != MAGIC or version != PROTOCOL_VERSION:
-                raise ProtocolError("PROTOCOL", f"bad frame from raytreed: "
-                                    f"magic {magic!r}, version {version}")
-            # An Error with id 0 refuses the connection itself; the daemon
-            # closes after it.
-            farewell = mtype == ERROR and rid == 0
-            if rid != self._expect and not farewell:
-                raise ProtocolError(
-                    "PROTOCOL", f"an answer to request {rid} came where the "
-                    f"answer to request {self._expect} was due")
-            if meta_len > MAX_META_BYTES:
-                raise ProtocolError("PROTOCOL", f"an answer's meta of "
-                                    f"{meta_len} bytes is over 1 MiB")
-            if mtype != BUILD_RESPONSE and data_len > MAX_META_BYTES:
-                raise ProtocolError("PROTOCOL", f"a type {mtype} answer with "
-                                    f"{data_len} bytes of data")
-            meta = self._recv_exact(meta_len)
-            # The counts in the meta bound the data: no allocation of a
-            # size only the header claims.
-            if mtype == BUILD_RESPONSE and data_len > max_data_bytes(meta):
-                raise ProtocolError("PROTOCOL", f"an answer with {data_len} "
-                                    "bytes of data, more than its arrays "
-                                    "need: this is not a raytreed answer")
-            data = self._recv_exact(data_len)
-        except RaytreeError as e:
-            self._break(e)
-            raise
+            mtype, rid, meta, data = self._recv_frame(pending)
+        except BaseException as e:
+            raise self._break_on(e, "reading an answer from raytreed") from e
         self._expect = (self._expect + 1) & 0xFFFFFFFF or 1
         if mtype == ERROR:
             e = _schema.Error()
             try:
                 e.ParseFromString(bytes(meta))
+                if not e.IsInitialized():
+                    raise ValueError("it lacks code or message")
             except Exception as x:  # protobuf's DecodeError, or a missing
                 raise self._break(ProtocolError(   # required field
                     "PROTOCOL", f"cannot decode an Error frame: {x}")) from x
-            err = error(e.code, e.message)
-            if farewell:
+            err = error(_text(e.code), _text(e.message))
+            if rid == 0:  # it refuses the connection; the daemon closes
                 raise self._break(err)
             raise err
         return mtype, rid, meta, data
+
+    def _recv_frame(self, pending: Optional[_Pending]
+                    ) -> Tuple[int, int, bytearray, bytearray]:
+        """One whole frame, or an exception (the caller breaks)."""
+        magic, version, mtype, rid, meta_len, data_len = HEADER.unpack(
+            self._recv_exact(HEADER.size))
+        if magic != MAGIC or version != PROTOCOL_VERSION:
+            raise ProtocolError("PROTOCOL", f"bad frame from raytreed: "
+                                f"magic {magic!r}, version {version}")
+        # An Error with id 0 refuses the connection itself.
+        if rid != self._expect and not (mtype == ERROR and rid == 0):
+            raise ProtocolError(
+                "PROTOCOL", f"an answer to request {rid} came where the "
+                f"answer to request {self._expect} was due")
+        if meta_len > MAX_META_BYTES:
+            raise ProtocolError("PROTOCOL", f"an answer's meta of "
+                                f"{meta_len} bytes is over 1 MiB")
+        if mtype != BUILD_RESPONSE and data_len > MAX_META_BYTES:
+            raise ProtocolError("PROTOCOL", f"a type {mtype} answer with "
+                                f"{data_len} bytes of data")
+        # A shared-memory build's tree that did not fit its output area
+        # comes inline (docs/PROTOCOL.md section 12.3).
+        if mtype == BUILD_RESPONSE and pending is None:
+            raise ProtocolError("PROTOCOL", "a BuildResponse where none was "
+                                "due")
+        meta = self._recv_exact(meta_len)
+        first = None
+        # The request bounds the counts in the meta, and they bound the
+        # data: no allocation of a size only the header claims.
+        if mtype == BUILD_RESPONSE:
+            r = _parse_response(meta)
+            _validate.check_counts(r, pending.n, pending.max_depth)
+            if data_len > max_data_bytes(r):
+                raise ProtocolError(
+                    "PROTOCOL", f"an answer with {data_len} bytes of data, "
+                    "more than its arrays need: this is not a raytreed "
+                    "answer")
+            first = pending.first_bytes()
+        return mtype, rid, meta, self._recv_exact(data_len, first)
 
     def _round_trip(self, mtype: int, answer: int, meta: bytes = b""):
         self._begin()
@@ -615,13 +731,34 @@ class Client:
         return self._send_build(origins, directions, leaf_size, max_depth,
                                 uv_bounds, invalid, want, leaf_order)
 
-    def _send_build(self, origins, directions, leaf_size, max_depth,
-                    uv_bounds, invalid, want, leaf_order="key") -> int:
+    def _send_build(self, *args: Any) -> int:
+        """Sends a build; a MemoryError before its first byte is a
+        RaytreeError that leaves the connection as it was (after it, _send
+        breaks the connection)."""
+        try:
+            return self._send_build_of(*args)
+        except MemoryError as e:
+            raise out_of_memory("preparing a build request") from e
+
+    def _send_build_of(self, origins, directions, leaf_size, max_depth,
+                       uv_bounds, invalid, want, leaf_order="key") -> int:
+        # None is the option's default, as a missing field is on the wire
+        # and NULL options are in the C client.
+        leaf_size = 64 if leaf_size is None else leaf_size
+        max_depth = 11 if max_depth is None else max_depth
+        uv_bounds = "tight" if uv_bounds is None else uv_bounds
+        invalid = "reject" if invalid is None else invalid
+        want = ("nodes", "leaves") if want is None else want
+        leaf_order = "key" if leaf_order is None else leaf_order
         o, d = _rays("origins", origins), _rays("directions", directions)
         if o.shape != d.shape:
             raise InvalidRequestError(
                 "INVALID_ARGUMENT", f"origins {o.shape} and directions "
                 f"{d.shape} must have the same shape")
+        if o.shape[0] > 0xFFFFFFFF:
+            raise InvalidRequestError(
+                "TOO_LARGE", f"{o.shape[0]} rays: a batch holds at most "
+                "2^32 - 1 (and the daemon's max_rays)")
         if uv_bounds not in ("tight", "full"):
             raise InvalidRequestError("INVALID_ARGUMENT", "uv_bounds must be "
                                       f"'tight' or 'full', got {uv_bounds!r}")
@@ -658,7 +795,8 @@ class Client:
         opt.want_nodes = "nodes" in wants
         opt.want_leaves = "leaves" in wants
         opt.want_node_bounds = "node_bounds" in wants
-        if leaf_order == "index":  # the default stays off the wire
+        index = leaf_order == "index"
+        if index:  # the default stays off the wire
             opt.leaf_order = 1
         if region is not None:
             n = o.shape[0]
@@ -668,11 +806,14 @@ class Client:
             del rays
             rid = self._send(BUILD_SHM_REQUEST, req.SerializeToString())
             region.busy = True
-            self._rays.append((n, region, req.out_offset, req.out_size,
-                               leaf_order == "index"))
+            self._rays.append(_Pending(
+                n, region, req.out_offset, req.out_size, index, opt.max_depth,
+                wants, invalid, opt.leaf_size))
             return rid
         rid = self._send(BUILD_REQUEST, req.SerializeToString(), (o, d))
-        self._rays.append((o.shape[0], None, 0, 0, leaf_order == "index"))
+        self._rays.append(_Pending(o.shape[0], None, 0, 0, index,
+                                   opt.max_depth, wants, invalid,
+                                   opt.leaf_size))
         return rid
 
     def _region_for(self, need: int) -> Optional[_Region]:
@@ -732,48 +873,60 @@ class Client:
             raise InvalidRequestError("INVALID_ARGUMENT", "no build request is "
                                       "in flight: call send_build() first")
         # Whatever comes answers the oldest.
-        sent, region, out_offset, out_size, index = self._rays.popleft()
+        p = self._rays.popleft()
+        region = p.region
         try:
-            mtype, _, meta, data = self._recv()
+            mtype, _, meta, data = self._recv(p)
         finally:
             if region is not None:
                 region.busy = False
         want = BUILD_SHM_RESPONSE if region is not None else BUILD_RESPONSE
-        if mtype != want or (region is not None and len(data)):
+        if mtype not in (want, BUILD_RESPONSE) or (mtype != BUILD_RESPONSE
+                                                   and len(data)):
             raise self._break(ProtocolError(
                 "PROTOCOL", f"expected a frame of type {want}, got type "
                 f"{mtype}"))
+        if mtype == BUILD_RESPONSE:  # inline: the area was too small
+            p = replace(p, region=None)
         try:
-            if region is not None:
-                r = _parse_response(meta)
-                if not r.HasField("region") or r.region != region.id:
-                    raise ProtocolError(
-                        "PROTOCOL", "a shared-memory answer for another "
-                        "region: this is not a raytreed answer")
-                if out_offset + out_size > region.size:
-                    raise ProtocolError("PROTOCOL", "the output area lies "
-                                        "outside the region")
-                t = decode_tree(meta, region.answer_bytes(), out_offset,
-                                out_offset + out_size)
-            else:
-                t = decode_tree(meta, data)
-        except RaytreeError as e:
-            self._break(e)
-            raise
-        if t.n_rays != sent:
-            raise self._break(ProtocolError(
-                "PROTOCOL", f"an answer for {t.n_rays} rays to a request of "
-                f"{sent} rays: this is not the answer to that request"))
-        try:
-            ordered = not index or _in_index_order(t)
-        except RaytreeError as e:
-            raise self._break(e)
-        if not ordered:
-            raise self._break(ProtocolError(
+            t = self._answer_tree(p, meta, data)
+        except BaseException as e:
+            raise self._break_on(e, "decoding an answer") from e
+        return t
+
+    def _answer_tree(self, p: _Pending, meta: bytearray,
+                     data: bytearray) -> Tree:
+        """The tree of build p's answer, or an exception: it must be a
+        tree (decode_tree) and the one asked for."""
+        r = _parse_response(meta)
+        _validate.check_counts(r, p.n, p.max_depth)
+        if p.region is not None:
+            if not r.HasField("region") or r.region != p.region.id:
+                raise ProtocolError(
+                    "PROTOCOL", "a shared-memory answer for another region: "
+                    "this is not a raytreed answer")
+            if p.out_offset + p.out_size > p.region.size:
+                raise ProtocolError("PROTOCOL", "the output area lies "
+                                    "outside the region")
+            t = decode_tree(meta, p.region.answer_bytes(), p.out_offset,
+                            p.out_offset + p.out_size)
+        else:
+            t = decode_tree(meta, data)
+        asked = {"nodes": t.first, "leaves": t.leaves,
+                 "node_bounds": t.node_bounds}
+        lacks = [w for w in p.wants if asked[w] is None]
+        if lacks:
+            raise ProtocolError("PROTOCOL", f"the answer lacks the "
+                                f"{', '.join(lacks)} asked for")
+        if p.invalid == "reject" and len(t.invalid):
+            raise ProtocolError("PROTOCOL", f"{len(t.invalid)} invalid rays "
+                                "listed under invalid='reject'")
+        if p.index and not _in_index_order(t):
+            raise ProtocolError(
                 "PROTOCOL", "leaf_order='index' was asked for but the rays "
                 "of a leaf came in key order: this daemon does not know "
                 "leaf_order (see 'leaf_order' in info()['options']); ask for "
-                "leaf_order='key' or upgrade raytreed"))
+                "leaf_order='key' or upgrade raytreed")
         return t
 
     def build(self, origins: Any, directions: Any, leaf_size: int = 64,

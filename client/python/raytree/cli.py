@@ -19,15 +19,21 @@ rays come from a generated distribution.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
+import socket
 import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from . import __version__
-from ._client import DEFAULT_SOCKET, DEFAULT_TIMEOUT, Client, RaytreeError, Tree
+from ._client import (DEFAULT_SOCKET, DEFAULT_TIMEOUT, MAX_TIMEOUT, Client,
+                      RaytreeError, Tree)
 
 DISTRIBUTIONS = ("uniform", "camera", "hemisphere", "directional", "clustered")
 
@@ -201,21 +207,63 @@ def plot_leaves(t: Tree, origins: np.ndarray, directions: np.ndarray,
             "legend_entries": len(ax[0, 0].get_legend().get_texts())}
 
 
-def _client(args: argparse.Namespace) -> Client:
+class UsageError(Exception):
+    """A bad value found after parsing (against the daemon's limits):
+    reported like argparse's errors, exit status 2."""
+
+
+def _client(args: argparse.Namespace,
+            timeout: Optional[float] = None) -> Client:
+    t = args.timeout if timeout is None else min(timeout, args.timeout)
     if args.tcp:
-        host, _, port = args.tcp.rpartition(":")
-        if not port.isdigit():
-            raise ValueError(f"--tcp takes [HOST:]PORT, got {args.tcp!r}")
-        return Client(host=host or "127.0.0.1", port=int(port),
-                      timeout=args.timeout)
-    return Client(socket=args.socket, timeout=args.timeout)
+        host, port = args.tcp
+        return Client(host=host, port=port, timeout=t)
+    return Client(socket=args.socket, timeout=t)
 
 
-def _positive(text: str) -> float:
-    v = float(text)
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+def _seconds(text: str) -> float:
+    """--timeout and --serve-timeout: seconds, finite, > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes seconds, got {text!r}") \
+            from None
+    if not 0 < v <= MAX_TIMEOUT:
+        raise argparse.ArgumentTypeError(
+            f"takes seconds > 0 and at most {MAX_TIMEOUT:.0f}, got {text}")
     return v
+
+
+def _whole(lo: int, hi: int):
+    """An argparse type: a whole number in lo .. hi."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"takes a whole number, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(
+                f"takes {lo} .. {hi}, got {text}")
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+def _host_port(lowest: int):
+    """An argparse type: [HOST:]PORT as (host, port), HOST defaulting to
+    127.0.0.1, PORT in lowest .. 65535."""
+    def parse(text: str) -> Tuple[str, int]:
+        host, _, port = text.rpartition(":")
+        if host.startswith("[") and host.endswith("]"):  # [::1]:9100
+            host = host[1:-1]
+        if not port.isdigit() or not lowest <= int(port) <= 65535:
+            raise argparse.ArgumentTypeError(
+                f"takes [HOST:]PORT with PORT {lowest} .. 65535, got "
+                f"{text!r}")
+        return host or "127.0.0.1", int(port)
+    parse.__name__ = "address"
+    return parse
 
 
 def _global_flags(p: argparse.ArgumentParser, defaults: bool) -> None:
@@ -228,24 +276,35 @@ def _global_flags(p: argparse.ArgumentParser, defaults: bool) -> None:
                    help=f"the daemon's Unix socket (default $RAYTREE_SOCKET "
                         f"or {DEFAULT_SOCKET}; now {env})",
                    **({"default": env} if defaults else keep))
-    p.add_argument("--tcp", metavar="[HOST:]PORT",
+    p.add_argument("--tcp", metavar="[HOST:]PORT", type=_host_port(1),
                    help="TCP instead of the Unix socket",
                    **({"default": None} if defaults else keep))
-    p.add_argument("--timeout", metavar="SECONDS", type=_positive,
+    p.add_argument("--timeout", metavar="SECONDS", type=_seconds,
                    help="give up on the daemon after this long (default "
                         f"{DEFAULT_TIMEOUT:g})",
                    **({"default": DEFAULT_TIMEOUT} if defaults else keep))
 
 
+def _fits(c: Client, what: str, n: int) -> None:
+    """n rays are no more than the daemon takes (its Info's max_rays):
+    checked before they are made or sent."""
+    limit = c.info()["limits"].get("max_rays")
+    if limit is not None and n > limit:
+        raise UsageError(f"{what}: {n} rays are more than this raytreed "
+                         f"takes (max_rays {limit}); split the batch")
+
+
 def cmd_classify(args: argparse.Namespace) -> int:
-    if args.input:
-        origins, directions = load_rays(args.input)
-        source = args.input
-    else:
-        origins, directions = generate(args.distribution, args.rays)
-        source = f"{args.distribution} distribution"
     want = ["nodes", "leaves"] + (["node_bounds"] if args.node_bounds else [])
     with _client(args) as c:
+        if args.input:
+            origins, directions = load_rays(args.input)
+            source = args.input
+            _fits(c, args.input, len(origins))
+        else:
+            _fits(c, "argument --rays", args.rays)
+            origins, directions = generate(args.distribution, args.rays)
+            source = f"{args.distribution} distribution"
         t = c.build(origins, directions, leaf_size=args.leaf_size,
                     max_depth=args.max_depth, uv_bounds=args.uv_bounds,
                     invalid=args.invalid, want=want,
@@ -416,20 +475,128 @@ def prometheus(s: Dict, info: Dict, openmetrics: bool = False) -> str:
     return "\n".join(lines) + "\n"
 
 
+class _Deadline(io.RawIOBase):
+    """The reading side of one HTTP connection: every read waits at most
+    until the connection's deadline, so a client that sends its request a
+    byte at a time cannot hold a handler past it either."""
+
+    def __init__(self, sock: socket.socket, deadline: float):
+        super().__init__()
+        self.sock, self.deadline = sock, deadline
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            raise socket.timeout("the request took too long")
+        self.sock.settimeout(left)
+        return self.sock.recv_into(b)
+
+
+class _MetricsServer(ThreadingHTTPServer):
+    """ThreadingHTTPServer with at most ``workers`` connections served at
+    a time, each given ``timeout`` seconds from accept to the last byte of
+    its answer; a connection that comes while all are busy is answered 503
+    at once and closed (so a burst of slow clients costs no more than one
+    timeout: none of them waits for a turn). One line on stderr for each
+    connection that fails, never a traceback."""
+
+    daemon_threads = True
+    block_on_close = False
+    request_queue_size = 64
+
+    def __init__(self, address: Tuple[str, int], handler: Any,
+                 workers: int, timeout: float):
+        self.workers = workers
+        self.slots = threading.BoundedSemaphore(workers)
+        super().__init__(address, handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.slots.acquire(blocking=False):
+            try:
+                request.setblocking(False)
+                request.send(_BUSY)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            _log(f"{_peer(client_address)}: refused 503, all "
+                 f"{self.workers} --serve-connections are busy")
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.slots.release()
+            raise
+
+    def process_request_thread(self, request: Any,
+                               client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        e = sys.exc_info()[1]
+        what = "timed out" if isinstance(e, socket.timeout) else \
+            f"{type(e).__name__}: {e}"
+        _log(f"{_peer(client_address)}: {what}")
+
+
+_BUSY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+         b"Content-Length: 5\r\nConnection: close\r\n\r\nbusy\n")
+
+
+def _log(line: str) -> None:
+    try:
+        print(f"raytree: {line}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass  # stderr gone: nothing to tell
+
+
+def _peer(address: Any) -> str:
+    if isinstance(address, tuple) and len(address) >= 2:
+        return f"{address[0]}:{address[1]}"
+    return str(address)
+
+
 def serve_metrics(args: argparse.Namespace) -> int:
-    """Serves /metrics over HTTP: each scrape asks the daemon afresh."""
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-    host, _, port = args.serve.rpartition(":")
-    if not port.isdigit():
-        raise ValueError(f"--serve takes [HOST:]PORT, got {args.serve!r}")
+    """Serves /metrics over HTTP: each scrape asks the daemon afresh. At
+    most --serve-connections scrapes at a time, each cut off after
+    --serve-timeout seconds."""
+    limit = args.serve_timeout
 
     class Handler(BaseHTTPRequestHandler):
+        def setup(self) -> None:
+            self.deadline = time.monotonic() + limit
+            self.connection = self.request
+            self.connection.settimeout(limit)
+            self.rfile = io.BufferedReader(_Deadline(self.connection,
+                                                     self.deadline))
+            self.wfile = self  # writes go through write() below
+
+        def write(self, data: bytes) -> int:
+            left = self.deadline - time.monotonic()
+            if left <= 0:
+                raise socket.timeout("the answer took too long")
+            self.connection.settimeout(left)
+            self.connection.sendall(data)
+            return len(data)
+
+        def flush(self) -> None:
+            pass
+
+        def finish(self) -> None:
+            self.rfile.close()
+
         def do_GET(self):  # noqa: N802 (the http.server name)
             if self.path.split("?")[0] != "/metrics":
                 self.send_error(404, "only /metrics is here")
                 return
             try:
-                with _client(args) as c:
+                left = self.deadline - time.monotonic()
+                with _client(args, timeout=max(left, 0.001)) as c:
                     body = prometheus(c.stats(), c.info()).encode()
             except RaytreeError as e:
                 self.send_error(503, f"raytreed: {e.code}: {e.message}")
@@ -439,12 +606,19 @@ def serve_metrics(args: argparse.Namespace) -> int:
                              "text/plain; version=0.0.4; charset=utf-8")
             self.send_header("Content-Length", str(len(body)))
             self.end_headers()
-            self.wfile.write(body)
+            self.write(body)
 
-        def log_message(self, fmt, *a):  # quiet: scrapes are frequent
-            pass
+        def log_request(self, code: Any = "-", size: Any = "-") -> None:
+            pass  # quiet: scrapes are frequent
 
-    server = ThreadingHTTPServer((host or "127.0.0.1", int(port)), Handler)
+        def log_message(self, fmt: str, *a: Any) -> None:
+            # Only failures come here (a bad or timed-out request, an
+            # error answered): one line each.
+            _log(f"{_peer(self.client_address)}: {fmt % a}")
+
+    host, port = args.serve
+    server = _MetricsServer((host, port), Handler, args.serve_connections,
+                            limit)
     h, p = server.server_address[:2]
     print(f"raytree: serving http://{h}:{p}/metrics", file=sys.stderr,
           flush=True)
@@ -493,13 +667,14 @@ def parser() -> argparse.ArgumentParser:
                        "from a file, or generated.")
     _global_flags(c, defaults=False)
     c.add_argument("input", nargs="?", help="rays in .npy (n, 6) or .npz")
-    c.add_argument("--rays", type=int, default=1 << 20,
-                   help="rays to generate (default %(default)s)")
+    c.add_argument("--rays", type=_whole(0, 2**32 - 1), default=1 << 20,
+                   help="rays to generate, at most the daemon's max_rays "
+                   "(default %(default)s)")
     c.add_argument("--distribution", choices=DISTRIBUTIONS, default="uniform",
                    help="of the generated rays (default %(default)s)")
-    c.add_argument("--leaf-size", type=int, default=64,
+    c.add_argument("--leaf-size", type=_whole(1, 2**31), default=64,
                    help="split leaves with more rays (default %(default)s)")
-    c.add_argument("--max-depth", type=int, default=11,
+    c.add_argument("--max-depth", type=_whole(0, 11), default=11,
                    help="0 .. 11 (default %(default)s)")
     c.add_argument("--uv-bounds", choices=("tight", "full"), default="tight",
                    help="(default %(default)s)")
@@ -522,9 +697,16 @@ def parser() -> argparse.ArgumentParser:
                      help="the Prometheus text format")
     fmt.add_argument("--openmetrics", action="store_true",
                      help="the OpenMetrics text format")
-    fmt.add_argument("--serve", metavar="[HOST:]PORT",
+    fmt.add_argument("--serve", metavar="[HOST:]PORT", type=_host_port(0),
                      help="serve the Prometheus format at /metrics over HTTP "
                           "(HOST defaults to 127.0.0.1)")
+    st.add_argument("--serve-connections", metavar="N", type=_whole(1, 256),
+                    default=8, help="with --serve: scrapes served at a time; "
+                    "more wait for one to end (default %(default)s)")
+    st.add_argument("--serve-timeout", metavar="SECONDS", type=_seconds,
+                    default=10.0, help="with --serve: seconds a scrape may "
+                    "take from connecting to its last byte (default "
+                    "%(default)s)")
     return p
 
 
@@ -551,8 +733,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         return {"classify": cmd_classify, "info": cmd_info,
                 "stats": cmd_stats}[args.command](args)
+    except UsageError as e:
+        print(f"raytree: error: {e}", file=sys.stderr)
+        return 2
     except RaytreeError as e:
         print(f"raytree: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("raytree: out of memory: ask for fewer rays", file=sys.stderr)
         return 1
     except (OSError, ValueError) as e:
         print(f"raytree: {e}", file=sys.stderr)

@@ -195,8 +195,8 @@ def test_script_info_stats_and_errors(daemon):
     assert "device" in script("info", "--socket", daemon.socket).stdout
     assert "builds" in script("stats", "--socket", daemon.socket).stdout
     r = script("--socket", daemon.socket, "--rays", "100", "--max-depth",
-               "12", check=False)
-    assert r.returncode == 1 and "INVALID_ARGUMENT" in r.stderr
+               "12", check=False)  # a bad value: argparse's exit status
+    assert r.returncode == 2 and "argument --max-depth" in r.stderr
     r = script("--socket", daemon.socket + ".nope", check=False)
     assert r.returncode == 1 and "IO" in r.stderr
 

@@ -3,6 +3,10 @@ each array's dtype, count and place, the size of the data section, and,
 with leaf_order="index", that the leaves came in index order. Each refusal
 is a ProtocolError and breaks the connection."""
 
+import mmap
+import os
+import socket
+
 import numpy as np
 import pytest
 
@@ -10,10 +14,16 @@ import raytree
 from raytree import _client
 from raytree.cli import generate
 
+import answers
+from answers import encode, six_roots
 from conftest import frame, read_request, wait_hangup
 
 
-def answer(arrays, n_rays=4, n_nodes=1, n_leaves=1, data=b"\0" * 64,
+#: perm 0 .. 3, then zeros: the data the arrays below lie in.
+DATA = np.arange(4, dtype="<u4").tobytes() + b"\0" * 48
+
+
+def answer(arrays, n_rays=4, n_nodes=6, n_leaves=1, data=DATA,
            data_len=None):
     """A server that answers one build with a BuildResponse of these
     (name, dtype, offset, count) arrays over data (of length data_len as
@@ -37,6 +47,8 @@ def answer(arrays, n_rays=4, n_nodes=1, n_leaves=1, data=b"\0" * 64,
 
 
 def refused(fake, serve, words, n=4, **kw):
+    """A build against serve raises ProtocolError naming words and breaks
+    the connection."""
     f = fake(serve)
     o, d = generate("uniform", n)
     with raytree.Client(socket=f.socket, timeout=5) as c:
@@ -52,7 +64,7 @@ def test_sane_answer_accepted(fake):
     f = fake(answer([("perm", "<u4", 0, 4)], n_nodes=0, n_leaves=0))
     o, d = generate("uniform", 4)
     with raytree.Client(socket=f.socket, timeout=5) as c:
-        t = c.build(o, d)
+        t = c.build(o, d, want=())
         assert t.perm.dtype == np.dtype("<u4") and len(t.perm) == 4
 
 
@@ -65,14 +77,14 @@ def test_sane_answer_accepted(fake):
     ([("perm", "zz", 0, 4)], "perm has dtype 'zz'"),
     ([], "lacks array perm"),
     ([("perm", "<u4", 0, 4), ("first", "<u4", 16, 12)],
-     "first holds 12 elements, expected 1"),
-    ([("perm", "<u4", 0, 4), ("first", "<u4", 8, 1)], "overlap"),
+     "first holds 12 elements, expected 6"),
+    ([("perm", "<u4", 0, 4), ("first", "<u4", 8, 6)], "overlap"),
     ([("perm", "<u4", 0, 4), ("perm", "<u4", 16, 4)], "comes twice"),
     ([("perm", "<u4", 56, 4)], "outside the data"),
     ([("perm", "<u4", 2, 4)], "outside the data"),  # misaligned
 ])
 def test_bad_arrays_refused(fake, arrays, words):
-    refused(fake, answer(arrays, n_nodes=0 if len(arrays) < 2 else 1,
+    refused(fake, answer(arrays, n_nodes=0 if len(arrays) < 2 else 6,
                          n_leaves=0), words)
 
 
@@ -83,7 +95,7 @@ def test_unknown_array_skipped(fake):
                      ("later", "<u2", 16, 4)], n_nodes=0, n_leaves=0))
     o, d = generate("uniform", 4)
     with raytree.Client(socket=f.socket, timeout=5) as c:
-        t = c.build(o, d)
+        t = c.build(o, d, want=())
         assert len(t.perm) == 4 and "future" not in t.extra
         assert t.extra["later"].dtype == np.dtype("<u2")
         assert c.in_flight == 0
@@ -106,18 +118,22 @@ def test_undecodable_meta_refused(fake):
 
 
 def one_leaf(perm):
-    """An answer of one leaf (the root) holding perm in the given order."""
-    n = len(perm)
-    data = (np.asarray(perm, "<u4").tobytes() + b"\0" * (-4 * n % 8) +
-            np.asarray([0, n, 0], "<u4").tobytes() + b"\0" * 4 +
-            bytes([0, 0]) + b"\0" * 6 + np.zeros(1, "<u8").tobytes() +
-            np.zeros(1, "<u4").tobytes())
-    at = (4 * n + 7) // 8 * 8
-    arrays = [("perm", "<u4", 0, n), ("first", "<u4", at, 1),
-              ("count", "<u4", at + 4, 1), ("child_first", "<u4", at + 8, 1),
-              ("child_count", "<u1", at + 16, 1), ("level", "<u1", at + 17, 1),
-              ("cell", "<u8", at + 24, 1), ("leaves", "<u4", at + 32, 1)]
-    return answer(arrays, n_rays=n, n_nodes=1, n_leaves=1, data=data)
+    """An answer of six roots, root 0 one leaf holding perm in the given
+    order."""
+    arrays = six_roots(len(perm))
+    arrays["perm"] = np.asarray(perm, "<u4")
+    meta, data = encode(arrays, len(perm))
+    return serve_answer(meta, data)
+
+
+def serve_answer(meta, data, data_len=None):
+    """A server that answers one build with this BuildResponse."""
+    def serve(conn):
+        _, rid = read_request(conn)
+        conn.sendall(answers.frame(_client.BUILD_RESPONSE, rid, meta, data,
+                                   data_len))
+        wait_hangup(conn)
+    return serve
 
 
 def test_index_order_ignored_by_daemon_refused(fake):
@@ -151,13 +167,28 @@ def test_index_order_real_daemon(client):
     assert _client._in_index_order(t)
 
 
-def shm_answer(arrays, region=7):
+def read_fd(conn):
+    """A REGISTER_REGION frame whole, and the memfd that came with it."""
+    head, fds, _, _ = socket.recv_fds(conn, _client.HEADER.size, 1)
+    while len(head) < _client.HEADER.size:
+        head += conn.recv(_client.HEADER.size - len(head))
+    _, _, mtype, rid, meta_len, _ = _client.HEADER.unpack(head)
+    assert mtype == _client.REGISTER_REGION and len(fds) == 1
+    while meta_len:
+        meta_len -= len(conn.recv(meta_len))
+    return rid, fds[0]
+
+
+def shm_answer(arrays, region=7, write=b""):
     """A server that registers one region (as id 7) and answers one
     shared-memory build of 4 rays with these (name, dtype, offset, count)
-    arrays, offsets counted from the region's start."""
+    arrays, offsets counted from the region's start, after writing write
+    at OUT in the region."""
     def serve(conn):
-        mtype, rid = read_request(conn)  # the descriptor is dropped
-        assert mtype == _client.REGISTER_REGION
+        rid, fd = read_fd(conn)
+        with mmap.mmap(fd, 1 << 20) as mm:
+            mm[OUT:OUT + len(write)] = write
+        os.close(fd)
         m = _client._schema.Region(region=7, size=1 << 20)
         conn.sendall(frame(_client.REGION, rid, m.SerializeToString()))
         mtype, rid = read_request(conn)
@@ -199,9 +230,51 @@ def test_bad_shm_answer_refused(fake, arrays, region, words):
 
 
 def test_sane_shm_answer_accepted(fake):
-    f = fake(shm_answer([("perm", "<u4", OUT, 4)]))
+    f = fake(shm_answer([("perm", "<u4", OUT, 4)], write=DATA[:16]))
     o, d = generate("uniform", 4)
     with raytree.Client(socket=f.socket, timeout=5, shm=True) as c:
-        t = c.build(o, d)
-        assert len(t.perm) == 4
+        t = c.build(o, d, want=())
+        assert list(t.perm) == [0, 1, 2, 3]
         del t
+
+
+@pytest.mark.parametrize("perm,words", [
+    ([0, 1, 0xFFFFFFF0, 3], "perm[2] = 4294967280 is not a ray"),
+    ([0, 1, 1, 3], "perm[2] = 1 repeats a ray"),
+])
+def test_nonsense_shm_answer_refused(fake, perm, words):
+    """The region's bytes are checked like a socket answer's."""
+    f = fake(shm_answer([("perm", "<u4", OUT, 4)],
+                        write=np.asarray(perm, "<u4").tobytes()))
+    o, d = generate("uniform", 4)
+    with raytree.Client(socket=f.socket, timeout=5, shm=True) as c:
+        with pytest.raises(raytree.ProtocolError) as e:
+            c.build(o, d, want=())
+        assert words in e.value.message
+        with pytest.raises(raytree.RaytreeIOError):
+            c.ping()
+
+
+def test_error_frame_of_bytes_that_are_not_text(fake):
+    """An Error whose code and message are not UTF-8 still raises a
+    RaytreeError whose code and message are str."""
+    def serve(conn):
+        _, rid = read_request(conn)
+        e = _client._schema.Error(code="BUSY", message="later")
+        meta = e.SerializeToString().replace(b"BUSY", b"B\xffSY")
+        conn.sendall(frame(_client.ERROR, rid, meta))
+        wait_hangup(conn)
+    f = fake(serve)
+    o, d = generate("uniform", 4)
+    with raytree.Client(socket=f.socket, timeout=5) as c:
+        with pytest.raises(raytree.RaytreeError) as e:
+            c.build(o, d)
+        assert e.value.code == "B\ufffdSY" and e.value.message == "later"
+
+
+def test_meta_without_required_fields_refused(fake):
+    """A BuildResponse lacking its required counts is refused, whether or
+    not the protobuf runtime's parser checks them."""
+    r = _client._schema.BuildResponse(n_rays=4)
+    refused(fake, serve_answer(r.SerializePartialToString(), b""),
+            "lacks required fields")

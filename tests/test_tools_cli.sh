@@ -1,0 +1,80 @@
+#!/bin/sh
+# The C tools' flags (issue 24 item 9): every bad value is refused with one
+# line on stderr and exit 2, within seconds, and sizes are checked against
+# the daemon's Info before anything is allocated; --help and --version exit
+# 0. Ends with "N passed, N failed" for tests/run_tests.sh.
+BUILD=${BUILD:-build}
+passed=0
+failed=0
+tmp=$(mktemp -d /tmp/raytree-cli-XXXXXX)
+pid=""
+cleanup() {
+  [ -n "$pid" ] && kill "$pid" 2>/dev/null && wait "$pid" 2>/dev/null
+  rm -rf "$tmp"
+}
+trap cleanup EXIT
+
+ok() { echo "ok   $1"; passed=$((passed + 1)); }
+fail() { echo "FAIL $1"; printf '%s\n' "$2" | sed 's/^/     /'; failed=$((failed + 1)); }
+
+# expect CODE LABEL CMD...: CMD exits CODE within 10 s; for CODE 2 its
+# stderr is one line naming the tool; for 0 it printed something.
+expect() {
+  code=$1 label=$2
+  shift 2
+  start=$(date +%s)
+  timeout 10 "$@" >"$tmp/out" 2>"$tmp/err"
+  rc=$?
+  took=$(($(date +%s) - start))
+  lines=$(wc -l <"$tmp/err")
+  if [ "$rc" != "$code" ]; then
+    fail "$label: exit $rc after ${took}s, want $code" "$(cat "$tmp/err")"
+  elif [ "$code" = 2 ] && { [ "$lines" != 1 ] ||
+    ! grep -q "^raytree-" "$tmp/err"; }; then
+    fail "$label: $lines lines on stderr, want one error line" "$(cat "$tmp/err")"
+  elif [ "$code" = 0 ] && ! [ -s "$tmp/out" ]; then
+    fail "$label: printed nothing" ""
+  else
+    ok "$label (exit $rc: $(head -c 100 "$tmp/err" "$tmp/out" 2>/dev/null |
+      tr '\n' ' ' | sed 's/==> [^ ]* <==//g' | cut -c1-90))"
+  fi
+}
+
+"$BUILD/raytreed" --socket "$tmp/rt.sock" --warm-rays 0 --log-level warn \
+  2>"$tmp/d.log" &
+pid=$!
+i=0
+until grep -q "raytreed: ready" "$tmp/d.log" || [ $i -gt 1200 ]; do
+  i=$((i + 1))
+  sleep 0.1
+done
+S="--socket $tmp/rt.sock"
+
+expect 0 "raytree-overlap --help" "$BUILD/raytree-overlap" --help
+expect 0 "raytree-overlap --version" "$BUILD/raytree-overlap" --version
+# Over the daemon's max_rays (16M by default): refused before a region.
+expect 2 "raytree-overlap --rays 60000000" "$BUILD/raytree-overlap" $S \
+  --rays 60000000
+expect 2 "raytree-overlap --rays 2147483648" "$BUILD/raytree-overlap" $S \
+  --rays 2147483648
+expect 2 "raytree-overlap --rays 0" "$BUILD/raytree-overlap" $S --rays 0
+expect 2 "raytree-overlap --rays 12abc" "$BUILD/raytree-overlap" $S --rays 12abc
+expect 2 "raytree-overlap --batches -1" "$BUILD/raytree-overlap" $S \
+  --batches -1
+expect 2 "raytree-overlap --bogus" "$BUILD/raytree-overlap" --bogus
+expect 0 "raytree-overlap runs" "$BUILD/raytree-overlap" $S --rays 1000 \
+  --batches 2
+expect 2 "raytree-load --rate 1e-300 --requests 1" "$BUILD/raytree-load" $S \
+  --rays 64 --rate 1e-300 --requests 1
+expect 2 "raytree-load --timeout 1e-300" "$BUILD/raytree-load" $S \
+  --rays 64 --requests 1 --timeout 1e-300
+# A slow rate with a few requests ends once they are answered.
+expect 0 "raytree-load --rate 0.001 --requests 1" "$BUILD/raytree-load" $S \
+  --rays 64 --rate 0.001 --requests 1 --connections 4
+expect 2 "raytree-ping --timeout 1e-300" "$BUILD/raytree-ping" $S \
+  --timeout 1e-300
+expect 2 "raytree-ping --timeout abc" "$BUILD/raytree-ping" $S --timeout abc
+expect 0 "raytree-ping --version" "$BUILD/raytree-ping" --version
+
+echo "$passed passed, $failed failed"
+[ "$failed" = 0 ]
