@@ -48,6 +48,7 @@ typedef struct {
   rt_stats_t stats;
   fake_queue_t q;
   rt_dispatch_t d;
+  rt_request_t req; /* what the next frame brings beside its bytes */
 } env_t;
 
 static void env_init(env_t *e) {
@@ -62,6 +63,7 @@ static void env_init(env_t *e) {
                          .submit = fake_submit,
                          .queue_depth = fake_depth,
                          .data = &e->q};
+  e->req = (rt_request_t){.fd = -1};
 }
 
 /* Dispatches one frame of type with meta and data. */
@@ -72,7 +74,7 @@ static void dispatch(env_t *e, unsigned type, uint32_t id, const void *meta,
                          (uint32_t)meta_len, data_len};
   memset(a, 0, sizeof(*a));
   a->job.owner = a;
-  rt_dispatch_frame(&e->d, &h, meta, data, a);
+  rt_dispatch_frame(&e->d, &e->req, &h, meta, data, a);
 }
 
 /* The answer's header, checked to be well formed, and its meta. */
@@ -397,23 +399,23 @@ static void test_descriptors_always_closed(void **state) {
   env_init(&e);
   uint64_t held = 0;
   rt_regions_t regions = {.buffered = &held};
-  e.d.regions = &regions;
+  e.req.regions = &regions;
   rt_answer_t a;
   int p[2];
   assert_int_equal(pipe(p), 0);
-  e.d.fd = p[0], e.d.n_fds = 1, e.d.is_unix = 1;
+  e.req.fd = p[0], e.req.n_fds = 1, e.req.is_unix = 1;
   dispatch(&e, RT_MSG_PING, 3, NULL, 0, NULL, 0, &a);
   expect_error(&a, 3, "INVALID_ARGUMENT", "came with a PING frame");
   assert_true(is_closed(p[0]));
   rt_answer_free(&a);
-  e.d.fd = p[1], e.d.n_fds = 1, e.d.is_unix = 0;
+  e.req.fd = p[1], e.req.n_fds = 1, e.req.is_unix = 0;
   dispatch(&e, RT_MSG_REGISTER_REGION, 4, NULL, 0, NULL, 0, &a);
   expect_error(&a, 4, "INVALID_ARGUMENT", "only on the Unix socket");
   assert_true(is_closed(p[1]));
   rt_answer_free(&a);
   assert_int_equal(pipe(p), 0);
   close(p[1]);
-  e.d.fd = p[0], e.d.n_fds = 1, e.d.is_unix = 1;
+  e.req.fd = p[0], e.req.n_fds = 1, e.req.is_unix = 1;
   dispatch(&e, RT_MSG_REGISTER_REGION, 5, NULL, 0, NULL, 0, &a);
   expect_error(&a, 5, "INVALID_ARGUMENT", "not a sealable memfd");
   assert_true(is_closed(p[0]));
@@ -431,8 +433,8 @@ static void test_descriptor_not_kept_is_busy(void **state) {
   env_init(&e);
   uint64_t held = 0;
   rt_regions_t regions = {.buffered = &held};
-  e.d.regions = &regions;
-  e.d.fd = -1, e.d.fd_errno = EMFILE, e.d.n_fds = 1, e.d.is_unix = 1;
+  e.req.regions = &regions;
+  e.req.fd = -1, e.req.fd_errno = EMFILE, e.req.n_fds = 1, e.req.is_unix = 1;
   rt_answer_t a;
   dispatch(&e, RT_MSG_REGISTER_REGION, 6, NULL, 0, NULL, 0, &a);
   expect_error(&a, 6, "BUSY", "out of file descriptors");
@@ -452,8 +454,8 @@ static void test_shm_build_into_region(void **state) {
   env_init(&e);
   uint64_t held = 0;
   rt_regions_t regions = {.buffered = &held};
-  e.d.regions = &regions;
-  e.d.is_unix = 1;
+  e.req.regions = &regions;
+  e.req.is_unix = 1;
   size_t size = 1 << 16, n = 500;
   int fd = memfd_create("t", MFD_ALLOW_SEALING);
   assert_int_equal(ftruncate(fd, (off_t)size), 0);
@@ -462,7 +464,7 @@ static void test_shm_build_into_region(void **state) {
   for (size_t i = 0; i < 3 * n; i++)
     m[i] = 0.01f * (float)(i % 13), m[3 * n + i] = i % 3 ? 0.5f : -1.0f;
   rt_answer_t a;
-  e.d.fd = fd, e.d.n_fds = 1;
+  e.req.fd = fd, e.req.n_fds = 1;
   dispatch(&e, RT_MSG_REGISTER_REGION, 1, NULL, 0, NULL, 0, &a);
   rt_frame_header_t h;
   const uint8_t *meta = answer_meta(&a, RT_MSG_REGION, 1, &h);
@@ -478,7 +480,7 @@ static void test_shm_build_into_region(void **state) {
   q.out_size = size - 24 * n;
   uint8_t req[64];
   size_t len = raytree__shm_build_request__pack(&q, req);
-  e.d.n_fds = 0;
+  e.req.n_fds = 0;
   dispatch(&e, RT_MSG_BUILD_SHM_REQUEST, 2, req, len, NULL, 0, &a);
   assert_true(a.queued);
   /* In place, no copy: the batch is the daemon's mapping of the file. */
@@ -541,9 +543,9 @@ static uint32_t register_memfd(env_t *e, size_t size) {
   assert_int_equal(ftruncate(fd, (off_t)size), 0);
   assert_int_equal(fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK), 0);
   rt_answer_t a;
-  e->d.fd = fd, e->d.n_fds = 1;
+  e->req.fd = fd, e->req.n_fds = 1;
   dispatch(e, RT_MSG_REGISTER_REGION, 1, NULL, 0, NULL, 0, &a);
-  e->d.n_fds = 0;
+  e->req.n_fds = 0;
   rt_frame_header_t h;
   const uint8_t *meta = answer_meta(&a, RT_MSG_REGION, 1, &h);
   Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, meta);
@@ -564,8 +566,8 @@ static void test_shm_build_sizes(void **state) {
   env_init(&e);
   uint64_t held = 0;
   rt_regions_t regions = {.buffered = &held};
-  e.d.regions = &regions;
-  e.d.is_unix = 1;
+  e.req.regions = &regions;
+  e.req.is_unix = 1;
   uint32_t n = 5000;
   size_t size = 1 << 20;
   uint32_t id = register_memfd(&e, size);

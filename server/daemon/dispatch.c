@@ -96,24 +96,25 @@ uint64_t rt_build_work_bytes(uint32_t n, const rt_options_t *opt) {
  * still finds room for its next ones; while the reserve is in use, those
  * that read nothing are closed (conn.c, rt_conn_check_timeouts). The
  * first answer, when nothing is owed, always passes. */
-static rt_code_t check_output(rt_dispatch_t *d, uint64_t est, rt_error_t *err) {
+static rt_code_t check_output(rt_dispatch_t *d, const rt_request_t *r,
+                              uint64_t est, rt_error_t *err) {
   uint64_t max = d->cfg->max_output_bytes, held = d->output_held;
   uint64_t reserve = max / RT_OUTPUT_RESERVE_PART, pool = max - reserve;
-  uint64_t share = reserve / (d->owing ? d->owing : 1);
+  uint64_t share = reserve / (r->owing ? r->owing : 1);
   int fits_max = est <= max && held <= max - est;
   int fits_pool = est <= pool && held <= pool - est;
-  int owes_little = est <= share && d->conn_owed <= share - est;
+  int owes_little = est <= share && r->conn_owed <= share - est;
   if (held == 0 || (fits_max && (fits_pool || owes_little)))
     return RT_EOK;
   count(d, RT_STAT_limit_output, 1);
-  if (d->conn_owed > 0)
+  if (r->conn_owed > 0)
     return rt_set_error(err, RT_EBUSY,
                         "the daemon owes %llu bytes of answers not yet read "
                         "(of %llu, --max-output-bytes), %llu of them to this "
                         "connection: read its answers before sending more, "
                         "or retry later",
                         (unsigned long long)held, (unsigned long long)max,
-                        (unsigned long long)d->conn_owed);
+                        (unsigned long long)r->conn_owed);
   return rt_set_error(err, RT_EBUSY,
                       "the daemon owes %llu bytes of answers not yet read "
                       "(of %llu, --max-output-bytes): retry later or send "
@@ -131,8 +132,8 @@ static uint64_t answer_estimate(const rt_frame_header_t *h) {
  * --max-build-bytes (OUT_OF_MEMORY, the same every time here), or over
  * what RLIMIT_AS leaves (OUT_OF_MEMORY when nothing else runs, else BUSY).
  * RT_EOK when it fits. */
-static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
-                              rt_error_t *err) {
+static rt_code_t check_memory(rt_dispatch_t *d, const rt_request_t *r,
+                              rt_answer_t *a, rt_error_t *err) {
   uint32_t n = a->job.batch.n;
   uint64_t need = a->est_work = rt_build_work_bytes(n, &a->job.opt);
   /* A shared-memory build's answer is a meta message; its arrays go into
@@ -169,12 +170,14 @@ static rt_code_t check_memory(rt_dispatch_t *d, rt_answer_t *a,
                                                  : 0),
                         d->work_held ? " beside the builds queued" : "");
   }
-  return check_output(d, a->est_out, err);
+  return check_output(d, r, a->est_out, err);
 }
 
-static void submit_build(rt_dispatch_t *d, rt_answer_t *a);
+static void submit_build(rt_dispatch_t *d, const rt_request_t *r,
+                         rt_answer_t *a);
 
-static void handle_BUILD_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_BUILD_REQUEST(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
   rt_proto_limits_t limits = {d->cfg->max_rays};
@@ -196,15 +199,16 @@ static void handle_BUILD_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
   a->job.batch.origins = rays;
   a->job.batch.directions = rays + 3 * (size_t)n;
   a->job.batch.n = n;
-  submit_build(d, a);
+  submit_build(d, r, a);
 }
 
 /* Hands a decoded build (a->job's batch and options set) to the device
  * after the memory checks; answers the refusal when there is one. */
-static void submit_build(rt_dispatch_t *d, rt_answer_t *a) {
+static void submit_build(rt_dispatch_t *d, const rt_request_t *r,
+                         rt_answer_t *a) {
   rt_error_t err = {0};
   rt_code_t rc;
-  if ((rc = check_memory(d, a, &err)) != RT_EOK) {
+  if ((rc = check_memory(d, r, a, &err)) != RT_EOK) {
     rt_answer_error(d, a, rc, err.msg);
     return;
   }
@@ -231,62 +235,63 @@ static void submit_build(rt_dispatch_t *d, rt_answer_t *a) {
  * the kernel closes the rest. So 64 seen may mean more were sent. */
 #define RT_FDS_SEEN_MAX 64u
 
-static const char *fds_at_least(const rt_dispatch_t *d) {
-  return d->n_fds >= RT_FDS_SEEN_MAX ? "at least " : "";
+static const char *fds_at_least(const rt_request_t *r) {
+  return r->n_fds >= RT_FDS_SEEN_MAX ? "at least " : "";
 }
 
 /* A descriptor came but the daemon could not keep it: at its open-file
  * limit that is the daemon's state, not the client's fault, and a retry
  * may succeed. */
-static rt_code_t fd_not_kept(const rt_dispatch_t *d, rt_error_t *err) {
-  if (d->fd_errno == EMFILE || d->fd_errno == ENFILE)
+static rt_code_t fd_not_kept(const rt_request_t *r, rt_error_t *err) {
+  if (r->fd_errno == EMFILE || r->fd_errno == ENFILE)
     return rt_set_error(err, RT_EBUSY,
                         "the daemon is out of file descriptors (%s) and "
                         "could not keep the memfd: retry later, or ask its "
                         "operator to raise the open-file limit (ulimit -n, "
                         "LimitNOFILE=)",
-                        strerror(d->fd_errno));
+                        strerror(r->fd_errno));
   return rt_set_error(err, RT_EBUSY,
                       "the daemon could not keep the memfd that came with "
                       "REGISTER_REGION (%s): retry later",
-                      strerror(d->fd_errno ? d->fd_errno : EBADF));
+                      strerror(r->fd_errno ? r->fd_errno : EBADF));
 }
 
-static void handle_REGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_REGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                             const uint8_t *meta, const uint8_t *data,
                             rt_answer_t *a) {
   (void)data;
   rt_error_t err = {0};
   uint64_t want = 0, size = 0;
   uint32_t id = 0;
-  int fd = d->n_fds > 0 ? d->fd : -1;
-  d->fd = -1; /* ours to close, whatever happens */
+  int fd = r->n_fds > 0 ? r->fd : -1;
+  r->fd = -1; /* ours to close, whatever happens */
   rt_code_t rc = rt_proto_decode_register(meta, h->meta_len, &want, &err);
-  if (rc == RT_EOK && !d->is_unix)
+  if (rc == RT_EOK && !r->is_unix)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
-  else if (rc == RT_EOK && d->n_fds == 0 && d->fds_short)
+  else if (rc == RT_EOK && r->n_fds == 0 && r->fds_short)
     rc = rt_set_error(&err, RT_EBUSY,
                       "REGISTER_REGION came without a file descriptor while "
                       "the daemon is at its open-file limit, where the "
                       "kernel drops descriptors it cannot hold: retry "
                       "later, or ask its operator to raise the limit "
                       "(ulimit -n, LimitNOFILE=)");
-  else if (rc == RT_EOK && d->n_fds == 0)
+  else if (rc == RT_EOK && r->n_fds == 0)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
                       "REGISTER_REGION came without a file descriptor: send "
                       "one memfd with SCM_RIGHTS on the frame's bytes");
-  else if (rc == RT_EOK && d->n_fds > 1)
+  else if (rc == RT_EOK && r->n_fds > 1)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT,
                       "REGISTER_REGION came with %s%u file descriptors: send "
                       "exactly one memfd per registration",
-                      fds_at_least(d), d->n_fds);
+                      fds_at_least(r), r->n_fds);
   else if (rc == RT_EOK && fd < 0)
-    rc = fd_not_kept(d, &err);
+    rc = fd_not_kept(r, &err);
   if (rc == RT_EOK) {
     rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
                            d->cfg->max_buffered_bytes,
                            d->cfg->max_frame_bytes};
-    rc = rt_regions_add(d->regions, &lim, fd, want, &id, &size, &err);
+    rc = rt_regions_add(r->regions, &lim, fd, want, &id, &size, &err);
     fd = -1; /* closed by rt_regions_add */
   }
   if (fd >= 0)
@@ -298,17 +303,18 @@ static void handle_REGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *h,
   encoded(a, rt_proto_encode_region(id, size, h->request_id, &a->enc));
 }
 
-static void handle_UNREGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_UNREGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                               const uint8_t *meta, const uint8_t *data,
                               rt_answer_t *a) {
   (void)data;
   rt_error_t err = {0};
   uint32_t id = 0;
   rt_code_t rc = rt_proto_decode_unregister(meta, h->meta_len, &id, &err);
-  if (rc == RT_EOK && !d->is_unix)
+  if (rc == RT_EOK && !r->is_unix)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
   if (rc == RT_EOK)
-    rc = rt_regions_remove(d->regions, id, &err);
+    rc = rt_regions_remove(r->regions, id, &err);
   if (rc != RT_EOK) {
     rt_answer_error(d, a, rc, err.msg);
     return;
@@ -318,17 +324,17 @@ static void handle_UNREGISTER_REGION(rt_dispatch_t *d, const rt_frame_header_t *
 
 /* Descriptors that came with any frame but a registration are closed
  * unused, and the frame is refused. */
-static void refuse_fds(rt_dispatch_t *d, const rt_frame_header_t *h,
-                       rt_answer_t *a) {
-  if (d->fd >= 0)
-    close(d->fd);
-  d->fd = -1;
+static void refuse_fds(rt_dispatch_t *d, rt_request_t *r,
+                       const rt_frame_header_t *h, rt_answer_t *a) {
+  if (r->fd >= 0)
+    close(r->fd);
+  r->fd = -1;
   rt_error_t err;
   rt_set_error(&err, RT_EINVALID_ARGUMENT,
                "%s%u file descriptors came with a %s frame: only "
                "REGISTER_REGION (16) carries one, and nothing else was done "
                "with this request",
-               fds_at_least(d), d->n_fds, rt_msg_type_name(h->type));
+               fds_at_least(r), r->n_fds, rt_msg_type_name(h->type));
   rt_answer_error(d, a, RT_EINVALID_ARGUMENT, err.msg);
 }
 
@@ -352,7 +358,8 @@ static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
 
 /* A build whose rays are read in place from a region and whose answer
  * goes into it (docs/PROTOCOL.md section 12.3). */
-static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                              const uint8_t *meta, const uint8_t *data,
                              rt_answer_t *a) {
   (void)data;
@@ -364,9 +371,9 @@ static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *
                                            &a->job.opt, &err);
   if (rc == RT_ETOO_LARGE)
     count(d, RT_STAT_limit_rays, 1);
-  if (rc == RT_EOK && !d->is_unix)
+  if (rc == RT_EOK && !r->is_unix)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
-  if (rc == RT_EOK && (g = rt_regions_find(d->regions, req.region, &err)) ==
+  if (rc == RT_EOK && (g = rt_regions_find(r->regions, req.region, &err)) ==
                           NULL)
     rc = err.code;
   if (rc == RT_EOK)
@@ -389,7 +396,7 @@ static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *
   a->job.batch.origins = (const float *)(g->base + req.origins_offset);
   a->job.batch.directions = (const float *)(g->base + req.directions_offset);
   a->job.batch.n = req.n_rays;
-  a->regions = d->regions;
+  a->regions = r->regions;
   a->region = g;
   a->out_offset = req.out_offset;
   a->out_size = req.out_size;
@@ -397,20 +404,22 @@ static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *
   a->job.perm_place = perm_in_region;
   a->job.perm_ctx = a;
   g->refs++;
-  submit_build(d, a);
+  submit_build(d, r, a);
 }
 
-static void handle_PING(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_PING(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                         const uint8_t *meta, const uint8_t *data,
                         rt_answer_t *a) {
-  (void)d, (void)data;
+  (void)d, (void)r, (void)data;
   encoded(a, rt_proto_encode_pong(meta, h->meta_len, h->request_id, &a->enc));
 }
 
-static void handle_INFO_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_INFO_REQUEST(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                         const uint8_t *meta, const uint8_t *data,
                         rt_answer_t *a) {
-  (void)meta, (void)data;
+  (void)r, (void)meta, (void)data;
   rt_proto_named_t limits[RT_INFO_LIMITS];
   rt_config_info_limits(d->cfg, limits);
   rt_proto_info_t info = {d->device_name, d->device_is_gpu, limits,
@@ -418,10 +427,11 @@ static void handle_INFO_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
   encoded(a, rt_proto_encode_info(&info, h->request_id, &a->enc));
 }
 
-static void handle_STATS_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_STATS_REQUEST(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                          const uint8_t *meta, const uint8_t *data,
                          rt_answer_t *a) {
-  (void)meta, (void)data;
+  (void)r, (void)meta, (void)data;
   rt_stats_view_t v;
   rt_stats_view(d->stats, &v);
   v.msg.queue_depth = d->queue_depth(d);
@@ -438,10 +448,11 @@ static void handle_STATS_REQUEST(rt_dispatch_t *d, const rt_frame_header_t *h,
 static const char request_names[] = RT_MSG_MAP(XX);
 #undef XX
 
-static void handle_unknown(rt_dispatch_t *d, const rt_frame_header_t *h,
+static void handle_unknown(rt_dispatch_t *d, rt_request_t *r,
+                         const rt_frame_header_t *h,
                            const uint8_t *meta, const uint8_t *data,
                            rt_answer_t *a) {
-  (void)meta, (void)data;
+  (void)r, (void)meta, (void)data;
   rt_error_t err;
   rt_set_error(&err, RT_EPROTOCOL,
                "frame type %u (%s) is not a request: send one of %.*s",
@@ -450,7 +461,8 @@ static void handle_unknown(rt_dispatch_t *d, const rt_frame_header_t *h,
   rt_answer_error(d, a, RT_EPROTOCOL, err.msg);
 }
 
-typedef void (*handler_t)(rt_dispatch_t *d, const rt_frame_header_t *h,
+typedef void (*handler_t)(rt_dispatch_t *d, rt_request_t *r,
+                          const rt_frame_header_t *h,
                           const uint8_t *meta, const uint8_t *data,
                           rt_answer_t *a);
 
@@ -461,17 +473,17 @@ typedef void (*handler_t)(rt_dispatch_t *d, const rt_frame_header_t *h,
 static const handler_t handlers[] = {RT_MSG_MAP(XX)};
 #undef XX
 
-void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
-                       const uint8_t *meta, const uint8_t *data,
-                       rt_answer_t *a) {
+void rt_dispatch_frame(rt_dispatch_t *d, rt_request_t *r,
+                       const rt_frame_header_t *h, const uint8_t *meta,
+                       const uint8_t *data, rt_answer_t *a) {
   count(d, RT_STAT_requests, 1);
   a->request_id = h->request_id;
   handler_t handle = h->type < sizeof(handlers) / sizeof(*handlers) &&
                              handlers[h->type] != NULL
                          ? handlers[h->type]
                          : handle_unknown;
-  if (d->n_fds > 0 && h->type != RT_MSG_REGISTER_REGION) {
-    refuse_fds(d, h, a);
+  if (r->n_fds > 0 && h->type != RT_MSG_REGISTER_REGION) {
+    refuse_fds(d, r, h, a);
     return;
   }
   /* Builds are checked against the budget by their own estimate
@@ -481,23 +493,33 @@ void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
    * budget. */
   rt_error_t err;
   if (h->type == RT_MSG_PING &&
-      check_output(d, answer_estimate(h), &err) != RT_EOK) {
+      check_output(d, r, answer_estimate(h), &err) != RT_EOK) {
     rt_answer_error(d, a, RT_EBUSY, err.msg);
     return;
   }
-  handle(d, h, meta, data, a);
+  handle(d, r, h, meta, data, a);
+}
+
+/* a's job left the device (done, cancelled or dropped): the memory its
+ * estimate held is free again. The one place that gives it back. */
+static void job_ended(rt_dispatch_t *d, rt_answer_t *a) {
+  a->queued = 0;
+  d->work_held -= a->est_work;
 }
 
 void rt_dispatch_job_cancelled(rt_dispatch_t *d, rt_answer_t *a) {
-  a->queued = 0;
-  d->work_held -= a->est_work;
+  job_ended(d, a);
   count(d, RT_STAT_builds_cancelled, 1);
+}
+
+void rt_dispatch_job_dropped(rt_dispatch_t *d, rt_answer_t *a) {
+  job_ended(d, a);
+  count(d, RT_STAT_clients_gone, 1);
 }
 
 void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s) {
   rt_job_t *job = &a->job;
-  a->queued = 0;
-  d->work_held -= a->est_work;
+  job_ended(d, a);
   if (job->rc != RT_EOK) {
     rt_log(job->rc == RT_EDEVICE_ERROR ? RT_LOG_ERROR : RT_LOG_DEBUG,
            "build refused: %s: %s", rt_code_name(job->rc), job->err.msg);

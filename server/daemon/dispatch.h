@@ -34,19 +34,6 @@ struct rt_dispatch {
                               built, or not yet written) */
   uint64_t work_held;      /* memory estimates of the builds queued or
                               running */
-  /* Per frame, set by the connection before rt_dispatch_frame: */
-  int is_unix;             /* it came on the Unix socket */
-  rt_regions_t *regions;   /* its connection's shared-memory regions */
-  int fd;                  /* the first descriptor that came with it, or
-                              -1; the handler closes it */
-  int fd_errno;            /* fd is -1 though one came: why the daemon
-                              could not keep it (EMFILE: its own limit) */
-  unsigned n_fds;          /* descriptors that came with it */
-  int fds_short;           /* the daemon is near its open-file limit: a
-                              descriptor sent may have been dropped */
-  uint64_t conn_owed;      /* answer bytes its connection owes already */
-  unsigned owing;          /* connections owing answers, its own counted
-                              whether or not it does yet */
   /* Hands a checked build to the device: 0, or -1 when its queue is full. */
   int (*submit)(rt_dispatch_t *d, rt_job_t *job);
   /* Builds waiting or running on the device now, for Stats. */
@@ -58,6 +45,23 @@ struct rt_dispatch {
   uint64_t (*memory_left)(rt_dispatch_t *d, uint64_t *heap_free);
   void *data; /* for submit and queue_depth */
 };
+
+/* What one request frame brings beside its bytes, from its connection:
+ * filled by the connection for each frame and passed to rt_dispatch_frame,
+ * which takes fd (closes it, or keeps it as a region) in every case. */
+typedef struct {
+  int is_unix;           /* it came on the Unix socket */
+  rt_regions_t *regions; /* its connection's shared-memory regions */
+  int fd;                /* the first descriptor that came with it, or -1 */
+  int fd_errno;          /* fd is -1 though one came: why the daemon could
+                            not keep it (EMFILE: its own limit) */
+  unsigned n_fds;        /* descriptors that came with it */
+  int fds_short;         /* the daemon is near its open-file limit: a
+                            descriptor sent may have been dropped */
+  uint64_t conn_owed;    /* answer bytes its connection owes already */
+  unsigned owing;        /* connections owing answers, its own counted
+                            whether or not it does yet */
+} rt_request_t;
 
 /* One request's answer. After rt_dispatch_frame either `ready` is set and
  * enc holds the answer (enc.head NULL: not even an Error could be encoded),
@@ -84,11 +88,12 @@ typedef struct {
 uint64_t rt_build_answer_bytes(uint32_t n_rays, const rt_options_t *opt);
 uint64_t rt_build_work_bytes(uint32_t n_rays, const rt_options_t *opt);
 
-/* Answers the whole frame h (meta_len bytes at meta, data_len at data) into
- * a, which the caller zeroed. Counts it under `requests`. */
-void rt_dispatch_frame(rt_dispatch_t *d, const rt_frame_header_t *h,
-                       const uint8_t *meta, const uint8_t *data,
-                       rt_answer_t *a);
+/* Answers the whole frame h (meta_len bytes at meta, data_len at data) of
+ * request r into a, which the caller zeroed; r->fd is taken. Counts it
+ * under `requests`. */
+void rt_dispatch_frame(rt_dispatch_t *d, rt_request_t *r,
+                       const rt_frame_header_t *h, const uint8_t *meta,
+                       const uint8_t *data, rt_answer_t *a);
 
 /* The device finished a's job: encodes its tree (which the job keeps, for
  * the write) or its error. server_s is the time since the frame was read. */
@@ -96,6 +101,9 @@ void rt_dispatch_job_done(rt_dispatch_t *d, rt_answer_t *a, double server_s);
 
 /* a's queued job was taken off the queue unrun: its client left. */
 void rt_dispatch_job_cancelled(rt_dispatch_t *d, rt_answer_t *a);
+
+/* a's job ran, but its client had left: its answer is dropped. */
+void rt_dispatch_job_dropped(rt_dispatch_t *d, rt_answer_t *a);
 
 /* Makes a an Error answer of code with msg, counted under `errors` and the
  * code's counter. */

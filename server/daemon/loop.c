@@ -415,7 +415,6 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
                                 .submit = submit_build,
                                 .queue_depth = queue_depth,
                                 .memory_left = memory_left,
-                                .fd = -1,
                                 .data = s};
   if (bind_unix(s) < 0 || (cfg->tcp && bind_tcp(s) < 0)) {
     unlink_own_socket(s); /* a failed start leaves no socket file */

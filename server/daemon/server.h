@@ -1,8 +1,8 @@
 /* raytreed: the daemon around the engine. loop.c owns the libuv loop,
  * listeners, signals and the lifecycle (start, shutdown, the socket file);
- * conn.c owns connections: framing, answers in request order, budgets,
- * backpressure and timeouts, and reports upward only through
- * rt_server_t.on_settled; dispatch.c answers each whole frame; settings.h
+ * conn.c, conn_read.c and conn_write.c own connections (conn.h): framing,
+ * answers in request order, budgets, backpressure and timeouts, and report
+ * upward only through rt_server_t.on_settled; dispatch.c answers each whole frame; settings.h
  * lists every flag. None knows about kernels: builds go through the device
  * queue (queue.h). */
 #ifndef RT_SERVER_H
