@@ -1,5 +1,5 @@
 /* bench_check: what the C client's check of every answer (rt_tree_check,
- * issue 24 item 5) costs against the round trip it is part of. Starts the
+ * every answer) costs against the round trip it is part of. Starts the
  * real daemon beside this program, builds 1M rays (or --rays N) under a
  * few options, and for each prints the median round trip of
  * rt_client_build (which checks the answer) and the median time of

@@ -200,7 +200,7 @@ static double single_batch_rate(rt_client_t *c) {
 #define FIRST_DAEMONS 5
 #define FIRST_ANSWERS 10
 
-/* The first answers of fresh daemons (issue 10: as fast as the tenth):
+/* The first answers of fresh daemons (as fast as the tenth):
  * FIRST_DAEMONS daemons started one after the other, each answering
  * FIRST_ANSWERS inline builds of 1M uniform rays. For each daemon the
  * first answer's engine time over the median of the later ones; the

@@ -74,6 +74,7 @@ def run_scene(sock, label, args, w, h, spp, bounces, reps, leaf_orders,
     r.update(label=label, command=" ".join(cmd[0:1] + cmd[3:]),
              seconds=round(time.time() - t0, 1))
     assert r["identical"], f"{label}: the orders disagree"
+    assert r["agreement"]["unexplained"] == 0, f"{label}: {r['agreement']}"
     if image:
         shrink(os.path.join(OUT, image))
     print(f"bench_pt: {label}: {r['triangles']} triangles, rays a bounce "
@@ -107,9 +108,10 @@ def summary_table(rows):
         "| scene | triangles | bounce | rays | natural ms | best order | "
         "net speedup | best tree order | tree trace alone | tree net serial "
         "| tree net overlapped | classification hidden | Morton trace alone "
-        "| Morton net overlapped |",
+        "| Morton net overlapped | stream_natural trace | stream_tree trace "
+        "| stream_tree net | tree's share |",
         "| --- | ---: | ---: | ---: | ---: | --- | ---: | --- | ---: | ---: | "
-        "---: | ---: | ---: | ---: |",
+        "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         for b in r["bounces"]:
@@ -124,8 +126,21 @@ def summary_table(rows):
                 f"{fmt_x(t['net_ratio_median'])} | "
                 f"{100 * b['tree_hidden_fraction']:.0f} % | "
                 f"{fmt_x(m['trace_ratio_median'])} | "
-                f"{fmt_x(m['net_ratio_median'])} |")
+                f"{fmt_x(m['net_ratio_median'])} | "
+                + stream_cells(b) + " |")
     return lines
+
+
+def stream_cells(b):
+    """libraytree_trace against Embree natural: medians of per-run ratios;
+    the tree's share = stream_tree's trace ratio / stream_natural's."""
+    sn, st = b["orders"].get("stream_natural"), b["orders"].get("stream_tree")
+    if not sn or not st:
+        return "- | - | - | -"
+    return (f"{fmt_x(sn['trace_ratio_median'])} | "
+            f"{fmt_x(st['trace_ratio_median'])} | "
+            f"{fmt_x(st['net_ratio_median'])} | "
+            f"{fmt_x(st['trace_ratio_median'] / sn['trace_ratio_median'])}")
 
 
 def order_table(r):
@@ -172,7 +187,8 @@ def plot(rows, path):
         nat = [b["natural_ms"] for b in r["bounces"]]
         for name, style in (("tree_key", "o-"), ("tree_index", "s-"),
                             ("tree_origin", "^-"), ("morton", "D--"),
-                            ("natural_packets", "x:")):
+                            ("natural_packets", "x:"),
+                            ("stream_natural", "v-"), ("stream_tree", "P-")):
             if name in r["bounces"][0]["orders"]:
                 ax.plot(bs, [n / b["orders"][name]["net_ms_overlapped"]
                              for n, b in zip(nat, r["bounces"])], style,
@@ -217,9 +233,16 @@ def main():
         "bench-pt` (`tests/bench_pt.py`) on the shared 2-core development "
         "machine, so single figures carry about ±20 % noise. "
         f"leaf_order index made on the {r0['leaf_order_source']} "
-        "(client/examples/pt/README.md). Every order gave the same hit for "
-        "every ray of every bounce and the same radiance for every path in "
-        "every scene.",
+        "(client/examples/pt/README.md). Every Embree order gave the same hit "
+        "for every ray of every bounce and the same radiance for every path in "
+        "every scene; the stream orders (libraytree_trace, docs/TRACE.md) "
+        "against Embree's natural hits: "
+        + "; ".join(f"{r['label']} {r['agreement']['same_primitive']} of "
+                    f"{r['agreement']['rays']} the same triangle, "
+                    f"{r['agreement']['near_ties']} near ties, "
+                    f"{r['agreement']['shared_edges']} shared edges, "
+                    f"{r['agreement']['unexplained']} unexplained"
+                    for r in rows) + ".",
         "",
         "net speedup = median natural trace time / the best order's median "
         "overlapped net time (natural itself among the candidates: the "

@@ -1,4 +1,4 @@
-/* bench_ratio: the engine against a yardstick, the way issue 10 measures.
+/* bench_ratio: the engine against a yardstick, run alternately with it.
  *
  * This machine's speed moves by +-50 % from one run to the next, so no lone
  * time means anything. Each round runs the yardstick, a plain 2-thread LSD
@@ -451,7 +451,7 @@ static void target_cell(FILE *md, double v, int have, double most, int *met,
   }
 }
 
-/* Issue 10's targets from the rows: engine / yardstick at most 0.60 under
+/* The engine's speed targets from the rows: engine / yardstick at most 0.60 under
  * key and 0.35 under index at every size; ns a ray at 64K within 1.5x of
  * 1M and at 4M within 1.2x of it. Also said on stdout. */
 static void write_targets(FILE *md, const row_t *rows, int n_rows) {
@@ -459,7 +459,7 @@ static void write_targets(FILE *md, const row_t *rows, int n_rows) {
   static const double most[] = {0.60, 0.35};
   const size_t sizes[] = {65536, 1048576, 4194304};
   int met[4] = {0}, cells[4] = {0}; /* key, index, 64K, 4M */
-  fprintf(md, "\nThe targets of issue 10 from the rows above: engine / "
+  fprintf(md, "\nThe speed targets, from the rows above: engine / "
               "yardstick at most 0.60 under `key` and 0.35 under `index`; ns "
               "a ray at 64K within 1.5x of 1M, at 4M within 1.2x. Cells that "
               "meet their target are in bold.\n\n| batch | leaf_order | 64K "

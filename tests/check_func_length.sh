@@ -1,6 +1,6 @@
 #!/bin/sh
 # No function in server/ is longer than 80 lines, signature to closing
-# brace (issue 9: a function a reader takes in at once). Prints each one
+# brace (a function a reader takes in at once). Prints each one
 # over the limit and "N passed, N failed" for tests/run_tests.sh.
 cd "$(dirname "$0")/.."
 LIMIT=${LIMIT:-80}

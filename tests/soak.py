@@ -1,7 +1,7 @@
 """Soak test of raytreed (make soak): mixed load with faults injected.
 
 Starts the real daemon, runs well-behaved clients that build and check
-trees for --seconds while fault injectors attack it the way issue 12 did
+trees for --seconds while fault injectors attack it the way an outside attack did
 (malformed frames, slowloris, headers that declare huge frames, clients
 killed mid-answer, clients that never read, connection floods, SIGHUP),
 samples the daemon's resident memory every second, then stops it with

@@ -711,7 +711,7 @@ static void small_tree_split(small_tree_t *s) {
   s->t.depth = 1;
 }
 
-/* Spoils s as case i does (issue 24 item 5 first, then the rest of what
+/* Spoils s as case i does (the nonsense an attack sent first, then what
  * rt_tree_check refuses); returns what the refusal must say, "" for the
  * unspoiled tree, NULL past the last case. */
 static const char *spoil(small_tree_t *s, int i) {
@@ -742,7 +742,7 @@ static const char *spoil(small_tree_t *s, int i) {
   }
 }
 
-/* Issue 24 item 5: a daemon's answer that is no tree (indices out of
+/* A daemon's answer that is no tree (indices out of
  * range, a perm that is no permutation, leaves that do not tile it,
  * children outside their parent) is refused with what is wrong, and the
  * connection broken, never handed to the caller, who would index with

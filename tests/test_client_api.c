@@ -1,4 +1,4 @@
-/* The C client's API without traps (issue 26 items 1, 2, 3 and 6): NULL
+/* The C client's API without traps: NULL
  * options are the defaults in every call that takes them; a
  * shared-memory answer is a view that rt_tree_free frees nothing of;
  * rt_shm_layout and rt_client_region_for_rays lay a region out, and

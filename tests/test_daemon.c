@@ -298,7 +298,7 @@ static void test_bad_frames(void **state) {
   assert_int_equal(rt_raw_write(fd, zeros, sizeof(zeros)), 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
   assert_string_equal(code, "INVALID_ARGUMENT");
-  /* Issue 12, fault 1: enums out of range are refused with their value
+  /* Enums out of range are refused with their value
    * (the decoder used to read them after freeing the message: the ASan
    * daemon aborted), and the connection stays usable. */
   static const uint8_t bad_enums[2][6] = {{0x08, 0x02, 0x12, 0x02, 0x18, 0x02},
@@ -398,7 +398,7 @@ static long minor_faults(pid_t pid) {
   return v;
 }
 
-/* Issue 10, "no cold first build": the first answer after the ready line
+/* No cold first build: the first answer after the ready line
  * takes no page faults the later ones do not. The frame buffer grows by
  * doubling as its bytes come (conn.c); before the daemon pre-faulted that
  * very growth, a first request of --warm-rays rays faulted in about a
@@ -684,7 +684,7 @@ static void test_buffered_budget(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
-/* Issue 12, fault 2: headers alone, each declaring a frame near
+/* Headers alone, each declaring a frame near
  * --max-frame-bytes and sending nothing more, take no budget from anyone
  * else's builds. */
 static void test_headers_cannot_starve(void **state) {
@@ -790,7 +790,7 @@ static void test_frame_rate_declared_huge(void **state) {
 #define RT_ASAN 0
 #endif
 
-/* Issue 12, fault 3: a client that pipelines big builds and never reads
+/* A client that pipelines big builds and never reads
  * holds at most --max-queued-output of answers plus the one that crossed
  * it; reading stops before more builds are accepted. */
 static void test_never_reading_client(void **state) {
@@ -967,7 +967,7 @@ static void test_departed_client_builds_cancelled(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
-/* Issue 12, fault 4: a daemon that exits after its successor bound the
+/* A daemon that exits after its successor bound the
  * same path leaves the successor's socket alone. */
 static void test_successor_socket_kept(void **state) {
   (void)state;
@@ -1008,7 +1008,7 @@ static void test_successor_socket_kept(void **state) {
   rmdir(dir);
 }
 
-/* Issue 12, fault 7: a start that fails after binding leaves no socket. */
+/* A start that fails after binding leaves no socket. */
 static void test_failed_start_leaves_no_socket(void **state) {
   (void)state;
   char dir[] = "/tmp/raytree-fail-XXXXXX", path[64];
@@ -1311,7 +1311,7 @@ static void test_fd_exhaustion_logged(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
-/* Issue 12, fault 6: under an address-space limit, a build whose memory
+/* Under an address-space limit, a build whose memory
  * estimate does not fit is answered OUT_OF_MEMORY before any work, and the
  * daemon goes on serving (it used to abort inside PoCL). */
 static void test_memory_limit_answers(void **state) {

@@ -144,7 +144,7 @@ static void test_build_queued_then_answered(void **state) {
   rt_answer_free(&a);
 }
 
-/* The reproductions of issue 12, fault 1: the option's value is in the
+/* The reproductions of an attack: the option's value is in the
  * message (read before the message is freed; ASan catches the old read). */
 static void test_build_bad_enums(void **state) {
   (void)state;

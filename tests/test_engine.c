@@ -1173,7 +1173,7 @@ static int oom_child(void) {
 }
 
 /* A batch too big for the process's memory gets an error code, not an
- * abort (issue 12, fault 6): PoCL allocates buffers lazily, so the engine
+ * abort: PoCL allocates buffers lazily, so the engine
  * commits their memory itself when it reserves them. */
 static void test_out_of_memory(void **state) {
   (void)state;

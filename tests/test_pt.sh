@@ -4,7 +4,9 @@
 # many chunks so the overlapped pipeline runs. Asserts that every order
 # gives the same hit for every ray and the same image, that the JSON has
 # the fields docs/bench/pt.md is made from (and that net_speedup is what
-# it says), that the check catches a wrong hit, and that the tracer fails
+# it says), that the stream tracer's orders (libraytree_trace) agree with
+# Embree on every ray with every disagreement classified, that the check
+# catches a wrong hit, and that the tracer fails
 # with a clear error when no daemon is listening or an option is wrong.
 # Prints "N passed, N failed" for tests/run_tests.sh's tally.
 set -u
@@ -65,7 +67,15 @@ assert r["leaf_order_source"] == "server"  # this daemon knows leaf_order
 assert r["triangles"] > 0 and len(r["bounces"]) == len(r["rays_per_bounce"])
 assert len(r["bounces"]) >= 3, "fewer than 3 bounces traced"
 want = {"natural", "natural_packets", "tree_key", "tree_index", "morton",
-        "shuffled"}
+        "shuffled", "stream_natural", "stream_tree"}
+# The stream tracer's hits against Embree's, over every ray of every
+# bounce of both stream orders (stream_tree twice: serial and overlapped).
+ag = r["agreement"]
+assert ag["rays"] == 3 * sum(r["rays_per_bounce"]), ag
+assert ag["unexplained"] == 0, ag
+assert ag["same_primitive"] + ag["near_ties"] + ag["shared_edges"] == ag["rays"]
+assert ag["same_primitive"] >= 0.99 * ag["rays"], ag
+assert r["stream"]["group_size"] >= 1
 for b, n in zip(r["bounces"], r["rays_per_bounce"]):
     for k in ("bounce", "rays", "natural_ms", "orders", "best_order",
               "net_speedup"):
@@ -74,12 +84,14 @@ for b, n in zip(r["bounces"], r["rays_per_bounce"]):
     assert set(b["orders"]) == want, sorted(b["orders"])
     for name, o in b["orders"].items():
         for k in ("trace_ms", "classify_ms", "net_ms_serial",
-                  "net_ms_overlapped"):
+                  "net_ms_overlapped", "trace_ratio_median", "net_ratio_median"):
             assert o[k] >= 0, f"{name} {k}"
         assert abs(o["net_ms_serial"] - o["trace_ms"] - o["classify_ms"]) \
             <= 1e-3 + 1e-6 * o["net_ms_serial"] or name.startswith("tree") \
             or name == "morton", name
     assert b["orders"]["tree_key"]["classify_ms"] > 0
+    assert b["orders"]["stream_tree"]["classify_ms"] > 0
+    assert b["orders"]["stream_natural"]["classify_ms"] == 0
     best = b["orders"][b["best_order"]]["net_ms_overlapped"]
     assert b["best_order"] != "shuffled"
     assert abs(b["net_speedup"] - b["natural_ms"] / best) < 1e-3 * b["net_speedup"]
@@ -112,6 +124,33 @@ elif run room --obj ../shared/data/bunny.obj --width 32 --height 24 --spp 4 \
 else
   fail "bunny room" "$(cat "$tmp/room.err") ${msg:-}"
 fi
+# The stream tracer with small groups, the beam and the axis child order,
+# on 2 threads: still every hit agreeing with Embree's.
+if run stream --size 20 --width 48 --height 32 --spp 2 --bounces 3 \
+  --chunk-rays 700 --threads 2 --stream-group 64 --stream-beam 1 \
+  --stream-child 1 --stream-single 0 &&
+  msg=$(check_json "$tmp/stream.json" 2>&1); then
+  ok "stream orders with G 64, beam, axis order, 2 threads agree with Embree"
+else
+  fail "stream orders, other settings" "$(cat "$tmp/stream.err") ${msg:-}"
+fi
+# Light tracing: photons from the terrain's area light and the room's
+# ceiling light, every bounce in every order, hits checked the same way.
+if run light --size 20 --width 48 --height 32 --spp 2 --bounces 3 \
+  --chunk-rays 700 --light &&
+  msg=$(check_json "$tmp/light.json" 2>&1) &&
+  grep -q '"mode": "light"' "$tmp/light.json"; then
+  ok "--light on the terrain: every order and tracer agrees"
+else
+  fail "--light terrain" "$(cat "$tmp/light.err") ${msg:-}"
+fi
+if [ -r ../shared/data/bunny.obj ] && run lroom --obj ../shared/data/bunny.obj \
+  --width 32 --height 24 --spp 4 --bounces 3 --chunk-rays 1000 --light &&
+  msg=$(check_json "$tmp/lroom.json" 2>&1); then
+  ok "--light in the bunny room: every order and tracer agrees"
+elif [ -r ../shared/data/bunny.obj ]; then
+  fail "--light room" "$(cat "$tmp/lroom.err") ${msg:-}"
+fi
 # The image: a PNG of the asked size that is not one flat colour.
 if python3 - "$tmp/terrain.png" <<'PY'
 import struct, sys, zlib
@@ -139,8 +178,9 @@ fi
 "$PT" --socket "$tmp/rt.sock" --json --reps 1 --size 20 --width 48 \
   --height 32 --spp 2 --bounces 3 --inject-fault >"$tmp/fault.json" 2>&1
 rc=$?
-if [ $rc = 1 ] && grep -q '"identical": false' "$tmp/fault.json"; then
-  ok "a wrong hit in one order is caught: identical false, exit 1"
+if [ $rc = 1 ] && grep -q '"identical": false' "$tmp/fault.json" &&
+  python3 -c "import json,sys; a=json.load(open(sys.argv[1]))['agreement']; sys.exit(a['unexplained'] < 1)" "$tmp/fault.json"; then
+  ok "a wrong hit in one order is caught: identical false, a stream hit unexplained, exit 1"
 else
   fail "the fault was not caught (exit $rc)" "$(head -c 400 "$tmp/fault.json")"
 fi

@@ -1,5 +1,5 @@
 #!/bin/sh
-# The C tools' flags (issue 24 item 9): every bad value is refused with one
+# The C tools' flags: every bad value is refused with one
 # line on stderr and exit 2, within seconds, and sizes are checked against
 # the daemon's Info before anything is allocated; --help and --version exit
 # 0. Ends with "N passed, N failed" for tests/run_tests.sh.

@@ -176,7 +176,7 @@ static size_t frame_full_bytes(const rt_conn_t *c) {
 /* Grows the frame buffer to `bytes` (its first allocation when there is
  * none), within --max-buffered-bytes. Only bytes that are allocated are
  * charged, and a buffer at most doubles, so a frame holds no more than
- * twice what its client really sent (issue 12, fault 2). 0, or -1 after
+ * twice what its client really sent. 0, or -1 after
  * refusing the connection. */
 static int frame_reserve(rt_conn_t *c, size_t bytes) {
   rt_server_t *s = c->server;

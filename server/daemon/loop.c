@@ -146,7 +146,7 @@ static void maybe_finish(rt_server_t *s) {
 }
 
 /* Removes the socket file if it is still the one this daemon bound: a
- * successor may have bound the path since (issue 12, fault 4). */
+ * successor may have bound the path since. */
 static void unlink_own_socket(rt_server_t *s) {
   struct stat st;
   if (s->sock_bound && stat(s->cfg.socket, &st) == 0 &&

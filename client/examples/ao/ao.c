@@ -29,6 +29,7 @@
 #include "../common/png.h"
 #include "../common/sample.h"
 #include "raytree/client.h"
+#include "raytree/trace.h"
 #include "raytree/version.h"
 #include "util.h"
 
@@ -164,6 +165,71 @@ static double trace_packets(RTCScene scene, const rays_t *r,
   return rt_now_s() - t0;
 }
 
+/* Any hit through libraytree_trace in groups of G rays of order (NULL: as
+ * made); hit[i] = occluded. */
+static double trace_stream(const rt_trace_scene_t *sc, const rays_t *r,
+                           const float *tfar, const uint32_t *order,
+                           uint8_t *hit) {
+  rt_trace_rays_t rays = {r->o, r->d, NULL, tfar, r->n};
+  rt_trace_options_t opt;
+  rt_trace_options_default(&opt);
+  opt.order = order;
+  opt.beam = 0; /* measured: pays nothing here (docs/TRACE.md) */
+  rt_error_t err;
+  double t0 = rt_now_s();
+  if (rt_trace_occluded(sc, &rays, &opt, hit, &err) != RT_EOK) {
+    fprintf(stderr, "raytree-ao: the stream tracer: %s\n", err.msg);
+    exit(1);
+  }
+  return rt_now_s() - t0;
+}
+
+/* The closest hit of ray i within the AO radius, Embree's. */
+static rt_trace_hit_t embree_closest(RTCScene scene, const rays_t *r,
+                                     size_t i) {
+  struct RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  struct RTCRayHit rh;
+  memset(&rh, 0, sizeof(rh));
+  rh.ray.org_x = r->o[3 * i], rh.ray.org_y = r->o[3 * i + 1];
+  rh.ray.org_z = r->o[3 * i + 2];
+  rh.ray.dir_x = r->d[3 * i], rh.ray.dir_y = r->d[3 * i + 1];
+  rh.ray.dir_z = r->d[3 * i + 2];
+  rh.ray.tfar = r->tfar, rh.ray.mask = 0xffffffff;
+  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+  rtcIntersect1(scene, &ctx, &rh);
+  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID)
+    return (rt_trace_hit_t){RT_TRACE_MISS, 0, 0, 0};
+  return (rt_trace_hit_t){rh.hit.primID, rh.ray.tfar, 0, 0};
+}
+
+/* Rays whose stream occlusion (occ) differs from Embree's (ref): each is
+ * classified by the two tracers' closest hits within the radius, as
+ * raytree-pt's agreement (a near tie or an edge, none unexplained). */
+static void occlusion_agreement(RTCScene scene, const rt_trace_scene_t *sc,
+                                const rays_t *r, const float *tfar,
+                                const uint8_t *occ, const uint8_t *ref,
+                                rt_trace_agreement_t *total) {
+  for (size_t i = 0; i < r->n; i++) {
+    total->rays++;
+    if (occ[i] == ref[i]) {
+      total->same_primitive++;
+      continue;
+    }
+    rt_trace_rays_t one = {r->o + 3 * i, r->d + 3 * i, NULL, tfar + i, 1};
+    rt_trace_options_t opt;
+    rt_trace_options_default(&opt);
+    rt_trace_hit_t a, b = embree_closest(scene, r, i);
+    rt_error_t err;
+    rt_trace_agreement_t ag;
+    if (rt_trace_intersect(sc, &one, &opt, &a, &err) != RT_EOK)
+      exit(1);
+    rt_trace_agreement(sc, &one, &a, &b, 1e-4, 1e-5, &ag);
+    total->near_ties += ag.near_ties, total->shared_edges += ag.shared_edges;
+    total->unexplained += ag.unexplained + ag.same_primitive;
+  }
+}
+
 static void usage(FILE *f) {
   fprintf(f,
           "usage: raytree-ao [--socket PATH] [--size G | --obj FILE] "
@@ -201,11 +267,62 @@ static int number(const char *flag, const char *v, long lo, long hi) {
   return (int)x;
 }
 
-int main(int argc, char **argv) {
-  const char *socket_path = RT_DEFAULT_SOCKET, *obj = NULL, *png = NULL;
-  int g = 300, w = 320, h = 240, spp = 8, reps = 3, json = 0, shm = 0;
-  rt_leaf_order_t leaf_order = RT_LEAF_ORDER_KEY;
-  int timeout_ms = RT_CLIENT_TIMEOUT_MS;
+/* Everything one run holds: the options, the scene, the rays, the tree,
+ * the orders, and each rep's times. */
+typedef struct {
+  const char *socket_path, *obj, *png;
+  int g, w, h, spp, reps, json, shm, timeout_ms;
+  rt_leaf_order_t leaf_order;
+  demo_mesh_t m;
+  RTCDevice dev;
+  RTCScene scene;
+  rays_t r;
+  uint32_t hits, index_leaves;
+  rt_client_t *c;
+  rt_region_t *region; /* --shm: t is a view of it */
+  rt_tree_t t;
+  uint32_t *lstart, *lcount, *sstart, *scount, *morton, *shuffled;
+  uint8_t *hit[8];
+  rt_trace_scene_t *tsc;
+  float *tfar;
+  double classify[31], trace[4][31], morton_sort[31], shuffled_s[31],
+      spatial_s[31], leaf_sort_s[31], stream_s[2][31], stream_ratio[3][31];
+  size_t differ, occluded;
+  rt_trace_agreement_t agree;
+} ao_t;
+
+/* One option with a value; 0, or 2 (the exit status) with a message. */
+static int set_option(ao_t *x, const char *a, const char *v) {
+  if (!strcmp(a, "--socket"))
+    x->socket_path = v;
+  else if (!strcmp(a, "--obj"))
+    x->obj = v;
+  else if (!strcmp(a, "--png"))
+    x->png = v;
+  else if (!strcmp(a, "--size"))
+    x->g = number(a, v, 2, 4096);
+  else if (!strcmp(a, "--width"))
+    x->w = number(a, v, 1, 16384);
+  else if (!strcmp(a, "--height"))
+    x->h = number(a, v, 1, 16384);
+  else if (!strcmp(a, "--spp"))
+    x->spp = number(a, v, 1, 4096);
+  else if (!strcmp(a, "--reps"))
+    x->reps = number(a, v, 1, 31);
+  else if (!strcmp(a, "--leaf-order")) {
+    if (strcmp(v, "key") && strcmp(v, "index")) {
+      fprintf(stderr, "raytree-ao: --leaf-order takes key or index, got "
+                      "'%s'\n", v);
+      return 2;
+    }
+    x->leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
+  } else
+    x->timeout_ms = 1000 * number(a, v, 1, 86400);
+  return 0;
+}
+
+/* Fills x's options from argv; -1 to go on, else the exit status. */
+static int parse_args(int argc, char **argv, ao_t *x) {
   static const char *const valued[] = {
       "--socket", "--obj",  "--png",     "--size",      "--width",
       "--height", "--spp",  "--reps",    "--timeout",   "--leaf-order"};
@@ -219,12 +336,8 @@ int main(int argc, char **argv) {
       printf("raytree-ao %s\n", RT_VERSION);
       return 0;
     }
-    if (!strcmp(a, "--json")) {
-      json = 1;
-      continue;
-    }
-    if (!strcmp(a, "--shm")) {
-      shm = 1;
+    if (!strcmp(a, "--json") || !strcmp(a, "--shm")) {
+      *(a[2] == 'j' ? &x->json : &x->shm) = 1;
       continue;
     }
     int known = 0;
@@ -239,218 +352,295 @@ int main(int argc, char **argv) {
       return 2;
     }
     i++;
-    if (!strcmp(a, "--socket"))
-      socket_path = v;
-    else if (!strcmp(a, "--obj"))
-      obj = v;
-    else if (!strcmp(a, "--png"))
-      png = v;
-    else if (!strcmp(a, "--size"))
-      g = number(a, v, 2, 4096);
-    else if (!strcmp(a, "--width"))
-      w = number(a, v, 1, 16384);
-    else if (!strcmp(a, "--height"))
-      h = number(a, v, 1, 16384);
-    else if (!strcmp(a, "--spp"))
-      spp = number(a, v, 1, 4096);
-    else if (!strcmp(a, "--reps"))
-      reps = number(a, v, 1, 31);
-    else if (!strcmp(a, "--leaf-order")) {
-      if (strcmp(v, "key") && strcmp(v, "index")) {
-        fprintf(stderr, "raytree-ao: --leaf-order takes key or index, got "
-                        "'%s'\n", v);
-        return 2;
-      }
-      leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
-    }
-    else
-      timeout_ms = 1000 * number(a, v, 1, 86400);
+    if (set_option(x, a, v))
+      return 2;
   }
-  demo_mesh_t m = {0};
-  if (obj ? demo_load_obj(&m, obj, 0) : (demo_terrain(&m, g, &rng, 0, 0), 0)) {
-    fprintf(stderr, "raytree-ao: cannot read triangles from %s\n", obj);
-    return 2;
-  }
-  demo_mesh_bounds(&m);
-  RTCDevice dev = rtcNewDevice("threads=1");
-  RTCScene scene = demo_mesh_bvh(dev, &m);
-  rays_t r;
-  uint32_t hits;
-  make_rays(scene, &m, w, h, spp, &r, &hits);
+  return -1;
+}
 
-  /* Classify with the daemon: the round trip is the cost of (b), (c). */
+/* --shm: the rays go into a region once, before the timing, as a renderer
+ * would make them there; each build then sends only its request, and its
+ * answer is a view of the region (never freed). Origins, directions and
+ * the answer each on a 64-byte boundary, which a CPU device reads best
+ * (client.h). */
+static int shm_region(ao_t *x, const rt_options_t *opt, rt_shm_batch_t *sb) {
   rt_error_t err;
-  rt_client_t *c = rt_client_connect_timeout(socket_path, timeout_ms, &err);
-  if (c == NULL) {
+  uint64_t half = (12 * (uint64_t)x->r.n + 63) / 64 * 64;
+  uint64_t out = rt_shm_out_bytes(x->r.n, opt);
+  if ((x->region = rt_client_region_new(x->c, 2 * half + out, &err)) == NULL) {
     fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
     return 1;
   }
-  rt_batch_t batch = {r.o, r.d, r.n};
+  char *at = rt_region_data(x->region);
+  memcpy(at, x->r.o, 12 * x->r.n);
+  memcpy(at + half, x->r.d, 12 * x->r.n);
+  *sb = (rt_shm_batch_t){x->r.n, 0, half, 2 * half, out};
+  return 0;
+}
+
+/* Classify with the daemon, reps times: the round trip is the cost of
+ * (b), (c). Keeps the last tree. 0, or 1 with a message. */
+static int classify(ao_t *x) {
+  rt_error_t err;
+  x->c = rt_client_connect_timeout(x->socket_path, x->timeout_ms, &err);
+  if (x->c == NULL) {
+    fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
+    return 1;
+  }
+  rt_batch_t batch = {x->r.o, x->r.d, x->r.n};
   rt_options_t opt;
   rt_options_default(&opt);
-  opt.leaf_order = leaf_order;
-  /* --shm: the rays go into a region once, before the timing, as a
-   * renderer would make them there; each build then sends only its
-   * request, and its answer is a view of the region (never freed). */
-  rt_region_t *region = NULL;
+  opt.leaf_order = x->leaf_order;
   rt_shm_batch_t sb = {0};
-  if (shm) {
-    /* Origins, directions and the answer each on a 64-byte boundary,
-     * which a CPU device reads best (client.h). */
-    uint64_t half = (12 * (uint64_t)r.n + 63) / 64 * 64;
-    uint64_t out = rt_shm_out_bytes(r.n, &opt);
-    if ((region = rt_client_region_new(c, 2 * half + out, &err)) == NULL) {
-      fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
-      return 1;
-    }
-    char *at = rt_region_data(region);
-    memcpy(at, r.o, 12 * r.n);
-    memcpy(at + half, r.d, 12 * r.n);
-    sb = (rt_shm_batch_t){r.n, 0, half, 2 * half, out};
-  }
-  rt_tree_t t;
-  double classify[31], trace[4][31], morton_sort[31];
-  for (int k = 0; k < reps; k++) {
+  if (x->shm && shm_region(x, &opt, &sb))
+    return 1;
+  for (int k = 0; k < x->reps; k++) {
     double t0 = rt_now_s();
-    rt_code_t rc = shm ? rt_client_build_shm(c, region, &sb, &opt, &t, &err)
-                       : rt_client_build(c, &batch, &opt, &t, &err);
+    rt_code_t rc = x->shm
+                       ? rt_client_build_shm(x->c, x->region, &sb, &opt, &x->t, &err)
+                       : rt_client_build(x->c, &batch, &opt, &x->t, &err);
     if (rc != RT_EOK) {
       fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
       return 1;
     }
-    classify[k] = rt_now_s() - t0;
-    if (k + 1 < reps && !shm)
-      rt_tree_free(&t);
+    x->classify[k] = rt_now_s() - t0;
+    if (k + 1 < x->reps && !x->shm)
+      rt_tree_free(&x->t);
   }
-  uint32_t *lstart = malloc(4 * (t.n_leaves + 1)),
-           *lcount = malloc(4 * (t.n_leaves + 1));
-  /* Leaves whose rays come in index order: all of them under
-   * leaf_order = index (SPEC section 5), which shows the order reached the
-   * daemon. */
-  uint32_t index_leaves = 0;
-  for (uint32_t l = 0; l < t.n_leaves; l++) {
-    lstart[l] = t.first[t.leaves[l]];
-    lcount[l] = t.count[t.leaves[l]];
+  return 0;
+}
+
+/* The leaves as groups, the shuffle, the hit arrays, the stream tracer's
+ * scene and the rays' radius. 0, or 1 with a message. */
+static int prepare_orders(ao_t *x) {
+  const rt_tree_t *t = &x->t;
+  size_t n = x->r.n;
+  x->lstart = malloc(4 * (t->n_leaves + 1)), x->lcount = malloc(4 * (t->n_leaves + 1));
+  x->sstart = malloc(4 * (t->n_leaves + 1)), x->scount = malloc(4 * (t->n_leaves + 1));
+  /* Leaves whose rays come in index order: all of them under leaf_order =
+   * index (SPEC section 5), which shows the order reached the daemon. */
+  for (uint32_t l = 0; l < t->n_leaves; l++) {
+    x->lstart[l] = t->first[t->leaves[l]];
+    x->lcount[l] = t->count[t->leaves[l]];
     uint32_t up = 1;
-    for (uint32_t k = 1; k < lcount[l] && up; k++)
-      up = t.perm[lstart[l] + k - 1] < t.perm[lstart[l] + k];
-    index_leaves += up;
+    for (uint32_t k = 1; k < x->lcount[l] && up; k++)
+      up = t->perm[x->lstart[l] + k - 1] < t->perm[x->lstart[l] + k];
+    x->index_leaves += up;
   }
-  uint32_t *morton = malloc(4 * r.n + 4), *shuffled = malloc(4 * r.n + 4);
-  for (size_t i = 0; i < r.n; i++)
-    shuffled[i] = (uint32_t)i;
-  for (size_t i = r.n; i > 1; i--) { /* Fisher-Yates */
+  x->morton = malloc(4 * n + 4), x->shuffled = malloc(4 * n + 4);
+  for (size_t i = 0; i < n; i++)
+    x->shuffled[i] = (uint32_t)i;
+  for (size_t i = n; i > 1; i--) { /* Fisher-Yates */
     size_t j = (size_t)(demo_rnd(&rng) * (float)i) % i;
-    uint32_t x = shuffled[i - 1];
-    shuffled[i - 1] = shuffled[j];
-    shuffled[j] = x;
+    uint32_t s = x->shuffled[i - 1];
+    x->shuffled[i - 1] = x->shuffled[j];
+    x->shuffled[j] = s;
   }
-  uint8_t *hit[6];
-  for (int o = 0; o < 6; o++)
-    hit[o] = calloc(r.n + 1, 1);
-  double shuffled_s[31], spatial_s[31], leaf_sort_s[31];
-  uint32_t *sstart = malloc(4 * (t.n_leaves + 1)),
-           *scount = malloc(4 * (t.n_leaves + 1));
-  for (int k = 0; k < reps; k++) {
-    trace[0][k] = trace_single(scene, &r, NULL, hit[0]);
-    trace[1][k] = trace_single(scene, &r, t.perm, hit[1]);
-    trace[2][k] =
-        trace_packets(scene, &r, t.perm, lstart, lcount, t.n_leaves, hit[2]);
-    double t0 = rt_now_s();
-    demo_morton_order(r.o, r.d, 0, r.n, m.lo, m.hi, morton);
-    morton_sort[k] = rt_now_s() - t0;
-    trace[3][k] = trace_single(scene, &r, morton, hit[3]);
-    shuffled_s[k] = trace_single(scene, &r, shuffled, hit[4]);
-    /* (c'): the leaves by their first ray's origin, 10 bits an axis */
-    t0 = rt_now_s();
-    demo_leaf_groups(r.o, 0, &t, m.lo, m.hi, 10, sstart, scount);
-    leaf_sort_s[k] = rt_now_s() - t0;
-    spatial_s[k] =
-        trace_packets(scene, &r, t.perm, sstart, scount, t.n_leaves, hit[5]);
+  for (int o = 0; o < 8; o++)
+    x->hit[o] = calloc(n + 1, 1);
+  rt_error_t err;
+  if (rt_trace_scene_new(x->m.v, x->m.nv, x->m.tri, x->m.nt, &x->tsc, &err) !=
+      RT_EOK) {
+    fprintf(stderr, "raytree-ao: the stream tracer's scene: %s\n", err.msg);
+    return 1;
   }
-  /* Every order must agree on every ray. */
-  size_t differ = 0, occluded = 0;
-  for (size_t i = 0; i < r.n; i++) {
-    occluded += hit[0][i];
+  x->tfar = malloc(4 * n + 4);
+  for (size_t i = 0; i < n; i++)
+    x->tfar[i] = x->r.tfar;
+  return 0;
+}
+
+/* Rep k: every order once, in the same order each rep. */
+static void trace_rep(ao_t *x, int k) {
+  const rays_t *r = &x->r;
+  const rt_tree_t *t = &x->t;
+  x->trace[0][k] = trace_single(x->scene, r, NULL, x->hit[0]);
+  x->trace[1][k] = trace_single(x->scene, r, t->perm, x->hit[1]);
+  x->trace[2][k] = trace_packets(x->scene, r, t->perm, x->lstart, x->lcount,
+                                 t->n_leaves, x->hit[2]);
+  double t0 = rt_now_s();
+  demo_morton_order(r->o, r->d, 0, r->n, x->m.lo, x->m.hi, x->morton);
+  x->morton_sort[k] = rt_now_s() - t0;
+  x->trace[3][k] = trace_single(x->scene, r, x->morton, x->hit[3]);
+  x->shuffled_s[k] = trace_single(x->scene, r, x->shuffled, x->hit[4]);
+  /* (c'): the leaves by their first ray's origin, 10 bits an axis */
+  t0 = rt_now_s();
+  demo_leaf_groups(r->o, 0, t, x->m.lo, x->m.hi, 10, x->sstart, x->scount);
+  x->leaf_sort_s[k] = rt_now_s() - t0;
+  x->spatial_s[k] = trace_packets(x->scene, r, t->perm, x->sstart, x->scount,
+                                  t->n_leaves, x->hit[5]);
+  x->stream_s[0][k] = trace_stream(x->tsc, r, x->tfar, NULL, x->hit[6]);
+  x->stream_s[1][k] = trace_stream(x->tsc, r, x->tfar, t->perm, x->hit[7]);
+  x->stream_ratio[0][k] = x->trace[0][k] / x->stream_s[0][k];
+  x->stream_ratio[1][k] = x->trace[0][k] / x->stream_s[1][k];
+  x->stream_ratio[2][k] =
+      x->trace[0][k] / (x->stream_s[1][k] + x->classify[k]);
+}
+
+/* Every Embree order must agree on every ray; the stream orders' every
+ * difference must be classified. */
+static void check(ao_t *x) {
+  occlusion_agreement(x->scene, x->tsc, &x->r, x->tfar, x->hit[6], x->hit[0],
+                      &x->agree);
+  occlusion_agreement(x->scene, x->tsc, &x->r, x->tfar, x->hit[7], x->hit[0],
+                      &x->agree);
+  for (size_t i = 0; i < x->r.n; i++) {
+    x->occluded += x->hit[0][i];
     for (int o = 1; o < 6; o++)
-      differ += hit[o][i] != hit[0][i];
+      x->differ += x->hit[o][i] != x->hit[0][i];
   }
-  if (png) {
-    uint8_t *img = malloc((size_t)w * h);
-    uint32_t *open_rays = calloc((size_t)w * h, 4),
-             *all = calloc((size_t)w * h, 4);
-    for (size_t i = 0; i < r.n; i++) {
-      all[r.pixel_of[i]]++;
-      open_rays[r.pixel_of[i]] += !hit[2][i];
-    }
-    for (int p = 0; p < w * h; p++)
-      img[p] = all[p] ? (uint8_t)(255.0 * open_rays[p] / all[p] + 0.5) : 40;
-    demo_write_png(png, img, w, h, 1);
-    free(img), free(open_rays), free(all);
+}
+
+static void write_png(const ao_t *x) {
+  int w = x->w, h = x->h;
+  uint8_t *img = malloc((size_t)w * h);
+  uint32_t *open_rays = calloc((size_t)w * h, 4), *all = calloc((size_t)w * h, 4);
+  for (size_t i = 0; i < x->r.n; i++) {
+    all[x->r.pixel_of[i]]++;
+    open_rays[x->r.pixel_of[i]] += !x->hit[2][i];
   }
-  double cl = rt_median(classify, (size_t)(reps)),
-         ms = rt_median(morton_sort, (size_t)(reps));
-  double ta = rt_median(trace[0], (size_t)(reps)),
-         tb = rt_median(trace[1], (size_t)(reps)),
-         tc = rt_median(trace[2], (size_t)(reps)),
-         td = rt_median(trace[3], (size_t)(reps)),
-         tsh = rt_median(shuffled_s, (size_t)(reps)),
-         tsp = rt_median(spatial_s, (size_t)(reps)),
-         lsort = rt_median(leaf_sort_s, (size_t)(reps));
-  if (json)
-    printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
-           "%zu, \"differ\": %zu, \"leaves\": %u, \"classify_s\": %.6f, "
-           "\"engine_s\": %.6f, \"morton_sort_s\": %.6f, \"trace_s\": "
-           "{\"original\": %.6f, \"perm\": %.6f, \"leaf_packets\": %.6f, "
-           "\"morton\": %.6f, \"shuffled\": %.6f, "
-           "\"leaf_packets_spatial\": %.6f}, \"leaf_sort_s\": %.6f, "
-           "\"net_speedup\": {\"perm\": %.4f, \"leaf_packets\": %.4f, "
-           "\"morton\": %.4f, \"leaf_packets_spatial\": %.4f}, "
-           "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
-           "\"leaf_packets\": %.4f, \"morton\": %.4f, "
-           "\"leaf_packets_spatial\": %.4f}, \"shm\": %s, "
-           "\"leaf_order\": \"%s\", \"leaves_in_index_order\": %u}\n",
-           m.nt, r.n, hits, occluded, differ, t.n_leaves, cl, t.timings.total,
-           ms, ta, tb, tc, td, tsh, tsp, lsort, ta / (tb + cl), ta / (tc + cl),
-           ta / (td + ms), ta / (tsp + cl + lsort), tsh / (tb + cl),
-           tsh / (tc + cl), tsh / (td + ms), tsh / (tsp + cl + lsort),
-           shm ? "true" : "false",
-           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key", index_leaves);
-  else {
-    printf("scene         %zu triangles%s%s\n", m.nt, obj ? " from " : "",
-           obj ? obj : " (terrain and boxes)");
-    printf("rays          %zu AO rays from %u hits (%dx%d, %d each), %.1f%% "
-           "occluded\n",
-           r.n, hits, w, h, spp, 100.0 * occluded / (r.n ? r.n : 1));
-    printf("classify      raytreed round trip %.2f ms (engine %.2f ms; %s, "
-           "leaf_order %s), %u leaves; Morton sort %.2f ms\n",
-           cl * 1e3, t.timings.total * 1e3, shm ? "shared memory" : "inline",
-           leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key", t.n_leaves,
-           ms * 1e3);
-    printf("trace ms      (a) original %.2f  (b) perm %.2f  (c) leaf packets "
-           "%.2f  (d) Morton %.2f\n",
-           ta * 1e3, tb * 1e3, tc * 1e3, td * 1e3);
-    printf("              (s) shuffled %.2f  (c') leaves by origin %.2f "
-           "(+%.2f ms leaf sort)\n",
-           tsh * 1e3, tsp * 1e3, lsort * 1e3);
-    printf("net speedup   (c') %.2fx over (a), %.2fx over (s)\n",
-           ta / (tsp + cl + lsort), tsh / (tsp + cl + lsort));
-    printf("net speedup   (b) %.2fx  (c) %.2fx  (d) %.2fx over (a), "
-           "classification counted\n",
-           ta / (tb + cl), ta / (tc + cl), ta / (td + ms));
-    printf("              (b) %.2fx  (c) %.2fx  (d) %.2fx over (s)\n",
-           tsh / (tb + cl), tsh / (tc + cl), tsh / (td + ms));
-    printf("check         %s\n", differ ? "ORDERS DISAGREE"
-                                        : "every order gives the same "
-                                          "occlusion for every ray");
-  }
-  if (shm) /* t is a view of the region */
-    rt_client_region_free(c, region, &err);
+  for (int p = 0; p < w * h; p++)
+    img[p] = all[p] ? (uint8_t)(255.0 * open_rays[p] / all[p] + 0.5) : 40;
+  demo_write_png(x->png, img, w, h, 1);
+  free(img), free(open_rays), free(all);
+}
+
+/* The medians over the reps. */
+typedef struct {
+  double cl, ms, ta, tb, tc, td, tsh, tsp, lsort, sn, st, rn, rt, rnet;
+} medians_t;
+
+/* rt_median sorts its array: call once the reps' pairings are used. */
+static medians_t medians(ao_t *x) {
+  size_t n = (size_t)x->reps;
+  return (medians_t){rt_median(x->classify, n),        rt_median(x->morton_sort, n),
+                     rt_median(x->trace[0], n),        rt_median(x->trace[1], n),
+                     rt_median(x->trace[2], n),        rt_median(x->trace[3], n),
+                     rt_median(x->shuffled_s, n),      rt_median(x->spatial_s, n),
+                     rt_median(x->leaf_sort_s, n),     rt_median(x->stream_s[0], n),
+                     rt_median(x->stream_s[1], n),     rt_median(x->stream_ratio[0], n),
+                     rt_median(x->stream_ratio[1], n), rt_median(x->stream_ratio[2], n)};
+}
+static void print_json(const ao_t *x, const medians_t *d) {
+  printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
+         "%zu, \"differ\": %zu, \"leaves\": %u, \"classify_s\": %.6f, "
+         "\"engine_s\": %.6f, \"morton_sort_s\": %.6f, \"trace_s\": "
+         "{\"original\": %.6f, \"perm\": %.6f, \"leaf_packets\": %.6f, "
+         "\"morton\": %.6f, \"shuffled\": %.6f, "
+         "\"leaf_packets_spatial\": %.6f}, \"leaf_sort_s\": %.6f, "
+         "\"net_speedup\": {\"perm\": %.4f, \"leaf_packets\": %.4f, "
+         "\"morton\": %.4f, \"leaf_packets_spatial\": %.4f}, "
+         "\"net_speedup_vs_shuffled\": {\"perm\": %.4f, "
+         "\"leaf_packets\": %.4f, \"morton\": %.4f, "
+         "\"leaf_packets_spatial\": %.4f}, \"shm\": %s, "
+         "\"leaf_order\": \"%s\", \"leaves_in_index_order\": %u, ",
+         x->m.nt, x->r.n, x->hits, x->occluded, x->differ, x->t.n_leaves,
+         d->cl, x->t.timings.total, d->ms, d->ta, d->tb, d->tc, d->td, d->tsh,
+         d->tsp, d->lsort, d->ta / (d->tb + d->cl), d->ta / (d->tc + d->cl),
+         d->ta / (d->td + d->ms), d->ta / (d->tsp + d->cl + d->lsort),
+         d->tsh / (d->tb + d->cl), d->tsh / (d->tc + d->cl),
+         d->tsh / (d->td + d->ms), d->tsh / (d->tsp + d->cl + d->lsort),
+         x->shm ? "true" : "false",
+         x->leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key",
+         x->index_leaves);
+  printf("\"stream\": {\"stream_natural\": {\"trace_s\": %.6f, "
+         "\"trace_ratio_median\": %.4f, \"net_ratio_median\": %.4f}, "
+         "\"stream_tree\": {\"trace_s\": %.6f, \"trace_ratio_median\": "
+         "%.4f, \"net_ratio_median\": %.4f}}, \"agreement\": {\"rays\": "
+         "%zu, \"same_occlusion\": %zu, \"near_ties\": %zu, "
+         "\"shared_edges\": %zu, \"unexplained\": %zu}}\n",
+         d->sn, d->rn, d->rn, d->st, d->rt, d->rnet, x->agree.rays,
+         x->agree.same_primitive, x->agree.near_ties, x->agree.shared_edges,
+         x->agree.unexplained);
+}
+
+static void print_text(const ao_t *x, const medians_t *d) {
+  printf("scene         %zu triangles%s%s\n", x->m.nt, x->obj ? " from " : "",
+         x->obj ? x->obj : " (terrain and boxes)");
+  printf("rays          %zu AO rays from %u hits (%dx%d, %d each), %.1f%% "
+         "occluded\n", x->r.n, x->hits, x->w, x->h, x->spp,
+         100.0 * x->occluded / (x->r.n ? x->r.n : 1));
+  printf("classify      raytreed round trip %.2f ms (engine %.2f ms; %s, "
+         "leaf_order %s), %u leaves; Morton sort %.2f ms\n",
+         d->cl * 1e3, x->t.timings.total * 1e3,
+         x->shm ? "shared memory" : "inline",
+         x->leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key",
+         x->t.n_leaves, d->ms * 1e3);
+  printf("trace ms      (a) original %.2f  (b) perm %.2f  (c) leaf packets "
+         "%.2f  (d) Morton %.2f\n",
+         d->ta * 1e3, d->tb * 1e3, d->tc * 1e3, d->td * 1e3);
+  printf("              (s) shuffled %.2f  (c') leaves by origin %.2f "
+         "(+%.2f ms leaf sort)\n",
+         d->tsh * 1e3, d->tsp * 1e3, d->lsort * 1e3);
+  printf("net speedup   (c') %.2fx over (a), %.2fx over (s)\n",
+         d->ta / (d->tsp + d->cl + d->lsort),
+         d->tsh / (d->tsp + d->cl + d->lsort));
+  printf("net speedup   (b) %.2fx  (c) %.2fx  (d) %.2fx over (a), "
+         "classification counted\n",
+         d->ta / (d->tb + d->cl), d->ta / (d->tc + d->cl),
+         d->ta / (d->td + d->ms));
+  printf("              (b) %.2fx  (c) %.2fx  (d) %.2fx over (s)\n",
+         d->tsh / (d->tb + d->cl), d->tsh / (d->tc + d->cl),
+         d->tsh / (d->td + d->ms));
+  printf("stream        natural %.2f ms (%.2fx (a)), tree %.2f ms (%.2fx "
+         "(a), %.2fx net); agreement: %zu of %zu same, %zu near ties, %zu "
+         "edges, %zu unexplained\n",
+         1e3 * d->sn, d->rn, 1e3 * d->st, d->rt, d->rnet,
+         x->agree.same_primitive, x->agree.rays, x->agree.near_ties,
+         x->agree.shared_edges, x->agree.unexplained);
+  printf("check         %s\n", x->differ ? "ORDERS DISAGREE"
+                                         : "every order gives the same "
+                                           "occlusion for every ray");
+}
+
+static void ao_free(ao_t *x) {
+  rt_error_t err;
+  if (x->shm && x->region) /* t is a view of the region */
+    rt_client_region_free(x->c, x->region, &err);
   else
-    rt_tree_free(&t);
-  rt_client_close(c);
-  rtcReleaseScene(scene);
-  rtcReleaseDevice(dev);
-  demo_mesh_free(&m);
-  return differ ? 1 : 0;
+    rt_tree_free(&x->t);
+  if (x->c)
+    rt_client_close(x->c);
+  rtcReleaseScene(x->scene);
+  rtcReleaseDevice(x->dev);
+  rt_trace_scene_free(x->tsc);
+  free(x->tfar), free(x->lstart), free(x->lcount), free(x->sstart);
+  free(x->scount), free(x->morton), free(x->shuffled);
+  for (int o = 0; o < 8; o++)
+    free(x->hit[o]);
+  demo_mesh_free(&x->m);
+}
+
+int main(int argc, char **argv) {
+  static ao_t x; /* big: its per-rep arrays */
+  x = (ao_t){.socket_path = RT_DEFAULT_SOCKET, .g = 300, .w = 320, .h = 240,
+             .spp = 8, .reps = 3, .leaf_order = RT_LEAF_ORDER_KEY,
+             .timeout_ms = RT_CLIENT_TIMEOUT_MS};
+  int rc = parse_args(argc, argv, &x);
+  if (rc >= 0)
+    return rc;
+  if (x.obj ? demo_load_obj(&x.m, x.obj, 0)
+            : (demo_terrain(&x.m, x.g, &rng, 0, 0), 0)) {
+    fprintf(stderr, "raytree-ao: cannot read triangles from %s\n", x.obj);
+    return 2;
+  }
+  demo_mesh_bounds(&x.m);
+  x.dev = rtcNewDevice("threads=1");
+  x.scene = demo_mesh_bvh(x.dev, &x.m);
+  make_rays(x.scene, &x.m, x.w, x.h, x.spp, &x.r, &x.hits);
+  if (classify(&x) || prepare_orders(&x))
+    return 1;
+  for (int k = 0; k < x.reps; k++)
+    trace_rep(&x, k);
+  check(&x);
+  if (x.png)
+    write_png(&x);
+  medians_t d = medians(&x);
+  if (x.json)
+    print_json(&x, &d);
+  else
+    print_text(&x, &d);
+  int wrong = x.differ || x.agree.unexplained;
+  ao_free(&x);
+  return wrong ? 1 : 0;
 }

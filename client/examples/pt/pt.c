@@ -38,6 +38,7 @@
 #include "order.h"
 #include "raytree/client.h"
 #include "scene.h"
+#include "streamtrace.h"
 #include "trace.h"
 #include "util.h"
 #include "wavefront.h"
@@ -49,8 +50,16 @@ typedef enum {
   K_NATURAL_PACKETS,
   K_TREE,
   K_MORTON,
-  K_SHUFFLED
+  K_SHUFFLED,
+  K_STREAM_NATURAL, /* libraytree_trace, groups of G in stream order */
+  K_STREAM_TREE     /* libraytree_trace, groups of G of the tree order */
 } kind_t;
+
+/* The stream orders trace natural's rays (they run no wavefront of their
+ * own, so one differing hit cannot change their later bounces) and are
+ * checked against natural's hits by classification, not bit for bit. */
+#define IS_STREAM(k) ((k) == K_STREAM_NATURAL || (k) == K_STREAM_TREE)
+#define IS_TREE(k) ((k) == K_TREE || (k) == K_STREAM_TREE)
 
 /* The order of the rays inside a tree's leaves: SPEC section 5's key and
  * index, or by origin (a Morton code at 21 bits an axis, sorted here). */
@@ -88,6 +97,8 @@ typedef struct {
   size_t chunk;    /* rays a classification request */
   int fault;       /* --inject-fault: the test's proof that the check bites */
   int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
+  pt_tracer_t tracer; /* the stream orders' */
+  int light;          /* --light: bounce 0 is photons from the lights */
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -196,6 +207,19 @@ static void trace_grouped(ctx_t *x, order_t *o, const uint32_t *order,
     }
 }
 
+/* Traces chunk c's groups g0 .. (tree orders) or its stream tree order. */
+static void trace_chunk(ctx_t *x, order_t *o, size_t c, size_t g0,
+                        pt_hit_t *hit) {
+  if (o->kind != K_STREAM_TREE) {
+    trace_grouped(x, o, o->order, g0, hit);
+    return;
+  }
+  rt_batch_t b = chunk_batch(x, &o->s, c);
+  size_t base = (size_t)(b.origins - o->s.o) / 3;
+  const uint32_t *local = pt_stream_local(&x->tracer, o->order + base, base, b.n);
+  pt_stream_trace(&x->tracer, &o->s, base, b.n, local, hit);
+}
+
 /* Classify a chunk, then trace it; chunk after chunk. */
 static void tree_serial(ctx_t *x, order_t *o, int rep) {
   double rt = 0, leaf = 0, tr = 0;
@@ -209,7 +233,7 @@ static void tree_serial(ctx_t *x, order_t *o, int rep) {
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
     double t2 = rt_now_s();
-    trace_grouped(x, o, o->order, g0, o->hit);
+    trace_chunk(x, o, c, g0, o->hit);
     double t3 = rt_now_s();
     rt += t1 - t0, leaf += t2 - t1, tr += t3 - t2;
   }
@@ -232,7 +256,7 @@ static void tree_overlapped(ctx_t *x, order_t *o, int rep) {
       send_chunk(x, o, sent++);
     size_t g0 = tree_groups(x, o, c, &t);
     rt_tree_free(&t);
-    trace_grouped(x, o, o->order, g0, o->hit2);
+    trace_chunk(x, o, c, g0, o->hit2);
   }
   o->overlapped[rep] = rt_now_s() - t0;
 }
@@ -311,7 +335,15 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
     if (x->fault && n > 0) /* one ray's hit a step further away */
       o->hit[n / 2].t = nextafterf(o->hit[n / 2].t, INFINITY);
     break;
+  case K_STREAM_NATURAL:
+    pt_stream_trace(&x->tracer, &o->s, 0, n, NULL, o->hit);
+    if (x->fault && n > 0) /* a hit half as far again, or one made up */
+      o->hit[n / 2] = o->hit[n / 2].prim == PT_MISS
+                          ? (pt_hit_t){0, 1.0f}
+                          : (pt_hit_t){o->hit[n / 2].prim, 1.5f * o->hit[n / 2].t};
+    break;
   case K_TREE:
+  case K_STREAM_TREE:
     tree_serial(x, o, rep);
     tree_overlapped(x, o, rep);
     return;
@@ -326,11 +358,18 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
 
 /* Sizes o's arrays for its stream and makes the orders that cost the
  * renderer nothing: packets of 16 in stream order, the shuffle. */
-static void prepare(order_t *o, int bounce, int group_trace) {
+static void prepare(order_t *o, int bounce, int group_trace,
+                    const pt_stream_t *nat) {
+  if (IS_STREAM(o->kind)) { /* natural's rays, as they are this bounce */
+    pt_stream_reserve(&o->s, nat->n);
+    o->s.n = nat->n;
+    memcpy(o->s.o, nat->o, 12 * nat->n), memcpy(o->s.d, nat->d, 12 * nat->n);
+    memcpy(o->s.path, nat->path, 4 * nat->n);
+  }
   size_t n = o->s.n;
   if (n + 1 > o->cap) { /* only what the order uses: big scenes are big */
-    int chunked = o->kind == K_TREE || o->kind == K_MORTON,
-        grouped = o->kind == K_TREE || o->kind == K_NATURAL_PACKETS;
+    int chunked = IS_TREE(o->kind) || o->kind == K_MORTON,
+        grouped = IS_TREE(o->kind) || o->kind == K_NATURAL_PACKETS;
     free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
     o->cap = n + 1;
     o->hit = xcalloc(o->cap, sizeof(pt_hit_t));
@@ -371,7 +410,7 @@ static size_t hit_differences(const order_t *ref, const order_t *o,
 
 /* ---- results -------------------------------------------------------- */
 
-#define MAX_ORDERS 8
+#define MAX_ORDERS 10
 
 typedef struct {
   double trace, classify, roundtrip, leaf, serial, overlapped; /* ms */
@@ -390,9 +429,10 @@ typedef struct {
 
 /* The k-th ray o traced in its last run. */
 static uint32_t traced(const order_t *o, size_t *g, size_t *r, size_t k) {
-  if (o->kind == K_NATURAL || o->kind == K_NATURAL_PACKETS)
+  if (o->kind == K_NATURAL || o->kind == K_NATURAL_PACKETS ||
+      o->kind == K_STREAM_NATURAL)
     return (uint32_t)k;
-  if (o->kind != K_TREE)
+  if (!IS_TREE(o->kind))
     return o->order[k];
   while (*r >= o->count[*g]) /* groups in trace order */
     *r = 0, ++*g;
@@ -473,16 +513,29 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
   printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
          "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
          "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
-         "\"reps\": %d, \"group_trace\": \"%s\", \"leaf_order_source\": "
+         "\"reps\": %d, \"mode\": \"%s\", \"group_trace\": \"%s\", "
+         "\"leaf_order_source\": "
          "\"%s\", \"rays_per_bounce\": [",
          x->sc.m.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
-         x->chunk, ords[0].opt.leaf_size, reps,
+         x->chunk, ords[0].opt.leaf_size, reps, x->light ? "light" : "camera",
          group_trace_names[x->group_trace], leaf_order_source);
   for (int b = 0; b < n_b; b++)
     printf("%s%zu", b ? ", " : "", res[b].rays);
+  const rt_trace_agreement_t *ag = &x->tracer.agree;
+  const rt_trace_options_t *so = &x->tracer.opt;
   printf("], \"identical\": %s, \"hit_differences\": %zu, "
-         "\"image_differences\": %zu, \"bounces\": [",
-         hit_diff || image_diff ? "false" : "true", hit_diff, image_diff);
+         "\"image_differences\": %zu, \"agreement\": {\"rays\": %zu, "
+         "\"same_primitive\": %zu, \"near_ties\": %zu, \"shared_edges\": "
+         "%zu, \"unexplained\": %zu, \"max_rel_t\": %.3g}, \"stream\": "
+         "{\"group_size\": %u, \"beam\": %d, \"child_order\": %d, "
+         "\"single_max\": %u, "
+         "\"isa\": \"%s\", \"bvh_build_ms\": %.1f}, \"bounces\": [",
+         hit_diff || image_diff ? "false" : "true", hit_diff, image_diff,
+         ag->rays, ag->same_primitive, ag->near_ties, ag->shared_edges,
+         ag->unexplained, ag->max_rel_t, so->group_size, so->beam,
+         (int)so->child_order, so->single_max,
+         rt_trace_isa_supported(RT_TRACE_ISA_AVX2) ? "avx2" : "scalar",
+         1e3 * x->tracer.build_s);
   for (int b = 0; b < n_b; b++) {
     const bounce_result_t *r = &res[b];
     int best, best_tree;
@@ -510,6 +563,9 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
            ords[best].name, nat / r->r[best].overlapped,
            ords[best].kind == K_TREE || ords[best].kind == K_MORTON
                ? "reorder"
+           : ords[best].kind == K_STREAM_TREE ? "reorder, stream tracer"
+           : ords[best].kind == K_STREAM_NATURAL
+               ? "stream tracer, natural order"
                : "keep the natural order: no classification pays");
     if (best_tree >= 0) {
       const order_result_t *t = &r->r[best_tree];
@@ -549,6 +605,11 @@ static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
            best == 0 ? " (keeps the natural order: no classification pays)"
                      : "");
   }
+  const rt_trace_agreement_t *ag = &x->tracer.agree;
+  printf("stream   agreement with Embree over %zu rays: %zu same, %zu near "
+         "ties, %zu shared edges, %zu unexplained\n",
+         ag->rays, ag->same_primitive, ag->near_ties, ag->shared_edges,
+         ag->unexplained);
   printf("check    %s (%zu hit, %zu radiance differences)\n",
          hit_diff || image_diff ? "ORDERS DISAGREE"
                                 : "every order gives the same hit for every "
@@ -564,7 +625,10 @@ static const char usage[] =
     "         [--chunk-rays C] [--leaf-size L]\n"
     "         [--leaf-orders key,index,origin] [--group-trace "
     "packets|single|stream]\n"
-    "         [--reps R] [--png OUT.png] [--json]\n";
+    "         [--reps R] [--png OUT.png] [--json] [--light]\n"
+    "         [--orders natural_packets,...,stream_tree] [--stream-group G] [--stream-beam 0|1] [--stream-child "
+    "0|1|2 (direction, axis, stored)]\n"
+    "         [--stream-single N (lists of up to N rays go on alone)]\n";
 
 static long number(const char *flag, const char *v, long lo, long hi) {
   char *end;
@@ -577,6 +641,20 @@ static long number(const char *flag, const char *v, long lo, long hi) {
     exit(2);
   }
   return x;
+}
+
+/* Keeps the orders --orders names (natural always: the baseline). */
+static int keep_orders(order_t *ords, int n, const char *list) {
+  int kept = 1;
+  for (int i = 1; i < n; i++) {
+    const char *at = strstr(list, ords[i].name);
+    size_t len = strlen(ords[i].name);
+    while (at && ((at > list && at[-1] != ',') || (at[len] && at[len] != ',')))
+      at = strstr(at + 1, ords[i].name);
+    if (at)
+      ords[kept++] = ords[i];
+  }
+  return kept;
 }
 
 /* Adds the tree orders --leaf-orders names: any of key, index, origin. */
@@ -593,7 +671,7 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
     int m = 0;
     while (m < 3 && strcmp(tok, modes[m]))
       m++;
-    if (m == 3 || n == MAX_ORDERS - 2) {
+    if (m == 3 || n == MAX_ORDERS - 4) {
       fprintf(stderr,
               "raytree-pt: --leaf-orders takes a list of key, "
               "index and origin, such as key,index; got \"%s\"\n",
@@ -612,20 +690,70 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
   return n;
 }
 
-int main(int argc, char **argv) {
-  const char *socket_path = NULL, *obj = NULL, *png = NULL,
-             *leaf_orders = "key,index";
-  int g = 300, w = 320, h = 240, spp = 4, bounces = 3, threads = 1, reps = 3,
-      json = 0, fault = 0, group_trace = TRACE_PACKETS;
-  long chunk = 1 << 17, leaf_size = 64;
+/* The command line. */
+typedef struct {
+  const char *socket_path, *obj, *png, *leaf_orders, *only;
+  int g, w, h, spp, bounces, threads, reps, json, fault, group_trace, light;
+  int stream_beam, stream_child;
+  long chunk, leaf_size, stream_group, stream_single;
+} args_t;
+
+/* One option with a value; 0, or 2 (the exit status) with a message. */
+static int set_option(args_t *o, const char *a, const char *v) {
+  static const char *const flags[] = {"--socket", "--obj", "--png",
+                                      "--leaf-orders", "--orders"};
+  const char **strs[] = {&o->socket_path, &o->obj, &o->png, &o->leaf_orders,
+                         &o->only};
+  for (int k = 0; k < 5; k++)
+    if (!strcmp(a, flags[k])) {
+      *strs[k] = v;
+      return 0;
+    }
+  if (!strcmp(a, "--group-trace")) {
+    for (o->group_trace = 0;
+         o->group_trace < 3 && strcmp(v, group_trace_names[o->group_trace]);)
+      o->group_trace++;
+    if (o->group_trace < 3)
+      return 0;
+    fprintf(stderr, "raytree-pt: --group-trace is packets, single or "
+                    "stream, got \"%s\"\n", v);
+    return 2;
+  }
+  /* XX(flag, field, lo, hi) */
+#define PT_NUMBERS(XX)                                                         \
+  XX("--size", g, 2, 20000) XX("--width", w, 1, 16384)                         \
+  XX("--height", h, 1, 16384) XX("--spp", spp, 1, 4096)                        \
+  XX("--bounces", bounces, 0, 64) XX("--threads", threads, 1, 64)              \
+  XX("--chunk-rays", chunk, 0, 1l << 30) XX("--leaf-size", leaf_size, 1, 1l << 30) \
+  XX("--reps", reps, 1, MAX_REPS) XX("--stream-group", stream_group, 1, 65536) \
+  XX("--stream-beam", stream_beam, 0, 1) XX("--stream-child", stream_child, 0, 2) \
+  XX("--stream-single", stream_single, 0, 65536)
+#define XX(flag, field, lo, hi)                                                \
+  if (!strcmp(a, flag)) {                                                      \
+    o->field = (__typeof__(o->field))number(a, v, lo, hi);                     \
+    return 0;                                                                  \
+  }
+  PT_NUMBERS(XX)
+#undef XX
+  fprintf(stderr, "raytree-pt: unknown option %s\n%s", a, usage);
+  return 2;
+}
+
+/* Fills o from argv; returns -1 to go on, else the exit status. */
+static int parse_args(int argc, char **argv, args_t *o) {
+  *o = (args_t){.leaf_orders = "key,index", .g = 300, .w = 320, .h = 240,
+                .spp = 4, .bounces = 3, .threads = 1, .reps = 3,
+                .group_trace = TRACE_PACKETS, .chunk = 1 << 17,
+                .leaf_size = 64, .stream_group = 1024, .stream_single = 4,
+                .stream_child = RT_TRACE_CHILDREN_DIRECTION};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--json")) {
-      json = 1;
-      continue;
-    }
-    if (!strcmp(a, "--inject-fault")) { /* for tests/test_pt.sh only */
-      fault = 1;
+    int *flag = !strcmp(a, "--json")           ? &o->json
+                : !strcmp(a, "--light")        ? &o->light /* photons */
+                : !strcmp(a, "--inject-fault") ? &o->fault /* test_pt.sh */
+                                               : NULL;
+    if (flag) {
+      *flag = 1;
       continue;
     }
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -637,145 +765,157 @@ int main(int argc, char **argv) {
       return 2;
     }
     i++;
-    if (!strcmp(a, "--socket"))
-      socket_path = v;
-    else if (!strcmp(a, "--obj"))
-      obj = v;
-    else if (!strcmp(a, "--png"))
-      png = v;
-    else if (!strcmp(a, "--leaf-orders"))
-      leaf_orders = v;
-    else if (!strcmp(a, "--group-trace")) {
-      for (group_trace = 0;
-           group_trace < 3 && strcmp(v, group_trace_names[group_trace]);)
-        group_trace++;
-      if (group_trace == 3) {
-        fprintf(stderr,
-                "raytree-pt: --group-trace is packets, single or "
-                "stream, got \"%s\"\n",
-                v);
-        return 2;
-      }
-    } else if (!strcmp(a, "--size"))
-      g = (int)number(a, v, 2, 20000);
-    else if (!strcmp(a, "--width"))
-      w = (int)number(a, v, 1, 16384);
-    else if (!strcmp(a, "--height"))
-      h = (int)number(a, v, 1, 16384);
-    else if (!strcmp(a, "--spp"))
-      spp = (int)number(a, v, 1, 4096);
-    else if (!strcmp(a, "--bounces"))
-      bounces = (int)number(a, v, 0, 64);
-    else if (!strcmp(a, "--threads"))
-      threads = (int)number(a, v, 1, 64);
-    else if (!strcmp(a, "--chunk-rays"))
-      chunk = number(a, v, 0, 1l << 30);
-    else if (!strcmp(a, "--leaf-size"))
-      leaf_size = number(a, v, 1, 1l << 30);
-    else if (!strcmp(a, "--reps"))
-      reps = (int)number(a, v, 1, MAX_REPS);
-    else {
-      fprintf(stderr, "raytree-pt: unknown option %s\n%s", a, usage);
+    if (set_option(o, a, v))
       return 2;
-    }
   }
-  if (socket_path == NULL) {
-    fprintf(stderr,
-            "raytree-pt: --socket PATH is required (raytreed's "
-            "socket)\n%s",
-            usage);
+  if (o->socket_path == NULL) {
+    fprintf(stderr, "raytree-pt: --socket PATH is required (raytreed's "
+                    "socket)\n%s", usage);
     return 2;
   }
-  if ((double)w * h * spp > 0x7fffffff) {
+  if ((double)o->w * o->h * o->spp > 0x7fffffff) {
     fprintf(stderr, "raytree-pt: width x height x spp must stay below 2^31 "
                     "paths\n");
     return 2;
   }
+  return -1;
+}
 
-  /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = threads,
-             .chunk = (size_t)chunk,
-             .fault = fault,
-             .group_trace = group_trace};
-  rt_error_t err;
-  x.client = rt_client_connect(socket_path, &err);
-  if (x.client == NULL) {
-    fprintf(stderr,
-            "raytree-pt: cannot reach raytreed at %s: %s (start "
-            "one with: raytreed --socket %s)\n",
-            socket_path, err.msg, socket_path);
-    return 1;
-  }
-  order_t ords[MAX_ORDERS] = {
-      {.name = "natural", .kind = K_NATURAL, .candidate = 1},
-      {.name = "natural_packets", .kind = K_NATURAL_PACKETS, .candidate = 1},
-  };
-  int n_ord = add_tree_orders(ords, 2, leaf_orders, (uint32_t)leaf_size);
-  ords[n_ord++] = (order_t){.name = "morton", .kind = K_MORTON, .candidate = 1};
-  ords[n_ord++] = (order_t){.name = "shuffled", .kind = K_SHUFFLED};
-  for (int i = 0; i < n_ord; i++)
+/* The orders to trace, natural first; returns how many. */
+static int make_orders(order_t *ords, const args_t *a) {
+  memset(ords, 0, sizeof(order_t) * MAX_ORDERS);
+  ords[0] = (order_t){.name = "natural", .kind = K_NATURAL, .candidate = 1};
+  ords[1] = (order_t){
+      .name = "natural_packets", .kind = K_NATURAL_PACKETS, .candidate = 1};
+  int n = add_tree_orders(ords, 2, a->leaf_orders, (uint32_t)a->leaf_size);
+  ords[n++] = (order_t){.name = "morton", .kind = K_MORTON, .candidate = 1};
+  ords[n++] = (order_t){.name = "shuffled", .kind = K_SHUFFLED};
+  ords[n++] = (order_t){
+      .name = "stream_natural", .kind = K_STREAM_NATURAL, .candidate = 1};
+  ords[n++] = (order_t){
+      .name = "stream_tree", .kind = K_STREAM_TREE, .candidate = 1};
+  if (a->only)
+    n = keep_orders(ords, n, a->only);
+  for (int i = 0; i < n; i++)
     if (ords[i].kind != K_TREE) {
       rt_options_default(&ords[i].opt);
-      ords[i].opt.leaf_size = (uint32_t)leaf_size;
+      ords[i].opt.leaf_size = (uint32_t)a->leaf_size;
     }
+  return n;
+}
 
-  if (obj ? pt_scene_room(&x.sc, obj) : (pt_scene_terrain(&x.sc, g), 0)) {
-    fprintf(stderr, "raytree-pt: cannot read triangles from %s\n", obj);
+/* Bounce b in every order, reps times interleaved; checks the hits
+ * (Embree orders bit for bit, stream orders classified), then shades. */
+static void run_bounce(ctx_t *x, order_t *ords, int n_ord, const args_t *a,
+                       int b, bounce_result_t *res) {
+  for (int i = 0; i < n_ord; i++)
+    prepare(&ords[i], b, x->group_trace, &ords[0].s);
+  for (int k = 0; k < a->reps; k++)
+    for (int j = 0; j < n_ord; j++) /* a new first order each rep */
+      run_order(x, &ords[(j + k) % n_ord], k);
+  res->rays = ords[0].s.n;
+  for (int i = 0; i < n_ord; i++) {
+    order_t *o = &ords[i];
+    summarize(o, &ords[0], a->reps, &res->r[i]);
+    coherence(o, &x->sc, &res->r[i]);
+    if (IS_STREAM(o->kind)) { /* classified, not bit for bit */
+      pt_stream_agree(&x->tracer, &ords[0].s, ords[0].hit, o->hit);
+      if (o->kind == K_STREAM_TREE)
+        pt_stream_agree(&x->tracer, &ords[0].s, ords[0].hit, o->hit2);
+    } else if (i > 0) {
+      res->hit_diff += hit_differences(&ords[0], o, o->hit);
+      if (o->kind == K_TREE || o->kind == K_MORTON)
+        res->hit_diff += hit_differences(&ords[0], o, o->hit2);
+    }
+  }
+  for (int i = 0; i < n_ord; i++)
+    if (!IS_STREAM(ords[i].kind))
+      pt_shade(&x->sc, &ords[i].s, ords[i].hit, b, a->bounces, &ords[i].paths,
+               &ords[i].s);
+}
+
+/* The image's check: every Embree order's radiance, path by path. */
+static size_t image_differences(const order_t *ords, int n_ord) {
+  size_t diff = 0;
+  for (int i = 1; i < n_ord; i++)
+    for (size_t p = 0; !IS_STREAM(ords[i].kind) && p < 3 * ords[0].paths.n_paths;
+         p++)
+      diff += memcmp(&ords[i].paths.radiance[p], &ords[0].paths.radiance[p],
+                     sizeof(float)) != 0;
+  return diff;
+}
+
+/* The scene, Embree's BVH and the stream tracer's; 0, or 2 on failure. */
+static int open_scene(ctx_t *x, const args_t *a, RTCDevice *dev) {
+  if (a->obj ? pt_scene_room(&x->sc, a->obj)
+             : (pt_scene_terrain(&x->sc, a->g), 0)) {
+    fprintf(stderr, "raytree-pt: cannot read triangles from %s\n", a->obj);
     return 2;
   }
   char cfg[32];
-  snprintf(cfg, sizeof(cfg), "threads=%d", threads);
-  RTCDevice dev = rtcNewDevice(cfg);
-  x.scene = pt_scene_bvh(dev, &x.sc);
+  snprintf(cfg, sizeof(cfg), "threads=%d", a->threads);
+  *dev = rtcNewDevice(cfg);
+  x->scene = pt_scene_bvh(*dev, &x->sc);
+  pt_tracer_init(&x->tracer, &x->sc.m, a->threads);
+  x->tracer.opt.group_size = (uint32_t)a->stream_group;
+  x->tracer.opt.beam = a->stream_beam;
+  x->tracer.opt.child_order = (rt_trace_child_order_t)a->stream_child;
+  x->tracer.opt.single_max = (uint32_t)a->stream_single;
+  return 0;
+}
 
-  for (int i = 0; i < n_ord; i++) {
-    pt_paths_init(&ords[i].paths, w, h, spp);
-    pt_camera_rays(&x.sc, w, h, spp, &ords[i].paths, &ords[i].s);
+static void write_png(const order_t *nat, const args_t *a) {
+  if (a->png == NULL || a->light) /* photons make no picture here */
+    return;
+  uint8_t *rgb = xcalloc(3 * (size_t)a->w * (size_t)a->h, 1);
+  pt_image(&nat->paths, a->w, a->h, a->spp, rgb);
+  if (demo_write_png(a->png, rgb, a->w, a->h, 3) != 0)
+    fprintf(stderr, "raytree-pt: cannot write %s\n", a->png);
+  free(rgb);
+}
+
+int main(int argc, char **argv) {
+  args_t a;
+  int rc = parse_args(argc, argv, &a);
+  if (rc >= 0)
+    return rc;
+  /* The daemon first: with none to talk to there is nothing to measure. */
+  ctx_t x = {.threads = a.threads, .chunk = (size_t)a.chunk, .fault = a.fault,
+             .group_trace = a.group_trace, .light = a.light};
+  rt_error_t err;
+  x.client = rt_client_connect(a.socket_path, &err);
+  if (x.client == NULL) {
+    fprintf(stderr, "raytree-pt: cannot reach raytreed at %s: %s (start "
+                    "one with: raytreed --socket %s)\n",
+            a.socket_path, err.msg, a.socket_path);
+    return 1;
   }
-  bounce_result_t *res = xcalloc((size_t)bounces + 1, sizeof(*res));
+  order_t ords[MAX_ORDERS];
+  int n_ord = make_orders(ords, &a);
+  RTCDevice dev;
+  if (open_scene(&x, &a, &dev))
+    return 2;
+  for (int i = 0; i < n_ord; i++) {
+    pt_paths_init(&ords[i].paths, a.w, a.h, a.spp);
+    if (a.light)
+      pt_light_rays(&x.sc, &ords[i].paths, &ords[i].s);
+    else
+      pt_camera_rays(&x.sc, a.w, a.h, a.spp, &ords[i].paths, &ords[i].s);
+  }
+  bounce_result_t *res = xcalloc((size_t)a.bounces + 1, sizeof(*res));
   size_t hit_diff = 0;
   int n_b = 0;
-  for (int b = 0; b <= bounces && ords[0].s.n > 0; b++, n_b++) {
-    for (int i = 0; i < n_ord; i++)
-      prepare(&ords[i], b, x.group_trace);
-    for (int k = 0; k < reps; k++)
-      for (int j = 0; j < n_ord; j++) /* a new first order each rep */
-        run_order(&x, &ords[(j + k) % n_ord], k);
-    res[b].rays = ords[0].s.n;
-    for (int i = 0; i < n_ord; i++) {
-      summarize(&ords[i], &ords[0], reps, &res[b].r[i]);
-      coherence(&ords[i], &x.sc, &res[b].r[i]);
-      if (i > 0) {
-        res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit);
-        if (ords[i].kind == K_TREE || ords[i].kind == K_MORTON)
-          res[b].hit_diff += hit_differences(&ords[0], &ords[i], ords[i].hit2);
-      }
-    }
+  for (int b = 0; b <= a.bounces && ords[0].s.n > 0; b++, n_b++) {
+    run_bounce(&x, ords, n_ord, &a, b, &res[b]);
     hit_diff += res[b].hit_diff;
-    for (int i = 0; i < n_ord; i++) {
-      order_t *o = &ords[i];
-      pt_shade(&x.sc, &o->s, o->hit, b, bounces, &o->paths, &o->s);
-    }
   }
-  /* The image: every order's radiance, path by path, bit for bit. */
-  size_t image_diff = 0;
-  for (int i = 1; i < n_ord; i++)
-    for (size_t p = 0; p < 3 * ords[0].paths.n_paths; p++)
-      image_diff += memcmp(&ords[i].paths.radiance[p],
-                           &ords[0].paths.radiance[p], sizeof(float)) != 0;
-  if (png) {
-    uint8_t *rgb = xcalloc(3 * (size_t)w * (size_t)h, 1);
-    pt_image(&ords[0].paths, w, h, spp, rgb);
-    if (demo_write_png(png, rgb, w, h, 3) != 0)
-      fprintf(stderr, "raytree-pt: cannot write %s\n", png);
-    free(rgb);
-  }
-  if (json)
-    print_json(&x, ords, n_ord, res, n_b, w, h, spp, reps, image_diff,
+  size_t image_diff = image_differences(ords, n_ord);
+  write_png(&ords[0], &a);
+  if (a.json)
+    print_json(&x, ords, n_ord, res, n_b, a.w, a.h, a.spp, a.reps, image_diff,
                hit_diff);
   else
     print_text(&x, ords, n_ord, res, n_b, image_diff, hit_diff);
-
   for (int i = 0; i < n_ord; i++) {
     order_t *o = &ords[i];
     pt_stream_free(&o->s);
@@ -783,9 +923,11 @@ int main(int argc, char **argv) {
     free(o->hit), free(o->hit2), free(o->order), free(o->start), free(o->count);
   }
   free(res);
+  int wrong = x.tracer.agree.unexplained > 0;
+  pt_tracer_free(&x.tracer);
   rt_client_close(x.client);
   rtcReleaseScene(x.scene);
   rtcReleaseDevice(dev);
   pt_scene_free(&x.sc);
-  return hit_diff || image_diff ? 1 : 0;
+  return hit_diff || image_diff || wrong ? 1 : 0;
 }

@@ -56,6 +56,57 @@ void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp, pt_paths_t *p,
       }
 }
 
+/* A photon's start: a point of the room's ceiling light (a light
+ * triangle by the path's numbers, uniform on it), or of an area light
+ * hovering over the middle half of the terrain, facing down. */
+static void light_point(const pt_scene_t *sc, const uint32_t *lights,
+                        size_t n_lights, uint32_t path, float o[3], float n[3]) {
+  float ext = 0, u1 = rng(path, 0, 0), u2 = rng(path, 0, 1);
+  for (int k = 0; k < 3; k++)
+    ext = fmaxf(ext, sc->m.hi[k] - sc->m.lo[k]);
+  if (n_lights == 0) { /* the terrain's area light */
+    for (int k = 0; k < 3; k++)
+      n[k] = k == 1 ? -1.0f : 0.0f;
+    o[0] = sc->m.lo[0] + (0.25f + 0.5f * u1) * (sc->m.hi[0] - sc->m.lo[0]);
+    o[2] = sc->m.lo[2] + (0.25f + 0.5f * u2) * (sc->m.hi[2] - sc->m.lo[2]);
+    o[1] = sc->m.hi[1] + 0.1f * ext;
+    return;
+  }
+  uint32_t prim = lights[(size_t)(rng(path, 0, 2) * (float)n_lights) % n_lights];
+  const unsigned *t = sc->m.tri + 3 * (size_t)prim;
+  float su = sqrtf(u1), b1 = 1 - su, b2 = u2 * su; /* uniform barycentrics */
+  pt_scene_normal(sc, prim, n);
+  if (n[1] > 0) /* the ceiling's light shines down */
+    for (int k = 0; k < 3; k++)
+      n[k] = -n[k];
+  for (int k = 0; k < 3; k++)
+    o[k] = (1 - b1 - b2) * sc->m.v[3 * t[0] + k] + b1 * sc->m.v[3 * t[1] + k] +
+           b2 * sc->m.v[3 * t[2] + k] + 1e-4f * ext * n[k];
+}
+
+void pt_light_rays(const pt_scene_t *sc, pt_paths_t *p, pt_stream_t *out) {
+  uint32_t *lights = malloc(4 * sc->m.nt + 4);
+  size_t n_lights = 0;
+  if (lights == NULL) {
+    fprintf(stderr, "raytree-pt: out of memory for the lights\n");
+    exit(1);
+  }
+  for (size_t t = 0; !sc->sky && t < sc->m.nt; t++)
+    if (sc->m.tag[t] == PT_MAT_light)
+      lights[n_lights++] = (uint32_t)t;
+  pt_stream_reserve(out, p->n_paths);
+  out->n = 0;
+  for (size_t path = 0; path < p->n_paths; path++) {
+    float *o = out->o + 3 * out->n, *d = out->d + 3 * out->n, n[3];
+    light_point(sc, lights, n_lights, (uint32_t)path, o, n);
+    demo_cosine_dir(n, rng((uint32_t)path, 0, 3), rng((uint32_t)path, 0, 4), d);
+    for (int k = 0; k < 3; k++)
+      p->throughput[3 * path + k] = 1;
+    out->path[out->n++] = (uint32_t)path;
+  }
+  free(lights);
+}
+
 /* The sky: a gradient from a pale horizon to a blue zenith, a broad sun,
  * dark below the horizon. */
 static void sky(const float d[3], float c[3]) {

@@ -28,6 +28,12 @@ void pt_paths_free(pt_paths_t *p);
 void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp, pt_paths_t *p,
                     pt_stream_t *out);
 
+/* Light tracing's bounce 0 (--light): one photon a path, in path order
+ * (emission order), from the room's ceiling light or an area light above
+ * the terrain, cosine-weighted about the light's downward normal;
+ * throughputs set to one. Later bounces shade as a camera path's do. */
+void pt_light_rays(const pt_scene_t *sc, pt_paths_t *p, pt_stream_t *out);
+
 /* Shades the hits of the rays of bounce `bounce` of in, in stream order:
  * light from the sky or an emitter joins the path's radiance; a path hit
  * on a diffuse surface continues, unless this was the last bounce
