@@ -133,10 +133,35 @@ $(LIB_ENGINE): $(ENGINE_OBJ)
 	rm -f $@ && $(AR) rcs $@ $^
 $(LIB_SERVER): $(DAEMON_OBJ)
 	rm -f $@ && $(AR) rcs $@ $^
-$(LIB_CLIENT): $(CLIENT_OBJ) $(PROTO_OBJ)
+# The client library is one object, linked from the client and the
+# protocol layer, whose only global symbols are the functions the public
+# headers declare (scripts/public_symbols.sh): no internal rt_* and none of
+# protobuf-c's raytree__* can clash with a renderer's own.
+CLIENT_PUBLIC_HEADERS := include/raytree/client.h include/raytree/tree.h \
+	include/raytree/error.h include/raytree/version.h
+$(BUILD)/client/public.syms: $(CLIENT_PUBLIC_HEADERS) scripts/public_symbols.sh
+	@mkdir -p $(dir $@)
+	sh scripts/public_symbols.sh $(CLIENT_PUBLIC_HEADERS) > $@
+$(BUILD)/client/libraytree_client.o: $(CLIENT_OBJ) $(PROTO_OBJ) \
+		$(BUILD)/client/public.syms
+	$(LD) -r -o $@.all $(CLIENT_OBJ) $(PROTO_OBJ)
+	objcopy --keep-global-symbols=$(BUILD)/client/public.syms $@.all $@
+	rm -f $@.all
+$(LIB_CLIENT): $(BUILD)/client/libraytree_client.o
 	rm -f $@ && $(AR) rcs $@ $^
 # It carries the error helpers (proto/error.c), so it links alone.
-$(BUILD)/libraytree_trace.a: $(TRACE_OBJ) $(BUILD)/proto/error.o
+# One object too, exporting only the rt_trace_* of its header: its copy
+# of proto/error.c stays its own, so it links beside the client library.
+$(BUILD)/client/trace/public.syms: include/raytree/trace.h \
+		scripts/public_symbols.sh
+	@mkdir -p $(dir $@)
+	sh scripts/public_symbols.sh include/raytree/trace.h > $@
+$(BUILD)/client/trace/libraytree_trace.o: $(TRACE_OBJ) $(BUILD)/proto/error.o \
+		$(BUILD)/client/trace/public.syms
+	$(LD) -r -o $@.all $(TRACE_OBJ) $(BUILD)/proto/error.o
+	objcopy --keep-global-symbols=$(BUILD)/client/trace/public.syms $@.all $@
+	rm -f $@.all
+$(BUILD)/libraytree_trace.a: $(BUILD)/client/trace/libraytree_trace.o
 	rm -f $@ && $(AR) rcs $@ $^
 
 LINK = $(CC) $(BASE_CFLAGS) $(CFLAGS) $(LDFLAGS) $(filter %.o %.a,$^) -o $@
@@ -145,27 +170,30 @@ $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 		$(LIB_PROTO)
 	$(LINK) -luv -lprotobuf-c $(CL_LIBS)
 
-# Client tools: the public client library only.
-$(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT)
+# Client tools: the public client library, and of the protocol layer only
+# proto/util.h's clock and address parsing (from libraytree_proto.a, since
+# the client library exports its public functions alone).
+$(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
 # Tracing batch k while batch k + 1 is classified, through shared memory.
-$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o $(LIB_CLIENT)
+$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
-$(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT)
+$(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
-# The load harness of SPEC section 11.
+# The load harness (README, Clients).
 $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
-		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT)
+		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT) \
+		$(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lpthread -lm
 # What the two Embree demos share: mesh, Morton orders, PNG, sampling.
 DEMO_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/common/*.c))
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
 $(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) $(LIB_CLIENT) \
-		$(LIB_TRACE)
+		$(LIB_PROTO) $(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
 # The wavefront path tracer through Embree 3 (client/examples/pt).
 PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
-$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT) $(LIB_TRACE)
+$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT) $(LIB_PROTO) $(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.
@@ -270,7 +298,7 @@ test: deps
 		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
 		tests/test_pt.sh tests/test_ops.sh tests/test_bench_ab.sh \
-		tests/test_tools_cli.sh tests/check_docs.sh
+		tests/test_tools_cli.sh tests/check_docs.sh tests/check_symbols.sh
 
 # The code in the docs a user reads compiles and runs against a real
 # daemon (tests/check_docs.py); part of make test too.
