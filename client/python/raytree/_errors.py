@@ -41,3 +41,9 @@ _KINDS = {"INVALID_ARGUMENT": InvalidRequestError,
 def error(code: str, message: str) -> RaytreeError:
     """The exception of a code: the right subclass of RaytreeError."""
     return _KINDS.get(code, RaytreeError)(code, message)
+
+
+def out_of_memory(what: str) -> RaytreeError:
+    """The RaytreeError of a MemoryError while doing what."""
+    return error("OUT_OF_MEMORY", f"out of memory {what}: free memory or "
+                 "send smaller batches")
