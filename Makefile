@@ -34,7 +34,9 @@ PROTO_INC  := -Iinclude -Iproto -I$(BUILD)/proto
 ENGINE_INC := -Iinclude -Iproto -Iserver/engine
 DAEMON_INC := $(PROTO_INC) -Iserver/engine -Iserver/daemon
 CLIENT_INC := $(PROTO_INC) -Iclient/tools -Itests
-TEST_INC   := $(DAEMON_INC) -Iclient/tools -Itests
+TEST_INC   := $(DAEMON_INC) -Iclient/tools -Itests -Itests/support
+# What the tests that drive a real daemon share (tests/support/).
+TEST_SUPPORT := $(BUILD)/tests/support/daemon.o $(BUILD)/tests/support/frames.o
 
 PROTO_SRC  := $(wildcard proto/*.c)
 ENGINE_SRC := $(wildcard server/engine/*.c)
@@ -57,7 +59,7 @@ LIB_CLIENT := $(BUILD)/libraytree_client.a
 TEST_LIBS  := $(LIB_SERVER) $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_PROTO)
 TEST_LDLIBS := -lcmocka -luv -lprotobuf-c $(CL_LIBS)
 
-TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/fixture.o
+TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/support/fixture.o
 # Every tests/test_*.c is a cmocka program; test_daemon drives the daemon.
 TESTS := $(patsubst tests/%.c,%,$(wildcard tests/test_*.c))
 # test_trace needs Embree 3 (the tracer's BVH builder and its reference).
@@ -164,7 +166,10 @@ $(BUILD)/client/trace/libraytree_trace.o: $(TRACE_OBJ) $(BUILD)/proto/error.o \
 $(BUILD)/libraytree_trace.a: $(BUILD)/client/trace/libraytree_trace.o
 	rm -f $@ && $(AR) rcs $@ $^
 
-LINK = $(CC) $(BASE_CFLAGS) $(CFLAGS) $(LDFLAGS) $(filter %.o %.a,$^) -o $@
+# Objects first, then the archives in their order: an object named after
+# the libraries (a rule's extra prerequisites) still finds what it needs.
+LINK = $(CC) $(BASE_CFLAGS) $(CFLAGS) $(LDFLAGS) $(filter %.o,$^) \
+	$(filter %.a,$^) -o $@
 
 $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 		$(LIB_PROTO)
@@ -206,16 +211,16 @@ $(BUILD)/test_trace: $(BUILD)/tests/test_trace.o $(TEST_LIB_OBJ) \
 		$(BUILD)/libraytree_trace.a $(TEST_LIBS)
 	$(LINK) $(TRACE_LDLIBS) $(TEST_LDLIBS)
 # The integration test drives the daemon and the load harness beside it.
-$(BUILD)/test_daemon: $(BUILD)/tests/daemon.o $(BUILD)/client/tools/check.o \
+$(BUILD)/test_daemon: $(TEST_SUPPORT) $(BUILD)/client/tools/check.o \
 	| $(BUILD)/raytreed $(BUILD)/raytree-load
 # The C client's tests end against the real daemon.
-$(BUILD)/test_client: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+$(BUILD)/test_client: $(TEST_SUPPORT) | $(BUILD)/raytreed
 # The client API's traps, against the real daemon and a fake one.
-$(BUILD)/test_client_api: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+$(BUILD)/test_client_api: $(TEST_SUPPORT) | $(BUILD)/raytreed
 # The daemon's budgets under clients that do not play fair.
-$(BUILD)/test_budgets: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed
+$(BUILD)/test_budgets: $(TEST_SUPPORT) | $(BUILD)/raytreed
 # Shared-memory batches through the real daemon.
-$(BUILD)/test_shm: $(BUILD)/tests/daemon.o | $(BUILD)/raytreed \
+$(BUILD)/test_shm: $(TEST_SUPPORT) | $(BUILD)/raytreed \
 	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
 $(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
@@ -229,10 +234,10 @@ $(BUILD)/bench_ratio: $(BUILD)/tests/bench_ratio.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 $(BUILD)/bench_ab: $(BUILD)/tests/bench_ab.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 # The client's check of every answer against a 1M-ray round trip.
-$(BUILD)/bench_check: $(BUILD)/tests/bench_check.o $(BUILD)/tests/daemon.o \
+$(BUILD)/bench_check: $(BUILD)/tests/bench_check.o $(TEST_SUPPORT) \
 		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed
 	$(LINK) $(TEST_LDLIBS)
-$(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(BUILD)/tests/daemon.o \
+$(BUILD)/bench_daemon: $(BUILD)/tests/bench_daemon.o $(TEST_SUPPORT) \
 		$(TEST_LIB_OBJ) $(TEST_LIBS) | $(BUILD)/raytreed $(BUILD)/raytree-load
 	$(LINK) $(TEST_LDLIBS)
 

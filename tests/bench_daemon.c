@@ -3,7 +3,7 @@
  * inline and through a shared-memory region in turn, raytree-load in both
  * modes, and the first answers of fresh daemons against their later ones
  * (make bench). Starts
- * the real daemon (tests/daemon.c) and measures with the C client; every
+ * the real daemon (tests/support/daemon.c) and measures with the C client; every
  * answer's first one is checked against the reference builder. Writes
  * DIR/daemon.md and DIR/daemon.json. */
 #include <math.h>
@@ -213,7 +213,7 @@ static int first_answers(double first[6], int *wrong) {
   rt_options_t opt;
   uniform_batch(1048576, 3, &r, &b, &opt);
   double ratio[2][FIRST_DAEMONS];
-  /* The daemon's own default warm-up (tests/daemon.c turns it off). */
+  /* The daemon's own default warm-up (tests/support/daemon.c turns it off). */
   const char *const warm[] = {"--warm-rays", "1048576", NULL};
   int failed = 0;
   for (int k = 0; k < FIRST_DAEMONS && !failed; k++) {

@@ -58,7 +58,7 @@ int rt_leaf_orders_diff(const rt_tree_t *key, const rt_tree_t *index, char *msg,
                         size_t len);
 
 /* Opens the engine on $RAYTREE_DEVICE (default: first GPU, else first
- * device) for a test, or prints why not and returns NULL (tests/fixture.c,
+ * device) for a test, or prints why not and returns NULL (tests/support/fixture.c,
  * so that the client tools use the generators without the engine). */
 struct rt_engine;
 struct rt_engine *rt_test_engine_open(void);

@@ -198,79 +198,15 @@ static void test_stalled_readers_closed_under_pressure(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
-/* Registers memfd fd on raw connection s (docs/PROTOCOL.md section
- * 12.2): a REGISTER_REGION frame with an empty meta and the descriptor;
- * returns the region's id. */
-static uint32_t raw_register(int s, int fd) {
-  uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_REGISTER_REGION, 1, 0,
-                         0};
-  rt_frame_header_write(hdr, &h);
-  struct iovec iov = {hdr, sizeof(hdr)};
-  union {
-    char buf[CMSG_SPACE(sizeof(int))];
-    struct cmsghdr align;
-  } ctl;
-  memset(&ctl, 0, sizeof(ctl));
-  struct msghdr m = {.msg_iov = &iov, .msg_iovlen = 1,
-                     .msg_control = ctl.buf, .msg_controllen = sizeof(ctl.buf)};
-  struct cmsghdr *cm = CMSG_FIRSTHDR(&m);
-  cm->cmsg_level = SOL_SOCKET, cm->cmsg_type = SCM_RIGHTS;
-  cm->cmsg_len = CMSG_LEN(sizeof(int));
-  memcpy(CMSG_DATA(cm), &fd, sizeof(int));
-  assert_int_equal(sendmsg(s, &m, MSG_NOSIGNAL), (ssize_t)sizeof(hdr));
-  uint8_t answer[256];
-  assert_int_equal(recv(s, answer, RT_FRAME_HEADER_SIZE, MSG_WAITALL),
-                   RT_FRAME_HEADER_SIZE);
-  assert_int_equal(rt_frame_header_read(answer, &h, NULL), RT_EOK);
-  assert_int_equal(h.type, RT_MSG_REGION);
-  assert_true(h.meta_len <= sizeof(answer));
-  assert_int_equal(recv(s, answer, h.meta_len, MSG_WAITALL), h.meta_len);
-  Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, answer);
-  assert_non_null(r);
-  uint32_t id = r->region;
-  raytree__region__free_unpacked(r, NULL);
-  return id;
-}
-
-/* Unregisters region on raw connection s and reads its answer. */
-static void raw_unregister(int s, uint32_t region) {
-  Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
-  u.region = region;
-  uint8_t frame[RT_FRAME_HEADER_SIZE + 16], answer[256];
-  size_t ml = raytree__unregister_region__pack(&u, frame + RT_FRAME_HEADER_SIZE);
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_UNREGISTER_REGION, 2,
-                         (uint32_t)ml, 0};
-  rt_frame_header_write(frame, &h);
-  assert_int_equal(rt_raw_write(s, frame, RT_FRAME_HEADER_SIZE + ml), 0);
-  assert_int_equal(recv(s, answer, RT_FRAME_HEADER_SIZE, MSG_WAITALL),
-                   RT_FRAME_HEADER_SIZE);
-  assert_int_equal(rt_frame_header_read(answer, &h, NULL), RT_EOK);
-  assert_int_equal(h.type, RT_MSG_REGION);
-  assert_true(h.meta_len <= sizeof(answer));
-  assert_int_equal(recv(s, answer, h.meta_len, MSG_WAITALL), h.meta_len);
-}
-
 /* Sends the header of a REGISTER_REGION frame with memfd fd and none of
- * its meta: the daemon holds the descriptor until the frame is whole. */
+ * its meta (2 bytes declared): the daemon holds the descriptor until the
+ * frame is whole. A connection refused already may be gone. */
 static void partial_register(int s, int fd) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
   rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_REGISTER_REGION, 1, 2,
                          0};
   rt_frame_header_write(hdr, &h);
-  struct iovec iov = {hdr, sizeof(hdr)};
-  union {
-    char buf[CMSG_SPACE(sizeof(int))];
-    struct cmsghdr align;
-  } ctl;
-  memset(&ctl, 0, sizeof(ctl));
-  struct msghdr m = {.msg_iov = &iov, .msg_iovlen = 1,
-                     .msg_control = ctl.buf, .msg_controllen = sizeof(ctl.buf)};
-  struct cmsghdr *cm = CMSG_FIRSTHDR(&m);
-  cm->cmsg_level = SOL_SOCKET, cm->cmsg_type = SCM_RIGHTS;
-  cm->cmsg_len = CMSG_LEN(sizeof(int));
-  memcpy(CMSG_DATA(cm), &fd, sizeof(int));
-  sendmsg(s, &m, MSG_NOSIGNAL); /* refused connections may be gone */
+  rt_raw_send_bytes(s, hdr, sizeof(hdr), &fd, 1);
 }
 
 /* Out of descriptors, the daemon's own state is never blamed on a good
@@ -362,9 +298,10 @@ static void test_large_region_no_stall(void **state) {
     assert_true(fd >= 0);
     assert_int_equal(ftruncate(fd, 1l << 30), 0);
     assert_int_equal(fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK), 0);
-    uint32_t region = raw_register(s, fd);
+    rt_raw_answer_t reg = rt_raw_register(s, &fd, 1, 0);
     close(fd);
-    raw_unregister(s, region);
+    assert_int_equal(reg.type, RT_MSG_REGION);
+    assert_int_equal(rt_raw_unregister(s, reg.region).type, RT_MSG_REGION);
   }
   p.stop = 1;
   pthread_join(t, NULL);

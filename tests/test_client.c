@@ -82,45 +82,27 @@ static rt_client_t *fake_connect(fake_t *f, int timeout_ms) {
 
 /* --- the fake daemon's side ------------------------------------------- */
 
-static int read_n(int fd, void *buf, size_t n) {
-  char *p = buf;
-  while (n > 0) {
-    ssize_t r = read(fd, p, n);
-    if (r <= 0)
-      return -1;
-    p += r;
-    n -= (size_t)r;
-  }
-  return 0;
-}
-
 /* Reads one request whole; its header goes to *h. */
 static int read_request(int fd, rt_frame_header_t *h) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
   rt_error_t err;
-  if (read_n(fd, hdr, sizeof(hdr)) < 0 ||
+  if (rt_raw_read_exact(fd, hdr, sizeof(hdr)) < 0 ||
       rt_frame_header_read(hdr, h, &err) != RT_EOK)
     return -1;
   uint64_t left = h->meta_len + h->data_len;
   char buf[4096];
   while (left > 0) {
     size_t n = left < sizeof(buf) ? (size_t)left : sizeof(buf);
-    if (read_n(fd, buf, n) < 0)
+    if (rt_raw_read_exact(fd, buf, n) < 0)
       return -1;
     left -= n;
   }
   return 0;
 }
 
+/* A fake daemon writes what it can: a client that hung up is a case. */
 static void write_n(int fd, const void *buf, size_t n) {
-  const char *p = buf;
-  while (n > 0) {
-    ssize_t w = send(fd, p, n, MSG_NOSIGNAL);
-    if (w <= 0)
-      return;
-    p += w;
-    n -= (size_t)w;
-  }
+  (void)rt_raw_write(fd, buf, n);
 }
 
 static void send_encoded(int fd, rt_encoded_t *e) {

@@ -19,8 +19,10 @@
 #include <cmocka.h>
 
 #include "contract.h"
-#include "pipeline.h"
+#include "launch.h"
 #include "rays.h"
+#include "state.h"
+#include "tuning.h"
 
 static rt_engine_t *engine;
 static int profile_at_open; /* $RAYTREE_PROFILE's, as the engine took it */

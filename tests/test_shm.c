@@ -43,119 +43,21 @@ static int make_memfd(size_t bytes, int seal) {
   return fd;
 }
 
-/* Sends one frame of type with meta, passing n_fds descriptors on it. */
-static void send_raw(int sock, unsigned type, uint32_t id, const void *meta,
-                     size_t meta_len, const int *fds, int n_fds) {
-  uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, (uint16_t)type, id,
-                         (uint32_t)meta_len, 0};
-  rt_frame_header_write(hdr, &h);
-  struct iovec iov[2] = {{hdr, sizeof(hdr)}, {(void *)meta, meta_len}};
-  union {
-    char buf[CMSG_SPACE(253 * sizeof(int))]; /* SCM_MAX_FD */
-    struct cmsghdr align;
-  } ctl;
-  struct msghdr m = {0};
-  m.msg_iov = iov;
-  m.msg_iovlen = meta_len ? 2 : 1;
-  if (n_fds > 0) {
-    memset(&ctl, 0, sizeof(ctl));
-    m.msg_control = ctl.buf;
-    m.msg_controllen = CMSG_SPACE(n_fds * sizeof(int));
-    struct cmsghdr *cm = CMSG_FIRSTHDR(&m);
-    cm->cmsg_level = SOL_SOCKET;
-    cm->cmsg_type = SCM_RIGHTS;
-    cm->cmsg_len = CMSG_LEN(n_fds * sizeof(int));
-    memcpy(CMSG_DATA(cm), fds, n_fds * sizeof(int));
-  }
-  assert_int_equal(sendmsg(sock, &m, MSG_NOSIGNAL),
-                   (ssize_t)(sizeof(hdr) + meta_len));
+/* A frame sent, or the test failed. */
+static void send_or_fail(int sock, unsigned type, uint32_t id,
+                         const void *meta, size_t meta_len, const int *fds,
+                         int n_fds) {
+  assert_int_equal(rt_raw_send(sock, type, id, meta, meta_len, fds, n_fds), 0);
 }
 
-static void read_exact(int fd, void *buf, size_t n) {
-  char *p = buf;
-  while (n > 0) {
-    ssize_t r = read(fd, p, n);
-    assert_true(r > 0);
-    p += r;
-    n -= (size_t)r;
-  }
-}
-
-/* Reads one answer: its type; an Error's code and message into msg; a
- * Region's id and size. */
-typedef struct {
-  unsigned type;
-  char code[32];
-  char msg[600];
-  uint32_t region;
-  uint64_t size;
-  uint64_t data_len; /* an inline answer's data section */
-} answer_t;
-
-static answer_t read_answer(int sock) {
-  answer_t a = {0};
-  uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h;
-  read_exact(sock, hdr, sizeof(hdr));
-  assert_int_equal(rt_frame_header_read(hdr, &h, NULL), RT_EOK);
-  /* Only an inline BUILD_RESPONSE (a shared-memory answer that did not
-   * fit its output area) has a data section: read past it. */
-  if (h.type != RT_MSG_BUILD_RESPONSE)
-    assert_int_equal(h.data_len, 0);
-  uint8_t *meta = malloc(h.meta_len + 1);
-  read_exact(sock, meta, h.meta_len);
-  for (uint64_t left = h.data_len; left > 0;) {
-    char skip[4096];
-    size_t part = left < sizeof(skip) ? (size_t)left : sizeof(skip);
-    read_exact(sock, skip, part);
-    left -= part;
-  }
-  a.data_len = h.data_len;
-  a.type = h.type;
-  if (h.type == RT_MSG_ERROR) {
-    Raytree__Error *e = raytree__error__unpack(NULL, h.meta_len, meta);
-    assert_non_null(e);
-    snprintf(a.code, sizeof(a.code), "%s", e->code);
-    snprintf(a.msg, sizeof(a.msg), "%s", e->message);
-    raytree__error__free_unpacked(e, NULL);
-  } else if (h.type == RT_MSG_REGION) {
-    Raytree__Region *r = raytree__region__unpack(NULL, h.meta_len, meta);
-    assert_non_null(r);
-    a.region = r->region;
-    a.size = r->size;
-    raytree__region__free_unpacked(r, NULL);
-  }
-  free(meta);
+/* One answer read whole, or the test failed. */
+static rt_raw_answer_t read_answer_of(int sock) {
+  rt_raw_answer_t a;
+  assert_int_equal(rt_raw_read_answer(sock, &a), 0);
   return a;
 }
 
-/* Sends a registration of the given descriptors; the answer. */
-static answer_t do_register(int sock, const int *fds, int n_fds,
-                            uint64_t size) {
-  Raytree__RegisterRegion m = RAYTREE__REGISTER_REGION__INIT;
-  m.has_size = size != 0;
-  m.size = size;
-  uint8_t meta[32];
-  size_t len = raytree__register_region__pack(&m, meta);
-  send_raw(sock, RT_MSG_REGISTER_REGION, 5, meta, len, fds, n_fds);
-  return read_answer(sock);
-}
-
-static void expect_error(answer_t a, const char *code, const char *text) {
-  if (a.type != RT_MSG_ERROR || strcmp(a.code, code) ||
-      strstr(a.msg, text) == NULL)
-    fail_msg("expected %s with \"%s\", got type %u %s: %s", code, text,
-             a.type, a.code, a.msg);
-}
-
-/* The connection is still usable: a Ping gets its Pong. */
-static void expect_alive(int sock) {
-  send_raw(sock, RT_MSG_PING, 9, NULL, 0, NULL, 0);
-  assert_int_equal(read_answer(sock).type, RT_MSG_PONG);
-}
-
-static answer_t shm_build(int sock, uint32_t region, uint32_t n,
+static rt_raw_answer_t shm_build(int sock, uint32_t region, uint32_t n,
                           uint64_t o_off, uint64_t d_off, uint64_t out_off,
                           uint64_t out_size) {
   Raytree__ShmBuildRequest m = RAYTREE__SHM_BUILD_REQUEST__INIT;
@@ -167,8 +69,8 @@ static answer_t shm_build(int sock, uint32_t region, uint32_t n,
   m.out_size = out_size;
   uint8_t meta[128];
   size_t len = raytree__shm_build_request__pack(&m, meta);
-  send_raw(sock, RT_MSG_BUILD_SHM_REQUEST, 7, meta, len, NULL, 0);
-  return read_answer(sock);
+  send_or_fail(sock, RT_MSG_BUILD_SHM_REQUEST, 7, meta, len, NULL, 0);
+  return read_answer_of(sock);
 }
 
 /* Writes r's rays into a region at offset 0: origins, then directions. */
@@ -259,61 +161,61 @@ static void test_register_refusals(void **state) {
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   int s = rt_daemon_raw_connect(&d);
   assert_true(s >= 0);
-  expect_error(do_register(s, NULL, 0, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, NULL, 0, 0), "INVALID_ARGUMENT",
                "without a file descriptor");
-  expect_alive(s);
+  rt_expect_alive(s);
   int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)};
-  expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT",
                "came with 2 file descriptors");
-  expect_alive(s);
+  rt_expect_alive(s);
   int p[2];
   assert_int_equal(pipe(p), 0);
-  expect_error(do_register(s, p, 1, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, p, 1, 0), "INVALID_ARGUMENT",
                "not a sealable memfd");
   int unsealable = make_memfd(4096, -1), unsealed = make_memfd(4096, 0);
-  expect_error(do_register(s, &unsealable, 1, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, &unsealable, 1, 0), "INVALID_ARGUMENT",
                "not sealed against shrinking");
-  expect_error(do_register(s, &unsealed, 1, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, &unsealed, 1, 0), "INVALID_ARGUMENT",
                "F_SEAL_SHRINK");
   int empty = make_memfd(0, 1), small = make_memfd(4096, 1);
-  expect_error(do_register(s, &empty, 1, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, &empty, 1, 0), "INVALID_ARGUMENT",
                "holds 0 bytes");
-  expect_error(do_register(s, &small, 1, 8192), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, &small, 1, 8192), "INVALID_ARGUMENT",
                "holds 4096 bytes, not the 8192");
   char path[64];
   snprintf(path, sizeof(path), "/proc/self/fd/%d", small);
   int readonly = open(path, O_RDONLY);
   assert_true(readonly >= 0);
-  expect_error(do_register(s, &readonly, 1, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, &readonly, 1, 0), "INVALID_ARGUMENT",
                "cannot map the memfd");
   int big = make_memfd(2 << 20, 1);
-  expect_error(do_register(s, &big, 1, 0), "BUSY", "--max-shm-bytes");
+  rt_expect_error(rt_raw_register(s, &big, 1, 0), "BUSY", "--max-shm-bytes");
   /* The kernel keeps the seal: a registered file can never shrink. */
   assert_int_equal(ftruncate(small, 100), -1);
   assert_int_equal(errno, EPERM);
-  answer_t r1 = do_register(s, &small, 1, 4096);
-  answer_t r2 = do_register(s, &small, 1, 0);
+  rt_raw_answer_t r1 = rt_raw_register(s, &small, 1, 4096);
+  rt_raw_answer_t r2 = rt_raw_register(s, &small, 1, 0);
   assert_int_equal(r1.type, RT_MSG_REGION);
   assert_int_equal(r1.size, 4096);
   assert_int_equal(r2.type, RT_MSG_REGION);
   assert_true(r2.region != r1.region);
-  expect_error(do_register(s, &small, 1, 0), "BUSY", "--max-regions");
-  send_raw(s, RT_MSG_PING, 3, NULL, 0, &small, 1);
-  expect_error(read_answer(s), "INVALID_ARGUMENT", "came with a PING frame");
+  rt_expect_error(rt_raw_register(s, &small, 1, 0), "BUSY", "--max-regions");
+  send_or_fail(s, RT_MSG_PING, 3, NULL, 0, &small, 1);
+  rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT", "came with a PING frame");
   Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
   u.region = 99;
   uint8_t meta[16];
   size_t len = raytree__unregister_region__pack(&u, meta);
-  send_raw(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
-  expect_error(read_answer(s), "INVALID_ARGUMENT", "no region 99");
+  send_or_fail(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
+  rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT", "no region 99");
   u.region = r1.region;
   len = raytree__unregister_region__pack(&u, meta);
-  send_raw(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
-  answer_t gone = read_answer(s);
+  send_or_fail(s, RT_MSG_UNREGISTER_REGION, 4, meta, len, NULL, 0);
+  rt_raw_answer_t gone = read_answer_of(s);
   assert_int_equal(gone.type, RT_MSG_REGION);
   assert_int_equal(gone.size, 0);
   /* Its slot is free again. */
-  assert_int_equal(do_register(s, &small, 1, 0).type, RT_MSG_REGION);
+  assert_int_equal(rt_raw_register(s, &small, 1, 0).type, RT_MSG_REGION);
   int all[] = {two[0], two[1], p[0], p[1], unsealable, unsealed, empty,
                small, readonly, big};
   for (size_t i = 0; i < sizeof(all) / sizeof(*all); i++)
@@ -335,23 +237,23 @@ static void test_build_refusals(void **state) {
   assert_true(m != MAP_FAILED);
   for (int i = 0; i < 3 * 1000; i++)
     m[3000 + i] = i % 3 == 2 ? 1.0f : 0.01f * (float)(i % 7);
-  answer_t r = do_register(s, &fd, 1, 0);
+  rt_raw_answer_t r = rt_raw_register(s, &fd, 1, 0);
   assert_int_equal(r.type, RT_MSG_REGION);
   uint32_t g = r.region;
-  expect_error(shm_build(s, g + 1, 10, 0, 120, 0, 0), "INVALID_ARGUMENT",
+  rt_expect_error(shm_build(s, g + 1, 10, 0, 120, 0, 0), "INVALID_ARGUMENT",
                "no region");
-  expect_error(shm_build(s, g, 1000, 60000, 12000, 24000, 4096),
+  rt_expect_error(shm_build(s, g, 1000, 60000, 12000, 24000, 4096),
                "INVALID_ARGUMENT", "origins_offset 60000");
-  expect_error(shm_build(s, g, 1000, 0, UINT64_MAX - 3, 24000, 4096),
+  rt_expect_error(shm_build(s, g, 1000, 0, UINT64_MAX - 3, 24000, 4096),
                "INVALID_ARGUMENT", "outside the region of 65536 bytes");
-  expect_error(shm_build(s, g, 1000, 2, 12000, 24000, 4096),
+  rt_expect_error(shm_build(s, g, 1000, 2, 12000, 24000, 4096),
                "INVALID_ARGUMENT", "origins_offset 2 is not a multiple of 4");
-  expect_error(shm_build(s, g, 1000, 0, 12000, 24004, 4096),
+  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24004, 4096),
                "INVALID_ARGUMENT", "out_offset 24004 is not a multiple of 8");
-  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536),
+  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536),
                "INVALID_ARGUMENT", "out_offset 24000 with 65536 bytes");
   /* Too small for any tree of 1000 rays: refused before the build. */
-  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
+  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
                "out_size 64 cannot hold the answer of 1000 rays");
   /* Room for perm, not for the nodes: found once the tree is built, and
    * answered inline (a BUILD_RESPONSE with the arrays in its data
@@ -360,19 +262,19 @@ static void test_build_refusals(void **state) {
    * host path (300). */
   uint8_t *out = (uint8_t *)m + 24000;
   memset(out, 0xab, 4000);
-  answer_t big = shm_build(s, g, 1000, 0, 12000, 24000, 4000);
+  rt_raw_answer_t big = shm_build(s, g, 1000, 0, 12000, 24000, 4000);
   assert_int_equal(big.type, RT_MSG_BUILD_RESPONSE);
   assert_true(big.data_len > 4000);
-  answer_t host = shm_build(s, g, 300, 0, 12000, 24000, 1200);
+  rt_raw_answer_t host = shm_build(s, g, 300, 0, 12000, 24000, 1200);
   assert_int_equal(host.type, RT_MSG_BUILD_RESPONSE);
   assert_true(host.data_len > 1200);
   for (int i = 0; i < 4000; i++)
     if (out[i] != 0xab)
       fail_msg("an answer sent inline wrote byte %d of its output area", i);
-  expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
+  rt_expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
                "--max-rays");
-  expect_alive(s);
-  answer_t ok = shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000);
+  rt_expect_alive(s);
+  rt_raw_answer_t ok = shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000);
   assert_int_equal(ok.type, RT_MSG_BUILD_SHM_RESPONSE);
   /* Growing the file and punching out its pages changes nothing the
    * daemon maps: the rays read as zeros, which are invalid. */
@@ -380,7 +282,7 @@ static void test_build_refusals(void **state) {
   assert_int_equal(fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE,
                              0, 1 << 20),
                    0);
-  expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000),
+  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000),
                "INVALID_RAY", "invalid");
   munmap(m, 65536);
   close(fd);
@@ -414,7 +316,7 @@ static void test_gone_client_written_nothing(void **state) {
   rt_rays_free(&r);
   memset(m + rays, 0xab, (size_t)out);
   int s = rt_daemon_raw_connect(&d);
-  answer_t reg = do_register(s, &fd, 1, 0);
+  rt_raw_answer_t reg = rt_raw_register(s, &fd, 1, 0);
   assert_int_equal(reg.type, RT_MSG_REGION);
   /* A small build whose answer stays unread, so that close() resets. */
   Raytree__ShmBuildRequest q = RAYTREE__SHM_BUILD_REQUEST__INIT;
@@ -422,12 +324,12 @@ static void test_gone_client_written_nothing(void **state) {
   q.origins_offset = 0, q.directions_offset = 12 * (uint64_t)N;
   q.out_offset = rays + out, q.out_size = small;
   uint8_t meta[128];
-  send_raw(s, RT_MSG_BUILD_SHM_REQUEST, 7, meta,
+  send_or_fail(s, RT_MSG_BUILD_SHM_REQUEST, 7, meta,
            raytree__shm_build_request__pack(&q, meta), NULL, 0);
   struct pollfd pf = {s, POLLIN, 0};
   assert_int_equal(poll(&pf, 1, 60000), 1);
   q.n_rays = N, q.out_offset = rays, q.out_size = out;
-  send_raw(s, RT_MSG_BUILD_SHM_REQUEST, 8, meta,
+  send_or_fail(s, RT_MSG_BUILD_SHM_REQUEST, 8, meta,
            raytree__shm_build_request__pack(&q, meta), NULL, 0);
   close(s);
   /* Dropped once built (clients_gone), or cancelled while still queued. */
@@ -464,11 +366,11 @@ static void test_tcp_and_budget(void **state) {
   sa.sin_port = htons((uint16_t)d.tcp_port);
   sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
   assert_int_equal(connect(t, (struct sockaddr *)&sa, sizeof(sa)), 0);
-  expect_error(do_register(t, NULL, 0, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(t, NULL, 0, 0), "INVALID_ARGUMENT",
                "only on the Unix socket");
-  expect_error(shm_build(t, 1, 10, 0, 120, 240, 4096), "INVALID_ARGUMENT",
+  rt_expect_error(shm_build(t, 1, 10, 0, 120, 240, 4096), "INVALID_ARGUMENT",
                "only on the Unix socket");
-  expect_alive(t);
+  rt_expect_alive(t);
   close(t);
   rt_error_t err;
   rt_client_t *c = rt_client_connect_tcp("127.0.0.1", d.tcp_port, &err);
@@ -480,7 +382,7 @@ static void test_tcp_and_budget(void **state) {
    * regions may never take that frame's room, so none fits. */
   int s = rt_daemon_raw_connect(&d);
   int small = make_memfd(4096, 1);
-  expect_error(do_register(s, &small, 1, 0), "BUSY", "--max-frame-bytes");
+  rt_expect_error(rt_raw_register(s, &small, 1, 0), "BUSY", "--max-frame-bytes");
   close(small);
   close(s);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
@@ -499,12 +401,12 @@ static void test_regions_leave_a_frame(void **state) {
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   int s1 = rt_daemon_raw_connect(&d), s2 = rt_daemon_raw_connect(&d);
   int a = make_memfd(2 << 20, 1), b = make_memfd((2 << 20) - (16 << 10), 1);
-  assert_int_equal(do_register(s1, &a, 1, 0).type, RT_MSG_REGION);
-  answer_t second = do_register(s2, &b, 1, 0);
-  expect_error(second, "BUSY", "--max-buffered-bytes");
+  assert_int_equal(rt_raw_register(s1, &a, 1, 0).type, RT_MSG_REGION);
+  rt_raw_answer_t second = rt_raw_register(s2, &b, 1, 0);
+  rt_expect_error(second, "BUSY", "--max-buffered-bytes");
   assert_non_null(strstr(second.msg, "--max-frame-bytes"));
   int fits = make_memfd(768 << 10, 1); /* leaves the frame's room */
-  assert_int_equal(do_register(s2, &fits, 1, 0).type, RT_MSG_REGION);
+  assert_int_equal(rt_raw_register(s2, &fits, 1, 0).type, RT_MSG_REGION);
   rt_error_t err;
   rt_client_t *c = rt_client_connect(d.socket, &err);
   assert_non_null(c);
@@ -541,10 +443,10 @@ static void test_register_tmpfs_only(void **state) {
   int one = make_memfd(4096, 1);
   for (int i = 0; i < 200; i++)
     fds[i] = one;
-  expect_error(do_register(s, fds, 200, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, fds, 200, 0), "INVALID_ARGUMENT",
                "came with at least 64 file descriptors");
   int two[2] = {one, one};
-  expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT",
+  rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT",
                "came with 2 file descriptors");
   close(one);
   int huge = memfd_create("huge", MFD_CLOEXEC | MFD_HUGETLB |
@@ -555,12 +457,12 @@ static void test_register_tmpfs_only(void **state) {
     huge = -1;
   }
   if (huge >= 0) {
-    expect_error(do_register(s, &huge, 1, 0), "INVALID_ARGUMENT",
+    rt_expect_error(rt_raw_register(s, &huge, 1, 0), "INVALID_ARGUMENT",
                  "not on tmpfs");
     close(huge);
   } else
     print_message("no hugetlbfs memfd here: its refusal is not tested\n");
-  expect_alive(s);
+  rt_expect_alive(s);
   close(s);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
@@ -765,10 +667,10 @@ static void test_no_leaks(void **state) {
   for (int i = 0; i < 20; i++) {
     int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)}, p[2];
     assert_int_equal(pipe(p), 0);
-    expect_error(do_register(s, two, 2, 0), "INVALID_ARGUMENT", "came with");
-    send_raw(s, RT_MSG_PING, 3, NULL, 0, two, 1);
-    expect_error(read_answer(s), "INVALID_ARGUMENT", "PING");
-    expect_error(do_register(s, p, 1, 0), "INVALID_ARGUMENT", "memfd");
+    rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT", "came with");
+    send_or_fail(s, RT_MSG_PING, 3, NULL, 0, two, 1);
+    rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT", "PING");
+    rt_expect_error(rt_raw_register(s, p, 1, 0), "INVALID_ARGUMENT", "memfd");
     close(two[0]), close(two[1]), close(p[0]), close(p[1]);
   }
   close(s);

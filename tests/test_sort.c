@@ -11,8 +11,9 @@
 #include <cmocka.h>
 
 #include "engine.h"
-#include "pipeline.h"
 #include "rays.h"
+#include "state.h"
+#include "tuning.h"
 
 static rt_engine_t *engine;
 

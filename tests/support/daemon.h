@@ -7,6 +7,8 @@
 #include <stdint.h>
 #include <sys/types.h>
 
+#include "frames.h"
+
 typedef struct {
   pid_t pid;        /* the daemon */
   char dir[256];    /* its temporary directory */
@@ -89,15 +91,5 @@ int rt_daemon_command(const char *args, char *out, size_t len);
 
 /* A raw connection to d's socket, or -1. */
 int rt_daemon_raw_connect(const rt_daemon_t *d);
-
-/* Writes all of buf; 0 or -1. */
-int rt_raw_write(int fd, const void *buf, size_t len);
-
-/* Reads one frame; fills *type and the Error code (when an Error) into
- * code; returns 0, or -1 if the connection closed first. */
-int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len);
-
-/* 1 when the peer closed fd within timeout_ms (reads hit EOF), else 0. */
-int rt_raw_closed(int fd, int timeout_ms);
 
 #endif

@@ -200,74 +200,6 @@ int rt_daemon_raw_connect(const rt_daemon_t *d) {
   return fd;
 }
 
-int rt_raw_write(int fd, const void *buf, size_t len) {
-  const char *p = buf;
-  while (len > 0) {
-    ssize_t w = send(fd, p, len, MSG_NOSIGNAL);
-    if (w < 0 && errno == EINTR)
-      continue;
-    if (w <= 0)
-      return -1;
-    p += w;
-    len -= (size_t)w;
-  }
-  return 0;
-}
-
-static int read_exact(int fd, void *buf, size_t len) {
-  char *p = buf;
-  while (len > 0) {
-    ssize_t r = read(fd, p, len);
-    if (r < 0 && errno == EINTR)
-      continue;
-    if (r <= 0)
-      return -1;
-    p += r;
-    len -= (size_t)r;
-  }
-  return 0;
-}
-
-int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len) {
-  uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h;
-  if (read_exact(fd, hdr, sizeof(hdr)) < 0 ||
-      rt_frame_header_read(hdr, &h, NULL) != RT_EOK)
-    return -1;
-  uint8_t *body = malloc(h.meta_len + h.data_len + 1);
-  if (body == NULL || read_exact(fd, body, h.meta_len + h.data_len) < 0) {
-    free(body);
-    return -1;
-  }
-  *type = h.type;
-  if (code && code_len)
-    code[0] = '\0';
-  if (h.type == RT_MSG_ERROR && code) {
-    Raytree__Error *e = raytree__error__unpack(NULL, h.meta_len, body);
-    if (e) {
-      snprintf(code, code_len, "%s", e->code);
-      raytree__error__free_unpacked(e, NULL);
-    }
-  }
-  free(body);
-  return 0;
-}
-
-int rt_raw_closed(int fd, int timeout_ms) {
-  struct pollfd p = {fd, POLLIN, 0};
-  double t0 = rt_now_s();
-  while ((rt_now_s() - t0) * 1e3 < timeout_ms) {
-    int r = poll(&p, 1, 50);
-    if (r > 0) {
-      char buf[4096];
-      ssize_t n = read(fd, buf, sizeof(buf));
-      if (n == 0 || (n < 0 && errno != EINTR && errno != EAGAIN))
-        return 1;
-    }
-  }
-  return 0;
-}
-
 uint64_t rt_daemon_stat(const rt_daemon_t *d, const char *name) {
   rt_error_t err;
   rt_client_t *c = rt_client_connect(d->socket, &err);
@@ -320,12 +252,12 @@ static int stats_on(int fd, uint32_t *connections, uint32_t *queue_depth) {
                          0};
   rt_frame_header_write(hdr, &h);
   if (rt_raw_write(fd, hdr, sizeof(hdr)) < 0 ||
-      read_exact(fd, hdr, sizeof(hdr)) < 0 ||
+      rt_raw_read_exact(fd, hdr, sizeof(hdr)) < 0 ||
       rt_frame_header_read(hdr, &h, NULL) != RT_EOK ||
       h.type != RT_MSG_STATS || h.data_len != 0 || h.meta_len > (64u << 20))
     return -1;
   uint8_t *meta = malloc(h.meta_len ? h.meta_len : 1);
-  if (meta == NULL || read_exact(fd, meta, h.meta_len) < 0) {
+  if (meta == NULL || rt_raw_read_exact(fd, meta, h.meta_len) < 0) {
     free(meta);
     return -1;
   }
