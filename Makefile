@@ -36,7 +36,8 @@ DAEMON_INC := $(PROTO_INC) -Iserver/engine -Iserver/daemon
 CLIENT_INC := $(PROTO_INC) -Iclient/tools -Itests
 TEST_INC   := $(DAEMON_INC) -Iclient/tools -Itests -Itests/support
 # What the tests that drive a real daemon share (tests/support/).
-TEST_SUPPORT := $(BUILD)/tests/support/daemon.o $(BUILD)/tests/support/frames.o
+TEST_SUPPORT := $(BUILD)/tests/support/daemon.o $(BUILD)/tests/support/frames.o \
+	$(BUILD)/tests/support/fake.o
 
 PROTO_SRC  := $(wildcard proto/*.c)
 ENGINE_SRC := $(wildcard server/engine/*.c)
@@ -178,15 +179,19 @@ $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 # Client tools: the public client library, and of the protocol layer only
 # proto/util.h's clock and address parsing (from libraytree_proto.a, since
 # the client library exports its public functions alone).
-$(BUILD)/raytree-example: $(BUILD)/client/example.o $(LIB_CLIENT) $(LIB_PROTO)
+$(BUILD)/raytree-example: $(BUILD)/client/example.o \
+		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
 # Tracing batch k while batch k + 1 is classified, through shared memory.
-$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o $(LIB_CLIENT) $(LIB_PROTO)
+$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o \
+		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
-$(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o $(LIB_CLIENT) $(LIB_PROTO)
+$(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o \
+		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
 # The load harness (README, Clients).
 $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
+		$(BUILD)/client/tools/flags.o \
 		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT) \
 		$(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lpthread -lm
@@ -222,9 +227,11 @@ $(BUILD)/test_budgets: $(TEST_SUPPORT) | $(BUILD)/raytreed
 # Shared-memory batches through the real daemon.
 $(BUILD)/test_shm: $(TEST_SUPPORT) | $(BUILD)/raytreed \
 	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
-$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o $(TEST_LIBS)
+$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
+		$(BUILD)/client/tools/flags.o $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
-$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o $(TEST_LIB_OBJ) \
+$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o \
+		$(BUILD)/client/tools/flags.o $(TEST_LIB_OBJ) \
 		$(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS)

@@ -23,62 +23,11 @@
 
 #include "codec.h"
 #include "daemon.h"
+#include "fake.h"
 #include "frame.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
 #include "util.h"
-
-typedef void (*serve_fn)(int fd);
-
-/* One fake daemon: a listener and the thread serving its first
- * connection with `serve`. */
-typedef struct {
-  char dir[40], path[80];
-  int listen_fd;
-  serve_fn serve;
-  pthread_t thread;
-} fake_t;
-
-static void *fake_main(void *arg) {
-  fake_t *f = arg;
-  int fd = accept(f->listen_fd, NULL, NULL);
-  if (fd >= 0) {
-    f->serve(fd);
-    close(fd);
-  }
-  return NULL;
-}
-
-static void fake_start(fake_t *f, serve_fn serve) {
-  snprintf(f->dir, sizeof(f->dir), "/tmp/raytree-client-XXXXXX");
-  assert_non_null(mkdtemp(f->dir));
-  snprintf(f->path, sizeof(f->path), "%s/fake.sock", f->dir);
-  struct sockaddr_un sa = {0};
-  sa.sun_family = AF_UNIX;
-  snprintf(sa.sun_path, sizeof(sa.sun_path), "%s", f->path);
-  f->listen_fd = socket(AF_UNIX, SOCK_STREAM, 0);
-  assert_true(f->listen_fd >= 0);
-  assert_int_equal(bind(f->listen_fd, (struct sockaddr *)&sa, sizeof(sa)), 0);
-  assert_int_equal(listen(f->listen_fd, 4), 0);
-  f->serve = serve;
-  assert_int_equal(pthread_create(&f->thread, NULL, fake_main, f), 0);
-}
-
-static void fake_stop(fake_t *f) {
-  pthread_join(f->thread, NULL);
-  close(f->listen_fd);
-  unlink(f->path);
-  rmdir(f->dir);
-}
-
-static rt_client_t *fake_connect(fake_t *f, int timeout_ms) {
-  rt_error_t err;
-  rt_client_t *c = rt_client_connect_timeout(f->path, timeout_ms, &err);
-  if (c == NULL)
-    fail_msg("connect: %s", err.msg);
-  assert_int_equal(err.code, RT_EOK);
-  return c;
-}
 
 /* --- the fake daemon's side ------------------------------------------- */
 
@@ -203,9 +152,9 @@ static void serve_late(int fd) {
 
 static void test_timeout_then_refuse_stale(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_late);
-  rt_client_t *c = fake_connect(&f, 30000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_late);
+  rt_client_t *c = rt_fake_connect(&f, 30000);
   rt_client_set_timeout(c, 150);
   rt_error_t err;
   double t0 = rt_now_s();
@@ -218,7 +167,7 @@ static void test_timeout_then_refuse_stale(void **state) {
   assert_int_equal(rt_client_ping(c, &err), RT_EIO); /* not that Pong */
   assert_non_null(strstr(err.msg, "broke earlier"));
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 /* Answers a ping with another request's id. */
@@ -233,16 +182,16 @@ static void serve_wrong_id(int fd) {
 
 static void test_wrong_id_refused(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_wrong_id);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_wrong_id);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   assert_int_equal(rt_client_ping(c, &err), RT_EPROTOCOL);
   assert_non_null(strstr(err.msg, "answer to request 2 came where"));
   assert_int_equal(rt_client_ping(c, &err), RT_EIO);
   assert_non_null(strstr(err.msg, "broke earlier"));
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 /* Hangs up in the middle of an answer. */
@@ -258,9 +207,9 @@ static void serve_half_frame(int fd) {
 
 static void test_mid_frame_breaks(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_half_frame);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_half_frame);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   rt_options_t opt;
   rt_options_default(&opt);
@@ -272,7 +221,7 @@ static void test_mid_frame_breaks(void **state) {
   assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EIO);
   assert_non_null(strstr(err.msg, "broke earlier"));
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 /* A refused build, then a good answer to each of three kinds. */
@@ -296,9 +245,9 @@ static void serve_refuse_then_answer(int fd) {
 
 static void test_err_cleared_on_success(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_refuse_then_answer);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_refuse_then_answer);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   rt_options_t opt;
   rt_options_default(&opt);
@@ -318,7 +267,7 @@ static void test_err_cleared_on_success(void **state) {
   assert_int_equal(rt_client_ping(c, &err), RT_EOK); /* still usable */
   assert_int_equal(err.code, RT_EOK);
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 /* A meta length far over the daemon's limit. */
@@ -372,10 +321,10 @@ static void serve_wrong_size(int fd) {
   wait_hangup(fd);
 }
 
-static void expect_protocol_fast(serve_fn serve, int build) {
-  fake_t f;
-  fake_start(&f, serve);
-  rt_client_t *c = fake_connect(&f, 5000);
+static void expect_protocol_fast(rt_serve_fn serve, int build) {
+  rt_fake_t f;
+  rt_fake_start(&f, serve);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   double t0 = rt_now_s();
   if (build) {
@@ -394,7 +343,7 @@ static void expect_protocol_fast(serve_fn serve, int build) {
               strstr(err.msg, "not the answer to that request"));
   assert_int_equal(rt_client_ping(c, &err), RT_EIO);
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 static void test_hostile_lengths(void **state) {
@@ -428,9 +377,9 @@ static void serve_pipeline(int fd) {
 
 static void test_pipeline_ids_and_info(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_pipeline);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_pipeline);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   rt_options_t opt;
   rt_options_default(&opt);
@@ -464,7 +413,7 @@ static void test_pipeline_ids_and_info(void **state) {
   assert_int_equal(info.max_depth, 11);
   assert_int_equal(info.max_frame_bytes, 0); /* not reported */
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 /* Refuses the connection itself, as a daemon over --max-connections does:
@@ -477,15 +426,15 @@ static void serve_farewell(int fd) {
 
 static void test_farewell(void **state) {
   (void)state;
-  fake_t f;
-  fake_start(&f, serve_farewell);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_farewell);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   rt_error_t err;
   assert_int_equal(rt_client_ping(c, &err), RT_EBUSY);
   assert_string_equal(err.msg, "too many connections");
   assert_int_equal(rt_client_ping(c, &err), RT_EIO);
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
 }
 
 static void test_connect_fails_cleanly(void **state) {
@@ -565,9 +514,9 @@ static void serve_count_builds(int fd) {
 static void test_options_checked_client_side(void **state) {
   (void)state;
   g_builds_seen = 0;
-  fake_t f;
-  fake_start(&f, serve_count_builds);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_count_builds);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   float rays[4 * 3] = {0};
   rt_batch_t b = {rays, rays, 4};
   /* Each case spoils one option (the switch below), named here. */
@@ -598,7 +547,7 @@ static void test_options_checked_client_side(void **state) {
     assert_int_equal(rt_client_ping(c, &err), RT_EOK); /* still usable */
   }
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
   assert_int_equal(g_builds_seen, 0); /* nothing was sent */
 }
 
@@ -624,9 +573,9 @@ static void serve_one_leaf(int fd) {
 static rt_code_t one_leaf_build(const uint32_t perm[4], rt_leaf_order_t order,
                                 rt_error_t *err) {
   memcpy(g_leaf_perm, perm, sizeof(g_leaf_perm));
-  fake_t f;
-  fake_start(&f, serve_one_leaf);
-  rt_client_t *c = fake_connect(&f, 5000);
+  rt_fake_t f;
+  rt_fake_start(&f, serve_one_leaf);
+  rt_client_t *c = rt_fake_connect(&f, 5000);
   float rays[4 * 3] = {0};
   rt_batch_t b = {rays, rays, 4};
   rt_options_t opt;
@@ -643,7 +592,7 @@ static rt_code_t one_leaf_build(const uint32_t perm[4], rt_leaf_order_t order,
     assert_int_equal(rt_client_ping(c, &e2), RT_EIO); /* broken */
   }
   rt_client_close(c);
-  fake_stop(&f);
+  rt_fake_stop(&f);
   return rc;
 }
 
@@ -734,9 +683,9 @@ static void test_hostile_trees_refused(void **state) {
   const char *want;
   for (int i = 0; (small_tree_split(&g_small), want = spoil(&g_small, i));
        i++) {
-    fake_t f;
-    fake_start(&f, serve_small);
-    rt_client_t *c = fake_connect(&f, 5000);
+    rt_fake_t f;
+    rt_fake_start(&f, serve_small);
+    rt_client_t *c = rt_fake_connect(&f, 5000);
     float rays[4 * 3] = {0};
     rt_batch_t b = {rays, rays, 4};
     rt_options_t opt;
@@ -757,7 +706,7 @@ static void test_hostile_trees_refused(void **state) {
       assert_int_equal(rt_client_ping(c, &err), RT_EIO); /* broken */
     }
     rt_client_close(c);
-    fake_stop(&f);
+    rt_fake_stop(&f);
   }
 }
 

@@ -24,6 +24,7 @@
 
 #include "codec.h"
 #include "daemon.h"
+#include "fake.h"
 #include "frame.h"
 #include "raytree/client.h"
 #include "rays.h"
@@ -339,51 +340,16 @@ static void test_measure(void **state) {
 
 /* --- the deadline, against a fake daemon --------------------------------- */
 
-typedef void (*serve_fn)(int fd);
-
-typedef struct {
-  char dir[40], path[80];
-  int listen_fd;
-  serve_fn serve;
-  pthread_t thread;
-} fake_t;
-
-static void *fake_main(void *arg) {
-  fake_t *f = arg;
-  int fd = accept(f->listen_fd, NULL, NULL);
-  if (fd >= 0) {
-    f->serve(fd);
-    close(fd);
-  }
-  return NULL;
+/* A fake daemon serving with serve, and a client of it. */
+static rt_client_t *fake_start(rt_fake_t *f, rt_serve_fn serve,
+                               int timeout_ms) {
+  rt_fake_start(f, serve);
+  return rt_fake_connect(f, timeout_ms);
 }
 
-static rt_client_t *fake_start(fake_t *f, serve_fn serve, int timeout_ms) {
-  snprintf(f->dir, sizeof(f->dir), "/tmp/raytree-api-XXXXXX");
-  assert_non_null(mkdtemp(f->dir));
-  snprintf(f->path, sizeof(f->path), "%s/fake.sock", f->dir);
-  struct sockaddr_un sa = {0};
-  sa.sun_family = AF_UNIX;
-  snprintf(sa.sun_path, sizeof(sa.sun_path), "%s", f->path);
-  f->listen_fd = socket(AF_UNIX, SOCK_STREAM, 0);
-  assert_true(f->listen_fd >= 0);
-  assert_int_equal(bind(f->listen_fd, (struct sockaddr *)&sa, sizeof(sa)), 0);
-  assert_int_equal(listen(f->listen_fd, 4), 0);
-  f->serve = serve;
-  assert_int_equal(pthread_create(&f->thread, NULL, fake_main, f), 0);
-  rt_error_t err;
-  rt_client_t *c = rt_client_connect_timeout(f->path, timeout_ms, &err);
-  if (c == NULL)
-    fail_msg("connect: %s", err.msg);
-  return c;
-}
-
-static void fake_stop(fake_t *f, rt_client_t *c) {
+static void fake_stop(rt_fake_t *f, rt_client_t *c) {
   rt_client_close(c); /* the fakes serve until the client hangs up */
-  pthread_join(f->thread, NULL);
-  close(f->listen_fd);
-  unlink(f->path);
-  rmdir(f->dir);
+  rt_fake_stop(f);
 }
 
 /* Reads a Ping's 24-byte header, then sends its Pong a byte every 20 ms:
@@ -430,7 +396,7 @@ static void serve_slow_reader(int fd) {
  * so. */
 static void test_deadline(void **state) {
   (void)state;
-  fake_t f;
+  rt_fake_t f;
   rt_error_t err;
   rt_client_t *c = fake_start(&f, serve_trickle_pong, 250);
   double t0 = rt_now_s();
