@@ -4,7 +4,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "pipeline.h"
+#include "launch.h"
+#include "state.h"
 #include "util.h"
 
 rt_code_t rt_launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,

@@ -7,8 +7,15 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "classify.h"
 #include "contract.h"
-#include "pipeline.h"
+#include "launch.h"
+#include "leaves.h"
+#include "node_bounds.h"
+#include "sort.h"
+#include "state.h"
+#include "tree_stage.h"
+#include "tuning.h"
 #include "util.h"
 
 /* Moves the nodes and the invalid rays (sorted last, in index order) into

@@ -5,7 +5,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "pipeline.h"
+#include "launch.h"
+#include "sort.h"
+#include "state.h"
+#include "tuning.h"
 
 unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
                           unsigned dbits) {

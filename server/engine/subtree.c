@@ -6,7 +6,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "pipeline.h"
+#include "launch.h"
+#include "sort.h"
+#include "state.h"
+#include "subtree.h"
 
 void rt_subtrees_free(subtrees_t *s) {
   free(s->rec);

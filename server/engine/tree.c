@@ -8,7 +8,12 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "pipeline.h"
+#include "launch.h"
+#include "sort.h"
+#include "state.h"
+#include "subtree.h"
+#include "tree_stage.h"
+#include "tuning.h"
 #include "util.h"
 
 rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {

@@ -4,7 +4,9 @@
  * first grow; both cost a cold first build several times a warm one. */
 #include <stdlib.h>
 
-#include "pipeline.h"
+#include "state.h"
+#include "subtree.h"
+#include "tuning.h"
 
 /* A splitmix64 step: the made-up batch is the same every time. */
 static uint64_t next_random(uint64_t *s) {
