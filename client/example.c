@@ -1,4 +1,5 @@
-/* raytree-example: what a renderer does with raytreed, in one file to copy.
+/* raytree-example: what a renderer does with raytreed, in one file to copy
+ * (its flags aside: they come from the tools' flags module, flags.h).
  *
  * It makes a batch of ambient-occlusion rays (points on surfaces, cosine-
  * weighted directions about the normals), sends it to the daemon, and then
@@ -9,14 +10,13 @@
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
-#include <string.h>
 #include <time.h>
 
+#include "flags.h"
 #include "raytree/client.h"
-#include "raytree/version.h"
 
-/* The example builds against the installed library alone (tests/
- * test_install.sh), so it keeps its own clock. */
+/* The example builds against the installed library and the tools' flags
+ * module alone (tests/test_install.sh), so it keeps its own clock. */
 static double wall_s(void) {
   struct timespec ts;
   clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -65,77 +65,66 @@ static double trace_group(const float *d, const uint32_t *rays, uint32_t n) {
   return widest;
 }
 
-static void usage(FILE *f, size_t n, const rt_options_t *opt) {
-  fprintf(f,
-          "usage: raytree-example [--socket PATH] [--rays N] [--leaf-size N] "
-          "[--timeout SECONDS]\n"
-          "  --socket PATH       the daemon's Unix socket (default %s)\n"
-          "  --rays N            AO rays to classify (default %zu)\n"
-          "  --leaf-size N       split leaves with more rays (default %u)\n"
-          "  --timeout SECONDS   give up on the daemon after this long "
-          "(default %d)\n"
-          "  --help, --version\n",
-          RT_DEFAULT_SOCKET, n, opt->leaf_size, RT_CLIENT_TIMEOUT_MS / 1000);
+/* The flags: where the daemon is (--socket, --tcp, --timeout), how many
+ * rays, the leaf size. RT_FLAGS_RUN, or the exit status. */
+static int parse_flags(int argc, char **argv, rt_flags_conn_t *conn, size_t *n,
+                       rt_options_t *opt) {
+  const rt_flag_t flags[] = {
+      RT_FLAG_SOCKET(conn),
+      RT_FLAG_TCP(conn),
+      RT_FLAG_TIMEOUT(conn, "give up on the daemon after this long"),
+      RT_FLAG_UINT("--rays", *n, 0, 1u << 24, "N", "AO rays to classify"),
+      RT_FLAG_UINT("--leaf-size", opt->leaf_size, 1, RT_MAX_LEAF_SIZE, "N",
+                   "split leaves with more rays"),
+  };
+  const rt_flags_spec_t spec = {
+      "raytree-example",
+      "Classifies a batch of ambient-occlusion rays and walks the leaves.",
+      NULL,
+      NULL,
+      NULL,
+      flags,
+      sizeof(flags) / sizeof(*flags)};
+  return rt_flags_parse(&spec, argc, argv);
 }
 
-/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
-static unsigned long long number(const char *flag, const char *v,
-                                 unsigned long long lo,
-                                 unsigned long long hi) {
-  char *end;
-  unsigned long long x = strtoull(v, &end, 10);
-  if (*v == '-' || *end || end == v || x < lo || x > hi) {
-    fprintf(stderr, "raytree-example: %s takes a number in %llu .. %llu, got "
-                    "'%s'\n",
-            flag, lo, hi, v);
-    exit(2);
+/* Walks the leaves: they tile perm, in order. The client checked the
+ * tree (every index in range), and hands back the nodes and leaves asked
+ * for; a renderer that asks for fewer must look before it walks. Prints
+ * how coherent the groups are. */
+static void walk_leaves(const rt_tree_t *t, const float *d) {
+  double widest_sum = 0, widest_max = 0;
+  uint32_t groups = 0;
+  for (uint32_t l = 0; t->first && t->leaves && l < t->n_leaves; l++) {
+    uint32_t node = t->leaves[l];
+    const uint32_t *rays = t->perm + t->first[node];
+    if (t->count[node] < 2)
+      continue;
+    double w = trace_group(d, rays, t->count[node]);
+    widest_sum += w;
+    widest_max = w > widest_max ? w : widest_max;
+    groups++;
   }
-  return x;
+  printf("coherence       widest ray-to-mean angle in a leaf: mean %.2f deg, "
+         "max %.2f deg over %u groups\n",
+         groups ? widest_sum / groups : 0.0, widest_max, groups);
 }
 
 int main(int argc, char **argv) {
-  const char *socket_path = RT_DEFAULT_SOCKET;
+  rt_flags_conn_t conn = RT_FLAGS_CONN_DEFAULT;
   size_t n = 1u << 20;
-  int timeout_ms = RT_CLIENT_TIMEOUT_MS;
   rt_options_t opt;
   rt_options_default(&opt); /* leaf_size 64, max_depth 11, tight bounds */
-  for (int i = 1; i < argc; i++) {
-    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-      usage(stdout, n, &opt);
-      return 0;
-    }
-    if (!strcmp(a, "--version")) {
-      printf("raytree-example %s\n", RT_VERSION);
-      return 0;
-    }
-    if (strcmp(a, "--socket") && strcmp(a, "--rays") &&
-        strcmp(a, "--leaf-size") && strcmp(a, "--timeout")) {
-      fprintf(stderr, "raytree-example: unknown option '%s' (see --help)\n",
-              a);
-      return 2;
-    }
-    if (v == NULL) {
-      fprintf(stderr, "raytree-example: %s needs a value\n", a);
-      return 2;
-    }
-    i++;
-    if (!strcmp(a, "--socket"))
-      socket_path = v;
-    else if (!strcmp(a, "--rays"))
-      n = (size_t)number(a, v, 0, 1u << 24);
-    else if (!strcmp(a, "--leaf-size"))
-      opt.leaf_size = (uint32_t)number(a, v, 1, RT_MAX_LEAF_SIZE);
-    else
-      timeout_ms = 1000 * (int)number(a, v, 1, 86400);
-  }
+  int rc = parse_flags(argc, argv, &conn, &n, &opt);
+  if (rc != RT_FLAGS_RUN)
+    return rc;
   float *o = malloc(12 * n + 12), *d = malloc(12 * n + 12);
   if (!o || !d)
     return 1;
   make_rays(o, d, n);
 
   rt_error_t err;
-  rt_client_t *c = rt_client_connect_timeout(socket_path, timeout_ms, &err);
+  rt_client_t *c = rt_flags_connect(&conn, &err);
   if (c == NULL) {
     fprintf(stderr, "raytree-example: %s: %s\n", rt_code_name(err.code),
             err.msg);
@@ -150,31 +139,13 @@ int main(int argc, char **argv) {
     return 1;
   }
   double round_trip = wall_s() - t0;
-
-  /* Walk the leaves: they tile perm, in order. The client checked the
-   * tree (every index in range), and hands back the nodes and leaves asked
-   * for; a renderer that asks for fewer must look before it walks. */
-  double widest_sum = 0, widest_max = 0;
-  uint32_t groups = 0;
-  for (uint32_t l = 0; t.first && t.leaves && l < t.n_leaves; l++) {
-    uint32_t node = t.leaves[l];
-    const uint32_t *rays = t.perm + t.first[node];
-    if (t.count[node] < 2)
-      continue;
-    double w = trace_group(d, rays, t.count[node]);
-    widest_sum += w;
-    widest_max = w > widest_max ? w : widest_max;
-    groups++;
-  }
   printf("rays            %u (AO rays on a box)\n", t.n_rays);
   printf("tree            %u nodes, %u leaves, depth %u, %.1f rays a leaf\n",
          t.n_nodes, t.n_leaves, t.depth,
          t.n_leaves ? (double)t.n_valid / t.n_leaves : 0.0);
   printf("round trip      %.2f ms (engine %.2f ms on the daemon's device)\n",
          round_trip * 1e3, t.timings.total * 1e3);
-  printf("coherence       widest ray-to-mean angle in a leaf: mean %.2f deg, "
-         "max %.2f deg over %u groups\n",
-         groups ? widest_sum / groups : 0.0, widest_max, groups);
+  walk_leaves(&t, d);
   rt_tree_free(&t);
   rt_client_close(c);
   free(o);

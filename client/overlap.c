@@ -6,7 +6,8 @@
  * into that region. Every call has a timeout; poll() on rt_client_fd tells
  * whether the next answer is already there when the tracing is done.
  *
- *   raytree-overlap [--socket PATH] [--rays N] [--batches K] [--work W]
+ *   raytree-overlap [--socket PATH] [--timeout SECONDS] [--rays N]
+ *                   [--batches K] [--work W]
  *
  * It prints the time the batches took one after the other (build, then
  * trace) against the time with the overlap. */
@@ -14,11 +15,10 @@
 #include <poll.h>
 #include <stdio.h>
 #include <stdlib.h>
-#include <string.h>
 #include <time.h>
 
+#include "flags.h"
 #include "raytree/client.h"
-#include "raytree/version.h"
 
 static double wall_s(void) {
   struct timespec ts;
@@ -58,69 +58,35 @@ static double trace(const rt_tree_t *t, const float *d, int work) {
 }
 
 typedef struct {
-  const char *socket;
+  rt_flags_conn_t conn; /* --socket, --timeout: shared memory needs Unix */
   size_t n;
   unsigned batches;
   int work;
 } cfg_t;
 
-static void usage(FILE *f) {
-  fprintf(f, "usage: raytree-overlap [--socket PATH] [--rays N] "
-             "[--batches K] [--work W]\n"
-             "  --socket PATH  the daemon's Unix socket (default %s)\n"
-             "  --rays N       rays a batch, 1 .. the daemon's max_rays "
-             "(default 262144)\n"
-             "  --batches K    batches, 1 .. 100000 (default 8)\n"
-             "  --work W       tracing work a ray, 0 .. 100000 (default 20)\n"
-             "  --help, --version\n",
-             RT_DEFAULT_SOCKET);
-}
-
-/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
-static unsigned long long number(const char *flag, const char *v,
-                                 unsigned long long lo,
-                                 unsigned long long hi) {
-  char *end;
-  unsigned long long x = v ? strtoull(v, &end, 10) : 0;
-  if (v == NULL || *v == '-' || *end || end == v || x < lo || x > hi) {
-    fprintf(stderr, "raytree-overlap: %s takes a number in %llu .. %llu, "
-                    "got '%s'\n",
-            flag, lo, hi, v ? v : "");
-    exit(2);
-  }
-  return x;
-}
-
-/* The flags into cfg; exits 0 for --help and --version, 2 on a bad one.
- * --rays is checked against the daemon's limits once connected. */
-static void parse(cfg_t *cfg, int argc, char **argv) {
-  *cfg = (cfg_t){RT_DEFAULT_SOCKET, 262144, 8, 20};
-  for (int i = 1; i < argc; i++) {
-    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-      usage(stdout);
-      exit(0);
-    }
-    if (!strcmp(a, "--version")) {
-      printf("raytree-overlap %s\n", RT_VERSION);
-      exit(0);
-    }
-    if (!strcmp(a, "--socket") && v)
-      cfg->socket = v;
-    else if (!strcmp(a, "--rays"))
-      cfg->n = (size_t)number(a, v, 1, RT_ENGINE_MAX_RAYS);
-    else if (!strcmp(a, "--batches"))
-      cfg->batches = (unsigned)number(a, v, 1, 100000);
-    else if (!strcmp(a, "--work"))
-      cfg->work = (int)number(a, v, 0, 100000);
-    else {
-      fprintf(stderr, "raytree-overlap: unknown option '%s' or no value "
-                      "(see --help)\n",
-              a);
-      exit(2);
-    }
-    i++;
-  }
+/* The flags into cfg: RT_FLAGS_RUN, or the exit status. --rays is checked
+ * against the daemon's limits once connected. */
+static int parse(cfg_t *cfg, int argc, char **argv) {
+  *cfg = (cfg_t){RT_FLAGS_CONN_DEFAULT, 262144, 8, 20};
+  const rt_flag_t flags[] = {
+      RT_FLAG_SOCKET(&cfg->conn),
+      RT_FLAG_TIMEOUT(&cfg->conn, "of connecting and of each answer"),
+      RT_FLAG_UINT("--rays", cfg->n, 1, RT_ENGINE_MAX_RAYS, "N",
+                   "rays a batch, at most the daemon's max_rays"),
+      RT_FLAG_UINT("--batches", cfg->batches, 1, 100000, "K", "batches"),
+      RT_FLAG_UINT("--work", cfg->work, 0, 100000, "W", "tracing work a ray"),
+  };
+  const rt_flags_spec_t spec = {
+      "raytree-overlap",
+      "Traces batch k while raytreed classifies batch k + 1, through two "
+      "shared-memory\nregions, and prints the time against one after the "
+      "other.",
+      NULL,
+      NULL,
+      NULL,
+      flags,
+      sizeof(flags) / sizeof(*flags)};
+  return rt_flags_parse(&spec, argc, argv);
 }
 
 /* The bytes of one region for batches of n rays, if the daemon takes
@@ -130,20 +96,22 @@ static size_t region_bytes(rt_client_t *c, size_t n, const rt_options_t *opt) {
   rt_info_t info;
   rt_error_t err;
   if (rt_client_info(c, &info, &err) != RT_EOK) {
-    fprintf(stderr, "raytree-overlap: info: %s: %s\n",
-            rt_code_name(err.code), err.msg);
+    fprintf(stderr, "raytree-overlap: info: %s: %s\n", rt_code_name(err.code),
+            err.msg);
     exit(1);
   }
   uint64_t bytes = (24 * (uint64_t)n + 63) / 64 * 64 + rt_shm_out_bytes(n, opt);
   if (info.max_rays && n > info.max_rays) {
-    fprintf(stderr, "raytree-overlap: --rays %zu is over the daemon's "
-                    "max_rays %llu\n",
+    fprintf(stderr,
+            "raytree-overlap: --rays %zu is over the daemon's "
+            "max_rays %llu\n",
             n, (unsigned long long)info.max_rays);
     exit(2);
   }
   if (info.max_shm_bytes && 2 * bytes > info.max_shm_bytes) {
-    fprintf(stderr, "raytree-overlap: --rays %zu needs two regions of %llu "
-                    "bytes, over the daemon's max_shm_bytes %llu\n",
+    fprintf(stderr,
+            "raytree-overlap: --rays %zu needs two regions of %llu "
+            "bytes, over the daemon's max_shm_bytes %llu\n",
             n, (unsigned long long)bytes,
             (unsigned long long)info.max_shm_bytes);
     exit(2);
@@ -176,9 +144,11 @@ static rt_code_t send_batch(rt_client_t *c, rt_region_t *g[2], size_t n,
 
 int main(int argc, char **argv) {
   cfg_t cfg;
-  parse(&cfg, argc, argv);
+  int rc = parse(&cfg, argc, argv);
+  if (rc != RT_FLAGS_RUN)
+    return rc;
   rt_error_t err;
-  rt_client_t *c = rt_client_connect_timeout(cfg.socket, 10000, &err);
+  rt_client_t *c = rt_flags_connect(&cfg.conn, &err);
   if (c == NULL)
     return fail("connect", &err);
   rt_options_t opt;

@@ -1,10 +1,31 @@
 #!/bin/sh
-# No function in server/ is longer than 80 lines, signature to closing
-# brace (a function a reader takes in at once). Prints each one
-# over the limit and "N passed, N failed" for tests/run_tests.sh.
+# No C function is longer than 80 lines, signature to closing brace (a
+# function a reader takes in at once): every .c and .h under server/,
+# proto/, client/ and tests/, but for the files in SKIP below. Prints each
+# one over the limit and "N passed, N failed" for tests/run_tests.sh.
 cd "$(dirname "$0")/.."
 LIMIT=${LIMIT:-80}
-long=$(for f in $(find server -name '*.c' | sort); do
+# Not checked yet, each until its long functions are split:
+#   client/examples/pt, client/examples/ao  the Embree demos, whose flags
+#   move to client/tools/flags.h apart from this change;
+#   the tests and benchmarks below, whose main or test bodies still run
+#   over (bench_daemon main 148 lines, bench_engine main 238, bench_ratio
+#   main 119, fuzz_decode's fuzzer 117, test_daemon test_limits 124,
+#   test_dispatch test_shm_build_into_region 88).
+SKIP="client/examples/pt/* client/examples/ao/* tests/bench_daemon.c
+  tests/bench_engine.c tests/bench_ratio.c tests/fuzz_decode.c
+  tests/test_daemon.c tests/test_dispatch.c"
+set -f # SKIP's patterns are matched by case, not expanded
+skipped() {
+  for pattern in $SKIP; do
+    case "$1" in $pattern) return 0 ;; esac
+  done
+  return 1
+}
+files=$(find server proto client tests -name '*.[ch]' | sort | while read -r f; do
+  skipped "$f" || echo "$f"
+done)
+long=$(for f in $files; do
   awk -v limit="$LIMIT" -v file="$f" '
     # A definition starts on a column-0 line that is not a comment, a
     # preprocessor line or a brace, and opens its body at depth 0.
@@ -26,11 +47,12 @@ long=$(for f in $(find server -name '*.c' | sort); do
     }' "$f"
 done)
 if [ -z "$long" ]; then
-  echo "ok   no function in server/ is over $LIMIT lines"
+  echo "ok   no function is over $LIMIT lines in $(echo "$files" | wc -l)" \
+    "files of server/, proto/, client/ and tests/"
   echo "1 passed, 0 failed"
 else
   printf '%s\n' "$long"
-  echo "FAIL functions over $LIMIT lines in server/"
+  echo "FAIL functions over $LIMIT lines"
   echo "0 passed, 1 failed"
   exit 1
 fi

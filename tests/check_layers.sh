@@ -6,7 +6,8 @@
 #   server/daemon    public headers, proto, its own, and of the engine only
 #                    its interface server/engine/engine.h;
 #   client/lib       public headers and proto;
-#   client tools     public headers, proto/util.h, client/tools, tests/rays.h.
+#   client tools     public headers, proto/util.h, client/tools, tests/rays.h;
+#   client/*.c       public headers and client/tools/flags.h.
 # Prints "N passed, N failed" for tests/run_tests.sh.
 cd "$(dirname "$0")/.."
 passed=0
@@ -42,7 +43,9 @@ allowed server/engine "$public util.h $(own server/engine)"
 allowed server/daemon "$public $(own proto) raytree.pb-c.h engine.h $(own server/daemon)"
 allowed client/lib "$public $(own proto) raytree.pb-c.h"
 allowed client/tools "$public util.h $(own client/tools) rays.h"
-allowed client "$public ../include/raytree/client.h"
+# The programs in client/ (example, overlap) take their flags from the
+# tools' flags module, client/tools/flags.h, and nothing else of the tools.
+allowed client "$public ../include/raytree/client.h flags.h"
 # The Embree demos' shared pieces; each demo includes them as ../common/.
 demo_common=$(for h in $(own client/examples/common); do printf '../common/%s ' "$h"; done)
 allowed client/examples/common "$public $(own client/examples/common)"

@@ -2,7 +2,8 @@
 # make install into a temporary DESTDIR, warm a kernel cache there as the
 # image does, then run the installed daemon from another folder (it must
 # not need the source tree's kernels) and, against it, the installed ping
-# and an example compiled from the installed header, library and raytree.pc.
+# and an example compiled from the installed header, library and raytree.pc
+# (and the tools' flags module).
 # Prints "N passed, N failed" for tests/run_tests.sh's tally.
 set -u
 BUILD=${BUILD:-build}
@@ -74,7 +75,9 @@ until grep -q "raytreed: ready" "$tmp/daemon.log" 2>/dev/null || [ $i -gt 600 ];
 done
 check "installed daemon gets ready" grep -q "raytreed: ready" "$tmp/daemon.log"
 check "installed raytree-ping" "$root/usr/bin/raytree-ping" --socket "$tmp/rt.sock"
-check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/example.c' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
+# The example's flags come from the tools' flags module (client/tools/
+# flags.c, with proto/util.c's address parser), compiled beside it.
+check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/example.c' '$top/client/tools/flags.c' '$top/proto/util.c' -I'$top/client/tools' -I'$top/proto' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
 check "C++ links the installed library through raytree.pc" sh -c "c++ -std=c++11 -Wall -Werror -o '$tmp/cxx' '$top/tests/cxx_link.cpp' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree) && '$tmp/cxx' | grep -q 'from C++: BUSY'"
 # The installed docs stand alone: none sends the reader to a file that is
 # neither installed nor in the project.

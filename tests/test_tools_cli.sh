@@ -2,7 +2,8 @@
 # The C tools' flags: every bad value is refused with one
 # line on stderr and exit 2, within seconds, and sizes are checked against
 # the daemon's Info before anything is allocated; --help and --version exit
-# 0. Ends with "N passed, N failed" for tests/run_tests.sh.
+# 0; every program answers --help, --version and an unknown flag alike.
+# Ends with "N passed, N failed" for tests/run_tests.sh.
 BUILD=${BUILD:-build}
 passed=0
 failed=0
@@ -40,6 +41,42 @@ expect() {
   fi
 }
 
+# every_program PROG: --help exits 0 with the usage on stdout, --version
+# exits 0 printing "PROG VERSION" (include/raytree/version.h), an unknown
+# flag exits 2 with one line on stderr that names it.
+version=$(sed -n 's/^#define RT_VERSION "\(.*\)"/\1/p' include/raytree/version.h)
+every_program() {
+  prog=$1
+  timeout 10 "$BUILD/$prog" --help >"$tmp/out" 2>"$tmp/err"
+  rc=$?
+  if [ "$rc" = 0 ] && head -1 "$tmp/out" | grep -q "^usage: $prog"; then
+    ok "$prog --help"
+  else
+    fail "$prog --help: exit $rc, want 0 and the usage" "$(head -3 "$tmp/out" "$tmp/err")"
+  fi
+  timeout 10 "$BUILD/$prog" --version >"$tmp/out" 2>"$tmp/err"
+  rc=$?
+  if [ "$rc" = 0 ] && [ "$(cat "$tmp/out")" = "$prog $version" ]; then
+    ok "$prog --version"
+  else
+    fail "$prog --version: exit $rc, want 0 and '$prog $version'" "$(cat "$tmp/out" "$tmp/err")"
+  fi
+  timeout 10 "$BUILD/$prog" --no-such-flag 5 >"$tmp/out" 2>"$tmp/err"
+  rc=$?
+  if [ "$rc" = 2 ] && [ "$(wc -l <"$tmp/err")" = 1 ] &&
+    grep -q "^$prog: .*--no-such-flag" "$tmp/err"; then
+    ok "$prog --no-such-flag ($(cat "$tmp/err"))"
+  else
+    fail "$prog --no-such-flag: exit $rc, want 2 and one line naming it" "$(cat "$tmp/err")"
+  fi
+}
+# Every installed program and the engine-side tools. raytree-ao and
+# raytree-pt join once they take their flags from client/tools/flags.h.
+for prog in raytreed raytree-load raytree-ping raytree-overlap \
+  raytree-example raytree-classify raytree-reference; do
+  every_program "$prog"
+done
+
 "$BUILD/raytreed" --socket "$tmp/rt.sock" --warm-rays 0 --log-level warn \
   2>"$tmp/d.log" &
 pid=$!
@@ -75,6 +112,32 @@ expect 2 "raytree-ping --timeout 1e-300" "$BUILD/raytree-ping" $S \
   --timeout 1e-300
 expect 2 "raytree-ping --timeout abc" "$BUILD/raytree-ping" $S --timeout abc
 expect 0 "raytree-ping --version" "$BUILD/raytree-ping" --version
+expect 2 "raytree-ping --socket and --tcp" "$BUILD/raytree-ping" $S --tcp 1
+expect 2 "raytree-ping --tcp x:y" "$BUILD/raytree-ping" --tcp x:y
+expect 2 "raytree-ping --socket (no value)" "$BUILD/raytree-ping" --socket
+expect 2 "raytree-load --shm --tcp" "$BUILD/raytree-load" --tcp 1 --shm
+expect 2 "raytree-load --distribution nope" "$BUILD/raytree-load" $S \
+  --distribution nope
+expect 2 "raytree-load --max-depth 12" "$BUILD/raytree-load" $S --max-depth 12
+expect 2 "raytree-load --json=1" "$BUILD/raytree-load" $S --json=1
+expect 2 "raytree-overlap --tcp (shared memory needs the socket)" \
+  "$BUILD/raytree-overlap" --tcp 1
+expect 0 "raytree-overlap --timeout 5 runs" "$BUILD/raytree-overlap" $S \
+  --timeout 5 --rays 1000 --batches 2
+expect 2 "raytree-example --rays -1" "$BUILD/raytree-example" $S --rays -1
+expect 2 "raytree-example --timeout 0" "$BUILD/raytree-example" $S --timeout 0
+expect 0 "raytree-example --rays=1000 --timeout=5 runs" \
+  "$BUILD/raytree-example" --socket="$tmp/rt.sock" --rays=1000 --timeout=5
+expect 2 "raytree-classify --rays 12abc" "$BUILD/raytree-classify" --rays 12abc
+expect 2 "raytree-classify --repeat 0" "$BUILD/raytree-classify" --repeat 0
+expect 2 "raytree-classify --leaf-order keys" "$BUILD/raytree-classify" \
+  --leaf-order keys
+expect 2 "raytree-reference without RAYS" "$BUILD/raytree-reference" \
+  --leaf-size 4
+expect 2 "raytree-reference --want nodes,bogus" "$BUILD/raytree-reference" \
+  "$tmp/none.rays" --want nodes,bogus
+expect 2 "raytree-reference --uv-bounds wide" "$BUILD/raytree-reference" \
+  "$tmp/none.rays" --uv-bounds wide
 
 echo "$passed passed, $failed failed"
 [ "$failed" = 0 ]
