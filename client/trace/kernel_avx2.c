@@ -1,0 +1,275 @@
+/* The AVX2 kernels (kernels.h). A node: one ray at a time against the 8
+ * child boxes in the 8 lanes, the ray's data broadcast from its 32-byte
+ * line, no gathers; survivors appended to every child's list without a
+ * branch. A leaf: one ray against 8 triangles. Compiled for the baseline
+ * with per-function targets; picked at run time (stream.c). */
+#include "client/trace/kernels.h"
+
+#include <immintrin.h>
+#include <math.h>
+#include <pthread.h>
+#include <string.h>
+
+#define AVX2 __attribute__((target("avx2,fma")))
+
+/* pack[m]: the pshufb control that moves the uint16 lanes set in m to the
+ * front (a left-pack), for the children's lists. */
+static uint8_t pack[256][16];
+static pthread_once_t pack_once = PTHREAD_ONCE_INIT;
+
+static void pack_init(void) {
+  for (int m = 0; m < 256; m++) {
+    int at = 0;
+    memset(pack[m], 0x80, 16);
+    for (int j = 0; j < 8; j++)
+      if (m >> j & 1)
+        pack[m][2 * at] = (uint8_t)(2 * j), pack[m][2 * at + 1] = (uint8_t)(2 * j + 1), at++;
+  }
+}
+
+void tr_kernels_avx2_init(void) { pthread_once(&pack_once, pack_init); }
+
+/* Pass 1: each ray against the 8 boxes, its 8-bit hit mask to masks[k]. */
+AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
+                            const uint16_t *act, uint32_t m, unsigned live,
+                            uint8_t *masks) {
+  const __m256 lox = _mm256_load_ps(nd->lo[0]), hix = _mm256_load_ps(nd->hi[0]);
+  const __m256 loy = _mm256_load_ps(nd->lo[1]), hiy = _mm256_load_ps(nd->hi[1]);
+  const __m256 loz = _mm256_load_ps(nd->lo[2]), hiz = _mm256_load_ps(nd->hi[2]);
+  const __m256 slack = _mm256_set1_ps(TR_BOX_SLACK);
+  for (uint32_t k = 0; k < m; k++) {
+    const tr_nray_t *p = r + act[k];
+    __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
+    __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
+    __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
+    __m256 x0 = _mm256_fmsub_ps(lox, ix, oix), x1 = _mm256_fmsub_ps(hix, ix, oix);
+    __m256 y0 = _mm256_fmsub_ps(loy, iy, oiy), y1 = _mm256_fmsub_ps(hiy, iy, oiy);
+    __m256 z0 = _mm256_fmsub_ps(loz, iz, oiz), z1 = _mm256_fmsub_ps(hiz, iz, oiz);
+    __m256 lo = _mm256_max_ps(
+        _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
+        _mm256_max_ps(_mm256_min_ps(z0, z1), _mm256_broadcast_ss(&p->tn)));
+    __m256 hi = _mm256_min_ps(
+        _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
+        _mm256_min_ps(_mm256_max_ps(z0, z1), _mm256_broadcast_ss(&p->tf)));
+    masks[k] = (uint8_t)((unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+                             lo, _mm256_mul_ps(hi, slack), _CMP_LE_OQ)) &
+                         live);
+  }
+  memset(masks + m, 0, 8); /* pass 2 reads 8 at a time */
+}
+
+/* Pass 2: child j's list, 8 rays a step: their mask bytes' bit j picks
+ * which of the 8 indices a left-pack keeps. Stores may run 7 past the
+ * list (the stride leaves room); act may be read 7 past m. */
+AVX2 static uint32_t node_list(const uint16_t *act, uint32_t m,
+                               const uint8_t *masks, int j, uint16_t *out) {
+  const __m128i bit = _mm_set1_epi8((char)(1 << j));
+  uint32_t c = 0;
+  for (uint32_t k = 0; k < m; k += 8) {
+    __m128i mb = _mm_loadl_epi64((const __m128i *)(masks + k));
+    unsigned sel = (unsigned)_mm_movemask_epi8(
+                       _mm_cmpeq_epi8(_mm_and_si128(mb, bit), bit)) & 0xffu;
+    __m128i ids = _mm_loadu_si128((const __m128i *)(act + k));
+    ids = _mm_shuffle_epi8(ids, _mm_loadu_si128((const __m128i *)pack[sel]));
+    _mm_storeu_si128((__m128i *)(out + c), ids);
+    c += (uint32_t)__builtin_popcount(sel);
+  }
+  return c;
+}
+
+AVX2 static void node_avx2(const tr_node_t *nd, const tr_nray_t *r,
+                           const uint16_t *act, uint32_t m, unsigned live,
+                           uint8_t *masks, uint16_t *out, uint32_t stride,
+                           uint32_t cnt[TR_W]) {
+  node_masks(nd, r, act, m, live, masks);
+  for (int j = 0; j < TR_W; j++)
+    cnt[j] = live >> j & 1 ? node_list(act, m, masks, j, out + (size_t)j * stride) : 0;
+}
+
+/* Lanes whose edge functions came out zero, again in double. */
+static void edges_fix(unsigned zero, const float *ax, const float *ay,
+                      const float *bx, const float *by, const float *cx,
+                      const float *cy, float *u, float *v, float *w) {
+  for (int j = 0; j < TR_W; j++)
+    if (zero >> j & 1)
+      tr_edges_double(ax[j], ay[j], bx[j], by[j], cx[j], cy[j], &u[j], &v[j],
+                      &w[j]);
+}
+
+/* The sheared, translated vertices of the leaf's triangles for ray q. */
+typedef struct {
+  __m256 ax, ay, az, bx, by, bz, cx, cy, cz;
+} woop_t;
+
+AVX2 static inline woop_t woop_vertices(const tr_leaf_t *lf,
+                                        const tr_lray_t *q) {
+  int kx = q->k[0], ky = q->k[1], kz = q->k[2];
+  __m256 ox = _mm256_broadcast_ss(&q->o[kx]), oy = _mm256_broadcast_ss(&q->o[ky]);
+  __m256 oz = _mm256_broadcast_ss(&q->o[kz]);
+  __m256 sx = _mm256_broadcast_ss(&q->sx), sy = _mm256_broadcast_ss(&q->sy);
+  woop_t w;
+  w.az = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kz)), oz);
+  w.bz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kz)), oz);
+  w.cz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kz)), oz);
+  /* the same mul-then-sub as the scalar kernel, so the same hits */
+  w.ax = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kx)), ox), _mm256_mul_ps(sx, w.az));
+  w.ay = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, ky)), oy), _mm256_mul_ps(sy, w.az));
+  w.bx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kx)), ox), _mm256_mul_ps(sx, w.bz));
+  w.by = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, ky)), oy), _mm256_mul_ps(sy, w.bz));
+  w.cx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kx)), ox), _mm256_mul_ps(sx, w.cz));
+  w.cy = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, ky)), oy), _mm256_mul_ps(sy, w.cz));
+  return w;
+}
+
+/* Edge functions U, V, W of 8 triangles; zero lanes redone in double. */
+AVX2 static inline void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
+                                   __m256 *v, __m256 *e) {
+  *u = _mm256_sub_ps(_mm256_mul_ps(w->cx, w->by), _mm256_mul_ps(w->cy, w->bx));
+  *v = _mm256_sub_ps(_mm256_mul_ps(w->ax, w->cy), _mm256_mul_ps(w->ay, w->cx));
+  *e = _mm256_sub_ps(_mm256_mul_ps(w->bx, w->ay), _mm256_mul_ps(w->by, w->ax));
+  const __m256 z = _mm256_setzero_ps();
+  __m256 any0 = _mm256_or_ps(_mm256_or_ps(_mm256_cmp_ps(*u, z, _CMP_EQ_OQ),
+                                          _mm256_cmp_ps(*v, z, _CMP_EQ_OQ)),
+                             _mm256_cmp_ps(*e, z, _CMP_EQ_OQ));
+  unsigned zero = (unsigned)_mm256_movemask_ps(any0) & lanes;
+  if (zero) {
+    float ax[8], ay[8], bx[8], by[8], cx[8], cy[8], U[8], V[8], W[8];
+    _mm256_storeu_ps(ax, w->ax), _mm256_storeu_ps(ay, w->ay);
+    _mm256_storeu_ps(bx, w->bx), _mm256_storeu_ps(by, w->by);
+    _mm256_storeu_ps(cx, w->cx), _mm256_storeu_ps(cy, w->cy);
+    _mm256_storeu_ps(U, *u), _mm256_storeu_ps(V, *v), _mm256_storeu_ps(W, *e);
+    edges_fix(zero, ax, ay, bx, by, cx, cy, U, V, W);
+    *u = _mm256_loadu_ps(U), *v = _mm256_loadu_ps(V), *e = _mm256_loadu_ps(W);
+  }
+}
+
+AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
+                           const tr_lray_t *l, const uint16_t *act, uint32_t m,
+                           rt_trace_hit_t *hit, int any) {
+  const unsigned lanes = (1u << lf->n) - 1u;
+  const __m256 z = _mm256_setzero_ps();
+  for (uint32_t k = 0; k < m; k++) {
+    uint32_t a = act[k];
+    tr_nray_t *p = r + a;
+    const tr_lray_t *q = l + a;
+    if (!(p->tf >= p->tn))
+      continue;
+    woop_t w = woop_vertices(lf, q);
+    __m256 u, v, e;
+    woop_edges(&w, lanes, &u, &v, &e);
+    __m256 neg = _mm256_or_ps(_mm256_or_ps(_mm256_cmp_ps(u, z, _CMP_LT_OQ),
+                                           _mm256_cmp_ps(v, z, _CMP_LT_OQ)),
+                              _mm256_cmp_ps(e, z, _CMP_LT_OQ));
+    __m256 pos = _mm256_or_ps(_mm256_or_ps(_mm256_cmp_ps(u, z, _CMP_GT_OQ),
+                                           _mm256_cmp_ps(v, z, _CMP_GT_OQ)),
+                              _mm256_cmp_ps(e, z, _CMP_GT_OQ));
+    __m256 det = _mm256_add_ps(_mm256_add_ps(u, v), e);
+    __m256 sz = _mm256_broadcast_ss(&q->sz);
+    __m256 tt = _mm256_add_ps(
+        _mm256_add_ps(_mm256_mul_ps(u, _mm256_mul_ps(sz, w.az)),
+                      _mm256_mul_ps(v, _mm256_mul_ps(sz, w.bz))),
+        _mm256_mul_ps(e, _mm256_mul_ps(sz, w.cz)));
+    __m256 t = _mm256_div_ps(tt, det);
+    __m256 ok = _mm256_andnot_ps(_mm256_and_ps(neg, pos),
+                                 _mm256_cmp_ps(det, z, _CMP_NEQ_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tn), _CMP_GT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tf), _CMP_LT_OQ));
+    unsigned hits = (unsigned)_mm256_movemask_ps(ok) & lanes;
+    if (!hits)
+      continue;
+    float ts[8];
+    _mm256_storeu_ps(ts, t);
+    int best = __builtin_ctz(hits);
+    for (unsigned h = hits & (hits - 1); h && !any; h &= h - 1)
+      if (ts[__builtin_ctz(h)] < ts[best])
+        best = __builtin_ctz(h);
+    float us[8], vs[8], ds[8];
+    _mm256_storeu_ps(us, v), _mm256_storeu_ps(vs, e), _mm256_storeu_ps(ds, det);
+    hit[a] = (rt_trace_hit_t){lf->prim[best], ts[best], us[best] / ds[best],
+                              vs[best] / ds[best]};
+    p->tf = any ? -INFINITY : ts[best];
+  }
+}
+
+/* One step of ray a's own traversal, the classic way: pop its top; test a
+ * leaf, or the node's 8 boxes and push the children it enters, nearest
+ * last (on top) by its own entry distance, prefetching that one. */
+AVX2 static inline void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
+                                    const tr_lray_t *l, uint16_t a,
+                                    rt_trace_hit_t *hit, int any,
+                                    int32_t *stack, int *depth) {
+  const tr_nray_t *p = r + a;
+  int32_t ref = stack[--*depth];
+  if (TR_IS_LEAF(ref)) {
+    leaf_avx2(TR_LEAF_AT(sc, ref), r, l, &a, 1, hit, any);
+    return;
+  }
+  const tr_node_t *nd = &sc->nodes[ref];
+  __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
+  __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
+  __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
+  __m256 x0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[0]), ix, oix);
+  __m256 x1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[0]), ix, oix);
+  __m256 y0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[1]), iy, oiy);
+  __m256 y1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[1]), iy, oiy);
+  __m256 z0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[2]), iz, oiz);
+  __m256 z1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[2]), iz, oiz);
+  __m256 lo = _mm256_max_ps(
+      _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
+      _mm256_max_ps(_mm256_min_ps(z0, z1), _mm256_broadcast_ss(&p->tn)));
+  __m256 hi = _mm256_min_ps(
+      _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
+      _mm256_min_ps(_mm256_max_ps(z0, z1), _mm256_broadcast_ss(&p->tf)));
+  unsigned m = (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+                   lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)),
+                   _CMP_LE_OQ)) &
+               nd->live;
+  float dist[8], key[8];
+  _mm256_storeu_ps(dist, lo);
+  int base = *depth;
+  for (; m; m &= m - 1) { /* far first on the stack: insertion by dist */
+    int j = __builtin_ctz(m), at = (*depth)++ - base;
+    while (at > 0 && key[at - 1] < dist[j])
+      key[at] = key[at - 1], stack[base + at] = stack[base + at - 1], at--;
+    key[at] = dist[j], stack[base + at] = nd->child[j];
+  }
+  if (*depth > base) { /* the next for this ray, after the others' steps */
+    int32_t next = stack[*depth - 1];
+    const char *q = TR_IS_LEAF(next) ? (const char *)TR_LEAF_AT(sc, next)
+                                     : (const char *)&sc->nodes[next];
+    for (int line = 0; line < 4; line++)
+      _mm_prefetch(q + 64 * line, _MM_HINT_T0);
+  }
+}
+
+/* The rays act[0 .. m) each through the subtree at ref on its own, up to
+ * TR_SINGLES of them in lockstep, one step each in turn, so that their
+ * cache misses overlap. For the few rays a stream leaves at a node,
+ * where list upkeep would cost more than it saves. */
+#define TR_SINGLES 4
+AVX2 static void single_avx2(const rt_trace_scene_t *sc, int32_t ref,
+                             tr_nray_t *r, const tr_lray_t *l,
+                             const uint16_t *act, uint32_t m,
+                             rt_trace_hit_t *hit, int any) {
+  int32_t stack[TR_SINGLES][TR_STACK];
+  int depth[TR_SINGLES];
+  for (uint32_t b = 0; b < m; b += TR_SINGLES) {
+    uint32_t n = m - b < TR_SINGLES ? m - b : TR_SINGLES;
+    for (uint32_t i = 0; i < n; i++)
+      stack[i][0] = ref, depth[i] = 1;
+    for (int busy = 1; busy;) {
+      busy = 0;
+      for (uint32_t i = 0; i < n; i++) {
+        const tr_nray_t *p = r + act[b + i];
+        if (depth[i] == 0 || !(p->tf >= p->tn)) {
+          depth[i] = 0;
+          continue;
+        }
+        single_step(sc, r, l, act[b + i], hit, any, stack[i], &depth[i]);
+        busy |= depth[i] > 0;
+      }
+    }
+  }
+}
+
+const tr_kernels_t tr_kernels_avx2 = {node_avx2, leaf_avx2, single_avx2};

@@ -1,0 +1,404 @@
+/* Stream traversal (trace.h, docs/TRACE.md). Each group of G consecutive
+ * rays of the order is gathered into the workspace (two 32-byte lines a
+ * ray), traced depth first with one list of active rays a stack entry,
+ * and its hits scattered back by ray index. The lists live on one stack
+ * of 16-bit local indices: a node's children's lists are made in scratch
+ * and copied over the parent's, which is done with. */
+#include "client/trace/stream.h"
+
+#include <immintrin.h>
+#include <math.h>
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define MAX_THREADS 256
+
+void rt_trace_options_default(rt_trace_options_t *opt) {
+  memset(opt, 0, sizeof(*opt));
+  opt->group_size = 1024;
+  opt->threads = 1;
+  opt->beam = 0; /* measured: costs more than it culls (docs/TRACE.md) */
+  opt->single_max = 4;
+  opt->child_order = RT_TRACE_CHILDREN_DIRECTION;
+  opt->isa = RT_TRACE_ISA_AUTO;
+}
+
+int rt_trace_isa_supported(rt_trace_isa_t isa) {
+  switch (isa) {
+  case RT_TRACE_ISA_AUTO:
+  case RT_TRACE_ISA_SCALAR:
+    return 1;
+  case RT_TRACE_ISA_AVX2:
+#if defined(__x86_64__) || defined(__i386__)
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+  }
+  return 0;
+}
+
+const char *rt_trace_isa_name(rt_trace_isa_t isa) {
+  static const char *const names[] = {"auto", "scalar", "avx2"};
+  return (unsigned)isa < 3 ? names[isa] : "unknown";
+}
+
+static const tr_kernels_t *pick_kernels(rt_trace_isa_t isa) {
+  if (isa == RT_TRACE_ISA_SCALAR)
+    return &tr_kernels_scalar;
+  if (rt_trace_isa_supported(RT_TRACE_ISA_AVX2)) {
+    tr_kernels_avx2_init();
+    return &tr_kernels_avx2;
+  }
+  return &tr_kernels_scalar;
+}
+
+static int ws_init(tr_ws_t *w, uint32_t g) {
+  memset(w, 0, sizeof(*w));
+  w->nr = aligned_alloc(32, sizeof(tr_nray_t) * g);
+  w->lr = aligned_alloc(32, sizeof(tr_lray_t) * g);
+  w->hit = malloc(sizeof(rt_trace_hit_t) * g);
+  w->id = malloc(sizeof(uint32_t) * g);
+  w->stride = g + TR_SLACK;
+  w->scratch = malloc(sizeof(uint16_t) * TR_W * w->stride);
+  w->masks = malloc(g + TR_SLACK);
+  w->idx_cap = (size_t)4 * TR_W * g + TR_SLACK;
+  w->idx = malloc(sizeof(uint16_t) * w->idx_cap);
+  w->stk_cap = 64 * TR_W;
+  w->stk = malloc(sizeof(tr_entry_t) * w->stk_cap);
+  return w->nr && w->lr && w->hit && w->id && w->scratch && w->masks &&
+         w->idx && w->stk;
+}
+
+static void ws_free(tr_ws_t *w) {
+  free(w->nr), free(w->lr), free(w->hit), free(w->id), free(w->scratch);
+  free(w->idx), free(w->stk), free(w->masks);
+  memset(w, 0, sizeof(*w));
+}
+
+/* Room for `more` indices on top of `top` and one more entry, or 0. */
+static int ws_room(tr_ws_t *w, size_t top, size_t more, size_t entries) {
+  if (top + more + TR_SLACK > w->idx_cap) {
+    size_t cap = (top + more) * 2 + TR_SLACK;
+    uint16_t *p = realloc(w->idx, sizeof(uint16_t) * cap);
+    if (p == NULL)
+      return 0;
+    w->idx = p, w->idx_cap = cap;
+  }
+  if (entries > w->stk_cap) {
+    size_t cap = entries * 2;
+    tr_entry_t *p = realloc(w->stk, sizeof(tr_entry_t) * cap);
+    if (p == NULL)
+      return 0;
+    w->stk = p, w->stk_cap = cap;
+  }
+  return 1;
+}
+
+static inline float minf(float a, float b) { return a < b ? a : b; }
+static inline float absf(float a) { return a < 0 ? -a : a; }
+
+/* Ray i into slot k: box-test line, Woop line, an empty hit. A ray with a
+ * non-finite or zero direction, or an empty interval, is marked done.
+ * One division for the three inverses (the rest multiplies by them).
+ * Adds the direction, scaled to a dominant component of 1, to sum. */
+static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
+                       uint32_t k, float sum[3]) {
+  const float *o = rays->origins + 3 * (size_t)i;
+  const float *d = rays->directions + 3 * (size_t)i;
+  float tn = rays->tnear ? rays->tnear[i] : 0.0f;
+  float tf = rays->tfar ? rays->tfar[i] : INFINITY;
+  tr_nray_t *p = &w->nr[k];
+  tr_lray_t *q = &w->lr[k];
+  float inv[4], dd[3];
+  for (int a = 0; a < 3; a++) /* a zero component: a huge finite inverse */
+    dd[a] = absf(d[a]) < 0x1p-64f ? (d[a] < 0 ? -0x1p-64f : 0x1p-64f) : d[a];
+  _mm_storeu_ps(inv, _mm_div_ps(_mm_set1_ps(1.0f),
+                                _mm_setr_ps(dd[0], dd[1], dd[2], 1.0f)));
+  p->ix = inv[0], p->iy = inv[1], p->iz = inv[2];
+  p->oix = o[0] * inv[0], p->oiy = o[1] * inv[1], p->oiz = o[2] * inv[2];
+  p->tn = tn, p->tf = tf;
+  float ax = absf(d[0]), ay = absf(d[1]), az = absf(d[2]);
+  int kz = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2);
+  int kx = kz == 2 ? 0 : kz + 1, ky = kx == 2 ? 0 : kx + 1;
+  if (d[kz] < 0) { /* keep the winding, so U, V, W keep their signs */
+    int t = kx;
+    kx = ky, ky = t;
+  }
+  q->k[0] = (uint8_t)kx, q->k[1] = (uint8_t)ky, q->k[2] = (uint8_t)kz;
+  q->k[3] = 0;
+  q->sz = inv[kz], q->sx = d[kx] * inv[kz], q->sy = d[ky] * inv[kz];
+  q->o[0] = o[0], q->o[1] = o[1], q->o[2] = o[2];
+  int ok = d[kz] != 0.0f && inv[kz] != 0.0f && absf(q->sx) <= 1.0f && absf(q->sy) <= 1.0f &&
+           absf(o[0]) + absf(o[1]) + absf(o[2]) < INFINITY && tn <= tf;
+  if (!ok)
+    p->tf = -INFINITY, p->tn = 0.0f;
+  float s = ok ? absf(inv[kz]) : 0.0f;
+  sum[0] += d[0] * s, sum[1] += d[1] * s, sum[2] += d[2] * s;
+  w->hit[k] = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0.0f, 0.0f};
+  w->id[k] = i;
+}
+
+/* Gathers group [begin, begin + n) of the order; sets the group's mean
+ * direction, dominant axis and beam. */
+static void gather(tr_ws_t *w, const tr_job_t *job, size_t begin, uint32_t n) {
+  const rt_trace_rays_t *rays = job->rays;
+  const uint32_t *order = job->opt->order;
+  float sum[3] = {0, 0, 0};
+  for (uint32_t k = 0; k < n; k++) {
+    if (order && k + 48 < n) { /* the rays are scattered: fetch ahead */
+      __builtin_prefetch(rays->directions + 3 * (size_t)order[begin + k + 48]);
+      __builtin_prefetch(rays->origins + 3 * (size_t)order[begin + k + 48]);
+    }
+    uint32_t i = order ? order[begin + k] : (uint32_t)(begin + k);
+    gather_ray(w, rays, i, k, sum);
+  }
+  w->n = n;
+  float ax = absf(sum[0]), ay = absf(sum[1]), az = absf(sum[2]);
+  int k = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2);
+  for (int a = 0; a < 3; a++)
+    w->dir[a] = sum[a];
+  w->axis = job->opt->child_order == RT_TRACE_CHILDREN_AXIS
+                ? 2 * k + (sum[k] >= 0)
+                : -1;
+  w->beam.on = 0;
+  if (job->opt->beam)
+    tr_beam_make(&w->beam, job->rays, order, begin, n, job->scene);
+}
+
+/* The node's live children front to back along dir: ord[0] nearest.
+ * Returns how many. axis >= 0: the node's stored order along that axis
+ * direction (0 .. 5). */
+static int child_order(const tr_node_t *nd, const float dir[3], unsigned live,
+                       int stored, int axis, int ord[TR_W]) {
+  float key[TR_W];
+  int n = 0;
+  if (axis >= 0) {
+    uint32_t packed = nd->axis_order[axis];
+    for (uint32_t i = 0; i < nd->n; i++, packed >>= 3)
+      if (live >> (packed & 7) & 1)
+        ord[n++] = (int)(packed & 7);
+    return n;
+  }
+  for (int j = 0; j < TR_W; j++) {
+    if (!(live >> j & 1))
+      continue;
+    float kj = (nd->lo[0][j] + nd->hi[0][j]) * dir[0] +
+               (nd->lo[1][j] + nd->hi[1][j]) * dir[1] +
+               (nd->lo[2][j] + nd->hi[2][j]) * dir[2];
+    int at = n++;
+    while (!stored && at > 0 && key[at - 1] > kj) { /* insertion sort */
+      key[at] = key[at - 1], ord[at] = ord[at - 1];
+      at--;
+    }
+    key[at] = kj, ord[at] = j;
+  }
+  return n;
+}
+
+static void prefetch_child(const rt_trace_scene_t *sc, int32_t ref) {
+  const char *p = TR_IS_LEAF(ref) ? (const char *)TR_LEAF_AT(sc, ref)
+                                  : (const char *)&sc->nodes[ref];
+  size_t bytes = TR_IS_LEAF(ref) ? 256 : sizeof(tr_node_t); /* n unread yet */
+  for (size_t at = 0; at < bytes; at += 64)
+    __builtin_prefetch(p + at);
+}
+
+/* One inner node's visit: its children's lists replace its own on the
+ * stack, farthest pushed first. Returns 0 when memory runs out. */
+static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
+                      size_t *depth) {
+  const tr_node_t *nd = &job->scene->nodes[e.ref];
+  unsigned live = nd->live;
+  if (w->beam.on) {
+    unsigned keep = tr_beam_cull(&w->beam, nd) & live;
+    w->stats.beam_culls += (uint64_t)__builtin_popcount(live & ~keep);
+    live = keep;
+  }
+  w->stats.node_visits++;
+  if (!live)
+    return 1;
+  w->stats.box_tests += e.cnt;
+  uint32_t cnt[TR_W];
+  job->k->node(nd, w->nr, w->idx + e.off, e.cnt, live, w->masks, w->scratch,
+               w->stride, cnt);
+  int ord[TR_W];
+  int n = child_order(nd, w->dir, live,
+                      job->opt->child_order == RT_TRACE_CHILDREN_STORED,
+                      w->axis, ord);
+  if (!ws_room(w, e.off, (size_t)TR_W * e.cnt, *depth + TR_W))
+    return 0;
+  uint32_t top = e.off;
+  for (int c = n - 1; c >= 0; c--) {
+    int j = ord[c];
+    if (cnt[j] == 0)
+      continue;
+    memcpy(w->idx + top, w->scratch + (size_t)j * w->stride, 2 * (size_t)cnt[j]);
+    w->stk[(*depth)++] = (tr_entry_t){nd->child[j], top, cnt[j]};
+    top += cnt[j];
+    prefetch_child(job->scene, nd->child[j]); /* BVHs outgrow the caches */
+  }
+  return 1;
+}
+
+/* Traces the gathered group. Returns 0 when memory runs out. */
+static int traverse(tr_ws_t *w, const tr_job_t *job) {
+  const rt_trace_scene_t *sc = job->scene;
+  if (sc->root == TR_EMPTY || w->n == 0)
+    return 1;
+  for (uint32_t k = 0; k < w->n; k++)
+    w->idx[k] = (uint16_t)k;
+  size_t depth = 0;
+  w->stk[depth++] = (tr_entry_t){sc->root, 0, w->n};
+  while (depth > 0) {
+    tr_entry_t e = w->stk[--depth];
+    if (TR_IS_LEAF(e.ref)) {
+      w->stats.leaf_visits++;
+      w->stats.triangle_rays += e.cnt;
+      job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off,
+                   e.cnt, w->hit, job->any);
+    } else if (e.cnt <= job->single_max) { /* too few for a stream */
+      w->stats.single_rays += e.cnt;
+      job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
+                     job->any);
+    } else if (!visit_node(w, job, e, &depth)) {
+      return 0;
+    }
+  }
+  return 1;
+}
+
+static void scatter(const tr_ws_t *w, const tr_job_t *job) {
+  for (uint32_t k = 0; k < w->n; k++) {
+    if (job->occluded)
+      job->occluded[w->id[k]] = w->hit[k].prim != RT_TRACE_MISS;
+    else
+      job->hit[w->id[k]] = w->hit[k];
+  }
+}
+
+static void stats_add(rt_trace_stats_t *to, const rt_trace_stats_t *s) {
+  to->groups += s->groups, to->node_visits += s->node_visits;
+  to->box_tests += s->box_tests, to->leaf_visits += s->leaf_visits;
+  to->triangle_rays += s->triangle_rays, to->beam_culls += s->beam_culls;
+  to->single_rays += s->single_rays;
+}
+
+static void *worker(void *arg) {
+  tr_job_t *job = arg;
+  uint32_t g = job->opt->group_size;
+  tr_ws_t w;
+  if (!ws_init(&w, g)) {
+    atomic_store(&job->failed, 1);
+    ws_free(&w);
+    return NULL;
+  }
+  size_t n_groups = (job->rays->n + g - 1) / g;
+  for (;;) {
+    size_t grp = atomic_fetch_add(&job->next, 1);
+    if (grp >= n_groups || atomic_load(&job->failed))
+      break;
+    size_t begin = grp * g;
+    uint32_t n = (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
+    gather(&w, job, begin, n);
+    w.stats.groups++;
+    if (!traverse(&w, job)) {
+      atomic_store(&job->failed, 1);
+      break;
+    }
+    scatter(&w, job);
+  }
+  pthread_mutex_lock(&job->lock);
+  stats_add(&job->stats, &w.stats);
+  pthread_mutex_unlock(&job->lock);
+  ws_free(&w);
+  return NULL;
+}
+
+static rt_code_t check_call(const rt_trace_scene_t *scene,
+                            const rt_trace_rays_t *rays,
+                            const rt_trace_options_t *opt, rt_error_t *err) {
+  if (scene == NULL || rays == NULL || opt == NULL)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT, "scene, rays and options "
+                                                   "must not be NULL");
+  if (rays->n > 0 && (rays->origins == NULL || rays->directions == NULL))
+    return rt_set_error(err, RT_EINVALID_ARGUMENT, "rays need origins and "
+                                                   "directions");
+  if (rays->n > 0xffffffffu)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "at most 2^32 - 1 rays a call, got %zu", rays->n);
+  if (opt->group_size < 1 || opt->group_size > 65536)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "group_size must be in 1 .. 65536, got %u",
+                        opt->group_size);
+  if (opt->threads < 1 || opt->threads > MAX_THREADS)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "threads must be in 1 .. %d, got %d", MAX_THREADS,
+                        opt->threads);
+  if ((unsigned)opt->child_order > RT_TRACE_CHILDREN_STORED)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT, "unknown child_order %d",
+                        (int)opt->child_order);
+  if ((unsigned)opt->isa > RT_TRACE_ISA_AVX2 || !rt_trace_isa_supported(opt->isa))
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "isa %s is not supported on this CPU",
+                        rt_trace_isa_name(opt->isa));
+  return RT_EOK;
+}
+
+static rt_code_t run(tr_job_t *job, rt_error_t *err) {
+  int threads = job->opt->threads;
+  pthread_t tid[MAX_THREADS];
+  int started[MAX_THREADS] = {0};
+  pthread_mutex_init(&job->lock, NULL);
+  for (int j = 1; j < threads; j++)
+    started[j] = pthread_create(&tid[j], NULL, worker, job) == 0;
+  worker(job); /* a thread that did not start leaves its groups to us */
+  for (int j = 1; j < threads; j++)
+    if (started[j])
+      pthread_join(tid[j], NULL);
+  pthread_mutex_destroy(&job->lock);
+  if (job->opt->stats)
+    *job->opt->stats = job->stats;
+  if (atomic_load(&job->failed))
+    return rt_set_error(err, RT_EOUT_OF_MEMORY,
+                        "no memory for the traversal of groups of %u rays",
+                        job->opt->group_size);
+  return RT_EOK;
+}
+
+static rt_code_t trace(const rt_trace_scene_t *scene,
+                       const rt_trace_rays_t *rays,
+                       const rt_trace_options_t *opt, rt_trace_hit_t *hit,
+                       uint8_t *occluded, rt_error_t *err) {
+  rt_clear_error(err);
+  rt_code_t rc = check_call(scene, rays, opt, err);
+  if (rc != RT_EOK)
+    return rc;
+  if (hit == NULL && occluded == NULL)
+    return rt_set_error(err, RT_EINVALID_ARGUMENT, "no array for the hits");
+  tr_job_t job;
+  memset(&job, 0, sizeof(job));
+  job.scene = scene, job.rays = rays, job.opt = opt;
+  job.hit = hit, job.occluded = occluded, job.any = occluded != NULL;
+  job.k = pick_kernels(opt->isa);
+  job.single_max = opt->single_max;
+  atomic_init(&job.next, 0);
+  atomic_init(&job.failed, 0);
+  return run(&job, err);
+}
+
+rt_code_t rt_trace_intersect(const rt_trace_scene_t *scene,
+                             const rt_trace_rays_t *rays,
+                             const rt_trace_options_t *opt,
+                             rt_trace_hit_t *hit, rt_error_t *err) {
+  return trace(scene, rays, opt, hit, NULL, err);
+}
+
+rt_code_t rt_trace_occluded(const rt_trace_scene_t *scene,
+                            const rt_trace_rays_t *rays,
+                            const rt_trace_options_t *opt, uint8_t *occluded,
+                            rt_error_t *err) {
+  return trace(scene, rays, opt, NULL, occluded, err);
+}
