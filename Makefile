@@ -23,18 +23,23 @@ VERSION := $(shell sed -n 's/^\#define RT_VERSION "\(.*\)"/\1/p' include/raytree
 
 export POCL_CACHE_DIR ?= $(abspath $(BUILD))/pocl-cache
 
-# The layers (docs/ARCHITECTURE.md). Each library sees the public headers,
-# the shared protocol layer and its own folder, nothing else:
+# The layers (docs/ARCHITECTURE.md):
 #   include/raytree  public API: types, errors, the client (installed)
 #   proto            schema, framing, codec, shared helpers
 #   server/engine    the engine: device, pipeline stages, contract, reference
 #   server/daemon    raytreed: loop, connections, dispatch, queue, stats, log
 #   client           the C client library, its tools, examples, Python
-PROTO_INC  := -Iinclude -Iproto -I$(BUILD)/proto
-ENGINE_INC := -Iinclude -Iproto -Iserver/engine
-DAEMON_INC := $(PROTO_INC) -Iserver/engine -Iserver/daemon
-CLIENT_INC := $(PROTO_INC) -Iclient/tools -Itests
-TEST_INC   := $(DAEMON_INC) -Iclient/tools -Itests -Itests/support
+# Every include names its header from the repository root
+# ("proto/codec.h", "server/engine/engine.h"; the generated schema is
+# "proto/raytree.pb-c.h" under $(BUILD)), public ones as "raytree/...":
+# one set of paths for all, so no two headers can shadow each other, and
+# tests/check_layers.sh checks which layer may include which by prefix.
+INC := -I. -Iinclude -I$(BUILD)
+PROTO_INC  := $(INC)
+ENGINE_INC := $(INC)
+DAEMON_INC := $(INC)
+CLIENT_INC := $(INC)
+TEST_INC   := $(INC)
 # What the tests that drive a real daemon share (tests/support/).
 TEST_SUPPORT := $(BUILD)/tests/support/daemon.o $(BUILD)/tests/support/frames.o \
 	$(BUILD)/tests/support/fake.o
@@ -60,7 +65,7 @@ LIB_CLIENT := $(BUILD)/libraytree_client.a
 TEST_LIBS  := $(LIB_SERVER) $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_PROTO)
 TEST_LDLIBS := -lcmocka -luv -lprotobuf-c $(CL_LIBS)
 
-TEST_LIB_OBJ := $(BUILD)/tests/rays.o $(BUILD)/tests/support/fixture.o
+TEST_LIB_OBJ := $(BUILD)/client/rays/rays.o $(BUILD)/tests/support/fixture.o
 # Every tests/test_*.c is a cmocka program; test_daemon drives the daemon.
 TESTS := $(patsubst tests/%.c,%,$(wildcard tests/test_*.c))
 # test_trace needs Embree 3 (the tracer's BVH builder and its reference).
@@ -74,7 +79,7 @@ HAVE_EMBREE := $(shell test -f /usr/include/embree3/rtcore.h && echo 1)
 EMBREE_TOOLS := $(if $(HAVE_EMBREE),$(BUILD)/raytree-ao $(BUILD)/raytree-pt)
 # The ray-stream tracer (client/trace, include/raytree/trace.h): Embree
 # builds its BVH. Its includes are path-qualified from the repository root.
-TRACE_INC := -I. -Iinclude
+TRACE_INC := $(INC)
 TRACE_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/trace/*.c))
 LIB_TRACE := $(if $(HAVE_EMBREE),$(BUILD)/libraytree_trace.a)
 TRACE_LDLIBS := -lembree3 -lpthread -lm
@@ -179,11 +184,11 @@ $(BUILD)/raytreed: $(BUILD)/server/daemon/main.o $(LIB_SERVER) $(LIB_ENGINE) \
 # Client tools: the public client library, and of the protocol layer only
 # proto/util.h's clock and address parsing (from libraytree_proto.a, since
 # the client library exports its public functions alone).
-$(BUILD)/raytree-example: $(BUILD)/client/example.o \
+$(BUILD)/raytree-example: $(BUILD)/client/tools/example.o \
 		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
 # Tracing batch k while batch k + 1 is classified, through shared memory.
-$(BUILD)/raytree-overlap: $(BUILD)/client/overlap.o \
+$(BUILD)/raytree-overlap: $(BUILD)/client/tools/overlap.o \
 		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lm
 $(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o \
@@ -192,7 +197,7 @@ $(BUILD)/raytree-ping: $(BUILD)/client/tools/ping.o \
 # The load harness (README, Clients).
 $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 		$(BUILD)/client/tools/flags.o \
-		$(BUILD)/client/tools/check.o $(BUILD)/tests/rays.o $(LIB_CLIENT) \
+		$(BUILD)/client/tools/check.o $(BUILD)/client/rays/rays.o $(LIB_CLIENT) \
 		$(LIB_PROTO)
 	$(LINK) -lprotobuf-c -lpthread -lm
 # What the two Embree demos share: mesh, Morton orders, PNG, sampling.
@@ -227,13 +232,18 @@ $(BUILD)/test_budgets: $(TEST_SUPPORT) | $(BUILD)/raytreed
 # Shared-memory batches through the real daemon.
 $(BUILD)/test_shm: $(TEST_SUPPORT) | $(BUILD)/raytreed \
 	$(BUILD)/raytree-load $(BUILD)/raytree-overlap
-$(BUILD)/raytree-reference: $(BUILD)/tests/reference_main.o \
-		$(BUILD)/client/tools/flags.o $(TEST_LIBS)
-	$(LINK) $(TEST_LDLIBS)
-$(BUILD)/raytree-classify: $(BUILD)/tests/classify_main.o \
-		$(BUILD)/client/tools/flags.o $(TEST_LIB_OBJ) \
-		$(TEST_LIBS)
-	$(LINK) $(TEST_LDLIBS)
+# The engine-side tools: the engine in-process, nothing of tests/.
+ENGINE_TOOL_INC := $(INC)
+$(BUILD)/client/tools/reference.o $(BUILD)/client/tools/classify.o: \
+		$(BUILD)/client/tools/%.o: client/tools/%.c | $(BUILD)/proto/raytree.pb-c.h
+	$(call COMPILE,$(ENGINE_TOOL_INC))
+$(BUILD)/raytree-reference: $(BUILD)/client/tools/reference.o \
+		$(BUILD)/client/tools/flags.o $(LIB_ENGINE) $(LIB_CLIENT) $(LIB_PROTO)
+	$(LINK) -lprotobuf-c $(CL_LIBS)
+$(BUILD)/raytree-classify: $(BUILD)/client/tools/classify.o \
+		$(BUILD)/client/tools/flags.o $(BUILD)/client/rays/rays.o \
+		$(LIB_ENGINE) $(LIB_CLIENT) $(LIB_PROTO)
+	$(LINK) -lprotobuf-c $(CL_LIBS)
 $(BUILD)/bench_engine: $(BUILD)/tests/bench_engine.o $(TEST_LIB_OBJ) $(TEST_LIBS)
 	$(LINK) $(TEST_LDLIBS)
 $(BUILD)/bench_ratio: $(BUILD)/tests/bench_ratio.o $(TEST_LIB_OBJ) $(TEST_LIBS)
@@ -432,8 +442,8 @@ FUZZ_SRC := tests/fuzz_decode.c $(PROTO_SRC) server/daemon/stats.c
 $(BUILD)/fuzz_decode: $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
 		$(wildcard proto/*.h include/raytree/*.h server/daemon/stats.h) \
 		| $(BUILD)/proto/raytree.pb-c.h
-	$(FUZZ_CC) $(FUZZ_FLAGS) $(WARN) -Wno-unused-parameter $(PROTO_INC) \
-		-Iserver/daemon $(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
+	$(FUZZ_CC) $(FUZZ_FLAGS) $(WARN) -Wno-unused-parameter $(INC) \
+		$(FUZZ_SRC) $(BUILD)/proto/raytree.pb-c.c \
 		-lprotobuf-c -lm -o $@
 
 # The C client's answer decoder (tests/fuzz_client.c): `make fuzz-client`
@@ -444,7 +454,8 @@ $(BUILD)/fuzz_client: $(FUZZ_CLIENT_SRC) $(BUILD)/proto/raytree.pb-c.c \
 		$(wildcard proto/*.h include/raytree/*.h) \
 		| $(BUILD)/proto/raytree.pb-c.h
 	$(FUZZ_CC) -std=c11 -D_GNU_SOURCE $(FUZZ_FLAGS) $(WARN) \
-		-Wno-unused-parameter $(PROTO_INC) $(FUZZ_CLIENT_SRC) $(BUILD)/proto/raytree.pb-c.c -lprotobuf-c -lm -o $@
+		-Wno-unused-parameter $(INC) $(FUZZ_CLIENT_SRC) \
+		$(BUILD)/proto/raytree.pb-c.c -lprotobuf-c -lm -o $@
 
 fuzz-build: $(BUILD)/fuzz_decode $(BUILD)/fuzz_client
 

@@ -1,10 +1,10 @@
-#include "codec.h"
+#include "proto/codec.h"
 
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-#include "raytree.pb-c.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/version.h"
 
 /* Zeros to pad each array of a data section to RT_FRAME_ALIGN. */

@@ -7,7 +7,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "frame.h"
+#include "proto/frame.h"
 #include "raytree/tree.h"
 
 /* An answer ready to write: `head` (header and meta, malloc'ed) and the

@@ -1,4 +1,4 @@
-#include "util.h"
+#include "proto/util.h"
 
 #include <malloc.h>
 #include <math.h>

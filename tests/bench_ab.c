@@ -9,9 +9,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "engine.h"
-#include "rays.h"
-#include "util.h"
+#include "server/engine/engine.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 #define RT_PHASES 8
 

@@ -14,12 +14,12 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#include "daemon.h"
-#include "engine.h"
-#include "rays.h"
+#include "tests/support/daemon.h"
+#include "server/engine/engine.h"
+#include "client/rays/rays.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "util.h"
+#include "proto/util.h"
 
 static void usage(FILE *f) {
   fprintf(f, "usage: bench_daemon [--out DIR]\n"

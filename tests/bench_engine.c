@@ -45,9 +45,9 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#include "engine.h"
-#include "rays.h"
-#include "util.h"
+#include "server/engine/engine.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 #define MAX_SIZES 16
 #define MAX_REPS 101

@@ -31,10 +31,11 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#include "contract.h"
-#include "engine.h"
-#include "rays.h"
-#include "util.h"
+#include "server/engine/contract.h"
+#include "server/engine/engine.h"
+#include "tests/support/fixture.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 #define MAX_ROUNDS 101
 #define MAX_SIZES 8

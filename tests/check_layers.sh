@@ -1,62 +1,87 @@
 #!/bin/sh
-# The layering of docs/ARCHITECTURE.md, checked from the code's includes:
-#   include/raytree  includes only its own headers and the C library;
-#   proto            public headers, its own and the generated schema;
+# The layering of docs/ARCHITECTURE.md, checked from the code's includes.
+# Every quoted include names its header from the repository root
+# ("proto/codec.h"), public headers as "raytree/...", so a rule is a list
+# of path prefixes (a name ending in ".h" is one header, else a folder):
+#   include/raytree  its own headers, by their bare names;
+#   proto            public headers, its own (the generated schema too);
 #   server/engine    public headers, proto/util.h and its own;
 #   server/daemon    public headers, proto, its own, and of the engine only
 #                    its interface server/engine/engine.h;
 #   client/lib       public headers and proto;
-#   client tools     public headers, proto/util.h, client/tools, tests/rays.h;
-#   client/*.c       public headers and client/tools/flags.h.
+#   client/rays      public headers and its own;
+#   client/tools     public headers, proto/util.h, its own, client/rays;
+#                    the engine-side tools (classify, reference) also the
+#                    engine's interface and proto's codec;
+#   client/trace     public headers and its own;
+#   client/examples  public headers, proto/util.h, their own, common/.
 # Prints "N passed, N failed" for tests/run_tests.sh.
 cd "$(dirname "$0")/.."
 passed=0
 failed=0
-# allowed DIR "HEADER ..." : every quoted include in DIR must be in the list
+
+# allowed "FILES" "PREFIX ..." : every quoted include of FILES starts with
+# one of the prefixes.
 allowed() {
-  dir=$1
+  files=$1
   shift
   ok=1
-  for f in $(find "$dir" -maxdepth 1 -name '*.[ch]'); do
+  for f in $files; do
+    [ -f "$f" ] || continue
     for h in $(sed -n 's/^#include "\([^"]*\)".*/\1/p' "$f"); do
-      case " $* " in
-      *" $h "*) ;;
-      *)
+      hit=0
+      for p in "$@"; do
+        case "$h" in
+        "$p"*) hit=1 ;;
+        esac
+      done
+      if [ $hit = 0 ]; then
         echo "FAIL $f includes \"$h\", which its layer may not"
         ok=0
-        ;;
-      esac
+      fi
     done
   done
   if [ $ok = 1 ]; then
     passed=$((passed + 1))
-    echo "ok   $dir keeps to its layer"
+    echo "ok   $(echo "$files" | awk '{print $1}' | xargs dirname) keeps to its layer"
   else
     failed=$((failed + 1))
   fi
 }
-own() { (cd "$1" && ls *.h 2>/dev/null | tr '\n' ' '); }
-public="raytree/client.h raytree/error.h raytree/tree.h raytree/version.h raytree/raytree.h raytree/trace.h"
-allowed include/raytree "$(own include/raytree)"
-allowed proto "$public $(own proto) raytree.pb-c.h"
-allowed server/engine "$public util.h $(own server/engine)"
-allowed server/daemon "$public $(own proto) raytree.pb-c.h engine.h $(own server/daemon)"
-allowed client/lib "$public $(own proto) raytree.pb-c.h"
-allowed client/tools "$public util.h $(own client/tools) rays.h"
-# The programs in client/ (example, overlap) take their flags from the
-# tools' flags module, client/tools/flags.h, and nothing else of the tools.
-allowed client "$public ../include/raytree/client.h flags.h"
-# The Embree demos' shared pieces; each demo includes them as ../common/.
-demo_common=$(for h in $(own client/examples/common); do printf '../common/%s ' "$h"; done)
-allowed client/examples/common "$public $(own client/examples/common)"
-allowed client/examples/ao "$public util.h $demo_common"
-allowed client/examples/pt "$public util.h $(own client/examples/pt) $demo_common"
-# The engine's private headers are the engine's alone.
-priv=$(cd server/engine && ls *.h | grep -v '^engine.h$')
-leak=""
-for h in $priv; do
-  leak="$leak$(grep -l "#include \"$h\"" server/daemon/*.[ch] client/*.[ch] client/*/*.[ch] proto/*.[ch] 2>/dev/null)"
-done
+in_dir() { ls "$1"/*.[ch] 2>/dev/null | grep -v "$2" | tr '\n' ' '; }
+public="raytree/"
+engine_tools="client/tools/classify.c client/tools/reference.c"
+
+allowed "$(in_dir include/raytree '^$')" \
+  $(cd include/raytree && ls *.h)
+allowed "$(in_dir proto '^$')" "$public" proto/
+allowed "$(in_dir server/engine '^$')" "$public" proto/util.h server/engine/
+allowed "$(in_dir server/daemon '^$')" "$public" proto/ server/daemon/ \
+  server/engine/engine.h
+allowed "$(in_dir client/lib '^$')" "$public" proto/
+allowed "$(in_dir client/rays '^$')" "$public" client/rays/
+allowed "$(in_dir client/tools 'classify.c\|reference.c')" "$public" \
+  proto/util.h client/tools/ client/rays/
+allowed "$engine_tools" "$public" proto/util.h proto/codec.h client/tools/ \
+  client/rays/ server/engine/engine.h
+allowed "$(in_dir client/trace '^$')" "$public" client/trace/
+allowed "$(in_dir client/examples/common '^$')" "$public" \
+  client/examples/common/
+allowed "$(in_dir client/examples/ao '^$')" "$public" proto/util.h \
+  client/examples/ao/ client/examples/common/ client/tools/flags.h
+allowed "$(in_dir client/examples/pt '^$')" "$public" proto/util.h \
+  client/examples/pt/ client/examples/common/ client/tools/flags.h
+
+# Nothing outside the engine (and the tests, on purpose) includes its
+# private headers; its interface engine.h is for the daemon and the
+# engine-side tools.
+leak=$(grep -l '#include "server/engine/' $(ls proto/*.[ch] server/daemon/*.[ch] \
+  client/*/*.[ch] client/examples/*/*.[ch] 2>/dev/null) 2>/dev/null |
+  xargs -r grep -l '#include "server/engine/[^"]*"' |
+  while read -r f; do
+    grep -o '#include "server/engine/[^"]*"' "$f" | grep -v 'engine\.h"' |
+      sed "s|^|$f: |"
+  done)
 if [ -z "$leak" ]; then
   passed=$((passed + 1))
   echo "ok   the engine's private headers stay in server/engine"

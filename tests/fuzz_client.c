@@ -23,8 +23,8 @@
 #include <sys/un.h>
 #include <unistd.h>
 
-#include "codec.h"
-#include "frame.h"
+#include "proto/codec.h"
+#include "proto/frame.h"
 #include "raytree/client.h"
 
 #define CHECK(cond)                                                            \

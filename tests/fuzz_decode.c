@@ -23,11 +23,11 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "frame.h"
-#include "codec.h"
-#include "raytree.pb-c.h"
+#include "proto/frame.h"
+#include "proto/codec.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/error.h"
-#include "stats.h"
+#include "server/daemon/stats.h"
 
 #define CHECK(cond)                                                            \
   do {                                                                         \

@@ -21,12 +21,12 @@
 
 #include <cmocka.h>
 
-#include "daemon.h"
-#include "frame.h"
-#include "rays.h"
-#include "raytree.pb-c.h"
+#include "tests/support/daemon.h"
+#include "proto/frame.h"
+#include "client/rays/rays.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/client.h"
-#include "util.h"
+#include "proto/util.h"
 
 #ifdef __SANITIZE_ADDRESS__
 #define RT_ASAN 1

@@ -21,13 +21,13 @@
 
 #include <cmocka.h>
 
-#include "codec.h"
-#include "daemon.h"
-#include "fake.h"
-#include "frame.h"
+#include "proto/codec.h"
+#include "tests/support/daemon.h"
+#include "tests/support/fake.h"
+#include "proto/frame.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "util.h"
+#include "proto/util.h"
 
 /* --- the fake daemon's side ------------------------------------------- */
 

@@ -22,13 +22,13 @@
 
 #include <cmocka.h>
 
-#include "codec.h"
-#include "daemon.h"
-#include "fake.h"
-#include "frame.h"
+#include "proto/codec.h"
+#include "tests/support/daemon.h"
+#include "tests/support/fake.h"
+#include "proto/frame.h"
 #include "raytree/client.h"
-#include "rays.h"
-#include "util.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 /* --- a real daemon ------------------------------------------------------ */
 
@@ -263,7 +263,7 @@ static uint64_t expect_fits(rt_client_t *c, const rt_rays_t *r,
   return bytes;
 }
 
-/* Every distribution of tests/rays.h and equal pairs, at leaf_size 1, 2
+/* Every distribution of client/rays/rays.h and equal pairs, at leaf_size 1, 2
  * and 64, with node bounds and invalid rays listed, and at a shallow
  * max_depth: each answer fits the bound. Equal pairs at leaf_size 1
  * make 5 nodes a ray, over the estimate rt_shm_out_bytes gave before (2

@@ -10,10 +10,10 @@
 
 #include <cmocka.h>
 
-#include "codec.h"
-#include "engine.h"
-#include "rays.h"
-#include "raytree.pb-c.h"
+#include "proto/codec.h"
+#include "server/engine/engine.h"
+#include "client/rays/rays.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/version.h"
 
 /* Packs a BuildRequest meta with n rays and the options given. */

@@ -23,16 +23,16 @@
 
 #include <cmocka.h>
 
-#include "check.h"
-#include "daemon.h"
-#include "dispatch.h"
-#include "frame.h"
-#include "engine.h"
-#include "rays.h"
-#include "raytree.pb-c.h"
+#include "client/tools/check.h"
+#include "tests/support/daemon.h"
+#include "server/daemon/dispatch.h"
+#include "proto/frame.h"
+#include "server/engine/engine.h"
+#include "client/rays/rays.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "util.h"
+#include "proto/util.h"
 
 /* One daemon with default limits for most tests. */
 static rt_daemon_t daemon_main;

@@ -15,11 +15,11 @@
 
 #include <cmocka.h>
 
-#include "dispatch.h"
+#include "server/daemon/dispatch.h"
 #include "raytree/client.h"
-#include "engine.h"
-#include "raytree.pb-c.h"
-#include "settings.h"
+#include "server/engine/engine.h"
+#include "proto/raytree.pb-c.h"
+#include "server/daemon/settings.h"
 
 /* The fake device: a queue of `room` places that records what it got. */
 typedef struct {

@@ -18,11 +18,12 @@
 
 #include <cmocka.h>
 
-#include "contract.h"
-#include "launch.h"
-#include "rays.h"
-#include "state.h"
-#include "tuning.h"
+#include "server/engine/contract.h"
+#include "server/engine/launch.h"
+#include "tests/support/fixture.h"
+#include "client/rays/rays.h"
+#include "server/engine/state.h"
+#include "server/engine/tuning.h"
 
 static rt_engine_t *engine;
 static int profile_at_open; /* $RAYTREE_PROFILE's, as the engine took it */

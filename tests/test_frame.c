@@ -9,7 +9,7 @@
 
 #include <cmocka.h>
 
-#include "frame.h"
+#include "proto/frame.h"
 
 /* The layout of docs/PROTOCOL.md, written out by hand: magic, then
  * little-endian version, type, request id, meta length, data length. */

@@ -77,7 +77,7 @@ check "installed daemon gets ready" grep -q "raytreed: ready" "$tmp/daemon.log"
 check "installed raytree-ping" "$root/usr/bin/raytree-ping" --socket "$tmp/rt.sock"
 # The example's flags come from the tools' flags module (client/tools/
 # flags.c, with proto/util.c's address parser), compiled beside it.
-check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/example.c' '$top/client/tools/flags.c' '$top/proto/util.c' -I'$top/client/tools' -I'$top/proto' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
+check "compile against raytree.pc" sh -c "cc -o '$tmp/example' '$top/client/tools/example.c' '$top/client/tools/flags.c' '$top/proto/util.c' -I'$top' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree)"
 check "C++ links the installed library through raytree.pc" sh -c "c++ -std=c++11 -Wall -Werror -o '$tmp/cxx' '$top/tests/cxx_link.cpp' \$(PKG_CONFIG_SYSROOT_DIR='$root' PKG_CONFIG_PATH='$root/usr/lib/pkgconfig' pkg-config --cflags --libs raytree) && '$tmp/cxx' | grep -q 'from C++: BUSY'"
 # The installed docs stand alone: none sends the reader to a file that is
 # neither installed nor in the project.

@@ -11,10 +11,11 @@
 
 #include <cmocka.h>
 
-#include "engine.h"
-#include "queue.h"
-#include "rays.h"
-#include "util.h"
+#include "server/engine/engine.h"
+#include "server/daemon/queue.h"
+#include "tests/support/fixture.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 static rt_engine_t *engine;
 

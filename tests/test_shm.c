@@ -24,13 +24,13 @@
 
 #include <cmocka.h>
 
-#include "codec.h"
-#include "daemon.h"
-#include "frame.h"
-#include "raytree.pb-c.h"
+#include "proto/codec.h"
+#include "tests/support/daemon.h"
+#include "proto/frame.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/client.h"
-#include "rays.h"
-#include "util.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 /* A memfd of `bytes`; sealed against shrinking when `seal`. */
 static int make_memfd(size_t bytes, int seal) {

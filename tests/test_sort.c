@@ -10,10 +10,11 @@
 
 #include <cmocka.h>
 
-#include "engine.h"
-#include "rays.h"
-#include "state.h"
-#include "tuning.h"
+#include "server/engine/engine.h"
+#include "tests/support/fixture.h"
+#include "client/rays/rays.h"
+#include "server/engine/state.h"
+#include "server/engine/tuning.h"
 
 static rt_engine_t *engine;
 

@@ -27,7 +27,7 @@
 
 #include "client/examples/common/mesh.h"
 #include "raytree/trace.h"
-#include "engine.h"
+#include "server/engine/engine.h"
 
 #define REL_TOL 1e-4  /* t: relative to the hit's distance + |origin| */
 #define EDGE_TOL 1e-5 /* distance to an edge, relative to the coordinates */

@@ -18,9 +18,9 @@
 #include <time.h>
 #include <unistd.h>
 
-#include "codec.h"
-#include "frame.h"
-#include "raytree.pb-c.h"
+#include "proto/codec.h"
+#include "proto/frame.h"
+#include "proto/raytree.pb-c.h"
 
 /* Padding a daemon may put after the last array of a data section: more
  * is not a raytreed answer, and a client must not wait to skip it. */

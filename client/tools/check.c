@@ -1,4 +1,4 @@
-#include "check.h"
+#include "client/tools/check.h"
 
 #include <stdio.h>
 #include <stdlib.h>

@@ -1,6 +1,6 @@
 /* The programs' flag parser, usage text and connection flags, all from
  * each program's table of rt_flag_t rows (flags.h). */
-#include "flags.h"
+#include "client/tools/flags.h"
 
 #include <ctype.h>
 #include <errno.h>
@@ -9,7 +9,7 @@
 #include <string.h>
 
 #include "raytree/version.h"
-#include "util.h"
+#include "proto/util.h"
 
 enum { GIVEN_SOCKET = 1, GIVEN_TCP = 2 };
 

@@ -3,7 +3,7 @@
  * check. */
 #include <stdio.h>
 
-#include "flags.h"
+#include "client/tools/flags.h"
 #include "raytree/client.h"
 
 int main(int argc, char **argv) {

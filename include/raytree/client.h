@@ -18,7 +18,7 @@
  * and each answer's request id is checked against the request it answers.
  * poll() rt_client_fd for POLLIN to learn that an answer is arriving, so a
  * renderer can trace one batch while the daemon classifies the next
- * (client/overlap.c).
+ * (client/tools/overlap.c).
  *
  * Every call clears err when it succeeds. A request the daemon refused
  * returns its code (RT_EINVALID_RAY, RT_EBUSY, ...) with the daemon's
@@ -180,7 +180,7 @@ rt_code_t rt_client_region_free(rt_client_t *c, rt_region_t *r,
  * tree is built (RT_EINVALID_ARGUMENT, naming the size needed). Some
  * batches come near the bound (docs/PROTOCOL.md section 12.3); the usual
  * ones need far less: at 2^20 rays and the defaults the bound is 34 MB,
- * the answers of tests/rays.h's distributions 4.8 to 9.4 MB. */
+ * the answers of client/rays/rays.h's distributions 4.8 to 9.4 MB. */
 uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt);
 
 /* Lays out one batch of n rays from byte `at` of a region into *b: the

@@ -9,7 +9,7 @@
 #ifndef RT_CONN_H
 #define RT_CONN_H
 
-#include "server.h"
+#include "server/daemon/server.h"
 
 static inline void conn_count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
   s->stats.counter[id] += n;

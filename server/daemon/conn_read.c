@@ -8,8 +8,8 @@
 #include <string.h>
 #include <unistd.h>
 
-#include "conn.h"
-#include "log.h"
+#include "server/daemon/conn.h"
+#include "server/daemon/log.h"
 
 /* Frees the frame a connection is reading and returns its bytes to the
  * server's --max-buffered-bytes budget. */

@@ -4,8 +4,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "conn.h"
-#include "log.h"
+#include "server/daemon/conn.h"
+#include "server/daemon/log.h"
 
 /* The same for the request bytes an answer slot still holds. */
 void slot_frame_release(rt_pending_t *p) {

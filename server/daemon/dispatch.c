@@ -1,13 +1,13 @@
 /* The request handlers (dispatch.h): decode, check, answer or hand the build
  * to the device. Every refusal is an rt_error_t made by rt_set_error. */
-#include "dispatch.h"
+#include "server/daemon/dispatch.h"
 
 #include <errno.h>
 #include <stdlib.h>
 #include <string.h>
 #include <unistd.h>
 
-#include "log.h"
+#include "server/daemon/log.h"
 
 static void count(rt_dispatch_t *d, rt_stat_id_t id, uint64_t n) {
   d->stats->counter[id] += n;

@@ -7,12 +7,12 @@
 
 #include <stdint.h>
 
-#include "codec.h"
-#include "frame.h"
-#include "queue.h"
-#include "settings.h"
-#include "shm.h"
-#include "stats.h"
+#include "proto/codec.h"
+#include "proto/frame.h"
+#include "server/daemon/queue.h"
+#include "server/daemon/settings.h"
+#include "server/daemon/shm.h"
+#include "server/daemon/stats.h"
 
 typedef struct rt_dispatch rt_dispatch_t;
 

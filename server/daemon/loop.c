@@ -17,9 +17,9 @@
 #include <sys/un.h>
 #include <unistd.h>
 
-#include "log.h"
-#include "server.h"
-#include "util.h"
+#include "server/daemon/log.h"
+#include "server/daemon/server.h"
+#include "proto/util.h"
 
 void rt_block_signals(int block) {
   sigset_t set;

@@ -6,9 +6,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "log.h"
-#include "server.h"
-#include "util.h"
+#include "server/daemon/log.h"
+#include "server/daemon/server.h"
+#include "proto/util.h"
 
 /* The first request of `rays` rays reads its frame (24 bytes a ray) into
  * a buffer that conn.c grows by doubling as the bytes come (realloc, from

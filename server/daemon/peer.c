@@ -1,4 +1,4 @@
-#include "peer.h"
+#include "server/daemon/peer.h"
 
 #include <netinet/in.h>
 #include <string.h>

@@ -1,4 +1,4 @@
-#include "queue.h"
+#include "server/daemon/queue.h"
 
 static void device_thread(void *arg) {
   rt_queue_t *q = arg;

@@ -8,7 +8,7 @@
 #include <stdatomic.h>
 #include <uv.h>
 
-#include "engine.h"
+#include "server/engine/engine.h"
 
 typedef struct rt_job rt_job_t;
 

@@ -13,15 +13,15 @@
 #include <sys/types.h>
 #include <uv.h>
 
-#include "engine.h"
-#include "frame.h"
-#include "codec.h"
-#include "queue.h"
-#include "stats.h"
-#include "dispatch.h"
-#include "peer.h"
-#include "settings.h"
-#include "shm.h"
+#include "server/engine/engine.h"
+#include "proto/frame.h"
+#include "proto/codec.h"
+#include "server/daemon/queue.h"
+#include "server/daemon/stats.h"
+#include "server/daemon/dispatch.h"
+#include "server/daemon/peer.h"
+#include "server/daemon/settings.h"
+#include "server/daemon/shm.h"
 
 /* XX(signal, action): what each signal does to the daemon. STOP: stop
  * accepting, answer every accepted request, exit 0 (docs/PROTOCOL.md

@@ -1,6 +1,6 @@
 /* The flag parser, usage text, defaults and Info limits, all generated
  * from RT_SETTINGS_MAP (settings.h). */
-#include "settings.h"
+#include "server/daemon/settings.h"
 
 #include <errno.h>
 #include <stdlib.h>

@@ -7,9 +7,9 @@
 #include <stdint.h>
 #include <stdio.h>
 
-#include "codec.h"
-#include "engine.h"
-#include "log.h"
+#include "proto/codec.h"
+#include "server/engine/engine.h"
+#include "server/daemon/log.h"
 
 /* Derived defaults, applied after parsing when a setting is left at 0. */
 #define RT_FRAME_BYTES_FOR(max_rays) (24ull * (max_rays) + (1u << 20))

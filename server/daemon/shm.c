@@ -8,7 +8,7 @@
  * raise SIGBUS. The
  * client can still write while the engine reads its rays: that can give
  * it a wrong tree, never a crash (docs/PROTOCOL.md section 12.5). */
-#include "shm.h"
+#include "server/daemon/shm.h"
 
 #include <errno.h>
 #include <fcntl.h>

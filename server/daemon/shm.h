@@ -12,7 +12,7 @@
 #include <stdint.h>
 #include <uv.h>
 
-#include "codec.h"
+#include "proto/codec.h"
 
 typedef struct {
   uint32_t id;    /* 0: a free slot */

@@ -1,6 +1,6 @@
-#include "stats.h"
+#include "server/daemon/stats.h"
 
-#include "util.h"
+#include "proto/util.h"
 
 const char *rt_stat_name(rt_stat_id_t id) {
   static const char *const names[] = {

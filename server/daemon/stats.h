@@ -5,7 +5,7 @@
 
 #include <stdint.h>
 
-#include "codec.h"
+#include "proto/codec.h"
 
 /* XX(name): one counter each, reported under that name. */
 #define RT_COUNTER_MAP(XX)                                                     \

@@ -1,11 +1,11 @@
 /* Stages 1-3 of the device path (docs/ALGORITHM.md, "The device path"):
  * classify the rays, reduce the root bounds and counts, and make the exact
  * keys (kernels/classify.cl, bounds.cl, keys.cl). */
-#include "classify.h"
-#include "contract.h"
-#include "launch.h"
-#include "sort.h"
-#include "state.h"
+#include "server/engine/classify.h"
+#include "server/engine/contract.h"
+#include "server/engine/launch.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
 
 /* Every buffer classify writes, sized for this batch. Point records only
  * when node bounds will read them. */

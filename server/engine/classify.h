@@ -5,7 +5,7 @@
 #ifndef RT_CLASSIFY_H
 #define RT_CLASSIFY_H
 
-#include "state.h"
+#include "server/engine/state.h"
 
 /* Launches classify and the reduction of root bounds and totals. */
 rt_code_t rt_stage_classify(rt_engine_t *e, rt_build_t *b, rt_error_t *err);

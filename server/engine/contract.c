@@ -1,4 +1,4 @@
-#include "contract.h"
+#include "server/engine/contract.h"
 
 #include <math.h>
 #include <stdlib.h>

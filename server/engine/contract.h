@@ -6,7 +6,7 @@
 
 #include <stdint.h>
 
-#include "engine.h"
+#include "server/engine/engine.h"
 
 /* Why a ray is invalid (SPEC section 1); 0 means valid. */
 typedef enum {

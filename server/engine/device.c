@@ -1,5 +1,5 @@
-#include "device.h"
-#include "layout.h"
+#include "server/engine/device.h"
+#include "server/engine/layout.h"
 
 #include <stdint.h>
 #include <stdio.h>

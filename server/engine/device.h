@@ -8,7 +8,7 @@
 #define CL_TARGET_OPENCL_VERSION 120
 #include <CL/cl.h>
 
-#include "engine.h"
+#include "server/engine/engine.h"
 
 /* The kernels of the program, by name. */
 #define RT_KERNEL_MAP(XX)                                                      \

@@ -5,9 +5,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "state.h"
-#include "subtree.h"
-#include "tuning.h"
+#include "server/engine/state.h"
+#include "server/engine/subtree.h"
+#include "server/engine/tuning.h"
 
 rt_engine_t *rt_engine_open(const rt_engine_config_t *cfg, rt_error_t *err) {
   rt_engine_t *e = calloc(1, sizeof(*e));

@@ -4,7 +4,7 @@
 #ifndef RT_LAUNCH_H
 #define RT_LAUNCH_H
 
-#include "device.h"
+#include "server/engine/device.h"
 
 /* Enqueues kernel k over `items` work-items (rounded up to the fixed
  * work-group size; the kernels ignore the excess). */

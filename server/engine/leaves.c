@@ -10,10 +10,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "launch.h"
-#include "leaves.h"
-#include "sort.h"
-#include "state.h"
+#include "server/engine/launch.h"
+#include "server/engine/leaves.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
 
 /* Whether node i is a leaf whose pairs need sorting below its level.
  * sorted_to first: most nodes are sorted to max_depth, and it is one byte

@@ -3,7 +3,7 @@
 #ifndef RT_LEAVES_H
 #define RT_LEAVES_H
 
-#include "state.h"
+#include "server/engine/state.h"
 
 rt_code_t rt_stage_sort_leaves(rt_engine_t *e, rt_build_t *b, rt_error_t *err);
 

@@ -4,9 +4,9 @@
  * up; then u, v widened. */
 #include <stdlib.h>
 
-#include "launch.h"
-#include "node_bounds.h"
-#include "state.h"
+#include "server/engine/launch.h"
+#include "server/engine/node_bounds.h"
+#include "server/engine/state.h"
 
 /* The node arrays the kernels read, and the leaves' ids (n_leaf of them). */
 static rt_code_t upload_nodes(rt_engine_t *e, const nodes_t *nodes,

@@ -3,7 +3,7 @@
 #ifndef RT_NODE_BOUNDS_H
 #define RT_NODE_BOUNDS_H
 
-#include "state.h"
+#include "server/engine/state.h"
 
 /* Fills out (n_nodes boxes). */
 rt_code_t rt_stage_node_bounds(rt_engine_t *e, const rt_build_t *b, float *out,

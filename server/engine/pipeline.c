@@ -7,16 +7,16 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "classify.h"
-#include "contract.h"
-#include "launch.h"
-#include "leaves.h"
-#include "node_bounds.h"
-#include "sort.h"
-#include "state.h"
-#include "tree_stage.h"
-#include "tuning.h"
-#include "util.h"
+#include "server/engine/classify.h"
+#include "server/engine/contract.h"
+#include "server/engine/launch.h"
+#include "server/engine/leaves.h"
+#include "server/engine/node_bounds.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
+#include "server/engine/tree_stage.h"
+#include "server/engine/tuning.h"
+#include "proto/util.h"
 
 /* Moves the nodes and the invalid rays (sorted last, in index order) into
  * out, and the leaves when asked for: only counted, with room made, where

@@ -8,8 +8,8 @@
 #include <string.h>
 #include <time.h>
 
-#include "contract.h"
-#include "util.h"
+#include "server/engine/contract.h"
+#include "proto/util.h"
 
 typedef struct {
   uint64_t key;

@@ -5,10 +5,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "launch.h"
-#include "sort.h"
-#include "state.h"
-#include "tuning.h"
+#include "server/engine/launch.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
+#include "server/engine/tuning.h"
 
 unsigned rt_levels_needed(uint64_t count, uint32_t leaf_size, unsigned most,
                           unsigned dbits) {

@@ -4,8 +4,8 @@
 #ifndef RT_SORT_H
 #define RT_SORT_H
 
-#include "launch.h"
-#include "state.h"
+#include "server/engine/launch.h"
+#include "server/engine/state.h"
 
 /* The fewest levels below a node of `count` rays that could bring every
  * part of it to leaf size, were its rays spread evenly over the 2^dbits

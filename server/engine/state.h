@@ -24,8 +24,8 @@
 #ifndef RT_STATE_H
 #define RT_STATE_H
 
-#include "device.h"
-#include "layout.h"
+#include "server/engine/device.h"
+#include "server/engine/layout.h"
 
 /* The subtrees rt_subtree emitted, copied to the host: RT_REC_UINTS uints
  * a record (layout.h), child indices into this array. The engine keeps one

@@ -6,10 +6,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "launch.h"
-#include "sort.h"
-#include "state.h"
-#include "subtree.h"
+#include "server/engine/launch.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
+#include "server/engine/subtree.h"
 
 void rt_subtrees_free(subtrees_t *s) {
   free(s->rec);

@@ -3,7 +3,7 @@
 #ifndef RT_SUBTREE_H
 #define RT_SUBTREE_H
 
-#include "state.h"
+#include "server/engine/state.h"
 
 void rt_subtrees_free(subtrees_t *s);
 /* Makes room for `more` records past s->n, and touches it. */

@@ -8,13 +8,13 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "launch.h"
-#include "sort.h"
-#include "state.h"
-#include "subtree.h"
-#include "tree_stage.h"
-#include "tuning.h"
-#include "util.h"
+#include "server/engine/launch.h"
+#include "server/engine/sort.h"
+#include "server/engine/state.h"
+#include "server/engine/subtree.h"
+#include "server/engine/tree_stage.h"
+#include "server/engine/tuning.h"
+#include "proto/util.h"
 
 rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
   if ((uint64_t)l->n + more <= l->cap)

@@ -4,7 +4,7 @@
 #ifndef RT_TREE_STAGE_H
 #define RT_TREE_STAGE_H
 
-#include "state.h"
+#include "server/engine/state.h"
 
 /* Makes room for `more` nodes past l->n. */
 rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err);

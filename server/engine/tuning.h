@@ -8,7 +8,7 @@
 #ifndef RT_TUNING_H
 #define RT_TUNING_H
 
-#include "layout.h"
+#include "server/engine/layout.h"
 
 /* Widest radix digit of one device sort pass (sort.c): more bits mean
  * fewer passes but a histogram that spills out of L1 on a CPU. */

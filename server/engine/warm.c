@@ -4,9 +4,9 @@
  * first grow; both cost a cold first build several times a warm one. */
 #include <stdlib.h>
 
-#include "state.h"
-#include "subtree.h"
-#include "tuning.h"
+#include "server/engine/state.h"
+#include "server/engine/subtree.h"
+#include "server/engine/tuning.h"
 
 /* A splitmix64 step: the made-up batch is the same every time. */
 static uint64_t next_random(uint64_t *s) {

@@ -1,4 +1,4 @@
-#include "daemon.h"
+#include "tests/support/daemon.h"
 
 #include <errno.h>
 #include <fcntl.h>
@@ -15,10 +15,10 @@
 #include <time.h>
 #include <unistd.h>
 
-#include "frame.h"
-#include "raytree.pb-c.h"
+#include "proto/frame.h"
+#include "proto/raytree.pb-c.h"
 #include "raytree/client.h"
-#include "util.h"
+#include "proto/util.h"
 
 static char daemon_path[4096] = "build/raytreed";
 

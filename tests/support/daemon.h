@@ -7,7 +7,7 @@
 #include <stdint.h>
 #include <sys/types.h>
 
-#include "frames.h"
+#include "tests/support/frames.h"
 
 typedef struct {
   pid_t pid;        /* the daemon */

@@ -1,5 +1,5 @@
 /* A fake daemon for the C client's tests (fake.h). */
-#include "fake.h"
+#include "tests/support/fake.h"
 
 #include <setjmp.h>
 #include <stdarg.h>

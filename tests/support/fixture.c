@@ -9,8 +9,8 @@
 
 #include <cmocka.h>
 
-#include "engine.h"
-#include "rays.h"
+#include "server/engine/engine.h"
+#include "tests/support/fixture.h"
 
 rt_engine_t *rt_test_engine_open(void) {
   rt_error_t err;

@@ -1,5 +1,5 @@
 /* Raw frames for the tests (frames.h). */
-#include "frames.h"
+#include "tests/support/frames.h"
 
 #include <errno.h>
 #include <poll.h>
@@ -13,9 +13,9 @@
 
 #include <cmocka.h>
 
-#include "frame.h"
-#include "raytree.pb-c.h"
-#include "util.h"
+#include "proto/frame.h"
+#include "proto/raytree.pb-c.h"
+#include "proto/util.h"
 
 int rt_raw_write(int fd, const void *buf, size_t len) {
   const char *p = buf;

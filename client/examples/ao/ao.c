@@ -24,14 +24,14 @@
 
 #include <embree3/rtcore.h>
 
-#include "../common/mesh.h"
-#include "../common/morton.h"
-#include "../common/png.h"
-#include "../common/sample.h"
+#include "client/examples/common/mesh.h"
+#include "client/examples/common/morton.h"
+#include "client/examples/common/png.h"
+#include "client/examples/common/sample.h"
 #include "raytree/client.h"
 #include "raytree/trace.h"
 #include "raytree/version.h"
-#include "util.h"
+#include "proto/util.h"
 
 /* One sequence for the terrain's boxes, the AO rays and the shuffle, in
  * that order; raytree-pt's terrain starts it afresh the same way. */

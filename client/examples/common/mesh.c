@@ -1,5 +1,5 @@
 /* The mesh of mesh.h. */
-#include "mesh.h"
+#include "client/examples/common/mesh.h"
 
 #include <errno.h>
 #include <math.h>

@@ -10,7 +10,7 @@
 
 #include <embree3/rtcore.h>
 
-#include "sample.h"
+#include "client/examples/common/sample.h"
 
 typedef struct {
   float *v;      /* vertices, 3 floats each */

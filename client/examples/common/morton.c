@@ -1,5 +1,5 @@
 /* The orders of morton.h. */
-#include "morton.h"
+#include "client/examples/common/morton.h"
 
 #include <errno.h>
 #include <math.h>

@@ -1,5 +1,5 @@
 /* The PNG writer of png.h: one IDAT chunk, no filter. */
-#include "png.h"
+#include "client/examples/common/png.h"
 
 #include <stdio.h>
 #include <stdlib.h>

@@ -1,5 +1,5 @@
 /* The generator and directions of sample.h. */
-#include "sample.h"
+#include "client/examples/common/sample.h"
 
 #include <math.h>
 

@@ -1,9 +1,9 @@
 /* The orders of order.h. */
-#include "order.h"
+#include "client/examples/pt/order.h"
 
 #include <stdlib.h>
 
-#include "../common/morton.h"
+#include "client/examples/common/morton.h"
 
 size_t pt_leaf_groups(const pt_stream_t *s, size_t base, const rt_tree_t *t,
                       const float lo[3], const float hi[3], uint32_t *order,

@@ -10,7 +10,7 @@
 #include <stdint.h>
 
 #include "raytree/client.h"
-#include "trace.h"
+#include "client/examples/pt/trace.h"
 
 /* The groups of one tree over the rays base .. of s: its leaves ordered by
  * the Morton code of their first ray's origin (21 bits an axis within

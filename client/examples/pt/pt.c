@@ -33,15 +33,15 @@
 
 #include <embree3/rtcore.h>
 
-#include "../common/morton.h"
-#include "../common/png.h"
-#include "order.h"
+#include "client/examples/common/morton.h"
+#include "client/examples/common/png.h"
+#include "client/examples/pt/order.h"
 #include "raytree/client.h"
-#include "scene.h"
-#include "streamtrace.h"
-#include "trace.h"
-#include "util.h"
-#include "wavefront.h"
+#include "client/examples/pt/scene.h"
+#include "client/examples/pt/streamtrace.h"
+#include "client/examples/pt/trace.h"
+#include "proto/util.h"
+#include "client/examples/pt/wavefront.h"
 
 #define MAX_REPS 31
 

@@ -1,7 +1,7 @@
 /* The scenes of raytree-pt (scene.h). The terrain is raytree-ao's, made
  * with the same random sequence, so the two demos trace the same
  * triangles at the same --size. */
-#include "scene.h"
+#include "client/examples/pt/scene.h"
 
 #include <math.h>
 #include <string.h>

@@ -11,7 +11,7 @@
 
 #include <embree3/rtcore.h>
 
-#include "../common/mesh.h"
+#include "client/examples/common/mesh.h"
 
 /* The materials, one X-macro so the table and its names agree:
  * XX(name, albedo r, g, b, emission r, g, b). */

@@ -1,11 +1,11 @@
 /* The stream orders' tracing and checking (streamtrace.h). */
-#include "streamtrace.h"
+#include "client/examples/pt/streamtrace.h"
 
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-#include "util.h"
+#include "proto/util.h"
 
 /* t within 1e-4 of the hit's distance plus the origin's size; edges within
  * 1e-5 of the coordinates' size (docs/TRACE.md). */

@@ -8,9 +8,9 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "../common/mesh.h"
+#include "client/examples/common/mesh.h"
 #include "raytree/trace.h"
-#include "trace.h"
+#include "client/examples/pt/trace.h"
 
 typedef struct {
   rt_trace_scene_t *scene;

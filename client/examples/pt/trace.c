@@ -1,6 +1,6 @@
 /* Tracing a stream (trace.h). Threads take contiguous slices of the work,
  * so a thread's rays keep the coherence the order gave them. */
-#include "trace.h"
+#include "client/examples/pt/trace.h"
 
 #include <math.h>
 #include <pthread.h>

@@ -1,12 +1,12 @@
 /* The wavefront's shading (wavefront.h). */
-#include "wavefront.h"
+#include "client/examples/pt/wavefront.h"
 
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-#include "../common/sample.h"
+#include "client/examples/common/sample.h"
 
 /* A uniform number in [0, 1) from (path, bounce, dimension): the
  * splitmix64 finalizer over the three packed into one word. */

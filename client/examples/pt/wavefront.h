@@ -9,8 +9,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "scene.h"
-#include "trace.h"
+#include "client/examples/pt/scene.h"
+#include "client/examples/pt/trace.h"
 
 /* The state of every path of a pass, indexed by path. */
 typedef struct {

@@ -1,4 +1,4 @@
-#include "rays.h"
+#include "client/rays/rays.h"
 
 #include <math.h>
 #include <stdio.h>

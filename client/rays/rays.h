@@ -1,5 +1,6 @@
-/* Ray batches for tests, tools and benchmarks: the distributions of issue
- * #2 from a seeded generator, and a byte-wise comparison of two trees. */
+/* The ray distributions (libraytree_rays.a): seeded batches for the tools,
+ * the tests and the benchmarks alike, and a byte-wise comparison of two
+ * trees. Knows nothing of the engine or the daemon. */
 #ifndef RT_TEST_RAYS_H
 #define RT_TEST_RAYS_H
 
@@ -52,15 +53,9 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg, size_t len);
 
 /* 0 when `index`, built with leaf_order = index, is `key` (the same batch
  * and options with leaf_order = key) with each leaf's range of perm sorted
- * by ray index and every other byte the same (SPEC section 5); else
+ * by ray index and every other byte the same (docs/TREE.md section 5); else
  * non-zero with the first difference in msg. Both need their nodes. */
 int rt_leaf_orders_diff(const rt_tree_t *key, const rt_tree_t *index, char *msg,
                         size_t len);
-
-/* Opens the engine on $RAYTREE_DEVICE (default: first GPU, else first
- * device) for a test, or prints why not and returns NULL (tests/support/fixture.c,
- * so that the client tools use the generators without the engine). */
-struct rt_engine;
-struct rt_engine *rt_test_engine_open(void);
 
 #endif

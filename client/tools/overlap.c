@@ -17,7 +17,7 @@
 #include <stdlib.h>
 #include <time.h>
 
-#include "flags.h"
+#include "client/tools/flags.h"
 #include "raytree/client.h"
 
 static double wall_s(void) {

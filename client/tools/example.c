@@ -12,7 +12,7 @@
 #include <stdlib.h>
 #include <time.h>
 
-#include "flags.h"
+#include "client/tools/flags.h"
 #include "raytree/client.h"
 
 /* The example builds against the installed library and the tools' flags

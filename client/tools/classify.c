@@ -5,10 +5,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "engine.h"
-#include "flags.h"
-#include "rays.h"
-#include "util.h"
+#include "server/engine/engine.h"
+#include "client/tools/flags.h"
+#include "client/rays/rays.h"
+#include "proto/util.h"
 
 #define RT_EVICT_BYTES (64u << 20)
 
@@ -29,7 +29,7 @@ static int parse_flags(classify_cfg_t *cfg, int argc, char **argv) {
       RT_FLAG_UINT("--rays", cfg->n, 0, RT_ENGINE_MAX_RAYS, "N",
                    "rays in the batch"),
       RT_FLAG_CHOICE("--distribution", cfg->dist, dists, "NAME",
-                     "the rays (tests/rays.h)"),
+                     "the rays (client/rays/rays.h)"),
       RT_FLAG_UINT("--leaf-size", cfg->opt.leaf_size, 1, RT_MAX_LEAF_SIZE, "N",
                    "split leaves with more rays"),
       RT_FLAG_UINT("--max-depth", cfg->opt.max_depth, 0, RT_MAX_DEPTH, "D",
