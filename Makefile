@@ -320,7 +320,14 @@ test: deps
 		tests/check_func_length.sh \
 		$(TEST_BIN) $(ASAN_BIN) tests/test_install.sh tests/test_haproxy.sh \
 		tests/test_pt.sh tests/test_ops.sh tests/test_bench_ab.sh \
-		tests/test_tools_cli.sh tests/check_docs.sh tests/check_symbols.sh
+		tests/test_tools_cli.sh tests/check_docs.sh tests/check_symbols.sh \
+		tests/check_format.sh
+
+# make format: every C file as clang-format makes it (.clang-format);
+# make test checks it (tests/check_format.sh).
+.PHONY: format
+format:
+	@git ls-files '*.c' '*.h' '*.cpp' | xargs clang-format -i
 
 # The code in the docs a user reads compiles and runs against a real
 # daemon (tests/check_docs.py); part of make test too.

@@ -85,10 +85,9 @@ static int count_fields(const ProtobufCMessageDescriptor *desc,
       if (read_varint(&at, end, &len) < 0 || len > (uint64_t)(end - at))
         return -1;
       const ProtobufCFieldDescriptor *f =
-          tag >> 3 <= UINT32_MAX
-              ? protobuf_c_message_descriptor_get_field(desc,
-                                                        (unsigned)(tag >> 3))
-              : NULL;
+          tag >> 3 <= UINT32_MAX ? protobuf_c_message_descriptor_get_field(
+                                       desc, (unsigned)(tag >> 3))
+                                 : NULL;
       if (f != NULL && f->type == PROTOBUF_C_TYPE_MESSAGE &&
           count_fields(f->descriptor, at, at + len, fields) < 0)
         return -1;
@@ -128,7 +127,8 @@ rt_code_t rt_proto_decode_build(const uint8_t *meta, size_t meta_len,
                                 const rt_proto_limits_t *limits,
                                 rt_options_t *opt, uint32_t *n_rays,
                                 rt_error_t *err) {
-  if (check_fields(&raytree__build_request__descriptor, meta, meta_len, err) != RT_EOK)
+  if (check_fields(&raytree__build_request__descriptor, meta, meta_len, err) !=
+      RT_EOK)
     return RT_EPROTOCOL;
   Raytree__BuildRequest *req =
       raytree__build_request__unpack(NULL, meta_len, meta);
@@ -196,8 +196,12 @@ static size_t place_arrays(const rt_tree_t *t, uint64_t base,
                            placed_array_t *out, uint64_t *end) {
   placed_array_t all[] = {
 #define XX(name, type, dtype, n, per, want)                                    \
-  {#name, dtype, t->name, (uint64_t)(per) * t->n,                              \
-   (uint64_t)(per) * t->n * sizeof(type), 0},
+  {#name,                                                                      \
+   dtype,                                                                      \
+   t->name,                                                                    \
+   (uint64_t)(per)*t->n,                                                       \
+   (uint64_t)(per)*t->n * sizeof(type),                                        \
+   0},
       RT_TREE_ARRAY_MAP(XX)
 #undef XX
   };
@@ -285,8 +289,8 @@ rt_code_t rt_proto_encode_tree(const rt_tree_t *t, uint32_t request_id,
       out->part[out->n_parts++].len = (size_t)(padded - pl[i].bytes);
     }
   }
-  return encode_tree_meta(t, pl, n_arr, RT_MSG_BUILD_RESPONSE, 0, 0,
-                          request_id, server_s, end, out, err);
+  return encode_tree_meta(t, pl, n_arr, RT_MSG_BUILD_RESPONSE, 0, 0, request_id,
+                          server_s, end, out, err);
 }
 
 uint64_t rt_proto_tree_bytes(const rt_tree_t *t) {
@@ -330,7 +334,8 @@ rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
                                     const rt_proto_limits_t *limits,
                                     rt_proto_shm_build_t *req,
                                     rt_options_t *opt, rt_error_t *err) {
-  if (check_fields(&raytree__shm_build_request__descriptor, meta, meta_len, err) != RT_EOK)
+  if (check_fields(&raytree__shm_build_request__descriptor, meta, meta_len,
+                   err) != RT_EOK)
     return RT_EPROTOCOL;
   Raytree__ShmBuildRequest *m =
       raytree__shm_build_request__unpack(NULL, meta_len, meta);
@@ -363,7 +368,8 @@ rt_code_t rt_proto_decode_shm_build(const uint8_t *meta, size_t meta_len,
 
 rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
                                    uint64_t *size, rt_error_t *err) {
-  if (check_fields(&raytree__register_region__descriptor, meta, meta_len, err) != RT_EOK)
+  if (check_fields(&raytree__register_region__descriptor, meta, meta_len,
+                   err) != RT_EOK)
     return RT_EPROTOCOL;
   Raytree__RegisterRegion *m =
       raytree__register_region__unpack(NULL, meta_len, meta);
@@ -379,7 +385,8 @@ rt_code_t rt_proto_decode_register(const uint8_t *meta, size_t meta_len,
 
 rt_code_t rt_proto_decode_unregister(const uint8_t *meta, size_t meta_len,
                                      uint32_t *region, rt_error_t *err) {
-  if (check_fields(&raytree__unregister_region__descriptor, meta, meta_len, err) != RT_EOK)
+  if (check_fields(&raytree__unregister_region__descriptor, meta, meta_len,
+                   err) != RT_EOK)
     return RT_EPROTOCOL;
   Raytree__UnregisterRegion *m =
       raytree__unregister_region__unpack(NULL, meta_len, meta);
@@ -427,8 +434,8 @@ rt_code_t rt_proto_encode_pong(const uint8_t *meta, size_t meta_len,
 }
 
 /* Fills msgs and ptrs (n each) with the named numbers. */
-static void named_list(const rt_proto_named_t *v, size_t n,
-                       Raytree__Limit *lim, Raytree__Limit **ptrs) {
+static void named_list(const rt_proto_named_t *v, size_t n, Raytree__Limit *lim,
+                       Raytree__Limit **ptrs) {
   for (size_t i = 0; i < n; i++) {
     raytree__limit__init(&lim[i]);
     lim[i].name = (char *)v[i].name;
@@ -448,8 +455,8 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
     return RT_EOUT_OF_MEMORY;
   }
   named_list(info->limits, n, lim, ptrs);
-  static char *options[] = {"leaf_size",       "max_depth",  "uv_bounds",
-                            "invalid",         "want_nodes", "want_leaves",
+  static char *options[] = {"leaf_size",        "max_depth",  "uv_bounds",
+                            "invalid",          "want_nodes", "want_leaves",
                             "want_node_bounds", "leaf_order", "shm"};
   Raytree__Info msg = RAYTREE__INFO__INIT;
   msg.version = RT_VERSION;
@@ -465,8 +472,8 @@ rt_code_t rt_proto_encode_info(const rt_proto_info_t *info, uint32_t request_id,
   return rc;
 }
 
-rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,
-                                uint32_t request_id, rt_encoded_t *out) {
+rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st, uint32_t request_id,
+                                rt_encoded_t *out) {
   memset(out, 0, sizeof(*out));
   size_t n = st->n_counters;
   /* Counter and Limit are the same shape (name, value), two messages. */

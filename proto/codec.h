@@ -137,8 +137,8 @@ typedef struct {
   double latency_sum_ms; /* of every latency counted */
 } rt_proto_stats_t;
 
-rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st,
-                                uint32_t request_id, rt_encoded_t *out);
+rt_code_t rt_proto_encode_stats(const rt_proto_stats_t *st, uint32_t request_id,
+                                rt_encoded_t *out);
 
 /* Frees out->head; the parts are borrowed. */
 void rt_encoded_free(rt_encoded_t *out);

@@ -21,6 +21,7 @@
  * handle_NAME (its dispatch table and its refusal of anything else come
  * from this list); ANSWER: the daemon sends it. The Python client's table
  * is checked against this one (client/python/tests/test_tables.py). */
+/* clang-format off */
 #define RT_MSG_MAP(XX)                                                         \
   XX(BUILD_REQUEST, 1, REQUEST)                                                \
   XX(BUILD_RESPONSE, 2, ANSWER)                                                \
@@ -36,6 +37,7 @@
   XX(UNREGISTER_REGION, 18, REQUEST)                                           \
   XX(BUILD_SHM_REQUEST, 19, REQUEST) /* rays and answer in a region */        \
   XX(BUILD_SHM_RESPONSE, 20, ANSWER)
+/* clang-format on */
 
 typedef enum {
 #define XX(name, number, kind) RT_MSG_##name = number,

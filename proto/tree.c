@@ -49,7 +49,7 @@ rt_code_t rt_options_check(const rt_options_t *opt, rt_error_t *err) {
 void rt_tree_free(rt_tree_t *t) {
   if (t == NULL)
     return;
-  /* A view's arrays lie in a region the tree does not own. */
+    /* A view's arrays lie in a region the tree does not own. */
 #define XX(name, type, dtype, n, per, want)                                    \
   if (!t->view)                                                                \
     free(t->name);
@@ -115,8 +115,10 @@ uint64_t rt_tree_max_nodes(uint64_t n, const rt_options_t *opt) {
  * the rays (perm with invalid), the nodes, the leaves. Each refuses with
  * the first fault it meets; none reads an index it has not bounded. */
 
+/* clang-format off */
 #define NODE_ARRAYS(XX) XX(first) XX(count) XX(child_first) XX(child_count) \
   XX(level) XX(cell)
+/* clang-format on */
 
 /* Every array the counts call for is there, the node arrays all or none. */
 static rt_code_t check_arrays(const rt_tree_t *t, rt_error_t *err) {
@@ -124,7 +126,7 @@ static rt_code_t check_arrays(const rt_tree_t *t, rt_error_t *err) {
     return rt_set_error(err, RT_EPROTOCOL,
                         "n_valid %u + n_invalid %u is not n_rays %u",
                         t->n_valid, t->n_invalid, t->n_rays);
-  const char *lacks = t->n_valid && !t->perm       ? "perm"
+  const char *lacks = t->n_valid && !t->perm        ? "perm"
                       : t->n_invalid && !t->invalid ? "invalid"
                       : t->n_leaves && !t->leaves   ? "leaves"
                                                     : NULL;
@@ -176,7 +178,8 @@ static rt_code_t ray_fault(const rt_tree_t *t, uint64_t *seen,
                           i, r, n);
     seen[r / 64] |= 1ull << (r % 64);
   }
-  return rt_set_error(err, RT_EPROTOCOL, "perm and invalid are no "
+  return rt_set_error(err, RT_EPROTOCOL,
+                      "perm and invalid are no "
                       "permutation of the rays");
 }
 
@@ -239,8 +242,8 @@ static rt_code_t check_children(const rt_tree_t *t, uint32_t p,
   for (uint32_t j = c; j < c + k; j++) {
     uint64_t digit = cell[j] - (cell[p] << 5);
     if (count[j] == 0 || count[j] > count[p] || first[j] != at ||
-        t->level[j] != level ||
-        level > t->depth || digit > 31 || (j > c && cell[j] <= prev))
+        t->level[j] != level || level > t->depth || digit > 31 ||
+        (j > c && cell[j] <= prev))
       return rt_set_error(err, RT_EPROTOCOL,
                           "node %u (child %u of node %u): first %u, count "
                           "%u, level %u, cell 0x%llx do not continue its "
@@ -289,9 +292,9 @@ static rt_code_t check_nodes(const rt_tree_t *t, rt_error_t *err) {
   uint64_t next = RT_ROOTS;
   for (uint32_t i = 0; rc == RT_EOK && i < t->n_nodes; i++) {
     uint32_t cf = t->child_first[i], k = t->child_count[i];
-    if (k == 0 ? cf != 0
-               : k > 32 || cf != next || cf <= i ||
-                     (uint64_t)cf + k > t->n_nodes)
+    if (k == 0
+            ? cf != 0
+            : k > 32 || cf != next || cf <= i || (uint64_t)cf + k > t->n_nodes)
       return rt_set_error(err, RT_EPROTOCOL,
                           "node %u: its %u children from node %u are not "
                           "the next nodes after it, breadth-first (of %u)",
@@ -316,9 +319,8 @@ static rt_code_t check_leaves(const rt_tree_t *t, rt_error_t *err) {
      * bound (by node_bounds' n_nodes, when they came). */
     if (t->first == NULL && (t->n_nodes == 0 || node < t->n_nodes))
       continue;
-    if (node >= t->n_nodes || t->first == NULL ||
-        t->child_count[node] != 0 || t->count[node] == 0 ||
-        t->first[node] != at)
+    if (node >= t->n_nodes || t->first == NULL || t->child_count[node] != 0 ||
+        t->count[node] == 0 || t->first[node] != at)
       return rt_set_error(err, RT_EPROTOCOL,
                           "leaf %u names node %u (of %u), which is no "
                           "non-empty leaf continuing the tiling of perm at "

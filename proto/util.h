@@ -28,8 +28,8 @@ int rt_parse_hostport(const char *spec, const char *default_host, char *host,
  * glibc's default trim gives them back to the kernel, so the next build
  * takes a page fault every 4 KiB it writes (1M rays: about 2 ms of 20);
  * and makes every thread share one arena, so that what one thread frees
- * another reuses. Called once at start-up by raytreed, and by the benchmarks so that they
- * measure the engine as the daemon runs it. */
+ * another reuses. Called once at start-up by raytreed, and by the benchmarks so
+ * that they measure the engine as the daemon runs it. */
 void rt_malloc_keep(void);
 
 #endif

@@ -4,7 +4,7 @@
 set -e
 PKGS="build-essential pocl-opencl-icd ocl-icd-opencl-dev opencl-headers clinfo
 libcmocka-dev libuv1-dev libprotobuf-c-dev protobuf-c-compiler clang
-libclang-rt-dev python3 python3-venv haproxy
+libclang-rt-dev clang-format python3 python3-venv haproxy
 libembree-dev zlib1g-dev pkg-config prometheus systemd"
 [ -n "$RT_EXTRA_PKGS" ] && PKGS="$PKGS $RT_EXTRA_PKGS"
 missing=""

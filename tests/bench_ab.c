@@ -9,15 +9,15 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "server/engine/engine.h"
 #include "client/rays/rays.h"
 #include "proto/util.h"
+#include "server/engine/engine.h"
 
 #define RT_PHASES 8
 
 static const char *const phase_names[RT_PHASES] = {
-    "classify", "bounds", "keys", "sort", "tree", "node_bounds", "output",
-    "total"};
+    "classify", "bounds",      "keys",   "sort",
+    "tree",     "node_bounds", "output", "total"};
 
 static double phase(const rt_timings_t *t, int p) {
   const double v[RT_PHASES] = {t->classify, t->bounds, t->keys,

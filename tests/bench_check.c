@@ -12,10 +12,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "tests/support/daemon.h"
 #include "client/rays/rays.h"
-#include "raytree/client.h"
 #include "proto/util.h"
+#include "raytree/client.h"
+#include "tests/support/daemon.h"
 
 static int by_value(const void *a, const void *b) {
   double x = *(const double *)a, y = *(const double *)b;

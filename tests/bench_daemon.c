@@ -3,8 +3,8 @@
  * inline and through a shared-memory region in turn, raytree-load in both
  * modes, and the first answers of fresh daemons against their later ones
  * (make bench). Starts
- * the real daemon (tests/support/daemon.c) and measures with the C client; every
- * answer's first one is checked against the reference builder. Writes
+ * the real daemon (tests/support/daemon.c) and measures with the C client;
+ * every answer's first one is checked against the reference builder. Writes
  * DIR/daemon.md and DIR/daemon.json. */
 #include <math.h>
 #include <signal.h>
@@ -14,12 +14,12 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#include "tests/support/daemon.h"
-#include "server/engine/engine.h"
 #include "client/rays/rays.h"
+#include "proto/util.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "proto/util.h"
+#include "server/engine/engine.h"
+#include "tests/support/daemon.h"
 
 static void usage(FILE *f) {
   fprintf(f, "usage: bench_daemon [--out DIR]\n"
@@ -44,7 +44,7 @@ static uint64_t tree_bytes(const rt_tree_t *t) {
   uint64_t b = 0;
 #define XX(field, type, dtype, n, per, want)                                   \
   if (t->field)                                                                \
-    b += (uint64_t)sizeof(type) * (per) * t->n;
+    b += (uint64_t)sizeof(type) * (per)*t->n;
   RT_TREE_ARRAY_MAP(XX)
 #undef XX
   return b;
@@ -52,8 +52,8 @@ static uint64_t tree_bytes(const rt_tree_t *t) {
 
 /* n uniform rays from `seed` in *r, their batch and the default options:
  * what every measurement here sends. */
-static void uniform_batch(size_t n, uint64_t seed, rt_rays_t *r,
-                          rt_batch_t *b, rt_options_t *opt) {
+static void uniform_batch(size_t n, uint64_t seed, rt_rays_t *r, rt_batch_t *b,
+                          rt_options_t *opt) {
   rt_rays_alloc(r, n);
   rt_rays_generate(r, RT_DIST_UNIFORM, seed);
   *b = rt_rays_batch(r);
@@ -144,9 +144,8 @@ static int measure_size(rt_client_t *c, size_t n, int reps, row_t *row,
 
 /* Runs raytree-load (8 connections x 4 in flight, 256K rays, 5 s) with
  * extra flags: its rays/s and p99 latency; 0 when it failed. */
-static int run_load(const char *load_path, const char *sock,
-                    const char *extra, double *rate, double *p99,
-                    double *busy, int *wrong) {
+static int run_load(const char *load_path, const char *sock, const char *extra,
+                    double *rate, double *p99, double *busy, int *wrong) {
   char cmd[8600], line[4096] = "";
   snprintf(cmd, sizeof(cmd),
            "%s --socket %s --connections 8 --inflight 4 --rays 262144 "
@@ -169,8 +168,7 @@ static int run_load(const char *load_path, const char *sock,
   *p99 = q ? atof(q + 7) : 0;
   /* How much of the run the device spent building: the builds' own times
    * over the run's wall time. */
-  *busy = es && sec && atof(sec + 11) > 0 ? atof(es + 18) / atof(sec + 11)
-                                          : 0;
+  *busy = es && sec && atof(sec + 11) > 0 ? atof(es + 18) / atof(sec + 11) : 0;
   fprintf(stderr, "bench_daemon: load %s: %s", extra[0] ? extra : "inline",
           line);
   return 0;
@@ -300,22 +298,22 @@ static void write_md(FILE *f, const char *dev, const char *date,
           "0.5 ms (measured + %.2f ms).\n",
           rows[1].rtt[1] / rows[1].eng[1], rows[0].rtt[1] - rows[0].eng[1]);
   const char *name[2] = {"inline", "`--shm`"};
-  fprintf(f, "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
-             "--rays 262144 --duration 5`, against the engine's "
-             "single-batch rate at 256K (median of 11 builds, same daemon, "
-             "just before each run); %d rounds of inline then `--shm`, "
-             "medians. Share: each run's rate over the single-batch rate "
-             "measured just before it. Device busy: the answers' own build "
-             "times over the run's wall time; engine rate under load: the "
-             "rays over those build times.\n\n| mode | rays/s | p99 ms | "
-             "single-batch rays/s | share | device busy | engine rate under "
-             "load |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+  fprintf(f,
+          "\n## Under load\n\n`raytree-load --connections 8 --inflight 4 "
+          "--rays 262144 --duration 5`, against the engine's "
+          "single-batch rate at 256K (median of 11 builds, same daemon, "
+          "just before each run); %d rounds of inline then `--shm`, "
+          "medians. Share: each run's rate over the single-batch rate "
+          "measured just before it. Device busy: the answers' own build "
+          "times over the run's wall time; engine rate under load: the "
+          "rays over those build times.\n\n| mode | rays/s | p99 ms | "
+          "single-batch rays/s | share | device busy | engine rate under "
+          "load |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
           LOAD_ROUNDS);
   for (int m = 0; m < 2; m++)
     fprintf(f, "| %s | %.3g | %.1f | %.3g | %.0f%% | %.0f%% | %.3g |\n",
-            name[m], load_rate[m], load_p99[m], single[m],
-            100 * share[m], 100 * busy[m],
-            busy[m] > 0 ? load_rate[m] / busy[m] : 0);
+            name[m], load_rate[m], load_p99[m], single[m], 100 * share[m],
+            100 * busy[m], busy[m] > 0 ? load_rate[m] / busy[m] : 0);
   fprintf(f, "\nTargets: inline at least 70%%, `--shm` at least 90%%.\n");
   fprintf(f, "\n## Tiny batches\n\nAs the first table, medians of 63 "
              "requests. On a CPU device batches of up to 512 rays are built "
@@ -335,8 +333,8 @@ static void write_md(FILE *f, const char *dev, const char *date,
           "median | spread |\n| --- | ---: | --- |\n| engine | %.2f | "
           "%.2f .. %.2f |\n| round trip | %.2f | %.2f .. %.2f |\n\n"
           "Target: 1.00 (the first answer as fast as the tenth).\n",
-          FIRST_DAEMONS, FIRST_ANSWERS, first[0], first[1], first[2],
-          first[3], first[4], first[5]);
+          FIRST_DAEMONS, FIRST_ANSWERS, first[0], first[1], first[2], first[3],
+          first[4], first[5]);
 }
 
 int main(int argc, char **argv) {
@@ -351,8 +349,9 @@ int main(int argc, char **argv) {
     } else if (!strcmp(argv[i], "--out") && i + 1 < argc)
       out = argv[++i];
     else {
-      fprintf(stderr, "bench_daemon: unknown option or missing value '%s' "
-                      "(see --help)\n",
+      fprintf(stderr,
+              "bench_daemon: unknown option or missing value '%s' "
+              "(see --help)\n",
               argv[i]);
       return 2;
     }
@@ -402,9 +401,8 @@ int main(int argc, char **argv) {
       double *x = &v[0][mode][round];
       x[0] = single_batch_rate(c);
       if (x[0] == 0 ||
-          run_load(load_path, d.socket, load_flags[mode],
-                   &v[1][mode][round], &v[2][mode][round],
-                   &v[3][mode][round], &wrong) < 0)
+          run_load(load_path, d.socket, load_flags[mode], &v[1][mode][round],
+                   &v[2][mode][round], &v[3][mode][round], &wrong) < 0)
         return 1;
       v[4][mode][round] = v[1][mode][round] / x[0];
     }
@@ -420,8 +418,9 @@ int main(int argc, char **argv) {
   for (int s = 0; s < 2; s++) {
     if (measure_size(c, tiny_sizes[s], 63, &tiny[s], &wrong) < 0)
       return 1;
-    fprintf(stderr, "bench_daemon: n=%zu inline %.3f ms (engine %.3f), shm "
-                    "%.3f ms (engine %.3f)\n",
+    fprintf(stderr,
+            "bench_daemon: n=%zu inline %.3f ms (engine %.3f), shm "
+            "%.3f ms (engine %.3f)\n",
             tiny_sizes[s], tiny[s].rtt[0], tiny[s].eng[0], tiny[s].rtt[1],
             tiny[s].eng[1]);
   }
@@ -480,8 +479,7 @@ int main(int argc, char **argv) {
             "\"engine_ratio_min\": %.4f, \"engine_ratio_max\": %.4f, "
             "\"round_trip_ratio\": %.4f, \"round_trip_ratio_min\": %.4f, "
             "\"round_trip_ratio_max\": %.4f}, \"wrong\": %d}\n",
-            first[0], first[1], first[2], first[3], first[4], first[5],
-            wrong);
+            first[0], first[1], first[2], first[3], first[4], first[5], wrong);
     fclose(f);
     printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
   }

@@ -45,9 +45,9 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#include "server/engine/engine.h"
 #include "client/rays/rays.h"
 #include "proto/util.h"
+#include "server/engine/engine.h"
 
 #define MAX_SIZES 16
 #define MAX_REPS 101

@@ -10,8 +10,9 @@
  * the engine's median ns a ray (rt_tree_t.timings.total, the figure the
  * daemon reports). Within each round every size and leaf order of a
  * distribution takes its turn, so the rows of one distribution see the
- * machine in the same state and their ns a ray compare. Every timed tree is checked against the first one built
- * of the same batch (SPEC section 8: the same bytes every run).
+ * machine in the same state and their ns a ray compare. Every timed tree is
+ * checked against the first one built of the same batch (SPEC section 8: the
+ * same bytes every run).
  *
  * Distributions: uniform; a pinhole camera (one origin), its rays in random
  * order and in pixel order (as a renderer sends them); an area light
@@ -31,11 +32,11 @@
 #include <sys/stat.h>
 #include <time.h>
 
+#include "client/rays/rays.h"
+#include "proto/util.h"
 #include "server/engine/contract.h"
 #include "server/engine/engine.h"
 #include "tests/support/fixture.h"
-#include "client/rays/rays.h"
-#include "proto/util.h"
 
 #define MAX_ROUNDS 101
 #define MAX_SIZES 8
@@ -48,9 +49,9 @@ typedef struct {
   const uint32_t *vals_in;
   uint64_t *keys_out;
   uint32_t *vals_out;
-  size_t lo, hi;     /* this thread's share of the input */
-  unsigned shift;    /* the digit of this pass */
-  size_t hist[256];  /* counts, then this thread's first output slot */
+  size_t lo, hi;    /* this thread's share of the input */
+  unsigned shift;   /* the digit of this pass */
+  size_t hist[256]; /* counts, then this thread's first output slot */
 } lsd_part_t;
 
 static void *lsd_count(void *arg) {
@@ -161,8 +162,8 @@ static const char *const dist_names[D_COUNT] = {
     "uniform", "camera", "pixels", "area", "clustered", "bunny-ao"};
 
 typedef struct {
-  float *v;  /* nv x 3 */
-  int *f;    /* nf x 3 vertex indices */
+  float *v; /* nv x 3 */
+  int *f;   /* nf x 3 vertex indices */
   size_t nv, nf;
 } mesh_t;
 
@@ -210,8 +211,8 @@ static void cone_dir(const float a[3], double half, float u1, float u2,
                      float out[3]) {
   double c = 1 - u1 * (1 - cos(half)), s = sqrt(fmax(0, 1 - c * c));
   double phi = 2 * PI * u2;
-  float t[3] = {fabsf(a[0]) < 0.9f ? 1.0f : 0.0f, fabsf(a[0]) < 0.9f ? 0.0f : 1.0f,
-                0};
+  float t[3] = {fabsf(a[0]) < 0.9f ? 1.0f : 0.0f,
+                fabsf(a[0]) < 0.9f ? 0.0f : 1.0f, 0};
   float b1[3] = {a[1] * t[2] - a[2] * t[1], a[2] * t[0] - a[0] * t[2],
                  a[0] * t[1] - a[1] * t[0]};
   float l = sqrtf(b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2]);
@@ -229,11 +230,13 @@ static void bunny_rays(rt_rays_t *r, const mesh_t *m, uint64_t seed) {
   uint64_t st = seed;
   for (size_t i = 0; i < r->n; i++) {
     const int *t = m->f + 3 * (rt_rng_next(&st) % m->nf);
-    const float *a = m->v + 3 * t[0], *b = m->v + 3 * t[1], *c = m->v + 3 * t[2];
+    const float *a = m->v + 3 * t[0], *b = m->v + 3 * t[1],
+                *c = m->v + 3 * t[2];
     float s = sqrtf(rt_rng_float(&st)), w = rt_rng_float(&st);
     float e1[3], e2[3], n[3];
     for (int k = 0; k < 3; k++) {
-      r->origins[3 * i + k] = (1 - s) * a[k] + s * (1 - w) * b[k] + s * w * c[k];
+      r->origins[3 * i + k] =
+          (1 - s) * a[k] + s * (1 - w) * b[k] + s * w * c[k];
       e1[k] = b[k] - a[k], e2[k] = c[k] - a[k];
     }
     n[0] = e1[1] * e2[2] - e1[2] * e2[1];
@@ -452,8 +455,8 @@ static void target_cell(FILE *md, double v, int have, double most, int *met,
   }
 }
 
-/* The engine's speed targets from the rows: engine / yardstick at most 0.60 under
- * key and 0.35 under index at every size; ns a ray at 64K within 1.5x of
+/* The engine's speed targets from the rows: engine / yardstick at most 0.60
+ * under key and 0.35 under index at every size; ns a ray at 64K within 1.5x of
  * 1M and at 4M within 1.2x of it. Also said on stdout. */
 static void write_targets(FILE *md, const row_t *rows, int n_rows) {
   static const char *const orders[] = {"key", "index"};
@@ -506,27 +509,29 @@ static void write_tables(const char *dir, const row_t *rows, int n_rows,
     fprintf(stderr, "bench_ratio: cannot write into %s\n", dir);
     exit(1);
   }
-  fprintf(md, "# Engine against the yardstick\n\n"
-              "`build/bench_ratio --out docs/bench` (part of `make bench`). "
-              "Device: %s. Each round runs a plain 2-thread LSD radix sort of "
-              "the batch's own 58-bit keys with 32-bit values (8 passes of 8 "
-              "bits; its arrays on huge pages, as the engine's buffers are), "
-              "then the engine's build of the batch (leaf_size 64, "
-              "depth 11, tight bounds; rt_tree_t.timings.total); ratio = "
-              "engine / yardstick, median over the rounds and its spread. "
-              "Within a round every size and leaf order of a distribution "
-              "takes its turn, so that its rows compare. "
-              "Only ratios from one run mean anything on this machine.%s\n\n"
-              "| batch | rays | leaf_order | rounds | engine / yardstick | "
-              "spread | engine ms | yardstick ms | ns a ray | wrong |\n"
-              "| --- | ---: | --- | ---: | ---: | --- | ---: | ---: | ---: | "
-              "---: |\n",
+  fprintf(md,
+          "# Engine against the yardstick\n\n"
+          "`build/bench_ratio --out docs/bench` (part of `make bench`). "
+          "Device: %s. Each round runs a plain 2-thread LSD radix sort of "
+          "the batch's own 58-bit keys with 32-bit values (8 passes of 8 "
+          "bits; its arrays on huge pages, as the engine's buffers are), "
+          "then the engine's build of the batch (leaf_size 64, "
+          "depth 11, tight bounds; rt_tree_t.timings.total); ratio = "
+          "engine / yardstick, median over the rounds and its spread. "
+          "Within a round every size and leaf order of a distribution "
+          "takes its turn, so that its rows compare. "
+          "Only ratios from one run mean anything on this machine.%s\n\n"
+          "| batch | rays | leaf_order | rounds | engine / yardstick | "
+          "spread | engine ms | yardstick ms | ns a ray | wrong |\n"
+          "| --- | ---: | --- | ---: | ---: | --- | ---: | ---: | ---: | "
+          "---: |\n",
           device, note);
   fprintf(js, "{\"device\": \"%s\", \"rows\": [\n", device);
   for (int i = 0; i < n_rows; i++) {
     const row_t *r = &rows[i];
-    fprintf(md, "| %s | %zu | %s | %d | %.2f | %.2f .. %.2f | %.2f | %.2f | "
-                "%.1f | %d |\n",
+    fprintf(md,
+            "| %s | %zu | %s | %d | %.2f | %.2f .. %.2f | %.2f | %.2f | "
+            "%.1f | %d |\n",
             r->dist, r->n, r->order, r->rounds, r->ratio_med, r->ratio_min,
             r->ratio_max, r->engine_ms, r->yard_ms, r->ns_per_ray, r->wrong);
     fprintf(js,
@@ -569,14 +574,15 @@ static void write_tables(const char *dir, const row_t *rows, int n_rows,
 }
 
 static void usage(FILE *f) {
-  fprintf(f, "usage: bench_ratio [--out DIR] [--sizes N,N,...] [--rounds R]\n"
-             "                   [--dists NAME,...] [--obj FILE]\n"
-             "  --sizes   batch sizes (default 65536,1048576,4194304)\n"
-             "  --rounds  rounds per row, 7 .. %d (default 7)\n"
-             "  --dists   uniform,camera,pixels,area,clustered,bunny-ao (default: "
-             "all)\n"
-             "  --obj     the mesh of bunny-ao (default "
-             "../shared/data/bunny.obj)\n",
+  fprintf(f,
+          "usage: bench_ratio [--out DIR] [--sizes N,N,...] [--rounds R]\n"
+          "                   [--dists NAME,...] [--obj FILE]\n"
+          "  --sizes   batch sizes (default 65536,1048576,4194304)\n"
+          "  --rounds  rounds per row, 7 .. %d (default 7)\n"
+          "  --dists   uniform,camera,pixels,area,clustered,bunny-ao (default: "
+          "all)\n"
+          "  --obj     the mesh of bunny-ao (default "
+          "../shared/data/bunny.obj)\n",
           MAX_ROUNDS);
 }
 
@@ -639,8 +645,10 @@ int main(int argc, char **argv) {
   mesh_t bunny = {0};
   char note[512] = "";
   if (want[D_BUNNY] && load_obj(&bunny, obj) < 0) {
-    snprintf(note, sizeof(note), " AO rays on the bunny skipped: %s is "
-                                 "absent or unreadable.", obj);
+    snprintf(note, sizeof(note),
+             " AO rays on the bunny skipped: %s is "
+             "absent or unreadable.",
+             obj);
     fprintf(stderr, "bench_ratio: %s cannot be read: bunny-ao skipped\n", obj);
     want[D_BUNNY] = 0;
   }
@@ -664,8 +672,9 @@ int main(int argc, char **argv) {
       memset(&cells[s], 0, sizeof(cells[s]));
       if (make_batch(&cells[s].rays, (dist_t)d, sizes[s], &bunny) < 0 ||
           cell_setup(e, &cells[s]) < 0) {
-        fprintf(stderr, "bench_ratio: no %s batch of %zu rays (out of "
-                        "memory, or invalid rays)\n",
+        fprintf(stderr,
+                "bench_ratio: no %s batch of %zu rays (out of "
+                "memory, or invalid rays)\n",
                 dist_names[d], sizes[s]);
         return 1;
       }

@@ -46,7 +46,6 @@ static void options_of(uint8_t b, rt_options_t *opt) {
   opt->invalid = b & 16 ? RT_INVALID_SEPARATE : RT_INVALID_REJECT;
 }
 
-
 static int g_listen = -1;
 static char g_path[108];
 

@@ -23,8 +23,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "proto/frame.h"
 #include "proto/codec.h"
+#include "proto/frame.h"
 #include "proto/raytree.pb-c.h"
 #include "raytree/error.h"
 #include "server/daemon/stats.h"
@@ -197,8 +197,8 @@ static void fuzz_decode_shm(const uint8_t *meta, size_t len,
   rt_proto_shm_build_t req;
   rt_options_t opt;
   rt_error_t err = {0};
-  rt_code_t rc = rt_proto_decode_shm_build(meta, len, &limits, &req, &opt,
-                                           &err);
+  rt_code_t rc =
+      rt_proto_decode_shm_build(meta, len, &limits, &req, &opt, &err);
   if (rc == RT_EOK)
     CHECK(req.n_rays <= max_rays && rt_options_check(&opt, &err) == RT_EOK);
   else

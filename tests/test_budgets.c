@@ -21,12 +21,12 @@
 
 #include <cmocka.h>
 
-#include "tests/support/daemon.h"
-#include "proto/frame.h"
 #include "client/rays/rays.h"
+#include "proto/frame.h"
 #include "proto/raytree.pb-c.h"
-#include "raytree/client.h"
 #include "proto/util.h"
+#include "raytree/client.h"
+#include "tests/support/daemon.h"
 
 #ifdef __SANITIZE_ADDRESS__
 #define RT_ASAN 1
@@ -100,8 +100,8 @@ static void test_unread_answers_leave_room(void **state) {
   enum { ATTACKERS = 8, PINGS = 32, META = 1 << 20 };
   const uint64_t budget = 64ull << 20;
   rt_daemon_t d;
-  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays",
-                         "0", NULL};
+  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays", "0",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   long rss0 = rt_daemon_status_kb(&d, "VmRSS");
   int fds[ATTACKERS];
@@ -140,8 +140,8 @@ static void test_pipelining_reader_served(void **state) {
   (void)state;
   enum { ATTACKERS = 8, PIPELINED = 4 };
   rt_daemon_t d;
-  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays",
-                         "0", NULL};
+  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays", "0",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   int fds[ATTACKERS];
   open_unread(&d, fds, ATTACKERS, 32, 1 << 20);
@@ -176,8 +176,8 @@ static void test_stalled_readers_closed_under_pressure(void **state) {
   (void)state;
   enum { ATTACKERS = 80 };
   rt_daemon_t d;
-  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays",
-                         "0", NULL};
+  const char *extra[] = {"--max-output-bytes", "67108864", "--warm-rays", "0",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   static int fds[ATTACKERS];
   open_unread(&d, fds, ATTACKERS, 1, 1 << 20);
@@ -187,8 +187,7 @@ static void test_stalled_readers_closed_under_pressure(void **state) {
   rt_code_t rc = RT_EBUSY;
   double t0 = rt_now_s();
   while (rc == RT_EBUSY && rt_now_s() - t0 < 8)
-    if ((rc = build_rays(&d, RT_DIST_UNIFORM, 100000, &opt, &err)) ==
-        RT_EBUSY)
+    if ((rc = build_rays(&d, RT_DIST_UNIFORM, 100000, &opt, &err)) == RT_EBUSY)
       usleep(100000);
   if (rc != RT_EOK)
     fail_msg("a build beside 80 stalled readers, after %.1f s: %s",
@@ -203,8 +202,7 @@ static void test_stalled_readers_closed_under_pressure(void **state) {
  * frame is whole. A connection refused already may be gone. */
 static void partial_register(int s, int fd) {
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_REGISTER_REGION, 1, 2,
-                         0};
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_REGISTER_REGION, 1, 2, 0};
   rt_frame_header_write(hdr, &h);
   rt_raw_send_bytes(s, hdr, sizeof(hdr), &fd, 1);
 }
@@ -353,8 +351,13 @@ static uint64_t read_paced(int fd, double rate) {
 static void test_steady_reader_of_large_answer(void **state) {
   (void)state;
   rt_daemon_t d;
-  const char *extra[] = {"--slow-timeout", "1", "--min-read-rate", "200000",
-                         "--warm-rays", "0", NULL};
+  const char *extra[] = {"--slow-timeout",
+                         "1",
+                         "--min-read-rate",
+                         "200000",
+                         "--warm-rays",
+                         "0",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 40000), 0);

@@ -6,9 +6,9 @@
  * that err is cleared on success and that hostile lengths are refused
  * without waiting or allocating for them. */
 #include <poll.h>
-#include <signal.h>
 #include <pthread.h>
 #include <setjmp.h>
+#include <signal.h>
 #include <stdarg.h>
 #include <stddef.h>
 #include <stdint.h>
@@ -22,12 +22,12 @@
 #include <cmocka.h>
 
 #include "proto/codec.h"
-#include "tests/support/daemon.h"
-#include "tests/support/fake.h"
 #include "proto/frame.h"
+#include "proto/util.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "proto/util.h"
+#include "tests/support/daemon.h"
+#include "tests/support/fake.h"
 
 /* --- the fake daemon's side ------------------------------------------- */
 
@@ -229,8 +229,7 @@ static void serve_refuse_then_answer(int fd) {
   rt_frame_header_t h;
   if (read_request(fd, &h) < 0)
     return;
-  send_error(fd, RT_EINVALID_RAY, "ray 3 has a zero direction",
-             h.request_id);
+  send_error(fd, RT_EINVALID_RAY, "ray 3 has a zero direction", h.request_id);
   if (read_request(fd, &h) < 0)
     return;
   send_empty_tree(fd, h.request_id);
@@ -299,8 +298,7 @@ static void serve_lying_tree(int fd) {
   t.perm = perm;
   rt_encoded_t e;
   rt_error_t err;
-  assert_int_equal(rt_proto_encode_tree(&t, h.request_id, 0, &e, &err),
-                   RT_EOK);
+  assert_int_equal(rt_proto_encode_tree(&t, h.request_id, 0, &e, &err), RT_EOK);
   /* Shrink the data section under the arrays' feet. */
   rt_frame_header_t eh;
   assert_int_equal(rt_frame_header_read(e.head, &eh, &err), RT_EOK);
@@ -365,9 +363,8 @@ static void serve_pipeline(int fd) {
   rt_frame_header_t q;
   if (read_request(fd, &q) < 0)
     return;
-  const rt_proto_named_t limits[] = {{"max_rays", 5000},
-                                     {"max_depth", 11},
-                                     {"a_limit_from_the_future", 7}};
+  const rt_proto_named_t limits[] = {
+      {"max_rays", 5000}, {"max_depth", 11}, {"a_limit_from_the_future", 7}};
   rt_proto_info_t info = {"Fake Device", 1, limits, 3};
   rt_encoded_t e;
   assert_int_equal(rt_proto_encode_info(&info, q.request_id, &e), RT_EOK);
@@ -526,12 +523,24 @@ static void test_options_checked_client_side(void **state) {
     rt_options_t opt;
     rt_options_default(&opt);
     switch (i) {
-    case 0: opt.leaf_order = (rt_leaf_order_t)7; break;
-    case 1: opt.uv_bounds = (rt_uv_bounds_t)9; break;
-    case 2: opt.invalid = (rt_invalid_t)5; break;
-    case 3: opt.leaf_size = 0; break;
-    case 4: opt.max_depth = 99; break;
-    default: opt.want = 0x40; break;
+    case 0:
+      opt.leaf_order = (rt_leaf_order_t)7;
+      break;
+    case 1:
+      opt.uv_bounds = (rt_uv_bounds_t)9;
+      break;
+    case 2:
+      opt.invalid = (rt_invalid_t)5;
+      break;
+    case 3:
+      opt.leaf_size = 0;
+      break;
+    case 4:
+      opt.max_depth = 99;
+      break;
+    default:
+      opt.want = 0x40;
+      break;
     }
     rt_error_t err;
     uint32_t id = 0;
@@ -620,8 +629,7 @@ static void serve_small(int fd) {
     return;
   rt_encoded_t e;
   rt_error_t err;
-  assert_int_equal(rt_proto_encode_tree(&g_small.t, h.request_id, 0, &e,
-                                        &err),
+  assert_int_equal(rt_proto_encode_tree(&g_small.t, h.request_id, 0, &e, &err),
                    RT_EOK);
   send_encoded(fd, &e);
   wait_hangup(fd);
@@ -647,29 +655,62 @@ static void small_tree_split(small_tree_t *s) {
  * unspoiled tree, NULL past the last case. */
 static const char *spoil(small_tree_t *s, int i) {
   switch (i) {
-  case 0: return "";
-  case 1: s->perm[1] = 0xfffffff0u; return "perm[1] = 4294967280 is not a ray";
-  case 2: s->leaves[1] = 0x7fffffff; return "leaf 1 names node 2147483647";
-  case 3: s->first[7] = 5; return "node 7 (child 1 of node 1): first 5,";
-  case 4: s->count[6] = 0xffffffffu; return "count 4294967295, level 1";
-  case 5: s->child_first[1] = 0x7ffffff0; return "node 1: its 2 children from";
-  case 6: s->child_count[1] = 200; return "node 1: its 200 children";
-  case 7: s->perm[3] = 2; return "perm[3] = 2 repeats a ray";
-  case 8: s->leaves[1] = 6; return "leaf 1 names node 6";
-  case 9: s->leaves[0] = 1, s->t.n_leaves = 1; return "leaf 0 names node 1";
-  case 10: s->count[7] = 1; return "children of node 1 hold 3 of its 4 rays";
-  case 11: s->child_first[6] = 6, s->child_count[6] = 1;
+  case 0:
+    return "";
+  case 1:
+    s->perm[1] = 0xfffffff0u;
+    return "perm[1] = 4294967280 is not a ray";
+  case 2:
+    s->leaves[1] = 0x7fffffff;
+    return "leaf 1 names node 2147483647";
+  case 3:
+    s->first[7] = 5;
+    return "node 7 (child 1 of node 1): first 5,";
+  case 4:
+    s->count[6] = 0xffffffffu;
+    return "count 4294967295, level 1";
+  case 5:
+    s->child_first[1] = 0x7ffffff0;
+    return "node 1: its 2 children from";
+  case 6:
+    s->child_count[1] = 200;
+    return "node 1: its 200 children";
+  case 7:
+    s->perm[3] = 2;
+    return "perm[3] = 2 repeats a ray";
+  case 8:
+    s->leaves[1] = 6;
+    return "leaf 1 names node 6";
+  case 9:
+    s->leaves[0] = 1, s->t.n_leaves = 1;
+    return "leaf 0 names node 1";
+  case 10:
+    s->count[7] = 1;
+    return "children of node 1 hold 3 of its 4 rays";
+  case 11:
+    s->child_first[6] = 6, s->child_count[6] = 1;
     return "node 6: its 1 children from node 6";
-  case 12: s->cell[7] = 2 << 5 | 17; return "node 7 (child 1 of node 1)";
-  case 13: s->level[7] = 3; return "level 3, cell";
-  case 14: s->t.cell = NULL; return "lacks some node arrays";
-  case 15: s->t.n_valid = 3; return "n_valid 3 + n_invalid 0 is not n_rays 4";
-  case 16: s->t.leaves = NULL, s->t.n_leaves = 0;
+  case 12:
+    s->cell[7] = 2 << 5 | 17;
+    return "node 7 (child 1 of node 1)";
+  case 13:
+    s->level[7] = 3;
+    return "level 3, cell";
+  case 14:
+    s->t.cell = NULL;
+    return "lacks some node arrays";
+  case 15:
+    s->t.n_valid = 3;
+    return "n_valid 3 + n_invalid 0 is not n_rays 4";
+  case 16:
+    s->t.leaves = NULL, s->t.n_leaves = 0;
     return "leaves were asked for";
-  case 17: s->t.first = s->t.count = s->t.child_first = NULL;
+  case 17:
+    s->t.first = s->t.count = s->t.child_first = NULL;
     s->t.child_count = s->t.level = NULL, s->t.cell = NULL, s->t.n_nodes = 0;
     return "nodes were asked for";
-  default: return NULL;
+  default:
+    return NULL;
   }
 }
 

@@ -22,13 +22,13 @@
 
 #include <cmocka.h>
 
+#include "client/rays/rays.h"
 #include "proto/codec.h"
+#include "proto/frame.h"
+#include "proto/util.h"
+#include "raytree/client.h"
 #include "tests/support/daemon.h"
 #include "tests/support/fake.h"
-#include "proto/frame.h"
-#include "raytree/client.h"
-#include "client/rays/rays.h"
-#include "proto/util.h"
 
 /* --- a real daemon ------------------------------------------------------ */
 
@@ -93,8 +93,7 @@ static void test_null_options(void **state) {
   rt_shm_batch_t b;
   assert_int_equal(rt_shm_layout(3000, NULL, 0, &b),
                    rt_shm_layout(3000, &def, 0, &b));
-  assert_int_equal(rt_client_send_build_shm(c, g, &b, NULL, &id, &err),
-                   RT_EOK);
+  assert_int_equal(rt_client_send_build_shm(c, g, &b, NULL, &id, &err), RT_EOK);
   rt_tree_free(&shm);
   assert_int_equal(rt_client_recv_build(c, NULL, &shm, &err), RT_EOK);
   rt_tree_free(&shm);
@@ -321,8 +320,8 @@ static void test_measure(void **state) {
         else
           rt_rays_generate(&r, (rt_dist_t)dist, 1);
         /* The estimate before: 8 a ray, 26 (+40) a node, 2n*16/leaf. */
-        uint64_t nodes = 6 + (leaves[k] < 16 ? 2 * n : 2 * n * 16 / leaves[k]
-                                                           + 1);
+        uint64_t nodes =
+            6 + (leaves[k] < 16 ? 2 * n : 2 * n * 16 / leaves[k] + 1);
         uint64_t old = 8 * n + nodes * (26 + 40 * nb) + 128;
         uint64_t got = expect_fits(c, &r, &opt, "measure");
         uint64_t now = rt_shm_out_bytes(n, &opt);

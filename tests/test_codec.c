@@ -10,14 +10,15 @@
 
 #include <cmocka.h>
 
-#include "proto/codec.h"
-#include "server/engine/engine.h"
 #include "client/rays/rays.h"
+#include "proto/codec.h"
 #include "proto/raytree.pb-c.h"
 #include "raytree/version.h"
+#include "server/engine/engine.h"
 
 /* Packs a BuildRequest meta with n rays and the options given. */
-static size_t pack_request(uint8_t *buf, uint32_t n, const Raytree__Options *o) {
+static size_t pack_request(uint8_t *buf, uint32_t n,
+                           const Raytree__Options *o) {
   Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
   req.n_rays = n;
   req.options = (Raytree__Options *)o;
@@ -152,9 +153,9 @@ static void test_encode_tree(void **state) {
   assert_int_equal(m->n_nodes, t.n_nodes);
   assert_int_equal(m->n_leaves, t.n_leaves);
   assert_int_equal(m->n_arrays, 9); /* all but invalid (reject) */
-  const void *want_base[] = {t.perm,  t.first, t.count,
+  const void *want_base[] = {t.perm,        t.first,       t.count,
                              t.child_first, t.child_count, t.level,
-                             t.cell,  t.leaves, t.node_bounds};
+                             t.cell,        t.leaves,      t.node_bounds};
   for (size_t i = 0; i < m->n_arrays; i++) {
     const Raytree__Array *a = m->arrays[i];
     assert_true(a->offset % RT_FRAME_ALIGN == 0);
@@ -208,8 +209,8 @@ static void test_encode_info_and_stats(void **state) {
   rt_proto_info_t info = {"dev", 1, limits, 2};
   rt_encoded_t e;
   assert_int_equal(rt_proto_encode_info(&info, 1, &e), RT_EOK);
-  Raytree__Info *m = raytree__info__unpack(NULL, e.head_len - RT_FRAME_HEADER_SIZE,
-                                           e.head + RT_FRAME_HEADER_SIZE);
+  Raytree__Info *m = raytree__info__unpack(
+      NULL, e.head_len - RT_FRAME_HEADER_SIZE, e.head + RT_FRAME_HEADER_SIZE);
   assert_non_null(m);
   assert_string_equal(m->version, RT_VERSION);
   assert_string_equal(m->device_type, "GPU");

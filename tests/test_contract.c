@@ -11,9 +11,9 @@
 
 #include <cmocka.h>
 
+#include "client/rays/rays.h"
 #include "server/engine/contract.h"
 #include "server/engine/engine.h"
-#include "client/rays/rays.h"
 
 /* A signed fixed-point integer: value * 2^149 in 10 little-endian 32-bit
  * limbs, two's complement. Every binary32 value times 2^149 is an integer

@@ -1,7 +1,10 @@
 /* Integration tests of raytreed: the real daemon on a socket in a fresh
  * temporary directory, driven by the real C client and by raw bytes. Every
  * answer is checked against the reference builder. */
+#include <arpa/inet.h>
 #include <dirent.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <pthread.h>
 #include <setjmp.h>
 #include <signal.h>
@@ -14,25 +17,22 @@
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <sys/time.h>
-#include <sys/wait.h>
-#include <netinet/in.h>
-#include <poll.h>
-#include <arpa/inet.h>
 #include <sys/un.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <cmocka.h>
 
-#include "client/tools/check.h"
-#include "tests/support/daemon.h"
-#include "server/daemon/dispatch.h"
-#include "proto/frame.h"
-#include "server/engine/engine.h"
 #include "client/rays/rays.h"
+#include "client/tools/check.h"
+#include "proto/frame.h"
 #include "proto/raytree.pb-c.h"
+#include "proto/util.h"
 #include "raytree/client.h"
 #include "raytree/version.h"
-#include "proto/util.h"
+#include "server/daemon/dispatch.h"
+#include "server/engine/engine.h"
+#include "tests/support/daemon.h"
 
 /* One daemon with default limits for most tests. */
 static rt_daemon_t daemon_main;
@@ -605,7 +605,8 @@ static void test_device_error(void **state) {
 
 /* Sends one BUILD_REQUEST of b with opt's leaf_size and node bounds as raw
  * bytes: 0, or -1 when a send failed (or timed out). */
-static int send_raw_build(int fd, const rt_batch_t *b, const rt_options_t *opt) {
+static int send_raw_build(int fd, const rt_batch_t *b,
+                          const rt_options_t *opt) {
   Raytree__Options o = RAYTREE__OPTIONS__INIT;
   o.has_leaf_size = 1;
   o.leaf_size = opt->leaf_size;
@@ -697,7 +698,8 @@ static void test_headers_cannot_starve(void **state) {
   for (int k = 0; k < 10; k++) {
     held[k] = rt_daemon_raw_connect(&d);
     assert_true(held[k] >= 0);
-    write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, 10, 1100000 - 3 - 10);
+    write_header(held[k], "RTRE", 1, RT_MSG_BUILD_REQUEST, 10,
+                 1100000 - 3 - 10);
   }
   uint64_t sent = 10 * RT_FRAME_HEADER_SIZE;
   assert_true(rt_daemon_wait_stat(&d, "bytes_in", sent, 10) >= sent);
@@ -784,8 +786,9 @@ static void test_frame_rate_declared_huge(void **state) {
 }
 
 #if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
-#define RT_ASAN 1 /* ASan (TSan too) keeps freed memory and maps terabytes
-                   * of shadow */
+#define RT_ASAN                                                                \
+  1 /* ASan (TSan too) keeps freed memory and maps terabytes                   \
+     * of shadow */
 #else
 #define RT_ASAN 0
 #endif
@@ -961,8 +964,8 @@ static void test_departed_client_builds_cancelled(void **state) {
                  rt_daemon_stat(&d, "builds_cancelled")) < 10)
     usleep(5000);
   assert_int_equal(done, 10);
-  assert_true(rt_daemon_stat(&d, "builds") + rt_daemon_stat(&d, "clients_gone") <
-              10);
+  assert_true(
+      rt_daemon_stat(&d, "builds") + rt_daemon_stat(&d, "clients_gone") < 10);
   rt_rays_free(&r);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
@@ -1081,10 +1084,11 @@ static void test_signals(void **state) {
   static const struct {
     int sig;
     const char *logged;
-  } ignored[] = {{SIGHUP, "SIGHUP: ignored"},       {SIGUSR1, "SIGUSR1: ignored"},
-                 {SIGUSR2, "SIGUSR2: ignored"},     {SIGALRM, "SIGALRM: ignored"},
-                 {SIGVTALRM, "SIGVTALRM: ignored"}, {SIGPROF, "SIGPROF: ignored"},
-                 {SIGIO, "SIGIO: ignored"},         {SIGXFSZ, "SIGXFSZ: ignored"}};
+  } ignored[] = {
+      {SIGHUP, "SIGHUP: ignored"},       {SIGUSR1, "SIGUSR1: ignored"},
+      {SIGUSR2, "SIGUSR2: ignored"},     {SIGALRM, "SIGALRM: ignored"},
+      {SIGVTALRM, "SIGVTALRM: ignored"}, {SIGPROF, "SIGPROF: ignored"},
+      {SIGIO, "SIGIO: ignored"},         {SIGXFSZ, "SIGXFSZ: ignored"}};
   for (size_t i = 0; i < sizeof(ignored) / sizeof(ignored[0]); i++) {
     kill(d.pid, ignored[i].sig);
     if (!log_has(&d, ignored[i].logged, 10))
@@ -1196,8 +1200,13 @@ static int tcp_connect(int port) {
 static void test_peer_caps(void **state) {
   (void)state;
   rt_daemon_t d;
-  const char *extra[] = {"--tcp", "127.0.0.1:0", "--max-connections-per-uid",
-                         "2", "--max-connections-per-ip", "1", NULL};
+  const char *extra[] = {"--tcp",
+                         "127.0.0.1:0",
+                         "--max-connections-per-uid",
+                         "2",
+                         "--max-connections-per-ip",
+                         "1",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   int held[2];
   for (int k = 0; k < 2; k++)
@@ -1261,9 +1270,13 @@ static void test_uid_cap_protects_others(void **state) {
   if (geteuid() != 0)
     skip(); /* needs a second user id */
   rt_daemon_t d;
-  const char *extra[] = {"--max-connections", "4",
-                         "--max-connections-per-uid", "2",
-                         "--socket-mode", "0666", NULL};
+  const char *extra[] = {"--max-connections",
+                         "4",
+                         "--max-connections-per-uid",
+                         "2",
+                         "--socket-mode",
+                         "0666",
+                         NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   assert_int_equal(chmod(d.dir, 0755), 0);
   enum { FLOOD = 24 };
@@ -1273,14 +1286,14 @@ static void test_uid_cap_protects_others(void **state) {
   /* Refused ones are closed once their Error is written, not drained. */
   unsigned type;
   char code[64];
-  assert_int_equal(rt_raw_read_frame(held[FLOOD - 1], &type, code,
-                                     sizeof(code)), 0);
+  assert_int_equal(
+      rt_raw_read_frame(held[FLOOD - 1], &type, code, sizeof(code)), 0);
   assert_string_equal(code, "BUSY");
   assert_true(rt_raw_closed(held[FLOOD - 1], 500));
   int rc = ping_as_nobody(&d);
   if (rc != 0)
-    fail_msg("user 65534 was not served beside a flood from root (%d: %s)",
-             rc, rc == 1 ? "BUSY" : "error");
+    fail_msg("user 65534 was not served beside a flood from root (%d: %s)", rc,
+             rc == 1 ? "BUSY" : "error");
   for (int k = 0; k < FLOOD; k++)
     close(held[k]);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
@@ -1361,26 +1374,29 @@ static void test_command_line(void **state) {
   (void)state;
   char out[16384];
   assert_int_equal(rt_daemon_command("--help", out, sizeof(out)), 0);
-  const char *shown[] = {"--max-rays N", "[default: 16777216]",
-                         "--max-frame-bytes", "[default: 24 * max_rays + 1 MiB]",
-                         "--frame-timeout", "--max-build-bytes",
-                         "--socket-mode OCTAL", "[default: 0600]", "--version"};
+  const char *shown[] = {"--max-rays N",
+                         "[default: 16777216]",
+                         "--max-frame-bytes",
+                         "[default: 24 * max_rays + 1 MiB]",
+                         "--frame-timeout",
+                         "--max-build-bytes",
+                         "--socket-mode OCTAL",
+                         "[default: 0600]",
+                         "--version"};
   for (size_t i = 0; i < sizeof(shown) / sizeof(*shown); i++)
     if (strstr(out, shown[i]) == NULL)
       fail_msg("--help lacks \"%s\":\n%s", shown[i], out);
   assert_int_equal(rt_daemon_command("--version", out, sizeof(out)), 0);
   assert_string_equal(out, "raytreed " RT_VERSION "\n");
-  assert_int_equal(rt_daemon_command("--socket /tmp/x --bogus", out,
-                                     sizeof(out)),
-                   2);
+  assert_int_equal(
+      rt_daemon_command("--socket /tmp/x --bogus", out, sizeof(out)), 2);
   assert_non_null(strstr(out, "unknown option --bogus"));
-  assert_int_equal(rt_daemon_command("--socket /tmp/x --max-rays 0", out,
-                                     sizeof(out)),
-                   2);
+  assert_int_equal(
+      rt_daemon_command("--socket /tmp/x --max-rays 0", out, sizeof(out)), 2);
   assert_non_null(strstr(out, "--max-rays takes a number in 1 .."));
-  assert_int_equal(rt_daemon_command("--socket /tmp/x --idle-timeout=-1", out,
-                                     sizeof(out)),
-                   2);
+  assert_int_equal(
+      rt_daemon_command("--socket /tmp/x --idle-timeout=-1", out, sizeof(out)),
+      2);
   assert_non_null(strstr(out, "--idle-timeout takes seconds > 0"));
   assert_int_equal(rt_daemon_command("--max-rays 10", out, sizeof(out)), 2);
   assert_non_null(strstr(out, "--socket PATH is required"));

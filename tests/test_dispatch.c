@@ -2,31 +2,31 @@
  * socket: each test hands a frame's bytes to rt_dispatch_frame with a fake
  * device queue, then decodes the answer frame it wrote and checks the
  * counters. */
+#include <errno.h>
+#include <fcntl.h>
 #include <setjmp.h>
 #include <stdarg.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
-#include <errno.h>
-#include <fcntl.h>
 #include <string.h>
 #include <sys/mman.h>
 #include <unistd.h>
 
 #include <cmocka.h>
 
-#include "server/daemon/dispatch.h"
-#include "raytree/client.h"
-#include "server/engine/engine.h"
 #include "proto/raytree.pb-c.h"
+#include "raytree/client.h"
+#include "server/daemon/dispatch.h"
 #include "server/daemon/settings.h"
+#include "server/engine/engine.h"
 
 /* The fake device: a queue of `room` places that records what it got. */
 typedef struct {
-  int room;         /* places left; 0: the queue is full */
-  int submitted;    /* jobs taken */
-  rt_job_t *last;   /* the last job taken */
-  unsigned depth;   /* what queue_depth reports */
+  int room;       /* places left; 0: the queue is full */
+  int submitted;  /* jobs taken */
+  rt_job_t *last; /* the last job taken */
+  unsigned depth; /* what queue_depth reports */
 } fake_queue_t;
 
 static int fake_submit(rt_dispatch_t *d, rt_job_t *job) {
@@ -308,9 +308,9 @@ static void test_info_limits_in_order(void **state) {
   assert_string_equal(info->device_name, "fake device");
   assert_string_equal(info->device_type, "CPU");
   const char *names[] = {
-      "max_rays",          "max_frame_bytes",    "max_connections",
-      "queue_depth",       "idle_timeout_ms",    "slow_timeout_ms",
-      "max_inflight",      "max_queued_output",  "max_buffered_bytes"};
+      "max_rays",     "max_frame_bytes",   "max_connections",
+      "queue_depth",  "idle_timeout_ms",   "slow_timeout_ms",
+      "max_inflight", "max_queued_output", "max_buffered_bytes"};
   size_t n = sizeof(names) / sizeof(*names);
   assert_true(info->n_limits >= n + 4);
   for (size_t i = 0; i < n; i++)
@@ -388,7 +388,9 @@ static void test_unknown_type_refused(void **state) {
 }
 
 /* A descriptor that the daemon was handed is closed: fcntl fails. */
-static int is_closed(int fd) { return fcntl(fd, F_GETFD) < 0 && errno == EBADF; }
+static int is_closed(int fd) {
+  return fcntl(fd, F_GETFD) < 0 && errno == EBADF;
+}
 
 /* Every descriptor that comes with a frame is closed, whatever becomes of
  * the frame: with a Ping (refused), with a registration on TCP or of
@@ -493,9 +495,8 @@ static void test_shm_build_into_region(void **state) {
   rt_error_t err;
   assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &ref, &err),
                    RT_EOK);
-  assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &a.job.tree,
-                                      &err),
-                   RT_EOK);
+  assert_int_equal(
+      rt_reference_build(&a.job.batch, &a.job.opt, &a.job.tree, &err), RT_EOK);
   /* As the engine does once the tree's counts are known: the answer fits
    * the output area, so perm goes there. */
   uint32_t *perm = a.job.tree.perm;

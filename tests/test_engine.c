@@ -18,12 +18,12 @@
 
 #include <cmocka.h>
 
+#include "client/rays/rays.h"
 #include "server/engine/contract.h"
 #include "server/engine/launch.h"
-#include "tests/support/fixture.h"
-#include "client/rays/rays.h"
 #include "server/engine/state.h"
 #include "server/engine/tuning.h"
+#include "tests/support/fixture.h"
 
 static rt_engine_t *engine;
 static int profile_at_open; /* $RAYTREE_PROFILE's, as the engine took it */
@@ -82,8 +82,8 @@ static void expect_builder(builder_t builder, const char *name,
   rt_code_t c1 = builder(&b, opt, &dev, &e1);
   rt_code_t c2 = rt_reference_build(&b, opt, &ref, &e2);
   if (c1 != c2 || strcmp(e1.msg, e2.msg))
-    fail_msg("%s: %s %s '%s', reference %s '%s'", what, name,
-             rt_code_name(c1), e1.msg, rt_code_name(c2), e2.msg);
+    fail_msg("%s: %s %s '%s', reference %s '%s'", what, name, rt_code_name(c1),
+             e1.msg, rt_code_name(c2), e2.msg);
   if (c1 == RT_EOK) {
     char msg[256];
     if (rt_tree_diff(&dev, &ref, msg, sizeof(msg)))
@@ -273,15 +273,14 @@ static void test_varying_dims(void **state) {
           if (fixed >> k & 1)
             r.origins[3 * i + k] = 0.25f;
       char what[64];
-      snprintf(what, sizeof what, "%zu rays, origin axes %u fixed", r.n,
-               fixed);
+      snprintf(what, sizeof what, "%zu rays, origin axes %u fixed", r.n, fixed);
       expect_same_opt(&r, &opt, what);
     }
     /* Directions in the xz plane, major axis +x: u = dy / dx is 0. */
     uint64_t s = 12;
     for (size_t i = 0; i < r.n; i++)
-      set_ray(&r, i, rt_rng_float(&s), rt_rng_float(&s), rt_rng_float(&s),
-              1.0f, 0.0f, 1.8f * rt_rng_float(&s) - 0.9f);
+      set_ray(&r, i, rt_rng_float(&s), rt_rng_float(&s), rt_rng_float(&s), 1.0f,
+              0.0f, 1.8f * rt_rng_float(&s) - 0.9f);
     expect_same_opt(&r, &opt, "u fixed");
     rt_rays_free(&r);
   }
@@ -514,7 +513,7 @@ static void test_coherent_key_walk(void **state) {
   const struct {
     unsigned depth;
     uint32_t leaf_size, rec_cap_most;
-  } cases[] = {{7, 16, 0}, {8, 16, 0}, {9, 64, 0},
+  } cases[] = {{7, 16, 0},  {8, 16, 0}, {9, 64, 0},
                {10, 16, 0}, {11, 3, 0}, {9, 64, 40}};
   for (size_t d = 0; d < sizeof(dists) / sizeof(*dists); d++) {
     rt_rays_generate(&r, dists[d], 41 + d);
@@ -743,9 +742,9 @@ static void test_first_sort_counted(void **state) {
       assert_int_equal(rt_engine_build(engine, &b, &opt, &t, &err), RT_EOK);
       rt_tree_free(&t);
       if (engine->levels_from_starts - from_starts != 2)
-        fail_msg("%s: %llu levels split from the first sort's starts", what,
-                 (unsigned long long)(engine->levels_from_starts -
-                                      from_starts));
+        fail_msg(
+            "%s: %llu levels split from the first sort's starts", what,
+            (unsigned long long)(engine->levels_from_starts - from_starts));
     }
     rt_rays_free(&r);
   }
@@ -988,8 +987,11 @@ static void test_leaf_order_index(void **state) {
     uint32_t rays;
     int axis;
     float dir;
-  } roots[] = {{300000, 0, 4.0f}, {99831, 1, -4.0f}, {40, 2, -4.0f},
-               {64, 1, 4.0f}, {65, 2, 4.0f}};
+  } roots[] = {{300000, 0, 4.0f},
+               {99831, 1, -4.0f},
+               {40, 2, -4.0f},
+               {64, 1, 4.0f},
+               {65, 2, 4.0f}};
   r.n = 400000;
   rt_rays_generate(&r, RT_DIST_UNIFORM, 3);
   for (size_t i = 0, g = 0, end = roots[0].rays; i < r.n; i++) {

@@ -99,9 +99,12 @@ static void test_align(void **state) {
 
 int main(void) {
   const struct CMUnitTest tests[] = {
-      cmocka_unit_test(test_header_bytes), cmocka_unit_test(test_round_trip_extremes),
-      cmocka_unit_test(test_bad_magic),    cmocka_unit_test(test_bad_version),
-      cmocka_unit_test(test_type_names),   cmocka_unit_test(test_align),
+      cmocka_unit_test(test_header_bytes),
+      cmocka_unit_test(test_round_trip_extremes),
+      cmocka_unit_test(test_bad_magic),
+      cmocka_unit_test(test_bad_version),
+      cmocka_unit_test(test_type_names),
+      cmocka_unit_test(test_align),
   };
   return cmocka_run_group_tests(tests, NULL, NULL);
 }

@@ -11,11 +11,11 @@
 
 #include <cmocka.h>
 
-#include "server/engine/engine.h"
-#include "server/daemon/queue.h"
-#include "tests/support/fixture.h"
 #include "client/rays/rays.h"
 #include "proto/util.h"
+#include "server/daemon/queue.h"
+#include "server/engine/engine.h"
+#include "tests/support/fixture.h"
 
 static rt_engine_t *engine;
 

@@ -10,8 +10,8 @@
 
 #include <cmocka.h>
 
-#include "server/engine/contract.h"
 #include "client/rays/rays.h"
+#include "server/engine/contract.h"
 
 static rt_tree_t build(const float *o, const float *d, size_t n,
                        const rt_options_t *opt) {

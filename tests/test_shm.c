@@ -3,8 +3,11 @@
  * and no descriptor or mapping left behind after many requests and
  * clients killed mid-request. RT_SHM_REQUESTS and RT_SHM_KILLS raise the
  * leak test's counts (make soak-shm: 10000 and 200). */
+#include <dirent.h>
 #include <errno.h>
 #include <fcntl.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <setjmp.h>
 #include <signal.h>
 #include <stdarg.h>
@@ -13,9 +16,6 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <dirent.h>
-#include <netinet/in.h>
-#include <poll.h>
 #include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/un.h>
@@ -24,18 +24,18 @@
 
 #include <cmocka.h>
 
+#include "client/rays/rays.h"
 #include "proto/codec.h"
-#include "tests/support/daemon.h"
 #include "proto/frame.h"
 #include "proto/raytree.pb-c.h"
-#include "raytree/client.h"
-#include "client/rays/rays.h"
 #include "proto/util.h"
+#include "raytree/client.h"
+#include "tests/support/daemon.h"
 
 /* A memfd of `bytes`; sealed against shrinking when `seal`. */
 static int make_memfd(size_t bytes, int seal) {
-  int fd = memfd_create("test", MFD_CLOEXEC | (seal >= 0 ? MFD_ALLOW_SEALING
-                                                         : 0));
+  int fd =
+      memfd_create("test", MFD_CLOEXEC | (seal >= 0 ? MFD_ALLOW_SEALING : 0));
   assert_true(fd >= 0);
   assert_int_equal(ftruncate(fd, (off_t)bytes), 0);
   if (seal > 0)
@@ -44,9 +44,8 @@ static int make_memfd(size_t bytes, int seal) {
 }
 
 /* A frame sent, or the test failed. */
-static void send_or_fail(int sock, unsigned type, uint32_t id,
-                         const void *meta, size_t meta_len, const int *fds,
-                         int n_fds) {
+static void send_or_fail(int sock, unsigned type, uint32_t id, const void *meta,
+                         size_t meta_len, const int *fds, int n_fds) {
   assert_int_equal(rt_raw_send(sock, type, id, meta, meta_len, fds, n_fds), 0);
 }
 
@@ -58,8 +57,8 @@ static rt_raw_answer_t read_answer_of(int sock) {
 }
 
 static rt_raw_answer_t shm_build(int sock, uint32_t region, uint32_t n,
-                          uint64_t o_off, uint64_t d_off, uint64_t out_off,
-                          uint64_t out_size) {
+                                 uint64_t o_off, uint64_t d_off,
+                                 uint64_t out_off, uint64_t out_size) {
   Raytree__ShmBuildRequest m = RAYTREE__SHM_BUILD_REQUEST__INIT;
   m.region = region;
   m.n_rays = n;
@@ -99,8 +98,7 @@ static uint64_t expect_same_tree(rt_client_t *c, rt_dist_t dist, size_t n,
   assert_int_equal(rt_rays_alloc(&r, n), 0);
   rt_rays_generate(&r, dist, seed);
   if (invalid_ray)
-    r.directions[3 * 5] = r.directions[3 * 5 + 1] = r.directions[3 * 5 + 2] =
-        0;
+    r.directions[3 * 5] = r.directions[3 * 5 + 1] = r.directions[3 * 5 + 2] = 0;
   rt_options_t opt;
   rt_options_default(&opt);
   opt.leaf_size = leaf_size;
@@ -142,9 +140,9 @@ static void test_same_trees(void **state) {
   assert_int_equal(info.max_shm_bytes, 1ull << 30);
   uint64_t rays = 0; /* built, shared-memory and inline alike */
   for (int dist = 0; dist < RT_DIST_COUNT; dist++)
-    rays += expect_same_tree(c, (rt_dist_t)dist, 3000 + 1000 * (size_t)dist,
-                             11 + (uint64_t)dist, dist == 1 ? 1 : 16,
-                             dist == 2);
+    rays +=
+        expect_same_tree(c, (rt_dist_t)dist, 3000 + 1000 * (size_t)dist,
+                         11 + (uint64_t)dist, dist == 1 ? 1 : 16, dist == 2);
   rays += expect_same_tree(c, RT_DIST_UNIFORM, 300000, 3, 8, 1);
   assert_int_equal(rt_daemon_stat(&d, "rays"), rays);
   rt_client_close(c);
@@ -162,32 +160,32 @@ static void test_register_refusals(void **state) {
   int s = rt_daemon_raw_connect(&d);
   assert_true(s >= 0);
   rt_expect_error(rt_raw_register(s, NULL, 0, 0), "INVALID_ARGUMENT",
-               "without a file descriptor");
+                  "without a file descriptor");
   rt_expect_alive(s);
   int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)};
   rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT",
-               "came with 2 file descriptors");
+                  "came with 2 file descriptors");
   rt_expect_alive(s);
   int p[2];
   assert_int_equal(pipe(p), 0);
   rt_expect_error(rt_raw_register(s, p, 1, 0), "INVALID_ARGUMENT",
-               "not a sealable memfd");
+                  "not a sealable memfd");
   int unsealable = make_memfd(4096, -1), unsealed = make_memfd(4096, 0);
   rt_expect_error(rt_raw_register(s, &unsealable, 1, 0), "INVALID_ARGUMENT",
-               "not sealed against shrinking");
+                  "not sealed against shrinking");
   rt_expect_error(rt_raw_register(s, &unsealed, 1, 0), "INVALID_ARGUMENT",
-               "F_SEAL_SHRINK");
+                  "F_SEAL_SHRINK");
   int empty = make_memfd(0, 1), small = make_memfd(4096, 1);
   rt_expect_error(rt_raw_register(s, &empty, 1, 0), "INVALID_ARGUMENT",
-               "holds 0 bytes");
+                  "holds 0 bytes");
   rt_expect_error(rt_raw_register(s, &small, 1, 8192), "INVALID_ARGUMENT",
-               "holds 4096 bytes, not the 8192");
+                  "holds 4096 bytes, not the 8192");
   char path[64];
   snprintf(path, sizeof(path), "/proc/self/fd/%d", small);
   int readonly = open(path, O_RDONLY);
   assert_true(readonly >= 0);
   rt_expect_error(rt_raw_register(s, &readonly, 1, 0), "INVALID_ARGUMENT",
-               "cannot map the memfd");
+                  "cannot map the memfd");
   int big = make_memfd(2 << 20, 1);
   rt_expect_error(rt_raw_register(s, &big, 1, 0), "BUSY", "--max-shm-bytes");
   /* The kernel keeps the seal: a registered file can never shrink. */
@@ -201,7 +199,8 @@ static void test_register_refusals(void **state) {
   assert_true(r2.region != r1.region);
   rt_expect_error(rt_raw_register(s, &small, 1, 0), "BUSY", "--max-regions");
   send_or_fail(s, RT_MSG_PING, 3, NULL, 0, &small, 1);
-  rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT", "came with a PING frame");
+  rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT",
+                  "came with a PING frame");
   Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
   u.region = 99;
   uint8_t meta[16];
@@ -216,8 +215,8 @@ static void test_register_refusals(void **state) {
   assert_int_equal(gone.size, 0);
   /* Its slot is free again. */
   assert_int_equal(rt_raw_register(s, &small, 1, 0).type, RT_MSG_REGION);
-  int all[] = {two[0], two[1], p[0], p[1], unsealable, unsealed, empty,
-               small, readonly, big};
+  int all[] = {two[0],   two[1], p[0],  p[1],     unsealable,
+               unsealed, empty,  small, readonly, big};
   for (size_t i = 0; i < sizeof(all) / sizeof(*all); i++)
     close(all[i]);
   close(s);
@@ -241,20 +240,23 @@ static void test_build_refusals(void **state) {
   assert_int_equal(r.type, RT_MSG_REGION);
   uint32_t g = r.region;
   rt_expect_error(shm_build(s, g + 1, 10, 0, 120, 0, 0), "INVALID_ARGUMENT",
-               "no region");
+                  "no region");
   rt_expect_error(shm_build(s, g, 1000, 60000, 12000, 24000, 4096),
-               "INVALID_ARGUMENT", "origins_offset 60000");
+                  "INVALID_ARGUMENT", "origins_offset 60000");
   rt_expect_error(shm_build(s, g, 1000, 0, UINT64_MAX - 3, 24000, 4096),
-               "INVALID_ARGUMENT", "outside the region of 65536 bytes");
+                  "INVALID_ARGUMENT", "outside the region of 65536 bytes");
   rt_expect_error(shm_build(s, g, 1000, 2, 12000, 24000, 4096),
-               "INVALID_ARGUMENT", "origins_offset 2 is not a multiple of 4");
+                  "INVALID_ARGUMENT",
+                  "origins_offset 2 is not a multiple of 4");
   rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24004, 4096),
-               "INVALID_ARGUMENT", "out_offset 24004 is not a multiple of 8");
+                  "INVALID_ARGUMENT",
+                  "out_offset 24004 is not a multiple of 8");
   rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536),
-               "INVALID_ARGUMENT", "out_offset 24000 with 65536 bytes");
+                  "INVALID_ARGUMENT", "out_offset 24000 with 65536 bytes");
   /* Too small for any tree of 1000 rays: refused before the build. */
-  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64), "INVALID_ARGUMENT",
-               "out_size 64 cannot hold the answer of 1000 rays");
+  rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 64),
+                  "INVALID_ARGUMENT",
+                  "out_size 64 cannot hold the answer of 1000 rays");
   /* Room for perm, not for the nodes: found once the tree is built, and
    * answered inline (a BUILD_RESPONSE with the arrays in its data
    * section), so the build is not lost, with nothing of the area written
@@ -272,18 +274,17 @@ static void test_build_refusals(void **state) {
     if (out[i] != 0xab)
       fail_msg("an answer sent inline wrote byte %d of its output area", i);
   rt_expect_error(shm_build(s, g, 1u << 25, 0, 0, 0, 0), "TOO_LARGE",
-               "--max-rays");
+                  "--max-rays");
   rt_expect_alive(s);
   rt_raw_answer_t ok = shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000);
   assert_int_equal(ok.type, RT_MSG_BUILD_SHM_RESPONSE);
   /* Growing the file and punching out its pages changes nothing the
    * daemon maps: the rays read as zeros, which are invalid. */
   assert_int_equal(ftruncate(fd, 1 << 20), 0);
-  assert_int_equal(fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE,
-                             0, 1 << 20),
-                   0);
+  assert_int_equal(
+      fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, 0, 1 << 20), 0);
   rt_expect_error(shm_build(s, g, 1000, 0, 12000, 24000, 65536 - 24000),
-               "INVALID_RAY", "invalid");
+                  "INVALID_RAY", "invalid");
   munmap(m, 65536);
   close(fd);
   close(s);
@@ -325,12 +326,12 @@ static void test_gone_client_written_nothing(void **state) {
   q.out_offset = rays + out, q.out_size = small;
   uint8_t meta[128];
   send_or_fail(s, RT_MSG_BUILD_SHM_REQUEST, 7, meta,
-           raytree__shm_build_request__pack(&q, meta), NULL, 0);
+               raytree__shm_build_request__pack(&q, meta), NULL, 0);
   struct pollfd pf = {s, POLLIN, 0};
   assert_int_equal(poll(&pf, 1, 60000), 1);
   q.n_rays = N, q.out_offset = rays, q.out_size = out;
   send_or_fail(s, RT_MSG_BUILD_SHM_REQUEST, 8, meta,
-           raytree__shm_build_request__pack(&q, meta), NULL, 0);
+               raytree__shm_build_request__pack(&q, meta), NULL, 0);
   close(s);
   /* Dropped once built (clients_gone), or cancelled while still queued. */
   for (int waited = 0;; waited++) {
@@ -357,8 +358,8 @@ static void test_gone_client_written_nothing(void **state) {
 static void test_tcp_and_budget(void **state) {
   (void)state;
   rt_daemon_t d;
-  const char *extra[] = {"--tcp", "0", "--max-rays", "1000",
-                         "--max-buffered-bytes", "1", NULL};
+  const char *extra[] = {
+      "--tcp", "0", "--max-rays", "1000", "--max-buffered-bytes", "1", NULL};
   assert_int_equal(rt_daemon_start(&d, extra), 0);
   int t = socket(AF_INET, SOCK_STREAM, 0);
   struct sockaddr_in sa = {0};
@@ -367,9 +368,9 @@ static void test_tcp_and_budget(void **state) {
   sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
   assert_int_equal(connect(t, (struct sockaddr *)&sa, sizeof(sa)), 0);
   rt_expect_error(rt_raw_register(t, NULL, 0, 0), "INVALID_ARGUMENT",
-               "only on the Unix socket");
+                  "only on the Unix socket");
   rt_expect_error(shm_build(t, 1, 10, 0, 120, 240, 4096), "INVALID_ARGUMENT",
-               "only on the Unix socket");
+                  "only on the Unix socket");
   rt_expect_alive(t);
   close(t);
   rt_error_t err;
@@ -382,7 +383,8 @@ static void test_tcp_and_budget(void **state) {
    * regions may never take that frame's room, so none fits. */
   int s = rt_daemon_raw_connect(&d);
   int small = make_memfd(4096, 1);
-  rt_expect_error(rt_raw_register(s, &small, 1, 0), "BUSY", "--max-frame-bytes");
+  rt_expect_error(rt_raw_register(s, &small, 1, 0), "BUSY",
+                  "--max-frame-bytes");
   close(small);
   close(s);
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
@@ -444,13 +446,13 @@ static void test_register_tmpfs_only(void **state) {
   for (int i = 0; i < 200; i++)
     fds[i] = one;
   rt_expect_error(rt_raw_register(s, fds, 200, 0), "INVALID_ARGUMENT",
-               "came with at least 64 file descriptors");
+                  "came with at least 64 file descriptors");
   int two[2] = {one, one};
   rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT",
-               "came with 2 file descriptors");
+                  "came with 2 file descriptors");
   close(one);
-  int huge = memfd_create("huge", MFD_CLOEXEC | MFD_HUGETLB |
-                                      MFD_ALLOW_SEALING);
+  int huge =
+      memfd_create("huge", MFD_CLOEXEC | MFD_HUGETLB | MFD_ALLOW_SEALING);
   if (huge >= 0 && (ftruncate(huge, 2 << 20) < 0 ||
                     fcntl(huge, F_ADD_SEALS, F_SEAL_SHRINK) < 0)) {
     close(huge);
@@ -458,7 +460,7 @@ static void test_register_tmpfs_only(void **state) {
   }
   if (huge >= 0) {
     rt_expect_error(rt_raw_register(s, &huge, 1, 0), "INVALID_ARGUMENT",
-                 "not on tmpfs");
+                    "not on tmpfs");
     close(huge);
   } else
     print_message("no hugetlbfs memfd here: its refusal is not tested\n");
@@ -577,8 +579,8 @@ static void many_requests(const rt_daemon_t *d, long requests) {
   for (long i = 0; i < requests; i++) {
     if (i % 50 == 0) {
       assert_int_equal(rt_client_region_free(c, g, &err), RT_EOK);
-      assert_non_null(g = rt_client_region_new(c, region_bytes(r.n, &opt),
-                                               &err));
+      assert_non_null(
+          g = rt_client_region_new(c, region_bytes(r.n, &opt), &err));
       b = fill_region(g, &r, &opt);
     }
     rt_tree_t t;
@@ -599,8 +601,8 @@ static void doomed_client(const rt_daemon_t *d, int ready, size_t n) {
   rt_client_t *c = rt_client_connect(d->socket, &err);
   rt_options_t opt;
   rt_options_default(&opt);
-  rt_region_t *g = c ? rt_client_region_new(c, region_bytes(n, &opt), &err)
-                     : NULL;
+  rt_region_t *g =
+      c ? rt_client_region_new(c, region_bytes(n, &opt), &err) : NULL;
   if (g != NULL) {
     float *o = rt_region_data(g);
     for (size_t i = 0; i < 6 * n; i++)
@@ -629,8 +631,8 @@ static footprint_t settle(const rt_daemon_t *d, int watch,
   footprint_t now = footprint(d->pid), last = now;
   for (double t0 = rt_now_s(); rt_now_s() - t0 < 30;) {
     const footprint_t *w = want ? want : &last;
-    if (now.memfd_maps == 0 && !strcmp(now.fds, w->fds) && now.maps == w->maps &&
-        (want || now.maps > 0))
+    if (now.memfd_maps == 0 && !strcmp(now.fds, w->fds) &&
+        now.maps == w->maps && (want || now.maps > 0))
       break;
     usleep(100000);
     last = now;
@@ -667,7 +669,8 @@ static void test_no_leaks(void **state) {
   for (int i = 0; i < 20; i++) {
     int two[2] = {make_memfd(4096, 1), make_memfd(4096, 1)}, p[2];
     assert_int_equal(pipe(p), 0);
-    rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT", "came with");
+    rt_expect_error(rt_raw_register(s, two, 2, 0), "INVALID_ARGUMENT",
+                    "came with");
     send_or_fail(s, RT_MSG_PING, 3, NULL, 0, two, 1);
     rt_expect_error(read_answer_of(s), "INVALID_ARGUMENT", "PING");
     rt_expect_error(rt_raw_register(s, p, 1, 0), "INVALID_ARGUMENT", "memfd");
@@ -705,8 +708,7 @@ static const char *argv0;
 
 /* Runs a tool beside this program with args; its exit status, and its
  * stdout in out. */
-static int run_tool(const char *tool, const char *args, char *out,
-                    size_t len) {
+static int run_tool(const char *tool, const char *args, char *out, size_t len) {
   char path[4200], cmd[8600];
   rt_sibling_path(argv0, tool, path, sizeof(path));
   snprintf(cmd, sizeof(cmd), "%s %s 2>/dev/null", path, args);

@@ -10,11 +10,11 @@
 
 #include <cmocka.h>
 
-#include "server/engine/engine.h"
-#include "tests/support/fixture.h"
 #include "client/rays/rays.h"
+#include "server/engine/engine.h"
 #include "server/engine/state.h"
 #include "server/engine/tuning.h"
+#include "tests/support/fixture.h"
 
 static rt_engine_t *engine;
 

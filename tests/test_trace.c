@@ -52,7 +52,9 @@ static void *xmalloc(size_t n) {
   return p;
 }
 
-static float rnd(demo_rng_t *r) { return demo_rnd(r); }
+static float rnd(demo_rng_t *r) {
+  return demo_rnd(r);
+}
 
 /* Random triangles inside the mesh's box: slivers, crossings, overlaps. */
 static void random_triangles(demo_mesh_t *m, int n, demo_rng_t *r) {
@@ -76,9 +78,9 @@ static void scene_open(scene_t *s) {
   assert_non_null(s->dev);
   s->ref = demo_mesh_bvh(s->dev, &s->m);
   rt_error_t err;
-  assert_int_equal(rt_trace_scene_new(s->m.v, s->m.nv, s->m.tri, s->m.nt,
-                                      &s->sc, &err),
-                   RT_EOK);
+  assert_int_equal(
+      rt_trace_scene_new(s->m.v, s->m.nv, s->m.tri, s->m.nt, &s->sc, &err),
+      RT_EOK);
 }
 
 static void scene_close(scene_t *s) {
@@ -112,8 +114,10 @@ static int embree_occluded(const scene_t *s, const rays_t *r, size_t i) {
   rtcInitIntersectContext(&ctx);
   struct RTCRay ray;
   memset(&ray, 0, sizeof(ray));
-  ray.org_x = r->o[3 * i], ray.org_y = r->o[3 * i + 1], ray.org_z = r->o[3 * i + 2];
-  ray.dir_x = r->d[3 * i], ray.dir_y = r->d[3 * i + 1], ray.dir_z = r->d[3 * i + 2];
+  ray.org_x = r->o[3 * i], ray.org_y = r->o[3 * i + 1],
+  ray.org_z = r->o[3 * i + 2];
+  ray.dir_x = r->d[3 * i], ray.dir_y = r->d[3 * i + 1],
+  ray.dir_z = r->d[3 * i + 2];
   ray.tnear = r->tn[i], ray.tfar = r->tf[i], ray.mask = 0xffffffff;
   rtcOccluded1(s->ref, &ctx, &ray);
   return ray.tfar < 0;
@@ -137,8 +141,10 @@ static void camera_and_random(const scene_t *s, rays_t *r, demo_rng_t *g) {
   float eye[3] = {c[0] + 0.3f * ext, hi[1] + 0.8f * ext, c[2] + 0.9f * ext};
   size_t q = r->n / 4;
   for (size_t i = 0; i < q; i++) {
-    float px = (float)(i % 64) / 64 - 0.5f, py = (float)(i / 64) / (q / 64.0f) - 0.5f;
-    float d[3] = {c[0] - eye[0] + px * ext, c[1] - eye[1] + py * ext, c[2] - eye[2]};
+    float px = (float)(i % 64) / 64 - 0.5f,
+          py = (float)(i / 64) / (q / 64.0f) - 0.5f;
+    float d[3] = {c[0] - eye[0] + px * ext, c[1] - eye[1] + py * ext,
+                  c[2] - eye[2]};
     set_ray(r, i, eye, d, 0, INFINITY);
   }
   for (size_t i = q; i < 2 * q; i++) {
@@ -156,11 +162,13 @@ static void bounces_and_axes(const scene_t *s, rays_t *r, demo_rng_t *g) {
     rt_trace_hit_t h = embree_hit(s, r, i - 2 * q);
     float o[3], d[3], n[3];
     if (h.prim == RT_TRACE_MISS) { /* the camera ray again */
-      set_ray(r, i, r->o + 3 * (i - 2 * q), r->d + 3 * (i - 2 * q), 0, INFINITY);
+      set_ray(r, i, r->o + 3 * (i - 2 * q), r->d + 3 * (i - 2 * q), 0,
+              INFINITY);
       continue;
     }
     const unsigned *t = s->m.tri + 3 * (size_t)h.prim;
-    const float *p0 = s->m.v + 3 * t[0], *p1 = s->m.v + 3 * t[1], *p2 = s->m.v + 3 * t[2];
+    const float *p0 = s->m.v + 3 * t[0], *p1 = s->m.v + 3 * t[1],
+                *p2 = s->m.v + 3 * t[2];
     float e1[3] = {p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]};
     float e2[3] = {p2[0] - p0[0], p2[1] - p0[1], p2[2] - p0[2]};
     n[0] = e1[1] * e2[2] - e1[2] * e2[1], n[1] = e1[2] * e2[0] - e1[0] * e2[2];
@@ -286,9 +294,9 @@ static void check_agreement(const scene_t *s, const rays_t *r,
   rt_trace_agreement_t ag;
   rt_trace_agreement(s->sc, &v, h, ref, REL_TOL, EDGE_TOL, &ag);
   print_message("  %-32s same %zu, near ties %zu, edges %zu, unexplained %zu "
-                "of %zu (max rel t %.2g)\n", name, ag.same_primitive,
-                ag.near_ties, ag.shared_edges, ag.unexplained, ag.rays,
-                ag.max_rel_t);
+                "of %zu (max rel t %.2g)\n",
+                name, ag.same_primitive, ag.near_ties, ag.shared_edges,
+                ag.unexplained, ag.rays, ag.max_rel_t);
   assert_int_equal(ag.rays, r->n);
   assert_int_equal(ag.unexplained, 0);
   assert_true(ag.same_primitive >= r->n - r->n / 200);
@@ -299,7 +307,8 @@ static void check_agreement(const scene_t *s, const rays_t *r,
  * where the closest hits' agreement is a tie or an edge. */
 static void check_occlusion(const scene_t *s, const rays_t *r,
                             const rt_trace_options_t *opt,
-                            const rt_trace_hit_t *h, const rt_trace_hit_t *ref) {
+                            const rt_trace_hit_t *h,
+                            const rt_trace_hit_t *ref) {
   uint8_t *occ = xmalloc(r->n);
   rt_trace_rays_t v = view(r);
   rt_error_t err;
@@ -308,7 +317,8 @@ static void check_occlusion(const scene_t *s, const rays_t *r,
   for (size_t i = 0; i < r->n; i++) {
     assert_int_equal(occ[i], h[i].prim != RT_TRACE_MISS);
     if (occ[i] != embree_occluded(s, r, i)) {
-      rt_trace_rays_t one = {r->o + 3 * i, r->d + 3 * i, r->tn + i, r->tf + i, 1};
+      rt_trace_rays_t one = {r->o + 3 * i, r->d + 3 * i, r->tn + i, r->tf + i,
+                             1};
       rt_trace_agreement_t ag;
       rt_trace_agreement(s->sc, &one, h + i, ref + i, REL_TOL, EDGE_TOL, &ag);
       if (ag.unexplained || ag.same_primitive)
@@ -316,8 +326,8 @@ static void check_occlusion(const scene_t *s, const rays_t *r,
       odd++;
     }
   }
-  print_message("  any hit: %zu rays differ from rtcOccluded1, all classified\n",
-                odd);
+  print_message(
+      "  any hit: %zu rays differ from rtcOccluded1, all classified\n", odd);
   free(occ);
 }
 
@@ -413,11 +423,11 @@ static void test_beam_and_coherence(void **state) {
   assert_int_equal(rt_trace_intersect(s.sc, &v, &opt, h, &err), RT_EOK);
   opt.order = r.shuffle, opt.stats = &shuf;
   assert_int_equal(rt_trace_intersect(s.sc, &v, &opt, h, &err), RT_EOK);
-  print_message("  box tests: tree %llu (beam culls %llu), beam off %llu, "
-                "shuffled %llu\n", (unsigned long long)tree.box_tests,
-                (unsigned long long)tree.beam_culls,
-                (unsigned long long)nobeam.box_tests,
-                (unsigned long long)shuf.box_tests);
+  print_message(
+      "  box tests: tree %llu (beam culls %llu), beam off %llu, "
+      "shuffled %llu\n",
+      (unsigned long long)tree.box_tests, (unsigned long long)tree.beam_culls,
+      (unsigned long long)nobeam.box_tests, (unsigned long long)shuf.box_tests);
   assert_true(tree.beam_culls > 0);
   assert_true(tree.box_tests <= nobeam.box_tests);
   assert_true(tree.node_visits * 2 < shuf.node_visits);
@@ -439,7 +449,8 @@ static void test_agreement_catches_faults(void **state) {
   rays_t r;
   rays_make(&s, &r, 4096);
   rt_trace_rays_t v = view(&r);
-  rt_trace_hit_t *h = xmalloc(sizeof(*h) * r.n), *ref = xmalloc(sizeof(*h) * r.n);
+  rt_trace_hit_t *h = xmalloc(sizeof(*h) * r.n),
+                 *ref = xmalloc(sizeof(*h) * r.n);
   rt_trace_options_t opt;
   rt_trace_options_default(&opt);
   rt_error_t err;
@@ -447,10 +458,12 @@ static void test_agreement_catches_faults(void **state) {
   for (size_t i = 0; i < r.n; i++)
     ref[i] = embree_hit(&s, &r, i);
   size_t a = 0, b = 0; /* two camera rays that hit */
-  while (h[a].prim == RT_TRACE_MISS || h[a].prim != ref[a].prim || h[a].u < 0.3f || h[a].v < 0.3f)
+  while (h[a].prim == RT_TRACE_MISS || h[a].prim != ref[a].prim ||
+         h[a].u < 0.3f || h[a].v < 0.3f)
     a++;
   for (b = a + 1; h[b].prim == RT_TRACE_MISS || h[b].prim != ref[b].prim ||
-                  h[b].u < 0.3f || h[b].v < 0.3f; b++)
+                  h[b].u < 0.3f || h[b].v < 0.3f;
+       b++)
     ;
   rt_trace_agreement_t ag;
   rt_trace_agreement(s.sc, &v, h, ref, REL_TOL, EDGE_TOL, &ag);
@@ -485,7 +498,8 @@ static void test_refusals(void **state) {
   assert_int_equal(rt_trace_scene_new(v, 3, good, 1, &sc, &err), RT_EOK);
   /* One triangle, a root that is a leaf: hit, miss, tfar short of it,
    * a zero direction and a NaN origin (never hit). */
-  float o[15] = {0.2f, 0.2f, 1, 2, 2, 1, 0.2f, 0.2f, 1, 0.2f, 0.2f, 1, NAN, 0, 1};
+  float o[15] = {0.2f, 0.2f, 1,    2, 2,   1, 0.2f, 0.2f,
+                 1,    0.2f, 0.2f, 1, NAN, 0, 1};
   float d[15] = {0, 0, -1, 0, 0, -1, 0, 0, -1, 0, 0, 0, 0, 0, -1};
   float tf[5] = {INFINITY, INFINITY, 0.5f, INFINITY, INFINITY};
   rt_trace_rays_t rays = {o, d, NULL, tf, 5};
@@ -507,8 +521,9 @@ static void test_refusals(void **state) {
                    RT_EINVALID_ARGUMENT);
   opt.threads = 1, opt.isa = RT_TRACE_ISA_AVX2;
   assert_int_equal(rt_trace_intersect(sc, &rays, &opt, h, &err),
-                   rt_trace_isa_supported(RT_TRACE_ISA_AVX2) ? RT_EOK
-                                                             : RT_EINVALID_ARGUMENT);
+                   rt_trace_isa_supported(RT_TRACE_ISA_AVX2)
+                       ? RT_EOK
+                       : RT_EINVALID_ARGUMENT);
   assert_int_equal(rt_trace_intersect(sc, &rays, &opt, NULL, &err),
                    RT_EINVALID_ARGUMENT);
   rt_trace_scene_free(sc);

@@ -30,8 +30,8 @@
 
 /* A build in flight: what its answer must match. */
 typedef struct {
-  uint32_t n_rays;     /* rays sent */
-  rt_region_t *region; /* a shared-memory build's region, else NULL */
+  uint32_t n_rays;               /* rays sent */
+  rt_region_t *region;           /* a shared-memory build's region, else NULL */
   uint64_t out_offset, out_size; /* and where its answer may lie */
   bool index_order;              /* leaf_order = index was asked for */
   unsigned want;                 /* its RT_WANT_* bits */
@@ -41,7 +41,7 @@ typedef struct {
 struct rt_region {
   uint8_t *base; /* the client's mapping */
   size_t size;
-  uint32_t id;   /* the daemon's name for it */
+  uint32_t id; /* the daemon's name for it */
 };
 
 struct rt_client {
@@ -52,9 +52,9 @@ struct rt_client {
   uint32_t in_flight; /* builds sent whose answers have not been read */
   sent_t *rays;       /* ring of the builds in flight, oldest at rays_head */
   uint32_t rays_cap, rays_head;
-  int timeout_ms;     /* of each call; <= 0 waits for ever */
-  double deadline;    /* of the call in progress, monotonic seconds */
-  char broken[600];   /* why the connection is unusable; "" while usable */
+  int timeout_ms;   /* of each call; <= 0 waits for ever */
+  double deadline;  /* of the call in progress, monotonic seconds */
+  char broken[600]; /* why the connection is unusable; "" while usable */
 };
 
 static double now_s(void) {
@@ -250,7 +250,8 @@ static int connect_within(int fd, const struct sockaddr *sa, socklen_t len,
     if (r == 0) {
       errno = ETIMEDOUT;
       r = -1;
-    } else if (r > 0 && getsockopt(fd, SOL_SOCKET, SO_ERROR, &soerr, &sl) == 0) {
+    } else if (r > 0 &&
+               getsockopt(fd, SOL_SOCKET, SO_ERROR, &soerr, &sl) == 0) {
       errno = soerr;
       r = soerr ? -1 : 0;
     } else
@@ -322,8 +323,8 @@ rt_client_t *rt_client_connect_tcp_timeout(const char *host, int port,
   int fd = -1;
   for (struct addrinfo *a = res; a; a = a->ai_next) {
     fd = socket(a->ai_family, a->ai_socktype | SOCK_CLOEXEC, a->ai_protocol);
-    if (fd >= 0 && connect_within(fd, a->ai_addr, a->ai_addrlen,
-                                  timeout_ms) == 0)
+    if (fd >= 0 &&
+        connect_within(fd, a->ai_addr, a->ai_addrlen, timeout_ms) == 0)
       break;
     if (fd >= 0) {
       int saved = errno;
@@ -353,9 +354,13 @@ void rt_client_set_timeout(rt_client_t *c, int timeout_ms) {
   c->timeout_ms = timeout_ms;
 }
 
-int rt_client_fd(const rt_client_t *c) { return c->fd; }
+int rt_client_fd(const rt_client_t *c) {
+  return c->fd;
+}
 
-uint32_t rt_client_in_flight(const rt_client_t *c) { return c->in_flight; }
+uint32_t rt_client_in_flight(const rt_client_t *c) {
+  return c->in_flight;
+}
 
 void rt_client_close(rt_client_t *c) {
   if (c == NULL)
@@ -396,8 +401,8 @@ static rt_code_t send_frame_fd(rt_client_t *c, unsigned type, const void *meta,
 static rt_code_t send_frame(rt_client_t *c, unsigned type, const void *meta,
                             size_t meta_len, struct iovec *data, int n_data,
                             uint64_t data_len, uint32_t *id, rt_error_t *err) {
-  return send_frame_fd(c, type, meta, meta_len, data, n_data, data_len, -1,
-                       id, err);
+  return send_frame_fd(c, type, meta, meta_len, data, n_data, data_len, -1, id,
+                       err);
 }
 
 /* Reads the header and meta (malloc'ed into *meta) of the answer to the
@@ -466,8 +471,7 @@ static rt_code_t recv_head(rt_client_t *c, rt_frame_header_t *h, uint8_t **meta,
   else if (e->message[0])
     rt_set_error(err, code, "%s", e->message);
   else /* a caller prints the message: never an empty one */
-    rt_set_error(err, code, "raytreed answered %s without a message",
-                 e->code);
+    rt_set_error(err, code, "raytreed answered %s without a message", e->code);
   raytree__error__free_unpacked(e, NULL);
   code = err ? err->code : RT_EPROTOCOL;
   if (farewell || code == RT_EPROTOCOL)
@@ -588,8 +592,7 @@ static rt_code_t send_build_shm(rt_client_t *c, rt_region_t *r,
                           : "no region given");
   if (b->n > UINT32_MAX)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
-                        "%zu rays in one request: send at most 2^32 - 1",
-                        b->n);
+                        "%zu rays in one request: send at most 2^32 - 1", b->n);
   rt_code_t rc = rt_options_check(opt, err);
   if (rc != RT_EOK)
     return rc;
@@ -624,7 +627,7 @@ static void **tree_slot(rt_tree_t *t, const char *name, unsigned *elem,
 #define XX(field, type, dtype, n, per, want)                                   \
   if (!strcmp(name, #field)) {                                                 \
     *elem = sizeof(type);                                                      \
-    *expect = (uint64_t)(per) * t->n;                                          \
+    *expect = (uint64_t)(per)*t->n;                                            \
     return (void **)&t->field;                                                 \
   }
   RT_TREE_ARRAY_MAP(XX)
@@ -654,12 +657,11 @@ static rt_code_t read_arrays(rt_client_t *c, Raytree__BuildResponse *r,
     uint64_t expect = UINT64_MAX;
     void **slot = tree_slot(out, a->name, &elem, &expect);
     if (slot != NULL && a->count != expect)
-      return rt_set_error(err, RT_EPROTOCOL,
-                          "array %s holds %llu elements, expected %llu",
-                          a->name, (unsigned long long)a->count,
-                          (unsigned long long)expect);
-    if (a->count > data_len / elem || a->offset < at ||
-        a->offset > data_len || a->count * elem > data_len - a->offset)
+      return rt_set_error(
+          err, RT_EPROTOCOL, "array %s holds %llu elements, expected %llu",
+          a->name, (unsigned long long)a->count, (unsigned long long)expect);
+    if (a->count > data_len / elem || a->offset < at || a->offset > data_len ||
+        a->count * elem > data_len - a->offset)
       return rt_set_error(err, RT_EPROTOCOL, "array %s lies outside the data",
                           a->name);
     uint64_t bytes = a->count * elem;
@@ -709,15 +711,13 @@ static rt_code_t view_arrays(const sent_t *sent, Raytree__BuildResponse *r,
     if (slot == NULL || *slot != NULL) /* unknown, or twice: skip */
       continue;
     if (a->count != expect)
-      return rt_set_error(err, RT_EPROTOCOL,
-                          "array %s holds %llu elements, expected %llu",
-                          a->name, (unsigned long long)a->count,
-                          (unsigned long long)expect);
+      return rt_set_error(
+          err, RT_EPROTOCOL, "array %s holds %llu elements, expected %llu",
+          a->name, (unsigned long long)a->count, (unsigned long long)expect);
     if (a->offset < lo || a->offset > hi || a->offset % elem != 0 ||
         a->count > (hi - a->offset) / elem)
       return rt_set_error(err, RT_EPROTOCOL,
-                          "array %s lies outside the output area",
-                          a->name);
+                          "array %s lies outside the output area", a->name);
     *slot = sent->region->base + a->offset;
   }
   if (out->perm == NULL && out->n_valid > 0)
@@ -735,8 +735,8 @@ static rt_code_t check_index_order(const rt_tree_t *t, rt_error_t *err) {
   for (uint32_t l = 0; l < t->n_leaves; l++) {
     uint32_t node = t->leaves[l];
     if (node >= t->n_nodes)
-      return rt_set_error(err, RT_EPROTOCOL, "leaf %u names node %u of %u",
-                          l, node, t->n_nodes);
+      return rt_set_error(err, RT_EPROTOCOL, "leaf %u names node %u of %u", l,
+                          node, t->n_nodes);
     uint64_t first = t->first[node], count = t->count[node];
     total += count; /* leaves are disjoint: bounds the work by n_valid */
     if (first + count > t->n_valid || total > t->n_valid)
@@ -974,7 +974,8 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
   if (rc != RT_EOK)
     return rc;
   Raytree__Stats *s = (Raytree__Stats *)msg;
-  rc = rt_set_error(err, RT_EINVALID_ARGUMENT, "raytreed has no counter named "
+  rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
+                    "raytreed has no counter named "
                     "%s",
                     name);
   for (size_t i = 0; i < s->n_counters; i++)
@@ -1024,8 +1025,7 @@ rt_code_t rt_client_send_build_shm(rt_client_t *c, rt_region_t *r,
                                    const rt_options_t *opt,
                                    uint32_t *request_id, rt_error_t *err) {
   rt_code_t rc = begin(c, err);
-  return rc != RT_EOK ? rc
-                      : send_build_shm(c, r, b, opt, request_id, err);
+  return rc != RT_EOK ? rc : send_build_shm(c, r, b, opt, request_id, err);
 }
 
 rt_code_t rt_client_build_shm(rt_client_t *c, rt_region_t *r,
@@ -1053,8 +1053,8 @@ uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt) {
   uint64_t bytes = 4 * rays + 8;
   if (want & RT_WANT_NODES) /* first, count, child_first; child_count,
                                level; cell */
-    bytes += 3 * rt_frame_align(4 * nodes) + 2 * rt_frame_align(nodes) +
-             8 * nodes;
+    bytes +=
+        3 * rt_frame_align(4 * nodes) + 2 * rt_frame_align(nodes) + 8 * nodes;
   if (want & RT_WANT_LEAVES) /* non-empty leaves: at most one a ray */
     bytes += rt_frame_align(4 * (rays < nodes ? rays : nodes));
   if (want & RT_WANT_NODE_BOUNDS)
@@ -1063,7 +1063,9 @@ uint64_t rt_shm_out_bytes(size_t n, const rt_options_t *opt) {
 }
 
 /* x rounded up to a multiple of 64: a CPU device reads rays best so. */
-static uint64_t align64(uint64_t x) { return (x + 63) / 64 * 64; }
+static uint64_t align64(uint64_t x) {
+  return (x + 63) / 64 * 64;
+}
 
 uint64_t rt_shm_layout(size_t n, const rt_options_t *opt, uint64_t at,
                        rt_shm_batch_t *b) {
@@ -1083,8 +1085,8 @@ rt_region_t *rt_client_region_for_rays(rt_client_t *c, size_t n,
   uint64_t bytes = rt_shm_layout(n, opt, 0, b);
   if (bytes > SIZE_MAX) {
     rt_set_error(err, RT_ETOO_LARGE,
-                 "a region for %zu rays takes %llu bytes: send fewer rays",
-                 n, (unsigned long long)bytes);
+                 "a region for %zu rays takes %llu bytes: send fewer rays", n,
+                 (unsigned long long)bytes);
     return NULL;
   }
   return rt_client_region_new(c, (size_t)bytes, err);
@@ -1107,9 +1109,13 @@ float *rt_shm_directions(const rt_region_t *r, const rt_shm_batch_t *b) {
   return shm_rays(r, b, b ? b->directions_offset : 0);
 }
 
-void *rt_region_data(const rt_region_t *r) { return r->base; }
+void *rt_region_data(const rt_region_t *r) {
+  return r->base;
+}
 
-size_t rt_region_size(const rt_region_t *r) { return r->size; }
+size_t rt_region_size(const rt_region_t *r) {
+  return r->size;
+}
 
 /* A memfd of `bytes`, sealed so that it can neither shrink nor grow, and
  * mapped: -1 with err, or its descriptor. */
@@ -1117,8 +1123,8 @@ static int region_create(rt_region_t *g, size_t bytes, rt_error_t *err) {
   int fd = memfd_create("raytree-region", MFD_CLOEXEC | MFD_ALLOW_SEALING);
   if (fd < 0 || ftruncate(fd, (off_t)bytes) < 0 ||
       fcntl(fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_GROW) < 0) {
-    rt_set_error(err, RT_EIO, "cannot create a memfd of %zu bytes: %s",
-                 bytes, strerror(errno));
+    rt_set_error(err, RT_EIO, "cannot create a memfd of %zu bytes: %s", bytes,
+                 strerror(errno));
     if (fd >= 0)
       close(fd);
     return -1;
@@ -1146,8 +1152,8 @@ static rt_code_t region_register(rt_client_t *c, rt_region_t *g, int fd,
   size_t meta_len = raytree__register_region__pack(&reg, meta);
   rt_frame_header_t h = {0};
   uint8_t *got = NULL;
-  rt_code_t rc = send_frame_fd(c, RT_MSG_REGISTER_REGION, meta, meta_len,
-                               NULL, 0, 0, fd, NULL, err);
+  rt_code_t rc = send_frame_fd(c, RT_MSG_REGISTER_REGION, meta, meta_len, NULL,
+                               0, 0, fd, NULL, err);
   if (rc == RT_EOK)
     rc = recv_head(c, &h, &got, err);
   if (rc != RT_EOK)
@@ -1174,8 +1180,8 @@ rt_region_t *rt_client_region_new(rt_client_t *c, size_t bytes,
     return NULL;
   if (!c->is_unix || bytes == 0 || rt_client_in_flight(c) > 0) {
     rt_set_error(err, RT_EINVALID_ARGUMENT,
-                 !c->is_unix ? "shared-memory regions need a Unix socket "
-                               "connection (rt_client_connect)"
+                 !c->is_unix  ? "shared-memory regions need a Unix socket "
+                                "connection (rt_client_connect)"
                  : bytes == 0 ? "a region of 0 bytes"
                               : "builds are in flight: receive their answers "
                                 "first");
@@ -1211,8 +1217,8 @@ rt_code_t rt_client_region_free(rt_client_t *c, rt_region_t *r,
     uint8_t meta[16], *got = NULL;
     uint32_t len = 0;
     size_t meta_len = raytree__unregister_region__pack(&m, meta);
-    rc = round_trip(c, RT_MSG_UNREGISTER_REGION, meta, meta_len,
-                    RT_MSG_REGION, &got, &len, err);
+    rc = round_trip(c, RT_MSG_UNREGISTER_REGION, meta, meta_len, RT_MSG_REGION,
+                    &got, &len, err);
     free(got);
   }
   munmap(r->base, r->size);

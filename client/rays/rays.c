@@ -177,7 +177,7 @@ int rt_tree_diff(const rt_tree_t *a, const rt_tree_t *b, char *msg,
       }
   }
 #define XX(name, type, dtype, n, per, want)                                    \
-  DIFF_ARRAY(name, (size_t)(per) * a->n);
+  DIFF_ARRAY(name, (size_t)(per)*a->n);
   RT_TREE_ARRAY_MAP(XX)
 #undef XX
   msg[0] = '\0';

@@ -5,10 +5,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "server/engine/engine.h"
-#include "client/tools/flags.h"
 #include "client/rays/rays.h"
+#include "client/tools/flags.h"
 #include "proto/util.h"
+#include "server/engine/engine.h"
 
 #define RT_EVICT_BYTES (64u << 20)
 

@@ -8,8 +8,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "raytree/version.h"
 #include "proto/util.h"
+#include "raytree/version.h"
 
 enum { GIVEN_SOCKET = 1, GIVEN_TCP = 2 };
 

@@ -23,11 +23,11 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "client/rays/rays.h"
 #include "client/tools/check.h"
 #include "client/tools/flags.h"
-#include "client/rays/rays.h"
-#include "raytree/client.h"
 #include "proto/util.h"
+#include "raytree/client.h"
 
 /* Upper bounds (ms) of the latency histogram's buckets; one more bucket
  * holds the rest. */

@@ -10,9 +10,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 
+#include "client/tools/flags.h"
 #include "proto/codec.h"
 #include "server/engine/engine.h"
-#include "client/tools/flags.h"
 
 static int write_frame(const rt_encoded_t *e) {
   if (fwrite(e->head, 1, e->head_len, stdout) != e->head_len)

@@ -14,8 +14,8 @@ typedef struct {
 } probe_t;
 
 /* Ray i against triangle p in double (no bounds): t and where it crosses. */
-static probe_t probe(const rt_trace_scene_t *s, const float *o,
-                     const float *d, uint32_t p) {
+static probe_t probe(const rt_trace_scene_t *s, const float *o, const float *d,
+                     uint32_t p) {
   const uint32_t *tri = s->indices + 3 * (size_t)p;
   double v[3][3];
   for (int k = 0; k < 3; k++)
@@ -23,7 +23,8 @@ static probe_t probe(const rt_trace_scene_t *s, const float *o,
       v[k][a] = s->vertices[3 * (size_t)tri[k] + a];
   double e1[3], e2[3], q[3], tv[3], pv[3];
   for (int a = 0; a < 3; a++)
-    e1[a] = v[1][a] - v[0][a], e2[a] = v[2][a] - v[0][a], tv[a] = o[a] - v[0][a];
+    e1[a] = v[1][a] - v[0][a], e2[a] = v[2][a] - v[0][a],
+    tv[a] = o[a] - v[0][a];
   pv[0] = d[1] * e2[2] - d[2] * e2[1], pv[1] = d[2] * e2[0] - d[0] * e2[2];
   pv[2] = d[0] * e2[1] - d[1] * e2[0];
   double det = e1[0] * pv[0] + e1[1] * pv[1] + e1[2] * pv[2];
@@ -66,8 +67,10 @@ static probe_t probe(const rt_trace_scene_t *s, const float *o,
 /* |ta - tb| small against the hit's distance plus the origin's size. */
 static int close_t(const float *o, const float *d, double ta, double tb,
                    double tol, double *rel) {
-  double dl = sqrt((double)d[0] * d[0] + (double)d[1] * d[1] + (double)d[2] * d[2]);
-  double om = fmax(fabs((double)o[0]), fmax(fabs((double)o[1]), fabs((double)o[2])));
+  double dl =
+      sqrt((double)d[0] * d[0] + (double)d[1] * d[1] + (double)d[2] * d[2]);
+  double om =
+      fmax(fabs((double)o[0]), fmax(fabs((double)o[1]), fabs((double)o[2])));
   double r = fabs(ta - tb) * dl / (fmax(fabs(ta), fabs(tb)) * dl + om + 1e-30);
   if (rel)
     *rel = r;
@@ -119,7 +122,8 @@ void rt_trace_agreement(const rt_trace_scene_t *s, const rt_trace_rays_t *rays,
   out->rays = rays->n;
   for (size_t i = 0; i < rays->n; i++) {
     const float *o = rays->origins + 3 * i, *d = rays->directions + 3 * i;
-    switch (classify(s, o, d, &a[i], &b[i], rel_tol, edge_tol, &out->max_rel_t)) {
+    switch (
+        classify(s, o, d, &a[i], &b[i], rel_tol, edge_tol, &out->max_rel_t)) {
     case SAME:
       out->same_primitive++;
       break;

@@ -9,8 +9,12 @@
 
 /* mn / mx are calls at -O2 (NaN rules); these are not, and the
  * beam's numbers are finite where it is on. */
-static inline float mn(float a, float b) { return a < b ? a : b; }
-static inline float mx(float a, float b) { return a > b ? a : b; }
+static inline float mn(float a, float b) {
+  return a < b ? a : b;
+}
+static inline float mx(float a, float b) {
+  return a > b ? a : b;
+}
 
 static int dominant(const float *d) {
   float x = fabsf(d[0]), y = fabsf(d[1]), z = fabsf(d[2]);

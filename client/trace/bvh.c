@@ -192,9 +192,12 @@ static rt_code_t build(rt_trace_scene_t *s, rt_error_t *err) {
   for (int a = 0; a < 3; a++)
     s->lo[a] = INFINITY, s->hi[a] = -INFINITY;
   for (size_t i = 0; i < n; i++) {
-    s->lo[0] = fminf(s->lo[0], bp[i].lower_x), s->hi[0] = fmaxf(s->hi[0], bp[i].upper_x);
-    s->lo[1] = fminf(s->lo[1], bp[i].lower_y), s->hi[1] = fmaxf(s->hi[1], bp[i].upper_y);
-    s->lo[2] = fminf(s->lo[2], bp[i].lower_z), s->hi[2] = fmaxf(s->hi[2], bp[i].upper_z);
+    s->lo[0] = fminf(s->lo[0], bp[i].lower_x),
+    s->hi[0] = fmaxf(s->hi[0], bp[i].upper_x);
+    s->lo[1] = fminf(s->lo[1], bp[i].lower_y),
+    s->hi[1] = fmaxf(s->hi[1], bp[i].upper_y);
+    s->lo[2] = fminf(s->lo[2], bp[i].lower_z),
+    s->hi[2] = fmaxf(s->hi[2], bp[i].upper_z);
   }
   RTCDevice dev = rtcNewDevice("threads=1");
   RTCBVH bvh = dev ? rtcNewBVH(dev) : NULL;
@@ -205,13 +208,15 @@ static rt_code_t build(rt_trace_scene_t *s, rt_error_t *err) {
   } else if (root != NULL) {
     size_t nodes = 0, units = 0;
     count_tree(root, &nodes, &units);
-    s->nodes = aligned_alloc(64, (sizeof(tr_node_t) * (nodes + 1) + 63) / 64 * 64);
+    s->nodes =
+        aligned_alloc(64, (sizeof(tr_node_t) * (nodes + 1) + 63) / 64 * 64);
     size_t bytes = 16 * units + 4 * (TR_W + 16); /* the loads' slack */
     s->leafdata = aligned_alloc(64, (bytes + 63) / 64 * 64);
     if (s->leafdata)
       memset(s->leafdata, 0, (bytes + 63) / 64 * 64);
     if (units > 0x7fffffffu)
-      rc = rt_set_error(err, RT_EINVALID_ARGUMENT, "the BVH's leaves are "
+      rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "the BVH's leaves are "
                         "too many for 31-bit references");
     else if (s->nodes == NULL || s->leafdata == NULL)
       rc = rt_set_error(err, RT_EOUT_OF_MEMORY, "no memory for the BVH");
@@ -235,7 +240,8 @@ static rt_code_t check_input(const float *vertices, size_t n_vertices,
   if (n_triangles > 0x7fffffffu || n_vertices > 0xffffffffu)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "at most 2^31 triangles and 2^32 vertices, got %zu "
-                        "and %zu", n_triangles, n_vertices);
+                        "and %zu",
+                        n_triangles, n_vertices);
   for (size_t i = 0; i < 3 * n_triangles; i++)
     if (indices[i] >= n_vertices)
       return rt_set_error(err, RT_EINVALID_ARGUMENT,

@@ -25,8 +25,8 @@
 typedef struct {
   float lo[3][TR_W], hi[3][TR_W]; /* [axis][child] */
   int32_t child[TR_W];
-  uint32_t live;         /* bit j: slot j holds a child */
-  uint32_t n;            /* children */
+  uint32_t live; /* bit j: slot j holds a child */
+  uint32_t n;    /* children */
   uint32_t axis_order[6];
 } __attribute__((aligned(64))) tr_node_t;
 

@@ -23,11 +23,14 @@ static void pack_init(void) {
     memset(pack[m], 0x80, 16);
     for (int j = 0; j < 8; j++)
       if (m >> j & 1)
-        pack[m][2 * at] = (uint8_t)(2 * j), pack[m][2 * at + 1] = (uint8_t)(2 * j + 1), at++;
+        pack[m][2 * at] = (uint8_t)(2 * j),
+                    pack[m][2 * at + 1] = (uint8_t)(2 * j + 1), at++;
   }
 }
 
-void tr_kernels_avx2_init(void) { pthread_once(&pack_once, pack_init); }
+void tr_kernels_avx2_init(void) {
+  pthread_once(&pack_once, pack_init);
+}
 
 /* Pass 1: each ray against the 8 boxes, its 8-bit hit mask to masks[k]. */
 AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
@@ -42,9 +45,12 @@ AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
     __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
     __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
     __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
-    __m256 x0 = _mm256_fmsub_ps(lox, ix, oix), x1 = _mm256_fmsub_ps(hix, ix, oix);
-    __m256 y0 = _mm256_fmsub_ps(loy, iy, oiy), y1 = _mm256_fmsub_ps(hiy, iy, oiy);
-    __m256 z0 = _mm256_fmsub_ps(loz, iz, oiz), z1 = _mm256_fmsub_ps(hiz, iz, oiz);
+    __m256 x0 = _mm256_fmsub_ps(lox, ix, oix),
+           x1 = _mm256_fmsub_ps(hix, ix, oix);
+    __m256 y0 = _mm256_fmsub_ps(loy, iy, oiy),
+           y1 = _mm256_fmsub_ps(hiy, iy, oiy);
+    __m256 z0 = _mm256_fmsub_ps(loz, iz, oiz),
+           z1 = _mm256_fmsub_ps(hiz, iz, oiz);
     __m256 lo = _mm256_max_ps(
         _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
         _mm256_max_ps(_mm256_min_ps(z0, z1), _mm256_broadcast_ss(&p->tn)));
@@ -68,7 +74,8 @@ AVX2 static uint32_t node_list(const uint16_t *act, uint32_t m,
   for (uint32_t k = 0; k < m; k += 8) {
     __m128i mb = _mm_loadl_epi64((const __m128i *)(masks + k));
     unsigned sel = (unsigned)_mm_movemask_epi8(
-                       _mm_cmpeq_epi8(_mm_and_si128(mb, bit), bit)) & 0xffu;
+                       _mm_cmpeq_epi8(_mm_and_si128(mb, bit), bit)) &
+                   0xffu;
     __m128i ids = _mm_loadu_si128((const __m128i *)(act + k));
     ids = _mm_shuffle_epi8(ids, _mm_loadu_si128((const __m128i *)pack[sel]));
     _mm_storeu_si128((__m128i *)(out + c), ids);
@@ -83,7 +90,9 @@ AVX2 static void node_avx2(const tr_node_t *nd, const tr_nray_t *r,
                            uint32_t cnt[TR_W]) {
   node_masks(nd, r, act, m, live, masks);
   for (int j = 0; j < TR_W; j++)
-    cnt[j] = live >> j & 1 ? node_list(act, m, masks, j, out + (size_t)j * stride) : 0;
+    cnt[j] = live >> j & 1
+                 ? node_list(act, m, masks, j, out + (size_t)j * stride)
+                 : 0;
 }
 
 /* Lanes whose edge functions came out zero, again in double. */
@@ -104,7 +113,8 @@ typedef struct {
 AVX2 static inline woop_t woop_vertices(const tr_leaf_t *lf,
                                         const tr_lray_t *q) {
   int kx = q->k[0], ky = q->k[1], kz = q->k[2];
-  __m256 ox = _mm256_broadcast_ss(&q->o[kx]), oy = _mm256_broadcast_ss(&q->o[ky]);
+  __m256 ox = _mm256_broadcast_ss(&q->o[kx]),
+         oy = _mm256_broadcast_ss(&q->o[ky]);
   __m256 oz = _mm256_broadcast_ss(&q->o[kz]);
   __m256 sx = _mm256_broadcast_ss(&q->sx), sy = _mm256_broadcast_ss(&q->sy);
   woop_t w;
@@ -112,12 +122,24 @@ AVX2 static inline woop_t woop_vertices(const tr_leaf_t *lf,
   w.bz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kz)), oz);
   w.cz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kz)), oz);
   /* the same mul-then-sub as the scalar kernel, so the same hits */
-  w.ax = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kx)), ox), _mm256_mul_ps(sx, w.az));
-  w.ay = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, ky)), oy), _mm256_mul_ps(sy, w.az));
-  w.bx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kx)), ox), _mm256_mul_ps(sx, w.bz));
-  w.by = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, ky)), oy), _mm256_mul_ps(sy, w.bz));
-  w.cx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kx)), ox), _mm256_mul_ps(sx, w.cz));
-  w.cy = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, ky)), oy), _mm256_mul_ps(sy, w.cz));
+  w.ax = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kx)), ox),
+      _mm256_mul_ps(sx, w.az));
+  w.ay = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, ky)), oy),
+      _mm256_mul_ps(sy, w.az));
+  w.bx = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kx)), ox),
+      _mm256_mul_ps(sx, w.bz));
+  w.by = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, ky)), oy),
+      _mm256_mul_ps(sy, w.bz));
+  w.cx = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kx)), ox),
+      _mm256_mul_ps(sx, w.cz));
+  w.cy = _mm256_sub_ps(
+      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, ky)), oy),
+      _mm256_mul_ps(sy, w.cz));
   return w;
 }
 
@@ -165,15 +187,17 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                               _mm256_cmp_ps(e, z, _CMP_GT_OQ));
     __m256 det = _mm256_add_ps(_mm256_add_ps(u, v), e);
     __m256 sz = _mm256_broadcast_ss(&q->sz);
-    __m256 tt = _mm256_add_ps(
-        _mm256_add_ps(_mm256_mul_ps(u, _mm256_mul_ps(sz, w.az)),
-                      _mm256_mul_ps(v, _mm256_mul_ps(sz, w.bz))),
-        _mm256_mul_ps(e, _mm256_mul_ps(sz, w.cz)));
+    __m256 tt =
+        _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(u, _mm256_mul_ps(sz, w.az)),
+                                    _mm256_mul_ps(v, _mm256_mul_ps(sz, w.bz))),
+                      _mm256_mul_ps(e, _mm256_mul_ps(sz, w.cz)));
     __m256 t = _mm256_div_ps(tt, det);
     __m256 ok = _mm256_andnot_ps(_mm256_and_ps(neg, pos),
                                  _mm256_cmp_ps(det, z, _CMP_NEQ_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tn), _CMP_GT_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tf), _CMP_LT_OQ));
+    ok = _mm256_and_ps(
+        ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tn), _CMP_GT_OQ));
+    ok = _mm256_and_ps(
+        ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tf), _CMP_LT_OQ));
     unsigned hits = (unsigned)_mm256_movemask_ps(ok) & lanes;
     if (!hits)
       continue;
@@ -220,10 +244,10 @@ AVX2 static inline void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
   __m256 hi = _mm256_min_ps(
       _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
       _mm256_min_ps(_mm256_max_ps(z0, z1), _mm256_broadcast_ss(&p->tf)));
-  unsigned m = (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-                   lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)),
-                   _CMP_LE_OQ)) &
-               nd->live;
+  unsigned m =
+      (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+          lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ)) &
+      nd->live;
   float dist[8], key[8];
   _mm256_storeu_ps(dist, lo);
   int base = *depth;

@@ -11,8 +11,10 @@ static int box(const tr_node_t *nd, int j, const tr_nray_t *p, float *d) {
   float x0 = nd->lo[0][j] * p->ix - p->oix, x1 = nd->hi[0][j] * p->ix - p->oix;
   float y0 = nd->lo[1][j] * p->iy - p->oiy, y1 = nd->hi[1][j] * p->iy - p->oiy;
   float z0 = nd->lo[2][j] * p->iz - p->oiz, z1 = nd->hi[2][j] * p->iz - p->oiz;
-  float lo = fmaxf(fmaxf(fminf(x0, x1), fminf(y0, y1)), fmaxf(fminf(z0, z1), p->tn));
-  float hi = fminf(fminf(fmaxf(x0, x1), fmaxf(y0, y1)), fminf(fmaxf(z0, z1), p->tf));
+  float lo =
+      fmaxf(fmaxf(fminf(x0, x1), fminf(y0, y1)), fmaxf(fminf(z0, z1), p->tn));
+  float hi =
+      fminf(fminf(fmaxf(x0, x1), fmaxf(y0, y1)), fminf(fmaxf(z0, z1), p->tf));
   *d = lo;
   return lo <= hi * TR_BOX_SLACK;
 }
@@ -33,14 +35,17 @@ static void node_scalar(const tr_node_t *nd, const tr_nray_t *r,
 }
 
 /* One ray against one triangle, Woop et al. 2013. Returns t, or NAN. */
-static float triangle(const tr_leaf_t *lf, int j, const tr_lray_t *q,
-                      float tn, float tf, float *bu, float *bv) {
+static float triangle(const tr_leaf_t *lf, int j, const tr_lray_t *q, float tn,
+                      float tf, float *bu, float *bv) {
   int kx = q->k[0], ky = q->k[1], kz = q->k[2];
-  float ax = tr_leaf_coord(lf, 0, kx)[j] - q->o[kx], ay = tr_leaf_coord(lf, 0, ky)[j] - q->o[ky];
+  float ax = tr_leaf_coord(lf, 0, kx)[j] - q->o[kx],
+        ay = tr_leaf_coord(lf, 0, ky)[j] - q->o[ky];
   float az = tr_leaf_coord(lf, 0, kz)[j] - q->o[kz];
-  float bx = tr_leaf_coord(lf, 1, kx)[j] - q->o[kx], by = tr_leaf_coord(lf, 1, ky)[j] - q->o[ky];
+  float bx = tr_leaf_coord(lf, 1, kx)[j] - q->o[kx],
+        by = tr_leaf_coord(lf, 1, ky)[j] - q->o[ky];
   float bz = tr_leaf_coord(lf, 1, kz)[j] - q->o[kz];
-  float cx = tr_leaf_coord(lf, 2, kx)[j] - q->o[kx], cy = tr_leaf_coord(lf, 2, ky)[j] - q->o[ky];
+  float cx = tr_leaf_coord(lf, 2, kx)[j] - q->o[kx],
+        cy = tr_leaf_coord(lf, 2, ky)[j] - q->o[ky];
   float cz = tr_leaf_coord(lf, 2, kz)[j] - q->o[kz];
   ax -= q->sx * az, ay -= q->sy * az;
   bx -= q->sx * bz, by -= q->sy * bz;
@@ -78,9 +83,9 @@ static void leaf_scalar(const tr_leaf_t *lf, tr_nray_t *r, const tr_lray_t *l,
 
 /* One ray through the subtree at ref, children nearest first by its own
  * entry distance (kernels.h). */
-static void single_one(const rt_trace_scene_t *sc, int32_t ref,
-                       tr_nray_t *r, const tr_lray_t *l, uint16_t a,
-                       rt_trace_hit_t *hit, int any) {
+static void single_one(const rt_trace_scene_t *sc, int32_t ref, tr_nray_t *r,
+                       const tr_lray_t *l, uint16_t a, rt_trace_hit_t *hit,
+                       int any) {
   int32_t stack[TR_STACK];
   int depth = 0;
   tr_nray_t *p = r + a;
@@ -106,12 +111,12 @@ static void single_one(const rt_trace_scene_t *sc, int32_t ref,
   }
 }
 
-static void single_scalar(const rt_trace_scene_t *sc, int32_t ref,
-                          tr_nray_t *r, const tr_lray_t *l,
-                          const uint16_t *act, uint32_t m,
+static void single_scalar(const rt_trace_scene_t *sc, int32_t ref, tr_nray_t *r,
+                          const tr_lray_t *l, const uint16_t *act, uint32_t m,
                           rt_trace_hit_t *hit, int any) {
   for (uint32_t k = 0; k < m; k++)
     single_one(sc, ref, r, l, act[k], hit, any);
 }
 
-const tr_kernels_t tr_kernels_scalar = {node_scalar, leaf_scalar, single_scalar};
+const tr_kernels_t tr_kernels_scalar = {node_scalar, leaf_scalar,
+                                        single_scalar};

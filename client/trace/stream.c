@@ -97,8 +97,12 @@ static int ws_room(tr_ws_t *w, size_t top, size_t more, size_t entries) {
   return 1;
 }
 
-static inline float minf(float a, float b) { return a < b ? a : b; }
-static inline float absf(float a) { return a < 0 ? -a : a; }
+static inline float minf(float a, float b) {
+  return a < b ? a : b;
+}
+static inline float absf(float a) {
+  return a < 0 ? -a : a;
+}
 
 /* Ray i into slot k: box-test line, Woop line, an empty hit. A ray with a
  * non-finite or zero direction, or an empty interval, is marked done.
@@ -131,7 +135,8 @@ static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
   q->k[3] = 0;
   q->sz = inv[kz], q->sx = d[kx] * inv[kz], q->sy = d[ky] * inv[kz];
   q->o[0] = o[0], q->o[1] = o[1], q->o[2] = o[2];
-  int ok = d[kz] != 0.0f && inv[kz] != 0.0f && absf(q->sx) <= 1.0f && absf(q->sy) <= 1.0f &&
+  int ok = d[kz] != 0.0f && inv[kz] != 0.0f && absf(q->sx) <= 1.0f &&
+           absf(q->sy) <= 1.0f &&
            absf(o[0]) + absf(o[1]) + absf(o[2]) < INFINITY && tn <= tf;
   if (!ok)
     p->tf = -INFINITY, p->tn = 0.0f;
@@ -235,7 +240,8 @@ static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
     int j = ord[c];
     if (cnt[j] == 0)
       continue;
-    memcpy(w->idx + top, w->scratch + (size_t)j * w->stride, 2 * (size_t)cnt[j]);
+    memcpy(w->idx + top, w->scratch + (size_t)j * w->stride,
+           2 * (size_t)cnt[j]);
     w->stk[(*depth)++] = (tr_entry_t){nd->child[j], top, cnt[j]};
     top += cnt[j];
     prefetch_child(job->scene, nd->child[j]); /* BVHs outgrow the caches */
@@ -257,8 +263,8 @@ static int traverse(tr_ws_t *w, const tr_job_t *job) {
     if (TR_IS_LEAF(e.ref)) {
       w->stats.leaf_visits++;
       w->stats.triangle_rays += e.cnt;
-      job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off,
-                   e.cnt, w->hit, job->any);
+      job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off, e.cnt,
+                   w->hit, job->any);
     } else if (e.cnt <= job->single_max) { /* too few for a stream */
       w->stats.single_rays += e.cnt;
       job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
@@ -301,7 +307,8 @@ static void *worker(void *arg) {
     if (grp >= n_groups || atomic_load(&job->failed))
       break;
     size_t begin = grp * g;
-    uint32_t n = (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
+    uint32_t n =
+        (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
     gather(&w, job, begin, n);
     w.stats.groups++;
     if (!traverse(&w, job)) {
@@ -321,11 +328,13 @@ static rt_code_t check_call(const rt_trace_scene_t *scene,
                             const rt_trace_rays_t *rays,
                             const rt_trace_options_t *opt, rt_error_t *err) {
   if (scene == NULL || rays == NULL || opt == NULL)
-    return rt_set_error(err, RT_EINVALID_ARGUMENT, "scene, rays and options "
-                                                   "must not be NULL");
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "scene, rays and options "
+                        "must not be NULL");
   if (rays->n > 0 && (rays->origins == NULL || rays->directions == NULL))
-    return rt_set_error(err, RT_EINVALID_ARGUMENT, "rays need origins and "
-                                                   "directions");
+    return rt_set_error(err, RT_EINVALID_ARGUMENT,
+                        "rays need origins and "
+                        "directions");
   if (rays->n > 0xffffffffu)
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "at most 2^32 - 1 rays a call, got %zu", rays->n);
@@ -340,7 +349,8 @@ static rt_code_t check_call(const rt_trace_scene_t *scene,
   if ((unsigned)opt->child_order > RT_TRACE_CHILDREN_STORED)
     return rt_set_error(err, RT_EINVALID_ARGUMENT, "unknown child_order %d",
                         (int)opt->child_order);
-  if ((unsigned)opt->isa > RT_TRACE_ISA_AVX2 || !rt_trace_isa_supported(opt->isa))
+  if ((unsigned)opt->isa > RT_TRACE_ISA_AVX2 ||
+      !rt_trace_isa_supported(opt->isa))
     return rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "isa %s is not supported on this CPU",
                         rt_trace_isa_name(opt->isa));
@@ -391,8 +401,8 @@ static rt_code_t trace(const rt_trace_scene_t *scene,
 
 rt_code_t rt_trace_intersect(const rt_trace_scene_t *scene,
                              const rt_trace_rays_t *rays,
-                             const rt_trace_options_t *opt,
-                             rt_trace_hit_t *hit, rt_error_t *err) {
+                             const rt_trace_options_t *opt, rt_trace_hit_t *hit,
+                             rt_error_t *err) {
   return trace(scene, rays, opt, hit, NULL, err);
 }
 

@@ -65,7 +65,7 @@ typedef struct {
   uint8_t *occluded;   /* any hit */
   int any;
   uint32_t single_max; /* lists this short go one ray at a time */
-  atomic_size_t next; /* the next group to take */
+  atomic_size_t next;  /* the next group to take */
   atomic_int failed;
   pthread_mutex_t lock;
   rt_trace_stats_t stats;

@@ -229,6 +229,7 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
  * 6.2), in the order it sends them, one uint64_t field each in rt_info_t;
  * 0 when the daemon does not report it. test_dispatch checks this list
  * against what the daemon sends, name for name. */
+/* clang-format off */
 #define RT_INFO_LIMIT_MAP(XX)                                                  \
   XX(max_rays)            /* rays in one build request */                     \
   XX(max_frame_bytes)     /* bytes of one request frame */                    \
@@ -256,6 +257,7 @@ rt_code_t rt_client_stat(rt_client_t *c, const char *name, uint64_t *value,
   XX(max_meta_fields)     /* fields in one request meta the daemon decodes */ \
   XX(max_leaf_size)       /* largest leaf_size option */                      \
   XX(max_depth)           /* largest max_depth option */
+/* clang-format on */
 
 /* What the daemon says about itself. */
 typedef struct {

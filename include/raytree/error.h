@@ -13,6 +13,7 @@ extern "C" {
  * for each, then YY(enum suffix, counter): the name in raytreed's Stats
  * that counts Error answers of the code (none: the daemon never answers
  * it). Use RT_ERROR_MAP(XX) for the first part alone. */
+/* clang-format off */
 #define RT_ERROR_TABLE(XX, YY)                                                 \
   XX(OK, "OK", "success") YY(OK, none)                                         \
   XX(INVALID_RAY, "INVALID_RAY", "the batch holds invalid rays")               \
@@ -33,10 +34,13 @@ extern "C" {
   XX(IO, "IO", "a file could not be read") YY(IO, none)                        \
   XX(PROTOCOL, "PROTOCOL", "the frame or message is malformed")                \
   YY(PROTOCOL, error_protocol)
+/* clang-format on */
 
 /* XX(enum suffix, wire name, default message) */
 #define RT_ERROR_NO_COUNTER_(code, counter)
+/* clang-format off */
 #define RT_ERROR_MAP(XX) RT_ERROR_TABLE(XX, RT_ERROR_NO_COUNTER_)
+/* clang-format on */
 
 typedef enum {
 #define XX(name, wire, msg) RT_E##name,

@@ -110,8 +110,8 @@ const char *rt_trace_isa_name(rt_trace_isa_t isa); /* a static string */
  * hit is caller-owned. */
 rt_code_t rt_trace_intersect(const rt_trace_scene_t *scene,
                              const rt_trace_rays_t *rays,
-                             const rt_trace_options_t *opt,
-                             rt_trace_hit_t *hit, rt_error_t *err);
+                             const rt_trace_options_t *opt, rt_trace_hit_t *hit,
+                             rt_error_t *err);
 
 /* Any hit (shadows, AO): occluded[i] = 1 when ray i hits anything in
  * [tnear, tfar], else 0. Same errors. occluded is caller-owned. */

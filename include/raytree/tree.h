@@ -58,6 +58,7 @@ typedef struct {
 } rt_batch_t;
 
 /* Phases of a build, in seconds of wall time. */
+/* clang-format off */
 #define RT_PHASE_MAP(XX)                                                       \
   XX(classify)                                                                 \
   XX(bounds)                                                                   \
@@ -67,6 +68,7 @@ typedef struct {
   XX(node_bounds)                                                              \
   XX(output)                                                                   \
   XX(total)
+/* clang-format on */
 
 typedef struct {
 #define XX(name) double name;
@@ -80,6 +82,7 @@ typedef struct {
  * 0 for arrays that always come when they apply). Every list of the tree's
  * arrays in raytree (freeing, dropping what was not asked for, the wire
  * encoder and decoder, the tests' diff) is generated from this one. */
+/* clang-format off */
 #define RT_TREE_ARRAY_MAP(XX)                                                  \
   XX(perm, uint32_t, "<u4", n_valid, 1, 0)                                     \
   XX(first, uint32_t, "<u4", n_nodes, 1, RT_WANT_NODES)                        \
@@ -91,6 +94,7 @@ typedef struct {
   XX(leaves, uint32_t, "<u4", n_leaves, 1, RT_WANT_LEAVES)                     \
   XX(invalid, uint32_t, "<u4", n_invalid, 1, 0)                                \
   XX(node_bounds, float, "<f4", n_nodes, 2 * RT_DIMS, RT_WANT_NODE_BOUNDS)
+/* clang-format on */
 
 /* The result of a build (docs/TREE.md section 8). Arrays not asked for are
  * NULL with their counts 0 (n_nodes stays set when only node_bounds were

@@ -10,8 +10,8 @@
 #include <string.h>
 #include <unistd.h>
 
-#include "server/daemon/log.h"
 #include "server/daemon/conn.h"
+#include "server/daemon/log.h"
 
 /* How long a goodbye waits for the client's EOF while draining its input,
  * at most (and never longer than --slow-timeout). */

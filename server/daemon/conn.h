@@ -16,8 +16,8 @@ static inline void conn_count(rt_server_t *s, rt_stat_id_t id, uint64_t n) {
 }
 
 /* conn.c */
-void conn_close(rt_conn_t *c);         /* uv_close once; freed when done */
-void conn_free_if_done(rt_conn_t *c);  /* closed and no slot refers to it */
+void conn_close(rt_conn_t *c);        /* uv_close once; freed when done */
+void conn_free_if_done(rt_conn_t *c); /* closed and no slot refers to it */
 void conn_close_if_farewell_done(rt_conn_t *c); /* goodbye once owed none */
 
 /* conn_read.c */
@@ -29,10 +29,10 @@ void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf);
 
 /* conn_write.c */
 rt_pending_t *slot_new(rt_conn_t *c, uint32_t request_id);
-void slot_free(rt_pending_t *p);        /* a slot out of the queue */
+void slot_free(rt_pending_t *p); /* a slot out of the queue */
 void slot_unlink(rt_conn_t *c, rt_pending_t *p);
 void slot_owe(rt_pending_t *p, uint64_t bytes); /* charge its answer */
-void slot_frame_release(rt_pending_t *p); /* the request bytes it holds */
+void slot_frame_release(rt_pending_t *p);       /* the request bytes it holds */
 uint64_t encoded_bytes(const rt_encoded_t *enc);
 uint64_t owed_share(const rt_conn_t *c); /* what c may owe before pausing */
 int over_marks(const rt_conn_t *c);      /* reading must stop */

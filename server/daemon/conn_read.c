@@ -34,7 +34,9 @@ void conn_frame_release(rt_conn_t *c) {
   c->frame_bytes = 0;
 }
 
-static void on_taker_close(uv_handle_t *h) { free(h->data); }
+static void on_taker_close(uv_handle_t *h) {
+  free(h->data);
+}
 
 /* Takes the descriptors libuv received with the bytes just read (an ipc
  * pipe collects them); they belong to the frame being read: the first is
@@ -109,8 +111,8 @@ static void frame_complete(rt_conn_t *c) {
   c->frame_fd = -1;
   c->frame_fd_errno = 0;
   c->frame_fds = 0;
-  rt_dispatch_frame(&s->dispatch, &r, &c->fh, p->frame,
-                    p->frame + c->data_off, &p->a);
+  rt_dispatch_frame(&s->dispatch, &r, &c->fh, p->frame, p->frame + c->data_off,
+                    &p->a);
   if (p->a.ready) /* nothing refers to the request bytes any more */
     slot_frame_release(p);
   slot_owe(p, p->a.ready ? encoded_bytes(&p->a.enc) : p->a.est_out);

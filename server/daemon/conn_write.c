@@ -31,8 +31,9 @@ static void slot_charge(rt_pending_t *p, uint64_t bytes) {
 /* The answer bytes c may owe before its reading stops: --max-queued-output,
  * and no more than an even share, among the connections that owe answers
  * (c counted), of --max-output-bytes less the reserve that dispatch.c keeps
- * for connections that owe nothing. So clients that never read hold at most their shares,
- * however many they are, and a well-behaved one still gets served. */
+ * for connections that owe nothing. So clients that never read hold at most
+ * their shares, however many they are, and a well-behaved one still gets
+ * served. */
 uint64_t owed_share(const rt_conn_t *c) {
   const rt_server_t *s = c->server;
   uint64_t max = s->cfg.max_output_bytes;
@@ -94,8 +95,7 @@ rt_pending_t *slot_new(rt_conn_t *c, uint32_t request_id) {
 }
 
 /* Answers with err and closes after it: the framing is lost. */
-void conn_refuse(rt_conn_t *c, const rt_error_t *err,
-                        rt_stat_id_t why) {
+void conn_refuse(rt_conn_t *c, const rt_error_t *err, rt_stat_id_t why) {
   conn_count(c->server, why, 1);
   rt_log(RT_LOG_WARN, "closing a connection: %s: %s", rt_code_name(err->code),
          err->msg);

@@ -138,8 +138,8 @@ static rt_code_t check_memory(rt_dispatch_t *d, const rt_request_t *r,
   uint64_t need = a->est_work = rt_build_work_bytes(n, &a->job.opt);
   /* A shared-memory build's answer is a meta message; its arrays go into
    * the region, which is already counted. */
-  a->est_out = a->region ? RT_SHM_ANSWER_BYTES
-                         : rt_build_answer_bytes(n, &a->job.opt);
+  a->est_out =
+      a->region ? RT_SHM_ANSWER_BYTES : rt_build_answer_bytes(n, &a->job.opt);
   if (need > d->cfg->max_build_bytes) {
     count(d, RT_STAT_limit_build_bytes, 1);
     return rt_set_error(err, RT_EOUT_OF_MEMORY,
@@ -159,16 +159,15 @@ static rt_code_t check_memory(rt_dispatch_t *d, const rt_request_t *r,
     left += heap_free < host_part ? heap_free : host_part;
   if (left != UINT64_MAX && need + d->work_held > left) {
     count(d, RT_STAT_limit_build_bytes, 1);
-    return rt_set_error(err, d->work_held ? RT_EBUSY : RT_EOUT_OF_MEMORY,
-                        "a build of %u rays with leaf_size %u needs about %llu "
-                        "bytes of memory; the daemon's address-space limit "
-                        "(RLIMIT_AS) leaves %llu%s: send fewer rays or a "
-                        "larger leaf_size, or raise the limit",
-                        n, a->job.opt.leaf_size, (unsigned long long)need,
-                        (unsigned long long)(left > d->work_held
-                                                 ? left - d->work_held
-                                                 : 0),
-                        d->work_held ? " beside the builds queued" : "");
+    return rt_set_error(
+        err, d->work_held ? RT_EBUSY : RT_EOUT_OF_MEMORY,
+        "a build of %u rays with leaf_size %u needs about %llu "
+        "bytes of memory; the daemon's address-space limit "
+        "(RLIMIT_AS) leaves %llu%s: send fewer rays or a "
+        "larger leaf_size, or raise the limit",
+        n, a->job.opt.leaf_size, (unsigned long long)need,
+        (unsigned long long)(left > d->work_held ? left - d->work_held : 0),
+        d->work_held ? " beside the builds queued" : "");
   }
   return check_output(d, r, a->est_out, err);
 }
@@ -177,9 +176,9 @@ static void submit_build(rt_dispatch_t *d, const rt_request_t *r,
                          rt_answer_t *a);
 
 static void handle_BUILD_REQUEST(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                         const uint8_t *meta, const uint8_t *data,
-                         rt_answer_t *a) {
+                                 const rt_frame_header_t *h,
+                                 const uint8_t *meta, const uint8_t *data,
+                                 rt_answer_t *a) {
   rt_proto_limits_t limits = {d->cfg->max_rays};
   rt_error_t err = {0};
   uint32_t n = 0;
@@ -227,7 +226,7 @@ static void submit_build(rt_dispatch_t *d, const rt_request_t *r,
 
 /* What a shared-memory request on TCP is told. */
 #define RT_SHM_UNIX_ONLY                                                       \
-  "shared-memory regions work only on the Unix socket (descriptors cannot "  \
+  "shared-memory regions work only on the Unix socket (descriptors cannot "    \
   "travel over TCP): send inline BUILD_REQUEST frames"
 
 /* Registers the memfd that came with the frame (section 12.2). */
@@ -257,9 +256,9 @@ static rt_code_t fd_not_kept(const rt_request_t *r, rt_error_t *err) {
 }
 
 static void handle_REGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                            const uint8_t *meta, const uint8_t *data,
-                            rt_answer_t *a) {
+                                   const rt_frame_header_t *h,
+                                   const uint8_t *meta, const uint8_t *data,
+                                   rt_answer_t *a) {
   (void)data;
   rt_error_t err = {0};
   uint64_t want = 0, size = 0;
@@ -289,8 +288,7 @@ static void handle_REGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
     rc = fd_not_kept(r, &err);
   if (rc == RT_EOK) {
     rt_shm_limits_t lim = {d->cfg->max_regions, d->cfg->max_shm_bytes,
-                           d->cfg->max_buffered_bytes,
-                           d->cfg->max_frame_bytes};
+                           d->cfg->max_buffered_bytes, d->cfg->max_frame_bytes};
     rc = rt_regions_add(r->regions, &lim, fd, want, &id, &size, &err);
     fd = -1; /* closed by rt_regions_add */
   }
@@ -304,9 +302,9 @@ static void handle_REGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
 }
 
 static void handle_UNREGISTER_REGION(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                              const uint8_t *meta, const uint8_t *data,
-                              rt_answer_t *a) {
+                                     const rt_frame_header_t *h,
+                                     const uint8_t *meta, const uint8_t *data,
+                                     rt_answer_t *a) {
   (void)data;
   rt_error_t err = {0};
   uint32_t id = 0;
@@ -359,9 +357,9 @@ static uint32_t *perm_in_region(void *ctx, const rt_tree_t *t) {
 /* A build whose rays are read in place from a region and whose answer
  * goes into it (docs/PROTOCOL.md section 12.3). */
 static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                             const uint8_t *meta, const uint8_t *data,
-                             rt_answer_t *a) {
+                                     const rt_frame_header_t *h,
+                                     const uint8_t *meta, const uint8_t *data,
+                                     rt_answer_t *a) {
   (void)data;
   rt_proto_limits_t limits = {d->cfg->max_rays};
   rt_proto_shm_build_t req;
@@ -373,8 +371,8 @@ static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, rt_request_t *r,
     count(d, RT_STAT_limit_rays, 1);
   if (rc == RT_EOK && !r->is_unix)
     rc = rt_set_error(&err, RT_EINVALID_ARGUMENT, RT_SHM_UNIX_ONLY);
-  if (rc == RT_EOK && (g = rt_regions_find(r->regions, req.region, &err)) ==
-                          NULL)
+  if (rc == RT_EOK &&
+      (g = rt_regions_find(r->regions, req.region, &err)) == NULL)
     rc = err.code;
   if (rc == RT_EOK)
     rc = rt_region_check_build(g, &req, &err);
@@ -408,17 +406,15 @@ static void handle_BUILD_SHM_REQUEST(rt_dispatch_t *d, rt_request_t *r,
 }
 
 static void handle_PING(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                        const uint8_t *meta, const uint8_t *data,
-                        rt_answer_t *a) {
+                        const rt_frame_header_t *h, const uint8_t *meta,
+                        const uint8_t *data, rt_answer_t *a) {
   (void)d, (void)r, (void)data;
   encoded(a, rt_proto_encode_pong(meta, h->meta_len, h->request_id, &a->enc));
 }
 
 static void handle_INFO_REQUEST(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                        const uint8_t *meta, const uint8_t *data,
-                        rt_answer_t *a) {
+                                const rt_frame_header_t *h, const uint8_t *meta,
+                                const uint8_t *data, rt_answer_t *a) {
   (void)r, (void)meta, (void)data;
   rt_proto_named_t limits[RT_INFO_LIMITS];
   rt_config_info_limits(d->cfg, limits);
@@ -428,9 +424,9 @@ static void handle_INFO_REQUEST(rt_dispatch_t *d, rt_request_t *r,
 }
 
 static void handle_STATS_REQUEST(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                         const uint8_t *meta, const uint8_t *data,
-                         rt_answer_t *a) {
+                                 const rt_frame_header_t *h,
+                                 const uint8_t *meta, const uint8_t *data,
+                                 rt_answer_t *a) {
   (void)r, (void)meta, (void)data;
   rt_stats_view_t v;
   rt_stats_view(d->stats, &v);
@@ -449,22 +445,20 @@ static const char request_names[] = RT_MSG_MAP(XX);
 #undef XX
 
 static void handle_unknown(rt_dispatch_t *d, rt_request_t *r,
-                         const rt_frame_header_t *h,
-                           const uint8_t *meta, const uint8_t *data,
-                           rt_answer_t *a) {
+                           const rt_frame_header_t *h, const uint8_t *meta,
+                           const uint8_t *data, rt_answer_t *a) {
   (void)r, (void)meta, (void)data;
   rt_error_t err;
   rt_set_error(&err, RT_EPROTOCOL,
-               "frame type %u (%s) is not a request: send one of %.*s",
-               h->type, rt_msg_type_name(h->type),
-               (int)sizeof(request_names) - 3, request_names);
+               "frame type %u (%s) is not a request: send one of %.*s", h->type,
+               rt_msg_type_name(h->type), (int)sizeof(request_names) - 3,
+               request_names);
   rt_answer_error(d, a, RT_EPROTOCOL, err.msg);
 }
 
 typedef void (*handler_t)(rt_dispatch_t *d, rt_request_t *r,
-                          const rt_frame_header_t *h,
-                          const uint8_t *meta, const uint8_t *data,
-                          rt_answer_t *a);
+                          const rt_frame_header_t *h, const uint8_t *meta,
+                          const uint8_t *data, rt_answer_t *a);
 
 /* Each request type's handler, from RT_MSG_MAP; answers have none. */
 #define RT_HANDLER_REQUEST(name) [RT_MSG_##name] = handle_##name,

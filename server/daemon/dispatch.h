@@ -68,18 +68,18 @@ typedef struct {
  * or `queued` is set and the job is on the device: the frame's rays must
  * live until rt_dispatch_job_done. */
 typedef struct {
-  uint32_t request_id; /* echoed in the answer */
-  int ready;           /* enc holds the answer */
-  int queued;          /* job handed to submit, not yet done */
-  rt_encoded_t enc;    /* the answer frame: header + meta, then parts */
-  rt_job_t job;        /* the build, for a build request */
-  uint64_t est_out;    /* a queued build: its answer's size, estimated */
-  uint64_t est_work;   /* a queued build: the memory it needs, estimated */
-  rt_regions_t *regions; /* a shared-memory build: its connection's */
-  rt_shm_region_t *region;   /* and its region, referenced until freed */
+  uint32_t request_id;     /* echoed in the answer */
+  int ready;               /* enc holds the answer */
+  int queued;              /* job handed to submit, not yet done */
+  rt_encoded_t enc;        /* the answer frame: header + meta, then parts */
+  rt_job_t job;            /* the build, for a build request */
+  uint64_t est_out;        /* a queued build: its answer's size, estimated */
+  uint64_t est_work;       /* a queued build: the memory it needs, estimated */
+  rt_regions_t *regions;   /* a shared-memory build: its connection's */
+  rt_shm_region_t *region; /* and its region, referenced until freed */
   uint64_t out_offset, out_size; /* where its answer goes in the region */
-  int in_region;       /* the whole answer fit there: it goes there, else
-                          inline (set on the device thread, read after) */
+  int in_region; /* the whole answer fit there: it goes there, else
+                    inline (set on the device thread, read after) */
 } rt_answer_t;
 
 /* Estimates from a build request alone, before any work: the bytes of its

@@ -5,9 +5,9 @@
 #include <dirent.h>
 #include <errno.h>
 #include <malloc.h>
-#include <stddef.h>
 #include <pthread.h>
 #include <signal.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -17,9 +17,9 @@
 #include <sys/un.h>
 #include <unistd.h>
 
+#include "proto/util.h"
 #include "server/daemon/log.h"
 #include "server/daemon/server.h"
-#include "proto/util.h"
 
 void rt_block_signals(int block) {
   sigset_t set;
@@ -204,9 +204,9 @@ static int bind_unix(rt_server_t *s) {
   /* The socket is born with --socket-mode's permissions or fewer: no window
    * in which the umask's wider ones let others connect. */
   mode_t old_umask = umask(0777 & ~s->cfg.socket_mode);
-  int r = fd < 0 ? -errno
-                 : bind(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0 ? -errno
-                                                                    : 0;
+  int r = fd < 0                                             ? -errno
+          : bind(fd, (struct sockaddr *)&sa, sizeof(sa)) < 0 ? -errno
+                                                             : 0;
   umask(old_umask);
   struct stat st;
   if (r == 0 && stat(path, &st) == 0) {
@@ -324,8 +324,12 @@ static void start_signals(rt_server_t *s) {
  * mask of the thread that made it: start it now, while this thread still
  * blocks the signals of RT_SIGNAL_MAP, so they reach the loop thread
  * alone. */
-static void pool_noop(uv_work_t *req) { (void)req; }
-static void pool_started(uv_work_t *req, int status) { (void)req, (void)status; }
+static void pool_noop(uv_work_t *req) {
+  (void)req;
+}
+static void pool_started(uv_work_t *req, int status) {
+  (void)req, (void)status;
+}
 
 static void start_pool(rt_server_t *s) {
   static uv_work_t first;
@@ -407,15 +411,15 @@ int rt_server_start(rt_server_t *s, uv_loop_t *loop, rt_engine_t *engine,
   s->engine = engine;
   s->stats.started = rt_now_s();
   s->on_settled = maybe_finish;
-  s->dispatch = (rt_dispatch_t){.cfg = &s->cfg,
-                                .stats = &s->stats,
-                                .device_name = rt_engine_device_name(engine),
-                                .device_is_gpu =
-                                    rt_engine_device_is_gpu(engine),
-                                .submit = submit_build,
-                                .queue_depth = queue_depth,
-                                .memory_left = memory_left,
-                                .data = s};
+  s->dispatch =
+      (rt_dispatch_t){.cfg = &s->cfg,
+                      .stats = &s->stats,
+                      .device_name = rt_engine_device_name(engine),
+                      .device_is_gpu = rt_engine_device_is_gpu(engine),
+                      .submit = submit_build,
+                      .queue_depth = queue_depth,
+                      .memory_left = memory_left,
+                      .data = s};
   if (bind_unix(s) < 0 || (cfg->tcp && bind_tcp(s) < 0)) {
     unlink_own_socket(s); /* a failed start leaves no socket file */
     return -1;

@@ -6,9 +6,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "proto/util.h"
 #include "server/daemon/log.h"
 #include "server/daemon/server.h"
-#include "proto/util.h"
 
 /* The first request of `rays` rays reads its frame (24 bytes a ray) into
  * a buffer that conn.c grows by doubling as the bytes come (realloc, from
@@ -81,9 +81,10 @@ static int warm_up(rt_engine_t *engine, const rt_config_t *cfg) {
   rt_tree_free(&wt);
   size_t hint = cfg->warm_rays < cfg->max_rays ? cfg->warm_rays : cfg->max_rays;
   if (hint > 64 && rt_engine_warm(engine, hint, &err) != RT_EOK)
-    rt_log(RT_LOG_WARN, "warming up for %zu rays failed (%s: %s): the first "
-           "large builds will be slower; lower --warm-rays", hint,
-           rt_code_name(err.code), err.msg);
+    rt_log(RT_LOG_WARN,
+           "warming up for %zu rays failed (%s: %s): the first "
+           "large builds will be slower; lower --warm-rays",
+           hint, rt_code_name(err.code), err.msg);
   else if (hint > 64)
     prefault_heap(hint);
   return 0;

@@ -16,9 +16,9 @@ static void device_thread(void *arg) {
     q->running = 1;
     uv_mutex_unlock(&q->lock);
 
-    job->rc = rt_engine_build_into(q->engine, &job->batch, &job->opt,
-                                   job->perm_place, job->perm_ctx,
-                                   &job->tree, &job->err);
+    job->rc =
+        rt_engine_build_into(q->engine, &job->batch, &job->opt, job->perm_place,
+                             job->perm_ctx, &job->tree, &job->err);
 
     size_t held = rt_engine_held_bytes(q->engine);
     uv_mutex_lock(&q->lock);

@@ -21,11 +21,11 @@ struct rt_job {
   rt_tree_t tree;   /* the tree when rc == RT_EOK; the job's owner frees
                        it with rt_job_tree_free */
   rt_perm_place_fn perm_place; /* where perm goes (rt_engine_build_into), */
-  void *perm_ctx;               /* with its context; NULL: the tree's own */
-  uint32_t *perm_into; /* the caller's memory perm_place may give */
+  void *perm_ctx;              /* with its context; NULL: the tree's own */
+  uint32_t *perm_into;         /* the caller's memory perm_place may give */
   atomic_int abandoned; /* the loop thread's word that the client is gone:
                            perm_place then gives no room in its region */
-  void *owner;      /* for on_done: the connection's answer slot */
+  void *owner;          /* for on_done: the connection's answer slot */
 };
 
 typedef struct rt_queue rt_queue_t;

@@ -2,9 +2,9 @@
  * listeners, signals and the lifecycle (start, shutdown, the socket file);
  * conn.c, conn_read.c and conn_write.c own connections (conn.h): framing,
  * answers in request order, budgets, backpressure and timeouts, and report
- * upward only through rt_server_t.on_settled; dispatch.c answers each whole frame; settings.h
- * lists every flag. None knows about kernels: builds go through the device
- * queue (queue.h). */
+ * upward only through rt_server_t.on_settled; dispatch.c answers each whole
+ * frame; settings.h lists every flag. None knows about kernels: builds go
+ * through the device queue (queue.h). */
 #ifndef RT_SERVER_H
 #define RT_SERVER_H
 
@@ -13,15 +13,15 @@
 #include <sys/types.h>
 #include <uv.h>
 
-#include "server/engine/engine.h"
-#include "proto/frame.h"
 #include "proto/codec.h"
-#include "server/daemon/queue.h"
-#include "server/daemon/stats.h"
+#include "proto/frame.h"
 #include "server/daemon/dispatch.h"
 #include "server/daemon/peer.h"
+#include "server/daemon/queue.h"
 #include "server/daemon/settings.h"
 #include "server/daemon/shm.h"
+#include "server/daemon/stats.h"
+#include "server/engine/engine.h"
 
 /* XX(signal, action): what each signal does to the daemon. STOP: stop
  * accepting, answer every accepted request, exit 0 (docs/PROTOCOL.md
@@ -33,6 +33,7 @@
  * answers owed; a CPU-time limit (SIGXCPU) or a power failure (SIGPWR) asks
  * for an orderly stop. libLLVM's handlers would kill at once, or worse,
  * undo the other handlers. SIGPIPE is ignored outright (start_signals). */
+/* clang-format off */
 #define RT_SIGNAL_MAP(XX)                                                      \
   XX(SIGTERM, STOP)                                                            \
   XX(SIGINT, STOP)                                                             \
@@ -47,6 +48,7 @@
   XX(SIGPROF, IGNORE)                                                          \
   XX(SIGIO, IGNORE)                                                            \
   XX(SIGXFSZ, IGNORE)
+/* clang-format on */
 #define RT_SIGNAL_STOP 1
 #define RT_SIGNAL_IGNORE 0
 enum {
@@ -80,8 +82,9 @@ struct rt_pending {
 #define RT_CONN_CLOSED 8u   /* the close callback ran */
 #define RT_CONN_EOF 16u     /* the client finished sending */
 #define RT_CONN_DRAIN 32u   /* goodbye sent: discard input until EOF */
-#define RT_CONN_REFUSED 64u /* over a connection cap: counts toward none,
-                               closed once its Error is written */
+#define RT_CONN_REFUSED                                                        \
+  64u /* over a connection cap: counts toward none,                            \
+         closed once its Error is written */
 
 struct rt_conn {
   union {
@@ -146,29 +149,29 @@ struct rt_server {
   int sock_bound;                    /* the socket file below is ours */
   dev_t sock_dev;                    /* its device and inode, as bound */
   ino_t sock_ino;
-  unsigned fd_room;                  /* connections the open-file limit
-                                        leaves room for; 0: no limit known */
-  unsigned accept_failures;          /* since the last log line about them */
-  uint64_t accept_logged_ns;         /* that line's time */
-  uv_timer_t tick;     /* timeouts */
-  rt_conn_t *conns;    /* open connections */
-  unsigned n_conns;    /* open connections */
-  unsigned n_refused;  /* of those, refused ones writing their Error */
-  unsigned live_conns; /* connection structs not yet freed (a closed
-                          one lives while a build refers to it) */
+  unsigned fd_room;          /* connections the open-file limit
+                                leaves room for; 0: no limit known */
+  unsigned accept_failures;  /* since the last log line about them */
+  uint64_t accept_logged_ns; /* that line's time */
+  uv_timer_t tick;           /* timeouts */
+  rt_conn_t *conns;          /* open connections */
+  unsigned n_conns;          /* open connections */
+  unsigned n_refused;        /* of those, refused ones writing their Error */
+  unsigned live_conns;       /* connection structs not yet freed (a closed
+                                one lives while a build refers to it) */
   /* The connection layer's one call upward: a connection was freed or a
    * build finished, so shutdown may be complete. Set by loop.c. */
   void (*on_settled)(rt_server_t *s);
-  int finished;        /* shutdown complete: handles closing */
-  int stopping;        /* SIGTERM or SIGINT seen */
+  int finished; /* shutdown complete: handles closing */
+  int stopping; /* SIGTERM or SIGINT seen */
   rt_stats_t stats;
-  uint64_t buffered;  /* request bytes held now: frames being read or
-                         waiting for the device */
-  uint64_t owed_out;  /* answer bytes owed over all connections */
-  unsigned n_owing;   /* connections whose owed_out is not 0 */
-  unsigned held_fds;  /* descriptors held for frames still being read */
+  uint64_t buffered; /* request bytes held now: frames being read or
+                        waiting for the device */
+  uint64_t owed_out; /* answer bytes owed over all connections */
+  unsigned n_owing;  /* connections whose owed_out is not 0 */
+  unsigned held_fds; /* descriptors held for frames still being read */
   uint64_t output_refusals_seen; /* limit_output at the last tick */
-  char tcp_name[128]; /* the bound TCP address, for the ready line */
+  char tcp_name[128];            /* the bound TCP address, for the ready line */
 };
 
 /* Blocks (1) or unblocks (0) the signals of RT_SIGNAL_MAP in the calling

@@ -29,8 +29,14 @@ typedef struct {
 
 static const setting_t settings[] = {
 #define XX(name, kind, def, lo, hi, info, metavar, shown, help)                \
-  {#name,  KIND_##kind, offsetof(rt_config_t, name), (uint64_t)(lo),           \
-   (uint64_t)(hi), metavar, shown, help},
+  {#name,                                                                      \
+   KIND_##kind,                                                                \
+   offsetof(rt_config_t, name),                                                \
+   (uint64_t)(lo),                                                             \
+   (uint64_t)(hi),                                                             \
+   metavar,                                                                    \
+   shown,                                                                      \
+   help},
     RT_SETTINGS_MAP(XX)
 #undef XX
 };
@@ -66,8 +72,8 @@ static void flag_of(const setting_t *s, char *buf, size_t len) {
 }
 
 /* The default of s in c, as --help shows it. */
-static void shown_default(const setting_t *s, const rt_config_t *c,
-                          char *buf, size_t len) {
+static void shown_default(const setting_t *s, const rt_config_t *c, char *buf,
+                          size_t len) {
   const char *at = (const char *)c + s->offset;
   if (s->shown) {
     snprintf(buf, len, "%s", s->shown);
@@ -135,8 +141,9 @@ static int set_value(const setting_t *s, const char *flag, const char *v,
   case KIND_U32:
   case KIND_U64:
     if (parse_number(v, s->kind == KIND_OCTAL ? 8 : 10, s->lo, s->hi, &x)) {
-      fprintf(stderr, "raytreed: %s takes a%s number in %llu .. %llu, "
-                      "got '%s'\n",
+      fprintf(stderr,
+              "raytreed: %s takes a%s number in %llu .. %llu, "
+              "got '%s'\n",
               flag, s->kind == KIND_OCTAL ? "n octal" : "",
               (unsigned long long)s->lo, (unsigned long long)s->hi, v);
       return -1;
@@ -156,8 +163,9 @@ static int set_value(const setting_t *s, const char *flag, const char *v,
     return 0;
   case KIND_LEVEL:
     if (rt_log_parse(v) < 0) {
-      fprintf(stderr, "raytreed: %s takes error, warn, info or debug, got "
-                      "'%s'\n",
+      fprintf(stderr,
+              "raytreed: %s takes error, warn, info or debug, got "
+              "'%s'\n",
               flag, v);
       return -1;
     }
@@ -196,8 +204,7 @@ rt_config_action_t rt_config_parse(rt_config_t *c, int argc, char **argv) {
     char flag[64];
     const setting_t *s = find_setting(a, flag, sizeof(flag));
     if (s == NULL) {
-      fprintf(stderr, "raytreed: unknown option %s (see raytreed --help)\n",
-              a);
+      fprintf(stderr, "raytreed: unknown option %s (see raytreed --help)\n", a);
       return RT_CONFIG_EXIT_USAGE;
     }
     const char *eq = strchr(a, '=');

@@ -8,8 +8,8 @@
 #include <stdio.h>
 
 #include "proto/codec.h"
-#include "server/engine/engine.h"
 #include "server/daemon/log.h"
+#include "server/engine/engine.h"
 
 /* Derived defaults, applied after parsing when a setting is left at 0. */
 #define RT_FRAME_BYTES_FOR(max_rays) (24ull * (max_rays) + (1u << 20))
@@ -20,6 +20,7 @@
  * says whether Info reports it: NONE, VALUE (under its name) or MS (seconds
  * as "NAME_ms"); shown: the default as --help prints it, NULL to print the
  * value. */
+/* clang-format off */
 #define RT_SETTINGS_MAP(XX)                                                    \
   XX(socket, STR, NULL, 0, 0, NONE, "PATH", "none",                            \
      "the Unix socket to serve on (required)")                                 \
@@ -76,13 +77,16 @@
      "buffers a batch this large needs (0: only a 64-ray build)")             \
   XX(warm_cache, FLAG, 0, 0, 0, NONE, "", "off",                               \
      "compile the kernels into $POCL_CACHE_DIR and exit")
+/* clang-format on */
 
 /* Limits of the contract that Info reports after the settings. */
+/* clang-format off */
 #define RT_FIXED_LIMITS_MAP(XX)                                                \
   XX(max_meta_bytes, RT_MAX_META_BYTES)                                        \
   XX(max_meta_fields, RT_MAX_META_FIELDS)                                      \
   XX(max_leaf_size, RT_MAX_LEAF_SIZE)                                          \
   XX(max_depth, RT_MAX_DEPTH)
+/* clang-format on */
 
 #define RT_SETTING_TYPE_STR const char *
 #define RT_SETTING_TYPE_OCTAL unsigned
@@ -122,8 +126,8 @@ void rt_config_derive(rt_config_t *c);
 
 /* What the command line asks for. */
 typedef enum {
-  RT_CONFIG_RUN,     /* serve (or warm the cache) with *c */
-  RT_CONFIG_EXIT_OK, /* --help or --version printed: exit 0 */
+  RT_CONFIG_RUN,       /* serve (or warm the cache) with *c */
+  RT_CONFIG_EXIT_OK,   /* --help or --version printed: exit 0 */
   RT_CONFIG_EXIT_USAGE /* a bad flag or value, said on stderr: exit 2 */
 } rt_config_action_t;
 

@@ -15,10 +15,10 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
-#include <uv.h>
 #include <sys/stat.h>
 #include <sys/vfs.h>
 #include <unistd.h>
+#include <uv.h>
 
 #include <linux/magic.h>
 
@@ -93,7 +93,7 @@ static rt_code_t check_fd(const rt_regions_t *r, const rt_shm_limits_t *lim,
 
 /* A free slot of the table (allocated at the first registration). */
 static rt_shm_region_t *free_slot(rt_regions_t *r, const rt_shm_limits_t *lim,
-                              rt_error_t *err) {
+                                  rt_error_t *err) {
   if (r->slot == NULL) {
     r->slot = calloc(lim->max_regions, sizeof(*r->slot));
     if (r->slot == NULL) {
@@ -125,11 +125,11 @@ rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
    * first build that reads or writes it, on the device thread. */
   if (rc == RT_EOK && (base = mmap(NULL, (size_t)*size, PROT_READ | PROT_WRITE,
                                    MAP_SHARED, fd, 0)) == MAP_FAILED)
-    rc = rt_set_error(err, errno == ENOMEM ? RT_EOUT_OF_MEMORY
-                                           : RT_EINVALID_ARGUMENT,
-                      "cannot map the memfd (%s): send a memfd opened for "
-                      "reading and writing, not sealed against writes",
-                      strerror(errno));
+    rc = rt_set_error(
+        err, errno == ENOMEM ? RT_EOUT_OF_MEMORY : RT_EINVALID_ARGUMENT,
+        "cannot map the memfd (%s): send a memfd opened for "
+        "reading and writing, not sealed against writes",
+        strerror(errno));
   close(fd);
   if (rc != RT_EOK)
     return rc;
@@ -143,7 +143,8 @@ rt_code_t rt_regions_add(rt_regions_t *r, const rt_shm_limits_t *lim, int fd,
   return RT_EOK;
 }
 
-rt_shm_region_t *rt_regions_find(rt_regions_t *r, uint32_t id, rt_error_t *err) {
+rt_shm_region_t *rt_regions_find(rt_regions_t *r, uint32_t id,
+                                 rt_error_t *err) {
   for (uint32_t i = 0; id != 0 && i < r->n_slots; i++)
     if (r->slot[i].id == id && !r->slot[i].gone)
       return &r->slot[i];
@@ -182,11 +183,11 @@ rt_code_t rt_region_check_build(const rt_shm_region_t *g,
   rt_code_t rc;
   if ((rc = check_range("origins_offset", req->origins_offset, ray_bytes, 4,
                         g->size, err)) != RT_EOK ||
-      (rc = check_range("directions_offset", req->directions_offset,
-                        ray_bytes, 4, g->size, err)) != RT_EOK)
+      (rc = check_range("directions_offset", req->directions_offset, ray_bytes,
+                        4, g->size, err)) != RT_EOK)
     return rc;
-  return check_range("out_offset", req->out_offset, req->out_size,
-                     8, g->size, err);
+  return check_range("out_offset", req->out_offset, req->out_size, 8, g->size,
+                     err);
 }
 
 /* An unmapping handed to libuv's thread pool. */

@@ -15,15 +15,15 @@
 #include "proto/codec.h"
 
 typedef struct {
-  uint32_t id;    /* 0: a free slot */
-  int gone;       /* unregistered: unmapped once refs drop to 0 */
-  unsigned refs;  /* builds queued or running on it */
-  uint8_t *base;  /* the mapping (MAP_SHARED, read and write) */
-  uint64_t size;  /* bytes mapped: the file's size when registered */
+  uint32_t id;   /* 0: a free slot */
+  int gone;      /* unregistered: unmapped once refs drop to 0 */
+  unsigned refs; /* builds queued or running on it */
+  uint8_t *base; /* the mapping (MAP_SHARED, read and write) */
+  uint64_t size; /* bytes mapped: the file's size when registered */
 } rt_shm_region_t;
 
 typedef struct {
-  rt_shm_region_t *slot;  /* max_regions slots, allocated at the first */
+  rt_shm_region_t *slot; /* max_regions slots, allocated at the first */
   uint32_t n_slots;
   uint32_t next_id;   /* ids count up from 1, never reused */
   uint64_t mapped;    /* bytes mapped for this connection */

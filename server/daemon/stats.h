@@ -8,6 +8,7 @@
 #include "proto/codec.h"
 
 /* XX(name): one counter each, reported under that name. */
+/* clang-format off */
 #define RT_COUNTER_MAP(XX)                                                     \
   XX(connections_accepted)                                                     \
   XX(connections_closed)                                                       \
@@ -45,6 +46,7 @@
                                fit the output area: answered inline */   \
   XX(closed_stalled)        /* closed for reading none of their answers  \
                                while --max-output-bytes ran short */
+/* clang-format on */
 
 typedef enum {
 #define XX(name) RT_STAT_##name,

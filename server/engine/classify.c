@@ -28,8 +28,7 @@ static rt_code_t reserve_classify(rt_engine_t *e, const rt_build_t *b,
                               err)) ||
       (rc = rt_device_reserve(d, RT_BUF_offsets,
                               sizeof(uint32_t) * RT_GROUPS * items, err)) ||
-      (rc = rt_upload(e, RT_BUF_done, &(uint32_t){0}, sizeof(uint32_t),
-                      err)) ||
+      (rc = rt_upload(e, RT_BUF_done, &(uint32_t){0}, sizeof(uint32_t), err)) ||
       (rc = rt_device_reserve(d, RT_BUF_records,
                               want_records ? 8 * sizeof(float) * stride : 32,
                               err)))
@@ -144,8 +143,8 @@ static void varying_dims(rt_build_t *b,
  * RT_OVERLAP_MAX). */
 rt_code_t rt_stage_keys(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
   rt_code_t rc = rt_device_reserve(
-      &e->dev, RT_BUF_hist, sizeof(uint32_t) * ((size_t)b->items << b->hist_bits),
-      err);
+      &e->dev, RT_BUF_hist,
+      sizeof(uint32_t) * ((size_t)b->items << b->hist_bits), err);
   if (rc != RT_EOK)
     return rc;
   rt_args_t a = rt_args(e, RT_K_rt_keys);

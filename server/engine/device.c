@@ -15,8 +15,8 @@ extern const char rt_embedded_kernels[];
 /* The program's files, concatenated in this order (common.cl first); the
  * Makefile's KERNELS lists the same for the embedded copy. */
 static const char *const kernel_files[] = {
-    "common.cl", "bounds.cl", "classify.cl",      "keys.cl",
-    "sort.cl",   "subtree.cl",  "tree.cl",        "node_bounds.cl",
+    "common.cl", "bounds.cl",  "classify.cl", "keys.cl",
+    "sort.cl",   "subtree.cl", "tree.cl",     "node_bounds.cl",
 };
 
 static const char *const kernel_names[] = {
@@ -30,6 +30,7 @@ const char *rt_kernel_name(rt_kernel_id_t k) {
 }
 
 /* The CL error codes raytree can meet, by name. */
+/* clang-format off */
 #define RT_CL_ERROR_MAP(XX)                                                    \
   XX(CL_SUCCESS)                                                               \
   XX(CL_DEVICE_NOT_FOUND)                                                      \
@@ -61,6 +62,7 @@ const char *rt_kernel_name(rt_kernel_id_t k) {
   XX(CL_INVALID_OPERATION)                                                     \
   XX(CL_INVALID_BUILD_OPTIONS)                                                 \
   XX(CL_INVALID_GLOBAL_WORK_SIZE)
+/* clang-format on */
 
 const char *rt_cl_error_name(cl_int status) {
   switch (status) {
@@ -252,13 +254,13 @@ static rt_code_t kernel_source(const rt_engine_config_t *cfg, char **src,
 /* The program's build log, whole and NUL-terminated (free it), or NULL. */
 static char *build_log(const rt_device_t *dev) {
   size_t size = 0;
-  if (clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
-                            0, NULL, &size) != CL_SUCCESS)
+  if (clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG, 0,
+                            NULL, &size) != CL_SUCCESS)
     return NULL;
   char *log = malloc(size + 1);
-  if (log != NULL && clGetProgramBuildInfo(dev->program, dev->device,
-                                           CL_PROGRAM_BUILD_LOG, size, log,
-                                           NULL) != CL_SUCCESS) {
+  if (log != NULL &&
+      clGetProgramBuildInfo(dev->program, dev->device, CL_PROGRAM_BUILD_LOG,
+                            size, log, NULL) != CL_SUCCESS) {
     free(log);
     return NULL;
   }
@@ -274,8 +276,7 @@ static rt_code_t build_program(rt_device_t *dev, const char *text,
   cl_int st;
   const char *parts[] = {rt_embedded_layout, text};
   for (;;) {
-    dev->program =
-        clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
+    dev->program = clCreateProgramWithSource(dev->context, 2, parts, NULL, &st);
     if (st != CL_SUCCESS)
       return rt_cl_fail(err, "clCreateProgramWithSource", st);
     /* The private histograms of a counted first sort only where it runs;

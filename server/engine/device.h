@@ -11,6 +11,7 @@
 #include "server/engine/engine.h"
 
 /* The kernels of the program, by name. */
+/* clang-format off */
 #define RT_KERNEL_MAP(XX)                                                      \
   XX(rt_classify)                                                              \
   XX(rt_reduce_bounds)                                                         \
@@ -28,8 +29,10 @@
   XX(rt_leaf_bounds)                                                           \
   XX(rt_combine_bounds)                                                        \
   XX(rt_widen_bounds)
+/* clang-format on */
 
 /* The resident buffers, by name. */
+/* clang-format off */
 #define RT_BUFFER_MAP(XX)                                                      \
   XX(origins)    /* n x 3 floats in */                                         \
   XX(directions) /* n x 3 floats in */                                         \
@@ -66,6 +69,7 @@
   XX(node_child_count)                                                         \
   XX(leaf_ids)                                                                 \
   XX(box) /* n_nodes x 2 x 5 floats of node bounds */
+/* clang-format on */
 
 typedef enum {
 #define XX(name) RT_BUF_##name,
@@ -87,28 +91,28 @@ typedef struct {
   cl_context context;
   cl_command_queue queue;
   cl_program program;
-  cl_kernel kernel[RT_K_COUNT];  /* created once at open */
-  cl_uint n_args[RT_K_COUNT];    /* CL_KERNEL_NUM_ARGS of each */
-  cl_mem buf[RT_BUF_COUNT];      /* NULL until first needed */
-  size_t buf_size[RT_BUF_COUNT]; /* bytes allocated for each */
-  void *host_mem[RT_BUF_COUNT];  /* CPU: the memory behind buf, ours */
+  cl_kernel kernel[RT_K_COUNT];     /* created once at open */
+  cl_uint n_args[RT_K_COUNT];       /* CL_KERNEL_NUM_ARGS of each */
+  cl_mem buf[RT_BUF_COUNT];         /* NULL until first needed */
+  size_t buf_size[RT_BUF_COUNT];    /* bytes allocated for each */
+  void *host_mem[RT_BUF_COUNT];     /* CPU: the memory behind buf, ours */
   size_t host_mapped[RT_BUF_COUNT]; /* CPU: bytes mmap'd at host_mem (a
                                        huge-page buffer), 0: malloc'd */
-  char name[256];                /* "NAME (CPU, PLATFORM)" */
-  int is_gpu;                    /* CL_DEVICE_TYPE_GPU */
-  cl_uint compute_units;         /* CL_DEVICE_MAX_COMPUTE_UNITS */
-  cl_ulong max_alloc;            /* CL_DEVICE_MAX_MEM_ALLOC_SIZE */
-  cl_ulong global_mem;           /* CL_DEVICE_GLOBAL_MEM_SIZE */
-  size_t local_size;             /* fixed work-group size of every launch */
-  unsigned counted_bits;         /* the widest digit rt_keys may count for
-                                    the first sort (RT_COUNTED_BITS, set at
-                                    build): RT_FLAT_BITS_MAX on a CPU, 0
-                                    elsewhere, whose private arrays would
-                                    cost every work-item */
-  unsigned stream_stores;        /* RT_STREAM_STORES: the global scatter
-                                    writes whole lines non-temporally, from
-                                    lines gathered in local memory (a CPU:
-                                    a GPU writes whole lines itself) */
+  char name[256];                   /* "NAME (CPU, PLATFORM)" */
+  int is_gpu;                       /* CL_DEVICE_TYPE_GPU */
+  cl_uint compute_units;            /* CL_DEVICE_MAX_COMPUTE_UNITS */
+  cl_ulong max_alloc;               /* CL_DEVICE_MAX_MEM_ALLOC_SIZE */
+  cl_ulong global_mem;              /* CL_DEVICE_GLOBAL_MEM_SIZE */
+  size_t local_size;                /* fixed work-group size of every launch */
+  unsigned counted_bits;            /* the widest digit rt_keys may count for
+                                       the first sort (RT_COUNTED_BITS, set at
+                                       build): RT_FLAT_BITS_MAX on a CPU, 0
+                                       elsewhere, whose private arrays would
+                                       cost every work-item */
+  unsigned stream_stores;           /* RT_STREAM_STORES: the global scatter
+                                       writes whole lines non-temporally, from
+                                       lines gathered in local memory (a CPU:
+                                       a GPU writes whole lines itself) */
 } rt_device_t;
 
 /* The name of a CL error code ("CL_OUT_OF_RESOURCES"); a static string. */

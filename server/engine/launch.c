@@ -4,9 +4,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "proto/util.h"
 #include "server/engine/launch.h"
 #include "server/engine/state.h"
-#include "proto/util.h"
 
 rt_code_t rt_launch(rt_engine_t *e, rt_kernel_id_t k, size_t items,
                     rt_error_t *err) {

@@ -65,10 +65,10 @@
 /* The records of the subtrees rt_subtree emits (kernels/subtree.cl): a node
  * a record of RT_REC_UINTS uints, children consecutive, indices relative to
  * the region of their segment. */
-#define RT_REC_FIRST 0       /* offset of the node's first pair */
-#define RT_REC_COUNT 1       /* its pairs */
-#define RT_REC_CHILD 2       /* its first child's record, 0 for a leaf */
-#define RT_REC_META 3        /* key digit | child count << RT_REC_COUNT_SHIFT */
+#define RT_REC_FIRST 0 /* offset of the node's first pair */
+#define RT_REC_COUNT 1 /* its pairs */
+#define RT_REC_CHILD 2 /* its first child's record, 0 for a leaf */
+#define RT_REC_META 3  /* key digit | child count << RT_REC_COUNT_SHIFT */
 #define RT_REC_UINTS 4
 #define RT_REC_COUNT_SHIFT 8
 /* What rt_subtree does with its segments: walk them as leaf_order = index

@@ -36,8 +36,8 @@ typedef struct {
  * indirect call a node cost more than the test (800K nodes: 1.3 ms). */
 static inline __attribute__((always_inline)) rt_code_t
 pick_leaves(const rt_engine_t *e, const rt_build_t *b,
-                             int (*pick)(const rt_build_t *, uint32_t),
-                             leaf_sets_t *s, rt_error_t *err) {
+            int (*pick)(const rt_build_t *, uint32_t), leaf_sets_t *s,
+            rt_error_t *err) {
   const nodes_t *nodes = &b->nodes;
   memset(s, 0, sizeof(*s));
   for (uint32_t i = 0; i < nodes->n; i++)
@@ -92,9 +92,9 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
     rc = rt_sort_segments(e, s.bb, s.bc, s.n_big, 0,
                           b->dbits * (depth - big_from), 0, err);
   if (rc == RT_EOK && s.n_local > 0)
-    rc = rt_sort_local(e, s.lb, s.lc, s.n_local,
-                       b->dbits * (depth - local_from),
-                       b->dbits * (depth - local_from), err);
+    rc =
+        rt_sort_local(e, s.lb, s.lc, s.n_local, b->dbits * (depth - local_from),
+                      b->dbits * (depth - local_from), err);
   free(s.lb);
   return rc;
 }
@@ -104,8 +104,8 @@ static rt_code_t key_order(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
 static int out_of_index_order(const rt_build_t *b, uint32_t i) {
   const nodes_t *nodes = &b->nodes;
   return nodes->sorted_to[i] != RT_SORTED_TREE &&
-         nodes->sorted_to[i] > nodes->level[i] &&
-         nodes->child_count[i] == 0 && nodes->count[i] >= 2;
+         nodes->sorted_to[i] > nodes->level[i] && nodes->child_count[i] == 0 &&
+         nodes->count[i] >= 2;
 }
 
 /* Launches kernel k over the ranges (begin, count) of the pairs: its
@@ -156,8 +156,7 @@ static rt_code_t sort_by_index(rt_engine_t *e, const uint32_t *begin,
 static rt_code_t sort_short_by_index(rt_engine_t *e, const uint32_t *begin,
                                      const uint32_t *count, uint32_t n_segs,
                                      rt_error_t *err) {
-  return launch_on_ranges(e, RT_K_rt_index_sort, 0, begin, count, n_segs,
-                          err);
+  return launch_on_ranges(e, RT_K_rt_index_sort, 0, begin, count, n_segs, err);
 }
 
 /* Moves the ranges of at most RT_INDEX_SORT_MAX rays to the front of

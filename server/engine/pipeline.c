@@ -7,6 +7,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "proto/util.h"
 #include "server/engine/classify.h"
 #include "server/engine/contract.h"
 #include "server/engine/launch.h"
@@ -16,7 +17,6 @@
 #include "server/engine/state.h"
 #include "server/engine/tree_stage.h"
 #include "server/engine/tuning.h"
-#include "proto/util.h"
 
 /* Moves the nodes and the invalid rays (sorted last, in index order) into
  * out, and the leaves when asked for: only counted, with room made, where
@@ -116,8 +116,8 @@ static rt_code_t output_and_perm(rt_engine_t *e, rt_build_t *b,
   if (rc != RT_EOK)
     return rc;
   rt_tree_keep_wanted(out, want);
-  rc = place_perm(e, out, place, ctx, walk_meanwhile ? perm_copied : NULL,
-                  perm, err);
+  rc = place_perm(e, out, place, ctx, walk_meanwhile ? perm_copied : NULL, perm,
+                  err);
   if (rc != RT_EOK || !walk_meanwhile)
     return rc;
   rt_fill_leaves(out);
@@ -158,7 +158,7 @@ rt_code_t rt_engine_build_into(rt_engine_t *e, const rt_batch_t *batch,
     e->host_builds++;
     return host_build_into(batch, opt, place, ctx, out, err);
   }
-  uint32_t *perm = NULL;        /* the caller's, once placed */
+  uint32_t *perm = NULL;       /* the caller's, once placed */
   cl_event perm_copied = NULL; /* perm's copy, while it runs */
   double t_start = rt_now_s(), t = t_start;
   rt_timings_t *tm = &out->timings;

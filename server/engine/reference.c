@@ -8,8 +8,8 @@
 #include <string.h>
 #include <time.h>
 
-#include "server/engine/contract.h"
 #include "proto/util.h"
+#include "server/engine/contract.h"
 
 typedef struct {
   uint64_t key;

@@ -234,9 +234,9 @@ rt_code_t rt_varying_bits(rt_engine_t *e, const uint32_t *begin,
 }
 
 rt_code_t rt_local_setup(rt_engine_t *e, const uint32_t *begin,
-                             const uint32_t *count, uint32_t n_segs,
-                             uint32_t *items, cl_uint *chunk, cl_uint *stride,
-                             rt_error_t *err) {
+                         const uint32_t *count, uint32_t n_segs,
+                         uint32_t *items, cl_uint *chunk, cl_uint *stride,
+                         rt_error_t *err) {
   rt_code_t rc;
   *stride = 0;
   for (uint32_t i = 0; i < n_segs && !e->dev.is_gpu; i++)
@@ -259,7 +259,7 @@ rt_code_t rt_local_setup(rt_engine_t *e, const uint32_t *begin,
 }
 
 rt_args_t rt_local_args(rt_engine_t *e, rt_kernel_id_t k, uint32_t n_segs,
-                            cl_uint chunk) {
+                        cl_uint chunk) {
   rt_args_t a = rt_args(e, k);
   rt_arg_buf(&a, RT_BUF_keys);
   rt_arg_buf(&a, RT_BUF_vals);
@@ -310,8 +310,7 @@ void rt_plan_first_sort(rt_engine_t *e, rt_build_t *b, int may_count) {
    * all ones: it sorts last), so one digit takes both. */
   unsigned bits = 3 + b->dbits * l0;
   b->hist_bits = 0;
-  if (may_count && e->hist_in_keys && l0 > 0 &&
-      bits <= e->dev.counted_bits) {
+  if (may_count && e->hist_in_keys && l0 > 0 && bits <= e->dev.counted_bits) {
     b->hist_bits = bits;
     b->hist_shift = b->dbits * (b->depth - l0);
   }
@@ -382,9 +381,9 @@ rt_code_t rt_stage_first_sort(rt_engine_t *e, rt_build_t *b, rt_error_t *err) {
     }
     at += c;
   }
-  rt_code_t rc = rt_sort_segments(e, begin, count, n_segs,
-                                  b->dbits * (b->depth - l0),
-                                  b->dbits * b->depth, 1, err);
+  rt_code_t rc =
+      rt_sort_segments(e, begin, count, n_segs, b->dbits * (b->depth - l0),
+                       b->dbits * b->depth, 1, err);
   return rc != RT_EOK ? rc : rt_finish(e, err);
 }
 

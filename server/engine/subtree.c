@@ -42,9 +42,9 @@ rt_code_t rt_subtrees_reserve(subtrees_t *s, size_t more, rt_error_t *err) {
  * device path (its region reports no records used). */
 static uint32_t region_records(const rt_engine_t *e, const rt_build_t *b,
                                uint32_t n, unsigned level) {
-  uint64_t most = 1 + (uint64_t)n +
-                  (uint64_t)(b->depth - level) *
-                      (n / ((uint64_t)b->opt->leaf_size + 1));
+  uint64_t most =
+      1 + (uint64_t)n +
+      (uint64_t)(b->depth - level) * (n / ((uint64_t)b->opt->leaf_size + 1));
   uint64_t cut = 2 * (uint64_t)n + 64;
   if (most > cut)
     most = cut;
@@ -78,8 +78,8 @@ static uint64_t lay_regions(const rt_engine_t *e, const rt_build_t *b,
  * indices of b->sub, and sets rec[s]. */
 static rt_code_t collect_regions(rt_engine_t *e, rt_build_t *b,
                                  const uint32_t *begin, const uint32_t *used,
-                                 uint32_t n_segs, uint64_t total,
-                                 uint32_t *rec, rt_error_t *err) {
+                                 uint32_t n_segs, uint64_t total, uint32_t *rec,
+                                 rt_error_t *err) {
   size_t all = 0;
   for (uint32_t s = 0; s < n_segs; s++)
     all += used[s];
@@ -127,14 +127,12 @@ rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
   uint32_t *rcap = rb + n_segs, *used = rcap + n_segs;
   uint64_t total = lay_regions(e, b, count, n_segs, level, rb, rcap);
   rt_device_t *d = &e->dev;
-  if ((rc = rt_upload(e, RT_BUF_tree_rec_begin, rb, 4 * (size_t)n_segs,
-                      err)) ||
-      (rc = rt_upload(e, RT_BUF_tree_rec_cap, rcap, 4 * (size_t)n_segs,
-                      err)) ||
+  if ((rc = rt_upload(e, RT_BUF_tree_rec_begin, rb, 4 * (size_t)n_segs, err)) ||
+      (rc = rt_upload(e, RT_BUF_tree_rec_cap, rcap, 4 * (size_t)n_segs, err)) ||
       (rc = rt_device_reserve(d, RT_BUF_tree_rec,
                               sizeof(uint32_t) * RT_REC_UINTS * total, err)) ||
-      (rc = rt_device_reserve(d, RT_BUF_tree_rec_used, 4 * (size_t)n_segs,
-                              err)))
+      (rc =
+           rt_device_reserve(d, RT_BUF_tree_rec_used, 4 * (size_t)n_segs, err)))
     goto done;
   rt_args_t a = rt_local_args(e, RT_K_rt_subtree, n_segs, chunk);
   rt_arg_u32(&a, level);
@@ -143,7 +141,7 @@ rt_code_t rt_sort_subtree(rt_engine_t *e, rt_build_t *b, const uint32_t *begin,
   rt_arg_u32(&a, b->opt->leaf_size);
   /* Pairs sorted already are walked under either order (tree.c,
    * walk_level); else index order walks and moves, key order sorts. */
-  rt_arg_u32(&a, sorted ? RT_SUBTREE_WALK
+  rt_arg_u32(&a, sorted                                      ? RT_SUBTREE_WALK
                  : b->opt->leaf_order == RT_LEAF_ORDER_INDEX ? RT_SUBTREE_INDEX
                                                              : RT_SUBTREE_KEY);
   rt_arg_u32(&a, lo);

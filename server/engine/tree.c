@@ -8,13 +8,13 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "proto/util.h"
 #include "server/engine/launch.h"
 #include "server/engine/sort.h"
 #include "server/engine/state.h"
 #include "server/engine/subtree.h"
 #include "server/engine/tree_stage.h"
 #include "server/engine/tuning.h"
-#include "proto/util.h"
 
 rt_code_t rt_nodes_reserve(nodes_t *l, uint32_t more, rt_error_t *err) {
   if ((uint64_t)l->n + more <= l->cap)
@@ -210,8 +210,8 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   for (uint32_t i = ls; i < le; i++)
     if (nodes->count[i] > leaf_size && nodes->sorted_to[i] == m) {
       if (nodes->count[i] <= local_max) {
-        uint32_t x = nodes->count[i] <= RT_SUBTREE_MAX ? jl++
-                                                      : n_need - ++n_mid;
+        uint32_t x =
+            nodes->count[i] <= RT_SUBTREE_MAX ? jl++ : n_need - ++n_mid;
         lid[x] = i;
         lb[x] = nodes->first[i];
         lc[x] = nodes->count[i];
@@ -250,11 +250,11 @@ static rt_code_t refine_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
 
 /* Whether node i is in full key order already (a node the local sort took
  * whole or one below it, or from a long node's passes; under index, only
- * the first kind, past RT_SUBTREE_MAX rays), splits, has no record yet and is no longer than the local sort
- * takes. A walk of sorted pairs reads each key about once, so one
- * work-item walking a long node costs less than the launch a level it
- * saves (1M clustered rays: sort and tree phases 0.91x with nodes up to
- * the local sort's limit walked rather than up to RT_SUBTREE_MAX, 11
+ * the first kind, past RT_SUBTREE_MAX rays), splits, has no record yet and is
+ * no longer than the local sort takes. A walk of sorted pairs reads each key
+ * about once, so one work-item walking a long node costs less than the launch a
+ * level it saves (1M clustered rays: sort and tree phases 0.91x with nodes up
+ * to the local sort's limit walked rather than up to RT_SUBTREE_MAX, 11
  * alternating rounds; 4M 0.99x). */
 static int walk_candidate(const rt_engine_t *e, const rt_build_t *b,
                           uint32_t i) {
@@ -358,9 +358,8 @@ static rt_code_t device_children(rt_engine_t *e, rt_build_t *b, uint32_t ls,
  * a 64K-ray build). A node at level m holds the digits of an aligned
  * block of 2^(dbits * (first_levels - m)); the digit of its first pair is
  * the last whose start is at most its first. */
-static rt_code_t first_sort_children(rt_engine_t *e, rt_build_t *b,
-                                     uint32_t ls, uint32_t le, unsigned m,
-                                     uint32_t n_dev,
+static rt_code_t first_sort_children(rt_engine_t *e, rt_build_t *b, uint32_t ls,
+                                     uint32_t le, unsigned m, uint32_t n_dev,
                                      const uint32_t **slots_out,
                                      uint32_t *n_children, rt_error_t *err) {
   const nodes_t *nodes = &b->nodes;
@@ -479,8 +478,7 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   const uint32_t *slots = NULL;
   rt_code_t rc;
   if (n_dev > 0 && m < b->first_levels && b->starts_bits > 0)
-    rc = first_sort_children(e, b, ls, le, m, n_dev, &slots, &n_children,
-                             err);
+    rc = first_sort_children(e, b, ls, le, m, n_dev, &slots, &n_children, err);
   else if (n_dev > 0)
     rc = device_children(e, b, ls, le, m, n_dev, &slots, &n_children, err);
   else
@@ -512,9 +510,9 @@ static rt_code_t split_level(rt_engine_t *e, rt_build_t *b, uint32_t ls,
   numbering_t first = {b, *nodes, sf, scnt, ls, mid, 0, m};
   numbering_t second = {b, *nodes, sf, scnt, mid, le, j_mid, m};
   pthread_t helper;
-  const int apart = n_children >= e->number_apart &&
-                    pthread_create(&helper, NULL, number_children_thread,
-                                   &second) == 0;
+  const int apart =
+      n_children >= e->number_apart &&
+      pthread_create(&helper, NULL, number_children_thread, &second) == 0;
   e->levels_apart += apart;
   first.to = apart ? mid : le;
   number_children(&first);

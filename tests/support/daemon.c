@@ -17,8 +17,8 @@
 
 #include "proto/frame.h"
 #include "proto/raytree.pb-c.h"
-#include "raytree/client.h"
 #include "proto/util.h"
+#include "raytree/client.h"
 
 static char daemon_path[4096] = "build/raytreed";
 
@@ -248,13 +248,12 @@ int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
 static int stats_on(int fd, uint32_t *connections, uint32_t *queue_depth) {
   static uint32_t id = 1u << 30; /* apart from the tests' own ids */
   uint8_t hdr[RT_FRAME_HEADER_SIZE];
-  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_STATS_REQUEST, ++id, 0,
-                         0};
+  rt_frame_header_t h = {RT_PROTOCOL_VERSION, RT_MSG_STATS_REQUEST, ++id, 0, 0};
   rt_frame_header_write(hdr, &h);
   if (rt_raw_write(fd, hdr, sizeof(hdr)) < 0 ||
       rt_raw_read_exact(fd, hdr, sizeof(hdr)) < 0 ||
-      rt_frame_header_read(hdr, &h, NULL) != RT_EOK ||
-      h.type != RT_MSG_STATS || h.data_len != 0 || h.meta_len > (64u << 20))
+      rt_frame_header_read(hdr, &h, NULL) != RT_EOK || h.type != RT_MSG_STATS ||
+      h.data_len != 0 || h.meta_len > (64u << 20))
     return -1;
   uint8_t *meta = malloc(h.meta_len ? h.meta_len : 1);
   if (meta == NULL || rt_raw_read_exact(fd, meta, h.meta_len) < 0) {
@@ -296,9 +295,10 @@ int rt_daemon_wait_conns(const rt_daemon_t *d, int fd, uint32_t n,
     if (rc == 0 && conns == n + 1 && depth == 0)
       return 0;
     if (rt_now_s() - t0 > timeout_s) {
-      fprintf(stderr, "raytreed still counts %u connections (want %u) and %u "
-              "queued builds after %.0f s\n", conns ? conns - 1 : 0, n, depth,
-              timeout_s);
+      fprintf(stderr,
+              "raytreed still counts %u connections (want %u) and %u "
+              "queued builds after %.0f s\n",
+              conns ? conns - 1 : 0, n, depth, timeout_s);
       return -1;
     }
     usleep(5000);

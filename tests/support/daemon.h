@@ -65,8 +65,7 @@ uint64_t rt_daemon_wait_stat(const rt_daemon_t *d, const char *name,
 
 /* Polls until d has read n frames whole besides the Stats requests of
  * this poll (nobody else may ask meanwhile); 0, or -1 after timeout_s. */
-int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n,
-                            double timeout_s);
+int rt_daemon_wait_requests(const rt_daemon_t *d, uint64_t n, double timeout_s);
 
 /* Connections open on d, not counting the one that asks: the Stats
  * answer's `connections`, the daemon's own count. A connection a client

@@ -13,7 +13,7 @@ typedef void (*rt_serve_fn)(int fd);
 typedef struct {
   char dir[40], path[80]; /* the directory and its socket */
   int listen_fd;
-  rt_serve_fn serve;      /* serves the first connection, then it closes */
+  rt_serve_fn serve; /* serves the first connection, then it closes */
   pthread_t thread;
 } rt_fake_t;
 

@@ -52,7 +52,8 @@ int rt_raw_read_frame(int fd, unsigned *type, char *code, size_t code_len) {
       rt_frame_header_read(hdr, &h, NULL) != RT_EOK)
     return -1;
   uint8_t *body = malloc(h.meta_len + h.data_len + 1);
-  if (body == NULL || rt_raw_read_exact(fd, body, h.meta_len + h.data_len) < 0) {
+  if (body == NULL ||
+      rt_raw_read_exact(fd, body, h.meta_len + h.data_len) < 0) {
     free(body);
     return -1;
   }
@@ -85,8 +86,8 @@ int rt_raw_closed(int fd, int timeout_ms) {
   return 0;
 }
 
-int rt_raw_send_bytes(int sock, const void *bytes, size_t len,
-                      const int *fds, int n_fds) {
+int rt_raw_send_bytes(int sock, const void *bytes, size_t len, const int *fds,
+                      int n_fds) {
   struct iovec iov = {(void *)bytes, len};
   union {
     char buf[CMSG_SPACE(253 * sizeof(int))]; /* SCM_MAX_FD */
@@ -118,15 +119,14 @@ int rt_raw_send(int sock, unsigned type, uint32_t id, const void *meta,
   rt_frame_header_write(frame, &h);
   if (meta_len > 0)
     memcpy(frame + RT_FRAME_HEADER_SIZE, meta, meta_len);
-  int rc = rt_raw_send_bytes(sock, frame, RT_FRAME_HEADER_SIZE + meta_len,
-                             fds, n_fds);
+  int rc = rt_raw_send_bytes(sock, frame, RT_FRAME_HEADER_SIZE + meta_len, fds,
+                             n_fds);
   free(frame);
   return rc;
 }
 
 /* An answer's meta into a: an Error's code and message, a Region's id. */
-static int decode_answer(rt_raw_answer_t *a, const uint8_t *meta,
-                         size_t len) {
+static int decode_answer(rt_raw_answer_t *a, const uint8_t *meta, size_t len) {
   if (a->type == RT_MSG_ERROR) {
     Raytree__Error *e = raytree__error__unpack(NULL, len, meta);
     if (e == NULL)
@@ -200,8 +200,8 @@ rt_raw_answer_t rt_raw_unregister(int sock, uint32_t region) {
 void rt_expect_error(rt_raw_answer_t a, const char *code, const char *text) {
   if (a.type != RT_MSG_ERROR || strcmp(a.code, code) ||
       strstr(a.msg, text) == NULL)
-    fail_msg("expected %s with \"%s\", got type %u %s: %s", code, text,
-             a.type, a.code, a.msg);
+    fail_msg("expected %s with \"%s\", got type %u %s: %s", code, text, a.type,
+             a.code, a.msg);
 }
 
 void rt_expect_alive(int sock) {

@@ -23,8 +23,8 @@ int rt_raw_closed(int fd, int timeout_ms);
 
 /* Sends len bytes in one sendmsg, with n_fds descriptors (SCM_RIGHTS);
  * 0, or -1 when not all went. */
-int rt_raw_send_bytes(int sock, const void *bytes, size_t len,
-                      const int *fds, int n_fds);
+int rt_raw_send_bytes(int sock, const void *bytes, size_t len, const int *fds,
+                      int n_fds);
 
 /* Sends one frame of type with meta and no data section, passing n_fds
  * descriptors with its bytes (SCM_RIGHTS); 0 or -1. */

@@ -28,10 +28,10 @@
 #include "client/examples/common/morton.h"
 #include "client/examples/common/png.h"
 #include "client/examples/common/sample.h"
+#include "proto/util.h"
 #include "raytree/client.h"
 #include "raytree/trace.h"
 #include "raytree/version.h"
-#include "proto/util.h"
 
 /* One sequence for the terrain's boxes, the AO rays and the shuffle, in
  * that order; raytree-pt's terrain starts it afresh the same way. */
@@ -311,8 +311,10 @@ static int set_option(ao_t *x, const char *a, const char *v) {
     x->reps = number(a, v, 1, 31);
   else if (!strcmp(a, "--leaf-order")) {
     if (strcmp(v, "key") && strcmp(v, "index")) {
-      fprintf(stderr, "raytree-ao: --leaf-order takes key or index, got "
-                      "'%s'\n", v);
+      fprintf(stderr,
+              "raytree-ao: --leaf-order takes key or index, got "
+              "'%s'\n",
+              v);
       return 2;
     }
     x->leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
@@ -324,8 +326,8 @@ static int set_option(ao_t *x, const char *a, const char *v) {
 /* Fills x's options from argv; -1 to go on, else the exit status. */
 static int parse_args(int argc, char **argv, ao_t *x) {
   static const char *const valued[] = {
-      "--socket", "--obj",  "--png",     "--size",      "--width",
-      "--height", "--spp",  "--reps",    "--timeout",   "--leaf-order"};
+      "--socket", "--obj", "--png",  "--size",    "--width",
+      "--height", "--spp", "--reps", "--timeout", "--leaf-order"};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -396,9 +398,9 @@ static int classify(ao_t *x) {
     return 1;
   for (int k = 0; k < x->reps; k++) {
     double t0 = rt_now_s();
-    rt_code_t rc = x->shm
-                       ? rt_client_build_shm(x->c, x->region, &sb, &opt, &x->t, &err)
-                       : rt_client_build(x->c, &batch, &opt, &x->t, &err);
+    rt_code_t rc =
+        x->shm ? rt_client_build_shm(x->c, x->region, &sb, &opt, &x->t, &err)
+               : rt_client_build(x->c, &batch, &opt, &x->t, &err);
     if (rc != RT_EOK) {
       fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
       return 1;
@@ -415,8 +417,10 @@ static int classify(ao_t *x) {
 static int prepare_orders(ao_t *x) {
   const rt_tree_t *t = &x->t;
   size_t n = x->r.n;
-  x->lstart = malloc(4 * (t->n_leaves + 1)), x->lcount = malloc(4 * (t->n_leaves + 1));
-  x->sstart = malloc(4 * (t->n_leaves + 1)), x->scount = malloc(4 * (t->n_leaves + 1));
+  x->lstart = malloc(4 * (t->n_leaves + 1)),
+  x->lcount = malloc(4 * (t->n_leaves + 1));
+  x->sstart = malloc(4 * (t->n_leaves + 1)),
+  x->scount = malloc(4 * (t->n_leaves + 1));
   /* Leaves whose rays come in index order: all of them under leaf_order =
    * index (SPEC section 5), which shows the order reached the daemon. */
   for (uint32_t l = 0; l < t->n_leaves; l++) {
@@ -473,8 +477,7 @@ static void trace_rep(ao_t *x, int k) {
   x->stream_s[1][k] = trace_stream(x->tsc, r, x->tfar, t->perm, x->hit[7]);
   x->stream_ratio[0][k] = x->trace[0][k] / x->stream_s[0][k];
   x->stream_ratio[1][k] = x->trace[0][k] / x->stream_s[1][k];
-  x->stream_ratio[2][k] =
-      x->trace[0][k] / (x->stream_s[1][k] + x->classify[k]);
+  x->stream_ratio[2][k] = x->trace[0][k] / (x->stream_s[1][k] + x->classify[k]);
 }
 
 /* Every Embree order must agree on every ray; the stream orders' every
@@ -494,7 +497,8 @@ static void check(ao_t *x) {
 static void write_png(const ao_t *x) {
   int w = x->w, h = x->h;
   uint8_t *img = malloc((size_t)w * h);
-  uint32_t *open_rays = calloc((size_t)w * h, 4), *all = calloc((size_t)w * h, 4);
+  uint32_t *open_rays = calloc((size_t)w * h, 4),
+           *all = calloc((size_t)w * h, 4);
   for (size_t i = 0; i < x->r.n; i++) {
     all[x->r.pixel_of[i]]++;
     open_rays[x->r.pixel_of[i]] += !x->hit[2][i];
@@ -513,13 +517,14 @@ typedef struct {
 /* rt_median sorts its array: call once the reps' pairings are used. */
 static medians_t medians(ao_t *x) {
   size_t n = (size_t)x->reps;
-  return (medians_t){rt_median(x->classify, n),        rt_median(x->morton_sort, n),
-                     rt_median(x->trace[0], n),        rt_median(x->trace[1], n),
-                     rt_median(x->trace[2], n),        rt_median(x->trace[3], n),
-                     rt_median(x->shuffled_s, n),      rt_median(x->spatial_s, n),
-                     rt_median(x->leaf_sort_s, n),     rt_median(x->stream_s[0], n),
-                     rt_median(x->stream_s[1], n),     rt_median(x->stream_ratio[0], n),
-                     rt_median(x->stream_ratio[1], n), rt_median(x->stream_ratio[2], n)};
+  return (medians_t){
+      rt_median(x->classify, n),        rt_median(x->morton_sort, n),
+      rt_median(x->trace[0], n),        rt_median(x->trace[1], n),
+      rt_median(x->trace[2], n),        rt_median(x->trace[3], n),
+      rt_median(x->shuffled_s, n),      rt_median(x->spatial_s, n),
+      rt_median(x->leaf_sort_s, n),     rt_median(x->stream_s[0], n),
+      rt_median(x->stream_s[1], n),     rt_median(x->stream_ratio[0], n),
+      rt_median(x->stream_ratio[1], n), rt_median(x->stream_ratio[2], n)};
 }
 static void print_json(const ao_t *x, const medians_t *d) {
   printf("{\"triangles\": %zu, \"rays\": %zu, \"hits\": %u, \"occluded\": "
@@ -534,9 +539,9 @@ static void print_json(const ao_t *x, const medians_t *d) {
          "\"leaf_packets\": %.4f, \"morton\": %.4f, "
          "\"leaf_packets_spatial\": %.4f}, \"shm\": %s, "
          "\"leaf_order\": \"%s\", \"leaves_in_index_order\": %u, ",
-         x->m.nt, x->r.n, x->hits, x->occluded, x->differ, x->t.n_leaves,
-         d->cl, x->t.timings.total, d->ms, d->ta, d->tb, d->tc, d->td, d->tsh,
-         d->tsp, d->lsort, d->ta / (d->tb + d->cl), d->ta / (d->tc + d->cl),
+         x->m.nt, x->r.n, x->hits, x->occluded, x->differ, x->t.n_leaves, d->cl,
+         x->t.timings.total, d->ms, d->ta, d->tb, d->tc, d->td, d->tsh, d->tsp,
+         d->lsort, d->ta / (d->tb + d->cl), d->ta / (d->tc + d->cl),
          d->ta / (d->td + d->ms), d->ta / (d->tsp + d->cl + d->lsort),
          d->tsh / (d->tb + d->cl), d->tsh / (d->tc + d->cl),
          d->tsh / (d->td + d->ms), d->tsh / (d->tsp + d->cl + d->lsort),
@@ -558,14 +563,15 @@ static void print_text(const ao_t *x, const medians_t *d) {
   printf("scene         %zu triangles%s%s\n", x->m.nt, x->obj ? " from " : "",
          x->obj ? x->obj : " (terrain and boxes)");
   printf("rays          %zu AO rays from %u hits (%dx%d, %d each), %.1f%% "
-         "occluded\n", x->r.n, x->hits, x->w, x->h, x->spp,
+         "occluded\n",
+         x->r.n, x->hits, x->w, x->h, x->spp,
          100.0 * x->occluded / (x->r.n ? x->r.n : 1));
   printf("classify      raytreed round trip %.2f ms (engine %.2f ms; %s, "
          "leaf_order %s), %u leaves; Morton sort %.2f ms\n",
          d->cl * 1e3, x->t.timings.total * 1e3,
          x->shm ? "shared memory" : "inline",
-         x->leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key",
-         x->t.n_leaves, d->ms * 1e3);
+         x->leaf_order == RT_LEAF_ORDER_INDEX ? "index" : "key", x->t.n_leaves,
+         d->ms * 1e3);
   printf("trace ms      (a) original %.2f  (b) perm %.2f  (c) leaf packets "
          "%.2f  (d) Morton %.2f\n",
          d->ta * 1e3, d->tb * 1e3, d->tc * 1e3, d->td * 1e3);
@@ -613,8 +619,13 @@ static void ao_free(ao_t *x) {
 
 int main(int argc, char **argv) {
   static ao_t x; /* big: its per-rep arrays */
-  x = (ao_t){.socket_path = RT_DEFAULT_SOCKET, .g = 300, .w = 320, .h = 240,
-             .spp = 8, .reps = 3, .leaf_order = RT_LEAF_ORDER_KEY,
+  x = (ao_t){.socket_path = RT_DEFAULT_SOCKET,
+             .g = 300,
+             .w = 320,
+             .h = 240,
+             .spp = 8,
+             .reps = 3,
+             .leaf_order = RT_LEAF_ORDER_KEY,
              .timeout_ms = RT_CLIENT_TIMEOUT_MS};
   int rc = parse_args(argc, argv, &x);
   if (rc >= 0)

@@ -9,8 +9,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "raytree/client.h"
 #include "client/examples/pt/trace.h"
+#include "raytree/client.h"
 
 /* The groups of one tree over the rays base .. of s: its leaves ordered by
  * the Morton code of their first ray's origin (21 bits an axis within

@@ -36,12 +36,12 @@
 #include "client/examples/common/morton.h"
 #include "client/examples/common/png.h"
 #include "client/examples/pt/order.h"
-#include "raytree/client.h"
 #include "client/examples/pt/scene.h"
 #include "client/examples/pt/streamtrace.h"
 #include "client/examples/pt/trace.h"
-#include "proto/util.h"
 #include "client/examples/pt/wavefront.h"
+#include "proto/util.h"
+#include "raytree/client.h"
 
 #define MAX_REPS 31
 
@@ -216,7 +216,8 @@ static void trace_chunk(ctx_t *x, order_t *o, size_t c, size_t g0,
   }
   rt_batch_t b = chunk_batch(x, &o->s, c);
   size_t base = (size_t)(b.origins - o->s.o) / 3;
-  const uint32_t *local = pt_stream_local(&x->tracer, o->order + base, base, b.n);
+  const uint32_t *local =
+      pt_stream_local(&x->tracer, o->order + base, base, b.n);
   pt_stream_trace(&x->tracer, &o->s, base, b.n, local, hit);
 }
 
@@ -338,9 +339,10 @@ static void run_order(ctx_t *x, order_t *o, int rep) {
   case K_STREAM_NATURAL:
     pt_stream_trace(&x->tracer, &o->s, 0, n, NULL, o->hit);
     if (x->fault && n > 0) /* a hit half as far again, or one made up */
-      o->hit[n / 2] = o->hit[n / 2].prim == PT_MISS
-                          ? (pt_hit_t){0, 1.0f}
-                          : (pt_hit_t){o->hit[n / 2].prim, 1.5f * o->hit[n / 2].t};
+      o->hit[n / 2] =
+          o->hit[n / 2].prim == PT_MISS
+              ? (pt_hit_t){0, 1.0f}
+              : (pt_hit_t){o->hit[n / 2].prim, 1.5f * o->hit[n / 2].t};
     break;
   case K_TREE:
   case K_STREAM_TREE:
@@ -561,8 +563,7 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
     printf("}, \"best_order\": \"%s\", \"net_speedup\": %.4f, "
            "\"policy\": \"%s\"",
            ords[best].name, nat / r->r[best].overlapped,
-           ords[best].kind == K_TREE || ords[best].kind == K_MORTON
-               ? "reorder"
+           ords[best].kind == K_TREE || ords[best].kind == K_MORTON ? "reorder"
            : ords[best].kind == K_STREAM_TREE ? "reorder, stream tracer"
            : ords[best].kind == K_STREAM_NATURAL
                ? "stream tracer, natural order"
@@ -626,7 +627,8 @@ static const char usage[] =
     "         [--leaf-orders key,index,origin] [--group-trace "
     "packets|single|stream]\n"
     "         [--reps R] [--png OUT.png] [--json] [--light]\n"
-    "         [--orders natural_packets,...,stream_tree] [--stream-group G] [--stream-beam 0|1] [--stream-child "
+    "         [--orders natural_packets,...,stream_tree] [--stream-group G] "
+    "[--stream-beam 0|1] [--stream-child "
     "0|1|2 (direction, axis, stored)]\n"
     "         [--stream-single N (lists of up to N rays go on alone)]\n";
 
@@ -715,11 +717,14 @@ static int set_option(args_t *o, const char *a, const char *v) {
       o->group_trace++;
     if (o->group_trace < 3)
       return 0;
-    fprintf(stderr, "raytree-pt: --group-trace is packets, single or "
-                    "stream, got \"%s\"\n", v);
+    fprintf(stderr,
+            "raytree-pt: --group-trace is packets, single or "
+            "stream, got \"%s\"\n",
+            v);
     return 2;
   }
   /* XX(flag, field, lo, hi) */
+/* clang-format off */
 #define PT_NUMBERS(XX)                                                         \
   XX("--size", g, 2, 20000) XX("--width", w, 1, 16384)                         \
   XX("--height", h, 1, 16384) XX("--spp", spp, 1, 4096)                        \
@@ -728,6 +733,7 @@ static int set_option(args_t *o, const char *a, const char *v) {
   XX("--reps", reps, 1, MAX_REPS) XX("--stream-group", stream_group, 1, 65536) \
   XX("--stream-beam", stream_beam, 0, 1) XX("--stream-child", stream_child, 0, 2) \
   XX("--stream-single", stream_single, 0, 65536)
+/* clang-format on */
 #define XX(flag, field, lo, hi)                                                \
   if (!strcmp(a, flag)) {                                                      \
     o->field = (__typeof__(o->field))number(a, v, lo, hi);                     \
@@ -741,10 +747,19 @@ static int set_option(args_t *o, const char *a, const char *v) {
 
 /* Fills o from argv; returns -1 to go on, else the exit status. */
 static int parse_args(int argc, char **argv, args_t *o) {
-  *o = (args_t){.leaf_orders = "key,index", .g = 300, .w = 320, .h = 240,
-                .spp = 4, .bounces = 3, .threads = 1, .reps = 3,
-                .group_trace = TRACE_PACKETS, .chunk = 1 << 17,
-                .leaf_size = 64, .stream_group = 1024, .stream_single = 4,
+  *o = (args_t){.leaf_orders = "key,index",
+                .g = 300,
+                .w = 320,
+                .h = 240,
+                .spp = 4,
+                .bounces = 3,
+                .threads = 1,
+                .reps = 3,
+                .group_trace = TRACE_PACKETS,
+                .chunk = 1 << 17,
+                .leaf_size = 64,
+                .stream_group = 1024,
+                .stream_single = 4,
                 .stream_child = RT_TRACE_CHILDREN_DIRECTION};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -769,8 +784,10 @@ static int parse_args(int argc, char **argv, args_t *o) {
       return 2;
   }
   if (o->socket_path == NULL) {
-    fprintf(stderr, "raytree-pt: --socket PATH is required (raytreed's "
-                    "socket)\n%s", usage);
+    fprintf(stderr,
+            "raytree-pt: --socket PATH is required (raytreed's "
+            "socket)\n%s",
+            usage);
     return 2;
   }
   if ((double)o->w * o->h * o->spp > 0x7fffffff) {
@@ -792,8 +809,8 @@ static int make_orders(order_t *ords, const args_t *a) {
   ords[n++] = (order_t){.name = "shuffled", .kind = K_SHUFFLED};
   ords[n++] = (order_t){
       .name = "stream_natural", .kind = K_STREAM_NATURAL, .candidate = 1};
-  ords[n++] = (order_t){
-      .name = "stream_tree", .kind = K_STREAM_TREE, .candidate = 1};
+  ords[n++] =
+      (order_t){.name = "stream_tree", .kind = K_STREAM_TREE, .candidate = 1};
   if (a->only)
     n = keep_orders(ords, n, a->only);
   for (int i = 0; i < n; i++)
@@ -838,8 +855,8 @@ static void run_bounce(ctx_t *x, order_t *ords, int n_ord, const args_t *a,
 static size_t image_differences(const order_t *ords, int n_ord) {
   size_t diff = 0;
   for (int i = 1; i < n_ord; i++)
-    for (size_t p = 0; !IS_STREAM(ords[i].kind) && p < 3 * ords[0].paths.n_paths;
-         p++)
+    for (size_t p = 0;
+         !IS_STREAM(ords[i].kind) && p < 3 * ords[0].paths.n_paths; p++)
       diff += memcmp(&ords[i].paths.radiance[p], &ords[0].paths.radiance[p],
                      sizeof(float)) != 0;
   return diff;
@@ -880,13 +897,17 @@ int main(int argc, char **argv) {
   if (rc >= 0)
     return rc;
   /* The daemon first: with none to talk to there is nothing to measure. */
-  ctx_t x = {.threads = a.threads, .chunk = (size_t)a.chunk, .fault = a.fault,
-             .group_trace = a.group_trace, .light = a.light};
+  ctx_t x = {.threads = a.threads,
+             .chunk = (size_t)a.chunk,
+             .fault = a.fault,
+             .group_trace = a.group_trace,
+             .light = a.light};
   rt_error_t err;
   x.client = rt_client_connect(a.socket_path, &err);
   if (x.client == NULL) {
-    fprintf(stderr, "raytree-pt: cannot reach raytreed at %s: %s (start "
-                    "one with: raytreed --socket %s)\n",
+    fprintf(stderr,
+            "raytree-pt: cannot reach raytreed at %s: %s (start "
+            "one with: raytreed --socket %s)\n",
             a.socket_path, err.msg, a.socket_path);
     return 1;
   }

@@ -15,6 +15,7 @@
 
 /* The materials, one X-macro so the table and its names agree:
  * XX(name, albedo r, g, b, emission r, g, b). */
+/* clang-format off */
 #define PT_MATERIAL_MAP(XX)                                                    \
   XX(white, 0.75f, 0.75f, 0.75f, 0, 0, 0)                                      \
   XX(red, 0.75f, 0.14f, 0.11f, 0, 0, 0)                                        \
@@ -23,6 +24,7 @@
   XX(bunny, 0.80f, 0.74f, 0.60f, 0, 0, 0)                                      \
   XX(ground, 0.55f, 0.50f, 0.40f, 0, 0, 0)                                     \
   XX(box, 0.70f, 0.70f, 0.72f, 0, 0, 0)
+/* clang-format on */
 
 typedef enum {
 #define XX(name, ar, ag, ab, er, eg, eb) PT_MAT_##name,

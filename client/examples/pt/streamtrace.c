@@ -29,7 +29,8 @@ void pt_tracer_init(pt_tracer_t *t, const demo_mesh_t *m, int threads) {
   memset(t, 0, sizeof(*t));
   rt_error_t err;
   double t0 = rt_now_s();
-  if (rt_trace_scene_new(m->v, m->nv, m->tri, m->nt, &t->scene, &err) != RT_EOK) {
+  if (rt_trace_scene_new(m->v, m->nv, m->tri, m->nt, &t->scene, &err) !=
+      RT_EOK) {
     fprintf(stderr, "raytree-pt: the stream tracer's scene: %s\n", err.msg);
     exit(1);
   }
@@ -61,12 +62,13 @@ void pt_stream_trace(pt_tracer_t *t, const pt_stream_t *s, size_t base,
     exit(1);
   }
   if (opt.stats) /* for tuning: what a ray costs in boxes and triangles */
-    fprintf(stderr, "stream %s n %zu: box tests/ray %.2f (rays/visit %.1f) "
+    fprintf(stderr,
+            "stream %s n %zu: box tests/ray %.2f (rays/visit %.1f) "
             "leaf tests/ray %.2f (rays/leaf %.1f) single rays/ray %.2f "
             "beam culls/visit %.2f\n",
             order ? "tree" : "natural", n, (double)st.box_tests / n,
-            (double)st.box_tests / st.node_visits,
-            (double)st.triangle_rays / n, (double)st.triangle_rays / st.leaf_visits,
+            (double)st.box_tests / st.node_visits, (double)st.triangle_rays / n,
+            (double)st.triangle_rays / st.leaf_visits,
             (double)st.single_rays / n, (double)st.beam_culls / st.node_visits);
   for (size_t i = 0; i < n; i++)
     hit[base + i] = (pt_hit_t){t->thit[i].prim, t->thit[i].t};
@@ -82,7 +84,8 @@ const uint32_t *pt_stream_local(pt_tracer_t *t, const uint32_t *order,
 
 /* PT_STREAM_DEBUG=1: each unexplained ray, exactly, to stderr. */
 static void print_unexplained(const pt_tracer_t *t, const pt_stream_t *s,
-                              const rt_trace_hit_t *a, const rt_trace_hit_t *b) {
+                              const rt_trace_hit_t *a,
+                              const rt_trace_hit_t *b) {
   for (size_t i = 0; i < s->n; i++) {
     rt_trace_rays_t one = {s->o + 3 * i, s->d + 3 * i, NULL, NULL, 1};
     rt_trace_agreement_t g;
@@ -90,9 +93,11 @@ static void print_unexplained(const pt_tracer_t *t, const pt_stream_t *s,
                        &g);
     const float *o = s->o + 3 * i, *d = s->d + 3 * i;
     if (g.unexplained)
-      fprintf(stderr, "ray %zu o %a %a %a d %a %a %a: stream %u %a, Embree "
-              "%u %a\n", i, o[0], o[1], o[2], d[0], d[1], d[2], a[i].prim,
-              a[i].t, b[i].prim, b[i].t);
+      fprintf(stderr,
+              "ray %zu o %a %a %a d %a %a %a: stream %u %a, Embree "
+              "%u %a\n",
+              i, o[0], o[1], o[2], d[0], d[1], d[2], a[i].prim, a[i].t,
+              b[i].prim, b[i].t);
   }
 }
 

@@ -9,8 +9,8 @@
 #include <stdint.h>
 
 #include "client/examples/common/mesh.h"
-#include "raytree/trace.h"
 #include "client/examples/pt/trace.h"
+#include "raytree/trace.h"
 
 typedef struct {
   rt_trace_scene_t *scene;

@@ -60,7 +60,8 @@ void pt_camera_rays(const pt_scene_t *sc, int w, int h, int spp, pt_paths_t *p,
  * triangle by the path's numbers, uniform on it), or of an area light
  * hovering over the middle half of the terrain, facing down. */
 static void light_point(const pt_scene_t *sc, const uint32_t *lights,
-                        size_t n_lights, uint32_t path, float o[3], float n[3]) {
+                        size_t n_lights, uint32_t path, float o[3],
+                        float n[3]) {
   float ext = 0, u1 = rng(path, 0, 0), u2 = rng(path, 0, 1);
   for (int k = 0; k < 3; k++)
     ext = fmaxf(ext, sc->m.hi[k] - sc->m.lo[k]);
@@ -72,7 +73,8 @@ static void light_point(const pt_scene_t *sc, const uint32_t *lights,
     o[1] = sc->m.hi[1] + 0.1f * ext;
     return;
   }
-  uint32_t prim = lights[(size_t)(rng(path, 0, 2) * (float)n_lights) % n_lights];
+  uint32_t prim =
+      lights[(size_t)(rng(path, 0, 2) * (float)n_lights) % n_lights];
   const unsigned *t = sc->m.tri + 3 * (size_t)prim;
   float su = sqrtf(u1), b1 = 1 - su, b2 = u2 * su; /* uniform barycentrics */
   pt_scene_normal(sc, prim, n);
