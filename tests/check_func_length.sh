@@ -8,11 +8,9 @@ LIMIT=${LIMIT:-80}
 # Not checked yet, each until its long functions are split: the tests and
 # benchmarks below, whose main or test bodies still run
 #   over (bench_daemon main 148 lines, bench_engine main 238, bench_ratio
-#   main 119, fuzz_decode's fuzzer 117, test_daemon test_limits 124,
-#   test_dispatch test_shm_build_into_region 88).
-SKIP="tests/bench_daemon.c
-  tests/bench_engine.c tests/bench_ratio.c tests/fuzz_decode.c
-  tests/test_daemon.c tests/test_dispatch.c"
+#   main 119, fuzz_decode's fuzzer 117).
+SKIP="tests/bench_daemon.c tests/bench_engine.c tests/bench_ratio.c
+  tests/fuzz_decode.c"
 set -f # SKIP's patterns are matched by case, not expanded
 skipped() {
   for pattern in $SKIP; do

@@ -227,16 +227,12 @@ static void write_header(int fd, const char *magic, unsigned version,
   assert_int_equal(rt_raw_write(fd, h, sizeof(h)), 0);
 }
 
-/* Each bad input gets a clear error, or a closed connection where the
- * framing is lost; the daemon serves the next client. */
-static void test_bad_frames(void **state) {
-  (void)state;
+/* Headers that lose the framing: PROTOCOL or TOO_LARGE, then closed. */
+static void bad_headers(void) {
   char code[64];
   unsigned type;
-  int fd;
-
-  /* Wrong magic: PROTOCOL, then closed. */
-  fd = rt_daemon_raw_connect(&daemon_main);
+  /* Wrong magic. */
+  int fd = rt_daemon_raw_connect(&daemon_main);
   write_header(fd, "XXXX", 1, RT_MSG_PING, 0, 0);
   assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
   assert_int_equal(type, RT_MSG_ERROR);
@@ -244,7 +240,6 @@ static void test_bad_frames(void **state) {
   assert_true(rt_raw_closed(fd, 2000));
   close(fd);
   expect_alive();
-
   /* Wrong version. */
   fd = rt_daemon_raw_connect(&daemon_main);
   write_header(fd, "RTRE", 7, RT_MSG_PING, 0, 0);
@@ -253,7 +248,6 @@ static void test_bad_frames(void **state) {
   assert_true(rt_raw_closed(fd, 2000));
   close(fd);
   expect_alive();
-
   /* A length beyond the limit: refused from the header alone. */
   uint64_t before = stat_of("limit_frame_bytes");
   fd = rt_daemon_raw_connect(&daemon_main);
@@ -270,23 +264,36 @@ static void test_bad_frames(void **state) {
   assert_string_equal(code, "TOO_LARGE");
   close(fd);
   expect_alive();
-
   /* A truncated frame, then the client leaves. */
   fd = rt_daemon_raw_connect(&daemon_main);
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 4, 2400);
   assert_int_equal(rt_raw_write(fd, "\x08\x64", 2), 0);
   close(fd);
   expect_alive();
+}
 
-  /* A malformed protobuf: an error, and the framing holds. */
-  fd = rt_daemon_raw_connect(&daemon_main);
+/* Reads fd's next answer and checks it is an Error of `want`, or a Pong
+ * when want is NULL. */
+static void expect_answer(int fd, const char *want) {
+  char code[64];
+  unsigned type;
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  if (want == NULL)
+    assert_int_equal(type, RT_MSG_PONG);
+  else
+    assert_string_equal(code, want);
+}
+
+/* Bodies that keep the framing: an Error each, and the connection serves
+ * the next request. */
+static void bad_bodies(void) {
+  int fd = rt_daemon_raw_connect(&daemon_main);
+  /* A malformed protobuf. */
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 3, 0);
   assert_int_equal(rt_raw_write(fd, "\xff\xff\xff", 3), 0);
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_string_equal(code, "PROTOCOL");
+  expect_answer(fd, "PROTOCOL");
   write_header(fd, "RTRE", 1, RT_MSG_PING, 0, 0);
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_int_equal(type, RT_MSG_PONG);
+  expect_answer(fd, NULL);
   /* A data section that does not match n_rays. */
   Raytree__BuildRequest req = RAYTREE__BUILD_REQUEST__INIT;
   req.n_rays = 10;
@@ -296,33 +303,30 @@ static void test_bad_frames(void **state) {
   assert_int_equal(rt_raw_write(fd, meta, ml), 0);
   static const uint8_t zeros[24 * 9];
   assert_int_equal(rt_raw_write(fd, zeros, sizeof(zeros)), 0);
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_string_equal(code, "INVALID_ARGUMENT");
-  /* Enums out of range are refused with their value
-   * (the decoder used to read them after freeing the message: the ASan
-   * daemon aborted), and the connection stays usable. */
+  expect_answer(fd, "INVALID_ARGUMENT");
+  /* Enums out of range are refused with their value (the decoder used to
+   * read them after freeing the message: the ASan daemon aborted). */
   static const uint8_t bad_enums[2][6] = {{0x08, 0x02, 0x12, 0x02, 0x18, 0x02},
                                           {0x08, 0x02, 0x12, 0x02, 0x20, 0x07}};
   for (int k = 0; k < 2; k++) {
     write_header(fd, "RTRE", 1, RT_MSG_BUILD_REQUEST, 6, 48);
     assert_int_equal(rt_raw_write(fd, bad_enums[k], 6), 0);
     assert_int_equal(rt_raw_write(fd, zeros, 48), 0);
-    assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-    assert_string_equal(code, "INVALID_ARGUMENT");
+    expect_answer(fd, "INVALID_ARGUMENT");
   }
   /* A frame type that is not a request. */
   write_header(fd, "RTRE", 1, RT_MSG_BUILD_RESPONSE, 0, 0);
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_string_equal(code, "PROTOCOL");
+  expect_answer(fd, "PROTOCOL");
   write_header(fd, "RTRE", 1, RT_MSG_PING, 0, 0);
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_int_equal(type, RT_MSG_PONG);
+  expect_answer(fd, NULL);
   close(fd);
   expect_alive();
+}
 
-  /* A client that leaves before reading its answer: the builds are dropped
-   * (run, or cancelled while still queued). */
-  before = stat_of("clients_gone") + stat_of("builds_cancelled");
+/* A client that leaves before reading its answers: the builds are dropped
+ * (run, or cancelled while still queued). */
+static void gone_client(void) {
+  uint64_t before = stat_of("clients_gone") + stat_of("builds_cancelled");
   rt_rays_t r;
   assert_int_equal(rt_rays_alloc(&r, 300000), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 8);
@@ -341,6 +345,15 @@ static void test_bad_frames(void **state) {
     usleep(5000);
   assert_true(stat_of("clients_gone") + stat_of("builds_cancelled") > before);
   expect_alive();
+}
+
+/* Each bad input gets a clear error, or a closed connection where the
+ * framing is lost; the daemon serves the next client. */
+static void test_bad_frames(void **state) {
+  (void)state;
+  bad_headers();
+  bad_bodies();
+  gone_client();
 }
 
 /* 32 connections, 4 requests pipelined on each, every answer checked. */
@@ -444,6 +457,89 @@ static void test_first_answer_faults_nothing(void **state) {
   assert_int_equal(rt_daemon_stop(&d, SIGTERM), 0);
 }
 
+/* --queue-depth: many builds at once from several connections; some wait,
+ * the rest are refused BUSY, none is lost. --max-inflight pauses reading on
+ * each connection meanwhile. */
+static void limits_queue(const rt_daemon_t *d, rt_client_t *c,
+                         const rt_batch_t *b, const rt_options_t *opt) {
+  rt_error_t err;
+  rt_tree_t t;
+  rt_client_t *more[2];
+  for (int k = 0; k < 2; k++)
+    assert_non_null(more[k] = rt_client_connect(d->socket, &err));
+  int ok = 0, busy = 0;
+  for (int k = 0; k < 2; k++)
+    for (int i = 0; i < 6; i++)
+      assert_int_equal(rt_client_send_build(more[k], b, opt, NULL, &err),
+                       RT_EOK);
+  for (int k = 0; k < 2; k++)
+    for (int i = 0; i < 6; i++) {
+      rt_code_t rc = rt_client_recv_build(more[k], NULL, &t, &err);
+      if (rc == RT_EOK) {
+        ok++;
+        rt_tree_free(&t);
+      } else {
+        assert_int_equal(rc, RT_EBUSY);
+        assert_non_null(strstr(err.msg, "--queue-depth"));
+        busy++;
+      }
+    }
+  assert_int_equal(ok + busy, 12);
+  assert_true(ok >= 1);
+  uint64_t v;
+  assert_int_equal(rt_client_stat(c, "limit_queue", &v, &err), RT_EOK);
+  assert_int_equal(v, (uint64_t)busy);
+  assert_int_equal(rt_client_stat(c, "read_paused", &v, &err), RT_EOK);
+  assert_true(v >= 1);
+  /* --max-connections: with these two, a fourth is refused BUSY and
+   * closed. */
+  int fd = rt_daemon_raw_connect(d);
+  unsigned type;
+  char code[64];
+  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
+  assert_string_equal(code, "BUSY");
+  assert_true(rt_raw_closed(fd, 2000));
+  close(fd);
+  assert_int_equal(rt_client_stat(c, "limit_connections", &v, &err), RT_EOK);
+  assert_int_equal(v, 1);
+  for (int k = 0; k < 2; k++)
+    rt_client_close(more[k]);
+}
+
+/* --idle-timeout closes a silent connection (once the two above have gone,
+ * so it is within --max-connections), --slow-timeout one stuck mid-frame,
+ * and one that never reads its answers once the unwritten bytes stop
+ * moving (two answers with node bounds fill the socket buffer;
+ * --max-inflight stops reading more requests). */
+static void limits_timeouts(const rt_daemon_t *d, const rt_batch_t *b) {
+  double t0 = rt_now_s();
+  while (rt_daemon_open_conns(d) > 1 && rt_now_s() - t0 < 10)
+    usleep(5000);
+  int fd = rt_daemon_raw_connect(d);
+  assert_true(rt_raw_closed(fd, 3000));
+  close(fd);
+  fd = rt_daemon_raw_connect(d);
+  assert_int_equal(rt_raw_write(fd, "RTRE\x01", 5), 0);
+  assert_true(rt_raw_closed(fd, 3000));
+  close(fd);
+  rt_error_t err;
+  rt_client_t *writer = rt_client_connect(d->socket, &err);
+  rt_options_t big;
+  rt_options_default(&big);
+  big.leaf_size = 1;
+  big.want |= RT_WANT_NODE_BOUNDS;
+  /* Sends may fail once the daemon has closed the connection: that is the
+   * point, and an error code rather than a SIGPIPE. They may block until
+   * then, so the count is taken first. */
+  uint64_t slow_before = stat_at(d, "closed_slow");
+  for (int i = 0; i < 4; i++)
+    if (rt_client_send_build(writer, b, &big, NULL, &err) != RT_EOK)
+      assert_int_equal(err.code, RT_EIO);
+  uint64_t v = rt_daemon_wait_stat(d, "closed_slow", slow_before + 1, 10);
+  assert_true(v > slow_before);
+  rt_client_close(writer);
+}
+
 /* Limits, each with its counter: a daemon started with small ones. */
 static void test_limits(void **state) {
   (void)state;
@@ -474,7 +570,6 @@ static void test_limits(void **state) {
   assert_int_equal(rt_rays_alloc(&r, 5001), 0);
   rt_rays_generate(&r, RT_DIST_UNIFORM, 4);
   rt_batch_t b = rt_rays_batch(&r);
-
   /* --max-rays */
   rt_client_t *c = rt_client_connect(d.socket, &err);
   assert_non_null(c);
@@ -483,86 +578,8 @@ static void test_limits(void **state) {
   b.n = 5000;
   assert_int_equal(rt_client_build(c, &b, &opt, &t, &err), RT_EOK);
   rt_tree_free(&t);
-
-  /* --queue-depth: many builds at once from several connections; some
-   * wait, the rest are refused BUSY, none is lost. --max-inflight pauses
-   * reading on each connection meanwhile. */
-  rt_client_t *more[2];
-  for (int k = 0; k < 2; k++)
-    assert_non_null(more[k] = rt_client_connect(d.socket, &err));
-  int ok = 0, busy = 0;
-  for (int k = 0; k < 2; k++)
-    for (int i = 0; i < 6; i++)
-      assert_int_equal(rt_client_send_build(more[k], &b, &opt, NULL, &err),
-                       RT_EOK);
-  for (int k = 0; k < 2; k++)
-    for (int i = 0; i < 6; i++) {
-      rt_code_t rc = rt_client_recv_build(more[k], NULL, &t, &err);
-      if (rc == RT_EOK) {
-        ok++;
-        rt_tree_free(&t);
-      } else {
-        assert_int_equal(rc, RT_EBUSY);
-        assert_non_null(strstr(err.msg, "--queue-depth"));
-        busy++;
-      }
-    }
-  assert_int_equal(ok + busy, 12);
-  assert_true(ok >= 1);
-  uint64_t v;
-  assert_int_equal(rt_client_stat(c, "limit_queue", &v, &err), RT_EOK);
-  assert_int_equal(v, (uint64_t)busy);
-  assert_int_equal(rt_client_stat(c, "read_paused", &v, &err), RT_EOK);
-  assert_true(v >= 1);
-
-  /* --max-connections: a fourth connection is refused BUSY and closed. */
-  int fd = rt_daemon_raw_connect(&d);
-  unsigned type;
-  char code[64];
-  assert_int_equal(rt_raw_read_frame(fd, &type, code, sizeof(code)), 0);
-  assert_string_equal(code, "BUSY");
-  assert_true(rt_raw_closed(fd, 2000));
-  close(fd);
-  assert_int_equal(rt_client_stat(c, "limit_connections", &v, &err), RT_EOK);
-  assert_int_equal(v, 1);
-  for (int k = 0; k < 2; k++)
-    rt_client_close(more[k]);
-
-  /* --idle-timeout: a silent connection is closed (once the two above have
-   * gone, so it is within --max-connections). */
-  double t0 = rt_now_s();
-  while (rt_daemon_open_conns(&d) > 1 && rt_now_s() - t0 < 10)
-    usleep(5000);
-  fd = rt_daemon_raw_connect(&d);
-  assert_true(rt_raw_closed(fd, 3000));
-  close(fd);
-  /* --slow-timeout: one stuck mid-frame is closed too. */
-  fd = rt_daemon_raw_connect(&d);
-  assert_int_equal(rt_raw_write(fd, "RTRE\x01", 5), 0);
-  assert_true(rt_raw_closed(fd, 3000));
-  close(fd);
-  /* --slow-timeout: a client that never reads its answers is closed once
-   * the unwritten bytes stop moving (two answers with node bounds fill the
-   * socket buffer; --max-inflight stops reading more requests). The
-   * stats connections keep within --max-connections 3. */
-  {
-    rt_client_t *writer = rt_client_connect(d.socket, &err);
-    rt_options_t big;
-    rt_options_default(&big);
-    big.leaf_size = 1;
-    big.want |= RT_WANT_NODE_BOUNDS;
-    /* Sends may fail once the daemon has closed the connection: that is
-     * the point, and an error code rather than a SIGPIPE. They may block
-     * until then (reading stopped at --max-inflight answers unwritten), so
-     * the count is taken first. */
-    uint64_t slow_before = stat_at(&d, "closed_slow");
-    for (int i = 0; i < 4; i++)
-      if (rt_client_send_build(writer, &b, &big, NULL, &err) != RT_EOK)
-        assert_int_equal(err.code, RT_EIO);
-    v = rt_daemon_wait_stat(&d, "closed_slow", slow_before + 1, 10);
-    assert_true(v > slow_before);
-    rt_client_close(writer);
-  }
+  limits_queue(&d, c, &b, &opt);
+  limits_timeouts(&d, &b);
   rt_client_close(c); /* c was idle past the timeout */
   assert_true(stat_at(&d, "closed_idle") >= 1);
   assert_true(stat_at(&d, "closed_slow") >= 2);

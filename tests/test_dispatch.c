@@ -447,6 +447,44 @@ static void test_descriptor_not_kept_is_busy(void **state) {
   rt_regions_clear(&regions);
 }
 
+/* Runs a's queued shared-memory build as the engine would, perm placed
+ * where perm_place says once the tree's counts are known, and checks the
+ * answer: a BUILD_SHM_RESPONSE of `region` whose perm lies in the output
+ * area (from out_offset in the mapping m) and equals the reference's. */
+static void build_in_region(env_t *e, rt_answer_t *a, const uint8_t *m,
+                            uint32_t region, uint64_t out_offset) {
+  rt_tree_t ref;
+  rt_error_t err;
+  assert_int_equal(rt_reference_build(&a->job.batch, &a->job.opt, &ref, &err),
+                   RT_EOK);
+  assert_int_equal(
+      rt_reference_build(&a->job.batch, &a->job.opt, &a->job.tree, &err),
+      RT_EOK);
+  uint32_t *perm = a->job.tree.perm;
+  a->job.tree.perm = NULL;
+  uint32_t *into = a->job.perm_place(a->job.perm_ctx, &a->job.tree);
+  assert_ptr_equal(into, a->job.perm_into);
+  memcpy(into, perm, 4 * (size_t)a->job.tree.n_valid);
+  free(perm);
+  a->job.tree.perm = into;
+  a->job.rc = RT_EOK;
+  rt_dispatch_job_done(&e->d, a, 0.001);
+  rt_frame_header_t h;
+  const uint8_t *meta = answer_meta(a, RT_MSG_BUILD_SHM_RESPONSE, 2, &h);
+  assert_int_equal(h.data_len, 0);
+  Raytree__BuildResponse *b =
+      raytree__build_response__unpack(NULL, h.meta_len, meta);
+  assert_non_null(b);
+  assert_true(b->has_region && b->region == region);
+  for (size_t i = 0; i < b->n_arrays; i++)
+    if (!strcmp(b->arrays[i]->name, "perm")) {
+      assert_true(b->arrays[i]->offset >= out_offset);
+      assert_memory_equal(m + b->arrays[i]->offset, ref.perm, 4 * ref.n_valid);
+    }
+  raytree__build_response__free_unpacked(b, NULL);
+  rt_tree_free(&ref);
+}
+
 /* A registered region's build reads its rays in place and writes the
  * tree into the output area, arrays where the answer says; the mapping
  * counts against the budget until it is unregistered. */
@@ -491,37 +529,7 @@ static void test_shm_build_into_region(void **state) {
   assert_true(a.job.batch.origins[1] == 42.0f);
   m[1] = keep;
   assert_true(a.job.batch.directions[0] == m[3 * n]);
-  rt_tree_t ref;
-  rt_error_t err;
-  assert_int_equal(rt_reference_build(&a.job.batch, &a.job.opt, &ref, &err),
-                   RT_EOK);
-  assert_int_equal(
-      rt_reference_build(&a.job.batch, &a.job.opt, &a.job.tree, &err), RT_EOK);
-  /* As the engine does once the tree's counts are known: the answer fits
-   * the output area, so perm goes there. */
-  uint32_t *perm = a.job.tree.perm;
-  a.job.tree.perm = NULL;
-  uint32_t *into = a.job.perm_place(a.job.perm_ctx, &a.job.tree);
-  assert_ptr_equal(into, a.job.perm_into);
-  memcpy(into, perm, 4 * (size_t)a.job.tree.n_valid);
-  free(perm);
-  a.job.tree.perm = into;
-  a.job.rc = RT_EOK;
-  rt_dispatch_job_done(&e.d, &a, 0.001);
-  meta = answer_meta(&a, RT_MSG_BUILD_SHM_RESPONSE, 2, &h);
-  assert_int_equal(h.data_len, 0);
-  Raytree__BuildResponse *b =
-      raytree__build_response__unpack(NULL, h.meta_len, meta);
-  assert_non_null(b);
-  assert_true(b->has_region && b->region == r->region);
-  for (size_t i = 0; i < b->n_arrays; i++)
-    if (!strcmp(b->arrays[i]->name, "perm")) {
-      assert_true(b->arrays[i]->offset >= q.out_offset);
-      assert_memory_equal((uint8_t *)m + b->arrays[i]->offset, ref.perm,
-                          4 * ref.n_valid);
-    }
-  raytree__build_response__free_unpacked(b, NULL);
-  rt_tree_free(&ref);
+  build_in_region(&e, &a, (const uint8_t *)m, r->region, q.out_offset);
   /* Unregistered while the answer still holds it: unmapped when it goes. */
   Raytree__UnregisterRegion u = RAYTREE__UNREGISTER_REGION__INIT;
   u.region = r->region;
