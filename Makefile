@@ -203,12 +203,13 @@ $(BUILD)/raytree-load: $(BUILD)/client/tools/load.o \
 # What the two Embree demos share: mesh, Morton orders, PNG, sampling.
 DEMO_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/common/*.c))
 # The ambient-occlusion demo through Embree 3 (client/examples/ao).
-$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) $(LIB_CLIENT) \
-		$(LIB_PROTO) $(LIB_TRACE)
+$(BUILD)/raytree-ao: $(BUILD)/client/examples/ao/ao.o $(DEMO_OBJ) \
+		$(BUILD)/client/tools/flags.o $(LIB_CLIENT) $(LIB_PROTO) $(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lm
 # The wavefront path tracer through Embree 3 (client/examples/pt).
 PT_OBJ := $(patsubst %.c,$(BUILD)/%.o,$(wildcard client/examples/pt/*.c))
-$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(LIB_CLIENT) $(LIB_PROTO) $(LIB_TRACE)
+$(BUILD)/raytree-pt: $(PT_OBJ) $(DEMO_OBJ) $(BUILD)/client/tools/flags.o \
+		$(LIB_CLIENT) $(LIB_PROTO) $(LIB_TRACE)
 	$(LINK) -lembree3 -lz -lprotobuf-c -lpthread -lm
 
 # Test programs and benchmarks: any library, one link line.
@@ -404,7 +405,7 @@ PUBLIC_HEADERS := $(wildcard include/raytree/*.h)
 # The docs a user reads with no source tree at hand; they refer only to
 # each other.
 INSTALL_DOCS := README.md docs/TREE.md docs/USING.md docs/PROTOCOL.md \
-	docs/ALGORITHM.md docs/ARCHITECTURE.md docs/SCALING.md
+	docs/ALGORITHM.md docs/ARCHITECTURE.md docs/SCALING.md docs/TRACE.md
 
 install: all
 	install -d $(ROOT_DIR)/bin $(ROOT_DIR)/lib/pkgconfig \
