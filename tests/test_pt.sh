@@ -39,7 +39,7 @@ else
 fi
 out=$("$PT" --socket "$tmp/none.sock" --spp 0 2>&1)
 rc=$?
-if [ $rc = 2 ] && printf '%s' "$out" | grep -q -- "--spp must be a whole number in 1"; then
+if [ $rc = 2 ] && printf '%s' "$out" | grep -q -- "--spp takes a number in 1 "; then
   ok "a bad option: exit 2 saying what to change"
 else
   fail "a bad option: exit $rc" "$out"

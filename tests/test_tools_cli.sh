@@ -70,11 +70,18 @@ every_program() {
     fail "$prog --no-such-flag: exit $rc, want 2 and one line naming it" "$(cat "$tmp/err")"
   fi
 }
-# Every installed program and the engine-side tools. raytree-ao and
-# raytree-pt join once they take their flags from client/tools/flags.h.
+# Every installed program and the engine-side tools; the Embree demos
+# raytree-ao and raytree-pt where they are built (Embree 3 installed).
 for prog in raytreed raytree-load raytree-ping raytree-overlap \
   raytree-example raytree-classify raytree-reference; do
   every_program "$prog"
+done
+for prog in raytree-ao raytree-pt; do
+  if [ -x "$BUILD/$prog" ]; then
+    every_program "$prog"
+  else
+    echo "skip $prog: not built (it needs Embree 3)"
+  fi
 done
 
 "$BUILD/raytreed" --socket "$tmp/rt.sock" --warm-rays 0 --log-level warn \
@@ -138,6 +145,28 @@ expect 2 "raytree-reference --want nodes,bogus" "$BUILD/raytree-reference" \
   "$tmp/none.rays" --want nodes,bogus
 expect 2 "raytree-reference --uv-bounds wide" "$BUILD/raytree-reference" \
   "$tmp/none.rays" --uv-bounds wide
+# The Embree demos, where built: the checks across flags, and a tiny run
+# each through --timeout (and pt's --tcp refused with --socket).
+if [ -x "$BUILD/raytree-ao" ]; then
+  expect 2 "raytree-ao --shm --tcp" "$BUILD/raytree-ao" --tcp 1 --shm
+  expect 2 "raytree-ao --leaf-order depth" "$BUILD/raytree-ao" --leaf-order depth
+  expect 2 "raytree-ao --reps 32" "$BUILD/raytree-ao" --reps 32
+  expect 0 "raytree-ao --timeout=5 runs" "$BUILD/raytree-ao" $S --timeout=5 \
+    --size 8 --width 16 --height 16 --spp 2 --reps 1
+fi
+if [ -x "$BUILD/raytree-pt" ]; then
+  expect 2 "raytree-pt --orders tree_key,bogus" "$BUILD/raytree-pt" \
+    --orders tree_key,bogus
+  expect 2 "raytree-pt --leaf-orders key,depth" "$BUILD/raytree-pt" \
+    --leaf-orders key,depth
+  expect 2 "raytree-pt --group-trace beams" "$BUILD/raytree-pt" \
+    --group-trace beams
+  expect 2 "raytree-pt 2^31 paths" "$BUILD/raytree-pt" --width 16384 \
+    --height 16384 --spp 16
+  expect 2 "raytree-pt --socket and --tcp" "$BUILD/raytree-pt" $S --tcp 1
+  expect 0 "raytree-pt --timeout=5 runs" "$BUILD/raytree-pt" $S --timeout=5 \
+    --size 8 --width 16 --height 16 --spp 1 --bounces 1 --reps 1
+fi
 
 echo "$passed passed, $failed failed"
 [ "$failed" = 0 ]

@@ -12,8 +12,11 @@
  * Every order must give the same occlusion for every ray (it checks), and
  * so the same image, written as a PNG.
  *
- * usage: raytree-ao --socket PATH [--size G | --obj FILE] [--width W]
- *          [--height H] [--spp S] [--png OUT.png] [--reps N] [--json]
+ * usage: raytree-ao [--socket PATH | --tcp [HOST:]PORT] [--size G | --obj
+ *          FILE] [--width W] [--height H] [--spp S] [--png OUT.png]
+ *          [--reps N] [--leaf-order key|index] [--shm] [--timeout SECONDS]
+ *          [--json]; raytree-ao --help lists them (the table in
+ *          parse_args, client/tools/flags.h).
  * --size G: a G x G displaced terrain (2 G^2 triangles) with boxes on it. */
 #include <math.h>
 #include <stdint.h>
@@ -28,10 +31,10 @@
 #include "client/examples/common/morton.h"
 #include "client/examples/common/png.h"
 #include "client/examples/common/sample.h"
+#include "client/tools/flags.h"
 #include "proto/util.h"
 #include "raytree/client.h"
 #include "raytree/trace.h"
-#include "raytree/version.h"
 
 /* One sequence for the terrain's boxes, the AO rays and the shuffle, in
  * that order; raytree-pt's terrain starts it afresh the same way. */
@@ -230,48 +233,12 @@ static void occlusion_agreement(RTCScene scene, const rt_trace_scene_t *sc,
   }
 }
 
-static void usage(FILE *f) {
-  fprintf(f,
-          "usage: raytree-ao [--socket PATH] [--size G | --obj FILE] "
-          "[--width W] [--height H]\n"
-          "                  [--spp S] [--png OUT.png] [--reps N] "
-          "[--timeout SECONDS] [--json]\n"
-          "                  [--leaf-order key|index] [--shm]\n"
-          "  --socket PATH       the daemon's Unix socket (default %s)\n"
-          "  --size G            terrain of G x G cells (default 300)\n"
-          "  --obj FILE          triangles of a Wavefront .obj instead\n"
-          "  --width W, --height H  the image (default 320 x 240)\n"
-          "  --spp S             AO rays a pixel (default 8)\n"
-          "  --png OUT.png       write the AO image\n"
-          "  --reps N            timed repetitions, 1 .. 31 (default 3)\n"
-          "  --leaf-order key|index  rays inside a leaf by key (default) or "
-          "by index\n"
-          "  --shm               rays and answer through a shared-memory "
-          "region\n"
-          "  --timeout SECONDS   give up on the daemon after this long "
-          "(default %d)\n"
-          "  --json              one JSON object instead of text\n"
-          "  --help, --version\n",
-          RT_DEFAULT_SOCKET, RT_CLIENT_TIMEOUT_MS / 1000);
-}
-
-/* A whole number in lo .. hi from flag's value v, or exit 2 saying so. */
-static int number(const char *flag, const char *v, long lo, long hi) {
-  char *end;
-  long x = strtol(v, &end, 10);
-  if (*end || end == v || x < lo || x > hi) {
-    fprintf(stderr, "raytree-ao: %s takes a number in %ld .. %ld, got '%s'\n",
-            flag, lo, hi, v);
-    exit(2);
-  }
-  return (int)x;
-}
-
 /* Everything one run holds: the options, the scene, the rays, the tree,
  * the orders, and each rep's times. */
 typedef struct {
-  const char *socket_path, *obj, *png;
-  int g, w, h, spp, reps, json, shm, timeout_ms;
+  rt_flags_conn_t conn; /* --socket, --tcp, --timeout */
+  const char *obj, *png;
+  int g, w, h, spp, reps, json, shm;
   rt_leaf_order_t leaf_order;
   demo_mesh_t m;
   RTCDevice dev;
@@ -291,73 +258,46 @@ typedef struct {
   rt_trace_agreement_t agree;
 } ao_t;
 
-/* One option with a value; 0, or 2 (the exit status) with a message. */
-static int set_option(ao_t *x, const char *a, const char *v) {
-  if (!strcmp(a, "--socket"))
-    x->socket_path = v;
-  else if (!strcmp(a, "--obj"))
-    x->obj = v;
-  else if (!strcmp(a, "--png"))
-    x->png = v;
-  else if (!strcmp(a, "--size"))
-    x->g = number(a, v, 2, 4096);
-  else if (!strcmp(a, "--width"))
-    x->w = number(a, v, 1, 16384);
-  else if (!strcmp(a, "--height"))
-    x->h = number(a, v, 1, 16384);
-  else if (!strcmp(a, "--spp"))
-    x->spp = number(a, v, 1, 4096);
-  else if (!strcmp(a, "--reps"))
-    x->reps = number(a, v, 1, 31);
-  else if (!strcmp(a, "--leaf-order")) {
-    if (strcmp(v, "key") && strcmp(v, "index")) {
-      fprintf(stderr,
-              "raytree-ao: --leaf-order takes key or index, got "
-              "'%s'\n",
-              v);
-      return 2;
-    }
-    x->leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
-  } else
-    x->timeout_ms = 1000 * number(a, v, 1, 86400);
-  return 0;
-}
-
-/* Fills x's options from argv; -1 to go on, else the exit status. */
+/* The flags into x: RT_FLAGS_RUN, or the exit status. */
 static int parse_args(int argc, char **argv, ao_t *x) {
-  static const char *const valued[] = {
-      "--socket", "--obj", "--png",  "--size",    "--width",
-      "--height", "--spp", "--reps", "--timeout", "--leaf-order"};
-  for (int i = 1; i < argc; i++) {
-    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-      usage(stdout);
-      return 0;
-    }
-    if (!strcmp(a, "--version")) {
-      printf("raytree-ao %s\n", RT_VERSION);
-      return 0;
-    }
-    if (!strcmp(a, "--json") || !strcmp(a, "--shm")) {
-      *(a[2] == 'j' ? &x->json : &x->shm) = 1;
-      continue;
-    }
-    int known = 0;
-    for (size_t k = 0; k < sizeof(valued) / sizeof(*valued); k++)
-      known |= !strcmp(a, valued[k]);
-    if (!known) {
-      fprintf(stderr, "raytree-ao: unknown option '%s' (see --help)\n", a);
-      return 2;
-    }
-    if (v == NULL) {
-      fprintf(stderr, "raytree-ao: %s needs a value\n", a);
-      return 2;
-    }
-    i++;
-    if (set_option(x, a, v))
-      return 2;
-  }
-  return -1;
+  static const char *const orders[] = {"key", "index", NULL};
+  const rt_flag_t flags[] = {
+      RT_FLAG_SOCKET(&x->conn),
+      RT_FLAG_TCP(&x->conn),
+      RT_FLAG_TIMEOUT(&x->conn, "give up on the daemon after this long"),
+      RT_FLAG_UINT("--size", x->g, 2, 4096, "G",
+                   "a terrain of G x G cells (2 G^2 triangles) with boxes"),
+      RT_FLAG_STRING("--obj", x->obj, "FILE",
+                     "the triangles of a Wavefront .obj instead"),
+      RT_FLAG_UINT("--width", x->w, 1, 16384, "W", "the image's width"),
+      RT_FLAG_UINT("--height", x->h, 1, 16384, "H", "the image's height"),
+      RT_FLAG_UINT("--spp", x->spp, 1, 4096, "S", "AO rays a pixel"),
+      RT_FLAG_STRING("--png", x->png, "OUT.png", "write the AO image"),
+      RT_FLAG_UINT("--reps", x->reps, 1, 31, "N", "timed repetitions"),
+      RT_FLAG_CHOICE("--leaf-order", x->leaf_order, orders, "key|index",
+                     "rays inside a leaf by key or by index"),
+      RT_FLAG_SWITCH("--shm", x->shm,
+                     "rays and answer through a shared-memory region (Unix "
+                     "socket only)"),
+      RT_FLAG_SWITCH("--json", x->json, "one JSON object instead of text"),
+  };
+  const rt_flags_spec_t spec = {
+      "raytree-ao",
+      "Ambient occlusion through Embree 3, traced in the order the rays were "
+      "made,\nin raytreed's orders, in a Morton order and shuffled; every "
+      "order checked\nto agree.",
+      "Exits 1 when the orders disagree or the daemon fails, 2 on bad flags.",
+      NULL,
+      NULL,
+      flags,
+      sizeof(flags) / sizeof(*flags)};
+  int rc = rt_flags_parse(&spec, argc, argv);
+  if (rc != RT_FLAGS_RUN)
+    return rc;
+  if (x->shm && rt_flags_is_tcp(&x->conn))
+    return rt_flags_fail(&spec, "--shm needs the Unix socket (--socket): "
+                                "descriptors cannot travel over TCP");
+  return RT_FLAGS_RUN;
 }
 
 /* --shm: the rays go into a region once, before the timing, as a renderer
@@ -384,7 +324,7 @@ static int shm_region(ao_t *x, const rt_options_t *opt, rt_shm_batch_t *sb) {
  * (b), (c). Keeps the last tree. 0, or 1 with a message. */
 static int classify(ao_t *x) {
   rt_error_t err;
-  x->c = rt_client_connect_timeout(x->socket_path, x->timeout_ms, &err);
+  x->c = rt_flags_connect(&x->conn, &err);
   if (x->c == NULL) {
     fprintf(stderr, "raytree-ao: %s: %s\n", rt_code_name(err.code), err.msg);
     return 1;
@@ -619,16 +559,15 @@ static void ao_free(ao_t *x) {
 
 int main(int argc, char **argv) {
   static ao_t x; /* big: its per-rep arrays */
-  x = (ao_t){.socket_path = RT_DEFAULT_SOCKET,
+  x = (ao_t){.conn = RT_FLAGS_CONN_DEFAULT,
              .g = 300,
              .w = 320,
              .h = 240,
              .spp = 8,
              .reps = 3,
-             .leaf_order = RT_LEAF_ORDER_KEY,
-             .timeout_ms = RT_CLIENT_TIMEOUT_MS};
+             .leaf_order = RT_LEAF_ORDER_KEY};
   int rc = parse_args(argc, argv, &x);
-  if (rc >= 0)
+  if (rc != RT_FLAGS_RUN)
     return rc;
   if (x.obj ? demo_load_obj(&x.m, x.obj, 0)
             : (demo_terrain(&x.m, x.g, &rng, 0, 0), 0)) {

@@ -18,12 +18,10 @@
  * trace it) and overlapped (chunk k + 1 is classified while chunk k is
  * traced: sent to raytreed before the trace, or sorted on a thread).
  *
- * usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]
- *          [--height H] [--spp S] [--bounces B] [--threads N]
- *          [--chunk-rays C] [--leaf-size L]
- *          [--leaf-orders key,index,origin] [--group-trace
- * packets|single|stream]
- *          [--reps R] [--png OUT.png] [--json] */
+ * usage: raytree-pt [--socket PATH | --tcp [HOST:]PORT] [--size G | --obj
+ *          FILE] [--width W] [--height H] [--spp S] [--bounces B] ...;
+ *          raytree-pt --help lists every flag (the table in parse_args,
+ *          client/tools/flags.h). */
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
@@ -40,6 +38,7 @@
 #include "client/examples/pt/streamtrace.h"
 #include "client/examples/pt/trace.h"
 #include "client/examples/pt/wavefront.h"
+#include "client/tools/flags.h"
 #include "proto/util.h"
 #include "raytree/client.h"
 
@@ -87,7 +86,8 @@ typedef struct {
  * packets of 16, one ray at a time, or as one rtcIntersect1M stream
  * (natural_packets then groups 64 rays, a leaf's worth). */
 enum { TRACE_PACKETS, TRACE_SINGLE, TRACE_STREAM };
-static const char *const group_trace_names[] = {"packets", "single", "stream"};
+static const char *const group_trace_names[] = {"packets", "single", "stream",
+                                                NULL};
 
 typedef struct {
   pt_scene_t sc;
@@ -620,68 +620,51 @@ static void print_text(const ctx_t *x, const order_t *ords, int n_ord,
 
 /* ---- main ----------------------------------------------------------- */
 
-static const char usage[] =
-    "usage: raytree-pt --socket PATH [--size G | --obj FILE] [--width W]\n"
-    "         [--height H] [--spp S] [--bounces B] [--threads N]\n"
-    "         [--chunk-rays C] [--leaf-size L]\n"
-    "         [--leaf-orders key,index,origin] [--group-trace "
-    "packets|single|stream]\n"
-    "         [--reps R] [--png OUT.png] [--json] [--light]\n"
-    "         [--orders natural_packets,...,stream_tree] [--stream-group G] "
-    "[--stream-beam 0|1] [--stream-child "
-    "0|1|2 (direction, axis, stored)]\n"
-    "         [--stream-single N (lists of up to N rays go on alone)]\n";
+/* The orders --orders may name, as order_t names them (natural is always
+ * traced: the baseline), and the tree orders --leaf-orders makes. */
+static const char *const order_names[] = {"natural",     "natural_packets",
+                                          "tree_key",    "tree_index",
+                                          "tree_origin", "morton",
+                                          "shuffled",    "stream_natural",
+                                          "stream_tree", NULL};
+static const char *const leaf_mode_names[] = {"key", "index", "origin", NULL};
 
-static long number(const char *flag, const char *v, long lo, long hi) {
-  char *end;
-  long x = strtol(v, &end, 10);
-  if (*v == '\0' || *end != '\0' || x < lo || x > hi) {
-    fprintf(stderr,
-            "raytree-pt: %s must be a whole number in %ld .. %ld, "
-            "got \"%s\"\n%s",
-            flag, lo, hi, v, usage);
-    exit(2);
+/* The orders a comma list names into bits of order_names; NULL, or where
+ * the name it does not know starts. */
+static const char *order_bits(const char *list, uint64_t *bits) {
+  *bits = 0;
+  for (const char *p = list;; p++) {
+    size_t n = strcspn(p, ","), k = 0;
+    while (order_names[k] &&
+           (strlen(order_names[k]) != n || strncmp(order_names[k], p, n)))
+      k++;
+    if (order_names[k] == NULL)
+      return p;
+    *bits |= 1ull << k;
+    p += n;
+    if (*p == '\0')
+      return NULL;
   }
-  return x;
 }
 
-/* Keeps the orders --orders names (natural always: the baseline). */
-static int keep_orders(order_t *ords, int n, const char *list) {
+/* Keeps the orders whose bit is set in only (natural always). */
+static int keep_orders(order_t *ords, int n, uint64_t only) {
   int kept = 1;
-  for (int i = 1; i < n; i++) {
-    const char *at = strstr(list, ords[i].name);
-    size_t len = strlen(ords[i].name);
-    while (at && ((at > list && at[-1] != ',') || (at[len] && at[len] != ',')))
-      at = strstr(at + 1, ords[i].name);
-    if (at)
-      ords[kept++] = ords[i];
-  }
+  for (int i = 1; i < n; i++)
+    for (int k = 0; order_names[k]; k++)
+      if (!strcmp(ords[i].name, order_names[k]) && (only >> k & 1))
+        ords[kept++] = ords[i];
   return kept;
 }
 
 /* Adds the tree orders --leaf-orders names: any of key, index, origin. */
-static int add_tree_orders(order_t *ords, int n, const char *list,
+static int add_tree_orders(order_t *ords, int n, uint64_t modes,
                            uint32_t leaf_size) {
-  char buf[64];
-  snprintf(buf, sizeof(buf), "%s", list);
-  char *save = NULL;
-  for (char *tok = strtok_r(buf, ",", &save); tok;
-       tok = strtok_r(NULL, ",", &save)) {
-    static const char *const modes[] = {"key", "index", "origin"},
-                             *const names[] = {"tree_key", "tree_index",
-                                               "tree_origin"};
-    int m = 0;
-    while (m < 3 && strcmp(tok, modes[m]))
-      m++;
-    if (m == 3 || n == MAX_ORDERS - 4) {
-      fprintf(stderr,
-              "raytree-pt: --leaf-orders takes a list of key, "
-              "index and origin, such as key,index; got \"%s\"\n",
-              list);
-      exit(2);
-    }
+  for (int m = LEAF_KEY; m <= LEAF_ORIGIN; m++) {
+    if (!(modes >> m & 1))
+      continue;
     order_t *o = &ords[n++];
-    o->name = names[m];
+    o->name = order_names[2 + m]; /* tree_key, tree_index, tree_origin */
     o->kind = K_TREE;
     o->leaf_mode = (leaf_mode_t)m;
     o->candidate = 1;
@@ -694,108 +677,108 @@ static int add_tree_orders(order_t *ords, int n, const char *list,
 
 /* The command line. */
 typedef struct {
-  const char *socket_path, *obj, *png, *leaf_orders, *only;
+  rt_flags_conn_t conn; /* --socket, --tcp, --timeout */
+  const char *obj, *png;
+  uint64_t leaf_orders; /* bits of leaf_mode_names */
+  uint64_t only;        /* --orders: bits of order_names */
   int g, w, h, spp, bounces, threads, reps, json, fault, group_trace, light;
   int stream_beam, stream_child;
   long chunk, leaf_size, stream_group, stream_single;
 } args_t;
 
-/* One option with a value; 0, or 2 (the exit status) with a message. */
-static int set_option(args_t *o, const char *a, const char *v) {
-  static const char *const flags[] = {"--socket", "--obj", "--png",
-                                      "--leaf-orders", "--orders"};
-  const char **strs[] = {&o->socket_path, &o->obj, &o->png, &o->leaf_orders,
-                         &o->only};
-  for (int k = 0; k < 5; k++)
-    if (!strcmp(a, flags[k])) {
-      *strs[k] = v;
-      return 0;
-    }
-  if (!strcmp(a, "--group-trace")) {
-    for (o->group_trace = 0;
-         o->group_trace < 3 && strcmp(v, group_trace_names[o->group_trace]);)
-      o->group_trace++;
-    if (o->group_trace < 3)
-      return 0;
-    fprintf(stderr,
-            "raytree-pt: --group-trace is packets, single or "
-            "stream, got \"%s\"\n",
-            v);
-    return 2;
-  }
-  /* XX(flag, field, lo, hi) */
-/* clang-format off */
-#define PT_NUMBERS(XX)                                                         \
-  XX("--size", g, 2, 20000) XX("--width", w, 1, 16384)                         \
-  XX("--height", h, 1, 16384) XX("--spp", spp, 1, 4096)                        \
-  XX("--bounces", bounces, 0, 64) XX("--threads", threads, 1, 64)              \
-  XX("--chunk-rays", chunk, 0, 1l << 30) XX("--leaf-size", leaf_size, 1, 1l << 30) \
-  XX("--reps", reps, 1, MAX_REPS) XX("--stream-group", stream_group, 1, 65536) \
-  XX("--stream-beam", stream_beam, 0, 1) XX("--stream-child", stream_child, 0, 2) \
-  XX("--stream-single", stream_single, 0, 65536)
-/* clang-format on */
-#define XX(flag, field, lo, hi)                                                \
-  if (!strcmp(a, flag)) {                                                      \
-    o->field = (__typeof__(o->field))number(a, v, lo, hi);                     \
-    return 0;                                                                  \
-  }
-  PT_NUMBERS(XX)
-#undef XX
-  fprintf(stderr, "raytree-pt: unknown option %s\n%s", a, usage);
-  return 2;
-}
+static const args_t default_args = {
+    .conn = RT_FLAGS_CONN_DEFAULT,
+    .leaf_orders = 1u << LEAF_KEY | 1u << LEAF_INDEX,
+    .only = (1u << (sizeof(order_names) / sizeof(*order_names) - 1)) - 1,
+    .g = 300,
+    .w = 320,
+    .h = 240,
+    .spp = 4,
+    .bounces = 3,
+    .threads = 1,
+    .reps = 3,
+    .group_trace = TRACE_PACKETS,
+    .chunk = 1 << 17,
+    .leaf_size = 64,
+    .stream_group = 1024,
+    .stream_single = 4,
+    .stream_child = RT_TRACE_CHILDREN_DIRECTION};
 
-/* Fills o from argv; returns -1 to go on, else the exit status. */
+/* Fills o from argv; RT_FLAGS_RUN to go on, else the exit status. */
 static int parse_args(int argc, char **argv, args_t *o) {
-  *o = (args_t){.leaf_orders = "key,index",
-                .g = 300,
-                .w = 320,
-                .h = 240,
-                .spp = 4,
-                .bounces = 3,
-                .threads = 1,
-                .reps = 3,
-                .group_trace = TRACE_PACKETS,
-                .chunk = 1 << 17,
-                .leaf_size = 64,
-                .stream_group = 1024,
-                .stream_single = 4,
-                .stream_child = RT_TRACE_CHILDREN_DIRECTION};
-  for (int i = 1; i < argc; i++) {
-    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    int *flag = !strcmp(a, "--json")           ? &o->json
-                : !strcmp(a, "--light")        ? &o->light /* photons */
-                : !strcmp(a, "--inject-fault") ? &o->fault /* test_pt.sh */
-                                               : NULL;
-    if (flag) {
-      *flag = 1;
-      continue;
-    }
-    if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
-      fputs(usage, stdout);
-      return 0;
-    }
-    if (v == NULL) {
-      fprintf(stderr, "raytree-pt: %s needs a value\n%s", a, usage);
-      return 2;
-    }
-    i++;
-    if (set_option(o, a, v))
-      return 2;
-  }
-  if (o->socket_path == NULL) {
-    fprintf(stderr,
-            "raytree-pt: --socket PATH is required (raytreed's "
-            "socket)\n%s",
-            usage);
-    return 2;
-  }
-  if ((double)o->w * o->h * o->spp > 0x7fffffff) {
-    fprintf(stderr, "raytree-pt: width x height x spp must stay below 2^31 "
-                    "paths\n");
-    return 2;
-  }
-  return -1;
+  const char *only = NULL, *bad = NULL;
+  *o = default_args;
+  const rt_flag_t flags[] = {
+      RT_FLAG_SOCKET(&o->conn),
+      RT_FLAG_TCP(&o->conn),
+      RT_FLAG_TIMEOUT(&o->conn, "of connecting and of each answer"),
+      RT_FLAG_UINT("--size", o->g, 2, 20000, "G",
+                   "a G x G terrain with boxes (2 G^2 triangles)"),
+      RT_FLAG_STRING("--obj", o->obj, "FILE",
+                     "a room around the triangles of a Wavefront .obj "
+                     "instead"),
+      RT_FLAG_UINT("--width", o->w, 1, 16384, "W", "the image's width"),
+      RT_FLAG_UINT("--height", o->h, 1, 16384, "H", "the image's height"),
+      RT_FLAG_UINT("--spp", o->spp, 1, 4096, "S", "paths a pixel"),
+      RT_FLAG_UINT("--bounces", o->bounces, 0, 64, "B",
+                   "diffuse bounces after the first rays"),
+      RT_FLAG_UINT("--threads", o->threads, 1, 64, "N",
+                   "Embree's and the stream tracer's threads"),
+      RT_FLAG_UINT("--chunk-rays", o->chunk, 0, 1l << 30, "C",
+                   "rays a classification request (0: a bounce's all)"),
+      RT_FLAG_UINT("--leaf-size", o->leaf_size, 1, 1l << 30, "L",
+                   "the tree's leaf size"),
+      RT_FLAG_SET("--leaf-orders", o->leaf_orders, leaf_mode_names, "LIST",
+                  "the tree orders: rays inside a leaf by key, by index, or "
+                  "sorted by origin"),
+      RT_FLAG_STRING("--orders", only, "LIST",
+                     "trace only these orders, a comma list of "
+                     "natural_packets, tree_key, tree_index, tree_origin, "
+                     "morton, shuffled, stream_natural and stream_tree "
+                     "(natural always: the baseline; default: every one)"),
+      RT_FLAG_CHOICE("--group-trace", o->group_trace, group_trace_names,
+                     "packets|single|stream",
+                     "how the grouped orders trace a group: packets of 16, "
+                     "one ray at a time, or one rtcIntersect1M stream"),
+      RT_FLAG_UINT("--reps", o->reps, 1, MAX_REPS, "R", "timed repetitions"),
+      RT_FLAG_STRING("--png", o->png, "OUT.png",
+                     "write the image (not with --light)"),
+      RT_FLAG_SWITCH("--json", o->json, "one JSON object instead of text"),
+      RT_FLAG_SWITCH("--light", o->light,
+                     "trace photons from the lights instead of camera rays"),
+      RT_FLAG_UINT("--stream-group", o->stream_group, 1, 65536, "G",
+                   "the stream tracer's groups of G rays"),
+      RT_FLAG_UINT("--stream-beam", o->stream_beam, 0, 1, "0|1",
+                   "the stream tracer's beam test"),
+      RT_FLAG_UINT("--stream-child", o->stream_child, 0, 2, "0|1|2",
+                   "the stream tracer's child order: direction, axis, stored"),
+      RT_FLAG_UINT("--stream-single", o->stream_single, 0, 65536, "N",
+                   "lists of up to N rays go on alone"),
+      RT_FLAG_SWITCH("--inject-fault", o->fault,
+                     "move one hit in one order: the check must catch it "
+                     "(tests/test_pt.sh)"),
+  };
+  const rt_flags_spec_t spec = {
+      "raytree-pt",
+      "A wavefront diffuse path tracer on Embree 3: each bounce's rays traced "
+      "in\nseveral orders, with and without raytreed's tree, each checked to "
+      "give the same\nhits.",
+      "Exits 1 when the orders disagree or raytreed cannot be reached, 2 on "
+      "bad flags.",
+      NULL,
+      NULL,
+      flags,
+      sizeof(flags) / sizeof(*flags)};
+  int rc = rt_flags_parse(&spec, argc, argv);
+  if (rc != RT_FLAGS_RUN)
+    return rc;
+  if (only && (bad = order_bits(only, &o->only)) != NULL)
+    return rt_flags_fail(&spec, "--orders names no order '%.*s'",
+                         (int)strcspn(bad, ","), bad);
+  if ((double)o->w * o->h * o->spp > 0x7fffffff)
+    return rt_flags_fail(&spec, "--width x --height x --spp must stay below "
+                                "2^31 paths");
+  return RT_FLAGS_RUN;
 }
 
 /* The orders to trace, natural first; returns how many. */
@@ -811,8 +794,7 @@ static int make_orders(order_t *ords, const args_t *a) {
       .name = "stream_natural", .kind = K_STREAM_NATURAL, .candidate = 1};
   ords[n++] =
       (order_t){.name = "stream_tree", .kind = K_STREAM_TREE, .candidate = 1};
-  if (a->only)
-    n = keep_orders(ords, n, a->only);
+  n = keep_orders(ords, n, a->only);
   for (int i = 0; i < n; i++)
     if (ords[i].kind != K_TREE) {
       rt_options_default(&ords[i].opt);
@@ -891,10 +873,27 @@ static void write_png(const order_t *nat, const args_t *a) {
   free(rgb);
 }
 
+/* The daemon as the flags say; NULL after saying how to start one. */
+static rt_client_t *connect_daemon(const rt_flags_conn_t *conn) {
+  rt_error_t err;
+  char where[300], port[16];
+  rt_client_t *c = rt_flags_connect(conn, &err);
+  if (c == NULL) {
+    snprintf(port, sizeof(port), "%d", conn->port);
+    rt_flags_where(conn, where, sizeof(where));
+    fprintf(stderr,
+            "raytree-pt: cannot reach raytreed at %s: %s (start one with: "
+            "raytreed %s %s)\n",
+            where, err.msg, rt_flags_is_tcp(conn) ? "--tcp" : "--socket",
+            rt_flags_is_tcp(conn) ? port : conn->socket);
+  }
+  return c;
+}
+
 int main(int argc, char **argv) {
   args_t a;
   int rc = parse_args(argc, argv, &a);
-  if (rc >= 0)
+  if (rc != RT_FLAGS_RUN)
     return rc;
   /* The daemon first: with none to talk to there is nothing to measure. */
   ctx_t x = {.threads = a.threads,
@@ -902,15 +901,8 @@ int main(int argc, char **argv) {
              .fault = a.fault,
              .group_trace = a.group_trace,
              .light = a.light};
-  rt_error_t err;
-  x.client = rt_client_connect(a.socket_path, &err);
-  if (x.client == NULL) {
-    fprintf(stderr,
-            "raytree-pt: cannot reach raytreed at %s: %s (start "
-            "one with: raytreed --socket %s)\n",
-            a.socket_path, err.msg, a.socket_path);
+  if ((x.client = connect_daemon(&a.conn)) == NULL)
     return 1;
-  }
   order_t ords[MAX_ORDERS];
   int n_ord = make_orders(ords, &a);
   RTCDevice dev;
