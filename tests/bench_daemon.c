@@ -337,8 +337,22 @@ static void write_md(FILE *f, const char *dev, const char *date,
           first[4], first[5]);
 }
 
-int main(int argc, char **argv) {
-  const char *out = NULL;
+/* Everything one run measures, for the report. */
+typedef struct {
+  char dev[256], date[64];
+  row_t rows[3], tiny[2];
+  double single[2], load_rate[2], load_p99[2], busy[2], share[2];
+  double first[6];
+  int wrong;
+} report_t;
+
+/* The sizes of the first table, their repetitions, and the tiny ones. */
+static const size_t ROW_SIZES[3] = {65536, 1048576, 4194304};
+static const int ROW_REPS[3] = {31, 11, 7};
+static const size_t TINY_SIZES[2] = {64, 512};
+
+/* The command line: *out set by --out; -1 to go on, else the exit code. */
+static int parse_args(int argc, char **argv, const char **out) {
   for (int i = 1; i < argc; i++) {
     if (!strcmp(argv[i], "--help") || !strcmp(argv[i], "-h")) {
       usage(stdout);
@@ -347,7 +361,7 @@ int main(int argc, char **argv) {
       printf("bench_daemon %s\n", RT_VERSION);
       return 0;
     } else if (!strcmp(argv[i], "--out") && i + 1 < argc)
-      out = argv[++i];
+      *out = argv[++i];
     else {
       fprintf(stderr,
               "bench_daemon: unknown option or missing value '%s' "
@@ -356,44 +370,34 @@ int main(int argc, char **argv) {
       return 2;
     }
   }
-  rt_daemon_locate(argv[0]);
-  if (out)
-    mkdir(out, 0777);
-  char load_path[4200];
-  rt_sibling_path(argv[0], "raytree-load", load_path, sizeof(load_path));
-  rt_daemon_t d;
-  if (rt_daemon_start(&d, NULL) < 0)
-    return 1;
-  rt_error_t err;
-  rt_client_t *c = rt_client_connect(d.socket, &err);
-  if (c == NULL) {
-    fprintf(stderr, "bench_daemon: %s\n", err.msg);
-    return 1;
-  }
-  char dev[256] = "";
-  rt_client_device(c, dev, sizeof(dev), &err);
-  const size_t sizes[] = {65536, 1048576, 4194304};
-  const int reps[] = {31, 11, 7};
-  row_t rows[3];
-  int wrong = 0;
+  return -1;
+}
+
+/* The first table's rows: 64K, 1M and 4M rays. 0, or -1 on a failure. */
+static int measure_rows(rt_client_t *c, report_t *rep) {
   for (int s = 0; s < 3; s++) {
-    if (measure_size(c, sizes[s], reps[s], &rows[s], &wrong) < 0)
-      return 1;
+    row_t *row = &rep->rows[s];
+    if (measure_size(c, ROW_SIZES[s], ROW_REPS[s], row, &rep->wrong) < 0)
+      return -1;
     fprintf(stderr,
             "bench_daemon: n=%zu inline %.2f ms (engine %.2f), shm %.2f ms "
             "(engine %.2f), answer copy %.2f ms\n",
-            sizes[s], rows[s].rtt[0], rows[s].eng[0], rows[s].rtt[1],
-            rows[s].eng[1], rows[s].copy_ms);
+            ROW_SIZES[s], row->rtt[0], row->eng[0], row->rtt[1], row->eng[1],
+            row->copy_ms);
   }
-  /* Under load (SPEC section 11's harness): 8 connections x 4 in flight,
-   * 256K-ray batches, inline then through shared memory, against the
-   * engine's single-batch rate at 256K measured just before each on the
-   * same daemon. */
-  /* LOAD_ROUNDS rounds of (single-batch rate, inline load, single-batch
-   * rate, --shm load): each share is a load run's rate over the rate
-   * measured just before it, and the table gives the medians, so that a
-   * burst on the shared machine moves one round, not the result. */
-  double single[2], load_rate[2], load_p99[2], busy[2], share[2];
+  return 0;
+}
+
+/* Under load (SPEC section 11's harness): 8 connections x 4 in flight,
+ * 256K-ray batches, inline then through shared memory, against the
+ * engine's single-batch rate at 256K measured just before each on the
+ * same daemon. LOAD_ROUNDS rounds of (single-batch rate, inline load,
+ * single-batch rate, --shm load): each share is a load run's rate over the
+ * rate measured just before it, and the table gives the medians, so that
+ * a burst on the shared machine moves one round, not the result. 0, or -1
+ * on a failure. */
+static int measure_load(rt_client_t *c, const char *load_path, const char *sock,
+                        report_t *rep) {
   double v[5][2][LOAD_ROUNDS];
   const char *load_flags[2] = {"", "--shm"};
   for (int round = 0; round < LOAD_ROUNDS; round++)
@@ -401,87 +405,139 @@ int main(int argc, char **argv) {
       double *x = &v[0][mode][round];
       x[0] = single_batch_rate(c);
       if (x[0] == 0 ||
-          run_load(load_path, d.socket, load_flags[mode], &v[1][mode][round],
-                   &v[2][mode][round], &v[3][mode][round], &wrong) < 0)
-        return 1;
+          run_load(load_path, sock, load_flags[mode], &v[1][mode][round],
+                   &v[2][mode][round], &v[3][mode][round], &rep->wrong) < 0)
+        return -1;
       v[4][mode][round] = v[1][mode][round] / x[0];
     }
   for (int mode = 0; mode < 2; mode++) {
-    single[mode] = rt_median(v[0][mode], LOAD_ROUNDS);
-    load_rate[mode] = rt_median(v[1][mode], LOAD_ROUNDS);
-    load_p99[mode] = rt_median(v[2][mode], LOAD_ROUNDS);
-    busy[mode] = rt_median(v[3][mode], LOAD_ROUNDS);
-    share[mode] = rt_median(v[4][mode], LOAD_ROUNDS);
+    rep->single[mode] = rt_median(v[0][mode], LOAD_ROUNDS);
+    rep->load_rate[mode] = rt_median(v[1][mode], LOAD_ROUNDS);
+    rep->load_p99[mode] = rt_median(v[2][mode], LOAD_ROUNDS);
+    rep->busy[mode] = rt_median(v[3][mode], LOAD_ROUNDS);
+    rep->share[mode] = rt_median(v[4][mode], LOAD_ROUNDS);
   }
-  const size_t tiny_sizes[] = {64, 512};
-  row_t tiny[2];
+  return 0;
+}
+
+/* The tiny batches: 64 and 512 rays. 0, or -1 on a failure. */
+static int measure_tiny(rt_client_t *c, report_t *rep) {
   for (int s = 0; s < 2; s++) {
-    if (measure_size(c, tiny_sizes[s], 63, &tiny[s], &wrong) < 0)
-      return 1;
+    row_t *row = &rep->tiny[s];
+    if (measure_size(c, TINY_SIZES[s], 63, row, &rep->wrong) < 0)
+      return -1;
     fprintf(stderr,
             "bench_daemon: n=%zu inline %.3f ms (engine %.3f), shm "
             "%.3f ms (engine %.3f)\n",
-            tiny_sizes[s], tiny[s].rtt[0], tiny[s].eng[0], tiny[s].rtt[1],
-            tiny[s].eng[1]);
+            TINY_SIZES[s], row->rtt[0], row->eng[0], row->rtt[1], row->eng[1]);
   }
+  return 0;
+}
+
+/* Every measurement of one run into *rep: starts the daemon, measures
+ * over one connection, stops it, then the fresh daemons' first answers.
+ * 0, or -1 on a failure. */
+static int measure_all(const char *argv0, report_t *rep) {
+  rt_daemon_locate(argv0);
+  char load_path[4200];
+  rt_sibling_path(argv0, "raytree-load", load_path, sizeof(load_path));
+  rt_daemon_t d;
+  if (rt_daemon_start(&d, NULL) < 0)
+    return -1;
+  rt_error_t err;
+  rt_client_t *c = rt_client_connect(d.socket, &err);
+  if (c == NULL) {
+    fprintf(stderr, "bench_daemon: %s\n", err.msg);
+    return -1;
+  }
+  rt_client_device(c, rep->dev, sizeof(rep->dev), &err);
+  if (measure_rows(c, rep) < 0 ||
+      measure_load(c, load_path, d.socket, rep) < 0 || measure_tiny(c, rep) < 0)
+    return -1;
   rt_client_close(c);
   rt_daemon_stop(&d, SIGTERM);
-  double first[6];
-  if (first_answers(first, &wrong) < 0)
-    return 1;
+  return first_answers(rep->first, &rep->wrong);
+}
 
-  char date[64];
-  time_t now = time(NULL);
-  strftime(date, sizeof(date), "%Y-%m-%d %H:%M:%S %Z", localtime(&now));
-  FILE *f = stdout; /* pass 0: stdout; pass 1: DIR/daemon.md */
+/* The report to f, in Markdown. */
+static void report_md(FILE *f, const report_t *rep) {
+  write_md(f, rep->dev, rep->date, rep->rows, ROW_SIZES, rep->single,
+           rep->load_rate, rep->load_p99, rep->busy, rep->share, rep->tiny,
+           TINY_SIZES, rep->first);
+}
+
+/* The report to f, as one line of JSON. */
+static void report_json(FILE *f, const report_t *rep) {
+  const row_t *rows = rep->rows, *tiny = rep->tiny;
+  const double *first = rep->first;
+  fprintf(f, "{\"device\": \"%s\", \"date\": \"%s\", \"rows\": [", rep->dev,
+          rep->date);
+  for (int s = 0; s < 3; s++)
+    fprintf(f,
+            "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f, "
+            "\"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f, "
+            "\"answer_copy_ms\": %.4f}",
+            s ? ", " : "", ROW_SIZES[s], rows[s].rtt[0], rows[s].eng[0],
+            rows[s].rtt[1], rows[s].eng[1], rows[s].copy_ms);
+  fprintf(f,
+          "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
+          "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f, "
+          "\"share\": %.4f}, \"load_shm\": {\"rays_per_s\": %.1f, "
+          "\"p99_ms\": %.3f, \"single_batch_rays_per_s\": %.1f, "
+          "\"device_busy\": %.4f, \"share\": %.4f}, \"tiny\": [",
+          rep->load_rate[0], rep->load_p99[0], rep->single[0], rep->busy[0],
+          rep->share[0], rep->load_rate[1], rep->load_p99[1], rep->single[1],
+          rep->busy[1], rep->share[1]);
+  for (int s = 0; s < 2; s++)
+    fprintf(f,
+            "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": "
+            "%.4f, \"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f}",
+            s ? ", " : "", TINY_SIZES[s], tiny[s].rtt[0], tiny[s].eng[0],
+            tiny[s].rtt[1], tiny[s].eng[1]);
+  fprintf(f,
+          "], \"first_answer\": {\"engine_ratio\": %.4f, "
+          "\"engine_ratio_min\": %.4f, \"engine_ratio_max\": %.4f, "
+          "\"round_trip_ratio\": %.4f, \"round_trip_ratio_min\": %.4f, "
+          "\"round_trip_ratio_max\": %.4f}, \"wrong\": %d}\n",
+          first[0], first[1], first[2], first[3], first[4], first[5],
+          rep->wrong);
+}
+
+/* The report to stdout and, with out, to OUT/daemon.md and
+ * OUT/daemon.json. 0, or -1 when a file could not be opened. */
+static int write_report(const char *out, const report_t *rep) {
+  report_md(stdout, rep);
+  if (!out)
+    return 0;
   char path[4096];
-  for (int pass = 0; pass < 2; pass++) {
-    if (pass == 1) {
-      if (!out)
-        break;
-      snprintf(path, sizeof(path), "%s/daemon.md", out);
-      if ((f = fopen(path, "w")) == NULL)
-        return 1;
-    }
-    write_md(f, dev, date, rows, sizes, single, load_rate, load_p99, busy,
-             share, tiny, tiny_sizes, first);
-    if (pass == 1)
-      fclose(f);
-  }
-  if (out) {
-    snprintf(path, sizeof(path), "%s/daemon.json", out);
-    if ((f = fopen(path, "w")) == NULL)
-      return 1;
-    fprintf(f, "{\"device\": \"%s\", \"date\": \"%s\", \"rows\": [", dev, date);
-    for (int s = 0; s < 3; s++)
-      fprintf(f,
-              "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": %.4f, "
-              "\"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f, "
-              "\"answer_copy_ms\": %.4f}",
-              s ? ", " : "", sizes[s], rows[s].rtt[0], rows[s].eng[0],
-              rows[s].rtt[1], rows[s].eng[1], rows[s].copy_ms);
-    fprintf(f,
-            "], \"load\": {\"rays_per_s\": %.1f, \"p99_ms\": %.3f, "
-            "\"single_batch_rays_per_s\": %.1f, \"device_busy\": %.4f, "
-            "\"share\": %.4f}, \"load_shm\": {\"rays_per_s\": %.1f, "
-            "\"p99_ms\": %.3f, \"single_batch_rays_per_s\": %.1f, "
-            "\"device_busy\": %.4f, \"share\": %.4f}, \"tiny\": [",
-            load_rate[0], load_p99[0], single[0], busy[0], share[0],
-            load_rate[1], load_p99[1], single[1], busy[1], share[1]);
-    for (int s = 0; s < 2; s++)
-      fprintf(f,
-              "%s{\"n\": %zu, \"round_trip_ms\": %.4f, \"engine_ms\": "
-              "%.4f, \"shm_round_trip_ms\": %.4f, \"shm_engine_ms\": %.4f}",
-              s ? ", " : "", tiny_sizes[s], tiny[s].rtt[0], tiny[s].eng[0],
-              tiny[s].rtt[1], tiny[s].eng[1]);
-    fprintf(f,
-            "], \"first_answer\": {\"engine_ratio\": %.4f, "
-            "\"engine_ratio_min\": %.4f, \"engine_ratio_max\": %.4f, "
-            "\"round_trip_ratio\": %.4f, \"round_trip_ratio_min\": %.4f, "
-            "\"round_trip_ratio_max\": %.4f}, \"wrong\": %d}\n",
-            first[0], first[1], first[2], first[3], first[4], first[5], wrong);
-    fclose(f);
-    printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
-  }
-  return wrong ? 1 : 0;
+  snprintf(path, sizeof(path), "%s/daemon.md", out);
+  FILE *f = fopen(path, "w");
+  if (f == NULL)
+    return -1;
+  report_md(f, rep);
+  fclose(f);
+  snprintf(path, sizeof(path), "%s/daemon.json", out);
+  if ((f = fopen(path, "w")) == NULL)
+    return -1;
+  report_json(f, rep);
+  fclose(f);
+  printf("wrote %s/daemon.md, %s/daemon.json\n", out, out);
+  return 0;
+}
+
+int main(int argc, char **argv) {
+  const char *out = NULL;
+  int rc = parse_args(argc, argv, &out);
+  if (rc >= 0)
+    return rc;
+  static report_t rep; /* zeroed */
+  if (out)
+    mkdir(out, 0777);
+  if (measure_all(argv[0], &rep) < 0)
+    return 1;
+  time_t now = time(NULL);
+  strftime(rep.date, sizeof(rep.date), "%Y-%m-%d %H:%M:%S %Z", localtime(&now));
+  if (write_report(out, &rep) < 0)
+    return 1;
+  return rep.wrong ? 1 : 0;
 }

@@ -193,6 +193,68 @@ static void fmt_ms(char *buf, size_t len, double ms) {
 /* ------------------------------------------------------------------------ */
 /* The speed table. */
 
+/* The reference builds of a speed row (n <= ref_max): their median time
+ * in row, the first one's tree in *ref. 1 when *ref holds a tree, else 0. */
+static int reference_runs(const rt_batch_t *batch, const rt_options_t *opt,
+                          size_t ref_max, speed_row_t *row, rt_tree_t *ref) {
+  rt_error_t err = {0};
+  int have_ref = 0;
+  memset(ref, 0, sizeof(*ref));
+  row->ref_ms = NAN;
+  row->speedup = NAN;
+  if (row->n > ref_max)
+    return 0;
+  row->ref_reps = row->n >= REF_BIG_N ? 1 : REF_FULL_REPS;
+  double ref_s[REF_FULL_REPS];
+  for (int r = 0; r < row->ref_reps; r++) {
+    rt_tree_t t;
+    rt_code_t rc = rt_reference_build(batch, opt, &t, &err);
+    if (rc != RT_EOK)
+      die("reference build of %zu %s rays failed: %s: %s", row->n,
+          rt_dist_name(row->dist), rt_code_name(rc), err.msg);
+    ref_s[r] = t.timings.total;
+    if (!have_ref)
+      *ref = t, have_ref = 1;
+    else
+      rt_tree_free(&t);
+  }
+  row->ref_ms = 1e3 * rt_median(ref_s, (size_t)(row->ref_reps));
+  return have_ref;
+}
+
+/* The row's timed device builds, each compared with *expect (the
+ * reference tree, have_ref, or the warm-up tree): their median phase and
+ * wall times, time per ray and speedup in row. */
+static void timed_runs(rt_engine_t *e, const rt_batch_t *batch,
+                       const rt_options_t *opt, const rt_tree_t *expect,
+                       int have_ref, speed_row_t *row) {
+  char msg[512];
+  int reps = row->reps;
+  double ph[PH_COUNT][MAX_REPS], wall[MAX_REPS];
+  for (int r = 0; r < reps; r++) {
+    rt_tree_t t;
+    double a[PH_COUNT];
+    device_build(e, batch, opt, &t, &wall[r]);
+    timings_to_array(&t.timings, a);
+    for (int p = 0; p < PH_COUNT; p++)
+      ph[p][r] = a[p];
+    if (rt_tree_diff(&t, expect, msg, sizeof(msg))) {
+      fprintf(stderr,
+              "bench_engine: MISMATCH n=%zu %s (rep %d) against the %s: %s\n",
+              row->n, rt_dist_name(row->dist), r,
+              have_ref ? "reference" : "warm-up tree", msg);
+      row->mismatches++;
+    }
+    rt_tree_free(&t);
+  }
+  for (int p = 0; p < PH_COUNT; p++)
+    row->phase_ms[p] = 1e3 * rt_median(ph[p], (size_t)(reps));
+  row->wall_ms = 1e3 * rt_median(wall, (size_t)(reps));
+  row->ns_per_ray = 1e6 * row->phase_ms[PH_total] / (double)row->n;
+  if (have_ref)
+    row->speedup = row->ref_ms / row->phase_ms[PH_total];
+}
+
 static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
                       size_t ref_max, speed_row_t *row) {
   memset(row, 0, sizeof(*row));
@@ -207,32 +269,11 @@ static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
   rt_options_t opt;
   rt_options_default(&opt);
   opt.leaf_order = leaf_order;
-  rt_error_t err = {0};
   char msg[512];
 
   /* The reference first: its tree is what every device tree must equal. */
   rt_tree_t ref;
-  memset(&ref, 0, sizeof(ref));
-  int have_ref = 0;
-  row->ref_ms = NAN;
-  row->speedup = NAN;
-  if (n <= ref_max) {
-    row->ref_reps = n >= REF_BIG_N ? 1 : REF_FULL_REPS;
-    double ref_s[REF_FULL_REPS];
-    for (int r = 0; r < row->ref_reps; r++) {
-      rt_tree_t t;
-      rt_code_t rc = rt_reference_build(&batch, &opt, &t, &err);
-      if (rc != RT_EOK)
-        die("reference build of %zu %s rays failed: %s: %s", n,
-            rt_dist_name(dist), rt_code_name(rc), err.msg);
-      ref_s[r] = t.timings.total;
-      if (!have_ref)
-        ref = t, have_ref = 1;
-      else
-        rt_tree_free(&t);
-    }
-    row->ref_ms = 1e3 * rt_median(ref_s, (size_t)(row->ref_reps));
-  }
+  int have_ref = reference_runs(&batch, &opt, ref_max, row, &ref);
 
   /* The warm-up build compiles kernels for new work-group sizes. */
   rt_tree_t warm;
@@ -249,30 +290,7 @@ static void speed_run(rt_engine_t *e, size_t n, int dist, int reps,
   row->n_nodes = warm.n_nodes;
   row->n_leaves = warm.n_leaves;
   row->depth = warm.depth;
-
-  double ph[PH_COUNT][MAX_REPS], wall[MAX_REPS];
-  for (int r = 0; r < reps; r++) {
-    rt_tree_t t;
-    double a[PH_COUNT];
-    device_build(e, &batch, &opt, &t, &wall[r]);
-    timings_to_array(&t.timings, a);
-    for (int p = 0; p < PH_COUNT; p++)
-      ph[p][r] = a[p];
-    if (rt_tree_diff(&t, expect, msg, sizeof(msg))) {
-      fprintf(stderr,
-              "bench_engine: MISMATCH n=%zu %s (rep %d) against the %s: %s\n",
-              n, rt_dist_name(dist), r, have_ref ? "reference" : "warm-up tree",
-              msg);
-      row->mismatches++;
-    }
-    rt_tree_free(&t);
-  }
-  for (int p = 0; p < PH_COUNT; p++)
-    row->phase_ms[p] = 1e3 * rt_median(ph[p], (size_t)(reps));
-  row->wall_ms = 1e3 * rt_median(wall, (size_t)(reps));
-  row->ns_per_ray = 1e6 * row->phase_ms[PH_total] / (double)n;
-  if (have_ref)
-    row->speedup = row->ref_ms / row->phase_ms[PH_total];
+  timed_runs(e, &batch, &opt, expect, have_ref, row);
 
   rt_tree_free(&warm);
   if (have_ref)
@@ -553,241 +571,332 @@ static void close_out(FILE *f, const char *name) {
 
 /* ------------------------------------------------------------------------ */
 
-int main(int argc, char **argv) {
-  rt_malloc_keep(); /* as raytreed runs the engine */
-  const char *out = NULL, *device = NULL;
+/* The command line's settings, defaults filled in. */
+typedef struct {
+  const char *out, *device;
   size_t sizes[MAX_SIZES];
-  int n_sizes = -1, dists[RT_DIST_COUNT], n_dists = -1, reps = -1, quick = 0;
-  size_t ref_max = 4194304;
+  int n_sizes, dists[RT_DIST_COUNT], n_dists, reps, quick;
+  size_t ref_max;
+  int err_dists[RT_DIST_COUNT], n_err_dists;
+  size_t depth_list[MAX_SIZES];
+  int n_depths;
+  int err_reps;
+  size_t err_n;
+} config_t;
+
+/* One flag of the command line that takes a list into cfg, with its value
+ * v. 1 when it was one (v taken), 0 when not. */
+static int parse_list_flag(config_t *cfg, const char *a, const char *v) {
+  if (!strcmp(a, "--sizes") && v) {
+    if ((cfg->n_sizes = parse_sizes(v, cfg->sizes)) <= 0)
+      die("bad --sizes '%s': give up to %d sizes 1..%u, comma-separated", v,
+          MAX_SIZES, RT_ENGINE_MAX_RAYS);
+  } else if (!strcmp(a, "--dists") && v) {
+    if ((cfg->n_dists = parse_dists(v, cfg->dists)) <= 0)
+      die("bad --dists '%s': give names of uniform, camera, hemisphere, "
+          "directional, clustered, pixels, comma-separated",
+          v);
+  } else if (!strcmp(a, "--error-dists") && v) {
+    if ((cfg->n_err_dists = parse_dists(v, cfg->err_dists)) <= 0)
+      die("bad --error-dists '%s': give names of uniform, camera, "
+          "hemisphere, directional, clustered, pixels, comma-separated",
+          v);
+  } else if (!strcmp(a, "--error-depths") && v) {
+    cfg->n_depths = parse_sizes(v, cfg->depth_list);
+    for (int j = 0; j < cfg->n_depths; j++)
+      if (cfg->depth_list[j] > RT_MAX_DEPTH)
+        cfg->n_depths = -1;
+    if (cfg->n_depths <= 0)
+      die("bad --error-depths '%s': give up to %d depths 1..%d, "
+          "comma-separated",
+          v, MAX_SIZES, RT_MAX_DEPTH);
+  } else
+    return 0;
+  return 1;
+}
+
+/* One flag of the command line into cfg, with the argument after it, v
+ * (NULL at the end): 2 when it took v, 1 when it took none, 0 when it is
+ * not a flag of this program or lacks its value. */
+static int parse_flag(config_t *cfg, const char *a, const char *v) {
+  if (!strcmp(a, "--out") && v)
+    cfg->out = v;
+  else if (parse_list_flag(cfg, a, v))
+    return 2;
+  else if (!strcmp(a, "--reps") && v) {
+    cfg->reps = atoi(v);
+    if (cfg->reps < 1 || cfg->reps > MAX_REPS)
+      die("--reps must be 1..%d, got '%s'", MAX_REPS, v);
+  } else if (!strcmp(a, "--ref-max") && v) {
+    char *end;
+    cfg->ref_max = strtoull(v, &end, 10);
+    if (*end || end == v)
+      die("--ref-max must be a number of rays, got '%s'", v);
+  } else if (!strcmp(a, "--device") && v)
+    cfg->device = v;
+  else if (!strcmp(a, "--quick")) {
+    cfg->quick = 1;
+    return 1;
+  } else if (!strcmp(a, "--leaf-order") && v) {
+    if (strcmp(v, "key") && strcmp(v, "index"))
+      die("--leaf-order must be key or index, got '%s'", v);
+    leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
+  } else
+    return 0;
+  return 2;
+}
+
+/* The command line into *cfg, defaults filled in: 0, or 2 after the usage
+ * when it is wrong. */
+static int parse_args(int argc, char **argv, config_t *cfg) {
   /* Uniform rays fill every cell by level 3 at 1M rays, so their error
    * hardly moves with depth; the camera and clustered batches show the
    * trade-off. */
-  int err_dists[RT_DIST_COUNT] = {RT_DIST_UNIFORM, RT_DIST_HEMISPHERE,
-                                  RT_DIST_CAMERA, RT_DIST_CLUSTERED};
-  int n_err_dists = 4;
-  size_t depth_list[MAX_SIZES] = {1, 2, 3, 5, 11};
-  int n_depths = 5;
+  *cfg = (config_t){.n_sizes = -1,
+                    .n_dists = -1,
+                    .reps = -1,
+                    .ref_max = 4194304,
+                    .err_dists = {RT_DIST_UNIFORM, RT_DIST_HEMISPHERE,
+                                  RT_DIST_CAMERA, RT_DIST_CLUSTERED},
+                    .n_err_dists = 4,
+                    .depth_list = {1, 2, 3, 5, 11},
+                    .n_depths = 5};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-    if (!strcmp(a, "--out") && v)
-      out = v, i++;
-    else if (!strcmp(a, "--sizes") && v) {
-      if ((n_sizes = parse_sizes(v, sizes)) <= 0)
-        die("bad --sizes '%s': give up to %d sizes 1..%u, comma-separated", v,
-            MAX_SIZES, RT_ENGINE_MAX_RAYS);
-      i++;
-    } else if (!strcmp(a, "--dists") && v) {
-      if ((n_dists = parse_dists(v, dists)) <= 0)
-        die("bad --dists '%s': give names of uniform, camera, hemisphere, "
-            "directional, clustered, pixels, comma-separated",
-            v);
-      i++;
-    } else if (!strcmp(a, "--error-dists") && v) {
-      if ((n_err_dists = parse_dists(v, err_dists)) <= 0)
-        die("bad --error-dists '%s': give names of uniform, camera, "
-            "hemisphere, directional, clustered, pixels, comma-separated",
-            v);
-      i++;
-    } else if (!strcmp(a, "--error-depths") && v) {
-      n_depths = parse_sizes(v, depth_list);
-      for (int j = 0; j < n_depths; j++)
-        if (depth_list[j] > RT_MAX_DEPTH)
-          n_depths = -1;
-      if (n_depths <= 0)
-        die("bad --error-depths '%s': give up to %d depths 1..%d, "
-            "comma-separated",
-            v, MAX_SIZES, RT_MAX_DEPTH);
-      i++;
-    } else if (!strcmp(a, "--reps") && v) {
-      reps = atoi(v), i++;
-      if (reps < 1 || reps > MAX_REPS)
-        die("--reps must be 1..%d, got '%s'", MAX_REPS, v);
-    } else if (!strcmp(a, "--ref-max") && v) {
-      char *end;
-      ref_max = strtoull(v, &end, 10), i++;
-      if (*end || end == v)
-        die("--ref-max must be a number of rays, got '%s'", v);
-    } else if (!strcmp(a, "--device") && v)
-      device = v, i++;
-    else if (!strcmp(a, "--quick"))
-      quick = 1;
-    else if (!strcmp(a, "--leaf-order") && v) {
-      if (strcmp(v, "key") && strcmp(v, "index"))
-        die("--leaf-order must be key or index, got '%s'", v);
-      leaf_order = strcmp(v, "key") ? RT_LEAF_ORDER_INDEX : RT_LEAF_ORDER_KEY;
-      i++;
-    } else {
+    int took = parse_flag(cfg, a, v);
+    if (took == 0) {
       usage();
       return 2;
     }
+    i += took - 1;
   }
-  if (out == NULL) {
+  if (cfg->out == NULL) {
     usage();
     return 2;
   }
-  if (mkdir(out, 0777) < 0 && errno != EEXIST)
-    die("cannot create %s: %s", out, strerror(errno));
-  if (n_sizes < 0) {
+  return 0;
+}
+
+/* The defaults of the settings the command line left out. */
+static void fill_defaults(config_t *cfg) {
+  if (cfg->n_sizes < 0) {
     static const size_t def[] = {65536, 262144, 1048576, 4194304};
-    n_sizes = quick ? 2 : 4;
-    memcpy(sizes, def, sizeof(size_t) * (size_t)n_sizes);
+    cfg->n_sizes = cfg->quick ? 2 : 4;
+    memcpy(cfg->sizes, def, sizeof(size_t) * (size_t)cfg->n_sizes);
   }
-  if (n_dists < 0)
-    for (n_dists = 0; n_dists < RT_DIST_COUNT; n_dists++)
-      dists[n_dists] = n_dists;
-  if (reps < 0)
-    reps = quick ? 3 : 7;
-  int err_reps = quick ? ERR_QUICK_REPS : ERR_REPS;
-  size_t err_n = quick ? 262144 : 1048576;
+  if (cfg->n_dists < 0)
+    for (cfg->n_dists = 0; cfg->n_dists < RT_DIST_COUNT; cfg->n_dists++)
+      cfg->dists[cfg->n_dists] = cfg->n_dists;
+  if (cfg->reps < 0)
+    cfg->reps = cfg->quick ? 3 : 7;
+  cfg->err_reps = cfg->quick ? ERR_QUICK_REPS : ERR_REPS;
+  cfg->err_n = cfg->quick ? 262144 : 1048576;
+}
 
-  /* The command line and date for the header. */
-  char cmdline[2048] = "";
+/* What one run measured, and what the report says of it. */
+typedef struct {
+  const char *dev;
+  char cmdline[2048], date[64], header[4096];
+  speed_row_t *sp;
+  int n_speed;
+  error_row_t *er;
+  int n_err;
+  int total_mismatches;
+  double ratio, min_speedup;
+} results_t;
+
+/* The command line and date for the header. */
+static void command_and_date(int argc, char **argv, results_t *res) {
+  res->cmdline[0] = '\0';
   for (int i = 0; i < argc; i++) {
-    size_t len = strlen(cmdline);
-    snprintf(cmdline + len, sizeof(cmdline) - len, "%s%s", i ? " " : "",
-             argv[i]);
+    size_t len = strlen(res->cmdline);
+    snprintf(res->cmdline + len, sizeof(res->cmdline) - len, "%s%s",
+             i ? " " : "", argv[i]);
   }
-  char date[64];
   time_t now = time(NULL);
-  strftime(date, sizeof(date), "%Y-%m-%d %H:%M:%S %Z", localtime(&now));
+  strftime(res->date, sizeof(res->date), "%Y-%m-%d %H:%M:%S %Z",
+           localtime(&now));
+}
 
-  rt_error_t err = {0};
-  rt_engine_config_t cfg = {device, NULL, 0};
-  rt_engine_t *e = rt_engine_open(&cfg, &err);
-  if (e == NULL)
-    die("cannot open the engine: %s: %s", rt_code_name(err.code), err.msg);
-  const char *dev = rt_engine_device_name(e);
-  printf("device: %s\n", dev);
-  fflush(stdout);
+/* A speed row's line on stderr, t0 when it started. */
+static void log_speed_row(const speed_row_t *r, double t0) {
+  fprintf(stderr, "bench_engine: speed %zu %s: device %.2f ms", r->n,
+          rt_dist_name(r->dist), r->phase_ms[PH_total]);
+  if (r->ref_reps)
+    fprintf(stderr, ", reference %.1f ms, speedup %.2fx", r->ref_ms,
+            r->speedup);
+  fprintf(stderr, "%s (%.1f s)\n", r->mismatches ? ", MISMATCH" : "",
+          rt_now_s() - t0);
+}
 
-  char header[4096];
-  snprintf(header, sizeof(header),
-           "Device: %s. Date: %s. Command: `%s`. Figures are medians of %d "
-           "warm runs (speed table; %d in the error table), each after one "
-           "warm-up build, measured in one run of the program.",
-           dev, date, cmdline, reps, err_reps);
-
-  /* 1. Speed. */
-  int n_speed = n_sizes * n_dists;
-  speed_row_t *sp = calloc((size_t)n_speed, sizeof(*sp));
+/* 1. Speed: a row for each size and distribution, and the ratios. */
+static void speed_table(rt_engine_t *e, const config_t *cfg, results_t *res) {
+  res->n_speed = cfg->n_sizes * cfg->n_dists;
+  speed_row_t *sp = calloc((size_t)res->n_speed, sizeof(*sp));
   if (sp == NULL)
     die("out of memory");
-  int total_mismatches = 0;
+  res->sp = sp;
+  res->total_mismatches = 0;
   double uni_1m = NAN, uni_4m = NAN, min_speedup = NAN;
-  for (int s = 0, k = 0; s < n_sizes; s++)
-    for (int d = 0; d < n_dists; d++, k++) {
+  for (int s = 0, k = 0; s < cfg->n_sizes; s++)
+    for (int d = 0; d < cfg->n_dists; d++, k++) {
       double t0 = rt_now_s();
-      speed_run(e, sizes[s], dists[d], reps, ref_max, &sp[k]);
-      total_mismatches += sp[k].mismatches;
+      speed_run(e, cfg->sizes[s], cfg->dists[d], cfg->reps, cfg->ref_max,
+                &sp[k]);
+      res->total_mismatches += sp[k].mismatches;
       if (sp[k].dist == RT_DIST_UNIFORM && sp[k].n == 1048576)
         uni_1m = sp[k].ns_per_ray;
       if (sp[k].dist == RT_DIST_UNIFORM && sp[k].n == 4194304)
         uni_4m = sp[k].ns_per_ray;
       if (sp[k].ref_reps && (isnan(min_speedup) || sp[k].speedup < min_speedup))
         min_speedup = sp[k].speedup;
-      fprintf(stderr, "bench_engine: speed %zu %s: device %.2f ms", sp[k].n,
-              rt_dist_name(sp[k].dist), sp[k].phase_ms[PH_total]);
-      if (sp[k].ref_reps)
-        fprintf(stderr, ", reference %.1f ms, speedup %.2fx", sp[k].ref_ms,
-                sp[k].speedup);
-      fprintf(stderr, "%s (%.1f s)\n", sp[k].mismatches ? ", MISMATCH" : "",
-              rt_now_s() - t0);
+      log_speed_row(&sp[k], t0);
     }
-  double ratio = uni_4m / uni_1m;
+  res->ratio = uni_4m / uni_1m;
+  res->min_speedup = min_speedup;
+}
 
-  /* 2. Speed against error. */
+/* 2. Speed against error: a row for each error distribution, depth, leaf
+ * size and uv_bounds. */
+static void error_table(rt_engine_t *e, const config_t *cfg, results_t *res) {
   static const uint32_t leafs[] = {16, 64, 256};
   static const rt_uv_bounds_t uvs[] = {RT_UV_TIGHT, RT_UV_FULL};
-  int n_err = n_err_dists * n_depths * 3 * 2;
-  error_row_t *er = calloc((size_t)n_err, sizeof(*er));
+  res->n_err = cfg->n_err_dists * cfg->n_depths * 3 * 2;
+  error_row_t *er = calloc((size_t)res->n_err, sizeof(*er));
   if (er == NULL)
     die("out of memory");
+  res->er = er;
   int k = 0;
-  for (int d = 0; d < n_err_dists; d++) {
+  for (int d = 0; d < cfg->n_err_dists; d++) {
     rt_rays_t rays;
-    if (rt_rays_alloc(&rays, err_n) < 0)
-      die("out of memory for %zu rays", err_n);
-    rt_rays_generate(&rays, (rt_dist_t)err_dists[d], 1);
+    if (rt_rays_alloc(&rays, cfg->err_n) < 0)
+      die("out of memory for %zu rays", cfg->err_n);
+    rt_rays_generate(&rays, (rt_dist_t)cfg->err_dists[d], 1);
     double t0 = rt_now_s();
-    for (int a = 0; a < n_depths; a++)
+    for (int a = 0; a < cfg->n_depths; a++)
       for (int b = 0; b < 3; b++)
         for (int c = 0; c < 2; c++, k++)
-          error_run(e, &rays, err_dists[d], (uint32_t)depth_list[a], leafs[b],
-                    uvs[c], err_reps, &er[k]);
+          error_run(e, &rays, cfg->err_dists[d], (uint32_t)cfg->depth_list[a],
+                    leafs[b], uvs[c], cfg->err_reps, &er[k]);
     fprintf(stderr, "bench_engine: error table %s done (%.1f s)\n",
-            rt_dist_name(err_dists[d]), rt_now_s() - t0);
+            rt_dist_name(cfg->err_dists[d]), rt_now_s() - t0);
     rt_rays_free(&rays);
   }
+}
 
-  /* Output. */
-  printf("%s\n\n", header);
+/* The tables on stdout. */
+static void print_tables(const results_t *res) {
+  printf("%s\n\n", res->header);
   printf("Speed (default options):\n\n");
-  md_speed_table(stdout, sp, n_speed);
+  md_speed_table(stdout, res->sp, res->n_speed);
   printf("\nuniform ns/ray 4M / 1M: ");
-  if (isfinite(ratio))
-    printf("%.3f\n", ratio);
+  if (isfinite(res->ratio))
+    printf("%.3f\n", res->ratio);
   else
     printf("- (needs both sizes)\n");
   printf("min speedup vs reference: ");
-  if (isfinite(min_speedup))
-    printf("%.2fx\n", min_speedup);
+  if (isfinite(res->min_speedup))
+    printf("%.2fx\n", res->min_speedup);
   else
     printf("-\n");
   printf("\nSpeed against coherence error:\n%s\n\n", error_note);
-  md_error_table(stdout, er, n_err);
+  md_error_table(stdout, res->er, res->n_err);
+}
 
+/* The error rows as the lines of a JSON array's body. */
+static void json_error_rows(FILE *f, const results_t *res) {
+  for (int i = 0; i < res->n_err; i++) {
+    fprintf(f, "  ");
+    json_error_row(f, &res->er[i], res->dev);
+    fprintf(f, i + 1 < res->n_err ? ",\n" : "\n");
+  }
+}
+
+/* DIR/engine.json: the header's facts, both tables and the ratios. */
+static void write_engine_json(FILE *f, const config_t *cfg,
+                              const results_t *res) {
+  fprintf(f, "{\"device\": ");
+  json_string(f, res->dev);
+  fprintf(f, ", \"date\": ");
+  json_string(f, res->date);
+  fprintf(f, ", \"command\": ");
+  json_string(f, res->cmdline);
+  fprintf(f, ", \"reps\": %d, \"error_reps\": %d, \"mismatches\": %d,\n",
+          cfg->reps, cfg->err_reps, res->total_mismatches);
+  fprintf(f, " \"speed\": [\n");
+  for (int i = 0; i < res->n_speed; i++) {
+    fprintf(f, "  ");
+    json_speed_row(f, &res->sp[i]);
+    fprintf(f, i + 1 < res->n_speed ? ",\n" : "\n");
+  }
+  fprintf(f, " ],\n \"error\": [\n");
+  json_error_rows(f, res);
+  fprintf(f, " ],\n \"ratios\": {\"uniform_4M_per_ray_over_1M\": ");
+  json_number(f, res->ratio);
+  fprintf(f, ", \"min_speedup_vs_reference\": ");
+  json_number(f, res->min_speedup);
+  fprintf(f, "}}\n");
+}
+
+/* DIR/engine.md, DIR/engine.json and DIR/error.json. */
+static void write_files(const config_t *cfg, const results_t *res) {
+  const char *out = cfg->out;
   FILE *f = open_out(out, "engine.md");
-  write_md(f, header, sp, n_speed, er, n_err, ratio, min_speedup);
+  write_md(f, res->header, res->sp, res->n_speed, res->er, res->n_err,
+           res->ratio, res->min_speedup);
   close_out(f, "engine.md");
 
   f = open_out(out, "engine.json");
-  fprintf(f, "{\"device\": ");
-  json_string(f, dev);
-  fprintf(f, ", \"date\": ");
-  json_string(f, date);
-  fprintf(f, ", \"command\": ");
-  json_string(f, cmdline);
-  fprintf(f, ", \"reps\": %d, \"error_reps\": %d, \"mismatches\": %d,\n", reps,
-          err_reps, total_mismatches);
-  fprintf(f, " \"speed\": [\n");
-  for (int i = 0; i < n_speed; i++) {
-    fprintf(f, "  ");
-    json_speed_row(f, &sp[i]);
-    fprintf(f, i + 1 < n_speed ? ",\n" : "\n");
-  }
-  fprintf(f, " ],\n \"error\": [\n");
-  for (int i = 0; i < n_err; i++) {
-    fprintf(f, "  ");
-    json_error_row(f, &er[i], dev);
-    fprintf(f, i + 1 < n_err ? ",\n" : "\n");
-  }
-  fprintf(f, " ],\n \"ratios\": {\"uniform_4M_per_ray_over_1M\": ");
-  json_number(f, ratio);
-  fprintf(f, ", \"min_speedup_vs_reference\": ");
-  json_number(f, min_speedup);
-  fprintf(f, "}}\n");
+  write_engine_json(f, cfg, res);
   close_out(f, "engine.json");
 
   /* error.json: the error rows alone, for tests/bench_plot.py; each row
    * names the device, for the plot's title. */
   f = open_out(out, "error.json");
   fprintf(f, "[\n");
-  for (int i = 0; i < n_err; i++) {
-    fprintf(f, "  ");
-    json_error_row(f, &er[i], dev);
-    fprintf(f, i + 1 < n_err ? ",\n" : "\n");
-  }
+  json_error_rows(f, res);
   fprintf(f, "]\n");
   close_out(f, "error.json");
 
   printf("\nwrote %s/engine.md, %s/engine.json, %s/error.json\n", out, out,
          out);
-  if (total_mismatches)
+}
+
+int main(int argc, char **argv) {
+  rt_malloc_keep(); /* as raytreed runs the engine */
+  static config_t cfg;
+  if (parse_args(argc, argv, &cfg))
+    return 2;
+  if (mkdir(cfg.out, 0777) < 0 && errno != EEXIST)
+    die("cannot create %s: %s", cfg.out, strerror(errno));
+  fill_defaults(&cfg);
+  static results_t res;
+  command_and_date(argc, argv, &res);
+
+  rt_error_t err = {0};
+  rt_engine_config_t ecfg = {cfg.device, NULL, 0};
+  rt_engine_t *e = rt_engine_open(&ecfg, &err);
+  if (e == NULL)
+    die("cannot open the engine: %s: %s", rt_code_name(err.code), err.msg);
+  res.dev = rt_engine_device_name(e);
+  printf("device: %s\n", res.dev);
+  fflush(stdout);
+  snprintf(res.header, sizeof(res.header),
+           "Device: %s. Date: %s. Command: `%s`. Figures are medians of %d "
+           "warm runs (speed table; %d in the error table), each after one "
+           "warm-up build, measured in one run of the program.",
+           res.dev, res.date, res.cmdline, cfg.reps, cfg.err_reps);
+
+  speed_table(e, &cfg, &res);
+  error_table(e, &cfg, &res);
+  print_tables(&res);
+  write_files(&cfg, &res);
+  if (res.total_mismatches)
     printf("FAILED: %d device trees differ from the reference (or from the "
            "warm-up build)\n",
-           total_mismatches);
-  free(sp);
-  free(er);
+           res.total_mismatches);
+  free(res.sp);
+  free(res.er);
   rt_engine_close(e);
-  return total_mismatches ? 1 : 0;
+  return res.total_mismatches ? 1 : 0;
 }

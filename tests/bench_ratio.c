@@ -586,11 +586,78 @@ static void usage(FILE *f) {
           MAX_ROUNDS);
 }
 
-int main(int argc, char **argv) {
-  rt_malloc_keep(); /* as raytreed runs the engine */
-  const char *out = NULL, *obj = "../shared/data/bunny.obj";
-  size_t sizes[MAX_SIZES] = {65536, 1048576, 4194304};
-  int n_sizes = 3, rounds = 7, want[D_COUNT] = {1, 1, 1, 1, 1, 1};
+/* The command line's settings. */
+typedef struct {
+  const char *out, *obj;
+  size_t sizes[MAX_SIZES];
+  int n_sizes, rounds, want[D_COUNT];
+} config_t;
+
+/* --sizes' list into cfg: 0, or -1 after the message for a bad size. */
+static int parse_size_list(const char *v, config_t *cfg) {
+  cfg->n_sizes = 0;
+  char *copy = strdup(v);
+  for (char *s = strtok(copy, ","); s && cfg->n_sizes < MAX_SIZES;
+       s = strtok(NULL, ","))
+    if ((cfg->sizes[cfg->n_sizes++] = strtoull(s, NULL, 10)) == 0) {
+      fprintf(stderr, "bench_ratio: bad size '%s'\n", s);
+      return -1;
+    }
+  free(copy);
+  return 0;
+}
+
+/* --dists' list into want: 0, or -1 after the message for an unknown
+ * name. */
+static int parse_dist_list(const char *v, int want[D_COUNT]) {
+  memset(want, 0, sizeof(int) * D_COUNT);
+  char *copy = strdup(v);
+  for (char *s = strtok(copy, ","); s; s = strtok(NULL, ",")) {
+    int d = 0;
+    while (d < D_COUNT && strcmp(dist_names[d], s))
+      d++;
+    if (d == D_COUNT) {
+      fprintf(stderr, "bench_ratio: unknown distribution '%s'\n", s);
+      return -1;
+    }
+    want[d] = 1;
+  }
+  free(copy);
+  return 0;
+}
+
+/* One flag a and its value v into cfg: 0, or -1 after the message when
+ * either is wrong. */
+static int parse_flag(const char *a, const char *v, config_t *cfg) {
+  if (!strcmp(a, "--out"))
+    cfg->out = v;
+  else if (!strcmp(a, "--obj"))
+    cfg->obj = v;
+  else if (!strcmp(a, "--rounds")) {
+    cfg->rounds = atoi(v);
+    if (cfg->rounds < 7 || cfg->rounds > MAX_ROUNDS) {
+      fprintf(stderr, "bench_ratio: --rounds takes 7 .. %d\n", MAX_ROUNDS);
+      return -1;
+    }
+  } else if (!strcmp(a, "--sizes"))
+    return parse_size_list(v, cfg);
+  else if (!strcmp(a, "--dists"))
+    return parse_dist_list(v, cfg->want);
+  else {
+    fprintf(stderr, "bench_ratio: unknown option %s\n", a);
+    usage(stderr);
+    return -1;
+  }
+  return 0;
+}
+
+/* The command line into *cfg: -1 to go on, else the exit code. */
+static int parse_args(int argc, char **argv, config_t *cfg) {
+  *cfg = (config_t){.obj = "../shared/data/bunny.obj",
+                    .sizes = {65536, 1048576, 4194304},
+                    .n_sizes = 3,
+                    .rounds = 7,
+                    .want = {1, 1, 1, 1, 1, 1}};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
     if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
@@ -602,105 +669,93 @@ int main(int argc, char **argv) {
       return 2;
     }
     i++;
-    if (!strcmp(a, "--out"))
-      out = v;
-    else if (!strcmp(a, "--obj"))
-      obj = v;
-    else if (!strcmp(a, "--rounds")) {
-      rounds = atoi(v);
-      if (rounds < 7 || rounds > MAX_ROUNDS) {
-        fprintf(stderr, "bench_ratio: --rounds takes 7 .. %d\n", MAX_ROUNDS);
-        return 2;
-      }
-    } else if (!strcmp(a, "--sizes")) {
-      n_sizes = 0;
-      char *copy = strdup(v);
-      for (char *s = strtok(copy, ","); s && n_sizes < MAX_SIZES;
-           s = strtok(NULL, ","))
-        if ((sizes[n_sizes++] = strtoull(s, NULL, 10)) == 0) {
-          fprintf(stderr, "bench_ratio: bad size '%s'\n", s);
-          return 2;
-        }
-      free(copy);
-    } else if (!strcmp(a, "--dists")) {
-      memset(want, 0, sizeof(want));
-      char *copy = strdup(v);
-      for (char *s = strtok(copy, ","); s; s = strtok(NULL, ",")) {
-        int d = 0;
-        while (d < D_COUNT && strcmp(dist_names[d], s))
-          d++;
-        if (d == D_COUNT) {
-          fprintf(stderr, "bench_ratio: unknown distribution '%s'\n", s);
-          return 2;
-        }
-        want[d] = 1;
-      }
-      free(copy);
-    } else {
-      fprintf(stderr, "bench_ratio: unknown option %s\n", a);
-      usage(stderr);
+    if (parse_flag(a, v, cfg) < 0)
       return 2;
-    }
   }
-  mesh_t bunny = {0};
-  char note[512] = "";
-  if (want[D_BUNNY] && load_obj(&bunny, obj) < 0) {
-    snprintf(note, sizeof(note),
+  return -1;
+}
+
+/* The bunny's mesh, when bunny-ao is wanted; where it cannot be read,
+ * bunny-ao is dropped and note says so. */
+static void load_bunny(config_t *cfg, mesh_t *bunny, char *note,
+                       size_t note_len) {
+  if (cfg->want[D_BUNNY] && load_obj(bunny, cfg->obj) < 0) {
+    snprintf(note, note_len,
              " AO rays on the bunny skipped: %s is "
              "absent or unreadable.",
-             obj);
-    fprintf(stderr, "bench_ratio: %s cannot be read: bunny-ao skipped\n", obj);
-    want[D_BUNNY] = 0;
+             cfg->obj);
+    fprintf(stderr, "bench_ratio: %s cannot be read: bunny-ao skipped\n",
+            cfg->obj);
+    cfg->want[D_BUNNY] = 0;
   }
+}
+
+static const char *const leaf_orders[] = {"key", "index"}; /* RT_LEAF_ORDER_* */
+#define N_ORDERS 2
+
+/* The rows of distribution d, appended to rows at *n_rows and printed;
+ * their wrong trees and sorts added to *wrong. Every size and order of
+ * the distribution takes its turn in each round, so that they all see the
+ * machine as it is then: the comparisons between sizes (ns a ray) mean as
+ * much as each ratio does. 0, or -1 when a batch could not be made. */
+static int run_dist(rt_engine_t *e, const config_t *cfg, dist_t d,
+                    const mesh_t *bunny, row_t *rows, int *n_rows, int *wrong) {
+  static cell_t cells[MAX_SIZES];
+  for (int s = 0; s < cfg->n_sizes; s++) {
+    memset(&cells[s], 0, sizeof(cells[s]));
+    if (make_batch(&cells[s].rays, d, cfg->sizes[s], bunny) < 0 ||
+        cell_setup(e, &cells[s]) < 0) {
+      fprintf(stderr,
+              "bench_ratio: no %s batch of %zu rays (out of "
+              "memory, or invalid rays)\n",
+              dist_names[d], cfg->sizes[s]);
+      return -1;
+    }
+  }
+  for (int i = 0; i < cfg->rounds; i++)
+    for (int s = 0; s < cfg->n_sizes; s++)
+      for (int o = 0; o < N_ORDERS; o++)
+        cell_round(e, &cells[s], o, i);
+  for (int s = 0; s < cfg->n_sizes; s++) {
+    for (int o = 0; o < N_ORDERS; o++) {
+      row_t *row = &rows[(*n_rows)++];
+      row->dist = dist_names[d], row->order = leaf_orders[o];
+      cell_row(&cells[s], o, cfg->rounds, row);
+      *wrong += row->wrong;
+      printf("%-10s %9zu %-6s %7.2f %7.2f..%5.2f %7.2fms %7.2fms %8.1f%s\n",
+             row->dist, row->n, row->order, row->ratio_med, row->ratio_min,
+             row->ratio_max, row->engine_ms, row->yard_ms, row->ns_per_ray,
+             row->wrong ? "  WRONG" : "");
+    }
+    cell_free(&cells[s]);
+  }
+  fflush(stdout);
+  return 0;
+}
+
+int main(int argc, char **argv) {
+  rt_malloc_keep(); /* as raytreed runs the engine */
+  config_t cfg;
+  int rc = parse_args(argc, argv, &cfg);
+  if (rc >= 0)
+    return rc;
+  mesh_t bunny = {0};
+  char note[512] = "";
+  load_bunny(&cfg, &bunny, note, sizeof(note));
   rt_engine_t *e = rt_test_engine_open();
   if (e == NULL)
     return 1;
-  static const char *const orders[] = {"key", "index"}; /* RT_LEAF_ORDER_* */
-  const int n_orders = 2;
-  row_t rows[D_COUNT * MAX_SIZES * 2];
+  row_t rows[D_COUNT * MAX_SIZES * N_ORDERS];
   int n_rows = 0, wrong = 0;
   printf("%-10s %9s %-6s %7s %15s %9s %9s %8s\n", "batch", "rays", "order",
          "ratio", "spread", "engine", "yard", "ns/ray");
-  /* Every size and order of a distribution takes its turn in each round,
-   * so that they all see the machine as it is then: the comparisons
-   * between sizes (ns a ray) mean as much as each ratio does. */
-  static cell_t cells[MAX_SIZES];
-  for (int d = 0; d < D_COUNT; d++) {
-    if (!want[d])
-      continue;
-    for (int s = 0; s < n_sizes; s++) {
-      memset(&cells[s], 0, sizeof(cells[s]));
-      if (make_batch(&cells[s].rays, (dist_t)d, sizes[s], &bunny) < 0 ||
-          cell_setup(e, &cells[s]) < 0) {
-        fprintf(stderr,
-                "bench_ratio: no %s batch of %zu rays (out of "
-                "memory, or invalid rays)\n",
-                dist_names[d], sizes[s]);
-        return 1;
-      }
-    }
-    for (int i = 0; i < rounds; i++)
-      for (int s = 0; s < n_sizes; s++)
-        for (int o = 0; o < n_orders; o++)
-          cell_round(e, &cells[s], o, i);
-    for (int s = 0; s < n_sizes; s++) {
-      for (int o = 0; o < n_orders; o++) {
-        row_t *row = &rows[n_rows++];
-        row->dist = dist_names[d], row->order = orders[o];
-        cell_row(&cells[s], o, rounds, row);
-        wrong += row->wrong;
-        printf("%-10s %9zu %-6s %7.2f %7.2f..%5.2f %7.2fms %7.2fms %8.1f%s\n",
-               row->dist, row->n, row->order, row->ratio_med, row->ratio_min,
-               row->ratio_max, row->engine_ms, row->yard_ms, row->ns_per_ray,
-               row->wrong ? "  WRONG" : "");
-      }
-      cell_free(&cells[s]);
-    }
-    fflush(stdout);
-  }
-  if (out) {
-    mkdir(out, 0777);
-    write_tables(out, rows, n_rows, rt_engine_device_name(e), note);
+  for (int d = 0; d < D_COUNT; d++)
+    if (cfg.want[d] &&
+        run_dist(e, &cfg, (dist_t)d, &bunny, rows, &n_rows, &wrong) < 0)
+      return 1;
+  if (cfg.out) {
+    mkdir(cfg.out, 0777);
+    write_tables(cfg.out, rows, n_rows, rt_engine_device_name(e), note);
   }
   rt_engine_close(e);
   free(bunny.v), free(bunny.f);

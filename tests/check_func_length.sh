@@ -1,26 +1,11 @@
 #!/bin/sh
 # No C function is longer than 80 lines, signature to closing brace (a
 # function a reader takes in at once): every .c and .h under server/,
-# proto/, client/ and tests/, but for the files in SKIP below. Prints each
-# one over the limit and "N passed, N failed" for tests/run_tests.sh.
+# proto/, client/ and tests/. Prints each one over the limit and "N passed,
+# N failed" for tests/run_tests.sh.
 cd "$(dirname "$0")/.."
 LIMIT=${LIMIT:-80}
-# Not checked yet, each until its long functions are split: the tests and
-# benchmarks below, whose main or test bodies still run
-#   over (bench_daemon main 148 lines, bench_engine main 238, bench_ratio
-#   main 119, fuzz_decode's fuzzer 117).
-SKIP="tests/bench_daemon.c tests/bench_engine.c tests/bench_ratio.c
-  tests/fuzz_decode.c"
-set -f # SKIP's patterns are matched by case, not expanded
-skipped() {
-  for pattern in $SKIP; do
-    case "$1" in $pattern) return 0 ;; esac
-  done
-  return 1
-}
-files=$(find server proto client tests -name '*.[ch]' | sort | while read -r f; do
-  skipped "$f" || echo "$f"
-done)
+files=$(find server proto client tests -name '*.[ch]' | sort)
 long=$(for f in $files; do
   awk -v limit="$LIMIT" -v file="$f" '
     # A definition starts on a column-0 line that is not a comment, a

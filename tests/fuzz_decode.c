@@ -346,57 +346,47 @@ static void fuzz_encode_stats(src_t *s) {
 /* rt_proto_encode_tree on a made-up tree (the encoder does not look inside
  * the arrays): the layout of docs/PROTOCOL.md, read back from the meta. */
 #define FAKE_MAX 64
-static void fuzz_encode_tree(src_t *s) {
+
+/* The made-up tree from s into *t, its arrays all views of one static
+ * backing: perm always, the rest as the bits of the returned `want` say
+ * (1 the nodes' arrays, 2 leaves, 4 invalid, 8 node_bounds). */
+static unsigned fake_tree(src_t *s, rt_tree_t *t) {
   static uint8_t backing[FAKE_MAX * 2 * RT_DIMS * 4 + 8];
-  rt_tree_t t;
-  memset(&t, 0, sizeof(t));
+  memset(t, 0, sizeof(*t));
   unsigned want = take8(s);
-  t.n_rays = take32(s);
-  t.n_valid = take8(s) % FAKE_MAX;
-  t.n_nodes = take8(s) % FAKE_MAX;
-  t.n_leaves = take8(s) % FAKE_MAX;
-  t.n_invalid = take8(s) % FAKE_MAX;
-  t.depth = take8(s);
-  t.perm = (uint32_t *)backing;
+  t->n_rays = take32(s);
+  t->n_valid = take8(s) % FAKE_MAX;
+  t->n_nodes = take8(s) % FAKE_MAX;
+  t->n_leaves = take8(s) % FAKE_MAX;
+  t->n_invalid = take8(s) % FAKE_MAX;
+  t->depth = take8(s);
+  t->perm = (uint32_t *)backing;
   if (want & 1) {
-    t.first = t.count = t.child_first = (uint32_t *)backing;
-    t.child_count = t.level = backing;
-    t.cell = (uint64_t *)backing;
+    t->first = t->count = t->child_first = (uint32_t *)backing;
+    t->child_count = t->level = backing;
+    t->cell = (uint64_t *)backing;
   }
   if (want & 2)
-    t.leaves = (uint32_t *)backing;
+    t->leaves = (uint32_t *)backing;
   if (want & 4)
-    t.invalid = (uint32_t *)backing;
+    t->invalid = (uint32_t *)backing;
   if (want & 8)
-    t.node_bounds = (float *)backing;
+    t->node_bounds = (float *)backing;
   for (int f = 0; f < RT_ROOTS; f++)
     for (int k = 0; k < RT_DIMS; k++) {
       uint32_t lo = take32(s), hi = take32(s);
-      memcpy(&t.root_bounds[f][0][k], &lo, 4);
-      memcpy(&t.root_bounds[f][1][k], &hi, 4);
+      memcpy(&t->root_bounds[f][0][k], &lo, 4);
+      memcpy(&t->root_bounds[f][1][k], &hi, 4);
     }
-  t.timings.total = (double)take32(s);
-  uint32_t id = take32(s);
-  double server_s = (double)take32(s) / 1e6;
+  t->timings.total = (double)take32(s);
+  return want;
+}
 
-  rt_encoded_t e;
-  rt_error_t err = {0};
-  CHECK(rt_proto_encode_tree(&t, id, server_s, &e, &err) == RT_EOK);
-  CHECK(e.n_parts <= RT_MAX_PARTS);
-  check_head(&e, RT_MSG_BUILD_RESPONSE, id, e.data_len);
-  CHECK(e.data_len % RT_FRAME_ALIGN == 0);
-  Raytree__BuildResponse *r = raytree__build_response__unpack(
-      NULL, e.head_len - RT_FRAME_HEADER_SIZE, e.head + RT_FRAME_HEADER_SIZE);
-  CHECK(r != NULL);
-  CHECK(r->n_rays == t.n_rays && r->n_valid == t.n_valid);
-  CHECK(r->n_nodes == t.n_nodes && r->n_leaves == t.n_leaves);
-  CHECK(r->n_invalid == t.n_invalid && r->depth == t.depth);
-  CHECK(r->n_root_bounds == RT_ROOTS * 2 * RT_DIMS);
-  CHECK(!memcmp(r->root_bounds, t.root_bounds, sizeof(t.root_bounds)));
-  CHECK(r->n_timings == 9);
-  CHECK(!strcmp(r->timings[8]->phase, "server"));
-  CHECK(r->timings[8]->seconds == server_s);
-  /* Arrays in the documented order, each at the padded end of the last. */
+/* The answer's arrays: those `want` asks for, in the documented order,
+ * each at the padded end of the last, data_len bytes in all. */
+static void check_tree_arrays(const Raytree__BuildResponse *r,
+                              const rt_tree_t *t, unsigned want,
+                              uint64_t data_len) {
   static const struct {
     const char *name, *dtype;
     unsigned size, want_bit;
@@ -417,70 +407,90 @@ static void fuzz_encode_tree(src_t *s) {
     CHECK(!strcmp(a->name, order[i].name));
     CHECK(!strcmp(a->dtype, order[i].dtype));
     CHECK(a->offset == at && a->offset % RT_FRAME_ALIGN == 0);
-    uint64_t count = !strcmp(a->name, "perm")          ? t.n_valid
-                     : !strcmp(a->name, "leaves")      ? t.n_leaves
-                     : !strcmp(a->name, "invalid")     ? t.n_invalid
-                     : !strcmp(a->name, "node_bounds") ? 10ull * t.n_nodes
-                                                       : t.n_nodes;
+    uint64_t count = !strcmp(a->name, "perm")          ? t->n_valid
+                     : !strcmp(a->name, "leaves")      ? t->n_leaves
+                     : !strcmp(a->name, "invalid")     ? t->n_invalid
+                     : !strcmp(a->name, "node_bounds") ? 10ull * t->n_nodes
+                                                       : t->n_nodes;
     CHECK(a->count == count);
     at += rt_frame_align(count * order[i].size);
   }
   CHECK(k == r->n_arrays);
-  CHECK(at == e.data_len);
+  CHECK(at == data_len);
+}
+
+static void fuzz_encode_tree(src_t *s) {
+  rt_tree_t t;
+  unsigned want = fake_tree(s, &t);
+  uint32_t id = take32(s);
+  double server_s = (double)take32(s) / 1e6;
+
+  rt_encoded_t e;
+  rt_error_t err = {0};
+  CHECK(rt_proto_encode_tree(&t, id, server_s, &e, &err) == RT_EOK);
+  CHECK(e.n_parts <= RT_MAX_PARTS);
+  check_head(&e, RT_MSG_BUILD_RESPONSE, id, e.data_len);
+  CHECK(e.data_len % RT_FRAME_ALIGN == 0);
+  Raytree__BuildResponse *r = raytree__build_response__unpack(
+      NULL, e.head_len - RT_FRAME_HEADER_SIZE, e.head + RT_FRAME_HEADER_SIZE);
+  CHECK(r != NULL);
+  CHECK(r->n_rays == t.n_rays && r->n_valid == t.n_valid);
+  CHECK(r->n_nodes == t.n_nodes && r->n_leaves == t.n_leaves);
+  CHECK(r->n_invalid == t.n_invalid && r->depth == t.depth);
+  CHECK(r->n_root_bounds == RT_ROOTS * 2 * RT_DIMS);
+  CHECK(!memcmp(r->root_bounds, t.root_bounds, sizeof(t.root_bounds)));
+  CHECK(r->n_timings == 9);
+  CHECK(!strcmp(r->timings[8]->phase, "server"));
+  CHECK(r->timings[8]->seconds == server_s);
+  check_tree_arrays(r, &t, want, e.data_len);
   raytree__build_response__free_unpacked(r, NULL);
   rt_encoded_free(&e);
 }
 
-int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
-  /* 1. The header: the first 24 bytes, zero-padded. */
-  uint8_t hdr[RT_FRAME_HEADER_SIZE] = {0};
+/* 1. The header: the first 24 bytes of the input, zero-padded, into hdr,
+ * read into *h; what rt_frame_header_read returned. */
+static rt_code_t fuzz_header(const uint8_t *data, size_t size,
+                             uint8_t hdr[RT_FRAME_HEADER_SIZE],
+                             rt_frame_header_t *h) {
+  memset(hdr, 0, RT_FRAME_HEADER_SIZE);
   if (size > 0)
-    memcpy(hdr, data, size < sizeof(hdr) ? size : sizeof(hdr));
-  rt_frame_header_t h;
-  memset(&h, 0, sizeof(h));
+    memcpy(hdr, data,
+           size < RT_FRAME_HEADER_SIZE ? size : RT_FRAME_HEADER_SIZE);
+  memset(h, 0, sizeof(*h));
   rt_error_t err = {0};
-  rt_code_t hrc = rt_frame_header_read(hdr, &h, &err);
+  rt_code_t hrc = rt_frame_header_read(hdr, h, &err);
   if (hrc == RT_EOK) {
     /* A header that reads writes back to the same 24 bytes. */
     uint8_t again[RT_FRAME_HEADER_SIZE];
-    rt_frame_header_write(again, &h);
-    CHECK(!memcmp(again, hdr, sizeof(hdr)));
-    CHECK(h.version == RT_PROTOCOL_VERSION);
+    rt_frame_header_write(again, h);
+    CHECK(!memcmp(again, hdr, RT_FRAME_HEADER_SIZE));
+    CHECK(h->version == RT_PROTOCOL_VERSION);
   } else {
     CHECK(hrc == RT_EPROTOCOL);
     check_error(hrc, &err);
     CHECK(memcmp(hdr, RT_FRAME_MAGIC, 4) != 0 ||
           (uint16_t)(hdr[4] | hdr[5] << 8) != RT_PROTOCOL_VERSION);
   }
-  (void)rt_msg_type_name(h.type);
+  (void)rt_msg_type_name(h->type);
+  return hrc;
+}
 
-  /* 2. The body: meta_len bytes of meta (clamped), then the rest. */
-  const uint8_t *body =
-      size > RT_FRAME_HEADER_SIZE ? data + RT_FRAME_HEADER_SIZE : data + size;
-  size_t body_len =
-      size > RT_FRAME_HEADER_SIZE ? size - RT_FRAME_HEADER_SIZE : 0;
-  size_t meta_len =
-      hrc == RT_EOK && h.meta_len < body_len ? h.meta_len : body_len;
-  /* A copy of its own size, so ASan sees any read past the meta. */
-  uint8_t *meta = malloc(meta_len ? meta_len : 1);
-  if (meta == NULL)
-    abort();
-  memcpy(meta, body, meta_len);
-  src_t rest = {body + meta_len, body_len - meta_len, 0};
-
-  /* 3. Decode the meta as the header's type says. */
-  unsigned type = hrc == RT_EOK ? h.type : 0;
+/* 3. Decodes the meta as the message type says (0: none read), h the
+ * header, hdr its bytes, rest_len the bytes after the meta. */
+static void fuzz_decode_type(unsigned type, const uint8_t *meta,
+                             size_t meta_len, const rt_frame_header_t *h,
+                             const uint8_t *hdr, size_t rest_len) {
   uint32_t max_rays = 1 + hdr[8] % 64; /* a small --max-rays */
   switch (type) {
   case RT_MSG_BUILD_REQUEST:
     /* The fuzzed data_len, and the one the rest of the input implies. */
-    fuzz_decode_build(meta, meta_len, h.data_len, max_rays);
-    fuzz_decode_build(meta, meta_len, rest.n, max_rays);
+    fuzz_decode_build(meta, meta_len, h->data_len, max_rays);
+    fuzz_decode_build(meta, meta_len, rest_len, max_rays);
     UNPACK(BuildRequest, build_request, meta, meta_len);
     UNPACK(Options, options, meta, meta_len);
     break;
   case RT_MSG_BUILD_RESPONSE:
-    walk_build_response(meta, meta_len, h.data_len);
+    walk_build_response(meta, meta_len, h->data_len);
     UNPACK(Array, array, meta, meta_len);
     UNPACK(Timing, timing, meta, meta_len);
     break;
@@ -513,38 +523,62 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
   case RT_MSG_PING:
   case RT_MSG_PONG:
     UNPACK(Ping, ping, meta, meta_len);
-    fuzz_encode_pong(meta, meta_len, h.request_id);
+    fuzz_encode_pong(meta, meta_len, h->request_id);
     break;
   default:
     /* No type to go by: everything, the build decoder included. */
-    unpack_all(meta, meta_len, h.data_len);
+    unpack_all(meta, meta_len, h->data_len);
     fuzz_decode_build(meta, meta_len, 24ull * (hdr[9] % 8), max_rays);
     break;
   }
+}
 
-  /* 4. The encode side, from the bytes after the meta. */
-  fuzz_encode_error(&rest);
-  fuzz_encode_pong(meta, meta_len, h.request_id ^ 0x5a5a5a5au);
-  switch (take8(&rest) % 3) {
+/* 4. The encode side, from the bytes after the meta (rest). */
+static void fuzz_encode_all(src_t *rest, const uint8_t *meta, size_t meta_len,
+                            uint32_t request_id) {
+  fuzz_encode_error(rest);
+  fuzz_encode_pong(meta, meta_len, request_id ^ 0x5a5a5a5au);
+  switch (take8(rest) % 3) {
   case 0:
-    fuzz_encode_tree(&rest);
+    fuzz_encode_tree(rest);
     break;
   case 1:
-    fuzz_encode_info(&rest);
+    fuzz_encode_info(rest);
     break;
   default:
-    fuzz_encode_stats(&rest);
+    fuzz_encode_stats(rest);
     break;
   }
-  {
-    /* A client maps any wire name back to a code, or to "unknown". */
-    char *name = take_str(&rest, 64);
-    rt_code_t c = rt_code_from_name(name);
-    CHECK((unsigned)c <= RT_E_COUNT);
-    if (c < RT_E_COUNT)
-      CHECK(!strcmp(rt_code_name(c), name));
-    free(name);
-  }
+  /* A client maps any wire name back to a code, or to "unknown". */
+  char *name = take_str(rest, 64);
+  rt_code_t c = rt_code_from_name(name);
+  CHECK((unsigned)c <= RT_E_COUNT);
+  if (c < RT_E_COUNT)
+    CHECK(!strcmp(rt_code_name(c), name));
+  free(name);
+}
+
+int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
+  uint8_t hdr[RT_FRAME_HEADER_SIZE];
+  rt_frame_header_t h;
+  rt_code_t hrc = fuzz_header(data, size, hdr, &h);
+
+  /* 2. The body: meta_len bytes of meta (clamped), then the rest. */
+  const uint8_t *body =
+      size > RT_FRAME_HEADER_SIZE ? data + RT_FRAME_HEADER_SIZE : data + size;
+  size_t body_len =
+      size > RT_FRAME_HEADER_SIZE ? size - RT_FRAME_HEADER_SIZE : 0;
+  size_t meta_len =
+      hrc == RT_EOK && h.meta_len < body_len ? h.meta_len : body_len;
+  /* A copy of its own size, so ASan sees any read past the meta. */
+  uint8_t *meta = malloc(meta_len ? meta_len : 1);
+  if (meta == NULL)
+    abort();
+  memcpy(meta, body, meta_len);
+  src_t rest = {body + meta_len, body_len - meta_len, 0};
+
+  fuzz_decode_type(hrc == RT_EOK ? h.type : 0, meta, meta_len, &h, hdr, rest.n);
+  fuzz_encode_all(&rest, meta, meta_len, h.request_id);
   free(meta);
   return 0;
 }
