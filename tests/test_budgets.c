@@ -403,14 +403,19 @@ static void test_memory_limit_build_repeats(void **state) {
   rt_options_default(&big);
   big.leaf_size = 1;
   big.want |= RT_WANT_NODE_BOUNDS;
+  /* A smaller build first compiles the kernels (a cold PoCL cache JITs
+   * them in the daemon, and the warm-up of 64 rays takes the host path):
+   * the limit is then set against what the daemon maps with its code
+   * compiled, and only the engine's buffers grow with the 1M builds. */
+  rt_error_t err;
+  assert_int_equal(build_rays(&d, RT_DIST_UNIFORM, 65536, &big, &err), RT_EOK);
   long vm = rt_daemon_status_kb(&d, "VmSize");
   assert_true(vm > 0);
   /* The daemon keeps 32 MiB for itself beside a build (loop.c). */
   uint64_t need = 96ull * N + (6 + 2ull * N) * 190 + (1u << 20);
   struct rlimit lim;
-  lim.rlim_cur = lim.rlim_max = (rlim_t)vm * 1024 + need + (96ull << 20);
+  lim.rlim_cur = lim.rlim_max = (rlim_t)vm * 1024 + need + (112ull << 20);
   assert_int_equal(prlimit(d.pid, RLIMIT_AS, &lim, NULL), 0);
-  rt_error_t err;
   for (int i = 0; i < 3; i++)
     if (build_rays(&d, RT_DIST_UNIFORM, N, &big, &err) != RT_EOK)
       fail_msg("build %d of 3 identical ones under RLIMIT_AS: %s", i + 1,
