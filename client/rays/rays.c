@@ -52,13 +52,17 @@ float rt_rng_float(uint64_t *s) {
   return (float)(rt_rng_next(s) >> 40) * (1.0f / 16777216.0f);
 }
 
+/* cos and sin are taken in double and rounded once to float, as the
+ * Python package's generator does (raytree/cli.py): the two make the same
+ * rays, bit for bit, under the same names. */
+
 /* A direction uniform on the unit sphere. */
 static void sphere(uint64_t *s, float d[3]) {
   float z = 2.0f * rt_rng_float(s) - 1.0f;
   float phi = 6.2831853f * rt_rng_float(s);
   float r = sqrtf(fmaxf(0.0f, 1.0f - z * z));
-  d[0] = r * cosf(phi);
-  d[1] = r * sinf(phi);
+  d[0] = r * (float)cos((double)phi);
+  d[1] = r * (float)sin((double)phi);
   d[2] = z;
 }
 
@@ -112,7 +116,8 @@ void rt_rays_generate(rt_rays_t *r, rt_dist_t d, uint64_t seed) {
       o[axis] = sign;
       float u1 = rt_rng_float(&s), u2 = rt_rng_float(&s);
       float rr = sqrtf(u1), phi = 6.2831853f * u2;
-      float t1 = rr * cosf(phi), t2 = rr * sinf(phi);
+      float t1 = rr * (float)cos((double)phi);
+      float t2 = rr * (float)sin((double)phi);
       float nz = sqrtf(fmaxf(0.0f, 1.0f - u1));
       dir[axis] = sign * nz;
       dir[(axis + 1) % 3] = t1;

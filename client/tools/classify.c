@@ -16,8 +16,22 @@ typedef struct {
   size_t n;
   int dist, no_check, repeat, cold;
   const char *device;
+  const char *dump; /* --dump-rays: write the batch there and exit */
   rt_options_t opt;
 } classify_cfg_t;
+
+/* The batch as raw float32: n x 3 origins, then n x 3 directions (what
+ * the Python package's generator is checked against). 0 or 1. */
+static int dump_rays(const char *path, const rt_rays_t *r) {
+  FILE *f = fopen(path, "wb");
+  int ok = f != NULL && fwrite(r->origins, 12, r->n, f) == r->n &&
+           fwrite(r->directions, 12, r->n, f) == r->n;
+  if (f != NULL && fclose(f) != 0)
+    ok = 0;
+  if (!ok)
+    fprintf(stderr, "raytree-classify: cannot write the rays to %s\n", path);
+  return ok ? 0 : 1;
+}
 
 /* The flags into cfg: RT_FLAGS_RUN, or the exit status. */
 static int parse_flags(classify_cfg_t *cfg, int argc, char **argv) {
@@ -46,6 +60,9 @@ static int parse_flags(classify_cfg_t *cfg, int argc, char **argv) {
                      "the caches as a renderer's tracing does"),
       RT_FLAG_SWITCH("--no-check", cfg->no_check,
                      "skip the check against the reference builder"),
+      RT_FLAG_STRING("--dump-rays", cfg->dump, "FILE",
+                     "write the batch (float32 origins, then directions) to "
+                     "FILE and exit"),
   };
   const rt_flags_spec_t spec = {
       "raytree-classify",
@@ -140,17 +157,22 @@ int main(int argc, char **argv) {
   int rc = parse_flags(&cfg, argc, argv);
   if (rc != RT_FLAGS_RUN)
     return rc;
-  rt_error_t err = {0};
-  rt_engine_config_t ecfg = {cfg.device, NULL, 1};
-  rt_engine_t *e = rt_engine_open(&ecfg, &err);
-  if (e == NULL)
-    return fail("", &err);
   rt_rays_t rays;
   if (rt_rays_alloc(&rays, cfg.n) < 0) {
     fprintf(stderr, "raytree-classify: out of memory for %zu rays\n", cfg.n);
     return 1;
   }
   rt_rays_generate(&rays, (rt_dist_t)cfg.dist, 1);
+  if (cfg.dump != NULL) {
+    rc = dump_rays(cfg.dump, &rays);
+    rt_rays_free(&rays);
+    return rc;
+  }
+  rt_error_t err = {0};
+  rt_engine_config_t ecfg = {cfg.device, NULL, 1};
+  rt_engine_t *e = rt_engine_open(&ecfg, &err);
+  if (e == NULL)
+    return fail("", &err);
   rt_batch_t batch = rt_rays_batch(&rays);
   rt_tree_t t;
   if (timed_builds(e, &cfg, &batch, &t))

@@ -27,51 +27,10 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from . import __version__, exporter
+from .rays import DISTRIBUTIONS, generate
 from .exporter import prometheus
 from ._client import (DEFAULT_SOCKET, DEFAULT_TIMEOUT, MAX_TIMEOUT, Client,
                       RaytreeError, Tree)
-
-DISTRIBUTIONS = ("uniform", "camera", "hemisphere", "directional", "clustered")
-
-
-def generate(name: str, n: int, seed: int = 1) -> Tuple[np.ndarray, np.ndarray]:
-    """n rays of a named distribution, like the C tests' generators."""
-    rng = np.random.default_rng(seed)
-
-    def sphere(k: int) -> np.ndarray:
-        z = rng.uniform(-1, 1, k)
-        phi = rng.uniform(0, 2 * np.pi, k)
-        r = np.sqrt(np.maximum(0, 1 - z * z))
-        return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-    if name == "uniform":
-        o, d = rng.uniform(-1, 1, (n, 3)), sphere(n)
-    elif name == "camera":
-        o = np.tile([0.5, 1.5, -4.0], (n, 1))
-        d = np.stack([0.6 * rng.uniform(-1, 1, n), 0.45 * rng.uniform(-1, 1, n),
-                      np.ones(n)], axis=1)
-    elif name == "hemisphere":
-        face = rng.integers(0, 6, n)
-        axis, sign = face // 2, np.where(face % 2 == 1, 1.0, -1.0)
-        o = rng.uniform(-1, 1, (n, 3))
-        o[np.arange(n), axis] = sign
-        u1, u2 = rng.uniform(0, 1, n), rng.uniform(0, 2 * np.pi, n)
-        d = np.empty((n, 3))
-        d[np.arange(n), axis] = sign * np.sqrt(1 - u1)
-        d[np.arange(n), (axis + 1) % 3] = np.sqrt(u1) * np.cos(u2)
-        d[np.arange(n), (axis + 2) % 3] = np.sqrt(u1) * np.sin(u2)
-    elif name == "directional":
-        o = rng.uniform(-5, 5, (n, 3))
-        d = np.tile(sphere(1)[0], (n, 1))
-    elif name == "clustered":
-        centers_o, centers_d = rng.uniform(-10, 10, (8, 3)), sphere(8)
-        c = rng.integers(0, 8, n)
-        o = centers_o[c] + rng.uniform(-0.005, 0.005, (n, 3))
-        d = centers_d[c] + rng.uniform(-0.01, 0.01, (n, 3))
-    else:
-        raise ValueError(f"unknown distribution {name!r}: choose one of "
-                         f"{', '.join(DISTRIBUTIONS)}")
-    return o.astype(np.float32), d.astype(np.float32)
 
 
 def load_rays(path: str) -> Tuple[np.ndarray, np.ndarray]:

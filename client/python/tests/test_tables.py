@@ -52,3 +52,25 @@ def test_tree_arrays_match():
     for name, (dtype, count, per) in c_arrays.items():
         want_per = 10 if per == "2 * RT_DIMS" else int(per)
         assert _client.ARRAYS[name] == (dtype, count, want_per), name
+
+
+def test_distributions_are_the_c_generators(tmp_path):
+    """The Python package's distributions are the C tools' (client/rays):
+    the same rays, bit for bit, under the same names."""
+    import subprocess
+
+    import numpy as np
+
+    from raytree.rays import DISTRIBUTIONS, generate
+
+    from conftest import BUILD
+    n = 10007
+    for name in DISTRIBUTIONS:
+        path = tmp_path / f"{name}.bin"
+        subprocess.run([os.path.join(BUILD, "raytree-classify"), "--rays",
+                        str(n), "--distribution", name, "--dump-rays",
+                        str(path)], check=True)
+        c = np.fromfile(path, np.float32)
+        o, d = generate(name, n, seed=1)
+        assert c[:3 * n].tobytes() == o.tobytes(), name
+        assert c[3 * n:].tobytes() == d.tobytes(), name
