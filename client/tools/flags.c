@@ -369,6 +369,14 @@ int rt_flags_is_tcp(const rt_flags_conn_t *c) {
   return c->port >= 0;
 }
 
+int rt_flags_check_shm(const rt_flags_spec_t *spec, int shm,
+                       const rt_flags_conn_t *c) {
+  if (shm && rt_flags_is_tcp(c))
+    return rt_flags_fail(spec, "--shm needs the Unix socket (--socket): "
+                               "descriptors cannot travel over TCP");
+  return RT_FLAGS_RUN;
+}
+
 rt_client_t *rt_flags_connect(const rt_flags_conn_t *c, rt_error_t *err) {
   int ms = rt_flags_timeout_ms(c);
   return rt_flags_is_tcp(c)

@@ -151,6 +151,11 @@ int rt_flags_timeout_ms(const rt_flags_conn_t *c);
 /* Is the daemon reached over TCP (--tcp given)? */
 int rt_flags_is_tcp(const rt_flags_conn_t *c);
 
+/* RT_FLAGS_RUN, or the refusal (exit status 2) of --shm over --tcp:
+ * shared memory needs the Unix socket. */
+int rt_flags_check_shm(const rt_flags_spec_t *spec, int shm,
+                       const rt_flags_conn_t *c);
+
 /* Connects as the flags say, with their timeout; NULL with err. */
 rt_client_t *rt_flags_connect(const rt_flags_conn_t *c, rt_error_t *err);
 

@@ -393,9 +393,8 @@ static int parse_flags(load_cfg_t *cfg, int argc, char **argv) {
   int rc = rt_flags_parse(&spec, argc, argv);
   if (rc != RT_FLAGS_RUN)
     return rc;
-  if (cfg->shm && rt_flags_is_tcp(&cfg->conn))
-    return rt_flags_fail(&spec, "--shm needs the Unix socket (--socket): "
-                                "descriptors cannot travel over TCP");
+  if ((rc = rt_flags_check_shm(&spec, cfg->shm, &cfg->conn)) != RT_FLAGS_RUN)
+    return rc;
   if (cfg->duration > 0 && cfg->requests > 0)
     return rt_flags_fail(&spec, "give --duration or --requests, not both");
   if (cfg->duration <= 0 && cfg->requests <= 0)

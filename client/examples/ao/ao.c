@@ -294,10 +294,7 @@ static int parse_args(int argc, char **argv, ao_t *x) {
   int rc = rt_flags_parse(&spec, argc, argv);
   if (rc != RT_FLAGS_RUN)
     return rc;
-  if (x->shm && rt_flags_is_tcp(&x->conn))
-    return rt_flags_fail(&spec, "--shm needs the Unix socket (--socket): "
-                                "descriptors cannot travel over TCP");
-  return RT_FLAGS_RUN;
+  return rt_flags_check_shm(&spec, x->shm, &x->conn);
 }
 
 /* --shm: the rays go into a region once, before the timing, as a renderer
