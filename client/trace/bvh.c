@@ -6,6 +6,7 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wstrict-prototypes"
@@ -137,6 +138,21 @@ static int32_t flatten(rt_trace_scene_t *s, const void *p) {
   return (int32_t)at;
 }
 
+/* The BVH's arrays on 2 MB pages where the kernel allows them: a big
+ * scene's nodes and leaves span tens of MB, and with 4 KB pages nearly
+ * every node or leaf fetch of an incoherent stream also misses the TLB. */
+#define HUGE_PAGE ((size_t)2 << 20)
+static void *bvh_alloc(size_t bytes) {
+  size_t align = bytes >= HUGE_PAGE / 2 ? HUGE_PAGE : 64;
+  bytes = (bytes + align - 1) / align * align;
+  void *p = aligned_alloc(align, bytes);
+#ifdef MADV_HUGEPAGE
+  if (p != NULL && align == HUGE_PAGE)
+    (void)madvise(p, bytes, MADV_HUGEPAGE); /* a hint: 4 KB pages work too */
+#endif
+  return p;
+}
+
 static int triangle_box(const rt_trace_scene_t *s, size_t t,
                         struct RTCBuildPrimitive *bp) {
   float lo[3] = {INFINITY, INFINITY, INFINITY};
@@ -208,12 +224,11 @@ static rt_code_t build(rt_trace_scene_t *s, rt_error_t *err) {
   } else if (root != NULL) {
     size_t nodes = 0, units = 0;
     count_tree(root, &nodes, &units);
-    s->nodes =
-        aligned_alloc(64, (sizeof(tr_node_t) * (nodes + 1) + 63) / 64 * 64);
+    s->nodes = bvh_alloc(sizeof(tr_node_t) * (nodes + 1));
     size_t bytes = 16 * units + 4 * (TR_W + 16); /* the loads' slack */
-    s->leafdata = aligned_alloc(64, (bytes + 63) / 64 * 64);
+    s->leafdata = bvh_alloc(bytes);
     if (s->leafdata)
-      memset(s->leafdata, 0, (bytes + 63) / 64 * 64);
+      memset(s->leafdata, 0, bytes);
     if (units > 0x7fffffffu)
       rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "the BVH's leaves are "

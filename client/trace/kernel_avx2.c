@@ -32,6 +32,27 @@ void tr_kernels_avx2_init(void) {
   pthread_once(&pack_once, pack_init);
 }
 
+/* Ray p against the 8 boxes whose planes nearer and farther along each
+ * axis (for p's octant: the signs of its inverse direction) are n* and
+ * f*: its 8-bit hit mask, and its entry distances. These planes are the
+ * ones min and max would pick, so the distances are the same floats. */
+AVX2 static inline unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny,
+                                 __m256 nz, __m256 fx, __m256 fy, __m256 fz,
+                                 __m256 *entry) {
+  __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
+  __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
+  __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
+  __m256 lo = _mm256_max_ps(
+      _mm256_max_ps(_mm256_fmsub_ps(nx, ix, oix), _mm256_fmsub_ps(ny, iy, oiy)),
+      _mm256_max_ps(_mm256_fmsub_ps(nz, iz, oiz), _mm256_broadcast_ss(&p->tn)));
+  __m256 hi = _mm256_min_ps(
+      _mm256_min_ps(_mm256_fmsub_ps(fx, ix, oix), _mm256_fmsub_ps(fy, iy, oiy)),
+      _mm256_min_ps(_mm256_fmsub_ps(fz, iz, oiz), _mm256_broadcast_ss(&p->tf)));
+  *entry = lo;
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+}
+
 /* Pass 1: each ray against the 8 boxes, its 8-bit hit mask to masks[k]. */
 AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
                             const uint16_t *act, uint32_t m, unsigned live,
@@ -84,15 +105,145 @@ AVX2 static uint32_t node_list(const uint16_t *act, uint32_t m,
   return c;
 }
 
+/* A node, 8 rays a step in the 8 lanes: the step's rays' 32-byte lines
+ * transposed into one register a field, then each live child's box tested
+ * against all 8 and the survivors' indices left-packed onto its list. The
+ * arithmetic of each (ray, box) pair is the single-ray one (the same FMA,
+ * min and max), so the lists are the same as a box at a time would give.
+ * Stores may run 7 past a list (the stride leaves room); act may be read
+ * 7 past m. */
+typedef struct {
+  __m256 ix, iy, iz, tn, oix, oiy, oiz, tf;
+} rays8_t;
+
+AVX2 static inline rays8_t rays8_load(const tr_nray_t *r, const uint16_t *id) {
+  /* rows i and i + 4 share a register: their low halves, then their high */
+  __m256 lo[4], hi[4];
+#pragma GCC unroll 4
+  for (int i = 0; i < 4; i++) {
+    const float *a = &r[id[i]].ix, *b = &r[id[i + 4]].ix;
+    lo[i] = _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_load_ps(a)),
+                                 _mm_load_ps(b), 1);
+    hi[i] = _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_load_ps(a + 4)),
+                                 _mm_load_ps(b + 4), 1);
+  }
+  rays8_t q;
+  __m256 t0 = _mm256_unpacklo_ps(lo[0], lo[1]), t1 = _mm256_unpackhi_ps(lo[0], lo[1]);
+  __m256 t2 = _mm256_unpacklo_ps(lo[2], lo[3]), t3 = _mm256_unpackhi_ps(lo[2], lo[3]);
+  q.ix = _mm256_shuffle_ps(t0, t2, 0x44), q.iy = _mm256_shuffle_ps(t0, t2, 0xee);
+  q.iz = _mm256_shuffle_ps(t1, t3, 0x44), q.tn = _mm256_shuffle_ps(t1, t3, 0xee);
+  t0 = _mm256_unpacklo_ps(hi[0], hi[1]), t1 = _mm256_unpackhi_ps(hi[0], hi[1]);
+  t2 = _mm256_unpacklo_ps(hi[2], hi[3]), t3 = _mm256_unpackhi_ps(hi[2], hi[3]);
+  q.oix = _mm256_shuffle_ps(t0, t2, 0x44), q.oiy = _mm256_shuffle_ps(t0, t2, 0xee);
+  q.oiz = _mm256_shuffle_ps(t1, t3, 0x44), q.tf = _mm256_shuffle_ps(t1, t3, 0xee);
+  return q;
+}
+
+/* Which of the 8 rays enter child j's box within their [tn, tf]. */
+AVX2 static inline unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
+                                      int j) {
+  __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[0][j]), q->ix, q->oix);
+  __m256 x1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[0][j]), q->ix, q->oix);
+  __m256 y0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[1][j]), q->iy, q->oiy);
+  __m256 y1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[1][j]), q->iy, q->oiy);
+  __m256 z0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[2][j]), q->iz, q->oiz);
+  __m256 z1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[2][j]), q->iz, q->oiz);
+  __m256 lo = _mm256_max_ps(
+      _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
+      _mm256_max_ps(_mm256_min_ps(z0, z1), q->tn));
+  __m256 hi = _mm256_min_ps(
+      _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
+      _mm256_min_ps(_mm256_max_ps(z0, z1), q->tf));
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+}
+
+/* The same for 8 rays of one octant, whose nearer planes along each axis
+ * are near[a] (lo or hi) and farther ones far[a]: no min or max needed to
+ * order a slab's two distances, and the same floats come out (the FMA is
+ * monotonic in the plane for a fixed sign of the inverse direction). */
+AVX2 static inline unsigned rays8_box_octant(const rays8_t *q,
+                                             const float *const near[3],
+                                             const float *const far[3], int j) {
+  __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[0] + j), q->ix, q->oix);
+  __m256 y0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[1] + j), q->iy, q->oiy);
+  __m256 z0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[2] + j), q->iz, q->oiz);
+  __m256 x1 = _mm256_fmsub_ps(_mm256_broadcast_ss(far[0] + j), q->ix, q->oix);
+  __m256 y1 = _mm256_fmsub_ps(_mm256_broadcast_ss(far[1] + j), q->iy, q->oiy);
+  __m256 z1 = _mm256_fmsub_ps(_mm256_broadcast_ss(far[2] + j), q->iz, q->oiz);
+  __m256 lo = _mm256_max_ps(_mm256_max_ps(x0, y0), _mm256_max_ps(z0, q->tn));
+  __m256 hi = _mm256_min_ps(_mm256_min_ps(x1, y1), _mm256_min_ps(z1, q->tf));
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
+      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+}
+
+/* Appends the rays of ids that hit (a bit a lane) to *list. */
+AVX2 static inline void rays8_append(uint16_t **list, __m128i ids,
+                                     unsigned hit) {
+  _mm_storeu_si128((__m128i *)*list,
+                   _mm_shuffle_epi8(ids, _mm_loadu_si128(
+                                             (const __m128i *)pack[hit])));
+  *list += __builtin_popcount(hit);
+}
+
+/* Lists shorter than this go a ray at a time (node_masks, node_list):
+ * the 8-ray steps of a short list are mostly empty lanes. */
+#define RAYS8_MIN 16
+
 AVX2 static void node_avx2(const tr_node_t *nd, const tr_nray_t *r,
                            const uint16_t *act, uint32_t m, unsigned live,
                            uint8_t *masks, uint16_t *out, uint32_t stride,
                            uint32_t cnt[TR_W]) {
-  node_masks(nd, r, act, m, live, masks);
+  if (m < RAYS8_MIN) {
+    node_masks(nd, r, act, m, live, masks);
+    for (int j = 0; j < TR_W; j++)
+      cnt[j] = live >> j & 1
+                   ? node_list(act, m, masks, j, out + (size_t)j * stride)
+                   : 0;
+    return;
+  }
+  uint16_t *list[TR_W]; /* where each child's list goes on */
   for (int j = 0; j < TR_W; j++)
-    cnt[j] = live >> j & 1
-                 ? node_list(act, m, masks, j, out + (size_t)j * stride)
-                 : 0;
+    list[j] = out + (size_t)j * stride;
+  for (uint32_t k = 0; k < m; k += 8) {
+    const uint16_t *id = act + k;
+    uint16_t tail[8];
+    unsigned valid = 0xffu;
+    if (m - k < 8) { /* the last rays: pad with the first, masked out */
+      valid = (1u << (m - k)) - 1u;
+      for (uint32_t i = 0; i < 8; i++)
+        tail[i] = i < m - k ? id[i] : id[0];
+      id = tail;
+    }
+    rays8_t q = rays8_load(r, id);
+    __m128i ids = _mm_loadu_si128((const __m128i *)id);
+    /* the signs of the inverse directions: one octant for all 8 (padding
+     * lanes repeat a ray) is the common case for a coherent group */
+    unsigned sx = (unsigned)_mm256_movemask_ps(q.ix);
+    unsigned sy = (unsigned)_mm256_movemask_ps(q.iy);
+    unsigned sz = (unsigned)_mm256_movemask_ps(q.iz);
+    if ((sx == 0 || sx == 0xffu) && (sy == 0 || sy == 0xffu) &&
+        (sz == 0 || sz == 0xffu)) {
+      const float *const near[3] = {sx ? nd->hi[0] : nd->lo[0],
+                                    sy ? nd->hi[1] : nd->lo[1],
+                                    sz ? nd->hi[2] : nd->lo[2]};
+      const float *const far[3] = {sx ? nd->lo[0] : nd->hi[0],
+                                   sy ? nd->lo[1] : nd->hi[1],
+                                   sz ? nd->lo[2] : nd->hi[2]};
+#pragma GCC unroll 8
+      for (int j = 0; j < TR_W; j++)
+        if (live >> j & 1)
+          rays8_append(&list[j], ids,
+                       rays8_box_octant(&q, near, far, j) & valid);
+    } else {
+#pragma GCC unroll 8
+      for (int j = 0; j < TR_W; j++)
+        if (live >> j & 1)
+          rays8_append(&list[j], ids, rays8_box(&q, nd, j) & valid);
+    }
+  }
+  for (int j = 0; j < TR_W; j++)
+    cnt[j] = (uint32_t)(list[j] - (out + (size_t)j * stride));
 }
 
 /* Lanes whose edge functions came out zero, again in double. */
@@ -105,41 +256,38 @@ static void edges_fix(unsigned zero, const float *ax, const float *ay,
                       &w[j]);
 }
 
-/* The sheared, translated vertices of the leaf's triangles for ray q. */
+/* The sheared, translated vertices of the leaf's triangles for ray q.
+ * v[j]: vertex j's coordinate arrays, coordinate a at v[j] + a * n (the
+ * leaf's, found once for all its rays). */
 typedef struct {
   __m256 ax, ay, az, bx, by, bz, cx, cy, cz;
 } woop_t;
 
-AVX2 static inline woop_t woop_vertices(const tr_leaf_t *lf,
+AVX2 static inline woop_t woop_vertices(const float *const v[3], uint32_t n,
                                         const tr_lray_t *q) {
   int kx = q->k[0], ky = q->k[1], kz = q->k[2];
-  __m256 ox = _mm256_broadcast_ss(&q->o[kx]),
-         oy = _mm256_broadcast_ss(&q->o[ky]);
-  __m256 oz = _mm256_broadcast_ss(&q->o[kz]);
+  size_t ox = (size_t)kx * n, oy = (size_t)ky * n, oz = (size_t)kz * n;
+  __m256 px = _mm256_broadcast_ss(&q->o[kx]),
+         py = _mm256_broadcast_ss(&q->o[ky]);
+  __m256 pz = _mm256_broadcast_ss(&q->o[kz]);
   __m256 sx = _mm256_broadcast_ss(&q->sx), sy = _mm256_broadcast_ss(&q->sy);
   woop_t w;
-  w.az = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kz)), oz);
-  w.bz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kz)), oz);
-  w.cz = _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kz)), oz);
+  w.az = _mm256_sub_ps(_mm256_loadu_ps(v[0] + oz), pz);
+  w.bz = _mm256_sub_ps(_mm256_loadu_ps(v[1] + oz), pz);
+  w.cz = _mm256_sub_ps(_mm256_loadu_ps(v[2] + oz), pz);
   /* the same mul-then-sub as the scalar kernel, so the same hits */
-  w.ax = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, kx)), ox),
-      _mm256_mul_ps(sx, w.az));
-  w.ay = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 0, ky)), oy),
-      _mm256_mul_ps(sy, w.az));
-  w.bx = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, kx)), ox),
-      _mm256_mul_ps(sx, w.bz));
-  w.by = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 1, ky)), oy),
-      _mm256_mul_ps(sy, w.bz));
-  w.cx = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, kx)), ox),
-      _mm256_mul_ps(sx, w.cz));
-  w.cy = _mm256_sub_ps(
-      _mm256_sub_ps(_mm256_loadu_ps(tr_leaf_coord(lf, 2, ky)), oy),
-      _mm256_mul_ps(sy, w.cz));
+  w.ax = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[0] + ox), px),
+                       _mm256_mul_ps(sx, w.az));
+  w.ay = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[0] + oy), py),
+                       _mm256_mul_ps(sy, w.az));
+  w.bx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[1] + ox), px),
+                       _mm256_mul_ps(sx, w.bz));
+  w.by = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[1] + oy), py),
+                       _mm256_mul_ps(sy, w.bz));
+  w.cx = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[2] + ox), px),
+                       _mm256_mul_ps(sx, w.cz));
+  w.cy = _mm256_sub_ps(_mm256_sub_ps(_mm256_loadu_ps(v[2] + oy), py),
+                       _mm256_mul_ps(sy, w.cz));
   return w;
 }
 
@@ -170,13 +318,15 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                            rt_trace_hit_t *hit, int any) {
   const unsigned lanes = (1u << lf->n) - 1u;
   const __m256 z = _mm256_setzero_ps();
+  const float *const vert[3] = {tr_leaf_coord(lf, 0, 0), tr_leaf_coord(lf, 1, 0),
+                                tr_leaf_coord(lf, 2, 0)};
   for (uint32_t k = 0; k < m; k++) {
     uint32_t a = act[k];
     tr_nray_t *p = r + a;
     const tr_lray_t *q = l + a;
     if (!(p->tf >= p->tn))
       continue;
-    woop_t w = woop_vertices(lf, q);
+    woop_t w = woop_vertices(vert, lf->n, q);
     __m256 u, v, e;
     woop_edges(&w, lanes, &u, &v, &e);
     __m256 neg = _mm256_or_ps(_mm256_or_ps(_mm256_cmp_ps(u, z, _CMP_LT_OQ),
@@ -185,6 +335,9 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
     __m256 pos = _mm256_or_ps(_mm256_or_ps(_mm256_cmp_ps(u, z, _CMP_GT_OQ),
                                            _mm256_cmp_ps(v, z, _CMP_GT_OQ)),
                               _mm256_cmp_ps(e, z, _CMP_GT_OQ));
+    __m256 outside = _mm256_and_ps(neg, pos); /* edges of both signs */
+    if (((unsigned)_mm256_movemask_ps(outside) & lanes) == lanes)
+      continue; /* no triangle in reach: no t to compute */
     __m256 det = _mm256_add_ps(_mm256_add_ps(u, v), e);
     __m256 sz = _mm256_broadcast_ss(&q->sz);
     __m256 tt =
@@ -192,8 +345,7 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                                     _mm256_mul_ps(v, _mm256_mul_ps(sz, w.bz))),
                       _mm256_mul_ps(e, _mm256_mul_ps(sz, w.cz)));
     __m256 t = _mm256_div_ps(tt, det);
-    __m256 ok = _mm256_andnot_ps(_mm256_and_ps(neg, pos),
-                                 _mm256_cmp_ps(det, z, _CMP_NEQ_OQ));
+    __m256 ok = _mm256_andnot_ps(outside, _mm256_cmp_ps(det, z, _CMP_NEQ_OQ));
     ok = _mm256_and_ps(
         ok, _mm256_cmp_ps(t, _mm256_broadcast_ss(&p->tn), _CMP_GT_OQ));
     ok = _mm256_and_ps(
@@ -229,27 +381,18 @@ AVX2 static inline void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
     return;
   }
   const tr_node_t *nd = &sc->nodes[ref];
-  __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
-  __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
-  __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
-  __m256 x0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[0]), ix, oix);
-  __m256 x1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[0]), ix, oix);
-  __m256 y0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[1]), iy, oiy);
-  __m256 y1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[1]), iy, oiy);
-  __m256 z0 = _mm256_fmsub_ps(_mm256_load_ps(nd->lo[2]), iz, oiz);
-  __m256 z1 = _mm256_fmsub_ps(_mm256_load_ps(nd->hi[2]), iz, oiz);
-  __m256 lo = _mm256_max_ps(
-      _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
-      _mm256_max_ps(_mm256_min_ps(z0, z1), _mm256_broadcast_ss(&p->tn)));
-  __m256 hi = _mm256_min_ps(
-      _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
-      _mm256_min_ps(_mm256_max_ps(z0, z1), _mm256_broadcast_ss(&p->tf)));
-  unsigned m =
-      (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-          lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ)) &
-      nd->live;
+  /* the planes nearer along each axis for this ray's octant */
+  int sx = p->ix < 0, sy = p->iy < 0, sz = p->iz < 0;
+  __m256 entry;
+  unsigned m = box8(p, _mm256_load_ps(sx ? nd->hi[0] : nd->lo[0]),
+                    _mm256_load_ps(sy ? nd->hi[1] : nd->lo[1]),
+                    _mm256_load_ps(sz ? nd->hi[2] : nd->lo[2]),
+                    _mm256_load_ps(sx ? nd->lo[0] : nd->hi[0]),
+                    _mm256_load_ps(sy ? nd->lo[1] : nd->hi[1]),
+                    _mm256_load_ps(sz ? nd->lo[2] : nd->hi[2]), &entry) &
+               nd->live;
   float dist[8], key[8];
-  _mm256_storeu_ps(dist, lo);
+  _mm256_storeu_ps(dist, entry);
   int base = *depth;
   for (; m; m &= m - 1) { /* far first on the stack: insertion by dist */
     int j = __builtin_ctz(m), at = (*depth)++ - base;

@@ -97,17 +97,11 @@ static int ws_room(tr_ws_t *w, size_t top, size_t more, size_t entries) {
   return 1;
 }
 
-static inline float minf(float a, float b) {
-  return a < b ? a : b;
-}
-static inline float absf(float a) {
-  return a < 0 ? -a : a;
-}
-
 /* Ray i into slot k: box-test line, Woop line, an empty hit. A ray with a
  * non-finite or zero direction, or an empty interval, is marked done.
- * One division for the three inverses (the rest multiplies by them).
- * Adds the direction, scaled to a dominant component of 1, to sum. */
+ * The three inverses in one SSE division, a zero or subnormal component
+ * first made +-2^-64 (+ for -0) so that its inverse stays finite. Adds
+ * the direction, scaled to a dominant component of 1, to sum. */
 static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
                        uint32_t k, float sum[3]) {
   const float *o = rays->origins + 3 * (size_t)i;
@@ -116,31 +110,35 @@ static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
   float tf = rays->tfar ? rays->tfar[i] : INFINITY;
   tr_nray_t *p = &w->nr[k];
   tr_lray_t *q = &w->lr[k];
-  float inv[4], dd[3];
-  for (int a = 0; a < 3; a++) /* a zero component: a huge finite inverse */
-    dd[a] = absf(d[a]) < 0x1p-64f ? (d[a] < 0 ? -0x1p-64f : 0x1p-64f) : d[a];
-  _mm_storeu_ps(inv, _mm_div_ps(_mm_set1_ps(1.0f),
-                                _mm_setr_ps(dd[0], dd[1], dd[2], 1.0f)));
-  p->ix = inv[0], p->iy = inv[1], p->iz = inv[2];
-  p->oix = o[0] * inv[0], p->oiy = o[1] * inv[1], p->oiz = o[2] * inv[2];
+  const __m128 sign = _mm_set1_ps(-0.0f), tiny = _mm_set1_ps(0x1p-64f);
+  __m128 vd = _mm_setr_ps(d[0], d[1], d[2], 1.0f);
+  __m128 vo = _mm_setr_ps(o[0], o[1], o[2], 0.0f);
+  __m128 small = _mm_cmplt_ps(_mm_andnot_ps(sign, vd), tiny);
+  __m128 repl = _mm_or_ps(
+      tiny, _mm_and_ps(_mm_cmplt_ps(vd, _mm_setzero_ps()), sign));
+  __m128 dd = _mm_or_ps(_mm_and_ps(small, repl), _mm_andnot_ps(small, vd));
+  __m128 inv = _mm_div_ps(_mm_set1_ps(1.0f), dd);
+  _mm_store_ps(&p->ix, inv);
+  _mm_store_ps(&p->oix, _mm_mul_ps(vo, inv));
   p->tn = tn, p->tf = tf;
-  float ax = absf(d[0]), ay = absf(d[1]), az = absf(d[2]);
+  float ax = fabsf(d[0]), ay = fabsf(d[1]), az = fabsf(d[2]);
   int kz = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2);
   int kx = kz == 2 ? 0 : kz + 1, ky = kx == 2 ? 0 : kx + 1;
   if (d[kz] < 0) { /* keep the winding, so U, V, W keep their signs */
     int t = kx;
     kx = ky, ky = t;
   }
+  float ik = (&p->ix)[kz];
   q->k[0] = (uint8_t)kx, q->k[1] = (uint8_t)ky, q->k[2] = (uint8_t)kz;
   q->k[3] = 0;
-  q->sz = inv[kz], q->sx = d[kx] * inv[kz], q->sy = d[ky] * inv[kz];
+  q->sz = ik, q->sx = d[kx] * ik, q->sy = d[ky] * ik;
   q->o[0] = o[0], q->o[1] = o[1], q->o[2] = o[2];
-  int ok = d[kz] != 0.0f && inv[kz] != 0.0f && absf(q->sx) <= 1.0f &&
-           absf(q->sy) <= 1.0f &&
-           absf(o[0]) + absf(o[1]) + absf(o[2]) < INFINITY && tn <= tf;
+  int ok = d[kz] != 0.0f && ik != 0.0f && fabsf(q->sx) <= 1.0f &&
+           fabsf(q->sy) <= 1.0f &&
+           fabsf(o[0]) + fabsf(o[1]) + fabsf(o[2]) < INFINITY && tn <= tf;
   if (!ok)
     p->tf = -INFINITY, p->tn = 0.0f;
-  float s = ok ? absf(inv[kz]) : 0.0f;
+  float s = ok ? fabsf(ik) : 0.0f;
   sum[0] += d[0] * s, sum[1] += d[1] * s, sum[2] += d[2] * s;
   w->hit[k] = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0.0f, 0.0f};
   w->id[k] = i;
@@ -161,7 +159,7 @@ static void gather(tr_ws_t *w, const tr_job_t *job, size_t begin, uint32_t n) {
     gather_ray(w, rays, i, k, sum);
   }
   w->n = n;
-  float ax = absf(sum[0]), ay = absf(sum[1]), az = absf(sum[2]);
+  float ax = fabsf(sum[0]), ay = fabsf(sum[1]), az = fabsf(sum[2]);
   int k = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2);
   for (int a = 0; a < 3; a++)
     w->dir[a] = sum[a];
@@ -178,7 +176,6 @@ static void gather(tr_ws_t *w, const tr_job_t *job, size_t begin, uint32_t n) {
  * direction (0 .. 5). */
 static int child_order(const tr_node_t *nd, const float dir[3], unsigned live,
                        int stored, int axis, int ord[TR_W]) {
-  float key[TR_W];
   int n = 0;
   if (axis >= 0) {
     uint32_t packed = nd->axis_order[axis];
@@ -187,18 +184,46 @@ static int child_order(const tr_node_t *nd, const float dir[3], unsigned live,
         ord[n++] = (int)(packed & 7);
     return n;
   }
+  if (stored) {
+    for (int j = 0; j < TR_W; j++)
+      if (live >> j & 1)
+        ord[n++] = j;
+    return n;
+  }
+  /* Keys (box centres along dir, doubled) 4 at a time, then each child's
+   * rank: the live children before it, ties in slot order (a stable
+   * sort, without the branches of one). */
+  __m128 key[2];
+  for (int h = 0; h < 2; h++) {
+    __m128 k = _mm_mul_ps(
+        _mm_add_ps(_mm_load_ps(nd->lo[0] + 4 * h), _mm_load_ps(nd->hi[0] + 4 * h)),
+        _mm_set1_ps(dir[0]));
+    k = _mm_add_ps(
+        k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[1] + 4 * h),
+                                 _mm_load_ps(nd->hi[1] + 4 * h)),
+                      _mm_set1_ps(dir[1])));
+    key[h] = _mm_add_ps(
+        k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[2] + 4 * h),
+                                 _mm_load_ps(nd->hi[2] + 4 * h)),
+                      _mm_set1_ps(dir[2])));
+  }
+  unsigned nan = (unsigned)(_mm_movemask_ps(_mm_cmpunord_ps(key[0], key[0])) |
+                            _mm_movemask_ps(_mm_cmpunord_ps(key[1], key[1]))
+                                << 4);
+  if (nan & live) /* no order among them: as stored */
+    return child_order(nd, dir, live, 1, -1, ord);
+  float kf[TR_W];
+  _mm_storeu_ps(kf, key[0]), _mm_storeu_ps(kf + 4, key[1]);
   for (int j = 0; j < TR_W; j++) {
     if (!(live >> j & 1))
       continue;
-    float kj = (nd->lo[0][j] + nd->hi[0][j]) * dir[0] +
-               (nd->lo[1][j] + nd->hi[1][j]) * dir[1] +
-               (nd->lo[2][j] + nd->hi[2][j]) * dir[2];
-    int at = n++;
-    while (!stored && at > 0 && key[at - 1] > kj) { /* insertion sort */
-      key[at] = key[at - 1], ord[at] = ord[at - 1];
-      at--;
-    }
-    key[at] = kj, ord[at] = j;
+    __m128 kj = _mm_set1_ps(kf[j]);
+    unsigned lt = (unsigned)(_mm_movemask_ps(_mm_cmplt_ps(key[0], kj)) |
+                             _mm_movemask_ps(_mm_cmplt_ps(key[1], kj)) << 4);
+    unsigned eq = (unsigned)(_mm_movemask_ps(_mm_cmpeq_ps(key[0], kj)) |
+                             _mm_movemask_ps(_mm_cmpeq_ps(key[1], kj)) << 4);
+    ord[__builtin_popcount((lt | (eq & ((1u << j) - 1u))) & live)] = j;
+    n++;
   }
   return n;
 }
