@@ -439,4 +439,139 @@ AVX2 static void single_avx2(const rt_trace_scene_t *sc, int32_t ref,
   }
 }
 
-const tr_kernels_t tr_kernels_avx2 = {node_avx2, leaf_avx2, single_avx2};
+/* 8 x 8 floats: rows r[0 .. 8) into columns c[0 .. 8). */
+AVX2 static inline void transpose8(const __m256 r[8], __m256 c[8]) {
+  __m256 t[8], u[8];
+  for (int i = 0; i < 8; i += 2) {
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 8; i += 4) {
+    u[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+    u[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xee);
+    u[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+    u[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xee);
+  }
+  for (int i = 0; i < 4; i++) {
+    c[i] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x20);
+    c[i + 4] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x31);
+  }
+}
+
+/* a where m is set, else b */
+AVX2 static inline __m256 pick(__m256 m, __m256 a, __m256 b) {
+  return _mm256_blendv_ps(b, a, m);
+}
+
+/* gather_ray (stream.c) for 8 rays at once, the same arithmetic lane by
+ * lane: the same floats and flags come out. */
+AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
+                                  const uint32_t *order, size_t begin,
+                                  uint32_t n, tr_nray_t *nr, tr_lray_t *lr,
+                                  rt_trace_hit_t *hit, uint32_t *id,
+                                  float sum[3]) {
+  if (rays->n > 0x2aaaaaaau) /* 3 i + 2 must fit the gathers' int32 */
+    return 0;
+  const __m256 sign = _mm256_set1_ps(-0.0f), tiny = _mm256_set1_ps(0x1p-64f);
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  const __m256 inf = _mm256_set1_ps(INFINITY);
+  uint32_t done = n / 8 * 8;
+  for (uint32_t k = 0; k < done; k += 8) {
+    if (order && k + 56 < n) /* the rays are scattered: fetch ahead */
+      for (int j = 48; j < 56; j++) {
+        _mm_prefetch((const char *)(rays->directions +
+                                    3 * (size_t)order[begin + k + j]),
+                     _MM_HINT_T0);
+        _mm_prefetch((const char *)(rays->origins +
+                                    3 * (size_t)order[begin + k + j]),
+                     _MM_HINT_T0);
+      }
+    __m256i i = order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
+                      : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
+                                         _mm256_setr_epi32(0, 1, 2, 3, 4, 5,
+                                                           6, 7));
+    __m256i i3 = _mm256_add_epi32(i, _mm256_add_epi32(i, i));
+    __m256 o[3], d[3], dd[3], inv[3];
+    for (int a = 0; a < 3; a++) {
+      __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
+      o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
+      d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
+      __m256 small = _mm256_cmp_ps(_mm256_andnot_ps(sign, d[a]), tiny, _CMP_LT_OQ);
+      __m256 repl = _mm256_or_ps(
+          tiny, _mm256_and_ps(_mm256_cmp_ps(d[a], zero, _CMP_LT_OQ), sign));
+      dd[a] = pick(small, repl, d[a]);
+      inv[a] = _mm256_div_ps(one, dd[a]);
+    }
+    __m256 tn = rays->tnear ? _mm256_i32gather_ps(rays->tnear, i, 4) : zero;
+    __m256 tf = rays->tfar ? _mm256_i32gather_ps(rays->tfar, i, 4) : inf;
+    __m256 ax = _mm256_andnot_ps(sign, d[0]), ay = _mm256_andnot_ps(sign, d[1]);
+    __m256 az = _mm256_andnot_ps(sign, d[2]);
+    /* kz = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2) */
+    __m256 xy = _mm256_cmp_ps(ax, ay, _CMP_GE_OQ);
+    __m256 k0 = _mm256_and_ps(xy, _mm256_cmp_ps(ax, az, _CMP_GE_OQ));
+    __m256 k1 = _mm256_andnot_ps(xy, _mm256_cmp_ps(ay, az, _CMP_GE_OQ));
+    /* kx, ky = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2; swapped when
+     * d[kz] < 0 */
+    __m256 dk = pick(k0, d[0], pick(k1, d[1], d[2]));
+    __m256 ik = pick(k0, inv[0], pick(k1, inv[1], inv[2]));
+    __m256 dx = pick(k0, d[1], pick(k1, d[2], d[0]));
+    __m256 dy = pick(k0, d[2], pick(k1, d[0], d[1]));
+    __m256i kx = _mm256_castps_si256(pick(k0, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
+                                          pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(2)),
+                                               _mm256_setzero_ps())));
+    __m256i kz = _mm256_castps_si256(pick(k0, _mm256_setzero_ps(),
+                                          pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
+                                               _mm256_castsi256_ps(_mm256_set1_epi32(2)))));
+    /* ky = kx == 2 ? 0 : kx + 1 */
+    __m256i ky = _mm256_add_epi32(kx, _mm256_set1_epi32(1));
+    ky = _mm256_andnot_si256(_mm256_cmpeq_epi32(ky, _mm256_set1_epi32(3)), ky);
+    __m256 swap = _mm256_cmp_ps(dk, zero, _CMP_LT_OQ);
+    __m256 dx2 = pick(swap, dy, dx), dy2 = pick(swap, dx, dy);
+    __m256i kx2 = _mm256_castps_si256(pick(swap, _mm256_castsi256_ps(ky),
+                                           _mm256_castsi256_ps(kx)));
+    __m256i ky2 = _mm256_castps_si256(pick(swap, _mm256_castsi256_ps(kx),
+                                           _mm256_castsi256_ps(ky)));
+    __m256 sx = _mm256_mul_ps(dx2, ik), sy = _mm256_mul_ps(dy2, ik);
+    __m256 osum = _mm256_add_ps(
+        _mm256_add_ps(_mm256_andnot_ps(sign, o[0]), _mm256_andnot_ps(sign, o[1])),
+        _mm256_andnot_ps(sign, o[2]));
+    __m256 ok = _mm256_and_ps(_mm256_cmp_ps(dk, zero, _CMP_NEQ_UQ),
+                              _mm256_cmp_ps(ik, zero, _CMP_NEQ_UQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sx), one, _CMP_LE_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sy), one, _CMP_LE_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(osum, inf, _CMP_LT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(tn, tf, _CMP_LE_OQ));
+    __m256 tf2 = pick(ok, tf, _mm256_set1_ps(-INFINITY));
+    __m256 tn2 = _mm256_and_ps(ok, tn);
+    __m256 rows[8], cols[8];
+    rows[0] = inv[0], rows[1] = inv[1], rows[2] = inv[2], rows[3] = tn2;
+    rows[4] = _mm256_mul_ps(o[0], inv[0]), rows[5] = _mm256_mul_ps(o[1], inv[1]);
+    rows[6] = _mm256_mul_ps(o[2], inv[2]), rows[7] = tf2;
+    transpose8(rows, cols);
+    for (int j = 0; j < 8; j++)
+      _mm256_store_ps(&nr[k + j].ix, cols[j]);
+    __m256i kb = _mm256_or_si256(
+        _mm256_or_si256(kx2, _mm256_slli_epi32(ky2, 8)), _mm256_slli_epi32(kz, 16));
+    rows[0] = o[0], rows[1] = o[1], rows[2] = o[2], rows[3] = sx;
+    rows[4] = sy, rows[5] = ik, rows[6] = _mm256_castsi256_ps(kb), rows[7] = zero;
+    transpose8(rows, cols);
+    for (int j = 0; j < 8; j++)
+      _mm256_store_ps(lr[k + j].o, cols[j]);
+    /* the group's direction sum, ray by ray as gather_ray adds it */
+    float s[8], x[8], y[8], z[8];
+    __m256 sc = _mm256_and_ps(ok, _mm256_andnot_ps(sign, ik));
+    _mm256_storeu_ps(s, sc);
+    _mm256_storeu_ps(x, _mm256_mul_ps(d[0], sc));
+    _mm256_storeu_ps(y, _mm256_mul_ps(d[1], sc));
+    _mm256_storeu_ps(z, _mm256_mul_ps(d[2], sc));
+    for (int j = 0; j < 8; j++)
+      sum[0] += x[j], sum[1] += y[j], sum[2] += z[j];
+    _mm256_storeu_si256((__m256i *)(id + k), i);
+    for (int j = 0; j < 8; j++)
+      hit[k + j] = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0.0f, 0.0f};
+  }
+  return done;
+}
+
+const tr_kernels_t tr_kernels_avx2 = {node_avx2, leaf_avx2, gather8_avx2,
+                                      single_avx2};

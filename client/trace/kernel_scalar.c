@@ -118,5 +118,5 @@ static void single_scalar(const rt_trace_scene_t *sc, int32_t ref, tr_nray_t *r,
     single_one(sc, ref, r, l, act[k], hit, any);
 }
 
-const tr_kernels_t tr_kernels_scalar = {node_scalar, leaf_scalar,
+const tr_kernels_t tr_kernels_scalar = {node_scalar, leaf_scalar, NULL,
                                         single_scalar};

@@ -42,6 +42,13 @@ typedef struct {
    * hit[a] and shrinks r[a].tf; with any, the first hit ends the ray. */
   void (*leaf)(const tr_leaf_t *lf, tr_nray_t *r, const tr_lray_t *l,
                const uint16_t *act, uint32_t m, rt_trace_hit_t *hit, int any);
+  /* Rays order[begin + k] (NULL order: begin + k) into slots k of nr, lr,
+   * hit and id, 8 at a time, exactly as stream.c's gather_ray does one,
+   * adding to sum in the same order: returns how many it did (a multiple
+   * of 8; the rest are gather_ray's). NULL: gather_ray does them all. */
+  uint32_t (*gather8)(const rt_trace_rays_t *rays, const uint32_t *order,
+                      size_t begin, uint32_t n, tr_nray_t *nr, tr_lray_t *lr,
+                      rt_trace_hit_t *hit, uint32_t *id, float sum[3]);
   /* Each ray of act[0 .. m) on its own through the subtree at ref
    * (nearest child first by its own distance). */
   void (*single)(const rt_trace_scene_t *sc, int32_t ref, tr_nray_t *r,

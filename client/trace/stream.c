@@ -1,9 +1,9 @@
 /* Stream traversal (trace.h, docs/TRACE.md). Each group of G consecutive
- * rays of the order is gathered into the workspace (two 32-byte lines a
+ * rays of the order is gathered into a workspace (two 32-byte lines a
  * ray), traced depth first with one list of active rays a stack entry,
- * and its hits scattered back by ray index. The lists live on one stack
- * of 16-bit local indices: a node's children's lists are made in scratch
- * and copied over the parent's, which is done with. */
+ * and its hits scattered back by ray index. The lists are 16-bit local
+ * indices, a node's children's written straight into its level's region
+ * (stream.h). */
 #include "client/trace/stream.h"
 
 #include <immintrin.h>
@@ -55,6 +55,8 @@ static const tr_kernels_t *pick_kernels(rt_trace_isa_t isa) {
   return &tr_kernels_scalar;
 }
 
+#define LEVEL(w, l) ((size_t)(l) * TR_W * (w)->stride) /* a region's start */
+
 static int ws_init(tr_ws_t *w, uint32_t g) {
   memset(w, 0, sizeof(*w));
   w->nr = aligned_alloc(32, sizeof(tr_nray_t) * g);
@@ -62,30 +64,28 @@ static int ws_init(tr_ws_t *w, uint32_t g) {
   w->hit = malloc(sizeof(rt_trace_hit_t) * g);
   w->id = malloc(sizeof(uint32_t) * g);
   w->stride = g + TR_SLACK;
-  w->scratch = malloc(sizeof(uint16_t) * TR_W * w->stride);
   w->masks = malloc(g + TR_SLACK);
-  w->idx_cap = (size_t)4 * TR_W * g + TR_SLACK;
-  w->idx = malloc(sizeof(uint16_t) * w->idx_cap);
+  w->idx_levels = 16;
+  w->idx = malloc(sizeof(uint16_t) * LEVEL(w, w->idx_levels));
   w->stk_cap = 64 * TR_W;
   w->stk = malloc(sizeof(tr_entry_t) * w->stk_cap);
-  return w->nr && w->lr && w->hit && w->id && w->scratch && w->masks &&
-         w->idx && w->stk;
+  return w->nr && w->lr && w->hit && w->id && w->masks && w->idx && w->stk;
 }
 
 static void ws_free(tr_ws_t *w) {
-  free(w->nr), free(w->lr), free(w->hit), free(w->id), free(w->scratch);
+  free(w->nr), free(w->lr), free(w->hit), free(w->id);
   free(w->idx), free(w->stk), free(w->masks);
   memset(w, 0, sizeof(*w));
 }
 
-/* Room for `more` indices on top of `top` and one more entry, or 0. */
-static int ws_room(tr_ws_t *w, size_t top, size_t more, size_t entries) {
-  if (top + more + TR_SLACK > w->idx_cap) {
-    size_t cap = (top + more) * 2 + TR_SLACK;
-    uint16_t *p = realloc(w->idx, sizeof(uint16_t) * cap);
+/* Room for regions 0 .. level and for `entries` stack entries, or 0. */
+static int ws_room(tr_ws_t *w, size_t level, size_t entries) {
+  if (level >= w->idx_levels) {
+    size_t levels = 2 * level;
+    uint16_t *p = realloc(w->idx, sizeof(uint16_t) * LEVEL(w, levels));
     if (p == NULL)
       return 0;
-    w->idx = p, w->idx_cap = cap;
+    w->idx = p, w->idx_levels = levels;
   }
   if (entries > w->stk_cap) {
     size_t cap = entries * 2;
@@ -150,7 +150,10 @@ static void gather(tr_ws_t *w, const tr_job_t *job, size_t begin, uint32_t n) {
   const rt_trace_rays_t *rays = job->rays;
   const uint32_t *order = job->opt->order;
   float sum[3] = {0, 0, 0};
-  for (uint32_t k = 0; k < n; k++) {
+  uint32_t k0 = job->k->gather8 ? job->k->gather8(rays, order, begin, n, w->nr,
+                                                  w->lr, w->hit, w->id, sum)
+                                : 0;
+  for (uint32_t k = k0; k < n; k++) {
     if (order && k + 48 < n) { /* the rays are scattered: fetch ahead */
       __builtin_prefetch(rays->directions + 3 * (size_t)order[begin + k + 48]);
       __builtin_prefetch(rays->origins + 3 * (size_t)order[begin + k + 48]);
@@ -251,52 +254,55 @@ static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
   if (!live)
     return 1;
   w->stats.box_tests += e.cnt;
+  if (!ws_room(w, (size_t)e.level + 1, *depth + TR_W))
+    return 0;
+  size_t out = LEVEL(w, e.level + 1);
   uint32_t cnt[TR_W];
-  job->k->node(nd, w->nr, w->idx + e.off, e.cnt, live, w->masks, w->scratch,
+  job->k->node(nd, w->nr, w->idx + e.off, e.cnt, live, w->masks, w->idx + out,
                w->stride, cnt);
   int ord[TR_W];
   int n = child_order(nd, w->dir, live,
                       job->opt->child_order == RT_TRACE_CHILDREN_STORED,
                       w->axis, ord);
-  if (!ws_room(w, e.off, (size_t)TR_W * e.cnt, *depth + TR_W))
-    return 0;
-  uint32_t top = e.off;
-  for (int c = n - 1; c >= 0; c--) {
+  for (int c = n - 1; c >= 0; c--) { /* farthest pushed first */
     int j = ord[c];
     if (cnt[j] == 0)
       continue;
-    memcpy(w->idx + top, w->scratch + (size_t)j * w->stride,
-           2 * (size_t)cnt[j]);
-    w->stk[(*depth)++] = (tr_entry_t){nd->child[j], top, cnt[j]};
-    top += cnt[j];
+    w->stk[(*depth)++] = (tr_entry_t){
+        nd->child[j], (uint32_t)(out + (size_t)j * w->stride), cnt[j],
+        e.level + 1};
     prefetch_child(job->scene, nd->child[j]); /* BVHs outgrow the caches */
   }
   return 1;
 }
 
-/* Traces the gathered group. Returns 0 when memory runs out. */
-static int traverse(tr_ws_t *w, const tr_job_t *job) {
-  const rt_trace_scene_t *sc = job->scene;
-  if (sc->root == TR_EMPTY || w->n == 0)
-    return 1;
+/* The gathered group's root on its stack. */
+static void traverse_start(tr_ws_t *w, const tr_job_t *job) {
+  w->depth = 0;
+  if (job->scene->root == TR_EMPTY || w->n == 0)
+    return;
   for (uint32_t k = 0; k < w->n; k++)
     w->idx[k] = (uint16_t)k;
-  size_t depth = 0;
-  w->stk[depth++] = (tr_entry_t){sc->root, 0, w->n};
-  while (depth > 0) {
-    tr_entry_t e = w->stk[--depth];
-    if (TR_IS_LEAF(e.ref)) {
-      w->stats.leaf_visits++;
-      w->stats.triangle_rays += e.cnt;
-      job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off, e.cnt,
-                   w->hit, job->any);
-    } else if (e.cnt <= job->single_max) { /* too few for a stream */
-      w->stats.single_rays += e.cnt;
-      job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
-                     job->any);
-    } else if (!visit_node(w, job, e, &depth)) {
-      return 0;
-    }
+  w->stk[w->depth++] = (tr_entry_t){job->scene->root, 0, w->n, 0};
+}
+
+/* One entry of the group's traversal: a leaf tested, a short list sent on
+ * one ray at a time, or a node visited (its children pushed and fetched
+ * ahead). Returns 0 when memory runs out. */
+static int traverse_step(tr_ws_t *w, const tr_job_t *job) {
+  const rt_trace_scene_t *sc = job->scene;
+  tr_entry_t e = w->stk[--w->depth];
+  if (TR_IS_LEAF(e.ref)) {
+    w->stats.leaf_visits++;
+    w->stats.triangle_rays += e.cnt;
+    job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off, e.cnt,
+                 w->hit, job->any);
+  } else if (e.cnt <= job->single_max) { /* too few for a stream */
+    w->stats.single_rays += e.cnt;
+    job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
+                   job->any);
+  } else if (!visit_node(w, job, e, &w->depth)) {
+    return 0;
   }
   return 1;
 }
@@ -317,31 +323,42 @@ static void stats_add(rt_trace_stats_t *to, const rt_trace_stats_t *s) {
   to->single_rays += s->single_rays;
 }
 
+/* The next group of the call into w, gathered and started; 0 when none
+ * is left (or the call failed). */
+static int take_group(tr_ws_t *w, tr_job_t *job) {
+  uint32_t g = job->opt->group_size;
+  size_t n_groups = (job->rays->n + g - 1) / g;
+  size_t grp = atomic_fetch_add(&job->next, 1);
+  if (grp >= n_groups || atomic_load(&job->failed))
+    return 0;
+  size_t begin = grp * g;
+  uint32_t n = (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
+  gather(w, job, begin, n);
+  w->stats.groups++;
+  traverse_start(w, job);
+  return 1;
+}
+
+/* A thread: groups taken in turn until none is left. (Interleaving 2 or
+ * 4 groups a thread, a node visit of each in turn so that one group's
+ * fetches overlap another's tests, measured 0.88-1.0x: the children's
+ * prefetches already cover the fetches.) */
 static void *worker(void *arg) {
   tr_job_t *job = arg;
   uint32_t g = job->opt->group_size;
+  if (job->rays->n < g) /* one short group: workspace for what is there */
+    g = (uint32_t)job->rays->n;
   tr_ws_t w;
-  if (!ws_init(&w, g)) {
+  memset(&w, 0, sizeof(w));
+  int ok = g == 0 || ws_init(&w, g); /* no rays: nothing to take */
+  while (ok && take_group(&w, job)) {
+    while (ok && w.depth > 0)
+      ok = traverse_step(&w, job);
+    if (ok)
+      scatter(&w, job);
+  }
+  if (!ok)
     atomic_store(&job->failed, 1);
-    ws_free(&w);
-    return NULL;
-  }
-  size_t n_groups = (job->rays->n + g - 1) / g;
-  for (;;) {
-    size_t grp = atomic_fetch_add(&job->next, 1);
-    if (grp >= n_groups || atomic_load(&job->failed))
-      break;
-    size_t begin = grp * g;
-    uint32_t n =
-        (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
-    gather(&w, job, begin, n);
-    w.stats.groups++;
-    if (!traverse(&w, job)) {
-      atomic_store(&job->failed, 1);
-      break;
-    }
-    scatter(&w, job);
-  }
   pthread_mutex_lock(&job->lock);
   stats_add(&job->stats, &w.stats);
   pthread_mutex_unlock(&job->lock);

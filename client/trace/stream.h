@@ -35,19 +35,24 @@ unsigned tr_beam_cull(const tr_beam_t *b, const tr_node_t *nd);
 typedef struct {
   int32_t ref;
   uint32_t off, cnt; /* the active list: idx[off .. off + cnt) */
+  uint32_t level;    /* the list's level: its node's depth in the BVH */
 } tr_entry_t;
 
 typedef struct {
-  uint32_t n; /* rays in the group */
+  uint32_t n;   /* rays in the group */
+  size_t depth; /* entries on stk: the traversal's state between visits */
   tr_nray_t *nr;
   tr_lray_t *lr;
   rt_trace_hit_t *hit;
   uint32_t *id;      /* slot -> ray index */
-  uint16_t *scratch; /* TR_W lists of stride: a node's children's lists */
-  uint32_t stride;   /* G + TR_SLACK */
-  uint8_t *masks;    /* a node's rays' child masks, G + TR_SLACK */
-  uint16_t *idx;     /* the stack of active lists */
-  size_t idx_cap;
+  uint32_t stride; /* G + TR_SLACK */
+  uint8_t *masks;  /* a node's rays' child masks, G + TR_SLACK */
+  /* The active lists, a region of TR_W lists of stride a BVH level: a
+   * node of level L writes its children's lists into region L + 1, where
+   * they stay until their subtrees are done (DFS: the next node of level
+   * L + 1 to write there is a sibling's child, after them). No copies. */
+  uint16_t *idx;
+  size_t idx_levels; /* regions allocated */
   tr_entry_t *stk;
   size_t stk_cap;
   float dir[3]; /* the group's children order: nearest first along it */
