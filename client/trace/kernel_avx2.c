@@ -11,6 +11,8 @@
 #include <string.h>
 
 #define AVX2 __attribute__((target("avx2,fma")))
+/* the inner steps, inlined into each kernel whatever its size */
+#define AVX2_INLINE AVX2 __attribute__((always_inline)) static inline
 
 /* pack[m]: the pshufb control that moves the uint16 lanes set in m to the
  * front (a left-pack), for the children's lists. */
@@ -36,7 +38,7 @@ void tr_kernels_avx2_init(void) {
  * axis (for p's octant: the signs of its inverse direction) are n* and
  * f*: its 8-bit hit mask, and its entry distances. These planes are the
  * ones min and max would pick, so the distances are the same floats. */
-AVX2 static inline unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny,
+AVX2_INLINE unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny,
                                  __m256 nz, __m256 fx, __m256 fy, __m256 fz,
                                  __m256 *entry) {
   __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
@@ -116,7 +118,7 @@ typedef struct {
   __m256 ix, iy, iz, tn, oix, oiy, oiz, tf;
 } rays8_t;
 
-AVX2 static inline rays8_t rays8_load(const tr_nray_t *r, const uint16_t *id) {
+AVX2_INLINE rays8_t rays8_load(const tr_nray_t *r, const uint16_t *id) {
   /* rows i and i + 4 share a register: their low halves, then their high */
   __m256 lo[4], hi[4];
 #pragma GCC unroll 4
@@ -140,7 +142,7 @@ AVX2 static inline rays8_t rays8_load(const tr_nray_t *r, const uint16_t *id) {
 }
 
 /* Which of the 8 rays enter child j's box within their [tn, tf]. */
-AVX2 static inline unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
+AVX2_INLINE unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
                                       int j) {
   __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[0][j]), q->ix, q->oix);
   __m256 x1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[0][j]), q->ix, q->oix);
@@ -162,7 +164,7 @@ AVX2 static inline unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
  * are near[a] (lo or hi) and farther ones far[a]: no min or max needed to
  * order a slab's two distances, and the same floats come out (the FMA is
  * monotonic in the plane for a fixed sign of the inverse direction). */
-AVX2 static inline unsigned rays8_box_octant(const rays8_t *q,
+AVX2_INLINE unsigned rays8_box_octant(const rays8_t *q,
                                              const float *const near[3],
                                              const float *const far[3], int j) {
   __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[0] + j), q->ix, q->oix);
@@ -178,7 +180,7 @@ AVX2 static inline unsigned rays8_box_octant(const rays8_t *q,
 }
 
 /* Appends the rays of ids that hit (a bit a lane) to *list. */
-AVX2 static inline void rays8_append(uint16_t **list, __m128i ids,
+AVX2_INLINE void rays8_append(uint16_t **list, __m128i ids,
                                      unsigned hit) {
   _mm_storeu_si128((__m128i *)*list,
                    _mm_shuffle_epi8(ids, _mm_loadu_si128(
@@ -246,6 +248,25 @@ AVX2 static void node_avx2(const tr_node_t *nd, const tr_nray_t *r,
     cnt[j] = (uint32_t)(list[j] - (out + (size_t)j * stride));
 }
 
+/* 8 x 8 floats: rows r[0 .. 8) into columns c[0 .. 8). */
+AVX2_INLINE void transpose8(const __m256 r[8], __m256 c[8]) {
+  __m256 t[8], u[8];
+  for (int i = 0; i < 8; i += 2) {
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 8; i += 4) {
+    u[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+    u[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xee);
+    u[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+    u[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xee);
+  }
+  for (int i = 0; i < 4; i++) {
+    c[i] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x20);
+    c[i + 4] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x31);
+  }
+}
+
 /* Lanes whose edge functions came out zero, again in double. */
 static void edges_fix(unsigned zero, const float *ax, const float *ay,
                       const float *bx, const float *by, const float *cx,
@@ -263,7 +284,7 @@ typedef struct {
   __m256 ax, ay, az, bx, by, bz, cx, cy, cz;
 } woop_t;
 
-AVX2 static inline woop_t woop_vertices(const float *const v[3], uint32_t n,
+AVX2_INLINE woop_t woop_vertices(const float *const v[3], uint32_t n,
                                         const tr_lray_t *q) {
   int kx = q->k[0], ky = q->k[1], kz = q->k[2];
   size_t ox = (size_t)kx * n, oy = (size_t)ky * n, oz = (size_t)kz * n;
@@ -292,7 +313,7 @@ AVX2 static inline woop_t woop_vertices(const float *const v[3], uint32_t n,
 }
 
 /* Edge functions U, V, W of 8 triangles; zero lanes redone in double. */
-AVX2 static inline void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
+AVX2_INLINE void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
                                    __m256 *v, __m256 *e) {
   *u = _mm256_sub_ps(_mm256_mul_ps(w->cx, w->by), _mm256_mul_ps(w->cy, w->bx));
   *v = _mm256_sub_ps(_mm256_mul_ps(w->ax, w->cy), _mm256_mul_ps(w->ay, w->cx));
@@ -313,6 +334,10 @@ AVX2 static inline void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
   }
 }
 
+/* A leaf, one ray at a time against its triangles in the lanes. (8 rays
+ * in the lanes against one triangle at a time, for rays of one Woop
+ * permutation as a tree group's are, took 1.2x the instructions with
+ * leaves of 5 triangles on average: measured.) */
 AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                            const tr_lray_t *l, const uint16_t *act, uint32_t m,
                            rt_trace_hit_t *hit, int any) {
@@ -370,7 +395,7 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
 /* One step of ray a's own traversal, the classic way: pop its top; test a
  * leaf, or the node's 8 boxes and push the children it enters, nearest
  * last (on top) by its own entry distance, prefetching that one. */
-AVX2 static inline void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
+AVX2_INLINE void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
                                     const tr_lray_t *l, uint16_t a,
                                     rt_trace_hit_t *hit, int any,
                                     int32_t *stack, int *depth) {
@@ -439,27 +464,8 @@ AVX2 static void single_avx2(const rt_trace_scene_t *sc, int32_t ref,
   }
 }
 
-/* 8 x 8 floats: rows r[0 .. 8) into columns c[0 .. 8). */
-AVX2 static inline void transpose8(const __m256 r[8], __m256 c[8]) {
-  __m256 t[8], u[8];
-  for (int i = 0; i < 8; i += 2) {
-    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
-    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
-  }
-  for (int i = 0; i < 8; i += 4) {
-    u[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
-    u[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xee);
-    u[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
-    u[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xee);
-  }
-  for (int i = 0; i < 4; i++) {
-    c[i] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x20);
-    c[i + 4] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x31);
-  }
-}
-
 /* a where m is set, else b */
-AVX2 static inline __m256 pick(__m256 m, __m256 a, __m256 b) {
+AVX2_INLINE __m256 pick(__m256 m, __m256 a, __m256 b) {
   return _mm256_blendv_ps(b, a, m);
 }
 

@@ -174,6 +174,13 @@ static void gather(tr_ws_t *w, const tr_job_t *job, size_t begin, uint32_t n) {
     tr_beam_make(&w->beam, job->rays, order, begin, n, job->scene);
 }
 
+/* Set bits of an 8-bit x (the baseline has no popcnt instruction). */
+static inline int pop8(unsigned x) {
+  x = x - ((x >> 1) & 0x55u);
+  x = (x & 0x33u) + ((x >> 2) & 0x33u);
+  return (int)((x + (x >> 4)) & 0x0fu);
+}
+
 /* The node's live children front to back along dir: ord[0] nearest.
  * Returns how many. axis >= 0: the node's stored order along that axis
  * direction (0 .. 5). */
@@ -225,7 +232,7 @@ static int child_order(const tr_node_t *nd, const float dir[3], unsigned live,
                              _mm_movemask_ps(_mm_cmplt_ps(key[1], kj)) << 4);
     unsigned eq = (unsigned)(_mm_movemask_ps(_mm_cmpeq_ps(key[0], kj)) |
                              _mm_movemask_ps(_mm_cmpeq_ps(key[1], kj)) << 4);
-    ord[__builtin_popcount((lt | (eq & ((1u << j) - 1u))) & live)] = j;
+    ord[pop8((lt | (eq & ((1u << j) - 1u))) & live)] = j;
     n++;
   }
   return n;
@@ -247,7 +254,7 @@ static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
   unsigned live = nd->live;
   if (w->beam.on) {
     unsigned keep = tr_beam_cull(&w->beam, nd) & live;
-    w->stats.beam_culls += (uint64_t)__builtin_popcount(live & ~keep);
+    w->stats.beam_culls += (uint64_t)pop8(live & ~keep);
     live = keep;
   }
   w->stats.node_visits++;
