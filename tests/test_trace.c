@@ -247,6 +247,9 @@ static const config_t configs[] = {
     {"scalar tree G=256", 1, 256, RT_TRACE_ISA_SCALAR, 1, 1, 0, 4},
     {"avx2 natural G=7", 0, 7, RT_TRACE_ISA_AVX2, 1, 1, 0, 4},
     {"avx2 natural G=1024", 0, 1024, RT_TRACE_ISA_AVX2, 1, 1, 0, 4},
+    /* groups of 8-ray gathers and a tail of 3 gathered one at a time */
+    {"avx2 tree G=1003", 1, 1003, RT_TRACE_ISA_AVX2, 1, 1, 0, 4},
+    {"avx2 natural G=4096", 0, 4096, RT_TRACE_ISA_AVX2, 1, 1, 0, 4},
     {"avx2 tree G=64", 1, 64, RT_TRACE_ISA_AVX2, 1, 1, 0, 4},
     {"avx2 tree G=1024 beam off", 1, 1024, RT_TRACE_ISA_AVX2, 0, 1, 0, 4},
     {"avx2 tree G=4096 2 threads", 1, 4096, RT_TRACE_ISA_AVX2, 1, 2, 0, 4},

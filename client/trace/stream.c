@@ -17,7 +17,7 @@
 
 void rt_trace_options_default(rt_trace_options_t *opt) {
   memset(opt, 0, sizeof(*opt));
-  opt->group_size = 1024;
+  opt->group_size = 4096;
   opt->threads = 1;
   opt->beam = 0; /* measured: costs more than it culls (docs/TRACE.md) */
   opt->single_max = 4;

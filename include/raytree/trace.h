@@ -96,7 +96,7 @@ typedef struct {
   rt_trace_stats_t *stats; /* NULL, or filled (zeroed first) by the call */
 } rt_trace_options_t;
 
-/* G = 1024, 1 thread, beam off (on, it costs more than it culls on the
+/* G = 4096, 1 thread, beam off (on, it costs more than it culls on the
  * scenes measured: docs/TRACE.md), direction child order, ISA auto,
  * single_max 4, no stats. */
 void rt_trace_options_default(rt_trace_options_t *opt);

@@ -700,7 +700,7 @@ static const args_t default_args = {
     .group_trace = TRACE_PACKETS,
     .chunk = 1 << 17,
     .leaf_size = 64,
-    .stream_group = 1024,
+    .stream_group = 4096,
     .stream_single = 4,
     .stream_child = RT_TRACE_CHILDREN_DIRECTION};
 
