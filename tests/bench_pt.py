@@ -1,14 +1,16 @@
 #!/usr/bin/env python3
 """make bench-pt: the wavefront path tracer (build/raytree-pt) on the
 terrain-and-boxes at 5K, 731K and 8M triangles and the bunny in a closed
-room, every bounce's batch traced in every order, against one raytreed.
+room, and photons from the lights of the 731K terrain and the room
+(--light), every bounce's batch traced in every order, against one
+raytreed.
 
 Writes docs/bench/pt.md (a summary per scene and bounce, then every
 order), pt.json (the raw runs), pt.png (net speedup against bounce for each
 scene) and the rendered images pt-terrain.png and pt-room.png.
 
 Each measurement is repeated 7 times (5 on the 8M scene, whose run takes
-minutes a repetition here); PT_REPS overrides that. PT_QUICK=1 shrinks
+minutes a repetition here, and for the photons); PT_REPS overrides that. PT_QUICK=1 shrinks
 every scene and batch, to try the script out."""
 
 import json
@@ -38,6 +40,12 @@ SCENES = [
      "key,index,origin", "pt-terrain.png"),
     ("8M terrain", ["--size", "2000"], 1280, 960, 8, 3, 5, "key,index",
      None),
+    # photons (--light) from the terrain's area light and the room's
+    # ceiling light, in emission order: 1024 x 1024 of them
+    ("731K terrain, photons", ["--size", "600", "--light"], 1024, 1024, 1, 3,
+     5, "key,index", None),
+    ("bunny room, photons", ["--obj", "../shared/data/bunny.obj", "--light"],
+     1024, 1024, 1, 3, 5, "key,index", None),
 ]
 
 
@@ -57,7 +65,8 @@ def start_daemon(tmp):
 def run_scene(sock, label, args, w, h, spp, bounces, reps, leaf_orders,
               image):
     if QUICK:
-        args = ["--size", "30"] if args[0] == "--size" else args
+        light = ["--light"] if "--light" in args else []
+        args = ["--size", "30", *light] if args[0] == "--size" else args
         w, h, spp = 96, 64, 2
     cmd = [os.path.join(BUILD, "raytree-pt"), "--socket", sock, *args,
            "--width", str(w), "--height", str(h), "--spp", str(spp),
