@@ -384,6 +384,23 @@ static void test_terrain_and_slivers(void **state) {
   scene_close(&s);
 }
 
+/* A scene whose leaves take more than 1 MB: its BVH arrays live in
+ * mappings of their own on 2 MB boundaries (bvh.c), not on the heap. */
+static void test_large_terrain(void **state) {
+  (void)state;
+  scene_t s;
+  memset(&s, 0, sizeof(s));
+  demo_rng_t g = {DEMO_RNG_SEED};
+  demo_terrain(&s.m, 160, &g, 0, 1);
+  demo_mesh_bounds(&s.m);
+  scene_open(&s);
+  rt_trace_scene_info_t info;
+  rt_trace_scene_info(s.sc, &info);
+  assert_true(info.bytes > (size_t)1 << 20);
+  check_scene(&s, 4096);
+  scene_close(&s);
+}
+
 static void test_bunny(void **state) {
   (void)state;
   scene_t s;
@@ -537,6 +554,7 @@ int main(void) {
   const struct CMUnitTest tests[] = {
       cmocka_unit_test(test_refusals),
       cmocka_unit_test(test_terrain_and_slivers),
+      cmocka_unit_test(test_large_terrain),
       cmocka_unit_test(test_bunny),
       cmocka_unit_test(test_beam_and_coherence),
       cmocka_unit_test(test_agreement_catches_faults),

@@ -4,6 +4,7 @@
 #include "client/trace/bvh.h"
 
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
@@ -138,19 +139,44 @@ static int32_t flatten(rt_trace_scene_t *s, const void *p) {
   return (int32_t)at;
 }
 
-/* The BVH's arrays on 2 MB pages where the kernel allows them: a big
- * scene's nodes and leaves span tens of MB, and with 4 KB pages nearly
- * every node or leaf fetch of an incoherent stream also misses the TLB. */
+/* The BVH's arrays, in mappings of their own on 2 MB boundaries with
+ * MADV_HUGEPAGE where they are big: a big scene's nodes and leaves span
+ * tens of MB, and with 4 KB pages an incoherent stream's node and leaf
+ * fetches also miss the TLB. Their own mappings, not the heap's, so that
+ * the advice goes with them (on heap memory it outlives the block, and
+ * the renderer's later allocations would fault in huge pages). Smaller
+ * arrays come from the heap (*mapped 0). Zeroed either way. */
 #define HUGE_PAGE ((size_t)2 << 20)
-static void *bvh_alloc(size_t bytes) {
-  size_t align = bytes >= HUGE_PAGE / 2 ? HUGE_PAGE : 64;
-  bytes = (bytes + align - 1) / align * align;
-  void *p = aligned_alloc(align, bytes);
+static void *bvh_alloc(size_t bytes, size_t *mapped) {
+  *mapped = 0;
+  if (bytes < HUGE_PAGE / 2) {
+    size_t n = (bytes + 63) / 64 * 64;
+    void *p = aligned_alloc(64, n);
+    if (p != NULL)
+      memset(p, 0, n);
+    return p;
+  }
+  size_t len = (bytes + HUGE_PAGE - 1) / HUGE_PAGE * HUGE_PAGE;
+  char *p = mmap(NULL, len + HUGE_PAGE, PROT_READ | PROT_WRITE,
+                 MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+  if (p == MAP_FAILED)
+    return NULL;
+  size_t head = (HUGE_PAGE - (uintptr_t)p % HUGE_PAGE) % HUGE_PAGE;
+  if (head > 0) /* trim to the 2 MB boundary and to len */
+    munmap(p, head);
+  munmap(p + head + len, HUGE_PAGE - head);
 #ifdef MADV_HUGEPAGE
-  if (p != NULL && align == HUGE_PAGE)
-    (void)madvise(p, bytes, MADV_HUGEPAGE); /* a hint: 4 KB pages work too */
+  (void)madvise(p + head, len, MADV_HUGEPAGE); /* a hint: 4 KB pages work */
 #endif
-  return p;
+  *mapped = len;
+  return p + head;
+}
+
+static void bvh_release(void *p, size_t mapped) {
+  if (mapped > 0)
+    munmap(p, mapped);
+  else
+    free(p);
 }
 
 static int triangle_box(const rt_trace_scene_t *s, size_t t,
@@ -224,11 +250,9 @@ static rt_code_t build(rt_trace_scene_t *s, rt_error_t *err) {
   } else if (root != NULL) {
     size_t nodes = 0, units = 0;
     count_tree(root, &nodes, &units);
-    s->nodes = bvh_alloc(sizeof(tr_node_t) * (nodes + 1));
+    s->nodes = bvh_alloc(sizeof(tr_node_t) * (nodes + 1), &s->nodes_mapped);
     size_t bytes = 16 * units + 4 * (TR_W + 16); /* the loads' slack */
-    s->leafdata = bvh_alloc(bytes);
-    if (s->leafdata)
-      memset(s->leafdata, 0, bytes);
+    s->leafdata = bvh_alloc(bytes, &s->leafdata_mapped);
     if (units > 0x7fffffffu)
       rc = rt_set_error(err, RT_EINVALID_ARGUMENT,
                         "the BVH's leaves are "
@@ -299,8 +323,8 @@ rt_code_t rt_trace_scene_new(const float *vertices, size_t n_vertices,
 void rt_trace_scene_free(rt_trace_scene_t *s) {
   if (s == NULL)
     return;
-  free(s->nodes);
-  free(s->leafdata);
+  bvh_release(s->nodes, s->nodes_mapped);
+  bvh_release(s->leafdata, s->leafdata_mapped);
   free(s->vertices);
   free(s->indices);
   free(s);
