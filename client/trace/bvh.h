@@ -60,7 +60,7 @@ struct rt_trace_scene {
   float *vertices;
   uint32_t *indices;
   size_t n_vertices, n_triangles;
-  float lo[3], hi[3]; /* the scene's box */
+  float lo[3], hi[3];                   /* the scene's box */
   size_t nodes_mapped, leafdata_mapped; /* their mappings' sizes, or 0:
                                            from the heap (bvh.c) */
 };

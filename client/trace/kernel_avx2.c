@@ -1,8 +1,9 @@
-/* The AVX2 kernels (kernels.h). A node: one ray at a time against the 8
- * child boxes in the 8 lanes, the ray's data broadcast from its 32-byte
- * line, no gathers; survivors appended to every child's list without a
- * branch. A leaf: one ray against 8 triangles. Compiled for the baseline
- * with per-function targets; picked at run time (stream.c). */
+/* The AVX2 kernels (kernels.h). A node: for a long list 8 rays at a time
+ * in the lanes against each child box, for a short one a ray at a time
+ * against the 8 child boxes in the lanes; survivors appended to every
+ * child's list without a branch. A leaf: one ray against 8 triangles. A
+ * group's gather: 8 rays at a time. Compiled for the baseline with
+ * per-function targets; picked at run time (stream.c). */
 #include "client/trace/kernels.h"
 
 #include <immintrin.h>
@@ -38,9 +39,8 @@ void tr_kernels_avx2_init(void) {
  * axis (for p's octant: the signs of its inverse direction) are n* and
  * f*: its 8-bit hit mask, and its entry distances. These planes are the
  * ones min and max would pick, so the distances are the same floats. */
-AVX2_INLINE unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny,
-                                 __m256 nz, __m256 fx, __m256 fy, __m256 fz,
-                                 __m256 *entry) {
+AVX2_INLINE unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny, __m256 nz,
+                          __m256 fx, __m256 fy, __m256 fz, __m256 *entry) {
   __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
   __m256 iy = _mm256_broadcast_ss(&p->iy), oiy = _mm256_broadcast_ss(&p->oiy);
   __m256 iz = _mm256_broadcast_ss(&p->iz), oiz = _mm256_broadcast_ss(&p->oiz);
@@ -130,32 +130,43 @@ AVX2_INLINE rays8_t rays8_load(const tr_nray_t *r, const uint16_t *id) {
                                  _mm_load_ps(b + 4), 1);
   }
   rays8_t q;
-  __m256 t0 = _mm256_unpacklo_ps(lo[0], lo[1]), t1 = _mm256_unpackhi_ps(lo[0], lo[1]);
-  __m256 t2 = _mm256_unpacklo_ps(lo[2], lo[3]), t3 = _mm256_unpackhi_ps(lo[2], lo[3]);
-  q.ix = _mm256_shuffle_ps(t0, t2, 0x44), q.iy = _mm256_shuffle_ps(t0, t2, 0xee);
-  q.iz = _mm256_shuffle_ps(t1, t3, 0x44), q.tn = _mm256_shuffle_ps(t1, t3, 0xee);
+  __m256 t0 = _mm256_unpacklo_ps(lo[0], lo[1]),
+         t1 = _mm256_unpackhi_ps(lo[0], lo[1]);
+  __m256 t2 = _mm256_unpacklo_ps(lo[2], lo[3]),
+         t3 = _mm256_unpackhi_ps(lo[2], lo[3]);
+  q.ix = _mm256_shuffle_ps(t0, t2, 0x44),
+  q.iy = _mm256_shuffle_ps(t0, t2, 0xee);
+  q.iz = _mm256_shuffle_ps(t1, t3, 0x44),
+  q.tn = _mm256_shuffle_ps(t1, t3, 0xee);
   t0 = _mm256_unpacklo_ps(hi[0], hi[1]), t1 = _mm256_unpackhi_ps(hi[0], hi[1]);
   t2 = _mm256_unpacklo_ps(hi[2], hi[3]), t3 = _mm256_unpackhi_ps(hi[2], hi[3]);
-  q.oix = _mm256_shuffle_ps(t0, t2, 0x44), q.oiy = _mm256_shuffle_ps(t0, t2, 0xee);
-  q.oiz = _mm256_shuffle_ps(t1, t3, 0x44), q.tf = _mm256_shuffle_ps(t1, t3, 0xee);
+  q.oix = _mm256_shuffle_ps(t0, t2, 0x44),
+  q.oiy = _mm256_shuffle_ps(t0, t2, 0xee);
+  q.oiz = _mm256_shuffle_ps(t1, t3, 0x44),
+  q.tf = _mm256_shuffle_ps(t1, t3, 0xee);
   return q;
 }
 
 /* Which of the 8 rays enter child j's box within their [tn, tf]. */
-AVX2_INLINE unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
-                                      int j) {
-  __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[0][j]), q->ix, q->oix);
-  __m256 x1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[0][j]), q->ix, q->oix);
-  __m256 y0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[1][j]), q->iy, q->oiy);
-  __m256 y1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[1][j]), q->iy, q->oiy);
-  __m256 z0 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[2][j]), q->iz, q->oiz);
-  __m256 z1 = _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[2][j]), q->iz, q->oiz);
-  __m256 lo = _mm256_max_ps(
-      _mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
-      _mm256_max_ps(_mm256_min_ps(z0, z1), q->tn));
-  __m256 hi = _mm256_min_ps(
-      _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
-      _mm256_min_ps(_mm256_max_ps(z0, z1), q->tf));
+AVX2_INLINE unsigned rays8_box(const rays8_t *q, const tr_node_t *nd, int j) {
+  __m256 x0 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[0][j]), q->ix, q->oix);
+  __m256 x1 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[0][j]), q->ix, q->oix);
+  __m256 y0 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[1][j]), q->iy, q->oiy);
+  __m256 y1 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[1][j]), q->iy, q->oiy);
+  __m256 z0 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->lo[2][j]), q->iz, q->oiz);
+  __m256 z1 =
+      _mm256_fmsub_ps(_mm256_broadcast_ss(&nd->hi[2][j]), q->iz, q->oiz);
+  __m256 lo =
+      _mm256_max_ps(_mm256_max_ps(_mm256_min_ps(x0, x1), _mm256_min_ps(y0, y1)),
+                    _mm256_max_ps(_mm256_min_ps(z0, z1), q->tn));
+  __m256 hi =
+      _mm256_min_ps(_mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
+                    _mm256_min_ps(_mm256_max_ps(z0, z1), q->tf));
   return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
       lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
 }
@@ -165,8 +176,8 @@ AVX2_INLINE unsigned rays8_box(const rays8_t *q, const tr_node_t *nd,
  * order a slab's two distances, and the same floats come out (the FMA is
  * monotonic in the plane for a fixed sign of the inverse direction). */
 AVX2_INLINE unsigned rays8_box_octant(const rays8_t *q,
-                                             const float *const near[3],
-                                             const float *const far[3], int j) {
+                                      const float *const near[3],
+                                      const float *const far[3], int j) {
   __m256 x0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[0] + j), q->ix, q->oix);
   __m256 y0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[1] + j), q->iy, q->oiy);
   __m256 z0 = _mm256_fmsub_ps(_mm256_broadcast_ss(near[2] + j), q->iz, q->oiz);
@@ -180,11 +191,10 @@ AVX2_INLINE unsigned rays8_box_octant(const rays8_t *q,
 }
 
 /* Appends the rays of ids that hit (a bit a lane) to *list. */
-AVX2_INLINE void rays8_append(uint16_t **list, __m128i ids,
-                                     unsigned hit) {
-  _mm_storeu_si128((__m128i *)*list,
-                   _mm_shuffle_epi8(ids, _mm_loadu_si128(
-                                             (const __m128i *)pack[hit])));
+AVX2_INLINE void rays8_append(uint16_t **list, __m128i ids, unsigned hit) {
+  _mm_storeu_si128(
+      (__m128i *)*list,
+      _mm_shuffle_epi8(ids, _mm_loadu_si128((const __m128i *)pack[hit])));
   *list += __builtin_popcount(hit);
 }
 
@@ -285,7 +295,7 @@ typedef struct {
 } woop_t;
 
 AVX2_INLINE woop_t woop_vertices(const float *const v[3], uint32_t n,
-                                        const tr_lray_t *q) {
+                                 const tr_lray_t *q) {
   int kx = q->k[0], ky = q->k[1], kz = q->k[2];
   size_t ox = (size_t)kx * n, oy = (size_t)ky * n, oz = (size_t)kz * n;
   __m256 px = _mm256_broadcast_ss(&q->o[kx]),
@@ -314,7 +324,7 @@ AVX2_INLINE woop_t woop_vertices(const float *const v[3], uint32_t n,
 
 /* Edge functions U, V, W of 8 triangles; zero lanes redone in double. */
 AVX2_INLINE void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
-                                   __m256 *v, __m256 *e) {
+                            __m256 *v, __m256 *e) {
   *u = _mm256_sub_ps(_mm256_mul_ps(w->cx, w->by), _mm256_mul_ps(w->cy, w->bx));
   *v = _mm256_sub_ps(_mm256_mul_ps(w->ax, w->cy), _mm256_mul_ps(w->ay, w->cx));
   *e = _mm256_sub_ps(_mm256_mul_ps(w->bx, w->ay), _mm256_mul_ps(w->by, w->ax));
@@ -343,7 +353,8 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                            rt_trace_hit_t *hit, int any) {
   const unsigned lanes = (1u << lf->n) - 1u;
   const __m256 z = _mm256_setzero_ps();
-  const float *const vert[3] = {tr_leaf_coord(lf, 0, 0), tr_leaf_coord(lf, 1, 0),
+  const float *const vert[3] = {tr_leaf_coord(lf, 0, 0),
+                                tr_leaf_coord(lf, 1, 0),
                                 tr_leaf_coord(lf, 2, 0)};
   for (uint32_t k = 0; k < m; k++) {
     uint32_t a = act[k];
@@ -396,9 +407,9 @@ AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
  * leaf, or the node's 8 boxes and push the children it enters, nearest
  * last (on top) by its own entry distance, prefetching that one. */
 AVX2_INLINE void single_step(const rt_trace_scene_t *sc, tr_nray_t *r,
-                                    const tr_lray_t *l, uint16_t a,
-                                    rt_trace_hit_t *hit, int any,
-                                    int32_t *stack, int *depth) {
+                             const tr_lray_t *l, uint16_t a,
+                             rt_trace_hit_t *hit, int any, int32_t *stack,
+                             int *depth) {
   const tr_nray_t *p = r + a;
   int32_t ref = stack[--*depth];
   if (TR_IS_LEAF(ref)) {
@@ -485,24 +496,25 @@ AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
   for (uint32_t k = 0; k < done; k += 8) {
     if (order && k + 56 < n) /* the rays are scattered: fetch ahead */
       for (int j = 48; j < 56; j++) {
-        _mm_prefetch((const char *)(rays->directions +
-                                    3 * (size_t)order[begin + k + j]),
-                     _MM_HINT_T0);
-        _mm_prefetch((const char *)(rays->origins +
-                                    3 * (size_t)order[begin + k + j]),
-                     _MM_HINT_T0);
+        _mm_prefetch(
+            (const char *)(rays->directions + 3 * (size_t)order[begin + k + j]),
+            _MM_HINT_T0);
+        _mm_prefetch(
+            (const char *)(rays->origins + 3 * (size_t)order[begin + k + j]),
+            _MM_HINT_T0);
       }
-    __m256i i = order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
-                      : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
-                                         _mm256_setr_epi32(0, 1, 2, 3, 4, 5,
-                                                           6, 7));
+    __m256i i =
+        order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
+              : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
+                                 _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
     __m256i i3 = _mm256_add_epi32(i, _mm256_add_epi32(i, i));
     __m256 o[3], d[3], dd[3], inv[3];
     for (int a = 0; a < 3; a++) {
       __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
       o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
       d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
-      __m256 small = _mm256_cmp_ps(_mm256_andnot_ps(sign, d[a]), tiny, _CMP_LT_OQ);
+      __m256 small =
+          _mm256_cmp_ps(_mm256_andnot_ps(sign, d[a]), tiny, _CMP_LT_OQ);
       __m256 repl = _mm256_or_ps(
           tiny, _mm256_and_ps(_mm256_cmp_ps(d[a], zero, _CMP_LT_OQ), sign));
       dd[a] = pick(small, repl, d[a]);
@@ -522,44 +534,51 @@ AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
     __m256 ik = pick(k0, inv[0], pick(k1, inv[1], inv[2]));
     __m256 dx = pick(k0, d[1], pick(k1, d[2], d[0]));
     __m256 dy = pick(k0, d[2], pick(k1, d[0], d[1]));
-    __m256i kx = _mm256_castps_si256(pick(k0, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
-                                          pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(2)),
-                                               _mm256_setzero_ps())));
-    __m256i kz = _mm256_castps_si256(pick(k0, _mm256_setzero_ps(),
-                                          pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
-                                               _mm256_castsi256_ps(_mm256_set1_epi32(2)))));
+    __m256i kx = _mm256_castps_si256(
+        pick(k0, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
+             pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(2)),
+                  _mm256_setzero_ps())));
+    __m256i kz = _mm256_castps_si256(
+        pick(k0, _mm256_setzero_ps(),
+             pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
+                  _mm256_castsi256_ps(_mm256_set1_epi32(2)))));
     /* ky = kx == 2 ? 0 : kx + 1 */
     __m256i ky = _mm256_add_epi32(kx, _mm256_set1_epi32(1));
     ky = _mm256_andnot_si256(_mm256_cmpeq_epi32(ky, _mm256_set1_epi32(3)), ky);
     __m256 swap = _mm256_cmp_ps(dk, zero, _CMP_LT_OQ);
     __m256 dx2 = pick(swap, dy, dx), dy2 = pick(swap, dx, dy);
-    __m256i kx2 = _mm256_castps_si256(pick(swap, _mm256_castsi256_ps(ky),
-                                           _mm256_castsi256_ps(kx)));
-    __m256i ky2 = _mm256_castps_si256(pick(swap, _mm256_castsi256_ps(kx),
-                                           _mm256_castsi256_ps(ky)));
+    __m256i kx2 = _mm256_castps_si256(
+        pick(swap, _mm256_castsi256_ps(ky), _mm256_castsi256_ps(kx)));
+    __m256i ky2 = _mm256_castps_si256(
+        pick(swap, _mm256_castsi256_ps(kx), _mm256_castsi256_ps(ky)));
     __m256 sx = _mm256_mul_ps(dx2, ik), sy = _mm256_mul_ps(dy2, ik);
-    __m256 osum = _mm256_add_ps(
-        _mm256_add_ps(_mm256_andnot_ps(sign, o[0]), _mm256_andnot_ps(sign, o[1])),
-        _mm256_andnot_ps(sign, o[2]));
+    __m256 osum = _mm256_add_ps(_mm256_add_ps(_mm256_andnot_ps(sign, o[0]),
+                                              _mm256_andnot_ps(sign, o[1])),
+                                _mm256_andnot_ps(sign, o[2]));
     __m256 ok = _mm256_and_ps(_mm256_cmp_ps(dk, zero, _CMP_NEQ_UQ),
                               _mm256_cmp_ps(ik, zero, _CMP_NEQ_UQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sx), one, _CMP_LE_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sy), one, _CMP_LE_OQ));
+    ok = _mm256_and_ps(
+        ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sx), one, _CMP_LE_OQ));
+    ok = _mm256_and_ps(
+        ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sy), one, _CMP_LE_OQ));
     ok = _mm256_and_ps(ok, _mm256_cmp_ps(osum, inf, _CMP_LT_OQ));
     ok = _mm256_and_ps(ok, _mm256_cmp_ps(tn, tf, _CMP_LE_OQ));
     __m256 tf2 = pick(ok, tf, _mm256_set1_ps(-INFINITY));
     __m256 tn2 = _mm256_and_ps(ok, tn);
     __m256 rows[8], cols[8];
     rows[0] = inv[0], rows[1] = inv[1], rows[2] = inv[2], rows[3] = tn2;
-    rows[4] = _mm256_mul_ps(o[0], inv[0]), rows[5] = _mm256_mul_ps(o[1], inv[1]);
+    rows[4] = _mm256_mul_ps(o[0], inv[0]),
+    rows[5] = _mm256_mul_ps(o[1], inv[1]);
     rows[6] = _mm256_mul_ps(o[2], inv[2]), rows[7] = tf2;
     transpose8(rows, cols);
     for (int j = 0; j < 8; j++)
       _mm256_store_ps(&nr[k + j].ix, cols[j]);
-    __m256i kb = _mm256_or_si256(
-        _mm256_or_si256(kx2, _mm256_slli_epi32(ky2, 8)), _mm256_slli_epi32(kz, 16));
+    __m256i kb =
+        _mm256_or_si256(_mm256_or_si256(kx2, _mm256_slli_epi32(ky2, 8)),
+                        _mm256_slli_epi32(kz, 16));
     rows[0] = o[0], rows[1] = o[1], rows[2] = o[2], rows[3] = sx;
-    rows[4] = sy, rows[5] = ik, rows[6] = _mm256_castsi256_ps(kb), rows[7] = zero;
+    rows[4] = sy, rows[5] = ik, rows[6] = _mm256_castsi256_ps(kb),
+    rows[7] = zero;
     transpose8(rows, cols);
     for (int j = 0; j < 8; j++)
       _mm256_store_ps(lr[k + j].o, cols[j]);

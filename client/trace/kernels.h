@@ -1,7 +1,8 @@
-/* The two inner loops of stream traversal, one implementation an ISA: test
- * a node's 8 child boxes against a list of active rays and compact the
+/* The inner loops of stream traversal, one implementation an ISA: test a
+ * node's 8 child boxes against a list of active rays and compact the
  * survivors per child; test a leaf's triangles against a list of rays and
- * keep each ray's closest (or any) hit. Private to client/trace. */
+ * keep each ray's closest (or any) hit; gather a group's rays; take a few
+ * rays on alone. Private to client/trace. */
 #ifndef RT_TRACE_KERNELS_H
 #define RT_TRACE_KERNELS_H
 

@@ -55,7 +55,7 @@ static const tr_kernels_t *pick_kernels(rt_trace_isa_t isa) {
   return &tr_kernels_scalar;
 }
 
-#define LEVEL(w, l) ((size_t)(l) * TR_W * (w)->stride) /* a region's start */
+#define LEVEL(w, l) ((size_t)(l)*TR_W * (w)->stride) /* a region's start */
 
 static int ws_init(tr_ws_t *w, uint32_t g) {
   memset(w, 0, sizeof(*w));
@@ -114,8 +114,8 @@ static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
   __m128 vd = _mm_setr_ps(d[0], d[1], d[2], 1.0f);
   __m128 vo = _mm_setr_ps(o[0], o[1], o[2], 0.0f);
   __m128 small = _mm_cmplt_ps(_mm_andnot_ps(sign, vd), tiny);
-  __m128 repl = _mm_or_ps(
-      tiny, _mm_and_ps(_mm_cmplt_ps(vd, _mm_setzero_ps()), sign));
+  __m128 repl =
+      _mm_or_ps(tiny, _mm_and_ps(_mm_cmplt_ps(vd, _mm_setzero_ps()), sign));
   __m128 dd = _mm_or_ps(_mm_and_ps(small, repl), _mm_andnot_ps(small, vd));
   __m128 inv = _mm_div_ps(_mm_set1_ps(1.0f), dd);
   _mm_store_ps(&p->ix, inv);
@@ -205,21 +205,20 @@ static int child_order(const tr_node_t *nd, const float dir[3], unsigned live,
    * sort, without the branches of one). */
   __m128 key[2];
   for (int h = 0; h < 2; h++) {
-    __m128 k = _mm_mul_ps(
-        _mm_add_ps(_mm_load_ps(nd->lo[0] + 4 * h), _mm_load_ps(nd->hi[0] + 4 * h)),
-        _mm_set1_ps(dir[0]));
-    k = _mm_add_ps(
-        k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[1] + 4 * h),
-                                 _mm_load_ps(nd->hi[1] + 4 * h)),
-                      _mm_set1_ps(dir[1])));
-    key[h] = _mm_add_ps(
-        k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[2] + 4 * h),
-                                 _mm_load_ps(nd->hi[2] + 4 * h)),
-                      _mm_set1_ps(dir[2])));
+    __m128 k = _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[0] + 4 * h),
+                                     _mm_load_ps(nd->hi[0] + 4 * h)),
+                          _mm_set1_ps(dir[0]));
+    k = _mm_add_ps(k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[1] + 4 * h),
+                                            _mm_load_ps(nd->hi[1] + 4 * h)),
+                                 _mm_set1_ps(dir[1])));
+    key[h] =
+        _mm_add_ps(k, _mm_mul_ps(_mm_add_ps(_mm_load_ps(nd->lo[2] + 4 * h),
+                                            _mm_load_ps(nd->hi[2] + 4 * h)),
+                                 _mm_set1_ps(dir[2])));
   }
-  unsigned nan = (unsigned)(_mm_movemask_ps(_mm_cmpunord_ps(key[0], key[0])) |
-                            _mm_movemask_ps(_mm_cmpunord_ps(key[1], key[1]))
-                                << 4);
+  unsigned nan =
+      (unsigned)(_mm_movemask_ps(_mm_cmpunord_ps(key[0], key[0])) |
+                 _mm_movemask_ps(_mm_cmpunord_ps(key[1], key[1])) << 4);
   if (nan & live) /* no order among them: as stored */
     return child_order(nd, dir, live, 1, -1, ord);
   float kf[TR_W];
@@ -275,9 +274,9 @@ static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
     int j = ord[c];
     if (cnt[j] == 0)
       continue;
-    w->stk[(*depth)++] = (tr_entry_t){
-        nd->child[j], (uint32_t)(out + (size_t)j * w->stride), cnt[j],
-        e.level + 1};
+    w->stk[(*depth)++] =
+        (tr_entry_t){nd->child[j], (uint32_t)(out + (size_t)j * w->stride),
+                     cnt[j], e.level + 1};
     prefetch_child(job->scene, nd->child[j]); /* BVHs outgrow the caches */
   }
   return 1;

@@ -44,7 +44,7 @@ typedef struct {
   tr_nray_t *nr;
   tr_lray_t *lr;
   rt_trace_hit_t *hit;
-  uint32_t *id;      /* slot -> ray index */
+  uint32_t *id;    /* slot -> ray index */
   uint32_t stride; /* G + TR_SLACK */
   uint8_t *masks;  /* a node's rays' child masks, G + TR_SLACK */
   /* The active lists, a region of TR_W lists of stride a BVH level: a
