@@ -503,6 +503,95 @@ static void test_agreement_catches_faults(void **state) {
   scene_close(&s);
 }
 
+/* tnear < 0 reaches back behind the origin (tnear < t < tfar holds for
+ * any sign): a triangle at t = -1 is hit, by every ISA and path, and
+ * occludes. Its box lies wholly at negative t, where a slack that scaled
+ * tmax instead of widening it by its magnitude lost it. */
+static void test_negative_tnear(void **state) {
+  (void)state;
+  float v[3 * 3 * 40];
+  uint32_t t[3 * 40];
+  const float near[9] = {-1, -1, -1, -1, 1, -1, -1, 0, 1};
+  memcpy(v, near, sizeof(near));
+  for (int i = 1; i < 40; i++) /* far away, so the BVH has inner nodes */
+    for (int k = 0; k < 9; k++)
+      v[9 * i + k] = near[k] + (k % 3 == 0 ? 100.0f + 3.0f * i : 0.0f);
+  for (uint32_t i = 0; i < 3 * 40; i++)
+    t[i] = i;
+  rt_trace_scene_t *sc;
+  rt_error_t err;
+  assert_int_equal(rt_trace_scene_new(v, 120, t, 40, &sc, &err), RT_EOK);
+  const float o[3] = {0, 0, 0}, d[3] = {1, 0, 0}, tn = -10.0f;
+  rt_trace_rays_t rays = {o, d, &tn, NULL, 1};
+  const rt_trace_isa_t isas[] = {RT_TRACE_ISA_SCALAR, RT_TRACE_ISA_AVX2};
+  for (int i = 0; i < 2; i++) {
+    if (!rt_trace_isa_supported(isas[i]))
+      continue;
+    for (uint32_t single = 0; single <= 4; single += 4) {
+      rt_trace_options_t opt;
+      rt_trace_options_default(&opt);
+      opt.isa = isas[i], opt.single_max = single;
+      rt_trace_hit_t h;
+      uint8_t occ = 0;
+      assert_int_equal(rt_trace_intersect(sc, &rays, &opt, &h, &err), RT_EOK);
+      assert_int_equal(h.prim, 0);
+      assert_true(h.t == -1.0f);
+      assert_int_equal(rt_trace_occluded(sc, &rays, &opt, &occ, &err), RT_EOK);
+      assert_int_equal(occ, 1);
+    }
+  }
+  rt_trace_scene_free(sc);
+}
+
+/* A ray with a NaN or infinite direction is invalid (a miss) and must not
+ * spoil its group's mean direction, which orders every node's children
+ * for the group: with one such ray among coherent camera rays, the group
+ * makes no more box tests than without it. */
+static void test_invalid_ray_keeps_group_order(void **state) {
+  (void)state;
+  scene_t s;
+  memset(&s, 0, sizeof(s));
+  demo_rng_t g = {DEMO_RNG_SEED};
+  demo_terrain(&s.m, 40, &g, 0, 1);
+  demo_mesh_bounds(&s.m);
+  scene_open(&s);
+  rays_t r;
+  rays_make(&s, &r, 4096);
+  rt_trace_rays_t v = view(&r);
+  v.n = r.n / 4; /* the camera rays: one coherent group */
+  rt_trace_hit_t *h = xmalloc(sizeof(*h) * v.n);
+  const float d5 = r.d[3 * 5];
+  const rt_trace_isa_t isas[] = {RT_TRACE_ISA_SCALAR, RT_TRACE_ISA_AVX2};
+  for (int i = 0; i < 2; i++) {
+    if (!rt_trace_isa_supported(isas[i]))
+      continue;
+    rt_trace_stats_t st[3];
+    for (int bad = 0; bad < 3; bad++) {
+      if (bad > 0) /* ray 5: a NaN, then an infinite component */
+        r.d[3 * 5] = bad == 1 ? NAN : INFINITY;
+      rt_trace_options_t opt;
+      rt_trace_options_default(&opt);
+      opt.isa = isas[i], opt.group_size = (uint32_t)v.n, opt.stats = &st[bad];
+      rt_error_t err;
+      assert_int_equal(rt_trace_intersect(s.sc, &v, &opt, h, &err), RT_EOK);
+      if (bad > 0)
+        assert_int_equal(h[5].prim, RT_TRACE_MISS);
+    }
+    print_message("  %s: box tests %llu, with a NaN ray %llu, an infinite "
+                  "one %llu\n",
+                  rt_trace_isa_name(isas[i]),
+                  (unsigned long long)st[0].box_tests,
+                  (unsigned long long)st[1].box_tests,
+                  (unsigned long long)st[2].box_tests);
+    assert_true(st[1].box_tests <= st[0].box_tests);
+    assert_true(st[2].box_tests <= st[0].box_tests);
+    r.d[3 * 5] = d5; /* a valid ray again for the next ISA */
+  }
+  free(h);
+  rays_free(&r);
+  scene_close(&s);
+}
+
 static void test_refusals(void **state) {
   (void)state;
   float v[9] = {0, 0, 0, 1, 0, 0, 0, 1, 0};
@@ -555,6 +644,8 @@ int main(void) {
       cmocka_unit_test(test_refusals),
       cmocka_unit_test(test_terrain_and_slivers),
       cmocka_unit_test(test_large_terrain),
+      cmocka_unit_test(test_negative_tnear),
+      cmocka_unit_test(test_invalid_ray_keeps_group_order),
       cmocka_unit_test(test_bunny),
       cmocka_unit_test(test_beam_and_coherence),
       cmocka_unit_test(test_agreement_catches_faults),

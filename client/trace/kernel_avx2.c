@@ -35,6 +35,12 @@ void tr_kernels_avx2_init(void) {
   pthread_once(&pack_once, pack_init);
 }
 
+/* hi widened by |hi| 2^-20 (kernels.h) */
+AVX2_INLINE __m256 widen(__m256 hi) {
+  return _mm256_fmadd_ps(_mm256_andnot_ps(_mm256_set1_ps(-0.0f), hi),
+                         _mm256_set1_ps(TR_BOX_EPS), hi);
+}
+
 /* Ray p against the 8 boxes whose planes nearer and farther along each
  * axis (for p's octant: the signs of its inverse direction) are n* and
  * f*: its 8-bit hit mask, and its entry distances. These planes are the
@@ -51,8 +57,7 @@ AVX2_INLINE unsigned box8(const tr_nray_t *p, __m256 nx, __m256 ny, __m256 nz,
       _mm256_min_ps(_mm256_fmsub_ps(fx, ix, oix), _mm256_fmsub_ps(fy, iy, oiy)),
       _mm256_min_ps(_mm256_fmsub_ps(fz, iz, oiz), _mm256_broadcast_ss(&p->tf)));
   *entry = lo;
-  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(lo, widen(hi), _CMP_LE_OQ));
 }
 
 /* Pass 1: each ray against the 8 boxes, its 8-bit hit mask to masks[k]. */
@@ -62,7 +67,6 @@ AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
   const __m256 lox = _mm256_load_ps(nd->lo[0]), hix = _mm256_load_ps(nd->hi[0]);
   const __m256 loy = _mm256_load_ps(nd->lo[1]), hiy = _mm256_load_ps(nd->hi[1]);
   const __m256 loz = _mm256_load_ps(nd->lo[2]), hiz = _mm256_load_ps(nd->hi[2]);
-  const __m256 slack = _mm256_set1_ps(TR_BOX_SLACK);
   for (uint32_t k = 0; k < m; k++) {
     const tr_nray_t *p = r + act[k];
     __m256 ix = _mm256_broadcast_ss(&p->ix), oix = _mm256_broadcast_ss(&p->oix);
@@ -80,8 +84,8 @@ AVX2 static void node_masks(const tr_node_t *nd, const tr_nray_t *r,
     __m256 hi = _mm256_min_ps(
         _mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
         _mm256_min_ps(_mm256_max_ps(z0, z1), _mm256_broadcast_ss(&p->tf)));
-    masks[k] = (uint8_t)((unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-                             lo, _mm256_mul_ps(hi, slack), _CMP_LE_OQ)) &
+    masks[k] = (uint8_t)((unsigned)_mm256_movemask_ps(
+                             _mm256_cmp_ps(lo, widen(hi), _CMP_LE_OQ)) &
                          live);
   }
   memset(masks + m, 0, 8); /* pass 2 reads 8 at a time */
@@ -167,8 +171,7 @@ AVX2_INLINE unsigned rays8_box(const rays8_t *q, const tr_node_t *nd, int j) {
   __m256 hi =
       _mm256_min_ps(_mm256_min_ps(_mm256_max_ps(x0, x1), _mm256_max_ps(y0, y1)),
                     _mm256_min_ps(_mm256_max_ps(z0, z1), q->tf));
-  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(lo, widen(hi), _CMP_LE_OQ));
 }
 
 /* The same for 8 rays of one octant, whose nearer planes along each axis
@@ -186,8 +189,7 @@ AVX2_INLINE unsigned rays8_box_octant(const rays8_t *q,
   __m256 z1 = _mm256_fmsub_ps(_mm256_broadcast_ss(far[2] + j), q->iz, q->oiz);
   __m256 lo = _mm256_max_ps(_mm256_max_ps(x0, y0), _mm256_max_ps(z0, q->tn));
   __m256 hi = _mm256_min_ps(_mm256_min_ps(x1, y1), _mm256_min_ps(z1, q->tf));
-  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(
-      lo, _mm256_mul_ps(hi, _mm256_set1_ps(TR_BOX_SLACK)), _CMP_LE_OQ));
+  return (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(lo, widen(hi), _CMP_LE_OQ));
 }
 
 /* Appends the rays of ids that hit (a bit a lane) to *list. */
@@ -481,7 +483,7 @@ AVX2_INLINE __m256 pick(__m256 m, __m256 a, __m256 b) {
 }
 
 /* gather_ray (stream.c) for 8 rays at once, the same arithmetic lane by
- * lane: the same floats and flags come out. */
+ * lane: the same floats and flags come out (but for the bits of a NaN). */
 AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
                                   const uint32_t *order, size_t begin,
                                   uint32_t n, tr_nray_t *nr, tr_lray_t *lr,
@@ -583,12 +585,11 @@ AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
     for (int j = 0; j < 8; j++)
       _mm256_store_ps(lr[k + j].o, cols[j]);
     /* the group's direction sum, ray by ray as gather_ray adds it */
-    float s[8], x[8], y[8], z[8];
-    __m256 sc = _mm256_and_ps(ok, _mm256_andnot_ps(sign, ik));
-    _mm256_storeu_ps(s, sc);
-    _mm256_storeu_ps(x, _mm256_mul_ps(d[0], sc));
-    _mm256_storeu_ps(y, _mm256_mul_ps(d[1], sc));
-    _mm256_storeu_ps(z, _mm256_mul_ps(d[2], sc));
+    float x[8], y[8], z[8];
+    __m256 sc = _mm256_andnot_ps(sign, ik); /* invalid rays add nothing */
+    _mm256_storeu_ps(x, _mm256_and_ps(ok, _mm256_mul_ps(d[0], sc)));
+    _mm256_storeu_ps(y, _mm256_and_ps(ok, _mm256_mul_ps(d[1], sc)));
+    _mm256_storeu_ps(z, _mm256_and_ps(ok, _mm256_mul_ps(d[2], sc)));
     for (int j = 0; j < 8; j++)
       sum[0] += x[j], sum[1] += y[j], sum[2] += z[j];
     _mm256_storeu_si256((__m256i *)(id + k), i);

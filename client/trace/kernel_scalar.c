@@ -16,7 +16,7 @@ static int box(const tr_node_t *nd, int j, const tr_nray_t *p, float *d) {
   float hi =
       fminf(fminf(fmaxf(x0, x1), fmaxf(y0, y1)), fminf(fmaxf(z0, z1), p->tf));
   *d = lo;
-  return lo <= hi * TR_BOX_SLACK;
+  return lo <= hi + fabsf(hi) * TR_BOX_EPS;
 }
 
 static void node_scalar(const tr_node_t *nd, const tr_nray_t *r,

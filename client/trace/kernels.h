@@ -27,9 +27,11 @@ typedef struct {
   float pad;
 } __attribute__((aligned(32))) tr_lray_t;
 
-/* Box slack: tmax is scaled by this so rounding never loses a box a ray
- * touches (Ize 2013 needs 1 + 2 gamma(3); this is wider). */
-#define TR_BOX_SLACK (1.0f + 0x1p-20f)
+/* Box slack: tmax is widened by |tmax| 2^-20 so rounding never loses a box
+ * a ray touches (Ize 2013 needs 1 + 2 gamma(3) relative; this is wider),
+ * by its magnitude so that it widens for a negative tmax too (a tnear < 0
+ * puts whole boxes behind the origin). */
+#define TR_BOX_EPS 0x1p-20f
 
 typedef struct {
   /* For each act[0 .. m), appends it to out + j * stride for every child

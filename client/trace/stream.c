@@ -101,7 +101,8 @@ static int ws_room(tr_ws_t *w, size_t level, size_t entries) {
  * non-finite or zero direction, or an empty interval, is marked done.
  * The three inverses in one SSE division, a zero or subnormal component
  * first made +-2^-64 (+ for -0) so that its inverse stays finite. Adds
- * the direction, scaled to a dominant component of 1, to sum. */
+ * the direction (a valid ray), scaled to a dominant component of 1, to
+ * sum. */
 static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
                        uint32_t k, float sum[3]) {
   const float *o = rays->origins + 3 * (size_t)i;
@@ -138,8 +139,10 @@ static void gather_ray(tr_ws_t *w, const rt_trace_rays_t *rays, uint32_t i,
            fabsf(o[0]) + fabsf(o[1]) + fabsf(o[2]) < INFINITY && tn <= tf;
   if (!ok)
     p->tf = -INFINITY, p->tn = 0.0f;
-  float s = ok ? fabsf(ik) : 0.0f;
-  sum[0] += d[0] * s, sum[1] += d[1] * s, sum[2] += d[2] * s;
+  if (ok) { /* an invalid ray's d may be NaN: it would spoil the sum */
+    float s = fabsf(ik);
+    sum[0] += d[0] * s, sum[1] += d[1] * s, sum[2] += d[2] * s;
+  }
   w->hit[k] = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0.0f, 0.0f};
   w->id[k] = i;
 }
