@@ -83,6 +83,15 @@ static void scene_open(scene_t *s) {
       RT_EOK);
 }
 
+/* A g x g terrain with its boxes, opened (scene_open). */
+static void terrain_open(scene_t *s, int g) {
+  memset(s, 0, sizeof(*s));
+  demo_rng_t rng = {DEMO_RNG_SEED};
+  demo_terrain(&s->m, g, &rng, 0, 1);
+  demo_mesh_bounds(&s->m);
+  scene_open(s);
+}
+
 static void scene_close(scene_t *s) {
   rt_trace_scene_free(s->sc);
   rtcReleaseScene(s->ref);
@@ -389,11 +398,7 @@ static void test_terrain_and_slivers(void **state) {
 static void test_large_terrain(void **state) {
   (void)state;
   scene_t s;
-  memset(&s, 0, sizeof(s));
-  demo_rng_t g = {DEMO_RNG_SEED};
-  demo_terrain(&s.m, 160, &g, 0, 1);
-  demo_mesh_bounds(&s.m);
-  scene_open(&s);
+  terrain_open(&s, 160);
   rt_trace_scene_info_t info;
   rt_trace_scene_info(s.sc, &info);
   assert_true(info.bytes > (size_t)1 << 20);
@@ -424,11 +429,7 @@ static void test_bunny(void **state) {
 static void test_beam_and_coherence(void **state) {
   (void)state;
   scene_t s;
-  memset(&s, 0, sizeof(s));
-  demo_rng_t g = {DEMO_RNG_SEED};
-  demo_terrain(&s.m, 40, &g, 0, 1);
-  demo_mesh_bounds(&s.m);
-  scene_open(&s);
+  terrain_open(&s, 40);
   rays_t r;
   rays_make(&s, &r, 32768);
   rt_trace_rays_t v = view(&r);
@@ -461,11 +462,7 @@ static void test_beam_and_coherence(void **state) {
 static void test_agreement_catches_faults(void **state) {
   (void)state;
   scene_t s;
-  memset(&s, 0, sizeof(s));
-  demo_rng_t g = {DEMO_RNG_SEED};
-  demo_terrain(&s.m, 16, &g, 0, 1);
-  demo_mesh_bounds(&s.m);
-  scene_open(&s);
+  terrain_open(&s, 16);
   rays_t r;
   rays_make(&s, &r, 4096);
   rt_trace_rays_t v = view(&r);
@@ -550,11 +547,7 @@ static void test_negative_tnear(void **state) {
 static void test_invalid_ray_keeps_group_order(void **state) {
   (void)state;
   scene_t s;
-  memset(&s, 0, sizeof(s));
-  demo_rng_t g = {DEMO_RNG_SEED};
-  demo_terrain(&s.m, 40, &g, 0, 1);
-  demo_mesh_bounds(&s.m);
-  scene_open(&s);
+  terrain_open(&s, 40);
   rays_t r;
   rays_make(&s, &r, 4096);
   rt_trace_rays_t v = view(&r);
