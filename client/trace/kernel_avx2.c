@@ -482,6 +482,101 @@ AVX2_INLINE __m256 pick(__m256 m, __m256 a, __m256 b) {
   return _mm256_blendv_ps(b, a, m);
 }
 
+/* 8 rays of a group as read from the batch: origins, directions, their
+ * inverses (a zero or subnormal component made +-2^-64 first, as
+ * gather_ray does), tnear and tfar; i their indices. */
+typedef struct {
+  __m256i i;
+  __m256 o[3], d[3], inv[3], tn, tf;
+} rays8_in_t;
+
+AVX2_INLINE rays8_in_t gather8_load(const rt_trace_rays_t *rays,
+                                    const uint32_t *order, size_t begin,
+                                    uint32_t k, uint32_t n) {
+  const __m256 sign = _mm256_set1_ps(-0.0f), tiny = _mm256_set1_ps(0x1p-64f);
+  const __m256 zero = _mm256_setzero_ps();
+  if (order && k + 56 < n) /* the rays are scattered: fetch ahead */
+    for (int j = 48; j < 56; j++) {
+      size_t at = 3 * (size_t)order[begin + k + j];
+      _mm_prefetch((const char *)(rays->directions + at), _MM_HINT_T0);
+      _mm_prefetch((const char *)(rays->origins + at), _MM_HINT_T0);
+    }
+  rays8_in_t q;
+  q.i = order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
+              : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
+                                 _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  __m256i i3 = _mm256_add_epi32(q.i, _mm256_add_epi32(q.i, q.i));
+  for (int a = 0; a < 3; a++) {
+    __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
+    q.o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
+    q.d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
+    __m256 small =
+        _mm256_cmp_ps(_mm256_andnot_ps(sign, q.d[a]), tiny, _CMP_LT_OQ);
+    __m256 repl = _mm256_or_ps(
+        tiny, _mm256_and_ps(_mm256_cmp_ps(q.d[a], zero, _CMP_LT_OQ), sign));
+    q.inv[a] = _mm256_div_ps(_mm256_set1_ps(1.0f), pick(small, repl, q.d[a]));
+  }
+  q.tn = rays->tnear ? _mm256_i32gather_ps(rays->tnear, q.i, 4) : zero;
+  q.tf = rays->tfar ? _mm256_i32gather_ps(rays->tfar, q.i, 4)
+                    : _mm256_set1_ps(INFINITY);
+  return q;
+}
+
+/* Woop's axes of 8 rays, as gather_ray picks them: kz the dominant axis,
+ * (kx, ky) = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2, swapped when
+ * d[kz] < 0; the shear, 1 / d[kz], the axes packed as the line's k bytes,
+ * and which rays are valid. */
+typedef struct {
+  __m256 sx, sy, ik, ok;
+  __m256i kb;
+} woop8_t;
+
+AVX2_INLINE __m256 pick3i(__m256 k0, __m256 k1, int a, int b, int c) {
+  return pick(k0, _mm256_castsi256_ps(_mm256_set1_epi32(a)),
+              pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(b)),
+                   _mm256_castsi256_ps(_mm256_set1_epi32(c))));
+}
+
+AVX2_INLINE woop8_t woop8_axes(const rays8_in_t *q) {
+  const __m256 sign = _mm256_set1_ps(-0.0f), zero = _mm256_setzero_ps();
+  const __m256 one = _mm256_set1_ps(1.0f);
+  __m256 ax = _mm256_andnot_ps(sign, q->d[0]);
+  __m256 ay = _mm256_andnot_ps(sign, q->d[1]);
+  __m256 az = _mm256_andnot_ps(sign, q->d[2]);
+  /* kz = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2) */
+  __m256 xy = _mm256_cmp_ps(ax, ay, _CMP_GE_OQ);
+  __m256 k0 = _mm256_and_ps(xy, _mm256_cmp_ps(ax, az, _CMP_GE_OQ));
+  __m256 k1 = _mm256_andnot_ps(xy, _mm256_cmp_ps(ay, az, _CMP_GE_OQ));
+  __m256 dk = pick(k0, q->d[0], pick(k1, q->d[1], q->d[2]));
+  __m256 dx = pick(k0, q->d[1], pick(k1, q->d[2], q->d[0]));
+  __m256 dy = pick(k0, q->d[2], pick(k1, q->d[0], q->d[1]));
+  __m256 kx = pick3i(k0, k1, 1, 2, 0), ky = pick3i(k0, k1, 2, 0, 1);
+  __m256 kz = pick3i(k0, k1, 0, 1, 2);
+  __m256 swap = _mm256_cmp_ps(dk, zero, _CMP_LT_OQ);
+  woop8_t w;
+  w.ik = pick(k0, q->inv[0], pick(k1, q->inv[1], q->inv[2]));
+  w.sx = _mm256_mul_ps(pick(swap, dy, dx), w.ik);
+  w.sy = _mm256_mul_ps(pick(swap, dx, dy), w.ik);
+  w.kb = _mm256_or_si256(
+      _mm256_or_si256(
+          _mm256_castps_si256(pick(swap, ky, kx)),
+          _mm256_slli_epi32(_mm256_castps_si256(pick(swap, kx, ky)), 8)),
+      _mm256_slli_epi32(_mm256_castps_si256(kz), 16));
+  __m256 osum = _mm256_add_ps(_mm256_add_ps(_mm256_andnot_ps(sign, q->o[0]),
+                                            _mm256_andnot_ps(sign, q->o[1])),
+                              _mm256_andnot_ps(sign, q->o[2]));
+  w.ok = _mm256_and_ps(_mm256_cmp_ps(dk, zero, _CMP_NEQ_UQ),
+                       _mm256_cmp_ps(w.ik, zero, _CMP_NEQ_UQ));
+  w.ok = _mm256_and_ps(
+      w.ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, w.sx), one, _CMP_LE_OQ));
+  w.ok = _mm256_and_ps(
+      w.ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, w.sy), one, _CMP_LE_OQ));
+  w.ok = _mm256_and_ps(
+      w.ok, _mm256_cmp_ps(osum, _mm256_set1_ps(INFINITY), _CMP_LT_OQ));
+  w.ok = _mm256_and_ps(w.ok, _mm256_cmp_ps(q->tn, q->tf, _CMP_LE_OQ));
+  return w;
+}
+
 /* gather_ray (stream.c) for 8 rays at once, the same arithmetic lane by
  * lane: the same floats and flags come out (but for the bits of a NaN). */
 AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
@@ -491,108 +586,35 @@ AVX2 static uint32_t gather8_avx2(const rt_trace_rays_t *rays,
                                   float sum[3]) {
   if (rays->n > 0x2aaaaaaau) /* 3 i + 2 must fit the gathers' int32 */
     return 0;
-  const __m256 sign = _mm256_set1_ps(-0.0f), tiny = _mm256_set1_ps(0x1p-64f);
-  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
-  const __m256 inf = _mm256_set1_ps(INFINITY);
+  const __m256 sign = _mm256_set1_ps(-0.0f);
   uint32_t done = n / 8 * 8;
   for (uint32_t k = 0; k < done; k += 8) {
-    if (order && k + 56 < n) /* the rays are scattered: fetch ahead */
-      for (int j = 48; j < 56; j++) {
-        _mm_prefetch(
-            (const char *)(rays->directions + 3 * (size_t)order[begin + k + j]),
-            _MM_HINT_T0);
-        _mm_prefetch(
-            (const char *)(rays->origins + 3 * (size_t)order[begin + k + j]),
-            _MM_HINT_T0);
-      }
-    __m256i i =
-        order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
-              : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
-                                 _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-    __m256i i3 = _mm256_add_epi32(i, _mm256_add_epi32(i, i));
-    __m256 o[3], d[3], dd[3], inv[3];
-    for (int a = 0; a < 3; a++) {
-      __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
-      o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
-      d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
-      __m256 small =
-          _mm256_cmp_ps(_mm256_andnot_ps(sign, d[a]), tiny, _CMP_LT_OQ);
-      __m256 repl = _mm256_or_ps(
-          tiny, _mm256_and_ps(_mm256_cmp_ps(d[a], zero, _CMP_LT_OQ), sign));
-      dd[a] = pick(small, repl, d[a]);
-      inv[a] = _mm256_div_ps(one, dd[a]);
-    }
-    __m256 tn = rays->tnear ? _mm256_i32gather_ps(rays->tnear, i, 4) : zero;
-    __m256 tf = rays->tfar ? _mm256_i32gather_ps(rays->tfar, i, 4) : inf;
-    __m256 ax = _mm256_andnot_ps(sign, d[0]), ay = _mm256_andnot_ps(sign, d[1]);
-    __m256 az = _mm256_andnot_ps(sign, d[2]);
-    /* kz = ax >= ay ? (ax >= az ? 0 : 2) : (ay >= az ? 1 : 2) */
-    __m256 xy = _mm256_cmp_ps(ax, ay, _CMP_GE_OQ);
-    __m256 k0 = _mm256_and_ps(xy, _mm256_cmp_ps(ax, az, _CMP_GE_OQ));
-    __m256 k1 = _mm256_andnot_ps(xy, _mm256_cmp_ps(ay, az, _CMP_GE_OQ));
-    /* kx, ky = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2; swapped when
-     * d[kz] < 0 */
-    __m256 dk = pick(k0, d[0], pick(k1, d[1], d[2]));
-    __m256 ik = pick(k0, inv[0], pick(k1, inv[1], inv[2]));
-    __m256 dx = pick(k0, d[1], pick(k1, d[2], d[0]));
-    __m256 dy = pick(k0, d[2], pick(k1, d[0], d[1]));
-    __m256i kx = _mm256_castps_si256(
-        pick(k0, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
-             pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(2)),
-                  _mm256_setzero_ps())));
-    __m256i kz = _mm256_castps_si256(
-        pick(k0, _mm256_setzero_ps(),
-             pick(k1, _mm256_castsi256_ps(_mm256_set1_epi32(1)),
-                  _mm256_castsi256_ps(_mm256_set1_epi32(2)))));
-    /* ky = kx == 2 ? 0 : kx + 1 */
-    __m256i ky = _mm256_add_epi32(kx, _mm256_set1_epi32(1));
-    ky = _mm256_andnot_si256(_mm256_cmpeq_epi32(ky, _mm256_set1_epi32(3)), ky);
-    __m256 swap = _mm256_cmp_ps(dk, zero, _CMP_LT_OQ);
-    __m256 dx2 = pick(swap, dy, dx), dy2 = pick(swap, dx, dy);
-    __m256i kx2 = _mm256_castps_si256(
-        pick(swap, _mm256_castsi256_ps(ky), _mm256_castsi256_ps(kx)));
-    __m256i ky2 = _mm256_castps_si256(
-        pick(swap, _mm256_castsi256_ps(kx), _mm256_castsi256_ps(ky)));
-    __m256 sx = _mm256_mul_ps(dx2, ik), sy = _mm256_mul_ps(dy2, ik);
-    __m256 osum = _mm256_add_ps(_mm256_add_ps(_mm256_andnot_ps(sign, o[0]),
-                                              _mm256_andnot_ps(sign, o[1])),
-                                _mm256_andnot_ps(sign, o[2]));
-    __m256 ok = _mm256_and_ps(_mm256_cmp_ps(dk, zero, _CMP_NEQ_UQ),
-                              _mm256_cmp_ps(ik, zero, _CMP_NEQ_UQ));
-    ok = _mm256_and_ps(
-        ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sx), one, _CMP_LE_OQ));
-    ok = _mm256_and_ps(
-        ok, _mm256_cmp_ps(_mm256_andnot_ps(sign, sy), one, _CMP_LE_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(osum, inf, _CMP_LT_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(tn, tf, _CMP_LE_OQ));
-    __m256 tf2 = pick(ok, tf, _mm256_set1_ps(-INFINITY));
-    __m256 tn2 = _mm256_and_ps(ok, tn);
+    rays8_in_t q = gather8_load(rays, order, begin, k, n);
+    woop8_t w = woop8_axes(&q);
     __m256 rows[8], cols[8];
-    rows[0] = inv[0], rows[1] = inv[1], rows[2] = inv[2], rows[3] = tn2;
-    rows[4] = _mm256_mul_ps(o[0], inv[0]),
-    rows[5] = _mm256_mul_ps(o[1], inv[1]);
-    rows[6] = _mm256_mul_ps(o[2], inv[2]), rows[7] = tf2;
+    rows[0] = q.inv[0], rows[1] = q.inv[1], rows[2] = q.inv[2];
+    rows[3] = _mm256_and_ps(w.ok, q.tn); /* an invalid ray: [0, -inf] */
+    for (int a = 0; a < 3; a++)
+      rows[4 + a] = _mm256_mul_ps(q.o[a], q.inv[a]);
+    rows[7] = pick(w.ok, q.tf, _mm256_set1_ps(-INFINITY));
     transpose8(rows, cols);
     for (int j = 0; j < 8; j++)
       _mm256_store_ps(&nr[k + j].ix, cols[j]);
-    __m256i kb =
-        _mm256_or_si256(_mm256_or_si256(kx2, _mm256_slli_epi32(ky2, 8)),
-                        _mm256_slli_epi32(kz, 16));
-    rows[0] = o[0], rows[1] = o[1], rows[2] = o[2], rows[3] = sx;
-    rows[4] = sy, rows[5] = ik, rows[6] = _mm256_castsi256_ps(kb),
-    rows[7] = zero;
+    rows[0] = q.o[0], rows[1] = q.o[1], rows[2] = q.o[2], rows[3] = w.sx;
+    rows[4] = w.sy, rows[5] = w.ik, rows[6] = _mm256_castsi256_ps(w.kb);
+    rows[7] = _mm256_setzero_ps();
     transpose8(rows, cols);
     for (int j = 0; j < 8; j++)
       _mm256_store_ps(lr[k + j].o, cols[j]);
     /* the group's direction sum, ray by ray as gather_ray adds it */
     float x[8], y[8], z[8];
-    __m256 sc = _mm256_andnot_ps(sign, ik); /* invalid rays add nothing */
-    _mm256_storeu_ps(x, _mm256_and_ps(ok, _mm256_mul_ps(d[0], sc)));
-    _mm256_storeu_ps(y, _mm256_and_ps(ok, _mm256_mul_ps(d[1], sc)));
-    _mm256_storeu_ps(z, _mm256_and_ps(ok, _mm256_mul_ps(d[2], sc)));
+    __m256 sc = _mm256_andnot_ps(sign, w.ik); /* invalid rays add nothing */
+    _mm256_storeu_ps(x, _mm256_and_ps(w.ok, _mm256_mul_ps(q.d[0], sc)));
+    _mm256_storeu_ps(y, _mm256_and_ps(w.ok, _mm256_mul_ps(q.d[1], sc)));
+    _mm256_storeu_ps(z, _mm256_and_ps(w.ok, _mm256_mul_ps(q.d[2], sc)));
     for (int j = 0; j < 8; j++)
       sum[0] += x[j], sum[1] += y[j], sum[2] += z[j];
-    _mm256_storeu_si256((__m256i *)(id + k), i);
+    _mm256_storeu_si256((__m256i *)(id + k), q.i);
     for (int j = 0; j < 8; j++)
       hit[k + j] = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0.0f, 0.0f};
   }
