@@ -101,21 +101,11 @@ static void scene_close(scene_t *s) {
 
 /* Embree's closest hit of ray i. */
 static rt_trace_hit_t embree_hit(const scene_t *s, const rays_t *r, size_t i) {
-  struct RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
-  struct RTCRayHit rh;
-  memset(&rh, 0, sizeof(rh));
-  rh.ray.org_x = r->o[3 * i], rh.ray.org_y = r->o[3 * i + 1];
-  rh.ray.org_z = r->o[3 * i + 2];
-  rh.ray.dir_x = r->d[3 * i], rh.ray.dir_y = r->d[3 * i + 1];
-  rh.ray.dir_z = r->d[3 * i + 2];
-  rh.ray.tnear = r->tn[i], rh.ray.tfar = r->tf[i], rh.ray.mask = 0xffffffff;
-  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-  rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
-  rtcIntersect1(s->ref, &ctx, &rh);
-  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID)
-    return (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0, 0};
-  return (rt_trace_hit_t){rh.hit.primID, rh.ray.tfar, rh.hit.u, rh.hit.v};
+  rt_trace_hit_t h = {RT_TRACE_MISS, INFINITY, 0, 0};
+  if (demo_closest_hit(s->ref, r->o + 3 * i, r->d + 3 * i, r->tn[i], r->tf[i],
+                       &h.prim, &h.t, &h.u, &h.v) == 0)
+    h = (rt_trace_hit_t){RT_TRACE_MISS, INFINITY, 0, 0};
+  return h;
 }
 
 static int embree_occluded(const scene_t *s, const rays_t *r, size_t i) {

@@ -285,33 +285,31 @@ static int visit_node(tr_ws_t *w, const tr_job_t *job, tr_entry_t e,
   return 1;
 }
 
-/* The gathered group's root on its stack. */
-static void traverse_start(tr_ws_t *w, const tr_job_t *job) {
-  w->depth = 0;
-  if (job->scene->root == TR_EMPTY || w->n == 0)
-    return;
+/* Traces the gathered group, one stack entry at a time: a leaf tested, a
+ * short list sent on one ray at a time, or a node visited (its children
+ * pushed and fetched ahead). Returns 0 when memory runs out. */
+static int traverse(tr_ws_t *w, const tr_job_t *job) {
+  const rt_trace_scene_t *sc = job->scene;
+  if (sc->root == TR_EMPTY || w->n == 0)
+    return 1;
   for (uint32_t k = 0; k < w->n; k++)
     w->idx[k] = (uint16_t)k;
-  w->stk[w->depth++] = (tr_entry_t){job->scene->root, 0, w->n, 0};
-}
-
-/* One entry of the group's traversal: a leaf tested, a short list sent on
- * one ray at a time, or a node visited (its children pushed and fetched
- * ahead). Returns 0 when memory runs out. */
-static int traverse_step(tr_ws_t *w, const tr_job_t *job) {
-  const rt_trace_scene_t *sc = job->scene;
-  tr_entry_t e = w->stk[--w->depth];
-  if (TR_IS_LEAF(e.ref)) {
-    w->stats.leaf_visits++;
-    w->stats.triangle_rays += e.cnt;
-    job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off, e.cnt,
-                 w->hit, job->any);
-  } else if (e.cnt <= job->single_max) { /* too few for a stream */
-    w->stats.single_rays += e.cnt;
-    job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
-                   job->any);
-  } else if (!visit_node(w, job, e, &w->depth)) {
-    return 0;
+  size_t depth = 0;
+  w->stk[depth++] = (tr_entry_t){sc->root, 0, w->n, 0};
+  while (depth > 0) {
+    tr_entry_t e = w->stk[--depth];
+    if (TR_IS_LEAF(e.ref)) {
+      w->stats.leaf_visits++;
+      w->stats.triangle_rays += e.cnt;
+      job->k->leaf(TR_LEAF_AT(sc, e.ref), w->nr, w->lr, w->idx + e.off, e.cnt,
+                   w->hit, job->any);
+    } else if (e.cnt <= job->single_max) { /* too few for a stream */
+      w->stats.single_rays += e.cnt;
+      job->k->single(sc, e.ref, w->nr, w->lr, w->idx + e.off, e.cnt, w->hit,
+                     job->any);
+    } else if (!visit_node(w, job, e, &depth)) {
+      return 0;
+    }
   }
   return 1;
 }
@@ -332,8 +330,8 @@ static void stats_add(rt_trace_stats_t *to, const rt_trace_stats_t *s) {
   to->single_rays += s->single_rays;
 }
 
-/* The next group of the call into w, gathered and started; 0 when none
- * is left (or the call failed). */
+/* The next group of the call gathered into w; 0 when none is left (or
+ * the call failed). */
 static int take_group(tr_ws_t *w, tr_job_t *job) {
   uint32_t g = job->opt->group_size;
   size_t n_groups = (job->rays->n + g - 1) / g;
@@ -344,7 +342,6 @@ static int take_group(tr_ws_t *w, tr_job_t *job) {
   uint32_t n = (uint32_t)(job->rays->n - begin < g ? job->rays->n - begin : g);
   gather(w, job, begin, n);
   w->stats.groups++;
-  traverse_start(w, job);
   return 1;
 }
 
@@ -360,12 +357,9 @@ static void *worker(void *arg) {
   tr_ws_t w;
   memset(&w, 0, sizeof(w));
   int ok = g == 0 || ws_init(&w, g); /* no rays: nothing to take */
-  while (ok && take_group(&w, job)) {
-    while (ok && w.depth > 0)
-      ok = traverse_step(&w, job);
-    if (ok)
+  while (ok && take_group(&w, job))
+    if ((ok = traverse(&w, job)))
       scatter(&w, job);
-  }
   if (!ok)
     atomic_store(&job->failed, 1);
   pthread_mutex_lock(&job->lock);

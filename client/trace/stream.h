@@ -39,8 +39,7 @@ typedef struct {
 } tr_entry_t;
 
 typedef struct {
-  uint32_t n;   /* rays in the group */
-  size_t depth; /* entries on stk: the traversal's state between visits */
+  uint32_t n; /* rays in the group */
   tr_nray_t *nr;
   tr_lray_t *lr;
   rt_trace_hit_t *hit;

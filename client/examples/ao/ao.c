@@ -190,20 +190,12 @@ static double trace_stream(const rt_trace_scene_t *sc, const rays_t *r,
 /* The closest hit of ray i within the AO radius, Embree's. */
 static rt_trace_hit_t embree_closest(RTCScene scene, const rays_t *r,
                                      size_t i) {
-  struct RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
-  struct RTCRayHit rh;
-  memset(&rh, 0, sizeof(rh));
-  rh.ray.org_x = r->o[3 * i], rh.ray.org_y = r->o[3 * i + 1];
-  rh.ray.org_z = r->o[3 * i + 2];
-  rh.ray.dir_x = r->d[3 * i], rh.ray.dir_y = r->d[3 * i + 1];
-  rh.ray.dir_z = r->d[3 * i + 2];
-  rh.ray.tfar = r->tfar, rh.ray.mask = 0xffffffff;
-  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-  rtcIntersect1(scene, &ctx, &rh);
-  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID)
-    return (rt_trace_hit_t){RT_TRACE_MISS, 0, 0, 0};
-  return (rt_trace_hit_t){rh.hit.primID, rh.ray.tfar, 0, 0};
+  rt_trace_hit_t h = {RT_TRACE_MISS, 0, 0, 0};
+  float u, v;
+  if (demo_closest_hit(scene, r->o + 3 * i, r->d + 3 * i, 0.0f, r->tfar,
+                       &h.prim, &h.t, &u, &v) == 0)
+    h.prim = RT_TRACE_MISS, h.t = 0;
+  return h;
 }
 
 /* Rays whose stream occlusion (occ) differs from Embree's (ref): each is

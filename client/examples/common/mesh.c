@@ -156,3 +156,22 @@ void demo_mesh_free(demo_mesh_t *m) {
   free(m->tag);
   memset(m, 0, sizeof(*m));
 }
+
+int demo_closest_hit(RTCScene scene, const float o[3], const float d[3],
+                     float tnear, float tfar, unsigned *prim, float *t,
+                     float *u, float *v) {
+  struct RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  struct RTCRayHit rh;
+  memset(&rh, 0, sizeof(rh));
+  rh.ray.org_x = o[0], rh.ray.org_y = o[1], rh.ray.org_z = o[2];
+  rh.ray.dir_x = d[0], rh.ray.dir_y = d[1], rh.ray.dir_z = d[2];
+  rh.ray.tnear = tnear, rh.ray.tfar = tfar, rh.ray.mask = 0xffffffff;
+  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+  rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+  rtcIntersect1(scene, &ctx, &rh);
+  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID)
+    return 0;
+  *prim = rh.hit.primID, *t = rh.ray.tfar, *u = rh.hit.u, *v = rh.hit.v;
+  return 1;
+}

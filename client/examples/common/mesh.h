@@ -45,6 +45,12 @@ int demo_load_obj(demo_mesh_t *m, const char *path, uint8_t tag);
 /* The BVH of m on dev. Release with rtcReleaseScene. */
 RTCScene demo_mesh_bvh(RTCDevice dev, const demo_mesh_t *m);
 
+/* Embree's closest hit on scene of the ray o + t d, tnear < t < tfar:
+ * 1 with *prim, *t, *u, *v, or 0 for a miss. One ray, for checks. */
+int demo_closest_hit(RTCScene scene, const float o[3], const float d[3],
+                     float tnear, float tfar, unsigned *prim, float *t,
+                     float *u, float *v);
+
 /* Frees the arrays of m. */
 void demo_mesh_free(demo_mesh_t *m);
 
