@@ -200,17 +200,23 @@ static int triangle_box(const rt_trace_scene_t *s, size_t t,
 }
 
 /* SAH over the triangles' boxes, 8 children a node, leaves of 1 .. 8. A
- * leaf's 8 triangles cost one SIMD test, so triangles are cheap to SAH. */
+ * leaf's 8 triangles cost one SIMD test, so the SAH counts a leaf in
+ * blocks of 8 (sahBlockSize): it splits a leaf only where that pays for
+ * the second test. (Counted a triangle at a time, it kept splitting to
+ * fill 8 children, leaves of 2 triangles on average, and needed
+ * minLeafSize 6 against that; this measured 3-6 % faster at bounces 1-3
+ * and the same for camera rays: docs/TRACE.md.) */
 static void *embree_build(RTCDevice dev, RTCBVH bvh,
                           struct RTCBuildPrimitive *bp, size_t n) {
   struct RTCBuildArguments a = rtcDefaultBuildArguments();
   a.buildQuality = RTC_BUILD_QUALITY_HIGH;
   a.maxBranchingFactor = TR_W;
   a.maxDepth = 48;
-  a.minLeafSize = 6;
+  a.sahBlockSize = TR_W;
+  a.minLeafSize = 1;
   a.maxLeafSize = TR_W;
   a.traversalCost = 1.0f;
-  a.intersectionCost = 0.3f;
+  a.intersectionCost = 1.0f; /* a leaf's test costs about two nodes' */
   a.bvh = bvh;
   a.primitives = bp;
   a.primitiveCount = n;

@@ -490,6 +490,27 @@ typedef struct {
   __m256 o[3], d[3], inv[3], tn, tf;
 } rays8_in_t;
 
+/* The x, y and z of 8 rays' 3-float vectors at v + 3 at[j], one register
+ * each: a 16-byte load a ray (the 4th float is the next ray's, unused),
+ * two rays a register, transposed in its halves. Cheaper than AVX2 gathers
+ * of the three components (6 a block), which AMD's cores run slowly. */
+AVX2_INLINE void xyz8_load(const float *v, const uint32_t at[8],
+                           __m256 xyz[3]) {
+  __m256 r[4];
+#pragma GCC unroll 4
+  for (int j = 0; j < 4; j++)
+    r[j] = _mm256_insertf128_ps(
+        _mm256_castps128_ps256(_mm_loadu_ps(v + 3 * (size_t)at[j])),
+        _mm_loadu_ps(v + 3 * (size_t)at[j + 4]), 1);
+  __m256 t0 = _mm256_unpacklo_ps(r[0], r[1]),
+         t1 = _mm256_unpackhi_ps(r[0], r[1]);
+  __m256 t2 = _mm256_unpacklo_ps(r[2], r[3]),
+         t3 = _mm256_unpackhi_ps(r[2], r[3]);
+  xyz[0] = _mm256_shuffle_ps(t0, t2, 0x44);
+  xyz[1] = _mm256_shuffle_ps(t0, t2, 0xee);
+  xyz[2] = _mm256_shuffle_ps(t1, t3, 0x44);
+}
+
 AVX2_INLINE rays8_in_t gather8_load(const rt_trace_rays_t *rays,
                                     const uint32_t *order, size_t begin,
                                     uint32_t k, uint32_t n) {
@@ -505,11 +526,22 @@ AVX2_INLINE rays8_in_t gather8_load(const rt_trace_rays_t *rays,
   q.i = order ? _mm256_loadu_si256((const __m256i *)(order + begin + k))
               : _mm256_add_epi32(_mm256_set1_epi32((int)(begin + k)),
                                  _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-  __m256i i3 = _mm256_add_epi32(q.i, _mm256_add_epi32(q.i, q.i));
+  /* a 16-byte load of the last ray's 12 would read past the arrays */
+  __m256i last = _mm256_set1_epi32((int)(rays->n - 1));
+  if (_mm256_movemask_epi8(_mm256_cmpeq_epi32(q.i, last)) == 0) {
+    uint32_t at[8];
+    _mm256_storeu_si256((__m256i *)at, q.i);
+    xyz8_load(rays->origins, at, q.o);
+    xyz8_load(rays->directions, at, q.d);
+  } else {
+    __m256i i3 = _mm256_add_epi32(q.i, _mm256_add_epi32(q.i, q.i));
+    for (int a = 0; a < 3; a++) {
+      __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
+      q.o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
+      q.d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
+    }
+  }
   for (int a = 0; a < 3; a++) {
-    __m256i at = _mm256_add_epi32(i3, _mm256_set1_epi32(a));
-    q.o[a] = _mm256_i32gather_ps(rays->origins, at, 4);
-    q.d[a] = _mm256_i32gather_ps(rays->directions, at, 4);
     __m256 small =
         _mm256_cmp_ps(_mm256_andnot_ps(sign, q.d[a]), tiny, _CMP_LT_OQ);
     __m256 repl = _mm256_or_ps(
