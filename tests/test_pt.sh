@@ -134,6 +134,36 @@ if run stream --size 20 --width 48 --height 32 --spp 2 --bounces 3 \
 else
   fail "stream orders, other settings" "$(cat "$tmp/stream.err") ${msg:-}"
 fi
+# --shm: the tree orders' chunks through a shared-memory region, three
+# slots in turn while two chunks are at raytreed: the same hits, and the
+# same trees as over the socket (the orders' steps from ray to ray match
+# the terrain run's, made of the same rays).
+same_trees() {
+  python3 - "$1" "$2" <<'PY'
+import json, sys
+a, b = (json.load(open(f)) for f in sys.argv[1:3])
+assert b["shm"] is True and a["shm"] is False
+for x, y in zip(a["bounces"], b["bounces"]):
+    for name in ("tree_key", "tree_index", "stream_tree"):
+        for k in ("origin_step", "direction_step_deg"):
+            assert x["orders"][name][k] == y["orders"][name][k], (name, k)
+PY
+}
+if run shm --size 20 --width 48 --height 32 --spp 2 --bounces 3 \
+  --chunk-rays 700 --shm &&
+  msg=$(check_json "$tmp/shm.json" 2>&1) &&
+  msg=$(same_trees "$tmp/terrain.json" "$tmp/shm.json" 2>&1); then
+  ok "--shm: the same trees as over the socket, and the same hits"
+else
+  fail "--shm" "$(cat "$tmp/shm.err") ${msg:-}"
+fi
+out=$("$PT" --tcp 1 --shm 2>&1)
+rc=$?
+if [ $rc = 2 ] && printf '%s' "$out" | grep -q -- "--shm needs the Unix socket"; then
+  ok "--shm over TCP: exit 2 saying why"
+else
+  fail "--shm over TCP: exit $rc" "$out"
+fi
 # Light tracing: photons from the terrain's area light and the room's
 # ceiling light, every bounce in every order, hits checked the same way.
 if run light --size 20 --width 48 --height 32 --spp 2 --bounces 3 \

@@ -89,6 +89,10 @@ enum { TRACE_PACKETS, TRACE_SINGLE, TRACE_STREAM };
 static const char *const group_trace_names[] = {"packets", "single", "stream",
                                                 NULL};
 
+/* Slots of the --shm region: the overlapped run has chunk c's answer in
+ * use while c + 1 and c + 2 are at raytreed. */
+#define SHM_SLOTS 3
+
 typedef struct {
   pt_scene_t sc;
   RTCScene scene;
@@ -99,6 +103,11 @@ typedef struct {
   int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
   pt_tracer_t tracer; /* the stream orders' */
   int light;          /* --light: bounce 0 is photons from the lights */
+  /* --shm: the chunks go through a shared-memory region of SHM_SLOTS
+   * slots, each with room for slot_rays rays and their answer */
+  rt_region_t *region;
+  rt_shm_batch_t slot[SHM_SLOTS];
+  size_t slot_rays;
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -154,11 +163,37 @@ static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s, size_t c) {
   return b;
 }
 
+/* --shm: the region, SHM_SLOTS slots of slot_rays rays each (the most a
+ * request holds: bounces only lose rays), made once. */
+static void shm_open(ctx_t *x, size_t n0, const rt_options_t *opt) {
+  rt_error_t err;
+  x->slot_rays = x->chunk && x->chunk < n0 ? x->chunk : n0;
+  uint64_t at = 0;
+  for (int k = 0; k < SHM_SLOTS; k++)
+    at = rt_shm_layout(x->slot_rays, opt, at, &x->slot[k]);
+  if ((x->region = rt_client_region_new(x->client, (size_t)at, &err)) == NULL)
+    die_rt("making the shared-memory region (--shm)", &err);
+}
+
+/* Chunk c to raytreed: on the socket, or (--shm) copied into slot
+ * c mod SHM_SLOTS, the copy timed with the request as a renderer writing
+ * its rays there would pay for it. */
 static void send_chunk(ctx_t *x, order_t *o, size_t c) {
   rt_batch_t b = chunk_batch(x, &o->s, c);
   rt_error_t err;
   uint32_t id;
-  if (rt_client_send_build(x->client, &b, &o->opt, &id, &err) != RT_EOK)
+  rt_code_t rc;
+  if (x->region) {
+    rt_shm_batch_t sb = x->slot[c % SHM_SLOTS];
+    sb.n = b.n;
+    memcpy(rt_shm_origins(x->region, &sb), b.origins, 12 * b.n);
+    memcpy(rt_shm_directions(x->region, &sb), b.directions, 12 * b.n);
+    rc =
+        rt_client_send_build_shm(x->client, x->region, &sb, &o->opt, &id, &err);
+  } else {
+    rc = rt_client_send_build(x->client, &b, &o->opt, &id, &err);
+  }
+  if (rc != RT_EOK)
     die_rt("sending a batch to raytreed", &err);
 }
 
@@ -514,13 +549,15 @@ static void print_json(const ctx_t *x, const order_t *ords, int n_ord,
                        int spp, int reps, size_t image_diff, size_t hit_diff) {
   printf("{\"triangles\": %zu, \"scene\": \"%s\", \"width\": %d, "
          "\"height\": %d, \"spp\": %d, \"bounces_traced\": %d, "
-         "\"threads\": %d, \"chunk_rays\": %zu, \"leaf_size\": %u, "
+         "\"threads\": %d, \"chunk_rays\": %zu, \"shm\": %s, "
+         "\"leaf_size\": %u, "
          "\"reps\": %d, \"mode\": \"%s\", \"group_trace\": \"%s\", "
          "\"leaf_order_source\": "
          "\"%s\", \"rays_per_bounce\": [",
          x->sc.m.nt, x->sc.sky ? "terrain" : "room", w, h, spp, n_b, x->threads,
-         x->chunk, ords[0].opt.leaf_size, reps, x->light ? "light" : "camera",
-         group_trace_names[x->group_trace], leaf_order_source);
+         x->chunk, x->region ? "true" : "false", ords[0].opt.leaf_size, reps,
+         x->light ? "light" : "camera", group_trace_names[x->group_trace],
+         leaf_order_source);
   for (int b = 0; b < n_b; b++)
     printf("%s%zu", b ? ", " : "", res[b].rays);
   const rt_trace_agreement_t *ag = &x->tracer.agree;
@@ -682,6 +719,7 @@ typedef struct {
   uint64_t leaf_orders; /* bits of leaf_mode_names */
   uint64_t only;        /* --orders: bits of order_names */
   int g, w, h, spp, bounces, threads, reps, json, fault, group_trace, light;
+  int shm;
   int stream_beam, stream_child;
   long chunk, leaf_size, stream_group, stream_single;
 } args_t;
@@ -744,6 +782,9 @@ static int parse_args(int argc, char **argv, args_t *o) {
       RT_FLAG_STRING("--png", o->png, "OUT.png",
                      "write the image (not with --light)"),
       RT_FLAG_SWITCH("--json", o->json, "one JSON object instead of text"),
+      RT_FLAG_SWITCH("--shm", o->shm,
+                     "the tree orders' rays and answers through a "
+                     "shared-memory region (Unix socket only)"),
       RT_FLAG_SWITCH("--light", o->light,
                      "trace photons from the lights instead of camera rays"),
       RT_FLAG_UINT("--stream-group", o->stream_group, 1, 65536, "G",
@@ -775,6 +816,8 @@ static int parse_args(int argc, char **argv, args_t *o) {
   if (only && (bad = order_bits(only, &o->only)) != NULL)
     return rt_flags_fail(&spec, "--orders names no order '%.*s'",
                          (int)strcspn(bad, ","), bad);
+  if ((rc = rt_flags_check_shm(&spec, o->shm, &o->conn)) != RT_FLAGS_RUN)
+    return rc;
   if ((double)o->w * o->h * o->spp > 0x7fffffff)
     return rt_flags_fail(&spec, "--width x --height x --spp must stay below "
                                 "2^31 paths");
@@ -915,6 +958,8 @@ int main(int argc, char **argv) {
     else
       pt_camera_rays(&x.sc, a.w, a.h, a.spp, &ords[i].paths, &ords[i].s);
   }
+  if (a.shm)
+    shm_open(&x, ords[0].s.n, &ords[0].opt);
   bounce_result_t *res = xcalloc((size_t)a.bounces + 1, sizeof(*res));
   size_t hit_diff = 0;
   int n_b = 0;
@@ -938,6 +983,9 @@ int main(int argc, char **argv) {
   free(res);
   int wrong = x.tracer.agree.unexplained > 0;
   pt_tracer_free(&x.tracer);
+  rt_error_t err;
+  if (x.region && rt_client_region_free(x.client, x.region, &err) != RT_EOK)
+    fprintf(stderr, "raytree-pt: freeing the region: %s\n", err.msg);
   rt_client_close(x.client);
   rtcReleaseScene(x.scene);
   rtcReleaseDevice(dev);
