@@ -143,6 +143,7 @@ same_trees() {
 import json, sys
 a, b = (json.load(open(f)) for f in sys.argv[1:3])
 assert b["shm"] is True and a["shm"] is False
+assert a["rays_per_bounce"] == b["rays_per_bounce"]
 for x, y in zip(a["bounces"], b["bounces"]):
     for name in ("tree_key", "tree_index", "stream_tree"):
         for k in ("origin_step", "direction_step_deg"):

@@ -201,11 +201,11 @@ static int triangle_box(const rt_trace_scene_t *s, size_t t,
 
 /* SAH over the triangles' boxes, 8 children a node, leaves of 1 .. 8. A
  * leaf's 8 triangles cost one SIMD test, so the SAH counts a leaf in
- * blocks of 8 (sahBlockSize): it splits a leaf only where that pays for
- * the second test. (Counted a triangle at a time, it kept splitting to
- * fill 8 children, leaves of 2 triangles on average, and needed
- * minLeafSize 6 against that; this measured 3-6 % faster at bounces 1-3
- * and the same for camera rays: docs/TRACE.md.) */
+ * blocks of 8 (sahBlockSize), as the lanes pay for it. (Counted a
+ * triangle at a time, splits looked cheap: leaves of 2 triangles on
+ * average, held at 6 with minLeafSize; this measured 3-6 % faster at
+ * bounces 1-3 and the same for camera rays: docs/TRACE.md. Embree still
+ * fills a node's 8 slots where it can: 3.3 triangles a leaf.) */
 static void *embree_build(RTCDevice dev, RTCBVH bvh,
                           struct RTCBuildPrimitive *bp, size_t n) {
   struct RTCBuildArguments a = rtcDefaultBuildArguments();
@@ -216,7 +216,7 @@ static void *embree_build(RTCDevice dev, RTCBVH bvh,
   a.minLeafSize = 1;
   a.maxLeafSize = TR_W;
   a.traversalCost = 1.0f;
-  a.intersectionCost = 1.0f; /* a leaf's test costs about two nodes' */
+  a.intersectionCost = 1.0f; /* a block's test, as a node's (2: the same) */
   a.bvh = bvh;
   a.primitives = bp;
   a.primitiveCount = n;

@@ -103,11 +103,12 @@ typedef struct {
   int group_trace; /* --group-trace: TRACE_PACKETS, _SINGLE or _STREAM */
   pt_tracer_t tracer; /* the stream orders' */
   int light;          /* --light: bounce 0 is photons from the lights */
-  /* --shm: the chunks go through a shared-memory region of SHM_SLOTS
-   * slots, each with room for slot_rays rays and their answer */
+  /* --shm: the chunks go through a shared-memory region of n_slots
+   * slots (at most SHM_SLOTS), each with room for slot_rays rays and
+   * their answer */
   rt_region_t *region;
   rt_shm_batch_t slot[SHM_SLOTS];
-  size_t slot_rays;
+  size_t slot_rays, n_slots;
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -163,20 +164,23 @@ static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s, size_t c) {
   return b;
 }
 
-/* --shm: the region, SHM_SLOTS slots of slot_rays rays each (the most a
- * request holds: bounces only lose rays), made once. */
+/* --shm: the region, made once for bounce 0's n0 rays (bounces only lose
+ * rays): slots of slot_rays rays each (the most a request holds), as many
+ * as can be in use at once, up to SHM_SLOTS (one when a bounce is one
+ * chunk: a slot of 1M rays takes about 57 MB). */
 static void shm_open(ctx_t *x, size_t n0, const rt_options_t *opt) {
   rt_error_t err;
   x->slot_rays = x->chunk && x->chunk < n0 ? x->chunk : n0;
+  x->n_slots = n_chunks(x, n0) < SHM_SLOTS ? n_chunks(x, n0) : SHM_SLOTS;
   uint64_t at = 0;
-  for (int k = 0; k < SHM_SLOTS; k++)
+  for (size_t k = 0; k < x->n_slots; k++)
     at = rt_shm_layout(x->slot_rays, opt, at, &x->slot[k]);
   if ((x->region = rt_client_region_new(x->client, (size_t)at, &err)) == NULL)
     die_rt("making the shared-memory region (--shm)", &err);
 }
 
 /* Chunk c to raytreed: on the socket, or (--shm) copied into slot
- * c mod SHM_SLOTS, the copy timed with the request as a renderer writing
+ * c mod n_slots, the copy timed with the request as a renderer writing
  * its rays there would pay for it. */
 static void send_chunk(ctx_t *x, order_t *o, size_t c) {
   rt_batch_t b = chunk_batch(x, &o->s, c);
@@ -184,7 +188,7 @@ static void send_chunk(ctx_t *x, order_t *o, size_t c) {
   uint32_t id;
   rt_code_t rc;
   if (x->region) {
-    rt_shm_batch_t sb = x->slot[c % SHM_SLOTS];
+    rt_shm_batch_t sb = x->slot[c % x->n_slots];
     sb.n = b.n;
     memcpy(rt_shm_origins(x->region, &sb), b.origins, 12 * b.n);
     memcpy(rt_shm_directions(x->region, &sb), b.directions, 12 * b.n);
@@ -958,8 +962,9 @@ int main(int argc, char **argv) {
     else
       pt_camera_rays(&x.sc, a.w, a.h, a.spp, &ords[i].paths, &ords[i].s);
   }
-  if (a.shm)
-    shm_open(&x, ords[0].s.n, &ords[0].opt);
+  for (int i = 0; a.shm && x.region == NULL && i < n_ord; i++)
+    if (IS_TREE(ords[i].kind)) /* the only orders raytreed classifies */
+      shm_open(&x, ords[0].s.n, &ords[i].opt);
   bounce_result_t *res = xcalloc((size_t)a.bounces + 1, sizeof(*res));
   size_t hit_diff = 0;
   int n_b = 0;
