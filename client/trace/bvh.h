@@ -35,7 +35,7 @@ typedef struct {
  * 16-byte boundary. An 8-lane load of a coordinate array runs on past n
  * (into the next array or leaf: lanes masked out by n); the storage ends
  * with TR_W words of slack. 40 n + 4 bytes, where a fixed 8-lane leaf
- * took 352 (the 731K terrain's leaves average 4.7 triangles). */
+ * took 352 (the 731K terrain's leaves average 3.3 triangles). */
 typedef struct {
   uint32_t n;
   uint32_t prim[];

@@ -349,7 +349,7 @@ AVX2_INLINE void woop_edges(const woop_t *w, unsigned lanes, __m256 *u,
 /* A leaf, one ray at a time against its triangles in the lanes. (8 rays
  * in the lanes against one triangle at a time, for 8 rays of one Woop
  * permutation as a tree group's are, measured no faster: 1.0x for camera
- * rays, 0.85-1.02x for photons, with leaves of 5 triangles on average.) */
+ * rays, 0.85-1.02x for photons, with leaves of 5 triangles on average then.) */
 AVX2 static void leaf_avx2(const tr_leaf_t *lf, tr_nray_t *r,
                            const tr_lray_t *l, const uint16_t *act, uint32_t m,
                            rt_trace_hit_t *hit, int any) {
