@@ -83,6 +83,10 @@ static void scene_open(scene_t *s) {
       RT_EOK);
 }
 
+/* The two kernel sets, for the tests that run each by hand. */
+static const rt_trace_isa_t kernel_isas[2] = {RT_TRACE_ISA_SCALAR,
+                                              RT_TRACE_ISA_AVX2};
+
 /* A g x g terrain with its boxes, opened (scene_open). */
 static void terrain_open(scene_t *s, int g) {
   memset(s, 0, sizeof(*s));
@@ -510,14 +514,13 @@ static void test_negative_tnear(void **state) {
   assert_int_equal(rt_trace_scene_new(v, 120, t, 40, &sc, &err), RT_EOK);
   const float o[3] = {0, 0, 0}, d[3] = {1, 0, 0}, tn = -10.0f;
   rt_trace_rays_t rays = {o, d, &tn, NULL, 1};
-  const rt_trace_isa_t isas[] = {RT_TRACE_ISA_SCALAR, RT_TRACE_ISA_AVX2};
   for (int i = 0; i < 2; i++) {
-    if (!rt_trace_isa_supported(isas[i]))
+    if (!rt_trace_isa_supported(kernel_isas[i]))
       continue;
     for (uint32_t single = 0; single <= 4; single += 4) {
       rt_trace_options_t opt;
       rt_trace_options_default(&opt);
-      opt.isa = isas[i], opt.single_max = single;
+      opt.isa = kernel_isas[i], opt.single_max = single;
       rt_trace_hit_t h;
       uint8_t occ = 0;
       assert_int_equal(rt_trace_intersect(sc, &rays, &opt, &h, &err), RT_EOK);
@@ -544,9 +547,8 @@ static void test_invalid_ray_keeps_group_order(void **state) {
   v.n = r.n / 4; /* the camera rays: one coherent group */
   rt_trace_hit_t *h = xmalloc(sizeof(*h) * v.n);
   const float d5 = r.d[3 * 5];
-  const rt_trace_isa_t isas[] = {RT_TRACE_ISA_SCALAR, RT_TRACE_ISA_AVX2};
   for (int i = 0; i < 2; i++) {
-    if (!rt_trace_isa_supported(isas[i]))
+    if (!rt_trace_isa_supported(kernel_isas[i]))
       continue;
     rt_trace_stats_t st[3];
     for (int bad = 0; bad < 3; bad++) {
@@ -554,7 +556,8 @@ static void test_invalid_ray_keeps_group_order(void **state) {
         r.d[3 * 5] = bad == 1 ? NAN : INFINITY;
       rt_trace_options_t opt;
       rt_trace_options_default(&opt);
-      opt.isa = isas[i], opt.group_size = (uint32_t)v.n, opt.stats = &st[bad];
+      opt.isa = kernel_isas[i], opt.group_size = (uint32_t)v.n,
+      opt.stats = &st[bad];
       rt_error_t err;
       assert_int_equal(rt_trace_intersect(s.sc, &v, &opt, h, &err), RT_EOK);
       if (bad > 0)
@@ -562,7 +565,7 @@ static void test_invalid_ray_keeps_group_order(void **state) {
     }
     print_message("  %s: box tests %llu, with a NaN ray %llu, an infinite "
                   "one %llu\n",
-                  rt_trace_isa_name(isas[i]),
+                  rt_trace_isa_name(kernel_isas[i]),
                   (unsigned long long)st[0].box_tests,
                   (unsigned long long)st[1].box_tests,
                   (unsigned long long)st[2].box_tests);

@@ -104,11 +104,10 @@ typedef struct {
   pt_tracer_t tracer; /* the stream orders' */
   int light;          /* --light: bounce 0 is photons from the lights */
   /* --shm: the chunks go through a shared-memory region of n_slots
-   * slots (at most SHM_SLOTS), each with room for slot_rays rays and
-   * their answer */
+   * slots (at most SHM_SLOTS), each with room for a chunk and its answer */
   rt_region_t *region;
   rt_shm_batch_t slot[SHM_SLOTS];
-  size_t slot_rays, n_slots;
+  size_t n_slots;
 } ctx_t;
 
 static void *xcalloc(size_t n, size_t size) {
@@ -170,11 +169,11 @@ static rt_batch_t chunk_batch(const ctx_t *x, const pt_stream_t *s, size_t c) {
  * chunk: a slot of 1M rays takes about 57 MB). */
 static void shm_open(ctx_t *x, size_t n0, const rt_options_t *opt) {
   rt_error_t err;
-  x->slot_rays = x->chunk && x->chunk < n0 ? x->chunk : n0;
+  size_t slot_rays = x->chunk && x->chunk < n0 ? x->chunk : n0;
   x->n_slots = n_chunks(x, n0) < SHM_SLOTS ? n_chunks(x, n0) : SHM_SLOTS;
   uint64_t at = 0;
   for (size_t k = 0; k < x->n_slots; k++)
-    at = rt_shm_layout(x->slot_rays, opt, at, &x->slot[k]);
+    at = rt_shm_layout(slot_rays, opt, at, &x->slot[k]);
   if ((x->region = rt_client_region_new(x->client, (size_t)at, &err)) == NULL)
     die_rt("making the shared-memory region (--shm)", &err);
 }
